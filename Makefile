@@ -1,0 +1,23 @@
+# drlab: `make demo` runs the main job, `make test` the test suite; both set up first.
+PY := .venv/bin/python
+export OMP_NUM_THREADS ?= 2
+
+.PHONY: setup test demo bench clean
+setup:
+	@bash scripts/setup.sh
+
+test: setup
+	$(PY) -m pytest -q tests
+
+demo: setup
+	.venv/bin/drlab demo
+
+bench: setup
+	mkdir -p runs/out/bench
+	.venv/bin/drlab bench render --json runs/out/bench/render.json
+	.venv/bin/drlab bench arap --json runs/out/bench/arap.json
+	.venv/bin/drlab bench lego --json runs/out/bench/lego.json
+	.venv/bin/drlab bench wrinkles --json runs/out/bench/wrinkles.json
+
+clean:
+	rm -rf runs/out .pytest_cache

@@ -1,0 +1,1 @@
+"""Losses and metrics: small pure torch functions with documented shapes and units."""

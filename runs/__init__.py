@@ -1,0 +1,1 @@
+"""Reference experiments (one module per experiment) and their configs (`runs/configs/*.yaml`)."""

@@ -327,7 +327,9 @@ class MeshRenderer:
         ox, oy, oz = g(0), g(1), g(2)
         r = [g(3 + k) for k in range(9)]  # rows of R^T = columns of R
         fx, fy, w, h, near, far = (g(12 + k) for k in range(6))
-        sampler = mi.PCG32(size=self._ray_count, initstate=mi.UInt64(seed) * 0x9E3779B97F4A7C15 + 1)
+        # an opaque seed: a literal would be baked into the kernel and recompile every step
+        state = dr.opaque(mi.UInt64, seed) * 0x9E3779B97F4A7C15 + 1
+        sampler = mi.PCG32(size=self._ray_count, initstate=state)
         jx, jy = sampler.next_float32(), sampler.next_float32()
         wi = mi.UInt32(w)
         px = mi.Float(p % wi) + jx
@@ -377,7 +379,7 @@ class MeshRenderer:
                 for tname, t in zip(tex_names, textures):
                     key = self._texture_keys[tname]
                     if tname.startswith("light"):
-                        self._params["shaded"][key] = mi.Color3f(t.array[0], t.array[1], t.array[2])
+                        self._params["shaded"][key] = dr.unravel(mi.Color3f, t.array)
                     else:
                         self._params["shaded"][key] = t
             for params in self._params.values():
@@ -419,13 +421,18 @@ class MeshRenderer:
         for i, (old, new) in enumerate(zip(self.cameras, cameras)):
             if (old.width, old.height) != (new.width, new.height):
                 raise ValueError(f"camera {i}: resolution cannot change after construction")
-        self.cameras = list(cameras)
+        dr = self._dr
+        old_cams, self.cameras = self.cameras, list(cameras)
         for name, params in self._params.items():
             if name == "geo":
                 continue
-            for i, c in enumerate(self.cameras):
-                params[f"cam{i}.to_world"] = mi.Transform4f(np.asarray(c.to_world, np.float64).tolist())
-                params[f"cam{i}.x_fov"] = float(c.fov_deg) if c.fov_axis == "x" else params[f"cam{i}.x_fov"]
+            for i, (old, c) in enumerate(zip(old_cams, self.cameras)):
+                # opaque: literal transforms would be baked into kernels and recompile each step
+                t = mi.Transform4f(np.asarray(c.to_world, np.float64).tolist())
+                dr.make_opaque(t)
+                params[f"cam{i}.to_world"] = t
+                if c.fov_deg != old.fov_deg or c.fov_axis != old.fov_axis:
+                    raise ValueError(f"camera {i}: fov cannot change after construction")
         if "geo" in self._scenes:
             self._set_camera_table()
 
@@ -559,10 +566,10 @@ class DiffScene:
                 elif isinstance(cur, mi.TensorXf):
                     self.params[key] = t
                 elif isinstance(cur, mi.Color3f):
-                    a = t.array
-                    self.params[key] = mi.Color3f(a[0], a[1], a[2]) if dr.width(a) == 3 else mi.Color3f(a[0])
+                    a = t.array  # keep the AD link: unravel / broadcast, never index to Python
+                    self.params[key] = dr.unravel(mi.Color3f, a) if dr.width(a) == 3 else mi.Color3f(a)
                 else:
-                    self.params[key] = type(cur)(t.array[0]) if dr.width(t.array) == 1 else t.array
+                    self.params[key] = type(cur)(t.array) if dr.width(t.array) == 1 else t.array
             self.params.update()
             return mi.render(self.scene, self.params, sensor=sensor, spp=spp, seed=seed, seed_grad=seed + 1)
 

@@ -1,0 +1,120 @@
+"""Configs: dataclass < YAML < overrides, dict fields, clear errors, CLI exit code 2."""
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict
+
+import pytest
+
+from framework.config import build_config, check_config_class, parse_override
+from framework.errors import ConfigError
+from framework.registry import list_experiments
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass
+class Optim:
+    lr: float = 0.1
+    betas: tuple = (0.9, 0.99)
+
+
+@dataclass
+class Cfg:
+    seed: int = 0
+    quick: bool = False
+    steps: int = 10
+    name: str = "a"
+    optim: Optim = field(default_factory=Optim)
+    losses: Dict[str, float] = field(default_factory=lambda: {"mse": 1.0, "l1": 0.1})
+
+
+def test_precedence_defaults_yaml_overrides(tmp_path):
+    y = tmp_path / "c.yaml"
+    y.write_text("steps: 20\noptim: {lr: 0.5}\nlosses: {vert: 80}\n")
+    cfg = build_config(Cfg, [y], ["steps=30", "losses.my_loss=0.5", "optim.lr=2"])
+    assert cfg.steps == 30 and cfg.optim.lr == 2.0 and cfg.name == "a"
+    # a dict given in YAML replaces the default; a dotted override adds an entry
+    assert dict(cfg.losses) == {"vert": 80.0, "my_loss": 0.5}
+
+
+def test_unknown_key_lists_valid_keys(tmp_path):
+    with pytest.raises(ConfigError) as e:
+        build_config(Cfg, [], ["stepz=3"])
+    msg = str(e.value)
+    assert "'stepz'" in msg and "valid keys" in msg
+    for k in ("seed", "quick", "steps", "optim.lr", "losses.<name>"):
+        assert k in msg
+    with pytest.raises(ConfigError, match="optim.lrr"):
+        build_config(Cfg, [], ["optim.lrr=3"])
+    y = tmp_path / "bad.yaml"
+    y.write_text("optim: {nope: 1}\n")
+    with pytest.raises(ConfigError, match=r"optim\.nope"):
+        build_config(Cfg, [y])
+
+
+def test_wrong_type():
+    with pytest.raises(ConfigError, match="'steps' expects int"):
+        build_config(Cfg, [], ["steps=abc"])
+    with pytest.raises(ConfigError, match="quick"):
+        build_config(Cfg, [], ["quick=maybe"])
+    with pytest.raises(ConfigError, match="losses.x"):
+        build_config(Cfg, [], ["losses.x=heavy"])
+    with pytest.raises(ConfigError, match="key=value"):
+        parse_override("steps")
+
+
+def test_values_parse():
+    assert parse_override("a.b=0.5") == ("a.b", 0.5)
+    assert parse_override("x=true") == ("x", True)
+    assert parse_override("x=[1,2]") == ("x", [1, 2])
+    assert parse_override("x={a: 1}") == ("x", {"a": 1})
+    cfg = build_config(Cfg, [], ["quick=true", "name=hello world"])
+    assert cfg.quick is True and cfg.name == "hello world"
+
+
+def test_config_class_needs_seed_and_quick():
+    @dataclass
+    class NoSeed:
+        quick: bool = False
+    with pytest.raises(TypeError, match="seed"):
+        check_config_class(NoSeed)
+
+
+def test_every_registered_experiment_has_seed_and_quick():
+    exps = list_experiments()
+    assert "toy" in exps
+    for name, spec in exps.items():
+        check_config_class(spec.config)
+
+
+def _cli(args, **kw):
+    return subprocess.run([sys.executable, "-m", "framework.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120, **kw)
+
+
+def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path, capsys):
+    from framework.runner import cli_run
+    out = tmp_path / "run"
+    for args in (["stepz=1"], ["steps=abc"], ["--bogus"], ["losses.nope=1"], ["--config", "missing.yaml"],
+                 ["--steps"]):
+        assert cli_run(["toy", "--out", str(out), *args]) == 2, args
+        lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+        assert len(lines) == 1, lines
+        assert not out.exists()
+    # through the real `drlab` entry (framework.cli)
+    r = _cli(["run", "nosuchexp", "--out", str(out)])
+    assert r.returncode == 2 and "toy" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = _cli(["run", "toy", "--out", str(out), "steps=abc"])
+    assert r.returncode == 2 and "'steps' expects int" in r.stderr
+    assert not out.exists()
+
+
+def test_flags_map_to_keys(tmp_path):
+    from framework.registry import get_experiment
+    from framework.runner import experiment_overrides
+    spec = get_experiment("toy")
+    assert experiment_overrides(spec, ["--quick", "--steps", "5", "--lr=0.5", "--seed", "3", "a=1"]) == \
+        ["quick=true", "steps=5", "lr=0.5", "seed=3", "a=1"]
+    assert experiment_overrides(spec, ["--no-quick"]) == ["quick=false"]

@@ -1,0 +1,130 @@
+"""Extension API: a loss (and an experiment) from outside the package, used through `drlab run`."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+from framework import tracking
+
+ROOT = Path(__file__).resolve().parent.parent
+
+PLUGIN = '''
+import torch
+from framework.registry import register_loss
+
+@register_loss("my_cubic")
+def my_cubic(pred, target):
+    """Mean |pred - target|^3 over (B, C) -> scalar."""
+    return (pred - target).abs().pow(3).mean()
+'''
+
+
+def _drlab(args, env=None, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "framework.cli", *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=180, env={**os.environ, **(env or {})})
+
+
+def _check_loss_used(out: Path, name: str, weight: float):
+    summary = json.loads((out / "summary.json").read_text())
+    assert name in summary["losses"]
+    recs = tracking.read_metrics(out)
+    assert len(recs) == 8
+    for r in recs:  # the plugin's term is logged and is part of the total
+        assert r[f"loss/{name}"] > 0
+        parts = sum(v for k, v in r.items() if k.startswith("loss/") and k != "loss/total")
+        assert abs(r["loss/total"] - parts) < 0.02 * parts  # total = weighted sum (x jitter)
+
+
+def test_plugin_file_loss_via_cli_and_env(tmp_path):
+    plug = tmp_path / "elsewhere" / "my_losses.py"
+    plug.parent.mkdir()
+    plug.write_text(PLUGIN)
+    cfg = tmp_path / "my.yaml"
+    cfg.write_text("losses: {toy_mse: 1.0, my_cubic: 0.5}\nsteps: 8\n")
+    out = tmp_path / "a"
+    r = _drlab(["run", "toy", "--plugin", str(plug), "--config", str(cfg), "--out", str(out),
+                "--no-tensorboard"], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    _check_loss_used(out, "my_cubic", 0.5)
+    # the same through DRLAB_PLUGINS and a dotted override
+    out = tmp_path / "b"
+    r = _drlab(["run", "toy", "losses.my_cubic=2", "steps=8", "--out", str(out), "--no-tensorboard"],
+               env={"DRLAB_PLUGINS": str(plug)})
+    assert r.returncode == 0, r.stderr
+    _check_loss_used(out, "my_cubic", 2.0)
+    # without the plugin the name is unknown: one line, exit 2, nothing written
+    out = tmp_path / "c"
+    r = _drlab(["run", "toy", "losses.my_cubic=2", "--out", str(out)])
+    assert r.returncode == 2 and "my_cubic" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_entry_points_of_an_installed_dist(tmp_path):
+    """A tiny distribution (dist-info with entry_points.txt) on sys.path, as pip would install it."""
+    site = tmp_path / "site"
+    pkg = site / "drlab_ext_demo"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text(textwrap.dedent('''
+        def ext_huber(pred, target):
+            """Huber loss (delta 0.1) over (B, C) -> scalar."""
+            import torch
+            return torch.nn.functional.huber_loss(pred, target, delta=0.1)
+    '''))
+    (pkg / "exp.py").write_text(textwrap.dedent('''
+        from dataclasses import dataclass
+        from framework.experiment import experiment
+
+        @dataclass
+        class ExtCfg:
+            seed: int = 0
+            quick: bool = False
+            n: int = 5
+
+        @experiment("ext_count", config=ExtCfg, flags={"--n": "n"})
+        def ext_count(cfg, run):
+            for step in run.steps(run.start_step, cfg.n, desc="count"):
+                run.log_scalars(step, {"value": step * 2})
+            return {"total": sum(2 * s for s in range(cfg.n))}
+    '''))
+    di = site / "drlab_ext_demo-0.1.dist-info"
+    di.mkdir()
+    (di / "METADATA").write_text("Metadata-Version: 2.1\nName: drlab-ext-demo\nVersion: 0.1\n")
+    (di / "entry_points.txt").write_text(
+        "[drlab.losses]\next_huber = drlab_ext_demo:ext_huber\n\n"
+        "[drlab.experiments]\next_count = drlab_ext_demo.exp\n")
+    env = {"PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
+    out = tmp_path / "l"
+    r = _drlab(["run", "toy", "losses.ext_huber=1", "steps=8", "--out", str(out), "--no-tensorboard"],
+               env=env)
+    assert r.returncode == 0, r.stderr
+    _check_loss_used(out, "ext_huber", 1.0)
+    out = tmp_path / "e"
+    r = _drlab(["run", "ext_count", "--n", "4", "--out", str(out), "--no-tensorboard"], env=env)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "summary.json").read_text()) == {"total": 12}
+    assert [x["step"] for x in tracking.read_metrics(out)] == [0, 1, 2, 3]
+
+
+def test_registry_api_in_process(tmp_path):
+    from framework import registry
+    from framework.errors import DrlabInputError
+
+    @registry.register_loss("unit_test_loss")
+    def f(a, b):
+        return 0
+    assert registry.get_loss("unit_test_loss") is f
+    import runs.toy  # noqa: F401  (registers toy_mse, toy_l1)
+    assert {"toy_mse", "toy_l1", "unit_test_loss"} <= set(registry.list_losses())
+    assert registry.resolve_losses({"unit_test_loss": 2, "toy_mse": 0}) == {"unit_test_loss": (f, 2.0)}
+    try:
+        registry.get_loss("no_such_loss")
+    except DrlabInputError as exc:
+        assert "toy_mse" in str(exc)
+    else:
+        raise AssertionError("unknown loss accepted")
+    @registry.register_scene("unit_scene")
+    def s():
+        return "scene"
+    assert registry.get_scene("unit_scene")() == "scene"

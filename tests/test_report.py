@@ -1,0 +1,111 @@
+"""Reports for a run and a sweep, loaded in a real headless Chromium: no broken image."""
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from framework.report import cli_report, svg_plot
+from framework.runner import cli_run
+from framework.sweep import cli_sweep
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHECK_JS = """<script>window.addEventListener('load', function () {
+  var broken = [], n = 0;
+  for (var i = 0; i < document.images.length; i++) {
+    var im = document.images[i]; n++;
+    if (!im.complete || im.naturalWidth === 0) broken.push(im.getAttribute('src'));
+  }
+  var d = document.createElement('pre'); d.id = 'drlab-check';
+  d.textContent = JSON.stringify({n: n, svg: document.querySelectorAll('svg polyline').length,
+                                  broken: broken});
+  document.body.appendChild(d);
+});</script>"""
+
+
+def chromium_check(html: Path, tmp_path: Path) -> dict:
+    """Load `html` (with a checking script added, next to it) in headless Chromium."""
+    if not Path(CHROMIUM).exists():
+        pytest.fail("chromium not installed (scripts/setup.sh installs it)")
+    probe = html.with_name(f".check-{html.name}")
+    probe.write_text(html.read_text().replace("</body>", CHECK_JS + "</body>"))
+    ud = tmp_path / f"chromium-profile-{html.parent.name}"
+    r = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                        "--no-first-run", "--disable-background-networking",
+                        "--disable-component-update", "--disable-sync", f"--user-data-dir={ud}",
+                        "--virtual-time-budget=5000", "--dump-dom", probe.as_uri()],
+                       capture_output=True, text=True, timeout=120)
+    probe.unlink()
+    m = re.search(r'<pre id="drlab-check">(.*?)</pre>', r.stdout, re.S)
+    assert m, r.stderr[-2000:]
+    return json.loads(m.group(1).replace("&quot;", '"'))
+
+
+@pytest.fixture(scope="module")
+def sweep_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("rep")
+    spec = tmp / "spec.yaml"
+    spec.write_text(yaml.safe_dump({"experiment": "toy", "overrides": {"steps": 12},
+                                    "grid": {"lr": [0.01, 0.05]},
+                                    "metric": {"name": "mse", "mode": "min"}}))
+    assert cli_sweep([str(spec), "--out", str(tmp / "sw"), "--workers", "2"]) == 0
+    return tmp / "sw"
+
+
+def test_run_report_in_chromium(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert cli_run(["toy", "--out", str(run), "steps=15", "--no-tensorboard"]) == 0
+    assert cli_report([str(run)]) == 0
+    html = run / "report.html"
+    assert str(html) in capsys.readouterr().out
+    text = html.read_text()
+    assert "final_loss" in text and "loss/total" in text
+    # before comes before after; paths are relative and exist
+    srcs = re.findall(r'<img src="([^"]+)"', text)
+    assert srcs.index("images/before/field.png") < srcs.index("images/after/field.png")
+    assert all(not s.startswith("/") and (run / s).exists() for s in srcs)
+    res = chromium_check(html, tmp_path)
+    assert res["n"] >= 3 and res["broken"] == [] and res["svg"] >= 2
+
+
+def test_sweep_report_in_chromium(sweep_dir, tmp_path):
+    assert cli_report([str(sweep_dir)]) == 0
+    html = sweep_dir / "report.html"
+    text = html.read_text()
+    # the table is sorted by the metric and links each trial's own report
+    from framework.sweep import Index
+    rows = sorted(Index(sweep_dir / "index.sqlite").trials(), key=lambda r: r["metric"])
+    pos = [text.index(r["id"]) for r in rows]
+    assert pos == sorted(pos)
+    assert f'trials/{rows[0]["id"]}/report.html' in text
+    assert "Best trial " + rows[0]["id"] in text
+    res = chromium_check(html, tmp_path)
+    assert res["n"] >= 3 and res["broken"] == []
+    assert res["svg"] >= 2  # overlaid curves: one polyline per trial
+    res = chromium_check(sweep_dir / "trials" / rows[1]["id"] / "report.html", tmp_path)
+    assert res["n"] >= 3 and res["broken"] == []
+
+
+def test_checker_detects_a_broken_image(sweep_dir, tmp_path):
+    page = sweep_dir / "broken.html"
+    page.write_text('<!DOCTYPE html><html><body><img src="nope/missing.png"></body></html>')
+    res = chromium_check(page, tmp_path)
+    assert res["broken"] == ["nope/missing.png"]
+
+
+def test_report_bad_dir(tmp_path, capsys):
+    assert cli_report([str(tmp_path / "nope")]) == 2
+    assert cli_report([str(tmp_path)]) == 2
+    assert cli_report([]) == 2
+    assert len([l for l in capsys.readouterr().err.splitlines() if l]) == 3
+    assert not (tmp_path / "report.html").exists()
+
+
+def test_svg_plot_scales():
+    svg = svg_plot([("a", [0, 1, 2], [1.0, 0.1, 0.001])], "loss")
+    assert svg.startswith("<svg") and "(log)" in svg and svg.count("<polyline") == 1
+    assert svg_plot([("a", [], [])], "empty") == ""

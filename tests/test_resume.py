@@ -1,0 +1,77 @@
+"""Resume after a real SIGKILL: no repeated or missing steps, bit-identical final numbers."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from framework import tracking
+from framework.runner import cli_run
+
+ROOT = Path(__file__).resolve().parent.parent
+ARGS = ["steps=40", "checkpoint_every=7", "--no-tensorboard"]
+
+
+def _records(d):
+    return [json.loads(l) for l in (Path(d) / "metrics.jsonl").read_text().splitlines() if l.strip()]
+
+
+def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
+    ref = tmp_path / "ref"
+    assert cli_run(["toy", "--out", str(ref), *ARGS]) == 0
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "framework.cli", "run", "toy", "--out", str(out),
+                             *ARGS, "delay=0.05"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline:  # wait for the second checkpoint (step 13), then kill
+            if len(tracking.list_checkpoints(out)) >= 2 or proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read()
+        time.sleep(0.12)  # land between checkpoints
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert tracking.read_status(out)[0] == "running"
+    ck_step = tracking.list_checkpoints(out)[-1][0]
+    assert ck_step < 39
+    logged = [r["step"] for r in _records(out)]
+    assert logged and max(logged) >= ck_step  # steps after the checkpoint had been logged
+
+    # resume (in a fresh process, as a user would), without the delay
+    r = subprocess.run([sys.executable, "-m", "framework.cli", "run", "toy", "--resume", str(out),
+                        "delay=0"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "resuming" in r.stdout
+    assert tracking.read_status(out) == ("done", None)
+    got, want = _records(out), _records(ref)
+    assert [x["step"] for x in got] == list(range(40))
+    strip = lambda rs: [{k: v for k, v in x.items() if k != "time"} for x in rs]  # noqa: E731
+    assert strip(got) == strip(want)  # every logged value bit-identical
+    s_got = json.loads((out / "summary.json").read_text())
+    s_want = json.loads((ref / "summary.json").read_text())
+    assert s_got == s_want
+    info = json.loads((out / "run.json").read_text())
+    assert info["resumes"] == 1
+
+
+def test_resume_refuses_bad_dirs(tmp_path, capsys):
+    assert cli_run(["toy", "--resume", str(tmp_path / "nope")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+    out = tmp_path / "r"
+    assert cli_run(["toy", "--out", str(out), "steps=3", "--no-tensorboard"]) == 0
+    # --out on an existing run: refused with a hint, nothing changed
+    before = (out / "metrics.jsonl").read_text()
+    assert cli_run(["toy", "--out", str(out)]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert (out / "metrics.jsonl").read_text() == before
+    # resuming a finished run is a no-op
+    assert cli_run(["toy", "--resume", str(out)]) == 0
+    assert (out / "metrics.jsonl").read_text() == before

@@ -1,0 +1,154 @@
+"""Sweeps: grid expansion, the SQLite index under concurrency, SIGKILL + resume, Ray engine."""
+import json
+import multiprocessing as mp
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from framework import sweep, tracking
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _spec(tmp_path, **kw):
+    spec = {"experiment": "toy", "overrides": {"steps": 30, "checkpoint_every": 5},
+            "grid": {"lr": [0.01, 0.03], "losses.toy_l1": [0.0, 0.5]},
+            "metric": {"name": "mse", "mode": "min"}}
+    spec.update(kw)
+    p = tmp_path / "spec.yaml"
+    p.write_text(yaml.safe_dump(spec))
+    return p
+
+
+def _rows(db):
+    con = sqlite3.connect(db)
+    try:
+        assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        con.row_factory = sqlite3.Row
+        return [dict(r) for r in con.execute("SELECT * FROM trials ORDER BY idx")]
+    finally:
+        con.close()
+
+
+def test_expand_grid_and_random():
+    pts = sweep.expand({"grid": {"a": [1, 2], "b.c": ["x", "y", "z"]}})
+    assert len(pts) == 6 and {"a": 2, "b.c": "z"} in pts
+    spec = {"random": {"n": 5, "seed": 3, "space": {"lr": {"loguniform": [1e-3, 1e-1]},
+                                                     "h": {"choice": [8, 16]}}}}
+    a, b = sweep.expand(spec), sweep.expand(spec)
+    assert a == b and len(a) == 5
+    assert all(1e-3 <= p["lr"] <= 1e-1 and p["h"] in (8, 16) for p in a)
+
+
+def test_bad_spec_exit_2_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "out"
+    bad = [{"experiment": "nope"}, {"experiment": "toy", "grid": {"stepz": [1]}},
+           {"experiment": "toy", "grid": {"steps": ["many"]}}, {"experiment": "toy", "gird": {}},
+           {"experiment": "toy", "metric": {"name": "mse", "mode": "best"}}]
+    for s in bad:
+        p = tmp_path / "bad.yaml"
+        p.write_text(yaml.safe_dump(s))
+        assert sweep.cli_sweep([str(p), "--out", str(out)]) == 2, s
+        err = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+        assert len(err) == 1, err
+        assert not out.exists()
+    assert sweep.cli_sweep([str(tmp_path / "missing.yaml"), "--out", str(out)]) == 2
+    assert sweep.cli_sweep([str(p)]) == 2  # no --out
+    assert not out.exists()
+
+
+def _hammer(db, worker, n):
+    idx = sweep.Index(Path(db))
+    for i in range(n):
+        tid = f"w{worker}-{i}"
+        idx.add({"id": tid, "idx": worker * 1000 + i, "params": {"i": i}, "config": {}, "run_dir": tid})
+        idx.mark_running(tid, os.getpid())
+        idx.mark_result(tid, {"status": "done", "summary": {"m": i}}, "m")
+
+
+def test_index_safe_under_concurrent_writers(tmp_path):
+    db = tmp_path / "index.sqlite"
+    sweep.Index(db).create()
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_hammer, args=(str(db), w, 40)) for w in range(4)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+        assert p.exitcode == 0
+    rows = _rows(db)
+    assert len(rows) == 160 and all(r["status"] == "done" and r["attempts"] == 1 for r in rows)
+    assert sorted(r["metric"] for r in rows) == sorted(float(i) for i in range(40) for _ in range(4))
+    assert sqlite3.connect(db).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_sigkill_sweep_then_resume(tmp_path):
+    spec = _spec(tmp_path, overrides={"steps": 30, "checkpoint_every": 5, "delay": 0.06})
+    out = tmp_path / "sw"
+    cmd = [sys.executable, "-m", "framework.cli", "sweep", str(spec), "--out", str(out),
+           "--workers", "2"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+    db = out / "index.sqlite"
+    try:
+        deadline = time.time() + 150
+        while time.time() < deadline:  # kill once a trial is done and others are mid-way
+            if db.exists():
+                try:
+                    rows = _rows(db)
+                except sqlite3.Error:
+                    rows = []
+                if any(r["status"] == "done" for r in rows) and \
+                        any(r["status"] == "running" for r in rows):
+                    break
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its workers
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    rows = _rows(db)  # intact and readable
+    assert len(rows) == 4
+    done_before = {r["id"]: r["finished"] for r in rows if r["status"] == "done"}
+    assert 1 <= len(done_before) < 4
+    time.sleep(0.5)
+    r = subprocess.run(cmd[:-2] + ["--workers", "2"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"{len(done_before)} done, {4 - len(done_before)} to run" in r.stdout
+    rows = _rows(db)
+    assert all(x["status"] == "done" and x["metric"] is not None for x in rows)
+    for x in rows:
+        if x["id"] in done_before:  # finished trials were skipped, not rerun
+            assert x["finished"] == done_before[x["id"]] and x["attempts"] == 1
+        recs = tracking.read_metrics(x["run_dir"])
+        assert [q["step"] for q in recs] == list(range(30))
+        assert json.loads(x["metrics"])["steps"] == 30
+        assert json.loads(x["config"])["steps"] == 30
+    assert any(x["attempts"] == 2 for x in rows)  # killed ones ran again
+    best = min(rows, key=lambda x: x["metric"])
+    assert f"best {best['id']}" in r.stdout
+
+
+def test_ray_engine_local_cluster(tmp_path):
+    pytest.importorskip("ray")
+    spec = _spec(tmp_path, grid={"lr": [0.01, 0.03]}, overrides={"steps": 10})
+    out = tmp_path / "ray"
+    r = subprocess.run([sys.executable, "-m", "framework.cli", "sweep", str(spec), "--out", str(out),
+                        "--engine", "ray", "--workers", "2"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    rows = _rows(out / "index.sqlite")
+    assert len(rows) == 2 and all(x["status"] == "done" for x in rows)
+    pids = {x["pid"] for x in rows}
+    assert os.getpid() not in pids
+    for x in rows:
+        assert [q["step"] for q in tracking.read_metrics(x["run_dir"])] == list(range(10))

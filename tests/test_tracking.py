@@ -1,0 +1,128 @@
+"""Run directory contents, metrics, images (EXR + sRGB PNG), meshes, TensorBoard, NaN guard."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from framework import tracking
+from framework.experiment import NonFiniteError, RunContext
+from framework.runner import cli_run
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("toy") / "run"
+    rc = cli_run(["toy", "--out", str(out), "steps=25", "checkpoint_every=10"])
+    assert rc == 0
+    return out
+
+
+def test_run_directory_contents(toy_run):
+    out = toy_run
+    for f in ("config.yaml", "env.json", "metrics.jsonl", "summary.json", "status", "run.json"):
+        assert (out / f).is_file(), f
+    assert tracking.read_status(out) == ("done", None)
+    env = json.loads((out / "env.json").read_text())
+    assert {"python", "host", "versions", "variant", "git"} <= set(env)
+    assert env["versions"]["torch"]
+    assert "revision" in env["git"]
+    import yaml
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["steps"] == 25 and cfg["seed"] == 0 and cfg["quick"] is False
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 25 and np.isfinite(summary["mse"])
+    # checkpoints: the newest two, named by step, no temp files left behind
+    assert [s for s, _ in tracking.list_checkpoints(out)] == [19, 24]
+    assert not list(out.rglob("*.tmp")) and not list(out.rglob(".*.tmp*"))
+
+
+def test_metrics_one_record_per_step(toy_run):
+    recs = [json.loads(l) for l in (toy_run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in recs] == list(range(25))
+    assert all(np.isfinite(r["loss/total"]) for r in recs)
+    assert recs[-1]["loss/total"] < recs[0]["loss/total"]
+
+
+def test_images_exr_and_srgb_png(toy_run):
+    import OpenEXR
+    from PIL import Image
+    for name in ("before/field", "after/field", "target/field"):
+        exr = toy_run / "images" / f"{name}.exr"
+        png = toy_run / "images" / f"{name}.png"
+        assert exr.is_file() and png.is_file()
+        f = OpenEXR.File(str(exr))
+        ch = f.channels()
+        lin = ch["RGB"].pixels if "RGB" in ch else np.stack([ch[c].pixels for c in "RGB"], -1)
+        assert lin.dtype == np.float32 and lin.shape == (24, 24, 3)
+        srgb = np.asarray(Image.open(png).convert("RGB")).astype(np.float64) / 255
+        # independent sRGB transfer function (IEC 61966-2-1)
+        l = np.clip(lin.astype(np.float64), 0, 1)
+        ref = np.where(l <= 0.0031308, 12.92 * l, 1.055 * l ** (1 / 2.4) - 0.055)
+        assert np.abs(srgb - ref).max() <= 1.0 / 255 + 1e-6
+
+
+def test_mesh_written(toy_run):
+    import trimesh
+    m = trimesh.load(toy_run / "meshes" / "after" / "surface.ply", process=False)
+    assert len(m.vertices) == 24 * 24 and len(m.faces) == 2 * 23 * 23
+
+
+def test_tensorboard_events(toy_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    ea = EventAccumulator(str(toy_run / "tb"))
+    ea.Reload()
+    ev = ea.Scalars("loss/total")
+    assert [e.step for e in ev] == list(range(25))
+    recs = [json.loads(l) for l in (toy_run / "metrics.jsonl").read_text().splitlines()]
+    assert np.allclose([e.value for e in ev], [r["loss/total"] for r in recs], rtol=1e-6)
+
+
+def test_nan_guard_marks_failed_and_keeps_checkpoint(tmp_path, capsys):
+    out = tmp_path / "nan"
+    rc = cli_run(["toy", "--out", str(out), "steps=30", "nan_at_step=15", "checkpoint_every=5",
+                  "--no-tensorboard"])
+    assert rc == 1
+    state, err = tracking.read_status(out)
+    assert state == "failed"
+    assert "step 15" in err and "'total'" in err and "NonFiniteError" in err
+    assert "step 15" in capsys.readouterr().err
+    # the last good checkpoint (step 14) is kept and loadable; nothing after it
+    steps = [s for s, _ in tracking.list_checkpoints(out)]
+    assert steps[-1] == 14
+    ck = tracking.load_latest_checkpoint(out)
+    assert all(torch.isfinite(v).all() for v in ck["state"]["model"].values())
+    assert not (out / "summary.json").exists()
+
+
+def test_check_finite_grads_and_floats(tmp_path):
+    run = RunContext(tmp_path / "r", cfg=None, experiment_name="x", tensorboard=False)
+    lin = torch.nn.Linear(2, 2)
+    lin(torch.ones(1, 2)).sum().backward()
+    run.check_finite_grads(3, lin)  # finite: no error
+    run.check_finite(3, {"a": 1.0, "b": torch.tensor([1.0, 2.0])})
+    lin.bias.grad[0] = float("inf")
+    with pytest.raises(NonFiniteError, match=r"gradient of 'bias' at step 7"):
+        run.check_finite_grads(7, lin)
+    with pytest.raises(NonFiniteError, match=r"'vert' at step 2"):
+        run.check_finite(2, {"ok": 0.0, "vert": float("nan")})
+    run.close()
+
+
+def test_plain_progress_lines_when_not_a_tty(tmp_path, capsys):
+    run = RunContext(tmp_path / "p", cfg=None, experiment_name="x", tensorboard=False, progress=False)
+    for s in run.steps(0, 50, desc="fit"):
+        run.log_scalars(s, {"loss": 1.0 / (s + 1)})
+    run.close()
+    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("[x] fit")]
+    assert 5 <= len(lines) <= 12 and lines[-1].startswith("[x] fit 50/50") and "loss=" in lines[-1]
+
+
+def test_same_step_merged_into_one_record(tmp_path):
+    run = RunContext(tmp_path / "m", cfg=None, experiment_name="x", tensorboard=False)
+    run.log_scalars(0, {"a": 1})
+    run.log_scalars(0, {"b": 2})
+    run.log_scalars(1, {"a": 3})
+    run.close()
+    recs = tracking.read_metrics(tmp_path / "m")
+    assert [(r["step"], r.get("a"), r.get("b")) for r in recs] == [(0, 1, 2), (1, 3, None)]

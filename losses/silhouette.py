@@ -1,0 +1,147 @@
+"""Segment-silhouette metrics and losses (NEO-3DF supplementary, Fig. 3).
+
+Masks are per label: ``(L, H, W)`` or batched ``(B, L, H, W)``; values in [0, 1] (soft) or
+{0, 1} (hard). Label order follows ``label_names`` (default :data:`FACE_SEGMENTS`).
+
+* :func:`hard_iou`      -- thresholded IoU per label, ``(L,)`` (batch pooled) or ``(B, L)``.
+* :func:`mean_iou`      -- mean over labels of :func:`hard_iou` (labels empty in both ignored).
+* :func:`soft_iou_loss` -- ``1 - sum(x y) / sum(x + y - x y)`` per label, differentiable.
+* :func:`umi_map`       -- union-minus-intersection image (uint8 ``H x W x 3``).
+* :func:`write_umi_png` -- the UMI image with the IoU printed on it, as a PNG.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+__all__ = ["FACE_SEGMENTS", "SEGMENT_COLOURS", "hard_iou", "mean_iou", "soft_iou_loss",
+           "umi_map", "write_umi_png"]
+
+FACE_SEGMENTS = ("eyebrows", "eyes", "nose", "upper_lip", "lower_lip", "skin")
+
+#: one sRGB uint8 colour per segment name (used by :func:`umi_map`)
+SEGMENT_COLOURS = {
+    "eyebrows": (230, 159, 0),
+    "eyes": (86, 180, 233),
+    "nose": (0, 158, 115),
+    "upper_lip": (213, 94, 0),
+    "lower_lip": (204, 121, 167),
+    "skin": (240, 228, 66),
+}
+_FALLBACK = [(0, 114, 178), (255, 0, 0), (0, 255, 0), (255, 0, 255), (0, 255, 255), (128, 128, 128)]
+
+
+def _check(pred: torch.Tensor, target: torch.Tensor) -> None:
+    if pred.shape != target.shape:
+        raise ValueError(f"pred {tuple(pred.shape)} and target {tuple(target.shape)} differ")
+    if pred.ndim not in (3, 4):
+        raise ValueError(f"masks must be (L,H,W) or (B,L,H,W), got {tuple(pred.shape)}")
+
+
+def hard_iou(pred: torch.Tensor, target: torch.Tensor, threshold: float = 0.5,
+             per_image: bool = False, empty: float = 1.0) -> torch.Tensor:
+    """Per-label IoU of ``pred > threshold`` vs ``target > threshold``.
+
+    pred, target: (L,H,W) or (B,L,H,W). Returns (L,): intersection and union summed over the
+    batch and the pixels; with ``per_image=True`` and a batch, (B,L). A label empty in both
+    masks gets ``empty`` (default 1: perfect agreement; pass ``float('nan')`` to mark it).
+    Not differentiable (use :func:`soft_iou_loss`)."""
+    _check(pred, target)
+    p = pred > threshold
+    t = target > threshold
+    dims = (-2, -1) if (per_image or p.ndim == 3) else (0, -2, -1)
+    inter = (p & t).sum(dim=dims).double()
+    union = (p | t).sum(dim=dims).double()
+    iou = inter / union.clamp_min(1)
+    return torch.where(union > 0, iou, torch.full_like(iou, empty)).float()
+
+
+def mean_iou(pred: torch.Tensor, target: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
+    """Mean hard IoU over labels (scalar); labels empty in both masks are left out
+    (1.0 if every label is empty)."""
+    iou = hard_iou(pred, target, threshold, empty=float("nan"))
+    valid = ~torch.isnan(iou)
+    return iou[valid].mean() if bool(valid.any()) else torch.tensor(1.0)
+
+
+def soft_iou_loss(pred: torch.Tensor, target: torch.Tensor, reduction: str = "mean",
+                  eps: float = 1e-6) -> torch.Tensor:
+    """Soft IoU loss ``1 - sum(x y) / (sum(x + y - x y) + eps)`` per label (NEO-3DF code).
+
+    pred, target: (L,H,W) or (B,L,H,W) in [0,1]. Sums run over pixels (and over the batch
+    unless ``reduction="none_per_image"``). ``reduction``: "none" -> (L,), "none_per_image" ->
+    (B,L) (batched input), "mean" / "sum" over labels -> scalar. A label empty in both masks
+    gives loss 0 with zero gradient; ``eps`` keeps the ratio finite near that case.
+    Differentiable in pred (and target)."""
+    _check(pred, target)
+    per_image = reduction == "none_per_image"
+    dims = (-2, -1) if (per_image or pred.ndim == 3) else (0, -2, -1)
+    inter = (pred * target).sum(dim=dims)
+    union = (pred + target - pred * target).sum(dim=dims)
+    loss = 1.0 - inter / (union + eps)
+    loss = torch.where(union > 0, loss, torch.zeros_like(loss))
+    if reduction in ("none", "none_per_image"):
+        return loss
+    if reduction == "mean":
+        return loss.mean()
+    if reduction == "sum":
+        return loss.sum()
+    raise ValueError(f"unknown reduction {reduction!r}")
+
+
+def _colours(label_names: Sequence[str]) -> np.ndarray:
+    return np.array([SEGMENT_COLOURS.get(n, _FALLBACK[i % len(_FALLBACK)])
+                     for i, n in enumerate(label_names)], dtype=np.uint8)
+
+
+def umi_map(pred: torch.Tensor, target: torch.Tensor,
+            label_names: Sequence[str] = FACE_SEGMENTS, threshold: float = 0.5,
+            background: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
+    """Union-minus-intersection image: (L,H,W) masks -> uint8 (H,W,3).
+
+    A pixel in the union but not the intersection of a label's pred and target gets that
+    label's colour (:data:`SEGMENT_COLOURS`, by name). Labels are painted in order, later on
+    top, except "skin", which is painted first so that the small parts stay visible on top of
+    it. Other pixels are ``background``."""
+    _check(pred, target)
+    if pred.ndim != 3:
+        raise ValueError("umi_map takes one image: (L,H,W)")
+    if len(label_names) != pred.shape[0]:
+        raise ValueError(f"{len(label_names)} label names for {pred.shape[0]} labels")
+    p = (pred > threshold).cpu().numpy()
+    t = (target > threshold).cpu().numpy()
+    umi = p ^ t                                       # union minus intersection
+    cols = _colours(label_names)
+    img = np.empty(p.shape[1:] + (3,), dtype=np.uint8)
+    img[:] = np.asarray(background, dtype=np.uint8)
+    order = sorted(range(len(label_names)), key=lambda k: label_names[k] != "skin")
+    for k in order:                                   # loop over labels, not pixels
+        img[umi[k]] = cols[k]
+    return img
+
+
+def write_umi_png(path, pred: torch.Tensor, target: torch.Tensor,
+                  label_names: Sequence[str] = FACE_SEGMENTS, threshold: float = 0.5,
+                  scale: int = 1) -> float:
+    """Write the UMI map as a PNG with "IoU = 0.xxx" (mean over labels present) printed at the
+    bottom-left and one line per label at the top-left, like NEO-3DF Fig. 3. Returns the mean IoU.
+    ``scale`` enlarges the image (nearest) before the text is drawn."""
+    from PIL import Image, ImageDraw
+    img = umi_map(pred, target, label_names, threshold)
+    if scale > 1:
+        img = np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)
+    iou = hard_iou(pred, target, threshold, empty=float("nan"))
+    miou = float(mean_iou(pred, target, threshold))
+    im = Image.fromarray(img)
+    draw = ImageDraw.Draw(im)
+    cols = _colours(label_names)
+    y = 2
+    for k, name in enumerate(label_names):
+        if not np.isnan(float(iou[k])):
+            draw.text((2, y), f"{name}: {float(iou[k]):.3f}", fill=tuple(int(c) for c in cols[k]))
+            y += 11
+    draw.text((2, im.height - 13), f"IoU = {miou:.3f}", fill=(255, 255, 255))
+    im.save(str(path), format="PNG")
+    return miou

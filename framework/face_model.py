@@ -363,8 +363,9 @@ def _relief(u, v, crease_sigma):
     """Facial relief added along +z (normalised units) at normalised face coordinates (u, v)."""
     d = _nose_field(u, v)
     for s in (1.0, -1.0):
-        d = d - 0.10 * _g(u, v, s * 0.25, 0.20, 0.12, 0.07)       # eye socket
-        d = d + 0.065 * _g(u, v, s * 0.25, 0.198, 0.085, 0.042)   # eyeball / lids
+        d = d - 0.12 * _g(u, v, s * 0.25, 0.205, 0.12, 0.075)      # eye socket
+        d = d + 0.085 * _g(u, v, s * 0.25, 0.198, 0.08, 0.036)     # eyeball / lids
+        d = d - 0.012 * _g(u, v, s * 0.25, 0.255, 0.09, 0.012)     # upper-lid crease
         d = d + 0.045 * _g(u, v, s * 0.235, 0.315, 0.13, 0.04)    # brow ridge
         d = d + 0.035 * _g(u, v, s * 0.34, 0.03, 0.09, 0.08)      # cheekbone
         d = d - 0.02 * _g(u, v, s * 0.30, -0.17, 0.08, 0.08)      # cheek hollow

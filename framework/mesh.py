@@ -112,10 +112,9 @@ _OBJ_V = re.compile(rb"^[ \t]*v[ \t]", re.M)
 _OBJ_V_OK = re.compile(rb"^[ \t]*v[ \t]+\S+[ \t]+\S+[ \t]+\S+", re.M)
 _OBJ_F = re.compile(rb"^[ \t]*f[ \t]", re.M)
 _OBJ_F_OK = re.compile(rb"^[ \t]*f[ \t]+\S+[ \t]+\S+[ \t]+\S+", re.M)
-_OBJ_VT = re.compile(rb"^[ \t]*vt[ \t]", re.M)
 
 
-def _check_obj_text(path, data: bytes) -> tuple[int, int]:
+def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, int]:
     """Cheap structural checks trimesh does not do (it silently drops malformed lines).
 
     Returns (the `v` positions in file order, number of triangles the `f` lines describe)."""

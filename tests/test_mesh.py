@@ -60,6 +60,11 @@ def test_obj_keeps_vertex_order_when_uv_indices_differ(tmp_path):
     m = load_mesh(p)
     assert np.allclose(m.vertices, [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
     assert m.uvs is None  # UVs are per corner here, not per vertex
+    # an unreferenced first vertex stays where it is (indices are not remapped)
+    p = tmp_path / "unref.obj"
+    p.write_text("v 5 5 5\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 2 3 4\n")
+    m = load_mesh(p)
+    assert m.n_vertices == 4 and np.array_equal(m.faces, [[1, 2, 3]]) and np.allclose(m.vertices[0], 5)
 
 
 def test_ply_ascii_binary_and_save_roundtrip(tmp_path):

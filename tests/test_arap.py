@@ -1,0 +1,236 @@
+"""framework.arap: finite differences, an independent dense reference (KKT of NEO-3DF Alg. 1-2
+and Sorkine-Alexa), libigl, rigid motions, factor caching."""
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from framework import arap
+from framework.arap import ArapSolver, arap_deform, factorization_count, polar_rotation
+from framework.errors import DrlabInputError
+
+COMBOS = [(s, l) for s in ("neo3df", "sorkine") for l in ("combinatorial", "cotangent")]
+
+
+def _mesh(sub=2, noise=0.02, seed=0):
+    m = trimesh.creation.icosphere(subdivisions=sub)
+    g = torch.Generator().manual_seed(seed)
+    V = torch.tensor(m.vertices, dtype=torch.float64)
+    V = V + noise * torch.randn(V.shape, generator=g, dtype=torch.float64)
+    F = torch.tensor(m.faces, dtype=torch.long)
+    hid = torch.nonzero((V[:, 2] > 0.75) | (V[:, 2] < -0.75)).ravel()
+    H = V[hid].clone()
+    H[V[hid, 2] > 0] += torch.tensor([0.3, 0.05, -0.1], dtype=torch.float64)
+    return V, F, hid, H
+
+
+def _rot(axis, ang):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * K @ K
+
+
+# ---------------------------------------------------------------- rotations
+def _svd_rot(K):
+    U, S, Vh = torch.linalg.svd(K)
+    s = torch.sign(torch.linalg.det(U @ Vh)).detach()
+    D = torch.ones(K.shape[0], 3, dtype=K.dtype)
+    D[:, 2] = s
+    return U @ torch.diag_embed(D) @ Vh
+
+
+def test_polar_rotation_matches_svd_and_gradcheck():
+    g = torch.Generator().manual_seed(1)
+    K = torch.randn(300, 3, 3, generator=g, dtype=torch.float64)
+    R = polar_rotation(K)
+    assert torch.allclose(R, _svd_rot(K), atol=1e-10)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(300, dtype=torch.float64), atol=1e-12)
+    Kg = K[:30].clone().requires_grad_()
+    G = torch.randn(30, 3, 3, generator=g, dtype=torch.float64)
+    g1, = torch.autograd.grad((polar_rotation(Kg) * G).sum(), Kg)
+    g2, = torch.autograd.grad((_svd_rot(Kg) * G).sum(), Kg)
+    assert torch.allclose(g1, g2, atol=1e-9)
+    assert torch.autograd.gradcheck(polar_rotation, (K[:10].clone().requires_grad_(),))
+
+
+def test_polar_rotation_repeated_singular_values_finite_gradient():
+    # rank-2, isotropic in-plane covariance (a flat regular 1-ring): SVD backward is singular
+    # (1/(s_i^2 - s_j^2)), the polar-factor backward (1/(s_i + s_j)) is not.
+    g = torch.Generator().manual_seed(2)
+    Q = torch.linalg.qr(torch.randn(8, 3, 3, generator=g, dtype=torch.float64))[0]
+    K = (Q @ torch.diag(torch.tensor([2.0, 2.0, 0.0], dtype=torch.float64))).requires_grad_()
+    G = torch.randn(8, 3, 3, generator=g, dtype=torch.float64)
+    gK, = torch.autograd.grad((polar_rotation(K) * G).sum(), K)
+    assert torch.isfinite(gK).all()
+    d = torch.randn(8, 3, 3, generator=g, dtype=torch.float64)
+    eps = 1e-6
+    with torch.no_grad():
+        fd = ((polar_rotation(K + eps * d) - polar_rotation(K - eps * d)) * G).sum() / (2 * eps)
+    assert abs(float((gK * d).sum()) - float(fd)) < 1e-6 * max(1.0, abs(float(fd)))
+
+
+# ---------------------------------------------------------------- gradients
+@pytest.mark.parametrize("system,lap", COMBOS)
+def test_gradients_match_finite_differences(system, lap):
+    V, F, hid, H = _mesh()
+    g = torch.Generator().manual_seed(3)
+    Wt = torch.randn(V.shape, generator=g, dtype=torch.float64)
+
+    def f(P, Hp):
+        return (arap_deform(P, F, hid, Hp, iters=2, laplacian=lap, system=system) * Wt).sum()
+
+    P = V.clone().requires_grad_()
+    Hp = H.clone().requires_grad_()
+    gP, gH = torch.autograd.grad(f(P, Hp), (P, Hp))
+    eps = 1e-6
+    with torch.no_grad():
+        for _ in range(2):
+            dP = torch.randn(V.shape, generator=g, dtype=torch.float64)
+            dH = torch.randn(H.shape, generator=g, dtype=torch.float64)
+            fdP = (f(V + eps * dP, H) - f(V - eps * dP, H)) / (2 * eps)
+            fdH = (f(V, H + eps * dH) - f(V, H - eps * dH)) / (2 * eps)
+            assert abs(float((gP * dP).sum() - fdP)) < 1e-6 * max(1.0, abs(float(fdP)))
+            assert abs(float((gH * dH).sum() - fdH)) < 1e-6 * max(1.0, abs(float(fdH)))
+
+
+@pytest.mark.parametrize("system", ["neo3df", "sorkine"])
+def test_rotations_are_not_detached(system):
+    V, F, hid, H = _mesh()
+    Wt = torch.randn(V.shape, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    grads = []
+    for detach in (False, True):
+        s = ArapSolver(F, len(V), hid, "combinatorial", system)
+        s._detach_rotations = detach
+        Hp = H.clone().requires_grad_()
+        (s.deform(V, Hp, iters=2) * Wt).sum().backward()
+        grads.append(Hp.grad)
+    rel = (grads[0] - grads[1]).norm() / grads[0].norm()
+    assert rel > 1e-2       # the rotations carry a substantial part of the gradient
+
+
+# ---------------------------------------------------------------- independent dense reference
+def _dense_reference(V, F, hid, H, iters, lap, system):
+    """Loop-based dense re-implementation of Algorithm 1-2 (KKT solved densely) / Sorkine."""
+    V = V.numpy()
+    H = H.numpy()
+    n = len(V)
+    W = np.zeros((n, n))
+    for f in F.numpy():
+        for k in range(3):
+            i, j, o = f[(k + 1) % 3], f[(k + 2) % 3], f[k]
+            if lap == "combinatorial":
+                W[i, j] = W[j, i] = 1.0
+            else:
+                u, v = V[i] - V[o], V[j] - V[o]
+                c = u @ v / np.linalg.norm(np.cross(u, v))
+                W[i, j] += 0.5 * c
+                W[j, i] += 0.5 * c
+    L = np.diag(W.sum(1)) - W
+    hid = hid.numpy()
+    free = np.setdiff1d(np.arange(n), hid)
+    C = np.zeros((len(hid), n))
+    C[np.arange(len(hid)), hid] = 1.0
+    nb = [np.nonzero(W[i])[0] for i in range(n)]
+
+    def solve(D):
+        if system == "neo3df":
+            A = np.block([[L.T @ L, C.T], [C, np.zeros((len(hid), len(hid)))]])
+            return np.linalg.solve(A, np.vstack([L @ D, H]))[:n]
+        X = np.zeros((n, 3))
+        X[hid] = H
+        X[free] = np.linalg.solve(L[np.ix_(free, free)], D[free] - L[np.ix_(free, hid)] @ H)
+        return X
+
+    X = solve(L @ V)          # iteration 0: rhs L^T L P (neo3df), L P (sorkine, init 'laplacian')
+    for _ in range(iters):
+        Rs = []
+        for i in range(n):
+            js = nb[i]
+            if system == "neo3df":   # seed: Omega = L_ij e, K = Omega'^T Omega
+                B = (V[i] - V[js]) * (-W[i, js])[:, None]
+                Bp = (X[i] - X[js]) * (-W[i, js])[:, None]
+                K = Bp.T @ B
+            else:
+                K = ((X[i] - X[js]) * W[i, js][:, None]).T @ (V[i] - V[js])
+            U, S, Vt = np.linalg.svd(K)
+            s = np.sign(np.linalg.det(U @ Vt))
+            Rs.append(U @ np.diag([1, 1, s]) @ Vt)
+        D = np.zeros((n, 3))
+        for i in range(n):
+            for j in nb[i]:
+                D[i] += 0.5 * W[i, j] * (Rs[i] + Rs[j]) @ (V[i] - V[j])
+        X = solve(D)
+    return X
+
+
+@pytest.mark.parametrize("system,lap", COMBOS)
+def test_matches_dense_kkt_reference(system, lap):
+    V, F, hid, H = _mesh(sub=1, noise=0.03)
+    X = arap_deform(V, F, hid, H, iters=2, laplacian=lap, system=system).numpy()
+    Xr = _dense_reference(V, F, hid, H, 2, lap, system)
+    assert np.abs(X - Xr).max() < 1e-9
+
+
+# ---------------------------------------------------------------- libigl
+def test_converges_to_libigl_sorkine_cotangent_spokes():
+    igl = pytest.importorskip("igl")
+    V, F, hid, H = _mesh(sub=3, noise=0.0)
+    Vn, Fn, b, Hn = V.numpy(), F.numpy(), hid.numpy().astype(np.int32), H.numpy()
+    diag = np.linalg.norm(Vn.max(0) - Vn.min(0))
+    U0 = Vn.copy()
+    U0[b] = Hn
+    for iters, tol in ((1, 1e-4), (60, 1e-3)):
+        data = igl.ARAPData()
+        data.energy = igl.ARAP_ENERGY_TYPE_SPOKES
+        data.max_iter = iters
+        igl.arap_precomputation(Vn, Fn, 3, b, data)
+        Ui = igl.arap_solve(Hn, data, U0)
+        X = arap_deform(V, F, hid, H, iters=iters, laplacian="cotangent", system="sorkine",
+                        init="rest").numpy()
+        assert np.abs(X - Ui).max() / diag < tol
+        assert np.abs(X - Vn).max() > 0.1     # it did deform
+
+
+# ---------------------------------------------------------------- invariants
+@pytest.mark.parametrize("system,lap", COMBOS)
+def test_handles_exact_and_rigid_motion(system, lap):
+    V, F, hid, _ = _mesh(sub=2, noise=0.02)
+    diag = float((V.max(0).values - V.min(0).values).norm())
+    t = torch.tensor([0.4, -0.2, 0.7], dtype=torch.float64)
+    X = arap_deform(V, F, hid, V[hid] + t, iters=2, laplacian=lap, system=system)
+    assert torch.equal(X[hid], V[hid] + t)
+    assert (X - (V + t)).abs().max() < 1e-10          # translation: exact at any iteration
+    R = torch.tensor(_rot([1, 2, 3], 0.5))
+    Hr = V[hid] @ R.T + t
+    X = arap_deform(V, F, hid, Hr, iters=60, laplacian=lap, system=system)
+    assert torch.equal(X[hid], Hr)
+    assert (X - (V @ R.T + t)).abs().max() / diag < 1e-3
+
+
+def test_factor_reuse_and_cache():
+    arap.clear_cache()
+    V, F, hid, H = _mesh(sub=2)
+    n0 = factorization_count()
+    arap_deform(V, F, hid, H, iters=2, laplacian="combinatorial", system="neo3df")
+    assert factorization_count() == n0 + 1         # one factor for all 3 solves
+    P = V.clone().requires_grad_()
+    X = arap_deform(P, F, hid, H * 1.1, iters=2, laplacian="combinatorial", system="neo3df")
+    X.sum().backward()                            # backward reuses it too
+    assert factorization_count() == n0 + 1
+    arap_deform(V, F, hid, H, iters=2, laplacian="cotangent", system="sorkine")
+    arap_deform(V, F, hid, H + 0.1, iters=3, laplacian="cotangent", system="sorkine")
+    assert factorization_count() == n0 + 2
+    # cotangent weights depend on the rest shape: a new rest shape needs a new factor
+    arap_deform(V * 1.01 + 0.01 * V ** 2, F, hid, H, laplacian="cotangent", system="sorkine")
+    assert factorization_count() == n0 + 3
+    arap.clear_cache()
+
+
+def test_input_errors():
+    V, F, hid, H = _mesh(sub=1)
+    with pytest.raises(DrlabInputError):
+        arap_deform(V, F, torch.cat([hid, hid[:1]]), torch.cat([H, H[:1]]))
+    with pytest.raises(DrlabInputError):
+        arap_deform(V, F, hid, H[:-1])
+    with pytest.raises(DrlabInputError):
+        arap_deform(V, F, hid, H, system="nope")

@@ -1,0 +1,218 @@
+"""A square skin patch whose micro-geometry is a displacement map, lit by a point light.
+
+Coordinates (shared with scenes.light_rig): the patch lies in the z = 0 plane, centred at the
+origin, side `side` world units, +z towards camera and light. Height maps are (H, W) arrays in
+image convention: row 0 is the top edge (+y), column 0 the left edge (-x); world height is
+`height_scale * h` along +z.
+
+Two modes (`mode=`):
+- "bump": a `rectangle` with Mitsuba's `bumpmap` BSDF (shading only, no cast shadows); with the
+  rectangle's uv spanning the patch, the bump normal is that of the surface z = scale * h.
+- "geometry": a grid mesh (one vertex per texel) displaced along +z (cast shadows, vertex
+  normals recomputed by Mitsuba).
+
+Sensor 0 is an orthographic camera looking straight down that frames the patch exactly, so
+pixel (r, c) sees the texel (r, c) (`pixel_points()` gives the world points). Extra perspective
+cameras can be added (`cameras=[{"to_world", "fov_deg", "width", "height"}]`).
+
+Renders are linear radiance (H, W, 3) torch tensors, differentiable w.r.t. the height map and the
+light intensity (through framework.bridge.DiffScene / dr.wrap). The light position is moved in
+place without recompilation. Skin albedo is given in sRGB and decoded with colour-science.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from framework.backend import init
+from framework.errors import DrlabInputError
+
+MODES = ("bump", "geometry")
+INTEGRATOR = "direct"
+
+
+def srgb_to_linear(rgb) -> np.ndarray:
+    """sRGB-encoded colour in [0, 1] -> linear RGB (colour-science's sRGB decoding CCTF)."""
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import colour
+    a = np.asarray(rgb, dtype=np.float64)
+    if a.shape[-1:] != (3,) or np.any(a < 0) or np.any(a > 1):
+        raise DrlabInputError(f"albedo_srgb must be 3 values in [0, 1], got {rgb!r}")
+    return np.asarray(colour.cctf_decoding(a, function="sRGB"), dtype=np.float64)
+
+
+def grid_mesh(n: int, side: float):
+    """Vertices (n*n, 3) at texel centres (row-major, image convention) and faces."""
+    c = (np.arange(n) + 0.5) / n
+    xs = (c - 0.5) * side
+    ys = (0.5 - c) * side
+    X, Y = np.meshgrid(xs, ys)
+    v = np.stack([X.ravel(), Y.ravel(), np.zeros(n * n)], 1).astype(np.float32)
+    i = np.arange(n - 1)
+    a = (i[:, None] * n + i[None, :]).ravel()
+    f = np.concatenate([np.stack([a, a + n, a + 1], 1), np.stack([a + 1, a + n, a + n + 1], 1)])
+    return v, f.astype(np.uint32)
+
+
+class SkinPatch:
+    """Loaded once; `render(height, ...)` updates parameters in place."""
+
+    def __init__(self, size: int = 256, mode: str = "bump", side: float = 0.6,
+                 height_scale: float = 0.004, albedo_srgb: Sequence[float] = (0.80, 0.62, 0.55),
+                 light_pos: Sequence[float] = (0.3, 0.4, 2.0), intensity: float = 4.0,
+                 cameras: Optional[list] = None, spp: int = 4, wrap: str = "repeat"):
+        if mode not in MODES:
+            raise DrlabInputError(f"skin patch mode {mode!r}: choose one of {', '.join(MODES)}")
+        if int(size) != size or size < 4:
+            raise DrlabInputError(f"skin patch size {size!r} must be an integer >= 4")
+        init()
+        import mitsuba as mi
+        import drjit as dr
+        from framework.bridge import DiffScene
+        self._mi, self._dr = mi, dr
+        self.size, self.mode, self.side = int(size), mode, float(side)
+        self.height_scale = float(height_scale)
+        self.albedo_linear = srgb_to_linear(albedo_srgb)
+        self.spp = int(spp)
+        self.light_pos = np.asarray(light_pos, np.float64)
+        self.intensity = float(intensity)
+        n = self.size
+        half = self.side / 2
+        T = mi.ScalarTransform4f
+        sensors = {"cam0": {
+            "type": "orthographic",
+            "to_world": T().look_at(origin=[0, 0, 5.0], target=[0, 0, 0], up=[0, 1, 0]) @ T().scale([half, half, 1.0]),
+            "film": {"type": "hdrfilm", "width": n, "height": n, "rfilter": {"type": "box"},
+                     "pixel_format": "rgb"},
+            "sampler": {"type": "independent", "sample_count": self.spp}}}
+        for k, cam in enumerate(cameras or []):
+            sensors[f"cam{k + 1}"] = {
+                "type": "perspective", "fov": float(cam["fov_deg"]), "fov_axis": "x",
+                "to_world": T(np.asarray(cam["to_world"], np.float64).tolist()),
+                "film": {"type": "hdrfilm", "width": int(cam["width"]), "height": int(cam["height"]),
+                         "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+                "sampler": {"type": "independent", "sample_count": self.spp}}
+        diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": self.albedo_linear.tolist()}}
+        light = {"type": "point", "position": self.light_pos.tolist(),
+                 "intensity": {"type": "rgb", "value": [self.intensity] * 3}}
+        if mode == "bump":
+            patch = {"type": "rectangle", "to_world": T().scale([half, half, 1.0]),
+                     "bsdf": {"type": "bumpmap", "scale": self.height_scale, "bsdf": diffuse,
+                              "texture": {"type": "bitmap", "data": mi.TensorXf(np.zeros((n, n, 1), np.float32)),
+                                          "raw": True, "filter_type": "bilinear", "wrap_mode": wrap}}}
+            keys = {"bump": "patch.bsdf.nested_texture.data", "intensity": "light.intensity.value"}
+        else:
+            v, f = grid_mesh(n, self.side)
+            self._v0 = torch.from_numpy(v)
+            props = mi.Properties()
+            props["bsdf"] = mi.load_dict(diffuse)
+            mesh = mi.Mesh("patch", len(v), len(f), props=props, has_vertex_normals=True)
+            p = mi.traverse(mesh)
+            p["vertex_positions"] = dr.ravel(mi.Point3f(np.ascontiguousarray(v.T)))
+            p["faces"] = dr.ravel(mi.Vector3u(np.ascontiguousarray(f.T)))
+            p.update()
+            patch = mesh
+            keys = {"verts": "patch.vertex_positions", "intensity": "light.intensity.value"}
+        scene = {"type": "scene", "patch": patch, "light": light, **sensors}
+        self.ds = DiffScene(scene, params=keys, integrator={"type": INTEGRATOR})
+        self._keys = keys
+        self._scene, self._params = self.ds.scene, self.ds.params
+        self._fn = self._make_wrapped()
+
+    def _set_inputs(self, tex, inten) -> None:
+        """Write the geometry input (TensorXf texture or flat vertex array) and the RGB
+        intensity (width-3 Float) into the scene, keeping their AD links."""
+        mi, dr = self._mi, self._dr
+        if self.mode == "bump":
+            self._params[self._keys["bump"]] = tex
+        else:
+            self._params[self._keys["verts"]] = tex.array
+        a = inten.array
+        self._params["light.intensity.value"] = mi.Color3f(
+            dr.gather(mi.Float, a, 0), dr.gather(mi.Float, a, 1), dr.gather(mi.Float, a, 2))
+        self._params.update()
+
+    def _make_wrapped(self):
+        # Local wrapper instead of DiffScene.render: DiffScene's Color3f branch builds the colour
+        # from a[0], a[1], a[2] (Python scalars), which detaches the intensity gradient.
+        mi, dr = self._mi, self._dr
+
+        @dr.wrap(source="torch", target="drjit")
+        def fn(tex, inten, sensor=0, spp=4, seed=0):
+            self._set_inputs(tex, inten)
+            return mi.render(self._scene, self._params, sensor=sensor, spp=spp, seed=seed,
+                             seed_grad=seed + 1)
+        return fn
+
+    # ------------------------------------------------------------------------------------
+    def set_light(self, position) -> None:
+        """Move the point light (no recompilation)."""
+        p = np.asarray(position, np.float64).reshape(3)
+        if not np.all(np.isfinite(p)):
+            raise DrlabInputError(f"light position {position!r} is not finite")
+        self.light_pos = p
+        self.ds.set("light.position", self._mi.Point3f(*[float(x) for x in p]))
+
+    def render(self, height, light_pos=None, intensity=None, sensor: int = 0,
+               spp: Optional[int] = None, seed: int = 0) -> torch.Tensor:
+        """Linear radiance (H, W, 3) of the patch with height map `height` (size x size, torch
+        or numpy, image convention). Differentiable w.r.t. `height` and `intensity` (torch)."""
+        h = torch.as_tensor(height, dtype=torch.float32)
+        if h.shape != (self.size, self.size):
+            raise DrlabInputError(f"height map shape {tuple(h.shape)} != ({self.size}, {self.size})")
+        if light_pos is not None:
+            self.set_light(light_pos)
+        inten = torch.as_tensor(self.intensity if intensity is None else intensity, dtype=torch.float32)
+        inten = inten.reshape(-1)
+        if inten.numel() == 1:
+            inten = inten.expand(3)
+        if self.mode == "bump":
+            tex = torch.flip(h, [0])[..., None]   # bitmap row 0 is v = 0 (bottom)
+        else:
+            z = (h.reshape(-1) * self.height_scale)
+            tex = torch.cat([self._v0[:, :2], z[:, None]], 1)
+        tex = tex.contiguous()
+        spp = self.spp if spp is None else int(spp)
+        if not (torch.is_grad_enabled() and (tex.requires_grad or inten.requires_grad)):
+            # forward only: no AD graph (several times faster; used by the fits)
+            mi = self._mi
+            t = mi.TensorXf(tex.detach().numpy()) if self.mode == "bump" else mi.TensorXf(tex.detach().numpy().ravel())
+            self._set_inputs(t, mi.TensorXf(inten.detach().numpy().astype(np.float32)))
+            img = mi.render(self._scene, sensor=sensor, spp=spp, seed=seed)
+            return torch.from_numpy(np.array(img, dtype=np.float32))
+        return self._fn(tex, inten.contiguous(), sensor=int(sensor), spp=spp, seed=int(seed))
+
+    # ------------------------------------------------------------------------------------
+    def pixel_points(self) -> np.ndarray:
+        """(H, W, 3) world points seen by the pixel centres of sensor 0 (on z = 0)."""
+        v, _ = grid_mesh(self.size, self.side)
+        return v.reshape(self.size, self.size, 3).astype(np.float64)
+
+    def normals(self, height, periodic: bool = True) -> np.ndarray:
+        """Reference unit normals (H, W, 3) of z = height_scale * h by central differences."""
+        h = np.asarray(height, np.float64) * self.height_scale
+        px = self.side / self.size
+        if periodic:
+            dx = (np.roll(h, -1, 1) - np.roll(h, 1, 1)) / (2 * px)
+            dy = (np.roll(h, 1, 0) - np.roll(h, -1, 0)) / (2 * px)  # +y is up (row - 1)
+        else:
+            dy_r, dx = np.gradient(h, px)
+            dy = -dy_r
+        n = np.stack([-dx, -dy, np.ones_like(h)], -1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+    def shading(self, height, light_pos, intensity=None) -> np.ndarray:
+        """Analytic Lambert shading (H, W, 3) of `normals(height)` under the point light
+        (independent reference for the renderer)."""
+        n = self.normals(height)
+        x = self.pixel_points()
+        d = np.asarray(light_pos, np.float64) - x
+        r2 = np.sum(d * d, -1, keepdims=True)
+        l = d / np.sqrt(r2)
+        cos = np.maximum(np.sum(n * l, -1, keepdims=True), 0.0)
+        inten = self.intensity if intensity is None else intensity
+        return self.albedo_linear / np.pi * inten * cos / r2

@@ -1,0 +1,225 @@
+"""scenes.face_segments: camera, per-segment coverage and its gradient, the ARAP part blend,
+the external-target loader (label PNG + manifest camera JSON) and its errors."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from framework.errors import DrlabInputError
+from framework.face_model import builtin_face
+from scenes.face_segments import (PARTS, FaceSegments, PartBlend, default_camera, gaussian_blur,
+                                  label_map_to_masks, load_target, masks_to_label_map,
+                                  offset_names, parser_like, save_target)
+
+RES = 64
+
+
+@pytest.fixture(scope="module")
+def fm():
+    return builtin_face()
+
+
+@pytest.fixture(scope="module")
+def scene(fm):
+    return FaceSegments(fm, default_camera(RES), spp=8, sppp=1)
+
+
+@pytest.fixture(scope="module")
+def blend(fm):
+    return PartBlend(fm)
+
+
+def test_default_camera_is_the_seeds_frontal_224_view(fm):
+    cam = default_camera()
+    assert (cam.width, cam.height) == (224, 224)
+    m = np.asarray(cam.to_world)
+    assert np.allclose(m[:3, 2], [0, 0, -1])             # looks along -z at the face
+    # every part vertex projects inside the image, the nose pivot near the centre
+    names = fm.label_names
+    for p in PARTS:
+        px = cam.project(fm.template[fm.labels == names.index(p)].numpy())
+        assert (px > 0).all() and (px < 224).all(), p
+    c = cam.project(fm.pivots["nose"].numpy()[None])[0]
+    assert np.allclose(c, 112, atol=3)
+    with pytest.raises(DrlabInputError):
+        default_camera(res=2)
+
+
+def test_segments_cover_the_projected_parts(fm, scene):
+    seg = scene.render(fm.template).detach()
+    assert seg.shape == (6, RES, RES)
+    total = seg.sum(0)
+    assert float(total.max()) <= 1.0 + 1e-4              # occlusion-correct: labels never overlap
+    cam = scene.camera
+    for k, name in enumerate(fm.label_names):
+        area = float(seg[k].sum())
+        assert area > 3, name
+        if name == "skin":
+            continue
+        # coverage-weighted centroid vs the projected centroid of the part's vertices
+        ys, xs = torch.meshgrid(torch.arange(RES) + 0.5, torch.arange(RES) + 0.5, indexing="ij")
+        cx = float((seg[k] * xs).sum()) / area
+        cy = float((seg[k] * ys).sum()) / area
+        proj = cam.project(fm.template[fm.labels == k].numpy()).mean(0)
+        assert abs(cx - proj[0]) < 1.5 and abs(cy - proj[1]) < 2.0, (name, cx, cy, proj)
+
+
+def test_part_blend_handles_exact_and_zero_offset_is_rest(fm, blend):
+    rest = fm.template.double()
+    assert torch.allclose(blend.deform(rest, torch.zeros(5, 2, dtype=torch.float64)), rest, atol=1e-9)
+    off = torch.tensor([[0.02, -0.01], [0.0, 0.0], [-0.015, 0.01], [0.01, 0.0], [0.0, 0.02]],
+                       dtype=torch.float64)
+    V = blend.deform(rest, off)
+    from framework.bridge import face_labels
+    fl = torch.from_numpy(face_labels(fm.labels.numpy(), fm.faces.numpy()))
+    names = fm.label_names
+    owner = {}
+    for k, p in enumerate(PARTS):       # every vertex of a part's rendered faces is a handle
+        for v in torch.unique(fm.faces[fl == names.index(p)]).tolist():
+            owner.setdefault(v, []).append(k)
+    assert sorted(owner) == sorted(blend.moving_idx.tolist())
+    shared = [v for v, ks in owner.items() if len(ks) > 1]
+    assert 0 < len(shared) < 40           # the lips' corners/crease only
+    for v, ks in owner.items():
+        want = torch.tensor([0.0, *off[ks].mean(0).tolist()], dtype=torch.float64)
+        assert torch.allclose(V[v] - rest[v], want, atol=1e-9), (v, ks)
+    assert torch.allclose(V[blend.anchor_idx], rest[blend.anchor_idx])
+    assert len(blend.anchor_idx) > 1000
+    skin = fm.labels == 0
+    move = (V - rest)[skin].norm(dim=1)
+    assert 0 < float(move.max()) <= float(off.abs().max()) * 1.5    # the skin follows smoothly
+    assert offset_names()[:3] == ["eyebrows/y", "eyebrows/z", "eyes/y"]
+
+
+def test_segment_gradient_wrt_part_offset(fm, blend):
+    """d/dy of the eyebrows' row moment: autograd (projective boundary term through the ARAP
+    blend) vs central differences (many samples) vs the pinhole model (the part moves rigidly,
+    so its image moves up by dy * f / depth pixels: d moment / dy = -area * f / depth)."""
+    rest = fm.template
+    k = fm.label_names.index("eyebrows")
+    rows = (torch.arange(RES, dtype=torch.float32) + 0.5)[:, None]
+    grad_scene = FaceSegments(fm, default_camera(RES), spp=4, sppp=16)
+    fd_scene = FaceSegments(fm, default_camera(RES), spp=256, sppp=1)
+
+    def moment(sc, off, seed):
+        return (sc.render(blend.deform(rest, off), seed=seed)[k] * rows).sum()
+
+    off = torch.zeros(5, 2, requires_grad=True)
+    g = torch.stack([torch.autograd.grad(moment(grad_scene, off, 100 + s), off)[0] for s in range(4)]).mean(0)
+    h = 0.01
+    with torch.no_grad():
+        e = torch.zeros(5, 2)
+        e[0, 0] = h
+        fd = float(moment(fd_scene, e, 200) - moment(fd_scene, -e, 200)) / (2 * h)
+        area = float(fd_scene.render(rest, seed=7)[k].sum())
+    fy = fd_scene.camera.focal_px()[1]
+    depth = 3.0 - float(rest[fm.labels == k, 2].mean())
+    model = -area * fy / depth
+    assert abs(fd - model) < 0.1 * abs(model), (fd, model)
+    assert abs(float(g[0, 0]) - fd) < 0.2 * abs(fd), (float(g[0, 0]), fd)
+    # the other parts' y offsets barely change the eyebrows' moment
+    assert abs(float(g[2, 0])) < 0.1 * abs(float(g[0, 0]))
+
+
+def test_label_png_round_trip(tmp_path, fm):
+    cam = default_camera(32)
+    lm = np.zeros((32, 32), np.int64)
+    lm[2:10, 3:20] = 1
+    lm[12:20, 5:9] = 3
+    lm[25:30, :] = 6
+    masks = label_map_to_masks(lm, 6)
+    assert np.array_equal(masks_to_label_map(masks), lm)
+    save_target(tmp_path / "t.png", tmp_path / "cam.json", masks, cam, fm.label_names)
+    t = load_target(tmp_path / "t.png", tmp_path / "cam.json", label_names=fm.label_names)
+    assert torch.equal(t.masks, masks)
+    assert np.allclose(t.camera.to_world, cam.to_world) and t.camera.width == 32
+    # another label order in the file: the masks come back in the order asked for
+    rev = list(reversed(fm.label_names))
+    lm_rev = np.where(lm > 0, 7 - lm, 0)
+    Image.fromarray(lm_rev.astype(np.uint8)).save(tmp_path / "rev.png")
+    doc = json.loads((tmp_path / "cam.json").read_text())
+    doc["label_names"] = rev
+    (tmp_path / "rev.json").write_text(json.dumps(doc))
+    t2 = load_target(tmp_path / "rev.png", tmp_path / "rev.json", label_names=fm.label_names)
+    assert torch.equal(t2.masks, masks)
+    # explicit values (e.g. a face parser's ids), 16-bit PNG
+    vals = {n: 10 * (i + 1) for i, n in enumerate(fm.label_names)}
+    Image.fromarray(np.where(lm > 0, 10 * lm, 0).astype(np.uint16)).save(tmp_path / "v.png")
+    t3 = load_target(tmp_path / "v.png", tmp_path / "cam.json", label_names=fm.label_names,
+                     label_values=vals)
+    assert torch.equal(t3.masks, masks)
+
+
+def test_loads_a_drlab_render_manifest(tmp_path, fm):
+    from framework.cli import render_to_dir
+    mesh = fm.mesh()
+    manifest = render_to_dir(mesh, None, "builtin:face", "orbit:2", ["mask"], 16, 1, 1, tmp_path / "r")
+    Image.fromarray(np.zeros((16, 16), np.uint8)).save(tmp_path / "z.png")
+    with pytest.raises(DrlabInputError, match="2 views"):
+        load_target(tmp_path / "z.png", tmp_path / "r" / "manifest.json")
+    t = load_target(tmp_path / "z.png", tmp_path / "r" / "manifest.json", view="orbit01")
+    assert np.allclose(t.camera.to_world, manifest["views"][1]["to_world"])
+    t = load_target(tmp_path / "z.png", tmp_path / "r" / "manifest.json", view=0)
+    assert t.camera.name == "orbit00" and float(t.masks.sum()) == 0
+
+
+def test_bad_target_files_give_clear_errors(tmp_path, fm):
+    cam = default_camera(16)
+    masks = torch.zeros(6, 16, 16)
+    masks[1, 3:6, 3:9] = 1
+    save_target(tmp_path / "ok.png", tmp_path / "ok.json", masks, cam, fm.label_names)
+    ok_png, ok_json = tmp_path / "ok.png", tmp_path / "ok.json"
+
+    def err(png, js, match, **kw):
+        with pytest.raises(DrlabInputError, match=match):
+            load_target(png, js, **kw)
+
+    err(tmp_path / "nope.png", ok_json, "label PNG not found")
+    err(ok_png, tmp_path / "nope.json", "camera JSON not found")
+    (tmp_path / "bad.json").write_text("{not json")
+    err(ok_png, tmp_path / "bad.json", "not valid JSON")
+    (tmp_path / "list.json").write_text("[1, 2]")
+    err(ok_png, tmp_path / "list.json", "JSON object")
+    (tmp_path / "nocam.json").write_text(json.dumps({"views": [{"name": "a", "fov_deg": 20}]}))
+    err(ok_png, tmp_path / "nocam.json", "bad camera")
+    (tmp_path / "m33.json").write_text(json.dumps({**cam.as_dict(), "to_world": np.eye(3).tolist()}))
+    err(ok_png, tmp_path / "m33.json", "4x4")
+    (tmp_path / "junk.png").write_bytes(b"this is not a png")
+    err(tmp_path / "junk.png", ok_json, "cannot read")
+    rgb = np.zeros((16, 16, 3), np.uint8)
+    rgb[0, 0] = (1, 2, 3)
+    Image.fromarray(rgb).save(tmp_path / "rgb.png")
+    err(tmp_path / "rgb.png", ok_json, "one integer per pixel")
+    Image.fromarray(np.zeros((8, 16), np.uint8)).save(tmp_path / "small.png")
+    err(tmp_path / "small.png", ok_json, "does not match the camera 16x16")
+    Image.fromarray(np.full((16, 16), 42, np.uint8)).save(tmp_path / "val.png")
+    err(tmp_path / "val.png", ok_json, r"pixel value\(s\) \[42\]")
+    err(ok_png, ok_json, "no label value for hair", label_names=("skin", "hair"))
+    err(ok_png, ok_json, "no view named", view="side")
+    # a grey RGB PNG is fine
+    grey = np.repeat(masks_to_label_map(masks).astype(np.uint8)[..., None], 3, axis=2)
+    Image.fromarray(grey).save(tmp_path / "grey.png")
+    assert torch.equal(load_target(tmp_path / "grey.png", ok_json).masks, masks)
+
+
+def test_parser_like_degradations(fm, scene):
+    clean = scene.render(fm.template, seed=3).detach()
+    blurred = parser_like(clean, blur_px=1.5)
+    assert blurred.shape == clean.shape
+    assert abs(float(blurred.sum()) - float(clean.sum())) < 0.02 * float(clean.sum())
+    assert float(gaussian_blur(clean, 0.0).sub(clean).abs().max()) == 0.0
+    g = torch.Generator().manual_seed(0)
+    noisy = parser_like(clean, blur_px=0.5, noise=0.2, noise_scale_px=1.0, generator=g)
+    assert set(torch.unique(noisy).tolist()) <= {0.0, 1.0}
+    assert float(noisy.sum(0).max()) <= 1.0
+    from losses.silhouette import hard_iou
+    iou = hard_iou(noisy, clean)
+    assert float(iou[fm.label_names.index("skin")]) > 0.9
+    assert float(iou.min()) > 0.6 and float(iou.mean()) < 0.99   # ragged, still recognisable
+    hard = parser_like(clean, blur_px=0.5, hard=True)             # argmax without noise
+    assert float(hard_iou(hard, clean).min()) > float(iou.min())
+    noisy2 = parser_like(clean, blur_px=0.5, noise=0.2, noise_scale_px=1.0,
+                         generator=torch.Generator().manual_seed(0))
+    assert torch.equal(noisy, noisy2)

@@ -1,0 +1,77 @@
+"""Light calibration from mirror spheres: exact geometry on synthetic rays, then the full
+pipeline on rigs rendered by Mitsuba (mirror spheres + small sphere emitter)."""
+import numpy as np
+import pytest
+
+from framework.lightcal import (closest_point_to_rays, estimate_point_light, pixel_rays, project,
+                                reflected_ray, refine_point_light)
+from scenes.light_rig import LightRig, look_at
+
+
+def test_closest_point_to_rays_is_exact_for_concurrent_rays():
+    rng = np.random.default_rng(0)
+    P = np.array([0.3, -0.2, 1.7])
+    O = rng.normal(size=(4, 3))
+    L = (P - O) / np.linalg.norm(P - O, axis=1, keepdims=True)
+    assert np.allclose(closest_point_to_rays(O, L), P, atol=1e-10)
+
+
+def test_projection_round_trip_and_reflection_law():
+    cam = {"to_world": look_at([0.5, -2.0, 1.5], [0, 0, 0.2]), "fov_deg": 35.0, "width": 320, "height": 200}
+    pix = np.array([[10.5, 20.25], [160.0, 100.0], [300.0, 190.0]])
+    o, d = pixel_rays(cam, pix[:, 0], pix[:, 1])
+    assert np.allclose(project(cam, o + 2.5 * d), pix, atol=1e-9)
+    sphere = {"center": [0.0, 0.0, 0.2], "radius": 0.3}
+    c = project(cam, np.array(sphere["center"]))
+    O, L = reflected_ray(cam, sphere, c)
+    # at the sphere's image centre the normal points (almost) at the camera: L ~ V
+    V = cam["to_world"][:3, 3] - O
+    V /= np.linalg.norm(V)
+    assert np.dot(L, V) > 0.999
+    # reflection law: angle(N, V) == angle(N, L) and N, V, L coplanar
+    O, L = reflected_ray(cam, sphere, c + [25.0, -10.0])
+    N = (O - sphere["center"]) / 0.3
+    V = cam["to_world"][:3, 3] - O
+    V /= np.linalg.norm(V)
+    assert np.dot(N, V) == pytest.approx(np.dot(N, L), abs=1e-12)
+    assert abs(np.dot(np.cross(N, V), L)) < 1e-12
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return LightRig(spp=8)
+
+
+LIGHTS = [np.array([0.3, 0.4, 2.0]), np.array([-0.6, 0.7, 1.5])]
+
+
+@pytest.mark.parametrize("P", LIGHTS)
+def test_light_from_rendered_rig_within_half_a_percent(rig, P):
+    imgs = rig.render(P, seed=3)
+    assert len(imgs) == 2 and imgs[0].shape == (rig.height, rig.width, 3)
+    est = estimate_point_light(imgs, rig.cameras, rig.spheres)
+    rel = np.linalg.norm(est - P) / np.linalg.norm(P)
+    print(f"light {P}: estimate {est}, relative error {rel:.4%}")
+    assert est.shape == (3,)
+    assert rel < 0.005
+
+
+def test_refinement_keeps_the_estimate_within_one_percent(rig):
+    P = LIGHTS[0]
+    imgs = rig.render(P, seed=11)
+    p0 = estimate_point_light(imgs, rig.cameras, rig.spheres) + np.array([0.02, -0.015, 0.03])
+    est, hist = refine_point_light(imgs, rig, p0, iters=2, seed=5)
+    rel0 = np.linalg.norm(p0 - P) / np.linalg.norm(P)
+    rel = np.linalg.norm(est - P) / np.linalg.norm(P)
+    print(f"perturbed start {rel0:.3%} -> refined {rel:.3%}; rms px {hist}")
+    assert hist[-1] < hist[0]
+    assert rel < 0.01 < rel0
+
+
+def test_missing_highlight_names_camera_and_sphere(rig):
+    imgs = [im.copy() for im in rig.render(LIGHTS[0], seed=3)]
+    from framework.lightcal import sphere_mask
+    m = sphere_mask(rig.cameras[1], rig.spheres[0], shrink_px=0)
+    imgs[1][m] = 0.01  # paint the reflection out
+    with pytest.raises(ValueError, match="camera 1 on sphere 0"):
+        estimate_point_light(imgs, rig.cameras, rig.spheres)

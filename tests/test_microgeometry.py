@@ -1,0 +1,129 @@
+"""Micro-geometry simulation: determinism, validation, resolution independence and that the
+orientation / pore-distance parameters do what they say (measured on the output)."""
+import math
+
+import numpy as np
+import pytest
+
+from framework.errors import DrlabInputError
+from framework.microgeometry import (N_PARAMS, PARAM_NAMES, RANGES, SimParams, random_params,
+                                     simulate)
+
+
+def test_eleven_parameters_and_derived_quantities():
+    assert N_PARAMS == 11 and len(PARAM_NAMES) == 11
+    p = SimParams(orient_u=0.3, orient_v=0.4)
+    assert p.angle == pytest.approx(math.atan2(0.4, 0.3))
+    assert p.uniform_strength == pytest.approx(0.5)
+
+
+def test_deterministic_per_seed_and_seeds_differ():
+    p = SimParams(pore_distance=0.1)
+    a, b = simulate(p, 128, seed=3), simulate(p, 128, seed=3)
+    c = simulate(p, 128, seed=4)
+    assert a.dtype == np.float32 and a.shape == (128, 128)
+    assert np.array_equal(a, b)
+    assert np.abs(a - c).mean() > 0.1 * a.std()
+    assert np.isfinite(a).all()
+
+
+@pytest.mark.parametrize("kw,word", [({"pore_distance": 0.5}, "pore_distance"),
+                                      ({"noise_frequency": 100.0}, "noise_frequency"),
+                                      ({"pore_blend": -0.1}, "pore_blend"),
+                                      ({"orient_u": 0.9, "orient_v": 0.9}, "orient"),
+                                      ({"wrinkle_width": float("nan")}, "wrinkle_width")])
+def test_invalid_parameters_raise_clear_errors(kw, word):
+    with pytest.raises(DrlabInputError, match=word):
+        simulate(SimParams(**kw), 64)
+
+
+def test_unit_cube_round_trip():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        p = random_params(rng)
+        q = SimParams.from_unit(p.to_unit())
+        assert np.allclose(p.to_vector(), q.to_vector())
+    z = SimParams.from_unit(np.ones(11))  # corner: (u, v) projected onto the unit disk
+    assert math.hypot(z.orient_u, z.orient_v) == pytest.approx(1.0)
+    for n in PARAM_NAMES:
+        lo, hi = RANGES[n]
+        assert lo <= getattr(z, n) <= hi
+
+
+def test_256_and_512_are_the_same_map():
+    p = SimParams(pore_distance=0.1)
+    a = simulate(p, 256, seed=1)
+    b = simulate(p, 512, seed=1).reshape(256, 2, 256, 2).mean((1, 3))
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.99
+
+
+def _grad_energy(h):
+    gx = np.roll(h, -1, 1) - h
+    gy = np.roll(h, -1, 0) - h
+    return (gx ** 2).mean(), (gy ** 2).mean()
+
+
+def test_orientation_controls_wrinkle_direction():
+    base = dict(pore_distance=0.08, continuation=0.8, noise_strength=0.0, pore_width=0.08)
+    horiz = simulate(SimParams(orient_u=0.95, orient_v=0.0, **base), 128, seed=0)  # angle 0
+    vert = simulate(SimParams(orient_u=0.0, orient_v=0.95, **base), 128, seed=0)   # angle 90
+    ex, ey = _grad_energy(horiz)
+    assert ey > 1.5 * ex  # horizontal lines: height changes across rows
+    ex, ey = _grad_energy(vert)
+    assert ex > 1.5 * ey
+    iso = simulate(SimParams(orient_u=0.0, orient_v=0.0, **base), 128, seed=0)
+    ex, ey = _grad_energy(iso)
+    assert 0.6 < ex / ey < 1.6
+
+
+def _mean_frequency(h):
+    f = np.abs(np.fft.fft2(h - h.mean())) ** 2
+    k = np.fft.fftfreq(h.shape[0]) * h.shape[0]
+    kr = np.sqrt(k[None, :] ** 2 + k[:, None] ** 2)
+    return (f * kr).sum() / f.sum()
+
+
+def test_pore_distance_sets_the_feature_scale():
+    kw = dict(noise_strength=0.0)
+    fine = _mean_frequency(simulate(SimParams(pore_distance=0.04, **kw), 128, seed=0))
+    coarse = _mean_frequency(simulate(SimParams(pore_distance=0.16, **kw), 128, seed=0))
+    assert fine > 1.5 * coarse
+
+
+def test_second_level_adds_finer_detail():
+    p = SimParams(pore_distance=0.12, noise_strength=0.0)
+    one = simulate(p, 128, seed=0, levels=1)
+    two = simulate(p, 128, seed=0, levels=2)
+    assert _mean_frequency(two) > _mean_frequency(one)
+
+
+# ---------------------------------------------------------------- preset library (seed C)
+def test_preset_save_load_round_trip(tmp_path):
+    from framework.presets import load_library, load_preset, save_preset
+    p = SimParams(pore_distance=0.07, orient_u=0.2, orient_v=-0.5)
+    d = save_preset(tmp_path / "cheek", p, meta={"source": "test"})
+    q, meta = load_preset(d)
+    assert np.allclose(p.to_vector(), q.to_vector()) and meta == {"source": "test"}
+    from PIL import Image
+    assert Image.open(d / "preview.png").size == (256, 128)
+    assert set(load_library(tmp_path)) == {"cheek"}
+
+
+def test_uv_interpolation_is_smooth_and_respects_anchors():
+    from framework.presets import face_displacement, interpolate_params
+    a = SimParams(pore_distance=0.05, orient_u=0.9, orient_v=0.0)
+    b = SimParams(pore_distance=0.15, orient_u=-0.9, orient_v=0.0)  # same line direction as a
+    anchors = [((0.1, 0.5), a), ((0.9, 0.5), b)]
+    xs = np.linspace(0.1, 0.9, 9)
+    ps = interpolate_params(anchors, np.stack([xs, np.full(9, 0.5)], 1), radius=0.2)
+    d = np.array([p.pore_distance for p in ps])
+    assert d[0] == pytest.approx(0.05, abs=0.005) and d[-1] == pytest.approx(0.15, abs=0.005)
+    assert np.all(np.diff(d) > 0)
+    # doubled-angle interpolation: 0 and 180 degrees do not cancel into "no orientation"
+    assert all(p.uniform_strength < 0.2 for p in ps)
+    m = face_displacement(anchors, size=128, tile=64, radius=0.2)
+    assert m.shape == (128, 128) and np.isfinite(m).all()
+    # fine pores on the left (u ~ 0.1), coarse on the right (u ~ 0.9)
+    fl = np.mean([_mean_frequency(m[r:r + 32, :32]) for r in (0, 32, 64, 96)])
+    fr = np.mean([_mean_frequency(m[r:r + 32, -32:]) for r in (0, 32, 64, 96)])
+    assert fl > fr

@@ -1,0 +1,75 @@
+"""Skin patch scene: bump-map shading against an analytic Lambert reference, geometry vs bump
+mode, gradients w.r.t. the displacement map (finite differences) and the light intensity."""
+import numpy as np
+import pytest
+import torch
+
+from scenes.skin_patch import SkinPatch, srgb_to_linear
+
+N = 48
+
+
+def _smooth_height(n=N):
+    ys, xs = np.mgrid[0:n, 0:n] / n
+    return (8.0 * np.sin(2 * np.pi * 2 * xs) * np.cos(2 * np.pi * 3 * ys)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def bump():
+    return SkinPatch(N, mode="bump", spp=16)
+
+
+def test_srgb_albedo_is_decoded():
+    lin = srgb_to_linear([0.8, 0.5, 0.02])
+    ref = [((0.8 + 0.055) / 1.055) ** 2.4, ((0.5 + 0.055) / 1.055) ** 2.4, 0.02 / 12.92]
+    assert np.allclose(lin, ref, rtol=1e-4)
+
+
+def test_bump_render_matches_analytic_lambert_and_light_moves_in_place(bump):
+    h = _smooth_height()
+    for L in ([0.3, 0.4, 2.0], [-0.8, 0.2, 1.2]):
+        img = bump.render(h, light_pos=L).numpy()
+        ref = bump.shading(h, L)
+        assert img.shape == (N, N, 3)
+        assert np.abs(img - ref).mean() / ref.mean() < 0.02
+        assert np.corrcoef(img[..., 0].ravel(), ref[..., 0].ravel())[0, 1] > 0.99
+
+
+def test_geometry_mode_agrees_with_bump_mode_on_smooth_relief(bump):
+    geo = SkinPatch(N, mode="geometry", spp=16)
+    h = _smooth_height()
+    a = geo.render(h).numpy()[3:-3, 3:-3]
+    b = bump.render(h, light_pos=geo.light_pos).numpy()[3:-3, 3:-3]
+    assert np.corrcoef(a[..., 1].ravel(), b[..., 1].ravel())[0, 1] > 0.98
+
+
+def test_intensity_gradient_is_image_over_intensity(bump):
+    h = torch.as_tensor(_smooth_height())
+    E = torch.tensor(3.0, requires_grad=True)
+    img = bump.render(h, intensity=E, light_pos=[0.3, 0.4, 2.0])
+    img.sum().backward()
+    assert E.grad.item() == pytest.approx(img.sum().item() / 3.0, rel=1e-3)
+
+
+def test_height_gradient_matches_finite_differences(bump):
+    """Directional derivative along a random bump perturbation: autograd (dr.wrap) vs central
+    differences, both averaged over 4 sample seeds (the per-seed estimates are noisy because
+    the bilinear bump gradient is piecewise constant inside a pixel)."""
+    h0 = torch.as_tensor(_smooth_height())
+    w = torch.as_tensor(np.random.default_rng(0).uniform(size=(N, N, 3)).astype(np.float32))
+    rng = np.random.default_rng(1)
+    dirn = np.zeros((N, N), np.float32)
+    dirn[10:30, 12:32] = rng.normal(size=(20, 20))
+    dirn = torch.as_tensor(dirn)
+    eps = 0.05
+    ad, fd = [], []
+    for seed in range(4):
+        h = h0.clone().requires_grad_(True)
+        (bump.render(h, seed=seed, spp=64) * w).sum().backward()
+        ad.append(float((h.grad * dirn).sum()))
+        with torch.no_grad():
+            fp = float((bump.render(h0 + eps * dirn, seed=seed, spp=64) * w).sum())
+            fm = float((bump.render(h0 - eps * dirn, seed=seed, spp=64) * w).sum())
+        fd.append((fp - fm) / (2 * eps))
+    print(f"AD {np.mean(ad):.4f} +- {np.std(ad):.4f}   FD {np.mean(fd):.4f} +- {np.std(fd):.4f}")
+    assert abs(np.mean(ad) - np.mean(fd)) < 0.1 * abs(np.mean(fd))

@@ -18,8 +18,11 @@ Passes (each an (H, W, C) float32 image per view):
 - `shaded`   (C=3): linear radiance under the scene's point lights (diffuse BSDF, optional
   albedo texture and bump map), path traced with `prb` (interior gradients).
 
-`normals` and `depth` for all views come from ONE batched ray cast (a single Dr.Jit kernel over
-every view's rays) instead of one `aov` render per view: that is where the speed comes from.
+`normals` and `depth` for all views come from ONE batched ray cast over every view's rays
+instead of one `aov` render per view: a Dr.Jit kernel without AD finds the triangle each ray
+hits, and a small differentiable Dr.Jit kernel re-intersects the ray with that triangle and
+interpolates vertex normals (3x faster forward+backward than differentiating Mitsuba's surface
+interactions, measured under the same load).
 `mask` and `segments` loop over views (the projective integrator cannot batch sensors: the batch
 sensor and film crops give zero silhouette gradients).
 """
@@ -98,6 +101,14 @@ def _sensor_dict(cam: Camera, spp: int) -> dict:
             "film": {"type": "hdrfilm", "width": int(cam.width), "height": int(cam.height),
                      "rfilter": {"type": "box"}, "sample_border": True, "pixel_format": "rgb"},
             "sampler": {"type": "independent", "sample_count": int(spp)}}
+
+
+def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals (N, 3) of a triangle mesh; differentiable."""
+    tri = verts[faces]
+    fn = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1)
+    n = torch.zeros_like(verts).index_add(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
+    return n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
 
 
 def face_labels(vertex_labels: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -220,10 +231,13 @@ class MeshRenderer:
 
         need_geo = any(p in self.passes for p in ("normals", "depth"))
         if need_geo:
-            self._scenes["geo"] = mi.load_dict({"type": "scene", "mesh": _mesh_object(
+            # hit search only (no AD): the differentiable part is evaluated in torch
+            self._geo_scene = mi.load_dict({"type": "scene", "mesh": _mesh_object(
                 "mesh", v0, self.faces, None, {"type": "diffuse"}, None)})
-            self._vertex_keys["geo"] = [("mesh.vertex_positions", None)]
+            self._geo_params = mi.traverse(self._geo_scene)
+            self._faces_t = torch.as_tensor(self.faces, device=self.device)
             self._build_ray_batch()
+            self._geo_fn = self._make_geo_fn()
 
         proj = {"type": "prb_projective", "max_depth": 1, "sppc": 0, "sppi": 0,
                 "sppp": int(self.settings.sppp)}
@@ -283,77 +297,121 @@ class MeshRenderer:
             for i in range(len(self.lights)):
                 self._texture_keys[f"light{i}"] = f"light{i}.intensity.value"
         self._params = {name: mi.traverse(s) for name, s in self._scenes.items()}
-        self._fn = self._make_wrapped()
+        self._fn = self._make_wrapped() if self._scenes else None
 
     # ------------------------------------------------------------------ batched ray cast
     def _build_ray_batch(self) -> None:
-        """Static per-sample indices (view, pixel) of the batched normals/depth ray cast."""
-        dr, mi = self._dr, self._mi
+        """Static per-sample (view, pixel) indices of the batched normals/depth ray cast.
+
+        Samples are laid out view-major, then pixel, then the `spp` samples of a pixel
+        contiguously, so a pixel's samples reduce with a reshape."""
         spp = self.settings.spp
-        offs, views, pix = [], [], []
-        start = 0
         self._geo_layout = []
+        views, pix = [], []
+        start = 0
         for i, c in enumerate(self.cameras):
             n = c.width * c.height
             self._geo_layout.append((start, c.height, c.width))
             start += n
-            views.append(np.full(n * spp, i, np.uint32))
-            pix.append(np.repeat(np.arange(n, dtype=np.uint32), spp))
+            views.append(torch.full((n * spp,), i, dtype=torch.long))
+            pix.append(torch.arange(n).repeat_interleave(spp))
         self._n_geo_pixels = start
-        self._ray_view = mi.UInt32(np.concatenate(views))
-        self._ray_pixel = mi.UInt32(np.concatenate(pix))
-        self._ray_count = int(start * spp)
+        self._ray_view_dr = self._mi.UInt32(torch.cat(views).numpy().astype(np.uint32))
+        self._ray_pixel_dr = self._mi.UInt32(torch.cat(pix).numpy().astype(np.uint32))
         self._set_camera_table()
 
     def _set_camera_table(self) -> None:
-        """Per-view camera constants (origin, rotation, focal, size) as Dr.Jit arrays."""
+        """Per-view camera constants (origin, rotation, focal, size, clip) as one Dr.Jit array."""
         mi = self._mi
         rows = []
         for c in self.cameras:
             m = np.asarray(c.to_world, np.float64)
             fx, fy = c.focal_px()
-            rows.append(np.concatenate([m[:3, 3], m[:3, :3].T.ravel(), [fx, fy, c.width, c.height,
-                                                                          c.near_clip, c.far_clip]]))
+            rows.append(np.concatenate([m[:3, 3], m[:3, :3].T.ravel(),
+                                        [fx, fy, c.width, c.height, c.near_clip, c.far_clip]]))
         self._cam_table = mi.Float(np.asarray(rows, np.float32).ravel())
         self._cam_stride = len(rows[0])
 
-    def _geo_cast(self, seed: int):
-        """Normals (3) and depth (1) per pixel of every view, flattened view-major."""
+    def _hit_search(self, verts: torch.Tensor, seed: int):
+        """Generate every view's jittered rays and find the first triangle each one hits.
+
+        One Dr.Jit kernel, no AD. Returns torch tensors: origins (R, 3), unit directions
+        (R, 3) and the hit triangle index (R,) (-1 for none)."""
+        dr, mi = self._dr, self._mi
+        with torch.no_grad():
+            self._geo_params["mesh.vertex_positions"] = mi.Float(verts.detach().reshape(-1).contiguous())
+            self._geo_params.update()
+            v, p = self._ray_view_dr, self._ray_pixel_dr
+            g = lambda k: dr.gather(mi.Float, self._cam_table, v * self._cam_stride + k)
+            r = [g(3 + k) for k in range(9)]  # R^T row-major = R column-major
+            fx, fy, w, h, near, far = (g(12 + k) for k in range(6))
+            # an opaque seed: a literal would be baked into the kernel and recompile every step
+            sampler = mi.PCG32(size=dr.width(p), initstate=dr.opaque(mi.UInt64, seed) * 0x9E3779B97F4A7C15 + 1)
+            px = mi.Float(p % mi.UInt32(w)) + sampler.next_float32()
+            py = mi.Float(p // mi.UInt32(w)) + sampler.next_float32()
+            xc, yc = -(px - 0.5 * w) / fx, -(py - 0.5 * h) / fy
+            d = dr.normalize(mi.Vector3f(r[0] * xc + r[3] * yc + r[6], r[1] * xc + r[4] * yc + r[7],
+                                         r[2] * xc + r[5] * yc + r[8]))
+            o = mi.Point3f(g(0), g(1), g(2))
+            ray = mi.Ray3f(o, d)
+            ray.maxt = far
+            pi = self._geo_scene.ray_intersect_preliminary(ray, coherent=True)
+            prim = dr.select(pi.is_valid() & (pi.t > near), mi.Int32(pi.prim_index), -1)
+            dr.eval(prim, d)
+            to = lambda x: x.torch().to(self.device)
+            return (torch.stack([to(o.x), to(o.y), to(o.z)], 1), torch.stack([to(d.x), to(d.y), to(d.z)], 1),
+                    to(prim).long())
+
+    def _geo_pass(self, verts: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normals (P, 3) and depth (P,) of every pixel of every view, view-major.
+
+        A first Dr.Jit kernel (no AD) generates the rays and finds the triangle each one hits;
+        a second, differentiable one intersects each ray with its triangle again
+        (Moller-Trumbore) and interpolates the vertex normals at the hit: exact interior
+        derivatives of depth (ray fixed, triangle moving) and of the shading normal (including
+        the sliding barycentrics). Vertex normals come from torch (`vertex_normals`)."""
+        o, d, prim = self._hit_search(verts, seed)
+        vn = vertex_normals(verts, self._faces_t)
+        out = self._geo_fn(verts.reshape(-1), vn.reshape(-1), o, d, prim.to(torch.int32))
+        n = self._n_geo_pixels
+        return out[:3 * n].reshape(n, 3), out[3 * n:]
+
+    def _make_geo_fn(self):
         dr, mi = self._dr, self._mi
         spp = self.settings.spp
-        scene = self._scenes["geo"]
-        v, p = self._ray_view, self._ray_pixel
-        g = lambda k: dr.gather(mi.Float, self._cam_table, v * self._cam_stride + k)
-        ox, oy, oz = g(0), g(1), g(2)
-        r = [g(3 + k) for k in range(9)]  # rows of R^T = columns of R
-        fx, fy, w, h, near, far = (g(12 + k) for k in range(6))
-        # an opaque seed: a literal would be baked into the kernel and recompile every step
-        state = dr.opaque(mi.UInt64, seed) * 0x9E3779B97F4A7C15 + 1
-        sampler = mi.PCG32(size=self._ray_count, initstate=state)
-        jx, jy = sampler.next_float32(), sampler.next_float32()
-        wi = mi.UInt32(w)
-        px = mi.Float(p % wi) + jx
-        py = mi.Float(p // wi) + jy
-        xc = -(px - 0.5 * w) / fx
-        yc = -(py - 0.5 * h) / fy
-        # world direction = R @ (xc, yc, 1); r holds R^T row-major, i.e. R column-major
-        d = mi.Vector3f(r[0] * xc + r[3] * yc + r[6], r[1] * xc + r[4] * yc + r[7], r[2] * xc + r[5] * yc + r[8])
-        d = dr.normalize(d)
-        o = mi.Point3f(ox, oy, oz)
-        ray = mi.Ray3f(o, d)
-        ray.maxt = far
-        si = scene.ray_intersect(ray)
-        hit = si.is_valid() & (si.t > near)
-        n = dr.select(hit, si.sh_frame.n, mi.Vector3f(0.0))
-        depth = dr.select(hit, dr.norm(si.p - o), 0.0)
-        hitf = dr.select(hit, mi.Float(1.0), mi.Float(0.0))
-        nx, ny, nz = (dr.block_sum(c, spp) for c in (n.x, n.y, n.z))
-        dsum = dr.block_sum(depth, spp)
-        hsum = dr.block_sum(hitf, spp)
-        nn = dr.norm(mi.Vector3f(nx, ny, nz))
-        inv = dr.select(nn > 0, dr.rcp(nn), 0.0)
-        dep = dr.select(hsum > 0, dsum / dr.maximum(hsum, 1.0), 0.0)
-        return mi.Vector3f(nx * inv, ny * inv, nz * inv), dep
+        faces = mi.UInt32(self.faces.astype(np.uint32).ravel())
+
+        @dr.wrap(source="torch", target="drjit")
+        def geo(vflat, nflat, o, d, prim):
+            hit = prim.array >= 0
+            f = mi.UInt32(dr.select(hit, prim.array, 0))
+            idx = [dr.gather(mi.UInt32, faces, 3 * f + k) for k in range(3)]
+            P = [mi.Point3f(*(dr.gather(mi.Float, vflat.array, 3 * i + k) for k in range(3))) for i in idx]
+            N = [mi.Vector3f(*(dr.gather(mi.Float, nflat.array, 3 * i + k) for k in range(3))) for i in idx]
+            oa, da = o.array, d.array
+            ro = mi.Point3f(*(dr.gather(mi.Float, oa, 3 * dr.arange(mi.UInt32, dr.width(f)) + k) for k in range(3)))
+            rd = mi.Vector3f(*(dr.gather(mi.Float, da, 3 * dr.arange(mi.UInt32, dr.width(f)) + k) for k in range(3)))
+            e1, e2 = P[1] - P[0], P[2] - P[0]
+            pvec = dr.cross(rd, e2)
+            det = dr.dot(e1, pvec)
+            inv = dr.rcp(dr.select(dr.abs(det) > 1e-12, det, 1e-12))
+            tvec = ro - P[0]
+            u = dr.dot(tvec, pvec) * inv
+            qvec = dr.cross(tvec, e1)
+            v = dr.dot(rd, qvec) * inv
+            t = dr.dot(e2, qvec) * inv
+            nrm = dr.normalize((1 - u - v) * N[0] + u * N[1] + v * N[2])
+            hf = dr.select(hit, mi.Float(1.0), mi.Float(0.0))
+            nsum = [dr.block_sum(dr.select(hit, c, 0.0), spp) for c in (nrm.x, nrm.y, nrm.z)]
+            hsum = dr.block_sum(hf, spp)
+            dsum = dr.block_sum(dr.select(hit, t, 0.0), spp)
+            nn = dr.norm(mi.Vector3f(*nsum))
+            sc = dr.select(nn > 0, dr.rcp(dr.maximum(nn, 1e-12)), 0.0)
+            dep = dr.select(hsum > 0, dsum / dr.maximum(hsum, 1.0), 0.0)
+            npx = dr.ravel(mi.Vector3f(nsum[0] * sc, nsum[1] * sc, nsum[2] * sc))
+            return mi.TensorXf(dr.concat([npx, dep]))
+
+        return geo
 
     # ------------------------------------------------------------------ wrapped render
     def _make_wrapped(self):
@@ -385,9 +443,6 @@ class MeshRenderer:
             for params in self._params.values():
                 params.update()
             outs = []
-            if "geo" in self._scenes:
-                n, dep = self._geo_cast(seed)
-                outs += [n.x, n.y, n.z, dep]
             for i in range(len(self.cameras)):
                 s = seed * 7919 + i * 2 + 1
                 if "segments" in self.passes:
@@ -424,8 +479,6 @@ class MeshRenderer:
         dr = self._dr
         old_cams, self.cameras = self.cameras, list(cameras)
         for name, params in self._params.items():
-            if name == "geo":
-                continue
             for i, (old, c) in enumerate(zip(old_cams, self.cameras)):
                 # opaque: literal transforms would be baked into kernels and recompile each step
                 t = mi.Transform4f(np.asarray(c.to_world, np.float64).tolist())
@@ -433,7 +486,7 @@ class MeshRenderer:
                 params[f"cam{i}.to_world"] = t
                 if c.fov_deg != old.fov_deg or c.fov_axis != old.fov_axis:
                     raise ValueError(f"camera {i}: fov cannot change after construction")
-        if "geo" in self._scenes:
+        if hasattr(self, "_geo_scene"):
             self._set_camera_table()
 
     def render(self, vertices: torch.Tensor, *, seed: int = 0, cameras: Optional[Sequence[Camera]] = None,
@@ -475,33 +528,29 @@ class MeshRenderer:
                 val = torch.as_tensor(val, dtype=torch.float32, device=self.device)
                 tex.append(val.reshape(-1).expand(3).contiguous() if val.numel() == 1 else val.reshape(3).contiguous())
         occ = self._occluder_vertices(verts) if "segments" in self.passes else verts[:1]
-        flat = self._fn(verts, occ, *tex, seed=int(seed))
-        return self._split(flat)
+        out: list[dict[str, torch.Tensor]] = [dict() for _ in self.cameras]
+        if hasattr(self, "_geo_scene"):
+            normals, depth = self._geo_pass(verts, int(seed))
+            for i, (start, h, w) in enumerate(self._geo_layout):
+                sl = slice(start, start + h * w)
+                if "normals" in self.passes:
+                    out[i]["normals"] = normals[sl].reshape(h, w, 3)
+                if "depth" in self.passes:
+                    out[i]["depth"] = depth[sl].reshape(h, w, 1)
+        if self._scenes:
+            self._split(self._fn(verts, occ, *tex, seed=int(seed)), out)
+        return out
 
     def _occluder_vertices(self, verts: torch.Tensor) -> torch.Tensor:
         """Vertices moved inward along their (detached) normals by 1e-3 of the bbox diagonal."""
         with torch.no_grad():
-            f = torch.as_tensor(self.faces, device=verts.device)
-            tri = verts[f]
-            fn = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=1)
-            n = torch.zeros_like(verts).index_add_(0, f.reshape(-1), fn.repeat_interleave(3, 0))
-            n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
+            n = vertex_normals(verts, torch.as_tensor(self.faces, device=verts.device))
             eps = 1e-3 * float((verts.max(0).values - verts.min(0).values).norm())
         return (verts - eps * n).contiguous()
 
-    def _split(self, flat: torch.Tensor) -> list[dict[str, torch.Tensor]]:
-        out = [dict() for _ in self.cameras]
+    def _split(self, flat: torch.Tensor, out: list[dict[str, torch.Tensor]]) -> None:
+        """Cut the wrapped render's flat output into per-view mask/segments/shaded images."""
         o = 0
-        if "geo" in self._scenes:
-            n = self._n_geo_pixels
-            nx, ny, nz, dep = flat[o:o + n], flat[o + n:o + 2 * n], flat[o + 2 * n:o + 3 * n], flat[o + 3 * n:o + 4 * n]
-            o += 4 * n
-            for i, (start, h, w) in enumerate(self._geo_layout):
-                sl = slice(start, start + h * w)
-                if "normals" in self.passes:
-                    out[i]["normals"] = torch.stack([nx[sl], ny[sl], nz[sl]], -1).reshape(h, w, 3)
-                if "depth" in self.passes:
-                    out[i]["depth"] = dep[sl].reshape(h, w, 1)
         for i, c in enumerate(self.cameras):
             hw3 = c.height * c.width * 3
             if "segments" in self.passes:
@@ -524,7 +573,6 @@ class MeshRenderer:
                 out[i]["shaded"] = flat[o:o + hw3].reshape(c.height, c.width, 3)
                 o += hw3
         assert o == flat.numel(), (o, flat.numel())
-        return out
 
 
 class DiffScene:

@@ -243,7 +243,7 @@ def test_no_recompilation_after_first_iteration():
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     compiled = [h for h in hist if h.get("type") == dr.KernelType.JIT and not h.get("cache_hit", True)]
-    assert len(hist) > 0 and not compiled, f"{len(compiled)} kernels compiled after warm-up"
+    assert len(hist) > 0 and not compiled, (f"{len(compiled)} kernels compiled after warm-up", [(h.get("cache_disk"), h["ir"].getvalue()[:300]) for h in compiled[:2]])
 
 
 def test_memory_stays_bounded_over_many_steps():

@@ -109,6 +109,23 @@ class ShadingObjective:
         return f
 
 
+def shading_targets(patch, height, lights, seed: int = 0, height_scale: Optional[float] = None) -> list:
+    """Target images for a fit from a displacement map (numpy/torch (H, W), a path to an EXR
+    file (channels averaged), or a photometric-stereo reconstruction in world units with `height_scale`
+    set to 1 / patch.height_scale): the map rendered under each light."""
+    if isinstance(height, (str, bytes)) or hasattr(height, "__fspath__"):
+        from .imageio import read_exr
+        img = np.asarray(read_exr(height)[0], np.float32)
+        height = img.mean(-1) if img.ndim == 3 else img
+    h = np.asarray(height, np.float32)
+    if height_scale is not None:
+        h = h * float(height_scale)
+    if h.shape != (patch.size, patch.size):
+        raise DrlabInputError(f"target displacement map {h.shape} != patch size {patch.size}")
+    with torch.no_grad():
+        return [patch.render(h, light_pos=l, seed=seed) for l in lights]
+
+
 @dataclass
 class FitResult:
     method: str

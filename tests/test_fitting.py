@@ -93,3 +93,15 @@ def test_every_method_fits_within_budget_on_a_tiny_patch():
         assert r.params.validate() is not None
         with pytest.raises(Exception):
             fit(m, obj, budget=15, database=db)  # not a fresh objective
+
+
+def test_shading_targets_from_an_exr_displacement_map(tmp_path):
+    from framework.fitting import shading_targets
+    from framework.imageio import write_exr
+    from scenes.skin_patch import SkinPatch
+    sp = SkinPatch(32, spp=2)
+    h = simulate(SimParams(pore_distance=0.15), 32, seed=2)
+    write_exr(tmp_path / "disp.exr", h[..., None])
+    a = shading_targets(sp, tmp_path / "disp.exr", [[0.5, 0.2, 1.5]])
+    b = shading_targets(sp, h, [[0.5, 0.2, 1.5]])
+    assert len(a) == 1 and torch.allclose(a[0], b[0])

@@ -1,0 +1,65 @@
+"""The LeGO hierarchical face scene: 10 views (4 part, 3 close-up, 3 full) of a face mesh given
+as torch vertices, rendering normals + differentiable masks (+ depth optionally) in one call.
+
+    scene = HierarchicalFaceScene(fm.faces, fm.n_vertices, fm.pivots,
+                                  HierarchicalFaceConfig(res_part=64, res_closeup=64, res_full=64))
+    cams = scene.jittered(step)          # per-step jitter, like the reference (azimuth/elevation)
+    renders = scene.render(V, seed=step, cameras=cams)   # list of 10 {pass: (H, W, C)}
+
+The rig comes from `framework.cameras.hierarchical_rig`; a scene keeps one `MeshRenderer`
+(scenes load once, cameras are re-posed in place), so several meshes (M_T, M_I, D_T(z), ...)
+can be rendered through the same jittered rig in one step by calling `render` repeatedly.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+
+from framework.bridge import MeshRenderer, RenderSettings
+from framework.cameras import Camera, HierarchicalRigConfig, hierarchical_rig
+
+
+@dataclass
+class HierarchicalFaceConfig:
+    res_part: int = 64
+    res_closeup: int = 64
+    res_full: int = 64
+    depth: bool = False
+    spp: int = 1
+    sppp: int = 1
+    jitter: bool = True
+    seed: int = 0
+
+
+class HierarchicalFaceScene:
+    def __init__(self, faces, n_vertices: int, pivots: Optional[Mapping] = None,
+                 cfg: Optional[HierarchicalFaceConfig] = None):
+        self.cfg = cfg = cfg or HierarchicalFaceConfig()
+        self.pivots = None if pivots is None else {k: np.asarray(torch.as_tensor(v).detach().cpu(), np.float64)
+                                                    for k, v in pivots.items()}
+        self.rig_cfg = HierarchicalRigConfig(cfg.res_part, cfg.res_closeup, cfg.res_full)
+        self.cameras = hierarchical_rig(self.pivots, self.rig_cfg)
+        passes = ["normals", "mask"] + (["depth"] if cfg.depth else [])
+        f = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
+        self.renderer = MeshRenderer(f, int(n_vertices), self.cameras, passes=passes,
+                                     settings=RenderSettings(spp=cfg.spp, sppp=cfg.sppp))
+        self._rng = np.random.default_rng(cfg.seed)
+
+    @property
+    def n_views(self) -> int:
+        return len(self.cameras)
+
+    def jittered(self, step: Optional[int] = None) -> list[Camera]:
+        """A freshly jittered rig (deterministic per `step` when given)."""
+        if not self.cfg.jitter:
+            return self.cameras
+        rng = np.random.default_rng((self.cfg.seed, int(step))) if step is not None else self._rng
+        return hierarchical_rig(self.pivots, self.rig_cfg, rng=rng)
+
+    def render(self, vertices: torch.Tensor, seed: int = 0,
+               cameras: Optional[Sequence[Camera]] = None) -> list[dict]:
+        """10 views of {normals (H,W,3), mask (H,W,1)[, depth (H,W,1)]}; differentiable."""
+        return self.renderer.render(vertices, seed=int(seed), cameras=cameras if cameras is not None else self.cameras)

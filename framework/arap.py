@@ -55,6 +55,7 @@ factor (the matrix is symmetric). ``arap_deform`` keeps a small LRU cache of sol
 from __future__ import annotations
 
 import atexit
+import weakref
 import hashlib
 from collections import OrderedDict
 
@@ -255,6 +256,9 @@ def cotangent_weights(vertices: torch.Tensor, faces: torch.Tensor, face_edge: to
 # Sparse factor + adjoint solve
 # ----------------------------------------------------------------------------------------
 
+_LIVE_FACTORS: "weakref.WeakSet" = weakref.WeakSet()
+
+
 class _Factor:
     """Cholesky factor of the free block of M (M = L or L^2) plus the coupling blocks."""
 
@@ -262,6 +266,7 @@ class _Factor:
                  handles: np.ndarray, squared: bool):
         global _FACTORIZATIONS
         import cholespy
+        _LIVE_FACTORS.add(self)
         a, b = edges[:, 0], edges[:, 1]
         off = sp.coo_matrix((np.concatenate([-w, -w]), (np.concatenate([a, b]), np.concatenate([b, a]))),
                             shape=(n, n)).tocsr()
@@ -466,7 +471,15 @@ def clear_cache() -> None:
     _SOLVERS.clear()
 
 
-atexit.register(clear_cache)   # free the CHOLMOD factors before interpreter shutdown
+def _release_factors() -> None:
+    """At exit, free every CHOLMOD factor still alive, including those held by autograd graphs
+    that outlive the cache (nanobind reports instances alive at interpreter shutdown as leaks)."""
+    clear_cache()
+    for fac in list(_LIVE_FACTORS):
+        fac.chol = None
+
+
+atexit.register(_release_factors)
 
 
 def _digest(t) -> str:

@@ -262,7 +262,7 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
         loss.backward()
         run.check_finite_grads(gstep, {"offsets": offsets})
         opt.step()
-        rec = {"case": c, "loss/soft_iou": float(loss), "fit/blur_px": sigma_px, "fit/res": hw[1],
+        rec = {"case": c, "loss/soft_iou": float(loss.detach()), "fit/blur_px": sigma_px, "fit/res": hw[1],
                "fit/lr": lr_at(s), "fit/miou_vs_target": float(mean_iou(pred.detach(), tgt))}
         err = offset_err(offsets, case["gt_off"])
         if err[0] is not None:

@@ -10,8 +10,10 @@ Passes (each an (H, W, C) float32 image per view):
   renormalised; 0 on background. Interior gradients.
 - `depth`    (C=1): ray distance from the camera centre to the first hit, in the mesh's units,
   averaged over the pixel's hits; 0 on background. Interior gradients.
-- `mask`     (C=1): pixel coverage in [0, 1]. Its gradient is the silhouette boundary term,
-  computed by Mitsuba's projective integrator (`prb_projective`) on an emissive copy of the mesh.
+- `mask`     (C=1): pixel coverage in [0, 1] (hit fraction of the batched ray cast). Its
+  gradient is the silhouette boundary term, computed by Mitsuba's projective integrator
+  (`prb_projective` `render_backward`) on an emissive copy of the mesh; no projective forward
+  render is paid.
 - `segments` (C=L): one coverage channel per vertex label, occlusion-correct (all segments
   occlude each other), with boundary gradients at silhouettes AND at segment borders (each label
   is its own sub-mesh, so borders are mesh boundaries the projective integrator samples).
@@ -229,7 +231,9 @@ class MeshRenderer:
         self._scenes: dict[str, object] = {}
         self._vertex_keys: dict[str, list[tuple[str, Optional[np.ndarray]]]] = {}
 
-        need_geo = any(p in self.passes for p in ("normals", "depth"))
+        # the mask alone is a geometry-pass product (hit fraction) with a projective backward
+        self._mask_alone = "mask" in self.passes and "segments" not in self.passes
+        need_geo = any(p in self.passes for p in ("normals", "depth")) or self._mask_alone
         if need_geo:
             # hit search only (no AD): the differentiable part is evaluated in torch
             self._geo_scene = mi.load_dict({"type": "scene", "mesh": _mesh_object(
@@ -265,10 +269,12 @@ class MeshRenderer:
                 self._vertex_keys[name] = keys
                 self._segment_groups.append((name, list(group)))
         elif "mask" in self.passes:
-            self._scenes["mask"] = mi.load_dict({"type": "scene", "integrator": proj, "mesh": _mesh_object(
+            # used for the BACKWARD only (see _MaskFunction): the coverage itself comes from the
+            # batched ray cast, so no projective forward render is paid
+            self._mask_scene = mi.load_dict({"type": "scene", "integrator": proj, "mesh": _mesh_object(
                 "mesh", v0, self.faces, None, black, {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}),
                 **sensors})
-            self._vertex_keys["mask"] = [("mesh.vertex_positions", None)]
+            self._mask_params = mi.traverse(self._mask_scene)
 
         self._texture_keys: dict[str, str] = {}
         if "shaded" in self.passes:
@@ -371,6 +377,9 @@ class MeshRenderer:
         derivatives of depth (ray fixed, triangle moving) and of the shading normal (including
         the sliding barycentrics). Vertex normals come from torch (`vertex_normals`)."""
         o, d, prim = self._hit_search(verts, seed)
+        self._last_coverage = (prim >= 0).to(verts.dtype).reshape(-1, self.settings.spp).mean(1)
+        if not any(p in self.passes for p in ("normals", "depth")):
+            return None, None
         vn = vertex_normals(verts, self._faces_t)
         out = self._geo_fn(verts.reshape(-1), vn.reshape(-1), o, d, prim.to(torch.int32))
         n = self._n_geo_pixels
@@ -449,9 +458,6 @@ class MeshRenderer:
                     for name, _ in self._segment_groups:
                         img = mi.render(self._scenes[name], self._params[name], sensor=i, seed=s, seed_grad=s + 1)
                         outs.append(img.array)
-                elif "mask" in self.passes:
-                    img = mi.render(self._scenes["mask"], self._params["mask"], sensor=i, seed=s, seed_grad=s + 1)
-                    outs.append(img.array)
                 if "shaded" in self.passes:
                     spp_grad = self.settings.spp_grad or self.settings.spp
                     img = mi.render(self._scenes["shaded"], self._params["shaded"], sensor=i, seed=s,
@@ -478,8 +484,9 @@ class MeshRenderer:
                 raise ValueError(f"camera {i}: resolution cannot change after construction")
         dr = self._dr
         old_cams, self.cameras = self.cameras, list(cameras)
-        for name, params in self._params.items():
-            for i, (old, c) in enumerate(zip(old_cams, self.cameras)):
+        all_params = list(self._params.values()) + ([self._mask_params] if hasattr(self, "_mask_params") else [])
+        for params in all_params:
+            for i, (old, c) in enumerate(zip(old_cams, self.cameras)):  # noqa: B007
                 # opaque: literal transforms would be baked into kernels and recompile each step
                 t = mi.Transform4f(np.asarray(c.to_world, np.float64).tolist())
                 dr.make_opaque(t)
@@ -531,12 +538,16 @@ class MeshRenderer:
         out: list[dict[str, torch.Tensor]] = [dict() for _ in self.cameras]
         if hasattr(self, "_geo_scene"):
             normals, depth = self._geo_pass(verts, int(seed))
+            if self._mask_alone:
+                cover = _MaskFunction.apply(verts, self._last_coverage, self, int(seed))
             for i, (start, h, w) in enumerate(self._geo_layout):
                 sl = slice(start, start + h * w)
                 if "normals" in self.passes:
                     out[i]["normals"] = normals[sl].reshape(h, w, 3)
                 if "depth" in self.passes:
                     out[i]["depth"] = depth[sl].reshape(h, w, 1)
+                if self._mask_alone:
+                    out[i]["mask"] = cover[sl].reshape(h, w, 1)
         if self._scenes:
             self._split(self._fn(verts, occ, *tex, seed=int(seed)), out)
         return out
@@ -565,14 +576,49 @@ class MeshRenderer:
                 out[i]["segments"] = seg
                 if "mask" in self.passes:
                     out[i]["mask"] = seg.sum(-1, keepdim=True)
-            elif "mask" in self.passes:
-                img = flat[o:o + hw3].reshape(c.height, c.width, 3)
-                o += hw3
-                out[i]["mask"] = img[..., :1]
             if "shaded" in self.passes:
                 out[i]["shaded"] = flat[o:o + hw3].reshape(c.height, c.width, 3)
                 o += hw3
         assert o == flat.numel(), (o, flat.numel())
+
+
+class _MaskFunction(torch.autograd.Function):
+    """Coverage mask: primal = hit fraction of the batched ray cast; backward = the silhouette
+    boundary term from Mitsuba's projective integrator (`render_backward` per view).
+
+    The coverage of an emissive mesh has no interior derivative, so its whole gradient is the
+    projective boundary term; views whose samples all hit the mesh see no silhouette against
+    the background and are skipped (their gradient is zero)."""
+
+    @staticmethod
+    def forward(ctx, verts, coverage, renderer, seed):
+        ctx.renderer, ctx.seed = renderer, seed
+        ctx.save_for_backward(verts)
+        ctx.full = [bool((coverage[st:st + h * w] == 1).all()) for st, h, w in renderer._geo_layout]
+        return coverage.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        r = ctx.renderer
+        dr, mi = r._dr, r._mi
+        (verts,) = ctx.saved_tensors
+        v = mi.Float(verts.detach().to(torch.float32).reshape(-1).contiguous())
+        dr.enable_grad(v)
+        r._mask_params["mesh.vertex_positions"] = v
+        r._mask_params.update()
+        integ = r._mask_scene.integrator()
+        for i, (st, h, w) in enumerate(r._geo_layout):
+            g = grad[st:st + h * w]
+            if ctx.full[i] or not bool(g.abs().max() > 0):
+                continue
+            img = torch.zeros(h, w, 3, dtype=torch.float32, device=grad.device)
+            img[..., 0] = g.reshape(h, w)  # the mask is the R channel of the emitter render
+            s = ctx.seed * 7919 + i * 2 + 1
+            integ.render_backward(r._mask_scene, r._mask_params, mi.TensorXf(img.contiguous()), sensor=i, seed=s)
+        gv = dr.grad(v)
+        out = gv.torch().to(verts.device, verts.dtype).reshape(verts.shape) if dr.width(gv) else torch.zeros_like(verts)
+        dr.disable_grad(v)
+        return out, None, None, None
 
 
 class DiffScene:

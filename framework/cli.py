@@ -19,16 +19,26 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 from typing import Optional, Sequence
 
 from .errors import DrlabInputError
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that raises instead of printing usage + exiting, so errors stay one line."""
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse that raises `error_class` (a DrlabInputError) instead of printing the usage and
+    exiting, so a bad command line is one line on stderr and exit code 2."""
+
+    def __init__(self, *args, error_class=DrlabInputError, prefix_errors: bool = True, **kw):
+        super().__init__(*args, **kw)
+        self._error_class, self._prefix = error_class, prefix_errors
 
     def error(self, message):
-        raise DrlabInputError(f"{self.prog}: {message}")
+        raise self._error_class(f"{self.prog}: {message}" if self._prefix else message)
+
+
+_Parser = ArgumentParser
 
 
 def _fail(msg: str) -> int:
@@ -108,6 +118,20 @@ def _parse_render_args(argv):
     return a, passes, out
 
 
+def studio_lights(norm) -> list:
+    """One key light (front, right, above) placed in the mesh's normalised frame and mapped to
+    input coordinates; its intensity scales with the squared distance so a surface facing it
+    has a radiance of about 0.4 for albedo 0.5. (One light: with several, each sample picks one
+    at random and the image gets noisy at low spp.)"""
+    from .bridge import PointLight
+    s2 = 1.0 / float(norm.scale) ** 2
+    lights = []
+    for pos, power in (((1.2, 1.5, 3.0), 30.0),):
+        p = norm.invert(np.asarray(pos, np.float64)[None])[0]
+        lights.append(PointLight(tuple(float(x) for x in p), (power * s2,) * 3))
+    return lights
+
+
 def render_to_dir(mesh, pivots, mesh_spec: str, rig: str, passes, res: int, spp: int, sppp: int, out: Path) -> dict:
     """Render `mesh` through a rig and write EXRs, PNG previews and manifest.json into `out`.
 
@@ -131,7 +155,7 @@ def render_to_dir(mesh, pivots, mesh_spec: str, rig: str, passes, res: int, spp:
     if "segments" in passes and (mesh.labels is None or not mesh.label_names):
         raise DrlabInputError(f"{mesh_spec}: the segments pass needs per-vertex labels, and this mesh has none")
     renderer = MeshRenderer(mesh.faces, mesh.n_vertices, cams, passes, labels=mesh.labels,
-                            label_names=mesh.label_names, uvs=mesh.uvs,
+                            label_names=mesh.label_names, uvs=mesh.uvs, lights=studio_lights(norm),
                             settings=RenderSettings(spp=spp, sppp=sppp))
     with torch.no_grad():
         images = renderer.render(torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32))

@@ -29,33 +29,15 @@ SWEEP_SPEC = {
 
 
 def _parse(argv: Sequence[str]) -> dict:
-    a = {"out": None, "experiments": list(EXPERIMENTS), "workers": 2}
-    argv, i = list(argv), 0
-    while i < len(argv):
-        arg = argv[i]
-        opt, eq, val = arg.partition("=")
-        if opt in ("-h", "--help"):
-            a["help"] = True
-            i += 1
-        elif opt in ("--out", "--only", "--workers"):
-            if not eq:
-                if i + 1 >= len(argv):
-                    raise DrlabInputError(f"option {opt} needs a value")
-                val, i = argv[i + 1], i + 2
-            else:
-                i += 1
-            if opt == "--out":
-                a["out"] = Path(val)
-            elif opt == "--only":
-                a["experiments"] = [x for x in val.split(",") if x]
-            else:
-                try:
-                    a["workers"] = max(1, int(val))
-                except ValueError:
-                    raise DrlabInputError(f"--workers {val}: expected an integer") from None
-        else:
-            raise DrlabInputError(f"unexpected argument {arg!r} (usage: drlab demo [--out DIR])")
-    return a
+    from .cli import ArgumentParser
+    from .sweep import _positive_int
+    p = ArgumentParser(prog="drlab demo", prefix_errors=False, add_help=False)
+    p.add_argument("-h", "--help", action="store_true")
+    p.add_argument("--out", type=Path)
+    p.add_argument("--only", type=lambda v: [x for x in v.split(",") if x], dest="experiments",
+                   default=list(EXPERIMENTS))
+    p.add_argument("--workers", type=_positive_int, default=2)
+    return vars(p.parse_args(list(argv)))
 
 
 def cli_demo(argv: Sequence[str]) -> int:

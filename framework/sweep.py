@@ -33,6 +33,8 @@ shared filesystem and have drlab importable) or to a local Ray started on 127.0.
 """
 from __future__ import annotations
 
+import argparse
+
 import contextlib
 import hashlib
 import itertools
@@ -401,49 +403,29 @@ class _RayEngine:
 
 
 # --------------------------------------------------------------------------------------- CLI
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return n
+
+
 def _parse(argv: Sequence[str]) -> Dict[str, Any]:
-    a: Dict[str, Any] = {"spec": None, "out": None, "workers": None, "engine": "local",
-                         "address": None, "plugins": [], "tensorboard": True}
-    argv, i = list(argv), 0
-    while i < len(argv):
-        arg = argv[i]
-        opt, eq, val = arg.partition("=") if arg.startswith("--") else (arg, "", "")
-        if opt in ("-h", "--help"):
-            a["help"] = True
-            i += 1
-            continue
-        if opt in ("--out", "--workers", "--engine", "--address", "--plugin"):
-            if not eq:
-                if i + 1 >= len(argv):
-                    raise SweepError(f"option {opt} needs a value")
-                val, i = argv[i + 1], i + 2
-            else:
-                i += 1
-            if opt == "--workers":
-                try:
-                    a["workers"] = int(val)
-                    assert a["workers"] >= 1
-                except (ValueError, AssertionError):
-                    raise SweepError(f"--workers {val}: expected a positive integer") from None
-            elif opt == "--plugin":
-                a["plugins"].append(val)
-            elif opt == "--engine":
-                if val not in ("local", "ray"):
-                    raise SweepError(f"--engine {val}: expected local or ray")
-                a["engine"] = val
-            else:
-                a[opt[2:]] = val
-        elif opt == "--no-tensorboard":
-            a["tensorboard"] = False
-            i += 1
-        elif arg.startswith("-"):
-            raise SweepError(f"unknown option {arg}; {USAGE}")
-        elif a["spec"] is None:
-            a["spec"] = arg
-            i += 1
-        else:
-            raise SweepError(f"unexpected argument {arg!r}; {USAGE}")
-    if not a.get("help"):
+    from .cli import ArgumentParser
+    p = ArgumentParser(prog="drlab sweep", error_class=SweepError, prefix_errors=False, add_help=False)
+    p.add_argument("-h", "--help", action="store_true")
+    p.add_argument("spec", nargs="?")
+    p.add_argument("--out")
+    p.add_argument("--workers", type=_positive_int)
+    p.add_argument("--engine", choices=("local", "ray"), default="local")
+    p.add_argument("--address")
+    p.add_argument("--plugin", dest="plugins", action="append", default=[])
+    p.add_argument("--no-tensorboard", dest="tensorboard", action="store_false")
+    a = vars(p.parse_args(list(argv)))
+    if not a["help"]:
         if a["spec"] is None:
             raise SweepError(f"missing SPEC.yaml; {USAGE}")
         if a["out"] is None:

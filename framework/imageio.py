@@ -68,7 +68,7 @@ def read_exr(path, channels: Optional[Sequence[str]] = None) -> tuple[np.ndarray
     Without `channels`, the order is Y, or R,G,B(,A) when present, else the file's order.
     """
     import OpenEXR
-    f = OpenEXR.File(str(path))
+    f = OpenEXR.File(str(path), separate_channels=True)  # else R,G,B come back merged as "RGB"
     chans = f.channels()
     if channels is None:
         names = list(chans)

@@ -45,7 +45,8 @@ _INFO: Optional[BackendInfo] = None
 
 
 def _llvm_major(path: str) -> Optional[int]:
-    m = re.search(r"libLLVM[-.]?(\d+)", os.path.basename(path))
+    # libLLVM-19.so, libLLVM-19.so.1, libLLVM.so.19.1 (Debian's real file name)
+    m = re.search(r"libLLVM(?:-|\.so\.)(\d+)", os.path.basename(path))
     return int(m.group(1)) if m else None
 
 

@@ -11,7 +11,7 @@ SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
 have_llvm() {  # any libLLVM with major version >= 17
   for f in /usr/lib/*/libLLVM*.so* /usr/lib/llvm-*/lib/libLLVM*.so* /usr/local/lib/libLLVM*.so*; do
     [ -e "$f" ] || continue
-    v=$(basename "$f" | sed -nE 's/^libLLVM-?([0-9]+).*/\1/p')
+    v=$(basename "$f" | sed -nE 's/^libLLVM(-|\.so\.)([0-9]+).*/\2/p')
     [ -n "$v" ] && [ "$v" -ge 17 ] && return 0
   done
   return 1

@@ -18,6 +18,23 @@ model is linear per triangle, so a surface point's target is the same barycentri
 deformed triangle), MSE. The trained D_S is cached on disk under `cache_dir()` keyed by a hash
 of the config and the face model, and reused (`load_or_pretrain_source`).
 
+Style modulation (what D_T fine-tunes by default, `finetune=modulation` in runs/lego.py): a
+code-INDEPENDENT layer on the SIREN's shared features, m(x) = [phi(x); 1] M^T (3 channels, M zero
+at init, so D_S and an unmodulated D_T are unchanged), that rescales the identity part of the
+displacement per point and channel:
+
+    D_T(x; z_s, z_e) = D(x; z_s, z_e) + m(x) * (D(x; z_s, z_e) - D(x; 0, z_e)).
+
+Why: fine-tuning a hypernetwork head from ONE exemplar code changes the network rank-one in code
+space (the gradient w.r.t. a head is an outer product with the exemplar's features), so it barely
+stylises identities far from the exemplar (measured: LeGO ~= source). A transform shared by all
+codes, applied to each identity's own deviation from the mean face (the identity part of the
+displacement), generalises from one exemplar because it has 3 unknowns per point, which the
+exemplar's displacement field determines. This is an inductive bias (styles act on the identity
+deviation, not on the expression); it is right for the "relative to the mean face" styles and
+only approximate for styles of another kind (e.g. `big_nose`). `init_modulation` solves M in
+closed form (ridge least squares) from the exemplar pair only; Adam fine-tuning starts there.
+
 Applications (seed D): `interpolate_state` blends two fine-tuned D_T (weights lerp, the usual
 way to blend fine-tuned copies of one network).
 """
@@ -42,8 +59,8 @@ class DeformConfig:
     """Architecture of D_S / D_T. Reference (LeGO code): width 256, hidden_layers 3, omega0 30,
     code widths 256 / 64, hyper_hidden 256."""
 
-    width: int = 128          # SIREN width
-    hidden_layers: int = 2    # SIREN hidden (width x width) layers
+    width: int = 256          # SIREN width (256: closed-form D_S error 0.0021, 128: 0.0039)
+    hidden_layers: int = 1    # SIREN hidden (width x width) layers
     omega0: float = 6.0       # SIREN frequency (the reference uses 30; 6 fits this face model best)
     shape_code: int = 32      # identity encoder output width
     expr_code: int = 16       # expression encoder output width
@@ -103,6 +120,23 @@ class HyperSiren(nn.Module):
             self.base_w.append(nn.Parameter(w))
             self.base_b.append(nn.Parameter(b))
             self.heads.append(head)
+        # code-independent style modulation m(x) = [phi(x); 1] mod_w^T (zero: no modulation)
+        self.mod_w = nn.Parameter(torch.zeros(3, dims[-2] + 1))
+
+    def shared_features(self, x: torch.Tensor) -> torch.Tensor:
+        """[phi(x); 1] (P, width+1): the last hidden SIREN features with the base (code-free)
+        weights, the basis of the style modulation."""
+        h = x
+        for li in range(len(self.shapes) - 1):
+            h = torch.sin(self.cfg.omega0 * (h @ self.base_w[li].T + self.base_b[li]))
+        return torch.cat([h, torch.ones(*h.shape[:-1], 1, dtype=h.dtype)], -1)
+
+    def modulation(self, x: torch.Tensor) -> torch.Tensor:
+        """m(x) (P, 3) for points x (P, 3)."""
+        return self.shared_features(x) @ self.mod_w.T
+
+    def modulated(self) -> bool:
+        return bool(self.mod_w.requires_grad) or bool(self.mod_w.detach().abs().sum() > 0)
 
     def features(self, z_s: torch.Tensor, z_e: torch.Tensor) -> torch.Tensor:
         c = torch.cat([self.enc_s(z_s), self.enc_e(z_e), z_s, z_e], -1)
@@ -117,6 +151,15 @@ class HyperSiren(nn.Module):
             out.append((bw + h[:, :o * i].reshape(-1, o, i), bb + h[:, o * i:]))
         return out
 
+    def _displacement(self, xb, z_s, z_e):
+        h = xb
+        layers = self.siren_weights(z_s, z_e)
+        for li, (w, b) in enumerate(layers):
+            h = torch.baddbmm(b[:, None, :], h, w.transpose(1, 2))
+            if li < len(layers) - 1:
+                h = torch.sin(self.cfg.omega0 * h)
+        return h
+
     def forward(self, x: torch.Tensor, z_s: torch.Tensor, z_e: torch.Tensor) -> torch.Tensor:
         if z_s.dim() == 1:
             z_s = z_s[None]
@@ -124,23 +167,43 @@ class HyperSiren(nn.Module):
             z_e = z_e[None]
         B = z_s.shape[0]
         xb = x.expand(B, -1, -1) if x.dim() == 2 else x
-        h = xb
-        layers = self.siren_weights(z_s, z_e)
-        for li, (w, b) in enumerate(layers):
-            h = torch.baddbmm(b[:, None, :], h, w.transpose(1, 2))
-            if li < len(layers) - 1:
-                h = torch.sin(self.cfg.omega0 * h)
-        return xb + h
+        d = self._displacement(xb, z_s, z_e)
+        if self.modulated():
+            d_id = d - self._displacement(xb, torch.zeros_like(z_s), z_e)   # identity part
+            d = d + self.modulation(xb) * d_id
+        return xb + d
 
 
 def hyper_parameters(net: HyperSiren):
-    """The parameters fine-tuned for D_T: the hypernetwork (encoders, hidden layer, heads); the
-    SIREN base tensors stay those of D_S, as in the reference (only the hypernetwork trains)."""
+    """The hypernetwork's parameters (encoders, hidden layer, heads; `finetune=hyper`); the
+    SIREN base tensors and the style modulation stay as they are."""
     keep = []
     for name, p in net.named_parameters():
-        if not name.startswith("base_"):
+        if not name.startswith("base_") and name != "mod_w":
             keep.append(p)
     return keep
+
+
+@torch.no_grad()
+def init_modulation(net: HyperSiren, fm, z_s: torch.Tensor, z_e: torch.Tensor, target: torch.Tensor,
+                    ridge: float = 1e-4) -> float:
+    """Closed-form style modulation from ONE exemplar: per channel c, the ridge least-squares M_c
+    of  m_c(x) d_id,c(x) = target_c(x) - D_c(x; z)  over the template vertices, with
+    d_id = D(x; z_s, z_e) - D(x; 0, z_e) and m = [phi; 1] M^T (`ridge` relative to the mean
+    diagonal of the normal matrix). Uses only the exemplar pair. Returns the mean vertex error
+    of the modulated network on the exemplar."""
+    x = fm.template
+    net.mod_w.zero_()
+    d = net._displacement(x[None], z_s[None], z_e[None])[0]
+    d_id = d - net._displacement(x[None], torch.zeros_like(z_s)[None], z_e[None])[0]
+    Phi = net.shared_features(x).double()
+    r = (target - x - d).double()
+    for c in range(3):
+        A = Phi * d_id[:, c:c + 1].double()
+        G = A.T @ A
+        G = G + ridge * G.diagonal().mean() * torch.eye(G.shape[0], dtype=G.dtype)
+        net.mod_w[c] = torch.linalg.solve(G, A.T @ r[:, c]).float()
+    return float((net(x, z_s, z_e)[0] - target).norm(dim=-1).mean())
 
 
 def interpolate_state(a: dict, b: dict, alpha: float) -> dict:
@@ -189,13 +252,13 @@ def _face_model_digest(fm) -> str:
 
 
 def cache_key(fm, dcfg: DeformConfig, pcfg: PretrainConfig) -> str:
-    blob = json.dumps({"net": asdict(dcfg), "pre": asdict(pcfg), "fm": _face_model_digest(fm), "v": 1},
+    blob = json.dumps({"net": asdict(dcfg), "pre": asdict(pcfg), "fm": _face_model_digest(fm), "v": 2},
                       sort_keys=True)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
 @torch.no_grad()
-def least_squares_init(net: HyperSiren, fm, n_samples: int = 6000, seed: int = 0) -> float:
+def least_squares_init(net: HyperSiren, fm, n_samples: int = 12000, seed: int = 0) -> float:
     """Initialise the last SIREN layer of D_S in closed form.
 
     With the non-last heads at zero the SIREN features phi(x) do not depend on the code, so a
@@ -242,9 +305,10 @@ def pretrain_source(fm, dcfg: DeformConfig, pcfg: PretrainConfig, log=None) -> t
     ls_resid = least_squares_init(net, fm, seed=pcfg.seed)
     err0 = source_error(net, fm, seed=pcfg.seed + 1)
     init_state = copy.deepcopy(net.state_dict())
+    net.mod_w.requires_grad_(False)       # D_S is unmodulated
     if log:
         log(f"D_S least-squares init: relative residual {ls_resid:.3f}, vertex error {err0:.4f}")
-    opt = torch.optim.Adam(net.parameters(), lr=pcfg.lr)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=pcfg.lr)
     T, faces = fm.template, fm.faces
     N = T.shape[0]
     t0 = time.time()
@@ -316,7 +380,8 @@ def load_or_pretrain_source(fm, dcfg: DeformConfig, pcfg: PretrainConfig, log=pr
 
 
 def fine_tune_copy(ds: HyperSiren) -> HyperSiren:
-    """D_T initialised as a copy of D_S (D_S stays frozen)."""
+    """D_T initialised as a copy of D_S (D_S stays frozen); the hypernetwork trainable (callers
+    pick the fine-tuned subset)."""
     dt = copy.deepcopy(ds)
     for p in dt.parameters():
         p.requires_grad_(False)

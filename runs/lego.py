@@ -15,11 +15,20 @@
 6. Applications: style interpolation strip and a retargeting sequence (frames + GIF).
 
 Deviations from the seed, with reasons:
-- `finetune=last_head` (default): the fine-tuned parameters are the hypernetwork head that
-  predicts the last SIREN layer (the seed fine-tunes the whole hypernetwork: `finetune=hyper`).
-  Measured on nose_chin, 100 vertex-loss steps: whole hypernetwork with Adam 3e-5 diverges
-  (held-out error 0.72), 1e-6 does not fit; the last head with the seed's Adam schedule fits the
-  exemplar and generalises (0.0059 vs 0.0065 for displacement transfer).
+- `finetune=modulation` (default): D_T fine-tunes only a code-INDEPENDENT style modulation m(x)
+  of the identity part of the displacement, D_T = D + m(x) * (D(z_s, z_e) - D(0, z_e)), m linear
+  in the SIREN's shared features, initialised in closed form from the exemplar pair
+  (`framework.deformation.init_modulation`, ridge `modulation_ridge`) and then fine-tuned by Adam
+  on all loss terms with the seed's schedule; the hypernetwork and SIREN of D_S are unchanged.
+  Reason (measured, 10 held-out identities x 3 expressions): fine-tuning the last hypernetwork
+  head from ONE exemplar code is a rank-one update in code space, so far identities barely get
+  the style (held-out style_error nose_chin 0.0199 / caricature 0.0255 / babyface 0.0203 vs
+  transfer 0.0059 / 0.0157 / 0.0118). The seed's choice (`finetune=hyper`, whole hypernetwork)
+  diverges at 3e-5; `finetune=last_head` is the previous default. The modulation encodes an
+  inductive bias: a style acts on each identity's own deviation from the mean face (right for
+  the built-in relative-to-mean styles, approximate for others such as `big_nose`).
+- D_S size: width 256, one hidden layer (closed-form D_S error 0.0021 mean vertex distance; the
+  former 128 x 2 had 0.0039, as large as the style signal itself).
 - Loss weights: the seed's (80, 2e-3, 6e-3, 6e-3, 4e-3) unchanged. E here is an image-space
   vector whose per-level blocks are scaled to unit weight (|E|^2 ~ 60 for 10 views, CLIP's is
   a unit vector per view): the measured embedding losses are O(1e-2..1), so with the seed's
@@ -53,7 +62,8 @@ class LegoConfig:
     steps: int = 150
     lr: float = 3e-5
     lr_end: float = 1e-5
-    finetune: str = "last_head"    # last_head | hyper
+    finetune: str = "modulation"   # modulation | last_head | hyper (see the module docstring)
+    modulation_ridge: float = 1e-4 # ridge of the closed-form modulation init (finetune=modulation)
     w_vert: float = 80.0
     w_geo: float = 2e-3
     w_in: float = 6e-3
@@ -68,8 +78,8 @@ class LegoConfig:
     pyramid_levels: int = 3
     zs_scale: float = 0.8          # z_s ~ N(0, zs_scale^2) (reference: 0.8)
     ze_scale: float = 0.5          # z_e ~ N(0, ze_scale^2) for the sampled code
-    width: int = 128
-    hidden_layers: int = 2
+    width: int = 256
+    hidden_layers: int = 1
     omega0: float = 6.0
     shape_code: int = 32
     expr_code: int = 16
@@ -128,6 +138,27 @@ def _fit_code(ds, fm, target, steps: int):
     return beta.detach(), psi.detach()
 
 
+def _make_dt(ds, fm, cfg, zs_ex, ze_ex, MT):
+    """D_T = copy of D_S and the list of its fine-tuned parameters for `cfg.finetune`:
+    modulation: the code-independent style modulation only (closed-form init from the exemplar,
+    `framework.deformation.init_modulation`); last_head: the head of the last SIREN layer;
+    hyper: the whole hypernetwork."""
+    from framework.deformation import fine_tune_copy, hyper_parameters, init_modulation
+    dt = fine_tune_copy(ds)
+    for p in dt.parameters():
+        p.requires_grad_(False)
+    if cfg.finetune == "modulation":
+        init_modulation(dt, fm, zs_ex, ze_ex, MT, ridge=cfg.modulation_ridge)
+        params = [dt.mod_w]
+    elif cfg.finetune == "last_head":
+        params = list(dt.heads[-1].parameters())
+    else:
+        params = hyper_parameters(dt)
+    for p in params:
+        p.requires_grad_(True)
+    return dt, params
+
+
 def _metrics(out, gt, out0, gt0, faces, n_si: int) -> dict:
     from framework.mesh import self_intersections
     from losses.lego import flipped_fraction, mean_vertex_distance
@@ -150,8 +181,8 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
 
     if cfg.quick:
         cfg = _quick(cfg)
-    if cfg.finetune not in ("last_head", "hyper"):
-        raise ConfigError(f"finetune must be last_head or hyper, got {cfg.finetune!r}")
+    if cfg.finetune not in ("modulation", "last_head", "hyper"):
+        raise ConfigError(f"finetune must be modulation, last_head or hyper, got {cfg.finetune!r}")
     if cfg.style_variant not in ("ours", "direct"):
         raise ConfigError(f"style_variant must be ours or direct, got {cfg.style_variant!r}")
     run.seed_everything()
@@ -191,15 +222,7 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     log(f"D_S: {ds_info.get('val_error', float('nan')):.4f} mean vertex error; fit of M_I {fit_err:.4f}")
 
     # 4. fine-tune D_T
-    dt = fine_tune_copy(ds)
-    if cfg.finetune == "last_head":
-        for p in dt.parameters():
-            p.requires_grad_(False)
-        params = list(dt.heads[-1].parameters())
-    else:
-        params = hyper_parameters(dt)
-    for p in params:
-        p.requires_grad_(True)
+    dt, params = _make_dt(ds, fm, cfg, zs_ex, ze_ex, MT)
     opt = torch.optim.Adam(params, lr=cfg.lr)
     gamma = (cfg.lr_end / cfg.lr) ** (1.0 / max(1, cfg.steps - 1))
     state = run.restore()
@@ -326,12 +349,7 @@ def _applications(cfg, run, fm, ds, dt, dcfg, beta_show, log) -> None:
             b = torch.randn(fm.n_shape, generator=g)
             MT2 = st.apply(fm, b)
             zs2, ze2 = _fit_code(ds, fm, fm.vertices(b, torch.zeros(fm.n_expr)), cfg.fit_steps)
-            dt2 = fine_tune_copy(ds)
-            for p in dt2.parameters():
-                p.requires_grad_(False)
-            ps = list(dt2.heads[-1].parameters())
-            for p in ps:
-                p.requires_grad_(True)
+            dt2, ps = _make_dt(ds, fm, cfg, zs2, ze2, MT2)
             opt = torch.optim.Adam(ps, lr=cfg.lr)
             for s in range(cfg.interp_steps):
                 loss = cfg.w_vert * L.vertex_loss(dt2(fm.template, zs2, ze2)[0], MT2)

@@ -80,3 +80,32 @@ def test_builtin_styles_are_identity_dependent_and_keep_expressions():
         # the mean face is a fixed point
         assert torch.allclose(st.apply(fm, torch.zeros(fm.n_shape)), fm.template, atol=1e-6), name
     assert "big_nose" in STYLES
+
+
+def test_modulation_is_code_independent_and_generalises_from_one_exemplar():
+    """The closed-form style modulation (fitted on ONE exemplar pair) stylises a far identity
+    much better than displacement transfer for a relative-to-mean style, and leaves the mean face
+    (zero identity code) unchanged whatever the expression."""
+    from framework.deformation import init_modulation
+    fm = builtin_face(10)
+    net = HyperSiren(fm.n_shape, fm.n_expr, DeformConfig(width=128, hidden_layers=1))
+    least_squares_init(net, fm, n_samples=2000)
+    g = torch.Generator().manual_seed(0)
+    b_ex, b_far = torch.randn(fm.n_shape, generator=g), -2 * torch.randn(fm.n_shape, generator=g)
+    z0 = torch.zeros(fm.n_expr)
+    st = get_style("caricature")
+    MI, MT = fm.vertices(b_ex), st.apply(fm, b_ex)
+    src = net(fm.template, b_far, z0)[0]
+    init_modulation(net, fm, b_ex, z0, MT)
+    assert float(net.mod_w.detach().abs().sum()) > 0 and net.modulated()
+    out = net(fm.template, b_far, z0)[0]
+    gt = st.apply(fm, b_far)
+    err = float((out - gt).norm(dim=-1).mean())
+    transfer = float((fm.vertices(b_far) + MT - MI - gt).norm(dim=-1).mean())
+    source = float((src - gt).norm(dim=-1).mean())
+    assert err < 0.5 * min(transfer, source), (err, transfer, source)
+    # identity part is zero at the mean face: modulation changes nothing there
+    psi = fm.expression(jaw_open=0.5)
+    with torch.no_grad():
+        unmod = net._displacement(fm.template[None], torch.zeros(1, fm.n_shape), psi[None])[0] + fm.template
+    assert torch.allclose(net(fm.template, torch.zeros(fm.n_shape), psi)[0], unmod, atol=1e-6)

@@ -1,6 +1,6 @@
 """LeGO fine-tuning step benchmark: seconds per D_T step (10 views, 128 px per level by default).
 
-    drlab bench lego --json FILE [--res 128] [--steps 3] [--width 128]
+    drlab bench lego --json FILE [--res 128] [--steps 3] [--width 256] [--finetune modulation]
 
 One step = what `runs/lego.py` does on a render step: D_T on the exemplar code and on a sampled
 code, the no-grad renders of M_T, M_I and D_S(z_s), the two differentiable renders, the
@@ -19,13 +19,15 @@ def run(argv) -> dict:
     ap = argparse.ArgumentParser(prog="drlab bench lego")
     ap.add_argument("--res", type=int, default=128)
     ap.add_argument("--steps", type=int, default=3)
-    ap.add_argument("--width", type=int, default=128)
+    ap.add_argument("--width", type=int, default=256)
+    ap.add_argument("--finetune", default="modulation", choices=("modulation", "last_head"))
     ap.add_argument("--json", default=None)
     a = ap.parse_args(list(argv))
     import torch
     from framework import backend
     binfo = backend.init()
-    from framework.deformation import DeformConfig, HyperSiren, fine_tune_copy, least_squares_init
+    from framework.deformation import (DeformConfig, HyperSiren, fine_tune_copy, init_modulation,
+                                       least_squares_init)
     from framework.face_model import builtin_face
     from framework.styles import get_style
     from losses import lego as L
@@ -39,14 +41,18 @@ def run(argv) -> dict:
     dt = fine_tune_copy(ds)
     for p in dt.parameters():
         p.requires_grad_(False)
-    params = list(dt.heads[-1].parameters())
-    for p in params:
-        p.requires_grad_(True)
-    opt = torch.optim.Adam(params, lr=3e-5)
     beta = torch.randn(fm.n_shape)
     MI = fm.vertices(beta)
     MT = get_style("nose_chin").apply(fm, beta)
     z0, e0 = beta, torch.zeros(fm.n_expr)
+    if a.finetune == "modulation":   # the run's default: code-independent style modulation
+        init_modulation(dt, fm, z0, e0, MT)
+        params = [dt.mod_w]
+    else:
+        params = list(dt.heads[-1].parameters())
+    for p in params:
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(params, lr=3e-5)
     scene = HierarchicalFaceScene(fm.faces, fm.n_vertices, fm.pivots, HierarchicalFaceConfig(a.res, a.res, a.res))
     fw, bw = [], []
     for step in range(a.steps + 1):
@@ -72,7 +78,7 @@ def run(argv) -> dict:
             fw.append(t1 - t0)
             bw.append(t2 - t1)
     f, b = statistics.median(fw), statistics.median(bw)
-    return {"benchmark": "lego", "views": scene.n_views, "res": a.res, "width": a.width, "steps": a.steps,
+    return {"benchmark": "lego", "views": scene.n_views, "res": a.res, "width": a.width, "finetune": a.finetune, "steps": a.steps,
             "forward_s": f, "backward_s": b, "step_s": f + b, "target_step_s": 0.6,
             "meets_target": (f + b) <= 0.6, "threads": binfo.threads, "variant": binfo.variant}
 

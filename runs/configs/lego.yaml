@@ -4,7 +4,7 @@ style: nose_chin
 steps: 150
 lr: 3.0e-5
 lr_end: 1.0e-5
-finetune: last_head
+finetune: modulation
 w_vert: 80.0
 w_geo: 2.0e-3
 w_in: 6.0e-3
@@ -14,7 +14,7 @@ style_variant: ours
 res_part: 64
 res_closeup: 64
 res_full: 64
-width: 128
-hidden_layers: 2
+width: 256
+hidden_layers: 1
 pretrain_seconds: 60.0
 render_every: 2

@@ -100,7 +100,7 @@ def test_modulation_is_code_independent_and_generalises_from_one_exemplar():
     assert float(net.mod_w.detach().abs().sum()) > 0 and net.modulated()
     out = net(fm.template, b_far, z0)[0]
     gt = st.apply(fm, b_far)
-    err = float((out - gt).norm(dim=-1).mean())
+    err = float((out - gt).detach().norm(dim=-1).mean())
     transfer = float((fm.vertices(b_far) + MT - MI - gt).norm(dim=-1).mean())
     source = float((src - gt).norm(dim=-1).mean())
     assert err < 0.5 * min(transfer, source), (err, transfer, source)

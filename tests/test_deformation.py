@@ -102,7 +102,7 @@ def test_modulation_is_code_independent_and_generalises_from_one_exemplar():
     gt = st.apply(fm, b_far)
     err = float((out - gt).detach().norm(dim=-1).mean())
     transfer = float((fm.vertices(b_far) + MT - MI - gt).norm(dim=-1).mean())
-    source = float((src - gt).norm(dim=-1).mean())
+    source = float((src - gt).detach().norm(dim=-1).mean())
     assert err < 0.5 * min(transfer, source), (err, transfer, source)
     # identity part is zero at the mean face: modulation changes nothing there
     psi = fm.expression(jaw_open=0.5)

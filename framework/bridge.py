@@ -647,24 +647,30 @@ class DiffScene:
         self._names = list(self.keys)
         self._fn = self._make_wrapped()
 
+    def _assign(self, tensors) -> None:
+        """Write Dr.Jit tensors into the scene parameters, keeping their AD links (flat storage
+        for vertex positions; colours unravelled or broadcast, never indexed to Python)."""
+        dr, mi = self._dr, self._mi
+        for name, t in zip(self._names, tensors):
+            key = self.keys[name]
+            cur = self.params[key]
+            a = t.array
+            if key.endswith("vertex_positions"):
+                self.params[key] = a                       # (N, 3) row-major = x0, y0, z0, x1...
+            elif not isinstance(cur, (mi.TensorXf, mi.Color3f)):
+                self.params[key] = type(cur)(a) if dr.width(a) == 1 else a
+            elif isinstance(cur, mi.TensorXf):
+                self.params[key] = t
+            else:
+                self.params[key] = dr.unravel(mi.Color3f, a) if dr.width(a) == 3 else mi.Color3f(a)
+        self.params.update()
+
     def _make_wrapped(self):
         dr, mi = self._dr, self._mi
 
         @dr.wrap(source="torch", target="drjit")
         def fn(*tensors, sensor=0, spp=16, seed=0):
-            for name, t in zip(self._names, tensors):
-                key = self.keys[name]
-                cur = self.params[key]
-                if key.endswith("vertex_positions"):
-                    self.params[key] = dr.ravel(t) if len(t.shape) > 1 else t.array
-                elif isinstance(cur, mi.TensorXf):
-                    self.params[key] = t
-                elif isinstance(cur, mi.Color3f):
-                    a = t.array  # keep the AD link: unravel / broadcast, never index to Python
-                    self.params[key] = dr.unravel(mi.Color3f, a) if dr.width(a) == 3 else mi.Color3f(a)
-                else:
-                    self.params[key] = type(cur)(t.array) if dr.width(t.array) == 1 else t.array
-            self.params.update()
+            self._assign(tensors)
             return mi.render(self.scene, self.params, sensor=sensor, spp=spp, seed=seed, seed_grad=seed + 1)
 
         return fn
@@ -680,4 +686,11 @@ class DiffScene:
         if missing:
             raise KeyError(f"DiffScene.render: missing inputs {missing}")
         ts = [torch.as_tensor(inputs[n], dtype=torch.float32, device=self.device).contiguous() for n in self._names]
-        return self._fn(*ts, sensor=int(sensor), spp=int(spp), seed=int(seed))
+        if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
+            return self._fn(*ts, sensor=int(sensor), spp=int(spp), seed=int(seed))
+        # forward only: no AD graph and no dr.wrap round trip (several times faster for the
+        # many evaluations of a derivative-free fit)
+        mi = self._mi
+        self._assign([mi.TensorXf(t.detach()) for t in ts])
+        img = mi.render(self.scene, sensor=int(sensor), spp=int(spp), seed=int(seed))
+        return img.torch().to(self.device)

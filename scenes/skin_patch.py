@@ -119,34 +119,6 @@ class SkinPatch:
             keys = {"verts": "patch.vertex_positions", "intensity": "light.intensity.value"}
         scene = {"type": "scene", "patch": patch, "light": light, **sensors}
         self.ds = DiffScene(scene, params=keys, integrator={"type": INTEGRATOR})
-        self._keys = keys
-        self._scene, self._params = self.ds.scene, self.ds.params
-        self._fn = self._make_wrapped()
-
-    def _set_inputs(self, tex, inten) -> None:
-        """Write the geometry input (TensorXf texture or flat vertex array) and the RGB
-        intensity (width-3 Float) into the scene, keeping their AD links."""
-        mi, dr = self._mi, self._dr
-        if self.mode == "bump":
-            self._params[self._keys["bump"]] = tex
-        else:
-            self._params[self._keys["verts"]] = tex.array
-        a = inten.array
-        self._params["light.intensity.value"] = mi.Color3f(
-            dr.gather(mi.Float, a, 0), dr.gather(mi.Float, a, 1), dr.gather(mi.Float, a, 2))
-        self._params.update()
-
-    def _make_wrapped(self):
-        # Local wrapper instead of DiffScene.render: DiffScene's Color3f branch builds the colour
-        # from a[0], a[1], a[2] (Python scalars), which detaches the intensity gradient.
-        mi, dr = self._mi, self._dr
-
-        @dr.wrap(source="torch", target="drjit")
-        def fn(tex, inten, sensor=0, spp=4, seed=0):
-            self._set_inputs(tex, inten)
-            return mi.render(self._scene, self._params, sensor=sensor, spp=spp, seed=seed,
-                             seed_grad=seed + 1)
-        return fn
 
     # ------------------------------------------------------------------------------------
     def set_light(self, position) -> None:
@@ -175,16 +147,10 @@ class SkinPatch:
         else:
             z = (h.reshape(-1) * self.height_scale)
             tex = torch.cat([self._v0[:, :2], z[:, None]], 1)
-        tex = tex.contiguous()
         spp = self.spp if spp is None else int(spp)
-        if not (torch.is_grad_enabled() and (tex.requires_grad or inten.requires_grad)):
-            # forward only: no AD graph (several times faster; used by the fits)
-            mi = self._mi
-            t = mi.TensorXf(tex.detach().numpy()) if self.mode == "bump" else mi.TensorXf(tex.detach().numpy().ravel())
-            self._set_inputs(t, mi.TensorXf(inten.detach().numpy().astype(np.float32)))
-            img = mi.render(self._scene, sensor=sensor, spp=spp, seed=seed)
-            return torch.from_numpy(np.array(img, dtype=np.float32))
-        return self._fn(tex, inten.contiguous(), sensor=int(sensor), spp=spp, seed=int(seed))
+        geo = "bump" if self.mode == "bump" else "verts"
+        # DiffScene renders without AD (and faster) when nothing requires a gradient
+        return self.ds.render({geo: tex, "intensity": inten}, sensor=sensor, spp=spp, seed=seed)
 
     # ------------------------------------------------------------------------------------
     def pixel_points(self) -> np.ndarray:

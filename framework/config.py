@@ -123,15 +123,17 @@ def _flatten(d: dict, prefix: str = "") -> Iterable[tuple]:
         yield f"{prefix}{k}", v
 
 
-def load_yaml(path: Path) -> dict:
+def load_yaml(path: Path, what: str = "config file", error: type = ConfigError) -> dict:
+    """A YAML mapping from `path` (an empty file is {}); one-line `error` naming `what` and the
+    file for a missing file, invalid YAML or a non-mapping top level."""
     try:
         data = yaml.safe_load(Path(path).read_text()) or {}
     except FileNotFoundError:
-        raise ConfigError(f"config file {path}: no such file") from None
+        raise error(f"{what} {path}: no such file") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {path}: invalid YAML ({str(exc).splitlines()[0]})") from None
+        raise error(f"{what} {path}: invalid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
-        raise ConfigError(f"config file {path}: top level must be a mapping, got {type(data).__name__}")
+        raise error(f"{what} {path}: top level must be a mapping, got {type(data).__name__}")
     return data
 
 

@@ -249,14 +249,8 @@ def trial_id(params: Dict[str, Any], tag: str = "") -> str:
 
 
 def load_spec(path: Path) -> Dict[str, Any]:
-    try:
-        spec = yaml.safe_load(Path(path).read_text())
-    except FileNotFoundError:
-        raise SweepError(f"sweep spec {path}: no such file") from None
-    except yaml.YAMLError as exc:
-        raise SweepError(f"sweep spec {path}: invalid YAML ({str(exc).splitlines()[0]})") from None
-    if not isinstance(spec, dict):
-        raise SweepError(f"sweep spec {path}: top level must be a mapping")
+    from .config import load_yaml
+    spec = load_yaml(path, "sweep spec", SweepError)
     unknown = sorted(set(spec) - set(SPEC_KEYS))
     if unknown:
         raise SweepError(f"sweep spec {path}: unknown key(s) {unknown}; valid keys: {', '.join(SPEC_KEYS)}")

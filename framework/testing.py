@@ -1,6 +1,6 @@
 """Low-resolution golden-image tests for users' own render code (a pytest plugin).
 
-Enable it in a `conftest.py` with ``pytest_plugins = ["framework.testing"]``; then
+Enable it in a `conftest.py` with ``pytest_plugins = ["drlab.framework.testing"]``; then
 
     def test_my_scene(golden):
         img = render_my_scene(res=32)                 # (H, W, C) float array or tensor
@@ -21,7 +21,7 @@ from typing import Optional
 
 import numpy as np
 
-from .imageio import read_exr, write_exr
+from drlab.framework.imaging.files import read_exr, write_exr
 
 
 @dataclass

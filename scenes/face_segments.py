@@ -1,13 +1,13 @@
 """The face-segments scene (NEO-3DF's 3D-to-2D alignment): one camera, per-segment coverage.
 
-    from scenes.face_segments import FaceSegments, PartBlend, load_target
+    from drlab.scenes.face_segments import FaceSegments, PartBlend, load_target
     scene = FaceSegments()                            # builtin face, 224 px frontal camera
     seg = scene.render(vertices, seed=step)           # (L, H, W) coverage, label order = scene.label_names
     blend = PartBlend(scene.face_model)               # part vertices as ARAP handles
     V = blend.deform(rest, offsets)                   # offsets (5, 2): (y, z) per part
     target = load_target("labels.png", "camera.json") # external target: label PNG + camera JSON
 
-Rendering goes through `framework.bridge.MeshRenderer`'s `segments` pass: one coverage channel
+Rendering goes through `drlab.framework.render.mesh_renderer.MeshRenderer`'s `segments` pass: one coverage channel
 per vertex label (skin, eyebrows, eyes, nose, upper_lip, lower_lip for the builtin face),
 occlusion-correct, with projective boundary gradients at silhouettes and at segment borders.
 Coordinates are the face model's normalised frame (y up, the face looks toward +z).
@@ -39,8 +39,8 @@ from typing import Mapping, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from framework.cameras import Camera, look_at
-from framework.errors import DrlabInputError
+from drlab.framework.render.cameras import Camera, look_at
+from drlab.framework.errors import DrlabInputError
 
 __all__ = ["PARTS", "AXES", "offset_names", "default_camera", "FaceSegments", "PartBlend",
            "gaussian_blur", "masks_to_label_map", "label_map_to_masks", "Target", "load_target",
@@ -86,9 +86,10 @@ class FaceSegments:
 
     def __init__(self, face_model=None, camera: Optional[Camera] = None, res: int = 224,
                  spp: int = 4, sppp: int = 1):
-        from framework.bridge import MeshRenderer, RenderSettings
+        from drlab.framework.render.mesh_renderer import MeshRenderer
+        from drlab.framework.render.settings import RenderSettings
         if face_model is None:
-            from framework.face_model import builtin_face
+            from drlab.framework.faces.builtin import builtin_face
             face_model = builtin_face()
         self.face_model = face_model
         self.camera = camera if camera is not None else default_camera(res)
@@ -124,7 +125,7 @@ class PartBlend:
 
     def __init__(self, face_model, parts: Sequence[str] = PARTS, anchor_radius: float = 0.25,
                  iters: int = 2, system: str = "neo3df"):
-        from framework.bridge import face_labels
+        from drlab.framework.geometry.labels import face_labels
         names = tuple(face_model.label_names)
         missing = [p for p in parts if p not in names]
         if missing:
@@ -133,7 +134,7 @@ class PartBlend:
         self.iters, self.system = int(iters), system
         self.faces = face_model.faces
         n = int(face_model.n_vertices)
-        # a part's vertices: every vertex of the faces rendered as that part (bridge.face_labels),
+        # a part's vertices: every vertex of the faces rendered as that part (geometry.labels.face_labels),
         # so the part's image moves rigidly; a vertex shared by two parts (the mouth corners of
         # the lips) moves by the mean of their offsets
         fl = torch.from_numpy(face_labels(face_model.labels.numpy(), face_model.faces.numpy()))
@@ -166,7 +167,7 @@ class PartBlend:
                iters: Optional[int] = None) -> torch.Tensor:
         """(N, 3) blended face: rest (N, 3) identity, offsets (5, 2) or (10,) (y, z per part).
         Differentiable in offsets (and rest)."""
-        from framework.arap import arap_deform
+        from drlab.framework.geometry.arap import arap_deform
         if rest.shape != (self.n_vertices, 3):
             raise DrlabInputError(f"face_segments: rest must be ({self.n_vertices}, 3), got {tuple(rest.shape)}")
         return arap_deform(rest, self.faces, self.handle_idx, self.handle_positions(rest, offsets),
@@ -324,7 +325,7 @@ def load_target(label_png, camera_json, label_names: Optional[Sequence[str]] = N
     if cam.width < 1 or cam.height < 1 or not 0 < cam.fov_deg < 180 or cam.fov_axis not in ("x", "y"):
         raise DrlabInputError(f"{cj}: bad camera: need width, height >= 1, 0 < fov_deg < 180, fov_axis x|y")
     if label_names is None:
-        from framework.face_model import LABEL_NAMES
+        from drlab.framework.faces.model import LABEL_NAMES
         label_names = LABEL_NAMES
     label_names = tuple(label_names)
     if label_values is None and isinstance(doc, dict) and isinstance(doc.get("label_values"), dict):

@@ -18,10 +18,11 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 import torch
 
-from framework.bridge import MeshRenderer, RenderSettings
-from framework.cameras import Camera, HierarchicalRigConfig, hierarchical_rig
+from drlab.framework.render.mesh_renderer import MeshRenderer
 
-
+from drlab.framework.render.settings import RenderSettings
+from drlab.framework.render.cameras import Camera
+from drlab.framework.render.rigs import HierarchicalRigConfig, hierarchical_rig
 @dataclass
 class HierarchicalFaceConfig:
     res_part: int = 64

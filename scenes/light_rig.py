@@ -16,8 +16,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from framework.backend import init
-from framework.errors import DrlabInputError
+from drlab.framework.render.backend import init
+from drlab.framework.errors import DrlabInputError
 
 
 def look_at(origin, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:

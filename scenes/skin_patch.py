@@ -16,7 +16,7 @@ pixel (r, c) sees the texel (r, c) (`pixel_points()` gives the world points). Ex
 cameras can be added (`cameras=[{"to_world", "fov_deg", "width", "height"}]`).
 
 Renders are linear radiance (H, W, 3) torch tensors, differentiable w.r.t. the height map and the
-light intensity (through framework.bridge.DiffScene / dr.wrap). The light position is moved in
+light intensity (through drlab.framework.render.diff_scene.DiffScene / dr.wrap). The light position is moved in
 place without recompilation. Skin albedo is given in sRGB and decoded with colour-science.
 """
 from __future__ import annotations
@@ -26,8 +26,8 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from framework.backend import init
-from framework.errors import DrlabInputError
+from drlab.framework.render.backend import init
+from drlab.framework.errors import DrlabInputError
 
 MODES = ("bump", "geometry")
 INTEGRATOR = "direct"
@@ -72,7 +72,7 @@ class SkinPatch:
         init()
         import mitsuba as mi
         import drjit as dr
-        from framework.bridge import DiffScene
+        from drlab.framework.render.diff_scene import DiffScene
         self._mi, self._dr = mi, dr
         self.size, self.mode, self.side = int(size), mode, float(side)
         self.height_scale = float(height_scale)

@@ -2,4 +2,4 @@
 import os
 
 os.environ.setdefault("DRLAB_THREADS", "2")
-pytest_plugins = ["framework.testing"]
+pytest_plugins = ["drlab.framework.testing"]

@@ -5,9 +5,9 @@ import pytest
 import torch
 import trimesh
 
-from framework import arap
-from framework.arap import ArapSolver, arap_deform, factorization_count, polar_rotation
-from framework.errors import DrlabInputError
+from drlab.framework.geometry import arap
+from drlab.framework.geometry.arap import ArapSolver, arap_deform, factorization_count, polar_rotation
+from drlab.framework.errors import DrlabInputError
 
 COMBOS = [(s, l) for s in ("neo3df", "sorkine") for l in ("combinatorial", "cotangent")]
 

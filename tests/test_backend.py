@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from framework import backend
+from drlab.framework.render import backend
 
 
 def test_find_libllvm_picks_newest_supported(tmp_path, monkeypatch):
@@ -26,7 +26,7 @@ def test_missing_libllvm_names_the_package(tmp_path, monkeypatch):
 
 
 def test_variant_override_and_threads():
-    code = ("from framework import backend; i = backend.init(); import torch, drjit as dr;"
+    code = ("from drlab.framework.render import backend; i = backend.init(); import torch, drjit as dr;"
             "print(i.variant, i.threads, torch.get_num_threads(), dr.thread_count())")
     env = {**os.environ, "DRLAB_VARIANT": "scalar_rgb", "DRLAB_THREADS": "1"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)

@@ -7,9 +7,10 @@ import pytest
 import torch
 import trimesh
 
-from framework.bridge import MeshRenderer, PointLight, RenderSettings
-from framework.cameras import Camera, look_at
+from drlab.framework.render.mesh_renderer import MeshRenderer
 
+from drlab.framework.render.settings import PointLight, RenderSettings
+from drlab.framework.render.cameras import Camera, look_at
 RES = 32
 
 

@@ -1,7 +1,6 @@
 """`drlab doctor` / `drlab render` from outside (subprocess), bad inputs, and the golden-image
 helper on drlab's own renders."""
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from framework.imageio import read_exr
-from framework.testing import check_golden, compare_images
+from drlab.framework.imaging.files import read_exr
+from drlab.framework.testing import check_golden, compare_images
 
-DRLAB = [sys.executable, "-m", "framework.cli"]
+DRLAB = [sys.executable, "-m", "drlab"]
 
 
 def drlab(*args, cwd=None):
@@ -103,9 +102,10 @@ def test_render_bad_input_exit_2_one_line_nothing_written(tmp_path, case):
 
 def test_golden_helper_on_a_low_res_render(tmp_path, golden):
     """drlab's own golden: the built-in face, front view, 32 px (tests/goldens/face_front_*.exr)."""
-    from framework.bridge import MeshRenderer, RenderSettings
-    from framework.cameras import front_rig
-    from framework.face_model import builtin_face
+    from drlab.framework.render.mesh_renderer import MeshRenderer
+    from drlab.framework.render.settings import RenderSettings
+    from drlab.framework.render.rigs import front_rig
+    from drlab.framework.faces.builtin import builtin_face
     fm = builtin_face()
     r = MeshRenderer(fm.faces.numpy(), fm.template.shape[0], front_rig(32), ["normals", "mask"],
                      settings=RenderSettings(spp=64))

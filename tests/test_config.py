@@ -7,9 +7,9 @@ from typing import Dict
 
 import pytest
 
-from framework.config import build_config, check_config_class, parse_override
-from framework.errors import ConfigError
-from framework.registry import list_experiments
+from drlab.framework.lab.config import build_config, check_config_class, parse_override
+from drlab.framework.errors import ConfigError
+from drlab.framework.lab.registry import list_experiments
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -90,12 +90,12 @@ def test_every_registered_experiment_has_seed_and_quick():
 
 
 def _cli(args, **kw):
-    return subprocess.run([sys.executable, "-m", "framework.cli", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "drlab", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=120, **kw)
 
 
 def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path, capsys):
-    from framework.runner import cli_run
+    from drlab.framework.lab.runner import cli_run
     out = tmp_path / "run"
     for args in (["stepz=1"], ["steps=abc"], ["--bogus"], ["losses.nope=1"], ["--config", "missing.yaml"],
                  ["--steps"]):
@@ -112,8 +112,8 @@ def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path, capsys):
 
 
 def test_flags_map_to_keys(tmp_path):
-    from framework.registry import get_experiment
-    from framework.runner import experiment_overrides
+    from drlab.framework.lab.registry import get_experiment
+    from drlab.framework.lab.runner import experiment_overrides
     spec = get_experiment("toy")
     assert experiment_overrides(spec, ["--quick", "--steps", "5", "--lr=0.5", "--seed", "3", "a=1"]) == \
         ["quick=true", "steps=5", "lr=0.5", "seed=3", "a=1"]

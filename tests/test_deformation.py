@@ -1,10 +1,10 @@
 """Deformation networks: identity at init, closed-form D_S fit, cache reuse, styles."""
 import torch
 
-from framework.deformation import (DeformConfig, HyperSiren, PretrainConfig, barycentric_samples, blend,
+from drlab.runs.lego.deformation import (DeformConfig, HyperSiren, PretrainConfig, barycentric_samples, blend,
                                    least_squares_init, load_or_pretrain_source, source_error)
-from framework.face_model import builtin_face
-from framework.styles import BUILTIN, STYLES, get_style
+from drlab.framework.faces.builtin import builtin_face
+from drlab.runs.lego.styles import BUILTIN, STYLES, get_style
 
 SMALL = DeformConfig(width=32, hidden_layers=1, shape_code=8, expr_code=8, hyper_hidden=16)
 
@@ -86,7 +86,7 @@ def test_modulation_is_code_independent_and_generalises_from_one_exemplar():
     """The closed-form style modulation (fitted on ONE exemplar pair) stylises a far identity
     much better than displacement transfer for a relative-to-mean style, and leaves the mean face
     (zero identity code) unchanged whatever the expression."""
-    from framework.deformation import init_modulation
+    from drlab.runs.lego.deformation import init_modulation
     fm = builtin_face(10)
     net = HyperSiren(fm.n_shape, fm.n_expr, DeformConfig(width=128, hidden_layers=1))
     least_squares_init(net, fm, n_samples=2000)

@@ -6,13 +6,13 @@ import sys
 import textwrap
 from pathlib import Path
 
-from framework import tracking
+from drlab.framework.lab.metrics import read_metrics
 
 ROOT = Path(__file__).resolve().parent.parent
 
 PLUGIN = '''
 import torch
-from framework.registry import register_loss
+from drlab.framework.lab.registry import register_loss
 
 @register_loss("my_cubic")
 def my_cubic(pred, target):
@@ -22,14 +22,14 @@ def my_cubic(pred, target):
 
 
 def _drlab(args, env=None, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "framework.cli", *args], cwd=cwd, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "drlab", *args], cwd=cwd, capture_output=True,
                           text=True, timeout=180, env={**os.environ, **(env or {})})
 
 
 def _check_loss_used(out: Path, name: str, weight: float):
     summary = json.loads((out / "summary.json").read_text())
     assert name in summary["losses"]
-    recs = tracking.read_metrics(out)
+    recs = read_metrics(out)
     assert len(recs) == 8
     for r in recs:  # the plugin's term is logged and is part of the total
         assert r[f"loss/{name}"] > 0
@@ -74,7 +74,7 @@ def test_entry_points_of_an_installed_dist(tmp_path):
     '''))
     (pkg / "exp.py").write_text(textwrap.dedent('''
         from dataclasses import dataclass
-        from framework.experiment import experiment
+        from drlab.framework.lab.experiment import experiment
 
         @dataclass
         class ExtCfg:
@@ -104,12 +104,12 @@ def test_entry_points_of_an_installed_dist(tmp_path):
     r = _drlab(["run", "ext_count", "--n", "4", "--out", str(out), "--no-tensorboard"], env=env)
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "summary.json").read_text()) == {"total": 12}
-    assert [x["step"] for x in tracking.read_metrics(out)] == [0, 1, 2, 3]
+    assert [x["step"] for x in read_metrics(out)] == [0, 1, 2, 3]
 
 
 def test_registry_api_in_process(tmp_path):
-    from framework import registry
-    from framework.errors import DrlabInputError
+    from drlab.framework.lab import registry
+    from drlab.framework.errors import DrlabInputError
 
     @registry.register_loss("unit_test_loss")
     def f(a, b):

@@ -3,8 +3,10 @@ import numpy as np
 import pytest
 import torch
 
-from framework.face_model import LABEL_NAMES, builtin_face, compute_pivots
-from framework.mesh import normalize_unit_sphere, self_intersections
+from drlab.framework.faces.builtin import builtin_face
+
+from drlab.framework.faces.model import LABEL_NAMES, compute_pivots
+from drlab.framework.geometry.mesh import normalize_unit_sphere, self_intersections
 
 
 @pytest.fixture(scope="module")
@@ -213,8 +215,8 @@ import pickle
 import sys
 import types
 
-from framework.errors import DrlabInputError, MeshError
-from framework.flame import load_flame
+from drlab.framework.errors import DrlabInputError, MeshError
+from drlab.framework.faces.flame import load_flame
 
 
 def _tiny_flame(n_shape=4, n_expr=3):

@@ -7,9 +7,9 @@ import pytest
 import torch
 from PIL import Image
 
-from framework.errors import DrlabInputError
-from framework.face_model import builtin_face
-from scenes.face_segments import (PARTS, FaceSegments, PartBlend, default_camera, gaussian_blur,
+from drlab.framework.errors import DrlabInputError
+from drlab.framework.faces.builtin import builtin_face
+from drlab.scenes.face_segments import (PARTS, FaceSegments, PartBlend, default_camera, gaussian_blur,
                                   label_map_to_masks, load_target, masks_to_label_map,
                                   offset_names, parser_like, save_target)
 
@@ -72,7 +72,7 @@ def test_part_blend_handles_exact_and_zero_offset_is_rest(fm, blend):
     off = torch.tensor([[0.02, -0.01], [0.0, 0.0], [-0.015, 0.01], [0.01, 0.0], [0.0, 0.02]],
                        dtype=torch.float64)
     V = blend.deform(rest, off)
-    from framework.bridge import face_labels
+    from drlab.framework.geometry.labels import face_labels
     fl = torch.from_numpy(face_labels(fm.labels.numpy(), fm.faces.numpy()))
     names = fm.label_names
     owner = {}
@@ -153,7 +153,7 @@ def test_label_png_round_trip(tmp_path, fm):
 
 
 def test_loads_a_drlab_render_manifest(tmp_path, fm):
-    from framework.cli import render_to_dir
+    from drlab.framework.cli.render import render_to_dir
     mesh = fm.mesh()
     manifest = render_to_dir(mesh, None, "builtin:face", "orbit:2", ["mask"], 16, 1, 1, tmp_path / "r")
     Image.fromarray(np.zeros((16, 16), np.uint8)).save(tmp_path / "z.png")
@@ -214,7 +214,7 @@ def test_parser_like_degradations(fm, scene):
     noisy = parser_like(clean, blur_px=0.5, noise=0.2, noise_scale_px=1.0, generator=g)
     assert set(torch.unique(noisy).tolist()) <= {0.0, 1.0}
     assert float(noisy.sum(0).max()) <= 1.0
-    from losses.silhouette import hard_iou
+    from drlab.losses.silhouette import hard_iou
     iou = hard_iou(noisy, clean)
     assert float(iou[fm.label_names.index("skin")]) > 0.9
     assert float(iou.min()) > 0.6 and float(iou.mean()) < 0.99   # ragged, still recognisable

@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 import torch
 
-from framework.fitting import (METHODS, ShadingObjective, SyntheticDatabase, cmaes, fit,
+from drlab.runs.wrinkles.fitting import (METHODS, ShadingObjective, SyntheticDatabase, cmaes, fit,
                                param_error, pso)
-from framework.microgeometry import SimParams, simulate
-from losses.texture import (TextureTarget, raw_statistics, shading_mse, texture_loss,
+from drlab.runs.wrinkles.microgeometry import SimParams, simulate
+from drlab.losses.texture import (TextureTarget, raw_statistics, shading_mse, texture_loss,
                             texture_plus_mse)
 
 
@@ -77,7 +77,7 @@ def test_param_error_ignores_orientation_sign():
 
 
 def test_every_method_fits_within_budget_on_a_tiny_patch():
-    from scenes.skin_patch import SkinPatch
+    from drlab.scenes.skin_patch import SkinPatch
     sp = SkinPatch(48, spp=2)
     lights = [[0.6, 0.2, 1.5]]
     P = SimParams(pore_distance=0.12)
@@ -96,9 +96,9 @@ def test_every_method_fits_within_budget_on_a_tiny_patch():
 
 
 def test_shading_targets_from_an_exr_displacement_map(tmp_path):
-    from framework.fitting import shading_targets
-    from framework.imageio import write_exr
-    from scenes.skin_patch import SkinPatch
+    from drlab.runs.wrinkles.fitting import shading_targets
+    from drlab.framework.imaging.files import write_exr
+    from drlab.scenes.skin_patch import SkinPatch
     sp = SkinPatch(32, spp=2)
     h = simulate(SimParams(pore_distance=0.15), 32, seed=2)
     write_exr(tmp_path / "disp.exr", h[..., None])

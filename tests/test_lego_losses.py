@@ -3,7 +3,7 @@ import math
 
 import torch
 
-from losses import lego as L
+from drlab.runs.lego import losses as L
 
 
 def _tri_mesh():

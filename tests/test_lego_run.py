@@ -15,7 +15,7 @@ def test_lego_quick_run(tmp_path):
     out = tmp_path / "run"
     env = dict(os.environ, DRLAB_CACHE_DIR=str(tmp_path / "cache"), DRLAB_TENSORBOARD="0")
     drlab = ROOT / ".venv" / "bin" / "drlab"
-    cmd = [str(drlab)] if drlab.exists() else [sys.executable, "-m", "framework.cli"]
+    cmd = [str(drlab)] if drlab.exists() else [sys.executable, "-m", "drlab"]
     r = subprocess.run(cmd + ["run", "lego", "quick=true", "--out", str(out)], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]

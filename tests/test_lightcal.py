@@ -3,9 +3,9 @@ pipeline on rigs rendered by Mitsuba (mirror spheres + small sphere emitter)."""
 import numpy as np
 import pytest
 
-from framework.lightcal import (closest_point_to_rays, estimate_point_light, pixel_rays, project,
+from drlab.runs.wrinkles.lightcal import (closest_point_to_rays, estimate_point_light, pixel_rays, project,
                                 reflected_ray, refine_point_light)
-from scenes.light_rig import LightRig, look_at
+from drlab.scenes.light_rig import LightRig, look_at
 
 
 def test_closest_point_to_rays_is_exact_for_concurrent_rays():
@@ -70,7 +70,7 @@ def test_refinement_keeps_the_estimate_within_one_percent(rig):
 
 def test_missing_highlight_names_camera_and_sphere(rig):
     imgs = [im.copy() for im in rig.render(LIGHTS[0], seed=3)]
-    from framework.lightcal import sphere_mask
+    from drlab.runs.wrinkles.lightcal import sphere_mask
     m = sphere_mask(rig.cameras[1], rig.spheres[0], shrink_px=0)
     imgs[1][m] = 0.01  # paint the reflection out
     with pytest.raises(ValueError, match="camera 1 on sphere 0"):

@@ -6,8 +6,8 @@ import pytest
 import torch
 import trimesh
 
-from framework.errors import DrlabInputError, MeshError
-from framework.mesh import (Mesh, Normalization, load_mesh, normalize_unit_sphere, save_mesh,
+from drlab.framework.errors import DrlabInputError, MeshError
+from drlab.framework.geometry.mesh import (Mesh, Normalization, load_mesh, normalize_unit_sphere, save_mesh,
                             self_intersections)
 
 QUAD_OBJ_WITH_UV = """mtllib does_not_exist.mtl

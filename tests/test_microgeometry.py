@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from framework.errors import DrlabInputError
-from framework.microgeometry import (N_PARAMS, PARAM_NAMES, RANGES, SimParams, random_params,
+from drlab.framework.errors import DrlabInputError
+from drlab.runs.wrinkles.microgeometry import (N_PARAMS, PARAM_NAMES, RANGES, SimParams, random_params,
                                      simulate)
 
 
@@ -99,7 +99,7 @@ def test_second_level_adds_finer_detail():
 
 # ---------------------------------------------------------------- preset library (seed C)
 def test_preset_save_load_round_trip(tmp_path):
-    from framework.presets import load_library, load_preset, save_preset
+    from drlab.runs.wrinkles.presets import load_library, load_preset, save_preset
     p = SimParams(pore_distance=0.07, orient_u=0.2, orient_v=-0.5)
     d = save_preset(tmp_path / "cheek", p, meta={"source": "test"})
     q, meta = load_preset(d)
@@ -110,7 +110,7 @@ def test_preset_save_load_round_trip(tmp_path):
 
 
 def test_uv_interpolation_is_smooth_and_respects_anchors():
-    from framework.presets import face_displacement, interpolate_params
+    from drlab.runs.wrinkles.presets import face_displacement, interpolate_params
     a = SimParams(pore_distance=0.05, orient_u=0.9, orient_v=0.0)
     b = SimParams(pore_distance=0.15, orient_u=-0.9, orient_v=0.0)  # same line direction as a
     anchors = [((0.1, 0.5), a), ((0.9, 0.5), b)]

@@ -13,7 +13,7 @@ SEGMENTS = ("skin", "eyebrows", "eyes", "nose", "upper_lip", "lower_lip")
 
 
 def _drlab(*args, timeout=300):
-    cmd = [str(DRLAB)] if DRLAB.exists() else [sys.executable, "-m", "framework.cli"]
+    cmd = [str(DRLAB)] if DRLAB.exists() else [sys.executable, "-m", "drlab"]
     return subprocess.run(cmd + list(args), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
@@ -46,7 +46,7 @@ def test_summary_schema_and_improvement(quick_run):
 
 
 def test_per_case_files(quick_run):
-    from scenes.face_segments import load_target
+    from drlab.scenes.face_segments import load_target
     for c in range(2):
         d = quick_run / "images" / f"case{c:02d}"
         umis = sorted(p.name for p in d.glob("*umi*.png"))

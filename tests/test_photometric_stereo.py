@@ -3,10 +3,10 @@ rendered by Mitsuba, and normal integration (Frankot-Chellappa, Poisson)."""
 import numpy as np
 import pytest
 
-from framework.errors import DrlabInputError
-from framework.microgeometry import SimParams, simulate
-from framework.photometric_stereo import (angular_error_deg, frankot_chellappa, integrate_normals,
-                                          normals_to_gradients, photometric_stereo)
+from drlab.framework.errors import DrlabInputError
+from drlab.runs.wrinkles.microgeometry import SimParams, simulate
+from drlab.runs.wrinkles.photometric_stereo import (angular_error_deg, frankot_chellappa, integrate_normals,
+                                          photometric_stereo)
 
 LIGHTS = np.array([[0.8, 0.0, 1.5], [-0.6, 0.6, 1.5], [-0.4, -0.7, 1.6], [0.3, 0.8, 1.8]])
 
@@ -65,7 +65,7 @@ def test_poisson_integration_of_a_non_periodic_surface():
 
 
 def test_rendered_patch_normals_within_three_degrees_and_height_recovered():
-    from scenes.skin_patch import SkinPatch
+    from drlab.scenes.skin_patch import SkinPatch
     sp = SkinPatch(128, spp=16)
     h = simulate(SimParams(pore_distance=0.1), 128, seed=3)
     imgs = np.stack([sp.render(h, light_pos=l).numpy() for l in LIGHTS])

@@ -3,15 +3,14 @@ import json
 import re
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
 
-from framework.report import cli_report, svg_plot
-from framework.runner import cli_run
-from framework.sweep import cli_sweep
+from drlab.framework.lab.report import cli_report, svg_plot
+from drlab.framework.lab.runner import cli_run
+from drlab.framework.lab.sweep import cli_sweep
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHECK_JS = """<script>window.addEventListener('load', function () {
@@ -77,7 +76,7 @@ def test_sweep_report_in_chromium(sweep_dir, tmp_path):
     html = sweep_dir / "report.html"
     text = html.read_text()
     # the table is sorted by the metric and links each trial's own report
-    from framework.sweep import Index
+    from drlab.framework.lab.sweep import Index
     rows = sorted(Index(sweep_dir / "index.sqlite").trials(), key=lambda r: r["metric"])
     pos = [text.index(r["id"]) for r in rows]
     assert pos == sorted(pos)

@@ -6,9 +6,9 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-from framework import tracking
-from framework.runner import cli_run
+from drlab.framework.lab.runner import cli_run
+from drlab.framework.lab.checkpoints import list_checkpoints
+from drlab.framework.lab.rundir import read_status
 
 ROOT = Path(__file__).resolve().parent.parent
 ARGS = ["steps=40", "checkpoint_every=7", "--no-tensorboard"]
@@ -23,13 +23,13 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     assert cli_run(["toy", "--out", str(ref), *ARGS]) == 0
 
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "framework.cli", "run", "toy", "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "drlab", "run", "toy", "--out", str(out),
                              *ARGS, "delay=0.05"], cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 90
         while time.time() < deadline:  # wait for the second checkpoint (step 13), then kill
-            if len(tracking.list_checkpoints(out)) >= 2 or proc.poll() is not None:
+            if len(list_checkpoints(out)) >= 2 or proc.poll() is not None:
                 break
             time.sleep(0.05)
         assert proc.poll() is None, proc.stderr.read()
@@ -39,18 +39,18 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert tracking.read_status(out)[0] == "running"
-    ck_step = tracking.list_checkpoints(out)[-1][0]
+    assert read_status(out)[0] == "running"
+    ck_step = list_checkpoints(out)[-1][0]
     assert ck_step < 39
     logged = [r["step"] for r in _records(out)]
     assert logged and max(logged) >= ck_step  # steps after the checkpoint had been logged
 
     # resume (in a fresh process, as a user would), without the delay
-    r = subprocess.run([sys.executable, "-m", "framework.cli", "run", "toy", "--resume", str(out),
+    r = subprocess.run([sys.executable, "-m", "drlab", "run", "toy", "--resume", str(out),
                         "delay=0"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "resuming" in r.stdout
-    assert tracking.read_status(out) == ("done", None)
+    assert read_status(out) == ("done", None)
     got, want = _records(out), _records(ref)
     assert [x["step"] for x in got] == list(range(40))
     strip = lambda rs: [{k: v for k, v in x.items() if k != "time"} for x in rs]  # noqa: E731

@@ -4,7 +4,7 @@ import pytest
 import torch
 from PIL import Image
 
-from losses.silhouette import (FACE_SEGMENTS, SEGMENT_COLOURS, hard_iou, mean_iou,
+from drlab.losses.silhouette import (FACE_SEGMENTS, SEGMENT_COLOURS, hard_iou, mean_iou,
                                soft_iou_loss, umi_map, write_umi_png)
 
 

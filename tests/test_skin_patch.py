@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from scenes.skin_patch import SkinPatch, srgb_to_linear
+from drlab.scenes.skin_patch import SkinPatch, srgb_to_linear
 
 N = 48
 

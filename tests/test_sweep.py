@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from framework import sweep, tracking
+from drlab.framework.lab import sweep
+from drlab.framework.lab.metrics import read_metrics
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -92,7 +93,7 @@ def test_index_safe_under_concurrent_writers(tmp_path):
 def test_sigkill_sweep_then_resume(tmp_path):
     spec = _spec(tmp_path, overrides={"steps": 30, "checkpoint_every": 5, "delay": 0.06})
     out = tmp_path / "sw"
-    cmd = [sys.executable, "-m", "framework.cli", "sweep", str(spec), "--out", str(out),
+    cmd = [sys.executable, "-m", "drlab", "sweep", str(spec), "--out", str(out),
            "--workers", "2"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, start_new_session=True)
@@ -129,7 +130,7 @@ def test_sigkill_sweep_then_resume(tmp_path):
     for x in rows:
         if x["id"] in done_before:  # finished trials were skipped, not rerun
             assert x["finished"] == done_before[x["id"]] and x["attempts"] == 1
-        recs = tracking.read_metrics(x["run_dir"])
+        recs = read_metrics(x["run_dir"])
         assert [q["step"] for q in recs] == list(range(30))
         assert json.loads(x["metrics"])["steps"] == 30
         assert json.loads(x["config"])["steps"] == 30
@@ -142,7 +143,7 @@ def test_ray_engine_local_cluster(tmp_path):
     pytest.importorskip("ray")
     spec = _spec(tmp_path, grid={"lr": [0.01, 0.03]}, overrides={"steps": 10})
     out = tmp_path / "ray"
-    r = subprocess.run([sys.executable, "-m", "framework.cli", "sweep", str(spec), "--out", str(out),
+    r = subprocess.run([sys.executable, "-m", "drlab", "sweep", str(spec), "--out", str(out),
                         "--engine", "ray", "--workers", "2"], cwd=ROOT, capture_output=True,
                        text=True, timeout=300, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -151,4 +152,4 @@ def test_ray_engine_local_cluster(tmp_path):
     pids = {x["pid"] for x in rows}
     assert os.getpid() not in pids
     for x in rows:
-        assert [q["step"] for q in tracking.read_metrics(x["run_dir"])] == list(range(10))
+        assert [q["step"] for q in read_metrics(x["run_dir"])] == list(range(10))

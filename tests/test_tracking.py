@@ -4,10 +4,11 @@ import json
 import numpy as np
 import pytest
 import torch
-
-from framework import tracking
-from framework.experiment import NonFiniteError, RunContext
-from framework.runner import cli_run
+from drlab.framework.lab.experiment import NonFiniteError, RunContext
+from drlab.framework.lab.runner import cli_run
+from drlab.framework.lab.checkpoints import list_checkpoints, load_latest_checkpoint
+from drlab.framework.lab.metrics import read_metrics
+from drlab.framework.lab.rundir import read_status
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +23,7 @@ def test_run_directory_contents(toy_run):
     out = toy_run
     for f in ("config.yaml", "env.json", "metrics.jsonl", "summary.json", "status", "run.json"):
         assert (out / f).is_file(), f
-    assert tracking.read_status(out) == ("done", None)
+    assert read_status(out) == ("done", None)
     env = json.loads((out / "env.json").read_text())
     assert {"python", "host", "versions", "variant", "git"} <= set(env)
     assert env["versions"]["torch"]
@@ -33,7 +34,7 @@ def test_run_directory_contents(toy_run):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 25 and np.isfinite(summary["mse"])
     # checkpoints: the newest two, named by step, no temp files left behind
-    assert [s for s, _ in tracking.list_checkpoints(out)] == [19, 24]
+    assert [s for s, _ in list_checkpoints(out)] == [19, 24]
     assert not list(out.rglob("*.tmp")) and not list(out.rglob(".*.tmp*"))
 
 
@@ -83,14 +84,14 @@ def test_nan_guard_marks_failed_and_keeps_checkpoint(tmp_path, capsys):
     rc = cli_run(["toy", "--out", str(out), "steps=30", "nan_at_step=15", "checkpoint_every=5",
                   "--no-tensorboard"])
     assert rc == 1
-    state, err = tracking.read_status(out)
+    state, err = read_status(out)
     assert state == "failed"
     assert "step 15" in err and "'total'" in err and "NonFiniteError" in err
     assert "step 15" in capsys.readouterr().err
     # the last good checkpoint (step 14) is kept and loadable; nothing after it
-    steps = [s for s, _ in tracking.list_checkpoints(out)]
+    steps = [s for s, _ in list_checkpoints(out)]
     assert steps[-1] == 14
-    ck = tracking.load_latest_checkpoint(out)
+    ck = load_latest_checkpoint(out)
     assert all(torch.isfinite(v).all() for v in ck["state"]["model"].values())
     assert not (out / "summary.json").exists()
 
@@ -124,5 +125,5 @@ def test_same_step_merged_into_one_record(tmp_path):
     run.log_scalars(0, {"b": 2})
     run.log_scalars(1, {"a": 3})
     run.close()
-    recs = tracking.read_metrics(tmp_path / "m")
+    recs = read_metrics(tmp_path / "m")
     assert [(r["step"], r.get("a"), r.get("b")) for r in recs] == [(0, 1, 2), (1, 3, None)]

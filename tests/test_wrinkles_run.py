@@ -1,9 +1,8 @@
 """`drlab run wrinkles quick=true`: the summary schema of the issue and the artefacts."""
 import json
 
-import pytest
 
-from framework.runner import cli_run
+from drlab.framework.lab.runner import cli_run
 
 
 def test_quick_wrinkles_run(tmp_path):

@@ -38,7 +38,7 @@ def _case(sub: int, system: str, laplacian: str, iters: int, repeats: int, dtype
     import torch
     import trimesh
     import igl
-    from framework.arap import ArapSolver, factorization_count
+    from drlab.framework.geometry.arap import ArapSolver, factorization_count
 
     dt = getattr(torch, dtype)
     m = trimesh.creation.icosphere(subdivisions=sub)
@@ -153,18 +153,16 @@ def run(argv: list[str]) -> dict:
         sub, system, lap = a._case.split(":")
         return _case(int(sub), system, lap, a.iters, a.repeats, a.dtype)
     cases = []
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env = dict(os.environ)
-    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         env[var] = str(a.threads)
     for sub in [int(x) for x in a.sizes.split(",")]:
         for spec in a.cases.split(","):
             system, lap = spec.split(":")
-            cmd = [sys.executable, "-m", "framework.bench.arap", "--_case", f"{sub}:{system}:{lap}",
+            cmd = [sys.executable, "-m", "drlab.framework.bench.arap", "--_case", f"{sub}:{system}:{lap}",
                    "--iters", str(a.iters), "--repeats", str(a.repeats), "--dtype", a.dtype,
                    "--threads", str(a.threads)]
-            p = subprocess.run(cmd, capture_output=True, text=True, cwd=root, env=env)
+            p = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if p.returncode != 0:
                 cases.append({"subdivisions": sub, "system": system, "laplacian": lap,
                               "error": p.stderr.strip().splitlines()[-1:] or ["failed"]})

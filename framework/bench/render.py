@@ -17,9 +17,8 @@ import statistics
 import time
 
 import numpy as np
-import torch
 
-from .. import backend
+from drlab.framework.render import backend
 
 
 def _time_steps(step, steps: int, warmup: int = 2) -> dict:
@@ -35,8 +34,9 @@ def _time_steps(step, steps: int, warmup: int = 2) -> dict:
 
 
 def bench_bridge(model, res: int, spp: int, sppp: int, steps: int) -> dict:
-    from ..bridge import MeshRenderer, RenderSettings
-    from ..cameras import HierarchicalRigConfig, hierarchical_rig
+    from drlab.framework.render.mesh_renderer import MeshRenderer
+    from drlab.framework.render.settings import RenderSettings
+    from drlab.framework.render.rigs import HierarchicalRigConfig, hierarchical_rig
     pivots = {k: v.numpy() for k, v in model.pivots.items()}
     cfg = HierarchicalRigConfig(res, res, res)
     rng = np.random.default_rng(0)
@@ -61,18 +61,18 @@ def bench_naive(model, res: int, spp: int, steps: int) -> dict:
     """Separate Mitsuba passes per view: aov normals + prb_projective mask (spp passed)."""
     import drjit as dr
     import mitsuba as mi
-    from ..bridge import _mesh_object, _sensor_dict
-    from ..cameras import HierarchicalRigConfig, hierarchical_rig
+    from drlab.framework.render.mitsuba_objects import mesh_object, sensor_dict
+    from drlab.framework.render.rigs import HierarchicalRigConfig, hierarchical_rig
     pivots = {k: v.numpy() for k, v in model.pivots.items()}
     cams = hierarchical_rig(pivots, HierarchicalRigConfig(res, res, res))
     v0 = model.template.numpy()
     f = model.faces.numpy()
-    sensors = {f"cam{i}": _sensor_dict(c, spp) for i, c in enumerate(cams)}
+    sensors = {f"cam{i}": sensor_dict(c, spp) for i, c in enumerate(cams)}
     black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}}
     s_aov = mi.load_dict({"type": "scene", "integrator": {"type": "aov", "aovs": "nn:sh_normal"},
-                          "mesh": _mesh_object("mesh", v0, f, None, {"type": "diffuse"}, None), **sensors})
+                          "mesh": mesh_object("mesh", v0, f, None, {"type": "diffuse"}, None), **sensors})
     s_mask = mi.load_dict({"type": "scene", "integrator": {"type": "prb_projective", "max_depth": 1, "sppi": 0},
-                           "mesh": _mesh_object("mesh", v0, f, None, black, {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}),
+                           "mesh": mesh_object("mesh", v0, f, None, black, {"type": "area", "radiance": {"type": "rgb", "value": 1.0}}),
                            **sensors})
     pa, pm = mi.traverse(s_aov), mi.traverse(s_mask)
 
@@ -110,7 +110,7 @@ def run(argv) -> dict:
     p.add_argument("--no-baseline", action="store_true")
     a = p.parse_args(argv)
     info = backend.init()
-    from ..face_model import builtin_face
+    from drlab.framework.faces.builtin import builtin_face
     cases = []
     for sub in (int(s) for s in a.sizes.split(",")):
         model = builtin_face(sub)

@@ -1,0 +1,69 @@
+"""drlab: differentiable-rendering experiments for 3D faces and skin (Mitsuba 3 / Dr.Jit + PyTorch).
+
+The curated API (everything else lives in the subpackages, one concept per folder)::
+
+    from drlab import MeshRenderer, RenderSettings, Camera, hierarchical_rig, builtin_face
+    face = builtin_face()
+    renderer = MeshRenderer(face.faces, face.n_vertices, hierarchical_rig(), ["normals", "mask"])
+
+Subpackages: `drlab.framework` (render core `render`, `geometry`, `faces`, `imaging`, experiment
+infrastructure `lab`, `cli`, generic `bench`es), `drlab.scenes` (scene builders), `drlab.losses`
+(generic losses and metrics), `drlab.runs` (the reference experiments, one package per method).
+
+Names are imported on first use, so ``import drlab`` does not start Mitsuba.
+"""
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.2.0"
+
+# public name -> module that defines it
+_API = {
+    # render core
+    "MeshRenderer": "drlab.framework.render.mesh_renderer",
+    "RenderSettings": "drlab.framework.render.settings",
+    "PointLight": "drlab.framework.render.settings",
+    "DiffScene": "drlab.framework.render.diff_scene",
+    "PASSES": "drlab.framework.render.settings",
+    "Camera": "drlab.framework.render.cameras",
+    "look_at": "drlab.framework.render.cameras",
+    "front_rig": "drlab.framework.render.rigs",
+    "orbit_rig": "drlab.framework.render.rigs",
+    "hierarchical_rig": "drlab.framework.render.rigs",
+    "HierarchicalRigConfig": "drlab.framework.render.rigs",
+    # geometry and faces
+    "Mesh": "drlab.framework.geometry.mesh",
+    "load_mesh": "drlab.framework.geometry.mesh",
+    "save_mesh": "drlab.framework.geometry.mesh",
+    "arap_deform": "drlab.framework.geometry.arap",
+    "FaceModel": "drlab.framework.faces.model",
+    "builtin_face": "drlab.framework.faces.builtin",
+    "load_flame": "drlab.framework.faces.flame",
+    # images
+    "read_exr": "drlab.framework.imaging.files",
+    "write_exr": "drlab.framework.imaging.files",
+    # experiments and extension points
+    "experiment": "drlab.framework.lab.experiment",
+    "RunContext": "drlab.framework.lab.experiment",
+    "register_loss": "drlab.framework.lab.registry",
+    "register_scene": "drlab.framework.lab.registry",
+    "get_loss": "drlab.framework.lab.registry",
+    "get_scene": "drlab.framework.lab.registry",
+    "DrlabInputError": "drlab.framework.errors",
+}
+
+__all__ = sorted(_API) + ["__version__"]
+
+
+def __getattr__(name: str):
+    module = _API.get(name)
+    if module is None:
+        raise AttributeError(f"module 'drlab' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

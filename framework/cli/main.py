@@ -1,0 +1,71 @@
+"""The `drlab` command line.
+
+    drlab doctor
+    drlab render MESH --rig front|orbit:N|hierarchical --passes normals,mask --res 64 --spp 4 --out DIR
+    drlab bench NAME --json FILE [...]
+    drlab run EXPERIMENT [...] --out DIR      drlab sweep SPEC.yaml --out DIR
+    drlab report DIR                          drlab demo [--out DIR]
+    drlab --version                           drlab COMMAND --help
+
+Bad input (a missing file, an unknown pass, a wrong config key...) prints ONE line on stderr,
+``drlab COMMAND: problem``, and exits with code 2, writing nothing.
+"""
+from __future__ import annotations
+
+import importlib
+import signal
+import sys
+from typing import Callable, Optional, Sequence
+
+from drlab.framework.errors import DrlabInputError
+
+# command -> (module, function); modules are imported only when their command runs
+COMMANDS: dict[str, tuple[str, str]] = {
+    "doctor": ("drlab.framework.cli.doctor", "cmd_doctor"),
+    "render": ("drlab.framework.cli.render", "cmd_render"),
+    "bench": ("drlab.framework.cli.bench", "cmd_bench"),
+    "run": ("drlab.framework.lab.runner", "cli_run"),
+    "sweep": ("drlab.framework.lab.sweep", "cli_sweep"),
+    "report": ("drlab.framework.lab.report", "cli_report"),
+    "demo": ("drlab.framework.lab.demo", "cli_demo"),
+}
+
+
+def _command(name: str) -> Callable[[list], int]:
+    module, func = COMMANDS[name]
+    return getattr(importlib.import_module(module), func)
+
+
+def _fail(cmd: str, msg: str) -> int:
+    msg = msg.splitlines()[0] if msg else "error"
+    prefix = f"drlab {cmd}: " if cmd else "drlab: "
+    if msg.startswith(prefix):  # already prefixed by a nested parser
+        prefix = ""
+    print(prefix + msg, file=sys.stderr)
+    return 2
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if hasattr(signal, "SIGPIPE"):  # `drlab doctor | head` ends quietly, like other CLI tools
+        signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return 0 if argv else 2
+    if argv[0] in ("-V", "--version"):
+        from drlab import __version__
+        print(f"drlab {__version__}")
+        return 0
+    cmd, rest = argv[0], argv[1:]
+    if cmd not in COMMANDS:
+        return _fail("", f"unknown command {cmd!r} (commands: {', '.join(COMMANDS)})")
+    try:
+        return int(_command(cmd)(rest) or 0)
+    except DrlabInputError as exc:
+        return _fail(cmd, str(exc) or type(exc).__name__)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,480 @@
+"""Triangle meshes: one `Mesh` type, OBJ/PLY loading with validation, unit-sphere normalisation.
+
+    from drlab.framework.geometry.mesh import load_mesh, normalize_unit_sphere
+    mesh = load_mesh("head.obj")                 # raises framework.errors.MeshError on bad input
+    unit, norm = normalize_unit_sphere(mesh)      # unit.vertices == norm.apply(mesh.vertices)
+    back = norm.invert(unit.vertices)             # input coordinates again
+
+Every validation error is a `MeshError` whose message is ONE line naming the file and the
+problem (the CLI prints it and exits with code 2). Degenerate (zero-area) faces only warn.
+"""
+from __future__ import annotations
+
+import re
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from drlab.framework.atomic import atomic_write_bytes, atomic_write_text
+from drlab.framework.errors import MeshError
+
+SUPPORTED_EXTENSIONS = (".obj", ".ply")
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh.
+
+    vertices: (N, 3) float32. faces: (F, 3) int64, counter-clockwise = outward.
+    uvs: optional (N, 2) float32 per-vertex texture coordinates.
+    labels: optional (N,) int64 indices into `label_names`.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uvs: Optional[np.ndarray] = None
+    labels: Optional[np.ndarray] = None
+    label_names: tuple = ()
+    name: str = ""
+
+    def __post_init__(self):
+        self.vertices = np.ascontiguousarray(np.asarray(self.vertices, dtype=np.float32).reshape(-1, 3))
+        self.faces = np.ascontiguousarray(np.asarray(self.faces, dtype=np.int64).reshape(-1, 3))
+        if self.uvs is not None:
+            self.uvs = np.ascontiguousarray(np.asarray(self.uvs, dtype=np.float32).reshape(-1, 2))
+        if self.labels is not None:
+            self.labels = np.ascontiguousarray(np.asarray(self.labels, dtype=np.int64).reshape(-1))
+        self.label_names = tuple(self.label_names)
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    def to_trimesh(self):
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices.astype(np.float64), self.faces, process=False)
+
+    def face_areas(self) -> np.ndarray:
+        """(F,) triangle areas."""
+        v = self.vertices.astype(np.float64)
+        tri = v[self.faces]
+        return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+    def face_normals(self) -> np.ndarray:
+        """(F, 3) float32 unit face normals (right-hand rule on the vertex order; 0 for degenerate faces)."""
+        v = self.vertices.astype(np.float64)
+        tri = v[self.faces]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        return (n / np.where(length > 0, length, 1.0)).astype(np.float32)
+
+    def vertex_normals(self) -> np.ndarray:
+        """(N, 3) float32 area-weighted unit vertex normals."""
+        v = self.vertices.astype(np.float64)
+        tri = v[self.faces]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        out = np.zeros_like(v)
+        for k in range(3):
+            np.add.at(out, self.faces[:, k], n)
+        length = np.linalg.norm(out, axis=1, keepdims=True)
+        return (out / np.where(length > 0, length, 1.0)).astype(np.float32)
+
+    def with_vertices(self, vertices) -> "Mesh":
+        """Same topology, UVs and labels with new (N, 3) vertex positions."""
+        vertices = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
+        if vertices.shape[0] != self.n_vertices:
+            raise ValueError(f"with_vertices: expected {self.n_vertices} vertices, got {vertices.shape[0]}")
+        return replace(self, vertices=vertices)
+
+    def label_mask(self, name: str) -> np.ndarray:
+        """(N,) bool: vertices carrying label `name`."""
+        if self.labels is None or name not in self.label_names:
+            raise KeyError(f"mesh {self.name!r} has no label {name!r} (labels: {self.label_names})")
+        return self.labels == self.label_names.index(name)
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading and validation
+# ----------------------------------------------------------------------------------------------
+
+def _fail(path, problem: str):
+    raise MeshError(f"{path}: {' '.join(str(problem).split())}")
+
+
+_OBJ_V = re.compile(rb"^[ \t]*v[ \t]", re.M)
+_OBJ_V_OK = re.compile(rb"^[ \t]*v[ \t]+\S+[ \t]+\S+[ \t]+\S+", re.M)
+_OBJ_F = re.compile(rb"^[ \t]*f[ \t]", re.M)
+_OBJ_F_OK = re.compile(rb"^[ \t]*f[ \t]+\S+[ \t]+\S+[ \t]+\S+", re.M)
+
+
+def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, int]:
+    """Cheap structural checks trimesh does not do (it silently drops malformed lines).
+
+    Returns (the `v` positions in file order, number of triangles the `f` lines describe)."""
+    n_v = len(_OBJ_V.findall(data))
+    n_f = len(_OBJ_F.findall(data))
+    bad_v = n_v - len(_OBJ_V_OK.findall(data))
+    bad_f = n_f - len(_OBJ_F_OK.findall(data))
+    truncated_tail = not data.endswith((b"\n", b"\r"))
+    if bad_v or bad_f:
+        what = f"{bad_v} vertex line(s) with fewer than 3 coordinates" if bad_v else \
+            f"{bad_f} face line(s) with fewer than 3 vertices"
+        hint = " (file truncated mid-line?)" if truncated_tail else ""
+        _fail(path, f"malformed OBJ: {what}{hint}")
+    # numbers on `v` lines must parse: trimesh would otherwise raise a bare ValueError
+    lines = [ln for ln in data.splitlines() if ln.lstrip()[:2] in (b"v ", b"v\t")]
+    try:
+        raw_v = np.array([ln.split()[1:4] for ln in lines], dtype=np.float64).reshape(-1, 3)
+    except ValueError:
+        _fail(path, "malformed OBJ: a vertex coordinate is not a number (file truncated or corrupt?)")
+    # face references: 1-based, negative = relative to the vertices read so far (here: all)
+    face_lines = [ln.split()[1:] for ln in data.splitlines() if ln.lstrip()[:2] in (b"f ", b"f\t")]
+    tri = sum(len(t) - 2 for t in face_lines)
+    try:
+        refs = np.array([int(tok.split(b"/")[0]) for t in face_lines for tok in t], dtype=np.int64)
+    except ValueError:
+        _fail(path, "malformed OBJ: a face index is not an integer (file truncated or corrupt?)")
+    if refs.size:
+        n = raw_v.shape[0]
+        bad = (refs == 0) | (refs > n) | (refs < -n)
+        if bad.any():
+            _fail(path, f"face index out of range ({int(refs[bad][0])} with {n} vertices)")
+    return raw_v, tri
+
+
+def _ply_header(path, data: bytes) -> dict:
+    """Parse a PLY header: {'format': str, 'elements': {name: count}, 'header_len': int}."""
+    if not data.startswith(b"ply"):
+        _fail(path, "not a PLY file (missing 'ply' magic)")
+    end = data.find(b"end_header")
+    if end < 0:
+        _fail(path, "truncated or corrupt PLY: no 'end_header' line")
+    header = data[:end].decode("ascii", errors="replace").splitlines()
+    fmt, elements = None, {}
+    for line in header:
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "format" and len(tok) >= 2:
+            fmt = tok[1]
+        elif tok[0] == "element" and len(tok) >= 3:
+            try:
+                elements[tok[1]] = int(tok[2])
+            except ValueError:
+                _fail(path, f"corrupt PLY header line: {line.strip()!r}")
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        _fail(path, f"corrupt PLY header: unknown format {fmt!r}")
+    nl = data.find(b"\n", end)
+    return {"format": fmt, "elements": elements, "header_len": (nl + 1) if nl >= 0 else len(data)}
+
+
+def _check_ply_ascii_body(path, data: bytes, info: dict):
+    body = data[info["header_len"]:]
+    n_lines = sum(1 for ln in body.splitlines() if ln.strip())
+    expected = sum(info["elements"].values())
+    if n_lines < expected:
+        _fail(path, f"truncated PLY: header promises {expected} element lines, file has {n_lines}")
+
+
+def _same_order(loaded, raw_v) -> bool:
+    v = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)
+    return v.shape == raw_v.shape and bool(np.array_equal(v, raw_v, equal_nan=True))
+
+
+def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True) -> Mesh:
+    """Load a triangle mesh from .obj or .ply with validation.
+
+    Vertex order is kept (trimesh `process=False`); polygons are fan-triangulated; an OBJ's
+    missing .mtl is ignored; UVs are kept when they are per-vertex (one `vt` per `v`, or a PLY
+    with `s,t`/`u,v` vertex properties). Raises `MeshError` (one line naming the file) for: a
+    missing file, an unsupported extension, an unreadable/garbage/truncated file, an empty mesh,
+    NaN/inf vertices and face indices out of range. Warns (`UserWarning`) on degenerate faces.
+    """
+    import trimesh
+
+    p = Path(path)
+    if not p.exists():
+        _fail(p, "file not found")
+    if not p.is_file():
+        _fail(p, "not a regular file")
+    ext = p.suffix.lower()
+    if ext not in SUPPORTED_EXTENSIONS:
+        _fail(p, f"unsupported mesh format {ext or '(no extension)'!r} (supported: .obj, .ply)")
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        _fail(p, f"cannot read file ({e.strerror or e})")
+    if not data.strip():
+        _fail(p, "empty file")
+
+    expect_v = None
+    raw_v = None
+    corner_uvs = False
+    n_face_refs = 0
+    ply_info = None
+    if ext == ".obj":
+        if b"\x00" in data[:4096]:
+            _fail(p, "not a text OBJ file (binary data)")
+        raw_v, n_face_refs = _check_obj_text(p, data)
+        expect_v = raw_v.shape[0]
+        if expect_v == 0:
+            _fail(p, "empty mesh: no vertices")
+        if n_face_refs == 0:
+            _fail(p, f"empty mesh: {expect_v} vertices but no faces")
+    else:
+        ply_info = _ply_header(p, data)
+        expect_v = ply_info["elements"].get("vertex", 0)
+        if ply_info["format"] == "ascii":
+            _check_ply_ascii_body(p, data, ply_info)
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            kwargs = dict(process=False, force="mesh")
+            if ext == ".obj":
+                kwargs.update(skip_materials=True)  # a missing/broken .mtl never matters
+            loaded = trimesh.load(str(p), **kwargs)
+            if ext == ".obj" and not _same_order(loaded, raw_v):
+                # trimesh re-indexed vertices to make UVs per-vertex (v/vt indices differ):
+                # keep the file's vertex order instead and drop the (per-corner) UVs
+                loaded = trimesh.load(str(p), maintain_order=True, **kwargs)
+                corner_uvs = True
+    except MeshError:
+        raise
+    except Exception as e:  # trimesh raises many types (ValueError, IndexError, KeyError, ...)
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        _fail(p, f"unreadable or truncated {ext[1:].upper()} file ({msg[:160]})")
+
+    if isinstance(loaded, trimesh.Scene):  # force='mesh' on an empty scene
+        geoms = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]
+        loaded = trimesh.util.concatenate(geoms) if geoms else trimesh.Trimesh()
+    if not isinstance(loaded, trimesh.Trimesh):
+        _fail(p, f"file contains no triangle mesh (got {type(loaded).__name__})")
+
+    vertices = np.asarray(loaded.vertices, dtype=np.float64)
+    faces = np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3) if len(loaded.faces) else np.zeros((0, 3), np.int64)
+    if vertices.shape[0] == 0:
+        _fail(p, "empty mesh: no vertices")
+    if faces.shape[0] == 0:
+        _fail(p, f"empty mesh: {vertices.shape[0]} vertices but no faces")
+
+    if ply_info is not None:
+        n_face_promised = ply_info["elements"].get("face", 0)
+        if vertices.shape[0] < expect_v:
+            _fail(p, f"truncated PLY: header promises {expect_v} vertices, file holds {vertices.shape[0]}")
+        if faces.shape[0] < n_face_promised:
+            _fail(p, f"truncated PLY: header promises {n_face_promised} faces, file holds {faces.shape[0]}")
+    elif expect_v is not None and vertices.shape[0] < expect_v:
+        _fail(p, f"truncated OBJ: {expect_v} vertex lines but only {vertices.shape[0]} vertices read")
+
+    if not np.isfinite(vertices).all():
+        bad = int((~np.isfinite(vertices).all(axis=1)).sum())
+        _fail(p, f"{bad} vertex position(s) are NaN or infinite")
+    if faces.min() < 0 or faces.max() >= vertices.shape[0]:
+        _fail(p, f"face index out of range (indices {faces.min()}..{faces.max()}, {vertices.shape[0]} vertices)")
+
+    uvs = None
+    uv = getattr(getattr(loaded, "visual", None), "uv", None)
+    if uv is not None and not corner_uvs and len(uv) == len(vertices):
+        uvs = np.asarray(uv, dtype=np.float32)
+    mesh = Mesh(vertices=vertices, faces=faces, uvs=uvs, name=name if name is not None else p.stem)
+    if warn_degenerate:
+        n_deg = int((mesh.face_areas() <= 1e-12 * max(float(np.ptp(vertices, axis=0).max()), 1e-30) ** 2).sum())
+        if n_deg:
+            warnings.warn(f"{p}: {n_deg} degenerate (zero-area) face(s)", UserWarning, stacklevel=2)
+    return mesh
+
+
+def validate_mesh(mesh: Mesh, where: str = "mesh") -> Mesh:
+    """Check an in-memory mesh with the same rules as `load_mesh` (raises `MeshError`)."""
+    v, f = mesh.vertices, mesh.faces
+    if v.shape[0] == 0:
+        _fail(where, "empty mesh: no vertices")
+    if f.shape[0] == 0:
+        _fail(where, "empty mesh: no faces")
+    if not np.isfinite(v).all():
+        _fail(where, "NaN or infinite vertex positions")
+    if f.min() < 0 or f.max() >= v.shape[0]:
+        _fail(where, f"face index out of range (indices {f.min()}..{f.max()}, {v.shape[0]} vertices)")
+    return mesh
+
+
+def save_mesh(path, mesh: Mesh) -> Path:
+    """Write `mesh` as .obj (with `vt` when it has UVs) or .ply, atomically. Vertex order is kept."""
+    import trimesh
+
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in SUPPORTED_EXTENSIONS:
+        _fail(p, f"unsupported mesh format {ext!r} for writing (supported: .obj, .ply)")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if ext == ".obj":
+        v = mesh.vertices
+        lines = ["# drlab mesh " + mesh.name]
+        lines += [f"v {a:.7g} {b:.7g} {c:.7g}" for a, b, c in v.tolist()]
+        f1 = mesh.faces + 1
+        if mesh.uvs is not None:
+            lines += [f"vt {a:.7g} {b:.7g}" for a, b in mesh.uvs.tolist()]
+            lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in f1.tolist()]
+        else:
+            lines += [f"f {a} {b} {c}" for a, b, c in f1.tolist()]
+        atomic_write_text(p, "\n".join(lines) + "\n")
+    else:
+        tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+        atomic_write_bytes(p, trimesh.exchange.ply.export_ply(tm, encoding="binary"))
+    return p
+
+
+# ----------------------------------------------------------------------------------------------
+# Normalisation
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class Normalization:
+    """Similarity transform into normalised coordinates: normalised = scale * (p - center).
+
+    `invert` maps normalised points (and therefore every drlab output) back to input coordinates.
+    """
+
+    center: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    scale: float = 1.0
+
+    def __post_init__(self):
+        self.center = np.asarray(self.center, dtype=np.float64).reshape(3)
+        self.scale = float(self.scale)
+
+    def apply(self, points):
+        """Input -> normalised coordinates; numpy (..., 3) or torch tensors."""
+        if _is_torch(points):
+            c = _torch_like(self.center, points)
+            return (points - c) * self.scale
+        pts = np.asarray(points)
+        return ((pts - self.center) * self.scale).astype(pts.dtype if pts.dtype.kind == "f" else np.float64)
+
+    def invert(self, points):
+        """Normalised -> input coordinates; numpy (..., 3) or torch tensors."""
+        if _is_torch(points):
+            c = _torch_like(self.center, points)
+            return points / self.scale + c
+        pts = np.asarray(points)
+        return (pts / self.scale + self.center).astype(pts.dtype if pts.dtype.kind == "f" else np.float64)
+
+    def matrix(self) -> np.ndarray:
+        """4x4 homogeneous matrix of `apply`: [[s I, -s c], [0, 1]]."""
+        m = np.eye(4)
+        m[:3, :3] *= self.scale
+        m[:3, 3] = -self.scale * self.center
+        return m
+
+    def inverse_matrix(self) -> np.ndarray:
+        """4x4 homogeneous matrix of `invert`: [[I/s, c], [0, 1]]."""
+        m = np.eye(4)
+        m[:3, :3] /= self.scale
+        m[:3, 3] = self.center
+        return m
+
+    def as_dict(self) -> dict:
+        return {
+            "center": [float(x) for x in self.center],
+            "scale": self.scale,
+            "matrix": self.matrix().tolist(),
+            "inverse_matrix": self.inverse_matrix().tolist(),
+            "convention": "normalized = scale * (input - center)",
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Normalization":
+        return cls(center=np.asarray(d["center"], dtype=np.float64), scale=float(d["scale"]))
+
+    @classmethod
+    def identity(cls) -> "Normalization":
+        return cls(np.zeros(3), 1.0)
+
+
+def _is_torch(x) -> bool:
+    return type(x).__module__.startswith("torch")
+
+
+def _torch_like(a: np.ndarray, ref):
+    import torch
+
+    return torch.as_tensor(a, dtype=ref.dtype, device=ref.device)
+
+
+def normalization_for(vertices) -> Normalization:
+    """The unit-sphere normalisation of a point set.
+
+    center = the axis-aligned bounding-box centre (not the vertex mean: it does not depend on
+    how densely a region is tessellated, and it is what LeGO's "centre then divide by the
+    largest radius" amounts to for a symmetric head); scale = 1 / (largest distance of a vertex
+    from that centre), so every vertex lies in the closed unit ball and one touches the sphere.
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    center = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    radius = float(np.linalg.norm(v - center, axis=1).max())
+    if not np.isfinite(radius) or radius <= 0:
+        raise MeshError("cannot normalise a mesh whose vertices all coincide")
+    return Normalization(center=center, scale=1.0 / radius)
+
+
+def normalize_unit_sphere(mesh: Mesh) -> tuple[Mesh, Normalization]:
+    """(mesh in normalised coordinates, the transform). See `normalization_for` for the choice."""
+    norm = normalization_for(mesh.vertices)
+    return mesh.with_vertices(norm.apply(mesh.vertices.astype(np.float64))), norm
+
+
+def self_intersections(vertices, faces, max_report: Optional[int] = None) -> np.ndarray:
+    """Pairs (edge index into the unique-edge list, face index) where a mesh edge crosses a face
+    it does not touch: (K, 2) int64, empty for a surface without self-intersections.
+
+    Every transversal triangle-triangle intersection makes an edge of one triangle cross the
+    other, so this is an exact test up to coplanar touching. Vectorised: candidate pairs come from
+    a KD-tree over face centroids (radius = the longest edge), then a segment/triangle test.
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    edges = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+    tri = v[f]
+    cen = tri.mean(1)
+    e_mid = 0.5 * (v[edges[:, 0]] + v[edges[:, 1]])
+    e_len = np.linalg.norm(v[edges[:, 1]] - v[edges[:, 0]], axis=1)
+    f_rad = np.linalg.norm(tri - cen[:, None], axis=2).max(1)
+    radius = 0.5 * e_len.max() + f_rad.max() + 1e-9
+    pairs = cKDTree(e_mid).sparse_distance_matrix(cKDTree(cen), radius, output_type="ndarray")
+    ei = pairs["i"].astype(np.int64)
+    fi = pairs["j"].astype(np.int64)
+    # keep pairs whose bounding spheres overlap
+    keep = pairs["v"] <= 0.5 * e_len[ei] + f_rad[fi] + 1e-9
+    ei, fi = ei[keep], fi[keep]
+    # drop faces that share a vertex with the edge
+    fe = f[fi]
+    a, b = edges[ei, 0], edges[ei, 1]
+    touch = (fe == a[:, None]).any(1) | (fe == b[:, None]).any(1)
+    ei, fi = ei[~touch], fi[~touch]
+    p0, p1 = v[edges[ei, 0]], v[edges[ei, 1]]
+    t0, t1, t2 = tri[fi, 0], tri[fi, 1], tri[fi, 2]
+    d = p1 - p0
+    e1, e2 = t1 - t0, t2 - t0
+    h = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, h)
+    ok = np.abs(det) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = p0 - t0
+    uu = np.einsum("ij,ij->i", s, h) * inv
+    q = np.cross(s, e1)
+    vv = np.einsum("ij,ij->i", d, q) * inv
+    tt = np.einsum("ij,ij->i", e2, q) * inv
+    eps = 1e-9
+    hit = ok & (uu >= -eps) & (vv >= -eps) & (uu + vv <= 1 + eps) & (tt > eps) & (tt < 1 - eps)
+    out = np.stack([ei[hit], fi[hit]], 1)
+    return out[:max_report] if max_report else out

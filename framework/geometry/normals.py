@@ -1,0 +1,24 @@
+"""Face and vertex normals of triangle meshes (torch, differentiable, batched over leading dims)."""
+from __future__ import annotations
+
+import torch
+
+
+def face_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Unit face normals (..., F, 3) of vertices (..., N, 3) and faces (F, 3) long
+    (counter-clockwise winding faces the viewer)."""
+    tri = vertices[..., faces, :]
+    n = torch.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :], dim=-1)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(eps)
+
+
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Area-weighted unit vertex normals (..., N, 3) of vertices (..., N, 3), faces (F, 3) long.
+
+    Each face adds its unnormalised normal (twice its area times the unit normal) to its three
+    vertices; isolated vertices get a zero normal."""
+    tri = vertices[..., faces, :]
+    fn = torch.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :], dim=-1)
+    n = torch.zeros_like(vertices).index_add(-2, faces.reshape(-1),
+                                             fn.repeat_interleave(3, dim=-2))
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(eps)

@@ -1,0 +1,213 @@
+"""Experiment configs: a dataclass (OmegaConf structured config), a YAML file merged over it,
+then ``key=value`` dotted overrides.
+
+Precedence (last wins): dataclass defaults < ``runs/NAME/config.yaml`` < extra YAML files
+(``--config FILE``) < ``key=value`` overrides. A dict-typed field (``losses: {name: weight}``)
+given in a YAML file is *replaced*, not merged, so ``losses: {vert: 80}`` means only ``vert``;
+a dotted override ``losses.l1=0.5`` adds or changes one entry. An unknown key or a value of the
+wrong type raises `ConfigError` naming the key and listing the valid ones.
+"""
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from pathlib import Path
+from typing import Any, Iterable, List, Optional, Sequence
+
+import yaml
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from drlab.framework.errors import ConfigError
+
+REQUIRED_FIELDS = ("seed", "quick")
+
+
+def check_config_class(cls: type) -> None:
+    """A config class must be a dataclass with `seed` and `quick` fields (programming error)."""
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"experiment config {cls!r} must be a dataclass")
+    names = {f.name for f in dataclasses.fields(cls)}
+    missing = [n for n in REQUIRED_FIELDS if n not in names]
+    if missing:
+        raise TypeError(f"experiment config {cls.__name__} lacks the field(s) {missing}")
+
+
+def _is_plain_dict(node: Any) -> bool:
+    """A dict-typed field (open keys), as opposed to a nested dataclass."""
+    return isinstance(node, DictConfig) and OmegaConf.get_type(node) in (dict, None)
+
+
+def valid_keys(cfg: DictConfig, prefix: str = "") -> List[str]:
+    keys = []
+    for k in cfg.keys():
+        node = cfg._get_node(k)
+        full = f"{prefix}{k}"
+        if isinstance(node, DictConfig) and not _is_plain_dict(node):
+            keys += valid_keys(node, full + ".")
+        elif _is_plain_dict(node):
+            keys.append(f"{full}.<name>")
+        else:
+            keys.append(full)
+    return keys
+
+
+def _type_name(cfg: DictConfig, key: str) -> str:
+    parent, _, leaf = key.rpartition(".")
+    try:
+        node = OmegaConf.select(cfg, parent) if parent else cfg
+        t = node._get_node(leaf)._metadata.ref_type
+        return getattr(t, "__name__", str(t))
+    except Exception:
+        return "?"
+
+
+def _err(cfg: DictConfig, key: str, problem: str, where: str) -> ConfigError:
+    return ConfigError(f"{where}: {problem}; valid keys: {', '.join(valid_keys(cfg))}")
+
+
+def _set(cfg: DictConfig, key: str, value: Any, where: str, replace_dicts: bool) -> None:
+    parts = key.split(".")
+    node = cfg
+    for i, p in enumerate(parts[:-1]):
+        if not isinstance(node, DictConfig) or p not in node:
+            raise _err(cfg, key, f"unknown config key {'.'.join(parts[:i + 1])!r}", where)
+        node = node._get_node(p)
+    leaf = parts[-1]
+    if not isinstance(node, DictConfig) or (leaf not in node and not _is_plain_dict(node)):
+        raise _err(cfg, key, f"unknown config key {key!r}", where)
+    current = node._get_node(leaf) if leaf in node else None
+    try:
+        if isinstance(current, DictConfig) and not _is_plain_dict(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: config key {key!r} is a section, got {value!r}")
+            for k, v in value.items():  # recurse so unknown nested keys are reported by name
+                _set(cfg, f"{key}.{k}", v, where, replace_dicts)
+            return
+        if _is_plain_dict(current) and isinstance(value, dict) and not replace_dicts:
+            for k, v in value.items():
+                _set(cfg, f"{key}.{k}", v, where, replace_dicts)
+            return
+        with warnings.catch_warnings():  # int -> float for float-typed keys is what we want
+            warnings.simplefilter("ignore", FutureWarning)
+            node[leaf] = value
+    except ConfigError:
+        raise
+    except OmegaConfBaseException as exc:
+        raise ConfigError(f"{where}: config key {key!r} expects {_type_name(cfg, key)}, "
+                          f"got {value!r} ({str(exc).splitlines()[0]})") from None
+
+
+def parse_override(text: str) -> tuple:
+    """``a.b=VALUE`` -> (``"a.b"``, parsed VALUE) with YAML/OmegaConf value syntax."""
+    if "=" not in text or text.startswith("="):
+        raise ConfigError(f"override {text!r} is not of the form key=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not all(p.isidentifier() or p.isdigit() for p in key.split(".")):
+        raise ConfigError(f"override {text!r}: {key!r} is not a dotted key")
+    try:
+        parsed = OmegaConf.from_dotlist([f"v={raw}"])
+        value = OmegaConf.to_container(parsed, resolve=True)["v"]
+    except Exception:
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            value = raw
+    return key, value
+
+
+def _flatten(d: dict, prefix: str = "") -> Iterable[tuple]:
+    for k, v in d.items():
+        yield f"{prefix}{k}", v
+
+
+def load_yaml(path: Path, what: str = "config file", error: type = ConfigError) -> dict:
+    """A YAML mapping from `path` (an empty file is {}); one-line `error` naming `what` and the
+    file for a missing file, invalid YAML or a non-mapping top level."""
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except FileNotFoundError:
+        raise error(f"{what} {path}: no such file") from None
+    except yaml.YAMLError as exc:
+        raise error(f"{what} {path}: invalid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise error(f"{what} {path}: top level must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def build_config(cls: type, yaml_files: Sequence[Path] = (), overrides: Sequence[str] = (),
+                 *, base: Optional[dict] = None) -> DictConfig:
+    """Structured DictConfig for `cls`: defaults < `base` dict < YAML files < overrides."""
+    check_config_class(cls)
+    cfg = OmegaConf.structured(cls)
+    if base:
+        for k, v in _flatten(base):
+            _set(cfg, k, v, "saved config", replace_dicts=True)
+    for path in yaml_files:
+        for k, v in _flatten(load_yaml(path)):
+            _set(cfg, k, v, f"config file {path}", replace_dicts=True)
+    for text in overrides:  # "key=value" strings or (key, value) pairs (sweeps)
+        if isinstance(text, (tuple, list)):
+            k, v = text
+            text = f"{k}={v!r}"
+        else:
+            k, v = parse_override(text)
+        _set(cfg, k, v, f"override {text!r}", replace_dicts=False)
+    try:
+        OmegaConf.to_object(cfg)  # checks missing values (???) and builds the dataclass
+    except OmegaConfBaseException as exc:
+        raise ConfigError(f"config for {cls.__name__}: {str(exc).splitlines()[0]}") from None
+    return cfg
+
+
+def default_yaml(spec) -> Optional[Path]:
+    """The experiment's default config file: ``config.yaml`` beside the module that defines it
+    (``runs/NAME/config.yaml`` for the reference experiments), or None."""
+    import sys
+    mod = sys.modules.get(spec.module)
+    f = getattr(mod, "__file__", None)
+    if not f:
+        return None
+    p = Path(f).resolve().with_name("config.yaml")
+    return p if p.exists() else None
+
+
+def load_experiment_config(spec, overrides: Sequence[str] = (), extra_yaml: Sequence[Path] = (),
+                           base: Optional[dict] = None):
+    """(dataclass instance, resolved plain dict) for an `ExperimentSpec`.
+
+    With `base` (the saved ``config.yaml`` of a run being resumed) the default YAML is not
+    re-applied: the saved config already contains it.
+    """
+    files = []
+    if base is None:
+        y = spec.yaml_path or default_yaml(spec)
+        if y is not None:
+            files.append(y)
+    files += list(extra_yaml)
+    cfg = build_config(spec.config, files, overrides, base=base)
+    return OmegaConf.to_object(cfg), OmegaConf.to_container(cfg, resolve=True)
+
+
+def to_yaml(d: dict) -> str:
+    return yaml.safe_dump(d, sort_keys=False)
+
+
+def set_dotted(d: dict, key: str, value: Any) -> None:
+    parts = key.split(".")
+    for p in parts[:-1]:
+        d = d.setdefault(p, {})
+    d[parts[-1]] = value
+
+
+def get_dotted(d: dict, key: str, default: Any = None) -> Any:
+    for p in key.split("."):
+        if not isinstance(d, dict) or p not in d:
+            return default
+        d = d[p]
+    return d
+
+
+def is_listlike(v: Any) -> bool:
+    return isinstance(v, (list, tuple, ListConfig))

@@ -1,0 +1,351 @@
+"""``drlab run EXPERIMENT [--flags] [key=value ...] [--out DIR] [--resume DIR]``.
+
+Options: ``--out DIR`` (default ``runs/out/EXPERIMENT/TIMESTAMP``), ``--resume DIR`` (continue
+the run in DIR from its last checkpoint; extra ``key=value`` overrides are applied on top of
+its saved config), ``--config FILE.yaml`` (merged after ``runs/EXPERIMENT/config.yaml``),
+``--plugin MODULE_OR_FILE`` (repeatable; also ``DRLAB_PLUGINS``), ``--no-tensorboard``,
+``--quick``, ``--seed N`` and the experiment's own flags. ``drlab run EXPERIMENT --help`` lists
+the config keys. Exit codes: 0 done, 1 failed (status file says why), 2 bad input (nothing
+written), 130/143 interrupted.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+from drlab.framework.lab import config as cfgmod
+from drlab.framework.lab import registry
+from drlab.framework.errors import DrlabInputError
+from drlab.framework.atomic import atomic_write_text
+from drlab.framework.lab.files import jsonable, read_json, write_json
+from drlab.framework.lab.rundir import RunDirError, RunLock, STATUS_DONE, STATUS_FAILED, STATUS_RUNNING, environment, is_run_dir, read_status, write_status
+
+USAGE = ("usage: drlab run EXPERIMENT [--quick] [--seed N] [--EXPERIMENT-FLAGS] [key=value ...] "
+         "[--out DIR | --resume DIR] [--config FILE.yaml] [--plugin MODULE_OR_FILE] "
+         "[--no-tensorboard]")
+
+
+@dataclass
+class RunArgs:
+    experiment: Optional[str] = None
+    out: Optional[Path] = None
+    resume: Optional[Path] = None
+    overrides: List[str] = field(default_factory=list)
+    plugins: List[str] = field(default_factory=list)
+    config_files: List[Path] = field(default_factory=list)
+    tensorboard: bool = True
+    help: bool = False
+    rest: List[str] = field(default_factory=list)
+
+
+def _take_value(argv: List[str], i: int, opt: str) -> tuple:
+    a = argv[i]
+    if "=" in a and a.startswith("--"):
+        return a.split("=", 1)[1], i + 1
+    if i + 1 >= len(argv):
+        raise DrlabInputError(f"option {opt} needs a value")
+    return argv[i + 1], i + 2
+
+
+def parse_args(argv: Sequence[str]) -> RunArgs:
+    """First pass: the options every experiment has; experiment flags stay in `rest`."""
+    argv = list(argv)
+    a = RunArgs(tensorboard=os.environ.get("DRLAB_TENSORBOARD", "1") not in ("0", "false", "no"))
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        opt = arg.split("=", 1)[0] if arg.startswith("--") else arg
+        if opt in ("-h", "--help"):
+            a.help, i = True, i + 1
+        elif opt == "--out":
+            v, i = _take_value(argv, i, opt)
+            a.out = Path(v)
+        elif opt == "--resume":
+            v, i = _take_value(argv, i, opt)
+            a.resume = Path(v)
+        elif opt == "--plugin":
+            v, i = _take_value(argv, i, opt)
+            a.plugins.append(v)
+        elif opt == "--config":
+            v, i = _take_value(argv, i, opt)
+            a.config_files.append(Path(v))
+        elif opt == "--no-tensorboard":
+            a.tensorboard, i = False, i + 1
+        elif not arg.startswith("-") and "=" not in arg and a.experiment is None:
+            a.experiment, i = arg, i + 1
+        else:
+            a.rest.append(arg)
+            i += 1
+    return a
+
+
+def _field_types(cls: type) -> Dict[str, Any]:
+    import dataclasses
+    return {f.name: f.type for f in dataclasses.fields(cls)}
+
+
+def experiment_overrides(spec, rest: Sequence[str]) -> List[str]:
+    """Turn ``--quick``, ``--seed N`` and the experiment's flags into ``key=value`` overrides."""
+    flags = {"--quick": "quick", "--seed": "seed", **spec.flags}
+    types = _field_types(spec.config)
+    out, i, rest = [], 0, list(rest)
+    while i < len(rest):
+        arg = rest[i]
+        if arg.startswith("--"):
+            opt = arg.split("=", 1)[0]
+            no = opt.startswith("--no-") and f"--{opt[5:]}" in flags
+            key = flags.get(f"--{opt[5:]}" if no else opt)
+            if key is None:
+                known = ", ".join(sorted(set(flags) | {"--out", "--resume", "--config", "--plugin",
+                                                        "--no-tensorboard"}))
+                raise DrlabInputError(f"unknown option {opt} for experiment {spec.name}; "
+                                      f"options: {known}")
+            top = key.split(".")[0]
+            is_bool = types.get(top) in (bool, "bool") and "." not in key
+            if is_bool and "=" not in arg:
+                out.append(f"{key}={'false' if no else 'true'}")
+                i += 1
+            else:
+                v, i = _take_value(rest, i, opt)
+                out.append(f"{key}={v}")
+        elif "=" in arg:
+            out.append(arg)
+            i += 1
+        else:
+            raise DrlabInputError(f"unexpected argument {arg!r} (overrides are key=value)")
+    return out
+
+
+def default_out(name: str) -> Path:
+    base = Path.cwd() / "runs" / "out" / name
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    p, n = base / stamp, 1
+    while p.exists():
+        n += 1
+        p = base / f"{stamp}-{n}"
+    return p
+
+
+@dataclass
+class Prepared:
+    spec: Any
+    cfg: Any                 # dataclass instance
+    cfg_dict: dict
+    out: Path
+    resume: bool
+    overrides: List[str]
+    argv: List[str]
+    tensorboard: bool = True
+    already_done: bool = False
+
+
+def prepare(name: Optional[str], overrides: Sequence[str] = (), out: Optional[Path] = None,
+            resume: Optional[Path] = None, *, config_files: Sequence[Path] = (),
+            plugins: Sequence[str] = (), tensorboard: bool = True, argv: Sequence[str] = (),
+            rest: Sequence[str] = (), auto_resume: bool = False) -> Prepared:
+    """Validate everything (experiment, flags, config, directory) without writing anything.
+
+    `auto_resume`: resume when `out` already holds a run of this experiment (used by sweeps).
+    """
+    registry.load_plugins(plugins)
+    if resume is not None and out is not None and Path(out).resolve() != Path(resume).resolve():
+        raise DrlabInputError("give either --out DIR or --resume DIR, not both")
+    run_dir = Path(resume if resume is not None else out) if (resume or out) else None
+    if auto_resume and run_dir is not None and is_run_dir(run_dir):
+        resume = run_dir
+    base = None
+    if resume is not None:
+        if not is_run_dir(resume):
+            raise RunDirError(f"--resume {resume}: not a run directory (no config.yaml/run.json)")
+        info = read_json(Path(resume) / "run.json", {})
+        saved = info.get("experiment")
+        if name and saved and name != saved:
+            raise RunDirError(f"--resume {resume}: holds a run of {saved!r}, not {name!r}")
+        name = name or saved
+        try:
+            import yaml
+            base = yaml.safe_load((Path(resume) / "config.yaml").read_text()) or {}
+        except Exception as exc:
+            raise RunDirError(f"--resume {resume}: unreadable config.yaml ({exc})") from None
+    if not name:
+        raise DrlabInputError("missing EXPERIMENT; " + USAGE)
+    spec = registry.get_experiment(name)
+    ovr = list(overrides) + experiment_overrides(spec, rest)
+    cfg, cfg_dict = cfgmod.load_experiment_config(spec, ovr, config_files, base=base)
+    check_loss_names(cfg_dict)
+    already_done = False
+    if resume is None:
+        run_dir = Path(out) if out is not None else default_out(name)
+        if run_dir.exists():
+            if is_run_dir(run_dir):
+                raise RunDirError(f"--out {run_dir}: already holds a run; continue it with "
+                                  f"--resume {run_dir}")
+            if run_dir.is_file() or any(run_dir.iterdir()):
+                raise RunDirError(f"--out {run_dir}: exists and is not an empty directory")
+    else:
+        state, _ = read_status(resume)
+        already_done = state == STATUS_DONE and not ovr and \
+            (Path(resume) / "summary.json").exists()
+    return Prepared(spec, cfg, cfg_dict, Path(run_dir), resume is not None, ovr, list(argv),
+                    tensorboard, already_done)
+
+
+def check_loss_names(cfg_dict: dict, prefix: str = "") -> None:
+    """Every ``losses: {name: weight}`` dict of a config must name registered losses."""
+    for k, v in cfg_dict.items():
+        if not isinstance(v, dict):
+            continue
+        if k == "losses":
+            for name in v:
+                try:
+                    registry.get_loss(name)
+                except registry.RegistryError as exc:
+                    from drlab.framework.errors import ConfigError
+                    raise ConfigError(f"config key {prefix}losses.{name}: {exc}") from None
+        else:
+            check_loss_names(v, f"{prefix}{k}.")
+
+
+class _Terminated(BaseException):
+    pass
+
+
+def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
+    """Run a prepared experiment; returns {"status", "rc", "summary", "error", "run_dir"}."""
+    out = p.out
+    if p.already_done:
+        return {"status": STATUS_DONE, "rc": 0, "run_dir": str(out), "error": None,
+                "summary": read_json(out / "summary.json", {}), "skipped": True}
+    out.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(out).acquire()
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():
+        def _on_term(signum, frame):
+            raise _Terminated()
+        old_handler = signal.signal(signal.SIGTERM, _on_term)
+    from drlab.framework.lab.experiment import NonFiniteError, RunContext
+    run = None
+    try:
+        info = read_json(out / "run.json", {}) if p.resume else {}
+        info.update({"experiment": p.spec.name, "module": p.spec.module})
+        info.setdefault("created", time.time())
+        info.setdefault("argv", p.argv)
+        info.setdefault("overrides", p.overrides)
+        if p.resume:
+            info["resumes"] = int(info.get("resumes", 0)) + 1
+            if p.overrides:
+                info.setdefault("resume_overrides", []).append(p.overrides)
+        write_json(out / "run.json", info)
+        atomic_write_text(out / "config.yaml", cfgmod.to_yaml(p.cfg_dict))
+        write_status(out, STATUS_RUNNING, f"pid {os.getpid()}")
+        write_json(out / "env.json", environment())
+        run = RunContext(out, p.cfg, p.spec.name, tensorboard=p.tensorboard, progress=progress)
+        run.resuming = p.resume
+        summary = p.spec.fn(p.cfg, run)
+        if summary is None:
+            summary = {}
+        if not isinstance(summary, dict):
+            summary = {"result": summary}
+        run.close()
+        write_json(out / "summary.json", summary)
+        env = environment()  # now with the backend variant, if the run rendered
+        write_json(out / "env.json", env)
+        write_status(out, STATUS_DONE)
+        return {"status": STATUS_DONE, "rc": 0, "summary": jsonable(summary),
+                "error": None, "run_dir": str(out)}
+    except BaseException as exc:  # noqa: BLE001 - everything ends in the status file
+        if isinstance(exc, _Terminated):
+            msg, rc = "terminated (SIGTERM)", 143
+        elif isinstance(exc, KeyboardInterrupt):
+            msg, rc = "interrupted (KeyboardInterrupt)", 130
+        elif isinstance(exc, NonFiniteError):
+            msg, rc = f"NonFiniteError: {exc}", 1
+        elif isinstance(exc, DrlabInputError):
+            msg, rc = f"{type(exc).__name__}: {exc}", 2
+        elif isinstance(exc, SystemExit):
+            msg, rc = f"SystemExit({exc.code})", exc.code if isinstance(exc.code, int) else 1
+        else:
+            msg, rc = f"{type(exc).__name__}: {exc}", 1
+        if run is not None:
+            try:
+                run.close()
+            except Exception:
+                pass
+        atomic_write_text(out / "error.txt", traceback.format_exc())
+        write_status(out, STATUS_FAILED, msg)
+        return {"status": STATUS_FAILED, "rc": rc, "summary": None, "error": msg,
+                "run_dir": str(out)}
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGTERM, old_handler)
+        lock.release()
+
+
+def run_experiment(name: str, overrides: Sequence[str] = (), out: Optional[Path] = None, *,
+                   plugins: Sequence[str] = (), tensorboard: bool = True,
+                   auto_resume: bool = True, progress: Optional[bool] = None) -> Dict[str, Any]:
+    """Programmatic ``drlab run`` (resumes when `out` already holds a run). Raises
+    `DrlabInputError` for bad input before writing anything."""
+    p = prepare(name, overrides, out, None, plugins=plugins, tensorboard=tensorboard,
+                argv=[name, *overrides], auto_resume=auto_resume)
+    return execute(p, progress=progress)
+
+
+def describe(spec) -> str:
+    from omegaconf import OmegaConf
+    cfg = OmegaConf.structured(spec.config)
+    flags = ", ".join(["--quick", "--seed N"] + [f"{f} ({k})" for f, k in spec.flags.items()])
+    return (f"{USAGE}\n\nexperiment {spec.name} ({spec.module}): {spec.doc.splitlines()[0] if spec.doc else ''}\n"
+            f"flags: {flags}\nconfig keys: {', '.join(cfgmod.valid_keys(cfg))}\n"
+            f"defaults:\n{OmegaConf.to_yaml(cfg)}")
+
+
+def cli_run(argv: Sequence[str]) -> int:
+    argv = list(argv)
+    try:
+        a = parse_args(argv)
+        if a.help:
+            registry.load_plugins(a.plugins)
+            if a.experiment:
+                print(describe(registry.get_experiment(a.experiment)))
+            else:
+                print(USAGE)
+                print("experiments: " + ", ".join(registry.list_experiments()))
+            return 0
+        p = prepare(a.experiment, [], a.out, a.resume, config_files=a.config_files,
+                    plugins=a.plugins, tensorboard=a.tensorboard, argv=argv, rest=a.rest)
+    except DrlabInputError as exc:
+        print(f"drlab run: {exc}", file=sys.stderr)
+        return 2
+    except RunDirError as exc:  # pragma: no cover - RunDirError is a DrlabInputError
+        print(f"drlab run: {exc}", file=sys.stderr)
+        return 2
+    if p.already_done:
+        print(f"run: {p.out} is already done (summary.json); nothing to do")
+        return 0
+    what = f"resuming {p.spec.name} in {p.out}" if p.resume else f"running {p.spec.name} -> {p.out}"
+    print(f"run: {what}", flush=True)
+    try:
+        res = execute(p)
+    except DrlabInputError as exc:  # e.g. the directory is locked by another process
+        print(f"drlab run: {exc}", file=sys.stderr)
+        return 2
+    if res["status"] == STATUS_DONE:
+        print(f"run: done {p.out}")
+        print("summary: " + json.dumps(res["summary"], sort_keys=True))
+        return 0
+    print(f"drlab run: failed: {res['error']} (see {p.out}/status)", file=sys.stderr)
+    return int(res["rc"]) or 1
+
+
+if __name__ == "__main__":  # python -m framework.runner toy ...
+    sys.exit(cli_run(sys.argv[1:]))

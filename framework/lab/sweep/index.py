@@ -1,0 +1,133 @@
+"""The sweep index ``DIR/index.sqlite``: one row per trial (WAL journal, busy timeouts, one short
+IMMEDIATE transaction per update, so workers and the parent can write concurrently)."""
+from __future__ import annotations
+
+import contextlib
+import math
+import json
+import sqlite3
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+from drlab.framework.lab import config as cfgmod
+from drlab.framework.lab.rundir import STATUS_DONE
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS trials(
+    id TEXT PRIMARY KEY,
+    idx INTEGER,
+    status TEXT NOT NULL DEFAULT 'pending',
+    params TEXT,
+    config TEXT,
+    run_dir TEXT,
+    metrics TEXT,
+    metric REAL,
+    error TEXT,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    pid INTEGER,
+    started REAL,
+    finished REAL,
+    updated REAL
+);
+CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value TEXT);
+"""
+
+
+
+class Index:
+    """``DIR/index.sqlite``: every operation is one short IMMEDIATE transaction."""
+
+    def __init__(self, path: Path, timeout_s: float = 60.0):
+        self.path = Path(path)
+        self.timeout_s = timeout_s
+
+    @contextlib.contextmanager
+    def _tx(self, write: bool = True):
+        con = sqlite3.connect(self.path, timeout=self.timeout_s, isolation_level=None)
+        try:
+            con.execute(f"PRAGMA busy_timeout={int(self.timeout_s * 1000)}")
+            con.row_factory = sqlite3.Row
+            for attempt in range(20):
+                try:
+                    con.execute("BEGIN IMMEDIATE" if write else "BEGIN")
+                    break
+                except sqlite3.OperationalError as exc:
+                    if "locked" not in str(exc) and "busy" not in str(exc):
+                        raise
+                    time.sleep(0.05 * (attempt + 1))
+            try:
+                yield con
+                con.execute("COMMIT")
+            except BaseException:
+                with contextlib.suppress(sqlite3.Error):
+                    con.execute("ROLLBACK")
+                raise
+        finally:
+            con.close()
+
+    def create(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        con = sqlite3.connect(self.path, timeout=self.timeout_s, isolation_level=None)
+        try:
+            con.execute(f"PRAGMA busy_timeout={int(self.timeout_s * 1000)}")
+            con.execute("PRAGMA journal_mode=WAL")
+            con.execute("PRAGMA synchronous=FULL")
+            con.executescript(SCHEMA)
+        finally:
+            con.close()
+
+    def set_meta(self, key: str, value: Any) -> None:
+        with self._tx() as c:
+            c.execute("INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)", (key, json.dumps(value)))
+
+    def meta(self) -> Dict[str, Any]:
+        with self._tx(write=False) as c:
+            return {r["key"]: json.loads(r["value"]) for r in c.execute("SELECT key, value FROM meta")}
+
+    def add(self, trial: Dict[str, Any]) -> None:
+        with self._tx() as c:
+            c.execute("INSERT OR IGNORE INTO trials(id, idx, status, params, config, run_dir, updated)"
+                      " VALUES (?, ?, 'pending', ?, ?, ?, ?)",
+                      (trial["id"], trial["idx"], json.dumps(trial["params"]),
+                       json.dumps(trial["config"]), trial["run_dir"], time.time()))
+
+    def mark_running(self, tid: str, pid: int) -> None:
+        with self._tx() as c:
+            c.execute("UPDATE trials SET status='running', pid=?, attempts=attempts+1, started=?,"
+                      " error=NULL, updated=? WHERE id=?", (pid, time.time(), time.time(), tid))
+
+    def mark_result(self, tid: str, res: Dict[str, Any], metric_name: Optional[str]) -> None:
+        now = time.time()
+        with self._tx() as c:
+            row = c.execute("SELECT status, finished FROM trials WHERE id=?", (tid,)).fetchone()
+            if res["status"] == STATUS_DONE:
+                if row is not None and row["status"] == "done":
+                    return  # already reconciled (worker and parent both report)
+                summary = res.get("summary") or {}
+                m = cfgmod.get_dotted(summary, metric_name) if metric_name else None
+                try:
+                    m = float(m) if m is not None else None
+                    if m is not None and not math.isfinite(m):
+                        m = None
+                except (TypeError, ValueError):
+                    m = None
+                c.execute("UPDATE trials SET status='done', metrics=?, metric=?, error=NULL,"
+                          " finished=?, updated=? WHERE id=?",
+                          (json.dumps(summary), m, now, now, tid))
+            else:
+                if row is not None and row["status"] == "done":
+                    return
+                c.execute("UPDATE trials SET status='failed', error=?, finished=?, updated=?"
+                          " WHERE id=?", (str(res.get("error")), now, now, tid))
+
+    def trials(self) -> List[Dict[str, Any]]:
+        with self._tx(write=False) as c:
+            rows = c.execute("SELECT * FROM trials ORDER BY idx, id").fetchall()
+        out = []
+        for r in rows:
+            d = dict(r)
+            for k in ("params", "config", "metrics"):
+                d[k] = json.loads(d[k]) if d[k] else None
+            out.append(d)
+        return out

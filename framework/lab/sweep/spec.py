@@ -1,0 +1,125 @@
+"""Sweep specs: loading and checking ``SPEC.yaml``, expanding grids and random samples into
+trials, and the trials' ids."""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import random as _random
+from pathlib import Path
+from typing import Any, Dict, List
+
+from drlab.framework.errors import DrlabInputError
+from drlab.framework.lab import config as cfgmod
+
+SPEC_KEYS = ("experiment", "overrides", "grid", "random", "optuna", "metric", "workers", "name")
+
+
+class SweepError(DrlabInputError):
+    """A bad sweep spec or sweep directory."""
+
+
+def overrides_list(ov: Any) -> List[tuple]:
+    if ov is None:
+        return []
+    if isinstance(ov, dict):
+        return [(str(k), v) for k, v in ov.items()]
+    if isinstance(ov, list):
+        out = []
+        for item in ov:
+            if not isinstance(item, str):
+                raise SweepError(f"overrides: list items must be key=value strings, got {item!r}")
+            out.append(cfgmod.parse_override(item))
+        return out
+    raise SweepError(f"overrides must be a mapping or a list of key=value, got {type(ov).__name__}")
+
+
+def sample_space(space: Dict[str, Any], rng: _random.Random, where: str) -> Dict[str, Any]:
+    out = {}
+    for key, dist in space.items():
+        if isinstance(dist, list):
+            dist = {"choice": dist}
+        if not isinstance(dist, dict) or len(dist) != 1:
+            raise SweepError(f"{where}.{key}: expected one of choice/uniform/loguniform/randint "
+                             f"with its arguments, got {dist!r}")
+        (kind, args), = dist.items()
+        try:
+            if kind == "choice":
+                out[key] = rng.choice(list(args))
+            elif kind == "uniform":
+                out[key] = rng.uniform(float(args[0]), float(args[1]))
+            elif kind == "loguniform":
+                out[key] = math.exp(rng.uniform(math.log(float(args[0])), math.log(float(args[1]))))
+            elif kind == "randint":
+                out[key] = rng.randint(int(args[0]), int(args[1]))
+            else:
+                raise SweepError(f"{where}.{key}: unknown distribution {kind!r} "
+                                 "(choice, uniform, loguniform, randint)")
+        except (TypeError, ValueError, IndexError):
+            raise SweepError(f"{where}.{key}: bad arguments {args!r} for {kind}") from None
+    return out
+
+
+def optuna_distribution(key: str, dist: Any):
+    import optuna.distributions as od
+    if isinstance(dist, list):
+        dist = {"choice": dist}
+    if not isinstance(dist, dict) or len(dist) != 1:
+        raise SweepError(f"optuna.space.{key}: expected one of choice/uniform/loguniform/randint")
+    (kind, a), = dist.items()
+    if kind == "choice":
+        return od.CategoricalDistribution(list(a))
+    if kind == "uniform":
+        return od.FloatDistribution(float(a[0]), float(a[1]))
+    if kind == "loguniform":
+        return od.FloatDistribution(float(a[0]), float(a[1]), log=True)
+    if kind == "randint":
+        return od.IntDistribution(int(a[0]), int(a[1]))
+    raise SweepError(f"optuna.space.{key}: unknown distribution {kind!r}")
+
+
+def trial_id(params: Dict[str, Any], tag: str = "") -> str:
+    blob = json.dumps(params, sort_keys=True, default=str) + tag
+    return hashlib.sha1(blob.encode()).hexdigest()[:10]
+
+
+def load_spec(path: Path) -> Dict[str, Any]:
+    from drlab.framework.lab.config import load_yaml
+    spec = load_yaml(path, "sweep spec", SweepError)
+    unknown = sorted(set(spec) - set(SPEC_KEYS))
+    if unknown:
+        raise SweepError(f"sweep spec {path}: unknown key(s) {unknown}; valid keys: {', '.join(SPEC_KEYS)}")
+    if not spec.get("experiment"):
+        raise SweepError(f"sweep spec {path}: missing 'experiment'")
+    metric = spec.get("metric")
+    if metric is not None:
+        if isinstance(metric, str):
+            metric = {"name": metric, "mode": "min"}
+        if not isinstance(metric, dict) or "name" not in metric or \
+                metric.setdefault("mode", "min") not in ("min", "max"):
+            raise SweepError(f"sweep spec {path}: metric must be {{name: KEY, mode: min|max}}")
+        spec["metric"] = metric
+    for k in ("grid",):
+        g = spec.get(k)
+        if g is not None and (not isinstance(g, dict) or
+                              not all(isinstance(v, list) and v for v in g.values())):
+            raise SweepError(f"sweep spec {path}: grid must map dotted keys to non-empty lists")
+    if spec.get("optuna") is not None and not spec.get("metric"):
+        raise SweepError(f"sweep spec {path}: optuna needs a metric")
+    return spec
+
+
+def expand(spec: Dict[str, Any]) -> List[Dict[str, Any]]:
+    """The trials' parameter dicts (grid x random samples), in a deterministic order."""
+    grid = spec.get("grid") or {}
+    keys = list(grid)
+    points = [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))] or [{}]
+    rnd = spec.get("random")
+    if rnd:
+        if not isinstance(rnd, dict) or not isinstance(rnd.get("space"), dict):
+            raise SweepError("random: expected {n: N, seed: S, space: {key: {dist: args}}}")
+        rng = _random.Random(int(rnd.get("seed", 0)))
+        n = int(rnd.get("n", 1))
+        points = [{**p, **sample_space(rnd["space"], rng, "random.space")} for p in points for _ in range(n)]
+    return points

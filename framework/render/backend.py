@@ -1,0 +1,140 @@
+"""Mitsuba/Dr.Jit backend selection.
+
+`init()` is idempotent and must run before `drjit` is imported anywhere: it points Dr.Jit at
+the newest libLLVM >= 17 (15 aborts on `fminimum`, 14 is refused), picks the variant
+(`cuda_ad_rgb` when a CUDA GPU works, else `llvm_ad_rgb`; `DRLAB_VARIANT` overrides) and sets
+Dr.Jit's and torch's thread counts to the same number so the two pools do not oversubscribe.
+The Mitsuba variant is the only global state drlab keeps.
+"""
+from __future__ import annotations
+
+import glob
+import os
+import re
+import shutil
+import subprocess
+from dataclasses import dataclass
+from typing import Optional
+
+from drlab.framework.errors import DrlabInputError
+
+MIN_LLVM = 17
+_LLVM_GLOBS = (
+    "/usr/lib/x86_64-linux-gnu/libLLVM*.so*",
+    "/usr/lib/aarch64-linux-gnu/libLLVM*.so*",
+    "/usr/lib/llvm-*/lib/libLLVM*.so*",
+    "/usr/local/lib/libLLVM*.so*",
+    "/opt/homebrew/opt/llvm/lib/libLLVM*.dylib",
+)
+
+
+class BackendError(DrlabInputError):
+    """No usable rendering backend (missing libLLVM, unknown variant...)."""
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    variant: str
+    llvm_path: Optional[str]
+    llvm_version: Optional[int]
+    threads: int
+    gpu: Optional[str]
+
+
+_INFO: Optional[BackendInfo] = None
+
+
+def _llvm_major(path: str) -> Optional[int]:
+    # libLLVM-19.so, libLLVM-19.so.1, libLLVM.so.19.1 (Debian's real file name)
+    m = re.search(r"libLLVM(?:-|\.so\.)(\d+)", os.path.basename(path))
+    return int(m.group(1)) if m else None
+
+
+def find_libllvm(min_version: int = MIN_LLVM) -> tuple[str, int]:
+    """Newest libLLVM shared library with major version >= `min_version`.
+
+    Honours an existing `DRJIT_LIBLLVM_PATH` when it exists. Raises `BackendError` naming the
+    Debian package to install when none is found.
+    """
+    env = os.environ.get("DRJIT_LIBLLVM_PATH")
+    if env and os.path.exists(env):
+        return env, _llvm_major(env) or 0
+    found = []
+    for pattern in _LLVM_GLOBS:
+        for path in glob.glob(pattern):
+            v = _llvm_major(path)
+            if v is not None and v >= min_version and os.path.isfile(path):
+                found.append((v, len(path), path))
+    if not found:
+        raise BackendError(
+            f"no libLLVM >= {min_version} found (Mitsuba's CPU backend needs it): "
+            "install it with `apt-get install -y libllvm19`")
+    v, _, path = max(found)
+    return path, v
+
+
+def cuda_gpu() -> Optional[str]:
+    """Name of the first NVIDIA GPU reported by nvidia-smi, or None."""
+    if not shutil.which("nvidia-smi"):
+        return None
+    try:
+        out = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    line = out.stdout.strip().splitlines()
+    return line[0] if out.returncode == 0 and line else None
+
+
+def default_threads() -> int:
+    env = os.environ.get("DRLAB_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # macOS
+        return max(1, os.cpu_count() or 1)
+
+
+def init(variant: Optional[str] = None, threads: Optional[int] = None) -> BackendInfo:
+    """Select the Mitsuba variant once per process and return what was chosen."""
+    global _INFO
+    if _INFO is not None:
+        return _INFO
+    gpu = cuda_gpu()
+    variant = variant or os.environ.get("DRLAB_VARIANT") or ("cuda_ad_rgb" if gpu else "llvm_ad_rgb")
+    llvm_path = llvm_version = None
+    if variant.startswith("llvm") or not gpu:
+        llvm_path, llvm_version = find_libllvm()
+        os.environ["DRJIT_LIBLLVM_PATH"] = llvm_path
+    threads = threads or default_threads()
+    import drjit as dr  # noqa: E402  (after DRJIT_LIBLLVM_PATH)
+    import mitsuba as mi
+    import torch
+
+    if variant not in mi.variants():
+        raise BackendError(f"Mitsuba variant {variant!r} is not available; have {mi.variants()}")
+    try:
+        mi.set_variant(variant)
+    except Exception as exc:  # e.g. a CUDA driver that does not work
+        if os.environ.get("DRLAB_VARIANT"):
+            raise BackendError(f"DRLAB_VARIANT={variant}: {exc}") from None
+        llvm_path, llvm_version = find_libllvm()
+        os.environ["DRJIT_LIBLLVM_PATH"] = llvm_path
+        variant = "llvm_ad_rgb"
+        mi.set_variant(variant)
+    dr.set_thread_count(threads)
+    torch.set_num_threads(threads)
+    _INFO = BackendInfo(variant, llvm_path, llvm_version, threads, gpu)
+    return _INFO
+
+
+def torch_device() -> "str":
+    """Device for torch tensors that go to the renderer ('cuda' with the CUDA variant)."""
+    return "cuda" if init().variant.startswith("cuda") else "cpu"
+
+
+def mitsuba():
+    """The `mitsuba` module with the variant set."""
+    init()
+    import mitsuba as mi
+    return mi

@@ -1,0 +1,84 @@
+"""`DiffScene`: any Mitsuba scene dict rendered differentiably from torch tensors (skin patches,
+light rigs, anything `MeshRenderer` does not cover)."""
+from __future__ import annotations
+
+from typing import Mapping, Optional
+
+import torch
+
+from drlab.framework.render import backend
+
+
+class DiffScene:
+    """Generic differentiable wrapper around a Mitsuba scene dict (skin patches, light rigs...).
+
+    `params` maps input names to Mitsuba parameter keys; `render(inputs)` sets them from torch
+    tensors (vertex-position keys take (N, 3), textures (H, W, C), colours (3,) or scalars)
+    and renders one sensor differentiably. The scene is loaded once.
+    """
+
+    def __init__(self, scene_dict: dict, params: Mapping[str, str], integrator: Optional[dict] = None):
+        backend.init()
+        import drjit as dr
+        mi = backend.mitsuba()
+        self._dr, self._mi = dr, mi
+        sd = dict(scene_dict)
+        if integrator is not None:
+            sd["integrator"] = integrator
+        self.scene = mi.load_dict(sd)
+        self.params = mi.traverse(self.scene)
+        self.keys = dict(params)
+        for name, key in self.keys.items():
+            if key not in self.params:
+                raise KeyError(f"DiffScene: input {name!r}: no scene parameter {key!r}")
+        self.device = backend.torch_device()
+        self._names = list(self.keys)
+        self._fn = self._make_wrapped()
+
+    def _assign(self, tensors) -> None:
+        """Write Dr.Jit tensors into the scene parameters, keeping their AD links (flat storage
+        for vertex positions; colours unravelled or broadcast, never indexed to Python)."""
+        dr, mi = self._dr, self._mi
+        for name, t in zip(self._names, tensors):
+            key = self.keys[name]
+            cur = self.params[key]
+            a = t.array
+            if key.endswith("vertex_positions"):
+                self.params[key] = a                       # (N, 3) row-major = x0, y0, z0, x1...
+            elif not isinstance(cur, (mi.TensorXf, mi.Color3f)):
+                self.params[key] = type(cur)(a) if dr.width(a) == 1 else a
+            elif isinstance(cur, mi.TensorXf):
+                self.params[key] = t
+            else:
+                self.params[key] = dr.unravel(mi.Color3f, a) if dr.width(a) == 3 else mi.Color3f(a)
+        self.params.update()
+
+    def _make_wrapped(self):
+        dr, mi = self._dr, self._mi
+
+        @dr.wrap(source="torch", target="drjit")
+        def fn(*tensors, sensor=0, spp=16, seed=0):
+            self._assign(tensors)
+            return mi.render(self.scene, self.params, sensor=sensor, spp=spp, seed=seed, seed_grad=seed + 1)
+
+        return fn
+
+    def set(self, key: str, value) -> None:
+        """Non-differentiable in-place update of any scene parameter (e.g. a light position)."""
+        self.params[key] = value
+        self.params.update()
+
+    def render(self, inputs: Mapping[str, torch.Tensor], sensor: int = 0, spp: int = 16, seed: int = 0) -> torch.Tensor:
+        """(H, W, C) float32 image, differentiable w.r.t. every tensor in `inputs`."""
+        missing = [n for n in self._names if n not in inputs]
+        if missing:
+            raise KeyError(f"DiffScene.render: missing inputs {missing}")
+        ts = [torch.as_tensor(inputs[n], dtype=torch.float32, device=self.device).contiguous() for n in self._names]
+        if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
+            return self._fn(*ts, sensor=int(sensor), spp=int(spp), seed=int(seed))
+        # forward only: no AD graph and no dr.wrap round trip (several times faster for the
+        # many evaluations of a derivative-free fit)
+        mi = self._mi
+        self._assign([mi.TensorXf(t.detach()) for t in ts])
+        img = mi.render(self.scene, sensor=int(sensor), spp=int(spp), seed=int(seed))
+        return img.torch().to(self.device)

@@ -1,0 +1,344 @@
+"""`MeshRenderer`: one differentiable call from torch tensors (vertex positions (N, 3), bump /
+albedo textures, light intensities) to torch images, per view and per pass.
+
+Passes (each an (H, W, C) float32 image per view):
+- `normals`  (C=3): world-space unit shading normals, averaged over the pixel's hits and
+  renormalised; 0 on background. Interior gradients.
+- `depth`    (C=1): ray distance from the camera centre to the first hit, in the mesh's units,
+  averaged over the pixel's hits; 0 on background. Interior gradients.
+- `mask`     (C=1): pixel coverage in [0, 1] (hit fraction of the batched ray cast). Its
+  gradient is the silhouette boundary term from Mitsuba's projective integrator
+  (`mask_gradient`); no projective forward render is paid.
+- `segments` (C=L): one coverage channel per vertex label, occlusion-correct (all segments
+  occlude each other), with boundary gradients at silhouettes AND at segment borders (each label
+  is its own sub-mesh, so borders are mesh boundaries the projective integrator samples).
+- `shaded`   (C=3): linear radiance under the scene's point lights (diffuse BSDF, optional
+  albedo texture and bump map), path traced with `prb` (interior gradients).
+
+`normals`, `depth` and a lone `mask` come from ONE batched ray cast over every view
+(`raycast.BatchedRayCast`). `segments` and `shaded` are Mitsuba renders per view through one
+`dr.wrap`ped function (the projective integrator cannot batch sensors: the batch sensor and film
+crops give zero silhouette gradients). Scenes are loaded once and updated in place, so steps
+after the first compile no kernels and do not grow memory.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from drlab.framework.geometry.labels import label_groups, split_by_label
+from drlab.framework.geometry.normals import vertex_normals
+from drlab.framework.render import backend
+from drlab.framework.render.cameras import Camera
+from drlab.framework.render.mask_gradient import (CoverageFunction, ProjectiveMaskGradient,
+                                                  projective_integrator, set_sensor_poses, view_seed)
+from drlab.framework.render.mitsuba_objects import (BLACK, area_emitter, bitmap_dict, mesh_object,
+                                                    point_light_dict, rgb, sensors)
+from drlab.framework.render.raycast import BatchedRayCast
+from drlab.framework.render.settings import PASSES, PointLight, RenderSettings
+
+# a vertex-position target of the wrapped render: the whole array (None), the inward-shifted
+# occluder copy ("occluder"), or a sub-mesh's vertex indices into the full array
+_ALL, _OCCLUDER = None, "occluder"
+
+
+class MeshRenderer:
+    """Differentiable multi-view, multi-pass renderer of one triangle mesh (fixed topology).
+
+    Build once per (topology, camera count, passes), call `render` every step. Cameras may be
+    moved between calls (`render(..., cameras=new_cams)` with the same resolutions and fovs):
+    the poses are updated in place.
+
+    Args:
+        faces: (F, 3) int triangle indices.
+        n_vertices: N.
+        cameras: perspective views; resolution may differ per view.
+        passes: subset of `PASSES`.
+        labels: (N,) int vertex labels in [0, L), required for `segments`.
+        label_names: L names (channel names of `segments`).
+        uvs: (N, 2) texture coordinates, required for textures (`bump`, `albedo_texture`).
+        lights: point lights of the `shaded` pass.
+        albedo: constant diffuse albedo (linear RGB) when no albedo texture is given.
+        bump_shape: (H, W) of the bump map (enables bump mapping in `shaded`); bump_scale its
+            strength (Mitsuba `bumpmap` scale).
+        albedo_shape: (H, W) of an RGB albedo texture (enables it).
+        settings: `RenderSettings`.
+    """
+
+    def __init__(self, faces, n_vertices: int, cameras: Sequence[Camera], passes: Sequence[str],
+                 labels=None, label_names: Sequence[str] = (), uvs=None,
+                 lights: Sequence[PointLight] = (PointLight(),), albedo=(0.5, 0.5, 0.5),
+                 bump_shape: Optional[tuple[int, int]] = None, bump_scale: float = 1.0,
+                 albedo_shape: Optional[tuple[int, int]] = None,
+                 settings: Optional[RenderSettings] = None):
+        unknown = [p for p in passes if p not in PASSES]
+        if unknown:
+            raise ValueError(f"unknown pass(es) {unknown}; available: {', '.join(PASSES)}")
+        if not passes:
+            raise ValueError("no pass requested")
+        if not cameras:
+            raise ValueError("no camera given")
+        backend.init()
+        import drjit as dr
+        mi = backend.mitsuba()
+        self._dr, self._mi = dr, mi
+        self.faces = np.asarray(faces, dtype=np.int64)
+        self.n_vertices = int(n_vertices)
+        if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= self.n_vertices):
+            raise ValueError("face index out of range")
+        self.cameras = list(cameras)
+        self.passes = tuple(dict.fromkeys(passes))
+        self.settings = settings or RenderSettings()
+        self.label_names = tuple(label_names)
+        self.lights = list(lights)
+        self.device = backend.torch_device()
+        if "segments" in self.passes:
+            if labels is None or not self.label_names:
+                raise ValueError("the segments pass needs per-vertex labels and label names")
+            self.labels = np.asarray(labels, dtype=np.int64)
+            if self.labels.shape != (self.n_vertices,):
+                raise ValueError(f"labels must have shape ({self.n_vertices},), got {self.labels.shape}")
+        self.uvs = None if uvs is None else np.asarray(uvs, dtype=np.float32)
+        self.bump_shape = tuple(bump_shape) if bump_shape else None
+        self.albedo_shape = tuple(albedo_shape) if albedo_shape else None
+        if (self.bump_shape or self.albedo_shape) and self.uvs is None:
+            raise ValueError("textures need per-vertex uvs")
+        self._faces_t = torch.as_tensor(self.faces, device=self.device)
+
+        # the mask alone is a ray-cast product (hit fraction) with a projective backward
+        self._mask_alone = "mask" in self.passes and "segments" not in self.passes
+        want_nd = any(p in self.passes for p in ("normals", "depth"))
+        self._caster = (BatchedRayCast(self.faces, self.n_vertices, self.cameras, self.settings.spp,
+                                       with_normals_depth=want_nd)
+                        if want_nd or self._mask_alone else None)
+        self._mask_grad = (ProjectiveMaskGradient(self.faces, self.n_vertices, self.cameras,
+                                                  self.settings.spp, self.settings.sppp)
+                           if self._mask_alone else None)
+
+        # Mitsuba scenes rendered through the wrapped function, each with its vertex targets
+        self._scenes: dict[str, object] = {}
+        self._vertex_keys: dict[str, list[tuple[str, object]]] = {}
+        self._texture_keys: dict[str, str] = {}
+        self._segment_groups: list[tuple[str, list[int]]] = []  # (scene, labels: one RGB channel each)
+        if "segments" in self.passes:
+            self._build_segment_scenes()
+        if "shaded" in self.passes:
+            self._build_shaded_scene(albedo, bump_scale)
+        self._params = {name: mi.traverse(s) for name, s in self._scenes.items()}
+        self._fn = self._make_wrapped() if self._scenes else None
+
+    # ------------------------------------------------------------------ scene building
+    def _build_segment_scenes(self) -> None:
+        mi = self._mi
+        v0 = np.zeros((self.n_vertices, 3), np.float32)
+        cams = sensors(self.cameras, self.settings.spp)
+        n_labels = len(self.label_names)
+        subs = split_by_label(self.faces, self.labels, n_labels)
+        for gi, group in enumerate(label_groups(self.faces, self.labels, n_labels)):
+            objs, keys = {}, []
+            for ch, k in enumerate(group):
+                sub = subs[k]
+                objs[sub.name] = mesh_object(sub.name, v0[sub.vertex_index], sub.faces, None, BLACK,
+                                             area_emitter(np.eye(3)[ch]))
+                keys.append((f"{sub.name}.vertex_positions", sub.vertex_index))
+            # The rest of the surface occludes as ONE seamless black mesh pushed inward by a
+            # hair: the emitting sub-meshes' borders are then sampled exactly once (two
+            # sub-meshes meeting at a seam would count it twice), while the occluder's real
+            # silhouettes over a segment still give their gradient.
+            objs["occluder"] = mesh_object("occluder", v0, self.faces, None, BLACK, None)
+            keys.append(("occluder.vertex_positions", _OCCLUDER))
+            name = f"seg{gi}"
+            self._scenes[name] = mi.load_dict({"type": "scene",
+                                               "integrator": projective_integrator(self.settings.sppp),
+                                               **objs, **cams})
+            self._vertex_keys[name] = keys
+            self._segment_groups.append((name, list(group)))
+
+    def _build_shaded_scene(self, albedo, bump_scale: float) -> None:
+        mi = self._mi
+        v0 = np.zeros((self.n_vertices, 3), np.float32)
+        refl = rgb(albedo)
+        if self.albedo_shape:
+            refl = bitmap_dict(np.full((*self.albedo_shape, 3), 0.5, np.float32))
+        bsdf = {"type": "diffuse", "reflectance": refl}
+        if self.bump_shape:
+            bsdf = {"type": "bumpmap", "scale": float(bump_scale), "bsdf": bsdf,
+                    "texture": bitmap_dict(np.zeros((*self.bump_shape, 1), np.float32))}
+        lights = {f"light{i}": point_light_dict(l.position, l.intensity) for i, l in enumerate(self.lights)}
+        self._scenes["shaded"] = mi.load_dict({
+            "type": "scene", "integrator": {"type": "prb", "max_depth": int(self.settings.shading_max_depth)},
+            "mesh": mesh_object("mesh", v0, self.faces, self.uvs, bsdf, None), **lights,
+            **sensors(self.cameras, self.settings.spp)})
+        self._vertex_keys["shaded"] = [("mesh.vertex_positions", _ALL)]
+        keys = mi.traverse(self._scenes["shaded"]).keys()
+        if self.bump_shape:
+            self._texture_keys["bump"] = "mesh.bsdf.nested_texture.data"
+        if self.albedo_shape:
+            self._texture_keys["albedo_texture"] = next(
+                k for k in keys if k.startswith("mesh.bsdf") and k.endswith("reflectance.data"))
+        for i in range(len(self.lights)):
+            self._texture_keys[f"light{i}"] = f"light{i}.intensity.value"
+
+    # ------------------------------------------------------------------ wrapped render
+    def _make_wrapped(self):
+        dr, mi = self._dr, self._mi
+        tex_names = list(self._texture_keys)
+
+        @dr.wrap(source="torch", target="drjit")
+        def fn(vertices, occluder, *textures, seed=0):
+            flat = vertices.array
+            for name, keys in self._vertex_keys.items():
+                params = self._params[name]
+                for key, index in keys:
+                    if index is _ALL:
+                        params[key] = flat
+                    elif isinstance(index, str):
+                        params[key] = occluder.array
+                    else:
+                        # flat gather (x, y, z interleaved) with a direct scatter-add adjoint:
+                        # Expand-mode reductions may not mix with the other adjoints of `flat`
+                        params[key] = dr.gather(mi.Float, flat, self._flat_index(index),
+                                                mode=dr.ReduceMode.Direct)
+            if "shaded" in self._params:
+                for tname, t in zip(tex_names, textures):
+                    key = self._texture_keys[tname]
+                    if tname.startswith("light"):
+                        self._params["shaded"][key] = dr.unravel(mi.Color3f, t.array)
+                    else:
+                        self._params["shaded"][key] = t
+            for params in self._params.values():
+                params.update()
+            outs = []
+            for i in range(len(self.cameras)):
+                s = view_seed(seed, i)
+                if "segments" in self.passes:
+                    for name, _ in self._segment_groups:
+                        img = mi.render(self._scenes[name], self._params[name], sensor=i, seed=s, seed_grad=s + 1)
+                        outs.append(img.array)
+                if "shaded" in self.passes:
+                    spp_grad = self.settings.spp_grad or self.settings.spp
+                    img = mi.render(self._scenes["shaded"], self._params["shaded"], sensor=i, seed=s,
+                                    seed_grad=s + 1, spp_grad=spp_grad)
+                    outs.append(img.array)
+            return mi.TensorXf(dr.concat(outs) if len(outs) > 1 else outs[0])
+
+        return fn
+
+    def _flat_index(self, index: np.ndarray):
+        """UInt32 indices into a flat (x0, y0, z0, x1, ...) array for the vertices `index`."""
+        key = id(index)
+        cache = self.__dict__.setdefault("_flat_cache", {})
+        if key not in cache:
+            cache[key] = self._mi.UInt32((3 * np.asarray(index)[:, None] + np.arange(3)).ravel().astype(np.uint32))
+        return cache[key]
+
+    # ------------------------------------------------------------------------ cameras
+    def _update_cameras(self, cameras: Sequence[Camera]) -> None:
+        if len(cameras) != len(self.cameras):
+            raise ValueError(f"expected {len(self.cameras)} cameras, got {len(cameras)}")
+        for i, (old, new) in enumerate(zip(self.cameras, cameras)):
+            if (old.width, old.height) != (new.width, new.height):
+                raise ValueError(f"camera {i}: resolution cannot change after construction")
+            if new.fov_deg != old.fov_deg or new.fov_axis != old.fov_axis:
+                raise ValueError(f"camera {i}: fov cannot change after construction")
+        self.cameras = list(cameras)
+        for params in self._params.values():
+            set_sensor_poses(params, self.cameras)
+        if self._mask_grad is not None:
+            self._mask_grad.set_cameras(self.cameras)
+        if self._caster is not None:
+            self._caster.set_cameras(self.cameras)
+
+    # ------------------------------------------------------------------------- render
+    def _texture_inputs(self, bump, albedo_texture, light_intensity) -> list[torch.Tensor]:
+        tex = []
+        for name in self._texture_keys:
+            if name == "bump":
+                if bump is None:
+                    bump = torch.zeros(self.bump_shape)
+                tex.append(bump.to(self.device, torch.float32).reshape(*self.bump_shape, 1).contiguous())
+            elif name == "albedo_texture":
+                if albedo_texture is None:
+                    albedo_texture = torch.full((*self.albedo_shape, 3), 0.5)
+                tex.append(albedo_texture.to(self.device, torch.float32).reshape(*self.albedo_shape, 3).contiguous())
+            else:
+                i = int(name[5:])
+                val = None if light_intensity is None else light_intensity[i]
+                if val is None:
+                    val = torch.tensor(np.broadcast_to(self.lights[i].intensity, 3).astype(np.float32))
+                val = torch.as_tensor(val, dtype=torch.float32, device=self.device)
+                tex.append(val.reshape(-1).expand(3).contiguous() if val.numel() == 1 else val.reshape(3).contiguous())
+        return tex
+
+    def render(self, vertices: torch.Tensor, *, seed: int = 0, cameras: Optional[Sequence[Camera]] = None,
+               bump: Optional[torch.Tensor] = None, albedo_texture: Optional[torch.Tensor] = None,
+               light_intensity: Optional[Sequence[torch.Tensor]] = None) -> list[dict[str, torch.Tensor]]:
+        """Render every view and pass.
+
+        Args:
+            vertices: (N, 3) float tensor (any float dtype; rendered in float32).
+            seed: sampling seed; use a different one each optimisation step.
+            cameras: optional new poses for the views (same count, resolutions and fovs).
+            bump: (H, W) height map for the bump-mapped `shaded` pass (needs bump_shape).
+            albedo_texture: (H, W, 3) linear albedo (needs albedo_shape).
+            light_intensity: per light an RGB (3,) tensor (or scalar) overriding its intensity.
+        Returns:
+            One dict per view: pass name -> (H, W, C) float32 tensor on the renderer's device;
+            `segments` has one channel per label (in `label_names` order).
+        """
+        if vertices.ndim != 2 or vertices.shape != (self.n_vertices, 3):
+            raise ValueError(f"vertices must have shape ({self.n_vertices}, 3), got {tuple(vertices.shape)}")
+        if cameras is not None:
+            self._update_cameras(cameras)
+        verts = vertices.to(device=self.device, dtype=torch.float32).contiguous()
+        seed = int(seed)
+        out: list[dict[str, torch.Tensor]] = [dict() for _ in self.cameras]
+        if self._caster is not None:
+            coverage, normals, depth = self._caster.cast(verts, seed)
+            per_view = {}
+            if "normals" in self.passes:
+                per_view["normals"] = self._caster.split(normals, 3)
+            if "depth" in self.passes:
+                per_view["depth"] = self._caster.split(depth, 1)
+            if self._mask_alone:
+                cover = CoverageFunction.apply(verts, coverage, self._mask_grad, self._caster.layout, seed)
+                per_view["mask"] = self._caster.split(cover, 1)
+            for pname, imgs in per_view.items():
+                for i, img in enumerate(imgs):
+                    out[i][pname] = img
+        if self._fn is not None:
+            occ = self._occluder_vertices(verts) if "segments" in self.passes else verts[:1]
+            tex = self._texture_inputs(bump, albedo_texture, light_intensity)
+            self._split(self._fn(verts, occ, *tex, seed=seed), out)
+        return out
+
+    def _occluder_vertices(self, verts: torch.Tensor) -> torch.Tensor:
+        """Vertices moved inward along their (detached) normals by 1e-3 of the bbox diagonal."""
+        with torch.no_grad():
+            n = vertex_normals(verts, self._faces_t)
+            eps = 1e-3 * float((verts.max(0).values - verts.min(0).values).norm())
+        return (verts - eps * n).contiguous()
+
+    def _split(self, flat: torch.Tensor, out: list[dict[str, torch.Tensor]]) -> None:
+        """Cut the wrapped render's flat output into per-view mask/segments/shaded images."""
+        o = 0
+        for i, c in enumerate(self.cameras):
+            hw3 = c.height * c.width * 3
+            if "segments" in self.passes:
+                chans: list = [None] * len(self.label_names)
+                for name, group in self._segment_groups:
+                    img = flat[o:o + hw3].reshape(c.height, c.width, 3)
+                    o += hw3
+                    for ch, k in enumerate(group):
+                        chans[k] = img[..., ch]
+                zero = flat.new_zeros(c.height, c.width)
+                seg = torch.stack([zero if x is None else x for x in chans], -1)
+                out[i]["segments"] = seg
+                if "mask" in self.passes:
+                    out[i]["mask"] = seg.sum(-1, keepdim=True)
+            if "shaded" in self.passes:
+                out[i]["shaded"] = flat[o:o + hw3].reshape(c.height, c.width, 3)
+                o += hw3
+        assert o == flat.numel(), (o, flat.numel())

@@ -1,0 +1,176 @@
+"""One batched ray cast over every pixel sample of every view: coverage, normals and depth.
+
+Instead of one Mitsuba `aov` render per view, the rays of all views go through ONE Dr.Jit kernel
+without AD that finds the triangle each ray hits; a second, small and differentiable Dr.Jit kernel
+re-intersects each ray with its triangle (Moller-Trumbore) and interpolates the vertex normals at
+the hit. That gives exact interior derivatives of depth (ray fixed, triangle moving) and of the
+shading normal (sliding barycentrics included), 3x cheaper forward+backward than differentiating
+Mitsuba's surface interactions (measured under the same load).
+
+Samples are laid out view-major, then pixel, then the `spp` samples of a pixel contiguously, so
+a pixel's samples reduce with a block sum. Camera constants live in one Dr.Jit array (a table
+row per view) and the seed is opaque, so moving cameras or new seeds reuse the compiled kernels.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from drlab.framework.geometry.normals import vertex_normals
+from drlab.framework.render import backend
+from drlab.framework.render.cameras import Camera
+from drlab.framework.render.mitsuba_objects import mesh_object
+
+
+class BatchedRayCast:
+    """Coverage, normals and depth of one triangle mesh through many perspective cameras.
+
+    Args:
+        faces: (F, 3) int triangle indices; n_vertices: N.
+        cameras: the views (resolutions fixed; poses may change through `set_cameras`).
+        spp: jittered samples per pixel.
+        with_normals_depth: False when only the coverage is wanted (no differentiable kernel).
+    """
+
+    def __init__(self, faces: np.ndarray, n_vertices: int, cameras: Sequence[Camera], spp: int,
+                 with_normals_depth: bool = True):
+        backend.init()
+        import drjit as dr
+        mi = backend.mitsuba()
+        self._dr, self._mi = dr, mi
+        if any(c.is_orthographic for c in cameras):
+            raise ValueError("the batched ray cast supports perspective cameras only")
+        self.faces = np.asarray(faces, dtype=np.int64)
+        self.spp = int(spp)
+        self.device = backend.torch_device()
+        self.with_normals_depth = with_normals_depth
+        v0 = np.zeros((int(n_vertices), 3), np.float32)
+        # hit search only (no AD): the differentiable part is a separate kernel
+        self._scene = mi.load_dict({"type": "scene", "mesh": mesh_object(
+            "mesh", v0, self.faces, None, {"type": "diffuse"}, None)})
+        self._params = mi.traverse(self._scene)
+        self._faces_t = torch.as_tensor(self.faces, device=self.device)
+        self.cameras = list(cameras)
+        self._build_layout()
+        self.set_cameras(self.cameras)
+        self._shade = self._make_shading_kernel() if with_normals_depth else None
+
+    # ---------------------------------------------------------------- layout and cameras
+    def _build_layout(self) -> None:
+        spp = self.spp
+        self.layout: list[tuple[int, int, int]] = []   # per view (first pixel, height, width)
+        views, pix = [], []
+        start = 0
+        for i, c in enumerate(self.cameras):
+            n = c.width * c.height
+            self.layout.append((start, c.height, c.width))
+            start += n
+            views.append(torch.full((n * spp,), i, dtype=torch.long))
+            pix.append(torch.arange(n).repeat_interleave(spp))
+        self.n_pixels = start
+        self._ray_view = self._mi.UInt32(torch.cat(views).numpy().astype(np.uint32))
+        self._ray_pixel = self._mi.UInt32(torch.cat(pix).numpy().astype(np.uint32))
+
+    def set_cameras(self, cameras: Sequence[Camera]) -> None:
+        """New poses for the views (same count and resolutions). The constants are one Dr.Jit
+        array (origin, rotation, focal, size, clip per view), never kernel literals."""
+        if len(cameras) != len(self.cameras):
+            raise ValueError(f"expected {len(self.cameras)} cameras, got {len(cameras)}")
+        rows = []
+        for c in cameras:
+            m = np.asarray(c.to_world, np.float64)
+            fx, fy = c.focal_px()
+            rows.append(np.concatenate([m[:3, 3], m[:3, :3].T.ravel(),
+                                        [fx, fy, c.width, c.height, c.near_clip, c.far_clip]]))
+        self.cameras = list(cameras)
+        self._cam_table = self._mi.Float(np.asarray(rows, np.float32).ravel())
+        self._cam_stride = len(rows[0])
+
+    # ------------------------------------------------------------------------- passes
+    def hit_search(self, verts: torch.Tensor, seed: int):
+        """Generate every view's jittered rays and find the first triangle each one hits.
+
+        One Dr.Jit kernel, no AD. Returns torch tensors: origins (R, 3), unit directions (R, 3)
+        and the hit triangle index (R,) (-1 for none), R = pixels x spp."""
+        dr, mi = self._dr, self._mi
+        with torch.no_grad():
+            self._params["mesh.vertex_positions"] = mi.Float(verts.detach().reshape(-1).contiguous())
+            self._params.update()
+            v, p = self._ray_view, self._ray_pixel
+            g = lambda k: dr.gather(mi.Float, self._cam_table, v * self._cam_stride + k)  # noqa: E731
+            r = [g(3 + k) for k in range(9)]  # R^T row-major = R column-major
+            fx, fy, w, h, near, far = (g(12 + k) for k in range(6))
+            # an opaque seed: a literal would be baked into the kernel and recompile every step
+            sampler = mi.PCG32(size=dr.width(p), initstate=dr.opaque(mi.UInt64, seed) * 0x9E3779B97F4A7C15 + 1)
+            px = mi.Float(p % mi.UInt32(w)) + sampler.next_float32()
+            py = mi.Float(p // mi.UInt32(w)) + sampler.next_float32()
+            xc, yc = -(px - 0.5 * w) / fx, -(py - 0.5 * h) / fy
+            d = dr.normalize(mi.Vector3f(r[0] * xc + r[3] * yc + r[6], r[1] * xc + r[4] * yc + r[7],
+                                         r[2] * xc + r[5] * yc + r[8]))
+            o = mi.Point3f(g(0), g(1), g(2))
+            ray = mi.Ray3f(o, d)
+            ray.maxt = far
+            pi = self._scene.ray_intersect_preliminary(ray, coherent=True)
+            prim = dr.select(pi.is_valid() & (pi.t > near), mi.Int32(pi.prim_index), -1)
+            dr.eval(prim, d)
+            to = lambda x: x.torch().to(self.device)  # noqa: E731
+            return (torch.stack([to(o.x), to(o.y), to(o.z)], 1), torch.stack([to(d.x), to(d.y), to(d.z)], 1),
+                    to(prim).long())
+
+    def cast(self, verts: torch.Tensor, seed: int):
+        """(coverage (P,), normals (P, 3) or None, depth (P,) or None) of every pixel of every
+        view, view-major (P = total pixels; split per view with `layout`).
+
+        coverage is the hit fraction (no gradient here: see `ProjectiveMaskGradient`); normals
+        and depth are differentiable in `verts` (N, 3)."""
+        o, d, prim = self.hit_search(verts, seed)
+        coverage = (prim >= 0).to(verts.dtype).reshape(-1, self.spp).mean(1)
+        if self._shade is None:
+            return coverage, None, None
+        vn = vertex_normals(verts, self._faces_t)
+        out = self._shade(verts.reshape(-1), vn.reshape(-1), o, d, prim.to(torch.int32))
+        n = self.n_pixels
+        return coverage, out[:3 * n].reshape(n, 3), out[3 * n:]
+
+    def split(self, flat: torch.Tensor, channels: int) -> list[torch.Tensor]:
+        """Per-view (H, W, channels) images of a view-major (P, channels) or (P,) tensor."""
+        return [flat[s:s + h * w].reshape(h, w, channels) for s, h, w in self.layout]
+
+    def _make_shading_kernel(self):
+        dr, mi = self._dr, self._mi
+        spp = self.spp
+        faces = mi.UInt32(self.faces.astype(np.uint32).ravel())
+
+        @dr.wrap(source="torch", target="drjit")
+        def shade(vflat, nflat, o, d, prim):
+            hit = prim.array >= 0
+            f = mi.UInt32(dr.select(hit, prim.array, 0))
+            idx = [dr.gather(mi.UInt32, faces, 3 * f + k) for k in range(3)]
+            P = [mi.Point3f(*(dr.gather(mi.Float, vflat.array, 3 * i + k) for k in range(3))) for i in idx]
+            N = [mi.Vector3f(*(dr.gather(mi.Float, nflat.array, 3 * i + k) for k in range(3))) for i in idx]
+            oa, da = o.array, d.array
+            ro = mi.Point3f(*(dr.gather(mi.Float, oa, 3 * dr.arange(mi.UInt32, dr.width(f)) + k) for k in range(3)))
+            rd = mi.Vector3f(*(dr.gather(mi.Float, da, 3 * dr.arange(mi.UInt32, dr.width(f)) + k) for k in range(3)))
+            e1, e2 = P[1] - P[0], P[2] - P[0]
+            pvec = dr.cross(rd, e2)
+            det = dr.dot(e1, pvec)
+            inv = dr.rcp(dr.select(dr.abs(det) > 1e-12, det, 1e-12))
+            tvec = ro - P[0]
+            u = dr.dot(tvec, pvec) * inv
+            qvec = dr.cross(tvec, e1)
+            v = dr.dot(rd, qvec) * inv
+            t = dr.dot(e2, qvec) * inv
+            nrm = dr.normalize((1 - u - v) * N[0] + u * N[1] + v * N[2])
+            hf = dr.select(hit, mi.Float(1.0), mi.Float(0.0))
+            nsum = [dr.block_sum(dr.select(hit, c, 0.0), spp) for c in (nrm.x, nrm.y, nrm.z)]
+            hsum = dr.block_sum(hf, spp)
+            dsum = dr.block_sum(dr.select(hit, t, 0.0), spp)
+            nn = dr.norm(mi.Vector3f(*nsum))
+            sc = dr.select(nn > 0, dr.rcp(dr.maximum(nn, 1e-12)), 0.0)
+            dep = dr.select(hsum > 0, dsum / dr.maximum(hsum, 1.0), 0.0)
+            npx = dr.ravel(mi.Vector3f(nsum[0] * sc, nsum[1] * sc, nsum[2] * sc))
+            return mi.TensorXf(dr.concat([npx, dep]))
+
+        return shade

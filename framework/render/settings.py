@@ -1,0 +1,36 @@
+"""What a render is asked for: the pass names, sampling settings and point lights."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+#: every pass `MeshRenderer` can produce, each an (H, W, C) float32 image per view
+PASSES = ("normals", "depth", "mask", "segments", "shaded")
+#: channel count per pass (`segments` has one channel per label)
+PASS_CHANNELS = {"normals": 3, "depth": 1, "mask": 1, "shaded": 3}
+
+
+@dataclass
+class PointLight:
+    """Isotropic point light: `position` (3,) world units, `intensity` (3,) W/sr (linear RGB)."""
+
+    position: Sequence[float] = (0.0, 2.0, 3.0)
+    intensity: Sequence[float] = (10.0, 10.0, 10.0)
+
+
+@dataclass
+class RenderSettings:
+    """Sampling settings.
+
+    spp: samples per pixel of every primal pass (box filter).
+    sppp: projective-integrator samples per pixel for the silhouette gradient of mask/segments
+        (1 is the speed/noise sweet spot for optimisation; tests that compare with finite
+        differences use more).
+    shading_max_depth: path depth of the `shaded` pass (2 = direct light only).
+    spp_grad: samples per pixel of the backward pass of `shaded` (0: same as spp).
+    """
+
+    spp: int = 4
+    sppp: int = 1
+    shading_max_depth: int = 2
+    spp_grad: int = 0

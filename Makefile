@@ -2,12 +2,16 @@
 PY := .venv/bin/python
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup test demo bench clean
+.PHONY: setup test lint demo bench clean
 setup:
 	@bash scripts/setup.sh
 
-test: setup
+test: setup lint
 	$(PY) -m pytest -q tests
+
+lint: setup
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check .
 
 demo: setup
 	.venv/bin/drlab demo

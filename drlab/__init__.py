@@ -12,6 +12,7 @@ infrastructure `lab`, `cli`, generic `bench`es), `drlab.scenes` (scene builders)
 
 Names are imported on first use, so ``import drlab`` does not start Mitsuba.
 """
+
 from __future__ import annotations
 
 import importlib

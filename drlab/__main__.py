@@ -1,4 +1,5 @@
 """``python -m drlab`` is the ``drlab`` command."""
+
 import sys
 
 from drlab.framework.cli.main import main

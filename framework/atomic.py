@@ -1,6 +1,7 @@
 """Atomic file writes: a temporary file in the same folder, fsync'ed, then renamed into place,
 so a crash or a full disk never leaves a torn file under the final name. Every file drlab
 writes for a user (run outputs, renders, meshes, indexes' exports) goes through here."""
+
 from __future__ import annotations
 
 import os
@@ -16,7 +17,9 @@ def atomic_path(path) -> Iterator[Path]:
     the extension still work); on success it replaces `path`, on error it is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent
+    )
     os.close(fd)
     try:
         yield Path(tmp)

@@ -6,7 +6,7 @@ class DrlabInputError(ValueError):
 
 
 class MeshError(DrlabInputError):
-    """A mesh file that cannot be used (missing, unreadable, empty, NaN vertices, bad indices...)."""
+    """A mesh file that cannot be used (missing, unreadable, empty, NaN vertices, bad indices)."""
 
 
 class ConfigError(DrlabInputError):

@@ -12,6 +12,7 @@ that says how to create it. Monte Carlo noise: compare at low resolution with en
 tolerance on the mean absolute error (`atol`) and on the fraction of pixels off by more than
 `pixel_tol` (`max_bad_fraction`).
 """
+
 from __future__ import annotations
 
 import os
@@ -40,12 +41,22 @@ def compare_images(image, golden, pixel_tol: float = 0.1) -> GoldenResult:
     if a.shape != b.shape:
         raise AssertionError(f"image shape {a.shape} differs from golden shape {b.shape}")
     err = np.abs(a - b)
-    return GoldenResult(float(err.mean()), float((err.max(-1) > pixel_tol).mean()), float(err.max()))
+    return GoldenResult(
+        float(err.mean()), float((err.max(-1) > pixel_tol).mean()), float(err.max())
+    )
 
 
-def check_golden(name: str, image, golden_dir, atol: float = 0.01, pixel_tol: float = 0.1,
-                 max_bad_fraction: float = 0.02, update: Optional[bool] = None) -> GoldenResult:
-    """Compare `image` with `golden_dir/name.exr` (or write it when updating). Raises AssertionError."""
+def check_golden(
+    name: str,
+    image,
+    golden_dir,
+    atol: float = 0.01,
+    pixel_tol: float = 0.1,
+    max_bad_fraction: float = 0.02,
+    update: Optional[bool] = None,
+) -> GoldenResult:
+    """Compare `image` with `golden_dir/name.exr` (or write it when updating); AssertionError
+    when they differ."""
     golden_dir = Path(golden_dir)
     path = golden_dir / f"{name}.exr"
     update = bool(int(os.environ.get("DRLAB_UPDATE_GOLDENS", "0"))) if update is None else update
@@ -54,16 +65,22 @@ def check_golden(name: str, image, golden_dir, atol: float = 0.01, pixel_tol: fl
         a = a[..., None]
     if update:
         golden_dir.mkdir(parents=True, exist_ok=True)
-        write_exr(path, a, [f"C{i}" for i in range(a.shape[2])] if a.shape[2] not in (1, 3, 4) else None)
+        write_exr(
+            path, a, [f"C{i}" for i in range(a.shape[2])] if a.shape[2] not in (1, 3, 4) else None
+        )
         return GoldenResult(0.0, 0.0, 0.0)
     if not path.exists():
-        raise AssertionError(f"golden {path} does not exist: run pytest with --update-goldens to create it")
+        raise AssertionError(
+            f"golden {path} does not exist: run pytest with --update-goldens to create it"
+        )
     gold, _ = read_exr(path)
     res = compare_images(a, gold, pixel_tol)
     if res.mean_abs_error > atol or res.bad_fraction > max_bad_fraction:
         raise AssertionError(
-            f"{name}: mean |error| {res.mean_abs_error:.4f} (tolerance {atol}), {100 * res.bad_fraction:.1f}% "
-            f"of pixels off by > {pixel_tol} (tolerance {100 * max_bad_fraction:.1f}%) vs {path}")
+            f"{name}: mean |error| {res.mean_abs_error:.4f} (tolerance {atol}), "
+            f"{100 * res.bad_fraction:.1f}% "
+            f"of pixels off by > {pixel_tol} (tolerance {100 * max_bad_fraction:.1f}%) vs {path}"
+        )
     return res
 
 
@@ -78,8 +95,12 @@ class Golden:
 
 
 def pytest_addoption(parser):
-    parser.addoption("--update-goldens", action="store_true", default=False,
-                     help="rewrite drlab golden images instead of comparing against them")
+    parser.addoption(
+        "--update-goldens",
+        action="store_true",
+        default=False,
+        help="rewrite drlab golden images instead of comparing against them",
+    )
 
 
 try:
@@ -87,7 +108,9 @@ try:
 
     @pytest.fixture
     def golden(request) -> Golden:
-        update = request.config.getoption("--update-goldens") or bool(int(os.environ.get("DRLAB_UPDATE_GOLDENS", "0")))
+        update = request.config.getoption("--update-goldens") or bool(
+            int(os.environ.get("DRLAB_UPDATE_GOLDENS", "0"))
+        )
         return Golden(Path(request.fspath).parent / "goldens", update)
 except ImportError:  # pytest is a test-only dependency
     pass

@@ -9,6 +9,7 @@ Masks are per label: ``(L, H, W)`` or batched ``(B, L, H, W)``; values in [0, 1]
 * :func:`umi_map`       -- union-minus-intersection image (uint8 ``H x W x 3``).
 * :func:`write_umi_png` -- the UMI image with the IoU printed on it, as a PNG.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -16,8 +17,17 @@ from typing import Sequence
 import numpy as np
 import torch
 
-__all__ = ["FACE_SEGMENTS", "SEGMENT_COLOURS", "hard_iou", "mean_iou", "soft_iou_loss",
-           "umi_map", "write_umi_png"]
+from drlab.framework.lab.registry import register_loss
+
+__all__ = [
+    "FACE_SEGMENTS",
+    "SEGMENT_COLOURS",
+    "hard_iou",
+    "mean_iou",
+    "soft_iou_loss",
+    "umi_map",
+    "write_umi_png",
+]
 
 FACE_SEGMENTS = ("eyebrows", "eyes", "nose", "upper_lip", "lower_lip", "skin")
 
@@ -40,8 +50,13 @@ def _check(pred: torch.Tensor, target: torch.Tensor) -> None:
         raise ValueError(f"masks must be (L,H,W) or (B,L,H,W), got {tuple(pred.shape)}")
 
 
-def hard_iou(pred: torch.Tensor, target: torch.Tensor, threshold: float = 0.5,
-             per_image: bool = False, empty: float = 1.0) -> torch.Tensor:
+def hard_iou(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    threshold: float = 0.5,
+    per_image: bool = False,
+    empty: float = 1.0,
+) -> torch.Tensor:
     """Per-label IoU of ``pred > threshold`` vs ``target > threshold``.
 
     pred, target: (L,H,W) or (B,L,H,W). Returns (L,): intersection and union summed over the
@@ -66,8 +81,10 @@ def mean_iou(pred: torch.Tensor, target: torch.Tensor, threshold: float = 0.5) -
     return iou[valid].mean() if bool(valid.any()) else torch.tensor(1.0)
 
 
-def soft_iou_loss(pred: torch.Tensor, target: torch.Tensor, reduction: str = "mean",
-                  eps: float = 1e-6) -> torch.Tensor:
+@register_loss("soft_iou")
+def soft_iou_loss(
+    pred: torch.Tensor, target: torch.Tensor, reduction: str = "mean", eps: float = 1e-6
+) -> torch.Tensor:
     """Soft IoU loss ``1 - sum(x y) / (sum(x + y - x y) + eps)`` per label (NEO-3DF code).
 
     pred, target: (L,H,W) or (B,L,H,W) in [0,1]. Sums run over pixels (and over the batch
@@ -92,13 +109,19 @@ def soft_iou_loss(pred: torch.Tensor, target: torch.Tensor, reduction: str = "me
 
 
 def _colours(label_names: Sequence[str]) -> np.ndarray:
-    return np.array([SEGMENT_COLOURS.get(n, _FALLBACK[i % len(_FALLBACK)])
-                     for i, n in enumerate(label_names)], dtype=np.uint8)
+    return np.array(
+        [SEGMENT_COLOURS.get(n, _FALLBACK[i % len(_FALLBACK)]) for i, n in enumerate(label_names)],
+        dtype=np.uint8,
+    )
 
 
-def umi_map(pred: torch.Tensor, target: torch.Tensor,
-            label_names: Sequence[str] = FACE_SEGMENTS, threshold: float = 0.5,
-            background: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
+def umi_map(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    label_names: Sequence[str] = FACE_SEGMENTS,
+    threshold: float = 0.5,
+    background: tuple[int, int, int] = (0, 0, 0),
+) -> np.ndarray:
     """Union-minus-intersection image: (L,H,W) masks -> uint8 (H,W,3).
 
     A pixel in the union but not the intersection of a label's pred and target gets that
@@ -112,23 +135,29 @@ def umi_map(pred: torch.Tensor, target: torch.Tensor,
         raise ValueError(f"{len(label_names)} label names for {pred.shape[0]} labels")
     p = (pred > threshold).cpu().numpy()
     t = (target > threshold).cpu().numpy()
-    umi = p ^ t                                       # union minus intersection
+    umi = p ^ t  # union minus intersection
     cols = _colours(label_names)
     img = np.empty(p.shape[1:] + (3,), dtype=np.uint8)
     img[:] = np.asarray(background, dtype=np.uint8)
     order = sorted(range(len(label_names)), key=lambda k: label_names[k] != "skin")
-    for k in order:                                   # loop over labels, not pixels
+    for k in order:  # loop over labels, not pixels
         img[umi[k]] = cols[k]
     return img
 
 
-def write_umi_png(path, pred: torch.Tensor, target: torch.Tensor,
-                  label_names: Sequence[str] = FACE_SEGMENTS, threshold: float = 0.5,
-                  scale: int = 1) -> float:
+def write_umi_png(
+    path,
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    label_names: Sequence[str] = FACE_SEGMENTS,
+    threshold: float = 0.5,
+    scale: int = 1,
+) -> float:
     """Write the UMI map as a PNG with "IoU = 0.xxx" (mean over labels present) printed at the
     bottom-left and one line per label at the top-left, like NEO-3DF Fig. 3. Returns the mean IoU.
     ``scale`` enlarges the image (nearest) before the text is drawn."""
     from PIL import Image, ImageDraw
+
     img = umi_map(pred, target, label_names, threshold)
     if scale > 1:
         img = np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)

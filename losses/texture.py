@@ -14,13 +14,16 @@ by the target's mean intensity so that they do not depend on the light's power, 
 filter channel is divided by the target's standard deviation of that channel (relative units:
 the Gram matrix of the target is then a correlation matrix).
 """
+
 from __future__ import annotations
 
 import math
 from typing import List
 
-import torch
 import kornia
+import torch
+
+from drlab.framework.lab.registry import register_loss
 
 
 def as_grey(img: torch.Tensor) -> torch.Tensor:
@@ -57,8 +60,10 @@ def filter_bank(img: torch.Tensor, n_scales: int = 4, n_orient: int = 4) -> List
     out = []
     for lvl in pyr[:n_scales]:
         sm = kornia.filters.gaussian_blur2d(lvl, (5, 5), (1.0, 1.0), border_type="reflect")
-        g = torch.nn.functional.conv2d(torch.nn.functional.pad(sm, (1, 1, 1, 1), mode="replicate"), bank)
-        gx, gy, gxx, gxy, gyy = (g[:, i:i + 1] for i in range(5))
+        g = torch.nn.functional.conv2d(
+            torch.nn.functional.pad(sm, (1, 1, 1, 1), mode="replicate"), bank
+        )
+        gx, gy, gxx, gxy, gyy = (g[:, i : i + 1] for i in range(5))
         o1 = c * gx + s * gy
         o2 = c * c * gxx + 2 * c * s * gxy + s * s * gyy
         out.append(torch.cat([sm, o1, o2], 1))
@@ -102,11 +107,22 @@ def texture_statistics(img, n_scales: int = 4, n_orient: int = 4) -> torch.Tenso
 class TextureTarget:
     """Cached statistics of a target image: `loss(pred)` == texture_loss(pred, target)."""
 
-    def __init__(self, target, kind: str = "both", n_scales: int = 4, n_orient: int = 4,
-                 gram_weight: float = 1.0):
+    def __init__(
+        self,
+        target,
+        kind: str = "both",
+        n_scales: int = 4,
+        n_orient: int = 4,
+        gram_weight: float = 1.0,
+    ):
         if kind not in ("meanvar", "gram", "both"):
             raise ValueError(f"texture loss kind {kind!r}: choose meanvar, gram or both")
-        self.kind, self.n_scales, self.n_orient, self.gram_weight = kind, n_scales, n_orient, gram_weight
+        self.kind, self.n_scales, self.n_orient, self.gram_weight = (
+            kind,
+            n_scales,
+            n_orient,
+            gram_weight,
+        )
         y = as_grey(target).detach()
         self.norm = y.mean().clamp_min(1e-8)
         self.mv, self.gr, self.sc = _stats(filter_bank(y / self.norm, n_scales, n_orient))
@@ -160,8 +176,10 @@ def _loss_raw(self, raws: List[tuple]) -> torch.Tensor:
 TextureTarget.loss_raw = _loss_raw
 
 
-def texture_loss(pred, target, kind: str = "both", n_scales: int = 4, n_orient: int = 4,
-                 gram_weight: float = 1.0) -> torch.Tensor:
+@register_loss("texture")
+def texture_loss(
+    pred, target, kind: str = "both", n_scales: int = 4, n_orient: int = 4, gram_weight: float = 1.0
+) -> torch.Tensor:
     """Texture loss between two images (scalar, >= 0; 0 for identical images).
 
     kind: "meanvar" (mean, std and mean absolute response per channel and scale), "gram"
@@ -171,6 +189,7 @@ def texture_loss(pred, target, kind: str = "both", n_scales: int = 4, n_orient: 
     return TextureTarget(target, kind, n_scales, n_orient, gram_weight).loss(pred)
 
 
+@register_loss("shading_mse")
 def shading_mse(pred, target) -> torch.Tensor:
     """Mean squared error of two images divided by the target's mean intensity squared."""
     x, y = torch.as_tensor(pred, dtype=torch.float32), torch.as_tensor(target, dtype=torch.float32)

@@ -1,13 +1,11 @@
 """The face-segments scene (NEO-3DF's 3D-to-2D alignment): one camera, per-segment coverage.
 
-    from drlab.scenes.face_segments import FaceSegments, PartBlend, load_target
+    from drlab.scenes.face_segments import FaceSegments, load_target
     scene = FaceSegments()                            # builtin face, 224 px frontal camera
-    seg = scene.render(vertices, seed=step)           # (L, H, W) coverage, label order = scene.label_names
-    blend = PartBlend(scene.face_model)               # part vertices as ARAP handles
-    V = blend.deform(rest, offsets)                   # offsets (5, 2): (y, z) per part
+    seg = scene.render(vertices, seed=step)           # (L, H, W) coverage, scene.label_names order
     target = load_target("labels.png", "camera.json") # external target: label PNG + camera JSON
 
-Rendering goes through `drlab.framework.render.mesh_renderer.MeshRenderer`'s `segments` pass: one coverage channel
+Rendering goes through `drlab.MeshRenderer`'s `segments` pass: one coverage channel
 per vertex label (skin, eyebrows, eyes, nose, upper_lip, lower_lip for the builtin face),
 occlusion-correct, with projective boundary gradients at silhouettes and at segment borders.
 Coordinates are the face model's normalised frame (y up, the face looks toward +z).
@@ -28,6 +26,7 @@ External targets (`load_target`):
 Every problem raises `DrlabInputError` naming the file and what is wrong.
 `save_target` writes the same two files (used by `drlab run neo3df` for every case).
 """
+
 from __future__ import annotations
 
 import json
@@ -39,26 +38,32 @@ from typing import Mapping, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from drlab.framework.render.cameras import Camera, look_at
 from drlab.framework.errors import DrlabInputError
+from drlab.framework.lab.registry import register_scene
+from drlab.framework.render.cameras import Camera, look_at
 
-__all__ = ["PARTS", "AXES", "offset_names", "default_camera", "FaceSegments", "PartBlend",
-           "gaussian_blur", "masks_to_label_map", "label_map_to_masks", "Target", "load_target",
-           "save_target", "parser_like"]
+__all__ = [
+    "default_camera",
+    "FaceSegments",
+    "gaussian_blur",
+    "masks_to_label_map",
+    "label_map_to_masks",
+    "Target",
+    "load_target",
+    "save_target",
+    "parser_like",
+]
 
-#: the five parts that get (y, z) offsets, in the order of the 10-number offset vector
-PARTS = ("eyebrows", "eyes", "nose", "upper_lip", "lower_lip")
-AXES = ("y", "z")
 
-
-def offset_names(parts: Sequence[str] = PARTS) -> list[str]:
-    """Names of the 10 offsets in vector order: eyebrows/y, eyebrows/z, eyes/y, ..."""
-    return [f"{p}/{a}" for p in parts for a in AXES]
-
-
-def default_camera(res: int = 224, distance: float = 3.0, fov_deg: float = 22.0,
-                   target: Sequence[float] = (0.0, 0.0, 0.0), elevation_deg: float = 0.0,
-                   azimuth_deg: float = 0.0, name: str = "front") -> Camera:
+def default_camera(
+    res: int = 224,
+    distance: float = 3.0,
+    fov_deg: float = 22.0,
+    target: Sequence[float] = (0.0, 0.0, 0.0),
+    elevation_deg: float = 0.0,
+    azimuth_deg: float = 0.0,
+    name: str = "front",
+) -> Camera:
     """Frontal camera at `distance` from `target` (normalised face frame), square `res` px.
 
     elevation_deg > 0 looks from above, azimuth_deg > 0 from the subject's left (+x)."""
@@ -70,10 +75,13 @@ def default_camera(res: int = 224, distance: float = 3.0, fov_deg: float = 22.0,
         raise DrlabInputError(f"face_segments: distance {distance}: must be > 0")
     e, a = math.radians(elevation_deg), math.radians(azimuth_deg)
     t = np.asarray(target, dtype=np.float64)
-    origin = t + distance * np.array([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)])
+    origin = t + distance * np.array(
+        [math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)]
+    )
     return Camera(name, look_at(origin, t), float(fov_deg), int(res), int(res))
 
 
+@register_scene("face_segments")
 class FaceSegments:
     """Differentiable per-segment coverage of a labelled face mesh through one camera.
 
@@ -84,12 +92,20 @@ class FaceSegments:
         spp: primal samples per pixel; sppp: projective (boundary-gradient) samples per pixel.
     """
 
-    def __init__(self, face_model=None, camera: Optional[Camera] = None, res: int = 224,
-                 spp: int = 4, sppp: int = 1):
+    def __init__(
+        self,
+        face_model=None,
+        camera: Optional[Camera] = None,
+        res: int = 224,
+        spp: int = 4,
+        sppp: int = 1,
+    ):
         from drlab.framework.render.mesh_renderer import MeshRenderer
         from drlab.framework.render.settings import RenderSettings
+
         if face_model is None:
             from drlab.framework.faces.builtin import builtin_face
+
             face_model = builtin_face()
         self.face_model = face_model
         self.camera = camera if camera is not None else default_camera(res)
@@ -97,9 +113,15 @@ class FaceSegments:
         self.faces = face_model.faces.detach().cpu().numpy()
         self.labels = face_model.labels.detach().cpu().numpy()
         self.settings = RenderSettings(spp=int(spp), sppp=int(sppp))
-        self.renderer = MeshRenderer(self.faces, int(face_model.n_vertices), [self.camera], ["segments"],
-                                     labels=self.labels, label_names=self.label_names,
-                                     settings=self.settings)
+        self.renderer = MeshRenderer(
+            self.faces,
+            int(face_model.n_vertices),
+            [self.camera],
+            ["segments"],
+            labels=self.labels,
+            label_names=self.label_names,
+            settings=self.settings,
+        )
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -110,69 +132,6 @@ class FaceSegments:
         `vertices` (N, 3) through the segment boundaries."""
         seg = self.renderer.render(vertices, seed=int(seed))[0]["segments"]
         return seg.permute(2, 0, 1)
-
-
-# ----------------------------------------------------------------------------------- ARAP blend
-class PartBlend:
-    """NEO-3DF's blending module: every vertex of the five parts is an ARAP handle moved by
-    its part's (y, z) offset; the skin around them is solved by `framework.arap.arap_deform`.
-
-    anchor_radius > 0 also pins skin vertices farther than that (normalised units) from every
-    part vertex at their rest position, so the edit stays local (with no anchors, moving all
-    parts up by d moves the whole head up by d: a rigid motion costs no ARAP energy). The handle
-    set is fixed (computed on the template), so one factorisation serves every identity and
-    every step (combinatorial Laplacian) or every step of one identity (cotangent)."""
-
-    def __init__(self, face_model, parts: Sequence[str] = PARTS, anchor_radius: float = 0.25,
-                 iters: int = 2, system: str = "neo3df"):
-        from drlab.framework.geometry.labels import face_labels
-        names = tuple(face_model.label_names)
-        missing = [p for p in parts if p not in names]
-        if missing:
-            raise DrlabInputError(f"face_segments: the face model has no label(s) {missing}; labels: {names}")
-        self.parts = tuple(parts)
-        self.iters, self.system = int(iters), system
-        self.faces = face_model.faces
-        n = int(face_model.n_vertices)
-        # a part's vertices: every vertex of the faces rendered as that part (geometry.labels.face_labels),
-        # so the part's image moves rigidly; a vertex shared by two parts (the mouth corners of
-        # the lips) moves by the mean of their offsets
-        fl = torch.from_numpy(face_labels(face_model.labels.numpy(), face_model.faces.numpy()))
-        member = torch.zeros(n, len(self.parts))
-        for k, p in enumerate(self.parts):
-            member[torch.unique(face_model.faces[fl == names.index(p)]), k] = 1.0
-        moving = torch.nonzero(member.sum(1) > 0).flatten()
-        self.weights = member[moving] / member[moving].sum(1, keepdim=True)     # (H_moving, P)
-        anchors = torch.zeros(0, dtype=torch.long)
-        if anchor_radius > 0:
-            T = face_model.template.double()
-            is_part = torch.zeros(n, dtype=torch.bool)
-            is_part[moving] = True
-            others = torch.nonzero(~is_part).flatten()
-            d = torch.cdist(T[others], T[moving]).min(dim=1).values
-            anchors = others[d > anchor_radius]
-        self.moving_idx = moving
-        self.anchor_idx = anchors
-        self.handle_idx = torch.cat([moving, anchors])
-        self.n_vertices = n
-
-    def handle_positions(self, rest: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-        """(H, 3) handle targets: part vertices + their part's (0, y, z) offset, anchors at rest."""
-        off = torch.as_tensor(offsets, dtype=rest.dtype).reshape(len(self.parts), 2)
-        d = torch.cat([torch.zeros_like(off[:, :1]), off], dim=1)
-        moved = rest[self.moving_idx] + self.weights.to(rest.dtype) @ d
-        return torch.cat([moved, rest[self.anchor_idx]], dim=0)
-
-    def deform(self, rest: torch.Tensor, offsets: torch.Tensor, laplacian: str = "combinatorial",
-               iters: Optional[int] = None) -> torch.Tensor:
-        """(N, 3) blended face: rest (N, 3) identity, offsets (5, 2) or (10,) (y, z per part).
-        Differentiable in offsets (and rest)."""
-        from drlab.framework.geometry.arap import arap_deform
-        if rest.shape != (self.n_vertices, 3):
-            raise DrlabInputError(f"face_segments: rest must be ({self.n_vertices}, 3), got {tuple(rest.shape)}")
-        return arap_deform(rest, self.faces, self.handle_idx, self.handle_positions(rest, offsets),
-                           iters=self.iters if iters is None else int(iters),
-                           laplacian=laplacian, system=self.system)
 
 
 # ----------------------------------------------------------------------------------- 2D helpers
@@ -187,8 +146,12 @@ def gaussian_blur(masks: torch.Tensor, sigma: float) -> torch.Tensor:
     k = torch.exp(-0.5 * (t / sigma) ** 2)
     k = k / k.sum()
     L = x.shape[0]
-    y = torch.nn.functional.conv2d(x[None], k.view(1, 1, 1, -1).expand(L, 1, 1, -1), padding=(0, r), groups=L)
-    y = torch.nn.functional.conv2d(y, k.view(1, 1, -1, 1).expand(L, 1, -1, 1), padding=(r, 0), groups=L)
+    y = torch.nn.functional.conv2d(
+        x[None], k.view(1, 1, 1, -1).expand(L, 1, 1, -1), padding=(0, r), groups=L
+    )
+    y = torch.nn.functional.conv2d(
+        y, k.view(1, 1, -1, 1).expand(L, 1, -1, 1), padding=(r, 0), groups=L
+    )
     y = y[0]
     return y[0] if masks.ndim == 2 else y
 
@@ -208,9 +171,14 @@ def label_map_to_masks(label_map, n_labels: int) -> torch.Tensor:
     return torch.stack([(lm == k + 1).float() for k in range(int(n_labels))])
 
 
-def parser_like(masks: torch.Tensor, blur_px: float = 0.0, noise: float = 0.0,
-                noise_scale_px: float = 3.0, generator: Optional[torch.Generator] = None,
-                hard: bool = False) -> torch.Tensor:
+def parser_like(
+    masks: torch.Tensor,
+    blur_px: float = 0.0,
+    noise: float = 0.0,
+    noise_scale_px: float = 3.0,
+    generator: Optional[torch.Generator] = None,
+    hard: bool = False,
+) -> torch.Tensor:
     """Degrade clean coverage (L, H, W) the way a face parser's output differs from the truth.
 
     blur_px: Gaussian blur (soft probabilities with smooth borders). noise: amplitude of a
@@ -253,11 +221,15 @@ def _read_json(path: Path) -> object:
 
 def _pick_view(doc: object, path: Path, view: Union[str, int, None]) -> dict:
     if not isinstance(doc, dict):
-        raise DrlabInputError(f"{path}: expected a JSON object (a drlab render manifest or one view)")
+        raise DrlabInputError(
+            f"{path}: expected a JSON object (a drlab render manifest or one view)"
+        )
     if "views" not in doc:
         if "to_world" in doc:
             return doc
-        raise DrlabInputError(f"{path}: no 'views' list and no 'to_world' (not a drlab render manifest)")
+        raise DrlabInputError(
+            f"{path}: no 'views' list and no 'to_world' (not a drlab render manifest)"
+        )
     views = doc["views"]
     if not isinstance(views, list) or not views or not all(isinstance(v, dict) for v in views):
         raise DrlabInputError(f"{path}: 'views' must be a non-empty list of camera objects")
@@ -267,7 +239,9 @@ def _pick_view(doc: object, path: Path, view: Union[str, int, None]) -> dict:
             return views[0]
         if "front" in names:
             return views[names.index("front")]
-        raise DrlabInputError(f"{path}: {len(views)} views ({', '.join(names)}); pick one with view=NAME")
+        raise DrlabInputError(
+            f"{path}: {len(views)} views ({', '.join(names)}); pick one with view=NAME"
+        )
     if isinstance(view, int) or (isinstance(view, str) and view.isdigit() and view not in names):
         i = int(view)
         if not 0 <= i < len(views):
@@ -280,6 +254,7 @@ def _pick_view(doc: object, path: Path, view: Union[str, int, None]) -> dict:
 
 def _read_label_png(path: Path) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
+
     if not path.is_file():
         raise DrlabInputError(f"{path}: label PNG not found")
     try:
@@ -289,14 +264,18 @@ def _read_label_png(path: Path) -> np.ndarray:
             a = np.asarray(im)
     except (UnidentifiedImageError, OSError, ValueError) as exc:
         raise DrlabInputError(f"{path}: cannot read the label PNG ({exc})") from None
-    if mode == "P":          # palette image: the indices are the labels
+    if mode == "P":  # palette image: the indices are the labels
         pass
     elif a.ndim == 3:
         if a.shape[2] == 4:
             a = a[..., :3]
-        if a.shape[2] >= 3 and not ((a[..., 0] == a[..., 1]).all() and (a[..., 1] == a[..., 2]).all()):
-            raise DrlabInputError(f"{path}: the label PNG must have one integer per pixel (a single "
-                                  f"channel); this one is colour ({mode})")
+        if a.shape[2] >= 3 and not (
+            (a[..., 0] == a[..., 1]).all() and (a[..., 1] == a[..., 2]).all()
+        ):
+            raise DrlabInputError(
+                f"{path}: the label PNG must have one integer per pixel (a single "
+                f"channel); this one is colour ({mode})"
+            )
         a = a[..., 0]
     elif mode not in ("L", "I", "I;16", "I;16B", "I;16L", "1"):
         raise DrlabInputError(f"{path}: unsupported PNG mode {mode} for a label map")
@@ -305,9 +284,13 @@ def _read_label_png(path: Path) -> np.ndarray:
     return a.astype(np.int64)
 
 
-def load_target(label_png, camera_json, label_names: Optional[Sequence[str]] = None,
-                view: Union[str, int, None] = None,
-                label_values: Optional[Mapping[str, int]] = None) -> Target:
+def load_target(
+    label_png,
+    camera_json,
+    label_names: Optional[Sequence[str]] = None,
+    view: Union[str, int, None] = None,
+    label_values: Optional[Mapping[str, int]] = None,
+) -> Target:
     """Read an external target: label PNG + camera JSON (manifest format; see module docstring).
 
     label_names: the labels wanted, in the order of the returned masks (default: the builtin
@@ -322,10 +305,18 @@ def load_target(label_png, camera_json, label_names: Optional[Sequence[str]] = N
         cam = Camera.from_dict(vd)
     except (ValueError, TypeError) as exc:
         raise DrlabInputError(f"{cj}: bad camera: {exc}") from None
-    if cam.width < 1 or cam.height < 1 or not 0 < cam.fov_deg < 180 or cam.fov_axis not in ("x", "y"):
-        raise DrlabInputError(f"{cj}: bad camera: need width, height >= 1, 0 < fov_deg < 180, fov_axis x|y")
+    if (
+        cam.width < 1
+        or cam.height < 1
+        or not 0 < cam.fov_deg < 180
+        or cam.fov_axis not in ("x", "y")
+    ):
+        raise DrlabInputError(
+            f"{cj}: bad camera: need width, height >= 1, 0 < fov_deg < 180, fov_axis x|y"
+        )
     if label_names is None:
         from drlab.framework.faces.model import LABEL_NAMES
+
         label_names = LABEL_NAMES
     label_names = tuple(label_names)
     if label_values is None and isinstance(doc, dict) and isinstance(doc.get("label_values"), dict):
@@ -346,17 +337,23 @@ def load_target(label_png, camera_json, label_names: Optional[Sequence[str]] = N
         raise DrlabInputError(f"{cj}: label values must be >= 1 (0 is the background)")
     missing = [n for n in label_names if n not in label_values]
     if missing:
-        raise DrlabInputError(f"{cj}: no label value for {', '.join(missing)} "
-                              f"(defined: {', '.join(label_values) or 'none'})")
+        raise DrlabInputError(
+            f"{cj}: no label value for {', '.join(missing)} "
+            f"(defined: {', '.join(label_values) or 'none'})"
+        )
     lm = _read_label_png(png)
     if lm.shape != (cam.height, cam.width):
-        raise DrlabInputError(f"{png}: size {lm.shape[1]}x{lm.shape[0]} does not match the camera "
-                              f"{cam.width}x{cam.height} of {cj}")
+        raise DrlabInputError(
+            f"{png}: size {lm.shape[1]}x{lm.shape[0]} does not match the camera "
+            f"{cam.width}x{cam.height} of {cj}"
+        )
     known = set(label_values.values()) | {0}
     bad = sorted(set(np.unique(lm).tolist()) - known)
     if bad:
-        raise DrlabInputError(f"{png}: pixel value(s) {bad[:8]} are no label (background 0, labels "
-                              f"{sorted(label_values.values())})")
+        raise DrlabInputError(
+            f"{png}: pixel value(s) {bad[:8]} are no label (background 0, labels "
+            f"{sorted(label_values.values())})"
+        )
     masks = torch.stack([torch.from_numpy(lm == label_values[n]).float() for n in label_names])
     remapped = np.zeros_like(lm)
     for k, n in enumerate(label_names):
@@ -364,11 +361,13 @@ def load_target(label_png, camera_json, label_names: Optional[Sequence[str]] = N
     return Target(masks=masks, camera=cam, label_names=label_names, label_map=remapped)
 
 
-def save_target(label_png, camera_json, masks: torch.Tensor, camera: Camera,
-                label_names: Sequence[str]) -> None:
+def save_target(
+    label_png, camera_json, masks: torch.Tensor, camera: Camera, label_names: Sequence[str]
+) -> None:
     """Write (L, H, W) masks as a label PNG (0 background, k + 1 = label k; 8 bit) and the camera
     as a one-view manifest, readable by `load_target`."""
     from PIL import Image
+
     lm = masks_to_label_map(masks)
     if lm.max() > 255:
         raise DrlabInputError("save_target: more than 255 labels")

@@ -10,6 +10,7 @@ The rig comes from `framework.cameras.hierarchical_rig`; a scene keeps one `Mesh
 (scenes load once, cameras are re-posed in place), so several meshes (M_T, M_I, D_T(z), ...)
 can be rendered through the same jittered rig in one step by calling `render` repeatedly.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -18,11 +19,13 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 import torch
 
-from drlab.framework.render.mesh_renderer import MeshRenderer
-
-from drlab.framework.render.settings import RenderSettings
+from drlab.framework.lab.registry import register_scene
 from drlab.framework.render.cameras import Camera
+from drlab.framework.render.mesh_renderer import MeshRenderer
 from drlab.framework.render.rigs import HierarchicalRigConfig, hierarchical_rig
+from drlab.framework.render.settings import RenderSettings
+
+
 @dataclass
 class HierarchicalFaceConfig:
     res_part: int = 64
@@ -35,18 +38,35 @@ class HierarchicalFaceConfig:
     seed: int = 0
 
 
+@register_scene("hierarchical_face")
 class HierarchicalFaceScene:
-    def __init__(self, faces, n_vertices: int, pivots: Optional[Mapping] = None,
-                 cfg: Optional[HierarchicalFaceConfig] = None):
+    def __init__(
+        self,
+        faces,
+        n_vertices: int,
+        pivots: Optional[Mapping] = None,
+        cfg: Optional[HierarchicalFaceConfig] = None,
+    ):
         self.cfg = cfg = cfg or HierarchicalFaceConfig()
-        self.pivots = None if pivots is None else {k: np.asarray(torch.as_tensor(v).detach().cpu(), np.float64)
-                                                    for k, v in pivots.items()}
+        self.pivots = (
+            None
+            if pivots is None
+            else {
+                k: np.asarray(torch.as_tensor(v).detach().cpu(), np.float64)
+                for k, v in pivots.items()
+            }
+        )
         self.rig_cfg = HierarchicalRigConfig(cfg.res_part, cfg.res_closeup, cfg.res_full)
         self.cameras = hierarchical_rig(self.pivots, self.rig_cfg)
         passes = ["normals", "mask"] + (["depth"] if cfg.depth else [])
         f = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
-        self.renderer = MeshRenderer(f, int(n_vertices), self.cameras, passes=passes,
-                                     settings=RenderSettings(spp=cfg.spp, sppp=cfg.sppp))
+        self.renderer = MeshRenderer(
+            f,
+            int(n_vertices),
+            self.cameras,
+            passes=passes,
+            settings=RenderSettings(spp=cfg.spp, sppp=cfg.sppp),
+        )
         self._rng = np.random.default_rng(cfg.seed)
 
     @property
@@ -60,7 +80,10 @@ class HierarchicalFaceScene:
         rng = np.random.default_rng((self.cfg.seed, int(step))) if step is not None else self._rng
         return hierarchical_rig(self.pivots, self.rig_cfg, rng=rng)
 
-    def render(self, vertices: torch.Tensor, seed: int = 0,
-               cameras: Optional[Sequence[Camera]] = None) -> list[dict]:
+    def render(
+        self, vertices: torch.Tensor, seed: int = 0, cameras: Optional[Sequence[Camera]] = None
+    ) -> list[dict]:
         """10 views of {normals (H,W,3), mask (H,W,1)[, depth (H,W,1)]}; differentiable."""
-        return self.renderer.render(vertices, seed=int(seed), cameras=cameras if cameras is not None else self.cameras)
+        return self.renderer.render(
+            vertices, seed=int(seed), cameras=cameras if cameras is not None else self.cameras
+        )

@@ -7,8 +7,9 @@ Coordinates: the patch lies in the z = 0 plane centred at the origin, +z towards
 
     rig = LightRig()                       # defaults below
     imgs = rig.render(light_pos=[0.3, 0.4, 2.0])   # list of (H, W, 3) float32 linear images
-    rig.cameras, rig.spheres               # in the format framework.lightcal expects
+    rig.cameras, rig.spheres               # Cameras and sphere dicts (runs.wrinkles.lightcal)
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -16,32 +17,21 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from drlab.framework.lab.registry import register_scene
 from drlab.framework.render.backend import init
-from drlab.framework.errors import DrlabInputError
+from drlab.framework.render.cameras import Camera, look_at
+from drlab.framework.render.mitsuba_objects import BLACK, area_emitter, rgb, sensors
 
 
-def look_at(origin, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """4x4 camera-to-world matrix in Mitsuba's look_at convention (camera looks along +z,
-    camera +x is image-left, camera +y image-up)."""
-    o, t, u = (np.asarray(v, dtype=np.float64) for v in (origin, target, up))
-    d = t - o
-    d /= np.linalg.norm(d)
-    left = np.cross(u, d)
-    n = np.linalg.norm(left)
-    if n < 1e-9:
-        raise DrlabInputError(f"look_at: up {tuple(u)} is parallel to the view direction")
-    left /= n
-    new_up = np.cross(d, left)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = left, new_up, d, o
-    return m
-
-
+@register_scene("light_rig")
 @dataclass
 class LightRig:
-    spheres: list = field(default_factory=lambda: [
-        {"center": [-0.6, 0.0, 0.2], "radius": 0.2},
-        {"center": [0.6, 0.0, 0.2], "radius": 0.2}])
+    spheres: list = field(
+        default_factory=lambda: [
+            {"center": [-0.6, 0.0, 0.2], "radius": 0.2},
+            {"center": [0.6, 0.0, 0.2], "radius": 0.2},
+        ]
+    )
     camera_origins: list = field(default_factory=lambda: [[-0.7, -2.6, 2.0], [0.7, -2.6, 2.0]])
     camera_target: Sequence[float] = (0.0, 0.0, 0.2)
     fov_deg: float = 30.0
@@ -56,42 +46,59 @@ class LightRig:
     def __post_init__(self):
         init()
         import mitsuba as mi
+
         self._mi = mi
-        self.cameras = [{"to_world": look_at(o, self.camera_target, (0, 0, 1)),
-                         "fov_deg": float(self.fov_deg), "width": int(self.width),
-                         "height": int(self.height)} for o in self.camera_origins]
+        # z is up in the patch frame
+        self.cameras = [
+            Camera(
+                f"witness{k}",
+                look_at(o, self.camera_target, up=(0, 0, 1)),
+                float(self.fov_deg),
+                int(self.width),
+                int(self.height),
+            )
+            for k, o in enumerate(self.camera_origins)
+        ]
         self._scene = None
 
     def scene_dict(self, light_pos) -> dict:
         mi = self._mi
-        d = {"type": "scene", "integrator": {"type": "path", "max_depth": 2}}
-        for k, cam in enumerate(self.cameras):
-            d[f"cam{k}"] = {
-                "type": "perspective", "fov": cam["fov_deg"], "fov_axis": "x",
-                "to_world": mi.ScalarTransform4f(cam["to_world"].tolist()),
-                "film": {"type": "hdrfilm", "width": cam["width"], "height": cam["height"],
-                         "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-                "sampler": {"type": "independent", "sample_count": self.spp}}
+        d = {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": 2},
+            **sensors(self.cameras, self.spp),
+        }
         for k, s in enumerate(self.spheres):
-            d[f"mirror{k}"] = {"type": "sphere", "center": list(map(float, s["center"])),
-                               "radius": float(s["radius"]),
-                               "bsdf": {"type": "conductor", "material": "none"}}
-        d["light"] = {"type": "sphere", "center": [0.0, 0.0, 0.0], "radius": 1.0,
-                      "to_world": self._light_transform(light_pos),
-                      "emitter": {"type": "area",
-                                  "radiance": {"type": "rgb", "value": [self.emitter_radiance] * 3}},
-                      "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0] * 3}}}
+            d[f"mirror{k}"] = {
+                "type": "sphere",
+                "center": list(map(float, s["center"])),
+                "radius": float(s["radius"]),
+                "bsdf": {"type": "conductor", "material": "none"},
+            }
+        d["light"] = {
+            "type": "sphere",
+            "center": [0.0, 0.0, 0.0],
+            "radius": 1.0,
+            "to_world": self._light_transform(light_pos),
+            "emitter": area_emitter(self.emitter_radiance),
+            "bsdf": BLACK,
+        }
         if self.with_patch:
-            d["patch"] = {"type": "rectangle",
-                          "to_world": mi.ScalarTransform4f().scale([self.patch_size / 2, self.patch_size / 2, 1.0]),
-                          "bsdf": {"type": "diffuse",
-                                   "reflectance": {"type": "rgb", "value": [0.45, 0.3, 0.25]}}}
+            d["patch"] = {
+                "type": "rectangle",
+                "to_world": mi.ScalarTransform4f().scale(
+                    [self.patch_size / 2, self.patch_size / 2, 1.0]
+                ),
+                "bsdf": {"type": "diffuse", "reflectance": rgb([0.45, 0.3, 0.25])},
+            }
         return d
 
     def _light_transform(self, p):
         mi = self._mi
         p = [float(v) for v in np.asarray(p, dtype=np.float64).reshape(3)]
-        return mi.ScalarTransform4f().translate(p) @ mi.ScalarTransform4f().scale(self.emitter_radius)
+        return mi.ScalarTransform4f().translate(p) @ mi.ScalarTransform4f().scale(
+            self.emitter_radius
+        )
 
     def render(self, light_pos, spp: Optional[int] = None, seed: int = 0) -> list:
         """Linear RGB images (one per witness camera) with the emitter centred at `light_pos`.
@@ -104,5 +111,9 @@ class LightRig:
             self._params["light.to_world"] = mi.Transform4f(self._light_transform(light_pos).matrix)
             self._params.update()
         spp = spp or self.spp
-        return [np.array(mi.render(self._scene, sensor=k, spp=spp, seed=seed + 7919 * k),
-                         dtype=np.float32) for k in range(len(self.cameras))]
+        return [
+            np.array(
+                mi.render(self._scene, sensor=k, spp=spp, seed=seed + 7919 * k), dtype=np.float32
+            )
+            for k in range(len(self.cameras))
+        ]

@@ -12,13 +12,14 @@ Two modes (`mode=`):
   normals recomputed by Mitsuba).
 
 Sensor 0 is an orthographic camera looking straight down that frames the patch exactly, so
-pixel (r, c) sees the texel (r, c) (`pixel_points()` gives the world points). Extra perspective
-cameras can be added (`cameras=[{"to_world", "fov_deg", "width", "height"}]`).
+pixel (r, c) sees the texel (r, c) (`pixel_points()` gives the world points). Extra cameras
+(`framework.render.cameras.Camera`s) can be added with `cameras=[...]`.
 
 Renders are linear radiance (H, W, 3) torch tensors, differentiable w.r.t. the height map and the
-light intensity (through drlab.framework.render.diff_scene.DiffScene / dr.wrap). The light position is moved in
+light intensity (through `drlab.DiffScene` / dr.wrap). The light position is moved in
 place without recompilation. Skin albedo is given in sRGB and decoded with colour-science.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Sequence
@@ -26,23 +27,37 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from drlab.framework.render.backend import init
 from drlab.framework.errors import DrlabInputError
+from drlab.framework.imaging.srgb import srgb_to_linear
+from drlab.framework.lab.registry import register_scene
+from drlab.framework.render.backend import init
+from drlab.framework.render.cameras import Camera, look_at
+from drlab.framework.render.mitsuba_objects import (
+    bitmap_dict,
+    mesh_object,
+    point_light_dict,
+    rgb,
+    sensors,
+)
 
 MODES = ("bump", "geometry")
 INTEGRATOR = "direct"
 
 
-def srgb_to_linear(rgb) -> np.ndarray:
-    """sRGB-encoded colour in [0, 1] -> linear RGB (colour-science's sRGB decoding CCTF)."""
-    import warnings
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import colour
+def albedo_to_linear(rgb) -> np.ndarray:
+    """An sRGB-encoded albedo (3 values in [0, 1]) -> linear RGB (`imaging.srgb`)."""
     a = np.asarray(rgb, dtype=np.float64)
-    if a.shape[-1:] != (3,) or np.any(a < 0) or np.any(a > 1):
+    if a.shape != (3,) or np.any(a < 0) or np.any(a > 1):
         raise DrlabInputError(f"albedo_srgb must be 3 values in [0, 1], got {rgb!r}")
-    return np.asarray(colour.cctf_decoding(a, function="sRGB"), dtype=np.float64)
+    return srgb_to_linear(a)
+
+
+def patch_camera(size: int, side: float) -> Camera:
+    """The orthographic camera on +z looking straight down that frames the patch exactly
+    (pixel (r, c) sees texel (r, c))."""
+    return Camera.orthographic(
+        "patch", look_at((0, 0, 5.0), (0, 0, 0), up=(0, 1, 0)), side / 2, side / 2, size, size
+    )
 
 
 def grid_mesh(n: int, side: float):
@@ -58,66 +73,65 @@ def grid_mesh(n: int, side: float):
     return v, f.astype(np.uint32)
 
 
+@register_scene("skin_patch")
 class SkinPatch:
     """Loaded once; `render(height, ...)` updates parameters in place."""
 
-    def __init__(self, size: int = 256, mode: str = "bump", side: float = 0.6,
-                 height_scale: float = 0.004, albedo_srgb: Sequence[float] = (0.80, 0.62, 0.55),
-                 light_pos: Sequence[float] = (0.3, 0.4, 2.0), intensity: float = 4.0,
-                 cameras: Optional[list] = None, spp: int = 4, wrap: str = "repeat"):
+    def __init__(
+        self,
+        size: int = 256,
+        mode: str = "bump",
+        side: float = 0.6,
+        height_scale: float = 0.004,
+        albedo_srgb: Sequence[float] = (0.80, 0.62, 0.55),
+        light_pos: Sequence[float] = (0.3, 0.4, 2.0),
+        intensity: float = 4.0,
+        cameras: Optional[Sequence[Camera]] = None,
+        spp: int = 4,
+        wrap: str = "repeat",
+    ):
         if mode not in MODES:
             raise DrlabInputError(f"skin patch mode {mode!r}: choose one of {', '.join(MODES)}")
         if int(size) != size or size < 4:
             raise DrlabInputError(f"skin patch size {size!r} must be an integer >= 4")
         init()
-        import mitsuba as mi
         import drjit as dr
+        import mitsuba as mi
+
         from drlab.framework.render.diff_scene import DiffScene
+
         self._mi, self._dr = mi, dr
         self.size, self.mode, self.side = int(size), mode, float(side)
         self.height_scale = float(height_scale)
-        self.albedo_linear = srgb_to_linear(albedo_srgb)
+        self.albedo_linear = albedo_to_linear(albedo_srgb)
         self.spp = int(spp)
         self.light_pos = np.asarray(light_pos, np.float64)
         self.intensity = float(intensity)
         n = self.size
         half = self.side / 2
         T = mi.ScalarTransform4f
-        sensors = {"cam0": {
-            "type": "orthographic",
-            "to_world": T().look_at(origin=[0, 0, 5.0], target=[0, 0, 0], up=[0, 1, 0]) @ T().scale([half, half, 1.0]),
-            "film": {"type": "hdrfilm", "width": n, "height": n, "rfilter": {"type": "box"},
-                     "pixel_format": "rgb"},
-            "sampler": {"type": "independent", "sample_count": self.spp}}}
-        for k, cam in enumerate(cameras or []):
-            sensors[f"cam{k + 1}"] = {
-                "type": "perspective", "fov": float(cam["fov_deg"]), "fov_axis": "x",
-                "to_world": T(np.asarray(cam["to_world"], np.float64).tolist()),
-                "film": {"type": "hdrfilm", "width": int(cam["width"]), "height": int(cam["height"]),
-                         "rfilter": {"type": "box"}, "pixel_format": "rgb"},
-                "sampler": {"type": "independent", "sample_count": self.spp}}
-        diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": self.albedo_linear.tolist()}}
-        light = {"type": "point", "position": self.light_pos.tolist(),
-                 "intensity": {"type": "rgb", "value": [self.intensity] * 3}}
+        self.camera = patch_camera(n, self.side)
+        cams = sensors([self.camera, *(cameras or [])], self.spp)
+        diffuse = {"type": "diffuse", "reflectance": rgb(self.albedo_linear)}
+        light = point_light_dict(self.light_pos, self.intensity)
         if mode == "bump":
-            patch = {"type": "rectangle", "to_world": T().scale([half, half, 1.0]),
-                     "bsdf": {"type": "bumpmap", "scale": self.height_scale, "bsdf": diffuse,
-                              "texture": {"type": "bitmap", "data": mi.TensorXf(np.zeros((n, n, 1), np.float32)),
-                                          "raw": True, "filter_type": "bilinear", "wrap_mode": wrap}}}
+            patch = {
+                "type": "rectangle",
+                "to_world": T().scale([half, half, 1.0]),
+                "bsdf": {
+                    "type": "bumpmap",
+                    "scale": self.height_scale,
+                    "bsdf": diffuse,
+                    "texture": bitmap_dict(np.zeros((n, n, 1), np.float32), wrap_mode=wrap),
+                },
+            }
             keys = {"bump": "patch.bsdf.nested_texture.data", "intensity": "light.intensity.value"}
         else:
             v, f = grid_mesh(n, self.side)
             self._v0 = torch.from_numpy(v)
-            props = mi.Properties()
-            props["bsdf"] = mi.load_dict(diffuse)
-            mesh = mi.Mesh("patch", len(v), len(f), props=props, has_vertex_normals=True)
-            p = mi.traverse(mesh)
-            p["vertex_positions"] = dr.ravel(mi.Point3f(np.ascontiguousarray(v.T)))
-            p["faces"] = dr.ravel(mi.Vector3u(np.ascontiguousarray(f.T)))
-            p.update()
-            patch = mesh
+            patch = mesh_object("patch", v, f, None, diffuse, None)
             keys = {"verts": "patch.vertex_positions", "intensity": "light.intensity.value"}
-        scene = {"type": "scene", "patch": patch, "light": light, **sensors}
+        scene = {"type": "scene", "patch": patch, "light": light, **cams}
         self.ds = DiffScene(scene, params=keys, integrator={"type": INTEGRATOR})
 
     # ------------------------------------------------------------------------------------
@@ -129,23 +143,34 @@ class SkinPatch:
         self.light_pos = p
         self.ds.set("light.position", self._mi.Point3f(*[float(x) for x in p]))
 
-    def render(self, height, light_pos=None, intensity=None, sensor: int = 0,
-               spp: Optional[int] = None, seed: int = 0) -> torch.Tensor:
+    def render(
+        self,
+        height,
+        light_pos=None,
+        intensity=None,
+        sensor: int = 0,
+        spp: Optional[int] = None,
+        seed: int = 0,
+    ) -> torch.Tensor:
         """Linear radiance (H, W, 3) of the patch with height map `height` (size x size, torch
         or numpy, image convention). Differentiable w.r.t. `height` and `intensity` (torch)."""
         h = torch.as_tensor(height, dtype=torch.float32)
         if h.shape != (self.size, self.size):
-            raise DrlabInputError(f"height map shape {tuple(h.shape)} != ({self.size}, {self.size})")
+            raise DrlabInputError(
+                f"height map shape {tuple(h.shape)} != ({self.size}, {self.size})"
+            )
         if light_pos is not None:
             self.set_light(light_pos)
-        inten = torch.as_tensor(self.intensity if intensity is None else intensity, dtype=torch.float32)
+        inten = torch.as_tensor(
+            self.intensity if intensity is None else intensity, dtype=torch.float32
+        )
         inten = inten.reshape(-1)
         if inten.numel() == 1:
             inten = inten.expand(3)
         if self.mode == "bump":
-            tex = torch.flip(h, [0])[..., None]   # bitmap row 0 is v = 0 (bottom)
+            tex = torch.flip(h, [0])[..., None]  # bitmap row 0 is v = 0 (bottom)
         else:
-            z = (h.reshape(-1) * self.height_scale)
+            z = h.reshape(-1) * self.height_scale
             tex = torch.cat([self._v0[:, :2], z[:, None]], 1)
         spp = self.spp if spp is None else int(spp)
         geo = "bump" if self.mode == "bump" else "verts"

@@ -30,7 +30,7 @@ fi
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 stamp=.venv/.drlab-installed
 want=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
-if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c "import framework, torch, mitsuba" 2>/dev/null; then
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c "import drlab.framework, torch, mitsuba" 2>/dev/null; then
   echo "setup: up to date"; exit 0
 fi
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null

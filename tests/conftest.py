@@ -1,4 +1,5 @@
 """Shared pytest set-up: drlab's golden-image plugin and the backend (initialised once)."""
+
 import os
 
 os.environ.setdefault("DRLAB_THREADS", "2")

@@ -1,13 +1,19 @@
 """framework.arap: finite differences, an independent dense reference (KKT of NEO-3DF Alg. 1-2
 and Sorkine-Alexa), libigl, rigid motions, factor caching."""
+
 import numpy as np
 import pytest
 import torch
 import trimesh
 
-from drlab.framework.geometry import arap
-from drlab.framework.geometry.arap import ArapSolver, arap_deform, factorization_count, polar_rotation
 from drlab.framework.errors import DrlabInputError
+from drlab.framework.geometry import arap
+from drlab.framework.geometry.arap import (
+    ArapSolver,
+    arap_deform,
+    factorization_count,
+    polar_rotation,
+)
 
 COMBOS = [(s, l) for s in ("neo3df", "sorkine") for l in ("combinatorial", "cotangent")]
 
@@ -47,8 +53,8 @@ def test_polar_rotation_matches_svd_and_gradcheck():
     assert torch.allclose(torch.linalg.det(R), torch.ones(300, dtype=torch.float64), atol=1e-12)
     Kg = K[:30].clone().requires_grad_()
     G = torch.randn(30, 3, 3, generator=g, dtype=torch.float64)
-    g1, = torch.autograd.grad((polar_rotation(Kg) * G).sum(), Kg)
-    g2, = torch.autograd.grad((_svd_rot(Kg) * G).sum(), Kg)
+    (g1,) = torch.autograd.grad((polar_rotation(Kg) * G).sum(), Kg)
+    (g2,) = torch.autograd.grad((_svd_rot(Kg) * G).sum(), Kg)
     assert torch.allclose(g1, g2, atol=1e-9)
     assert torch.autograd.gradcheck(polar_rotation, (K[:10].clone().requires_grad_(),))
 
@@ -60,7 +66,7 @@ def test_polar_rotation_repeated_singular_values_finite_gradient():
     Q = torch.linalg.qr(torch.randn(8, 3, 3, generator=g, dtype=torch.float64))[0]
     K = (Q @ torch.diag(torch.tensor([2.0, 2.0, 0.0], dtype=torch.float64))).requires_grad_()
     G = torch.randn(8, 3, 3, generator=g, dtype=torch.float64)
-    gK, = torch.autograd.grad((polar_rotation(K) * G).sum(), K)
+    (gK,) = torch.autograd.grad((polar_rotation(K) * G).sum(), K)
     assert torch.isfinite(gK).all()
     d = torch.randn(8, 3, 3, generator=g, dtype=torch.float64)
     eps = 1e-6
@@ -105,7 +111,7 @@ def test_rotations_are_not_detached(system):
         (s.deform(V, Hp, iters=2) * Wt).sum().backward()
         grads.append(Hp.grad)
     rel = (grads[0] - grads[1]).norm() / grads[0].norm()
-    assert rel > 1e-2       # the rotations carry a substantial part of the gradient
+    assert rel > 1e-2  # the rotations carry a substantial part of the gradient
 
 
 # ---------------------------------------------------------------- independent dense reference
@@ -141,12 +147,12 @@ def _dense_reference(V, F, hid, H, iters, lap, system):
         X[free] = np.linalg.solve(L[np.ix_(free, free)], D[free] - L[np.ix_(free, hid)] @ H)
         return X
 
-    X = solve(L @ V)          # iteration 0: rhs L^T L P (neo3df), L P (sorkine, init 'laplacian')
+    X = solve(L @ V)  # iteration 0: rhs L^T L P (neo3df), L P (sorkine, init 'laplacian')
     for _ in range(iters):
         Rs = []
         for i in range(n):
             js = nb[i]
-            if system == "neo3df":   # seed: Omega = L_ij e, K = Omega'^T Omega
+            if system == "neo3df":  # seed: Omega = L_ij e, K = Omega'^T Omega
                 B = (V[i] - V[js]) * (-W[i, js])[:, None]
                 Bp = (X[i] - X[js]) * (-W[i, js])[:, None]
                 K = Bp.T @ B
@@ -185,10 +191,11 @@ def test_converges_to_libigl_sorkine_cotangent_spokes():
         data.max_iter = iters
         igl.arap_precomputation(Vn, Fn, 3, b, data)
         Ui = igl.arap_solve(Hn, data, U0)
-        X = arap_deform(V, F, hid, H, iters=iters, laplacian="cotangent", system="sorkine",
-                        init="rest").numpy()
+        X = arap_deform(
+            V, F, hid, H, iters=iters, laplacian="cotangent", system="sorkine", init="rest"
+        ).numpy()
         assert np.abs(X - Ui).max() / diag < tol
-        assert np.abs(X - Vn).max() > 0.1     # it did deform
+        assert np.abs(X - Vn).max() > 0.1  # it did deform
 
 
 # ---------------------------------------------------------------- invariants
@@ -199,7 +206,7 @@ def test_handles_exact_and_rigid_motion(system, lap):
     t = torch.tensor([0.4, -0.2, 0.7], dtype=torch.float64)
     X = arap_deform(V, F, hid, V[hid] + t, iters=2, laplacian=lap, system=system)
     assert torch.equal(X[hid], V[hid] + t)
-    assert (X - (V + t)).abs().max() < 1e-10          # translation: exact at any iteration
+    assert (X - (V + t)).abs().max() < 1e-10  # translation: exact at any iteration
     R = torch.tensor(_rot([1, 2, 3], 0.5))
     Hr = V[hid] @ R.T + t
     X = arap_deform(V, F, hid, Hr, iters=60, laplacian=lap, system=system)
@@ -212,16 +219,16 @@ def test_factor_reuse_and_cache():
     V, F, hid, H = _mesh(sub=2)
     n0 = factorization_count()
     arap_deform(V, F, hid, H, iters=2, laplacian="combinatorial", system="neo3df")
-    assert factorization_count() == n0 + 1         # one factor for all 3 solves
+    assert factorization_count() == n0 + 1  # one factor for all 3 solves
     P = V.clone().requires_grad_()
     X = arap_deform(P, F, hid, H * 1.1, iters=2, laplacian="combinatorial", system="neo3df")
-    X.sum().backward()                            # backward reuses it too
+    X.sum().backward()  # backward reuses it too
     assert factorization_count() == n0 + 1
     arap_deform(V, F, hid, H, iters=2, laplacian="cotangent", system="sorkine")
     arap_deform(V, F, hid, H + 0.1, iters=3, laplacian="cotangent", system="sorkine")
     assert factorization_count() == n0 + 2
     # cotangent weights depend on the rest shape: a new rest shape needs a new factor
-    arap_deform(V * 1.01 + 0.01 * V ** 2, F, hid, H, laplacian="cotangent", system="sorkine")
+    arap_deform(V * 1.01 + 0.01 * V**2, F, hid, H, laplacian="cotangent", system="sorkine")
     assert factorization_count() == n0 + 3
     arap.clear_cache()
 

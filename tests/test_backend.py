@@ -1,4 +1,5 @@
 """Backend selection: libLLVM discovery, the DRLAB_VARIANT override, matched thread counts."""
+
 import os
 import subprocess
 import sys
@@ -26,12 +27,18 @@ def test_missing_libllvm_names_the_package(tmp_path, monkeypatch):
 
 
 def test_variant_override_and_threads():
-    code = ("from drlab.framework.render import backend; i = backend.init(); import torch, drjit as dr;"
-            "print(i.variant, i.threads, torch.get_num_threads(), dr.thread_count())")
+    code = (
+        "from drlab.framework.render import backend; i = backend.init(); import torch, drjit as dr;"
+        "print(i.variant, i.threads, torch.get_num_threads(), dr.thread_count())"
+    )
     env = {**os.environ, "DRLAB_VARIANT": "scalar_rgb", "DRLAB_THREADS": "1"}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["scalar_rgb", "1", "1", "1"]
     env = {**os.environ, "DRLAB_VARIANT": "no_such_variant"}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
     assert out.returncode != 0 and "no_such_variant" in out.stderr

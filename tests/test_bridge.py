@@ -1,5 +1,6 @@
 """The render bridge: passes against an independent ray caster (trimesh) and gradients against
 central finite differences; no kernel recompilation and bounded memory across steps."""
+
 import resource
 
 import numpy as np
@@ -7,10 +8,10 @@ import pytest
 import torch
 import trimesh
 
-from drlab.framework.render.mesh_renderer import MeshRenderer
-
-from drlab.framework.render.settings import PointLight, RenderSettings
 from drlab.framework.render.cameras import Camera, look_at
+from drlab.framework.render.mesh_renderer import MeshRenderer
+from drlab.framework.render.settings import PointLight, RenderSettings
+
 RES = 32
 
 
@@ -29,17 +30,21 @@ def two_spheres():
 
 
 def cams(res=RES):
-    return [Camera("front", look_at((0.1, 0.2, 2.5), (0, 0, 0)), 40.0, res, res),
-            Camera("side", look_at((2.2, 0.3, 1.0), (0, 0, 0)), 35.0, res + 8, res)]
+    return [
+        Camera("front", look_at((0.1, 0.2, 2.5), (0, 0, 0)), 40.0, res, res),
+        Camera("side", look_at((2.2, 0.3, 1.0), (0, 0, 0)), 35.0, res + 8, res),
+    ]
 
 
 def trimesh_cast(v, f, cam):
     """Independent reference: hit mask and ray distance at pixel centres (trimesh, no Mitsuba)."""
     mesh = trimesh.Trimesh(v, f, process=False)
-    ys, xs = np.mgrid[0:cam.height, 0:cam.width]
+    ys, xs = np.mgrid[0 : cam.height, 0 : cam.width]
     d = cam.ray_directions(xs.ravel() + 0.5, ys.ravel() + 0.5)
     o = np.repeat(cam.origin[None], len(d), 0)
-    locs, ray_idx, _ = trimesh.ray.ray_triangle.RayMeshIntersector(mesh).intersects_location(o, d, multiple_hits=False)
+    locs, ray_idx, _ = trimesh.ray.ray_triangle.RayMeshIntersector(mesh).intersects_location(
+        o, d, multiple_hits=False
+    )
     depth = np.zeros(len(d))
     depth[ray_idx] = np.linalg.norm(locs - o[ray_idx], axis=1)
     hit = np.zeros(len(d), bool)
@@ -63,7 +68,9 @@ def test_mask_and_depth_match_independent_ray_caster():
         interior = (mask > 0.999) & hit
         rel = np.abs(ours[interior] - depth[interior]) / depth[interior]
         assert np.median(rel) < 0.002 and np.mean(rel[rel < 0.05]) <= 0.01, (cam.name, np.mean(rel))
-        near_hit = torch.nn.functional.max_pool2d(torch.tensor(hit, dtype=torch.float32)[None, None], 3, 1, 1)[0, 0].numpy()
+        near_hit = torch.nn.functional.max_pool2d(
+            torch.tensor(hit, dtype=torch.float32)[None, None], 3, 1, 1
+        )[0, 0].numpy()
         assert (ours[near_hit == 0] == 0).all()  # background, away from the silhouette
         n = o["normals"].numpy()
         norms = np.linalg.norm(n[interior], axis=-1)
@@ -73,9 +80,11 @@ def test_mask_and_depth_match_independent_ray_caster():
 def test_normals_point_outward_on_sphere():
     v, f = sphere(4, 0.5)
     cam = cams()[0]
-    out = MeshRenderer(f, len(v), [cam], ["normals", "depth"], settings=RenderSettings(spp=4)).render(torch.tensor(v))[0]
+    out = MeshRenderer(
+        f, len(v), [cam], ["normals", "depth"], settings=RenderSettings(spp=4)
+    ).render(torch.tensor(v))[0]
     hit, depth = trimesh_cast(v, f, cam)
-    ys, xs = np.mgrid[0:cam.height, 0:cam.width]
+    ys, xs = np.mgrid[0 : cam.height, 0 : cam.width]
     d = cam.ray_directions(xs.ravel() + 0.5, ys.ravel() + 0.5).reshape(cam.height, cam.width, 3)
     p = cam.origin + d * depth[..., None]
     expected = p / np.linalg.norm(p, axis=-1, keepdims=True)
@@ -84,7 +93,9 @@ def test_normals_point_outward_on_sphere():
     assert np.median(cos) > 0.999 and cos.min() > 0.95
 
 
-def _directional_check(passes, make_loss, params, settings, res=RES, interior_only=False, seed=3, eps=None):
+def _directional_check(
+    passes, make_loss, params, settings, res=RES, interior_only=False, seed=3, eps=None
+):
     """AD vs central finite differences of loss(render(T(theta) v)) for a few scalar thetas.
 
     theta: translation x, translation y, uniform scale about the origin.
@@ -95,7 +106,10 @@ def _directional_check(passes, make_loss, params, settings, res=RES, interior_on
     v0 = torch.tensor(v, dtype=torch.float64)
 
     def deform(theta):
-        return (v0 * (1 + theta[2]) + torch.stack([theta[0], theta[1], torch.zeros((), dtype=theta.dtype)])).float()
+        return (
+            v0 * (1 + theta[2])
+            + torch.stack([theta[0], theta[1], torch.zeros((), dtype=theta.dtype)])
+        ).float()
 
     theta = torch.zeros(3, dtype=torch.float64, requires_grad=True)
     loss = make_loss(r.render(deform(theta), seed=seed))
@@ -120,7 +134,11 @@ def _weights(res, seed, channels=1):
     out = []
     for w in (res, res + 8):
         lo = torch.rand(1, channels, 4, 4, generator=g) * 2 - 0.7
-        out.append(torch.nn.functional.interpolate(lo, size=(res, w), mode="bilinear", align_corners=False)[0].permute(1, 2, 0))
+        out.append(
+            torch.nn.functional.interpolate(
+                lo, size=(res, w), mode="bilinear", align_corners=False
+            )[0].permute(1, 2, 0)
+        )
     return out
 
 
@@ -146,8 +164,13 @@ def test_segments_gradient_matches_finite_differences():
     for k in range(3):
         w = _weights(RES, 10 + k, channels=4)
         loss = lambda out: sum((wi * o["segments"]).sum() for wi, o in zip(w, out))
-        ad, fd = _directional_check(["segments"], loss, {"labels": labels, "label_names": list("abcd")},
-                                    RenderSettings(spp=256, sppp=64), seed=k)
+        ad, fd = _directional_check(
+            ["segments"],
+            loss,
+            {"labels": labels, "label_names": list("abcd")},
+            RenderSettings(spp=256, sppp=64),
+            seed=k,
+        )
         ads += list(ad)
         fds += list(fd)
     corr = np.corrcoef(ads, fds)[0, 1]
@@ -163,7 +186,9 @@ def _interior_weights(res, seed, channels):
         t = torch.tensor(hit, dtype=torch.float32)[None, None]
         inner = -torch.nn.functional.max_pool2d(-t, 7, 1, 3)[0, 0]  # eroded by 3 pixels
         dep = torch.tensor(depth, dtype=torch.float32)[None, None]
-        jump = torch.nn.functional.max_pool2d(dep, 7, 1, 3) + torch.nn.functional.max_pool2d(-dep, 7, 1, 3)
+        jump = torch.nn.functional.max_pool2d(dep, 7, 1, 3) + torch.nn.functional.max_pool2d(
+            -dep, 7, 1, 3
+        )
         inner = inner * (jump[0, 0] < 0.1)
         ws.append(w * inner[..., None])
     return ws
@@ -187,34 +212,65 @@ def test_shaded_gradients_match_finite_differences():
     loss = lambda out: sum((wi * o["shaded"]).sum() for wi, o in zip(w, out))
     params = {"lights": [PointLight((1.0, 2.0, 3.0), (12.0, 12.0, 12.0))]}
     ad, fd = _directional_check(["shaded"], loss, params, RenderSettings(spp=64), eps=2e-3)
-    assert np.corrcoef(ad, fd)[0, 1] > 0.95 and np.allclose(ad, fd, rtol=0.15, atol=0.05 * np.abs(fd).max()), (ad, fd)
+    assert np.corrcoef(ad, fd)[0, 1] > 0.95 and np.allclose(
+        ad, fd, rtol=0.15, atol=0.05 * np.abs(fd).max()
+    ), (ad, fd)
 
 
 def test_shaded_light_intensity_and_bump_gradients():
     """d(image)/d(intensity) is the image / intensity (linear); bump gradients match FD."""
     res = 24
     n = 16
-    g = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, n), np.linspace(-0.5, 0.5, n), indexing="xy"), -1).reshape(-1, 2)
+    g = np.stack(
+        np.meshgrid(np.linspace(-0.5, 0.5, n), np.linspace(-0.5, 0.5, n), indexing="xy"), -1
+    ).reshape(-1, 2)
     v = np.concatenate([g, np.zeros((len(g), 1))], 1).astype(np.float32)
     q = np.arange(n * n).reshape(n, n)
-    f = np.concatenate([np.stack([q[:-1, :-1], q[:-1, 1:], q[1:, :-1]], -1).reshape(-1, 3),
-                        np.stack([q[1:, :-1], q[:-1, 1:], q[1:, 1:]], -1).reshape(-1, 3)])  # normals +z
+    f = np.concatenate(
+        [
+            np.stack([q[:-1, :-1], q[:-1, 1:], q[1:, :-1]], -1).reshape(-1, 3),
+            np.stack([q[1:, :-1], q[:-1, 1:], q[1:, 1:]], -1).reshape(-1, 3),
+        ]
+    )  # normals +z
     uv = (g + 0.5).astype(np.float32)
     cam = Camera("top", look_at((0, 0, 1.5), (0, 0, 0)), 30.0, res, res)
-    r = MeshRenderer(f, len(v), [cam], ["shaded"], uvs=uv, bump_shape=(32, 32), bump_scale=1.0,
-                     lights=[PointLight((0.3, 0.2, 1.0), (2.0, 2.0, 2.0))], settings=RenderSettings(spp=16))
+    r = MeshRenderer(
+        f,
+        len(v),
+        [cam],
+        ["shaded"],
+        uvs=uv,
+        bump_shape=(32, 32),
+        bump_scale=1.0,
+        lights=[PointLight((0.3, 0.2, 1.0), (2.0, 2.0, 2.0))],
+        settings=RenderSettings(spp=16),
+    )
     vt = torch.tensor(v)
-    bump = (0.02 * torch.rand(32, 32, generator=torch.Generator().manual_seed(0))).requires_grad_(True)
+    bump = (0.02 * torch.rand(32, 32, generator=torch.Generator().manual_seed(0))).requires_grad_(
+        True
+    )
     inten = torch.tensor([2.0, 2.0, 2.0], requires_grad=True)
     w = torch.rand(res, res, 3, generator=torch.Generator().manual_seed(1))
     img = r.render(vt, bump=bump, light_intensity=[inten], seed=5)[0]["shaded"]
     (w * img).sum().backward()
     expected = float((w * img).sum().detach()) / 2.0
-    assert expected > 1.0  # the patch is lit and seen    assert abs(float(inten.grad.sum()) - expected) < 1e-3 * abs(expected)
+    assert expected > 1.0  # the patch is lit and seen
+    # radiance is linear in the intensity: d(loss)/d(each channel's intensity) = loss / 2
+    assert abs(float(inten.grad.sum()) - expected) < 1e-3 * abs(expected)
     direction = torch.randn(32, 32, generator=torch.Generator().manual_seed(2)) * 0.01
     with torch.no_grad():
-        lp = (w * r.render(vt, bump=bump + 1e-1 * direction, light_intensity=[inten], seed=5)[0]["shaded"]).sum()
-        lm = (w * r.render(vt, bump=bump - 1e-1 * direction, light_intensity=[inten], seed=5)[0]["shaded"]).sum()
+        lp = (
+            w
+            * r.render(vt, bump=bump + 1e-1 * direction, light_intensity=[inten], seed=5)[0][
+                "shaded"
+            ]
+        ).sum()
+        lm = (
+            w
+            * r.render(vt, bump=bump - 1e-1 * direction, light_intensity=[inten], seed=5)[0][
+                "shaded"
+            ]
+        ).sum()
     fd = float(lp - lm) / 0.2
     ad = float((bump.grad * direction).sum())
     assert abs(ad - fd) <= 0.1 * abs(fd) + 1e-6 and abs(fd) > 1e-4, (ad, fd)
@@ -222,15 +278,27 @@ def test_shaded_light_intensity_and_bump_gradients():
 
 def test_no_recompilation_after_first_iteration():
     import drjit as dr
+
     v, f = sphere(3)
     labels = (v[:, 0] > 0).astype(np.int64)
-    r = MeshRenderer(f, len(v), cams(16), ["normals", "depth", "segments", "mask", "shaded"],
-                     labels=labels, label_names=["l", "r"], settings=RenderSettings(spp=2))
+    r = MeshRenderer(
+        f,
+        len(v),
+        cams(16),
+        ["normals", "depth", "segments", "mask", "shaded"],
+        labels=labels,
+        label_names=["l", "r"],
+        settings=RenderSettings(spp=2),
+    )
     base = torch.tensor(v)
 
     def step(i):
         x = (base * (1 + 0.01 * i)).requires_grad_(True)
-        out = r.render(x, seed=i, cameras=[c.with_to_world(look_at(c.origin + 0.01 * i, (0, 0, 0))) for c in r.cameras])
+        out = r.render(
+            x,
+            seed=i,
+            cameras=[c.with_to_world(look_at(c.origin + 0.01 * i, (0, 0, 0))) for c in r.cameras],
+        )
         sum(o[p].mean() for o in out for p in o).backward()
 
     step(0)
@@ -243,8 +311,13 @@ def test_no_recompilation_after_first_iteration():
         hist = dr.kernel_history()
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
-    compiled = [h for h in hist if h.get("type") == dr.KernelType.JIT and not h.get("cache_hit", True)]
-    assert len(hist) > 0 and not compiled, (f"{len(compiled)} kernels compiled after warm-up", [(h.get("cache_disk"), h["ir"].getvalue()[:300]) for h in compiled[:2]])
+    compiled = [
+        h for h in hist if h.get("type") == dr.KernelType.JIT and not h.get("cache_hit", True)
+    ]
+    assert len(hist) > 0 and not compiled, (
+        f"{len(compiled)} kernels compiled after warm-up",
+        [(h.get("cache_disk"), h["ir"].getvalue()[:300]) for h in compiled[:2]],
+    )
 
 
 def test_memory_stays_bounded_over_many_steps():

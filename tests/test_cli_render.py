@@ -1,5 +1,6 @@
 """`drlab doctor` / `drlab render` from outside (subprocess), bad inputs, and the golden-image
 helper on drlab's own renders."""
+
 import json
 import subprocess
 import sys
@@ -16,7 +17,9 @@ DRLAB = [sys.executable, "-m", "drlab"]
 
 
 def drlab(*args, cwd=None):
-    return subprocess.run([*DRLAB, *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300)
+    return subprocess.run(
+        [*DRLAB, *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
 
 
 def test_doctor_reports_and_renders():
@@ -29,8 +32,20 @@ def test_doctor_reports_and_renders():
 
 def test_render_builtin_face_hierarchical(tmp_path):
     out = tmp_path / "d"
-    r = drlab("render", "builtin:face", "--rig", "hierarchical", "--passes", "normals,mask,depth,segments",
-              "--res", "24", "--spp", "2", "--out", out)
+    r = drlab(
+        "render",
+        "builtin:face",
+        "--rig",
+        "hierarchical",
+        "--passes",
+        "normals,mask,depth,segments",
+        "--res",
+        "24",
+        "--spp",
+        "2",
+        "--out",
+        out,
+    )
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "manifest.json").read_text())
     assert m["mesh"] == "builtin:face" and set(m["normalization"]) >= {"center", "scale"}
@@ -46,7 +61,12 @@ def test_render_builtin_face_hierarchical(tmp_path):
         for p, f in v["files"].items():
             img, chans = read_exr(out / f)
             assert img.dtype == np.float32 and img.shape[:2] == (v["height"], v["width"])
-            expected = {"normals": ["R", "G", "B"], "mask": ["Y"], "depth": ["Y"], "segments": names}[p]
+            expected = {
+                "normals": ["R", "G", "B"],
+                "mask": ["Y"],
+                "depth": ["Y"],
+                "segments": names,
+            }[p]
             assert sorted(chans) == sorted(expected)
             assert (out / f.replace(".exr", ".png")).exists()
     # cameras are in input coordinates: the full front view looks at the mesh centre
@@ -67,8 +87,21 @@ def write(path: Path, text: str) -> Path:
     return path
 
 
-@pytest.mark.parametrize("case", ["missing", "truncated_obj", "nan_obj", "bad_index", "empty", "garbage_ply",
-                                  "bad_pass", "bad_rig", "bad_res", "no_labels"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "missing",
+        "truncated_obj",
+        "nan_obj",
+        "bad_index",
+        "empty",
+        "garbage_ply",
+        "bad_pass",
+        "bad_rig",
+        "bad_res",
+        "no_labels",
+    ],
+)
 def test_render_bad_input_exit_2_one_line_nothing_written(tmp_path, case):
     good = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
     mesh, extra = tmp_path / "m.obj", []
@@ -84,11 +117,17 @@ def test_render_bad_input_exit_2_one_line_nothing_written(tmp_path, case):
         write(mesh, "# nothing\n")
     elif case == "garbage_ply":
         mesh = tmp_path / "m.ply"
-        mesh.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n")
+        mesh.write_bytes(
+            b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n"
+        )
     else:
         write(mesh, good)
-        extra = {"bad_pass": ["--passes", "normals,albedo"], "bad_rig": ["--rig", "orbit:x"],
-                 "bad_res": ["--res", "0"], "no_labels": ["--passes", "segments"]}[case]
+        extra = {
+            "bad_pass": ["--passes", "normals,albedo"],
+            "bad_rig": ["--rig", "orbit:x"],
+            "bad_res": ["--res", "0"],
+            "no_labels": ["--passes", "segments"],
+        }[case]
     out = tmp_path / "out"
     r = drlab("render", mesh, "--out", out, "--res", "8", *extra)
     assert r.returncode == 2, (case, r.stdout, r.stderr)
@@ -97,18 +136,26 @@ def test_render_bad_input_exit_2_one_line_nothing_written(tmp_path, case):
     if case not in ("bad_pass", "bad_rig", "bad_res"):
         assert mesh.name in lines[0], lines[0]
     assert not out.exists(), f"{case}: output written"
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")], "temporary folder left behind"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")], (
+        "temporary folder left behind"
+    )
 
 
 def test_golden_helper_on_a_low_res_render(tmp_path, golden):
     """drlab's own golden: the built-in face, front view, 32 px (tests/goldens/face_front_*.exr)."""
-    from drlab.framework.render.mesh_renderer import MeshRenderer
-    from drlab.framework.render.settings import RenderSettings
-    from drlab.framework.render.rigs import front_rig
     from drlab.framework.faces.builtin import builtin_face
+    from drlab.framework.render.mesh_renderer import MeshRenderer
+    from drlab.framework.render.rigs import front_rig
+    from drlab.framework.render.settings import RenderSettings
+
     fm = builtin_face()
-    r = MeshRenderer(fm.faces.numpy(), fm.template.shape[0], front_rig(32), ["normals", "mask"],
-                     settings=RenderSettings(spp=64))
+    r = MeshRenderer(
+        fm.faces.numpy(),
+        fm.template.shape[0],
+        front_rig(32),
+        ["normals", "mask"],
+        settings=RenderSettings(spp=64),
+    )
     with torch.no_grad():
         out = r.render(fm.template, seed=0)[0]
     golden.check("face_front_mask", out["mask"], atol=0.01, pixel_tol=0.2)
@@ -116,7 +163,9 @@ def test_golden_helper_on_a_low_res_render(tmp_path, golden):
     # the helper must fail on a different image and write goldens when updating
     shifted = torch.roll(out["mask"], 3, dims=1)
     with pytest.raises(AssertionError, match="mean"):
-        check_golden("face_front_mask", shifted, Path(__file__).parent / "goldens", atol=0.01, update=False)
+        check_golden(
+            "face_front_mask", shifted, Path(__file__).parent / "goldens", atol=0.01, update=False
+        )
     check_golden("tmp_img", shifted, tmp_path, update=True)
     assert compare_images(shifted, read_exr(tmp_path / "tmp_img.exr")[0]).max_abs_error == 0
     with pytest.raises(AssertionError, match="does not exist"):

@@ -1,4 +1,5 @@
 """Configs: dataclass < YAML < overrides, dict fields, clear errors, CLI exit code 2."""
+
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -7,8 +8,8 @@ from typing import Dict
 
 import pytest
 
-from drlab.framework.lab.config import build_config, check_config_class, parse_override
 from drlab.framework.errors import ConfigError
+from drlab.framework.lab.config import build_config, check_config_class, parse_override
 from drlab.framework.lab.registry import list_experiments
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -78,6 +79,7 @@ def test_config_class_needs_seed_and_quick():
     @dataclass
     class NoSeed:
         quick: bool = False
+
     with pytest.raises(TypeError, match="seed"):
         check_config_class(NoSeed)
 
@@ -90,15 +92,28 @@ def test_every_registered_experiment_has_seed_and_quick():
 
 
 def _cli(args, **kw):
-    return subprocess.run([sys.executable, "-m", "drlab", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "drlab", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        **kw,
+    )
 
 
 def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path, capsys):
     from drlab.framework.lab.runner import cli_run
+
     out = tmp_path / "run"
-    for args in (["stepz=1"], ["steps=abc"], ["--bogus"], ["losses.nope=1"], ["--config", "missing.yaml"],
-                 ["--steps"]):
+    for args in (
+        ["stepz=1"],
+        ["steps=abc"],
+        ["--bogus"],
+        ["losses.nope=1"],
+        ["--config", "missing.yaml"],
+        ["--steps"],
+    ):
         assert cli_run(["toy", "--out", str(out), *args]) == 2, args
         lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
         assert len(lines) == 1, lines
@@ -114,7 +129,9 @@ def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path, capsys):
 def test_flags_map_to_keys(tmp_path):
     from drlab.framework.lab.registry import get_experiment
     from drlab.framework.lab.runner import experiment_overrides
+
     spec = get_experiment("toy")
-    assert experiment_overrides(spec, ["--quick", "--steps", "5", "--lr=0.5", "--seed", "3", "a=1"]) == \
-        ["quick=true", "steps=5", "lr=0.5", "seed=3", "a=1"]
+    assert experiment_overrides(
+        spec, ["--quick", "--steps", "5", "--lr=0.5", "--seed", "3", "a=1"]
+    ) == ["quick=true", "steps=5", "lr=0.5", "seed=3", "a=1"]
     assert experiment_overrides(spec, ["--no-quick"]) == ["quick=false"]

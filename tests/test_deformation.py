@@ -1,9 +1,18 @@
 """Deformation networks: identity at init, closed-form D_S fit, cache reuse, styles."""
+
 import torch
 
-from drlab.runs.lego.deformation import (DeformConfig, HyperSiren, PretrainConfig, barycentric_samples, blend,
-                                   least_squares_init, load_or_pretrain_source, source_error)
 from drlab.framework.faces.builtin import builtin_face
+from drlab.runs.lego.deformation import (
+    DeformConfig,
+    HyperSiren,
+    PretrainConfig,
+    barycentric_samples,
+    blend,
+    least_squares_init,
+    load_or_pretrain_source,
+    source_error,
+)
 from drlab.runs.lego.styles import BUILTIN, STYLES, get_style
 
 SMALL = DeformConfig(width=32, hidden_layers=1, shape_code=8, expr_code=8, hyper_hidden=16)
@@ -27,8 +36,11 @@ def test_barycentric_blend_is_on_the_triangles():
     # the face model is linear per triangle: blending deformed vertices = deforming the blend
     beta = torch.randn(fm.n_shape)
     V = fm.vertices(beta)
-    assert torch.allclose(blend(V, fm.faces, fi, lam),
-                          blend(fm.template, fm.faces, fi, lam) + blend(V - fm.template, fm.faces, fi, lam), atol=1e-6)
+    assert torch.allclose(
+        blend(V, fm.faces, fi, lam),
+        blend(fm.template, fm.faces, fi, lam) + blend(V - fm.template, fm.faces, fi, lam),
+        atol=1e-6,
+    )
 
 
 def test_least_squares_init_fits_face_model_far_better_than_identity():
@@ -56,8 +68,13 @@ def test_source_cache_is_reused(tmp_path):
     z, e = torch.randn(2, fm.n_shape), torch.randn(2, fm.n_expr)
     assert torch.equal(net1(x, z, e), net2(x, z, e))
     # another config -> another cache entry
-    load_or_pretrain_source(fm, SMALL, PretrainConfig(steps=1, max_seconds=30, batch=2, points=64),
-                            log=None, directory=tmp_path)
+    load_or_pretrain_source(
+        fm,
+        SMALL,
+        PretrainConfig(steps=1, max_seconds=30, batch=2, points=64),
+        log=None,
+        directory=tmp_path,
+    )
     assert len(list(tmp_path.glob("lego_ds_*.pt"))) == 2
 
 
@@ -87,6 +104,7 @@ def test_modulation_is_code_independent_and_generalises_from_one_exemplar():
     much better than displacement transfer for a relative-to-mean style, and leaves the mean face
     (zero identity code) unchanged whatever the expression."""
     from drlab.runs.lego.deformation import init_modulation
+
     fm = builtin_face(10)
     net = HyperSiren(fm.n_shape, fm.n_expr, DeformConfig(width=128, hidden_layers=1))
     least_squares_init(net, fm, n_samples=2000)
@@ -107,5 +125,8 @@ def test_modulation_is_code_independent_and_generalises_from_one_exemplar():
     # identity part is zero at the mean face: modulation changes nothing there
     psi = fm.expression(jaw_open=0.5)
     with torch.no_grad():
-        unmod = net._displacement(fm.template[None], torch.zeros(1, fm.n_shape), psi[None])[0] + fm.template
+        unmod = (
+            net._displacement(fm.template[None], torch.zeros(1, fm.n_shape), psi[None])[0]
+            + fm.template
+        )
     assert torch.allclose(net(fm.template, torch.zeros(fm.n_shape), psi)[0], unmod, atol=1e-6)

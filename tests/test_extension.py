@@ -1,4 +1,5 @@
 """Extension API: a loss (and an experiment) from outside the package, used through `drlab run`."""
+
 import json
 import os
 import subprocess
@@ -22,8 +23,14 @@ def my_cubic(pred, target):
 
 
 def _drlab(args, env=None, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "drlab", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=180, env={**os.environ, **(env or {})})
+    return subprocess.run(
+        [sys.executable, "-m", "drlab", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env={**os.environ, **(env or {})},
+    )
 
 
 def _check_loss_used(out: Path, name: str, weight: float):
@@ -44,14 +51,28 @@ def test_plugin_file_loss_via_cli_and_env(tmp_path):
     cfg = tmp_path / "my.yaml"
     cfg.write_text("losses: {toy_mse: 1.0, my_cubic: 0.5}\nsteps: 8\n")
     out = tmp_path / "a"
-    r = _drlab(["run", "toy", "--plugin", str(plug), "--config", str(cfg), "--out", str(out),
-                "--no-tensorboard"], cwd=tmp_path)
+    r = _drlab(
+        [
+            "run",
+            "toy",
+            "--plugin",
+            str(plug),
+            "--config",
+            str(cfg),
+            "--out",
+            str(out),
+            "--no-tensorboard",
+        ],
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stderr
     _check_loss_used(out, "my_cubic", 0.5)
     # the same through DRLAB_PLUGINS and a dotted override
     out = tmp_path / "b"
-    r = _drlab(["run", "toy", "losses.my_cubic=2", "steps=8", "--out", str(out), "--no-tensorboard"],
-               env={"DRLAB_PLUGINS": str(plug)})
+    r = _drlab(
+        ["run", "toy", "losses.my_cubic=2", "steps=8", "--out", str(out), "--no-tensorboard"],
+        env={"DRLAB_PLUGINS": str(plug)},
+    )
     assert r.returncode == 0, r.stderr
     _check_loss_used(out, "my_cubic", 2.0)
     # without the plugin the name is unknown: one line, exit 2, nothing written
@@ -62,17 +83,20 @@ def test_plugin_file_loss_via_cli_and_env(tmp_path):
 
 
 def test_entry_points_of_an_installed_dist(tmp_path):
-    """A tiny distribution (dist-info with entry_points.txt) on sys.path, as pip would install it."""
+    """A tiny distribution (dist-info with entry_points.txt) on sys.path, as pip installs it."""
     site = tmp_path / "site"
     pkg = site / "drlab_ext_demo"
     pkg.mkdir(parents=True)
-    (pkg / "__init__.py").write_text(textwrap.dedent('''
+    (pkg / "__init__.py").write_text(
+        textwrap.dedent('''
         def ext_huber(pred, target):
             """Huber loss (delta 0.1) over (B, C) -> scalar."""
             import torch
             return torch.nn.functional.huber_loss(pred, target, delta=0.1)
-    '''))
-    (pkg / "exp.py").write_text(textwrap.dedent('''
+    ''')
+    )
+    (pkg / "exp.py").write_text(
+        textwrap.dedent("""
         from dataclasses import dataclass
         from drlab.framework.lab.experiment import experiment
 
@@ -87,17 +111,21 @@ def test_entry_points_of_an_installed_dist(tmp_path):
             for step in run.steps(run.start_step, cfg.n, desc="count"):
                 run.log_scalars(step, {"value": step * 2})
             return {"total": sum(2 * s for s in range(cfg.n))}
-    '''))
+    """)
+    )
     di = site / "drlab_ext_demo-0.1.dist-info"
     di.mkdir()
     (di / "METADATA").write_text("Metadata-Version: 2.1\nName: drlab-ext-demo\nVersion: 0.1\n")
     (di / "entry_points.txt").write_text(
         "[drlab.losses]\next_huber = drlab_ext_demo:ext_huber\n\n"
-        "[drlab.experiments]\next_count = drlab_ext_demo.exp\n")
+        "[drlab.experiments]\next_count = drlab_ext_demo.exp\n"
+    )
     env = {"PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
     out = tmp_path / "l"
-    r = _drlab(["run", "toy", "losses.ext_huber=1", "steps=8", "--out", str(out), "--no-tensorboard"],
-               env=env)
+    r = _drlab(
+        ["run", "toy", "losses.ext_huber=1", "steps=8", "--out", str(out), "--no-tensorboard"],
+        env=env,
+    )
     assert r.returncode == 0, r.stderr
     _check_loss_used(out, "ext_huber", 1.0)
     out = tmp_path / "e"
@@ -108,23 +136,29 @@ def test_entry_points_of_an_installed_dist(tmp_path):
 
 
 def test_registry_api_in_process(tmp_path):
-    from drlab.framework.lab import registry
     from drlab.framework.errors import DrlabInputError
+    from drlab.framework.lab import registry
 
     @registry.register_loss("unit_test_loss")
     def f(a, b):
         return 0
+
     assert registry.get_loss("unit_test_loss") is f
     import runs.toy  # noqa: F401  (registers toy_mse, toy_l1)
+
     assert {"toy_mse", "toy_l1", "unit_test_loss"} <= set(registry.list_losses())
-    assert registry.resolve_losses({"unit_test_loss": 2, "toy_mse": 0}) == {"unit_test_loss": (f, 2.0)}
+    assert registry.resolve_losses({"unit_test_loss": 2, "toy_mse": 0}) == {
+        "unit_test_loss": (f, 2.0)
+    }
     try:
         registry.get_loss("no_such_loss")
     except DrlabInputError as exc:
         assert "toy_mse" in str(exc)
     else:
         raise AssertionError("unknown loss accepted")
+
     @registry.register_scene("unit_scene")
     def s():
         return "scene"
+
     assert registry.get_scene("unit_scene")() == "scene"

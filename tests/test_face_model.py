@@ -1,10 +1,16 @@
 """Built-in procedural face model: determinism, counts, labels, pivots, expressions, topology."""
+
+import pickle
+import sys
+import types
+
 import numpy as np
 import pytest
 import torch
 
+from drlab.framework.errors import DrlabInputError, MeshError
 from drlab.framework.faces.builtin import builtin_face
-
+from drlab.framework.faces.flame import load_flame
 from drlab.framework.faces.model import LABEL_NAMES, compute_pivots
 from drlab.framework.geometry.mesh import normalize_unit_sphere, self_intersections
 
@@ -60,19 +66,24 @@ def test_labels_present_with_sensible_sizes(fm):
     counts = np.bincount(fm.labels.numpy(), minlength=len(LABEL_NAMES))
     assert fm.label_names == LABEL_NAMES
     n = fm.n_vertices
-    assert counts[0] > 0.8 * n                     # mostly skin
+    assert counts[0] > 0.8 * n  # mostly skin
     for i in range(1, len(LABEL_NAMES)):
         assert 10 <= counts[i] <= 0.05 * n, (LABEL_NAMES[i], counts[i])
     v = fm.template.numpy()
     for name in LABEL_NAMES[1:]:
         m = fm.label_mask(name).numpy()
-        assert (v[m, 2] > 0.3).all(), name          # on the front of the head
+        assert (v[m, 2] > 0.3).all(), name  # on the front of the head
         if name in ("nose", "upper_lip", "lower_lip"):
-            assert abs(v[m, 0].mean()) < 1e-3       # symmetric, on the midline
+            assert abs(v[m, 0].mean()) < 1e-3  # symmetric, on the midline
 
 
 def test_pivots_near_lego_positions(fm):
-    target = {"left_eye": (0.25, 0.2), "right_eye": (-0.25, 0.2), "nose": (0.0, 0.0), "mouth": (0.0, -0.25)}
+    target = {
+        "left_eye": (0.25, 0.2),
+        "right_eye": (-0.25, 0.2),
+        "nose": (0.0, 0.0),
+        "mouth": (0.0, -0.25),
+    }
     v = fm.template.numpy()
     for k, (x, y) in target.items():
         p = fm.pivots[k].numpy()
@@ -127,7 +138,10 @@ def test_eye_close_and_brow_raise(fm):
     v = fm.vertices(psi=fm.expression(brow_raise=1.0)).numpy()
     brows = fm.label_mask("eyebrows").numpy()
     assert (v[brows, 1] - t[brows, 1]).mean() > 0.01
-    assert np.abs(v[fm.label_mask("lower_lip").numpy()] - t[fm.label_mask("lower_lip").numpy()]).max() < 1e-3
+    assert (
+        np.abs(v[fm.label_mask("lower_lip").numpy()] - t[fm.label_mask("lower_lip").numpy()]).max()
+        < 1e-3
+    )
 
 
 def test_linearity_padding_and_batching(fm):
@@ -169,7 +183,7 @@ def test_manifold_outward_no_degenerate(fm):
     mesh = fm.mesh()
     tm = mesh.to_trimesh()
     assert tm.is_watertight and tm.is_winding_consistent
-    assert tm.volume > 0.5                        # outward orientation: positive signed volume
+    assert tm.volume > 0.5  # outward orientation: positive signed volume
     assert mesh.face_areas().min() > 1e-6
     # no vertex shared by too many faces (clean cube-sphere valence)
     assert np.bincount(mesh.faces.ravel()).max() <= 8
@@ -211,19 +225,12 @@ def test_mesh_and_to(fm):
 # FLAME-layout loader
 # ----------------------------------------------------------------------------------------------
 
-import pickle
-import sys
-import types
-
-from drlab.framework.errors import DrlabInputError, MeshError
-from drlab.framework.faces.flame import load_flame
-
 
 def _tiny_flame(n_shape=4, n_expr=3):
     import trimesh
 
     ico = trimesh.creation.icosphere(subdivisions=1)
-    v = np.asarray(ico.vertices, dtype=np.float64) * 0.1          # metres, like FLAME
+    v = np.asarray(ico.vertices, dtype=np.float64) * 0.1  # metres, like FLAME
     f = np.asarray(ico.faces, dtype=np.uint32)
     rng = np.random.default_rng(0)
     sd = rng.normal(scale=1e-3, size=(len(v), 3, n_shape + n_expr))
@@ -232,7 +239,7 @@ def _tiny_flame(n_shape=4, n_expr=3):
 
 @pytest.fixture
 def fake_chumpy():
-    """Modules named chumpy / chumpy.ch whose Ch pickles like chumpy's (state dict, array in 'x')."""
+    """Modules chumpy / chumpy.ch whose Ch pickles like chumpy's (state dict, array in 'x')."""
     saved = {k: sys.modules.get(k) for k in ("chumpy", "chumpy.ch", "chumpy.reordering")}
     chumpy = types.ModuleType("chumpy")
     ch = types.ModuleType("chumpy.ch")
@@ -321,7 +328,9 @@ class _Evil:
 def test_flame_pkl_refuses_arbitrary_globals(tmp_path):
     path = tmp_path / "evil.pkl"
     path.write_bytes(pickle.dumps({"v_template": _Evil()}, protocol=2))
-    with pytest.raises(MeshError, match=r"evil\.pkl.*refusing to unpickle global '(posix|os)\.system'"):
+    with pytest.raises(
+        MeshError, match=r"evil\.pkl.*refusing to unpickle global '(posix|os)\.system'"
+    ):
         load_flame(path)
     path.write_bytes(pickle.dumps({"x": eval}, protocol=2))
     with pytest.raises(DrlabInputError, match=r"(__builtin__|builtins)\.eval"):

@@ -1,5 +1,6 @@
 """scenes.face_segments: camera, per-segment coverage and its gradient, the ARAP part blend,
 the external-target loader (label PNG + manifest camera JSON) and its errors."""
+
 import json
 
 import numpy as np
@@ -9,9 +10,17 @@ from PIL import Image
 
 from drlab.framework.errors import DrlabInputError
 from drlab.framework.faces.builtin import builtin_face
-from drlab.scenes.face_segments import (PARTS, FaceSegments, PartBlend, default_camera, gaussian_blur,
-                                  label_map_to_masks, load_target, masks_to_label_map,
-                                  offset_names, parser_like, save_target)
+from drlab.runs.neo3df.part_blend import PARTS, PartBlend, offset_names
+from drlab.scenes.face_segments import (
+    FaceSegments,
+    default_camera,
+    gaussian_blur,
+    label_map_to_masks,
+    load_target,
+    masks_to_label_map,
+    parser_like,
+    save_target,
+)
 
 RES = 64
 
@@ -35,7 +44,7 @@ def test_default_camera_is_the_seeds_frontal_224_view(fm):
     cam = default_camera()
     assert (cam.width, cam.height) == (224, 224)
     m = np.asarray(cam.to_world)
-    assert np.allclose(m[:3, 2], [0, 0, -1])             # looks along -z at the face
+    assert np.allclose(m[:3, 2], [0, 0, -1])  # looks along -z at the face
     # every part vertex projects inside the image, the nose pivot near the centre
     names = fm.label_names
     for p in PARTS:
@@ -51,7 +60,7 @@ def test_segments_cover_the_projected_parts(fm, scene):
     seg = scene.render(fm.template).detach()
     assert seg.shape == (6, RES, RES)
     total = seg.sum(0)
-    assert float(total.max()) <= 1.0 + 1e-4              # occlusion-correct: labels never overlap
+    assert float(total.max()) <= 1.0 + 1e-4  # occlusion-correct: labels never overlap
     cam = scene.camera
     for k, name in enumerate(fm.label_names):
         area = float(seg[k].sum())
@@ -68,20 +77,24 @@ def test_segments_cover_the_projected_parts(fm, scene):
 
 def test_part_blend_handles_exact_and_zero_offset_is_rest(fm, blend):
     rest = fm.template.double()
-    assert torch.allclose(blend.deform(rest, torch.zeros(5, 2, dtype=torch.float64)), rest, atol=1e-9)
-    off = torch.tensor([[0.02, -0.01], [0.0, 0.0], [-0.015, 0.01], [0.01, 0.0], [0.0, 0.02]],
-                       dtype=torch.float64)
+    assert torch.allclose(
+        blend.deform(rest, torch.zeros(5, 2, dtype=torch.float64)), rest, atol=1e-9
+    )
+    off = torch.tensor(
+        [[0.02, -0.01], [0.0, 0.0], [-0.015, 0.01], [0.01, 0.0], [0.0, 0.02]], dtype=torch.float64
+    )
     V = blend.deform(rest, off)
     from drlab.framework.geometry.labels import face_labels
+
     fl = torch.from_numpy(face_labels(fm.labels.numpy(), fm.faces.numpy()))
     names = fm.label_names
     owner = {}
-    for k, p in enumerate(PARTS):       # every vertex of a part's rendered faces is a handle
+    for k, p in enumerate(PARTS):  # every vertex of a part's rendered faces is a handle
         for v in torch.unique(fm.faces[fl == names.index(p)]).tolist():
             owner.setdefault(v, []).append(k)
     assert sorted(owner) == sorted(blend.moving_idx.tolist())
     shared = [v for v, ks in owner.items() if len(ks) > 1]
-    assert 0 < len(shared) < 40           # the lips' corners/crease only
+    assert 0 < len(shared) < 40  # the lips' corners/crease only
     for v, ks in owner.items():
         want = torch.tensor([0.0, *off[ks].mean(0).tolist()], dtype=torch.float64)
         assert torch.allclose(V[v] - rest[v], want, atol=1e-9), (v, ks)
@@ -89,7 +102,7 @@ def test_part_blend_handles_exact_and_zero_offset_is_rest(fm, blend):
     assert len(blend.anchor_idx) > 1000
     skin = fm.labels == 0
     move = (V - rest)[skin].norm(dim=1)
-    assert 0 < float(move.max()) <= float(off.abs().max()) * 1.5    # the skin follows smoothly
+    assert 0 < float(move.max()) <= float(off.abs().max()) * 1.5  # the skin follows smoothly
     assert offset_names()[:3] == ["eyebrows/y", "eyebrows/z", "eyes/y"]
 
 
@@ -107,7 +120,9 @@ def test_segment_gradient_wrt_part_offset(fm, blend):
         return (sc.render(blend.deform(rest, off), seed=seed)[k] * rows).sum()
 
     off = torch.zeros(5, 2, requires_grad=True)
-    g = torch.stack([torch.autograd.grad(moment(grad_scene, off, 100 + s), off)[0] for s in range(4)]).mean(0)
+    g = torch.stack(
+        [torch.autograd.grad(moment(grad_scene, off, 100 + s), off)[0] for s in range(4)]
+    ).mean(0)
     h = 0.01
     with torch.no_grad():
         e = torch.zeros(5, 2)
@@ -147,15 +162,19 @@ def test_label_png_round_trip(tmp_path, fm):
     # explicit values (e.g. a face parser's ids), 16-bit PNG
     vals = {n: 10 * (i + 1) for i, n in enumerate(fm.label_names)}
     Image.fromarray(np.where(lm > 0, 10 * lm, 0).astype(np.uint16)).save(tmp_path / "v.png")
-    t3 = load_target(tmp_path / "v.png", tmp_path / "cam.json", label_names=fm.label_names,
-                     label_values=vals)
+    t3 = load_target(
+        tmp_path / "v.png", tmp_path / "cam.json", label_names=fm.label_names, label_values=vals
+    )
     assert torch.equal(t3.masks, masks)
 
 
 def test_loads_a_drlab_render_manifest(tmp_path, fm):
     from drlab.framework.cli.render import render_to_dir
+
     mesh = fm.mesh()
-    manifest = render_to_dir(mesh, None, "builtin:face", "orbit:2", ["mask"], 16, 1, 1, tmp_path / "r")
+    manifest = render_to_dir(
+        mesh, None, "builtin:face", "orbit:2", ["mask"], 16, 1, 1, tmp_path / "r"
+    )
     Image.fromarray(np.zeros((16, 16), np.uint8)).save(tmp_path / "z.png")
     with pytest.raises(DrlabInputError, match="2 views"):
         load_target(tmp_path / "z.png", tmp_path / "r" / "manifest.json")
@@ -184,7 +203,9 @@ def test_bad_target_files_give_clear_errors(tmp_path, fm):
     err(ok_png, tmp_path / "list.json", "JSON object")
     (tmp_path / "nocam.json").write_text(json.dumps({"views": [{"name": "a", "fov_deg": 20}]}))
     err(ok_png, tmp_path / "nocam.json", "bad camera")
-    (tmp_path / "m33.json").write_text(json.dumps({**cam.as_dict(), "to_world": np.eye(3).tolist()}))
+    (tmp_path / "m33.json").write_text(
+        json.dumps({**cam.as_dict(), "to_world": np.eye(3).tolist()})
+    )
     err(ok_png, tmp_path / "m33.json", "4x4")
     (tmp_path / "junk.png").write_bytes(b"this is not a png")
     err(tmp_path / "junk.png", ok_json, "cannot read")
@@ -215,11 +236,17 @@ def test_parser_like_degradations(fm, scene):
     assert set(torch.unique(noisy).tolist()) <= {0.0, 1.0}
     assert float(noisy.sum(0).max()) <= 1.0
     from drlab.losses.silhouette import hard_iou
+
     iou = hard_iou(noisy, clean)
     assert float(iou[fm.label_names.index("skin")]) > 0.9
-    assert float(iou.min()) > 0.6 and float(iou.mean()) < 0.99   # ragged, still recognisable
-    hard = parser_like(clean, blur_px=0.5, hard=True)             # argmax without noise
+    assert float(iou.min()) > 0.6 and float(iou.mean()) < 0.99  # ragged, still recognisable
+    hard = parser_like(clean, blur_px=0.5, hard=True)  # argmax without noise
     assert float(hard_iou(hard, clean).min()) > float(iou.min())
-    noisy2 = parser_like(clean, blur_px=0.5, noise=0.2, noise_scale_px=1.0,
-                         generator=torch.Generator().manual_seed(0))
+    noisy2 = parser_like(
+        clean,
+        blur_px=0.5,
+        noise=0.2,
+        noise_scale_px=1.0,
+        generator=torch.Generator().manual_seed(0),
+    )
     assert torch.equal(noisy, noisy2)

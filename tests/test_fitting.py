@@ -1,13 +1,26 @@
 """Texture loss and the optimisers: analytic checks, database look-up equivalence, budgets."""
+
 import numpy as np
 import pytest
 import torch
 
-from drlab.runs.wrinkles.fitting import (METHODS, ShadingObjective, SyntheticDatabase, cmaes, fit,
-                               param_error, pso)
+from drlab.losses.texture import (
+    TextureTarget,
+    raw_statistics,
+    shading_mse,
+    texture_loss,
+    texture_plus_mse,
+)
+from drlab.runs.wrinkles.fitting import (
+    METHODS,
+    ShadingObjective,
+    SyntheticDatabase,
+    cmaes,
+    fit,
+    param_error,
+    pso,
+)
 from drlab.runs.wrinkles.microgeometry import SimParams, simulate
-from drlab.losses.texture import (TextureTarget, raw_statistics, shading_mse, texture_loss,
-                            texture_plus_mse)
 
 
 def _img(seed, n=64):
@@ -23,7 +36,9 @@ def test_texture_loss_zero_for_identical_and_scale_invariant():
     assert l1 > 0
     assert float(texture_loss(3 * b, 3 * a)) == pytest.approx(l1, rel=1e-4)
     assert float(texture_plus_mse(a, a)) == pytest.approx(0.0, abs=1e-10)
-    assert float(shading_mse(2 * a, a)) == pytest.approx(float((a ** 2).mean() / a.mean() ** 2), rel=1e-5)
+    assert float(shading_mse(2 * a, a)) == pytest.approx(
+        float((a**2).mean() / a.mean() ** 2), rel=1e-5
+    )
 
 
 def test_texture_loss_sees_statistics_not_pixels():
@@ -41,7 +56,9 @@ def test_raw_statistics_reproduce_the_loss():
     T = TextureTarget(t)
     xs = [_img(3), _img(4) ** 3]
     raws = [raw_statistics(x) for x in xs]
-    batched = [tuple(torch.stack([r[l][k] for r in raws]) for k in range(3)) for l in range(len(raws[0]))]
+    batched = [
+        tuple(torch.stack([r[l][k] for r in raws]) for k in range(3)) for l in range(len(raws[0]))
+    ]
     lr = T.loss_raw(batched)
     for i, x in enumerate(xs):
         assert float(lr[i]) == pytest.approx(float(T.loss(x)), rel=1e-4)
@@ -53,6 +70,7 @@ def _quadratic(opt):
     def f(z):
         calls.append(1)
         return float(((np.asarray(z) - opt) ** 2).sum())
+
     return f, calls
 
 
@@ -78,6 +96,7 @@ def test_param_error_ignores_orientation_sign():
 
 def test_every_method_fits_within_budget_on_a_tiny_patch():
     from drlab.scenes.skin_patch import SkinPatch
+
     sp = SkinPatch(48, spp=2)
     lights = [[0.6, 0.2, 1.5]]
     P = SimParams(pore_distance=0.12)
@@ -96,9 +115,10 @@ def test_every_method_fits_within_budget_on_a_tiny_patch():
 
 
 def test_shading_targets_from_an_exr_displacement_map(tmp_path):
-    from drlab.runs.wrinkles.fitting import shading_targets
     from drlab.framework.imaging.files import write_exr
+    from drlab.runs.wrinkles.fitting import shading_targets
     from drlab.scenes.skin_patch import SkinPatch
+
     sp = SkinPatch(32, spp=2)
     h = simulate(SimParams(pore_distance=0.15), 32, seed=2)
     write_exr(tmp_path / "disp.exr", h[..., None])

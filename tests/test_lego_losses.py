@@ -1,4 +1,5 @@
 """LeGO losses: known values, invariances, and finite-difference gradients (no rendering)."""
+
 import math
 
 import torch
@@ -49,7 +50,12 @@ def _renders(seed, n=2, h=16):
     out = []
     for _ in range(n):
         nrm = torch.randn(h, h, 3, generator=g)
-        out.append({"normals": nrm / nrm.norm(dim=-1, keepdim=True), "mask": torch.rand(h, h, 1, generator=g)})
+        out.append(
+            {
+                "normals": nrm / nrm.norm(dim=-1, keepdim=True),
+                "mask": torch.rand(h, h, 1, generator=g),
+            }
+        )
     return out
 
 
@@ -65,24 +71,30 @@ def test_geometric_embedding_deterministic_linear_and_level_balanced():
     # mask 1 per level, unit normals 1/3 per level -> 3 levels * (1 + 1/3) = 4
     const = [{"normals": torch.ones(16, 16, 3) / math.sqrt(3), "mask": torch.ones(16, 16, 1)}]
     e = L.geometric_embedding(const, levels=3)
-    assert abs(float((e ** 2).sum()) - 4.0) < 1e-4
+    assert abs(float((e**2).sum()) - 4.0) < 1e-4
 
 
 def test_embedding_losses_zero_at_their_optimum_and_in_equals_across():
     eT, eI, eS = torch.randn(50), torch.randn(50), torch.randn(50)
-    e_t = eS + (eT - eI)        # D_T(z_s) = D_S(z_s) + the exemplar's style direction
+    e_t = eS + (eT - eI)  # D_T(z_s) = D_S(z_s) + the exemplar's style direction
     assert float(L.across_loss(eT, eI, e_t, eS)) < 1e-10
     assert float(L.in_loss(eT, eI, e_t, eS)) < 1e-10
     x = torch.randn(50)
-    assert math.isclose(float(L.across_loss(eT, eI, x, eS)), float(L.in_loss(eT, eI, x, eS)), rel_tol=1e-5)
-    assert math.isclose(float(L.embedding_loss(eT, eI, n_views=2)), float(((eT - eI) ** 2).sum() / 2), rel_tol=1e-6)
+    assert math.isclose(
+        float(L.across_loss(eT, eI, x, eS)), float(L.in_loss(eT, eI, x, eS)), rel_tol=1e-5
+    )
+    assert math.isclose(
+        float(L.embedding_loss(eT, eI, n_views=2)), float(((eT - eI) ** 2).sum() / 2), rel_tol=1e-6
+    )
 
 
 def test_metrics():
     v, f = _tri_mesh()
     assert float(L.flipped_fraction(v, v, f)) == 0.0
     w = v.clone()
-    w[3, 2] = -5.0    # folds the second triangle over
+    w[3, 2] = -5.0  # folds the second triangle over
     w[3, 0], w[3, 1] = 0.0, 0.0
     assert float(L.flipped_fraction(w, v, f)) == 0.5
-    assert math.isclose(float(L.mean_vertex_distance(v + torch.tensor([3.0, 4, 0]), v)), 5.0, rel_tol=1e-6)
+    assert math.isclose(
+        float(L.mean_vertex_distance(v + torch.tensor([3.0, 4, 0]), v)), 5.0, rel_tol=1e-6
+    )

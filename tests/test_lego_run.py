@@ -1,4 +1,5 @@
 """Smoke run of `drlab run lego quick=true` through the CLI: summary schema and logged keys."""
+
 import json
 import os
 import subprocess
@@ -16,8 +17,14 @@ def test_lego_quick_run(tmp_path):
     env = dict(os.environ, DRLAB_CACHE_DIR=str(tmp_path / "cache"), DRLAB_TENSORBOARD="0")
     drlab = ROOT / ".venv" / "bin" / "drlab"
     cmd = [str(drlab)] if drlab.exists() else [sys.executable, "-m", "drlab"]
-    r = subprocess.run(cmd + ["run", "lego", "quick=true", "--out", str(out)], cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=400)
+    r = subprocess.run(
+        cmd + ["run", "lego", "quick=true", "--out", str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert set(s) == {"exemplar", "heldout"}

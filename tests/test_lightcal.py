@@ -1,11 +1,19 @@
 """Light calibration from mirror spheres: exact geometry on synthetic rays, then the full
 pipeline on rigs rendered by Mitsuba (mirror spheres + small sphere emitter)."""
+
 import numpy as np
 import pytest
 
-from drlab.runs.wrinkles.lightcal import (closest_point_to_rays, estimate_point_light, pixel_rays, project,
-                                reflected_ray, refine_point_light)
-from drlab.scenes.light_rig import LightRig, look_at
+from drlab.framework.render.cameras import Camera, look_at
+from drlab.runs.wrinkles.lightcal import (
+    closest_point_to_rays,
+    estimate_point_light,
+    pixel_rays,
+    project,
+    refine_point_light,
+    reflected_ray,
+)
+from drlab.scenes.light_rig import LightRig
 
 
 def test_closest_point_to_rays_is_exact_for_concurrent_rays():
@@ -17,7 +25,7 @@ def test_closest_point_to_rays_is_exact_for_concurrent_rays():
 
 
 def test_projection_round_trip_and_reflection_law():
-    cam = {"to_world": look_at([0.5, -2.0, 1.5], [0, 0, 0.2]), "fov_deg": 35.0, "width": 320, "height": 200}
+    cam = Camera("witness", look_at([0.5, -2.0, 1.5], [0, 0, 0.2], up=(0, 0, 1)), 35.0, 320, 200)
     pix = np.array([[10.5, 20.25], [160.0, 100.0], [300.0, 190.0]])
     o, d = pixel_rays(cam, pix[:, 0], pix[:, 1])
     assert np.allclose(project(cam, o + 2.5 * d), pix, atol=1e-9)
@@ -25,13 +33,13 @@ def test_projection_round_trip_and_reflection_law():
     c = project(cam, np.array(sphere["center"]))
     O, L = reflected_ray(cam, sphere, c)
     # at the sphere's image centre the normal points (almost) at the camera: L ~ V
-    V = cam["to_world"][:3, 3] - O
+    V = cam.origin - O
     V /= np.linalg.norm(V)
     assert np.dot(L, V) > 0.999
     # reflection law: angle(N, V) == angle(N, L) and N, V, L coplanar
     O, L = reflected_ray(cam, sphere, c + [25.0, -10.0])
     N = (O - sphere["center"]) / 0.3
-    V = cam["to_world"][:3, 3] - O
+    V = cam.origin - O
     V /= np.linalg.norm(V)
     assert np.dot(N, V) == pytest.approx(np.dot(N, L), abs=1e-12)
     assert abs(np.dot(np.cross(N, V), L)) < 1e-12
@@ -71,6 +79,7 @@ def test_refinement_keeps_the_estimate_within_one_percent(rig):
 def test_missing_highlight_names_camera_and_sphere(rig):
     imgs = [im.copy() for im in rig.render(LIGHTS[0], seed=3)]
     from drlab.runs.wrinkles.lightcal import sphere_mask
+
     m = sphere_mask(rig.cameras[1], rig.spheres[0], shrink_px=0)
     imgs[1][m] = 0.01  # paint the reflection out
     with pytest.raises(ValueError, match="camera 1 on sphere 0"):

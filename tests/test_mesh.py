@@ -1,4 +1,5 @@
 """framework.mesh: loading/validation of OBJ/PLY, saving, unit-sphere normalisation."""
+
 import warnings
 
 import numpy as np
@@ -7,8 +8,14 @@ import torch
 import trimesh
 
 from drlab.framework.errors import DrlabInputError, MeshError
-from drlab.framework.geometry.mesh import (Mesh, Normalization, load_mesh, normalize_unit_sphere, save_mesh,
-                            self_intersections)
+from drlab.framework.geometry.mesh import (
+    Mesh,
+    Normalization,
+    load_mesh,
+    normalize_unit_sphere,
+    save_mesh,
+    self_intersections,
+)
 
 QUAD_OBJ_WITH_UV = """mtllib does_not_exist.mtl
 o quad
@@ -45,18 +52,19 @@ def test_obj_with_uvs_and_missing_mtl(tmp_path):
     p = tmp_path / "quad.obj"
     p.write_text(QUAD_OBJ_WITH_UV)
     m = load_mesh(p)
-    assert m.n_vertices == 4 and m.faces.shape == (2, 3)      # quad triangulated
+    assert m.n_vertices == 4 and m.faces.shape == (2, 3)  # quad triangulated
     assert np.allclose(m.vertices, [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])  # order kept
     assert m.uvs is not None and np.allclose(m.uvs, m.vertices[:, :2])
     assert m.vertices.dtype == np.float32 and m.faces.dtype == np.int64 and m.name == "quad"
-    assert np.allclose(m.face_normals(), [0, 0, 1])          # CCW -> +z
+    assert np.allclose(m.face_normals(), [0, 0, 1])  # CCW -> +z
     assert m.faces.max() == 3
 
 
 def test_obj_keeps_vertex_order_when_uv_indices_differ(tmp_path):
     p = tmp_path / "split.obj"
-    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
-                 "f 1/1 2/2 3/3\nf 2/1 4/2 3/3\n")
+    p.write_text(
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\nf 2/1 4/2 3/3\n"
+    )
     m = load_mesh(p)
     assert np.allclose(m.vertices, [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
     assert m.uvs is None  # UVs are per corner here, not per vertex
@@ -64,7 +72,9 @@ def test_obj_keeps_vertex_order_when_uv_indices_differ(tmp_path):
     p = tmp_path / "unref.obj"
     p.write_text("v 5 5 5\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 2 3 4\n")
     m = load_mesh(p)
-    assert m.n_vertices == 4 and np.array_equal(m.faces, [[1, 2, 3]]) and np.allclose(m.vertices[0], 5)
+    assert (
+        m.n_vertices == 4 and np.array_equal(m.faces, [[1, 2, 3]]) and np.allclose(m.vertices[0], 5)
+    )
 
 
 def test_ply_ascii_binary_and_save_roundtrip(tmp_path):
@@ -73,17 +83,25 @@ def test_ply_ascii_binary_and_save_roundtrip(tmp_path):
         m = load_mesh(_box_ply(tmp_path, enc))
         assert np.allclose(m.vertices, ref.vertices) and np.array_equal(m.faces, ref.faces)
     labels = np.arange(8) % 3
-    m = Mesh(ref.vertices, ref.faces, uvs=ref.vertices[:, :2], labels=labels, label_names=("a", "b", "c"))
+    m = Mesh(
+        ref.vertices, ref.faces, uvs=ref.vertices[:, :2], labels=labels, label_names=("a", "b", "c")
+    )
     for ext in (".obj", ".ply"):
         out = save_mesh(tmp_path / f"saved{ext}", m)
         back = load_mesh(out)
-        assert np.allclose(back.vertices, m.vertices, atol=1e-6) and np.array_equal(back.faces, m.faces)
+        assert np.allclose(back.vertices, m.vertices, atol=1e-6) and np.array_equal(
+            back.faces, m.faces
+        )
     assert np.allclose(load_mesh(tmp_path / "saved.obj").uvs, m.uvs)
     tm = m.to_trimesh()
     assert tm.is_watertight and tm.volume == pytest.approx(1.0)
     assert np.array_equal(m.label_mask("b"), labels == 1)
     w = m.with_vertices(m.vertices * 2)
-    assert np.array_equal(w.labels, m.labels) and w.label_names == m.label_names and np.allclose(w.vertices, 2 * m.vertices)
+    assert (
+        np.array_equal(w.labels, m.labels)
+        and w.label_names == m.label_names
+        and np.allclose(w.vertices, 2 * m.vertices)
+    )
     with pytest.raises(ValueError):
         m.with_vertices(np.zeros((3, 3)))
 
@@ -124,8 +142,12 @@ def test_nan_vertices_and_index_out_of_range(tmp_path):
     p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n")
     _one_line_error(p, "face index out of range")
     # PLY with an index beyond the vertex count
-    ply = ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-           "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 9\n")
+    ply = (
+        "ply\nformat ascii 1.0\nelement vertex 3\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 0 0\n1 0 0\n0 1 0\n3 0 1 9\n"
+    )
     p = tmp_path / "oob.ply"
     p.write_text(ply)
     _one_line_error(p, "out of range|unreadable")
@@ -144,8 +166,12 @@ def test_truncated_files(tmp_path):
     _one_line_error(p, "truncated")
     # header promising more vertices than present
     p = tmp_path / "short_header.ply"
-    p.write_text("ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\n"
-                 "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    p.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 5\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"
+    )
     _one_line_error(p, "truncated PLY")
     # PLY without end_header
     p = tmp_path / "no_header_end.ply"
@@ -165,7 +191,9 @@ def test_truncated_files(tmp_path):
 
 def test_non_triangle_faces_and_degenerate_warning(tmp_path):
     p = tmp_path / "pentagon.obj"
-    p.write_text("v 1 0 0\nv 0.31 0.95 0\nv -0.81 0.59 0\nv -0.81 -0.59 0\nv 0.31 -0.95 0\nf 1 2 3 4 5\n")
+    p.write_text(
+        "v 1 0 0\nv 0.31 0.95 0\nv -0.81 0.59 0\nv -0.81 -0.59 0\nv 0.31 -0.95 0\nf 1 2 3 4 5\n"
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         m = load_mesh(p)
@@ -185,7 +213,9 @@ def test_normalization_roundtrip_and_matrices():
     unit, norm = normalize_unit_sphere(mesh)
     r = np.linalg.norm(unit.vertices, axis=1)
     assert r.max() == pytest.approx(1.0, abs=1e-6) and (r <= 1 + 1e-6).all()
-    assert np.allclose(0.5 * (unit.vertices.min(0) + unit.vertices.max(0)), 0, atol=1e-6)  # bbox centre
+    assert np.allclose(
+        0.5 * (unit.vertices.min(0) + unit.vertices.max(0)), 0, atol=1e-6
+    )  # bbox centre
     assert np.allclose(norm.invert(unit.vertices), mesh.vertices, atol=1e-4)
     # 4x4 matrices agree with apply/invert and are inverses
     h = np.c_[v, np.ones(len(v))]

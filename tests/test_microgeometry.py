@@ -1,13 +1,20 @@
 """Micro-geometry simulation: determinism, validation, resolution independence and that the
 orientation / pore-distance parameters do what they say (measured on the output)."""
+
 import math
 
 import numpy as np
 import pytest
 
 from drlab.framework.errors import DrlabInputError
-from drlab.runs.wrinkles.microgeometry import (N_PARAMS, PARAM_NAMES, RANGES, SimParams, random_params,
-                                     simulate)
+from drlab.runs.wrinkles.microgeometry import (
+    N_PARAMS,
+    PARAM_NAMES,
+    RANGES,
+    SimParams,
+    random_params,
+    simulate,
+)
 
 
 def test_eleven_parameters_and_derived_quantities():
@@ -27,11 +34,16 @@ def test_deterministic_per_seed_and_seeds_differ():
     assert np.isfinite(a).all()
 
 
-@pytest.mark.parametrize("kw,word", [({"pore_distance": 0.5}, "pore_distance"),
-                                      ({"noise_frequency": 100.0}, "noise_frequency"),
-                                      ({"pore_blend": -0.1}, "pore_blend"),
-                                      ({"orient_u": 0.9, "orient_v": 0.9}, "orient"),
-                                      ({"wrinkle_width": float("nan")}, "wrinkle_width")])
+@pytest.mark.parametrize(
+    "kw,word",
+    [
+        ({"pore_distance": 0.5}, "pore_distance"),
+        ({"noise_frequency": 100.0}, "noise_frequency"),
+        ({"pore_blend": -0.1}, "pore_blend"),
+        ({"orient_u": 0.9, "orient_v": 0.9}, "orient"),
+        ({"wrinkle_width": float("nan")}, "wrinkle_width"),
+    ],
+)
 def test_invalid_parameters_raise_clear_errors(kw, word):
     with pytest.raises(DrlabInputError, match=word):
         simulate(SimParams(**kw), 64)
@@ -60,13 +72,13 @@ def test_256_and_512_are_the_same_map():
 def _grad_energy(h):
     gx = np.roll(h, -1, 1) - h
     gy = np.roll(h, -1, 0) - h
-    return (gx ** 2).mean(), (gy ** 2).mean()
+    return (gx**2).mean(), (gy**2).mean()
 
 
 def test_orientation_controls_wrinkle_direction():
     base = dict(pore_distance=0.08, continuation=0.8, noise_strength=0.0, pore_width=0.08)
     horiz = simulate(SimParams(orient_u=0.95, orient_v=0.0, **base), 128, seed=0)  # angle 0
-    vert = simulate(SimParams(orient_u=0.0, orient_v=0.95, **base), 128, seed=0)   # angle 90
+    vert = simulate(SimParams(orient_u=0.0, orient_v=0.95, **base), 128, seed=0)  # angle 90
     ex, ey = _grad_energy(horiz)
     assert ey > 1.5 * ex  # horizontal lines: height changes across rows
     ex, ey = _grad_energy(vert)
@@ -100,17 +112,20 @@ def test_second_level_adds_finer_detail():
 # ---------------------------------------------------------------- preset library (seed C)
 def test_preset_save_load_round_trip(tmp_path):
     from drlab.runs.wrinkles.presets import load_library, load_preset, save_preset
+
     p = SimParams(pore_distance=0.07, orient_u=0.2, orient_v=-0.5)
     d = save_preset(tmp_path / "cheek", p, meta={"source": "test"})
     q, meta = load_preset(d)
     assert np.allclose(p.to_vector(), q.to_vector()) and meta == {"source": "test"}
     from PIL import Image
+
     assert Image.open(d / "preview.png").size == (256, 128)
     assert set(load_library(tmp_path)) == {"cheek"}
 
 
 def test_uv_interpolation_is_smooth_and_respects_anchors():
     from drlab.runs.wrinkles.presets import face_displacement, interpolate_params
+
     a = SimParams(pore_distance=0.05, orient_u=0.9, orient_v=0.0)
     b = SimParams(pore_distance=0.15, orient_u=-0.9, orient_v=0.0)  # same line direction as a
     anchors = [((0.1, 0.5), a), ((0.9, 0.5), b)]
@@ -124,6 +139,6 @@ def test_uv_interpolation_is_smooth_and_respects_anchors():
     m = face_displacement(anchors, size=128, tile=64, radius=0.2)
     assert m.shape == (128, 128) and np.isfinite(m).all()
     # fine pores on the left (u ~ 0.1), coarse on the right (u ~ 0.9)
-    fl = np.mean([_mean_frequency(m[r:r + 32, :32]) for r in (0, 32, 64, 96)])
-    fr = np.mean([_mean_frequency(m[r:r + 32, -32:]) for r in (0, 32, 64, 96)])
+    fl = np.mean([_mean_frequency(m[r : r + 32, :32]) for r in (0, 32, 64, 96)])
+    fr = np.mean([_mean_frequency(m[r : r + 32, -32:]) for r in (0, 32, 64, 96)])
     assert fl > fr

@@ -1,4 +1,5 @@
 """`drlab run neo3df quick=true`: the smoke run end to end (schema, files, the fit helps)."""
+
 import json
 import math
 import subprocess
@@ -14,7 +15,9 @@ SEGMENTS = ("skin", "eyebrows", "eyes", "nose", "upper_lip", "lower_lip")
 
 def _drlab(*args, timeout=300):
     cmd = [str(DRLAB)] if DRLAB.exists() else [sys.executable, "-m", "drlab"]
-    return subprocess.run(cmd + list(args), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        cmd + list(args), cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
 
 
 @pytest.fixture(scope="module")
@@ -27,8 +30,15 @@ def quick_run(tmp_path_factory):
 
 def test_summary_schema_and_improvement(quick_run):
     s = json.loads((quick_run / "summary.json").read_text())
-    for key in ("cases", "iou_before", "iou_after", "miou_before", "miou_after",
-                "offset_error_before", "offset_error_after"):
+    for key in (
+        "cases",
+        "iou_before",
+        "iou_after",
+        "miou_before",
+        "miou_after",
+        "offset_error_before",
+        "offset_error_after",
+    ):
         assert key in s, key
     assert s["cases"] == 2
     for key in ("iou_before", "iou_after"):
@@ -47,26 +57,47 @@ def test_summary_schema_and_improvement(quick_run):
 
 def test_per_case_files(quick_run):
     from drlab.scenes.face_segments import load_target
+
     for c in range(2):
         d = quick_run / "images" / f"case{c:02d}"
         umis = sorted(p.name for p in d.glob("*umi*.png"))
         assert umis == ["umi_after.png", "umi_before.png"]
-        for name in ("render_before.png", "render_after.png", "render_gt.png", "render_target.png",
-                     "after_segments.exr", "result.json"):
+        for name in (
+            "render_before.png",
+            "render_after.png",
+            "render_gt.png",
+            "render_target.png",
+            "after_segments.exr",
+            "result.json",
+        ):
             assert (d / name).is_file(), name
         # the target is written in the external-target format and loads back
         t = load_target(d / "target_labels.png", d / "camera.json", label_names=SEGMENTS)
         assert t.masks.shape == (6, t.camera.height, t.camera.width)
         assert float(t.masks.sum()) > 0
-    recs = [json.loads(line) for line in (quick_run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    recs = [
+        json.loads(line)
+        for line in (quick_run / "metrics.jsonl").read_text().splitlines()
+        if line.strip()
+    ]
     assert len(recs) == 16
     assert all("loss/soft_iou" in r and math.isfinite(r["loss/soft_iou"]) for r in recs)
     assert sum("eval/miou_after" in r for r in recs) == 2
-    assert json.loads((quick_run / "images" / "case00" / "result.json").read_text())["kind"] == "clean"
+    assert (
+        json.loads((quick_run / "images" / "case00" / "result.json").read_text())["kind"] == "clean"
+    )
 
 
 def test_bad_external_target_is_a_one_line_input_error(tmp_path):
-    r = _drlab("run", "neo3df", "quick=true", "--no-tensorboard", "target_png=/nonexistent/labels.png",
-               "target_camera=/nonexistent/camera.json", "--out", str(tmp_path / "bad"))
+    r = _drlab(
+        "run",
+        "neo3df",
+        "quick=true",
+        "--no-tensorboard",
+        "target_png=/nonexistent/labels.png",
+        "target_camera=/nonexistent/camera.json",
+        "--out",
+        str(tmp_path / "bad"),
+    )
     assert r.returncode == 2, r.stdout + r.stderr
     assert "camera JSON not found" in r.stdout + r.stderr

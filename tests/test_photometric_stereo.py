@@ -1,19 +1,24 @@
 """Photometric stereo: exact recovery on analytic Lambertian images, < 3 degrees on patches
 rendered by Mitsuba, and normal integration (Frankot-Chellappa, Poisson)."""
+
 import numpy as np
 import pytest
 
 from drlab.framework.errors import DrlabInputError
 from drlab.runs.wrinkles.microgeometry import SimParams, simulate
-from drlab.runs.wrinkles.photometric_stereo import (angular_error_deg, frankot_chellappa, integrate_normals,
-                                          photometric_stereo)
+from drlab.runs.wrinkles.photometric_stereo import (
+    angular_error_deg,
+    frankot_chellappa,
+    integrate_normals,
+    photometric_stereo,
+)
 
 LIGHTS = np.array([[0.8, 0.0, 1.5], [-0.6, 0.6, 1.5], [-0.4, -0.7, 1.6], [0.3, 0.8, 1.8]])
 
 
 def _analytic(normals, albedo, points, lights, E):
     d = lights[:, None, None, :] - points[None]
-    r2 = (d ** 2).sum(-1)
+    r2 = (d**2).sum(-1)
     l = d / np.sqrt(r2)[..., None]
     cos = np.maximum((normals[None] * l).sum(-1), 0)
     return albedo[None] / np.pi * E[:, None, None] * cos / r2
@@ -46,7 +51,11 @@ def test_needs_three_images():
 def test_frankot_chellappa_inverts_periodic_central_differences():
     rng = np.random.default_rng(1)
     z = rng.normal(size=(32, 32))
-    z = np.real(np.fft.ifft2(np.fft.fft2(z) * np.exp(-0.02 * np.add.outer(np.arange(32) ** 2, np.arange(32) ** 2))))
+    z = np.real(
+        np.fft.ifft2(
+            np.fft.fft2(z) * np.exp(-0.02 * np.add.outer(np.arange(32) ** 2, np.arange(32) ** 2))
+        )
+    )
     z -= z.mean()
     p = (np.roll(z, -1, 1) - np.roll(z, 1, 1)) / 2
     q = (np.roll(z, -1, 0) - np.roll(z, 1, 0)) / 2
@@ -56,8 +65,10 @@ def test_frankot_chellappa_inverts_periodic_central_differences():
 
 def test_poisson_integration_of_a_non_periodic_surface():
     ys, xs = np.mgrid[0:40, 0:40] / 40.0
-    z = 0.3 * xs ** 2 + 0.2 * np.sin(3 * ys) + 0.1 * xs * ys
-    n = np.stack([-np.gradient(z, axis=1), np.gradient(z, axis=0), np.ones_like(z)], -1)  # rows go to -y
+    z = 0.3 * xs**2 + 0.2 * np.sin(3 * ys) + 0.1 * xs * ys
+    n = np.stack(
+        [-np.gradient(z, axis=1), np.gradient(z, axis=0), np.ones_like(z)], -1
+    )  # rows go to -y
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
     rec = integrate_normals(n, 1.0, method="poisson")
     zt = z - z.mean()
@@ -66,6 +77,7 @@ def test_poisson_integration_of_a_non_periodic_surface():
 
 def test_rendered_patch_normals_within_three_degrees_and_height_recovered():
     from drlab.scenes.skin_patch import SkinPatch
+
     sp = SkinPatch(128, spp=16)
     h = simulate(SimParams(pore_distance=0.1), 128, seed=3)
     imgs = np.stack([sp.render(h, light_pos=l).numpy() for l in LIGHTS])

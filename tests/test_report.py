@@ -1,4 +1,5 @@
 """Reports for a run and a sweep, loaded in a real headless Chromium: no broken image."""
+
 import json
 import re
 import shutil
@@ -33,11 +34,26 @@ def chromium_check(html: Path, tmp_path: Path) -> dict:
     probe = html.with_name(f".check-{html.name}")
     probe.write_text(html.read_text().replace("</body>", CHECK_JS + "</body>"))
     ud = tmp_path / f"chromium-profile-{html.parent.name}"
-    r = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                        "--no-first-run", "--disable-background-networking",
-                        "--disable-component-update", "--disable-sync", f"--user-data-dir={ud}",
-                        "--virtual-time-budget=5000", "--dump-dom", probe.as_uri()],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={ud}",
+            "--virtual-time-budget=5000",
+            "--dump-dom",
+            probe.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     probe.unlink()
     m = re.search(r'<pre id="drlab-check">(.*?)</pre>', r.stdout, re.S)
     assert m, r.stderr[-2000:]
@@ -48,9 +64,16 @@ def chromium_check(html: Path, tmp_path: Path) -> dict:
 def sweep_dir(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("rep")
     spec = tmp / "spec.yaml"
-    spec.write_text(yaml.safe_dump({"experiment": "toy", "overrides": {"steps": 12},
-                                    "grid": {"lr": [0.01, 0.05]},
-                                    "metric": {"name": "mse", "mode": "min"}}))
+    spec.write_text(
+        yaml.safe_dump(
+            {
+                "experiment": "toy",
+                "overrides": {"steps": 12},
+                "grid": {"lr": [0.01, 0.05]},
+                "metric": {"name": "mse", "mode": "min"},
+            }
+        )
+    )
     assert cli_sweep([str(spec), "--out", str(tmp / "sw"), "--workers", "2"]) == 0
     return tmp / "sw"
 
@@ -77,10 +100,11 @@ def test_sweep_report_in_chromium(sweep_dir, tmp_path):
     text = html.read_text()
     # the table is sorted by the metric and links each trial's own report
     from drlab.framework.lab.sweep import Index
+
     rows = sorted(Index(sweep_dir / "index.sqlite").trials(), key=lambda r: r["metric"])
     pos = [text.index(r["id"]) for r in rows]
     assert pos == sorted(pos)
-    assert f'trials/{rows[0]["id"]}/report.html' in text
+    assert f"trials/{rows[0]['id']}/report.html" in text
     assert "Best trial " + rows[0]["id"] in text
     res = chromium_check(html, tmp_path)
     assert res["n"] >= 3 and res["broken"] == []

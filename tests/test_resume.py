@@ -1,4 +1,5 @@
 """Resume after a real SIGKILL: no repeated or missing steps, bit-identical final numbers."""
+
 import json
 import os
 import signal
@@ -6,16 +7,19 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from drlab.framework.lab.runner import cli_run
+
 from drlab.framework.lab.checkpoints import list_checkpoints
 from drlab.framework.lab.rundir import read_status
+from drlab.framework.lab.runner import cli_run
 
 ROOT = Path(__file__).resolve().parent.parent
 ARGS = ["steps=40", "checkpoint_every=7", "--no-tensorboard"]
 
 
 def _records(d):
-    return [json.loads(l) for l in (Path(d) / "metrics.jsonl").read_text().splitlines() if l.strip()]
+    return [
+        json.loads(l) for l in (Path(d) / "metrics.jsonl").read_text().splitlines() if l.strip()
+    ]
 
 
 def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
@@ -23,9 +27,13 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     assert cli_run(["toy", "--out", str(ref), *ARGS]) == 0
 
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "drlab", "run", "toy", "--out", str(out),
-                             *ARGS, "delay=0.05"], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "drlab", "run", "toy", "--out", str(out), *ARGS, "delay=0.05"],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.time() + 90
         while time.time() < deadline:  # wait for the second checkpoint (step 13), then kill
@@ -46,8 +54,13 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     assert logged and max(logged) >= ck_step  # steps after the checkpoint had been logged
 
     # resume (in a fresh process, as a user would), without the delay
-    r = subprocess.run([sys.executable, "-m", "drlab", "run", "toy", "--resume", str(out),
-                        "delay=0"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "drlab", "run", "toy", "--resume", str(out), "delay=0"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     assert "resuming" in r.stdout
     assert read_status(out) == ("done", None)

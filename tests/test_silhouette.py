@@ -1,11 +1,19 @@
 """losses.silhouette on hand-made masks with IoUs known by hand."""
+
 import numpy as np
 import pytest
 import torch
 from PIL import Image
 
-from drlab.losses.silhouette import (FACE_SEGMENTS, SEGMENT_COLOURS, hard_iou, mean_iou,
-                               soft_iou_loss, umi_map, write_umi_png)
+from drlab.losses.silhouette import (
+    FACE_SEGMENTS,
+    SEGMENT_COLOURS,
+    hard_iou,
+    mean_iou,
+    soft_iou_loss,
+    umi_map,
+    write_umi_png,
+)
 
 
 def _squares():
@@ -36,7 +44,7 @@ def test_hard_iou_known_values():
 
 def test_hard_iou_batched():
     p, t = _squares()
-    pb = torch.stack([p, t])            # image 2: perfect agreement
+    pb = torch.stack([p, t])  # image 2: perfect agreement
     tb = torch.stack([t, t])
     per = hard_iou(pb, tb, per_image=True)
     assert per.shape == (2, 4)
@@ -65,8 +73,9 @@ def test_soft_iou_values_and_reduction():
     y = torch.ones(1, 2, 2)
     # sum xy = 2, sum(x + y - xy) = 4 -> loss 0.5
     assert torch.isclose(soft_iou_loss(x, y), torch.tensor(0.5), atol=1e-6)
-    assert soft_iou_loss(torch.stack([p, t]), torch.stack([t, t]),
-                         reduction="none_per_image").shape == (2, 4)
+    assert soft_iou_loss(
+        torch.stack([p, t]), torch.stack([t, t]), reduction="none_per_image"
+    ).shape == (2, 4)
     with pytest.raises(ValueError):
         soft_iou_loss(p, t, reduction="bogus")
 
@@ -86,8 +95,8 @@ def test_umi_colours():
     assert img.shape == (10, 10, 3) and img.dtype == np.uint8
     nose = np.array(SEGMENT_COLOURS["nose"])
     assert (img[1, 0] == nose).all() and (img[1, 5] == nose).all()  # pred-only / target-only
-    assert (img[1, 3] == 0).all()                                    # intersection
-    assert (img[6, 6] == 0).all()                                    # label 1 agrees
+    assert (img[1, 3] == 0).all()  # intersection
+    assert (img[6, 6] == 0).all()  # label 1 agrees
     assert (img[9, 0] == np.array(SEGMENT_COLOURS["eyebrows"])).all()
     assert (img[5, 0] == np.array(SEGMENT_COLOURS["eyebrows"])).all()
     assert (img[9, 9] == 0).all()

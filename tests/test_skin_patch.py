@@ -1,10 +1,12 @@
 """Skin patch scene: bump-map shading against an analytic Lambert reference, geometry vs bump
 mode, gradients w.r.t. the displacement map (finite differences) and the light intensity."""
+
 import numpy as np
 import pytest
 import torch
 
-from drlab.scenes.skin_patch import SkinPatch, srgb_to_linear
+from drlab.framework.imaging.srgb import srgb_to_linear
+from drlab.scenes.skin_patch import SkinPatch
 
 N = 48
 

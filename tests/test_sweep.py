@@ -1,4 +1,5 @@
 """Sweeps: grid expansion, the SQLite index under concurrency, SIGKILL + resume, Ray engine."""
+
 import json
 import multiprocessing as mp
 import os
@@ -19,9 +20,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _spec(tmp_path, **kw):
-    spec = {"experiment": "toy", "overrides": {"steps": 30, "checkpoint_every": 5},
-            "grid": {"lr": [0.01, 0.03], "losses.toy_l1": [0.0, 0.5]},
-            "metric": {"name": "mse", "mode": "min"}}
+    spec = {
+        "experiment": "toy",
+        "overrides": {"steps": 30, "checkpoint_every": 5},
+        "grid": {"lr": [0.01, 0.03], "losses.toy_l1": [0.0, 0.5]},
+        "metric": {"name": "mse", "mode": "min"},
+    }
     spec.update(kw)
     p = tmp_path / "spec.yaml"
     p.write_text(yaml.safe_dump(spec))
@@ -41,8 +45,13 @@ def _rows(db):
 def test_expand_grid_and_random():
     pts = sweep.expand({"grid": {"a": [1, 2], "b.c": ["x", "y", "z"]}})
     assert len(pts) == 6 and {"a": 2, "b.c": "z"} in pts
-    spec = {"random": {"n": 5, "seed": 3, "space": {"lr": {"loguniform": [1e-3, 1e-1]},
-                                                     "h": {"choice": [8, 16]}}}}
+    spec = {
+        "random": {
+            "n": 5,
+            "seed": 3,
+            "space": {"lr": {"loguniform": [1e-3, 1e-1]}, "h": {"choice": [8, 16]}},
+        }
+    }
     a, b = sweep.expand(spec), sweep.expand(spec)
     assert a == b and len(a) == 5
     assert all(1e-3 <= p["lr"] <= 1e-1 and p["h"] in (8, 16) for p in a)
@@ -50,9 +59,13 @@ def test_expand_grid_and_random():
 
 def test_bad_spec_exit_2_writes_nothing(tmp_path, capsys):
     out = tmp_path / "out"
-    bad = [{"experiment": "nope"}, {"experiment": "toy", "grid": {"stepz": [1]}},
-           {"experiment": "toy", "grid": {"steps": ["many"]}}, {"experiment": "toy", "gird": {}},
-           {"experiment": "toy", "metric": {"name": "mse", "mode": "best"}}]
+    bad = [
+        {"experiment": "nope"},
+        {"experiment": "toy", "grid": {"stepz": [1]}},
+        {"experiment": "toy", "grid": {"steps": ["many"]}},
+        {"experiment": "toy", "gird": {}},
+        {"experiment": "toy", "metric": {"name": "mse", "mode": "best"}},
+    ]
     for s in bad:
         p = tmp_path / "bad.yaml"
         p.write_text(yaml.safe_dump(s))
@@ -69,7 +82,9 @@ def _hammer(db, worker, n):
     idx = sweep.Index(Path(db))
     for i in range(n):
         tid = f"w{worker}-{i}"
-        idx.add({"id": tid, "idx": worker * 1000 + i, "params": {"i": i}, "config": {}, "run_dir": tid})
+        idx.add(
+            {"id": tid, "idx": worker * 1000 + i, "params": {"i": i}, "config": {}, "run_dir": tid}
+        )
         idx.mark_running(tid, os.getpid())
         idx.mark_result(tid, {"status": "done", "summary": {"m": i}}, "m")
 
@@ -86,17 +101,24 @@ def test_index_safe_under_concurrent_writers(tmp_path):
         assert p.exitcode == 0
     rows = _rows(db)
     assert len(rows) == 160 and all(r["status"] == "done" and r["attempts"] == 1 for r in rows)
-    assert sorted(r["metric"] for r in rows) == sorted(float(i) for i in range(40) for _ in range(4))
+    assert sorted(r["metric"] for r in rows) == sorted(
+        float(i) for i in range(40) for _ in range(4)
+    )
     assert sqlite3.connect(db).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
 
 def test_sigkill_sweep_then_resume(tmp_path):
     spec = _spec(tmp_path, overrides={"steps": 30, "checkpoint_every": 5, "delay": 0.06})
     out = tmp_path / "sw"
-    cmd = [sys.executable, "-m", "drlab", "sweep", str(spec), "--out", str(out),
-           "--workers", "2"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True)
+    cmd = [sys.executable, "-m", "drlab", "sweep", str(spec), "--out", str(out), "--workers", "2"]
+    proc = subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     db = out / "index.sqlite"
     try:
         deadline = time.time() + 150
@@ -106,8 +128,9 @@ def test_sigkill_sweep_then_resume(tmp_path):
                     rows = _rows(db)
                 except sqlite3.Error:
                     rows = []
-                if any(r["status"] == "done" for r in rows) and \
-                        any(r["status"] == "running" for r in rows):
+                if any(r["status"] == "done" for r in rows) and any(
+                    r["status"] == "running" for r in rows
+                ):
                     break
             assert proc.poll() is None, proc.stdout.read()
             time.sleep(0.1)
@@ -121,8 +144,9 @@ def test_sigkill_sweep_then_resume(tmp_path):
     done_before = {r["id"]: r["finished"] for r in rows if r["status"] == "done"}
     assert 1 <= len(done_before) < 4
     time.sleep(0.5)
-    r = subprocess.run(cmd[:-2] + ["--workers", "2"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=300)
+    r = subprocess.run(
+        cmd[:-2] + ["--workers", "2"], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"{len(done_before)} done, {4 - len(done_before)} to run" in r.stdout
     rows = _rows(db)
@@ -143,9 +167,26 @@ def test_ray_engine_local_cluster(tmp_path):
     pytest.importorskip("ray")
     spec = _spec(tmp_path, grid={"lr": [0.01, 0.03]}, overrides={"steps": 10})
     out = tmp_path / "ray"
-    r = subprocess.run([sys.executable, "-m", "drlab", "sweep", str(spec), "--out", str(out),
-                        "--engine", "ray", "--workers", "2"], cwd=ROOT, capture_output=True,
-                       text=True, timeout=300, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "drlab",
+            "sweep",
+            str(spec),
+            "--out",
+            str(out),
+            "--engine",
+            "ray",
+            "--workers",
+            "2",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"},
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     rows = _rows(out / "index.sqlite")
     assert len(rows) == 2 and all(x["status"] == "done" for x in rows)

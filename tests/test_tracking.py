@@ -1,14 +1,16 @@
 """Run directory contents, metrics, images (EXR + sRGB PNG), meshes, TensorBoard, NaN guard."""
+
 import json
 
 import numpy as np
 import pytest
 import torch
-from drlab.framework.lab.experiment import NonFiniteError, RunContext
-from drlab.framework.lab.runner import cli_run
+
 from drlab.framework.lab.checkpoints import list_checkpoints, load_latest_checkpoint
+from drlab.framework.lab.experiment import NonFiniteError, RunContext
 from drlab.framework.lab.metrics import read_metrics
 from drlab.framework.lab.rundir import read_status
+from drlab.framework.lab.runner import cli_run
 
 
 @pytest.fixture(scope="module")
@@ -29,6 +31,7 @@ def test_run_directory_contents(toy_run):
     assert env["versions"]["torch"]
     assert "revision" in env["git"]
     import yaml
+
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     assert cfg["steps"] == 25 and cfg["seed"] == 0 and cfg["quick"] is False
     summary = json.loads((out / "summary.json").read_text())
@@ -48,6 +51,7 @@ def test_metrics_one_record_per_step(toy_run):
 def test_images_exr_and_srgb_png(toy_run):
     import OpenEXR
     from PIL import Image
+
     for name in ("before/field", "after/field", "target/field"):
         exr = toy_run / "images" / f"{name}.exr"
         png = toy_run / "images" / f"{name}.png"
@@ -65,12 +69,14 @@ def test_images_exr_and_srgb_png(toy_run):
 
 def test_mesh_written(toy_run):
     import trimesh
+
     m = trimesh.load(toy_run / "meshes" / "after" / "surface.ply", process=False)
     assert len(m.vertices) == 24 * 24 and len(m.faces) == 2 * 23 * 23
 
 
 def test_tensorboard_events(toy_run):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     ea = EventAccumulator(str(toy_run / "tb"))
     ea.Reload()
     ev = ea.Scalars("loss/total")
@@ -81,8 +87,17 @@ def test_tensorboard_events(toy_run):
 
 def test_nan_guard_marks_failed_and_keeps_checkpoint(tmp_path, capsys):
     out = tmp_path / "nan"
-    rc = cli_run(["toy", "--out", str(out), "steps=30", "nan_at_step=15", "checkpoint_every=5",
-                  "--no-tensorboard"])
+    rc = cli_run(
+        [
+            "toy",
+            "--out",
+            str(out),
+            "steps=30",
+            "nan_at_step=15",
+            "checkpoint_every=5",
+            "--no-tensorboard",
+        ]
+    )
     assert rc == 1
     state, err = read_status(out)
     assert state == "failed"
@@ -111,7 +126,9 @@ def test_check_finite_grads_and_floats(tmp_path):
 
 
 def test_plain_progress_lines_when_not_a_tty(tmp_path, capsys):
-    run = RunContext(tmp_path / "p", cfg=None, experiment_name="x", tensorboard=False, progress=False)
+    run = RunContext(
+        tmp_path / "p", cfg=None, experiment_name="x", tensorboard=False, progress=False
+    )
     for s in run.steps(0, 50, desc="fit"):
         run.log_scalars(s, {"loss": 1.0 / (s + 1)})
     run.close()

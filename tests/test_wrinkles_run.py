@@ -1,6 +1,6 @@
 """`drlab run wrinkles quick=true`: the summary schema of the issue and the artefacts."""
-import json
 
+import json
 
 from drlab.framework.lab.runner import cli_run
 
@@ -16,7 +16,13 @@ def test_quick_wrinkles_run(tmp_path):
     methods = list(s["fits"])
     assert len(methods) >= 2
     for m in methods:
-        assert set(s["fits"][m]) >= {"texture_loss", "shading_mse", "param_error", "evaluations", "seconds"}
+        assert set(s["fits"][m]) >= {
+            "texture_loss",
+            "shading_mse",
+            "param_error",
+            "evaluations",
+            "seconds",
+        }
         assert s["fits"][m]["evaluations"] <= s["fits"]["pso"]["evaluations"]
     assert (out / "metrics.jsonl").stat().st_size > 0
     pngs = list((out / "images" / "fits").glob("*.png"))

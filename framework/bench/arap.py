@@ -13,6 +13,7 @@ handles and initial guess, ``libigl_precompute_s`` ``igl.arap_precomputation``.
 For ``system="sorkine"`` we use ``init="rest"`` so that the work equals libigl's (iters
 local/global steps); ``neo3df`` does iters + 1 solves (Algorithm 1).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,6 +22,8 @@ import os
 import subprocess
 import sys
 import time
+
+from drlab.framework.errors import DrlabInputError
 
 CASES = [("sorkine", "cotangent"), ("neo3df", "combinatorial"), ("neo3df", "cotangent")]
 
@@ -34,10 +37,11 @@ def _rss_kb(field: str) -> int:
 
 
 def _case(sub: int, system: str, laplacian: str, iters: int, repeats: int, dtype: str) -> dict:
+    import igl
     import numpy as np
     import torch
     import trimesh
-    import igl
+
     from drlab.framework.geometry.arap import ArapSolver, factorization_count
 
     dt = getattr(torch, dtype)
@@ -111,15 +115,26 @@ def _case(sub: int, system: str, laplacian: str, iters: int, repeats: int, dtype
     diag = float(np.linalg.norm(V64.max(0) - V64.min(0)))
     fwd_min = min(fwd)
     out = {
-        "verts": int(len(V)), "faces": int(len(F64)), "handles": int(len(hid)), "iters": iters,
-        "system": system, "laplacian": laplacian, "init": init, "dtype": dtype,
-        "forward_s": fwd_min, "forward_median_s": float(np.median(fwd)),
+        "verts": int(len(V)),
+        "faces": int(len(F64)),
+        "handles": int(len(hid)),
+        "iters": iters,
+        "system": system,
+        "laplacian": laplacian,
+        "init": init,
+        "dtype": dtype,
+        "forward_s": fwd_min,
+        "forward_median_s": float(np.median(fwd)),
         "forward_nograd_s": min(fwd_ng),
-        "backward_s": min(bwd), "backward_median_s": float(np.median(bwd)),
-        "factor_s": max(cold - min(fwd_ng), 0.0), "cold_first_call_s": cold,
-        "loadavg_1min": os.getloadavg()[0], "cpus": os.cpu_count(),
+        "backward_s": min(bwd),
+        "backward_median_s": float(np.median(bwd)),
+        "factor_s": max(cold - min(fwd_ng), 0.0),
+        "cold_first_call_s": cold,
+        "loadavg_1min": os.getloadavg()[0],
+        "cpus": os.cpu_count(),
         "factorizations": n_fac,
-        "libigl_s": min(igl_t), "libigl_median_s": float(np.median(igl_t)),
+        "libigl_s": min(igl_t),
+        "libigl_median_s": float(np.median(igl_t)),
         "libigl_precompute_s": igl_pre,
         "forward_over_libigl": fwd_min / min(igl_t),
         "backward_over_forward": min(bwd) / fwd_min,
@@ -127,7 +142,10 @@ def _case(sub: int, system: str, laplacian: str, iters: int, repeats: int, dtype
         # the libigl precomputation, which runs inside the window too)
         "peak_mb": (hwm - rss0) / 1024.0 if hwm_reset else None,
         "peak_rss_mb": hwm / 1024.0 if hwm_reset else None,
-        "maxrss_process_mb": __import__("resource").getrusage(__import__("resource").RUSAGE_SELF).ru_maxrss / 1024.0,
+        "maxrss_process_mb": __import__("resource")
+        .getrusage(__import__("resource").RUSAGE_SELF)
+        .ru_maxrss
+        / 1024.0,
     }
     if system == "sorkine":
         out["max_diff_vs_libigl_over_diag"] = float(np.abs(X - Uigl).max() / diag)
@@ -136,22 +154,36 @@ def _case(sub: int, system: str, laplacian: str, iters: int, repeats: int, dtype
 
 def run(argv: list[str]) -> dict:
     ap = argparse.ArgumentParser(prog="drlab bench arap")
-    ap.add_argument("--sizes", default="5,6", help="icosphere subdivisions (5: 10242 v, 6: 40962 v)")
+    ap.add_argument(
+        "--sizes", default="5,6", help="icosphere subdivisions (5: 10242 v, 6: 40962 v)"
+    )
     ap.add_argument("--iters", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--dtype", default="float64", choices=["float32", "float64"])
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch/BLAS threads per case (1: like libigl's serial solve; on a shared, "
-                         "loaded machine more OpenMP threads only add barrier waits)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch/BLAS threads per case (1: like libigl's serial solve; on a shared, "
+        "loaded machine more OpenMP threads only add barrier waits)",
+    )
     ap.add_argument("--cases", default=",".join(f"{s}:{l}" for s, l in CASES))
     ap.add_argument("--json", default=None, help="(python -m only) write the result here")
     ap.add_argument("--_case", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a._case:
         import torch
+
         torch.set_num_threads(a.threads)
         sub, system, lap = a._case.split(":")
         return _case(int(sub), system, lap, a.iters, a.repeats, a.dtype)
+    try:
+        import igl  # noqa: F401
+    except ImportError:
+        raise DrlabInputError(
+            "drlab bench arap compares with libigl, which is not installed: "
+            "pip install 'drlab[bench]'"
+        ) from None
     cases = []
     env = dict(os.environ)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -159,18 +191,41 @@ def run(argv: list[str]) -> dict:
     for sub in [int(x) for x in a.sizes.split(",")]:
         for spec in a.cases.split(","):
             system, lap = spec.split(":")
-            cmd = [sys.executable, "-m", "drlab.framework.bench.arap", "--_case", f"{sub}:{system}:{lap}",
-                   "--iters", str(a.iters), "--repeats", str(a.repeats), "--dtype", a.dtype,
-                   "--threads", str(a.threads)]
+            cmd = [
+                sys.executable,
+                "-m",
+                "drlab.framework.bench.arap",
+                "--_case",
+                f"{sub}:{system}:{lap}",
+                "--iters",
+                str(a.iters),
+                "--repeats",
+                str(a.repeats),
+                "--dtype",
+                a.dtype,
+                "--threads",
+                str(a.threads),
+            ]
             p = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if p.returncode != 0:
-                cases.append({"subdivisions": sub, "system": system, "laplacian": lap,
-                              "error": p.stderr.strip().splitlines()[-1:] or ["failed"]})
+                cases.append(
+                    {
+                        "subdivisions": sub,
+                        "system": system,
+                        "laplacian": lap,
+                        "error": p.stderr.strip().splitlines()[-1:] or ["failed"],
+                    }
+                )
                 continue
             line = [ln for ln in p.stdout.splitlines() if ln.startswith("{")][-1]
             cases.append(json.loads(line))
-    return {"bench": "arap", "threads": a.threads, "iters": a.iters, "repeats": a.repeats,
-            "cases": cases}
+    return {
+        "bench": "arap",
+        "threads": a.threads,
+        "iters": a.iters,
+        "repeats": a.repeats,
+        "cases": cases,
+    }
 
 
 def main(argv=None) -> int:

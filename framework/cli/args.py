@@ -1,4 +1,5 @@
 """The argparse parser every drlab command uses: errors raise instead of exiting."""
+
 from __future__ import annotations
 
 import argparse

@@ -1,5 +1,6 @@
 """``drlab bench NAME --json FILE``: runs ``drlab.framework.bench.NAME`` (generic benches) or
 ``drlab.runs.NAME.bench`` (a method's bench); each exposes ``run(argv) -> dict``."""
+
 from __future__ import annotations
 
 import importlib
@@ -17,6 +18,7 @@ def available() -> list[str]:
     """Names of every bench: the generic ones and one per method package that has a bench."""
     from drlab import runs
     from drlab.framework import bench
+
     names = {m.name for m in pkgutil.iter_modules(bench.__path__) if not m.name.startswith("_")}
     for m in pkgutil.iter_modules(runs.__path__):
         if m.ispkg and importlib.util.find_spec(f"drlab.runs.{m.name}.bench") is not None:

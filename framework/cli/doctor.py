@@ -1,4 +1,5 @@
 """``drlab doctor``: the backend set-up, and a tiny render that must come out right."""
+
 from __future__ import annotations
 
 import time
@@ -13,10 +14,12 @@ def cmd_doctor(argv: Sequence[str]) -> int:
     """Print the backend set-up and render a tiny image; exit 0 when rendering works."""
     ArgumentParser(prog="drlab doctor").parse_args(argv)
     from drlab.framework.render import backend
+
     info = backend.init()
     import drjit as dr
     import mitsuba as mi
     import torch
+
     print(f"variant        {info.variant}")
     print(f"libLLVM        {info.llvm_path or '-'} (version {info.llvm_version or '-'})")
     print(f"mitsuba        {mi.__version__}")
@@ -25,15 +28,21 @@ def cmd_doctor(argv: Sequence[str]) -> int:
     print(f"threads        {info.threads} (Dr.Jit and torch)")
     print(f"gpu            {info.gpu or 'none'}")
     t = time.perf_counter()
+    import trimesh
+
     from drlab.framework.render.mesh_renderer import MeshRenderer
     from drlab.framework.render.rigs import front_rig
-    import trimesh
+
     sphere = trimesh.creation.icosphere(2, radius=0.5)
-    r = MeshRenderer(np.asarray(sphere.faces), len(sphere.vertices), front_rig(16), ["mask", "normals"])
+    r = MeshRenderer(
+        np.asarray(sphere.faces), len(sphere.vertices), front_rig(16), ["mask", "normals"]
+    )
     out = r.render(torch.tensor(np.asarray(sphere.vertices), dtype=torch.float32))[0]
     cover = float(out["mask"].mean())
-    expected = np.pi * 0.5 ** 2 / (2 * 2.5 * np.tan(np.radians(22.5))) ** 2
+    expected = np.pi * 0.5**2 / (2 * 2.5 * np.tan(np.radians(22.5))) ** 2
     ok = abs(cover - expected) < 0.1
-    print(f"render         16x16 sphere, coverage {cover:.3f} (expected ~{expected:.3f}), "
-          f"{time.perf_counter() - t:.2f} s: {'ok' if ok else 'WRONG'}")
+    print(
+        f"render         16x16 sphere, coverage {cover:.3f} (expected ~{expected:.3f}), "
+        f"{time.perf_counter() - t:.2f} s: {'ok' if ok else 'WRONG'}"
+    )
     return 0 if ok else 1

@@ -1,7 +1,7 @@
 """The `drlab` command line.
 
     drlab doctor
-    drlab render MESH --rig front|orbit:N|hierarchical --passes normals,mask --res 64 --spp 4 --out DIR
+    drlab render MESH --rig front|orbit:N|hierarchical --passes normals,mask --res 64 --out DIR
     drlab bench NAME --json FILE [...]
     drlab run EXPERIMENT [...] --out DIR      drlab sweep SPEC.yaml --out DIR
     drlab report DIR                          drlab demo [--out DIR]
@@ -10,6 +10,7 @@
 Bad input (a missing file, an unknown pass, a wrong config key...) prints ONE line on stderr,
 ``drlab COMMAND: problem``, and exits with code 2, writing nothing.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -54,6 +55,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 0 if argv else 2
     if argv[0] in ("-V", "--version"):
         from drlab import __version__
+
         print(f"drlab {__version__}")
         return 0
     cmd, rest = argv[0], argv[1:]

@@ -19,6 +19,7 @@ Construction (all numpy, vectorised, no data files):
 4. labels are regions on the sculpted surface; pivots are label centroids pushed onto the
    front surface; identity / expression components are smooth displacement fields.
 """
+
 from __future__ import annotations
 
 import functools
@@ -30,12 +31,15 @@ from drlab.framework.faces.model import LABEL_NAMES, FaceModel, compute_pivots
 from drlab.framework.geometry.mesh import normalization_for
 from drlab.framework.geometry.normals import vertex_normals
 
-DEFAULT_SUBDIVISIONS = 26   # cube-sphere grid per cube face: 13 -> ~1k, 26 -> ~4k, 52 -> ~16k vertices
+DEFAULT_SUBDIVISIONS = (
+    26  # cube-sphere grid per cube face: 13 -> ~1k, 26 -> ~4k, 52 -> ~16k vertices
+)
 
 
 # ----------------------------------------------------------------------------------------------
 # Geometry helpers (numpy)
 # ----------------------------------------------------------------------------------------------
+
 
 def _sstep(a, b, x):
     """Smoothstep from 0 at x=a to 1 at x=b (a > b allowed: decreasing)."""
@@ -48,14 +52,14 @@ def _g(u, v, cu, cv, su, sv):
 
 
 def _cube_sphere(n: int):
-    """Unit directions (N,3) and outward triangles (F,3) of a cube-sphere with n x n quads per face."""
+    """Unit directions (N,3) and outward triangles (F,3) of a cube-sphere, n x n quads a face."""
     idx = np.arange(n + 1)
     I, J = np.meshgrid(idx, idx, indexing="ij")
     pts, tris, offset = [], [], 0
     a = I[:-1, :-1].ravel() * (n + 1) + J[:-1, :-1].ravel()
-    b = a + (n + 1)          # (i+1, j)
-    c = b + 1                # (i+1, j+1)
-    d = a + 1                # (i, j+1)
+    b = a + (n + 1)  # (i+1, j)
+    c = b + 1  # (i+1, j+1)
+    d = a + 1  # (i, j+1)
     # alternate the quad diagonal in a checkerboard for a symmetric triangulation
     flip = ((I[:-1, :-1] + J[:-1, :-1]) % 2 == 1).ravel()
     t1 = np.where(flip[:, None], np.stack([a, b, d], 1), np.stack([a, b, c], 1))
@@ -79,11 +83,14 @@ def _cube_sphere(n: int):
     cube = uniq.astype(np.float64) * (2.0 / n) - 1.0
     x, y, z = cube[:, 0], cube[:, 1], cube[:, 2]
     # area-balanced cube -> sphere map
-    dirs = np.stack([
-        x * np.sqrt(np.maximum(0, 1 - y * y / 2 - z * z / 2 + y * y * z * z / 3)),
-        y * np.sqrt(np.maximum(0, 1 - z * z / 2 - x * x / 2 + z * z * x * x / 3)),
-        z * np.sqrt(np.maximum(0, 1 - x * x / 2 - y * y / 2 + x * x * y * y / 3)),
-    ], 1)
+    dirs = np.stack(
+        [
+            x * np.sqrt(np.maximum(0, 1 - y * y / 2 - z * z / 2 + y * y * z * z / 3)),
+            y * np.sqrt(np.maximum(0, 1 - z * z / 2 - x * x / 2 + z * z * x * x / 3)),
+            z * np.sqrt(np.maximum(0, 1 - x * x / 2 - y * y / 2 + x * x * y * y / 3)),
+        ],
+        1,
+    )
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     # orient outward (convex: the normal must point along the centroid)
     tri = dirs[tris]
@@ -119,7 +126,7 @@ def _warp_to_front(dirs, a: float = 0.5, axis=(0.0, 0.0, 1.0)):
 _ELLIPSOIDS = (  # (centre, radii, vertical exponent) in design units: cranium, face/jaw, neck
     ((0.0, 0.24, -0.08), (0.60, 0.70, 0.74), 2.0),
     ((0.0, -0.10, 0.08), (0.47, 0.50, 0.60), 2.0),
-    ((0.0, -0.66, -0.16), (0.30, 0.42, 0.33), 4.0),   # rounded cylinder
+    ((0.0, -0.66, -0.16), (0.30, 0.42, 0.33), 4.0),  # rounded cylinder
 )
 _SMOOTH_K = 0.09
 
@@ -138,8 +145,8 @@ def _head_field(p):
     return f
 
 
-STAR_ORIGIN = (0.0, -0.35, -0.08)   # every ray from here leaves the implicit head exactly once
-FACE_AXIS = (0.0, 0.33, 0.73)       # from STAR_ORIGIN toward the middle of the face
+STAR_ORIGIN = (0.0, -0.35, -0.08)  # every ray from here leaves the implicit head exactly once
+FACE_AXIS = (0.0, 0.33, 0.73)  # from STAR_ORIGIN toward the middle of the face
 
 
 def _project_star(dirs, origin=STAR_ORIGIN, r_max: float = 1.8, samples: int = 96, iters: int = 40):
@@ -148,7 +155,7 @@ def _project_star(dirs, origin=STAR_ORIGIN, r_max: float = 1.8, samples: int = 9
     rs = np.linspace(0.0, r_max, samples)
     vals = _head_field(o + dirs[:, None, :] * rs[None, :, None])  # (N, S)
     inside = vals < 0
-    last = samples - 1 - np.argmax(inside[:, ::-1], axis=1)        # last inside sample
+    last = samples - 1 - np.argmax(inside[:, ::-1], axis=1)  # last inside sample
     lo = rs[last]
     hi = rs[np.minimum(last + 1, samples - 1)]
     for _ in range(iters):
@@ -161,18 +168,23 @@ def _project_star(dirs, origin=STAR_ORIGIN, r_max: float = 1.8, samples: int = 9
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (N, 3) float64 (`geometry.normals.vertex_normals`)."""
-    return vertex_normals(torch.from_numpy(np.asarray(v, np.float64)), torch.from_numpy(np.asarray(f, np.int64))).numpy()
+    return vertex_normals(
+        torch.from_numpy(np.asarray(v, np.float64)), torch.from_numpy(np.asarray(f, np.int64))
+    ).numpy()
 
 
 # ----------------------------------------------------------------------------------------------
 # Sculpting
 # ----------------------------------------------------------------------------------------------
 
+
 def _nose_field(u, v):
     """Nose relief (normalised units) and its 0..1 profile along the midline."""
     ridge = _sstep(0.22, 0.12, v) * _sstep(-0.115, -0.05, v)
     t = np.clip((0.16 - v) / 0.21, 0.0, 1.0)
-    height = ridge * (0.045 + 0.085 * t) + 0.03 * _g(0, v, 0, -0.05, 1, 0.03) * _sstep(-0.12, -0.07, v)
+    height = ridge * (0.045 + 0.085 * t) + 0.03 * _g(0, v, 0, -0.05, 1, 0.03) * _sstep(
+        -0.12, -0.07, v
+    )
     width = 0.03 + 0.03 * t
     main = height * np.exp(-0.5 * (u / width) ** 2)
     alae = 0.045 * (_g(u, v, 0.07, -0.065, 0.032, 0.026) + _g(u, v, -0.07, -0.065, 0.032, 0.026))
@@ -183,19 +195,19 @@ def _relief(u, v, crease_sigma):
     """Facial relief added along +z (normalised units) at normalised face coordinates (u, v)."""
     d = _nose_field(u, v)
     for s in (1.0, -1.0):
-        d = d - 0.12 * _g(u, v, s * 0.25, 0.205, 0.12, 0.075)      # eye socket
-        d = d + 0.085 * _g(u, v, s * 0.25, 0.198, 0.08, 0.036)     # eyeball / lids
-        d = d - 0.012 * _g(u, v, s * 0.25, 0.255, 0.09, 0.012)     # upper-lid crease
-        d = d + 0.045 * _g(u, v, s * 0.235, 0.315, 0.13, 0.04)    # brow ridge
-        d = d + 0.035 * _g(u, v, s * 0.34, 0.03, 0.09, 0.08)      # cheekbone
-        d = d - 0.02 * _g(u, v, s * 0.30, -0.17, 0.08, 0.08)      # cheek hollow
-    d = d + 0.025 * _g(u, v, 0.0, 0.27, 0.06, 0.05)               # glabella
-    d = d + 0.05 * _g(u, v, 0.0, -0.25, 0.2, 0.11)                # muzzle
-    d = d + 0.032 * _g(u, v, 0.0, -0.218, 0.12, 0.028)           # upper lip
-    d = d + 0.038 * _g(u, v, 0.0, -0.29, 0.105, 0.03)            # lower lip
-    d = d - 0.05 * _g(u, v, 0.0, -0.252, 0.15, crease_sigma)      # mouth line
-    d = d - 0.018 * _g(u, v, 0.0, -0.36, 0.09, 0.03)              # labiomental fold
-    d = d + 0.05 * _g(u, v, 0.0, -0.45, 0.11, 0.06)               # chin
+        d = d - 0.12 * _g(u, v, s * 0.25, 0.205, 0.12, 0.075)  # eye socket
+        d = d + 0.085 * _g(u, v, s * 0.25, 0.198, 0.08, 0.036)  # eyeball / lids
+        d = d - 0.012 * _g(u, v, s * 0.25, 0.255, 0.09, 0.012)  # upper-lid crease
+        d = d + 0.045 * _g(u, v, s * 0.235, 0.315, 0.13, 0.04)  # brow ridge
+        d = d + 0.035 * _g(u, v, s * 0.34, 0.03, 0.09, 0.08)  # cheekbone
+        d = d - 0.02 * _g(u, v, s * 0.30, -0.17, 0.08, 0.08)  # cheek hollow
+    d = d + 0.025 * _g(u, v, 0.0, 0.27, 0.06, 0.05)  # glabella
+    d = d + 0.05 * _g(u, v, 0.0, -0.25, 0.2, 0.11)  # muzzle
+    d = d + 0.032 * _g(u, v, 0.0, -0.218, 0.12, 0.028)  # upper lip
+    d = d + 0.038 * _g(u, v, 0.0, -0.29, 0.105, 0.03)  # lower lip
+    d = d - 0.05 * _g(u, v, 0.0, -0.252, 0.15, crease_sigma)  # mouth line
+    d = d - 0.018 * _g(u, v, 0.0, -0.36, 0.09, 0.03)  # labiomental fold
+    d = d + 0.05 * _g(u, v, 0.0, -0.45, 0.11, 0.06)  # chin
     return d
 
 
@@ -212,7 +224,9 @@ def _labels(T, front):
     brows = front & (np.abs(y - yb) < 0.024) & (ax > 0.11) & (ax < 0.38)
     eyes = front & ((((ax - 0.25) / 0.105) ** 2 + ((y - EYE_Y) / 0.045) ** 2) < 1.0)
     nose = front & (_nose_field(x, y) > 0.03) & (y < 0.17) & (y > -0.12)
-    upper = front & (((x / 0.165) ** 2 + ((y - (MOUTH_Y + 0.022)) / 0.045) ** 2) < 1.0) & (y >= MOUTH_Y)
+    upper = (
+        front & (((x / 0.165) ** 2 + ((y - (MOUTH_Y + 0.022)) / 0.045) ** 2) < 1.0) & (y >= MOUTH_Y)
+    )
     lower = front & (((x / 0.15) ** 2 + ((y - (MOUTH_Y - 0.03)) / 0.05) ** 2) < 1.0) & (y < MOUTH_Y)
     for i, m in ((1, brows), (2, eyes), (3, nose), (4, upper), (5, lower)):
         lab[m] = i
@@ -234,37 +248,70 @@ def _expression_dirs(T, N0, front):
     # sits at half weight so the lips part and the crease becomes the recessed mouth opening.
     hinge = np.array([0.0, 0.02, -0.12])
     band = 0.02 + 0.12 * _sstep(0.13, 0.33, ax)
-    w_jaw = _sstep(MOUTH_Y + band, MOUTH_Y - band, y) * _sstep(-0.25, 0.15, z) * _sstep(-0.80, -0.55, y)
+    w_jaw = (
+        _sstep(MOUTH_Y + band, MOUTH_Y - band, y) * _sstep(-0.25, 0.15, z) * _sstep(-0.80, -0.55, y)
+    )
     r = T - hinge
     theta = 0.15  # radians per unit psi
     rot = np.stack([np.zeros_like(x), -r[:, 2], r[:, 1]], 1)
     add("jaw_open", theta * w_jaw[:, None] * rot)
 
     corners = _g(ax, y, 0.16, MOUTH_Y, 0.065, 0.05) * fw
-    add("smile", corners[:, None] * np.stack([0.018 * sx, 0.03 * np.ones_like(x), -0.012 * np.ones_like(x)], 1)
-        + (0.012 * _g(ax, y, 0.28, -0.08, 0.09, 0.08) * fw)[:, None] * np.array([0.0, 1.0, 0.4]))
+    add(
+        "smile",
+        corners[:, None]
+        * np.stack([0.018 * sx, 0.03 * np.ones_like(x), -0.012 * np.ones_like(x)], 1)
+        + (0.012 * _g(ax, y, 0.28, -0.08, 0.09, 0.08) * fw)[:, None] * np.array([0.0, 1.0, 0.4]),
+    )
     brow = _g(ax, y, 0.24, 0.34, 0.14, 0.06) * fw + 0.4 * _g(ax, y, 0.0, 0.45, 0.3, 0.15) * fw
     add("brow_raise", (0.035 * brow)[:, None] * np.array([0.0, 1.0, 0.0]))
     # the upper lid slides down (and a little forward, over the eyeball); its weight ramps over
     # the whole eye height so psi = 1 compresses the lower lid region without folding it
-    upper_lid = _g(ax, y, 0.25, EYE_Y + 0.03, 0.1, 0.045) * _sstep(EYE_Y - 0.05, EYE_Y + 0.025, y) * fw
-    lower_lid = _g(ax, y, 0.25, EYE_Y - 0.035, 0.09, 0.025) * _sstep(EYE_Y + 0.01, EYE_Y - 0.04, y) * fw
-    add("eye_close", upper_lid[:, None] * np.array([0.0, -0.032, 0.01]) + lower_lid[:, None] * np.array([0.0, 0.006, 0.0]))
+    upper_lid = (
+        _g(ax, y, 0.25, EYE_Y + 0.03, 0.1, 0.045) * _sstep(EYE_Y - 0.05, EYE_Y + 0.025, y) * fw
+    )
+    lower_lid = (
+        _g(ax, y, 0.25, EYE_Y - 0.035, 0.09, 0.025) * _sstep(EYE_Y + 0.01, EYE_Y - 0.04, y) * fw
+    )
+    add(
+        "eye_close",
+        upper_lid[:, None] * np.array([0.0, -0.032, 0.01])
+        + lower_lid[:, None] * np.array([0.0, 0.006, 0.0]),
+    )
     frown = _g(ax, y, 0.16, 0.31, 0.1, 0.06) * fw
-    add("frown", frown[:, None] * np.stack([-0.015 * sx, -0.022 * np.ones_like(x), -0.008 * np.ones_like(x)], 1))
+    add(
+        "frown",
+        frown[:, None]
+        * np.stack([-0.015 * sx, -0.022 * np.ones_like(x), -0.008 * np.ones_like(x)], 1),
+    )
     lips = _g(x, y, 0.0, MOUTH_Y, 0.15, 0.06) * fw
-    add("pucker", lips[:, None] * np.stack([-0.2 * x, np.zeros_like(x), 0.035 * np.ones_like(x)], 1))
+    add(
+        "pucker", lips[:, None] * np.stack([-0.2 * x, np.zeros_like(x), 0.035 * np.ones_like(x)], 1)
+    )
     cheeks = _g(ax, y, 0.29, -0.15, 0.11, 0.11) * fw
     add("cheek_puff", (0.035 * cheeks)[:, None] * N0)
     for nm, side in (("smirk_left", 1.0), ("smirk_right", -1.0)):
         c1 = _g(x, y, side * 0.16, MOUTH_Y, 0.065, 0.05) * fw
         add(nm, c1[:, None] * np.array([0.012 * side, 0.03, -0.01]))
     nosew = _g(x, y, 0.0, 0.02, 0.09, 0.09) * fw
-    add("nose_wrinkle", nosew[:, None] * np.array([0.0, 0.015, 0.0]) + (0.3 * nosew * fw)[:, None] * np.stack([0.05 * x, np.zeros_like(x), np.zeros_like(x)], 1))
+    add(
+        "nose_wrinkle",
+        nosew[:, None] * np.array([0.0, 0.015, 0.0])
+        + (0.3 * nosew * fw)[:, None] * np.stack([0.05 * x, np.zeros_like(x), np.zeros_like(x)], 1),
+    )
     add("jaw_sideways", (0.04 * w_jaw)[:, None] * np.array([1.0, 0.0, 0.0]))
-    add("mouth_stretch", corners[:, None] * np.stack([0.025 * sx, -0.008 * np.ones_like(x), np.zeros_like(x)], 1))
+    add(
+        "mouth_stretch",
+        corners[:, None] * np.stack([0.025 * sx, -0.008 * np.ones_like(x), np.zeros_like(x)], 1),
+    )
     lip_roll = _g(x, y, 0.0, MOUTH_Y, 0.14, 0.045) * fw
-    add("lip_press", lip_roll[:, None] * np.stack([np.zeros_like(x), -0.02 * np.tanh((y - MOUTH_Y) / 0.03), -0.01 * np.ones_like(x)], 1))
+    add(
+        "lip_press",
+        lip_roll[:, None]
+        * np.stack(
+            [np.zeros_like(x), -0.02 * np.tanh((y - MOUTH_Y) / 0.03), -0.01 * np.ones_like(x)], 1
+        ),
+    )
     return np.stack(dirs, -1), tuple(names)
 
 
@@ -290,7 +337,10 @@ def _shape_dirs(T, N0, front, n_random: int = 8, seed: int = 20260101):
     # chin: a 3-D Gaussian around the chin's surface point (smooth across the under-chin, where
     # the front mask turns off quickly)
     zc = T[np.argmin(np.abs(x) + np.abs(y + 0.47) + 10.0 * (z < 0)), 2]
-    chin = np.exp(-np.sum((T - np.array([0.0, -0.47, zc])) ** 2 * np.array([1.0, 1.0, 0.5]), axis=1) / (2 * 0.12 ** 2))
+    chin = np.exp(
+        -np.sum((T - np.array([0.0, -0.47, zc])) ** 2 * np.array([1.0, 1.0, 0.5]), axis=1)
+        / (2 * 0.12**2)
+    )
     add("chin_protrusion", np.stack([zero, zero, 0.022 * chin], 1))
     add("chin_height", np.stack([zero, -0.018 * chin, zero], 1))
     nose_tip = _g(x, y, 0.0, -0.05, 0.09, 0.1) * fw
@@ -307,7 +357,9 @@ def _shape_dirs(T, N0, front, n_random: int = 8, seed: int = 20260101):
     browr = _g(ax, y, 0.23, 0.32, 0.15, 0.06) * fw
     add("brow_height", np.stack([zero, 0.015 * browr, zero], 1))
     add("brow_ridge", np.stack([zero, zero, 0.015 * browr], 1))
-    lips = (_g(x, y, 0.0, MOUTH_Y + 0.035, 0.09, 0.03) + _g(x, y, 0.0, MOUTH_Y - 0.035, 0.08, 0.03)) * fw
+    lips = (
+        _g(x, y, 0.0, MOUTH_Y + 0.035, 0.09, 0.03) + _g(x, y, 0.0, MOUTH_Y - 0.035, 0.08, 0.03)
+    ) * fw
     add("lip_fullness", np.stack([zero, zero, 0.012 * lips], 1))
     mouth = _g(x, y, 0.0, MOUTH_Y, 0.12, 0.05) * fw
     add("mouth_width", np.stack([0.15 * x * mouth, zero, zero], 1))
@@ -330,7 +382,9 @@ def _shape_dirs(T, N0, front, n_random: int = 8, seed: int = 20260101):
         centres = rng.normal(size=(5, 3))
         centres /= np.linalg.norm(centres, axis=1, keepdims=True)
         amps = rng.normal(size=5)
-        field_ = sum(a * np.exp(-np.sum((u - c) ** 2, axis=1) / (2 * 0.45 ** 2)) for a, c in zip(amps, centres))
+        field_ = sum(
+            a * np.exp(-np.sum((u - c) ** 2, axis=1) / (2 * 0.45**2)) for a, c in zip(amps, centres)
+        )
         field_ = field_ / max(np.abs(field_).max(), 1e-9)
         add(f"random_{k:02d}", 0.012 * field_[:, None] * radial)
     return np.stack(dirs, -1), tuple(names)
@@ -362,9 +416,20 @@ def _build_arrays(subdivisions: int):
     expr, expr_names = _expression_dirs(T, N0, front_w > 0.02)
     # fade fields smoothly toward the silhouette (front_w) instead of the hard mask
     shp, shape_names = _shape_dirs(T, N0, front_w)
-    uvs = np.stack([0.5 + np.arctan2(T[:, 0], T[:, 2]) / (2 * np.pi), np.clip(0.5 + 0.5 * T[:, 1], 0, 1)], 1)
-    return dict(template=T, faces=faces, labels=labels, pivots=pivots, exprdirs=expr,
-                expression_names=expr_names, shapedirs=shp, shape_names=shape_names, uvs=uvs)
+    uvs = np.stack(
+        [0.5 + np.arctan2(T[:, 0], T[:, 2]) / (2 * np.pi), np.clip(0.5 + 0.5 * T[:, 1], 0, 1)], 1
+    )
+    return dict(
+        template=T,
+        faces=faces,
+        labels=labels,
+        pivots=pivots,
+        exprdirs=expr,
+        expression_names=expr_names,
+        shapedirs=shp,
+        shape_names=shape_names,
+        uvs=uvs,
+    )
 
 
 def builtin_face(subdivisions: int = DEFAULT_SUBDIVISIONS) -> FaceModel:

@@ -18,6 +18,7 @@ under key `x`), allows a fixed list of numpy / scipy.sparse reconstruction globa
 every other global (so a pickle cannot run code: no `os.system`, `builtins.eval`, ...). Refusals
 and malformed files raise `MeshError` with a one-line message naming the file.
 """
+
 from __future__ import annotations
 
 import io
@@ -29,13 +30,19 @@ import numpy as np
 import torch
 
 from drlab.framework.errors import MeshError
-from drlab.framework.faces.model import LABEL_NAMES, PIVOT_NAMES, FaceModel, front_surface_z, compute_pivots
+from drlab.framework.faces.model import (
+    LABEL_NAMES,
+    PIVOT_NAMES,
+    FaceModel,
+    compute_pivots,
+    front_surface_z,
+)
 from drlab.framework.geometry.mesh import normalization_for
-
 
 # ----------------------------------------------------------------------------------------------
 # Restricted unpickling
 # ----------------------------------------------------------------------------------------------
+
 
 class ChumpyStub:
     """Stand-in for any chumpy class: records constructor args and pickled state."""
@@ -64,12 +71,18 @@ class ChumpyStub:
             return np.asarray(_to_plain(args[0]))
         if "_state" in d:
             return np.asarray(_to_plain(d["_state"]))
-        raise ValueError(f"chumpy object {self._chumpy_class} holds no stored array (a derived "
-                         f"expression); re-save the model with plain numpy arrays")
+        raise ValueError(
+            f"chumpy object {self._chumpy_class} holds no stored array (a derived "
+            f"expression); re-save the model with plain numpy arrays"
+        )
 
 
 def _chumpy_stub_class(module: str, name: str):
-    return type(name, (ChumpyStub,), {"_chumpy_class": f"{module}.{name}", "__module__": "drlab_chumpy_stub"})
+    return type(
+        name,
+        (ChumpyStub,),
+        {"_chumpy_class": f"{module}.{name}", "__module__": "drlab_chumpy_stub"},
+    )
 
 
 def _safe_reconstructor(cls, base, state):
@@ -118,20 +131,42 @@ def _allowed_globals() -> dict:
     out[("numpy", "int64")] = np.int64
     out[("numpy", "int32")] = np.int32
     out[("numpy", "uint32")] = np.uint32
-    for m in ("builtins", "__builtin__"):  # harmless constructors (protocol <= 3 pickles sets this way)
-        for n, obj in (("set", set), ("frozenset", frozenset), ("bytearray", bytearray),
-                       ("complex", complex), ("slice", slice), ("object", object)):
+    for m in (
+        "builtins",
+        "__builtin__",
+    ):  # harmless constructors (protocol <= 3 pickles sets this way)
+        for n, obj in (
+            ("set", set),
+            ("frozenset", frozenset),
+            ("bytearray", bytearray),
+            ("complex", complex),
+            ("slice", slice),
+            ("object", object),
+        ):
             out[(m, n)] = obj
     out[("_codecs", "encode")] = _safe_codecs_encode
     out[("copyreg", "_reconstructor")] = _safe_reconstructor
     out[("copy_reg", "_reconstructor")] = _safe_reconstructor
     import scipy.sparse as sp
 
-    for cname in ("csc_matrix", "csr_matrix", "coo_matrix", "lil_matrix", "dok_matrix", "bsr_matrix", "dia_matrix"):
+    for cname in (
+        "csc_matrix",
+        "csr_matrix",
+        "coo_matrix",
+        "lil_matrix",
+        "dok_matrix",
+        "bsr_matrix",
+        "dia_matrix",
+    ):
         cls = getattr(sp, cname)
         short = cname.split("_")[0]
-        for mod in ("scipy.sparse", f"scipy.sparse.{short}", f"scipy.sparse._{short}",
-                    f"scipy.sparse.{short}_matrix", f"scipy.sparse._{short}_matrix"):
+        for mod in (
+            "scipy.sparse",
+            f"scipy.sparse.{short}",
+            f"scipy.sparse._{short}",
+            f"scipy.sparse.{short}_matrix",
+            f"scipy.sparse._{short}_matrix",
+        ):
             out[(mod, cname)] = cls
     return {k: v for k, v in out.items() if v is not None}
 
@@ -153,8 +188,10 @@ class SafeUnpickler(pickle.Unpickler):
         key = (module, name)
         if key in _ALLOWED:
             return _ALLOWED[key]
-        raise pickle.UnpicklingError(f"refusing to unpickle global '{module}.{name}' "
-                                     f"(only numpy / scipy.sparse arrays and chumpy objects are allowed)")
+        raise pickle.UnpicklingError(
+            f"refusing to unpickle global '{module}.{name}' "
+            f"(only numpy / scipy.sparse arrays and chumpy objects are allowed)"
+        )
 
 
 def _to_plain(obj):
@@ -180,8 +217,18 @@ def safe_load_pickle(path) -> object:
         return _to_plain(obj)
     except pickle.UnpicklingError as e:
         raise MeshError(f"{p}: {str(e).splitlines()[0] if str(e) else 'corrupt pickle'}") from None
-    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, ImportError,
-            MemoryError, OverflowError, UnicodeDecodeError) as e:
+    except (
+        EOFError,
+        ValueError,
+        TypeError,
+        AttributeError,
+        IndexError,
+        KeyError,
+        ImportError,
+        MemoryError,
+        OverflowError,
+        UnicodeDecodeError,
+    ) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise MeshError(f"{p}: unreadable or truncated pickle ({msg[:160]})") from None
 
@@ -189,6 +236,7 @@ def safe_load_pickle(path) -> object:
 # ----------------------------------------------------------------------------------------------
 # Loader
 # ----------------------------------------------------------------------------------------------
+
 
 def _array(d, key, path, required=True):
     if key not in d:
@@ -211,7 +259,10 @@ def _read_any(path: Path) -> dict:
             with np.load(path, allow_pickle=False) as z:
                 return {k: z[k] for k in z.files}
         except ValueError as e:
-            raise MeshError(f"{path}: npz holds object arrays, which are not allowed ({str(e).splitlines()[0][:120]})") from None
+            raise MeshError(
+                f"{path}: npz holds object arrays, which are not allowed "
+                f"({str(e).splitlines()[0][:120]})"
+            ) from None
         except Exception as e:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise MeshError(f"{path}: unreadable or truncated npz file ({msg[:160]})") from None
@@ -223,8 +274,14 @@ def _read_any(path: Path) -> dict:
     raise MeshError(f"{path}: unsupported face-model format {ext!r} (supported: .pkl, .npz)")
 
 
-def load_flame(path, n_shape: int = 300, n_expr: Optional[int] = None, labels_path=None,
-               normalize: bool = False, name: Optional[str] = None) -> FaceModel:
+def load_flame(
+    path,
+    n_shape: int = 300,
+    n_expr: Optional[int] = None,
+    labels_path=None,
+    normalize: bool = False,
+    name: Optional[str] = None,
+) -> FaceModel:
     """A `FaceModel` from a FLAME-layout file (see the module docstring).
 
     n_shape: how many of `shapedirs`' components are identity (the rest are expression, capped
@@ -248,7 +305,7 @@ def load_flame(path, n_shape: int = 300, n_expr: Optional[int] = None, labels_pa
     if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] == 0:
         raise MeshError(f"{p}: v_template must have shape (N, 3), got {v.shape}")
     N = v.shape[0]
-    if sd.ndim == 2 and sd.shape[0] == 3 * N:   # (3N, K) flattened layout
+    if sd.ndim == 2 and sd.shape[0] == 3 * N:  # (3N, K) flattened layout
         sd = sd.reshape(N, 3, -1)
     if sd.ndim != 3 or sd.shape[:2] != (N, 3):
         raise MeshError(f"{p}: shapedirs must have shape ({N}, 3, K), got {sd.shape}")
@@ -256,7 +313,9 @@ def load_flame(path, n_shape: int = 300, n_expr: Optional[int] = None, labels_pa
         raise MeshError(f"{p}: f must be an integer (F, 3) array, got {f.dtype} {f.shape}")
     f = f.astype(np.int64)
     if f.min() < 0 or f.max() >= N:
-        raise MeshError(f"{p}: face index out of range (indices {f.min()}..{f.max()}, {N} vertices)")
+        raise MeshError(
+            f"{p}: face index out of range (indices {f.min()}..{f.max()}, {N} vertices)"
+        )
     if not np.isfinite(v).all() or not np.isfinite(sd).all():
         raise MeshError(f"{p}: NaN or infinite values in v_template/shapedirs")
     if ed is not None:
@@ -317,15 +376,26 @@ def load_flame(path, n_shape: int = 300, n_expr: Optional[int] = None, labels_pa
         expr_names = tuple(f"expr_{i:03d}" for i in range(exp.shape[2]))
     f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
     return FaceModel(
-        template=f32(v), shapedirs=f32(shp), exprdirs=f32(exp),
-        faces=torch.from_numpy(f), labels=torch.from_numpy(lab), label_names=names,
+        template=f32(v),
+        shapedirs=f32(shp),
+        exprdirs=f32(exp),
+        faces=torch.from_numpy(f),
+        labels=torch.from_numpy(lab),
+        label_names=names,
         pivots={k: f32(np.asarray(val)) for k, val in pivots.items()},
-        expression_names=expr_names, shape_names=tuple(f"shape_{i:03d}" for i in range(shp.shape[2])),
-        uvs=None, name=name if name is not None else p.stem,
+        expression_names=expr_names,
+        shape_names=tuple(f"shape_{i:03d}" for i in range(shp.shape[2])),
+        uvs=None,
+        name=name if name is not None else p.stem,
     )
 
 
-LEGO_PIVOTS_XY = {"left_eye": (0.25, 0.2), "right_eye": (-0.25, 0.2), "nose": (0.0, 0.0), "mouth": (0.0, -0.25)}
+LEGO_PIVOTS_XY = {
+    "left_eye": (0.25, 0.2),
+    "right_eye": (-0.25, 0.2),
+    "nose": (0.0, 0.0),
+    "mouth": (0.0, -0.25),
+}
 
 
 def heuristic_pivots(vertices, faces) -> dict:

@@ -9,6 +9,7 @@ Coordinates: normalised (centred, inside the unit sphere), y up, the face looks 
 subject's left is +x. Pivots (left_eye, right_eye, nose, mouth) are where LeGO's part cameras
 aim; `compute_pivots` derives them from the labels.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -102,15 +103,23 @@ class FaceModel:
             name=self.name,
         )
 
-    def sample_codes(self, n: int, generator: Optional[torch.Generator] = None, scale: float = 1.0,
-                     expr_scale: Optional[float] = None, one_sided: tuple = ("jaw_open", "eye_close")):
+    def sample_codes(
+        self,
+        n: int,
+        generator: Optional[torch.Generator] = None,
+        scale: float = 1.0,
+        expr_scale: Optional[float] = None,
+        one_sided: tuple = ("jaw_open", "eye_close"),
+    ):
         """(beta (n,K_s), psi (n,K_e)) ~ N(0, scale^2) (psi with `expr_scale` when given).
 
         Components named in `one_sided` are sampled as |N(0, s^2)|: a negative jaw_open pushes
         the lower lip up through the upper one and a negative eye_close has no meaning (pass
         `one_sided=()` for plain Gaussian codes)."""
         beta = torch.randn(n, self.n_shape, generator=generator) * scale
-        psi = torch.randn(n, self.n_expr, generator=generator) * (scale if expr_scale is None else expr_scale)
+        psi = torch.randn(n, self.n_expr, generator=generator) * (
+            scale if expr_scale is None else expr_scale
+        )
         for name in one_sided:
             if name in self.expression_names:
                 k = self.expression_index(name)
@@ -137,12 +146,18 @@ class FaceModel:
             return t.to(device=device, dtype=dtype if (floating and dtype is not None) else None)
 
         return FaceModel(
-            template=mv(self.template), shapedirs=mv(self.shapedirs), exprdirs=mv(self.exprdirs),
-            faces=mv(self.faces, False), labels=mv(self.labels, False), label_names=self.label_names,
-            pivots={k: mv(v) for k, v in self.pivots.items()}, expression_names=self.expression_names,
-            shape_names=self.shape_names, uvs=mv(self.uvs), name=self.name,
+            template=mv(self.template),
+            shapedirs=mv(self.shapedirs),
+            exprdirs=mv(self.exprdirs),
+            faces=mv(self.faces, False),
+            labels=mv(self.labels, False),
+            label_names=self.label_names,
+            pivots={k: mv(v) for k, v in self.pivots.items()},
+            expression_names=self.expression_names,
+            shape_names=self.shape_names,
+            uvs=mv(self.uvs),
+            name=self.name,
         )
-
 
 
 def front_surface_z(v, f, xy):

@@ -52,11 +52,12 @@ cached per (topology, handle set, laplacian, system) in :class:`ArapSolver` and,
 cotangent weights, per weight vector (i.e. per rest shape). The backward solves reuse the same
 factor (the matrix is symmetric). ``arap_deform`` keeps a small LRU cache of solvers.
 """
+
 from __future__ import annotations
 
 import atexit
-import weakref
 import hashlib
+import weakref
 from collections import OrderedDict
 
 import numpy as np
@@ -65,11 +66,17 @@ import torch
 
 from drlab.framework.errors import DrlabInputError
 
-__all__ = ["ArapSolver", "arap_deform", "cotangent_weights", "polar_rotation",
-           "factorization_count", "clear_cache"]
+__all__ = [
+    "ArapSolver",
+    "arap_deform",
+    "cotangent_weights",
+    "polar_rotation",
+    "factorization_count",
+    "clear_cache",
+]
 
 _FACTORIZATIONS = 0
-_LAST_SWEEPS = 0      # Jacobi sweeps used by the last rotation fit (diagnostics)
+_LAST_SWEEPS = 0  # Jacobi sweeps used by the last rotation fit (diagnostics)
 
 
 def factorization_count() -> int:
@@ -80,6 +87,7 @@ def factorization_count() -> int:
 # ----------------------------------------------------------------------------------------
 # Rotations: batched special-orthogonal polar factor with a stable backward
 # ----------------------------------------------------------------------------------------
+
 
 def _mm3(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
     """Batched 3x3 @ 3x3 (bmm measured fastest on CPU for these shapes)."""
@@ -97,7 +105,7 @@ def _jacobi_eigh3(A: torch.Tensor, sweeps: int):
 
     Returns eigenvalues (N,3) and eigenvectors V (N,3,3) (columns), unsorted."""
     n = A.shape[0]
-    At = A.reshape(n, 9).t().contiguous()                # 9 contiguous component rows
+    At = A.reshape(n, 9).t().contiguous()  # 9 contiguous component rows
     a = [[At[3 * i + j] for j in range(3)] for i in range(3)]
     one = torch.ones(n, dtype=A.dtype, device=A.device)
     zero = torch.zeros_like(one)
@@ -106,12 +114,12 @@ def _jacobi_eigh3(A: torch.Tensor, sweeps: int):
     vc = [torch.zeros(3, n, dtype=A.dtype, device=A.device) for _ in range(3)]
     for p in range(3):
         vc[p][p] = 1.0
-    scale = (a[0][0].abs() + a[1][1].abs() + a[2][2].abs()).clamp_min(tiny)   # per matrix
+    scale = (a[0][0].abs() + a[1][1].abs() + a[2][2].abs()).clamp_min(tiny)  # per matrix
     tol = 0.1 * torch.finfo(A.dtype).eps
     global _LAST_SWEEPS
     _LAST_SWEEPS = sweeps
     for sweep in range(sweeps):
-        if sweep >= 1:      # converged (quadratic convergence): stop early
+        if sweep >= 1:  # converged (quadratic convergence): stop early
             off = ((a[0][1].abs() + a[0][2].abs() + a[1][2].abs()) / scale).amax()
             if float(off) <= tol:
                 _LAST_SWEEPS = sweep
@@ -139,7 +147,7 @@ def _jacobi_eigh3(A: torch.Tensor, sweeps: int):
             vc[p] = c * vp - s * vq
             vc[q] = s * vp + c * vq
     evals = torch.stack([a[0][0], a[1][1], a[2][2]], dim=-1)
-    V = torch.stack(vc, dim=0).permute(2, 1, 0)          # (N, k, p) = V[k, p]
+    V = torch.stack(vc, dim=0).permute(2, 1, 0)  # (N, k, p) = V[k, p]
     return evals, V
 
 
@@ -148,8 +156,8 @@ def _polar_forward(K: torch.Tensor, sweeps: int | None = None, V0: torch.Tensor 
     such that K = U diag(sig) V^T, R = U V^T, det U = det V = 1 (the seed's sign fix:
     R = U_svd diag(1, 1, sign det(U_svd V_svd^T)) V_svd^T). Computed in K's dtype."""
     if sweeps is None:
-        sweeps = 5          # cyclic Jacobi converges quadratically: <= 4 sweeps reach round-off
-                            # (stops early once the off-diagonal is at round-off)
+        sweeps = 5  # cyclic Jacobi converges quadratically: <= 4 sweeps reach round-off
+        # (stops early once the off-diagonal is at round-off)
     KtK = _mm3(K.transpose(1, 2), K)
     if V0 is not None:  # warm start: diagonalise V0^T (K^T K) V0 (nearly diagonal already)
         evals, V = _jacobi_eigh3(_mm3(V0.transpose(1, 2), _mm3(KtK, V0)), sweeps=sweeps)
@@ -159,20 +167,20 @@ def _polar_forward(K: torch.Tensor, sweeps: int | None = None, V0: torch.Tensor 
     order = torch.argsort(evals, dim=-1, descending=True)
     V = torch.gather(V, 2, order[:, None, :].expand(-1, 3, -1))
     v1, v2 = V[:, :, 0], V[:, :, 1]
-    v3 = torch.cross(v1, v2, dim=-1)                     # right-handed V (det V = +1)
+    v3 = torch.cross(v1, v2, dim=-1)  # right-handed V (det V = +1)
     V = torch.stack([v1, v2, v3], dim=-1)
-    KVt = _mm3(K, V).transpose(1, 2).contiguous()          # rows: sigma_i u_i = K v_i
+    KVt = _mm3(K, V).transpose(1, 2).contiguous()  # rows: sigma_i u_i = K v_i
     k1, k2 = KVt[:, 0], KVt[:, 1]
     eps = torch.finfo(K.dtype).tiny
     n1 = (k1 * k1).sum(-1, keepdim=True).sqrt()
     u1 = k1 / n1.clamp_min(eps)
-    if bool((n1 <= eps).any()):                          # K = 0 (no weighted edges): R = I
+    if bool((n1 <= eps).any()):  # K = 0 (no weighted edges): R = I
         u1 = torch.where(n1 <= eps, V[:, :, 0], u1)
         k2 = torch.where(n1 <= eps, V[:, :, 1], k2)
     w2 = k2 - (u1 * k2).sum(-1, keepdim=True) * u1
     n2 = (w2 * w2).sum(-1, keepdim=True).sqrt()
     bad = n2 <= (1e-6 if K.dtype == torch.float32 else 1e-12) * n1
-    if bool(bad.any()):                                  # (near) rank-1 covariance: any perpendicular
+    if bool(bad.any()):  # (near) rank-1 covariance: any perpendicular
         ax = torch.zeros_like(u1)
         ax.scatter_(1, u1.abs().argmin(dim=-1, keepdim=True), 1.0)
         perp = torch.cross(u1, ax, dim=-1)
@@ -181,9 +189,9 @@ def _polar_forward(K: torch.Tensor, sweeps: int | None = None, V0: torch.Tensor 
     else:
         u2 = w2 / n2
     u3 = torch.cross(u1, u2, dim=-1)
-    Ut = torch.stack([u1, u2, u3], dim=1)                # rows u_i
-    R = _mm3(Ut.transpose(1, 2), V.transpose(1, 2))      # U V^T
-    sig = (Ut * KVt).sum(dim=-1)                         # u_i . K v_i (last may be negative)
+    Ut = torch.stack([u1, u2, u3], dim=1)  # rows u_i
+    R = _mm3(Ut.transpose(1, 2), V.transpose(1, 2))  # U V^T
+    sig = (Ut * KVt).sum(dim=-1)  # u_i . K v_i (last may be negative)
     return R, V, sig
 
 
@@ -223,6 +231,7 @@ def polar_rotation(K: torch.Tensor, V0: torch.Tensor | None = None, return_v: bo
 # Laplacian helpers (vectorised over edges)
 # ----------------------------------------------------------------------------------------
 
+
 def _lap_apply(w: torch.Tensor, edges: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """(L x) with L_ii = sum_j w_ij, L_ij = -w_ij; w (E,), edges (E,2), x (N,3)."""
     a, b = edges[:, 0], edges[:, 1]
@@ -232,19 +241,24 @@ def _lap_apply(w: torch.Tensor, edges: torch.Tensor, x: torch.Tensor) -> torch.T
     return out.index_add(0, b, -d)
 
 
-def cotangent_weights(vertices: torch.Tensor, faces: torch.Tensor, face_edge: torch.Tensor,
-                      n_edges: int, min_weight: float | None = None) -> torch.Tensor:
+def cotangent_weights(
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    face_edge: torch.Tensor,
+    n_edges: int,
+    min_weight: float | None = None,
+) -> torch.Tensor:
     """Per-edge cotangent weights w_ij = (cot alpha + cot beta)/2, differentiable in vertices.
 
     vertices (N,3), faces (F,3) long, face_edge (F,3): index of the edge opposite corner k.
     Each corner's angle uses its own triangle (corners 0, 1, 2 all distinct)."""
-    p = vertices[faces]                                   # (F,3,3)
-    d = torch.roll(p, -1, dims=1) - p                     # d_k = p_{k+1} - p_k
+    p = vertices[faces]  # (F,3,3)
+    d = torch.roll(p, -1, dims=1) - p  # d_k = p_{k+1} - p_k
     # corner k: a = d_k, b = p_{k+2} - p_k = -d_{k+2}; |a x b| = twice the area, same for all k
-    dots = -(d * torch.roll(d, 1, dims=1)).sum(-1)        # a . b = -d_k . d_{k-1} = -d_k . d_{k+2}
+    dots = -(d * torch.roll(d, 1, dims=1)).sum(-1)  # a . b = -d_k . d_{k-1} = -d_k . d_{k+2}
     cr = torch.linalg.norm(torch.cross(d[:, 0], d[:, 1], dim=-1), dim=-1)
     scale = (d[:, 0] * d[:, 0]).sum(-1).detach().mean() + 1e-300
-    cot = dots / cr.clamp_min(1e-14 * scale)[:, None]    # (F,3)
+    cot = dots / cr.clamp_min(1e-14 * scale)[:, None]  # (F,3)
     w = torch.zeros(n_edges, dtype=vertices.dtype, device=vertices.device)
     w = w.index_add(0, face_edge.reshape(-1), 0.5 * cot.reshape(-1))
     if min_weight is not None:
@@ -262,14 +276,24 @@ _LIVE_FACTORS: "weakref.WeakSet" = weakref.WeakSet()
 class _Factor:
     """Cholesky factor of the free block of M (M = L or L^2) plus the coupling blocks."""
 
-    def __init__(self, w: np.ndarray, edges: np.ndarray, n: int, free: np.ndarray,
-                 handles: np.ndarray, squared: bool):
+    def __init__(
+        self,
+        w: np.ndarray,
+        edges: np.ndarray,
+        n: int,
+        free: np.ndarray,
+        handles: np.ndarray,
+        squared: bool,
+    ):
         global _FACTORIZATIONS
         import cholespy
+
         _LIVE_FACTORS.add(self)
         a, b = edges[:, 0], edges[:, 1]
-        off = sp.coo_matrix((np.concatenate([-w, -w]), (np.concatenate([a, b]), np.concatenate([b, a]))),
-                            shape=(n, n)).tocsr()
+        off = sp.coo_matrix(
+            (np.concatenate([-w, -w]), (np.concatenate([a, b]), np.concatenate([b, a]))),
+            shape=(n, n),
+        ).tocsr()
         diag = np.asarray(-off.sum(axis=1)).ravel()
         L = (off + sp.diags(diag)).tocsr()
         self.L = L
@@ -278,9 +302,13 @@ class _Factor:
         self.Mfh = M[free][:, handles].tocsr()
         self.Mhf = M[handles][:, free].tocsr()
         self.n_free = len(free)
-        self.chol = cholespy.CholeskySolverD(self.n_free, Mff.row.astype(np.int32),
-                                             Mff.col.astype(np.int32),
-                                             Mff.data.astype(np.float64), cholespy.MatrixType.COO)
+        self.chol = cholespy.CholeskySolverD(
+            self.n_free,
+            Mff.row.astype(np.int32),
+            Mff.col.astype(np.int32),
+            Mff.data.astype(np.float64),
+            cholespy.MatrixType.COO,
+        )
         _FACTORIZATIONS += 1
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
@@ -332,7 +360,10 @@ class _HandleSolve(torch.autograd.Function):
             else:  # M = L L:  -lam^T (dL L + L dL) x
                 y = fac.L @ x64
                 mu = fac.L @ lam
-                gw = -((dl * (y[e[:, 0]] - y[e[:, 1]])).sum(-1) + ((mu[e[:, 0]] - mu[e[:, 1]]) * dx).sum(-1))
+                gw = -(
+                    (dl * (y[e[:, 0]] - y[e[:, 1]])).sum(-1)
+                    + ((mu[e[:, 0]] - mu[e[:, 1]]) * dx).sum(-1)
+                )
             grad_w = torch.from_numpy(gw).to(g.dtype)
         return grad_w, grad_r, grad_h, None
 
@@ -341,16 +372,28 @@ class _HandleSolve(torch.autograd.Function):
 # Solver object
 # ----------------------------------------------------------------------------------------
 
+
 class ArapSolver:
     """Precomputed topology and cached sparse factor(s) for one (mesh, handles, options).
 
     faces (F,3) long, n_vertices N, handle_idx (H,) long unique. Call :meth:`deform`."""
 
-    def __init__(self, faces, n_vertices: int, handle_idx, laplacian: str = "cotangent",
-                 system: str = "neo3df", init: str = "laplacian", min_weight: float | None = None,
-                 differentiate_weights: bool = True, max_cached_factors: int = 2):
+    def __init__(
+        self,
+        faces,
+        n_vertices: int,
+        handle_idx,
+        laplacian: str = "cotangent",
+        system: str = "neo3df",
+        init: str = "laplacian",
+        min_weight: float | None = None,
+        differentiate_weights: bool = True,
+        max_cached_factors: int = 2,
+    ):
         if laplacian not in ("cotangent", "combinatorial"):
-            raise DrlabInputError(f"arap: laplacian must be 'cotangent' or 'combinatorial', got {laplacian!r}")
+            raise DrlabInputError(
+                f"arap: laplacian must be 'cotangent' or 'combinatorial', got {laplacian!r}"
+            )
         if system not in ("neo3df", "sorkine"):
             raise DrlabInputError(f"arap: system must be 'neo3df' or 'sorkine', got {system!r}")
         if init not in ("laplacian", "rest"):
@@ -361,7 +404,9 @@ class ArapSolver:
         n = int(n_vertices)
         if f.min() < 0 or f.max() >= n:
             raise DrlabInputError("arap: face index out of range")
-        hidx = np.asarray(torch.as_tensor(handle_idx).detach().cpu().numpy(), dtype=np.int64).ravel()
+        hidx = np.asarray(
+            torch.as_tensor(handle_idx).detach().cpu().numpy(), dtype=np.int64
+        ).ravel()
         if hidx.size == 0:
             raise DrlabInputError("arap: at least one handle vertex is required")
         if hidx.min() < 0 or hidx.max() >= n:
@@ -378,7 +423,7 @@ class ArapSolver:
         self.face_edge = torch.from_numpy(inv.reshape(-1, 3).astype(np.int64))
         self.faces = torch.from_numpy(f)
         self.edges = torch.from_numpy(edges)
-        self.src = torch.cat([self.edges[:, 0], self.edges[:, 1]])   # directed edges i->j
+        self.src = torch.cat([self.edges[:, 0], self.edges[:, 1]])  # directed edges i->j
         self.dst = torch.cat([self.edges[:, 1], self.edges[:, 0]])
         mask = np.ones(n, dtype=bool)
         mask[hidx] = False
@@ -394,7 +439,9 @@ class ArapSolver:
     def weights(self, vertices: torch.Tensor) -> torch.Tensor:
         if self.laplacian == "combinatorial":
             return torch.ones(len(self.edges_np), dtype=vertices.dtype)
-        w = cotangent_weights(vertices, self.faces, self.face_edge, len(self.edges_np), self.min_weight)
+        w = cotangent_weights(
+            vertices, self.faces, self.face_edge, len(self.edges_np), self.min_weight
+        )
         return w if self.differentiate_weights else w.detach()
 
     def _factor(self, w: torch.Tensor) -> _Factor:
@@ -402,7 +449,9 @@ class ArapSolver:
         key = hashlib.sha1(w64.tobytes()).hexdigest() if self.laplacian == "cotangent" else "const"
         fac = self._factors.get(key)
         if fac is None:
-            fac = _Factor(w64, self.edges_np, self.n, self.free, self.handles, self.system == "neo3df")
+            fac = _Factor(
+                w64, self.edges_np, self.n, self.free, self.handles, self.system == "neo3df"
+            )
             self.n_factorizations += 1
             self._factors[key] = fac
             while len(self._factors) > self._max_factors:
@@ -415,33 +464,39 @@ class ArapSolver:
     def _edge_terms(self, P, w):
         """Rest-shape quantities shared by all iterations of one deform call."""
         a, bb = self.edges[:, 0], self.edges[:, 1]
-        e = P[a] - P[bb]                                     # rest edges p_a - p_b, (E,3)
-        cw = w * w if self.system == "neo3df" else w         # covariance weight (seed: Omega'^T Omega)
+        e = P[a] - P[bb]  # rest edges p_a - p_b, (E,3)
+        cw = w * w if self.system == "neo3df" else w  # covariance weight (seed: Omega'^T Omega)
         we = w[:, None] * e
-        we_dir = torch.cat([we, -we])                        # w_ij (p_i - p_j) for i->j, (2E,3)
+        we_dir = torch.cat([we, -we])  # w_ij (p_i - p_j) for i->j, (2E,3)
         return e, cw, we_dir
 
     def _rotated_rhs(self, X, LP, e, cw, we_dir, V0=None):
         """b_i = sum_j 0.5 w_ij (R_i + R_j)(p_i - p_j) with R from the (weighted) covariance."""
         a, bb = self.edges[:, 0], self.edges[:, 1]
-        ed = X[a] - X[bb]                                    # undirected: the outer product
-        outer = ((cw[:, None] * ed)[:, :, None] * e[:, None, :]).reshape(-1, 9)  # is symmetric in a<->b
+        ed = X[a] - X[bb]  # undirected: the outer product
+        outer = ((cw[:, None] * ed)[:, :, None] * e[:, None, :]).reshape(
+            -1, 9
+        )  # is symmetric in a<->b
         K = torch.zeros(self.n, 9, dtype=outer.dtype).index_add(0, a, outer).index_add(0, bb, outer)
         R, V = polar_rotation(K.reshape(-1, 3, 3), V0=V0, return_v=True)
-        if self._detach_rotations:      # testing only: the public NEO-3DF code's behaviour
+        if self._detach_rotations:  # testing only: the public NEO-3DF code's behaviour
             R = R.detach()
         # sum_j w R_i e_ij = R_i (L P)_i ; plus sum_j w R_j e_ij
         part_j = _mv3(R[self.dst], we_dir)
         bj = torch.zeros_like(LP).index_add(0, self.src, part_j)
         return 0.5 * (_mv3(R, LP) + bj), V
 
-    def deform(self, vertices: torch.Tensor, handle_pos: torch.Tensor, iters: int = 2) -> torch.Tensor:
+    def deform(
+        self, vertices: torch.Tensor, handle_pos: torch.Tensor, iters: int = 2
+    ) -> torch.Tensor:
         P = vertices
         H = torch.as_tensor(handle_pos, dtype=P.dtype)
         if P.ndim != 2 or P.shape != (self.n, 3):
             raise DrlabInputError(f"arap: vertices must be ({self.n},3), got {tuple(P.shape)}")
         if H.shape != (len(self.handles), 3):
-            raise DrlabInputError(f"arap: handle_pos must be ({len(self.handles)},3), got {tuple(H.shape)}")
+            raise DrlabInputError(
+                f"arap: handle_pos must be ({len(self.handles)},3), got {tuple(H.shape)}"
+            )
         if iters < 0:
             raise DrlabInputError("arap: iters must be >= 0")
         w = self.weights(P)
@@ -487,21 +542,45 @@ def _digest(t) -> str:
     return hashlib.sha1(a.tobytes()).hexdigest() + str(a.shape)
 
 
-def arap_deform(vertices: torch.Tensor, faces: torch.Tensor, handle_idx: torch.Tensor,
-                handle_pos: torch.Tensor, iters: int = 2, laplacian: str = "cotangent",
-                system: str = "neo3df", init: str = "laplacian", min_weight: float | None = None,
-                differentiate_weights: bool = True) -> torch.Tensor:
+def arap_deform(
+    vertices: torch.Tensor,
+    faces: torch.Tensor,
+    handle_idx: torch.Tensor,
+    handle_pos: torch.Tensor,
+    iters: int = 2,
+    laplacian: str = "cotangent",
+    system: str = "neo3df",
+    init: str = "laplacian",
+    min_weight: float | None = None,
+    differentiate_weights: bool = True,
+) -> torch.Tensor:
     """Differentiable ARAP. vertices (N,3) rest shape, faces (F,3) long, handle_idx (H,) long,
     handle_pos (H,3) target handle positions -> (N,3) deformed vertices (handles exact).
 
     Gradients flow to ``vertices`` and ``handle_pos``. The solver (topology, factor) is cached
     by a hash of faces / handle_idx / options; see :class:`ArapSolver` for explicit reuse."""
-    key = (int(vertices.shape[0]), _digest(faces), _digest(handle_idx), laplacian, system, init,
-           min_weight, differentiate_weights)
+    key = (
+        int(vertices.shape[0]),
+        _digest(faces),
+        _digest(handle_idx),
+        laplacian,
+        system,
+        init,
+        min_weight,
+        differentiate_weights,
+    )
     solver = _SOLVERS.get(key)
     if solver is None:
-        solver = ArapSolver(faces, vertices.shape[0], handle_idx, laplacian, system, init,
-                            min_weight, differentiate_weights)
+        solver = ArapSolver(
+            faces,
+            vertices.shape[0],
+            handle_idx,
+            laplacian,
+            system,
+            init,
+            min_weight,
+            differentiate_weights,
+        )
         _SOLVERS[key] = solver
         while len(_SOLVERS) > _MAX_SOLVERS:
             _SOLVERS.popitem(last=False)

@@ -1,4 +1,5 @@
 """Per-vertex labels of a mesh turned into per-face labels, sub-meshes and render groups."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -15,7 +16,9 @@ def face_labels(vertex_labels: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.where((b == c) & (a != b), b, a)
 
 
-def label_groups(faces: np.ndarray, vertex_labels: np.ndarray, n_labels: int, size: int = 3) -> list[list[int]]:
+def label_groups(
+    faces: np.ndarray, vertex_labels: np.ndarray, n_labels: int, size: int = 3
+) -> list[list[int]]:
     """Greedy grouping of the labels that own faces into sets of <= `size` pairwise NON-adjacent
     labels (no shared vertex), so each set renders in one pass (one RGB channel per label)
     without seams between two emitting sub-meshes."""
@@ -42,12 +45,14 @@ class SubMesh:
     """The faces of one label as their own mesh."""
 
     name: str
-    vertex_index: np.ndarray   # (n,) indices into the full vertex array
-    faces: np.ndarray          # (f, 3) re-indexed into vertex_index
+    vertex_index: np.ndarray  # (n,) indices into the full vertex array
+    faces: np.ndarray  # (f, 3) re-indexed into vertex_index
 
 
-def split_by_label(faces: np.ndarray, vertex_labels: np.ndarray, n_labels: int) -> list[Optional[SubMesh]]:
-    """One sub-mesh per label (None for labels without faces). Vertices on borders are duplicated."""
+def split_by_label(
+    faces: np.ndarray, vertex_labels: np.ndarray, n_labels: int
+) -> list[Optional[SubMesh]]:
+    """One sub-mesh per label (None for labels without faces); border vertices are duplicated."""
     fl = face_labels(vertex_labels, faces)
     out: list[Optional[SubMesh]] = []
     for k in range(n_labels):

@@ -8,6 +8,7 @@
 Every validation error is a `MeshError` whose message is ONE line naming the file and the
 problem (the CLI prints it and exits with code 2). Degenerate (zero-area) faces only warn.
 """
+
 from __future__ import annotations
 
 import re
@@ -41,7 +42,9 @@ class Mesh:
     name: str = ""
 
     def __post_init__(self):
-        self.vertices = np.ascontiguousarray(np.asarray(self.vertices, dtype=np.float32).reshape(-1, 3))
+        self.vertices = np.ascontiguousarray(
+            np.asarray(self.vertices, dtype=np.float32).reshape(-1, 3)
+        )
         self.faces = np.ascontiguousarray(np.asarray(self.faces, dtype=np.int64).reshape(-1, 3))
         if self.uvs is not None:
             self.uvs = np.ascontiguousarray(np.asarray(self.uvs, dtype=np.float32).reshape(-1, 2))
@@ -69,7 +72,7 @@ class Mesh:
         return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
     def face_normals(self) -> np.ndarray:
-        """(F, 3) float32 unit face normals (right-hand rule on the vertex order; 0 for degenerate faces)."""
+        """(F, 3) float32 unit face normals (right-hand rule on vertex order; 0 if degenerate)."""
         v = self.vertices.astype(np.float64)
         tri = v[self.faces]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -91,7 +94,9 @@ class Mesh:
         """Same topology, UVs and labels with new (N, 3) vertex positions."""
         vertices = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
         if vertices.shape[0] != self.n_vertices:
-            raise ValueError(f"with_vertices: expected {self.n_vertices} vertices, got {vertices.shape[0]}")
+            raise ValueError(
+                f"with_vertices: expected {self.n_vertices} vertices, got {vertices.shape[0]}"
+            )
         return replace(self, vertices=vertices)
 
     def label_mask(self, name: str) -> np.ndarray:
@@ -104,6 +109,7 @@ class Mesh:
 # ----------------------------------------------------------------------------------------------
 # Loading and validation
 # ----------------------------------------------------------------------------------------------
+
 
 def _fail(path, problem: str):
     raise MeshError(f"{path}: {' '.join(str(problem).split())}")
@@ -125,8 +131,11 @@ def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, int]:
     bad_f = n_f - len(_OBJ_F_OK.findall(data))
     truncated_tail = not data.endswith((b"\n", b"\r"))
     if bad_v or bad_f:
-        what = f"{bad_v} vertex line(s) with fewer than 3 coordinates" if bad_v else \
-            f"{bad_f} face line(s) with fewer than 3 vertices"
+        what = (
+            f"{bad_v} vertex line(s) with fewer than 3 coordinates"
+            if bad_v
+            else f"{bad_f} face line(s) with fewer than 3 vertices"
+        )
         hint = " (file truncated mid-line?)" if truncated_tail else ""
         _fail(path, f"malformed OBJ: {what}{hint}")
     # numbers on `v` lines must parse: trimesh would otherwise raise a bare ValueError
@@ -134,7 +143,9 @@ def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, int]:
     try:
         raw_v = np.array([ln.split()[1:4] for ln in lines], dtype=np.float64).reshape(-1, 3)
     except ValueError:
-        _fail(path, "malformed OBJ: a vertex coordinate is not a number (file truncated or corrupt?)")
+        _fail(
+            path, "malformed OBJ: a vertex coordinate is not a number (file truncated or corrupt?)"
+        )
     # face references: 1-based, negative = relative to the vertices read so far (here: all)
     face_lines = [ln.split()[1:] for ln in data.splitlines() if ln.lstrip()[:2] in (b"f ", b"f\t")]
     tri = sum(len(t) - 2 for t in face_lines)
@@ -177,7 +188,7 @@ def _ply_header(path, data: bytes) -> dict:
 
 
 def _check_ply_ascii_body(path, data: bytes, info: dict):
-    body = data[info["header_len"]:]
+    body = data[info["header_len"] :]
     n_lines = sum(1 for ln in body.splitlines() if ln.strip())
     expected = sum(info["elements"].values())
     if n_lines < expected:
@@ -260,7 +271,11 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
         _fail(p, f"file contains no triangle mesh (got {type(loaded).__name__})")
 
     vertices = np.asarray(loaded.vertices, dtype=np.float64)
-    faces = np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3) if len(loaded.faces) else np.zeros((0, 3), np.int64)
+    faces = (
+        np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3)
+        if len(loaded.faces)
+        else np.zeros((0, 3), np.int64)
+    )
     if vertices.shape[0] == 0:
         _fail(p, "empty mesh: no vertices")
     if faces.shape[0] == 0:
@@ -269,17 +284,31 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
     if ply_info is not None:
         n_face_promised = ply_info["elements"].get("face", 0)
         if vertices.shape[0] < expect_v:
-            _fail(p, f"truncated PLY: header promises {expect_v} vertices, file holds {vertices.shape[0]}")
+            _fail(
+                p,
+                f"truncated PLY: header promises {expect_v} vertices, "
+                f"file holds {vertices.shape[0]}",
+            )
         if faces.shape[0] < n_face_promised:
-            _fail(p, f"truncated PLY: header promises {n_face_promised} faces, file holds {faces.shape[0]}")
+            _fail(
+                p,
+                f"truncated PLY: header promises {n_face_promised} faces, "
+                f"file holds {faces.shape[0]}",
+            )
     elif expect_v is not None and vertices.shape[0] < expect_v:
-        _fail(p, f"truncated OBJ: {expect_v} vertex lines but only {vertices.shape[0]} vertices read")
+        _fail(
+            p, f"truncated OBJ: {expect_v} vertex lines but only {vertices.shape[0]} vertices read"
+        )
 
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices).all(axis=1)).sum())
         _fail(p, f"{bad} vertex position(s) are NaN or infinite")
     if faces.min() < 0 or faces.max() >= vertices.shape[0]:
-        _fail(p, f"face index out of range (indices {faces.min()}..{faces.max()}, {vertices.shape[0]} vertices)")
+        _fail(
+            p,
+            f"face index out of range (indices {faces.min()}..{faces.max()}, "
+            f"{vertices.shape[0]} vertices)",
+        )
 
     uvs = None
     uv = getattr(getattr(loaded, "visual", None), "uv", None)
@@ -287,7 +316,11 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
         uvs = np.asarray(uv, dtype=np.float32)
     mesh = Mesh(vertices=vertices, faces=faces, uvs=uvs, name=name if name is not None else p.stem)
     if warn_degenerate:
-        n_deg = int((mesh.face_areas() <= 1e-12 * max(float(np.ptp(vertices, axis=0).max()), 1e-30) ** 2).sum())
+        n_deg = int(
+            (
+                mesh.face_areas() <= 1e-12 * max(float(np.ptp(vertices, axis=0).max()), 1e-30) ** 2
+            ).sum()
+        )
         if n_deg:
             warnings.warn(f"{p}: {n_deg} degenerate (zero-area) face(s)", UserWarning, stacklevel=2)
     return mesh
@@ -303,12 +336,14 @@ def validate_mesh(mesh: Mesh, where: str = "mesh") -> Mesh:
     if not np.isfinite(v).all():
         _fail(where, "NaN or infinite vertex positions")
     if f.min() < 0 or f.max() >= v.shape[0]:
-        _fail(where, f"face index out of range (indices {f.min()}..{f.max()}, {v.shape[0]} vertices)")
+        _fail(
+            where, f"face index out of range (indices {f.min()}..{f.max()}, {v.shape[0]} vertices)"
+        )
     return mesh
 
 
 def save_mesh(path, mesh: Mesh) -> Path:
-    """Write `mesh` as .obj (with `vt` when it has UVs) or .ply, atomically. Vertex order is kept."""
+    """Write `mesh` as .obj (with `vt` when it has UVs) or .ply, atomically, in vertex order."""
     import trimesh
 
     p = Path(path)
@@ -337,6 +372,7 @@ def save_mesh(path, mesh: Mesh) -> Path:
 # Normalisation
 # ----------------------------------------------------------------------------------------------
 
+
 @dataclass
 class Normalization:
     """Similarity transform into normalised coordinates: normalised = scale * (p - center).
@@ -357,7 +393,9 @@ class Normalization:
             c = _torch_like(self.center, points)
             return (points - c) * self.scale
         pts = np.asarray(points)
-        return ((pts - self.center) * self.scale).astype(pts.dtype if pts.dtype.kind == "f" else np.float64)
+        return ((pts - self.center) * self.scale).astype(
+            pts.dtype if pts.dtype.kind == "f" else np.float64
+        )
 
     def invert(self, points):
         """Normalised -> input coordinates; numpy (..., 3) or torch tensors."""
@@ -365,7 +403,9 @@ class Normalization:
             c = _torch_like(self.center, points)
             return points / self.scale + c
         pts = np.asarray(points)
-        return (pts / self.scale + self.center).astype(pts.dtype if pts.dtype.kind == "f" else np.float64)
+        return (pts / self.scale + self.center).astype(
+            pts.dtype if pts.dtype.kind == "f" else np.float64
+        )
 
     def matrix(self) -> np.ndarray:
         """4x4 homogeneous matrix of `apply`: [[s I, -s c], [0, 1]]."""
@@ -443,7 +483,9 @@ def self_intersections(vertices, faces, max_report: Optional[int] = None) -> np.
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    edges = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+    edges = np.unique(
+        np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0
+    )
     tri = v[f]
     cen = tri.mean(1)
     e_mid = 0.5 * (v[edges[:, 0]] + v[edges[:, 1]])

@@ -1,4 +1,5 @@
 """Face and vertex normals of triangle meshes (torch, differentiable, batched over leading dims)."""
+
 from __future__ import annotations
 
 import torch
@@ -19,6 +20,5 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-
     vertices; isolated vertices get a zero normal."""
     tri = vertices[..., faces, :]
     fn = torch.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :], dim=-1)
-    n = torch.zeros_like(vertices).index_add(-2, faces.reshape(-1),
-                                             fn.repeat_interleave(3, dim=-2))
+    n = torch.zeros_like(vertices).index_add(-2, faces.reshape(-1), fn.repeat_interleave(3, dim=-2))
     return n / n.norm(dim=-1, keepdim=True).clamp_min(eps)

@@ -4,6 +4,7 @@ Channel conventions (also used by `drlab render`): single-channel images are wri
 3-channel ones as `R, G, B`, other channel counts need explicit `channels` names.
 Writes are atomic (`framework.atomic`), so a crash never leaves a half-written image.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -38,6 +39,7 @@ def default_channels(c: int) -> list[str]:
 def write_exr(path, array, channels: Optional[Sequence[str]] = None) -> Path:
     """Write an (H, W[, C]) float image as a float32 EXR (ZIP compression). Returns the path."""
     import OpenEXR
+
     a = as_hwc(array)
     names = list(channels) if channels is not None else default_channels(a.shape[2])
     if len(names) != a.shape[2]:
@@ -45,7 +47,9 @@ def write_exr(path, array, channels: Optional[Sequence[str]] = None) -> Path:
     path = Path(path)
     data = {n: np.ascontiguousarray(a[..., i]) for i, n in enumerate(names)}
     with atomic_path(path) as tmp:
-        OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, data).write(str(tmp))
+        OpenEXR.File(
+            {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, data
+        ).write(str(tmp))
     return path
 
 
@@ -55,6 +59,7 @@ def read_exr(path, channels: Optional[Sequence[str]] = None) -> tuple[np.ndarray
     Without `channels`, the order is Y, or R,G,B(,A) when present, else the file's order.
     """
     import OpenEXR
+
     f = OpenEXR.File(str(path), separate_channels=True)  # else R,G,B come back merged as "RGB"
     chans = f.channels()
     if channels is None:
@@ -75,6 +80,7 @@ def read_exr(path, channels: Optional[Sequence[str]] = None) -> tuple[np.ndarray
 def write_png(path, rgb8: np.ndarray) -> Path:
     """Write a uint8 (H, W, 3|4) array as PNG (atomically)."""
     from PIL import Image
+
     path = Path(path)
     with atomic_path(path) as tmp:
         Image.fromarray(np.asarray(rgb8, np.uint8)).save(tmp, format="PNG")
@@ -84,6 +90,7 @@ def write_png(path, rgb8: np.ndarray) -> Path:
 def write_png_preview(path, array, kind: str = "linear") -> Path:
     """sRGB PNG preview of a float image (see `imaging.previews.preview` for the pass kinds)."""
     from drlab.framework.imaging.previews import preview
+
     return write_png(path, preview(array, kind))
 
 

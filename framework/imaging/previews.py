@@ -1,5 +1,6 @@
 """8-bit previews of float images: linear radiance and coverage through the sRGB curve
 (`imaging.srgb`), normals mapped to colours, depth normalised, segments coloured per label."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,7 +27,12 @@ def preview(array, kind: str = "linear") -> np.ndarray:
     anything else is linear radiance/coverage through the sRGB curve."""
     a = as_hwc(array)
     if kind == "normals":
-        return np.round(np.clip((a[..., :3] * 0.5 + 0.5) * (np.abs(a[..., :3]).sum(-1, keepdims=True) > 0), 0, 1) * 255).astype(np.uint8)
+        return np.round(
+            np.clip(
+                (a[..., :3] * 0.5 + 0.5) * (np.abs(a[..., :3]).sum(-1, keepdims=True) > 0), 0, 1
+            )
+            * 255
+        ).astype(np.uint8)
     if kind == "depth":
         d = a[..., 0]
         fg = d > 0
@@ -44,8 +50,18 @@ def preview(array, kind: str = "linear") -> np.ndarray:
 
 def segment_palette(n: int) -> np.ndarray:
     """(n, 3) distinct colours in [0, 1] (fixed, so previews are comparable across runs)."""
-    base = np.array([[0.85, 0.75, 0.65], [0.35, 0.2, 0.1], [0.2, 0.5, 0.95], [0.95, 0.55, 0.1],
-                     [0.85, 0.15, 0.3], [0.55, 0.1, 0.55], [0.2, 0.75, 0.3], [0.95, 0.9, 0.2]])
+    base = np.array(
+        [
+            [0.85, 0.75, 0.65],
+            [0.35, 0.2, 0.1],
+            [0.2, 0.5, 0.95],
+            [0.95, 0.55, 0.1],
+            [0.85, 0.15, 0.3],
+            [0.55, 0.1, 0.55],
+            [0.2, 0.75, 0.3],
+            [0.95, 0.9, 0.2],
+        ]
+    )
     if n <= len(base):
         return base[:n]
     extra = np.random.default_rng(0).uniform(0.1, 0.95, (n - len(base), 3))

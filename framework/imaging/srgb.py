@@ -1,5 +1,6 @@
 """sRGB encoding and decoding: the one place drlab converts between linear RGB and sRGB, with
 colour-science's CCTFs (IEC 61966-2-1)."""
+
 from __future__ import annotations
 
 import warnings

@@ -1,5 +1,6 @@
 """Checkpoints of a run: ``checkpoints/step_NNNNNNNN.pt`` holding the experiment's state and the
 RNG states, written atomically; the newest `keep` are kept."""
+
 from __future__ import annotations
 
 import random
@@ -14,7 +15,12 @@ from drlab.framework.atomic import atomic_write_bytes
 
 def rng_states() -> Dict[str, Any]:
     import torch
-    st = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "random": random.getstate()}
+
+    st = {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "random": random.getstate(),
+    }
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         st["cuda"] = torch.cuda.get_rng_state_all()
     return st
@@ -22,6 +28,7 @@ def rng_states() -> Dict[str, Any]:
 
 def set_rng_states(st: Dict[str, Any]) -> None:
     import torch
+
     torch.set_rng_state(st["torch"])
     np.random.set_state(st["numpy"])
     random.setstate(st["random"])
@@ -47,10 +54,11 @@ def list_checkpoints(run_dir: Path) -> List[tuple]:
 
 def save_checkpoint(run_dir: Path, step: int, state: Dict[str, Any], keep: int = 2) -> Path:
     import io
+
     import torch
+
     buf = io.BytesIO()
-    torch.save({"step": int(step), "state": state, "rng": rng_states(),
-                "time": time.time()}, buf)
+    torch.save({"step": int(step), "state": state, "rng": rng_states(), "time": time.time()}, buf)
     path = checkpoint_path(run_dir, step)
     atomic_write_bytes(path, buf.getvalue())
     if keep > 0:
@@ -65,6 +73,7 @@ def save_checkpoint(run_dir: Path, step: int, state: Dict[str, Any], keep: int =
 def load_latest_checkpoint(run_dir: Path) -> Optional[dict]:
     """The newest readable checkpoint ``{"step", "state", "rng"}``, or None."""
     import torch
+
     for step, path in reversed(list_checkpoints(run_dir)):
         try:
             return torch.load(path, map_location="cpu", weights_only=False)

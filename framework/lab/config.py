@@ -7,6 +7,7 @@ given in a YAML file is *replaced*, not merged, so ``losses: {vert: 80}`` means 
 a dotted override ``losses.l1=0.5`` adds or changes one entry. An unknown key or a value of the
 wrong type raises `ConfigError` naming the key and listing the valid ones.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -71,7 +72,7 @@ def _set(cfg: DictConfig, key: str, value: Any, where: str, replace_dicts: bool)
     node = cfg
     for i, p in enumerate(parts[:-1]):
         if not isinstance(node, DictConfig) or p not in node:
-            raise _err(cfg, key, f"unknown config key {'.'.join(parts[:i + 1])!r}", where)
+            raise _err(cfg, key, f"unknown config key {'.'.join(parts[: i + 1])!r}", where)
         node = node._get_node(p)
     leaf = parts[-1]
     if not isinstance(node, DictConfig) or (leaf not in node and not _is_plain_dict(node)):
@@ -94,8 +95,10 @@ def _set(cfg: DictConfig, key: str, value: Any, where: str, replace_dicts: bool)
     except ConfigError:
         raise
     except OmegaConfBaseException as exc:
-        raise ConfigError(f"{where}: config key {key!r} expects {_type_name(cfg, key)}, "
-                          f"got {value!r} ({str(exc).splitlines()[0]})") from None
+        raise ConfigError(
+            f"{where}: config key {key!r} expects {_type_name(cfg, key)}, "
+            f"got {value!r} ({str(exc).splitlines()[0]})"
+        ) from None
 
 
 def parse_override(text: str) -> tuple:
@@ -136,8 +139,13 @@ def load_yaml(path: Path, what: str = "config file", error: type = ConfigError) 
     return data
 
 
-def build_config(cls: type, yaml_files: Sequence[Path] = (), overrides: Sequence[str] = (),
-                 *, base: Optional[dict] = None) -> DictConfig:
+def build_config(
+    cls: type,
+    yaml_files: Sequence[Path] = (),
+    overrides: Sequence[str] = (),
+    *,
+    base: Optional[dict] = None,
+) -> DictConfig:
     """Structured DictConfig for `cls`: defaults < `base` dict < YAML files < overrides."""
     check_config_class(cls)
     cfg = OmegaConf.structured(cls)
@@ -165,6 +173,7 @@ def default_yaml(spec) -> Optional[Path]:
     """The experiment's default config file: ``config.yaml`` beside the module that defines it
     (``runs/NAME/config.yaml`` for the reference experiments), or None."""
     import sys
+
     mod = sys.modules.get(spec.module)
     f = getattr(mod, "__file__", None)
     if not f:
@@ -173,8 +182,12 @@ def default_yaml(spec) -> Optional[Path]:
     return p if p.exists() else None
 
 
-def load_experiment_config(spec, overrides: Sequence[str] = (), extra_yaml: Sequence[Path] = (),
-                           base: Optional[dict] = None):
+def load_experiment_config(
+    spec,
+    overrides: Sequence[str] = (),
+    extra_yaml: Sequence[Path] = (),
+    base: Optional[dict] = None,
+):
     """(dataclass instance, resolved plain dict) for an `ExperimentSpec`.
 
     With `base` (the saved ``config.yaml`` of a run being resumed) the default YAML is not
@@ -211,3 +224,94 @@ def get_dotted(d: dict, key: str, default: Any = None) -> Any:
 
 def is_listlike(v: Any) -> bool:
     return isinstance(v, (list, tuple, ListConfig))
+
+
+# ------------------------------------------------------------------------------ field docs
+def field_docs(cls: type) -> dict:
+    """``{dotted key: documentation}`` of a config dataclass, read from its source the way
+    nerfstudio's configs are documented: an attribute docstring (a string literal on the line
+    after the field), else the comment at the end of the field's line, else the comment lines
+    right above it. Nested dataclass fields are documented under ``field.sub``."""
+    import ast
+    import inspect
+    import io
+    import textwrap
+    import tokenize
+    import typing
+
+    try:
+        src = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    lines = src.splitlines()
+    comments = {}  # line number (1-based) -> comment text
+    for tok in tokenize.generate_tokens(io.StringIO(src).readline):
+        if tok.type == tokenize.COMMENT:
+            comments[tok.start[0]] = tok.string.lstrip("#").strip()
+    body = ast.parse(src).body[0].body
+    docs = {}
+    for i, node in enumerate(body):
+        if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+            continue
+        name, doc = node.target.id, ""
+        nxt = body[i + 1] if i + 1 < len(body) else None
+        if (
+            isinstance(nxt, ast.Expr)
+            and isinstance(getattr(nxt, "value", None), ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            doc = " ".join(nxt.value.value.split())
+        elif node.end_lineno in comments and lines[node.end_lineno - 1].split("#")[0].strip():
+            doc = comments[node.end_lineno]
+        else:
+            above, ln = [], node.lineno - 1
+            while ln in comments and not lines[ln - 1].split("#")[0].strip():
+                above.insert(0, comments[ln])
+                ln -= 1
+            doc = " ".join(above)
+        docs[name] = doc
+    try:
+        hints = typing.get_type_hints(cls)
+    except Exception:
+        hints = {}
+    for name, t in hints.items():
+        if dataclasses.is_dataclass(t):
+            for k, v in field_docs(t).items():
+                docs[f"{name}.{k}"] = v
+    return docs
+
+
+def describe_config(cls: type, cfg: Optional[DictConfig] = None) -> str:
+    """One line per config key: ``key = default  (type)  documentation``."""
+    cfg = cfg if cfg is not None else OmegaConf.structured(cls)
+    docs = field_docs(cls)
+    rows = []
+
+    def walk(node: DictConfig, prefix: str) -> None:
+        for k in node.keys():
+            child = node._get_node(k)
+            key = f"{prefix}{k}"
+            if isinstance(child, DictConfig) and not _is_plain_dict(child):
+                walk(child, key + ".")
+                continue
+            value = (
+                OmegaConf.to_container(child)
+                if isinstance(child, (DictConfig, ListConfig))
+                else child._value()
+            )
+            rows.append(
+                (
+                    key,
+                    repr(value) if isinstance(value, str) else str(value),
+                    _type_name(cfg, key),
+                    docs.get(key, ""),
+                )
+            )
+
+    walk(cfg, "")
+    wk = max(len(r[0]) for r in rows) if rows else 0
+    wv = min(24, max(len(r[1]) for r in rows)) if rows else 0
+    out = []
+    for key, value, typ, doc in rows:
+        out.append(f"  {key:<{wk}} = {value:<{wv}}  ({typ}) {doc}".rstrip())
+    return "\n".join(out)

@@ -5,6 +5,7 @@ local sweep of the toy experiment, writes every report plus ``DIR/report.html`` 
 and ends by printing that path. An experiment that is not registered is skipped with a line
 saying so. Exit code 0 when everything that ran finished, 1 otherwise.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -15,8 +16,8 @@ from typing import List, Sequence, Tuple
 
 import yaml
 
-from drlab.framework.lab import registry
 from drlab.framework.errors import DrlabInputError
+from drlab.framework.lab import registry
 
 EXPERIMENTS = ("lego", "neo3df", "wrinkles")
 SWEEP_SPEC = {
@@ -31,19 +32,23 @@ SWEEP_SPEC = {
 def _parse(argv: Sequence[str]) -> dict:
     from drlab.framework.cli.args import ArgumentParser
     from drlab.framework.lab.sweep.run import positive_int
+
     p = ArgumentParser(prog="drlab demo", add_help=False)
     p.add_argument("-h", "--help", action="store_true")
     p.add_argument("--out", type=Path)
-    p.add_argument("--only", type=lambda v: [x for x in v.split(",") if x], dest="experiments",
-                   default=list(EXPERIMENTS))
+    p.add_argument(
+        "--only",
+        type=lambda v: [x for x in v.split(",") if x],
+        dest="experiments",
+        default=list(EXPERIMENTS),
+    )
     p.add_argument("--workers", type=positive_int, default=2)
     return vars(p.parse_args(list(argv)))
 
 
 def cli_demo(argv: Sequence[str]) -> int:
-    from drlab.framework.lab import report
-    from drlab.framework.lab import runner
-    from drlab.framework.lab import sweep
+    from drlab.framework.lab import report, runner, sweep
+
     try:
         a = _parse(argv)
     except DrlabInputError as exc:
@@ -63,10 +68,18 @@ def cli_demo(argv: Sequence[str]) -> int:
     ok = True
     for name in a["experiments"]:
         if not registry.is_experiment_registered(name):
-            why = next((e for m, e in registry.IMPORT_ERRORS.items() if m.endswith(f".{name}")), None)
-            print(f"demo: skipping {name}: experiment not registered"
-                  + (f" (runs/{name}.py failed to import: {why})" if why else
-                     f" (no runs/{name}.py yet)"), flush=True)
+            why = next(
+                (e for m, e in registry.IMPORT_ERRORS.items() if m.endswith(f".{name}")), None
+            )
+            print(
+                f"demo: skipping {name}: experiment not registered"
+                + (
+                    f" (runs/{name}.py failed to import: {why})"
+                    if why
+                    else f" (no runs/{name}.py yet)"
+                ),
+                flush=True,
+            )
             entries.append((name, None, "skipped (not registered)"))
             continue
         t = time.time()
@@ -75,7 +88,9 @@ def cli_demo(argv: Sequence[str]) -> int:
             res = runner.run_experiment(name, ["quick=true"], out / name, progress=False)
         except DrlabInputError as exc:
             res = {"status": "failed", "error": str(exc)}
-        note = f"{res['status']} in {time.time() - t:.0f}s" + (f": {res['error']}" if res.get("error") else "")
+        note = f"{res['status']} in {time.time() - t:.0f}s" + (
+            f": {res['error']}" if res.get("error") else ""
+        )
         print(f"demo: {name} {note}", flush=True)
         ok &= res["status"] == "done"
         rep = report.write_run_report(out / name) if (out / name / "run.json").exists() else None
@@ -91,8 +106,18 @@ def cli_demo(argv: Sequence[str]) -> int:
         print(f"demo: sweep failed: {exc}", flush=True)
         rc = 2
     ok &= rc == 0
-    rep = report.write_sweep_report(out / "sweep") if (out / "sweep" / "index.sqlite").exists() else None
-    entries.append(("sweep (toy, 4 trials)", rep, f"{'done' if rc == 0 else 'failed'} in {time.time() - t:.0f}s"))
+    rep = (
+        report.write_sweep_report(out / "sweep")
+        if (out / "sweep" / "index.sqlite").exists()
+        else None
+    )
+    entries.append(
+        (
+            "sweep (toy, 4 trials)",
+            rep,
+            f"{'done' if rc == 0 else 'failed'} in {time.time() - t:.0f}s",
+        )
+    )
     index = report.write_index_report(out, entries, title="drlab demo")
     print(f"demo: finished in {time.time() - t0:.0f}s")
     print(f"demo: open {index}")

@@ -30,6 +30,7 @@ loads the newest checkpoint, restores the torch/numpy/random RNG states saved wi
 ``metrics.jsonl`` records after that step and returns the saved dict with ``"step"`` added when
 the experiment did not store one; ``run.start_step`` is then ``step + 1`` (0 on a fresh run).
 """
+
 from __future__ import annotations
 
 import random
@@ -42,8 +43,8 @@ from typing import Any, Callable, Dict, Iterable, Iterator, Mapping, Optional
 import numpy as np
 
 from drlab.framework.lab import registry
-from drlab.framework.lab.config import check_config_class
 from drlab.framework.lab.checkpoints import load_latest_checkpoint, save_checkpoint, set_rng_states
+from drlab.framework.lab.config import check_config_class
 from drlab.framework.lab.files import jsonable
 from drlab.framework.lab.metrics import MetricsLog, TensorBoardLog, truncate_metrics
 
@@ -54,8 +55,9 @@ class NonFiniteError(RuntimeError):
     def __init__(self, step: int, term: str, value: Any = None):
         self.step, self.term = int(step), term
         what = f" ({value})" if value is not None else ""
-        super().__init__(f"non-finite {term} at step {step}{what}; "
-                         f"the last good checkpoint is kept")
+        super().__init__(
+            f"non-finite {term} at step {step}{what}; the last good checkpoint is kept"
+        )
 
 
 @dataclass
@@ -72,13 +74,15 @@ class ExperimentSpec:
         return self.fn.__module__
 
 
-def experiment(name: str, config: type, flags: Optional[Mapping[str, str]] = None,
-               yaml: Optional[str] = None):
+def experiment(
+    name: str, config: type, flags: Optional[Mapping[str, str]] = None, yaml: Optional[str] = None
+):
     """Register `fn(cfg, run) -> dict` as experiment `name` with dataclass config `config`.
 
     `flags` maps extra CLI flags to config keys (``{"--style": "style"}``: ``--style X`` is
     ``style=X``; a flag for a bool key takes no value). ``--quick`` and ``--seed N`` always
-    exist. `yaml` overrides the default config file ``config.yaml`` beside the defining module (``runs/NAME/config.yaml``).
+    exist. `yaml` overrides the default config file, ``config.yaml`` beside the defining module
+    (``runs/NAME/config.yaml``).
     """
     check_config_class(config)
     flags = dict(flags or {})
@@ -87,12 +91,18 @@ def experiment(name: str, config: type, flags: Optional[Mapping[str, str]] = Non
             raise TypeError(f"experiment {name}: flag {f!r} must start with --")
 
     def deco(fn: Callable) -> Callable:
-        spec = ExperimentSpec(name=name, fn=fn, config=config, flags=flags,
-                              yaml_path=Path(yaml) if yaml else None,
-                              doc=(fn.__doc__ or "").strip())
+        spec = ExperimentSpec(
+            name=name,
+            fn=fn,
+            config=config,
+            flags=flags,
+            yaml_path=Path(yaml) if yaml else None,
+            doc=(fn.__doc__ or "").strip(),
+        )
         registry.register_experiment(name, spec)
         fn.__drlab_experiment__ = spec
         return fn
+
     return deco
 
 
@@ -107,9 +117,17 @@ def _fmt(v: Any) -> str:
 class RunContext:
     """What an experiment function uses to log, checkpoint and resume (see module docstring)."""
 
-    def __init__(self, out: Path, cfg: Any, experiment_name: str = "", *, tensorboard: bool = True,
-                 keep_checkpoints: int = 2, progress: Optional[bool] = None,
-                 progress_every_s: float = 10.0):
+    def __init__(
+        self,
+        out: Path,
+        cfg: Any,
+        experiment_name: str = "",
+        *,
+        tensorboard: bool = True,
+        keep_checkpoints: int = 2,
+        progress: Optional[bool] = None,
+        progress_every_s: float = 10.0,
+    ):
         self.out = Path(out)
         self.cfg = cfg
         self.experiment = experiment_name
@@ -124,13 +142,14 @@ class RunContext:
         self.metrics = MetricsLog(self.out / "metrics.jsonl")
         self._tb_enabled = tensorboard
         self._tb: Optional[TensorBoardLog] = None
-        self.resuming = False       # set by the runner for --resume
+        self.resuming = False  # set by the runner for --resume
         self._restored = False
 
     # ---------------------------------------------------------------- seeds and resume
     def seed_everything(self, seed: Optional[int] = None) -> int:
         """Seed torch, numpy and random with `seed` (default ``cfg.seed``); returns it."""
         import torch
+
         seed = int(getattr(self.cfg, "seed", 0) if seed is None else seed)
         random.seed(seed)
         np.random.seed(seed % 2**32)
@@ -192,6 +211,7 @@ class RunContext:
         """``images/NAME.exr`` (float32 linear) + ``images/NAME.png`` (sRGB); returns the PNG."""
         from drlab.framework.imaging.files import write_image
         from drlab.framework.imaging.previews import preview
+
         exr, png = write_image(self.out / "images" / name, image)
         tb = self._tensorboard()
         if tb:
@@ -201,6 +221,7 @@ class RunContext:
     def log_mesh(self, name: str, vertices: Any, faces: Any, fmt: str = "ply") -> Path:
         """``meshes/NAME.ply`` (or ``.obj``), vertex order kept (`geometry.mesh.save_mesh`)."""
         from drlab.framework.geometry.mesh import Mesh, save_mesh
+
         v = vertices.detach().cpu().numpy() if hasattr(vertices, "detach") else vertices
         f = faces.detach().cpu().numpy() if hasattr(faces, "detach") else faces
         mesh = Mesh(np.asarray(v, np.float64), np.asarray(f, np.int64), name=name)
@@ -214,10 +235,14 @@ class RunContext:
                 continue
             if hasattr(v, "detach"):
                 import torch
+
                 t = v.detach()
                 if not bool(torch.isfinite(t).all()):
-                    raise NonFiniteError(step, f"loss term {name!r}",
-                                         _fmt(t.flatten()[~torch.isfinite(t.flatten())][0]))
+                    raise NonFiniteError(
+                        step,
+                        f"loss term {name!r}",
+                        _fmt(t.flatten()[~torch.isfinite(t.flatten())][0]),
+                    )
             else:
                 arr = np.asarray(v, dtype=np.float64)
                 if not np.isfinite(arr).all():
@@ -229,6 +254,7 @@ class RunContext:
         `params`: a torch module, a dict name -> tensor, or an iterable of tensors.
         """
         import torch
+
         if isinstance(params, torch.nn.Module):
             items: Iterable = params.named_parameters()
         elif isinstance(params, Mapping):
@@ -257,13 +283,21 @@ class RunContext:
         label = f"[{self.experiment}] {desc}".strip()
         if self._progress and stop > start:
             from tqdm import tqdm
-            bar = tqdm(range(start, stop), desc=label, initial=0, total=stop - start,
-                       dynamic_ncols=True, leave=True)
+
+            bar = tqdm(
+                range(start, stop),
+                desc=label,
+                initial=0,
+                total=stop - start,
+                dynamic_ncols=True,
+                leave=True,
+            )
             for step in bar:
                 yield step
                 if self._last_scalars:
-                    bar.set_postfix({k: _fmt(v) for k, v in list(self._last_scalars.items())[:4]},
-                                    refresh=False)
+                    bar.set_postfix(
+                        {k: _fmt(v) for k, v in list(self._last_scalars.items())[:4]}, refresh=False
+                    )
             bar.close()
             return
         n = stop - start

@@ -1,4 +1,5 @@
 """JSON files of a run (summary, env, run.json...): written atomically, read leniently."""
+
 from __future__ import annotations
 
 import json

@@ -1,5 +1,6 @@
 """Per-step scalars of a run: ``metrics.jsonl`` (one JSON object per step, flushed and fsync'ed
 at checkpoints) and TensorBoard event files."""
+
 from __future__ import annotations
 
 import json
@@ -35,8 +36,7 @@ def read_metrics(run_dir: Path) -> List[dict]:
 def truncate_metrics(run_dir: Path, last_step: int) -> int:
     """Keep only records with ``step <= last_step`` (atomically); returns how many were kept."""
     keep = [r for r in read_metrics(run_dir) if int(r.get("step", -1)) <= last_step]
-    atomic_write_text(Path(run_dir) / "metrics.jsonl",
-                      "".join(json.dumps(r) + "\n" for r in keep))
+    atomic_write_text(Path(run_dir) / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in keep))
     return len(keep)
 
 
@@ -72,6 +72,7 @@ class MetricsLog:
 class TensorBoardLog:
     def __init__(self, log_dir: Path, purge_step: Optional[int] = None):
         from torch.utils.tensorboard import SummaryWriter
+
         self.w = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step, flush_secs=10)
 
     def scalars(self, step: int, values: Dict[str, float]) -> None:

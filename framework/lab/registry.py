@@ -14,6 +14,7 @@ Researchers extend drlab without editing it:
 Lookups are lazy: built-in modules (``losses.*``, ``scenes.*``, ``runs.*``) and entry points are
 imported the first time a name is not found, so ``drlab run toy`` never imports Mitsuba.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -49,11 +50,14 @@ def _register(kind: str, name: str, obj: Any, replace: bool = False) -> Any:
     reg = _REG[kind]
     old = reg.get(name)
     if old is not None and old is not obj and not replace:
-        same = (getattr(old, "__module__", None), getattr(old, "__qualname__", None)) == \
-            (getattr(obj, "__module__", None), getattr(obj, "__qualname__", None))
+        same = (getattr(old, "__module__", None), getattr(old, "__qualname__", None)) == (
+            getattr(obj, "__module__", None),
+            getattr(obj, "__qualname__", None),
+        )
         if not same:  # a module imported twice (e.g. as __main__ and by name) re-registers itself
-            raise RegistryError(f"{kind} {name!r} is already registered by "
-                                f"{getattr(old, '__module__', '?')}")
+            raise RegistryError(
+                f"{kind} {name!r} is already registered by {getattr(old, '__module__', '?')}"
+            )
     reg[name] = obj
     return obj
 
@@ -62,6 +66,7 @@ def _decorator(kind: str, name: Optional[str], replace: bool):
     def deco(obj):
         _register(kind, name or obj.__name__, obj, replace)
         return obj
+
     return deco
 
 
@@ -117,6 +122,8 @@ def _scan_builtin(kind: str) -> None:
                 _import_quietly(f"{pkg_name}.{info.name}.experiment")
         else:
             _import_quietly(f"{pkg_name}.{info.name}")
+    if kind in ("loss", "scene"):  # a method's own losses and scenes come with its experiment
+        _scan_builtin("experiment")
 
 
 def _load_entry_points(kind: str) -> None:
@@ -175,7 +182,11 @@ def get_scene(name: str) -> Callable:
 
 def get_experiment(name: str):
     """The `ExperimentSpec` registered as `name` (``drlab.runs.NAME.experiment`` is tried first)."""
-    return _lookup("experiment", name, hint_module=f"drlab.runs.{name}.experiment" if name.isidentifier() else None)
+    return _lookup(
+        "experiment",
+        name,
+        hint_module=f"drlab.runs.{name}.experiment" if name.isidentifier() else None,
+    )
 
 
 def is_experiment_registered(name: str) -> bool:

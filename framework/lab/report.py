@@ -6,6 +6,7 @@ resolved config. For a sweep directory (``index.sqlite``): the trials table sort
 sweep's metric, the trials' curves overlaid, the best trial's renders; every trial gets its own
 ``report.html`` linked from the table. Image paths are relative to the report and exist.
 """
+
 from __future__ import annotations
 
 import html
@@ -15,20 +16,33 @@ import os
 import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
-from drlab.framework.errors import DrlabInputError
+
 from drlab.framework.atomic import atomic_write_text
+from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab.files import read_json
 from drlab.framework.lab.metrics import read_metrics
 from drlab.framework.lab.rundir import is_run_dir, read_status
 
-COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2",
-          "#7f7f7f", "#bcbd22", "#17becf"]
+COLORS = [
+    "#1f77b4",
+    "#d62728",
+    "#2ca02c",
+    "#ff7f0e",
+    "#9467bd",
+    "#8c564b",
+    "#e377c2",
+    "#7f7f7f",
+    "#bcbd22",
+    "#17becf",
+]
 CSS = """
 body{font-family:system-ui,sans-serif;margin:24px;color:#222;max-width:1200px}
 h1{font-size:22px}h2{font-size:18px;margin-top:28px;border-bottom:1px solid #ddd}
-table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ddd;padding:3px 8px;text-align:left}
+table{border-collapse:collapse;font-size:13px}
+td,th{border:1px solid #ddd;padding:3px 8px;text-align:left}
 th{background:#f4f4f4}tr.best{background:#eaffea}.fig{display:inline-block;margin:6px;vertical-align:top;text-align:center;font-size:12px}
-.fig img{image-rendering:pixelated;width:192px;border:1px solid #ccc}.status-done{color:#080}.status-failed{color:#b00}
+.fig img{image-rendering:pixelated;width:192px;border:1px solid #ccc}
+.status-done{color:#080}.status-failed{color:#b00}
 .status-running{color:#a60}pre{background:#f7f7f7;padding:8px;font-size:12px;overflow:auto}svg{margin:4px}
 """
 ORDER = ("before", "init", "initial", "start", "target", "reference", "gt", "after", "final", "fit")
@@ -59,11 +73,21 @@ def _fmt(v: Any) -> str:
 
 
 # --------------------------------------------------------------------------------- SVG plots
-def svg_plot(series: Sequence[Tuple[str, Sequence[float], Sequence[float]]], title: str,
-             width: int = 420, height: int = 250) -> str:
+def svg_plot(
+    series: Sequence[Tuple[str, Sequence[float], Sequence[float]]],
+    title: str,
+    width: int = 420,
+    height: int = 250,
+) -> str:
     """Line plot of [(label, xs, ys)] as an inline <svg>; log y when positive and wide-ranging."""
-    series = [(l, [float(x) for x, y in zip(xs, ys) if _num(y) is not None],
-               [float(y) for y in ys if _num(y) is not None]) for l, xs, ys in series]
+    series = [
+        (
+            l,
+            [float(x) for x, y in zip(xs, ys) if _num(y) is not None],
+            [float(y) for y in ys if _num(y) is not None],
+        )
+        for l, xs, ys in series
+    ]
     series = [s for s in series if s[1]]
     if not series:
         return ""
@@ -86,30 +110,42 @@ def svg_plot(series: Sequence[Tuple[str, Sequence[float], Sequence[float]]], tit
     def py(y):
         return mt + (1 - (tf(y) - y0) / (y1 - y0)) * ph
 
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
-             f'viewBox="0 0 {width} {height}" role="img"><title>{esc(title)}</title>',
-             f'<rect x="{ml}" y="{mt}" width="{pw}" height="{ph}" fill="#fff" stroke="#999"/>',
-             f'<text x="{width / 2}" y="14" font-size="12" text-anchor="middle">{esc(title)}'
-             f'{" (log)" if logy else ""}</text>']
+    parts = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+        f'viewBox="0 0 {width} {height}" role="img"><title>{esc(title)}</title>',
+        f'<rect x="{ml}" y="{mt}" width="{pw}" height="{ph}" fill="#fff" stroke="#999"/>',
+        f'<text x="{width / 2}" y="14" font-size="12" text-anchor="middle">{esc(title)}'
+        f"{' (log)' if logy else ''}</text>",
+    ]
     for frac in (0.0, 0.5, 1.0):
         yv = y0 + frac * (y1 - y0)
-        lab = 10 ** yv if logy else yv
+        lab = 10**yv if logy else yv
         yy = mt + (1 - frac) * ph
-        parts.append(f'<text x="{ml - 4}" y="{yy + 4:.1f}" font-size="10" text-anchor="end">{lab:.3g}</text>')
+        parts.append(
+            f'<text x="{ml - 4}" y="{yy + 4:.1f}" font-size="10" text-anchor="end">{lab:.3g}</text>'
+        )
         parts.append(f'<line x1="{ml}" x2="{ml + pw}" y1="{yy:.1f}" y2="{yy:.1f}" stroke="#eee"/>')
     for frac in (0.0, 0.5, 1.0):
         xv = x0 + frac * (x1 - x0)
-        parts.append(f'<text x="{ml + frac * pw:.1f}" y="{height - 12}" font-size="10" '
-                     f'text-anchor="middle">{xv:.4g}</text>')
-    parts.append(f'<text x="{ml + pw / 2}" y="{height - 1}" font-size="10" text-anchor="middle">step</text>')
+        parts.append(
+            f'<text x="{ml + frac * pw:.1f}" y="{height - 12}" font-size="10" '
+            f'text-anchor="middle">{xv:.4g}</text>'
+        )
+    parts.append(
+        f'<text x="{ml + pw / 2}" y="{height - 1}" font-size="10" text-anchor="middle">step</text>'
+    )
     for i, (label, xs, ys) in enumerate(series):
         c = COLORS[i % len(COLORS)]
         pts = " ".join(f"{px(x):.1f},{py(y):.1f}" for x, y in zip(xs, ys))
-        parts.append(f'<polyline fill="none" stroke="{c}" stroke-width="1.4" points="{pts}">'
-                     f'<title>{esc(label)}</title></polyline>')
+        parts.append(
+            f'<polyline fill="none" stroke="{c}" stroke-width="1.4" points="{pts}">'
+            f"<title>{esc(label)}</title></polyline>"
+        )
         if len(series) > 1 and i < 10:
-            parts.append(f'<text x="{ml + pw - 4}" y="{mt + 12 + 11 * i}" font-size="10" '
-                         f'text-anchor="end" fill="{c}">{esc(label)}</text>')
+            parts.append(
+                f'<text x="{ml + pw - 4}" y="{mt + 12 + 11 * i}" font-size="10" '
+                f'text-anchor="end" fill="{c}">{esc(label)}</text>'
+            )
     parts.append("</svg>")
     return "".join(parts)
 
@@ -152,7 +188,7 @@ def images_html(run_dir: Path, report_dir: Path, limit: int = 24) -> str:
         src = os.path.relpath(Path(run_dir) / rel, report_dir)
         exr = (Path(run_dir) / rel).with_suffix(".exr")
         cap = esc(str(rel.with_suffix("")).replace("images/", "", 1))
-        link = (f' <a href="{esc(os.path.relpath(exr, report_dir))}">exr</a>' if exr.exists() else "")
+        link = f' <a href="{esc(os.path.relpath(exr, report_dir))}">exr</a>' if exr.exists() else ""
         parts.append(f'<div class="fig"><img src="{esc(src)}" alt="{cap}"><br>{cap}{link}</div>')
     if len(imgs) > limit:
         parts.append(f"<p>... and {len(imgs) - limit} more under images/</p>")
@@ -165,8 +201,10 @@ def _kv_table(d: Dict[str, Any]) -> str:
 
 
 def _page(title: str, body: str) -> str:
-    return (f'<!DOCTYPE html><html><head><meta charset="utf-8"><title>{esc(title)}</title>'
-            f"<style>{CSS}</style></head><body>{body}</body></html>\n")
+    return (
+        f'<!DOCTYPE html><html><head><meta charset="utf-8"><title>{esc(title)}</title>'
+        f"<style>{CSS}</style></head><body>{body}</body></html>\n"
+    )
 
 
 def run_curves_html(run_dir: Path, limit: int = 12) -> str:
@@ -187,32 +225,55 @@ def write_run_report(run_dir: Path, out_html: Optional[Path] = None) -> Path:
     summary = read_json(run_dir / "summary.json", None)
     env = read_json(run_dir / "env.json", {})
     name = info.get("experiment", "?")
-    body = [f"<h1>Run {esc(name)}: <span class='status-{esc(state)}'>{esc(state)}</span></h1>",
-            f"<p>{esc(run_dir.resolve())}</p>"]
+    body = [
+        f"<h1>Run {esc(name)}: <span class='status-{esc(state)}'>{esc(state)}</span></h1>",
+        f"<p>{esc(run_dir.resolve())}</p>",
+    ]
     if err:
         body.append(f"<pre>{esc(err)}</pre>")
-    body.append("<h2>Summary</h2>" + (_kv_table(summary) if isinstance(summary, dict)
-                                      else "<p>No summary.json (run not finished).</p>"))
+    body.append(
+        "<h2>Summary</h2>"
+        + (
+            _kv_table(summary)
+            if isinstance(summary, dict)
+            else "<p>No summary.json (run not finished).</p>"
+        )
+    )
     body.append("<h2>Curves</h2>" + run_curves_html(run_dir))
     body.append("<h2>Renders</h2>" + images_html(run_dir, rdir))
     meshes = sorted((run_dir / "meshes").rglob("*.*")) if (run_dir / "meshes").exists() else []
     if meshes:
-        body.append("<h2>Meshes</h2><ul>" + "".join(
-            f'<li><a href="{esc(os.path.relpath(m, rdir))}">{esc(m.relative_to(run_dir))}</a></li>'
-            for m in meshes) + "</ul>")
+        body.append(
+            "<h2>Meshes</h2><ul>"
+            + "".join(
+                f'<li><a href="{esc(os.path.relpath(m, rdir))}">'
+                f"{esc(m.relative_to(run_dir))}</a></li>"
+                for m in meshes
+            )
+            + "</ul>"
+        )
     cfg = (run_dir / "config.yaml").read_text() if (run_dir / "config.yaml").exists() else ""
     body.append(f"<h2>Config</h2><pre>{esc(cfg)}</pre>")
     git = env.get("git", {})
-    body.append("<h2>Environment</h2>" + _kv_table({
-        "host": env.get("host"), "python": env.get("python"), "variant": env.get("variant"),
-        "git": f"{git.get('revision')}{' (dirty)' if git.get('dirty') else ''}",
-        **{k: v for k, v in (env.get("versions") or {}).items() if v}}))
+    body.append(
+        "<h2>Environment</h2>"
+        + _kv_table(
+            {
+                "host": env.get("host"),
+                "python": env.get("python"),
+                "variant": env.get("variant"),
+                "git": f"{git.get('revision')}{' (dirty)' if git.get('dirty') else ''}",
+                **{k: v for k, v in (env.get("versions") or {}).items() if v},
+            }
+        )
+    )
     atomic_write_text(out_html, _page(f"drlab run {name}", "".join(body)))
     return out_html
 
 
 def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
     from drlab.framework.lab.sweep import Index, best_trial
+
     sweep_dir = Path(sweep_dir)
     index = Index(sweep_dir / "index.sqlite")
     meta = index.meta()
@@ -224,7 +285,7 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
     best = best_trial(rows, mode) if mname else None
     pkeys: List[str] = []
     for r in rows:
-        for k in (r["params"] or {}):
+        for k in r["params"] or {}:
             if k not in pkeys:
                 pkeys.append(k)
     skeys: List[str] = []
@@ -232,7 +293,15 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
         for k, v in (r["metrics"] or {}).items():
             if k != mname and _num(v) is not None and k not in skeys and len(skeys) < 6:
                 skeys.append(k)
-    head = ["#", "trial", "status", *pkeys, f"{mname} ({mode})" if mname else "metric", *skeys, "error"]
+    head = [
+        "#",
+        "trial",
+        "status",
+        *pkeys,
+        f"{mname} ({mode})" if mname else "metric",
+        *skeys,
+        "error",
+    ]
     trs = []
     for i, r in enumerate(rows):
         rd = Path(r["run_dir"])
@@ -240,27 +309,44 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
         if trial_reports and is_run_dir(rd):
             rep = write_run_report(rd)
             link = f'<a href="{esc(os.path.relpath(rep, sweep_dir))}">{esc(r["id"])}</a>'
-        cells = [str(i + 1), link, f"<span class='status-{esc(r['status'])}'>{esc(r['status'])}</span>",
-                 *[esc(_fmt((r["params"] or {}).get(k, ""))) for k in pkeys],
-                 esc(_fmt(r["metric"])) if r["metric"] is not None else "",
-                 *[esc(_fmt((r["metrics"] or {}).get(k, ""))) for k in skeys],
-                 esc((r["error"] or "")[:200])]
+        cells = [
+            str(i + 1),
+            link,
+            f"<span class='status-{esc(r['status'])}'>{esc(r['status'])}</span>",
+            *[esc(_fmt((r["params"] or {}).get(k, ""))) for k in pkeys],
+            esc(_fmt(r["metric"])) if r["metric"] is not None else "",
+            *[esc(_fmt((r["metrics"] or {}).get(k, ""))) for k in skeys],
+            esc((r["error"] or "")[:200]),
+        ]
         cls = ' class="best"' if best and r["id"] == best["id"] else ""
         trs.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-    table = "<table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in head) + "</tr>" + "".join(trs) + "</table>"
+    table = (
+        "<table><tr>"
+        + "".join(f"<th>{esc(h)}</th>" for h in head)
+        + "</tr>"
+        + "".join(trs)
+        + "</table>"
+    )
     n_done = sum(r["status"] == "done" for r in rows)
-    body = [f"<h1>Sweep {esc(meta.get('experiment', '?'))}: {n_done}/{len(rows)} trials done</h1>",
-            f"<p>{esc(sweep_dir.resolve())}</p>", "<h2>Trials</h2>", table]
+    body = [
+        f"<h1>Sweep {esc(meta.get('experiment', '?'))}: {n_done}/{len(rows)} trials done</h1>",
+        f"<p>{esc(sweep_dir.resolve())}</p>",
+        "<h2>Trials</h2>",
+        table,
+    ]
     # overlaid curves: the keys most trials logged, losses first
     per = {r["id"]: metric_series(read_metrics(r["run_dir"])) for r in rows[:20]}
     counts: Dict[str, int] = {}
     for s in per.values():
         for k in s:
             counts[k] = counts.get(k, 0) + 1
-    keys = sorted(counts, key=lambda k: (0 if k == "loss/total" else 1 if k.startswith("loss") else 2,
-                                         -counts[k], k))[:4]
-    curves = "".join(svg_plot([(tid, *s[k]) for tid, s in per.items() if k in s], k, 560, 300)
-                     for k in keys)
+    keys = sorted(
+        counts,
+        key=lambda k: (0 if k == "loss/total" else 1 if k.startswith("loss") else 2, -counts[k], k),
+    )[:4]
+    curves = "".join(
+        svg_plot([(tid, *s[k]) for tid, s in per.items() if k in s], k, 560, 300) for k in keys
+    )
     body.append("<h2>Curves (overlaid)</h2>" + (curves or "<p>No metrics.</p>"))
     if best:
         body.append(f"<h2>Best trial {esc(best['id'])}: {esc(mname)} = {best['metric']:.6g}</h2>")
@@ -272,13 +358,18 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
     return out
 
 
-def write_index_report(root: Path, entries: Sequence[Tuple[str, Path, str]], title: str = "drlab demo") -> Path:
+def write_index_report(
+    root: Path, entries: Sequence[Tuple[str, Path, str]], title: str = "drlab demo"
+) -> Path:
     """A page linking reports [(label, report_path, note)], with each one's first renders."""
     root = Path(root)
     body = [f"<h1>{esc(title)}</h1>", "<table><tr><th>part</th><th>report</th><th>status</th></tr>"]
     for label, rep, note in entries:
-        link = (f'<a href="{esc(os.path.relpath(rep, root))}">{esc(os.path.relpath(rep, root))}</a>'
-                if rep and Path(rep).exists() else "")
+        link = (
+            f'<a href="{esc(os.path.relpath(rep, root))}">{esc(os.path.relpath(rep, root))}</a>'
+            if rep and Path(rep).exists()
+            else ""
+        )
         body.append(f"<tr><td>{esc(label)}</td><td>{link}</td><td>{esc(note)}</td></tr>")
     body.append("</table>")
     for label, rep, note in entries:
@@ -286,8 +377,12 @@ def write_index_report(root: Path, entries: Sequence[Tuple[str, Path, str]], tit
             d = Path(rep).parent
             if (d / "index.sqlite").exists():
                 from drlab.framework.lab.sweep import Index, best_trial
+
                 meta = Index(d / "index.sqlite").meta()
-                b = best_trial(Index(d / "index.sqlite").trials(), (meta.get("metric") or {}).get("mode", "min"))
+                b = best_trial(
+                    Index(d / "index.sqlite").trials(),
+                    (meta.get("metric") or {}).get("mode", "min"),
+                )
                 d = Path(b["run_dir"]) if b else None
             if d is not None and find_images(d):
                 body.append(f"<h2>{esc(label)}</h2>" + images_html(d, root, limit=6))
@@ -304,8 +399,10 @@ def write_report(path: Path) -> Path:
         return write_sweep_report(path)
     if is_run_dir(path) or (path / "metrics.jsonl").exists():
         return write_run_report(path)
-    raise ReportError(f"{path}: neither a run directory (config.yaml, run.json) nor a sweep "
-                      "directory (index.sqlite)")
+    raise ReportError(
+        f"{path}: neither a run directory (config.yaml, run.json) nor a sweep "
+        "directory (index.sqlite)"
+    )
 
 
 def cli_report(argv: Sequence[str]) -> int:

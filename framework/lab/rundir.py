@@ -14,6 +14,7 @@ Layout of a run directory::
     tb/              TensorBoard event files (unless disabled)
     .lock            flock held while a process runs in the directory
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -101,12 +102,18 @@ def _version(dist: str) -> Optional[str]:
 
 def git_revision(root: Path = ROOT) -> Dict[str, Any]:
     try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
-                             text=True, timeout=10)
+        rev = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
+        )
         if rev.returncode != 0:
             return {"revision": None}
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         return {"revision": rev.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
     except (OSError, subprocess.SubprocessError):
         return {"revision": None}
@@ -115,6 +122,7 @@ def git_revision(root: Path = ROOT) -> Dict[str, Any]:
 def environment() -> Dict[str, Any]:
     try:
         from drlab.framework.render import backend
+
         info = backend._INFO
     except Exception:  # pragma: no cover
         info = None
@@ -124,9 +132,23 @@ def environment() -> Dict[str, Any]:
         "host": socket.gethostname(),
         "pid": os.getpid(),
         "cpus": os.cpu_count(),
-        "versions": {d: _version(d) for d in
-                     ("drlab", "torch", "mitsuba", "drjit", "numpy", "omegaconf", "trimesh",
-                      "openexr", "colour-science", "tensorboard", "ray", "optuna")},
+        "versions": {
+            d: _version(d)
+            for d in (
+                "drlab",
+                "torch",
+                "mitsuba",
+                "drjit",
+                "numpy",
+                "omegaconf",
+                "trimesh",
+                "openexr",
+                "colour-science",
+                "tensorboard",
+                "ray",
+                "optuna",
+            )
+        },
         "variant": info.variant if info else os.environ.get("DRLAB_VARIANT"),
         "backend_initialised": info is not None,
         "threads": info.threads if info else None,

@@ -8,6 +8,7 @@ its saved config), ``--config FILE.yaml`` (merged after ``runs/EXPERIMENT/config
 the config keys. Exit codes: 0 done, 1 failed (status file says why), 2 bad input (nothing
 written), 130/143 interrupted.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -22,16 +23,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
+from drlab.framework.atomic import atomic_write_text
+from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab import config as cfgmod
 from drlab.framework.lab import registry
-from drlab.framework.errors import DrlabInputError
-from drlab.framework.atomic import atomic_write_text
 from drlab.framework.lab.files import jsonable, read_json, write_json
-from drlab.framework.lab.rundir import RunDirError, RunLock, STATUS_DONE, STATUS_FAILED, STATUS_RUNNING, environment, is_run_dir, read_status, write_status
+from drlab.framework.lab.rundir import (
+    STATUS_DONE,
+    STATUS_FAILED,
+    STATUS_RUNNING,
+    RunDirError,
+    RunLock,
+    environment,
+    is_run_dir,
+    read_status,
+    write_status,
+)
 
-USAGE = ("usage: drlab run EXPERIMENT [--quick] [--seed N] [--EXPERIMENT-FLAGS] [key=value ...] "
-         "[--out DIR | --resume DIR] [--config FILE.yaml] [--plugin MODULE_OR_FILE] "
-         "[--no-tensorboard]")
+USAGE = (
+    "usage: drlab run EXPERIMENT [--quick] [--seed N] [--EXPERIMENT-FLAGS] [key=value ...] "
+    "[--out DIR | --resume DIR] [--config FILE.yaml] [--plugin MODULE_OR_FILE] "
+    "[--no-tensorboard]"
+)
 
 
 @dataclass
@@ -90,6 +103,7 @@ def parse_args(argv: Sequence[str]) -> RunArgs:
 
 def _field_types(cls: type) -> Dict[str, Any]:
     import dataclasses
+
     return {f.name: f.type for f in dataclasses.fields(cls)}
 
 
@@ -105,10 +119,15 @@ def experiment_overrides(spec, rest: Sequence[str]) -> List[str]:
             no = opt.startswith("--no-") and f"--{opt[5:]}" in flags
             key = flags.get(f"--{opt[5:]}" if no else opt)
             if key is None:
-                known = ", ".join(sorted(set(flags) | {"--out", "--resume", "--config", "--plugin",
-                                                        "--no-tensorboard"}))
-                raise DrlabInputError(f"unknown option {opt} for experiment {spec.name}; "
-                                      f"options: {known}")
+                known = ", ".join(
+                    sorted(
+                        set(flags)
+                        | {"--out", "--resume", "--config", "--plugin", "--no-tensorboard"}
+                    )
+                )
+                raise DrlabInputError(
+                    f"unknown option {opt} for experiment {spec.name}; options: {known}"
+                )
             top = key.split(".")[0]
             is_bool = types.get(top) in (bool, "bool") and "." not in key
             if is_bool and "=" not in arg:
@@ -138,7 +157,7 @@ def default_out(name: str) -> Path:
 @dataclass
 class Prepared:
     spec: Any
-    cfg: Any                 # dataclass instance
+    cfg: Any  # dataclass instance
     cfg_dict: dict
     out: Path
     resume: bool
@@ -148,10 +167,19 @@ class Prepared:
     already_done: bool = False
 
 
-def prepare(name: Optional[str], overrides: Sequence[str] = (), out: Optional[Path] = None,
-            resume: Optional[Path] = None, *, config_files: Sequence[Path] = (),
-            plugins: Sequence[str] = (), tensorboard: bool = True, argv: Sequence[str] = (),
-            rest: Sequence[str] = (), auto_resume: bool = False) -> Prepared:
+def prepare(
+    name: Optional[str],
+    overrides: Sequence[str] = (),
+    out: Optional[Path] = None,
+    resume: Optional[Path] = None,
+    *,
+    config_files: Sequence[Path] = (),
+    plugins: Sequence[str] = (),
+    tensorboard: bool = True,
+    argv: Sequence[str] = (),
+    rest: Sequence[str] = (),
+    auto_resume: bool = False,
+) -> Prepared:
     """Validate everything (experiment, flags, config, directory) without writing anything.
 
     `auto_resume`: resume when `out` already holds a run of this experiment (used by sweeps).
@@ -173,6 +201,7 @@ def prepare(name: Optional[str], overrides: Sequence[str] = (), out: Optional[Pa
         name = name or saved
         try:
             import yaml
+
             base = yaml.safe_load((Path(resume) / "config.yaml").read_text()) or {}
         except Exception as exc:
             raise RunDirError(f"--resume {resume}: unreadable config.yaml ({exc})") from None
@@ -187,16 +216,25 @@ def prepare(name: Optional[str], overrides: Sequence[str] = (), out: Optional[Pa
         run_dir = Path(out) if out is not None else default_out(name)
         if run_dir.exists():
             if is_run_dir(run_dir):
-                raise RunDirError(f"--out {run_dir}: already holds a run; continue it with "
-                                  f"--resume {run_dir}")
+                raise RunDirError(
+                    f"--out {run_dir}: already holds a run; continue it with --resume {run_dir}"
+                )
             if run_dir.is_file() or any(run_dir.iterdir()):
                 raise RunDirError(f"--out {run_dir}: exists and is not an empty directory")
     else:
         state, _ = read_status(resume)
-        already_done = state == STATUS_DONE and not ovr and \
-            (Path(resume) / "summary.json").exists()
-    return Prepared(spec, cfg, cfg_dict, Path(run_dir), resume is not None, ovr, list(argv),
-                    tensorboard, already_done)
+        already_done = state == STATUS_DONE and not ovr and (Path(resume) / "summary.json").exists()
+    return Prepared(
+        spec,
+        cfg,
+        cfg_dict,
+        Path(run_dir),
+        resume is not None,
+        ovr,
+        list(argv),
+        tensorboard,
+        already_done,
+    )
 
 
 def check_loss_names(cfg_dict: dict, prefix: str = "") -> None:
@@ -210,6 +248,7 @@ def check_loss_names(cfg_dict: dict, prefix: str = "") -> None:
                     registry.get_loss(name)
                 except registry.RegistryError as exc:
                     from drlab.framework.errors import ConfigError
+
                     raise ConfigError(f"config key {prefix}losses.{name}: {exc}") from None
         else:
             check_loss_names(v, f"{prefix}{k}.")
@@ -223,16 +262,25 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
     """Run a prepared experiment; returns {"status", "rc", "summary", "error", "run_dir"}."""
     out = p.out
     if p.already_done:
-        return {"status": STATUS_DONE, "rc": 0, "run_dir": str(out), "error": None,
-                "summary": read_json(out / "summary.json", {}), "skipped": True}
+        return {
+            "status": STATUS_DONE,
+            "rc": 0,
+            "run_dir": str(out),
+            "error": None,
+            "summary": read_json(out / "summary.json", {}),
+            "skipped": True,
+        }
     out.mkdir(parents=True, exist_ok=True)
     lock = RunLock(out).acquire()
     old_handler = None
     if threading.current_thread() is threading.main_thread():
+
         def _on_term(signum, frame):
             raise _Terminated()
+
         old_handler = signal.signal(signal.SIGTERM, _on_term)
     from drlab.framework.lab.experiment import NonFiniteError, RunContext
+
     run = None
     try:
         info = read_json(out / "run.json", {}) if p.resume else {}
@@ -260,8 +308,13 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
         env = environment()  # now with the backend variant, if the run rendered
         write_json(out / "env.json", env)
         write_status(out, STATUS_DONE)
-        return {"status": STATUS_DONE, "rc": 0, "summary": jsonable(summary),
-                "error": None, "run_dir": str(out)}
+        return {
+            "status": STATUS_DONE,
+            "rc": 0,
+            "summary": jsonable(summary),
+            "error": None,
+            "run_dir": str(out),
+        }
     except BaseException as exc:  # noqa: BLE001 - everything ends in the status file
         if isinstance(exc, _Terminated):
             msg, rc = "terminated (SIGTERM)", 143
@@ -282,31 +335,63 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
                 pass
         atomic_write_text(out / "error.txt", traceback.format_exc())
         write_status(out, STATUS_FAILED, msg)
-        return {"status": STATUS_FAILED, "rc": rc, "summary": None, "error": msg,
-                "run_dir": str(out)}
+        return {
+            "status": STATUS_FAILED,
+            "rc": rc,
+            "summary": None,
+            "error": msg,
+            "run_dir": str(out),
+        }
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
         lock.release()
 
 
-def run_experiment(name: str, overrides: Sequence[str] = (), out: Optional[Path] = None, *,
-                   plugins: Sequence[str] = (), tensorboard: bool = True,
-                   auto_resume: bool = True, progress: Optional[bool] = None) -> Dict[str, Any]:
+def run_experiment(
+    name: str,
+    overrides: Sequence[str] = (),
+    out: Optional[Path] = None,
+    *,
+    plugins: Sequence[str] = (),
+    tensorboard: bool = True,
+    auto_resume: bool = True,
+    progress: Optional[bool] = None,
+) -> Dict[str, Any]:
     """Programmatic ``drlab run`` (resumes when `out` already holds a run). Raises
     `DrlabInputError` for bad input before writing anything."""
-    p = prepare(name, overrides, out, None, plugins=plugins, tensorboard=tensorboard,
-                argv=[name, *overrides], auto_resume=auto_resume)
+    p = prepare(
+        name,
+        overrides,
+        out,
+        None,
+        plugins=plugins,
+        tensorboard=tensorboard,
+        argv=[name, *overrides],
+        auto_resume=auto_resume,
+    )
     return execute(p, progress=progress)
 
 
 def describe(spec) -> str:
+    """``drlab run NAME --help``: the experiment, its flags, and every config key with its
+    default (after the experiment's config.yaml), type and documentation."""
     from omegaconf import OmegaConf
+
     cfg = OmegaConf.structured(spec.config)
-    flags = ", ".join(["--quick", "--seed N"] + [f"{f} ({k})" for f, k in spec.flags.items()])
-    return (f"{USAGE}\n\nexperiment {spec.name} ({spec.module}): {spec.doc.splitlines()[0] if spec.doc else ''}\n"
-            f"flags: {flags}\nconfig keys: {', '.join(cfgmod.valid_keys(cfg))}\n"
-            f"defaults:\n{OmegaConf.to_yaml(cfg)}")
+    files = [y for y in [spec.yaml_path or cfgmod.default_yaml(spec)] if y is not None]
+    try:
+        cfg = cfgmod.build_config(spec.config, files)
+    except Exception:  # a broken config.yaml still gets help on the dataclass defaults
+        files = []
+    flags = ", ".join(["--quick", "--seed N"] + [f"{f} (= {k})" for f, k in spec.flags.items()])
+    where = f" (defaults from {files[0]})" if files else ""
+    return (
+        f"{USAGE}\n\nexperiment {spec.name} ({spec.module}): "
+        f"{spec.doc.splitlines()[0] if spec.doc else ''}\n"
+        f"flags: {flags}\n\nconfig keys{where}; set with key=value:\n"
+        f"{cfgmod.describe_config(spec.config, cfg)}"
+    )
 
 
 def cli_run(argv: Sequence[str]) -> int:
@@ -321,8 +406,17 @@ def cli_run(argv: Sequence[str]) -> int:
                 print(USAGE)
                 print("experiments: " + ", ".join(registry.list_experiments()))
             return 0
-        p = prepare(a.experiment, [], a.out, a.resume, config_files=a.config_files,
-                    plugins=a.plugins, tensorboard=a.tensorboard, argv=argv, rest=a.rest)
+        p = prepare(
+            a.experiment,
+            [],
+            a.out,
+            a.resume,
+            config_files=a.config_files,
+            plugins=a.plugins,
+            tensorboard=a.tensorboard,
+            argv=argv,
+            rest=a.rest,
+        )
     except DrlabInputError as exc:
         print(f"drlab run: {exc}", file=sys.stderr)
         return 2

@@ -6,6 +6,7 @@ the newest libLLVM >= 17 (15 aborts on `fminimum`, 14 is refused), picks the var
 Dr.Jit's and torch's thread counts to the same number so the two pools do not oversubscribe.
 The Mitsuba variant is the only global state drlab keeps.
 """
+
 from __future__ import annotations
 
 import glob
@@ -68,7 +69,8 @@ def find_libllvm(min_version: int = MIN_LLVM) -> tuple[str, int]:
     if not found:
         raise BackendError(
             f"no libLLVM >= {min_version} found (Mitsuba's CPU backend needs it): "
-            "install it with `apt-get install -y libllvm19`")
+            "install it with `apt-get install -y libllvm19`"
+        )
     v, _, path = max(found)
     return path, v
 
@@ -101,7 +103,9 @@ def init(variant: Optional[str] = None, threads: Optional[int] = None) -> Backen
     if _INFO is not None:
         return _INFO
     gpu = cuda_gpu()
-    variant = variant or os.environ.get("DRLAB_VARIANT") or ("cuda_ad_rgb" if gpu else "llvm_ad_rgb")
+    variant = (
+        variant or os.environ.get("DRLAB_VARIANT") or ("cuda_ad_rgb" if gpu else "llvm_ad_rgb")
+    )
     llvm_path = llvm_version = None
     if variant.startswith("llvm") or not gpu:
         llvm_path, llvm_version = find_libllvm()
@@ -137,4 +141,5 @@ def mitsuba():
     """The `mitsuba` module with the variant set."""
     init()
     import mitsuba as mi
+
     return mi

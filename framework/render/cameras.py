@@ -12,6 +12,7 @@ the one place a Camera becomes a Mitsuba sensor.
 unit sphere; `framework.geometry.mesh.normalize_unit_sphere`) back to the input mesh's
 coordinates (a rigid transform: the uniform scale only changes the camera distance).
 """
+
 from __future__ import annotations
 
 import math
@@ -65,16 +66,33 @@ class Camera:
 
     def __post_init__(self):
         if self.projection not in ("perspective", "orthographic"):
-            raise ValueError(f"camera {self.name}: projection must be perspective or orthographic, "
-                             f"got {self.projection!r}")
+            raise ValueError(
+                f"camera {self.name}: projection must be perspective or orthographic, "
+                f"got {self.projection!r}"
+            )
 
     @staticmethod
-    def orthographic(name: str, to_world: np.ndarray, half_width: float, half_height: float,
-                     width: int, height: int, **kw) -> "Camera":
+    def orthographic(
+        name: str,
+        to_world: np.ndarray,
+        half_width: float,
+        half_height: float,
+        width: int,
+        height: int,
+        **kw,
+    ) -> "Camera":
         """Orthographic camera seeing [-half_width, half_width] x [-half_height, half_height]
         (world units) of its image plane."""
-        return Camera(name, np.asarray(to_world, np.float64), 0.0, int(width), int(height),
-                      projection="orthographic", ortho_half=(float(half_width), float(half_height)), **kw)
+        return Camera(
+            name,
+            np.asarray(to_world, np.float64),
+            0.0,
+            int(width),
+            int(height),
+            projection="orthographic",
+            ortho_half=(float(half_width), float(half_height)),
+            **kw,
+        )
 
     @property
     def is_orthographic(self) -> bool:
@@ -121,8 +139,10 @@ class Camera:
         p = np.asarray(points, dtype=np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
         if self.is_orthographic:
             hx, hy = self.ortho_half
-            return np.stack([0.5 * self.width * (1 - p[:, 0] / hx),
-                             0.5 * self.height * (1 - p[:, 1] / hy)], axis=-1)
+            return np.stack(
+                [0.5 * self.width * (1 - p[:, 0] / hx), 0.5 * self.height * (1 - p[:, 1] / hy)],
+                axis=-1,
+            )
         fx, fy = self.focal_px()
         px = 0.5 * self.width - fx * p[:, 0] / p[:, 2]
         py = 0.5 * self.height - fy * p[:, 1] / p[:, 2]
@@ -138,14 +158,24 @@ class Camera:
         s = float(normalization.scale)
         m[:3, 3] = np.asarray(normalization.center, dtype=np.float64) + m[:3, 3] / s
         half = tuple(h / s for h in self.ortho_half)
-        return replace(self, to_world=m, near_clip=self.near_clip / s, far_clip=self.far_clip / s,
-                       ortho_half=half)
+        return replace(
+            self,
+            to_world=m,
+            near_clip=self.near_clip / s,
+            far_clip=self.far_clip / s,
+            ortho_half=half,
+        )
 
     def as_dict(self) -> dict:
         """Manifest entry (to_world as nested lists)."""
-        d = {"name": self.name, "to_world": np.asarray(self.to_world).tolist(),
-             "fov_deg": float(self.fov_deg), "fov_axis": self.fov_axis,
-             "width": int(self.width), "height": int(self.height)}
+        d = {
+            "name": self.name,
+            "to_world": np.asarray(self.to_world).tolist(),
+            "fov_deg": float(self.fov_deg),
+            "fov_axis": self.fov_axis,
+            "width": int(self.width),
+            "height": int(self.height),
+        }
         if self.is_orthographic:
             d.update(projection=self.projection, ortho_half=list(self.ortho_half))
         return d
@@ -159,20 +189,33 @@ class Camera:
                 raise ValueError("to_world must be a finite 4x4 matrix")
             if d.get("projection", "perspective") == "orthographic":
                 hx, hy = (float(x) for x in d["ortho_half"])
-                return Camera.orthographic(str(d.get("name", "camera")), m, hx, hy,
-                                           int(d["width"]), int(d["height"]))
-            return Camera(name=str(d.get("name", "camera")), to_world=m,
-                          fov_deg=float(d["fov_deg"]), width=int(d["width"]),
-                          height=int(d["height"]), fov_axis=str(d.get("fov_axis", "x")))
+                return Camera.orthographic(
+                    str(d.get("name", "camera")), m, hx, hy, int(d["width"]), int(d["height"])
+                )
+            return Camera(
+                name=str(d.get("name", "camera")),
+                to_world=m,
+                fov_deg=float(d["fov_deg"]),
+                width=int(d["width"]),
+                height=int(d["height"]),
+                fov_axis=str(d.get("fov_axis", "x")),
+            )
         except KeyError as exc:
             raise ValueError(f"camera is missing key {exc.args[0]!r}") from None
 
 
-def spherical_position(radius: float, azimuth: float, elevation: float, center=(0.0, 0.0, 0.0)) -> np.ndarray:
+def spherical_position(
+    radius: float, azimuth: float, elevation: float, center=(0.0, 0.0, 0.0)
+) -> np.ndarray:
     """LeGO's camera placement: (r cos e cos a, r sin e, r cos e sin a) + center (radians).
 
     azimuth pi/2 is the front (+z), 0 the left profile (+x), pi the right profile (-x).
     """
     c = np.asarray(center, dtype=np.float64)
-    return c + radius * np.array([math.cos(elevation) * math.cos(azimuth), math.sin(elevation),
-                                  math.cos(elevation) * math.sin(azimuth)])
+    return c + radius * np.array(
+        [
+            math.cos(elevation) * math.cos(azimuth),
+            math.sin(elevation),
+            math.cos(elevation) * math.sin(azimuth),
+        ]
+    )

@@ -1,5 +1,6 @@
 """`DiffScene`: any Mitsuba scene dict rendered differentiably from torch tensors (skin patches,
 light rigs, anything `MeshRenderer` does not cover)."""
+
 from __future__ import annotations
 
 from typing import Mapping, Optional
@@ -17,9 +18,12 @@ class DiffScene:
     and renders one sensor differentiably. The scene is loaded once.
     """
 
-    def __init__(self, scene_dict: dict, params: Mapping[str, str], integrator: Optional[dict] = None):
+    def __init__(
+        self, scene_dict: dict, params: Mapping[str, str], integrator: Optional[dict] = None
+    ):
         backend.init()
         import drjit as dr
+
         mi = backend.mitsuba()
         self._dr, self._mi = dr, mi
         sd = dict(scene_dict)
@@ -44,7 +48,7 @@ class DiffScene:
             cur = self.params[key]
             a = t.array
             if key.endswith("vertex_positions"):
-                self.params[key] = a                       # (N, 3) row-major = x0, y0, z0, x1...
+                self.params[key] = a  # (N, 3) row-major = x0, y0, z0, x1...
             elif not isinstance(cur, (mi.TensorXf, mi.Color3f)):
                 self.params[key] = type(cur)(a) if dr.width(a) == 1 else a
             elif isinstance(cur, mi.TensorXf):
@@ -59,7 +63,9 @@ class DiffScene:
         @dr.wrap(source="torch", target="drjit")
         def fn(*tensors, sensor=0, spp=16, seed=0):
             self._assign(tensors)
-            return mi.render(self.scene, self.params, sensor=sensor, spp=spp, seed=seed, seed_grad=seed + 1)
+            return mi.render(
+                self.scene, self.params, sensor=sensor, spp=spp, seed=seed, seed_grad=seed + 1
+            )
 
         return fn
 
@@ -68,12 +74,17 @@ class DiffScene:
         self.params[key] = value
         self.params.update()
 
-    def render(self, inputs: Mapping[str, torch.Tensor], sensor: int = 0, spp: int = 16, seed: int = 0) -> torch.Tensor:
+    def render(
+        self, inputs: Mapping[str, torch.Tensor], sensor: int = 0, spp: int = 16, seed: int = 0
+    ) -> torch.Tensor:
         """(H, W, C) float32 image, differentiable w.r.t. every tensor in `inputs`."""
         missing = [n for n in self._names if n not in inputs]
         if missing:
             raise KeyError(f"DiffScene.render: missing inputs {missing}")
-        ts = [torch.as_tensor(inputs[n], dtype=torch.float32, device=self.device).contiguous() for n in self._names]
+        ts = [
+            torch.as_tensor(inputs[n], dtype=torch.float32, device=self.device).contiguous()
+            for n in self._names
+        ]
         if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
             return self._fn(*ts, sensor=int(sensor), spp=int(spp), seed=int(seed))
         # forward only: no AD graph and no dr.wrap round trip (several times faster for the

@@ -21,6 +21,7 @@ Passes (each an (H, W, C) float32 image per view):
 crops give zero silhouette gradients). Scenes are loaded once and updated in place, so steps
 after the first compile no kernels and do not grow memory.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Sequence
@@ -32,10 +33,22 @@ from drlab.framework.geometry.labels import label_groups, split_by_label
 from drlab.framework.geometry.normals import vertex_normals
 from drlab.framework.render import backend
 from drlab.framework.render.cameras import Camera
-from drlab.framework.render.mask_gradient import (CoverageFunction, ProjectiveMaskGradient,
-                                                  projective_integrator, set_sensor_poses, view_seed)
-from drlab.framework.render.mitsuba_objects import (BLACK, area_emitter, bitmap_dict, mesh_object,
-                                                    point_light_dict, rgb, sensors)
+from drlab.framework.render.mask_gradient import (
+    CoverageFunction,
+    ProjectiveMaskGradient,
+    projective_integrator,
+    set_sensor_poses,
+    view_seed,
+)
+from drlab.framework.render.mitsuba_objects import (
+    BLACK,
+    area_emitter,
+    bitmap_dict,
+    mesh_object,
+    point_light_dict,
+    rgb,
+    sensors,
+)
 from drlab.framework.render.raycast import BatchedRayCast
 from drlab.framework.render.settings import PASSES, PointLight, RenderSettings
 
@@ -67,12 +80,22 @@ class MeshRenderer:
         settings: `RenderSettings`.
     """
 
-    def __init__(self, faces, n_vertices: int, cameras: Sequence[Camera], passes: Sequence[str],
-                 labels=None, label_names: Sequence[str] = (), uvs=None,
-                 lights: Sequence[PointLight] = (PointLight(),), albedo=(0.5, 0.5, 0.5),
-                 bump_shape: Optional[tuple[int, int]] = None, bump_scale: float = 1.0,
-                 albedo_shape: Optional[tuple[int, int]] = None,
-                 settings: Optional[RenderSettings] = None):
+    def __init__(
+        self,
+        faces,
+        n_vertices: int,
+        cameras: Sequence[Camera],
+        passes: Sequence[str],
+        labels=None,
+        label_names: Sequence[str] = (),
+        uvs=None,
+        lights: Sequence[PointLight] = (PointLight(),),
+        albedo=(0.5, 0.5, 0.5),
+        bump_shape: Optional[tuple[int, int]] = None,
+        bump_scale: float = 1.0,
+        albedo_shape: Optional[tuple[int, int]] = None,
+        settings: Optional[RenderSettings] = None,
+    ):
         unknown = [p for p in passes if p not in PASSES]
         if unknown:
             raise ValueError(f"unknown pass(es) {unknown}; available: {', '.join(PASSES)}")
@@ -82,6 +105,7 @@ class MeshRenderer:
             raise ValueError("no camera given")
         backend.init()
         import drjit as dr
+
         mi = backend.mitsuba()
         self._dr, self._mi = dr, mi
         self.faces = np.asarray(faces, dtype=np.int64)
@@ -99,7 +123,9 @@ class MeshRenderer:
                 raise ValueError("the segments pass needs per-vertex labels and label names")
             self.labels = np.asarray(labels, dtype=np.int64)
             if self.labels.shape != (self.n_vertices,):
-                raise ValueError(f"labels must have shape ({self.n_vertices},), got {self.labels.shape}")
+                raise ValueError(
+                    f"labels must have shape ({self.n_vertices},), got {self.labels.shape}"
+                )
         self.uvs = None if uvs is None else np.asarray(uvs, dtype=np.float32)
         self.bump_shape = tuple(bump_shape) if bump_shape else None
         self.albedo_shape = tuple(albedo_shape) if albedo_shape else None
@@ -110,18 +136,32 @@ class MeshRenderer:
         # the mask alone is a ray-cast product (hit fraction) with a projective backward
         self._mask_alone = "mask" in self.passes and "segments" not in self.passes
         want_nd = any(p in self.passes for p in ("normals", "depth"))
-        self._caster = (BatchedRayCast(self.faces, self.n_vertices, self.cameras, self.settings.spp,
-                                       with_normals_depth=want_nd)
-                        if want_nd or self._mask_alone else None)
-        self._mask_grad = (ProjectiveMaskGradient(self.faces, self.n_vertices, self.cameras,
-                                                  self.settings.spp, self.settings.sppp)
-                           if self._mask_alone else None)
+        self._caster = (
+            BatchedRayCast(
+                self.faces,
+                self.n_vertices,
+                self.cameras,
+                self.settings.spp,
+                with_normals_depth=want_nd,
+            )
+            if want_nd or self._mask_alone
+            else None
+        )
+        self._mask_grad = (
+            ProjectiveMaskGradient(
+                self.faces, self.n_vertices, self.cameras, self.settings.spp, self.settings.sppp
+            )
+            if self._mask_alone
+            else None
+        )
 
         # Mitsuba scenes rendered through the wrapped function, each with its vertex targets
         self._scenes: dict[str, object] = {}
         self._vertex_keys: dict[str, list[tuple[str, object]]] = {}
         self._texture_keys: dict[str, str] = {}
-        self._segment_groups: list[tuple[str, list[int]]] = []  # (scene, labels: one RGB channel each)
+        self._segment_groups: list[
+            tuple[str, list[int]]
+        ] = []  # (scene, labels: one RGB channel each)
         if "segments" in self.passes:
             self._build_segment_scenes()
         if "shaded" in self.passes:
@@ -140,8 +180,14 @@ class MeshRenderer:
             objs, keys = {}, []
             for ch, k in enumerate(group):
                 sub = subs[k]
-                objs[sub.name] = mesh_object(sub.name, v0[sub.vertex_index], sub.faces, None, BLACK,
-                                             area_emitter(np.eye(3)[ch]))
+                objs[sub.name] = mesh_object(
+                    sub.name,
+                    v0[sub.vertex_index],
+                    sub.faces,
+                    None,
+                    BLACK,
+                    area_emitter(np.eye(3)[ch]),
+                )
                 keys.append((f"{sub.name}.vertex_positions", sub.vertex_index))
             # The rest of the surface occludes as ONE seamless black mesh pushed inward by a
             # hair: the emitting sub-meshes' borders are then sampled exactly once (two
@@ -150,9 +196,14 @@ class MeshRenderer:
             objs["occluder"] = mesh_object("occluder", v0, self.faces, None, BLACK, None)
             keys.append(("occluder.vertex_positions", _OCCLUDER))
             name = f"seg{gi}"
-            self._scenes[name] = mi.load_dict({"type": "scene",
-                                               "integrator": projective_integrator(self.settings.sppp),
-                                               **objs, **cams})
+            self._scenes[name] = mi.load_dict(
+                {
+                    "type": "scene",
+                    "integrator": projective_integrator(self.settings.sppp),
+                    **objs,
+                    **cams,
+                }
+            )
             self._vertex_keys[name] = keys
             self._segment_groups.append((name, list(group)))
 
@@ -164,20 +215,33 @@ class MeshRenderer:
             refl = bitmap_dict(np.full((*self.albedo_shape, 3), 0.5, np.float32))
         bsdf = {"type": "diffuse", "reflectance": refl}
         if self.bump_shape:
-            bsdf = {"type": "bumpmap", "scale": float(bump_scale), "bsdf": bsdf,
-                    "texture": bitmap_dict(np.zeros((*self.bump_shape, 1), np.float32))}
-        lights = {f"light{i}": point_light_dict(l.position, l.intensity) for i, l in enumerate(self.lights)}
-        self._scenes["shaded"] = mi.load_dict({
-            "type": "scene", "integrator": {"type": "prb", "max_depth": int(self.settings.shading_max_depth)},
-            "mesh": mesh_object("mesh", v0, self.faces, self.uvs, bsdf, None), **lights,
-            **sensors(self.cameras, self.settings.spp)})
+            bsdf = {
+                "type": "bumpmap",
+                "scale": float(bump_scale),
+                "bsdf": bsdf,
+                "texture": bitmap_dict(np.zeros((*self.bump_shape, 1), np.float32)),
+            }
+        lights = {
+            f"light{i}": point_light_dict(l.position, l.intensity)
+            for i, l in enumerate(self.lights)
+        }
+        self._scenes["shaded"] = mi.load_dict(
+            {
+                "type": "scene",
+                "integrator": {"type": "prb", "max_depth": int(self.settings.shading_max_depth)},
+                "mesh": mesh_object("mesh", v0, self.faces, self.uvs, bsdf, None),
+                **lights,
+                **sensors(self.cameras, self.settings.spp),
+            }
+        )
         self._vertex_keys["shaded"] = [("mesh.vertex_positions", _ALL)]
         keys = mi.traverse(self._scenes["shaded"]).keys()
         if self.bump_shape:
             self._texture_keys["bump"] = "mesh.bsdf.nested_texture.data"
         if self.albedo_shape:
             self._texture_keys["albedo_texture"] = next(
-                k for k in keys if k.startswith("mesh.bsdf") and k.endswith("reflectance.data"))
+                k for k in keys if k.startswith("mesh.bsdf") and k.endswith("reflectance.data")
+            )
         for i in range(len(self.lights)):
             self._texture_keys[f"light{i}"] = f"light{i}.intensity.value"
 
@@ -199,8 +263,9 @@ class MeshRenderer:
                     else:
                         # flat gather (x, y, z interleaved) with a direct scatter-add adjoint:
                         # Expand-mode reductions may not mix with the other adjoints of `flat`
-                        params[key] = dr.gather(mi.Float, flat, self._flat_index(index),
-                                                mode=dr.ReduceMode.Direct)
+                        params[key] = dr.gather(
+                            mi.Float, flat, self._flat_index(index), mode=dr.ReduceMode.Direct
+                        )
             if "shaded" in self._params:
                 for tname, t in zip(tex_names, textures):
                     key = self._texture_keys[tname]
@@ -215,12 +280,24 @@ class MeshRenderer:
                 s = view_seed(seed, i)
                 if "segments" in self.passes:
                     for name, _ in self._segment_groups:
-                        img = mi.render(self._scenes[name], self._params[name], sensor=i, seed=s, seed_grad=s + 1)
+                        img = mi.render(
+                            self._scenes[name],
+                            self._params[name],
+                            sensor=i,
+                            seed=s,
+                            seed_grad=s + 1,
+                        )
                         outs.append(img.array)
                 if "shaded" in self.passes:
                     spp_grad = self.settings.spp_grad or self.settings.spp
-                    img = mi.render(self._scenes["shaded"], self._params["shaded"], sensor=i, seed=s,
-                                    seed_grad=s + 1, spp_grad=spp_grad)
+                    img = mi.render(
+                        self._scenes["shaded"],
+                        self._params["shaded"],
+                        sensor=i,
+                        seed=s,
+                        seed_grad=s + 1,
+                        spp_grad=spp_grad,
+                    )
                     outs.append(img.array)
             return mi.TensorXf(dr.concat(outs) if len(outs) > 1 else outs[0])
 
@@ -231,7 +308,9 @@ class MeshRenderer:
         key = id(index)
         cache = self.__dict__.setdefault("_flat_cache", {})
         if key not in cache:
-            cache[key] = self._mi.UInt32((3 * np.asarray(index)[:, None] + np.arange(3)).ravel().astype(np.uint32))
+            cache[key] = self._mi.UInt32(
+                (3 * np.asarray(index)[:, None] + np.arange(3)).ravel().astype(np.uint32)
+            )
         return cache[key]
 
     # ------------------------------------------------------------------------ cameras
@@ -258,23 +337,42 @@ class MeshRenderer:
             if name == "bump":
                 if bump is None:
                     bump = torch.zeros(self.bump_shape)
-                tex.append(bump.to(self.device, torch.float32).reshape(*self.bump_shape, 1).contiguous())
+                tex.append(
+                    bump.to(self.device, torch.float32).reshape(*self.bump_shape, 1).contiguous()
+                )
             elif name == "albedo_texture":
                 if albedo_texture is None:
                     albedo_texture = torch.full((*self.albedo_shape, 3), 0.5)
-                tex.append(albedo_texture.to(self.device, torch.float32).reshape(*self.albedo_shape, 3).contiguous())
+                tex.append(
+                    albedo_texture.to(self.device, torch.float32)
+                    .reshape(*self.albedo_shape, 3)
+                    .contiguous()
+                )
             else:
                 i = int(name[5:])
                 val = None if light_intensity is None else light_intensity[i]
                 if val is None:
-                    val = torch.tensor(np.broadcast_to(self.lights[i].intensity, 3).astype(np.float32))
+                    val = torch.tensor(
+                        np.broadcast_to(self.lights[i].intensity, 3).astype(np.float32)
+                    )
                 val = torch.as_tensor(val, dtype=torch.float32, device=self.device)
-                tex.append(val.reshape(-1).expand(3).contiguous() if val.numel() == 1 else val.reshape(3).contiguous())
+                tex.append(
+                    val.reshape(-1).expand(3).contiguous()
+                    if val.numel() == 1
+                    else val.reshape(3).contiguous()
+                )
         return tex
 
-    def render(self, vertices: torch.Tensor, *, seed: int = 0, cameras: Optional[Sequence[Camera]] = None,
-               bump: Optional[torch.Tensor] = None, albedo_texture: Optional[torch.Tensor] = None,
-               light_intensity: Optional[Sequence[torch.Tensor]] = None) -> list[dict[str, torch.Tensor]]:
+    def render(
+        self,
+        vertices: torch.Tensor,
+        *,
+        seed: int = 0,
+        cameras: Optional[Sequence[Camera]] = None,
+        bump: Optional[torch.Tensor] = None,
+        albedo_texture: Optional[torch.Tensor] = None,
+        light_intensity: Optional[Sequence[torch.Tensor]] = None,
+    ) -> list[dict[str, torch.Tensor]]:
         """Render every view and pass.
 
         Args:
@@ -289,7 +387,9 @@ class MeshRenderer:
             `segments` has one channel per label (in `label_names` order).
         """
         if vertices.ndim != 2 or vertices.shape != (self.n_vertices, 3):
-            raise ValueError(f"vertices must have shape ({self.n_vertices}, 3), got {tuple(vertices.shape)}")
+            raise ValueError(
+                f"vertices must have shape ({self.n_vertices}, 3), got {tuple(vertices.shape)}"
+            )
         if cameras is not None:
             self._update_cameras(cameras)
         verts = vertices.to(device=self.device, dtype=torch.float32).contiguous()
@@ -303,7 +403,9 @@ class MeshRenderer:
             if "depth" in self.passes:
                 per_view["depth"] = self._caster.split(depth, 1)
             if self._mask_alone:
-                cover = CoverageFunction.apply(verts, coverage, self._mask_grad, self._caster.layout, seed)
+                cover = CoverageFunction.apply(
+                    verts, coverage, self._mask_grad, self._caster.layout, seed
+                )
                 per_view["mask"] = self._caster.split(cover, 1)
             for pname, imgs in per_view.items():
                 for i, img in enumerate(imgs):
@@ -329,7 +431,7 @@ class MeshRenderer:
             if "segments" in self.passes:
                 chans: list = [None] * len(self.label_names)
                 for name, group in self._segment_groups:
-                    img = flat[o:o + hw3].reshape(c.height, c.width, 3)
+                    img = flat[o : o + hw3].reshape(c.height, c.width, 3)
                     o += hw3
                     for ch, k in enumerate(group):
                         chans[k] = img[..., ch]
@@ -339,6 +441,6 @@ class MeshRenderer:
                 if "mask" in self.passes:
                     out[i]["mask"] = seg.sum(-1, keepdim=True)
             if "shaded" in self.passes:
-                out[i]["shaded"] = flat[o:o + hw3].reshape(c.height, c.width, 3)
+                out[i]["shaded"] = flat[o : o + hw3].reshape(c.height, c.width, 3)
                 o += hw3
         assert o == flat.numel(), (o, flat.numel())

@@ -11,6 +11,7 @@ Samples are laid out view-major, then pixel, then the `spp` samples of a pixel c
 a pixel's samples reduce with a block sum. Camera constants live in one Dr.Jit array (a table
 row per view) and the seed is opaque, so moving cameras or new seeds reuse the compiled kernels.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -34,10 +35,17 @@ class BatchedRayCast:
         with_normals_depth: False when only the coverage is wanted (no differentiable kernel).
     """
 
-    def __init__(self, faces: np.ndarray, n_vertices: int, cameras: Sequence[Camera], spp: int,
-                 with_normals_depth: bool = True):
+    def __init__(
+        self,
+        faces: np.ndarray,
+        n_vertices: int,
+        cameras: Sequence[Camera],
+        spp: int,
+        with_normals_depth: bool = True,
+    ):
         backend.init()
         import drjit as dr
+
         mi = backend.mitsuba()
         self._dr, self._mi = dr, mi
         if any(c.is_orthographic for c in cameras):
@@ -48,8 +56,12 @@ class BatchedRayCast:
         self.with_normals_depth = with_normals_depth
         v0 = np.zeros((int(n_vertices), 3), np.float32)
         # hit search only (no AD): the differentiable part is a separate kernel
-        self._scene = mi.load_dict({"type": "scene", "mesh": mesh_object(
-            "mesh", v0, self.faces, None, {"type": "diffuse"}, None)})
+        self._scene = mi.load_dict(
+            {
+                "type": "scene",
+                "mesh": mesh_object("mesh", v0, self.faces, None, {"type": "diffuse"}, None),
+            }
+        )
         self._params = mi.traverse(self._scene)
         self._faces_t = torch.as_tensor(self.faces, device=self.device)
         self.cameras = list(cameras)
@@ -60,7 +72,7 @@ class BatchedRayCast:
     # ---------------------------------------------------------------- layout and cameras
     def _build_layout(self) -> None:
         spp = self.spp
-        self.layout: list[tuple[int, int, int]] = []   # per view (first pixel, height, width)
+        self.layout: list[tuple[int, int, int]] = []  # per view (first pixel, height, width)
         views, pix = [], []
         start = 0
         for i, c in enumerate(self.cameras):
@@ -82,8 +94,15 @@ class BatchedRayCast:
         for c in cameras:
             m = np.asarray(c.to_world, np.float64)
             fx, fy = c.focal_px()
-            rows.append(np.concatenate([m[:3, 3], m[:3, :3].T.ravel(),
-                                        [fx, fy, c.width, c.height, c.near_clip, c.far_clip]]))
+            rows.append(
+                np.concatenate(
+                    [
+                        m[:3, 3],
+                        m[:3, :3].T.ravel(),
+                        [fx, fy, c.width, c.height, c.near_clip, c.far_clip],
+                    ]
+                )
+            )
         self.cameras = list(cameras)
         self._cam_table = self._mi.Float(np.asarray(rows, np.float32).ravel())
         self._cam_stride = len(rows[0])
@@ -96,19 +115,28 @@ class BatchedRayCast:
         and the hit triangle index (R,) (-1 for none), R = pixels x spp."""
         dr, mi = self._dr, self._mi
         with torch.no_grad():
-            self._params["mesh.vertex_positions"] = mi.Float(verts.detach().reshape(-1).contiguous())
+            self._params["mesh.vertex_positions"] = mi.Float(
+                verts.detach().reshape(-1).contiguous()
+            )
             self._params.update()
             v, p = self._ray_view, self._ray_pixel
             g = lambda k: dr.gather(mi.Float, self._cam_table, v * self._cam_stride + k)  # noqa: E731
             r = [g(3 + k) for k in range(9)]  # R^T row-major = R column-major
             fx, fy, w, h, near, far = (g(12 + k) for k in range(6))
             # an opaque seed: a literal would be baked into the kernel and recompile every step
-            sampler = mi.PCG32(size=dr.width(p), initstate=dr.opaque(mi.UInt64, seed) * 0x9E3779B97F4A7C15 + 1)
+            sampler = mi.PCG32(
+                size=dr.width(p), initstate=dr.opaque(mi.UInt64, seed) * 0x9E3779B97F4A7C15 + 1
+            )
             px = mi.Float(p % mi.UInt32(w)) + sampler.next_float32()
             py = mi.Float(p // mi.UInt32(w)) + sampler.next_float32()
             xc, yc = -(px - 0.5 * w) / fx, -(py - 0.5 * h) / fy
-            d = dr.normalize(mi.Vector3f(r[0] * xc + r[3] * yc + r[6], r[1] * xc + r[4] * yc + r[7],
-                                         r[2] * xc + r[5] * yc + r[8]))
+            d = dr.normalize(
+                mi.Vector3f(
+                    r[0] * xc + r[3] * yc + r[6],
+                    r[1] * xc + r[4] * yc + r[7],
+                    r[2] * xc + r[5] * yc + r[8],
+                )
+            )
             o = mi.Point3f(g(0), g(1), g(2))
             ray = mi.Ray3f(o, d)
             ray.maxt = far
@@ -116,8 +144,11 @@ class BatchedRayCast:
             prim = dr.select(pi.is_valid() & (pi.t > near), mi.Int32(pi.prim_index), -1)
             dr.eval(prim, d)
             to = lambda x: x.torch().to(self.device)  # noqa: E731
-            return (torch.stack([to(o.x), to(o.y), to(o.z)], 1), torch.stack([to(d.x), to(d.y), to(d.z)], 1),
-                    to(prim).long())
+            return (
+                torch.stack([to(o.x), to(o.y), to(o.z)], 1),
+                torch.stack([to(d.x), to(d.y), to(d.z)], 1),
+                to(prim).long(),
+            )
 
     def cast(self, verts: torch.Tensor, seed: int):
         """(coverage (P,), normals (P, 3) or None, depth (P,) or None) of every pixel of every
@@ -132,11 +163,11 @@ class BatchedRayCast:
         vn = vertex_normals(verts, self._faces_t)
         out = self._shade(verts.reshape(-1), vn.reshape(-1), o, d, prim.to(torch.int32))
         n = self.n_pixels
-        return coverage, out[:3 * n].reshape(n, 3), out[3 * n:]
+        return coverage, out[: 3 * n].reshape(n, 3), out[3 * n :]
 
     def split(self, flat: torch.Tensor, channels: int) -> list[torch.Tensor]:
         """Per-view (H, W, channels) images of a view-major (P, channels) or (P,) tensor."""
-        return [flat[s:s + h * w].reshape(h, w, channels) for s, h, w in self.layout]
+        return [flat[s : s + h * w].reshape(h, w, channels) for s, h, w in self.layout]
 
     def _make_shading_kernel(self):
         dr, mi = self._dr, self._mi
@@ -148,11 +179,27 @@ class BatchedRayCast:
             hit = prim.array >= 0
             f = mi.UInt32(dr.select(hit, prim.array, 0))
             idx = [dr.gather(mi.UInt32, faces, 3 * f + k) for k in range(3)]
-            P = [mi.Point3f(*(dr.gather(mi.Float, vflat.array, 3 * i + k) for k in range(3))) for i in idx]
-            N = [mi.Vector3f(*(dr.gather(mi.Float, nflat.array, 3 * i + k) for k in range(3))) for i in idx]
+            P = [
+                mi.Point3f(*(dr.gather(mi.Float, vflat.array, 3 * i + k) for k in range(3)))
+                for i in idx
+            ]
+            N = [
+                mi.Vector3f(*(dr.gather(mi.Float, nflat.array, 3 * i + k) for k in range(3)))
+                for i in idx
+            ]
             oa, da = o.array, d.array
-            ro = mi.Point3f(*(dr.gather(mi.Float, oa, 3 * dr.arange(mi.UInt32, dr.width(f)) + k) for k in range(3)))
-            rd = mi.Vector3f(*(dr.gather(mi.Float, da, 3 * dr.arange(mi.UInt32, dr.width(f)) + k) for k in range(3)))
+            ro = mi.Point3f(
+                *(
+                    dr.gather(mi.Float, oa, 3 * dr.arange(mi.UInt32, dr.width(f)) + k)
+                    for k in range(3)
+                )
+            )
+            rd = mi.Vector3f(
+                *(
+                    dr.gather(mi.Float, da, 3 * dr.arange(mi.UInt32, dr.width(f)) + k)
+                    for k in range(3)
+                )
+            )
             e1, e2 = P[1] - P[0], P[2] - P[0]
             pvec = dr.cross(rd, e2)
             det = dr.dot(e1, pvec)

@@ -1,5 +1,6 @@
 """Camera rigs: lists of `Camera`s placed in a mesh's normalised frame (centred, inside the unit
 sphere; y up, the face looks toward +z). `parse_rig` reads the CLI's rig names."""
+
 from __future__ import annotations
 
 import math
@@ -9,13 +10,20 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 
 from drlab.framework.render.cameras import Camera, look_at, spherical_position
+
+
 def front_rig(res: int = 128, distance: float = 2.5, fov_deg: float = 45.0) -> list[Camera]:
     """One frontal camera on +z looking at the origin."""
     return [Camera("front", look_at((0, 0, distance), (0, 0, 0)), fov_deg, res, res, level="full")]
 
 
-def orbit_rig(n: int, res: int = 128, distance: float = 2.5, fov_deg: float = 45.0,
-              elevation_deg: float = 10.0) -> list[Camera]:
+def orbit_rig(
+    n: int,
+    res: int = 128,
+    distance: float = 2.5,
+    fov_deg: float = 45.0,
+    elevation_deg: float = 10.0,
+) -> list[Camera]:
     """`n` cameras evenly spaced in azimuth around the y axis, starting at the front."""
     if n < 1:
         raise ValueError("orbit rig needs at least one view")
@@ -23,15 +31,27 @@ def orbit_rig(n: int, res: int = 128, distance: float = 2.5, fov_deg: float = 45
     e = math.radians(elevation_deg)
     for i in range(n):
         a = math.pi / 2 + 2 * math.pi * i / n
-        cams.append(Camera(f"orbit{i:02d}", look_at(spherical_position(distance, a, e), (0, 0, 0)),
-                           fov_deg, res, res, level="full"))
+        cams.append(
+            Camera(
+                f"orbit{i:02d}",
+                look_at(spherical_position(distance, a, e), (0, 0, 0)),
+                fov_deg,
+                res,
+                res,
+                level="full",
+            )
+        )
     return cams
 
 
 # The LeGO pivots in normalised coordinates (reference implementation); a face model may supply
 # its own (framework.face_model.FaceModel.pivots).
-LEGO_PIVOTS = {"left_eye": (-0.25, 0.2, 0.0), "right_eye": (0.25, 0.2, 0.0),
-               "nose": (0.0, 0.0, 0.0), "mouth": (0.0, -0.25, 0.0)}
+LEGO_PIVOTS = {
+    "left_eye": (-0.25, 0.2, 0.0),
+    "right_eye": (0.25, 0.2, 0.0),
+    "nose": (0.0, 0.0, 0.0),
+    "mouth": (0.0, -0.25, 0.0),
+}
 PART_ORDER = ("left_eye", "right_eye", "nose", "mouth")
 
 
@@ -58,9 +78,11 @@ class HierarchicalRigConfig:
     jitter_elevation: float = 0.5
 
 
-def hierarchical_rig(pivots: Optional[Mapping[str, Sequence[float]]] = None,
-                     cfg: Optional[HierarchicalRigConfig] = None,
-                     rng: Optional[np.random.Generator] = None) -> list[Camera]:
+def hierarchical_rig(
+    pivots: Optional[Mapping[str, Sequence[float]]] = None,
+    cfg: Optional[HierarchicalRigConfig] = None,
+    rng: Optional[np.random.Generator] = None,
+) -> list[Camera]:
     """The 10 LeGO views: part (4), closeup (3), full (3), in that order.
 
     `pivots`: left_eye, right_eye, nose, mouth (3,) in normalised coordinates (default
@@ -73,22 +95,36 @@ def hierarchical_rig(pivots: Optional[Mapping[str, Sequence[float]]] = None,
     def jitter() -> tuple[float, float]:
         if rng is None:
             return 0.0, 0.0
-        return (float(rng.uniform(-cfg.jitter_azimuth, cfg.jitter_azimuth)),
-                float(rng.uniform(-cfg.jitter_elevation, cfg.jitter_elevation)))
+        return (
+            float(rng.uniform(-cfg.jitter_azimuth, cfg.jitter_azimuth)),
+            float(rng.uniform(-cfg.jitter_elevation, cfg.jitter_elevation)),
+        )
 
     cams: list[Camera] = []
     for name in PART_ORDER:
         target = np.asarray(pivots[name], dtype=np.float64)
         da, de = jitter()
         pos = spherical_position(cfg.part_distance, math.pi / 2 + da, de, center=target)
-        cams.append(Camera(f"part_{name}", look_at(pos, target), cfg.fov_part_deg,
-                           cfg.res_part, cfg.res_part, level="part"))
-    for level, fov, res in (("closeup", cfg.fov_closeup_deg, cfg.res_closeup),
-                            ("full", cfg.fov_full_deg, cfg.res_full)):
+        cams.append(
+            Camera(
+                f"part_{name}",
+                look_at(pos, target),
+                cfg.fov_part_deg,
+                cfg.res_part,
+                cfg.res_part,
+                level="part",
+            )
+        )
+    for level, fov, res in (
+        ("closeup", cfg.fov_closeup_deg, cfg.res_closeup),
+        ("full", cfg.fov_full_deg, cfg.res_full),
+    ):
         for side, az in (("front", math.pi / 2), ("left", 0.0), ("right", math.pi)):
             da, de = jitter()
             pos = spherical_position(cfg.distance, az + da, de)
-            cams.append(Camera(f"{level}_{side}", look_at(pos, (0, 0, 0)), fov, res, res, level=level))
+            cams.append(
+                Camera(f"{level}_{side}", look_at(pos, (0, 0, 0)), fov, res, res, level=level)
+            )
     return cams
 
 

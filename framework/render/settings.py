@@ -1,4 +1,5 @@
 """What a render is asked for: the pass names, sampling settings and point lights."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

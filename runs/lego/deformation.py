@@ -18,7 +18,8 @@ model is linear per triangle, so a surface point's target is the same barycentri
 deformed triangle), MSE. The trained D_S is cached on disk under `cache_dir()` keyed by a hash
 of the config and the face model, and reused (`load_or_pretrain_source`).
 
-Style modulation (what D_T fine-tunes by default, `finetune=modulation` in runs/lego/experiment.py): a
+Style modulation (what D_T fine-tunes by default, `finetune=modulation` in
+runs/lego/experiment.py): a
 code-INDEPENDENT layer on the SIREN's shared features, m(x) = [phi(x); 1] M^T (3 channels, M zero
 at init, so D_S and an unmodulated D_T are unchanged), that rescales the identity part of the
 displacement per point and channel:
@@ -38,6 +39,7 @@ closed form (ridge least squares) from the exemplar pair only; Adam fine-tuning 
 Applications (seed D): `interpolate_state` blends two fine-tuned D_T (weights lerp, the usual
 way to blend fine-tuned copies of one network).
 """
+
 from __future__ import annotations
 
 import copy
@@ -59,25 +61,27 @@ class DeformConfig:
     """Architecture of D_S / D_T. Reference (LeGO code): width 256, hidden_layers 3, omega0 30,
     code widths 256 / 64, hyper_hidden 256."""
 
-    width: int = 256          # SIREN width (256: closed-form D_S error 0.0021, 128: 0.0039)
-    hidden_layers: int = 1    # SIREN hidden (width x width) layers
-    omega0: float = 6.0       # SIREN frequency (the reference uses 30; 6 fits this face model best)
-    shape_code: int = 32      # identity encoder output width
-    expr_code: int = 16       # expression encoder output width
-    hyper_hidden: int = 64    # hypernetwork hidden width
-    head_scale: float = 0.0   # init scale of the non-last hypernetwork heads (0: features start z-free)
+    width: int = 256  # SIREN width (256: closed-form D_S error 0.0021, 128: 0.0039)
+    hidden_layers: int = 1  # SIREN hidden (width x width) layers
+    omega0: float = 6.0  # SIREN frequency (the reference uses 30; 6 fits this face model best)
+    shape_code: int = 32  # identity encoder output width
+    expr_code: int = 16  # expression encoder output width
+    hyper_hidden: int = 64  # hypernetwork hidden width
+    head_scale: float = (
+        0.0  # init scale of the non-last hypernetwork heads (0: features start z-free)
+    )
 
 
 @dataclass
 class PretrainConfig:
     steps: int = 1500
-    max_seconds: float = 120.0   # wall-clock cap (the step reached is stored with the cache)
-    batch: int = 8               # codes per step
-    points: int = 1024           # vertices + as many barycentric samples per code and step
+    max_seconds: float = 120.0  # wall-clock cap (the step reached is stored with the cache)
+    batch: int = 8  # codes per step
+    points: int = 1024  # vertices + as many barycentric samples per code and step
     lr: float = 1e-4
     lr_end: float = 3e-5
-    shape_scale: float = 1.2     # beta ~ N(0, shape_scale^2)
-    expr_scale: float = 0.8      # psi ~ N(0, expr_scale^2)
+    shape_scale: float = 1.2  # beta ~ N(0, shape_scale^2)
+    expr_scale: float = 0.8  # psi ~ N(0, expr_scale^2)
     seed: int = 0
 
 
@@ -115,7 +119,9 @@ class HyperSiren(nn.Module):
                 if last or cfg.head_scale == 0:
                     head.weight.zero_()
                 else:
-                    head.weight.uniform_(-1, 1).mul_(cfg.head_scale * bound / math.sqrt(self.n_feat))
+                    head.weight.uniform_(-1, 1).mul_(
+                        cfg.head_scale * bound / math.sqrt(self.n_feat)
+                    )
                 head.bias.zero_()
             self.base_w.append(nn.Parameter(w))
             self.base_b.append(nn.Parameter(b))
@@ -148,7 +154,7 @@ class HyperSiren(nn.Module):
         out = []
         for (o, i), bw, bb, head in zip(self.shapes, self.base_w, self.base_b, self.heads):
             h = head(f)
-            out.append((bw + h[:, :o * i].reshape(-1, o, i), bb + h[:, o * i:]))
+            out.append((bw + h[:, : o * i].reshape(-1, o, i), bb + h[:, o * i :]))
         return out
 
     def _displacement(self, xb, z_s, z_e):
@@ -169,7 +175,7 @@ class HyperSiren(nn.Module):
         xb = x.expand(B, -1, -1) if x.dim() == 2 else x
         d = self._displacement(xb, z_s, z_e)
         if self.modulated():
-            d_id = d - self._displacement(xb, torch.zeros_like(z_s), z_e)   # identity part
+            d_id = d - self._displacement(xb, torch.zeros_like(z_s), z_e)  # identity part
             d = d + self.modulation(xb) * d_id
         return xb + d
 
@@ -185,8 +191,14 @@ def hyper_parameters(net: HyperSiren):
 
 
 @torch.no_grad()
-def init_modulation(net: HyperSiren, fm, z_s: torch.Tensor, z_e: torch.Tensor, target: torch.Tensor,
-                    ridge: float = 1e-4) -> float:
+def init_modulation(
+    net: HyperSiren,
+    fm,
+    z_s: torch.Tensor,
+    z_e: torch.Tensor,
+    target: torch.Tensor,
+    ridge: float = 1e-4,
+) -> float:
     """Closed-form style modulation from ONE exemplar: per channel c, the ridge least-squares M_c
     of  m_c(x) d_id,c(x) = target_c(x) - D_c(x; z)  over the template vertices, with
     d_id = D(x; z_s, z_e) - D(x; 0, z_e) and m = [phi; 1] M^T (`ridge` relative to the mean
@@ -199,7 +211,7 @@ def init_modulation(net: HyperSiren, fm, z_s: torch.Tensor, z_e: torch.Tensor, t
     Phi = net.shared_features(x).double()
     r = (target - x - d).double()
     for c in range(3):
-        A = Phi * d_id[:, c:c + 1].double()
+        A = Phi * d_id[:, c : c + 1].double()
         G = A.T @ A
         G = G + ridge * G.diagonal().mean() * torch.eye(G.shape[0], dtype=G.dtype)
         net.mod_w[c] = torch.linalg.solve(G, A.T @ r[:, c]).float()
@@ -215,8 +227,13 @@ def interpolate_state(a: dict, b: dict, alpha: float) -> dict:
 # Surface samples and D_S pretraining
 # ----------------------------------------------------------------------------------------------
 
-def barycentric_samples(faces: torch.Tensor, n: int, generator: Optional[torch.Generator] = None,
-                        areas: Optional[torch.Tensor] = None):
+
+def barycentric_samples(
+    faces: torch.Tensor,
+    n: int,
+    generator: Optional[torch.Generator] = None,
+    areas: Optional[torch.Tensor] = None,
+):
     """n random surface points as (face index (n,), barycentric weights (n,3)); faces chosen
     uniformly or with probability proportional to `areas`."""
     F = faces.shape[0]
@@ -231,9 +248,11 @@ def barycentric_samples(faces: torch.Tensor, n: int, generator: Optional[torch.G
     return fi, lam
 
 
-def blend(vertices: torch.Tensor, faces: torch.Tensor, fi: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
+def blend(
+    vertices: torch.Tensor, faces: torch.Tensor, fi: torch.Tensor, lam: torch.Tensor
+) -> torch.Tensor:
     """Points sum_k lam_k V[f_k] for vertices (..., N, 3) -> (..., n, 3)."""
-    tri = vertices[..., faces[fi], :]                       # (..., n, 3, 3)
+    tri = vertices[..., faces[fi], :]  # (..., n, 3, 3)
     return (tri * lam[..., None]).sum(-2)
 
 
@@ -252,8 +271,10 @@ def _face_model_digest(fm) -> str:
 
 
 def cache_key(fm, dcfg: DeformConfig, pcfg: PretrainConfig) -> str:
-    blob = json.dumps({"net": asdict(dcfg), "pre": asdict(pcfg), "fm": _face_model_digest(fm), "v": 2},
-                      sort_keys=True)
+    blob = json.dumps(
+        {"net": asdict(dcfg), "pre": asdict(pcfg), "fm": _face_model_digest(fm), "v": 2},
+        sort_keys=True,
+    )
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
@@ -269,7 +290,7 @@ def least_squares_init(net: HyperSiren, fm, n_samples: int = 12000, seed: int = 
     """
     gen = torch.Generator().manual_seed(seed)
     T, F = fm.template, fm.faces
-    D = torch.cat([fm.shapedirs, fm.exprdirs], -1)                     # (N,3,K)
+    D = torch.cat([fm.shapedirs, fm.exprdirs], -1)  # (N,3,K)
     fi, lam = barycentric_samples(F, n_samples, gen)
     x = torch.cat([T, blend(T, F, fi, lam)])
     Y = torch.cat([D, blend(D.permute(2, 0, 1), F, fi, lam).permute(1, 2, 0)])  # (P,3,K)
@@ -277,11 +298,11 @@ def least_squares_init(net: HyperSiren, fm, n_samples: int = 12000, seed: int = 
     last = len(net.shapes) - 1
     for li in range(last):
         h = torch.sin(net.cfg.omega0 * (h @ net.base_w[li].T + net.base_b[li]))
-    Phi = torch.cat([h, torch.ones(len(x), 1)], 1).double()            # (P, i+1)
+    Phi = torch.cat([h, torch.ones(len(x), 1)], 1).double()  # (P, i+1)
     K = Y.shape[-1]
     sol = torch.linalg.lstsq(Phi, Y.reshape(len(x), -1).double(), driver="gelsd").solution
     resid = float((Phi @ sol - Y.reshape(len(x), -1).double()).norm() / Y.norm().double())
-    sol = sol.float().reshape(-1, 3, K)                                # (i+1, 3, K)
+    sol = sol.float().reshape(-1, 3, K)  # (i+1, 3, K)
     o, i = net.shapes[last]
     head = net.heads[last]
     off = net.cfg.hyper_hidden + net.cfg.shape_code + net.cfg.expr_code
@@ -290,12 +311,14 @@ def least_squares_init(net: HyperSiren, fm, n_samples: int = 12000, seed: int = 
     net.base_w[last].zero_()
     net.base_b[last].zero_()
     for c in range(3):
-        head.weight[c * i:(c + 1) * i, off:off + K] = sol[:i, c, :]
-        head.weight[o * i + c, off:off + K] = sol[i, c, :]
+        head.weight[c * i : (c + 1) * i, off : off + K] = sol[:i, c, :]
+        head.weight[o * i + c, off : off + K] = sol[i, c, :]
     return resid
 
 
-def pretrain_source(fm, dcfg: DeformConfig, pcfg: PretrainConfig, log=None) -> tuple[HyperSiren, dict]:
+def pretrain_source(
+    fm, dcfg: DeformConfig, pcfg: PretrainConfig, log=None
+) -> tuple[HyperSiren, dict]:
     """Train D_S on the face model: closed-form init of the last layer (`least_squares_init`)
     then Adam on random codes (vertices + barycentric samples), bounded by `pcfg.steps` and
     `pcfg.max_seconds`. Returns (net, info {steps, seconds, loss, val_error, ls_residual})."""
@@ -305,7 +328,7 @@ def pretrain_source(fm, dcfg: DeformConfig, pcfg: PretrainConfig, log=None) -> t
     ls_resid = least_squares_init(net, fm, seed=pcfg.seed)
     err0 = source_error(net, fm, seed=pcfg.seed + 1)
     init_state = copy.deepcopy(net.state_dict())
-    net.mod_w.requires_grad_(False)       # D_S is unmodulated
+    net.mod_w.requires_grad_(False)  # D_S is unmodulated
     if log:
         log(f"D_S least-squares init: relative residual {ls_resid:.3f}, vertex error {err0:.4f}")
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=pcfg.lr)
@@ -320,7 +343,7 @@ def pretrain_source(fm, dcfg: DeformConfig, pcfg: PretrainConfig, log=None) -> t
             break
         beta = torch.randn(pcfg.batch, fm.n_shape, generator=gen) * pcfg.shape_scale
         psi = torch.randn(pcfg.batch, fm.n_expr, generator=gen) * pcfg.expr_scale
-        V = fm.vertices(beta, psi)                                     # (B,N,3)
+        V = fm.vertices(beta, psi)  # (B,N,3)
         vi = torch.randint(0, N, (min(pcfg.points, N),), generator=gen)
         fi, lam = barycentric_samples(faces, pcfg.points, gen)
         x = torch.cat([T[vi], blend(T, faces, fi, lam)], 0)
@@ -339,8 +362,15 @@ def pretrain_source(fm, dcfg: DeformConfig, pcfg: PretrainConfig, log=None) -> t
     reverted = err1 > err0
     if reverted:  # the Adam phase made D_S worse: keep the closed-form network
         net.load_state_dict(init_state)
-    info = {"reverted": bool(reverted), "steps": step + 1, "seconds": time.time() - t0, "loss": loss_v, "ls_residual": ls_resid,
-            "init_error": err0, "val_error": source_error(net, fm, seed=pcfg.seed + 1)}
+    info = {
+        "reverted": bool(reverted),
+        "steps": step + 1,
+        "seconds": time.time() - t0,
+        "loss": loss_v,
+        "ls_residual": ls_resid,
+        "init_error": err0,
+        "val_error": source_error(net, fm, seed=pcfg.seed + 1),
+    }
     return net, info
 
 
@@ -353,8 +383,9 @@ def source_error(net: HyperSiren, fm, n: int = 8, seed: int = 1) -> float:
     return float((net(fm.template, beta, psi) - fm.vertices(beta, psi)).norm(dim=-1).mean())
 
 
-def load_or_pretrain_source(fm, dcfg: DeformConfig, pcfg: PretrainConfig, log=print,
-                            directory: Optional[Path] = None) -> tuple[HyperSiren, dict]:
+def load_or_pretrain_source(
+    fm, dcfg: DeformConfig, pcfg: PretrainConfig, log=print, directory: Optional[Path] = None
+) -> tuple[HyperSiren, dict]:
     """The cached D_S for (face model, dcfg, pcfg), training and caching it when missing."""
     d = Path(directory) if directory else cache_dir()
     key = cache_key(fm, dcfg, pcfg)
@@ -374,7 +405,14 @@ def load_or_pretrain_source(fm, dcfg: DeformConfig, pcfg: PretrainConfig, log=pr
     net, info = pretrain_source(fm, dcfg, pcfg, log=log)
     d.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
-    torch.save({"state": net.state_dict(), "info": info, "config": {"net": asdict(dcfg), "pre": asdict(pcfg)}}, tmp)
+    torch.save(
+        {
+            "state": net.state_dict(),
+            "info": info,
+            "config": {"net": asdict(dcfg), "pre": asdict(pcfg)},
+        },
+        tmp,
+    )
     os.replace(tmp, path)
     return net, dict(info, cached=False, path=str(path))
 

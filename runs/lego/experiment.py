@@ -37,6 +37,7 @@ Deviations from the seed, with reasons:
 - Default resolution 64 px per level (128 px is the bench's setting): 10 views at 64 px keep a
   step within the 20-minute budget on 2 cores.
 """
+
 from __future__ import annotations
 
 import json
@@ -56,27 +57,27 @@ class LegoConfig:
     seed: int = 0
     quick: bool = False
     style: str = "nose_chin"
-    identity_mesh: str = ""        # user exemplar (template topology); with stylized_mesh
+    identity_mesh: str = ""  # user exemplar (template topology); with stylized_mesh
     stylized_mesh: str = ""
     steps: int = 150
     lr: float = 3e-5
     lr_end: float = 1e-5
-    finetune: str = "modulation"   # modulation | last_head | hyper (see the module docstring)
-    modulation_ridge: float = 1e-4 # ridge of the closed-form modulation init (finetune=modulation)
+    finetune: str = "modulation"  # modulation | last_head | hyper (see the module docstring)
+    modulation_ridge: float = 1e-4  # ridge of the closed-form modulation init (finetune=modulation)
     w_vert: float = 80.0
     w_geo: float = 2e-3
     w_in: float = 6e-3
     w_across: float = 6e-3
     w_style: float = 4e-3
-    style_variant: str = "ours"    # ours (z_e of the reference) | direct (z_e sampled)
-    render_every: int = 2          # render-based losses every k steps (1: every step)
+    style_variant: str = "ours"  # ours (z_e of the reference) | direct (z_e sampled)
+    render_every: int = 2  # render-based losses every k steps (1: every step)
     res_part: int = 64
     res_closeup: int = 64
     res_full: int = 64
     depth: bool = False
     pyramid_levels: int = 3
-    zs_scale: float = 0.8          # z_s ~ N(0, zs_scale^2) (reference: 0.8)
-    ze_scale: float = 0.5          # z_e ~ N(0, ze_scale^2) for the sampled code
+    zs_scale: float = 0.8  # z_s ~ N(0, zs_scale^2) (reference: 0.8)
+    ze_scale: float = 0.5  # z_e ~ N(0, ze_scale^2) for the sampled code
     width: int = 256
     hidden_layers: int = 1
     omega0: float = 6.0
@@ -91,7 +92,9 @@ class LegoConfig:
     heldout_identities: int = 10
     heldout_expressions: int = 3
     heldout_candidates: int = 200
-    interp_style: str = "caricature"   # second D_T (vertex + style losses) for the blend strip; "" = D_S
+    interp_style: str = (
+        "caricature"  # second D_T (vertex + style losses) for the blend strip; "" = D_S
+    )
     interp_steps: int = 100
     interp_alphas: int = 5
     retarget_frames: int = 12
@@ -118,7 +121,7 @@ def _normals_image(views, key="normals") -> np.ndarray:
     H = max(v[key].shape[0] for v in views)
     for v in views:
         n = v[key].detach().cpu().numpy()
-        m = (np.abs(n).sum(-1, keepdims=True) > 0)
+        m = np.abs(n).sum(-1, keepdims=True) > 0
         img = np.where(m, n * 0.5 + 0.5, 1.0).astype(np.float32)
         r = H // img.shape[0]
         tiles.append(np.repeat(np.repeat(img, r, 0), r, 1))
@@ -143,6 +146,7 @@ def _make_dt(ds, fm, cfg, zs_ex, ze_ex, MT):
     `framework.deformation.init_modulation`); last_head: the head of the last SIREN layer;
     hyper: the whole hypernetwork."""
     from drlab.runs.lego.deformation import fine_tune_copy, hyper_parameters, init_modulation
+
     dt = fine_tune_copy(ds)
     for p in dt.parameters():
         p.requires_grad_(False)
@@ -161,20 +165,25 @@ def _make_dt(ds, fm, cfg, zs_ex, ze_ex, MT):
 def _metrics(out, gt, out0, gt0, faces, n_si: int) -> dict:
     from drlab.framework.geometry.mesh import self_intersections
     from drlab.runs.lego.losses import flipped_fraction, mean_vertex_distance
-    si = [len(self_intersections(out[i].numpy(), faces.numpy())) for i in range(min(n_si, len(out)))]
-    return {"style_error": float(mean_vertex_distance(out, gt)),
-            "expression_error": float(mean_vertex_distance(out - out0, gt - gt0)),
-            "flipped_faces": float(flipped_fraction(out, gt, faces)),
-            "self_intersections": float(np.mean(si)) if si else 0.0}
+
+    si = [
+        len(self_intersections(out[i].numpy(), faces.numpy())) for i in range(min(n_si, len(out)))
+    ]
+    return {
+        "style_error": float(mean_vertex_distance(out, gt)),
+        "expression_error": float(mean_vertex_distance(out - out0, gt - gt0)),
+        "flipped_faces": float(flipped_fraction(out, gt, faces)),
+        "self_intersections": float(np.mean(si)) if si else 0.0,
+    }
 
 
 @experiment("lego", config=LegoConfig, flags={"--style": "style"})
 def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     """LeGO: one-exemplar stylisation of a surface deformation network with geometric losses."""
-    from drlab.runs.lego.deformation import (DeformConfig, PretrainConfig, load_or_pretrain_source)
     from drlab.framework.faces.builtin import builtin_face
-    from drlab.runs.lego.styles import ExemplarPair, get_style
     from drlab.runs.lego import losses as L
+    from drlab.runs.lego.deformation import DeformConfig, PretrainConfig, load_or_pretrain_source
+    from drlab.runs.lego.styles import ExemplarPair, get_style
     from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
 
     if cfg.quick:
@@ -190,10 +199,20 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     log = lambda s: print(f"[lego] {s}", flush=True)
 
     # 1. D_S (cached)
-    dcfg = DeformConfig(width=cfg.width, hidden_layers=cfg.hidden_layers, omega0=cfg.omega0,
-                        shape_code=cfg.shape_code, expr_code=cfg.expr_code, hyper_hidden=cfg.hyper_hidden)
-    pcfg = PretrainConfig(steps=cfg.pretrain_steps, max_seconds=cfg.pretrain_seconds, lr=cfg.pretrain_lr,
-                          lr_end=cfg.pretrain_lr / 3)
+    dcfg = DeformConfig(
+        width=cfg.width,
+        hidden_layers=cfg.hidden_layers,
+        omega0=cfg.omega0,
+        shape_code=cfg.shape_code,
+        expr_code=cfg.expr_code,
+        hyper_hidden=cfg.hyper_hidden,
+    )
+    pcfg = PretrainConfig(
+        steps=cfg.pretrain_steps,
+        max_seconds=cfg.pretrain_seconds,
+        lr=cfg.pretrain_lr,
+        lr_end=cfg.pretrain_lr / 3,
+    )
     ds, ds_info = load_or_pretrain_source(fm, dcfg, pcfg, log=log)
     for p in ds.parameters():
         p.requires_grad_(False)
@@ -217,7 +236,10 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     zs_ex, ze_ex = _fit_code(ds, fm, MI, cfg.fit_steps)
     with torch.no_grad():
         fit_err = float((ds(fm.template, zs_ex, ze_ex)[0] - MI).norm(dim=-1).mean())
-    log(f"D_S: {ds_info.get('val_error', float('nan')):.4f} mean vertex error; fit of M_I {fit_err:.4f}")
+    log(
+        f"D_S: {ds_info.get('val_error', float('nan')):.4f} mean vertex error; "
+        f"fit of M_I {fit_err:.4f}"
+    )
 
     # 4. fine-tune D_T
     dt, params = _make_dt(ds, fm, cfg, zs_ex, ze_ex, MT)
@@ -227,16 +249,21 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     if state is not None:
         dt.load_state_dict(state["dt"])
         opt.load_state_dict(state["opt"])
-    scene = HierarchicalFaceScene(faces, fm.n_vertices, fm.pivots,
-                                  HierarchicalFaceConfig(cfg.res_part, cfg.res_closeup, cfg.res_full,
-                                                         depth=cfg.depth, seed=cfg.seed))
+    scene = HierarchicalFaceScene(
+        faces,
+        fm.n_vertices,
+        fm.pivots,
+        HierarchicalFaceConfig(
+            cfg.res_part, cfg.res_closeup, cfg.res_full, depth=cfg.depth, seed=cfg.seed
+        ),
+    )
     nv = scene.n_views
     E = lambda r: L.geometric_embedding(r, cfg.pyramid_levels)
     gen = torch.Generator().manual_seed(cfg.seed + 1000)
     t_ft = time.time()
     for step in run.steps(run.start_step, cfg.steps, desc="D_T"):
         for gp in opt.param_groups:
-            gp["lr"] = cfg.lr * gamma ** step
+            gp["lr"] = cfg.lr * gamma**step
         zs = torch.randn(fm.n_shape, generator=gen) * cfg.zs_scale
         ze = torch.randn(fm.n_expr, generator=gen) * cfg.ze_scale
         out_ex = dt(fm.template, zs_ex, ze_ex)[0]
@@ -258,12 +285,26 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
             l_geo = L.embedding_loss(e_ex, e_T, nv)
             l_in = L.in_loss(e_T, e_I, e_s, e_S, nv)
             l_across = L.across_loss(e_T, e_I, e_s, e_S, nv)
-        total = (cfg.w_vert * l_vert + cfg.w_geo * l_geo + cfg.w_in * l_in + cfg.w_across * l_across
-                 + cfg.w_style * l_style)
+        total = (
+            cfg.w_vert * l_vert
+            + cfg.w_geo * l_geo
+            + cfg.w_in * l_in
+            + cfg.w_across * l_across
+            + cfg.w_style * l_style
+        )
         f = lambda t: float(t.detach())
-        run.log_scalars(step, {"loss/vert": f(l_vert), "loss/geo": f(l_geo), "loss/in": f(l_in),
-                               "loss/across": f(l_across), "loss/style": f(l_style),
-                               "loss/total": f(total), "lr": opt.param_groups[0]["lr"]})
+        run.log_scalars(
+            step,
+            {
+                "loss/vert": f(l_vert),
+                "loss/geo": f(l_geo),
+                "loss/in": f(l_in),
+                "loss/across": f(l_across),
+                "loss/style": f(l_style),
+                "loss/total": f(total),
+                "lr": opt.param_groups[0]["lr"],
+            },
+        )
         run.check_finite(step, {"total": total})
         opt.zero_grad()
         total.backward()
@@ -272,7 +313,10 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
         if (step + 1) % max(1, cfg.checkpoint_every) == 0 or step == cfg.steps - 1:
             run.checkpoint(step, {"dt": dt.state_dict(), "opt": opt.state_dict()})
     ft_seconds = time.time() - t_ft
-    torch.save({"state": dt.state_dict(), "net": asdict(dcfg), "z_exemplar": [zs_ex, ze_ex]}, run.out / "dt.pt")
+    torch.save(
+        {"state": dt.state_dict(), "net": asdict(dcfg), "z_exemplar": [zs_ex, ze_ex]},
+        run.out / "dt.pt",
+    )
 
     # 5. evaluation
     with torch.no_grad():
@@ -281,12 +325,17 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
         if style is not None:
             g = torch.Generator().manual_seed(cfg.exemplar_seed + 77)
             cand = torch.randn(cfg.heldout_candidates, fm.n_shape, generator=g)
-            far = cand[(cand - beta_ex).norm(dim=1).argsort(descending=True)[:cfg.heldout_identities]]
-            base_ex = [fm.expression(jaw_open=0.6), fm.expression(smile=1.0, brow_raise=0.5),
-                       fm.expression(pucker=0.8, eye_close=0.5)]
+            far = cand[
+                (cand - beta_ex).norm(dim=1).argsort(descending=True)[: cfg.heldout_identities]
+            ]
+            base_ex = [
+                fm.expression(jaw_open=0.6),
+                fm.expression(smile=1.0, brow_raise=0.5),
+                fm.expression(pucker=0.8, eye_close=0.5),
+            ]
             while len(base_ex) < cfg.heldout_expressions:
                 base_ex.append(torch.randn(fm.n_expr, generator=g) * 0.5)
-            exprs = torch.stack(base_ex[:cfg.heldout_expressions])
+            exprs = torch.stack(base_ex[: cfg.heldout_expressions])
             ni, ne = len(far), len(exprs)
             B = far.repeat_interleave(ne, 0)
             P = exprs.repeat(ni, 1)
@@ -294,30 +343,46 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
             gt, gt0 = style.apply(fm, B, P), style.apply(fm, B, P0)
             tgt, tgt0 = fm.vertices(B, P), fm.vertices(B, P0)
             disp = MT - MI
-            outs = {"lego": (dt(fm.template, B, P), dt(fm.template, B, P0)),
-                    "displacement_transfer": (tgt + disp, tgt0 + disp),
-                    "source": (ds(fm.template, B, P), ds(fm.template, B, P0))}
+            outs = {
+                "lego": (dt(fm.template, B, P), dt(fm.template, B, P0)),
+                "displacement_transfer": (tgt + disp, tgt0 + disp),
+                "source": (ds(fm.template, B, P), ds(fm.template, B, P0)),
+            }
             held = {"cases": int(len(B))}
             for k, (o, o0) in outs.items():
                 held[k] = _metrics(o, gt, o0, gt0, faces, cfg.self_intersection_cases)
             summary["heldout"] = held
             # extra (not in summary.json's schema): LeGO's stylisation applied to the target mesh
             resid = tgt + outs["lego"][0] - outs["source"][0]
-            extra = {"lego_residual_style_error": float(L.mean_vertex_distance(resid, gt)),
-                     "source_floor_style_error": float(L.mean_vertex_distance(outs["source"][0] + gt - tgt, gt)),
-                     "ds": {k: v for k, v in ds_info.items() if isinstance(v, (int, float, str, bool))},
-                     "fit_error": fit_err, "finetune_seconds": ft_seconds,
-                     "seconds_per_step": ft_seconds / max(1, cfg.steps - run.start_step),
-                     "total_seconds": time.time() - t_start}
+            extra = {
+                "lego_residual_style_error": float(L.mean_vertex_distance(resid, gt)),
+                "source_floor_style_error": float(
+                    L.mean_vertex_distance(outs["source"][0] + gt - tgt, gt)
+                ),
+                "ds": {k: v for k, v in ds_info.items() if isinstance(v, (int, float, str, bool))},
+                "fit_error": fit_err,
+                "finetune_seconds": ft_seconds,
+                "seconds_per_step": ft_seconds / max(1, cfg.steps - run.start_step),
+                "total_seconds": time.time() - t_start,
+            }
             (run.out / "extra_metrics.json").write_text(json.dumps(extra, indent=2))
         else:
             summary["heldout"] = {"cases": 0, "lego": {}, "displacement_transfer": {}, "source": {}}
 
         # renders through the (unjittered) rig
-        rows = {"exemplar_identity": MI, "exemplar_style": MT, "lego_exemplar": dt(fm.template, zs_ex, ze_ex)[0]}
+        rows = {
+            "exemplar_identity": MI,
+            "exemplar_style": MT,
+            "lego_exemplar": dt(fm.template, zs_ex, ze_ex)[0],
+        }
         if style is not None:
-            rows.update({"heldout0_gt": gt[0], "heldout0_lego": outs["lego"][0][0],
-                         "heldout0_transfer": outs["displacement_transfer"][0][0]})
+            rows.update(
+                {
+                    "heldout0_gt": gt[0],
+                    "heldout0_lego": outs["lego"][0][0],
+                    "heldout0_transfer": outs["displacement_transfer"][0][0],
+                }
+            )
         for name, v in rows.items():
             run.log_image(f"renders/{name}", _normals_image(scene.render(v, seed=1)))
 
@@ -329,16 +394,22 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
 
 def _applications(cfg, run, fm, ds, dt, dcfg, beta_show, log) -> None:
     """Style interpolation strip (blend of two D_T) and a retargeting sequence (frames + GIF)."""
-    from drlab.framework.render.mesh_renderer import MeshRenderer
-    from drlab.framework.render.settings import RenderSettings
-    from drlab.framework.render.rigs import front_rig
-    from drlab.runs.lego.deformation import interpolate_state, fine_tune_copy
-    from drlab.runs.lego.styles import get_style
-    from drlab.runs.lego import losses as L
     from PIL import Image
 
-    rend = MeshRenderer(fm.faces.numpy(), fm.n_vertices, front_rig(96, distance=2.2, fov_deg=40),
-                        passes=["normals"], settings=RenderSettings(spp=2))
+    from drlab.framework.render.mesh_renderer import MeshRenderer
+    from drlab.framework.render.rigs import front_rig
+    from drlab.framework.render.settings import RenderSettings
+    from drlab.runs.lego import losses as L
+    from drlab.runs.lego.deformation import fine_tune_copy, interpolate_state
+    from drlab.runs.lego.styles import get_style
+
+    rend = MeshRenderer(
+        fm.faces.numpy(),
+        fm.n_vertices,
+        front_rig(96, distance=2.2, fov_deg=40),
+        passes=["normals"],
+        settings=RenderSettings(spp=2),
+    )
     other = ds.state_dict()
     other_name = "source"
     if cfg.interp_style and cfg.interp_style != cfg.style:
@@ -364,14 +435,20 @@ def _applications(cfg, run, fm, ds, dt, dcfg, beta_show, log) -> None:
         net.load_state_dict(interpolate_state(other, a_state, float(a)))
         v = net(fm.template, beta_show, z_e)[0]
         tiles.append(_normals_image(rend.render(v, seed=0)))
-    run.log_image(f"applications/interpolation_{other_name}_to_{cfg.style or 'user'}", np.concatenate(tiles, 1))
+    run.log_image(
+        f"applications/interpolation_{other_name}_to_{cfg.style or 'user'}",
+        np.concatenate(tiles, 1),
+    )
     # retargeting: the held-out identity follows an expression sequence
     frames = []
     n = max(2, cfg.retarget_frames)
     for i in range(n):
         t = i / (n - 1)
-        psi = fm.expression(jaw_open=0.6 * math.sin(math.pi * t), smile=math.sin(2 * math.pi * t) * 0.8,
-                            brow_raise=0.5 * t)
+        psi = fm.expression(
+            jaw_open=0.6 * math.sin(math.pi * t),
+            smile=math.sin(2 * math.pi * t) * 0.8,
+            brow_raise=0.5 * t,
+        )
         img = _normals_image(rend.render(dt(fm.template, beta_show, psi)[0], seed=i))
         frames.append(img)
         run.log_image(f"applications/retarget/frame_{i:03d}", img)

@@ -18,6 +18,7 @@ User exemplars: `ExemplarPair.load(identity_mesh, stylized_mesh, fm)` reads two 
 template's topology (same vertex count and faces) - there is no ground truth for other identities
 then, so held-out metrics need a built-in style.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -52,14 +53,18 @@ def region_weights(fm, name: str) -> torch.Tensor:
     if name == "nose_chin":
         return torch.clamp(nose + chin, 0, 1)
     if name == "face":
-        return torch.clamp((z - 0.0) / 0.3, 0, 1) * torch.clamp((0.75 - y) / 0.2, 0, 1) * torch.clamp((y + 0.75) / 0.2, 0, 1)
+        return (
+            torch.clamp((z - 0.0) / 0.3, 0, 1)
+            * torch.clamp((0.75 - y) / 0.2, 0, 1)
+            * torch.clamp((y + 0.75) / 0.2, 0, 1)
+        )
     raise KeyError(name)
 
 
 @dataclass
 class Style:
     name: str
-    fn: Callable            # fn(fm, V, beta, psi) -> stylised V
+    fn: Callable  # fn(fm, V, beta, psi) -> stylised V
     doc: str = ""
 
     def apply(self, fm, beta, psi=None) -> torch.Tensor:
@@ -76,6 +81,7 @@ def _relative_to_mean(region: str, k: float):
         mean = fm.vertices(torch.zeros_like(beta), psi)
         w = region_weights(fm, region)[:, None]
         return V + k * w * (V - mean)
+
     return fn
 
 
@@ -84,20 +90,33 @@ def _scale_about_centroid(region: str, s: float):
         w = region_weights(fm, region)[:, None]
         c = (w * V).sum(-2, keepdim=True) / w.sum()
         return V + (s - 1.0) * w * (V - c)
+
     return fn
 
 
 STYLES: Dict[str, Style] = {
-    "nose_chin": Style("nose_chin", _relative_to_mean("nose_chin", 1.5),
-                       "exaggerate nose and chin relative to the mean face (k=1.5)"),
-    "caricature": Style("caricature", _relative_to_mean("face", 0.8),
-                        "exaggerate the whole face relative to the mean face (k=0.8)"),
-    "babyface": Style("babyface", _relative_to_mean("face", -0.6),
-                      "pull the whole face toward the mean face (k=-0.6)"),
+    "nose_chin": Style(
+        "nose_chin",
+        _relative_to_mean("nose_chin", 1.5),
+        "exaggerate nose and chin relative to the mean face (k=1.5)",
+    ),
+    "caricature": Style(
+        "caricature",
+        _relative_to_mean("face", 0.8),
+        "exaggerate the whole face relative to the mean face (k=0.8)",
+    ),
+    "babyface": Style(
+        "babyface",
+        _relative_to_mean("face", -0.6),
+        "pull the whole face toward the mean face (k=-0.6)",
+    ),
 }
 BUILTIN = tuple(STYLES)
-STYLES["big_nose"] = Style("big_nose", _scale_about_centroid("nose", 1.5),
-                           "enlarge the nose about the identity's own nose centroid (s=1.5); extra")
+STYLES["big_nose"] = Style(
+    "big_nose",
+    _scale_about_centroid("nose", 1.5),
+    "enlarge the nose about the identity's own nose centroid (s=1.5); extra",
+)
 
 
 def get_style(name: str) -> Style:
@@ -117,12 +136,18 @@ class ExemplarPair:
     @staticmethod
     def load(identity_path, stylized_path, fm) -> "ExemplarPair":
         from drlab.framework.geometry.mesh import load_mesh
+
         out = []
         for p in (identity_path, stylized_path):
             m = load_mesh(p)
-            if m.vertices.shape[0] != fm.n_vertices or m.faces.shape != tuple(fm.faces.shape) or \
-                    not np.array_equal(np.asarray(m.faces), fm.faces.numpy()):
-                raise DrlabInputError(f"{p}: exemplar meshes must have the template's topology "
-                                      f"({fm.n_vertices} vertices, {fm.faces.shape[0]} faces in the same order)")
+            if (
+                m.vertices.shape[0] != fm.n_vertices
+                or m.faces.shape != tuple(fm.faces.shape)
+                or not np.array_equal(np.asarray(m.faces), fm.faces.numpy())
+            ):
+                raise DrlabInputError(
+                    f"{p}: exemplar meshes must have the template's topology "
+                    f"({fm.n_vertices} vertices, {fm.faces.shape[0]} faces in the same order)"
+                )
             out.append(torch.as_tensor(np.asarray(m.vertices), dtype=torch.float32))
         return ExemplarPair(out[0], out[1], name=Path(stylized_path).stem)

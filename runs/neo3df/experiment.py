@@ -6,7 +6,7 @@ Per case (deterministic from ``seed`` and the case index):
 1. a ground-truth face: an identity ``beta`` of the builtin face model plus per-part offsets
    along y and z of eyebrows, eyes, nose, upper lip and lower lip (the 10 numbers of the seed's
    offset regressor), blended into the face by the differentiable ARAP with the cotangent
-   Laplacian (`scenes.face_segments.PartBlend`: part vertices are handles, the skin is solved);
+   Laplacian (`runs.neo3df.part_blend.PartBlend`: part vertices are handles, the skin is solved);
 2. its target: the rendered segment coverage, as is (``clean``), Gaussian-blurred (``blur``:
    a parser's soft probabilities) or blurred + smooth label noise + argmax (``noise``: a
    parser's hard label map with ragged borders), cycling through ``target_kinds``;
@@ -30,6 +30,7 @@ and ``summary.json`` (means over cases).
 External target: ``target_png=FILE target_camera=FILE.json`` fits one case to that label map
 (identity ``beta`` zero, no offset ground truth: IoU is measured against the given target).
 """
+
 from __future__ import annotations
 
 import json
@@ -53,32 +54,32 @@ class Neo3dfConfig:
     quick: bool = False
     cases: int = 6
     target_kinds: List[str] = field(default_factory=lambda: ["clean", "blur", "noise"])
-    steps: int = 40                 # Adam steps per case
-    lr: float = 0.005               # offsets, model units per step (Adam)
-    lr_end: float = 0.05            # final lr as a fraction of lr (cosine decay)
-    res: int = 224                  # the seed's 224 px frontal view
-    coarse_res: int = 112           # first `coarse_frac` of the steps at this resolution (0: off)
+    steps: int = 40  # Adam steps per case
+    lr: float = 0.005  # offsets, model units per step (Adam)
+    lr_end: float = 0.05  # final lr as a fraction of lr (cosine decay)
+    res: int = 224  # the seed's 224 px frontal view
+    coarse_res: int = 112  # first `coarse_frac` of the steps at this resolution (0: off)
     coarse_frac: float = 0.6
     fov_deg: float = 22.0
     distance: float = 3.0
     elevation_deg: float = 0.0
-    spp: int = 2                    # primal samples per pixel while fitting
-    sppp: int = 1                   # projective samples per pixel (boundary gradients)
-    eval_spp: int = 16              # ground truth / evaluation renders
-    blur_start: float = 3.0         # loss blur sigma at the start, pixels of `res`
-    blur_end: float = 0.5           # ... and from `blur_frac` of the steps on
+    spp: int = 2  # primal samples per pixel while fitting
+    sppp: int = 1  # projective samples per pixel (boundary gradients)
+    eval_spp: int = 16  # ground truth / evaluation renders
+    blur_start: float = 3.0  # loss blur sigma at the start, pixels of `res`
+    blur_end: float = 0.5  # ... and from `blur_frac` of the steps on
     blur_frac: float = 0.7
-    identity_scale: float = 0.7     # beta ~ N(0, identity_scale^2)
-    offset_max_y: float = 0.035     # |offset| in [offset_min_frac, 1] * max (model units)
+    identity_scale: float = 0.7  # beta ~ N(0, identity_scale^2)
+    offset_max_y: float = 0.035  # |offset| in [offset_min_frac, 1] * max (model units)
     offset_max_z: float = 0.03
     offset_min_frac: float = 0.4
-    reach: float = 0.6              # y offsets also <= reach * the part's height (reachable)
-    anchor_radius: float = 0.25     # skin this far from every part stays put (0: all skin free)
+    reach: float = 0.6  # y offsets also <= reach * the part's height (reachable)
+    anchor_radius: float = 0.25  # skin this far from every part stays put (0: all skin free)
     arap_iters: int = 2
-    target_blur_px: float = 1.5     # blur of the `blur` and `noise` targets
-    target_noise: float = 0.2       # amplitude of the `noise` targets' label noise
-    target_png: str = ""            # external target (label PNG) ...
-    target_camera: str = ""         # ... and its camera JSON (drlab render manifest format)
+    target_blur_px: float = 1.5  # blur of the `blur` and `noise` targets
+    target_noise: float = 0.2  # amplitude of the `noise` targets' label noise
+    target_png: str = ""  # external target (label PNG) ...
+    target_camera: str = ""  # ... and its camera JSON (drlab render manifest format)
     checkpoint_every: int = 20
 
 
@@ -96,11 +97,23 @@ def _validate(cfg: Neo3dfConfig) -> None:
 
 def _effective(cfg: Neo3dfConfig) -> dict:
     """Settings after `quick` (a ~1 minute smoke run)."""
-    e = dict(cases=cfg.cases, steps=cfg.steps, res=cfg.res, coarse_res=cfg.coarse_res,
-             eval_spp=cfg.eval_spp, lr=cfg.lr)
+    e = dict(
+        cases=cfg.cases,
+        steps=cfg.steps,
+        res=cfg.res,
+        coarse_res=cfg.coarse_res,
+        eval_spp=cfg.eval_spp,
+        lr=cfg.lr,
+    )
     if cfg.quick:
-        e.update(cases=min(cfg.cases, 2), steps=min(cfg.steps, 8), res=min(cfg.res, 96),
-                 coarse_res=0, eval_spp=min(cfg.eval_spp, 4), lr=max(cfg.lr, 0.006))
+        e.update(
+            cases=min(cfg.cases, 2),
+            steps=min(cfg.steps, 8),
+            res=min(cfg.res, 96),
+            coarse_res=0,
+            eval_spp=min(cfg.eval_spp, 4),
+            lr=max(cfg.lr, 0.006),
+        )
     if cfg.target_png:
         e["cases"] = 1
     return e
@@ -109,17 +122,25 @@ def _effective(cfg: Neo3dfConfig) -> dict:
 def _sample_offsets(gen: torch.Generator, cfg: Neo3dfConfig, part_y: dict, parts) -> torch.Tensor:
     """(5, 2) ground-truth offsets with reachable magnitudes and no part crossing another."""
     ext = {p: part_y[p][1] - part_y[p][0] for p in parts}
-    pairs = [(a, b) for a, b in (("eyebrows", "eyes"), ("nose", "upper_lip"), ("upper_lip", "lower_lip"))
-             if a in parts and b in parts]
+    pairs = [
+        (a, b)
+        for a, b in (("eyebrows", "eyes"), ("nose", "upper_lip"), ("upper_lip", "lower_lip"))
+        if a in parts and b in parts
+    ]
     for _ in range(200):
         u = torch.rand(len(parts), 2, generator=gen)
         sign = torch.where(torch.rand(len(parts), 2, generator=gen) < 0.5, -1.0, 1.0)
         mag = cfg.offset_min_frac + (1 - cfg.offset_min_frac) * u
         ymax = torch.tensor([min(cfg.offset_max_y, cfg.reach * ext[p]) for p in parts])
-        off = torch.stack([sign[:, 0] * mag[:, 0] * ymax, sign[:, 1] * mag[:, 1] * cfg.offset_max_z], 1)
+        off = torch.stack(
+            [sign[:, 0] * mag[:, 0] * ymax, sign[:, 1] * mag[:, 1] * cfg.offset_max_z], 1
+        )
         k = {p: i for i, p in enumerate(parts)}
-        ok = all((part_y[a][0] + off[k[a], 0]) - (part_y[b][1] + off[k[b], 0])
-                 >= 0.5 * (part_y[a][0] - part_y[b][1]) for a, b in pairs)
+        ok = all(
+            (part_y[a][0] + off[k[a], 0]) - (part_y[b][1] + off[k[b], 0])
+            >= 0.5 * (part_y[a][0] - part_y[b][1])
+            for a, b in pairs
+        )
         if ok:
             return off
     return off * 0.5
@@ -141,9 +162,15 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
     from drlab.framework.faces.builtin import builtin_face
     from drlab.framework.imaging.files import write_exr, write_png_preview
     from drlab.losses.silhouette import hard_iou, mean_iou, soft_iou_loss, write_umi_png
-    from drlab.scenes.face_segments import (PARTS, FaceSegments, PartBlend, default_camera,
-                                      gaussian_blur, load_target, offset_names, parser_like,
-                                      save_target)
+    from drlab.runs.neo3df.part_blend import PARTS, PartBlend, offset_names
+    from drlab.scenes.face_segments import (
+        FaceSegments,
+        default_camera,
+        gaussian_blur,
+        load_target,
+        parser_like,
+        save_target,
+    )
 
     _validate(cfg)
     eff = _effective(cfg)
@@ -163,12 +190,19 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
     coarse = None
     if eff["coarse_res"] and eff["coarse_res"] < camera.width and cfg.coarse_frac > 0:
         ch = max(8, round(camera.height * eff["coarse_res"] / camera.width))
-        coarse = FaceSegments(fm, camera.with_resolution(eff["coarse_res"], ch), spp=cfg.spp, sppp=cfg.sppp)
+        coarse = FaceSegments(
+            fm, camera.with_resolution(eff["coarse_res"], ch), spp=cfg.spp, sppp=cfg.sppp
+        )
     evaluator = FaceSegments(fm, camera, spp=eff["eval_spp"], sppp=1)
     blend = PartBlend(fm, PARTS, anchor_radius=cfg.anchor_radius, iters=cfg.arap_iters)
     T = fm.template
-    part_y = {p: (float(T[fm.labels == names.index(p), 1].min()), float(T[fm.labels == names.index(p), 1].max()))
-              for p in PARTS}
+    part_y = {
+        p: (
+            float(T[fm.labels == names.index(p), 1].min()),
+            float(T[fm.labels == names.index(p), 1].max()),
+        )
+        for p in PARTS
+    }
     onames = offset_names(PARTS)
     n_coarse = int(round(cfg.coarse_frac * steps)) if coarse is not None else 0
     n_blur = max(1, int(round(cfg.blur_frac * steps)))
@@ -195,18 +229,26 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
         elif kind == "blur":
             target = parser_like(gt, blur_px=cfg.target_blur_px * res / 224)
         else:
-            target = parser_like(gt, blur_px=cfg.target_blur_px * res / 224, noise=cfg.target_noise,
-                                 noise_scale_px=3.0 * res / 224, generator=gen)
+            target = parser_like(
+                gt,
+                blur_px=cfg.target_blur_px * res / 224,
+                noise=cfg.target_noise,
+                noise_scale_px=3.0 * res / 224,
+                generator=gen,
+            )
         return dict(kind=kind, rest=rest, gt_off=gt_off, gt=gt, target=target, gt_vertices=gt_v)
 
     def offset_err(off, gt_off):
         if gt_off is None:
             return None, None, None
         d = (off.detach() - gt_off).double()
-        return (float(d.pow(2).mean().sqrt()), float(d[:, 0].pow(2).mean().sqrt()),
-                float(d[:, 1].pow(2).mean().sqrt()))
+        return (
+            float(d.pow(2).mean().sqrt()),
+            float(d[:, 0].pow(2).mean().sqrt()),
+            float(d[:, 1].pow(2).mean().sqrt()),
+        )
 
-    def seg_hw(masks):      # (L,H,W) -> (H,W,L) numpy
+    def seg_hw(masks):  # (L,H,W) -> (H,W,L) numpy
         return masks.detach().permute(1, 2, 0).cpu().numpy()
 
     state = run.restore()
@@ -229,14 +271,20 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
             gt_hard = case["gt"]
             start_v = case["rest"]
             pred0 = render_eval(start_v, seed=20_000 + c)
-            before = dict(iou=hard_iou(pred0, gt_hard), miou=float(mean_iou(pred0, gt_hard)),
-                          iou_t=hard_iou(pred0, case["target"]), miou_t=float(mean_iou(pred0, case["target"])),
-                          err=offset_err(torch.zeros(len(PARTS), 2), case["gt_off"]))
+            before = dict(
+                iou=hard_iou(pred0, gt_hard),
+                miou=float(mean_iou(pred0, gt_hard)),
+                iou_t=hard_iou(pred0, case["target"]),
+                miou_t=float(mean_iou(pred0, case["target"])),
+                err=offset_err(torch.zeros(len(PARTS), 2), case["gt_off"]),
+            )
             write_umi_png(cdir / "umi_before.png", pred0, gt_hard, names, scale=2)
             write_png_preview(cdir / "render_before.png", seg_hw(pred0), "segments")
             write_png_preview(cdir / "render_gt.png", seg_hw(case["gt"]), "segments")
             write_png_preview(cdir / "render_target.png", seg_hw(case["target"]), "segments")
-            save_target(cdir / "target_labels.png", cdir / "camera.json", case["target"], camera, names)
+            save_target(
+                cdir / "target_labels.png", cdir / "camera.json", case["target"], camera, names
+            )
             targets = {full_hw: case["target"]}
             if coarse is not None:
                 targets[coarse.shape] = _downsample(case["target"], coarse.shape)
@@ -262,8 +310,14 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
         loss.backward()
         run.check_finite_grads(gstep, {"offsets": offsets})
         opt.step()
-        rec = {"case": c, "loss/soft_iou": float(loss.detach()), "fit/blur_px": sigma_px, "fit/res": hw[1],
-               "fit/lr": lr_at(s), "fit/miou_vs_target": float(mean_iou(pred.detach(), tgt))}
+        rec = {
+            "case": c,
+            "loss/soft_iou": float(loss.detach()),
+            "fit/blur_px": sigma_px,
+            "fit/res": hw[1],
+            "fit/lr": lr_at(s),
+            "fit/miou_vs_target": float(mean_iou(pred.detach(), tgt)),
+        }
         err = offset_err(offsets, case["gt_off"])
         if err[0] is not None:
             rec["offsets/rms_error"] = err[0]
@@ -271,43 +325,67 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
             rec[f"offsets/{n}"] = v
         if s == steps - 1:
             with torch.no_grad():
-                Vf = blend.deform(case["rest"].double(), offsets.detach().double(), laplacian="cotangent").float()
+                Vf = blend.deform(
+                    case["rest"].double(), offsets.detach().double(), laplacian="cotangent"
+                ).float()
             pred1 = render_eval(Vf, seed=30_000 + c)
             gt_hard = case["gt"]
             iou1, miou1 = hard_iou(pred1, gt_hard), float(mean_iou(pred1, gt_hard))
-            iou1_t, miou1_t = hard_iou(pred1, case["target"]), float(mean_iou(pred1, case["target"]))
+            iou1_t, miou1_t = (
+                hard_iou(pred1, case["target"]),
+                float(mean_iou(pred1, case["target"])),
+            )
             err1 = offset_err(offsets, case["gt_off"])
             cdir = run.out / "images" / f"case{c:02d}"
             write_umi_png(cdir / "umi_after.png", pred1, gt_hard, names, scale=2)
             write_png_preview(cdir / "render_after.png", seg_hw(pred1), "segments")
             write_exr(cdir / "after_segments.exr", seg_hw(pred1), list(names))
-            r = {"case": c, "kind": case["kind"],
-                 "iou_before": _iou_dict(names, before["iou"]), "iou_after": _iou_dict(names, iou1),
-                 "miou_before": before["miou"], "miou_after": miou1,
-                 "miou_before_vs_target": before["miou_t"], "miou_after_vs_target": miou1_t,
-                 "iou_after_vs_target": _iou_dict(names, iou1_t),
-                 "target_miou_vs_gt": float(mean_iou(case["target"], gt_hard)),
-                 "offset_error_before": before["err"][0], "offset_error_after": err1[0],
-                 "offset_error_y_before": before["err"][1], "offset_error_y_after": err1[1],
-                 "offset_error_z_before": before["err"][2], "offset_error_z_after": err1[2],
-                 "offsets_fit": dict(zip(onames, offsets.detach().flatten().tolist())),
-                 "offsets_gt": None if case["gt_off"] is None else dict(zip(onames, case["gt_off"].flatten().tolist())),
-                 "seconds": time.time() - t_case}
+            r = {
+                "case": c,
+                "kind": case["kind"],
+                "iou_before": _iou_dict(names, before["iou"]),
+                "iou_after": _iou_dict(names, iou1),
+                "miou_before": before["miou"],
+                "miou_after": miou1,
+                "miou_before_vs_target": before["miou_t"],
+                "miou_after_vs_target": miou1_t,
+                "iou_after_vs_target": _iou_dict(names, iou1_t),
+                "target_miou_vs_gt": float(mean_iou(case["target"], gt_hard)),
+                "offset_error_before": before["err"][0],
+                "offset_error_after": err1[0],
+                "offset_error_y_before": before["err"][1],
+                "offset_error_y_after": err1[1],
+                "offset_error_z_before": before["err"][2],
+                "offset_error_z_after": err1[2],
+                "offsets_fit": dict(zip(onames, offsets.detach().flatten().tolist())),
+                "offsets_gt": None
+                if case["gt_off"] is None
+                else dict(zip(onames, case["gt_off"].flatten().tolist())),
+                "seconds": time.time() - t_case,
+            }
             (cdir / "result.json").write_text(json.dumps(r, indent=2))
             results.append(r)
             rec.update({"eval/miou_before": before["miou"], "eval/miou_after": miou1})
             if err1[0] is not None:
-                rec.update({"eval/offset_error_before": before["err"][0], "eval/offset_error_after": err1[0]})
+                rec.update(
+                    {
+                        "eval/offset_error_before": before["err"][0],
+                        "eval/offset_error_after": err1[0],
+                    }
+                )
         run.log_scalars(gstep, rec)
         if s == steps - 1:
             run.checkpoint(gstep, {"results": results})
         elif cfg.checkpoint_every > 0 and (s + 1) % cfg.checkpoint_every == 0:
-            run.checkpoint(gstep, {"results": results, "offsets": offsets.detach().clone(),
-                                   "opt": opt.state_dict()})
+            run.checkpoint(
+                gstep,
+                {"results": results, "offsets": offsets.detach().clone(), "opt": opt.state_dict()},
+            )
 
     # drop the last autograd graph (it holds ARAP factors) before the solver cache goes
     V = pred = loss = None
     from drlab.framework.geometry.arap import clear_cache
+
     clear_cache()
 
     def mean(key):
@@ -317,14 +395,36 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
     def mean_iou_dict(key):
         return {n: float(np.mean([r[key][n] for r in results])) for n in names}
 
-    return {"cases": len(results),
-            "iou_before": mean_iou_dict("iou_before"), "iou_after": mean_iou_dict("iou_after"),
-            "miou_before": mean("miou_before"), "miou_after": mean("miou_after"),
-            "offset_error_before": mean("offset_error_before"), "offset_error_after": mean("offset_error_after"),
-            "offset_error_y_before": mean("offset_error_y_before"), "offset_error_y_after": mean("offset_error_y_after"),
-            "offset_error_z_before": mean("offset_error_z_before"), "offset_error_z_after": mean("offset_error_z_after"),
-            "miou_before_vs_target": mean("miou_before_vs_target"), "miou_after_vs_target": mean("miou_after_vs_target"),
-            "target_kinds": [r["kind"] for r in results],
-            "per_case": [{k: r[k] for k in ("case", "kind", "miou_before", "miou_after",
-                                            "offset_error_before", "offset_error_after")} for r in results],
-            "steps_per_case": steps, "res": camera.width, "seconds": time.time() - t_start}
+    return {
+        "cases": len(results),
+        "iou_before": mean_iou_dict("iou_before"),
+        "iou_after": mean_iou_dict("iou_after"),
+        "miou_before": mean("miou_before"),
+        "miou_after": mean("miou_after"),
+        "offset_error_before": mean("offset_error_before"),
+        "offset_error_after": mean("offset_error_after"),
+        "offset_error_y_before": mean("offset_error_y_before"),
+        "offset_error_y_after": mean("offset_error_y_after"),
+        "offset_error_z_before": mean("offset_error_z_before"),
+        "offset_error_z_after": mean("offset_error_z_after"),
+        "miou_before_vs_target": mean("miou_before_vs_target"),
+        "miou_after_vs_target": mean("miou_after_vs_target"),
+        "target_kinds": [r["kind"] for r in results],
+        "per_case": [
+            {
+                k: r[k]
+                for k in (
+                    "case",
+                    "kind",
+                    "miou_before",
+                    "miou_after",
+                    "offset_error_before",
+                    "offset_error_after",
+                )
+            }
+            for r in results
+        ],
+        "steps_per_case": steps,
+        "res": camera.width,
+        "seconds": time.time() - t_start,
+    }

@@ -6,6 +6,7 @@ the smallest example of the experiment API. Loss terms come from the loss regist
 ``drlab run toy --plugin my_losses.py losses.my_loss=0.5``. A registered loss is called as
 ``fn(pred, target) -> scalar tensor`` with ``pred``/``target`` of shape (B, 3).
 """
+
 from __future__ import annotations
 
 import random
@@ -44,15 +45,16 @@ class ToyConfig:
     noise: float = 0.02
     losses: Dict[str, float] = field(default_factory=lambda: {"toy_mse": 1.0})
     checkpoint_every: int = 10
-    delay: float = 0.0        # seconds slept per step (tests kill a run mid-way)
-    nan_at_step: int = -1     # >= 0: the loss becomes NaN at that step (tests the NaN guard)
+    delay: float = 0.0  # seconds slept per step (tests kill a run mid-way)
+    nan_at_step: int = -1  # >= 0: the loss becomes NaN at that step (tests the NaN guard)
     image_size: int = 24
 
 
 def target_field(xy: torch.Tensor) -> torch.Tensor:
     x, y = xy[:, 0], xy[:, 1]
-    return torch.stack([0.5 + 0.4 * torch.sin(3 * x), 0.5 + 0.4 * torch.cos(2 * y),
-                        0.5 + 0.4 * x * y], dim=1)
+    return torch.stack(
+        [0.5 + 0.4 * torch.sin(3 * x), 0.5 + 0.4 * torch.cos(2 * y), 0.5 + 0.4 * x * y], dim=1
+    )
 
 
 def _grid(n: int) -> torch.Tensor:
@@ -70,8 +72,9 @@ def run_toy(cfg: ToyConfig, run: RunContext) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed)  # the data set does not depend on resume
     xy = torch.rand(cfg.n_data, 2, generator=gen) * 2 - 1
     target = target_field(xy) + cfg.noise * torch.randn(cfg.n_data, 3, generator=gen)
-    model = torch.nn.Sequential(torch.nn.Linear(2, cfg.hidden), torch.nn.Tanh(),
-                                torch.nn.Linear(cfg.hidden, 3))
+    model = torch.nn.Sequential(
+        torch.nn.Linear(2, cfg.hidden), torch.nn.Tanh(), torch.nn.Linear(cfg.hidden, 3)
+    )
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     n = cfg.image_size
     grid = _grid(n)
@@ -96,8 +99,9 @@ def run_toy(cfg: ToyConfig, run: RunContext) -> dict:
         loss = sum(parts.values()) * jitter
         if step == cfg.nan_at_step:
             loss = loss * float("nan")
-        run.log_scalars(step, {"loss/total": loss.item(),
-                               **{f"loss/{k}": v.item() for k, v in parts.items()}})
+        run.log_scalars(
+            step, {"loss/total": loss.item(), **{f"loss/{k}": v.item() for k, v in parts.items()}}
+        )
         run.check_finite(step, {"total": loss, **parts})
         opt.zero_grad()
         loss.backward()
@@ -114,7 +118,14 @@ def run_toy(cfg: ToyConfig, run: RunContext) -> dict:
     verts = torch.cat([grid, model(grid)[:, :1].detach()], dim=1)
     i = torch.arange(n - 1)
     a = (i[:, None] * n + i[None, :]).flatten()
-    faces = torch.cat([torch.stack([a, a + 1, a + n], 1), torch.stack([a + 1, a + n + 1, a + n], 1)])
+    faces = torch.cat(
+        [torch.stack([a, a + 1, a + n], 1), torch.stack([a + 1, a + n + 1, a + n], 1)]
+    )
     run.log_mesh("after/surface", verts, faces)
-    return {"final_loss": loss.item(), "mse": full, "steps": steps,
-            "param_checksum": float(params.double().sum()), "losses": sorted(terms)}
+    return {
+        "final_loss": loss.item(),
+        "mse": full,
+        "steps": steps,
+        "param_checksum": float(params.double().sum()),
+        "losses": sorted(terms),
+    }

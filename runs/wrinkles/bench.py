@@ -12,6 +12,7 @@ evaluation (simulate + render + loss). `fits` times one fit per method at `--fit
 `--budget` evaluations (the database build of the database_* methods is timed separately).
 torch runs with 1 thread inside the timed region (see framework.fitting.torch_threads).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,10 +45,11 @@ def run(argv) -> dict:
     ap.add_argument("--no-fits", action="store_true")
     a = ap.parse_args(argv)
     from drlab.framework.render import backend
+
     info = backend.init()
+    from drlab.losses.texture import TextureTarget, shading_mse
     from drlab.runs.wrinkles.fitting import ShadingObjective, SyntheticDatabase, fit, torch_threads
     from drlab.runs.wrinkles.microgeometry import SimParams, random_params, simulate
-    from drlab.losses.texture import TextureTarget, shading_mse
     from drlab.scenes.skin_patch import SkinPatch
 
     out = {"backend": info.variant, "threads": info.threads, "spp": a.spp, "cases": []}
@@ -56,7 +58,9 @@ def run(argv) -> dict:
         for res in [int(r) for r in a.res.split(",") if r]:
             sp = SkinPatch(res, spp=a.spp)
             h = simulate(SimParams(), res, seed=0)
-            tgt_img = sp.render(simulate(SimParams(orient_u=0.0, orient_v=0.7), res, seed=1), light_pos=light)
+            tgt_img = sp.render(
+                simulate(SimParams(orient_u=0.0, orient_v=0.7), res, seed=1), light_pos=light
+            )
             tgt = TextureTarget(tgt_img)
             parts = {"render": [], "loss": []}
 
@@ -71,11 +75,17 @@ def run(argv) -> dict:
             tot = _median_time(step, a.steps)
             obj = ShadingObjective(sp, [light], [tgt_img])
             ev = _median_time(lambda i: obj(np.full(11, 0.5)), max(3, a.steps // 2), warmup=1)
-            out["cases"].append({"res": res, "render_loss_s": tot,
-                                 "render_s": statistics.median(parts["render"][2:]),
-                                 "loss_s": statistics.median(parts["loss"][2:]),
-                                 "eval_s": ev, "target_render_loss_s": 0.05,
-                                 "meets_target": bool(tot <= 0.05)})
+            out["cases"].append(
+                {
+                    "res": res,
+                    "render_loss_s": tot,
+                    "render_s": statistics.median(parts["render"][2:]),
+                    "loss_s": statistics.median(parts["loss"][2:]),
+                    "eval_s": ev,
+                    "target_render_loss_s": 0.05,
+                    "meets_target": bool(tot <= 0.05),
+                }
+            )
         out["simulate_256_s"] = _median_time(lambda i: simulate(SimParams(), 256, seed=i), a.steps)
         if not a.no_fits:
             sp = SkinPatch(a.fit_res, spp=a.spp)
@@ -91,7 +101,11 @@ def run(argv) -> dict:
             for m in methods:
                 obj = ShadingObjective(sp, lights, tg, sim_seed=1)
                 r = fit(m, obj, a.budget, database=db)
-                fits[m] = {"seconds": r.seconds, "evaluations": r.evaluations,
-                           "seconds_per_evaluation": r.seconds / max(1, r.evaluations), "loss": r.loss}
+                fits[m] = {
+                    "seconds": r.seconds,
+                    "evaluations": r.evaluations,
+                    "seconds_per_evaluation": r.seconds / max(1, r.evaluations),
+                    "loss": r.loss,
+                }
             out["fits"] = {"res": a.fit_res, "budget": a.budget, **fits}
     return out

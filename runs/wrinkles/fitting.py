@@ -17,11 +17,13 @@ Methods, all with an evaluation budget (one evaluation = one simulation + render
   filter-bank statistics of each render; the target's texture loss against every entry is
   computed from those statistics alone (no rendering); the `n_candidates` best entries are
   evaluated (counted in the budget) and CMA-ES starts from the log-rank-weighted mean and
-  per-coordinate spread of the 15 best entries with the rest of the budget. The database is built once per light set and shared by all targets;
+  per-coordinate spread of the 15 best entries with the rest of the budget. The database is
+  built once per light set and shared by all targets;
   its renders are not counted in a fit's budget (like B.1's 50k-map database) and are reported
   separately. (`ParamRegressor`, a ridge regressor on texture statistics, is kept as a
   simpler alternative initialiser.)
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -67,10 +69,20 @@ def param_error(z_fit, z_true) -> float:
 class ShadingObjective:
     """f(z) for z in [0, 1]^11; counts evaluations and keeps the best point."""
 
-    def __init__(self, patch, lights: Sequence, targets: Sequence, sim_seed: int = 1,
-                 spp: int = 4, render_seed: int = 0, mse_weight: float = 0.01,
-                 kind: str = "both", levels: int = 2):
+    def __init__(
+        self,
+        patch,
+        lights: Sequence,
+        targets: Sequence,
+        sim_seed: int = 1,
+        spp: int = 4,
+        render_seed: int = 0,
+        mse_weight: float = 0.01,
+        kind: str = "both",
+        levels: int = 2,
+    ):
         from drlab.losses.texture import TextureTarget
+
         if len(lights) != len(targets) or not lights:
             raise DrlabInputError(f"{len(targets)} target images for {len(lights)} lights")
         self.patch, self.lights = patch, [np.asarray(l, np.float64) for l in lights]
@@ -83,20 +95,31 @@ class ShadingObjective:
         self.history: list = []
 
     def render(self, params: SimParams, seed: Optional[int] = None) -> list:
-        h = simulate(params, self.patch.size, seed=self.sim_seed if seed is None else seed,
-                     levels=self.levels)
+        h = simulate(
+            params,
+            self.patch.size,
+            seed=self.sim_seed if seed is None else seed,
+            levels=self.levels,
+        )
         with torch.no_grad():
-            return [self.patch.render(h, light_pos=l, spp=self.spp, seed=self.render_seed)
-                    for l in self.lights]
+            return [
+                self.patch.render(h, light_pos=l, spp=self.spp, seed=self.render_seed)
+                for l in self.lights
+            ]
 
     def components(self, params: SimParams, seed: Optional[int] = None) -> dict:
         from drlab.losses.texture import shading_mse
+
         imgs = self.render(params, seed)
         with torch.no_grad():
             tl = float(np.mean([t.loss(i) for t, i in zip(self.tex, imgs)]))
             mse = float(np.mean([shading_mse(i, t) for i, t in zip(imgs, self.targets)]))
-        return {"texture_loss": tl, "shading_mse": mse, "total": tl + self.mse_weight * mse,
-                "images": imgs}
+        return {
+            "texture_loss": tl,
+            "shading_mse": mse,
+            "total": tl + self.mse_weight * mse,
+            "images": imgs,
+        }
 
     def __call__(self, z) -> float:
         z = np.clip(np.asarray(z, np.float64), 0.0, 1.0)
@@ -109,12 +132,16 @@ class ShadingObjective:
         return f
 
 
-def shading_targets(patch, height, lights, seed: int = 0, height_scale: Optional[float] = None) -> list:
+def shading_targets(
+    patch, height, lights, seed: int = 0, height_scale: Optional[float] = None
+) -> list:
     """Target images for a fit from a displacement map (numpy/torch (H, W), a path to an EXR
-    file (channels averaged), or a photometric-stereo reconstruction in world units with `height_scale`
+    file (channels averaged), or a photometric-stereo reconstruction in world units with
+    `height_scale`
     set to 1 / patch.height_scale): the map rendered under each light."""
     if isinstance(height, (str, bytes)) or hasattr(height, "__fspath__"):
         from drlab.framework.imaging.files import read_exr
+
         img = np.asarray(read_exr(height)[0], np.float32)
         height = img.mean(-1) if img.ndim == 3 else img
     h = np.asarray(height, np.float32)
@@ -141,8 +168,17 @@ class FitResult:
         return SimParams.from_unit(self.z)
 
 
-def pso(f: Callable, budget: int, dim: int = N_PARAMS, swarm: int = 10, seed: int = 0,
-        x0=None, w: float = 0.72, c1: float = 1.49, c2: float = 1.49) -> tuple[np.ndarray, float]:
+def pso(
+    f: Callable,
+    budget: int,
+    dim: int = N_PARAMS,
+    swarm: int = 10,
+    seed: int = 0,
+    x0=None,
+    w: float = 0.72,
+    c1: float = 1.49,
+    c2: float = 1.49,
+) -> tuple[np.ndarray, float]:
     """x0: None, one start point (particle 0) or (k, dim) start points (particles 0..k-1)."""
     """Global-best PSO in [0, 1]^dim with at most `budget` evaluations of f."""
     if budget < 1:
@@ -152,7 +188,7 @@ def pso(f: Callable, budget: int, dim: int = N_PARAMS, swarm: int = 10, seed: in
     x = rng.uniform(size=(swarm, dim))
     if x0 is not None:
         x0 = np.atleast_2d(np.clip(np.asarray(x0, np.float64), 0, 1))[:swarm]
-        x[:len(x0)] = x0
+        x[: len(x0)] = x0
     v = rng.uniform(-0.1, 0.1, size=(swarm, dim))
     pbest, pval = x.copy(), np.full(swarm, np.inf)
     g, gval = x[0].copy(), np.inf
@@ -177,17 +213,36 @@ def pso(f: Callable, budget: int, dim: int = N_PARAMS, swarm: int = 10, seed: in
     return g, float(gval)
 
 
-def cmaes(f: Callable, budget: int, dim: int = N_PARAMS, x0=None, sigma0: float = 0.3,
-          popsize: int = 10, seed: int = 0, stds=None) -> tuple[np.ndarray, float]:
+def cmaes(
+    f: Callable,
+    budget: int,
+    dim: int = N_PARAMS,
+    x0=None,
+    sigma0: float = 0.3,
+    popsize: int = 10,
+    seed: int = 0,
+    stds=None,
+) -> tuple[np.ndarray, float]:
     """CMA-ES (package `cma`) in [0, 1]^dim; full generations only, so <= `budget` evaluations."""
     import cma
+
     if budget < popsize:
         raise DrlabInputError(f"CMA-ES budget {budget} is smaller than the population {popsize}")
     x0 = np.full(dim, 0.5) if x0 is None else np.clip(np.asarray(x0, np.float64), 0.02, 0.98)
-    es = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, {
-        "bounds": [0.0, 1.0], "popsize": popsize, "seed": int(seed) + 1, "verbose": -9,
-        "maxfevals": budget, "tolfun": 1e-12, "tolx": 1e-8,
-        **({"CMA_stds": list(map(float, stds))} if stds is not None else {})})
+    es = cma.CMAEvolutionStrategy(
+        x0.tolist(),
+        sigma0,
+        {
+            "bounds": [0.0, 1.0],
+            "popsize": popsize,
+            "seed": int(seed) + 1,
+            "verbose": -9,
+            "maxfevals": budget,
+            "tolfun": 1e-12,
+            "tolx": 1e-8,
+            **({"CMA_stds": list(map(float, stds))} if stds is not None else {}),
+        },
+    )
     used = 0
     best = (math.inf, x0.copy())
     while used + popsize <= budget and not es.stop():
@@ -224,12 +279,14 @@ class ParamRegressor:
 
 def shading_features(images: Sequence) -> np.ndarray:
     from drlab.losses.texture import texture_statistics
+
     with torch.no_grad():
         return torch.cat([texture_statistics(i) for i in images], 1)[0].double().numpy()
 
 
-def train_regressor(objective: ShadingObjective, n_samples: int = 200, seed: int = 1000,
-                    alpha: float = 1.0) -> tuple[ParamRegressor, float]:
+def train_regressor(
+    objective: ShadingObjective, n_samples: int = 200, seed: int = 1000, alpha: float = 1.0
+) -> tuple[ParamRegressor, float]:
     """Synthetic database rendered under the objective's lights (seeds disjoint from fits and
     targets). Returns (regressor, seconds)."""
     t0 = time.time()
@@ -254,6 +311,7 @@ class SyntheticDatabase:
     @classmethod
     def build(cls, objective: "ShadingObjective", n_samples: int = 300, seed: int = 1000):
         from drlab.losses.texture import raw_statistics
+
         t0 = time.time()
         rng = np.random.default_rng(seed)
         zs, per = [], []
@@ -265,8 +323,13 @@ class SyntheticDatabase:
                 zs.append(p.to_unit())
         # raws[light][level] = (mean (N, C), cov (N, C, C), absmean (N, C))
         n_l, n_lv = len(per[0]), len(per[0][0])
-        raws = [[tuple(torch.stack([per[s][li][lv][q] for s in range(n_samples)]) for q in range(3))
-                 for lv in range(n_lv)] for li in range(n_l)]
+        raws = [
+            [
+                tuple(torch.stack([per[s][li][lv][q] for s in range(n_samples)]) for q in range(3))
+                for lv in range(n_lv)
+            ]
+            for li in range(n_l)
+        ]
         return cls(np.stack(zs), raws, time.time() - t0)
 
     def rank(self, objective: "ShadingObjective", k: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -287,9 +350,15 @@ class SyntheticDatabase:
         return m, sd
 
 
-def fit(method: str, objective: ShadingObjective, budget: int, seed: int = 0,
-        database: Optional[SyntheticDatabase] = None, popsize: int = 10,
-        n_candidates: int = 3) -> FitResult:
+def fit(
+    method: str,
+    objective: ShadingObjective,
+    budget: int,
+    seed: int = 0,
+    database: Optional[SyntheticDatabase] = None,
+    popsize: int = 10,
+    n_candidates: int = 3,
+) -> FitResult:
     """Run one method on a fresh objective (its evaluation counter must be 0)."""
     if method not in METHODS:
         raise DrlabInputError(f"fit method {method!r}: choose one of {', '.join(METHODS)}")
@@ -314,14 +383,30 @@ def fit(method: str, objective: ShadingObjective, budget: int, seed: int = 0,
             if database is None:
                 raise DrlabInputError("database_cmaes needs a SyntheticDatabase")
             cands, proxy = database.rank(objective, n_candidates)
-            vals = [objective(c) for c in cands]
+            for c in cands:  # the candidates are evaluated (and counted) first
+                objective(c)
             m, sd = database.elite_distribution(objective)
             extra["database_start"] = m.tolist()
             extra["database_proxy_losses"] = proxy.tolist()
             rest = budget - len(cands)
             pop = min(popsize, max(4, rest // 6))
             if rest >= pop:
-                cmaes(objective, rest, x0=m, sigma0=1.0, stds=np.clip(sd, 0.03, 0.3), popsize=pop, seed=seed)
+                cmaes(
+                    objective,
+                    rest,
+                    x0=m,
+                    sigma0=1.0,
+                    stds=np.clip(sd, 0.03, 0.3),
+                    popsize=pop,
+                    seed=seed,
+                )
     loss, z = objective.best
-    return FitResult(method, z, float(loss), objective.evaluations, time.time() - t0,
-                     list(objective.history), extra)
+    return FitResult(
+        method,
+        z,
+        float(loss),
+        objective.evaluations,
+        time.time() - t0,
+        list(objective.history),
+        extra,
+    )

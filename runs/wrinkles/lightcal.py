@@ -8,16 +8,15 @@ closest to all rays in the least-squares sense, eqs. (2)-(4):
 
     A = sum_i (I - L_i L_i^T),   b = sum_i (I - L_i L_i^T) O_i,   P = A^-1 b.
 
-Camera dicts: {"to_world": 4x4 camera-to-world (Mitsuba look_at convention, camera looks
-along +z, camera +x = image left, +y = image up), "fov_deg": horizontal fov, "width",
-"height"}. Pixel coordinates are continuous: pixel (col, row) has its centre at
-(col + 0.5, row + 0.5).
+Cameras are `framework.render.cameras.Camera`s (perspective). Pixel coordinates are continuous:
+pixel (col, row) has its centre at (col + 0.5, row + 0.5).
 
 `refine_point_light` goes beyond the seed: it re-renders the rig (scenes.light_rig) at the
 current estimate and moves the light until the highlights detected in the renders coincide with
 those detected in the captured images (Gauss-Newton, Jacobian by central differences of
 renders). Detector and pixel-quantisation biases are the same in both, so they cancel.
 """
+
 from __future__ import annotations
 
 import math
@@ -27,40 +26,23 @@ import numpy as np
 from scipy import ndimage
 
 from drlab.framework.errors import DrlabInputError
+from drlab.framework.render.cameras import Camera
 
 
 # ----------------------------------------------------------------------------------------------
 # camera model
-def _cam(cam: dict):
-    try:
-        m = np.asarray(cam["to_world"], dtype=np.float64).reshape(4, 4)
-        fov = float(cam["fov_deg"])
-        w, h = int(cam["width"]), int(cam["height"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DrlabInputError(f"camera dict needs to_world (4x4), fov_deg, width, height: {exc}") from None
-    return m, math.tan(math.radians(fov) / 2.0), w, h
-
-
-def pixel_rays(cam: dict, cols, rows):
-    """World-space origins and unit directions of rays through continuous pixel coords."""
-    m, t, w, h = _cam(cam)
+def pixel_rays(cam: Camera, cols, rows):
+    """World-space origins and unit directions (..., 3) of rays through continuous pixel coords."""
     cols, rows = np.asarray(cols, np.float64), np.asarray(rows, np.float64)
-    x = (1.0 - 2.0 * cols / w) * t
-    y = (1.0 - 2.0 * rows / h) * t * h / w
-    d = np.stack([x, y, np.ones_like(x)], -1) @ m[:3, :3].T
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    o = np.broadcast_to(m[:3, 3], d.shape)
+    d = cam.ray_directions(cols.reshape(-1), rows.reshape(-1)).reshape(*cols.shape, 3)
+    o = np.broadcast_to(cam.origin, d.shape)
     return o, d
 
 
-def project(cam: dict, pts) -> np.ndarray:
+def project(cam: Camera, pts) -> np.ndarray:
     """World points (..., 3) -> continuous pixel coords (..., 2) as (col, row)."""
-    m, t, w, h = _cam(cam)
     p = np.asarray(pts, np.float64)
-    pc = (p - m[:3, 3]) @ m[:3, :3]  # inverse rotation (orthonormal)
-    col = (1.0 - pc[..., 0] / (pc[..., 2] * t)) * w / 2.0
-    row = (1.0 - pc[..., 1] / (pc[..., 2] * t) * w / h) * h / 2.0
-    return np.stack([col, row], -1)
+    return cam.project(p.reshape(-1, 3)).reshape(*p.shape[:-1], 2)
 
 
 def ray_sphere(o, d, c, r):
@@ -72,9 +54,9 @@ def ray_sphere(o, d, c, r):
     return np.where(disc > 0, t, np.nan)
 
 
-def sphere_mask(cam: dict, sphere: dict, shrink_px: float = 1.0) -> np.ndarray:
+def sphere_mask(cam: Camera, sphere: dict, shrink_px: float = 1.0) -> np.ndarray:
     """Boolean (H, W): pixel centres whose ray hits the sphere, shrunk by `shrink_px`."""
-    _, _, w, h = _cam(cam)
+    w, h = cam.width, cam.height
     rows, cols = np.mgrid[0:h, 0:w] + 0.5
     o, d = pixel_rays(cam, cols, rows)
     hit = np.isfinite(ray_sphere(o, d, sphere["center"], float(sphere["radius"])))
@@ -84,8 +66,9 @@ def sphere_mask(cam: dict, sphere: dict, shrink_px: float = 1.0) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-def detect_highlight(image, cam: dict, sphere: dict, rel_threshold: float = 0.25,
-                     contrast: float = 4.0) -> Optional[np.ndarray]:
+def detect_highlight(
+    image, cam: Camera, sphere: dict, rel_threshold: float = 0.25, contrast: float = 4.0
+) -> Optional[np.ndarray]:
     """Sub-pixel centroid (col, row) of the light's reflection on `sphere`, or None.
 
     The brightest pixel inside the sphere's projected disk seeds a connected blob of pixels
@@ -107,12 +90,12 @@ def detect_highlight(image, cam: dict, sphere: dict, rel_threshold: float = 0.25
     lab, _ = ndimage.label((lum > thr) & mask)
     blob = lab == lab[idx]
     wgt = np.where(blob, lum - thr, 0.0)
-    rows, cols = np.mgrid[0:lum.shape[0], 0:lum.shape[1]] + 0.5
+    rows, cols = np.mgrid[0 : lum.shape[0], 0 : lum.shape[1]] + 0.5
     s = wgt.sum()
     return np.array([(wgt * cols).sum() / s, (wgt * rows).sum() / s])
 
 
-def reflected_ray(cam: dict, sphere: dict, pix) -> tuple[np.ndarray, np.ndarray]:
+def reflected_ray(cam: Camera, sphere: dict, pix) -> tuple[np.ndarray, np.ndarray]:
     """Back-project pixel `pix` onto the sphere: (O, L) with L = 2 (N.V) N - V."""
     o, d = pixel_rays(cam, pix[0], pix[1])
     t = ray_sphere(o, d, sphere["center"], float(sphere["radius"]))
@@ -145,7 +128,7 @@ def _check_inputs(images, cameras, spheres):
     if len(spheres) < 1 or len(cameras) * len(spheres) < 2:
         raise DrlabInputError("need at least two (camera, sphere) reflections")
     for k, (img, cam) in enumerate(zip(images, cameras)):
-        _, _, w, h = _cam(cam)
+        w, h = cam.width, cam.height
         a = np.asarray(img)
         if a.ndim not in (2, 3) or a.shape[:2] != (h, w):
             raise DrlabInputError(f"camera {k}: image shape {a.shape} does not match {h}x{w}")
@@ -181,8 +164,9 @@ def estimate_point_light(images, cameras, spheres) -> np.ndarray:
     return triangulate(detect_all(images, cameras, spheres), cameras, spheres)
 
 
-def refine_point_light(images, rig, p0, iters: int = 4, step: float = 0.03, spp: int = None,
-                       seed: int = 1) -> tuple[np.ndarray, list]:
+def refine_point_light(
+    images, rig, p0, iters: int = 4, step: float = 0.03, spp: int = None, seed: int = 1
+) -> tuple[np.ndarray, list]:
     """Analysis-by-synthesis refinement: render `rig` (scenes.light_rig.LightRig with the same
     cameras and spheres) at the estimate, detect its highlights the same way and solve
     min_P sum |c_render(P) - c_image|^2 by Gauss-Newton. The Jacobian comes from forward
@@ -208,7 +192,7 @@ def refine_point_light(images, rig, p0, iters: int = 4, step: float = 0.03, spp:
     best = (np.inf, p.copy())
     for it in range(iters + 1):
         r = c0 - obs
-        rms = float(np.sqrt(np.mean(r ** 2)))
+        rms = float(np.sqrt(np.mean(r**2)))
         hist.append(rms)
         if rms < best[0]:
             best = (rms, p.copy())

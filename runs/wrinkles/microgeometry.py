@@ -35,19 +35,30 @@ once. The height is `-depth` (dents), in "depth units" (a scene scales it to wor
 
 Everything is vectorised numpy; deterministic per `seed`; not differentiable.
 """
+
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from drlab.framework.errors import DrlabInputError
 
-PARAM_NAMES = ("pore_distance", "orient_u", "orient_v", "noise_strength", "noise_frequency",
-               "pore_width", "wrinkle_width", "pore_blend", "pore_skew", "continuation",
-               "distance_exponent")
+PARAM_NAMES = (
+    "pore_distance",
+    "orient_u",
+    "orient_v",
+    "noise_strength",
+    "noise_frequency",
+    "pore_width",
+    "wrinkle_width",
+    "pore_blend",
+    "pore_skew",
+    "continuation",
+    "distance_exponent",
+)
 RANGES = {
     "pore_distance": (0.03, 0.2),
     "orient_u": (-1.0, 1.0),
@@ -71,6 +82,7 @@ DECAY = 0.75
 @dataclass
 class SimParams:
     """The 11 fitted simulation parameters (see module docstring for units and ranges)."""
+
     pore_distance: float = 0.08
     orient_u: float = 0.5
     orient_v: float = 0.0
@@ -100,18 +112,23 @@ class SimParams:
             try:
                 val = float(val)
             except (TypeError, ValueError):
-                raise DrlabInputError(f"simulation parameter {name}={val!r} is not a number") from None
+                raise DrlabInputError(
+                    f"simulation parameter {name}={val!r} is not a number"
+                ) from None
             if not math.isfinite(val):
                 raise DrlabInputError(f"simulation parameter {name}={val} is not finite")
             lo, hi = RANGES[name]
             if not (lo - 1e-9 <= val <= hi + 1e-9):
-                raise DrlabInputError(f"simulation parameter {name}={val:g} outside [{lo:g}, {hi:g}]")
+                raise DrlabInputError(
+                    f"simulation parameter {name}={val:g} outside [{lo:g}, {hi:g}]"
+                )
             setattr(self, name, val)
         r = math.hypot(self.orient_u, self.orient_v)
         if r > 1.0 + 1e-6:
             raise DrlabInputError(
                 f"orientation (orient_u, orient_v)=({self.orient_u:g}, {self.orient_v:g}) has "
-                f"norm {r:.4g} > 1 (need u^2 + v^2 <= 1)")
+                f"norm {r:.4g} > 1 (need u^2 + v^2 <= 1)"
+            )
         return self
 
     # ----- vector forms -----
@@ -156,7 +173,8 @@ def random_params(rng: np.random.Generator) -> SimParams:
     for n in PARAM_NAMES:
         lo, hi = RANGES[n]
         vals[n] = float(rng.uniform(lo, hi))
-    r = math.sqrt(rng.uniform()) ; a = rng.uniform(-math.pi, math.pi)
+    r = math.sqrt(rng.uniform())
+    a = rng.uniform(-math.pi, math.pi)
     vals["orient_u"], vals["orient_v"] = r * math.cos(a), r * math.sin(a)
     return SimParams(**vals).validate()
 
@@ -185,7 +203,7 @@ def _splat(pos: np.ndarray, w: np.ndarray, size: int) -> np.ndarray:
 
 def _freqs(size: int):
     k = np.fft.fftfreq(size) * size  # cycles per patch
-    return k[None, :], k[:, None]     # kx (cols), ky (rows)
+    return k[None, :], k[:, None]  # kx (cols), ky (rows)
 
 
 def _gauss_filter(img: np.ndarray, sx: float, sy: float = None, angle: float = 0.0) -> np.ndarray:
@@ -198,15 +216,17 @@ def _gauss_filter(img: np.ndarray, sx: float, sy: float = None, angle: float = 0
     c, s = math.cos(angle), math.sin(angle)
     ka = kx * c - ky * s
     kb = kx * s + ky * c
-    tf = np.exp(-2.0 * math.pi ** 2 * ((sx * ka) ** 2 + (sy * kb) ** 2))
+    tf = np.exp(-2.0 * math.pi**2 * ((sx * ka) ** 2 + (sy * kb) ** 2))
     return np.real(np.fft.ifft2(np.fft.fft2(img) * tf))
 
 
-def _bandpass_noise(rng: np.random.Generator, size: int, freq: float, base: int = 256) -> np.ndarray:
+def _bandpass_noise(
+    rng: np.random.Generator, size: int, freq: float, base: int = 256
+) -> np.ndarray:
     """Unit-variance band-pass noise around `freq` cycles/patch, drawn on a fixed `base` grid
     and Fourier-resampled, so the same seed gives the same field at any resolution."""
     kx, ky = _freqs(base)
-    kr = np.sqrt(kx ** 2 + ky ** 2)
+    kr = np.sqrt(kx**2 + ky**2)
     bw = max(freq * 0.5, 1.0)
     tf = np.exp(-0.5 * ((kr - freq) / bw) ** 2)
     tf[0, 0] = 0.0
@@ -216,10 +236,10 @@ def _bandpass_noise(rng: np.random.Generator, size: int, freq: float, base: int 
         out = np.zeros((size, size), dtype=complex)
         m = min(size, base)
         so, bo = (size - m) // 2, (base - m) // 2
-        out[so:so + m, so:so + m] = sh[bo:bo + m, bo:bo + m]
+        out[so : so + m, so : so + m] = sh[bo : bo + m, bo : bo + m]
         spec = np.fft.ifftshift(out) * (size / base) ** 2
     n = np.real(np.fft.ifft2(spec))
-    sd = np.sqrt(np.sum(tf ** 2)) / base  # analytic std of the base field
+    sd = np.sqrt(np.sum(tf**2)) / base  # analytic std of the base field
     return n / sd if sd > 0 else n
 
 
@@ -274,7 +294,7 @@ def _trails(rng, edges, direc, length, inc, isg, p: SimParams, d: float) -> np.n
         prev = np.zeros((n, 2))
         prev_e = -np.ones(n, dtype=np.int64)
         for t in range(STEPS):
-            e = inc_safe[cur]                       # (n, kmax)
+            e = inc_safe[cur]  # (n, kmax)
             sd = step_dir[cur]
             cosang = np.einsum("nkc,nc->nk", sd, prev)
             if t == 0:
@@ -317,7 +337,9 @@ def _level(rng: np.random.Generator, p: SimParams, d: float, size: int) -> np.nd
     starts = pores[edges[:, 0]]
     pts = starts[:, None, :] + t[None, :, None] * (direc * length[:, None])[:, None, :]
     dens = (w * length / m)[:, None] * np.ones((1, m))
-    lines = _splat(np.mod(pts.reshape(-1, 2), 1.0), dens.reshape(-1), size) * size * size  # mass per area
+    lines = (
+        _splat(np.mod(pts.reshape(-1, 2), 1.0), dens.reshape(-1), size) * size * size
+    )  # mass per area
     sw = p.wrinkle_width * d
     wr = _gauss_filter(lines, sw) * math.sqrt(2 * math.pi) * sw
     # pores: anisotropic Gaussians, area-preserving elongation along the orientation
@@ -349,8 +371,10 @@ def simulate(params: SimParams, size: int = 256, seed: int = 0, levels: int = 2)
     depth = np.zeros((size, size))
     d = params.pore_distance
     for lv in range(levels):
-        depth += (0.5 ** lv) * _level(rngs[lv], params, d * 0.5 ** lv, size)
+        depth += (0.5**lv) * _level(rngs[lv], params, d * 0.5**lv, size)
     h = -depth
     if params.noise_strength > 0:
-        h = h + 0.25 * params.noise_strength * _bandpass_noise(rngs[-1], size, params.noise_frequency)
+        h = h + 0.25 * params.noise_strength * _bandpass_noise(
+            rngs[-1], size, params.noise_frequency
+        )
     return h.astype(np.float32)

@@ -12,8 +12,8 @@ directions and fall-off are used (near light), all vectorised in torch.
 `integrate_normals` turns normals into a height map: Frankot-Chellappa (FFT, periodic) or a
 Poisson solve with Neumann boundaries (scipy sparse, non-periodic patches).
 """
-from __future__ import annotations
 
+from __future__ import annotations
 
 import numpy as np
 import torch
@@ -21,8 +21,9 @@ import torch
 from drlab.framework.errors import DrlabInputError
 
 
-def photometric_stereo(images, light_positions, points, intensities=None,
-                       shadow_threshold: float = 0.05):
+def photometric_stereo(
+    images, light_positions, points, intensities=None, shadow_threshold: float = 0.05
+):
     """Normals and albedo from >= 3 images.
 
     Args:
@@ -39,7 +40,9 @@ def photometric_stereo(images, light_positions, points, intensities=None,
     if I.ndim == 4:
         I = I.mean(-1)
     if I.ndim != 3:
-        raise DrlabInputError(f"photometric stereo: images must be (K, H, W[, C]), got {tuple(I.shape)}")
+        raise DrlabInputError(
+            f"photometric stereo: images must be (K, H, W[, C]), got {tuple(I.shape)}"
+        )
     K, H, W = I.shape
     if K < 3:
         raise DrlabInputError(f"photometric stereo needs >= 3 images, got {K}")
@@ -49,21 +52,24 @@ def photometric_stereo(images, light_positions, points, intensities=None,
     X = torch.as_tensor(np.asarray(points, dtype=np.float64))
     if X.shape != (H, W, 3):
         raise DrlabInputError(f"points must be ({H}, {W}, 3), got {tuple(X.shape)}")
-    E = torch.ones(K, dtype=torch.float64) if intensities is None else \
-        torch.as_tensor(np.asarray(intensities, dtype=np.float64)).reshape(K)
-    d = P[:, None, None, :] - X[None]                 # (K, H, W, 3)
+    E = (
+        torch.ones(K, dtype=torch.float64)
+        if intensities is None
+        else torch.as_tensor(np.asarray(intensities, dtype=np.float64)).reshape(K)
+    )
+    d = P[:, None, None, :] - X[None]  # (K, H, W, 3)
     r2 = (d * d).sum(-1)
     L = d / r2.sqrt()[..., None]
-    y = I * r2 / E[:, None, None]                     # (K, H, W)
+    y = I * r2 / E[:, None, None]  # (K, H, W)
     peak = I.max(0).values
     w = (I > shadow_threshold * peak[None]).double()
     nvalid = w.sum(0)
     valid = nvalid >= 3
     w = torch.where(valid[None], w, torch.ones_like(w))
-    Lf = L.permute(1, 2, 0, 3).reshape(-1, K, 3)      # (HW, K, 3)
+    Lf = L.permute(1, 2, 0, 3).reshape(-1, K, 3)  # (HW, K, 3)
     yf = y.permute(1, 2, 0).reshape(-1, K, 1)
     wf = w.permute(1, 2, 0).reshape(-1, K, 1)
-    A = (Lf * wf).transpose(1, 2) @ Lf                # (HW, 3, 3)
+    A = (Lf * wf).transpose(1, 2) @ Lf  # (HW, 3, 3)
     rhs = (Lf * wf).transpose(1, 2) @ yf
     A = A + 1e-12 * torch.eye(3, dtype=A.dtype)
     b = torch.linalg.solve(A, rhs)[..., 0].reshape(H, W, 3)
@@ -77,7 +83,9 @@ def angular_error_deg(n_est, n_ref, mask=None) -> np.ndarray:
     """Per-pixel angle (degrees) between unit normal maps (H, W, 3); masked pixels -> nan."""
     a = np.asarray(n_est, np.float64)
     b = np.asarray(n_ref, np.float64)
-    c = np.clip(np.sum(a * b, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1) + 1e-20), -1, 1)
+    c = np.clip(
+        np.sum(a * b, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1) + 1e-20), -1, 1
+    )
     err = np.degrees(np.arccos(c))
     if mask is not None:
         err = np.where(mask, err, np.nan)
@@ -89,8 +97,8 @@ def normals_to_gradients(normals, pixel_size: float = 1.0):
     `pixel_size` is the pixel's world size (image convention: rows go towards -y)."""
     n = np.asarray(normals, np.float64)
     nz = np.clip(n[..., 2], 1e-3, None)
-    p = -n[..., 0] / nz * pixel_size          # dz/dx per column
-    q = n[..., 1] / nz * pixel_size           # dz/drow = -dz/dy
+    p = -n[..., 0] / nz * pixel_size  # dz/dx per column
+    q = n[..., 1] / nz * pixel_size  # dz/drow = -dz/dy
     return p, q
 
 
@@ -113,11 +121,11 @@ def poisson_integrate(p, q) -> np.ndarray:
     """Least-squares z from forward differences (non-periodic, Neumann), zero mean."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as spl
+
     H, W = p.shape
     idx = np.arange(H * W).reshape(H, W)
     # forward differences: z[r, c+1] - z[r, c] = (p[r,c] + p[r,c+1]) / 2, same for rows
     rows, cols, vals, rhs = [], [], [], []
-    e = 0
     a, b = idx[:, :-1].ravel(), idx[:, 1:].ravel()
     gx = 0.5 * (p[:, :-1] + p[:, 1:]).ravel()
     n1 = len(a)
@@ -137,8 +145,10 @@ def poisson_integrate(p, q) -> np.ndarray:
     cols.append(np.array([0]))
     vals.append(np.array([1.0]))
     rhs.append(np.zeros(1))
-    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(n1 + n2 + 1, H * W))
+    A = sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(n1 + n2 + 1, H * W),
+    )
     bvec = np.concatenate(rhs)
     z = spl.spsolve((A.T @ A).tocsc(), A.T @ bvec)
     return (z - z.mean()).reshape(H, W)

@@ -10,6 +10,7 @@ it can be placed anywhere) and the overlapping tiles are blended with raised-cos
 that form a partition of unity. The orientation is interpolated in the doubled-angle
 representation (u, v) -> r (cos 2a, sin 2a), because a and a + pi describe the same wrinkles.
 """
+
 from __future__ import annotations
 
 import json
@@ -52,10 +53,13 @@ def preview_image(params: SimParams, size: int = 128, seed: int = 0) -> np.ndarr
 def save_preset(path, params, meta: Optional[dict] = None, preview_size: int = 128) -> Path:
     """Write `path/preset.json` and `path/preview.png`; returns the directory."""
     from PIL import Image
+
     p = _as_params(params)
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    (path / "preset.json").write_text(json.dumps({"params": p.as_dict(), "meta": meta or {}}, indent=2))
+    (path / "preset.json").write_text(
+        json.dumps({"params": p.as_dict(), "meta": meta or {}}, indent=2)
+    )
     Image.fromarray(preview_image(p, preview_size)).save(path / "preview.png")
     return path
 
@@ -106,14 +110,20 @@ def interpolate_params(anchors: Sequence, uv, radius: float = 0.15) -> list:
     Z = np.stack([_encode(_as_params(a[1])) for a in anchors])
     q = np.atleast_2d(np.asarray(uv, np.float64))
     d2 = ((q[:, None, :] - A[None]) ** 2).sum(-1)
-    logw = -d2 / (2 * radius ** 2)
+    logw = -d2 / (2 * radius**2)
     w = np.exp(logw - logw.max(1, keepdims=True))
     w /= w.sum(1, keepdims=True)
     return [_decode(z) for z in w @ Z]
 
 
-def face_displacement(anchors: Sequence, size: int = 512, tile: int = 128, radius: float = 0.15,
-                      seed: int = 0, levels: int = 2) -> np.ndarray:
+def face_displacement(
+    anchors: Sequence,
+    size: int = 512,
+    tile: int = 128,
+    radius: float = 0.15,
+    seed: int = 0,
+    levels: int = 2,
+) -> np.ndarray:
     """Face-wide displacement map (size, size) float32 over the UV square (row 0 = v = 1)."""
     if size % (tile // 2):
         raise DrlabInputError(f"face map size {size} must be a multiple of tile/2 = {tile // 2}")
@@ -121,7 +131,7 @@ def face_displacement(anchors: Sequence, size: int = 512, tile: int = 128, radiu
     n = size // stride
     out = np.zeros((size, size))
     wsum = np.zeros((size, size))
-    win1 = np.sin(np.pi * (np.arange(tile) + 0.5) / tile) ** 2   # sums to 1 at 50% overlap
+    win1 = np.sin(np.pi * (np.arange(tile) + 0.5) / tile) ** 2  # sums to 1 at 50% overlap
     win = np.outer(win1, win1)
     centres = []
     for i in range(n):

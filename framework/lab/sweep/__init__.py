@@ -28,7 +28,8 @@ their own rows (running -> done/failed); the parent reconciles from the results.
 same command resumes: ``done`` trials are skipped, the others (killed, failed, pending) run
 again and continue from their last checkpoint.
 
-Engines: ``local`` (default) is a process pool (spawned worker processes that die with the sweep); ``ray`` submits Ray tasks to the cluster at ``--address`` (it must see DIR on a
+Engines: ``local`` (default) is a process pool (spawned worker processes that die with the
+sweep); ``ray`` submits Ray tasks to the cluster at ``--address`` (it must see DIR on a
 shared filesystem and have drlab importable) or to a local Ray started on 127.0.0.1.
 """
 
@@ -36,4 +37,13 @@ from drlab.framework.lab.sweep.index import Index
 from drlab.framework.lab.sweep.run import best_trial, cli_sweep, run_sweep
 from drlab.framework.lab.sweep.spec import SweepError, expand, load_spec, trial_id
 
-__all__ = ["Index", "SweepError", "best_trial", "cli_sweep", "expand", "load_spec", "run_sweep", "trial_id"]
+__all__ = [
+    "Index",
+    "SweepError",
+    "best_trial",
+    "cli_sweep",
+    "expand",
+    "load_spec",
+    "run_sweep",
+    "trial_id",
+]

@@ -1,5 +1,6 @@
 """Where trials run: `LocalEngine` (a pool of spawned worker processes that die with the sweep)
 or `RayEngine` (Ray tasks on a cluster, or a local Ray on 127.0.0.1). Each runs `run_trial`."""
+
 from __future__ import annotations
 
 import contextlib
@@ -21,32 +22,59 @@ def worker_init() -> None:
     try:
         import ctypes
         import signal
+
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except Exception:
         pass
 
 
-def run_trial(index_path: str, tid: str, experiment: str, overrides: List[Any], run_dir: str,
-              log_path: str, plugins: Sequence[str] = (), metric: Optional[str] = None,
-              tensorboard: bool = True) -> Dict[str, Any]:
+def run_trial(
+    index_path: str,
+    tid: str,
+    experiment: str,
+    overrides: List[Any],
+    run_dir: str,
+    log_path: str,
+    plugins: Sequence[str] = (),
+    metric: Optional[str] = None,
+    tensorboard: bool = True,
+) -> Dict[str, Any]:
     """Run one trial (in a worker process): `drlab run` logic with output to `log_path`."""
     from drlab.framework.lab import runner
+
     idx = Index(Path(index_path))
     idx.mark_running(tid, os.getpid())
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     rd = Path(run_dir)
     if rd.exists() and not is_run_dir(rd):  # killed before its run.json was written
         shutil.rmtree(rd, ignore_errors=True)
-    with open(log_path, "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+    with (
+        open(log_path, "a") as log,
+        contextlib.redirect_stdout(log),
+        contextlib.redirect_stderr(log),
+    ):
         print(f"=== trial {tid} pid {os.getpid()} {time.strftime('%Y-%m-%d %H:%M:%S')}", flush=True)
         try:
-            p = runner.prepare(experiment, [tuple(o) for o in overrides], rd, None, plugins=plugins,
-                               tensorboard=tensorboard, argv=[experiment], auto_resume=True)
+            p = runner.prepare(
+                experiment,
+                [tuple(o) for o in overrides],
+                rd,
+                None,
+                plugins=plugins,
+                tensorboard=tensorboard,
+                argv=[experiment],
+                auto_resume=True,
+            )
             res = runner.execute(p, progress=False)
         except DrlabInputError as exc:
-            res = {"status": STATUS_FAILED, "rc": 2, "summary": None,
-                   "error": f"{type(exc).__name__}: {exc}", "run_dir": run_dir}
+            res = {
+                "status": STATUS_FAILED,
+                "rc": 2,
+                "summary": None,
+                "error": f"{type(exc).__name__}: {exc}",
+                "run_dir": run_dir,
+            }
         print(f"=== trial {tid}: {res['status']} {res.get('error') or ''}", flush=True)
     idx.mark_result(tid, res, metric)
     res["id"] = tid
@@ -57,10 +85,12 @@ def run_trial(index_path: str, tid: str, experiment: str, overrides: List[Any], 
 class LocalEngine:
     def __init__(self, workers: int):
         import multiprocessing as mp
+
         # spawned (not forked: torch/OpenMP state) and reused across trials, so torch is
         # imported once per worker; every trial seeds itself
-        self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                      initializer=worker_init)
+        self.ex = ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=worker_init
+        )
 
     def run(self, jobs: List[Dict[str, Any]]):
         futs = {self.ex.submit(run_trial, **j): j for j in jobs}
@@ -69,8 +99,14 @@ class LocalEngine:
             try:
                 yield f.result()
             except Exception as exc:  # the worker process died (killed, segfault...)
-                yield {"id": j["tid"], "status": STATUS_FAILED, "rc": 1, "summary": None,
-                       "error": f"worker died: {type(exc).__name__}: {exc}", "run_dir": j["run_dir"]}
+                yield {
+                    "id": j["tid"],
+                    "status": STATUS_FAILED,
+                    "rc": 1,
+                    "summary": None,
+                    "error": f"worker died: {type(exc).__name__}: {exc}",
+                    "run_dir": j["run_dir"],
+                }
 
     def close(self) -> None:
         self.ex.shutdown(wait=True, cancel_futures=True)
@@ -82,18 +118,27 @@ class RayEngine:
         try:
             import ray
         except ImportError:
-            raise SweepError("--engine ray needs Ray: pip install 'ray[default]'") from None
+            raise SweepError("--engine ray needs Ray: pip install 'drlab[ray]'") from None
         self.ray = ray
-        env = {"env_vars": {"RAY_USAGE_STATS_ENABLED": "0",
-                            "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}}
+        env = {
+            "env_vars": {
+                "RAY_USAGE_STATS_ENABLED": "0",
+                "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
+            }
+        }
         self.started = not ray.is_initialized()
         if self.started:
             if address:
                 ray.init(address=address, runtime_env=env, log_to_driver=False)
             else:
-                ray.init(include_dashboard=False, num_cpus=max(1, workers), runtime_env=env,
-                         _node_ip_address="127.0.0.1", log_to_driver=False,
-                         configure_logging=False)
+                ray.init(
+                    include_dashboard=False,
+                    num_cpus=max(1, workers),
+                    runtime_env=env,
+                    _node_ip_address="127.0.0.1",
+                    log_to_driver=False,
+                    configure_logging=False,
+                )
         self.workers = workers
         self.remote = ray.remote(num_cpus=1, max_retries=0)(run_trial)
 
@@ -111,9 +156,14 @@ class RayEngine:
                 try:
                     yield ray.get(ref)
                 except Exception as exc:
-                    yield {"id": j["tid"], "status": STATUS_FAILED, "rc": 1, "summary": None,
-                           "error": f"ray task failed: {type(exc).__name__}: {str(exc)[:300]}",
-                           "run_dir": j["run_dir"]}
+                    yield {
+                        "id": j["tid"],
+                        "status": STATUS_FAILED,
+                        "rc": 1,
+                        "summary": None,
+                        "error": f"ray task failed: {type(exc).__name__}: {str(exc)[:300]}",
+                        "run_dir": j["run_dir"],
+                    }
 
     def close(self) -> None:
         if self.started:

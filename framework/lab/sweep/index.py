@@ -1,10 +1,11 @@
 """The sweep index ``DIR/index.sqlite``: one row per trial (WAL journal, busy timeouts, one short
 IMMEDIATE transaction per update, so workers and the parent can write concurrently)."""
+
 from __future__ import annotations
 
 import contextlib
-import math
 import json
+import math
 import sqlite3
 import time
 from pathlib import Path
@@ -32,7 +33,6 @@ CREATE TABLE IF NOT EXISTS trials(
 );
 CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value TEXT);
 """
-
 
 
 class Index:
@@ -79,23 +79,38 @@ class Index:
 
     def set_meta(self, key: str, value: Any) -> None:
         with self._tx() as c:
-            c.execute("INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)", (key, json.dumps(value)))
+            c.execute(
+                "INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)", (key, json.dumps(value))
+            )
 
     def meta(self) -> Dict[str, Any]:
         with self._tx(write=False) as c:
-            return {r["key"]: json.loads(r["value"]) for r in c.execute("SELECT key, value FROM meta")}
+            return {
+                r["key"]: json.loads(r["value"]) for r in c.execute("SELECT key, value FROM meta")
+            }
 
     def add(self, trial: Dict[str, Any]) -> None:
         with self._tx() as c:
-            c.execute("INSERT OR IGNORE INTO trials(id, idx, status, params, config, run_dir, updated)"
-                      " VALUES (?, ?, 'pending', ?, ?, ?, ?)",
-                      (trial["id"], trial["idx"], json.dumps(trial["params"]),
-                       json.dumps(trial["config"]), trial["run_dir"], time.time()))
+            c.execute(
+                "INSERT OR IGNORE INTO trials(id, idx, status, params, config, run_dir, updated)"
+                " VALUES (?, ?, 'pending', ?, ?, ?, ?)",
+                (
+                    trial["id"],
+                    trial["idx"],
+                    json.dumps(trial["params"]),
+                    json.dumps(trial["config"]),
+                    trial["run_dir"],
+                    time.time(),
+                ),
+            )
 
     def mark_running(self, tid: str, pid: int) -> None:
         with self._tx() as c:
-            c.execute("UPDATE trials SET status='running', pid=?, attempts=attempts+1, started=?,"
-                      " error=NULL, updated=? WHERE id=?", (pid, time.time(), time.time(), tid))
+            c.execute(
+                "UPDATE trials SET status='running', pid=?, attempts=attempts+1, started=?,"
+                " error=NULL, updated=? WHERE id=?",
+                (pid, time.time(), time.time(), tid),
+            )
 
     def mark_result(self, tid: str, res: Dict[str, Any], metric_name: Optional[str]) -> None:
         now = time.time()
@@ -112,14 +127,18 @@ class Index:
                         m = None
                 except (TypeError, ValueError):
                     m = None
-                c.execute("UPDATE trials SET status='done', metrics=?, metric=?, error=NULL,"
-                          " finished=?, updated=? WHERE id=?",
-                          (json.dumps(summary), m, now, now, tid))
+                c.execute(
+                    "UPDATE trials SET status='done', metrics=?, metric=?, error=NULL,"
+                    " finished=?, updated=? WHERE id=?",
+                    (json.dumps(summary), m, now, now, tid),
+                )
             else:
                 if row is not None and row["status"] == "done":
                     return
-                c.execute("UPDATE trials SET status='failed', error=?, finished=?, updated=?"
-                          " WHERE id=?", (str(res.get("error")), now, now, tid))
+                c.execute(
+                    "UPDATE trials SET status='failed', error=?, finished=?, updated=? WHERE id=?",
+                    (str(res.get("error")), now, now, tid),
+                )
 
     def trials(self) -> List[Dict[str, Any]]:
         with self._tx(write=False) as c:

@@ -1,4 +1,5 @@
 """Running (and resuming) a sweep, and the ``drlab sweep`` command."""
+
 from __future__ import annotations
 
 import argparse
@@ -17,11 +18,20 @@ from drlab.framework.lab import registry
 from drlab.framework.lab.rundir import RunDirError, RunLock
 from drlab.framework.lab.sweep.engines import LocalEngine, RayEngine
 from drlab.framework.lab.sweep.index import Index
-from drlab.framework.lab.sweep.spec import (SweepError, expand, load_spec, optuna_distribution,
-                                            overrides_list, sample_space, trial_id)
+from drlab.framework.lab.sweep.spec import (
+    SweepError,
+    expand,
+    load_spec,
+    optuna_distribution,
+    overrides_list,
+    sample_space,
+    trial_id,
+)
 
-USAGE = ("usage: drlab sweep SPEC.yaml --out DIR [--workers N] [--engine local|ray] "
-         "[--address ADDR] [--plugin MODULE_OR_FILE]")
+USAGE = (
+    "usage: drlab sweep SPEC.yaml --out DIR [--workers N] [--engine local|ray] "
+    "[--address ADDR] [--plugin MODULE_OR_FILE]"
+)
 
 
 def positive_int(text: str) -> int:
@@ -36,6 +46,7 @@ def positive_int(text: str) -> int:
 
 def _parse(argv: Sequence[str]) -> Dict[str, Any]:
     from drlab.framework.cli.args import ArgumentParser
+
     p = ArgumentParser(prog="drlab sweep", error_class=SweepError, add_help=False)
     p.add_argument("-h", "--help", action="store_true")
     p.add_argument("spec", nargs="?")
@@ -65,9 +76,16 @@ def best_trial(trials: List[Dict[str, Any]], mode: str = "min") -> Optional[Dict
     return (min if mode == "min" else max)(done, key=lambda t: t["metric"])
 
 
-def run_sweep(spec_path: Path, out: Path, workers: Optional[int] = None, engine: str = "local",
-              address: Optional[str] = None, plugins: Sequence[str] = (),
-              tensorboard: bool = True, log=print) -> int:
+def run_sweep(
+    spec_path: Path,
+    out: Path,
+    workers: Optional[int] = None,
+    engine: str = "local",
+    address: Optional[str] = None,
+    plugins: Sequence[str] = (),
+    tensorboard: bool = True,
+    log=print,
+) -> int:
     """Validate (nothing written on bad input), then run/resume the sweep; returns exit code."""
     spec = load_spec(spec_path)
     registry.load_plugins(plugins)
@@ -87,10 +105,18 @@ def run_sweep(spec_path: Path, out: Path, workers: Optional[int] = None, engine:
         try:
             _, cfg_dict = cfgmod.load_experiment_config(exp, ovr)
         except ConfigError as e:
-            raise SweepError(f"sweep spec {spec_path}: trial {_fmt_params(params) or '(base)'}: {e}") from None
+            raise SweepError(
+                f"sweep spec {spec_path}: trial {_fmt_params(params) or '(base)'}: {e}"
+            ) from None
         tid = trial_id({"experiment": exp.name, "config": cfg_dict}, tag)
-        return {"id": tid, "idx": i, "params": params, "config": cfg_dict, "overrides": ovr,
-                "run_dir": str(out / "trials" / tid)}
+        return {
+            "id": tid,
+            "idx": i,
+            "params": params,
+            "config": cfg_dict,
+            "overrides": ovr,
+            "run_dir": str(out / "trials" / tid),
+        }
 
     use_optuna = spec.get("optuna") is not None
     trials = [] if use_optuna else [make_trial(i, p) for i, p in enumerate(expand(spec))]
@@ -101,7 +127,7 @@ def run_sweep(spec_path: Path, out: Path, workers: Optional[int] = None, engine:
         try:
             import optuna  # noqa: F401
         except ImportError:
-            raise SweepError("optuna search needs optuna: pip install optuna") from None
+            raise SweepError("optuna search needs optuna: pip install 'drlab[optuna]'") from None
         for k, v in opt["space"].items():  # each distribution is valid
             optuna_distribution(k, v)
         make_trial(0, sample_space(opt["space"], _random.Random(0), "optuna.space"))  # keys/types
@@ -127,10 +153,17 @@ def run_sweep(spec_path: Path, out: Path, workers: Optional[int] = None, engine:
         t0 = time.time()
 
         def job(t: Dict[str, Any]) -> Dict[str, Any]:
-            return {"index_path": str(index.path), "tid": t["id"], "experiment": exp.name,
-                    "overrides": [list(o) for o in t["overrides"]], "run_dir": t["run_dir"],
-                    "log_path": str(out / "logs" / f"{t['id']}.log"), "plugins": list(plugins),
-                    "metric": metric_name, "tensorboard": tensorboard}
+            return {
+                "index_path": str(index.path),
+                "tid": t["id"],
+                "experiment": exp.name,
+                "overrides": [list(o) for o in t["overrides"]],
+                "run_dir": t["run_dir"],
+                "log_path": str(out / "logs" / f"{t['id']}.log"),
+                "plugins": list(plugins),
+                "metric": metric_name,
+                "tensorboard": tensorboard,
+            }
 
         def run_batch(batch: List[Dict[str, Any]]) -> Dict[str, Dict[str, Any]]:
             results = {}
@@ -139,31 +172,44 @@ def run_sweep(spec_path: Path, out: Path, workers: Optional[int] = None, engine:
                 results[res["id"]] = res
                 row = next(r for r in index.trials() if r["id"] == res["id"])
                 mv = f" {metric_name}={row['metric']:.5g}" if row.get("metric") is not None else ""
-                log(f"sweep: trial {res['id']} {res['status']}{mv} "
+                log(
+                    f"sweep: trial {res['id']} {res['status']}{mv} "
                     f"{_fmt_params(row['params'] or {})}"
-                    + (f" ({res['error']})" if res.get("error") else ""), flush=True)
+                    + (f" ({res['error']})" if res.get("error") else ""),
+                    flush=True,
+                )
             return results
 
         try:
             if use_optuna:
-                _run_optuna(spec, exp, index, make_trial, run_batch, workers, metric_name, mode, log)
+                _run_optuna(
+                    spec, exp, index, make_trial, run_batch, workers, metric_name, mode, log
+                )
             else:
                 rows = {r["id"]: r for r in index.trials()}
                 todo = [t for t in trials if rows.get(t["id"], {}).get("status") != "done"]
                 skipped = len(trials) - len(todo)
-                log(f"sweep: {exp.name}: {len(trials)} trials, {skipped} done, {len(todo)} to run "
-                    f"on {engine} with {workers} worker(s) -> {out}", flush=True)
+                log(
+                    f"sweep: {exp.name}: {len(trials)} trials, {skipped} done, {len(todo)} to run "
+                    f"on {engine} with {workers} worker(s) -> {out}",
+                    flush=True,
+                )
                 if todo:
                     run_batch(todo)
         finally:
             eng.close()
         rows = index.trials()
         n_done = sum(r["status"] == "done" for r in rows)
-        log(f"sweep: {n_done}/{len(rows)} trials done in {time.time() - t0:.1f}s; index {out / 'index.sqlite'}")
+        log(
+            f"sweep: {n_done}/{len(rows)} trials done in {time.time() - t0:.1f}s; "
+            f"index {out / 'index.sqlite'}"
+        )
         best = best_trial(rows, mode) if metric_name else None
         if best:
-            log(f"sweep: best {best['id']} {metric_name}={best['metric']:.6g} "
-                f"{_fmt_params(best['params'] or {})} ({best['run_dir']})")
+            log(
+                f"sweep: best {best['id']} {metric_name}={best['metric']:.6g} "
+                f"{_fmt_params(best['params'] or {})} ({best['run_dir']})"
+            )
         return 0 if n_done == len(rows) else 1
     finally:
         lock.release()
@@ -171,20 +217,29 @@ def run_sweep(spec_path: Path, out: Path, workers: Optional[int] = None, engine:
 
 def _run_optuna(spec, exp, index, make_trial, run_batch, workers, metric_name, mode, log) -> None:
     import optuna
+
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     opt = spec["optuna"]
     dists = {k: optuna_distribution(k, v) for k, v in opt["space"].items()}
     n_trials = int(opt.get("n_trials", 8))
-    study = optuna.create_study(direction="minimize" if mode == "min" else "maximize",
-                                sampler=optuna.samplers.TPESampler(seed=int(opt.get("seed", 0))))
+    study = optuna.create_study(
+        direction="minimize" if mode == "min" else "maximize",
+        sampler=optuna.samplers.TPESampler(seed=int(opt.get("seed", 0))),
+    )
     rows = index.trials()
     for r in rows:  # replay finished trials into the study
         if r["status"] == "done" and r["metric"] is not None:
-            study.add_trial(optuna.trial.create_trial(params=r["params"], distributions=dists,
-                                                      value=r["metric"]))
+            study.add_trial(
+                optuna.trial.create_trial(
+                    params=r["params"], distributions=dists, value=r["metric"]
+                )
+            )
     redo = [r for r in rows if r["status"] != "done"]
-    log(f"sweep: {exp.name}: optuna {n_trials} trials, {len(rows) - len(redo)} done, "
-        f"{len(redo)} to rerun", flush=True)
+    log(
+        f"sweep: {exp.name}: optuna {n_trials} trials, {len(rows) - len(redo)} done, "
+        f"{len(redo)} to rerun",
+        flush=True,
+    )
     if redo:
         trials = [make_trial(r["idx"], r["params"], tag=f"optuna{r['idx']}") for r in redo]
         res = run_batch(trials)
@@ -192,8 +247,11 @@ def _run_optuna(spec, exp, index, make_trial, run_batch, workers, metric_name, m
             r = res.get(t["id"])
             row = next(x for x in index.trials() if x["id"] == t["id"])
             if r and r["status"] == "done" and row["metric"] is not None:
-                study.add_trial(optuna.trial.create_trial(params=t["params"], distributions=dists,
-                                                          value=row["metric"]))
+                study.add_trial(
+                    optuna.trial.create_trial(
+                        params=t["params"], distributions=dists, value=row["metric"]
+                    )
+                )
     while len(index.trials()) < n_trials:
         k = min(workers, n_trials - len(index.trials()))
         asked = [study.ask(dists) for _ in range(k)]
@@ -217,11 +275,19 @@ def cli_sweep(argv: Sequence[str]) -> int:
         a = _parse(argv)
         if a.get("help"):
             from drlab.framework.lab import sweep
+
             print(USAGE)
             print(sweep.__doc__)
             return 0
-        return run_sweep(Path(a["spec"]), Path(a["out"]), a["workers"], a["engine"], a["address"],
-                         a["plugins"], a["tensorboard"])
+        return run_sweep(
+            Path(a["spec"]),
+            Path(a["out"]),
+            a["workers"],
+            a["engine"],
+            a["address"],
+            a["plugins"],
+            a["tensorboard"],
+        )
     except DrlabInputError as exc:
         print(f"drlab sweep: {exc}", file=sys.stderr)
         return 2

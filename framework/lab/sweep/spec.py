@@ -1,5 +1,6 @@
 """Sweep specs: loading and checking ``SPEC.yaml``, expanding grids and random samples into
 trials, and the trials' ids."""
+
 from __future__ import annotations
 
 import hashlib
@@ -41,9 +42,11 @@ def sample_space(space: Dict[str, Any], rng: _random.Random, where: str) -> Dict
         if isinstance(dist, list):
             dist = {"choice": dist}
         if not isinstance(dist, dict) or len(dist) != 1:
-            raise SweepError(f"{where}.{key}: expected one of choice/uniform/loguniform/randint "
-                             f"with its arguments, got {dist!r}")
-        (kind, args), = dist.items()
+            raise SweepError(
+                f"{where}.{key}: expected one of choice/uniform/loguniform/randint "
+                f"with its arguments, got {dist!r}"
+            )
+        ((kind, args),) = dist.items()
         try:
             if kind == "choice":
                 out[key] = rng.choice(list(args))
@@ -54,8 +57,10 @@ def sample_space(space: Dict[str, Any], rng: _random.Random, where: str) -> Dict
             elif kind == "randint":
                 out[key] = rng.randint(int(args[0]), int(args[1]))
             else:
-                raise SweepError(f"{where}.{key}: unknown distribution {kind!r} "
-                                 "(choice, uniform, loguniform, randint)")
+                raise SweepError(
+                    f"{where}.{key}: unknown distribution {kind!r} "
+                    "(choice, uniform, loguniform, randint)"
+                )
         except (TypeError, ValueError, IndexError):
             raise SweepError(f"{where}.{key}: bad arguments {args!r} for {kind}") from None
     return out
@@ -63,11 +68,12 @@ def sample_space(space: Dict[str, Any], rng: _random.Random, where: str) -> Dict
 
 def optuna_distribution(key: str, dist: Any):
     import optuna.distributions as od
+
     if isinstance(dist, list):
         dist = {"choice": dist}
     if not isinstance(dist, dict) or len(dist) != 1:
         raise SweepError(f"optuna.space.{key}: expected one of choice/uniform/loguniform/randint")
-    (kind, a), = dist.items()
+    ((kind, a),) = dist.items()
     if kind == "choice":
         return od.CategoricalDistribution(list(a))
     if kind == "uniform":
@@ -86,24 +92,31 @@ def trial_id(params: Dict[str, Any], tag: str = "") -> str:
 
 def load_spec(path: Path) -> Dict[str, Any]:
     from drlab.framework.lab.config import load_yaml
+
     spec = load_yaml(path, "sweep spec", SweepError)
     unknown = sorted(set(spec) - set(SPEC_KEYS))
     if unknown:
-        raise SweepError(f"sweep spec {path}: unknown key(s) {unknown}; valid keys: {', '.join(SPEC_KEYS)}")
+        raise SweepError(
+            f"sweep spec {path}: unknown key(s) {unknown}; valid keys: {', '.join(SPEC_KEYS)}"
+        )
     if not spec.get("experiment"):
         raise SweepError(f"sweep spec {path}: missing 'experiment'")
     metric = spec.get("metric")
     if metric is not None:
         if isinstance(metric, str):
             metric = {"name": metric, "mode": "min"}
-        if not isinstance(metric, dict) or "name" not in metric or \
-                metric.setdefault("mode", "min") not in ("min", "max"):
+        if (
+            not isinstance(metric, dict)
+            or "name" not in metric
+            or metric.setdefault("mode", "min") not in ("min", "max")
+        ):
             raise SweepError(f"sweep spec {path}: metric must be {{name: KEY, mode: min|max}}")
         spec["metric"] = metric
     for k in ("grid",):
         g = spec.get(k)
-        if g is not None and (not isinstance(g, dict) or
-                              not all(isinstance(v, list) and v for v in g.values())):
+        if g is not None and (
+            not isinstance(g, dict) or not all(isinstance(v, list) and v for v in g.values())
+        ):
             raise SweepError(f"sweep spec {path}: grid must map dotted keys to non-empty lists")
     if spec.get("optuna") is not None and not spec.get("metric"):
         raise SweepError(f"sweep spec {path}: optuna needs a metric")
@@ -121,5 +134,9 @@ def expand(spec: Dict[str, Any]) -> List[Dict[str, Any]]:
             raise SweepError("random: expected {n: N, seed: S, space: {key: {dist: args}}}")
         rng = _random.Random(int(rnd.get("seed", 0)))
         n = int(rnd.get("n", 1))
-        points = [{**p, **sample_space(rnd["space"], rng, "random.space")} for p in points for _ in range(n)]
+        points = [
+            {**p, **sample_space(rnd["space"], rng, "random.space")}
+            for p in points
+            for _ in range(n)
+        ]
     return points

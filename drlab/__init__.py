@@ -57,7 +57,12 @@ _API = {
 __all__ = sorted(_API) + ["__version__"]
 
 
+_SUBPACKAGES = ("framework", "scenes", "losses", "runs")
+
+
 def __getattr__(name: str):
+    if name in _SUBPACKAGES:  # `drlab.runs` works without an explicit import
+        return importlib.import_module(f"drlab.{name}")
     module = _API.get(name)
     if module is None:
         raise AttributeError(f"module 'drlab' has no attribute {name!r}")

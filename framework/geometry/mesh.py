@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+import torch
 
 from drlab.framework.atomic import atomic_write_bytes, atomic_write_text
 from drlab.framework.errors import MeshError
@@ -73,22 +74,17 @@ class Mesh:
 
     def face_normals(self) -> np.ndarray:
         """(F, 3) float32 unit face normals (right-hand rule on vertex order; 0 if degenerate)."""
-        v = self.vertices.astype(np.float64)
-        tri = v[self.faces]
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        length = np.linalg.norm(n, axis=1, keepdims=True)
-        return (n / np.where(length > 0, length, 1.0)).astype(np.float32)
+        from drlab.framework.geometry.normals import face_normals
+
+        v, f = torch.from_numpy(self.vertices.astype(np.float64)), torch.from_numpy(self.faces)
+        return face_normals(v, f).numpy().astype(np.float32)
 
     def vertex_normals(self) -> np.ndarray:
-        """(N, 3) float32 area-weighted unit vertex normals."""
-        v = self.vertices.astype(np.float64)
-        tri = v[self.faces]
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        out = np.zeros_like(v)
-        for k in range(3):
-            np.add.at(out, self.faces[:, k], n)
-        length = np.linalg.norm(out, axis=1, keepdims=True)
-        return (out / np.where(length > 0, length, 1.0)).astype(np.float32)
+        """(N, 3) float32 area-weighted unit vertex normals (0 for isolated vertices)."""
+        from drlab.framework.geometry.normals import vertex_normals
+
+        v, f = torch.from_numpy(self.vertices.astype(np.float64)), torch.from_numpy(self.faces)
+        return vertex_normals(v, f).numpy().astype(np.float32)
 
     def with_vertices(self, vertices) -> "Mesh":
         """Same topology, UVs and labels with new (N, 3) vertex positions."""

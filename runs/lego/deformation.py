@@ -392,7 +392,7 @@ def load_or_pretrain_source(
     path = d / f"lego_ds_{key}.pt"
     if path.exists():
         try:
-            blob = torch.load(path, map_location="cpu", weights_only=False)
+            blob = torch.load(path, map_location="cpu", weights_only=True)
             net = HyperSiren(fm.n_shape, fm.n_expr, dcfg)
             net.load_state_dict(blob["state"])
             info = dict(blob["info"], cached=True, path=str(path))

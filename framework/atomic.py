@@ -8,7 +8,7 @@ import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Optional
 
 
 @contextmanager
@@ -44,3 +44,30 @@ def atomic_write_bytes(path, data: bytes) -> None:
 def atomic_write_text(path, text: str) -> None:
     """Write UTF-8 `text` to `path` atomically."""
     atomic_write_bytes(path, text.encode())
+
+
+def unwritable_reason(path) -> Optional[str]:
+    """Why the directory `path` could not be created or written into, or None when it can.
+
+    Checks the nearest existing ancestor (or `path` itself): it must be a directory, writable
+    and searchable. Cheap and side-effect free, so commands call it before writing anything."""
+    p = Path(os.path.abspath(path))
+    q = p
+    while not os.path.lexists(q):
+        q = q.parent
+    if q.is_symlink() and not q.exists():
+        return f"{q} is a broken symbolic link"
+    if not q.is_dir():
+        return f"{q} is not a directory" if q != p else "exists and is not a directory"
+    if not os.access(q, os.W_OK | os.X_OK):
+        return f"{q} is not writable" if q != p else "is not writable"
+    return None
+
+
+def check_writable_dir(path, what: str = "--out") -> None:
+    """Raise a one-line `DrlabInputError` naming `what` and `path` when `unwritable_reason`."""
+    why = unwritable_reason(path)
+    if why is not None:
+        from drlab.framework.errors import DrlabInputError
+
+        raise DrlabInputError(f"{what} {path}: {why}")

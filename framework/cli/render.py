@@ -1,17 +1,24 @@
-"""``drlab render MESH --rig R --passes P --out DIR``: EXR per view and pass, PNG previews and
-``manifest.json``; written to a temporary folder and moved into place only when all succeeded."""
+"""``drlab render MESH --rig R --passes P --out DIR [--overwrite]``: EXR per view and pass, PNG
+previews and ``manifest.json``; written to a temporary folder and moved into place only when all
+succeeded.
+
+``--out`` must be new or empty. ``--overwrite`` replaces an earlier render in DIR: after the new
+render has succeeded, it removes the old ``manifest.json`` and the files that manifest lists
+(and nothing else), then moves the new files in, ``manifest.json`` last."""
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
+from drlab.framework.atomic import check_writable_dir
 from drlab.framework.cli.args import ArgumentParser
 from drlab.framework.errors import DrlabInputError
 
@@ -54,6 +61,11 @@ def _parse_render_args(argv):
         "--sppp", type=int, default=1, help="projective samples per pixel (silhouette gradients)"
     )
     p.add_argument("--out", required=True, help="output folder (new or empty)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier render in --out (only the files its manifest.json lists)",
+    )
     a = p.parse_args(argv)
 
     passes = [s.strip() for s in a.passes.split(",") if s.strip()]
@@ -71,7 +83,50 @@ def _parse_render_args(argv):
     out = Path(a.out)
     if out.exists() and not out.is_dir():
         raise DrlabInputError(f"--out {out}: exists and is not a directory")
+    check_writable_dir(out, "--out")
+    a.old_files = None
+    if out.is_dir() and any(out.iterdir()):
+        if not a.overwrite:
+            raise DrlabInputError(
+                f"--out {out}: exists and is not empty (add --overwrite to replace an earlier "
+                "render there)"
+            )
+        a.old_files = render_files(out)
     return a, passes, out
+
+
+def render_files(out: Path) -> list:
+    """The files of the earlier render in `out`: ``manifest.json`` and every file it lists
+    (EXRs and their PNG previews), as plain names inside `out`. `DrlabInputError` when `out`
+    holds no readable drlab manifest or the manifest names a path outside `out`."""
+    from drlab.framework.lab.files import read_json_strict
+
+    mpath = out / "manifest.json"
+    if not mpath.is_file():
+        raise DrlabInputError(
+            f"--out {out}: --overwrite replaces a drlab render, and {mpath.name} is missing"
+        )
+    m = read_json_strict(mpath, dict)
+    views = m.get("views")
+    if not isinstance(views, list) or not all(isinstance(v, dict) for v in views):
+        raise DrlabInputError(f"{mpath}: not a drlab render manifest (no list of views)")
+    names = []
+    for v in views:
+        files = v.get("files") if isinstance(v.get("files"), dict) else {}
+        previews = v.get("previews") if isinstance(v.get("previews"), dict) else {}
+        for f in list(files.values()) + list(previews.values()):
+            names.append(f)
+            if isinstance(f, str) and f.endswith(".exr"):
+                names.append(f[: -len(".exr")] + ".png")  # previews of manifests without them
+    out_names = []
+    for f in names:
+        if not isinstance(f, str) or not f or Path(f).name != f or f in (".", ".."):
+            raise DrlabInputError(f"{mpath}: lists {f!r}, which is not a file name inside {out}")
+        if (out / f).is_dir():
+            raise DrlabInputError(f"{mpath}: lists {f!r}, which is a directory")
+        if f not in out_names:
+            out_names.append(f)
+    return out_names + ["manifest.json"]
 
 
 def studio_lights(norm) -> list:
@@ -90,56 +145,87 @@ def studio_lights(norm) -> list:
 
 
 def render_to_dir(
-    mesh, pivots, mesh_spec: str, rig: str, passes, res: int, spp: int, sppp: int, out: Path
+    mesh,
+    pivots,
+    mesh_spec: str,
+    rig: str,
+    passes,
+    res: int,
+    spp: int,
+    sppp: int,
+    out: Path,
+    old_files: Optional[Sequence[str]] = None,
 ) -> dict:
     """Render `mesh` through a rig and write EXRs, PNG previews and manifest.json into `out`.
 
     The rig is placed in the mesh's normalised frame and mapped back, so cameras and depth are
     in the input mesh's coordinates. Files are written to a temporary folder first and moved
-    into `out` only when everything succeeded.
+    into `out` only when everything succeeded. `old_files` (from `render_files`): the earlier
+    render's files, removed (manifest.json first) just before the new files move in.
     """
     import numpy as np
     import torch
 
-    from drlab.framework.geometry.mesh import normalization_for
+    from drlab.framework.geometry.mesh import Normalization, normalization_for
     from drlab.framework.imaging.files import write_exr, write_png_preview
     from drlab.framework.render.mesh_renderer import MeshRenderer
     from drlab.framework.render.rigs import parse_rig
     from drlab.framework.render.settings import RenderSettings
 
-    norm = normalization_for(mesh.vertices)
+    try:
+        norm = normalization_for(mesh.vertices)
+    except DrlabInputError as exc:
+        raise DrlabInputError(f"{mesh_spec}: {exc}") from None
+    radius = 1.0 / norm.scale
+    if not 1e-30 <= radius <= 1e30:
+        raise DrlabInputError(
+            f"{mesh_spec}: mesh radius {radius:.3g} is outside what float32 rendering supports "
+            "(1e-30 to 1e30)"
+        )
     pivots_n = (
         None
         if pivots is None
         else {k: norm.apply(np.asarray(v, np.float64)[None])[0] for k, v in pivots.items()}
     )
     try:
-        cams = [c.unnormalized(norm) for c in parse_rig(rig, res, pivots_n)]
+        cams_n = list(parse_rig(rig, res, pivots_n))
     except ValueError as exc:
         raise DrlabInputError(f"--rig: {exc}") from None
+    cams = [c.unnormalized(norm) for c in cams_n]  # what the manifest reports
     if "segments" in passes and (mesh.labels is None or not mesh.label_names):
         raise DrlabInputError(
             f"{mesh_spec}: the segments pass needs per-vertex labels, and this mesh has none"
         )
+    # rendered in the normalised frame (unit sphere) whatever the mesh's units, so clip planes
+    # and intersection epsilons (absolute numbers) fit every scale; images are invariant under
+    # the similarity, except depth, which is mapped back to the input units below
+    v_n = norm.apply(np.asarray(mesh.vertices, np.float64))
     renderer = MeshRenderer(
         mesh.faces,
         mesh.n_vertices,
-        cams,
+        cams_n,
         passes,
         labels=mesh.labels,
         label_names=mesh.label_names,
         uvs=mesh.uvs,
-        lights=studio_lights(norm),
+        lights=studio_lights(Normalization.identity()),
         settings=RenderSettings(spp=spp, sppp=sppp),
     )
     with torch.no_grad():
-        images = renderer.render(torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+        images = renderer.render(torch.as_tensor(v_n, dtype=torch.float32))
+    images = [
+        {k: (img / float(norm.scale) if k == "depth" else img) for k, img in view.items()}
+        for view in images
+    ]
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    except OSError as exc:
+        raise DrlabInputError(f"--out {out}: cannot write there ({exc.strerror})") from None
     try:
         views = []
         for cam, imgs in zip(cams, images):
-            files = {}
+            files, previews = {}, {}
             for pname in passes:
                 img = imgs[pname].detach().cpu().numpy()
                 chans = list(mesh.label_names) if pname == "segments" else None
@@ -151,7 +237,10 @@ def render_to_dir(
                     pname if pname in ("normals", "depth", "segments") else "linear",
                 )
                 files[pname] = fname
-            views.append({**cam.as_dict(), "files": files, "level": cam.level})
+                previews[pname] = f"{cam.name}_{pname}.png"
+            views.append(
+                {**cam.as_dict(), "files": files, "previews": previews, "level": cam.level}
+            )
         manifest = {
             "mesh": mesh_spec,
             "normalization": norm.as_dict(),
@@ -162,9 +251,24 @@ def render_to_dir(
             "views": views,
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        old = set(old_files or ())
+        clash = sorted(
+            f.name for f in tmp.iterdir() if (out / f.name).exists() and f.name not in old
+        )
+        if clash:  # a file of the user's that the earlier manifest does not list: keep it
+            raise DrlabInputError(
+                f"--out {out}: {clash[0]} exists and is not part of the earlier render; "
+                "nothing was changed"
+            )
         out.mkdir(parents=True, exist_ok=True)
-        for f in tmp.iterdir():
-            shutil.move(str(f), out / f.name)
+        if old_files:  # the earlier render: its manifest first, then the files it listed
+            for name in ["manifest.json"] + [n for n in old_files if n != "manifest.json"]:
+                try:
+                    (out / name).unlink()
+                except FileNotFoundError:
+                    pass
+        for f in sorted(tmp.iterdir(), key=lambda f: f.name == "manifest.json"):
+            os.replace(f, out / f.name)  # same filesystem (tmp is a sibling); manifest last
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return manifest
@@ -174,7 +278,9 @@ def cmd_render(argv: Sequence[str]) -> int:
     a, passes, out = _parse_render_args(argv)
     mesh, pivots = load_mesh_arg(a.mesh)
     t = time.perf_counter()
-    manifest = render_to_dir(mesh, pivots, a.mesh, a.rig, passes, a.res, a.spp, a.sppp, out)
+    manifest = render_to_dir(
+        mesh, pivots, a.mesh, a.rig, passes, a.res, a.spp, a.sppp, out, old_files=a.old_files
+    )
     print(
         f"wrote {len(manifest['views'])} views x {len(passes)} passes to {out} "
         f"({time.perf_counter() - t:.1f} s); manifest: {out / 'manifest.json'}"

@@ -149,15 +149,7 @@ def _allowed_globals() -> dict:
     out[("copy_reg", "_reconstructor")] = _safe_reconstructor
     import scipy.sparse as sp
 
-    for cname in (
-        "csc_matrix",
-        "csr_matrix",
-        "coo_matrix",
-        "lil_matrix",
-        "dok_matrix",
-        "bsr_matrix",
-        "dia_matrix",
-    ):
+    for cname in SPARSE_CLASSES:
         cls = getattr(sp, cname)
         short = cname.split("_")[0]
         for mod in (
@@ -173,6 +165,12 @@ def _allowed_globals() -> dict:
 
 _ALLOWED = None
 _ALLOWED_CLASSES: tuple = ()
+#: the scipy.sparse classes a face-model pickle may hold (FLAME's J_regressor is csc). Each is
+#: rebuilt from its checked arrays (`check_sparse`) before anything reads it.
+SPARSE_CLASSES = ("csc_matrix", "csr_matrix", "coo_matrix")
+#: the most elements a matrix of a face model may have when made dense (FLAME 2020's shapedirs:
+#: 5023 * 3 * 400 = 6.0e6)
+MAX_DENSE_ELEMENTS = 2**27
 
 
 class SafeUnpickler(pickle.Unpickler):
@@ -205,8 +203,113 @@ def _to_plain(obj):
     return obj
 
 
+class BadArrayError(ValueError):
+    """An array in a face-model file that fails its checks (message: where and why)."""
+
+
+def _is_sparse(obj) -> bool:
+    import scipy.sparse as sp
+
+    return isinstance(obj, sp.spmatrix) or type(obj).__module__.startswith("scipy.sparse")
+
+
+def _plain_array(x, what: str, kinds: str, ndim: int) -> np.ndarray:
+    if not isinstance(x, np.ndarray):
+        raise BadArrayError(f"{what} is not an array (got {type(x).__name__})")
+    if x.dtype.kind not in kinds or x.ndim != ndim:
+        raise BadArrayError(
+            f"{what} must be a {ndim}-D {'integer' if kinds == 'iu' else 'numeric'} "
+            f"array, got {x.dtype} with shape {x.shape}"
+        )
+    return x
+
+
+def check_sparse(obj, where: str):
+    """A scipy sparse matrix rebuilt from its pickled arrays after checking them, so a hostile
+    pickle cannot make ``toarray()`` read or write out of bounds: shape two non-negative ints
+    within `MAX_DENSE_ELEMENTS`; csr/csc: ``indptr`` of length major + 1, starting at 0,
+    non-decreasing, ending at ``len(indices) == len(data)``, ``indices`` in [0, minor); coo:
+    ``row``/``col`` in range and as long as ``data``; data numeric and finite. Raises
+    `BadArrayError` naming `where` and the problem."""
+    import scipy.sparse as sp
+
+    cls = type(obj)
+    name = cls.__name__
+    if name not in SPARSE_CLASSES or cls is not getattr(sp, name):
+        raise BadArrayError(f"{where}: unsupported sparse matrix type {name}")
+    d = obj.__dict__
+    shape = d.get("_shape")
+    if (
+        not isinstance(shape, tuple)
+        or len(shape) != 2
+        or not all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) for n in shape)
+        or min(shape) < 0
+    ):
+        raise BadArrayError(f"{where}: sparse matrix with a bad shape {shape!r}")
+    rows, cols = int(shape[0]), int(shape[1])
+    if rows * cols > MAX_DENSE_ELEMENTS:
+        raise BadArrayError(f"{where}: sparse matrix of shape {shape} is too large to use")
+    data = _plain_array(d.get("data"), f"{where}: sparse data", "biuf", 1)
+    if not np.isfinite(data).all():
+        raise BadArrayError(f"{where}: sparse matrix holds NaN or infinite values")
+    if name == "coo_matrix":
+        coords = d.get("coords")
+        if coords is None:  # pickles of scipy < 1.13
+            coords = (d.get("row"), d.get("col"))
+        if not isinstance(coords, tuple) or len(coords) != 2:
+            raise BadArrayError(f"{where}: coo matrix without (row, col) coordinates")
+        r = _plain_array(coords[0], f"{where}: coo row", "iu", 1)
+        c = _plain_array(coords[1], f"{where}: coo col", "iu", 1)
+        if not len(r) == len(c) == len(data):
+            raise BadArrayError(f"{where}: coo row/col/data lengths differ")
+        if len(r) and (r.min() < 0 or r.max() >= rows or c.min() < 0 or c.max() >= cols):
+            raise BadArrayError(f"{where}: coo index out of range for shape {shape}")
+        return sp.coo_matrix((data.copy(), (r.astype(np.int64), c.astype(np.int64))), shape=shape)
+    major, minor = (rows, cols) if name == "csr_matrix" else (cols, rows)
+    indptr = _plain_array(d.get("indptr"), f"{where}: sparse indptr", "iu", 1)
+    indices = _plain_array(d.get("indices"), f"{where}: sparse indices", "iu", 1)
+    if len(indptr) != major + 1:
+        raise BadArrayError(
+            f"{where}: sparse indptr has length {len(indptr)}, expected {major + 1}"
+        )
+    ip = indptr.astype(np.int64)
+    if ip[0] != 0 or (np.diff(ip) < 0).any():
+        raise BadArrayError(f"{where}: sparse indptr must start at 0 and never decrease")
+    if not ip[-1] == len(indices) == len(data):
+        raise BadArrayError(
+            f"{where}: sparse indptr ends at {ip[-1]} with {len(indices)} indices and "
+            f"{len(data)} values"
+        )
+    if len(indices) and (indices.min() < 0 or int(indices.max()) >= minor):
+        raise BadArrayError(f"{where}: sparse index out of range (0..{minor - 1})")
+    return cls((data.copy(), indices.astype(np.int64), ip), shape=shape)
+
+
+def _check_tree(obj, where: str = "", depth: int = 0):
+    """`obj` with every sparse matrix in it (dict values, list/tuple items) replaced by its
+    checked rebuild (`check_sparse`); a matrix nested in anything else is refused."""
+    if depth > 50:
+        raise BadArrayError("nested too deeply")
+    if _is_sparse(obj):
+        return check_sparse(obj, where or "pickle")
+    if isinstance(obj, dict):
+        return {k: _check_tree(v, f"key '{k}'", depth + 1) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_check_tree(v, where, depth + 1) for v in obj)
+    if isinstance(obj, ChumpyStub):
+        for k, v in list(obj.__dict__.items()):
+            obj.__dict__[k] = _check_tree(v, where, depth + 1)
+        return obj
+    if isinstance(obj, np.ndarray) and obj.dtype.kind == "O":
+        for x in obj.flat:
+            if _is_sparse(x):
+                raise BadArrayError(f"{where}: sparse matrix inside an object array")
+    return obj
+
+
 def safe_load_pickle(path) -> object:
-    """Load a pickle with `SafeUnpickler` (latin1 for Python-2 pickles such as FLAME's)."""
+    """Load a pickle with `SafeUnpickler` (latin1 for Python-2 pickles such as FLAME's); every
+    scipy sparse matrix in it is checked and rebuilt (`check_sparse`) before it is returned."""
     p = Path(path)
     try:
         data = p.read_bytes()
@@ -214,7 +317,9 @@ def safe_load_pickle(path) -> object:
         raise MeshError(f"{p}: cannot read file ({e.strerror or e})") from None
     try:
         obj = SafeUnpickler(io.BytesIO(data), encoding="latin1").load()
-        return _to_plain(obj)
+        return _to_plain(_check_tree(obj))
+    except BadArrayError as e:
+        raise MeshError(f"{p}: {e}") from None
     except pickle.UnpicklingError as e:
         raise MeshError(f"{p}: {str(e).splitlines()[0] if str(e) else 'corrupt pickle'}") from None
     except (
@@ -228,6 +333,7 @@ def safe_load_pickle(path) -> object:
         MemoryError,
         OverflowError,
         UnicodeDecodeError,
+        RecursionError,
     ) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise MeshError(f"{p}: unreadable or truncated pickle ({msg[:160]})") from None
@@ -244,12 +350,32 @@ def _array(d, key, path, required=True):
             raise MeshError(f"{path}: missing key '{key}' (have: {', '.join(sorted(map(str, d)))})")
         return None
     v = d[key]
-    if hasattr(v, "toarray") and not isinstance(v, np.ndarray):  # scipy sparse
-        v = v.toarray()
+    if _is_sparse(v):  # checked and rebuilt by safe_load_pickle; checked again (cheap)
+        try:
+            v = check_sparse(v, f"key '{key}'").toarray()
+        except BadArrayError as e:
+            raise MeshError(f"{path}: {e}") from None
     try:
-        return np.asarray(v)
-    except Exception as e:  # pragma: no cover
-        raise MeshError(f"{path}: key '{key}' is not an array ({e})") from None
+        a = np.asarray(v)
+    except Exception as e:
+        raise MeshError(f"{path}: key '{key}' is not an array ({str(e)[:120]})") from None
+    if a.dtype.kind not in "biuf":
+        raise MeshError(f"{path}: key '{key}' must be a numeric array, got {a.dtype} {a.shape}")
+    if a.size > MAX_DENSE_ELEMENTS:
+        raise MeshError(f"{path}: key '{key}' is too large ({a.size} elements)")
+    return a
+
+
+def _names(d, key, path, default):
+    """A tuple of strings from `key` (a list / tuple / 1-D array of str), else `default`."""
+    if key not in d:
+        return default
+    v = d[key]
+    if isinstance(v, np.ndarray) and v.ndim == 1 and v.dtype.kind in "US":
+        v = v.tolist()
+    if not isinstance(v, (list, tuple)) or not all(isinstance(x, (str, bytes)) for x in v):
+        raise MeshError(f"{path}: key '{key}' must be a list of names")
+    return tuple(x.decode("latin1") if isinstance(x, bytes) else x for x in v)
 
 
 def _read_any(path: Path) -> dict:
@@ -297,6 +423,8 @@ def load_flame(
     p = Path(path)
     if not p.exists():
         raise MeshError(f"{p}: file not found")
+    if int(n_shape) < 0 or (n_expr is not None and int(n_expr) < 0):
+        raise MeshError(f"{p}: n_shape and n_expr must be >= 0")
     d = _read_any(p)
     v = _array(d, "v_template", p).astype(np.float64)
     sd = _array(d, "shapedirs", p).astype(np.float64)
@@ -320,6 +448,8 @@ def load_flame(
         raise MeshError(f"{p}: NaN or infinite values in v_template/shapedirs")
     if ed is not None:
         ed = ed.astype(np.float64)
+        if not np.isfinite(ed).all():
+            raise MeshError(f"{p}: NaN or infinite values in exprdirs")
         if ed.ndim != 3 or ed.shape[:2] != (N, 3):
             raise MeshError(f"{p}: exprdirs must have shape ({N}, 3, K), got {ed.shape}")
         shp, exp = sd, ed
@@ -332,19 +462,20 @@ def load_flame(
     # labels
     side = None
     lab = _array(d, "labels", p, required=False)
-    names = tuple(str(x) for x in d["label_names"]) if "label_names" in d else LABEL_NAMES
+    names = _names(d, "label_names", p, LABEL_NAMES)
     sidecar = Path(labels_path) if labels_path is not None else p.with_name(p.stem + "_labels.npz")
     if lab is None and (labels_path is not None or sidecar.exists()):
         if not sidecar.exists():
             raise MeshError(f"{sidecar}: labels file not found")
         side = _read_any(sidecar)
         lab = _array(side, "labels", sidecar)
-        if "label_names" in side:
-            names = tuple(str(x) for x in side["label_names"])
+        names = _names(side, "label_names", sidecar, names)
     if lab is None:
         lab = np.zeros(N, dtype=np.int64)
+    if lab.dtype.kind not in "iu":
+        raise MeshError(f"{p}: labels must be integers, got {lab.dtype}")
     lab = np.asarray(lab).astype(np.int64).reshape(-1)
-    if lab.shape[0] != N or lab.min() < 0 or lab.max() >= len(names):
+    if not names or lab.shape[0] != N or lab.min() < 0 or lab.max() >= len(names):
         raise MeshError(f"{p}: labels must be {N} ints in [0, {len(names)})")
 
     norm = normalization_for(v) if normalize else None
@@ -355,8 +486,12 @@ def load_flame(
     # pivots
     piv_arr = _array(d, "pivots", p, required=False)
     if piv_arr is None and side is not None and "pivots" in side:
-        piv_arr = np.asarray(side["pivots"])
+        piv_arr = _array(side, "pivots", sidecar)
     if piv_arr is not None:
+        if piv_arr.size != 3 * len(PIVOT_NAMES) or not np.isfinite(piv_arr).all():
+            raise MeshError(
+                f"{p}: pivots must be (4, 3) finite, in the order {', '.join(PIVOT_NAMES)}"
+            )
         piv_arr = np.asarray(piv_arr, dtype=np.float64).reshape(-1, 3)
         if piv_arr.shape[0] != len(PIVOT_NAMES):
             raise MeshError(f"{p}: pivots must be (4, 3) in the order {', '.join(PIVOT_NAMES)}")
@@ -371,7 +506,7 @@ def load_flame(
         if missing:
             pivots.update({k: val for k, val in heuristic_pivots(v, f).items() if k in missing})
 
-    expr_names = tuple(str(x) for x in d["expression_names"]) if "expression_names" in d else ()
+    expr_names = _names(d, "expression_names", p, ())
     if len(expr_names) != exp.shape[2]:
         expr_names = tuple(f"expr_{i:03d}" for i in range(exp.shape[2]))
     f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))

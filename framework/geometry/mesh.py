@@ -150,9 +150,17 @@ def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, int]:
     face_lines = [ln.split()[1:] for ln in data.splitlines() if ln.lstrip()[:2] in (b"f ", b"f\t")]
     tri = sum(len(t) - 2 for t in face_lines)
     try:
-        refs = np.array([int(tok.split(b"/")[0]) for t in face_lines for tok in t], dtype=np.int64)
+        ints = [int(tok.split(b"/")[0]) for t in face_lines for tok in t]
     except ValueError:
         _fail(path, "malformed OBJ: a face index is not an integer (file truncated or corrupt?)")
+    n = raw_v.shape[0]
+    huge = next((i for i in ints if i > n or i < -n), None)  # also past int64: check in Python
+    if huge is not None:
+        shown = (
+            str(huge) if len(str(huge)) <= 24 else f"{str(huge)[:20]}... ({len(str(huge))} digits)"
+        )
+        _fail(path, f"face index out of range ({shown} with {n} vertices)")
+    refs = np.array(ints, dtype=np.int64)
     if refs.size:
         n = raw_v.shape[0]
         bad = (refs == 0) | (refs > n) | (refs < -n)

@@ -145,13 +145,18 @@ def build_config(
     overrides: Sequence[str] = (),
     *,
     base: Optional[dict] = None,
+    base_where: Optional[str] = None,
 ) -> DictConfig:
-    """Structured DictConfig for `cls`: defaults < `base` dict < YAML files < overrides."""
+    """Structured DictConfig for `cls`: defaults < `base` dict < YAML files < overrides.
+
+    The dataclass is built at the end (`OmegaConf.to_object`), so its ``__post_init__`` checks
+    the values: the convention is to raise ``ConfigError("KEY=VALUE: problem")`` there, which
+    the CLI turns into exit code 2 before anything is written."""
     check_config_class(cls)
     cfg = OmegaConf.structured(cls)
     if base:
         for k, v in _flatten(base):
-            _set(cfg, k, v, "saved config", replace_dicts=True)
+            _set(cfg, k, v, base_where or "saved config", replace_dicts=True)
     for path in yaml_files:
         for k, v in _flatten(load_yaml(path)):
             _set(cfg, k, v, f"config file {path}", replace_dicts=True)
@@ -187,6 +192,7 @@ def load_experiment_config(
     overrides: Sequence[str] = (),
     extra_yaml: Sequence[Path] = (),
     base: Optional[dict] = None,
+    base_where: Optional[str] = None,
 ):
     """(dataclass instance, resolved plain dict) for an `ExperimentSpec`.
 
@@ -199,7 +205,7 @@ def load_experiment_config(
         if y is not None:
             files.append(y)
     files += list(extra_yaml)
-    cfg = build_config(spec.config, files, overrides, base=base)
+    cfg = build_config(spec.config, files, overrides, base=base, base_where=base_where)
     return OmegaConf.to_object(cfg), OmegaConf.to_container(cfg, resolve=True)
 
 

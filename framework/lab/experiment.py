@@ -144,6 +144,11 @@ class RunContext:
         self._tb: Optional[TensorBoardLog] = None
         self.resuming = False  # set by the runner for --resume
         self._restored = False
+        #: the checkpoint the runner loaded (and checked) before the run started, or None
+        self.preloaded_checkpoint: Optional[dict] = None
+        #: called once when the run has started: the first step, log or checkpoint (the
+        #: runner commits a resumed run's config.yaml then, not before)
+        self.on_started: Optional[Callable[[], None]] = None
 
     # ---------------------------------------------------------------- seeds and resume
     def seed_everything(self, seed: Optional[int] = None) -> int:
@@ -156,9 +161,21 @@ class RunContext:
         torch.manual_seed(seed)
         return seed
 
+    def _started(self) -> None:
+        hook, self.on_started = self.on_started, None
+        if hook is not None:
+            hook()
+
     def restore(self) -> Optional[dict]:
-        """The dict of the newest checkpoint (RNG states restored, later metrics dropped)."""
-        ck = load_latest_checkpoint(self.out)
+        """The dict of the newest checkpoint (RNG states restored, later metrics dropped).
+
+        Checkpoints load as data only (`checkpoints.load_checkpoint`); a refused one raises
+        `CheckpointError`. Corrupt lines in the middle of metrics.jsonl are kept (and reported
+        on stderr), only a torn last line is dropped."""
+        if self.preloaded_checkpoint is not None:
+            ck, self.preloaded_checkpoint = self.preloaded_checkpoint, None
+        else:
+            ck = load_latest_checkpoint(self.out)
         self._restored = True
         self.metrics.flush()
         if ck is None:
@@ -200,6 +217,7 @@ class RunContext:
         """One record per step in metrics.jsonl (+ TensorBoard scalars)."""
         if self.resuming and not self._restored:  # resumed, but the experiment restarts at 0
             self.restore_none()
+        self._started()
         vals = {k: jsonable(v) for k, v in values.items()}
         self.metrics.log(step, vals)
         self._last_scalars.update(vals)
@@ -212,6 +230,7 @@ class RunContext:
         from drlab.framework.imaging.files import write_image
         from drlab.framework.imaging.previews import preview
 
+        self._started()
         exr, png = write_image(self.out / "images" / name, image)
         tb = self._tensorboard()
         if tb:
@@ -222,6 +241,7 @@ class RunContext:
         """``meshes/NAME.ply`` (or ``.obj``), vertex order kept (`geometry.mesh.save_mesh`)."""
         from drlab.framework.geometry.mesh import Mesh, save_mesh
 
+        self._started()
         v = vertices.detach().cpu().numpy() if hasattr(vertices, "detach") else vertices
         f = faces.detach().cpu().numpy() if hasattr(faces, "detach") else faces
         mesh = Mesh(np.asarray(v, np.float64), np.asarray(f, np.int64), name=name)
@@ -271,6 +291,7 @@ class RunContext:
     # --------------------------------------------------------------------- checkpoints
     def checkpoint(self, step: int, state: Dict[str, Any]) -> Path:
         """Save `state` (+ RNG states) as the checkpoint of completed step `step` (atomic)."""
+        self._started()
         self.metrics.flush(sync=True)
         path = save_checkpoint(self.out, step, state, keep=self.keep_checkpoints)
         self._last_ckpt_step = int(step)
@@ -280,6 +301,7 @@ class RunContext:
     def steps(self, start: int, stop: int, desc: str = "") -> Iterator[int]:
         """``range(start, stop)`` with a progress bar (TTY) or plain periodic lines."""
         start, stop = int(start), int(stop)
+        self._started()
         label = f"[{self.experiment}] {desc}".strip()
         if self._progress and stop > start:
             from tqdm import tqdm

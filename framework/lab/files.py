@@ -5,11 +5,12 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 
 from drlab.framework.atomic import atomic_write_text
+from drlab.framework.errors import DrlabInputError
 
 
 def jsonable(x: Any) -> Any:
@@ -41,8 +42,55 @@ def write_json(path: Path, obj: Any) -> None:
     atomic_write_text(path, json.dumps(jsonable(obj), indent=2, sort_keys=False) + "\n")
 
 
-def read_json(path: Path, default: Any = None) -> Any:
+def read_json(path: Path, default: Any = None, expect: Optional[type] = None) -> Any:
+    """Lenient: the JSON value in `path`, or `default` when the file is missing, unreadable, not
+    UTF-8, not JSON or (with `expect`) of another type."""
     try:
-        return json.loads(Path(path).read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
+        value = json.loads(Path(path).read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return default
+    if expect is not None and not isinstance(value, expect):
+        return default
+    return value
+
+
+def read_json_strict(path: Path, expect: type = dict, error: type = DrlabInputError) -> Any:
+    """The JSON value in `path`, or None when there is no such file.
+
+    Raises `error` (one line naming the file) for a file that is not UTF-8, not JSON, or whose
+    top level is not an `expect` (a ``list`` where a ``dict`` belongs, say)."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise error(f"{path}: cannot read ({exc.strerror or exc})") from None
+    try:
+        value = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise error(f"{path}: not UTF-8 text") from None
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(value, expect):
+        raise error(
+            f"{path}: expected a JSON {_JSON_NAMES.get(expect, expect.__name__)}, "
+            f"got {_JSON_NAMES.get(type(value), type(value).__name__)}"
+        )
+    return value
+
+
+_JSON_NAMES = {dict: "object", list: "array", str: "string", int: "number", float: "number"}
+
+
+def read_text_strict(path: Path, error: type = DrlabInputError) -> Optional[str]:
+    """UTF-8 text of `path`, None when missing; `error` naming the file when it is not UTF-8."""
+    path = Path(path)
+    try:
+        return path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        return None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not UTF-8 text") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot read ({exc.strerror or exc})") from None

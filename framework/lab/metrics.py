@@ -5,39 +5,124 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from drlab.framework.atomic import atomic_write_text
+from drlab.framework.atomic import atomic_write_bytes
 from drlab.framework.lab.files import jsonable
 
 
-def read_metrics(run_dir: Path) -> List[dict]:
-    """All complete records of ``metrics.jsonl`` (a torn last line is skipped)."""
-    out = []
+@dataclass
+class MetricsScan:
+    """What ``metrics.jsonl`` holds: the good records, the corrupt lines and a torn tail.
+
+    records: the JSON objects with an integer ``step``, in file order.
+    bad_lines: ``[(line number, raw bytes)]`` of lines in the MIDDLE of the file that are not
+    such an object (undecodable, not UTF-8, not an object, no integer step); they are kept in
+    the file and skipped by readers. torn_tail: the last line, when it is not newline-terminated
+    and does not parse (a write cut short by a kill): the only line drlab may drop."""
+
+    records: List[dict] = field(default_factory=list)
+    bad_lines: List[Tuple[int, bytes]] = field(default_factory=list)
+    torn_tail: Optional[bytes] = None
+
+    def problem(self, path: Path) -> Optional[str]:
+        """One line describing the corrupt lines (None when there are none)."""
+        if not self.bad_lines:
+            return None
+        nums = ", ".join(str(n) for n, _ in self.bad_lines[:5])
+        more = f" and {len(self.bad_lines) - 5} more" if len(self.bad_lines) > 5 else ""
+        return (
+            f"{path}: {len(self.bad_lines)} corrupt line(s) (line {nums}{more}) kept in the file "
+            "and skipped"
+        )
+
+
+def _parse_record(line: bytes) -> Optional[dict]:
     try:
-        with open(Path(run_dir) / "metrics.jsonl") as f:
-            for line in f:
-                line = line.strip()
-                if not line:
-                    continue
-                try:
-                    out.append(json.loads(line))
-                except json.JSONDecodeError:
-                    break
-    except FileNotFoundError:
-        pass
-    return out
+        rec = json.loads(line.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    if not isinstance(rec, dict) or isinstance(rec.get("step"), bool):
+        return None
+    if not isinstance(rec.get("step"), int):
+        return None
+    return rec
 
 
-def truncate_metrics(run_dir: Path, last_step: int) -> int:
-    """Keep only records with ``step <= last_step`` (atomically); returns how many were kept."""
-    keep = [r for r in read_metrics(run_dir) if int(r.get("step", -1)) <= last_step]
-    atomic_write_text(Path(run_dir) / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in keep))
-    return len(keep)
+def scan_metrics(run_dir: Path) -> MetricsScan:
+    """Read ``RUN/metrics.jsonl`` without trusting it (see `MetricsScan`)."""
+    scan = MetricsScan()
+    try:
+        data = (Path(run_dir) / "metrics.jsonl").read_bytes()
+    except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+        return scan
+    lines = data.split(b"\n")
+    complete = data.endswith(b"\n")
+    if complete or not data:
+        lines = lines[:-1]  # the empty string after the final newline
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        rec = _parse_record(line.strip())
+        if rec is not None:
+            scan.records.append(rec)
+        elif i == len(lines) - 1 and not complete:
+            scan.torn_tail = line
+        else:
+            scan.bad_lines.append((i + 1, line))
+    return scan
+
+
+def read_metrics(run_dir: Path) -> List[dict]:
+    """All good records of ``metrics.jsonl``: corrupt lines and a torn last line are skipped
+    (`scan_metrics` says which)."""
+    return scan_metrics(run_dir).records
+
+
+def truncate_metrics(run_dir: Path, last_step: int, warn=None) -> int:
+    """Keep only records with ``step <= last_step`` (atomically); returns how many were kept.
+
+    Corrupt lines in the middle stay in the file, where they were (and `warn` gets one line
+    about them, default: stderr); only a torn last line is dropped. The file is rewritten only
+    when something changes."""
+    path = Path(run_dir) / "metrics.jsonl"
+    try:
+        data = path.read_bytes()
+    except (FileNotFoundError, NotADirectoryError):
+        return 0
+    scan = scan_metrics(run_dir)
+    lines = data.split(b"\n")
+    if data.endswith(b"\n") or not data:
+        lines = lines[:-1]
+    elif scan.torn_tail is not None:
+        lines = lines[:-1]
+    out, kept = [], 0
+    for line in lines:
+        if not line.strip():
+            continue
+        rec = _parse_record(line.strip())
+        if rec is None:
+            out.append(line)  # a corrupt middle line: kept as it was
+        elif rec["step"] <= last_step:
+            out.append(line)
+            kept += 1
+    new = b"".join(x + b"\n" for x in out)
+    if new != data:
+        atomic_write_bytes(path, new)
+    msg = scan.problem(path)
+    if msg:
+        (warn or _warn_stderr)(msg)
+    return kept
+
+
+def _warn_stderr(msg: str) -> None:
+    print(f"drlab: warning: {msg}", file=sys.stderr, flush=True)
 
 
 class MetricsLog:

@@ -19,9 +19,10 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from drlab.framework.atomic import atomic_write_text
 from drlab.framework.errors import DrlabInputError
-from drlab.framework.lab.files import read_json
-from drlab.framework.lab.metrics import read_metrics
+from drlab.framework.lab.files import read_json_strict, read_text_strict
+from drlab.framework.lab.metrics import read_metrics, scan_metrics
 from drlab.framework.lab.rundir import is_run_dir, read_status
+from drlab.framework.lab.sweep.index import trial_metric
 
 COLORS = [
     "#1f77b4",
@@ -207,8 +208,8 @@ def _page(title: str, body: str) -> str:
     )
 
 
-def run_curves_html(run_dir: Path, limit: int = 12) -> str:
-    series = metric_series(read_metrics(run_dir))
+def run_curves_html(run_dir: Path, records: Optional[List[dict]] = None, limit: int = 12) -> str:
+    series = metric_series(read_metrics(run_dir) if records is None else records)
     if not series:
         return "<p>No metrics logged.</p>"
     keys = sorted(series, key=lambda k: (0 if k.startswith("loss") else 1, k))[:limit]
@@ -220,10 +221,12 @@ def write_run_report(run_dir: Path, out_html: Optional[Path] = None) -> Path:
     run_dir = Path(run_dir)
     out_html = Path(out_html or run_dir / "report.html")
     rdir = out_html.parent
-    info = read_json(run_dir / "run.json", {})
+    info = read_json_strict(run_dir / "run.json", dict, ReportError) or {}
     state, err = read_status(run_dir)
-    summary = read_json(run_dir / "summary.json", None)
-    env = read_json(run_dir / "env.json", {})
+    summary = read_json_strict(run_dir / "summary.json", dict, ReportError)
+    env = read_json_strict(run_dir / "env.json", dict, ReportError) or {}
+    cfg = read_text_strict(run_dir / "config.yaml", ReportError) or ""
+    scan = scan_metrics(run_dir)
     name = info.get("experiment", "?")
     body = [
         f"<h1>Run {esc(name)}: <span class='status-{esc(state)}'>{esc(state)}</span></h1>",
@@ -239,7 +242,12 @@ def write_run_report(run_dir: Path, out_html: Optional[Path] = None) -> Path:
             else "<p>No summary.json (run not finished).</p>"
         )
     )
-    body.append("<h2>Curves</h2>" + run_curves_html(run_dir))
+    problem = scan.problem(run_dir / "metrics.jsonl")
+    body.append(
+        "<h2>Curves</h2>"
+        + (f"<p class='status-failed'>warning: {esc(problem)}</p>" if problem else "")
+        + run_curves_html(run_dir, scan.records)
+    )
     body.append("<h2>Renders</h2>" + images_html(run_dir, rdir))
     meshes = sorted((run_dir / "meshes").rglob("*.*")) if (run_dir / "meshes").exists() else []
     if meshes:
@@ -252,9 +260,9 @@ def write_run_report(run_dir: Path, out_html: Optional[Path] = None) -> Path:
             )
             + "</ul>"
         )
-    cfg = (run_dir / "config.yaml").read_text() if (run_dir / "config.yaml").exists() else ""
     body.append(f"<h2>Config</h2><pre>{esc(cfg)}</pre>")
-    git = env.get("git", {})
+    git = env.get("git") if isinstance(env.get("git"), dict) else {}
+    versions = env.get("versions") if isinstance(env.get("versions"), dict) else {}
     body.append(
         "<h2>Environment</h2>"
         + _kv_table(
@@ -263,7 +271,7 @@ def write_run_report(run_dir: Path, out_html: Optional[Path] = None) -> Path:
                 "python": env.get("python"),
                 "variant": env.get("variant"),
                 "git": f"{git.get('revision')}{' (dirty)' if git.get('dirty') else ''}",
-                **{k: v for k, v in (env.get("versions") or {}).items() if v},
+                **{k: v for k, v in versions.items() if v},
             }
         )
     )
@@ -272,17 +280,19 @@ def write_run_report(run_dir: Path, out_html: Optional[Path] = None) -> Path:
 
 
 def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
-    from drlab.framework.lab.sweep import Index, best_trial
+    from drlab.framework.lab.sweep import best_trial
 
     sweep_dir = Path(sweep_dir)
-    index = Index(sweep_dir / "index.sqlite")
-    meta = index.meta()
-    rows = index.trials()
-    metric = meta.get("metric") or {}
+    meta, rows, n_all = read_sweep(sweep_dir)
+    metric = meta.get("metric") if isinstance(meta.get("metric"), dict) else {}
     mname, mode = metric.get("name"), metric.get("mode", "min")
+    mname = mname if isinstance(mname, str) else None
+    mode = mode if mode in ("min", "max") else "min"
     sign = 1 if mode == "min" else -1
-    rows.sort(key=lambda r: (r["metric"] is None, sign * (r["metric"] or 0.0), r["idx"]))
-    best = best_trial(rows, mode) if mname else None
+    for r in rows:  # the sweep's metric, from each trial's stored summary
+        r["metric"] = trial_metric(r, mname)
+    rows.sort(key=lambda r: (r["metric"] is None, sign * (r["metric"] or 0.0), r["idx"] or 0))
+    best = best_trial(rows, mname, mode) if mname else None
     pkeys: List[str] = []
     for r in rows:
         for k in r["params"] or {}:
@@ -304,7 +314,7 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
     ]
     trs = []
     for i, r in enumerate(rows):
-        rd = Path(r["run_dir"])
+        rd = Path(str(r["run_dir"]))
         link = esc(r["id"])
         if trial_reports and is_run_dir(rd):
             rep = write_run_report(rd)
@@ -316,7 +326,7 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
             *[esc(_fmt((r["params"] or {}).get(k, ""))) for k in pkeys],
             esc(_fmt(r["metric"])) if r["metric"] is not None else "",
             *[esc(_fmt((r["metrics"] or {}).get(k, ""))) for k in skeys],
-            esc((r["error"] or "")[:200]),
+            esc(str(r["error"] or "")[:200]),
         ]
         cls = ' class="best"' if best and r["id"] == best["id"] else ""
         trs.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
@@ -334,8 +344,13 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
         "<h2>Trials</h2>",
         table,
     ]
+    if n_all > len(rows):
+        body.append(
+            f"<p>{n_all - len(rows)} trial(s) of an earlier spec are kept in the index and on "
+            "disk but left out of this report.</p>"
+        )
     # overlaid curves: the keys most trials logged, losses first
-    per = {r["id"]: metric_series(read_metrics(r["run_dir"])) for r in rows[:20]}
+    per = {r["id"]: metric_series(read_metrics(str(r["run_dir"]))) for r in rows[:20]}
     counts: Dict[str, int] = {}
     for s in per.values():
         for k in s:
@@ -351,7 +366,7 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
     if best:
         body.append(f"<h2>Best trial {esc(best['id'])}: {esc(mname)} = {best['metric']:.6g}</h2>")
         body.append(_kv_table(best["params"] or {}))
-        body.append(images_html(Path(best["run_dir"]), sweep_dir))
+        body.append(images_html(Path(str(best["run_dir"])), sweep_dir))
     body.append(f"<h2>Spec</h2><pre>{esc(json.dumps(meta.get('spec'), indent=2))}</pre>")
     out = sweep_dir / "report.html"
     atomic_write_text(out, _page(f"drlab sweep {meta.get('experiment', '')}", "".join(body)))
@@ -376,19 +391,36 @@ def write_index_report(
         if rep and Path(rep).exists():
             d = Path(rep).parent
             if (d / "index.sqlite").exists():
-                from drlab.framework.lab.sweep import Index, best_trial
+                from drlab.framework.lab.sweep import best_trial
 
-                meta = Index(d / "index.sqlite").meta()
-                b = best_trial(
-                    Index(d / "index.sqlite").trials(),
-                    (meta.get("metric") or {}).get("mode", "min"),
-                )
-                d = Path(b["run_dir"]) if b else None
+                meta, rows, _ = read_sweep(d)
+                metric = meta.get("metric") if isinstance(meta.get("metric"), dict) else {}
+                b = best_trial(rows, metric.get("name"), metric.get("mode", "min"))
+                d = Path(str(b["run_dir"])) if b else None
             if d is not None and find_images(d):
                 body.append(f"<h2>{esc(label)}</h2>" + images_html(d, root, limit=6))
     out = root / "report.html"
     atomic_write_text(out, _page(title, "".join(body)))
     return out
+
+
+def read_sweep(sweep_dir: Path) -> Tuple[Dict[str, Any], List[Dict[str, Any]], int]:
+    """(meta, the trials of the current spec, how many trials the index holds), read-only;
+    `ReportError` naming the file when index.sqlite is not a readable sweep index."""
+    import sqlite3
+
+    from drlab.framework.lab.sweep.index import Index
+    from drlab.framework.lab.sweep.run import current_trials
+
+    db = Path(sweep_dir) / "index.sqlite"
+    try:
+        index = Index(db, readonly=True)
+        meta = index.meta()
+        n_all = len(index.trials())
+        rows = current_trials(index, meta)
+    except sqlite3.Error as exc:
+        raise ReportError(f"{db}: not a readable sweep index ({exc})") from None
+    return meta, rows, n_all
 
 
 def write_report(path: Path) -> Path:

@@ -48,8 +48,8 @@ def write_status(run_dir: Path, state: str, error: Optional[str] = None) -> None
 def read_status(run_dir: Path) -> tuple:
     """(state, error or None); state is None when there is no status file."""
     try:
-        lines = (Path(run_dir) / "status").read_text().splitlines()
-    except FileNotFoundError:
+        lines = (Path(run_dir) / "status").read_bytes().decode("utf-8", "replace").splitlines()
+    except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
         return None, None
     if not lines:
         return None, None
@@ -58,7 +58,7 @@ def read_status(run_dir: Path) -> tuple:
 
 def is_run_dir(path: Path) -> bool:
     p = Path(path)
-    return (p / "config.yaml").exists() and (p / "run.json").exists()
+    return (p / "config.yaml").is_file() and (p / "run.json").is_file()
 
 
 class RunLock:

@@ -23,11 +23,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
-from drlab.framework.atomic import atomic_write_text
+from drlab.framework.atomic import atomic_write_text, check_writable_dir
 from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab import config as cfgmod
 from drlab.framework.lab import registry
-from drlab.framework.lab.files import jsonable, read_json, write_json
+from drlab.framework.lab.checkpoints import load_latest_checkpoint
+from drlab.framework.lab.files import (
+    jsonable,
+    read_json,
+    read_json_strict,
+    read_text_strict,
+    write_json,
+)
 from drlab.framework.lab.rundir import (
     STATUS_DONE,
     STATUS_FAILED,
@@ -165,6 +172,27 @@ class Prepared:
     argv: List[str]
     tensorboard: bool = True
     already_done: bool = False
+    checkpoint: Optional[dict] = None  # the newest checkpoint of a resumed run, loaded as data
+
+
+def load_saved_config(path: Path) -> dict:
+    """The saved ``config.yaml`` of a run being resumed: a non-empty YAML mapping, else a
+    `RunDirError` naming the file (an empty file must not resume with the defaults)."""
+    import yaml
+
+    text = read_text_strict(path, RunDirError)
+    if text is None or not text.strip():
+        raise RunDirError(
+            f"--resume {path.parent}: {path.name} is empty (the run's saved config); "
+            "restore it, or start a new run with --out"
+        )
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise RunDirError(f"{path}: invalid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise RunDirError(f"{path}: top level must be a mapping, got {type(data).__name__}")
+    return data
 
 
 def prepare(
@@ -192,26 +220,31 @@ def prepare(
         resume = run_dir
     base = None
     if resume is not None:
+        resume = Path(resume)
         if not is_run_dir(resume):
             raise RunDirError(f"--resume {resume}: not a run directory (no config.yaml/run.json)")
-        info = read_json(Path(resume) / "run.json", {})
+        info = read_json_strict(resume / "run.json", dict, RunDirError) or {}
         saved = info.get("experiment")
+        if saved is not None and not isinstance(saved, str):
+            raise RunDirError(f"{resume / 'run.json'}: 'experiment' must be a name, got {saved!r}")
         if name and saved and name != saved:
             raise RunDirError(f"--resume {resume}: holds a run of {saved!r}, not {name!r}")
         name = name or saved
-        try:
-            import yaml
-
-            base = yaml.safe_load((Path(resume) / "config.yaml").read_text()) or {}
-        except Exception as exc:
-            raise RunDirError(f"--resume {resume}: unreadable config.yaml ({exc})") from None
+        base = load_saved_config(resume / "config.yaml")
     if not name:
         raise DrlabInputError("missing EXPERIMENT; " + USAGE)
     spec = registry.get_experiment(name)
     ovr = list(overrides) + experiment_overrides(spec, rest)
-    cfg, cfg_dict = cfgmod.load_experiment_config(spec, ovr, config_files, base=base)
+    cfg, cfg_dict = cfgmod.load_experiment_config(
+        spec,
+        ovr,
+        config_files,
+        base=base,
+        base_where=None if resume is None else f"saved config {Path(resume) / 'config.yaml'}",
+    )
     check_loss_names(cfg_dict)
     already_done = False
+    checkpoint = None
     if resume is None:
         run_dir = Path(out) if out is not None else default_out(name)
         if run_dir.exists():
@@ -219,11 +252,15 @@ def prepare(
                 raise RunDirError(
                     f"--out {run_dir}: already holds a run; continue it with --resume {run_dir}"
                 )
-            if run_dir.is_file() or any(run_dir.iterdir()):
+            if run_dir.is_file() or not run_dir.is_dir() or any(run_dir.iterdir()):
                 raise RunDirError(f"--out {run_dir}: exists and is not an empty directory")
+        check_writable_dir(run_dir, "--out")
     else:
+        check_writable_dir(resume, "--resume")
         state, _ = read_status(resume)
         already_done = state == STATUS_DONE and not ovr and (Path(resume) / "summary.json").exists()
+        if not already_done:  # data-only load, refused before anything is written
+            checkpoint = load_latest_checkpoint(resume)
     return Prepared(
         spec,
         cfg,
@@ -234,6 +271,7 @@ def prepare(
         list(argv),
         tensorboard,
         already_done,
+        checkpoint,
     )
 
 
@@ -270,7 +308,10 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
             "summary": read_json(out / "summary.json", {}),
             "skipped": True,
         }
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DrlabInputError(f"{out}: cannot create the run directory ({exc.strerror})") from None
     lock = RunLock(out).acquire()
     old_handler = None
     if threading.current_thread() is threading.main_thread():
@@ -282,28 +323,44 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
     from drlab.framework.lab.experiment import NonFiniteError, RunContext
 
     run = None
-    try:
-        info = read_json(out / "run.json", {}) if p.resume else {}
+    committed = False
+
+    def commit() -> None:
+        """run.json + config.yaml: at once for a new run; for a resumed one only when it has
+        started (restored and logging), so a failed resume leaves the saved config as it was."""
+        nonlocal committed
+        if committed:
+            return
+        committed = True
+        info = read_json(out / "run.json", {}, dict) if p.resume else {}
         info.update({"experiment": p.spec.name, "module": p.spec.module})
         info.setdefault("created", time.time())
         info.setdefault("argv", p.argv)
         info.setdefault("overrides", p.overrides)
         if p.resume:
-            info["resumes"] = int(info.get("resumes", 0)) + 1
+            info["resumes"] = int(info.get("resumes", 0) or 0) + 1
             if p.overrides:
                 info.setdefault("resume_overrides", []).append(p.overrides)
         write_json(out / "run.json", info)
         atomic_write_text(out / "config.yaml", cfgmod.to_yaml(p.cfg_dict))
+
+    try:
+        if not p.resume:
+            commit()
         write_status(out, STATUS_RUNNING, f"pid {os.getpid()}")
         write_json(out / "env.json", environment())
         run = RunContext(out, p.cfg, p.spec.name, tensorboard=p.tensorboard, progress=progress)
         run.resuming = p.resume
+        run.preloaded_checkpoint = p.checkpoint
+        p.checkpoint = None
+        run.on_started = commit
         summary = p.spec.fn(p.cfg, run)
         if summary is None:
             summary = {}
         if not isinstance(summary, dict):
             summary = {"result": summary}
         run.close()
+        commit()
         write_json(out / "summary.json", summary)
         env = environment()  # now with the backend variant, if the run rendered
         write_json(out / "env.json", env)
@@ -437,7 +494,8 @@ def cli_run(argv: Sequence[str]) -> int:
         print(f"run: done {p.out}")
         print("summary: " + json.dumps(res["summary"], sort_keys=True))
         return 0
-    print(f"drlab run: failed: {res['error']} (see {p.out}/status)", file=sys.stderr)
+    first = (str(res["error"]).strip().splitlines() or ["error"])[0]
+    print(f"drlab run: failed: {first} (see {p.out}/status)", file=sys.stderr)
     return int(res["rc"]) or 1
 
 

@@ -9,6 +9,7 @@ the smallest example of the experiment API. Loss terms come from the loss regist
 
 from __future__ import annotations
 
+import math
 import random
 import time
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ from typing import Dict
 import numpy as np
 import torch
 
+from drlab.framework.errors import ConfigError
 from drlab.framework.lab.experiment import RunContext, experiment
 from drlab.framework.lab.registry import register_loss, resolve_losses
 
@@ -35,19 +37,41 @@ def toy_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 @dataclass
 class ToyConfig:
-    seed: int = 0
-    quick: bool = False
-    steps: int = 60
-    lr: float = 0.02
-    hidden: int = 16
-    batch: int = 32
-    n_data: int = 256
-    noise: float = 0.02
+    seed: int = 0  # seeds torch, numpy and random (data, init and batches)
+    quick: bool = False  # at most 20 steps
+    steps: int = 60  # optimiser steps (> 0)
+    lr: float = 0.02  # Adam learning rate (> 0)
+    hidden: int = 16  # hidden units of the MLP (> 0)
+    batch: int = 32  # samples per step (> 0)
+    n_data: int = 256  # noisy samples of the target field (> 0)
+    noise: float = 0.02  # standard deviation of the sample noise (>= 0)
     losses: Dict[str, float] = field(default_factory=lambda: {"toy_mse": 1.0})
-    checkpoint_every: int = 10
-    delay: float = 0.0  # seconds slept per step (tests kill a run mid-way)
+    """loss terms {registered name: weight}; weights finite and >= 0, at least one > 0"""
+    checkpoint_every: int = 10  # steps between checkpoints (> 0; the last step always)
+    delay: float = 0.0  # seconds slept per step (tests kill a run mid-way; >= 0)
     nan_at_step: int = -1  # >= 0: the loss becomes NaN at that step (tests the NaN guard)
-    image_size: int = 24
+    image_size: int = 24  # pixels per side of the logged field images (2-1024)
+
+    def __post_init__(self):
+        """Values checked when the config is built (exit 2 before anything is written)."""
+        for key in ("steps", "hidden", "batch", "n_data", "checkpoint_every"):
+            if getattr(self, key) <= 0:
+                raise ConfigError(f"{key}={getattr(self, key)}: must be > 0")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ConfigError(f"lr={self.lr}: must be a finite number > 0")
+        for key in ("noise", "delay"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{key}={v}: must be a finite number >= 0")
+        if self.nan_at_step < -1:
+            raise ConfigError(f"nan_at_step={self.nan_at_step}: must be -1 (off) or a step >= 0")
+        if not 2 <= self.image_size <= 1024:
+            raise ConfigError(f"image_size={self.image_size}: must be between 2 and 1024")
+        for name, w in dict(self.losses).items():
+            if not (math.isfinite(float(w)) and float(w) >= 0):
+                raise ConfigError(f"losses.{name}={w}: weights must be finite and >= 0")
+        if not any(float(w) > 0 for w in dict(self.losses).values()):
+            raise ConfigError(f"losses={dict(self.losses)}: at least one weight must be > 0")
 
 
 def target_field(xy: torch.Tensor) -> torch.Tensor:

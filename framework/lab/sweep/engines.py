@@ -29,6 +29,20 @@ def worker_init() -> None:
         pass
 
 
+def ray_worker_note() -> str:
+    """`` ray worker ID`` when this process is a Ray worker (the trial logs say where each trial
+    ran; the Ray engine's test checks it), else an empty string."""
+    import sys
+
+    ray = sys.modules.get("ray")
+    try:
+        if ray is not None and ray.is_initialized():
+            return f" ray worker {ray.get_runtime_context().get_worker_id()}"
+    except Exception:
+        pass
+    return ""
+
+
 def run_trial(
     index_path: str,
     tid: str,
@@ -54,7 +68,11 @@ def run_trial(
         contextlib.redirect_stdout(log),
         contextlib.redirect_stderr(log),
     ):
-        print(f"=== trial {tid} pid {os.getpid()} {time.strftime('%Y-%m-%d %H:%M:%S')}", flush=True)
+        print(
+            f"=== trial {tid} pid {os.getpid()} {time.strftime('%Y-%m-%d %H:%M:%S')}"
+            f"{ray_worker_note()}",
+            flush=True,
+        )
         try:
             p = runner.prepare(
                 experiment,

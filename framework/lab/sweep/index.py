@@ -36,21 +36,31 @@ CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value TEXT);
 
 
 class Index:
-    """``DIR/index.sqlite``: every operation is one short IMMEDIATE transaction."""
+    """``DIR/index.sqlite``: every operation is one short IMMEDIATE transaction.
 
-    def __init__(self, path: Path, timeout_s: float = 60.0):
+    `readonly`: open with SQLite's ``mode=ro`` (for reading an index before deciding whether
+    to touch it, and for reports)."""
+
+    def __init__(self, path: Path, timeout_s: float = 60.0, readonly: bool = False):
         self.path = Path(path)
         self.timeout_s = timeout_s
+        self.readonly = readonly
+
+    def _connect(self) -> sqlite3.Connection:
+        if self.readonly:
+            uri = f"{self.path.resolve().as_uri()}?mode=ro"
+            return sqlite3.connect(uri, uri=True, timeout=self.timeout_s, isolation_level=None)
+        return sqlite3.connect(self.path, timeout=self.timeout_s, isolation_level=None)
 
     @contextlib.contextmanager
     def _tx(self, write: bool = True):
-        con = sqlite3.connect(self.path, timeout=self.timeout_s, isolation_level=None)
+        con = self._connect()
         try:
             con.execute(f"PRAGMA busy_timeout={int(self.timeout_s * 1000)}")
             con.row_factory = sqlite3.Row
             for attempt in range(20):
                 try:
-                    con.execute("BEGIN IMMEDIATE" if write else "BEGIN")
+                    con.execute("BEGIN IMMEDIATE" if write and not self.readonly else "BEGIN")
                     break
                 except sqlite3.OperationalError as exc:
                     if "locked" not in str(exc) and "busy" not in str(exc):
@@ -84,10 +94,15 @@ class Index:
             )
 
     def meta(self) -> Dict[str, Any]:
+        """``{key: value}`` of the meta table (a value that is not valid JSON reads as None)."""
+        out: Dict[str, Any] = {}
         with self._tx(write=False) as c:
-            return {
-                r["key"]: json.loads(r["value"]) for r in c.execute("SELECT key, value FROM meta")
-            }
+            for r in c.execute("SELECT key, value FROM meta"):
+                try:
+                    out[str(r["key"])] = json.loads(r["value"])
+                except (TypeError, ValueError):
+                    out[str(r["key"])] = None
+        return out
 
     def add(self, trial: Dict[str, Any]) -> None:
         with self._tx() as c:
@@ -120,13 +135,7 @@ class Index:
                 if row is not None and row["status"] == "done":
                     return  # already reconciled (worker and parent both report)
                 summary = res.get("summary") or {}
-                m = cfgmod.get_dotted(summary, metric_name) if metric_name else None
-                try:
-                    m = float(m) if m is not None else None
-                    if m is not None and not math.isfinite(m):
-                        m = None
-                except (TypeError, ValueError):
-                    m = None
+                m = trial_metric({"metrics": summary}, metric_name)
                 c.execute(
                     "UPDATE trials SET status='done', metrics=?, metric=?, error=NULL,"
                     " finished=?, updated=? WHERE id=?",
@@ -140,13 +149,44 @@ class Index:
                     (str(res.get("error")), now, now, tid),
                 )
 
+    def set_metric_column(self, metric_name: Optional[str]) -> None:
+        """Recompute every done trial's ``metric`` from its stored summary (``metrics``) for
+        `metric_name` (after a spec changed its metric)."""
+        rows = self.trials()
+        with self._tx() as c:
+            for r in rows:
+                m = trial_metric(r, metric_name) if r["status"] == STATUS_DONE else None
+                c.execute("UPDATE trials SET metric=? WHERE id=?", (m, r["id"]))
+
     def trials(self) -> List[Dict[str, Any]]:
+        """Every row, ``params``/``config``/``metrics`` decoded (a cell that is not valid JSON
+        of the right type reads as None)."""
         with self._tx(write=False) as c:
             rows = c.execute("SELECT * FROM trials ORDER BY idx, id").fetchall()
         out = []
         for r in rows:
             d = dict(r)
             for k in ("params", "config", "metrics"):
-                d[k] = json.loads(d[k]) if d[k] else None
+                try:
+                    v = json.loads(d[k]) if d[k] else None
+                except (TypeError, ValueError):
+                    v = None
+                d[k] = v if isinstance(v, dict) else None
+            if not isinstance(d.get("metric"), (int, float)) or isinstance(d.get("metric"), bool):
+                d["metric"] = None
             out.append(d)
         return out
+
+
+def trial_metric(row: Dict[str, Any], metric_name: Optional[str]) -> Optional[float]:
+    """The finite float `metric_name` (a dotted key) of a trial's summary, else None."""
+    if not metric_name:
+        return None
+    m = cfgmod.get_dotted(row.get("metrics") or {}, metric_name)
+    if isinstance(m, bool):
+        return None
+    try:
+        m = float(m) if m is not None else None
+    except (TypeError, ValueError):
+        return None
+    return m if m is not None and math.isfinite(m) else None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import random as _random
+import sqlite3
 import sys
 import time
 from pathlib import Path
@@ -11,13 +12,14 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import yaml
 
-from drlab.framework.atomic import atomic_write_text
-from drlab.framework.errors import ConfigError, DrlabInputError
+from drlab.framework.atomic import atomic_write_text, check_writable_dir
+from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab import config as cfgmod
 from drlab.framework.lab import registry
 from drlab.framework.lab.rundir import RunDirError, RunLock
+from drlab.framework.lab.runner import check_loss_names
 from drlab.framework.lab.sweep.engines import LocalEngine, RayEngine
-from drlab.framework.lab.sweep.index import Index
+from drlab.framework.lab.sweep.index import Index, trial_metric
 from drlab.framework.lab.sweep.spec import (
     SweepError,
     expand,
@@ -25,6 +27,7 @@ from drlab.framework.lab.sweep.spec import (
     optuna_distribution,
     overrides_list,
     sample_space,
+    spec_changes,
     trial_id,
 )
 
@@ -69,11 +72,34 @@ def _fmt_params(p: Dict[str, Any]) -> str:
     return " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in p.items())
 
 
-def best_trial(trials: List[Dict[str, Any]], mode: str = "min") -> Optional[Dict[str, Any]]:
-    done = [t for t in trials if t["status"] == "done" and t["metric"] is not None]
-    if not done:
+def best_trial(
+    trials: List[Dict[str, Any]], metric_name: Optional[str], mode: str = "min"
+) -> Optional[Dict[str, Any]]:
+    """The done trial with the best `metric_name` (read from each trial's stored summary, so a
+    value stored under another spec's metric never counts); None when no trial has it."""
+    scored = [(trial_metric(t, metric_name), t) for t in trials if t["status"] == "done"]
+    scored = [(m, t) for m, t in scored if m is not None]
+    if not scored:
         return None
-    return (min if mode == "min" else max)(done, key=lambda t: t["metric"])
+    m, t = (min if mode == "min" else max)(scored, key=lambda mt: mt[0])
+    return dict(t, metric=m)
+
+
+def read_existing(out: Path) -> Optional[Dict[str, Any]]:
+    """The meta of the sweep already in `out` (read-only), or None when there is none; a
+    `SweepError` naming the file when index.sqlite is not a readable sweep index."""
+    db = out / "index.sqlite"
+    if not db.exists():
+        return None
+    try:
+        idx = Index(db, readonly=True)
+        meta = idx.meta()
+        idx.trials()
+    except sqlite3.Error as exc:
+        raise SweepError(f"{db}: not a readable sweep index ({exc})") from None
+    if not isinstance(meta.get("spec"), dict):
+        raise SweepError(f"{db}: sweep index without a stored spec")
+    return meta
 
 
 def run_sweep(
@@ -86,25 +112,38 @@ def run_sweep(
     tensorboard: bool = True,
     log=print,
 ) -> int:
-    """Validate (nothing written on bad input), then run/resume the sweep; returns exit code."""
+    """Validate (nothing written on bad input), then run/resume the sweep; returns exit code.
+
+    Rerunning an edited spec into the same DIR: a grid/random sweep runs the trials of the new
+    spec (done trials with the same resolved config, i.e. the same id, are reused) and leaves
+    the trials of the old spec out of its results (they stay in the index and on disk); the
+    changed keys are printed. An optuna sweep's study depends on its spec, so an edited optuna
+    spec (or a switch between optuna and grid/random) is refused."""
     spec = load_spec(spec_path)
     registry.load_plugins(plugins)
     exp = registry.get_experiment(spec["experiment"])
     base = overrides_list(spec.get("overrides"))
     metric = spec.get("metric") or {}
     metric_name, mode = metric.get("name"), metric.get("mode", "min")
-    workers = int(workers or spec.get("workers") or 1)
+    workers = workers if workers is not None else spec.get("workers") or 1
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise SweepError(f"--workers {workers!r}: must be a positive integer")
+    if engine not in ("local", "ray"):
+        raise SweepError(f"--engine {engine!r}: must be local or ray")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise SweepError(f"--out {out}: not a directory")
     if out.exists() and any(out.iterdir()) and not (out / "index.sqlite").exists():
         raise SweepError(f"--out {out}: exists, is not empty and holds no sweep (index.sqlite)")
+    check_writable_dir(out, "--out")
+    old = read_existing(out) if out.is_dir() else None
 
     def make_trial(i: int, params: Dict[str, Any], tag: str = "") -> Dict[str, Any]:
         ovr = base + list(params.items())
         try:
             _, cfg_dict = cfgmod.load_experiment_config(exp, ovr)
-        except ConfigError as e:
+            check_loss_names(cfg_dict)
+        except DrlabInputError as e:
             raise SweepError(
                 f"sweep spec {spec_path}: trial {_fmt_params(params) or '(base)'}: {e}"
             ) from None
@@ -119,7 +158,17 @@ def run_sweep(
         }
 
     use_optuna = spec.get("optuna") is not None
-    trials = [] if use_optuna else [make_trial(i, p) for i, p in enumerate(expand(spec))]
+    trials: List[Dict[str, Any]] = []
+    n_dupes = 0
+    if not use_optuna:
+        seen = set()
+        for p in expand(spec):  # duplicate points (same resolved config) run once
+            t = make_trial(len(trials), p)
+            if t["id"] in seen:
+                n_dupes += 1
+                continue
+            seen.add(t["id"])
+            trials.append(t)
     if use_optuna:
         opt = spec["optuna"]
         if not isinstance(opt, dict) or not isinstance(opt.get("space"), dict):
@@ -131,6 +180,16 @@ def run_sweep(
         for k, v in opt["space"].items():  # each distribution is valid
             optuna_distribution(k, v)
         make_trial(0, sample_space(opt["space"], _random.Random(0), "optuna.space"))  # keys/types
+    if old is not None and old.get("experiment") not in (None, exp.name):
+        raise SweepError(
+            f"--out {out}: holds a sweep of {old.get('experiment')!r}, not {exp.name!r}"
+        )
+    changed = spec_changes(old["spec"], spec) if old is not None else []
+    if changed and (use_optuna or old["spec"].get("optuna") is not None):
+        raise SweepError(
+            f"--out {out}: holds an optuna sweep of another spec (changed: "
+            f"{', '.join(changed[:8])}); an optuna study cannot change its spec, use a new --out"
+        )
 
     # ---- from here on we write into DIR
     out.mkdir(parents=True, exist_ok=True)
@@ -146,9 +205,26 @@ def run_sweep(
         index.set_meta("spec", spec)
         index.set_meta("experiment", exp.name)
         index.set_meta("metric", metric)
+        if (old or {}).get("metric") != metric:
+            index.set_metric_column(metric_name)
+        if not use_optuna:
+            index.set_meta("current", [t["id"] for t in trials])
         atomic_write_text(out / "sweep.yaml", yaml.safe_dump(spec, sort_keys=False))
         for t in trials:
             index.add(t)
+        if changed:
+            n_old = len(index.trials()) - len(trials)
+            log(
+                f"sweep: the spec changed since the last run in {out} "
+                f"({', '.join(changed[:8])}{', ...' if len(changed) > 8 else ''}): "
+                + (
+                    f"{n_old} trial(s) of the old spec stay in the index and on disk but are "
+                    "left out of the results"
+                    if n_old
+                    else "every trial of the old spec is still part of this one"
+                ),
+                flush=True,
+            )
         eng = RayEngine(workers, address) if engine == "ray" else LocalEngine(workers)
         t0 = time.time()
 
@@ -175,7 +251,7 @@ def run_sweep(
                 log(
                     f"sweep: trial {res['id']} {res['status']}{mv} "
                     f"{_fmt_params(row['params'] or {})}"
-                    + (f" ({res['error']})" if res.get("error") else ""),
+                    + (f" ({str(res['error']).splitlines()[0]})" if res.get("error") else ""),
                     flush=True,
                 )
             return results
@@ -189,22 +265,23 @@ def run_sweep(
                 rows = {r["id"]: r for r in index.trials()}
                 todo = [t for t in trials if rows.get(t["id"], {}).get("status") != "done"]
                 skipped = len(trials) - len(todo)
+                dup = f" ({n_dupes} duplicate point(s) merged)" if n_dupes else ""
                 log(
-                    f"sweep: {exp.name}: {len(trials)} trials, {skipped} done, {len(todo)} to run "
-                    f"on {engine} with {workers} worker(s) -> {out}",
+                    f"sweep: {exp.name}: {len(trials)} trials{dup}, {skipped} done, "
+                    f"{len(todo)} to run on {engine} with {workers} worker(s) -> {out}",
                     flush=True,
                 )
                 if todo:
                     run_batch(todo)
         finally:
             eng.close()
-        rows = index.trials()
+        rows = current_trials(index)
         n_done = sum(r["status"] == "done" for r in rows)
         log(
             f"sweep: {n_done}/{len(rows)} trials done in {time.time() - t0:.1f}s; "
             f"index {out / 'index.sqlite'}"
         )
-        best = best_trial(rows, mode) if metric_name else None
+        best = best_trial(rows, metric_name, mode) if metric_name else None
         if best:
             log(
                 f"sweep: best {best['id']} {metric_name}={best['metric']:.6g} "
@@ -213,6 +290,18 @@ def run_sweep(
         return 0 if n_done == len(rows) else 1
     finally:
         lock.release()
+
+
+def current_trials(index: Index, meta: Optional[Dict[str, Any]] = None) -> List[Dict[str, Any]]:
+    """The index's rows of the sweep's current spec (all rows for optuna sweeps and for
+    indexes written before drlab recorded the current trials)."""
+    meta = index.meta() if meta is None else meta
+    rows = index.trials()
+    cur = meta.get("current")
+    if isinstance(cur, list):
+        keep = set(map(str, cur))
+        rows = [r for r in rows if r["id"] in keep]
+    return rows
 
 
 def _run_optuna(spec, exp, index, make_trial, run_batch, workers, metric_name, mode, log) -> None:

@@ -101,6 +101,21 @@ def load_spec(path: Path) -> Dict[str, Any]:
         )
     if not spec.get("experiment"):
         raise SweepError(f"sweep spec {path}: missing 'experiment'")
+    if not isinstance(spec["experiment"], str):
+        raise SweepError(
+            f"sweep spec {path}: experiment must be a name, got {spec['experiment']!r}"
+        )
+    w = spec.get("workers")
+    if w is not None and (isinstance(w, bool) or not isinstance(w, int) or w < 1):
+        raise SweepError(f"sweep spec {path}: workers must be a positive integer, got {w!r}")
+    for k in ("random", "optuna"):
+        v = spec.get(k)
+        if v is not None and not isinstance(v, dict):
+            raise SweepError(f"sweep spec {path}: {k} must be a mapping, got {type(v).__name__}")
+        for n in ("n", "n_trials", "seed"):
+            x = (v or {}).get(n)
+            if x is not None and (isinstance(x, bool) or not isinstance(x, int) or x < 0):
+                raise SweepError(f"sweep spec {path}: {k}.{n} must be an integer >= 0, got {x!r}")
     metric = spec.get("metric")
     if metric is not None:
         if isinstance(metric, str):
@@ -140,3 +155,27 @@ def expand(spec: Dict[str, Any]) -> List[Dict[str, Any]]:
             for _ in range(n)
         ]
     return points
+
+
+#: spec keys that do not change which trials a sweep holds (ignored when a spec is compared)
+SPEC_COSMETIC = ("workers", "name")
+
+
+def _flat(d: Any, prefix: str = "") -> Dict[str, Any]:
+    if isinstance(d, dict) and d:
+        out: Dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def spec_changes(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
+    """The dotted keys whose values differ between two specs (cosmetic keys ignored), sorted.
+
+    Both are compared as JSON (so 1 and 1.0, tuples and lists, are the same value)."""
+    norm = lambda s: json.loads(  # noqa: E731
+        json.dumps({k: v for k, v in (s or {}).items() if k not in SPEC_COSMETIC}, default=str)
+    )
+    a, b = _flat(norm(old)), _flat(norm(new))
+    return sorted(k for k in set(a) | set(b) if a.get(k, "<unset>") != b.get(k, "<unset>"))

@@ -75,11 +75,124 @@ def test_render_builtin_face_hierarchical(tmp_path):
     c = np.asarray(m["normalization"]["center"])
     d = c - t[:3, 3]
     assert np.dot(d / np.linalg.norm(d), t[:3, 2]) > 0.999
-    # segments partition the coverage
-    seg, _ = read_exr(out / front["files"]["segments"], names)
-    mask, _ = read_exr(out / front["files"]["mask"])
-    assert np.allclose(seg.sum(-1), mask[..., 0], atol=1e-5)
-    assert (seg[..., names.index("nose")] > 0.5).any()
+    # mask and segments against an independent reference: a numpy z-buffer rasteriser of the
+    # same mesh through each view's manifest camera (pinhole, Mitsuba's axes: +z forward, x left)
+    from drlab.framework.cli.render import load_mesh_arg
+
+    mesh, _ = load_mesh_arg("builtin:face")
+    agree, n_inner = 0, 0
+    for v in m["views"]:
+        seg, _ = read_exr(out / v["files"]["segments"], names)
+        mask, _ = read_exr(out / v["files"]["mask"])
+        cover, label = rasterize_labels(mesh, v)
+        binary = mask[..., 0] > 0.5
+        if cover.sum() >= 300:  # at 24 px the full views are mostly boundary pixels
+            iou = (binary & cover).sum() / (binary | cover).sum()
+            assert iou > 0.95, (v["name"], iou)
+        inner = (mask[..., 0] > 0.99) & (label >= 0)  # covered, the triangle has one label
+        agree += int((seg.argmax(-1) == label)[inner].sum())
+        n_inner += int(inner.sum())
+        if v["name"] == "closeup_front":  # the big segments show up where the reference has them
+            for lab in ("skin", "nose", "eyes"):
+                k = names.index(lab)
+                assert (seg[..., k][label == k] > 0.5).mean() > 0.8, lab
+    assert n_inner > 2000 and agree / n_inner > 0.97, (agree, n_inner)
+
+
+def rasterize_labels(mesh, view) -> tuple:
+    """(coverage (H, W) bool, label index (H, W) int, -1 where uncovered or where the nearest
+    triangle's vertices carry different labels) at pixel centres, from the manifest camera."""
+    T = np.asarray(view["to_world"], np.float64)
+    W, H = view["width"], view["height"]
+    half = np.tan(np.radians(view["fov_deg"]) / 2)
+    f = (W if view["fov_axis"] == "x" else H) / 2 / half  # focal length in pixels
+    pc = (np.asarray(mesh.vertices, np.float64) - T[:3, 3]) @ T[:3, :3]  # camera frame
+    px = W / 2 - f * pc[:, 0] / pc[:, 2]  # x points left in the image
+    py = H / 2 - f * pc[:, 1] / pc[:, 2]  # y up, rows down
+    tri = np.asarray(mesh.faces)
+    lab_v = np.asarray(mesh.labels)[tri]
+    tri_label = np.where((lab_v == lab_v[:, :1]).all(1), lab_v[:, 0], -1)
+    ax, ay = px[tri], py[tri]  # (F, 3)
+    iz = 1.0 / pc[tri, 2]  # 1/z is affine in screen space
+    cover = np.zeros((H, W), bool)
+    label = np.full((H, W), -1)
+    for r in range(H):  # rows x (all triangles at once)
+        y = r + 0.5
+        x = np.arange(W) + 0.5
+        d = (ay[:, 1] - ay[:, 2]) * (ax[:, 0] - ax[:, 2]) + (ax[:, 2] - ax[:, 1]) * (
+            ay[:, 0] - ay[:, 2]
+        )
+        ok = np.abs(d) > 1e-12
+        d = np.where(ok, d, 1.0)
+        w0 = ((ay[:, 1] - ay[:, 2])[:, None] * (x[None] - ax[:, 2:3])) + (
+            (ax[:, 2] - ax[:, 1])[:, None] * (y - ay[:, 2:3])
+        )
+        w1 = ((ay[:, 2] - ay[:, 0])[:, None] * (x[None] - ax[:, 2:3])) + (
+            (ax[:, 0] - ax[:, 2])[:, None] * (y - ay[:, 2:3])
+        )
+        w0, w1 = w0 / d[:, None], w1 / d[:, None]
+        w2 = 1 - w0 - w1
+        inside = ok[:, None] & (w0 >= 0) & (w1 >= 0) & (w2 >= 0)  # (F, W)
+        z = 1.0 / (w0 * iz[:, :1] + w1 * iz[:, 1:2] + w2 * iz[:, 2:3])
+        z = np.where(inside & (z > 0), z, np.inf)
+        best = z.argmin(0)
+        hit = np.isfinite(z[best, np.arange(W)])
+        cover[r] = hit
+        label[r] = np.where(hit, tri_label[best], -1)
+    return cover, label
+
+
+def test_render_over_a_render_needs_overwrite(tmp_path):
+    out = tmp_path / "r"
+    r = drlab(
+        "render", "builtin:face", "--rig", "orbit:2", "--res", "8", "--spp", "1", "--out", out
+    )
+    assert r.returncode == 0, r.stderr
+    old = json.loads((out / "manifest.json").read_text())
+    (out / "notes.txt").write_text("mine")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    r = drlab("render", "builtin:face", "--res", "8", "--out", out)  # no --overwrite: refused
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "--overwrite" in r.stderr
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    r = drlab(
+        "render", "builtin:face", "--passes", "mask", "--res", "8", "--out", out, "--overwrite"
+    )
+    assert r.returncode == 0, r.stderr
+    new = json.loads((out / "manifest.json").read_text())
+    listed = {f for v in new["views"] for k in ("files", "previews") for f in v[k].values()}
+    assert listed == {"front_mask.exr", "front_mask.png"}
+    # only the new render and the user's file are left: the old views are gone
+    assert {p.name for p in out.iterdir()} == listed | {"manifest.json", "notes.txt"}
+    assert (out / "notes.txt").read_text() == "mine" and old["rig"] == "orbit:2"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".r.")]
+
+
+def test_tiny_and_huge_meshes_render_like_unit_ones(tmp_path):
+    """The render is set up in the normalised frame: a mesh in 1e-10 (or 1e10) units gives the
+    same mask and normals as the unit one, and depth in its own units."""
+    import trimesh
+
+    from drlab.framework.cli.render import render_to_dir
+    from drlab.framework.geometry.mesh import Mesh
+
+    ico = trimesh.creation.icosphere(subdivisions=2)
+    v = np.asarray(ico.vertices) * [1.0, 0.8, 0.6] + [0.3, -0.2, 0.1]
+    res = {}
+    for scale in (1.0, 1e-10, 1e10):
+        mesh = Mesh(v * scale, np.asarray(ico.faces), name="e")
+        out = tmp_path / f"s{scale:g}"
+        render_to_dir(mesh, None, "e", "front", ["mask", "depth", "normals"], 16, 2, 1, out)
+        res[scale] = {p: read_exr(out / f"front_{p}.exr")[0] for p in ("mask", "depth", "normals")}
+    unit = res[1.0]
+    assert unit["mask"].mean() > 0.1
+    for scale in (1e-10, 1e10):
+        got = res[scale]
+        assert np.abs(got["mask"] - unit["mask"]).max() < 1e-3, scale
+        assert np.abs(got["normals"] - unit["normals"]).max() < 1e-3, scale
+        hit = unit["mask"][..., 0] > 0.99
+        rel = got["depth"][hit] / (unit["depth"][hit] * scale)
+        assert np.abs(rel - 1).max() < 1e-3, scale
 
 
 def write(path: Path, text: str) -> Path:

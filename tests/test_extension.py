@@ -33,15 +33,24 @@ def _drlab(args, env=None, cwd=ROOT):
     )
 
 
-def _check_loss_used(out: Path, name: str, weight: float):
+def _check_loss_used(out: Path, name: str, weight: float, n_steps: int = 8) -> float:
+    """The plugin's term is logged and is part of the total; returns its step-0 value divided
+    by `weight`. Step 0 sees the same model and batch whatever the weights (same seed), so two
+    runs that differ only in `weight` must return the same number: an experiment that ignores
+    its loss weights cannot pass `_same_unweighted`."""
     summary = json.loads((out / "summary.json").read_text())
     assert name in summary["losses"]
     recs = read_metrics(out)
-    assert len(recs) == 8
-    for r in recs:  # the plugin's term is logged and is part of the total
+    assert len(recs) == n_steps
+    for r in recs:
         assert r[f"loss/{name}"] > 0
         parts = sum(v for k, v in r.items() if k.startswith("loss/") and k != "loss/total")
         assert abs(r["loss/total"] - parts) < 0.02 * parts  # total = weighted sum (x jitter)
+    return recs[0][f"loss/{name}"] / weight
+
+
+def _same_unweighted(a: float, b: float) -> None:
+    assert abs(a - b) <= 1e-5 * abs(a), f"term / weight differs: {a} vs {b} (weights ignored?)"
 
 
 def test_plugin_file_loss_via_cli_and_env(tmp_path):
@@ -66,7 +75,7 @@ def test_plugin_file_loss_via_cli_and_env(tmp_path):
         cwd=tmp_path,
     )
     assert r.returncode == 0, r.stderr
-    _check_loss_used(out, "my_cubic", 0.5)
+    unit_a = _check_loss_used(out, "my_cubic", 0.5)
     # the same through DRLAB_PLUGINS and a dotted override
     out = tmp_path / "b"
     r = _drlab(
@@ -74,7 +83,7 @@ def test_plugin_file_loss_via_cli_and_env(tmp_path):
         env={"DRLAB_PLUGINS": str(plug)},
     )
     assert r.returncode == 0, r.stderr
-    _check_loss_used(out, "my_cubic", 2.0)
+    _same_unweighted(unit_a, _check_loss_used(out, "my_cubic", 2.0))
     # without the plugin the name is unknown: one line, exit 2, nothing written
     out = tmp_path / "c"
     r = _drlab(["run", "toy", "losses.my_cubic=2", "--out", str(out)])
@@ -127,7 +136,14 @@ def test_entry_points_of_an_installed_dist(tmp_path):
         env=env,
     )
     assert r.returncode == 0, r.stderr
-    _check_loss_used(out, "ext_huber", 1.0)
+    unit = _check_loss_used(out, "ext_huber", 1.0)
+    out = tmp_path / "l3"
+    r = _drlab(
+        ["run", "toy", "losses.ext_huber=3", "steps=1", "--out", str(out), "--no-tensorboard"],
+        env=env,
+    )
+    assert r.returncode == 0, r.stderr
+    _same_unweighted(unit, _check_loss_used(out, "ext_huber", 3.0, n_steps=1))
     out = tmp_path / "e"
     r = _drlab(["run", "ext_count", "--n", "4", "--out", str(out), "--no-tensorboard"], env=env)
     assert r.returncode == 0, r.stderr

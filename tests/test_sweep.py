@@ -164,33 +164,100 @@ def test_sigkill_sweep_then_resume(tmp_path):
 
 
 def test_ray_engine_local_cluster(tmp_path):
+    """Trials run in Ray worker processes: each trial's log names its Ray worker (written by
+    the trial itself, from inside the worker) and its pid is neither the sweep's nor pytest's."""
     pytest.importorskip("ray")
     spec = _spec(tmp_path, grid={"lr": [0.01, 0.03]}, overrides={"steps": 10})
     out = tmp_path / "ray"
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "drlab",
-            "sweep",
-            str(spec),
-            "--out",
-            str(out),
-            "--engine",
-            "ray",
-            "--workers",
-            "2",
-        ],
+    cmd = [sys.executable, "-m", "drlab", "sweep", str(spec), "--out", str(out)]
+    proc = subprocess.Popen(
+        cmd + ["--engine", "ray", "--workers", "2"],
         cwd=ROOT,
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        timeout=300,
         env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"},
     )
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    try:
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stdout[-3000:] + stderr[-3000:]
     rows = _rows(out / "index.sqlite")
     assert len(rows) == 2 and all(x["status"] == "done" for x in rows)
-    pids = {x["pid"] for x in rows}
-    assert os.getpid() not in pids
     for x in rows:
+        log = (out / "logs" / f"{x['id']}.log").read_text()
+        header = next(ln for ln in log.splitlines() if ln.startswith(f"=== trial {x['id']} pid"))
+        assert f"pid {x['pid']} " in header and " ray worker " in header, header
+        assert len(header.split(" ray worker ")[1].strip()) >= 16  # a Ray worker id
+        assert x["pid"] not in (proc.pid, os.getpid())
         assert [q["step"] for q in read_metrics(x["run_dir"])] == list(range(10))
+
+
+def _summary(row):
+    return json.loads((Path(row["run_dir"]) / "summary.json").read_text())
+
+
+def test_edited_spec_keeps_old_trials_out_and_best_uses_its_metric(tmp_path, capsys):
+    out = tmp_path / "sw"
+    a = _spec(tmp_path, overrides={"steps": 6}, grid={"lr": [0.01, 0.05]})
+    assert sweep.cli_sweep([str(a), "--out", str(out), "--workers", "2"]) == 0
+    first = {r["id"]: r for r in _rows(out / "index.sqlite")}
+    capsys.readouterr()
+    # edited: one lr kept (same resolved config -> same trial, reused), one new, a new metric
+    b = _spec(
+        tmp_path,
+        overrides={"steps": 6},
+        grid={"lr": [0.05, 0.1]},
+        metric={"name": "final_loss", "mode": "max"},
+    )
+    assert sweep.cli_sweep([str(b), "--out", str(out), "--workers", "2"]) == 0
+    log = capsys.readouterr().out
+    assert "spec changed" in log and "grid.lr" in log and "metric.mode" in log
+    assert "metric.name" in log and "1 trial(s) of the old spec" in log
+    rows = {r["id"]: r for r in _rows(out / "index.sqlite")}
+    assert len(rows) == 3  # the old trial stays in the index ...
+    cur = [r for r in rows.values() if json.loads(r["params"])["lr"] in (0.05, 0.1)]
+    assert "2/2 trials done" in log  # ... but not in the results
+    reused = next(r for r in cur if json.loads(r["params"])["lr"] == 0.05)
+    assert reused["id"] in first and reused["finished"] == first[reused["id"]]["finished"]
+    # best by the NEW metric and mode, from the trials' own summaries
+    want = max(cur, key=lambda r: _summary(r)["final_loss"])
+    assert f"best {want['id']} final_loss={_summary(want)['final_loss']:.6g}" in log
+    for r in rows.values():  # the stored metric column follows the spec's metric
+        assert r["metric"] == pytest.approx(_summary(r)["final_loss"])
+    # the report shows the current trials only
+    from drlab.framework.lab.report import write_sweep_report
+
+    html = write_sweep_report(out, trial_reports=False).read_text()
+    old_id = next(i for i in first if i not in {r["id"] for r in cur})
+    assert old_id not in html and all(r["id"] in html for r in cur)
+    assert "1 trial(s) of an earlier spec" in html
+
+
+def test_duplicate_grid_points_run_once(tmp_path, capsys):
+    out = tmp_path / "dup"
+    # 0.02 twice, and lr=0.02 is also the default: three spellings of one config
+    spec = _spec(tmp_path, overrides={"steps": 4}, grid={"lr": [0.02, 0.02, 2e-2]})
+    assert sweep.cli_sweep([str(spec), "--out", str(out), "--workers", "2"]) == 0
+    log = capsys.readouterr().out
+    assert "1 trials (2 duplicate point(s) merged), 0 done, 1 to run" in log
+    rows = _rows(out / "index.sqlite")
+    assert len(rows) == 1 and rows[0]["attempts"] == 1
+    assert [q["step"] for q in read_metrics(rows[0]["run_dir"])] == list(range(4))
+
+
+def test_edited_optuna_spec_refused(tmp_path, capsys):
+    pytest.importorskip("optuna")
+    out = tmp_path / "opt"
+    base = {"overrides": {"steps": 3}, "grid": None}
+    a = _spec(tmp_path, **base, optuna={"n_trials": 1, "space": {"lr": {"uniform": [0.01, 0.1]}}})
+    assert sweep.cli_sweep([str(a), "--out", str(out)]) == 0
+    capsys.readouterr()
+    b = _spec(tmp_path, **base, optuna={"n_trials": 1, "space": {"lr": {"uniform": [0.01, 0.5]}}})
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert sweep.cli_sweep([str(b), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "optuna.space.lr.uniform" in err[0], err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before

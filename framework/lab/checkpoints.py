@@ -113,12 +113,17 @@ def load_checkpoint(path: Path) -> dict:
     try:
         with torch.serialization.safe_globals(_numpy_safe_globals()):
             ck = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:  # what weights_only raises for a refused global
-        first = next((ln for ln in str(exc).splitlines() if "GLOBAL" in ln or "global" in ln), "")
-        why = f" ({first.strip()[:160]})" if first else ""
-        raise CheckpointError(
-            f"checkpoint {path}: refused, it holds code or objects that are not plain data{why}"
-        ) from None
+    except pickle.UnpicklingError as exc:  # what weights_only raises
+        text = str(exc)
+        lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+        detail = next((ln for ln in lines if "GLOBAL" in ln or "Unsupported" in ln), "")
+        why = f" ({detail[:160]})" if detail else ""
+        if "GLOBAL" in text or "global" in detail:  # a class or function: code, not data
+            raise CheckpointError(
+                f"checkpoint {path}: refused, it holds code or objects that are not plain "
+                f"data{why}"
+            ) from None
+        raise CheckpointError(f"checkpoint {path}: unreadable, not a torch file{why}") from None
     except Exception as exc:  # zip / storage errors: a file drlab did not write
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise CheckpointError(f"checkpoint {path}: unreadable ({msg[:160]})") from None

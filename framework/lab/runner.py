@@ -494,8 +494,9 @@ def cli_run(argv: Sequence[str]) -> int:
         print(f"run: done {p.out}")
         print("summary: " + json.dumps(res["summary"], sort_keys=True))
         return 0
-    first = (str(res["error"]).strip().splitlines() or ["error"])[0]
-    print(f"drlab run: failed: {first} (see {p.out}/status)", file=sys.stderr)
+    one = " ".join(ln.strip() for ln in str(res["error"]).splitlines() if ln.strip()) or "error"
+    one = one if len(one) <= 400 else one[:397] + "..."
+    print(f"drlab run: failed: {one} (see {p.out}/status)", file=sys.stderr)
     return int(res["rc"]) or 1
 
 

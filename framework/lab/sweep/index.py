@@ -38,8 +38,10 @@ CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value TEXT);
 class Index:
     """``DIR/index.sqlite``: every operation is one short IMMEDIATE transaction.
 
-    `readonly`: open with SQLite's ``mode=ro`` (for reading an index before deciding whether
-    to touch it, and for reports)."""
+    `readonly`: only reads (for looking at an index before deciding whether to touch it, and
+    for reports). It still opens the file read-write: a WAL database opened with ``mode=ro``
+    leaves its ``-wal``/``-shm`` files behind, a normal connection that only reads removes
+    them on close and leaves the file byte-identical."""
 
     def __init__(self, path: Path, timeout_s: float = 60.0, readonly: bool = False):
         self.path = Path(path)
@@ -47,20 +49,21 @@ class Index:
         self.readonly = readonly
 
     def _connect(self) -> sqlite3.Connection:
-        if self.readonly:
-            uri = f"{self.path.resolve().as_uri()}?mode=ro"
-            return sqlite3.connect(uri, uri=True, timeout=self.timeout_s, isolation_level=None)
+        if self.readonly and not self.path.is_file():
+            raise sqlite3.OperationalError(f"no such index file {self.path}")
         return sqlite3.connect(self.path, timeout=self.timeout_s, isolation_level=None)
 
     @contextlib.contextmanager
     def _tx(self, write: bool = True):
+        if write and self.readonly:
+            raise RuntimeError(f"{self.path}: opened read-only")
         con = self._connect()
         try:
             con.execute(f"PRAGMA busy_timeout={int(self.timeout_s * 1000)}")
             con.row_factory = sqlite3.Row
             for attempt in range(20):
                 try:
-                    con.execute("BEGIN IMMEDIATE" if write and not self.readonly else "BEGIN")
+                    con.execute("BEGIN IMMEDIATE" if write else "BEGIN")
                     break
                 except sqlite3.OperationalError as exc:
                     if "locked" not in str(exc) and "busy" not in str(exc):

@@ -120,8 +120,7 @@ def load_checkpoint(path: Path) -> dict:
         why = f" ({detail[:160]})" if detail else ""
         if "GLOBAL" in text or "global" in detail:  # a class or function: code, not data
             raise CheckpointError(
-                f"checkpoint {path}: refused, it holds code or objects that are not plain "
-                f"data{why}"
+                f"checkpoint {path}: refused, it holds code or objects that are not plain data{why}"
             ) from None
         raise CheckpointError(f"checkpoint {path}: unreadable, not a torch file{why}") from None
     except Exception as exc:  # zip / storage errors: a file drlab did not write

@@ -16,6 +16,7 @@ from __future__ import annotations
 import importlib
 import signal
 import sys
+import warnings
 from typing import Callable, Optional, Sequence
 
 from drlab.framework.errors import DrlabInputError
@@ -46,6 +47,17 @@ def _fail(cmd: str, msg: str) -> int:
     return 2
 
 
+def _one_line_warnings(cmd: str) -> None:
+    """Python warnings (a degenerate face, a library's deprecation...) as ONE stderr line each,
+    ``drlab COMMAND: warning: ...``, instead of two lines with a source excerpt."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = " ".join(str(message).split())
+        print(f"drlab {cmd}: warning: {text}", file=file or sys.stderr)
+
+    warnings.showwarning = show
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if hasattr(signal, "SIGPIPE"):  # `drlab doctor | head` ends quietly, like other CLI tools
@@ -61,6 +73,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     cmd, rest = argv[0], argv[1:]
     if cmd not in COMMANDS:
         return _fail("", f"unknown command {cmd!r} (commands: {', '.join(COMMANDS)})")
+    _one_line_warnings(cmd)
     try:
         return int(_command(cmd)(rest) or 0)
     except DrlabInputError as exc:

@@ -163,14 +163,7 @@ def render_to_dir(
     into `out` only when everything succeeded. `old_files` (from `render_files`): the earlier
     render's files, removed (manifest.json first) just before the new files move in.
     """
-    import numpy as np
-    import torch
-
     from drlab.framework.geometry.mesh import Normalization, normalization_for
-    from drlab.framework.imaging.files import write_exr, write_png_preview
-    from drlab.framework.render.mesh_renderer import MeshRenderer
-    from drlab.framework.render.rigs import parse_rig
-    from drlab.framework.render.settings import RenderSettings
 
     try:
         norm = normalization_for(mesh.vertices)
@@ -182,6 +175,13 @@ def render_to_dir(
             f"{mesh_spec}: mesh radius {radius:.3g} is outside what float32 rendering supports "
             "(1e-30 to 1e30)"
         )
+    import torch
+
+    from drlab.framework.imaging.files import write_exr, write_png_preview
+    from drlab.framework.render.mesh_renderer import MeshRenderer
+    from drlab.framework.render.rigs import parse_rig
+    from drlab.framework.render.settings import RenderSettings
+
     pivots_n = (
         None
         if pivots is None

@@ -129,9 +129,15 @@ def load_yaml(path: Path, what: str = "config file", error: type = ConfigError) 
     """A YAML mapping from `path` (an empty file is {}); one-line `error` naming `what` and the
     file for a missing file, invalid YAML or a non-mapping top level."""
     try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
+        data = yaml.safe_load(Path(path).read_bytes().decode("utf-8")) or {}
     except FileNotFoundError:
         raise error(f"{what} {path}: no such file") from None
+    except IsADirectoryError:
+        raise error(f"{what} {path}: is a directory") from None
+    except UnicodeDecodeError:
+        raise error(f"{what} {path}: not UTF-8 text") from None
+    except OSError as exc:
+        raise error(f"{what} {path}: cannot read ({exc.strerror or exc})") from None
     except yaml.YAMLError as exc:
         raise error(f"{what} {path}: invalid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):

@@ -218,9 +218,18 @@ def run_curves_html(run_dir: Path, records: Optional[List[dict]] = None, limit: 
 
 # ----------------------------------------------------------------------------------- reports
 def write_run_report(run_dir: Path, out_html: Optional[Path] = None) -> Path:
+    """``RUN/report.html`` (or `out_html`); `ReportError` naming the file for a run file that
+    is not UTF-8 or not JSON of the right type, before anything is written."""
     run_dir = Path(run_dir)
     out_html = Path(out_html or run_dir / "report.html")
-    rdir = out_html.parent
+    atomic_write_text(out_html, run_report_html(run_dir, out_html))
+    return out_html
+
+
+def run_report_html(run_dir: Path, out_html: Path) -> str:
+    """The page `write_run_report` writes (links relative to `out_html`)."""
+    run_dir = Path(run_dir)
+    rdir = Path(out_html).parent
     info = read_json_strict(run_dir / "run.json", dict, ReportError) or {}
     state, err = read_status(run_dir)
     summary = read_json_strict(run_dir / "summary.json", dict, ReportError)
@@ -275,8 +284,7 @@ def write_run_report(run_dir: Path, out_html: Optional[Path] = None) -> Path:
             }
         )
     )
-    atomic_write_text(out_html, _page(f"drlab run {name}", "".join(body)))
-    return out_html
+    return _page(f"drlab run {name}", "".join(body))
 
 
 def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
@@ -313,11 +321,13 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
         "error",
     ]
     trs = []
+    pages: List[Tuple[Path, str]] = []  # written at the end, once every page has been built
     for i, r in enumerate(rows):
         rd = Path(str(r["run_dir"]))
         link = esc(r["id"])
         if trial_reports and is_run_dir(rd):
-            rep = write_run_report(rd)
+            rep = rd / "report.html"
+            pages.append((rep, run_report_html(rd, rep)))
             link = f'<a href="{esc(os.path.relpath(rep, sweep_dir))}">{esc(r["id"])}</a>'
         cells = [
             str(i + 1),
@@ -369,6 +379,8 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
         body.append(images_html(Path(str(best["run_dir"])), sweep_dir))
     body.append(f"<h2>Spec</h2><pre>{esc(json.dumps(meta.get('spec'), indent=2))}</pre>")
     out = sweep_dir / "report.html"
+    for path, page in pages:
+        atomic_write_text(path, page)
     atomic_write_text(out, _page(f"drlab sweep {meta.get('experiment', '')}", "".join(body)))
     return out
 

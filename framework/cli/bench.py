@@ -10,6 +10,7 @@ import pkgutil
 from pathlib import Path
 from typing import Sequence
 
+from drlab.framework.atomic import atomic_write_text, check_writable_dir
 from drlab.framework.cli.args import ArgumentParser
 from drlab.framework.errors import DrlabInputError
 
@@ -43,9 +44,11 @@ def cmd_bench(argv: Sequence[str]) -> int:
     a, rest = p.parse_known_args(argv)
     if not a.name.isidentifier():
         raise DrlabInputError(f"unknown benchmark {a.name!r} (available: {', '.join(available())})")
-    result = _bench_module(a.name).run(list(rest))
     path = Path(a.json_path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2))
+    if path.is_dir():
+        raise DrlabInputError(f"--json {path}: is a directory")
+    check_writable_dir(path.parent, "--json")  # before the (long) benchmark runs
+    result = _bench_module(a.name).run(list(rest))
+    atomic_write_text(path, json.dumps(result, indent=2))
     print(f"wrote {path}")
     return 0

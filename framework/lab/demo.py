@@ -16,6 +16,7 @@ from typing import List, Sequence, Tuple
 
 import yaml
 
+from drlab.framework.atomic import atomic_write_text, check_writable_dir
 from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab import registry
 
@@ -61,8 +62,9 @@ def cli_demo(argv: Sequence[str]) -> int:
     if out.exists() and any(out.iterdir()) and not (out / "demo.json").exists():
         print(f"drlab demo: --out {out}: exists and is not a demo directory", file=sys.stderr)
         return 2
+    check_writable_dir(out, "--out")
     out.mkdir(parents=True, exist_ok=True)
-    (out / "demo.json").write_text('{"demo": true}\n')
+    atomic_write_text(out / "demo.json", '{"demo": true}\n')
     t0 = time.time()
     entries: List[Tuple[str, Path, str]] = []
     ok = True
@@ -97,7 +99,7 @@ def cli_demo(argv: Sequence[str]) -> int:
         entries.append((name, rep, note))
     spec_path = out / "sweep_spec.yaml"
     spec = dict(SWEEP_SPEC, workers=a["workers"])
-    spec_path.write_text(yaml.safe_dump(spec, sort_keys=False))
+    atomic_write_text(spec_path, yaml.safe_dump(spec, sort_keys=False))
     t = time.time()
     print(f"demo: 4-trial sweep of toy -> {out / 'sweep'}", flush=True)
     try:

@@ -1,27 +1,38 @@
-"""The silhouette gradient of a coverage mask from Mitsuba's projective integrator.
+"""Boundary gradients of coverage passes (`mask`, `segments`) whose primal is the hit fraction
+of the batched ray cast, and the torch function that attaches them.
 
-The mask's primal is the hit fraction of the batched ray cast (`raycast.BatchedRayCast`); its
-derivative is the boundary term only (the coverage of an emissive mesh has no interior
-derivative), computed by `prb_projective`'s `render_backward` per view on an emissive copy of
-the mesh. No projective forward render is paid. Views whose samples all hit the mesh see no
-silhouette against the background and are skipped (their gradient is zero).
+Two estimators of the same boundary term (`RenderSettings.boundary`):
+
+- ``"edge"`` (`edge_gradient.EdgeBoundary`): silhouette and label-border edges sampled directly
+  in proportion to their projected length (cost by silhouette length).
+- ``"projective"`` (`ProjectiveBoundary`): Mitsuba's `prb_projective` `render_backward` per view
+  on emissive copies of the mesh (one emitter for the mask; one sub-mesh per label, three labels
+  an RGB render, for segments), no projective forward render paid.
+
+The projective integrator bakes the sensor position into its silhouette kernels as a literal
+(`mitsuba/python/ad/projective.py`: `viewpoint = mi.ScalarPoint3f(...)`), so a moved camera would
+compile new kernels at every step. `ProjectiveBoundary` therefore keeps every sensor at the
+identity pose and moves the MESH into each camera's frame instead (an opaque transform of the
+vertices per view): the kernels see the same viewpoint (the origin) whatever the rig.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
 
+from drlab.framework.geometry.labels import label_groups, split_by_label
+from drlab.framework.geometry.normals import vertex_normals
 from drlab.framework.render import backend
 from drlab.framework.render.cameras import Camera
 from drlab.framework.render.mitsuba_objects import (
     BLACK,
     area_emitter,
     mesh_object,
+    sensor_dict,
     sensor_matrix,
-    sensors,
 )
 
 
@@ -29,63 +40,6 @@ def projective_integrator(sppp: int) -> dict:
     """`prb_projective` for coverage: one bounce, no continuous or indirect part (an emitter's
     coverage has no interior derivative), `sppp` primary-silhouette samples per pixel."""
     return {"type": "prb_projective", "max_depth": 1, "sppc": 0, "sppi": 0, "sppp": int(sppp)}
-
-
-class ProjectiveMaskGradient:
-    """Emissive copy of a mesh seen by `cameras`, whose `backward` returns d(loss)/d(vertices)
-    for a loss gradient on the coverage of each view."""
-
-    def __init__(
-        self, faces: np.ndarray, n_vertices: int, cameras: Sequence[Camera], spp: int, sppp: int
-    ):
-        backend.init()
-        import drjit as dr
-
-        mi = backend.mitsuba()
-        self._dr, self._mi = dr, mi
-        v0 = np.zeros((int(n_vertices), 3), np.float32)
-        self.scene = mi.load_dict(
-            {
-                "type": "scene",
-                "integrator": projective_integrator(sppp),
-                "mesh": mesh_object("mesh", v0, faces, None, BLACK, area_emitter(1.0)),
-                **sensors(cameras, spp),
-            }
-        )
-        self.params = mi.traverse(self.scene)
-
-    def backward(
-        self, verts: torch.Tensor, grads: Sequence[torch.Tensor], seed: int, skip: Sequence[bool]
-    ) -> torch.Tensor:
-        """Vertex gradient (N, 3) for per-view coverage gradients `grads` ((H, W) each); views
-        with `skip[i]` (no silhouette against the background) or a zero gradient are skipped."""
-        dr, mi = self._dr, self._mi
-        v = mi.Float(verts.detach().to(torch.float32).reshape(-1).contiguous())
-        dr.enable_grad(v)
-        self.params["mesh.vertex_positions"] = v
-        self.params.update()
-        integ = self.scene.integrator()
-        for i, g in enumerate(grads):
-            if skip[i] or not bool(g.abs().max() > 0):
-                continue
-            h, w = g.shape
-            img = torch.zeros(h, w, 3, dtype=torch.float32, device=g.device)
-            img[..., 0] = g  # the mask is the R channel of the emitter render
-            s = view_seed(seed, i)
-            integ.render_backward(
-                self.scene, self.params, mi.TensorXf(img.contiguous()), sensor=i, seed=s
-            )
-        gv = dr.grad(v)
-        out = (
-            gv.torch().to(verts.device, verts.dtype).reshape(verts.shape)
-            if dr.width(gv)
-            else torch.zeros_like(verts)
-        )
-        dr.disable_grad(v)
-        return out
-
-    def set_cameras(self, cameras: Sequence[Camera]) -> None:
-        set_sensor_poses(self.params, cameras)
 
 
 def view_seed(seed: int, view: int) -> int:
@@ -106,21 +60,170 @@ def set_sensor_poses(params, cameras: Sequence[Camera]) -> None:
     params.update()
 
 
-class CoverageFunction(torch.autograd.Function):
-    """Coverage (P,) with the primal of the ray cast and the projective boundary gradient.
+def _framed_sensors(cameras: Sequence[Camera], spp: int) -> dict:
+    """Sensors ``cam{i}`` with camera i's film and fov at the identity pose (see module doc)."""
+    return {f"cam{i}": sensor_dict(c.with_to_world(np.eye(4)), spp) for i, c in enumerate(cameras)}
 
-    apply(verts (N, 3), coverage (P,), gradient (ProjectiveMaskGradient), layout (per view
-    (first pixel, H, W)), seed) -> coverage (P,)."""
+
+class ProjectiveBoundary:
+    """Emissive copies of a mesh whose `backward` returns d(loss)/d(vertices) for a loss
+    gradient on the coverage channels of each view, through `prb_projective`.
+
+    Args:
+        faces (F, 3), n_vertices N, cameras (perspective), spp, sppp: as `RenderSettings`.
+        labels: (N,) vertex labels for `segments` (channels = n_labels), None for the mask.
+    """
+
+    def __init__(
+        self,
+        faces: np.ndarray,
+        n_vertices: int,
+        cameras: Sequence[Camera],
+        spp: int,
+        sppp: int,
+        labels: Optional[np.ndarray] = None,
+        n_labels: int = 0,
+    ):
+        backend.init()
+        import drjit as dr
+
+        mi = backend.mitsuba()
+        self._dr, self._mi = dr, mi
+        self.faces = np.asarray(faces, np.int64)
+        self.n_vertices = int(n_vertices)
+        self.segments = labels is not None
+        self.channels = int(n_labels) if self.segments else 1
+        self._faces_t = torch.as_tensor(self.faces)
+        v0 = np.zeros((self.n_vertices, 3), np.float32)
+        cams = _framed_sensors(cameras, spp)
+        integ = projective_integrator(sppp)
+        # (scene, params, [(key, vertex index | "all" | "occluder")], channel per RGB slot)
+        self._scenes: list[tuple] = []
+        if not self.segments:
+            scene = mi.load_dict(
+                {
+                    "type": "scene",
+                    "integrator": integ,
+                    "mesh": mesh_object("mesh", v0, self.faces, None, BLACK, area_emitter(1.0)),
+                    **cams,
+                }
+            )
+            self._scenes.append((scene, mi.traverse(scene), [("mesh", "all")], [0]))
+        else:
+            subs = split_by_label(self.faces, labels, n_labels)
+            for group in label_groups(self.faces, labels, n_labels):
+                objs, keys = {}, []
+                for ch, k in enumerate(group):
+                    sub = subs[k]
+                    objs[sub.name] = mesh_object(
+                        sub.name,
+                        v0[sub.vertex_index],
+                        sub.faces,
+                        None,
+                        BLACK,
+                        area_emitter(np.eye(3)[ch]),
+                    )
+                    keys.append((sub.name, torch.as_tensor(sub.vertex_index)))
+                # The rest of the surface occludes as ONE seamless black mesh pushed inward by
+                # a hair: the emitting sub-meshes' borders are then sampled exactly once (two
+                # sub-meshes meeting at a seam would count it twice), while the occluder's real
+                # silhouettes over a segment still give their gradient.
+                objs["occluder"] = mesh_object("occluder", v0, self.faces, None, BLACK, None)
+                keys.append(("occluder", "occluder"))
+                scene = mi.load_dict({"type": "scene", "integrator": integ, **objs, **cams})
+                self._scenes.append((scene, mi.traverse(scene), keys, list(group)))
+        self.set_cameras(cameras)
+
+    def set_cameras(self, cameras: Sequence[Camera]) -> None:
+        """World-to-camera matrices (float64) of the views (the mesh moves, not the sensors)."""
+        self._w2c = [np.linalg.inv(sensor_matrix(c)) for c in cameras]
+
+    def backward(
+        self, verts: torch.Tensor, grad: torch.Tensor, seed: int, layout, skip: Sequence[bool]
+    ) -> torch.Tensor:
+        """Vertex gradient (N, 3) for the coverage gradient `grad` (P, C) (view-major pixels,
+        `layout` = per view (first pixel, H, W)); views with `skip[i]` or no gradient are
+        skipped.
+
+        Per view the mesh is put into the camera's frame as fresh AD leaves (one per scene
+        parameter), `render_backward` fills their gradients, and those are rotated back to
+        world space here (an AD graph through the transform would be consumed by the first of
+        several backward passes)."""
+        dr, mi = self._dr, self._mi
+        vt = verts.detach().to(torch.float64)
+        occ = None
+        if self.segments:
+            with torch.no_grad():
+                n = vertex_normals(vt, self._faces_t.to(vt.device))
+                eps = 1e-3 * float((vt.max(0).values - vt.min(0).values).norm())
+            occ = vt - eps * n
+        grad = grad.reshape(-1, self.channels)
+        out = torch.zeros(self.n_vertices, 3, dtype=torch.float64, device=vt.device)
+        for i, (st, h, w) in enumerate(layout):
+            g = grad[st : st + h * w]
+            if skip[i] or not bool(g.abs().max() > 0):
+                continue
+            A = torch.as_tensor(self._w2c[i], dtype=torch.float64, device=vt.device)
+            framed = lambda p: (p @ A[:3, :3].T + A[:3, 3]).to(torch.float32)  # noqa: E731
+            vc = framed(vt)
+            oc = None if occ is None else framed(occ)
+            g_cam = torch.zeros_like(out)
+            s = view_seed(seed, i)
+            for scene, params, keys, chans in self._scenes:
+                img = torch.zeros(h, w, 3, dtype=torch.float32, device=g.device)
+                for slot, ch in enumerate(chans):
+                    img[..., slot] = g[:, ch].reshape(h, w)
+                if not bool(img.abs().max() > 0):
+                    continue
+                leaves = []
+                for name, index in keys:
+                    src = oc if index == "occluder" else vc
+                    sel = src if isinstance(index, str) else src[index.to(src.device)]
+                    leaf = mi.Float(sel.reshape(-1).contiguous())
+                    dr.enable_grad(leaf)
+                    params[f"{name}.vertex_positions"] = leaf
+                    leaves.append((leaf, index))
+                params.update()
+                scene.integrator().render_backward(
+                    scene, params, mi.TensorXf(img.contiguous()), sensor=i, seed=s
+                )
+                for leaf, index in leaves:
+                    gl = dr.grad(leaf)
+                    dr.disable_grad(leaf)
+                    if dr.width(gl) == 0:
+                        continue
+                    gt = gl.torch().to(out.device, torch.float64).reshape(-1, 3)
+                    if isinstance(index, str):
+                        g_cam += gt
+                    else:
+                        g_cam.index_add_(0, index.to(out.device), gt)
+            out += g_cam @ A[:3, :3]  # p_cam = A p + t  =>  dL/dp = A^T dL/dp_cam
+        return out.to(verts.dtype)
+
+
+class CoverageFunction(torch.autograd.Function):
+    """Coverage (P, C) with the primal of the ray cast and a boundary gradient.
+
+    apply(verts (N, 3), coverage (P, C), boundary (EdgeBoundary or ProjectiveBoundary),
+    layout (per view (first pixel, H, W)), seed) -> coverage (P, C)."""
 
     @staticmethod
-    def forward(ctx, verts, coverage, gradient, layout, seed):
-        ctx.gradient, ctx.layout, ctx.seed = gradient, layout, seed
+    def forward(ctx, verts, coverage, boundary, layout, seed):
+        ctx.boundary, ctx.layout, ctx.seed = boundary, layout, seed
         ctx.save_for_backward(verts)
-        ctx.full = [bool((coverage[st : st + h * w] == 1).all()) for st, h, w in layout]
+        if isinstance(boundary, ProjectiveBoundary) and not boundary.segments:
+            # no silhouette against the background: the mask's gradient is zero there
+            ctx.skip = [bool((coverage[st : st + h * w] == 1).all()) for st, h, w in layout]
+        else:
+            ctx.skip = [False] * len(layout)
         return coverage.clone()
 
     @staticmethod
     def backward(ctx, grad):
         (verts,) = ctx.saved_tensors
-        grads = [grad[st : st + h * w].reshape(h, w) for st, h, w in ctx.layout]
-        return ctx.gradient.backward(verts, grads, ctx.seed, ctx.full), None, None, None, None
+        b = ctx.boundary
+        if isinstance(b, ProjectiveBoundary):
+            gv = b.backward(verts, grad, ctx.seed, ctx.layout, ctx.skip)
+        else:
+            gv = b.backward(verts, grad, ctx.seed)
+        return gv, None, None, None, None

@@ -7,19 +7,20 @@ Passes (each an (H, W, C) float32 image per view):
 - `depth`    (C=1): ray distance from the camera centre to the first hit, in the mesh's units,
   averaged over the pixel's hits; 0 on background. Interior gradients.
 - `mask`     (C=1): pixel coverage in [0, 1] (hit fraction of the batched ray cast). Its
-  gradient is the silhouette boundary term from Mitsuba's projective integrator
-  (`mask_gradient`); no projective forward render is paid.
-- `segments` (C=L): one coverage channel per vertex label, occlusion-correct (all segments
-  occlude each other), with boundary gradients at silhouettes AND at segment borders (each label
-  is its own sub-mesh, so borders are mesh boundaries the projective integrator samples).
+  gradient is the silhouette boundary term (coverage has no interior derivative), estimated by
+  edge sampling (`edge_gradient`, default) or Mitsuba's projective integrator
+  (`RenderSettings.boundary`); no projective forward render is paid.
+- `segments` (C=L): one coverage channel per label (a face's label is the majority of its
+  vertices' labels), occlusion-correct (the hit fraction of the ray cast split by the label of
+  the face each sample hits), with boundary gradients at silhouettes AND at label borders.
 - `shaded`   (C=3): linear radiance under the scene's point lights (diffuse BSDF, optional
   albedo texture and bump map), path traced with `prb` (interior gradients).
 
-`normals`, `depth` and a lone `mask` come from ONE batched ray cast over every view
-(`raycast.BatchedRayCast`). `segments` and `shaded` are Mitsuba renders per view through one
-`dr.wrap`ped function (the projective integrator cannot batch sensors: the batch sensor and film
-crops give zero silhouette gradients). Scenes are loaded once and updated in place, so steps
-after the first compile no kernels and do not grow memory.
+`normals`, `depth`, `mask` and `segments` come from ONE batched ray cast over every view
+(`raycast.BatchedRayCast`). `shaded` is a Mitsuba render per view through one `dr.wrap`ped
+function. Scenes are loaded once and updated in place, and everything that changes per step
+(vertices, camera poses, seeds) enters kernels as arrays or opaque values, so steps after the
+first compile no kernels (moving cameras included) and do not grow memory.
 """
 
 from __future__ import annotations
@@ -29,20 +30,17 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from drlab.framework.geometry.labels import label_groups, split_by_label
-from drlab.framework.geometry.normals import vertex_normals
+from drlab.framework.geometry.labels import face_labels
 from drlab.framework.render import backend
 from drlab.framework.render.cameras import Camera
+from drlab.framework.render.edge_gradient import EdgeBoundary
 from drlab.framework.render.mask_gradient import (
     CoverageFunction,
-    ProjectiveMaskGradient,
-    projective_integrator,
+    ProjectiveBoundary,
     set_sensor_poses,
     view_seed,
 )
 from drlab.framework.render.mitsuba_objects import (
-    BLACK,
-    area_emitter,
     bitmap_dict,
     mesh_object,
     point_light_dict,
@@ -50,11 +48,7 @@ from drlab.framework.render.mitsuba_objects import (
     sensors,
 )
 from drlab.framework.render.raycast import BatchedRayCast
-from drlab.framework.render.settings import PASSES, PointLight, RenderSettings
-
-# a vertex-position target of the wrapped render: the whole array (None), the inward-shifted
-# occluder copy ("occluder"), or a sub-mesh's vertex indices into the full array
-_ALL, _OCCLUDER = None, "occluder"
+from drlab.framework.render.settings import BOUNDARIES, PASSES, PointLight, RenderSettings
 
 
 class MeshRenderer:
@@ -126,6 +120,10 @@ class MeshRenderer:
                 raise ValueError(
                     f"labels must have shape ({self.n_vertices},), got {self.labels.shape}"
                 )
+            if self.labels.size and (
+                self.labels.min() < 0 or self.labels.max() >= len(self.label_names)
+            ):
+                raise ValueError(f"labels must lie in [0, {len(self.label_names)})")
         self.uvs = None if uvs is None else np.asarray(uvs, dtype=np.float32)
         self.bump_shape = tuple(bump_shape) if bump_shape else None
         self.albedo_shape = tuple(albedo_shape) if albedo_shape else None
@@ -133,9 +131,12 @@ class MeshRenderer:
             raise ValueError("textures need per-vertex uvs")
         self._faces_t = torch.as_tensor(self.faces, device=self.device)
 
-        # the mask alone is a ray-cast product (hit fraction) with a projective backward
-        self._mask_alone = "mask" in self.passes and "segments" not in self.passes
+        if self.settings.boundary not in BOUNDARIES:
+            raise ValueError(
+                f"unknown boundary {self.settings.boundary!r}; use one of {', '.join(BOUNDARIES)}"
+            )
         want_nd = any(p in self.passes for p in ("normals", "depth"))
+        want_cover = any(p in self.passes for p in ("mask", "segments"))
         self._caster = (
             BatchedRayCast(
                 self.faces,
@@ -144,69 +145,47 @@ class MeshRenderer:
                 self.settings.spp,
                 with_normals_depth=want_nd,
             )
-            if want_nd or self._mask_alone
+            if want_nd or want_cover
             else None
         )
-        self._mask_grad = (
-            ProjectiveMaskGradient(
-                self.faces, self.n_vertices, self.cameras, self.settings.spp, self.settings.sppp
-            )
-            if self._mask_alone
-            else None
-        )
-
-        # Mitsuba scenes rendered through the wrapped function, each with its vertex targets
-        self._scenes: dict[str, object] = {}
-        self._vertex_keys: dict[str, list[tuple[str, object]]] = {}
-        self._texture_keys: dict[str, str] = {}
-        self._segment_groups: list[
-            tuple[str, list[int]]
-        ] = []  # (scene, labels: one RGB channel each)
+        # coverage channels: one per label for segments (the mask is their sum), else one
+        self._face_channel = None
+        self._channels = 1
+        self._boundary = None
         if "segments" in self.passes:
-            self._build_segment_scenes()
+            fl = face_labels(self.labels, self.faces)
+            self._face_channel = torch.as_tensor(fl, device=self.device)
+            self._channels = len(self.label_names)
+        if want_cover:
+            if self.settings.boundary == "edge":
+                self._boundary = EdgeBoundary(
+                    self._caster,
+                    self.faces,
+                    self.n_vertices,
+                    None if self._face_channel is None else fl,
+                    self._channels,
+                    self.settings.edge_density,
+                )
+            else:
+                self._boundary = ProjectiveBoundary(
+                    self.faces,
+                    self.n_vertices,
+                    self.cameras,
+                    self.settings.spp,
+                    self.settings.sppp,
+                    labels=self.labels if "segments" in self.passes else None,
+                    n_labels=self._channels if "segments" in self.passes else 0,
+                )
+
+        # the shaded pass: a Mitsuba scene rendered through the wrapped function
+        self._scenes: dict[str, object] = {}
+        self._texture_keys: dict[str, str] = {}
         if "shaded" in self.passes:
             self._build_shaded_scene(albedo, bump_scale)
         self._params = {name: mi.traverse(s) for name, s in self._scenes.items()}
         self._fn = self._make_wrapped() if self._scenes else None
 
     # ------------------------------------------------------------------ scene building
-    def _build_segment_scenes(self) -> None:
-        mi = self._mi
-        v0 = np.zeros((self.n_vertices, 3), np.float32)
-        cams = sensors(self.cameras, self.settings.spp)
-        n_labels = len(self.label_names)
-        subs = split_by_label(self.faces, self.labels, n_labels)
-        for gi, group in enumerate(label_groups(self.faces, self.labels, n_labels)):
-            objs, keys = {}, []
-            for ch, k in enumerate(group):
-                sub = subs[k]
-                objs[sub.name] = mesh_object(
-                    sub.name,
-                    v0[sub.vertex_index],
-                    sub.faces,
-                    None,
-                    BLACK,
-                    area_emitter(np.eye(3)[ch]),
-                )
-                keys.append((f"{sub.name}.vertex_positions", sub.vertex_index))
-            # The rest of the surface occludes as ONE seamless black mesh pushed inward by a
-            # hair: the emitting sub-meshes' borders are then sampled exactly once (two
-            # sub-meshes meeting at a seam would count it twice), while the occluder's real
-            # silhouettes over a segment still give their gradient.
-            objs["occluder"] = mesh_object("occluder", v0, self.faces, None, BLACK, None)
-            keys.append(("occluder.vertex_positions", _OCCLUDER))
-            name = f"seg{gi}"
-            self._scenes[name] = mi.load_dict(
-                {
-                    "type": "scene",
-                    "integrator": projective_integrator(self.settings.sppp),
-                    **objs,
-                    **cams,
-                }
-            )
-            self._vertex_keys[name] = keys
-            self._segment_groups.append((name, list(group)))
-
     def _build_shaded_scene(self, albedo, bump_scale: float) -> None:
         mi = self._mi
         v0 = np.zeros((self.n_vertices, 3), np.float32)
@@ -234,7 +213,6 @@ class MeshRenderer:
                 **sensors(self.cameras, self.settings.spp),
             }
         )
-        self._vertex_keys["shaded"] = [("mesh.vertex_positions", _ALL)]
         keys = mi.traverse(self._scenes["shaded"]).keys()
         if self.bump_shape:
             self._texture_keys["bump"] = "mesh.bsdf.nested_texture.data"
@@ -251,67 +229,32 @@ class MeshRenderer:
         tex_names = list(self._texture_keys)
 
         @dr.wrap(source="torch", target="drjit")
-        def fn(vertices, occluder, *textures, seed=0):
-            flat = vertices.array
-            for name, keys in self._vertex_keys.items():
-                params = self._params[name]
-                for key, index in keys:
-                    if index is _ALL:
-                        params[key] = flat
-                    elif isinstance(index, str):
-                        params[key] = occluder.array
-                    else:
-                        # flat gather (x, y, z interleaved) with a direct scatter-add adjoint:
-                        # Expand-mode reductions may not mix with the other adjoints of `flat`
-                        params[key] = dr.gather(
-                            mi.Float, flat, self._flat_index(index), mode=dr.ReduceMode.Direct
-                        )
-            if "shaded" in self._params:
-                for tname, t in zip(tex_names, textures):
-                    key = self._texture_keys[tname]
-                    if tname.startswith("light"):
-                        self._params["shaded"][key] = dr.unravel(mi.Color3f, t.array)
-                    else:
-                        self._params["shaded"][key] = t
-            for params in self._params.values():
-                params.update()
+        def fn(vertices, *textures, seed=0):
+            params = self._params["shaded"]
+            params["mesh.vertex_positions"] = vertices.array
+            for tname, t in zip(tex_names, textures):
+                key = self._texture_keys[tname]
+                if tname.startswith("light"):
+                    params[key] = dr.unravel(mi.Color3f, t.array)
+                else:
+                    params[key] = t
+            params.update()
             outs = []
+            spp_grad = self.settings.spp_grad or self.settings.spp
             for i in range(len(self.cameras)):
                 s = view_seed(seed, i)
-                if "segments" in self.passes:
-                    for name, _ in self._segment_groups:
-                        img = mi.render(
-                            self._scenes[name],
-                            self._params[name],
-                            sensor=i,
-                            seed=s,
-                            seed_grad=s + 1,
-                        )
-                        outs.append(img.array)
-                if "shaded" in self.passes:
-                    spp_grad = self.settings.spp_grad or self.settings.spp
-                    img = mi.render(
-                        self._scenes["shaded"],
-                        self._params["shaded"],
-                        sensor=i,
-                        seed=s,
-                        seed_grad=s + 1,
-                        spp_grad=spp_grad,
-                    )
-                    outs.append(img.array)
+                img = mi.render(
+                    self._scenes["shaded"],
+                    params,
+                    sensor=i,
+                    seed=s,
+                    seed_grad=s + 1,
+                    spp_grad=spp_grad,
+                )
+                outs.append(img.array)
             return mi.TensorXf(dr.concat(outs) if len(outs) > 1 else outs[0])
 
         return fn
-
-    def _flat_index(self, index: np.ndarray):
-        """UInt32 indices into a flat (x0, y0, z0, x1, ...) array for the vertices `index`."""
-        key = id(index)
-        cache = self.__dict__.setdefault("_flat_cache", {})
-        if key not in cache:
-            cache[key] = self._mi.UInt32(
-                (3 * np.asarray(index)[:, None] + np.arange(3)).ravel().astype(np.uint32)
-            )
-        return cache[key]
 
     # ------------------------------------------------------------------------ cameras
     def _update_cameras(self, cameras: Sequence[Camera]) -> None:
@@ -325,10 +268,10 @@ class MeshRenderer:
         self.cameras = list(cameras)
         for params in self._params.values():
             set_sensor_poses(params, self.cameras)
-        if self._mask_grad is not None:
-            self._mask_grad.set_cameras(self.cameras)
         if self._caster is not None:
             self._caster.set_cameras(self.cameras)
+        if self._boundary is not None:
+            self._boundary.set_cameras(self.cameras)
 
     # ------------------------------------------------------------------------- render
     def _texture_inputs(self, bump, albedo_texture, light_intensity) -> list[torch.Tensor]:
@@ -396,51 +339,35 @@ class MeshRenderer:
         seed = int(seed)
         out: list[dict[str, torch.Tensor]] = [dict() for _ in self.cameras]
         if self._caster is not None:
-            coverage, normals, depth = self._caster.cast(verts, seed)
+            prim, normals, depth = self._caster.cast(verts, seed)
             per_view = {}
             if "normals" in self.passes:
                 per_view["normals"] = self._caster.split(normals, 3)
             if "depth" in self.passes:
                 per_view["depth"] = self._caster.split(depth, 1)
-            if self._mask_alone:
+            if self._boundary is not None:
+                cover = self._caster.coverage(prim, self._face_channel, self._channels)
                 cover = CoverageFunction.apply(
-                    verts, coverage, self._mask_grad, self._caster.layout, seed
+                    verts, cover, self._boundary, self._caster.layout, seed
                 )
-                per_view["mask"] = self._caster.split(cover, 1)
+                if "segments" in self.passes:
+                    per_view["segments"] = self._caster.split(cover, self._channels)
+                if "mask" in self.passes:
+                    mask = cover.sum(1, keepdim=True) if self._channels > 1 else cover
+                    per_view["mask"] = self._caster.split(mask, 1)
             for pname, imgs in per_view.items():
                 for i, img in enumerate(imgs):
                     out[i][pname] = img
         if self._fn is not None:
-            occ = self._occluder_vertices(verts) if "segments" in self.passes else verts[:1]
             tex = self._texture_inputs(bump, albedo_texture, light_intensity)
-            self._split(self._fn(verts, occ, *tex, seed=seed), out)
+            self._split(self._fn(verts, *tex, seed=seed), out)
         return out
 
-    def _occluder_vertices(self, verts: torch.Tensor) -> torch.Tensor:
-        """Vertices moved inward along their (detached) normals by 1e-3 of the bbox diagonal."""
-        with torch.no_grad():
-            n = vertex_normals(verts, self._faces_t)
-            eps = 1e-3 * float((verts.max(0).values - verts.min(0).values).norm())
-        return (verts - eps * n).contiguous()
-
     def _split(self, flat: torch.Tensor, out: list[dict[str, torch.Tensor]]) -> None:
-        """Cut the wrapped render's flat output into per-view mask/segments/shaded images."""
+        """Cut the wrapped render's flat output into per-view `shaded` images."""
         o = 0
         for i, c in enumerate(self.cameras):
             hw3 = c.height * c.width * 3
-            if "segments" in self.passes:
-                chans: list = [None] * len(self.label_names)
-                for name, group in self._segment_groups:
-                    img = flat[o : o + hw3].reshape(c.height, c.width, 3)
-                    o += hw3
-                    for ch, k in enumerate(group):
-                        chans[k] = img[..., ch]
-                zero = flat.new_zeros(c.height, c.width)
-                seg = torch.stack([zero if x is None else x for x in chans], -1)
-                out[i]["segments"] = seg
-                if "mask" in self.passes:
-                    out[i]["mask"] = seg.sum(-1, keepdim=True)
-            if "shaded" in self.passes:
-                out[i]["shaded"] = flat[o : o + hw3].reshape(c.height, c.width, 3)
-                o += hw3
+            out[i]["shaded"] = flat[o : o + hw3].reshape(c.height, c.width, 3)
+            o += hw3
         assert o == flat.numel(), (o, flat.numel())

@@ -14,7 +14,7 @@ row per view) and the seed is opaque, so moving cameras or new seeds reuse the c
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -84,6 +84,8 @@ class BatchedRayCast:
         self.n_pixels = start
         self._ray_view = self._mi.UInt32(torch.cat(views).numpy().astype(np.uint32))
         self._ray_pixel = self._mi.UInt32(torch.cat(pix).numpy().astype(np.uint32))
+        # global pixel index of every sample (view-major), for per-pixel reductions in torch
+        self._sample_pixel = torch.arange(start, device=self.device).repeat_interleave(spp)
 
     def set_cameras(self, cameras: Sequence[Camera]) -> None:
         """New poses for the views (same count and resolutions). The constants are one Dr.Jit
@@ -108,41 +110,63 @@ class BatchedRayCast:
         self._cam_stride = len(rows[0])
 
     # ------------------------------------------------------------------------- passes
+    def upload(self, verts: torch.Tensor) -> None:
+        """Put `verts` (N, 3) into the hit-search scene (BVH rebuilt) unless they are there."""
+        last = getattr(self, "_uploaded", None)
+        if last is not None and last.shape == verts.shape and torch.equal(last, verts.detach()):
+            return
+        with torch.no_grad():
+            self._params["mesh.vertex_positions"] = self._mi.Float(
+                verts.detach().to(self.device, torch.float32).reshape(-1).contiguous()
+            )
+            self._params.update()
+            self._uploaded = verts.detach().clone()
+
+    def _rays(self, view, px, py):
+        """Rays (Dr.Jit) of views `view` (UInt32) through film points (`px`, `py`) in pixels,
+        (0, 0) the top-left corner; returns (ray with maxt = far clip, near clip)."""
+        dr, mi = self._dr, self._mi
+        g = lambda k: dr.gather(mi.Float, self._cam_table, view * self._cam_stride + k)  # noqa: E731
+        r = [g(3 + k) for k in range(9)]  # R^T row-major = R column-major
+        fx, fy, w, h, near, far = (g(12 + k) for k in range(6))
+        xc, yc = -(px - 0.5 * w) / fx, -(py - 0.5 * h) / fy
+        d = dr.normalize(
+            mi.Vector3f(
+                r[0] * xc + r[3] * yc + r[6],
+                r[1] * xc + r[4] * yc + r[7],
+                r[2] * xc + r[5] * yc + r[8],
+            )
+        )
+        ray = mi.Ray3f(mi.Point3f(g(0), g(1), g(2)), d)
+        ray.maxt = far
+        return ray, near
+
+    def _first_hit(self, ray, near):
+        """Index of the triangle each ray hits first (Int32, -1 for none)."""
+        mi, dr = self._mi, self._dr
+        pi = self._scene.ray_intersect_preliminary(ray, coherent=True)
+        return dr.select(pi.is_valid() & (pi.t > near), mi.Int32(pi.prim_index), -1)
+
     def hit_search(self, verts: torch.Tensor, seed: int):
         """Generate every view's jittered rays and find the first triangle each one hits.
 
         One Dr.Jit kernel, no AD. Returns torch tensors: origins (R, 3), unit directions (R, 3)
         and the hit triangle index (R,) (-1 for none), R = pixels x spp."""
         dr, mi = self._dr, self._mi
+        self.upload(verts)
         with torch.no_grad():
-            self._params["mesh.vertex_positions"] = mi.Float(
-                verts.detach().reshape(-1).contiguous()
-            )
-            self._params.update()
             v, p = self._ray_view, self._ray_pixel
-            g = lambda k: dr.gather(mi.Float, self._cam_table, v * self._cam_stride + k)  # noqa: E731
-            r = [g(3 + k) for k in range(9)]  # R^T row-major = R column-major
-            fx, fy, w, h, near, far = (g(12 + k) for k in range(6))
+            w = dr.gather(mi.Float, self._cam_table, v * self._cam_stride + 14)
             # an opaque seed: a literal would be baked into the kernel and recompile every step
             sampler = mi.PCG32(
                 size=dr.width(p), initstate=dr.opaque(mi.UInt64, seed) * 0x9E3779B97F4A7C15 + 1
             )
             px = mi.Float(p % mi.UInt32(w)) + sampler.next_float32()
             py = mi.Float(p // mi.UInt32(w)) + sampler.next_float32()
-            xc, yc = -(px - 0.5 * w) / fx, -(py - 0.5 * h) / fy
-            d = dr.normalize(
-                mi.Vector3f(
-                    r[0] * xc + r[3] * yc + r[6],
-                    r[1] * xc + r[4] * yc + r[7],
-                    r[2] * xc + r[5] * yc + r[8],
-                )
-            )
-            o = mi.Point3f(g(0), g(1), g(2))
-            ray = mi.Ray3f(o, d)
-            ray.maxt = far
-            pi = self._scene.ray_intersect_preliminary(ray, coherent=True)
-            prim = dr.select(pi.is_valid() & (pi.t > near), mi.Int32(pi.prim_index), -1)
-            dr.eval(prim, d)
+            ray, near = self._rays(v, px, py)
+            prim = self._first_hit(ray, near)
+            o, d = ray.o, ray.d
+            dr.eval(prim, o, d)
             to = lambda x: x.torch().to(self.device)  # noqa: E731
             return (
                 torch.stack([to(o.x), to(o.y), to(o.z)], 1),
@@ -150,20 +174,50 @@ class BatchedRayCast:
                 to(prim).long(),
             )
 
-    def cast(self, verts: torch.Tensor, seed: int):
-        """(coverage (P,), normals (P, 3) or None, depth (P,) or None) of every pixel of every
-        view, view-major (P = total pixels; split per view with `layout`).
+    def first_hit(self, view: torch.Tensor, px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
+        """Triangle index (M,) long (-1: background) seen through film points `px`, `py` (M,)
+        (pixels) of views `view` (M,) long, for the vertices last given to `upload`/`cast`."""
+        mi = self._mi
+        if view.numel() == 0:
+            return torch.zeros(0, dtype=torch.long, device=self.device)
+        with torch.no_grad():
+            f = lambda t: t.detach().to(self.device, torch.float32).contiguous()  # noqa: E731
+            ray, near = self._rays(
+                mi.UInt32(mi.Int32(view.to(self.device, torch.int32).contiguous())),
+                mi.Float(f(px)),
+                mi.Float(f(py)),
+            )
+            prim = self._first_hit(ray, near)
+            return prim.torch().to(self.device).long()
 
-        coverage is the hit fraction (no gradient here: see `ProjectiveMaskGradient`); normals
-        and depth are differentiable in `verts` (N, 3)."""
+    def coverage(
+        self, prim: torch.Tensor, face_channel: Optional[torch.Tensor] = None, channels: int = 1
+    ) -> torch.Tensor:
+        """Per-pixel coverage (P, channels) of the hit triangles `prim` (R,) of `hit_search`:
+        the hit fraction of the pixel's samples, split by `face_channel` (F,) long (a channel
+        per face, e.g. its label) when given."""
+        hit = prim >= 0
+        n = self.n_pixels
+        if face_channel is None:
+            return hit.to(torch.float32).reshape(n, self.spp).mean(1, keepdim=True)
+        ch = face_channel[prim.clamp_min(0)]
+        idx = (self._sample_pixel * channels + ch)[hit]
+        counts = torch.bincount(idx, minlength=n * channels).to(torch.float32)
+        return counts.reshape(n, channels) / self.spp
+
+    def cast(self, verts: torch.Tensor, seed: int):
+        """(prim (R,), normals (P, 3) or None, depth (P,) or None) of every pixel of every
+        view, view-major (P = total pixels, R = P x spp; split per view with `layout`).
+
+        `prim` is each sample's hit triangle (-1: none; see `coverage`); normals and depth are
+        differentiable in `verts` (N, 3)."""
         o, d, prim = self.hit_search(verts, seed)
-        coverage = (prim >= 0).to(verts.dtype).reshape(-1, self.spp).mean(1)
         if self._shade is None:
-            return coverage, None, None
+            return prim, None, None
         vn = vertex_normals(verts, self._faces_t)
         out = self._shade(verts.reshape(-1), vn.reshape(-1), o, d, prim.to(torch.int32))
         n = self.n_pixels
-        return coverage, out[: 3 * n].reshape(n, 3), out[3 * n :]
+        return prim, out[: 3 * n].reshape(n, 3), out[3 * n :]
 
     def split(self, flat: torch.Tensor, channels: int) -> list[torch.Tensor]:
         """Per-view (H, W, channels) images of a view-major (P, channels) or (P,) tensor."""

@@ -9,6 +9,8 @@ from typing import Sequence
 PASSES = ("normals", "depth", "mask", "segments", "shaded")
 #: channel count per pass (`segments` has one channel per label)
 PASS_CHANNELS = {"normals": 3, "depth": 1, "mask": 1, "shaded": 3}
+#: estimators of the silhouette (boundary) gradient of `mask` and `segments`
+BOUNDARIES = ("edge", "projective")
 
 
 @dataclass
@@ -24,14 +26,19 @@ class RenderSettings:
     """Sampling settings.
 
     spp: samples per pixel of every primal pass (box filter).
-    sppp: projective-integrator samples per pixel for the silhouette gradient of mask/segments
-        (1 is the speed/noise sweet spot for optimisation; tests that compare with finite
-        differences use more).
+    boundary: estimator of the silhouette gradient of mask/segments: "edge" (silhouette and
+        label-border edges sampled directly, cost by silhouette length) or "projective"
+        (Mitsuba's `prb_projective` per view, cost by pixels).
+    edge_density: boundary="edge": stratified samples per pixel of projected edge length.
+    sppp: boundary="projective": primary-silhouette samples per pixel (1 is the speed/noise
+        sweet spot for optimisation; tests that compare with finite differences use more).
     shading_max_depth: path depth of the `shaded` pass (2 = direct light only).
     spp_grad: samples per pixel of the backward pass of `shaded` (0: same as spp).
     """
 
     spp: int = 4
+    boundary: str = "edge"
+    edge_density: float = 2.0
     sppp: int = 1
     shading_max_depth: int = 2
     spp_grad: int = 0

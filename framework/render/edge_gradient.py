@@ -1,0 +1,287 @@
+"""Silhouette gradients by edge sampling (Li et al. 2018, "Differentiable Monte Carlo ray tracing
+through edge sampling"), for coverage-like passes (`mask`, `segments`) whose primal is the
+hit fraction of the batched ray cast (`raycast.BatchedRayCast`).
+
+A pixel value is the box-filtered integral of a piecewise-constant function f over the pixel
+(coverage: 1 on the mesh, 0 off it; segments: the one-hot label of the visible face). Inside a
+face f is constant, so the derivative of sum_p g_p I_p (g = dL/dI, constant over each pixel) is
+the line integral along the image-space discontinuities of f:
+
+    dL/dtheta = integral over edges of  g(x) (f(x - eps n) - f(x + eps n)) (dx/dtheta . n) dl
+
+with n the edge's image-space unit normal (either orientation: the sign is in the jump) and
+pixel areas of 1 (film coordinates in pixels). The discontinuities are the projections of
+
+- silhouette edges: interior edges whose two faces face opposite ways w.r.t. the camera,
+- mesh boundary edges (one face),
+- for `segments`, label borders: edges between faces of different labels (with a face turned
+  to the camera, or any on an open mesh),
+
+each visible or not: the jump f(x - eps n) - f(x + eps n) comes from two ray casts just either
+side of the sampled point, so a hidden edge (both sides see the occluder), an occluding contour
+inside the surface (nose over cheek: both sides covered, no mask jump) or a fold whose far side
+shows the same label all give 0 without a separate visibility test.
+
+Per view, the candidate edges are clipped to the image rectangle and sampled by stratified
+samples along their total projected length (`density` samples per pixel of length), so the
+cost grows with the silhouette length, not with the pixel count. A sample on the projected edge
+between vertices a and b at image parameter t moves (to first order) by
+(1 - t) da' + t db' with a' = P(a) the perspective projection, which carries the sample's weight
+back to the two vertices. Everything per step (vertices, camera poses) enters the Dr.Jit ray
+cast as arrays, never as kernel literals (no recompilation when cameras move).
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from drlab.framework.render.cameras import Camera
+
+#: offset (pixels) of the two side rays from a sampled edge point
+SIDE_EPS_PX = 1e-2
+
+
+def edge_topology(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Undirected edges (E, 2) and their faces (E, 2) of a triangle mesh (F, 3).
+
+    The second face is -1 for a boundary edge; an edge with more than two faces (non-manifold)
+    keeps its first two."""
+    f = np.asarray(faces, dtype=np.int64)
+    n_f = len(f)
+    he = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2)
+    he = np.sort(he, axis=1)
+    face_of = np.repeat(np.arange(n_f), 3)
+    edges, inv = np.unique(he, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    order = np.argsort(inv, kind="stable")
+    first = np.full(len(edges), -1, np.int64)
+    second = np.full(len(edges), -1, np.int64)
+    sorted_e = inv[order]
+    start = np.searchsorted(sorted_e, np.arange(len(edges)))
+    first[:] = face_of[order[start]]
+    count = np.bincount(inv, minlength=len(edges))
+    has2 = count >= 2
+    second[has2] = face_of[order[start[has2] + 1]]
+    return edges, np.stack([first, second], 1)
+
+
+class CameraStack:
+    """Per-view camera constants as torch tensors on `device`: rotation R (V, 3, 3) (camera to
+    world), origin (V, 3), focal fx, fy, width, height, near clip (V,) each."""
+
+    def __init__(self, cameras: Sequence[Camera], device):
+        m = np.stack([np.asarray(c.to_world, np.float64) for c in cameras])
+        f = np.array([c.focal_px() for c in cameras], np.float64)
+        t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+        self.R, self.o = t(m[:, :3, :3]), t(m[:, :3, 3])
+        self.fx, self.fy = t(f[:, 0]), t(f[:, 1])
+        self.w = t([c.width for c in cameras])
+        self.h = t([c.height for c in cameras])
+        self.near = t([c.near_clip for c in cameras])
+
+
+def project(points: torch.Tensor, cams: CameraStack, view=None):
+    """Camera-space points and film positions (pixels) of world points.
+
+    points (V, N, 3) with view=None (one row of points per view), or (M, 3) with `view` (M,)
+    the view of each point. Returns (camera-space points (..., 3), film xy (..., 2))."""
+    if view is None:
+        R, o = cams.R[:, None], cams.o[:, None]
+        fx, fy, w, h = (a[:, None] for a in (cams.fx, cams.fy, cams.w, cams.h))
+    else:
+        R, o = cams.R[view], cams.o[view]
+        fx, fy, w, h = (a[view] for a in (cams.fx, cams.fy, cams.w, cams.h))
+    pc = ((points - o)[..., None, :] @ R)[..., 0, :]  # R^T (p - o)
+    z = pc[..., 2]
+    xy = torch.stack([0.5 * w - fx * pc[..., 0] / z, 0.5 * h - fy * pc[..., 1] / z], -1)
+    return pc, xy
+
+
+def clip_to_image(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, h: torch.Tensor):
+    """Parameter range [t0, t1] of the segments a + t (b - a) (..., 2) inside [0, w] x [0, h]
+    (Liang-Barsky); t1 <= t0 where a segment misses the image."""
+    d = b - a
+    t0 = torch.zeros_like(a[..., 0])
+    t1 = torch.ones_like(a[..., 0])
+    for k, size in ((0, w), (1, h)):
+        dk = d[..., k]
+        safe = torch.where(dk.abs() > 1e-20, dk, torch.full_like(dk, 1e-20))
+        lo = (0 - a[..., k]) / safe
+        hi = (size - a[..., k]) / safe
+        tmin, tmax = torch.minimum(lo, hi), torch.maximum(lo, hi)
+        inside = (a[..., k] >= 0) & (a[..., k] <= size)
+        flat = dk.abs() <= 1e-20  # parallel to this boundary: all in or all out
+        tmin = torch.where(flat, torch.where(inside, 0.0, 2.0), tmin)
+        tmax = torch.where(flat, torch.where(inside, 1.0, -1.0), tmax)
+        t0, t1 = torch.maximum(t0, tmin), torch.minimum(t1, tmax)
+    return t0, t1
+
+
+class EdgeBoundary:
+    """Edge-sampled boundary gradient of coverage channels seen by a `BatchedRayCast`.
+
+    Args:
+        caster: the ray caster whose hit fraction is the primal (its scene holds the mesh).
+        faces: (F, 3) triangles; n_vertices: N.
+        face_channel: (F,) long channel of each face (segments: its label) or None (mask: one
+            channel, coverage).
+        channels: number of channels C.
+        density: edge samples per pixel of projected silhouette length (stratified).
+    """
+
+    def __init__(
+        self,
+        caster,
+        faces: np.ndarray,
+        n_vertices: int,
+        face_channel: Optional[np.ndarray],
+        channels: int,
+        density: float,
+    ):
+        self.caster = caster
+        self.device = caster.device
+        self.n_vertices = int(n_vertices)
+        self.channels = int(channels)
+        self.density = float(density)
+        edges, ef = edge_topology(faces)
+        dev = self.device
+        self.faces = torch.as_tensor(np.asarray(faces, np.int64), device=dev)
+        self.edges = torch.as_tensor(edges, device=dev)
+        self.edge_faces = torch.as_tensor(ef, device=dev)
+        self.boundary = self.edge_faces[:, 1] < 0
+        self.open_mesh = bool(self.boundary.any())
+        self.face_channel = (
+            None if face_channel is None else torch.as_tensor(face_channel, device=dev).long()
+        )
+        if self.face_channel is not None:
+            fc = self.face_channel
+            f2 = self.edge_faces[:, 1].clamp_min(0)
+            self.label_border = (~self.boundary) & (fc[self.edge_faces[:, 0]] != fc[f2])
+        else:
+            self.label_border = None
+        self.set_cameras(caster.cameras)
+        self.last_samples = 0  # edge samples drawn by the last backward (diagnostics)
+
+    def set_cameras(self, cameras: Sequence[Camera]) -> None:
+        self.cams = CameraStack(cameras, self.device)
+
+    # ------------------------------------------------------------------ sampling
+    def candidates(self, verts: torch.Tensor):
+        """The candidate (view, edge) pairs, sorted by view: view (K,), edge (K,), projected
+        endpoints a', b' (K, 2) in pixels, the clip range t0, t1 (K,) of the part inside the
+        image, and that part's length (K,) in pixels."""
+        cams = self.cams
+        tri = verts[self.faces]  # (F, 3, 3)
+        n = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+        # face f faces camera k when n_f . (o_k - p_f) > 0
+        front = (cams.o @ n.T) > (n * tri[:, 0]).sum(-1)[None]  # (V, F)
+        f1, f2 = self.edge_faces[:, 0], self.edge_faces[:, 1].clamp_min(0)
+        fr1, fr2 = front[:, f1], front[:, f2]
+        cand = self.boundary[None] | (fr1 != fr2)
+        if self.label_border is not None:
+            seen = torch.ones_like(fr1) if self.open_mesh else (fr1 | fr2)
+            cand = cand | (self.label_border[None] & seen)
+        cv, ce = cand.nonzero(as_tuple=True)
+        pc, xy = project(verts[None].expand(len(cams.fx), -1, -1), cams)
+        ea, eb = self.edges[ce, 0], self.edges[ce, 1]
+        near = cams.near[cv]
+        ok = (pc[cv, ea, 2] > near) & (pc[cv, eb, 2] > near)
+        cv, ce, ea, eb = cv[ok], ce[ok], ea[ok], eb[ok]
+        a, b = xy[cv, ea], xy[cv, eb]
+        t0, t1 = clip_to_image(a, b, cams.w[cv], cams.h[cv])
+        length = (b - a).norm(dim=-1) * (t1 - t0).clamp_min(0)
+        return cv, ce, a, b, t0, t1, length
+
+    def sample(self, verts: torch.Tensor, seed: int):
+        """Stratified samples along every view's candidate edges, in proportion to projected
+        length. Returns (view (M,), edge (M,), t (M,) image parameter on the edge, weight (M,)
+        = the view's total length / its sample count, film xy (M, 2), unit normal (M, 2))."""
+        cv, ce, a, b, t0, t1, length = self.candidates(verts)
+        n_views = len(self.cams.fx)
+        dev = self.device
+        length = length.double()
+        lam = torch.zeros(n_views, dtype=torch.float64, device=dev).index_add(0, cv, length)
+        counts = torch.ceil(lam * self.density).long()
+        total = int(counts.sum())
+        if total == 0:
+            z = torch.zeros(0, device=dev)
+            return z.long(), z.long(), z, z, z.reshape(0, 2), z.reshape(0, 2)
+        view = torch.repeat_interleave(torch.arange(n_views, device=dev), counts)
+        first = torch.cumsum(counts, 0) - counts
+        j = torch.arange(total, device=dev) - first[view]
+        g = torch.Generator(device=dev).manual_seed(int(seed) * 2654435761 % (2**61) + 17)
+        xi = torch.rand(total, generator=g, device=dev, dtype=torch.float64)
+        offs = torch.cumsum(lam, 0) - lam
+        u = offs[view] + (j.double() + xi) / counts[view].double() * lam[view]
+        cum = torch.cumsum(length, 0)  # the pairs are sorted by view
+        k = torch.searchsorted(cum, u, right=True)
+        # keep each sample inside its own view's pairs (round-off at the view boundaries)
+        per_view = torch.bincount(cv, minlength=n_views)
+        lo = torch.cumsum(per_view, 0) - per_view
+        k = torch.minimum(torch.maximum(k, lo[view]), lo[view] + per_view[view] - 1)
+        le = length[k]
+        s = ((u - (cum[k] - le)) / le.clamp_min(1e-30)).clamp(0, 1)
+        t = (t0[k].double() + s * (t1[k] - t0[k]).double()).float()
+        pa, pb = a[k], b[k]
+        x = pa + t[:, None] * (pb - pa)
+        d = pb - pa
+        nrm = torch.stack([-d[:, 1], d[:, 0]], -1)
+        nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+        weight = (lam[view] / counts[view].double()).float()
+        return view, ce[k], t, weight, x, nrm
+
+    def side_values(self, view, x, nrm, grad: torch.Tensor):
+        """g . f on each side of the samples: (g f)(x - eps n) - (g f)(x + eps n) (M,), with g
+        the pixel gradient (P, C) at the sample's pixel."""
+        c = self.caster
+        m = len(view)
+        two_v = torch.cat([view, view])
+        off = SIDE_EPS_PX * nrm
+        pts = torch.cat([x - off, x + off])
+        prim = c.first_hit(two_v, pts[:, 0], pts[:, 1])
+        w = self.cams.w[view].long()
+        h = self.cams.h[view].long()
+        ix = x[:, 0].floor().long().clamp(min=0)
+        iy = x[:, 1].floor().long().clamp(min=0)
+        ix = torch.minimum(ix, w - 1)
+        iy = torch.minimum(iy, h - 1)
+        starts = torch.as_tensor([s for s, _, _ in c.layout], device=self.device)
+        pix = starts[view] + iy * w + ix
+        gp = grad[pix]  # (M, C)
+        hit = prim >= 0
+        if self.face_channel is None:
+            ch = torch.zeros_like(prim)
+        else:
+            ch = self.face_channel[prim.clamp_min(0)]
+        gpp = torch.cat([gp, gp])
+        val = torch.gather(gpp, 1, ch[:, None])[:, 0] * hit.to(gpp.dtype)
+        return val[:m] - val[m:]
+
+    # ------------------------------------------------------------------ backward
+    def backward(self, verts: torch.Tensor, grad: torch.Tensor, seed: int) -> torch.Tensor:
+        """d(loss)/d(vertices) (N, 3) for the loss gradient `grad` (P, C) on the coverage
+        channels of every pixel (view-major, the caster's layout)."""
+        verts_d = verts.detach().to(self.device, torch.float32)
+        self.caster.upload(verts_d)
+        grad = grad.detach().to(self.device, torch.float32).reshape(-1, self.channels)
+        with torch.no_grad():
+            view, edge, t, weight, x, nrm = self.sample(verts_d, seed)
+            self.last_samples = int(view.numel())
+            if view.numel() == 0:
+                return torch.zeros_like(verts)
+            jump = self.side_values(view, x, nrm, grad)
+            coef = weight * jump
+            keep = coef != 0
+            view, edge, t, coef, nrm = view[keep], edge[keep], t[keep], coef[keep], nrm[keep]
+        # first-order motion of the sampled points: (1 - t) P(a) + t P(b), along n
+        with torch.enable_grad():
+            v = verts_d.clone().requires_grad_(True)
+            ea, eb = self.edges[edge, 0], self.edges[edge, 1]
+            _, pa = project(v[ea], self.cams, view)
+            _, pb = project(v[eb], self.cams, view)
+            xs = (1 - t)[:, None] * pa + t[:, None] * pb
+            (g,) = torch.autograd.grad((coef[:, None] * nrm * xs).sum(), v)
+        return g.to(verts.dtype)

@@ -70,7 +70,7 @@ def edge_topology(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class CameraStack:
     """Per-view camera constants as torch tensors on `device`: rotation R (V, 3, 3) (camera to
-    world), origin (V, 3), focal fx, fy, width, height, near clip (V,) each."""
+    world), origin (V, 3), focal fx, fy, width, height, near and far clip (V,) each."""
 
     def __init__(self, cameras: Sequence[Camera], device):
         m = np.stack([np.asarray(c.to_world, np.float64) for c in cameras])
@@ -81,6 +81,7 @@ class CameraStack:
         self.w = t([c.width for c in cameras])
         self.h = t([c.height for c in cameras])
         self.near = t([c.near_clip for c in cameras])
+        self.far = t([c.far_clip for c in cameras])
 
 
 def project(points: torch.Tensor, cams: CameraStack, view=None):
@@ -98,6 +99,15 @@ def project(points: torch.Tensor, cams: CameraStack, view=None):
     z = pc[..., 2]
     xy = torch.stack([0.5 * w - fx * pc[..., 0] / z, 0.5 * h - fy * pc[..., 1] / z], -1)
     return pc, xy
+
+
+def film_direction(cams: CameraStack, view: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """World-space unit ray directions (M, 3) through film points xy (M, 2) (pixels) of views
+    `view` (M,) (the inverse of `project`)."""
+    xc = -(xy[:, 0] - 0.5 * cams.w[view]) / cams.fx[view]
+    yc = -(xy[:, 1] - 0.5 * cams.h[view]) / cams.fy[view]
+    d = (cams.R[view] @ torch.stack([xc, yc, torch.ones_like(xc)], -1)[..., None])[..., 0]
+    return d / d.norm(dim=-1, keepdim=True)
 
 
 def clip_to_image(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, h: torch.Tensor):
@@ -233,32 +243,82 @@ class EdgeBoundary:
         weight = (lam[view] / counts[view].double()).float()
         return view, ce[k], t, weight, x, nrm
 
-    def side_values(self, view, x, nrm, grad: torch.Tensor):
-        """g . f on each side of the samples: (g f)(x - eps n) - (g f)(x + eps n) (M,), with g
-        the pixel gradient (P, C) at the sample's pixel."""
-        c = self.caster
-        m = len(view)
-        two_v = torch.cat([view, view])
-        off = SIDE_EPS_PX * nrm
-        pts = torch.cat([x - off, x + off])
-        prim = c.first_hit(two_v, pts[:, 0], pts[:, 1])
-        w = self.cams.w[view].long()
-        h = self.cams.h[view].long()
-        ix = x[:, 0].floor().long().clamp(min=0)
-        iy = x[:, 1].floor().long().clamp(min=0)
-        ix = torch.minimum(ix, w - 1)
-        iy = torch.minimum(iy, h - 1)
-        starts = torch.as_tensor([s for s, _, _ in c.layout], device=self.device)
-        pix = starts[view] + iy * w + ix
-        gp = grad[pix]  # (M, C)
-        hit = prim >= 0
-        if self.face_channel is None:
-            ch = torch.zeros_like(prim)
-        else:
-            ch = self.face_channel[prim.clamp_min(0)]
-        gpp = torch.cat([gp, gp])
-        val = torch.gather(gpp, 1, ch[:, None])[:, 0] * hit.to(gpp.dtype)
-        return val[:m] - val[m:]
+    def jumps(self, verts, view, edge, t, x, nrm, grad: torch.Tensor) -> torch.Tensor:
+        """(g f)(x - eps n) - (g f)(x + eps n) (M,) at the samples, g the pixel gradient (P, C)
+        at the sample's pixel, from the faces of the sampled edge (exact for sub-pixel slivers,
+        where offset side rays would straddle several edges):
+
+        - the edge point must be visible: a ray from the camera to it hits nothing but the
+          edge's own two faces on the way;
+        - a silhouette or boundary edge shows its front face (a boundary edge: its face) on the
+          side where that face's third vertex projects, and on the other side whatever a ray
+          just beside the edge meets beyond the edge point;
+        - a label border between two faces that both face the same way shows each face's
+          channel on its own side."""
+        c, cams = self.caster, self.cams
+        ea, eb = self.edges[edge, 0], self.edges[edge, 1]
+        va, vb = verts[ea], verts[eb]
+        pca, xya = project(va, cams, view)
+        pcb, _ = project(vb, cams, view)
+        za, zb = pca[:, 2], pcb[:, 2]
+        s3 = t * za / ((1 - t) * zb + t * za)  # perspective-correct parameter in 3D
+        p3 = va + s3[:, None] * (vb - va)
+        o = cams.o[view]
+        dvec = p3 - o
+        dist = dvec.norm(dim=-1)
+        f1, f2 = self.edge_faces[edge, 0], self.edge_faces[edge, 1]
+        bnd = f2 < 0
+        f2c = f2.clamp_min(0)
+
+        def facing(f):
+            tri = verts[self.faces[f]]
+            n = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+            return (n * (o - tri[:, 0])).sum(-1) > 0
+
+        def side(f):  # +1 where face f lies on the +n side of the projected edge
+            opp = self.faces[f].sum(1) - ea - eb
+            _, xyc = project(verts[opp], cams, view)
+            return torch.sign(((xyc - xya) * nrm).sum(-1))
+
+        fr1, fr2 = facing(f1), facing(f2c)
+        sil = bnd | (fr1 != fr2)
+        ff = torch.where(bnd | fr1, f1, f2c)  # the face seen at a silhouette
+        s_ff = side(ff)
+        s_1 = side(f1)
+
+        # visibility of the edge point (the edge's own faces do not occlude it)
+        prim, _ = c.intersect(o, dvec / dist[:, None], dist * (1 - 1e-5))
+        visible = (prim < 0) | (prim == f1) | (prim == f2)
+        # what lies beyond the edge point, just off the edge on the side away from its face
+        xo = x - (s_ff * SIDE_EPS_PX)[:, None] * nrm
+        d_out = film_direction(cams, view, xo)
+        start = dist * (1 + 1e-4)
+        prim_b, _ = c.intersect(o + d_out * start[:, None], d_out, cams.far[view] - start)
+
+        w = cams.w[view].long()
+        h = cams.h[view].long()
+        ix = torch.minimum(x[:, 0].floor().long().clamp(min=0), w - 1)
+        iy = torch.minimum(x[:, 1].floor().long().clamp(min=0), h - 1)
+        starts = torch.as_tensor([st for st, _, _ in c.layout], device=self.device)
+        gp = grad[starts[view] + iy * w + ix]  # (M, C)
+
+        def gval(face, hit=None):
+            if self.face_channel is None:
+                v = gp[:, 0]
+            else:
+                v = torch.gather(gp, 1, self.face_channel[face.clamp_min(0)][:, None])[:, 0]
+            return v if hit is None else v * hit.to(v.dtype)
+
+        g_face, g_behind = gval(ff), gval(prim_b, prim_b >= 0)
+        g_1, g_2 = gval(f1), gval(f2c)
+        plus = torch.where(
+            sil, torch.where(s_ff > 0, g_face, g_behind), torch.where(s_1 > 0, g_1, g_2)
+        )
+        minus = torch.where(
+            sil, torch.where(s_ff > 0, g_behind, g_face), torch.where(s_1 > 0, g_2, g_1)
+        )
+        ok = visible & torch.where(sil, s_ff != 0, s_1 != 0)
+        return torch.where(ok, minus - plus, torch.zeros_like(plus))
 
     # ------------------------------------------------------------------ backward
     def backward(self, verts: torch.Tensor, grad: torch.Tensor, seed: int) -> torch.Tensor:
@@ -272,7 +332,7 @@ class EdgeBoundary:
             self.last_samples = int(view.numel())
             if view.numel() == 0:
                 return torch.zeros_like(verts)
-            jump = self.side_values(view, x, nrm, grad)
+            jump = self.jumps(verts_d, view, edge, t, x, nrm, grad)
             coef = weight * jump
             keep = coef != 0
             view, edge, t, coef, nrm = view[keep], edge[keep], t[keep], coef[keep], nrm[keep]

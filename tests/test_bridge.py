@@ -1,7 +1,10 @@
 """The render bridge: passes against an independent ray caster (trimesh) and gradients against
 central finite differences; no kernel recompilation and bounded memory across steps."""
 
-import resource
+import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -93,6 +96,16 @@ def test_normals_point_outward_on_sphere():
     assert np.median(cos) > 0.999 and cos.min() > 0.95
 
 
+def assert_slope(ad, fd, corr_min=0.98, tol=0.1, what=""):
+    """AD vs finite differences over several directional derivatives: the least-squares slope
+    of AD on FD within `tol` of 1 (scale errors fail) and their correlation >= `corr_min`."""
+    ad, fd = np.asarray(ad, float), np.asarray(fd, float)
+    slope = float(ad @ fd / (fd @ fd))
+    corr = float(np.corrcoef(ad, fd)[0, 1])
+    assert abs(slope - 1) < tol and corr >= corr_min, (what, slope, corr, ad, fd)
+    assert np.abs(fd).max() > 0
+
+
 def _directional_check(
     passes, make_loss, params, settings, res=RES, interior_only=False, seed=3, eps=None
 ):
@@ -127,12 +140,12 @@ def _directional_check(
     return ad, np.array(fd)
 
 
-def _weights(res, seed, channels=1):
+def _weights(res, seed, channels=1, widths=None):
     """Smooth random weight images (bilinear 4x4 noise) for the two views of `cams`: smooth
     weights keep finite differences of Monte Carlo coverage well conditioned."""
     g = torch.Generator().manual_seed(seed)
     out = []
-    for w in (res, res + 8):
+    for w in widths or (res, res + 8):
         lo = torch.rand(1, channels, 4, 4, generator=g) * 2 - 0.7
         out.append(
             torch.nn.functional.interpolate(
@@ -142,22 +155,30 @@ def _weights(res, seed, channels=1):
     return out
 
 
-def test_mask_gradient_matches_finite_differences_at_silhouette():
+# boundary estimators and the settings their FD checks use (edge: dense stratified edge samples;
+# projective: many primary-silhouette samples)
+BOUNDARY = {
+    "edge": RenderSettings(spp=256, boundary="edge", edge_density=16),
+    "projective": RenderSettings(spp=256, boundary="projective", sppp=64),
+}
+
+
+@pytest.mark.parametrize("boundary", list(BOUNDARY))
+def test_mask_gradient_matches_finite_differences_at_silhouette(boundary):
     """The mask's gradient is entirely the silhouette boundary term (coverage is flat inside)."""
     ads, fds = [], []
     for k in range(4):
         w = _weights(RES, k)
         loss = lambda out: sum((wi * o["mask"]).sum() for wi, o in zip(w, out))
-        ad, fd = _directional_check(["mask"], loss, {}, RenderSettings(spp=256, sppp=64), seed=k)
+        ad, fd = _directional_check(["mask"], loss, {}, BOUNDARY[boundary], seed=k)
         ads += list(ad)
         fds += list(fd)
-    ads, fds = np.array(ads), np.array(fds)
-    corr = np.corrcoef(ads, fds)[0, 1]
-    assert corr >= 0.95, (corr, ads, fds)
+    assert_slope(ads, fds, what=f"mask/{boundary}")
     assert np.abs(ads).max() > 1.0  # a non-trivial gradient
 
 
-def test_segments_gradient_matches_finite_differences():
+@pytest.mark.parametrize("boundary", list(BOUNDARY))
+def test_segments_gradient_matches_finite_differences(boundary):
     v, _ = two_spheres()
     labels = (v[:, 1] > 0.0).astype(np.int64) + 2 * (v[:, 0] > 0.2)
     ads, fds = [], []
@@ -168,13 +189,88 @@ def test_segments_gradient_matches_finite_differences():
             ["segments"],
             loss,
             {"labels": labels, "label_names": list("abcd")},
-            RenderSettings(spp=256, sppp=64),
+            BOUNDARY[boundary],
             seed=k,
         )
         ads += list(ad)
         fds += list(fd)
-    corr = np.corrcoef(ads, fds)[0, 1]
-    assert corr >= 0.95, (corr, ads, fds)
+    assert_slope(ads, fds, what=f"segments/{boundary}")
+
+
+def test_face_occluding_contours_jittered_cameras_edge_vs_fd_and_projective():
+    """The built-in face seen 3/4 (the nose's contour lies over the cheek, inside the face) and
+    from another side, both cameras jittered: mask and segments directional derivatives of the
+    edge estimator match finite differences (slope and correlation) and Mitsuba's projective
+    integrator (correlation >= 0.98); moving the nose alone changes segments, not the mask."""
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.framework.render.cameras import spherical_position
+
+    res = 48
+    m = builtin_face(13)
+    V = m.template.double()
+    nose = m.pivots["nose"].double()
+    rng = np.random.default_rng(5)
+
+    def cam(name, az, el, fov, dist, target):
+        da, de = rng.uniform(-0.05, 0.05), rng.uniform(-0.1, 0.1)
+        pos = spherical_position(dist, az + da, el + de, center=np.asarray(target))
+        return Camera(name, look_at(pos, target), fov, res, res)
+
+    cs = [
+        cam("threequarter", np.pi / 2 - 0.5, 0.1, 30.0, 1.5, nose.numpy()),
+        cam("other", np.pi / 2 + 0.6, -0.1, 50.0, 2.0, (0.0, 0.0, 0.0)),
+    ]
+    # directions: the nose alone sideways and forward, a uniform scale, a smooth random field
+    wn = torch.exp(-((V - nose) ** 2).sum(1) / (2 * 0.08**2))[:, None]
+    c = torch.randn(6, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    dirs = [
+        wn * torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64),
+        wn * torch.tensor([0.0, 0.3, 1.0], dtype=torch.float64),
+        V.clone(),
+        torch.sin(V @ c[:3].T * 3) @ c[3:] * 0.5,
+    ]
+
+    def deform(th):
+        return (V + sum(th[i] * d for i, d in enumerate(dirs))).float()
+
+    kw = {"labels": m.labels.numpy(), "label_names": list(m.label_names)}
+    n_lab = len(m.label_names)
+    nose_sideways = {}
+    for key, ch in (("segments", n_lab), ("mask", 1)):
+        grads = {}
+        fds = []
+        for boundary, settings in BOUNDARY.items():
+            r = MeshRenderer(m.faces.numpy(), len(V), cs, [key], settings=settings, **kw)
+            ads = []
+            for k in range(2):
+                w = _weights(res, 40 + k, ch, widths=(res, res))
+                loss = lambda out: sum((wi * o[key]).sum() for wi, o in zip(w, out))
+                th = torch.zeros(len(dirs), dtype=torch.float64, requires_grad=True)
+                loss(r.render(deform(th), seed=k)).backward()
+                ads += list(th.grad.numpy())
+                if boundary == "edge":
+                    eps = 1.0 / res
+                    with torch.no_grad():
+                        for j in range(len(dirs)):
+                            e = torch.zeros(len(dirs), dtype=torch.float64)
+                            e[j] = eps
+                            lp = loss(r.render(deform(e), seed=k))
+                            lm = loss(r.render(deform(-e), seed=k))
+                            fds.append(float(lp - lm) / (2 * eps))
+            grads[boundary] = np.array(ads)
+            if boundary == "edge":
+                r_edge = r
+        assert_slope(grads["edge"], fds, what=f"face {key}: edge vs FD")
+        corr = np.corrcoef(grads["edge"], grads["projective"])[0, 1]
+        assert corr >= 0.98, (key, corr, grads)
+        # the nose moved sideways, seen 3/4 only: its contour lies over the cheek
+        w = [torch.ones(res, res, 1) * torch.arange(1.0, ch + 1), torch.zeros(res, res, ch)]
+        th = torch.zeros(len(dirs), dtype=torch.float64, requires_grad=True)
+        sum((wi * o[key]).sum() for wi, o in zip(w, r_edge.render(deform(th)))).backward()
+        nose_sideways[key] = float(th.grad[0])
+    # an interior contour: label areas change, the coverage does not
+    assert abs(nose_sideways["segments"]) > 10.0, nose_sideways
+    assert abs(nose_sideways["mask"]) < 0.01 * abs(nose_sideways["segments"]), nose_sideways
 
 
 def _interior_weights(res, seed, channels):
@@ -204,6 +300,7 @@ def test_interior_pass_gradients_match_finite_differences(pname, channels):
         ads += list(ad)
         fds += list(fd)
     ads, fds = np.array(ads), np.array(fds)
+    assert_slope(ads, fds, corr_min=0.99, tol=0.05, what=pname)
     assert np.allclose(ads, fds, rtol=0.05, atol=0.02 * np.abs(fds).max()), (ads, fds)
 
 
@@ -212,6 +309,7 @@ def test_shaded_gradients_match_finite_differences():
     loss = lambda out: sum((wi * o["shaded"]).sum() for wi, o in zip(w, out))
     params = {"lights": [PointLight((1.0, 2.0, 3.0), (12.0, 12.0, 12.0))]}
     ad, fd = _directional_check(["shaded"], loss, params, RenderSettings(spp=64), eps=2e-3)
+    assert_slope(ad, fd, corr_min=0.95, what="shaded")
     assert np.corrcoef(ad, fd)[0, 1] > 0.95 and np.allclose(
         ad, fd, rtol=0.15, atol=0.05 * np.abs(fd).max()
     ), (ad, fd)
@@ -276,67 +374,126 @@ def test_shaded_light_intensity_and_bump_gradients():
     assert abs(ad - fd) <= 0.1 * abs(fd) + 1e-6 and abs(fd) > 1e-4, (ad, fd)
 
 
-def test_no_recompilation_after_first_iteration():
-    import drjit as dr
+_RECOMPILE_SCRIPT = """
+import json, sys
+import numpy as np, torch, trimesh
+from drlab.framework.render import backend
+backend.init()
+import drjit as dr
+from drlab.framework.render.cameras import Camera, look_at
+from drlab.framework.render.mesh_renderer import MeshRenderer
+from drlab.framework.render.settings import RenderSettings
 
-    v, f = sphere(3)
-    labels = (v[:, 0] > 0).astype(np.int64)
-    r = MeshRenderer(
-        f,
-        len(v),
-        cams(16),
-        ["normals", "depth", "segments", "mask", "shaded"],
-        labels=labels,
-        label_names=["l", "r"],
-        settings=RenderSettings(spp=2),
-    )
-    base = torch.tensor(v)
+m = trimesh.creation.icosphere(3, radius=0.5)
+v = np.asarray(m.vertices, np.float32)
+f = np.asarray(m.faces)
+labels = (v[:, 0] > 0).astype(np.int64)
+rng = np.random.default_rng(0)
 
-    def step(i):
+def rig():  # every step a freshly jittered rig, as LeGO's
+    out = []
+    for name, pos, fov, res in (("a", (0.1, 0.2, 2.5), 40.0, 16), ("b", (2.2, 0.3, 1.0), 35.0, 24)):
+        p = np.asarray(pos) + rng.uniform(-0.2, 0.2, 3)
+        out.append(Camera(name, look_at(p, rng.uniform(-0.05, 0.05, 3)), fov, res, 16))
+    return out
+
+renderers = [
+    MeshRenderer(f, len(v), rig(), ["normals", "depth", "segments", "mask", "shaded"],
+                 labels=labels, label_names=["l", "r"], settings=RenderSettings(spp=2)),
+    MeshRenderer(f, len(v), rig(), ["mask"],
+                 settings=RenderSettings(spp=2, boundary="projective")),
+    MeshRenderer(f, len(v), rig(), ["segments"], labels=labels, label_names=["l", "r"],
+                 settings=RenderSettings(spp=2, boundary="projective")),
+]
+base = torch.tensor(v)
+
+def step(i):
+    for r in renderers:
         x = (base * (1 + 0.01 * i)).requires_grad_(True)
-        out = r.render(
-            x,
-            seed=i,
-            cameras=[c.with_to_world(look_at(c.origin + 0.01 * i, (0, 0, 0))) for c in r.cameras],
-        )
-        sum(o[p].mean() for o in out for p in o).backward()
+        out = r.render(x, seed=i, cameras=rig())
+        sum((o[p] * torch.rand_like(o[p])).mean() for o in out for p in o).backward()
+        assert x.grad is not None and bool(x.grad.abs().sum() > 0)
 
-    step(0)
-    step(1)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    dr.kernel_history_clear() if hasattr(dr, "kernel_history_clear") else dr.kernel_history()
-    try:
-        for i in range(2, 5):
-            step(i)
-        hist = dr.kernel_history()
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-    compiled = [
-        h for h in hist if h.get("type") == dr.KernelType.JIT and not h.get("cache_hit", True)
-    ]
-    assert len(hist) > 0 and not compiled, (
-        f"{len(compiled)} kernels compiled after warm-up",
-        [(h.get("cache_disk"), h["ir"].getvalue()[:300]) for h in compiled[:2]],
+dr.set_flag(dr.JitFlag.KernelHistory, True)
+counts = []
+for i in range(5):
+    dr.kernel_history_clear()
+    step(i)
+    hist = dr.kernel_history()
+    # compiled = not found in this process's kernel cache: a disk-cache hit counts too
+    jit = [h for h in hist if h["type"] == dr.KernelType.JIT]
+    counts.append([len(jit), sum(not h["cache_hit"] for h in jit),
+                   sum(bool(h.get("cache_disk")) for h in jit)])
+print(json.dumps(counts))
+"""
+
+
+def test_no_recompilation_after_first_iteration(tmp_path):
+    """With an EMPTY kernel cache (a fresh DRJIT_CACHE_DIR in a fresh process, so disk-cache
+    hits cannot hide compilations), cameras jittered at every step, new seeds and new
+    vertices: kernels are compiled in the first steps only, for every pass and both boundary
+    estimators."""
+    env = {**os.environ, "DRJIT_CACHE_DIR": str(tmp_path / "drjit"), "DRLAB_THREADS": "2"}
+    out = subprocess.run(
+        [sys.executable, "-c", _RECOMPILE_SCRIPT],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
     )
+    assert out.returncode == 0, out.stderr[-3000:]
+    counts = json.loads(out.stdout.strip().splitlines()[-1])
+    launched, compiled, disk = zip(*counts)
+    assert compiled[0] > 0 and sum(disk) == 0, counts  # the cache really was empty
+    assert all(n > 0 for n in launched), counts
+    assert compiled[2:] == (0, 0, 0), f"kernels compiled per step (launched, compiled): {counts}"
+
+
+_MEMORY_SCRIPT = """
+import json
+import numpy as np, torch, trimesh
+from drlab.framework.render.cameras import Camera, look_at
+from drlab.framework.render.mesh_renderer import MeshRenderer
+from drlab.framework.render.settings import RenderSettings
+
+def rss_mb():  # CURRENT resident set (not the peak)
+    with open("/proc/self/status") as fh:
+        return next(int(l.split()[1]) for l in fh if l.startswith("VmRSS:")) / 1024
+
+m = trimesh.creation.icosphere(2, radius=0.5)
+v = torch.tensor(np.asarray(m.vertices, np.float32))
+cams = [Camera("a", look_at((0.1, 0.2, 2.5), (0, 0, 0)), 40.0, 16, 16),
+        Camera("b", look_at((2.2, 0.3, 1.0), (0, 0, 0)), 35.0, 24, 16)]
+r = MeshRenderer(np.asarray(m.faces), len(v), cams, ["normals", "mask"],
+                 settings=RenderSettings(spp=1))
+opt_v = v.clone().requires_grad_(True)
+opt = torch.optim.Adam([opt_v], lr=1e-4)
+rng = np.random.default_rng(0)
+marks = {}
+for i in range(260):
+    if i in (60, 259):
+        marks[i] = rss_mb()
+    opt.zero_grad()
+    jit = [c.with_to_world(look_at(c.origin + rng.uniform(-0.1, 0.1, 3), (0, 0, 0))) for c in cams]
+    out = r.render(opt_v, seed=i, cameras=jit)
+    loss = sum(o["mask"].mean() + o["normals"].abs().mean() for o in out)
+    loss.backward()
+    opt.step()
+print(json.dumps(marks))
+"""
 
 
 def test_memory_stays_bounded_over_many_steps():
-    v, f = sphere(2)
-    r = MeshRenderer(f, len(v), cams(16), ["normals", "mask"], settings=RenderSettings(spp=1))
-    base = torch.tensor(v)
-    opt_v = base.clone().requires_grad_(True)
-    opt = torch.optim.Adam([opt_v], lr=1e-3)
-
-    def rss_mb():
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-    for i in range(300):
-        if i == 60:
-            start = rss_mb()
-        opt.zero_grad()
-        out = r.render(opt_v, seed=i)
-        loss = sum(o["mask"].mean() + o["normals"].abs().mean() for o in out)
-        loss.backward()
-        opt.step()
-    growth = rss_mb() - start
-    assert growth < 40, f"max RSS grew by {growth:.1f} MB over 240 steps"
+    """Current RSS of a FRESH process (earlier tests cannot hide a leak behind the peak) grows
+    by < 25 MB over 200 steps with moving cameras, after 60 warm-up steps."""
+    out = subprocess.run(
+        [sys.executable, "-c", _MEMORY_SCRIPT],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "DRLAB_THREADS": "2"},
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    marks = json.loads(out.stdout.strip().splitlines()[-1])
+    growth = marks["259"] - marks["60"]
+    assert growth < 25, f"RSS grew by {growth:.1f} MB over 200 steps ({marks})"

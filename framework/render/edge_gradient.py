@@ -219,8 +219,9 @@ class EdgeBoundary:
         if total == 0:
             z = torch.zeros(0, device=dev)
             return z.long(), z.long(), z, z, z.reshape(0, 2), z.reshape(0, 2)
-        view = torch.repeat_interleave(torch.arange(n_views, device=dev), counts)
-        first = torch.cumsum(counts, 0) - counts
+        ends = torch.cumsum(counts, 0)
+        view = torch.searchsorted(ends, torch.arange(total, device=dev), right=True)
+        first = ends - counts
         j = torch.arange(total, device=dev) - first[view]
         g = torch.Generator(device=dev).manual_seed(int(seed) * 2654435761 % (2**61) + 17)
         xi = torch.rand(total, generator=g, device=dev, dtype=torch.float64)
@@ -286,14 +287,19 @@ class EdgeBoundary:
         s_ff = side(ff)
         s_1 = side(f1)
 
-        # visibility of the edge point (the edge's own faces do not occlude it)
-        prim, _ = c.intersect(o, dvec / dist[:, None], dist * (1 - 1e-5))
-        visible = (prim < 0) | (prim == f1) | (prim == f2)
-        # what lies beyond the edge point, just off the edge on the side away from its face
+        # one ray cast for both: the visibility of the edge point (the edge's own faces do not
+        # occlude it), and what lies beyond it just off the edge on the side away from its face
         xo = x - (s_ff * SIDE_EPS_PX)[:, None] * nrm
         d_out = film_direction(cams, view, xo)
         start = dist * (1 + 1e-4)
-        prim_b, _ = c.intersect(o + d_out * start[:, None], d_out, cams.far[view] - start)
+        m = len(view)
+        prims, _ = c.intersect(
+            torch.cat([o, o + d_out * start[:, None]]),
+            torch.cat([dvec / dist[:, None], d_out]),
+            torch.cat([dist * (1 - 1e-5), cams.far[view] - start]),
+        )
+        prim, prim_b = prims[:m], prims[m:]
+        visible = (prim < 0) | (prim == f1) | (prim == f2)
 
         w = cams.w[view].long()
         h = cams.h[view].long()

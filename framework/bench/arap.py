@@ -186,7 +186,7 @@ def run(argv: list[str]) -> dict:
         ) from None
     cases = []
     env = dict(os.environ)
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "DRLAB_THREADS"):
         env[var] = str(a.threads)
     for sub in [int(x) for x in a.sizes.split(",")]:
         for spec in a.cases.split(","):

@@ -41,11 +41,13 @@ What is differentiated (all by exact adjoints, nothing detached):
 
 First-order gradients only (the custom backwards are not themselves differentiable).
 
-Rotation fit: a vectorised cyclic-Jacobi eigen-solver of K^T K (warm-started from the previous
-iteration's V, stopping at round-off) gives the same R as ``torch.linalg.svd`` + the seed's
-sign fix to ~1e-13, several times faster for (N,3,3) batches on CPU; its backward is the
-closed-form polar-factor derivative (finite where SVD's backward is not: repeated singular
-values, e.g. the isotropic 1-rings of a regular or flat mesh).
+Rotation fit: a cyclic-Jacobi eigen-solver of K^T K (warm-started from the previous
+iteration's V) gives the same R as ``torch.linalg.svd`` + the seed's sign fix to ~1e-13; it
+runs as ONE fused Dr.Jit kernel over the (N,3,3) batch (`polar3.rotation_fit`; a vectorised
+torch version stopping at round-off is the fallback where Dr.Jit has no backend for the
+tensors' device). Its backward is the closed-form polar-factor derivative (finite where SVD's
+backward is not: repeated singular values, e.g. the isotropic 1-rings of a regular or flat
+mesh).
 
 Sparse throughout: scipy.sparse assembly, cholespy (CHOLMOD) factor of the SPD free block,
 cached per (topology, handle set, laplacian, system) in :class:`ArapSolver` and, for
@@ -65,6 +67,7 @@ import scipy.sparse as sp
 import torch
 
 from drlab.framework.errors import DrlabInputError
+from drlab.framework.geometry.polar3 import rotation_backward, rotation_fit
 
 __all__ = [
     "ArapSolver",
@@ -77,6 +80,8 @@ __all__ = [
 
 _FACTORIZATIONS = 0
 _LAST_SWEEPS = 0  # Jacobi sweeps used by the last rotation fit (diagnostics)
+# the rotation fit as one fused Dr.Jit kernel (`polar3.rotation_fit`); False: the torch Jacobi
+_FUSED_ROTATIONS = True
 
 
 def factorization_count() -> int:
@@ -155,6 +160,10 @@ def _polar_forward(K: torch.Tensor, sweeps: int | None = None, V0: torch.Tensor 
     """R (rotation), V (right-handed right singular vectors), sig (signed singular values)
     such that K = U diag(sig) V^T, R = U V^T, det U = det V = 1 (the seed's sign fix:
     R = U_svd diag(1, 1, sign det(U_svd V_svd^T)) V_svd^T). Computed in K's dtype."""
+    if sweeps is None and _FUSED_ROTATIONS:
+        fused = rotation_fit(K, V0)  # one Dr.Jit kernel (None: no backend for the device)
+        if fused is not None:
+            return fused
     if sweeps is None:
         sweeps = 5  # cyclic Jacobi converges quadratically: <= 4 sweeps reach round-off
         # (stops early once the off-diagonal is at round-off)
@@ -209,13 +218,22 @@ class _PolarRotation(torch.autograd.Function):
     @staticmethod
     def backward(ctx, G, _gV=None):
         R, V, sig = ctx.saved_tensors
-        Vt = V.transpose(1, 2)
-        M = _mm3(_mm3(Vt, R.transpose(1, 2)), _mm3(G, V))
-        den = sig[:, :, None] + sig[:, None, :]
-        tol = 1e-12 * sig.abs().amax(dim=-1).clamp_min(1e-30)[:, None, None]
-        den = torch.where(den.abs() < tol, torch.where(den < 0, -tol, tol), den)
-        Q = (M - M.transpose(1, 2)) / den
-        return _mm3(_mm3(R, V), _mm3(Q, Vt)), None
+        return _polar_backward(R, V, sig, G), None
+
+
+def _polar_backward(R, V, sig, G):
+    """dL/dK for dL/dR = G of R = polar(K) (see `_PolarRotation`); fused Dr.Jit when it can."""
+    if _FUSED_ROTATIONS:
+        gK = rotation_backward(R, V, sig, G)
+        if gK is not None:
+            return gK
+    Vt = V.transpose(1, 2)
+    M = _mm3(_mm3(Vt, R.transpose(1, 2)), _mm3(G, V))
+    den = sig[:, :, None] + sig[:, None, :]
+    tol = 1e-12 * sig.abs().amax(dim=-1).clamp_min(1e-30)[:, None, None]
+    den = torch.where(den.abs() < tol, torch.where(den < 0, -tol, tol), den)
+    Q = (M - M.transpose(1, 2)) / den
+    return _mm3(_mm3(R, V), _mm3(Q, Vt))
 
 
 def polar_rotation(K: torch.Tensor, V0: torch.Tensor | None = None, return_v: bool = False):
@@ -225,6 +243,60 @@ def polar_rotation(K: torch.Tensor, V0: torch.Tensor | None = None, return_v: bo
     previous ARAP iteration's); ``return_v`` also returns this call's V (no gradient)."""
     R, V = _PolarRotation.apply(K, V0)
     return (R, V) if return_v else R
+
+
+class _LocalStep(torch.autograd.Function):
+    """ARAP's local step and right-hand side as one function with a hand-written backward.
+
+    apply(X (N,3), e (E,3) rest edges p_a - p_b, w (E,) weights, solver, V0) -> (b (N,3), V)
+
+    K_i = sum_{edges k at i} c_k (x_a - x_b)(p_a - p_b)^T (c = w, or w^2 for neo3df),
+    R_i = polar(K_i), b_i = sum_j 0.5 w_ij (R_i + R_j)(p_i - p_j). V (N,3,3) are the right
+    singular vectors (a warm start for the next iteration, no gradient). Gradients flow to X, e
+    and w (first order)."""
+
+    @staticmethod
+    def forward(ctx, X, e, w, solver, V0=None):
+        a, b = solver.edges[:, 0], solver.edges[:, 1]
+        neo = solver.system == "neo3df"
+        cw = w * w if neo else w
+        ed = X[a] - X[b]
+        outer = ((cw[:, None] * ed)[:, :, None] * e[:, None, :]).reshape(-1, 9)
+        n = solver.n
+        K = torch.zeros(n, 9, dtype=X.dtype).index_add_(0, a, outer).index_add_(0, b, outer)
+        R, V, sig = _polar_forward(K.reshape(-1, 3, 3), V0=V0)
+        q = w[:, None] * e
+        S = R[a] + R[b]  # (E,3,3)
+        Sq = 0.5 * _mv3(S, q)
+        rhs = torch.zeros(n, 3, dtype=X.dtype).index_add_(0, a, Sq).index_add_(0, b, -Sq)
+        ctx.solver, ctx.neo = solver, neo
+        ctx.save_for_backward(ed, e, w, cw, q, R, V, sig, S)
+        ctx.mark_non_differentiable(V)
+        return rhs, V
+
+    @staticmethod
+    def backward(ctx, g_rhs, _gV=None):
+        ed, e, w, cw, q, R, V, sig, S = ctx.saved_tensors
+        solver = ctx.solver
+        a, b = solver.edges[:, 0], solver.edges[:, 1]
+        n = solver.n
+        gd = g_rhs[a] - g_rhs[b]  # (E,3)
+        gq = 0.5 * _mv3(S.transpose(1, 2), gd)
+        ge = w[:, None] * gq
+        gw = (e * gq).sum(-1)
+        gX = None
+        if not solver._detach_rotations:  # testing only: the public NEO-3DF code's behaviour
+            gS = (0.5 * gd[:, :, None] * q[:, None, :]).reshape(-1, 9)
+            gR = torch.zeros(n, 9, dtype=gd.dtype).index_add_(0, a, gS).index_add_(0, b, gS)
+            gK = _polar_backward(R, V, sig, gR.reshape(-1, 3, 3))
+            gKe = gK[a] + gK[b]  # (E,3,3)
+            gKe_e = _mv3(gKe, e)
+            gcw = (ed * gKe_e).sum(-1)
+            ged = cw[:, None] * gKe_e
+            ge = ge + cw[:, None] * _mv3(gKe.transpose(1, 2), ed)
+            gw = gw + (2 * w * gcw if ctx.neo else gcw)
+            gX = torch.zeros(n, 3, dtype=gd.dtype).index_add_(0, a, ged).index_add_(0, b, -ged)
+        return gX, ge, gw, None, None
 
 
 # ----------------------------------------------------------------------------------------
@@ -461,30 +533,10 @@ class ArapSolver:
         return fac
 
     # -- ARAP steps ------------------------------------------------------------------------
-    def _edge_terms(self, P, w):
-        """Rest-shape quantities shared by all iterations of one deform call."""
-        a, bb = self.edges[:, 0], self.edges[:, 1]
-        e = P[a] - P[bb]  # rest edges p_a - p_b, (E,3)
-        cw = w * w if self.system == "neo3df" else w  # covariance weight (seed: Omega'^T Omega)
-        we = w[:, None] * e
-        we_dir = torch.cat([we, -we])  # w_ij (p_i - p_j) for i->j, (2E,3)
-        return e, cw, we_dir
-
-    def _rotated_rhs(self, X, LP, e, cw, we_dir, V0=None):
-        """b_i = sum_j 0.5 w_ij (R_i + R_j)(p_i - p_j) with R from the (weighted) covariance."""
-        a, bb = self.edges[:, 0], self.edges[:, 1]
-        ed = X[a] - X[bb]  # undirected: the outer product
-        outer = ((cw[:, None] * ed)[:, :, None] * e[:, None, :]).reshape(
-            -1, 9
-        )  # is symmetric in a<->b
-        K = torch.zeros(self.n, 9, dtype=outer.dtype).index_add(0, a, outer).index_add(0, bb, outer)
-        R, V = polar_rotation(K.reshape(-1, 3, 3), V0=V0, return_v=True)
-        if self._detach_rotations:  # testing only: the public NEO-3DF code's behaviour
-            R = R.detach()
-        # sum_j w R_i e_ij = R_i (L P)_i ; plus sum_j w R_j e_ij
-        part_j = _mv3(R[self.dst], we_dir)
-        bj = torch.zeros_like(LP).index_add(0, self.src, part_j)
-        return 0.5 * (_mv3(R, LP) + bj), V
+    def _rotated_rhs(self, X, e, w, V0=None):
+        """b_i = sum_j 0.5 w_ij (R_i + R_j)(p_i - p_j) with R from the (weighted) covariance;
+        returns (b, V) (`_LocalStep`)."""
+        return _LocalStep.apply(X, e, w, self, V0)
 
     def deform(
         self, vertices: torch.Tensor, handle_pos: torch.Tensor, iters: int = 2
@@ -508,10 +560,10 @@ class ArapSolver:
         else:
             X = P.index_put((self.handles_t,), H)
         if iters > 0:
-            terms = self._edge_terms(P, w)
+            e = P[self.edges[:, 0]] - P[self.edges[:, 1]]  # rest edges p_a - p_b, (E,3)
         V0 = None
         for _ in range(iters):
-            b, V0 = self._rotated_rhs(X, LP, *terms, V0=V0)
+            b, V0 = self._rotated_rhs(X, e, w, V0=V0)
             r = _lap_apply(w, self.edges, b) if neo else b
             X = _HandleSolve.apply(w, r, H, self)
         return X

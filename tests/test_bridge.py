@@ -434,6 +434,7 @@ def test_no_recompilation_after_first_iteration(tmp_path):
     vertices: kernels are compiled in the first steps only, for every pass and both boundary
     estimators."""
     env = {**os.environ, "DRJIT_CACHE_DIR": str(tmp_path / "drjit"), "DRLAB_THREADS": "2"}
+    env["OMP_WAIT_POLICY"] = "PASSIVE"  # the script imports torch before drlab
     out = subprocess.run(
         [sys.executable, "-c", _RECOMPILE_SCRIPT],
         capture_output=True,
@@ -490,7 +491,7 @@ def test_memory_stays_bounded_over_many_steps():
         [sys.executable, "-c", _MEMORY_SCRIPT],
         capture_output=True,
         text=True,
-        env={**os.environ, "DRLAB_THREADS": "2"},
+        env={**os.environ, "DRLAB_THREADS": "2", "OMP_WAIT_POLICY": "PASSIVE"},
         timeout=600,
     )
     assert out.returncode == 0, out.stderr[-3000:]

@@ -1,20 +1,39 @@
-"""Render benchmark: forward+backward seconds per step of the hierarchical rig.
+"""Render benchmark: forward+backward seconds per step of the hierarchical rig, as ratios.
 
     drlab bench render --json FILE [--res 64,128,256] [--sizes 13,26,52] [--spp 4] [--steps 5]
-                       [--no-baseline]
+                       [--no-baseline] [--no-compile-count] [--noise]
 
-Cases: 10 views (4 part, 3 close-up, 3 full), passes normals+mask, `spp` samples per pixel,
-the built-in face at ~1k / ~4k / ~16k vertices. `step_s` is the median of `--steps` warm steps
-(after 2 warm-up steps that compile kernels) of render + a scalar loss + backward to the torch
-vertices. The `baseline` entry times, in the same run, the naive loop of separate Mitsuba passes
-per view (an `aov` render for normals and a `prb_projective` render with `spp` passed, which
-overrides sppc/sppp) for the 128 px / ~4k vertex case, and reports the ratio.
+Cases: 10 views (4 part, 3 close-up, 3 full) re-jittered every step (as LeGO's rig), passes
+normals+mask, `spp` samples per pixel, the built-in face at ~1k / ~4k / ~16k vertices, the mask's
+silhouette gradient by edge sampling (the default). `step_s` is the median of `--steps` warm
+steps (after 2 warm-up steps) of render + a scalar loss + backward to the torch vertices.
+
+In-run baselines for the 128 px / ~4k vertex case, their steps interleaved with ours so that a
+loaded machine slows both alike:
+- `baseline`: the naive loop of separate Mitsuba passes per view (an `aov` render for normals
+  and a `prb_projective` render with `spp` passed, which overrides sppc/sppp), fixed rig;
+  `speedup` = its step / ours.
+- `projective`: drlab with `boundary="projective"` (Mitsuba's projective integrator per view for
+  the mask's gradient); `edge_speedup` = its step / ours.
+
+`compile_count`: kernels COMPILED per step (a miss of the process's kernel cache; with an empty
+disk cache in a fresh subprocess, so disk hits cannot hide them) for the same 10-view 128 px
+render + backward with the rig jittered every step, for both boundary estimators (0 after the
+first steps). `--noise`: relative standard deviation over seeds of a few directional derivatives
+of a mask loss, edge sampling vs projective (what a speed-up costs in gradient noise).
+`machine`: cores, variant, Dr.Jit/torch threads, GPU name, load average.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -22,38 +41,63 @@ import numpy as np
 from drlab.framework.render import backend
 
 
-def _time_steps(step, steps: int, warmup: int = 2) -> dict:
-    fw, bw = [], []
-    for i in range(warmup + steps):
-        f, b = step(i)
-        if i >= warmup:
-            fw.append(f)
-            bw.append(b)
-    tot = [a + b for a, b in zip(fw, bw)]
+def machine_info(info) -> dict:
+    """Where the numbers come from: cores, CPU model, variant, threads, GPU, load."""
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in fh if "model name" in ln), cpu)
+    except OSError:
+        pass
     return {
-        "step_s": statistics.median(tot),
-        "forward_s": statistics.median(fw),
-        "backward_s": statistics.median(bw),
-        "steps": steps,
+        "cores": os.cpu_count(),
+        "cpu": cpu,
+        "variant": info.variant,
+        "threads": info.threads,
+        "gpu": info.gpu,
+        "loadavg_1min": os.getloadavg()[0],
     }
 
 
-def bench_bridge(model, res: int, spp: int, sppp: int, steps: int) -> dict:
+def _time_interleaved(steps_fns: dict, steps: int, warmup: int = 2) -> dict:
+    """Median forward/backward/total seconds of each named step function, their steps
+    interleaved (a, b, a, b, ...) after `warmup` rounds."""
+    rec = {k: ([], []) for k in steps_fns}
+    for i in range(warmup + steps):
+        for name, step in steps_fns.items():
+            f, b = step(i)
+            if i >= warmup:
+                rec[name][0].append(f)
+                rec[name][1].append(b)
+    out = {}
+    for name, (fw, bw) in rec.items():
+        tot = [a + b for a, b in zip(fw, bw)]
+        out[name] = {
+            "step_s": statistics.median(tot),
+            "forward_s": statistics.median(fw),
+            "backward_s": statistics.median(bw),
+            "steps": steps,
+        }
+    return out
+
+
+def bridge_step(model, res: int, spp: int, sppp: int, boundary: str = "edge", seed: int = 0):
+    """A step function (i -> (forward s, backward s)) of drlab's renderer, rig jittered."""
     from drlab.framework.render.mesh_renderer import MeshRenderer
     from drlab.framework.render.rigs import HierarchicalRigConfig, hierarchical_rig
     from drlab.framework.render.settings import RenderSettings
 
     pivots = {k: v.numpy() for k, v in model.pivots.items()}
     cfg = HierarchicalRigConfig(res, res, res)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     r = MeshRenderer(
         model.faces.numpy(),
         model.template.shape[0],
         hierarchical_rig(pivots, cfg),
         ["normals", "mask"],
-        settings=RenderSettings(spp=spp, sppp=sppp),
+        settings=RenderSettings(spp=spp, sppp=sppp, boundary=boundary),
     )
-    base = model.template.clone()
+    base = model.template.clone().to(r.device)
 
     def step(i):
         v = base.clone().requires_grad_(True)
@@ -61,17 +105,20 @@ def bench_bridge(model, res: int, spp: int, sppp: int, steps: int) -> dict:
         t0 = time.perf_counter()
         out = r.render(v, seed=i, cameras=cams)
         loss = sum(o["mask"].mean() + (o["normals"] * o["normals"].detach()).mean() for o in out)
+        float(loss.detach())  # the forward is done (a GPU synchronises here)
         t1 = time.perf_counter()
         loss.backward()
+        float(v.grad.sum())
         return t1 - t0, time.perf_counter() - t1
 
-    return _time_steps(step, steps)
+    return step
 
 
-def bench_naive(model, res: int, spp: int, steps: int) -> dict:
+def naive_step(model, res: int, spp: int):
     """Separate Mitsuba passes per view: aov normals + prb_projective mask (spp passed)."""
     import drjit as dr
     import mitsuba as mi
+    import torch
 
     from drlab.framework.render.mitsuba_objects import mesh_object, sensor_dict
     from drlab.framework.render.rigs import HierarchicalRigConfig, hierarchical_rig
@@ -119,16 +166,107 @@ def bench_naive(model, res: int, spp: int, steps: int) -> dict:
             outs.append(mi.render(s_mask, pm, sensor=i, spp=spp, seed=i, seed_grad=i + 100).array)
         return mi.TensorXf(dr.concat(outs))
 
+    base = model.template.to(backend.torch_device(), torch.float32)
+
     def step(i):
-        v = model.template.clone().requires_grad_(True)
+        v = base.clone().requires_grad_(True)
         t0 = time.perf_counter()
         out = render(v)
         loss = out.mean()
+        float(loss.detach())
         t1 = time.perf_counter()
         loss.backward()
+        float(v.grad.sum())
         return t1 - t0, time.perf_counter() - t1
 
-    return _time_steps(step, steps)
+    return step
+
+
+_COUNT_SCRIPT = """
+import json, sys
+from drlab.framework.render import backend
+backend.init()
+import drjit as dr
+from drlab.framework.bench.render import bridge_step
+from drlab.framework.faces.builtin import builtin_face
+res, spp, sppp, steps = (int(x) for x in sys.argv[1:5])
+out = {}
+for boundary in ("edge", "projective"):
+    step = bridge_step(builtin_face(26), res, spp, sppp, boundary)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    counts = []
+    for i in range(steps):
+        dr.kernel_history_clear()
+        step(i)
+        jit = [h for h in dr.kernel_history() if h["type"] == dr.KernelType.JIT]
+        counts.append({"launched": len(jit), "compiled": sum(not h["cache_hit"] for h in jit),
+                       "disk_hits": sum(bool(h.get("cache_disk")) for h in jit)})
+    dr.set_flag(dr.JitFlag.KernelHistory, False)
+    out[boundary] = counts
+print(json.dumps(out))
+"""
+
+
+def compile_count(res: int, spp: int, sppp: int, steps: int = 6) -> dict:
+    """Kernels compiled per step with an empty Dr.Jit kernel cache (fresh subprocess)."""
+    with tempfile.TemporaryDirectory(prefix="drlab-drjit-cache-") as cache:
+        env = {**os.environ, "DRJIT_CACHE_DIR": cache}
+        cmd = [sys.executable, "-c", _COUNT_SCRIPT, str(res), str(spp), str(sppp), str(steps)]
+        p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
+    if p.returncode != 0:
+        return {"error": (p.stderr.strip().splitlines() or ["failed"])[-1]}
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    return {
+        "what": "kernels compiled per step (cache misses; empty disk cache), rig jittered",
+        "res": res,
+        **{
+            b: {
+                "compiled_per_step": [c["compiled"] for c in counts],
+                "launched_per_step": [c["launched"] for c in counts],
+                "disk_hits": sum(c["disk_hits"] for c in counts),
+                "compiled_after_warmup": sum(c["compiled"] for c in counts[2:]),
+            }
+            for b, counts in out.items()
+        },
+    }
+
+
+def gradient_noise(model, res: int, spp: int, seeds: int = 6) -> dict:
+    """Relative std over seeds of 4 random directional derivatives of a weighted mask loss."""
+    import torch
+
+    from drlab.framework.render.mesh_renderer import MeshRenderer
+    from drlab.framework.render.rigs import HierarchicalRigConfig, hierarchical_rig
+    from drlab.framework.render.settings import RenderSettings
+
+    pivots = {k: v.numpy() for k, v in model.pivots.items()}
+    cams = hierarchical_rig(pivots, HierarchicalRigConfig(res, res, res), np.random.default_rng(1))
+    g = torch.Generator().manual_seed(0)
+    w = [
+        torch.nn.functional.interpolate(
+            torch.rand(1, 1, 4, 4, generator=g), size=(res, res), mode="bilinear"
+        )[0].permute(1, 2, 0)
+        for _ in cams
+    ]
+    dirs = torch.randn(4, *model.template.shape, generator=g)
+    out = {}
+    for name, st in (
+        ("edge", RenderSettings(spp=spp)),
+        ("projective_sppp1", RenderSettings(spp=spp, boundary="projective", sppp=1)),
+    ):
+        r = MeshRenderer(model.faces.numpy(), len(model.template), cams, ["mask"], settings=st)
+        ds = []
+        for s in range(seeds):
+            v = model.template.clone().to(r.device).requires_grad_(True)
+            out_ = r.render(v, seed=s)
+            sum((wi.to(r.device) * o["mask"]).sum() for wi, o in zip(w, out_)).backward()
+            ds.append((dirs * v.grad.cpu()).sum((1, 2)).numpy())
+        ds = np.array(ds)
+        out[name] = {
+            "mean": ds.mean(0).tolist(),
+            "rel_std": (ds.std(0) / np.abs(ds.mean(0))).tolist(),
+        }
+    return out
 
 
 def run(argv) -> dict:
@@ -138,44 +276,71 @@ def run(argv) -> dict:
         "--sizes", default="13,26,52", help="face model subdivisions (~1k, ~4k, ~16k vertices)"
     )
     p.add_argument("--spp", type=int, default=4)
-    p.add_argument("--sppp", type=int, default=1)
+    p.add_argument("--sppp", type=int, default=1, help="projective baselines' sppp")
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--no-baseline", action="store_true")
+    p.add_argument("--no-compile-count", action="store_true")
+    p.add_argument("--noise", action="store_true", help="also measure gradient noise")
     a = p.parse_args(argv)
     info = backend.init()
     from drlab.framework.faces.builtin import builtin_face
 
-    cases = []
+    result = {"bench": "render", "machine": machine_info(info), "cases": []}
+    ref = None
     for sub in (int(s) for s in a.sizes.split(",")):
         model = builtin_face(sub)
         for res in (int(r) for r in a.res.split(",")):
-            t = bench_bridge(model, res, a.spp, a.sppp, a.steps)
+            fns = {"ours": bridge_step(model, res, a.spp, a.sppp)}
+            is_ref = res == 128 and abs(model.template.shape[0] - 4000) < 1500
+            if is_ref and not a.no_baseline:
+                fns["naive"] = naive_step(model, res, a.spp)
+                fns["projective"] = bridge_step(model, res, a.spp, a.sppp, "projective")
+            t = _time_interleaved(fns, a.steps)
+            ours = t["ours"]
             case = {
                 "res": res,
                 "views": 10,
                 "verts": int(model.template.shape[0]),
                 "passes": ["normals", "mask"],
+                "boundary": "edge",
                 "spp": a.spp,
-                "sppp": a.sppp,
-                **t,
+                **ours,
             }
             print(
-                f"res {res:4d} verts {case['verts']:6d}: {t['step_s']:.3f} s/step "
-                f"(forward {t['forward_s']:.3f}, backward {t['backward_s']:.3f})",
+                f"res {res:4d} verts {case['verts']:6d}: {ours['step_s']:.3f} s/step "
+                f"(forward {ours['forward_s']:.3f}, backward {ours['backward_s']:.3f})",
                 flush=True,
             )
-            cases.append(case)
-    result = {"variant": info.variant, "threads": info.threads, "cases": cases}
-    if not a.no_baseline:
-        model = builtin_face(26)
-        naive = bench_naive(model, 128, a.spp, a.steps)
-        ours = next((c for c in cases if c["res"] == 128 and abs(c["verts"] - 4000) < 1500), None)
-        result["baseline"] = {
-            "what": "naive loop: aov normals + prb_projective mask per view, spp passed",
-            "res": 128,
-            "verts": int(model.template.shape[0]),
-            **naive,
-            "speedup": (naive["step_s"] / ours["step_s"]) if ours else None,
-        }
-        print(f"naive baseline 128 px: {naive['step_s']:.3f} s/step", flush=True)
+            result["cases"].append(case)
+            if "naive" in t:
+                ref = case
+                result["baseline"] = {
+                    "what": "naive loop: aov normals + prb_projective mask per view, spp passed",
+                    "res": res,
+                    "verts": case["verts"],
+                    **t["naive"],
+                    "speedup": t["naive"]["step_s"] / ours["step_s"],
+                }
+                result["projective"] = {
+                    "what": "drlab, boundary='projective' (sppp as given), same jittered rig",
+                    "sppp": a.sppp,
+                    **t["projective"],
+                    "edge_speedup": t["projective"]["step_s"] / ours["step_s"],
+                }
+                print(
+                    f"  in-run: naive loop {t['naive']['step_s']:.3f} s/step "
+                    f"({result['baseline']['speedup']:.2f}x), projective "
+                    f"{t['projective']['step_s']:.3f} s/step "
+                    f"({result['projective']['edge_speedup']:.2f}x)",
+                    flush=True,
+                )
+    if ref is None and not a.no_baseline:
+        result["baseline"] = {"what": "no 128 px / ~4k vertex case in --res/--sizes"}
+    if not a.no_compile_count:
+        result["compile_count"] = compile_count(128, a.spp, a.sppp)
+        cc = result["compile_count"]
+        print(f"  compiled kernels per step (empty cache): {json.dumps(cc)}", flush=True)
+    if a.noise:
+        result["gradient_noise"] = gradient_noise(builtin_face(26), 128, a.spp)
+    result["machine"]["loadavg_1min_end"] = os.getloadavg()[0]
     return result

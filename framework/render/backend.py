@@ -5,19 +5,33 @@ the newest libLLVM >= 17 (15 aborts on `fminimum`, 14 is refused), picks the var
 (`cuda_ad_rgb` when a CUDA GPU works, else `llvm_ad_rgb`; `DRLAB_VARIANT` overrides) and sets
 Dr.Jit's and torch's thread counts to the same number so the two pools do not oversubscribe.
 The Mitsuba variant is the only global state drlab keeps.
+
+Importing this module sets ``OMP_WAIT_POLICY=PASSIVE`` (unless set) for torch's OpenMP runtime:
+its worker threads otherwise spin after every parallel region and starve Dr.Jit's thread pool
+when the renderer alternates small torch ops with Dr.Jit kernels (measured on 2 cores under load:
+a 10-view render + backward took 4.5 s/step with spinning workers, 0.35 s without). The policy is
+read when torch loads its OpenMP library, so it only takes effect when drlab's render modules are
+imported before torch; otherwise `torch_single_thread` keeps the renderer's own torch work off
+the OpenMP pool.
 """
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import os
 import re
 import shutil
 import subprocess
+import sys
 from dataclasses import dataclass
 from typing import Optional
 
 from drlab.framework.errors import DrlabInputError
+
+# torch loaded its OpenMP runtime before drlab could make its workers passive
+_OMP_SPINS = "torch" in sys.modules and os.environ.get("OMP_WAIT_POLICY", "").upper() != "PASSIVE"
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 MIN_LLVM = 17
 _LLVM_GLOBS = (
@@ -130,6 +144,24 @@ def init(variant: Optional[str] = None, threads: Optional[int] = None) -> Backen
     torch.set_num_threads(threads)
     _INFO = BackendInfo(variant, llvm_path, llvm_version, threads, gpu)
     return _INFO
+
+
+@contextlib.contextmanager
+def torch_single_thread():
+    """Run the renderer's torch work on one thread when torch's OpenMP workers spin (torch was
+    imported before drlab's render modules without ``OMP_WAIT_POLICY=PASSIVE``); a no-op
+    otherwise and on the GPU."""
+    import torch
+
+    n = torch.get_num_threads()
+    if not _OMP_SPINS or n == 1 or torch_device() != "cpu":
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def torch_device() -> "str":

@@ -222,8 +222,9 @@ class CoverageFunction(torch.autograd.Function):
     def backward(ctx, grad):
         (verts,) = ctx.saved_tensors
         b = ctx.boundary
-        if isinstance(b, ProjectiveBoundary):
-            gv = b.backward(verts, grad, ctx.seed, ctx.layout, ctx.skip)
-        else:
-            gv = b.backward(verts, grad, ctx.seed)
+        with backend.torch_single_thread():
+            if isinstance(b, ProjectiveBoundary):
+                gv = b.backward(verts, grad, ctx.seed, ctx.layout, ctx.skip)
+            else:
+                gv = b.backward(verts, grad, ctx.seed)
         return gv, None, None, None, None

@@ -333,6 +333,10 @@ class MeshRenderer:
             raise ValueError(
                 f"vertices must have shape ({self.n_vertices}, 3), got {tuple(vertices.shape)}"
             )
+        with backend.torch_single_thread():
+            return self._render(vertices, seed, cameras, bump, albedo_texture, light_intensity)
+
+    def _render(self, vertices, seed, cameras, bump, albedo_texture, light_intensity):
         if cameras is not None:
             self._update_cameras(cameras)
         verts = vertices.to(device=self.device, dtype=torch.float32).contiguous()

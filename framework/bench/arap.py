@@ -11,7 +11,10 @@ backward of a random linear loss, ``factor_s`` the cold first call minus a warm 
 + factorisation), ``libigl_s`` ``igl.arap_solve`` with ``max_iter = iters`` on the same mesh,
 handles and initial guess, ``libigl_precompute_s`` ``igl.arap_precomputation``.
 For ``system="sorkine"`` we use ``init="rest"`` so that the work equals libigl's (iters
-local/global steps); ``neo3df`` does iters + 1 solves (Algorithm 1).
+local/global steps); ``neo3df`` does iters + 1 solves (Algorithm 1). ``--threads`` applies to
+torch, BLAS and Dr.Jit alike (the rotation fit is a Dr.Jit kernel), 1 by default like libigl's
+serial solve. The top-level ``ratios`` repeat the Sorkine case at the largest size next to the
+targets; ``machine`` says where the numbers come from.
 """
 
 from __future__ import annotations
@@ -61,6 +64,9 @@ def _case(sub: int, system: str, laplacian: str, iters: int, repeats: int, dtype
     Wt = torch.randn(V.shape, generator=torch.Generator().manual_seed(0), dtype=dt)
     init = "rest" if system == "sorkine" else "laplacian"
 
+    from drlab.framework.geometry import polar3
+
+    polar3._module(torch.device("cpu"))  # load Dr.Jit (the fused rotation fit) before the window
     try:  # reset the peak-RSS counter so that only the case itself is measured
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")
@@ -219,8 +225,23 @@ def run(argv: list[str]) -> dict:
                 continue
             line = [ln for ln in p.stdout.splitlines() if ln.startswith("{")][-1]
             cases.append(json.loads(line))
+    from drlab.framework.bench import machine_info
+
+    sork = [c for c in cases if c.get("system") == "sorkine" and "forward_s" in c]
+    big = max(sork, key=lambda c: c["verts"]) if sork else None
     return {
         "bench": "arap",
+        "machine": machine_info("torch + Dr.Jit (llvm) on the CPU", a.threads),
+        "baseline": "libigl arap_solve (spokes energy), same mesh, handles, guess, iterations",
+        "ratios": None
+        if big is None
+        else {
+            "verts": big["verts"],
+            "forward_over_libigl": big["forward_over_libigl"],
+            "backward_over_forward": big["backward_over_forward"],
+            "peak_mb": big["peak_mb"],
+            "targets": "forward <= 1.2x libigl, backward <= 1.5x forward, <= 1 GB at 40k v",
+        },
         "threads": a.threads,
         "iters": a.iters,
         "repeats": a.repeats,

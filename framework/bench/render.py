@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -38,25 +37,8 @@ import time
 
 import numpy as np
 
+from drlab.framework.bench import machine_info
 from drlab.framework.render import backend
-
-
-def machine_info(info) -> dict:
-    """Where the numbers come from: cores, CPU model, variant, threads, GPU, load."""
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in fh if "model name" in ln), cpu)
-    except OSError:
-        pass
-    return {
-        "cores": os.cpu_count(),
-        "cpu": cpu,
-        "variant": info.variant,
-        "threads": info.threads,
-        "gpu": info.gpu,
-        "loadavg_1min": os.getloadavg()[0],
-    }
 
 
 def _time_interleaved(steps_fns: dict, steps: int, warmup: int = 2) -> dict:
@@ -184,6 +166,7 @@ def naive_step(model, res: int, spp: int):
 
 _COUNT_SCRIPT = """
 import json, sys
+from drlab.framework.bench import machine_info
 from drlab.framework.render import backend
 backend.init()
 import drjit as dr
@@ -285,7 +268,11 @@ def run(argv) -> dict:
     info = backend.init()
     from drlab.framework.faces.builtin import builtin_face
 
-    result = {"bench": "render", "machine": machine_info(info), "cases": []}
+    result = {
+        "bench": "render",
+        "machine": machine_info(info.variant, info.threads),
+        "cases": [],
+    }
     ref = None
     for sub in (int(s) for s in a.sizes.split(",")):
         model = builtin_face(sub)

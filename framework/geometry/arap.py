@@ -67,6 +67,7 @@ import scipy.sparse as sp
 import torch
 
 from drlab.framework.errors import DrlabInputError
+from drlab.framework.geometry import arap_local
 from drlab.framework.geometry.polar3 import rotation_backward, rotation_fit
 
 __all__ = [
@@ -257,8 +258,14 @@ class _LocalStep(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, X, e, w, solver, V0=None):
-        a, b = solver.edges[:, 0], solver.edges[:, 1]
         neo = solver.system == "neo3df"
+        ctx.solver, ctx.neo = solver, neo
+        if _FUSED_ROTATIONS and X.dtype == torch.float64 and arap_local.available():
+            rhs, V, ctx.state = arap_local.forward(solver, X, e, w, neo, V0)
+            ctx.mark_non_differentiable(V)
+            return rhs, V
+        ctx.state = None
+        a, b = solver.edges[:, 0], solver.edges[:, 1]
         cw = w * w if neo else w
         ed = X[a] - X[b]
         outer = ((cw[:, None] * ed)[:, :, None] * e[:, None, :]).reshape(-1, 9)
@@ -269,15 +276,17 @@ class _LocalStep(torch.autograd.Function):
         S = R[a] + R[b]  # (E,3,3)
         Sq = 0.5 * _mv3(S, q)
         rhs = torch.zeros(n, 3, dtype=X.dtype).index_add_(0, a, Sq).index_add_(0, b, -Sq)
-        ctx.solver, ctx.neo = solver, neo
         ctx.save_for_backward(ed, e, w, cw, q, R, V, sig, S)
         ctx.mark_non_differentiable(V)
         return rhs, V
 
     @staticmethod
     def backward(ctx, g_rhs, _gV=None):
-        ed, e, w, cw, q, R, V, sig, S = ctx.saved_tensors
         solver = ctx.solver
+        if ctx.state is not None:
+            gX, ge, gw = arap_local.backward(ctx.state, g_rhs, not solver._detach_rotations)
+            return gX, ge.to(g_rhs.dtype), gw.to(g_rhs.dtype), None, None
+        ed, e, w, cw, q, R, V, sig, S = ctx.saved_tensors
         a, b = solver.edges[:, 0], solver.edges[:, 1]
         n = solver.n
         gd = g_rhs[a] - g_rhs[b]  # (E,3)

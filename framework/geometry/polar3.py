@@ -26,12 +26,11 @@ SWEEPS = 6  # cyclic Jacobi converges quadratically: 4-5 sweeps reach round-off
 
 
 def _module(device: torch.device):
-    """The Dr.Jit array module for `device` (drjit.llvm / drjit.cuda), or None."""
+    """The Dr.Jit array module for `device` (drjit.llvm / drjit.cuda), or (None, None)."""
     try:
         from drlab.framework.render import backend
 
-        backend.init()
-        import drjit as dr
+        dr = backend.drjit_only()
     except Exception:  # no usable Dr.Jit (e.g. no libLLVM): torch fallback
         return None, None
     if device.type == "cuda" and dr.has_backend(dr.JitBackend.CUDA):
@@ -83,23 +82,15 @@ def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def rotation_fit(K: torch.Tensor, V0: Optional[torch.Tensor] = None, sweeps: int = SWEEPS):
-    """(R (N,3,3), V (N,3,3), sig (N,3)) of K (N,3,3) float64 (see module doc), or None."""
-    if K.dtype != torch.float64:
-        return None
-    dr, m = _module(K.device)
-    if dr is None:
-        return None
+def fit_components(dr, m, k, w0=None, sweeps: int = SWEEPS):
+    """The fused fit on 3x3 lists of Dr.Jit Float64 arrays: K (`k[i][j]`), optional warm
+    start V0 (`w0[i][j]` = V0[i, j]). Returns (R, V, sig): R[i][j], V[i][j] (columns = right
+    singular vectors) and the 3 signed singular values, all unevaluated."""
     F = m.Float64
-    n = K.shape[0]
-    Kt = K.detach().reshape(n, 9).t().contiguous()
-    k = [[F(Kt[3 * i + j]) for j in range(3)] for i in range(3)]
     # K^T K, symmetric
     kk = [[sum(k[r][i] * k[r][j] for r in range(3)) for j in range(3)] for i in range(3)]
     one, zero = F(1.0), F(0.0)
-    if V0 is not None:
-        V0t = V0.detach().reshape(n, 9).t().contiguous()
-        w0 = [[F(V0t[3 * i + j]) for j in range(3)] for i in range(3)]  # w0[i][j] = V0[i, j]
+    if w0 is not None:
         # diagonalise V0^T (K^T K) V0, then V = V0 V'
         t1 = [[sum(kk[i][r] * w0[r][j] for r in range(3)) for j in range(3)] for i in range(3)]
         a = [[sum(w0[r][i] * t1[r][j] for r in range(3)) for j in range(3)] for i in range(3)]
@@ -107,7 +98,7 @@ def rotation_fit(K: torch.Tensor, V0: Optional[torch.Tensor] = None, sweeps: int
         a = kk
     vc = [[one if kk_ == p else zero for kk_ in range(3)] for p in range(3)]
     ev = _jacobi(dr, m, [row[:] for row in a], vc, sweeps)
-    if V0 is not None:  # columns of V0 V': (V0 V')[k, p] = sum_r V0[k, r] vc[p][r]
+    if w0 is not None:  # columns of V0 V': (V0 V')[k, p] = sum_r V0[k, r] vc[p][r]
         vc = [[sum(w0[kr][r] * vc[p][r] for r in range(3)) for kr in range(3)] for p in range(3)]
     # sort columns by decreasing eigenvalue (compare-swap network)
     cols = list(zip(ev, vc))
@@ -123,8 +114,8 @@ def rotation_fit(K: torch.Tensor, V0: Optional[torch.Tensor] = None, sweeps: int
     cswap(1, 2)
     v1, v2 = cols[0][1], cols[1][1]
     v3 = _cross(v1, v2)  # right-handed V
-    V = [v1, v2, v3]
-    kv = [[_dot(k[r], V[i]) for r in range(3)] for i in range(3)]  # kv[i] = K v_i
+    Vc = [v1, v2, v3]
+    kv = [[_dot(k[r], Vc[i]) for r in range(3)] for i in range(3)]  # kv[i] = K v_i
     tiny = 2.2250738585072014e-308
     k1, k2 = kv[0], kv[1]
     n1 = dr.sqrt(_dot(k1, k1))
@@ -147,17 +138,30 @@ def rotation_fit(K: torch.Tensor, V0: Optional[torch.Tensor] = None, sweeps: int
     u2 = [dr.select(bad, p * pn, x * inv2) for p, x in zip(perp, w2)]
     u3 = _cross(u1, u2)
     U = [u1, u2, u3]
-    R = [[sum(U[c][i] * V[c][j] for c in range(3)) for j in range(3)] for i in range(3)]
+    R = [[sum(U[c][i] * Vc[c][j] for c in range(3)) for j in range(3)] for i in range(3)]
     sig = [_dot(U[i], kv[i]) for i in range(3)]
+    V = [[Vc[j][i] for j in range(3)] for i in range(3)]
+    return R, V, sig
+
+
+def rotation_fit(K: torch.Tensor, V0: Optional[torch.Tensor] = None, sweeps: int = SWEEPS):
+    """(R (N,3,3), V (N,3,3), sig (N,3)) of K (N,3,3) float64 (see module doc), or None."""
+    if K.dtype != torch.float64:
+        return None
+    dr, m = _module(K.device)
+    if dr is None:
+        return None
+    n = K.shape[0]
+    k = _load(m, K)
+    w0 = None if V0 is None else _load(m, V0)
+    R, V, sig = fit_components(dr, m, k, w0, sweeps)
     outs = [R[i][j] for i in range(3) for j in range(3)]
-    outs += [V[j][i] for i in range(3) for j in range(3)]  # V[i, j] = column j, row i
+    outs += [V[i][j] for i in range(3) for j in range(3)]
     outs += sig
     dr.eval(*outs)
     dr.sync_thread()
     t = torch.stack([o.torch() for o in outs]).to(K.device)  # (21, N)
-    Rt = t[:9].t().reshape(n, 3, 3)
-    Vt = t[9:18].t().reshape(n, 3, 3)
-    return Rt.to(K.dtype), Vt.to(K.dtype), t[18:].t().contiguous()
+    return t[:9].t().reshape(n, 3, 3), t[9:18].t().reshape(n, 3, 3), t[18:].t().contiguous()
 
 
 def _mm(A, B):
@@ -181,6 +185,22 @@ def _store(dr, A, n: int, device) -> torch.Tensor:
     return torch.stack([o.torch() for o in outs]).to(device).t().reshape(n, 3, 3)
 
 
+def backward_components(dr, m, R, V, s, G):
+    """dL/dK as a 3x3 list of Dr.Jit arrays for dL/dR = G (3x3 lists R, V, G; 3 signed
+    singular values s): R V (X~ / (s_i + s_j)) V^T, X~ = M - M^T, M = V^T R^T G V."""
+    Vt = _tr(V)
+    M = _mm(_mm(Vt, _tr(R)), _mm(G, V))
+    smax = dr.maximum(dr.maximum(dr.abs(s[0]), dr.abs(s[1])), dr.abs(s[2]))
+    tol = 1e-12 * dr.maximum(smax, 1e-30)
+    Q = [[None] * 3 for _ in range(3)]
+    for i in range(3):
+        for j in range(3):
+            den = s[i] + s[j]
+            den = dr.select(dr.abs(den) < tol, dr.select(den < 0, -tol, tol), den)
+            Q[i][j] = (M[i][j] - M[j][i]) / den
+    return _mm(_mm(R, V), _mm(Q, Vt))
+
+
 def rotation_backward(R, V, sig, G):
     """dL/dK (N,3,3) of R = polar(K) for dL/dR = G (N,3,3): R V (X~ / (s_i + s_j)) V^T with
     X~ = M - M^T, M = V^T R^T G V (the closed-form polar-factor derivative, finite for repeated
@@ -190,18 +210,7 @@ def rotation_backward(R, V, sig, G):
     dr, m = _module(G.device)
     if dr is None:
         return None
-    n = G.shape[0]
-    Rl, Vl, Gl = _load(m, R), _load(m, V), _load(m, G)
     st = sig.detach().t().contiguous()
     s = [m.Float64(st[i]) for i in range(3)]
-    Vt = _tr(Vl)
-    M = _mm(_mm(Vt, _tr(Rl)), _mm(Gl, Vl))
-    smax = dr.maximum(dr.maximum(dr.abs(s[0]), dr.abs(s[1])), dr.abs(s[2]))
-    tol = 1e-12 * dr.maximum(smax, 1e-30)
-    Q = [[None] * 3 for _ in range(3)]
-    for i in range(3):
-        for j in range(3):
-            den = s[i] + s[j]
-            den = dr.select(dr.abs(den) < tol, dr.select(den < 0, -tol, tol), den)
-            Q[i][j] = (M[i][j] - M[j][i]) / den
-    return _store(dr, _mm(_mm(Rl, Vl), _mm(Q, Vt)), n, G.device).to(G.dtype)
+    gK = backward_components(dr, m, _load(m, R), _load(m, V), s, _load(m, G))
+    return _store(dr, gK, G.shape[0], G.device).to(G.dtype)

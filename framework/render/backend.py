@@ -146,6 +146,21 @@ def init(variant: Optional[str] = None, threads: Optional[int] = None) -> Backen
     return _INFO
 
 
+def drjit_only():
+    """The `drjit` module for array kernels that need no Mitsuba (e.g. ARAP's rotation fit):
+    libLLVM located first (when `init` has not run), Dr.Jit's thread count as `init` sets it,
+    no variant chosen (a later `init` still works). Raises `BackendError` without libLLVM."""
+    if _INFO is None and "drjit" not in sys.modules:
+        if not os.environ.get("DRJIT_LIBLLVM_PATH"):
+            os.environ["DRJIT_LIBLLVM_PATH"] = find_libllvm()[0]
+        import drjit as dr
+
+        dr.set_thread_count(default_threads())
+    import drjit as dr
+
+    return dr
+
+
 @contextlib.contextmanager
 def torch_single_thread():
     """Run the renderer's torch work on one thread when torch's OpenMP workers spin (torch was

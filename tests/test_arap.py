@@ -241,3 +241,24 @@ def test_input_errors():
         arap_deform(V, F, hid, H[:-1])
     with pytest.raises(DrlabInputError):
         arap_deform(V, F, hid, H, system="nope")
+
+
+# ---------------------------------------------------------------- fused vs torch local step
+@pytest.mark.parametrize("system,lap", COMBOS)
+def test_fused_local_step_matches_torch_fallback(system, lap, monkeypatch):
+    """The Dr.Jit kernels (covariances, rotation fit, rhs and their backward) and the torch
+    fallback give the same deformation and gradients (the FD tests above run the fused path)."""
+    V, F, hid, H = _mesh(sub=2, noise=0.02)
+    Wt = torch.randn(V.shape, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    out = []
+    for fused in (True, False):
+        monkeypatch.setattr(arap, "_FUSED_ROTATIONS", fused)
+        P = V.clone().requires_grad_()
+        Hp = H.clone().requires_grad_()
+        X = ArapSolver(F, len(V), hid, lap, system).deform(P, Hp, iters=3)
+        (X * Wt).sum().backward()
+        out.append((X.detach(), P.grad, Hp.grad))
+    for a, b in zip(*out):
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-9 * float(b.abs().max())), float(
+            (a - b).abs().max()
+        )

@@ -271,6 +271,8 @@ def run(argv) -> dict:
     result = {
         "bench": "render",
         "machine": machine_info(info.variant, info.threads),
+        "variant": info.variant,  # (also in machine; kept for older readers)
+        "threads": info.threads,
         "cases": [],
     }
     ref = None

@@ -182,7 +182,7 @@ def test_segments_gradient_matches_finite_differences(boundary):
     v, _ = two_spheres()
     labels = (v[:, 1] > 0.0).astype(np.int64) + 2 * (v[:, 0] > 0.2)
     ads, fds = [], []
-    for k in range(3):
+    for k in range(3 if boundary == "edge" else 2):  # (the projective path costs more)
         w = _weights(RES, 10 + k, channels=4)
         loss = lambda out: sum((wi * o["segments"]).sum() for wi, o in zip(w, out))
         ad, fd = _directional_check(

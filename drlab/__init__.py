@@ -16,6 +16,11 @@ Names are imported on first use, so ``import drlab`` does not start Mitsuba.
 from __future__ import annotations
 
 import importlib
+import os
+
+# torch's OpenMP workers must not spin between parallel regions or they starve Dr.Jit's
+# threads (10x slower renders measured); this only works before torch is imported
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.2.0"
 

@@ -279,7 +279,9 @@ class BatchedRayCast:
             e1, e2 = P[1] - P[0], P[2] - P[0]
             pvec = dr.cross(rd, e2)
             det = dr.dot(e1, pvec)
-            inv = dr.rcp(dr.select(dr.abs(det) > 1e-12, det, 1e-12))
+            # no absolute epsilon: det scales with the triangle area (meshes at any scale);
+            # the hit search found this triangle, so det is 0 only for a degenerate one
+            inv = dr.rcp(dr.select(dr.abs(det) > 0, det, 1.0))
             tvec = ro - P[0]
             u = dr.dot(tvec, pvec) * inv
             qvec = dr.cross(tvec, e1)

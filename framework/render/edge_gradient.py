@@ -17,10 +17,12 @@ pixel areas of 1 (film coordinates in pixels). The discontinuities are the proje
 - for `segments`, label borders: edges between faces of different labels (with a face turned
   to the camera, or any on an open mesh),
 
-each visible or not: the jump f(x - eps n) - f(x + eps n) comes from two ray casts just either
-side of the sampled point, so a hidden edge (both sides see the occluder), an occluding contour
-inside the surface (nose over cheek: both sides covered, no mask jump) or a fold whose far side
-shows the same label all give 0 without a separate visibility test.
+each visible or not. The jump f(x - eps n) - f(x + eps n) comes from the sampled edge's own
+faces (`EdgeBoundary.jumps`): a visibility ray to the edge point (a hidden edge gives 0), the
+front face on its own side, and for silhouettes whatever a ray just beyond the edge point meets
+on the other side (an occluding contour inside the surface, nose over cheek, gives no mask jump
+but a label jump where the labels differ). Reading the jump from two offset rays instead was
+60 % off where thin, nearly edge-on faces stack several edges within the offset.
 
 Per view, the candidate edges are clipped to the image rectangle and sampled by stratified
 samples along their total projected length (`density` samples per pixel of length), so the

@@ -7,7 +7,8 @@ Masks are per label: ``(L, H, W)`` or batched ``(B, L, H, W)``; values in [0, 1]
 * :func:`mean_iou`      -- mean over labels of :func:`hard_iou` (labels empty in both ignored).
 * :func:`soft_iou_loss` -- ``1 - sum(x y) / sum(x + y - x y)`` per label, differentiable.
 * :func:`umi_map`       -- union-minus-intersection image (uint8 ``H x W x 3``).
-* :func:`write_umi_png` -- the UMI image with the IoU printed on it, as a PNG.
+* :func:`umi_image`     -- the UMI image with the IoU printed on it (uint8 sRGB), NEO-3DF Fig. 3.
+* :func:`write_umi_png` -- :func:`umi_image` as a PNG (atomic).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ __all__ = [
     "mean_iou",
     "soft_iou_loss",
     "umi_map",
+    "umi_image",
     "write_umi_png",
 ]
 
@@ -145,17 +147,16 @@ def umi_map(
     return img
 
 
-def write_umi_png(
-    path,
+def umi_image(
     pred: torch.Tensor,
     target: torch.Tensor,
     label_names: Sequence[str] = FACE_SEGMENTS,
     threshold: float = 0.5,
     scale: int = 1,
-) -> float:
-    """Write the UMI map as a PNG with "IoU = 0.xxx" (mean over labels present) printed at the
-    bottom-left and one line per label at the top-left, like NEO-3DF Fig. 3. Returns the mean IoU.
-    ``scale`` enlarges the image (nearest) before the text is drawn."""
+) -> tuple[np.ndarray, float]:
+    """The UMI map (uint8 sRGB (H*scale, W*scale, 3)) with "IoU = 0.xxx" (mean over labels
+    present) printed at the bottom-left and one line per label at the top-left, like NEO-3DF
+    Fig. 3, and that mean IoU. ``scale`` enlarges the image (nearest) before the text is drawn."""
     from PIL import Image, ImageDraw
 
     img = umi_map(pred, target, label_names, threshold)
@@ -172,5 +173,21 @@ def write_umi_png(
             draw.text((2, y), f"{name}: {float(iou[k]):.3f}", fill=tuple(int(c) for c in cols[k]))
             y += 11
     draw.text((2, im.height - 13), f"IoU = {miou:.3f}", fill=(255, 255, 255))
-    im.save(str(path), format="PNG")
+    return np.asarray(im, dtype=np.uint8), miou
+
+
+def write_umi_png(
+    path,
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    label_names: Sequence[str] = FACE_SEGMENTS,
+    threshold: float = 0.5,
+    scale: int = 1,
+) -> float:
+    """Write :func:`umi_image` as a PNG (atomically, `framework.imaging.files.write_png`).
+    Returns the mean IoU."""
+    from drlab.framework.imaging.files import write_png
+
+    img, miou = umi_image(pred, target, label_names, threshold, scale)
+    write_png(path, img)
     return miou

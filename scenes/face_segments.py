@@ -24,7 +24,9 @@ External targets (`load_target`):
   view dict. With several views, ``view=`` (name or index) picks one (default: the one named
   "front", or the only one). The PNG size must equal the camera's resolution.
 Every problem raises `DrlabInputError` naming the file and what is wrong.
-`save_target` writes the same two files (used by `drlab run neo3df` for every case).
+`save_target` writes the same two files (used by `drlab run neo3df` for every case);
+`load_targets` reads several views of one face (comma-separated PNGs with one camera JSON each,
+or one manifest with a view per PNG).
 """
 
 from __future__ import annotations
@@ -51,7 +53,9 @@ __all__ = [
     "Target",
     "load_target",
     "save_target",
+    "load_targets",
     "parser_like",
+    "segments_rgb",
 ]
 
 
@@ -154,6 +158,18 @@ def gaussian_blur(masks: torch.Tensor, sigma: float) -> torch.Tensor:
     )
     y = y[0]
     return y[0] if masks.ndim == 2 else y
+
+
+def segments_rgb(masks: torch.Tensor) -> np.ndarray:
+    """(L, H, W) coverage -> (H, W, 3) float32 LINEAR RGB picture, one fixed colour per label
+    (`imaging.previews.segment_palette`, read as sRGB), for `RunContext.log_image` (whose PNG
+    preview then shows the palette colours)."""
+    from drlab.framework.imaging.previews import segment_palette
+    from drlab.framework.imaging.srgb import srgb_to_linear
+
+    m = torch.as_tensor(masks).detach().float().clamp(0, 1).cpu().numpy()
+    rgb = np.einsum("lhw,lc->hwc", m, segment_palette(m.shape[0]))
+    return srgb_to_linear(np.clip(rgb, 0, 1)).astype(np.float32)
 
 
 def masks_to_label_map(masks: torch.Tensor, background: float = 0.5) -> np.ndarray:
@@ -365,14 +381,57 @@ def save_target(
     label_png, camera_json, masks: torch.Tensor, camera: Camera, label_names: Sequence[str]
 ) -> None:
     """Write (L, H, W) masks as a label PNG (0 background, k + 1 = label k; 8 bit) and the camera
-    as a one-view manifest, readable by `load_target`."""
-    from PIL import Image
+    as a one-view manifest, readable by `load_target`. Both writes are atomic."""
+    from drlab.framework.atomic import atomic_write_text
+    from drlab.framework.imaging.files import write_png
 
     lm = masks_to_label_map(masks)
     if lm.max() > 255:
         raise DrlabInputError("save_target: more than 255 labels")
-    png = Path(label_png)
-    png.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(lm.astype(np.uint8)).save(str(png), format="PNG")
+    write_png(label_png, lm.astype(np.uint8))
     doc = {"label_names": list(label_names), "views": [{**camera.as_dict(), "level": camera.level}]}
-    Path(camera_json).write_text(json.dumps(doc, indent=2))
+    atomic_write_text(camera_json, json.dumps(doc, indent=2))
+
+
+def split_list(text: str) -> list[str]:
+    """``"a.png, b.png"`` -> ``["a.png", "b.png"]`` (comma-separated paths; empty items dropped)."""
+    return [t.strip() for t in str(text).split(",") if t.strip()]
+
+
+def load_targets(
+    label_pngs: Union[str, Sequence],
+    camera_jsons: Union[str, Sequence],
+    label_names: Optional[Sequence[str]] = None,
+) -> list[Target]:
+    """Several views of one face: label PNGs with their cameras (e.g. a front and a side view).
+
+    `label_pngs` / `camera_jsons`: lists of paths or comma-separated strings. Either one camera
+    JSON per PNG (in the same order), or ONE camera JSON (a manifest) holding one view per PNG,
+    taken in the manifest's order. Each view is read by `load_target`; raises DrlabInputError
+    for a count mismatch or any file problem."""
+    pngs = split_list(label_pngs) if isinstance(label_pngs, str) else [str(p) for p in label_pngs]
+    cams = (
+        split_list(camera_jsons)
+        if isinstance(camera_jsons, str)
+        else [str(p) for p in camera_jsons]
+    )
+    if not pngs:
+        raise DrlabInputError("target_png: no label PNG given")
+    if len(cams) == len(pngs):
+        return [load_target(p, c, label_names=label_names) for p, c in zip(pngs, cams)]
+    if len(cams) == 1:
+        doc = _read_json(Path(cams[0]))
+        views = doc.get("views") if isinstance(doc, dict) else None
+        if isinstance(views, list) and len(views) == len(pngs):
+            return [
+                load_target(p, cams[0], label_names=label_names, view=i) for i, p in enumerate(pngs)
+            ]
+        n = len(views) if isinstance(views, list) else 1
+        raise DrlabInputError(
+            f"{cams[0]}: {len(pngs)} label PNGs need {len(pngs)} views in the camera JSON "
+            f"(it has {n}) or one camera JSON per PNG"
+        )
+    raise DrlabInputError(
+        f"target_camera: {len(cams)} camera JSONs for {len(pngs)} label PNGs (give one per PNG, "
+        "or one manifest with a view per PNG)"
+    )

@@ -138,6 +138,64 @@ def test_segment_gradient_wrt_part_offset(fm, blend):
     assert abs(float(g[2, 0])) < 0.1 * abs(float(g[0, 0]))
 
 
+@pytest.mark.parametrize("laplacian", ["combinatorial", "cotangent"])
+def test_blend_gradient_through_free_skin_vertices(fm, blend, laplacian):
+    """A loss on the FREE (skin) vertices the ARAP solve places (no handle in it): its gradient
+    w.r.t. the part offsets (through the handles' coupling to the free block) and w.r.t. the
+    identity (through the rest shape: right-hand sides, rotations, cotangent weights) vs central
+    differences; slope |AD/FD - 1| < 0.1 along random directions (float64, so it is ~1e-6).
+    A sign flip in the adjoint of the free-vertex solve makes the slope -1."""
+    n = fm.n_vertices
+    free = torch.ones(n, dtype=torch.bool)
+    free[blend.handle_idx] = False
+    assert int(free.sum()) > 500
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(int(free.sum()), 3, generator=g, dtype=torch.float64)
+    S = fm.shapedirs.double()
+
+    def loss(off, beta):
+        rest = fm.template.double() + torch.einsum("nck,k->nc", S, beta)
+        V = blend.deform(rest, off, laplacian=laplacian)
+        return (w * V[free]).sum()
+
+    off0 = 0.02 * torch.randn(5, 2, generator=g, dtype=torch.float64)
+    beta0 = 0.5 * torch.randn(fm.n_shape, generator=g, dtype=torch.float64)
+    off = off0.clone().requires_grad_()
+    beta = beta0.clone().requires_grad_()
+    g_off, g_beta = torch.autograd.grad(loss(off, beta), (off, beta))
+    for grad, x0, which in ((g_off, off0, "offsets"), (g_beta, beta0, "beta")):
+        d = torch.randn(x0.shape, generator=g, dtype=torch.float64)
+        h = 1e-4 if which == "offsets" else 1e-3
+        with torch.no_grad():
+            if which == "offsets":
+                fd = (loss(off0 + h * d, beta0) - loss(off0 - h * d, beta0)) / (2 * h)
+            else:
+                fd = (loss(off0, beta0 + h * d) - loss(off0, beta0 - h * d)) / (2 * h)
+        ad = (grad * d).sum()
+        assert abs(float(fd)) > 1e-3, (which, float(fd))
+        assert abs(float(ad / fd) - 1) < 0.1, (which, laplacian, float(ad), float(fd))
+
+
+def test_local_basis_is_a_partition_of_unity(fm):
+    """The local field: a constant coefficient on all of one part's centres translates exactly
+    that part's handles (the other parts stay), and the field is smooth across a part."""
+    b = PartBlend(fm)
+    B = b.local_basis(centres_per_part=4)
+    assert B.shape == (len(b.moving_idx), 4 * len(PARTS))
+    rest = fm.template.double()
+    k = PARTS.index("eyes")
+    c = torch.zeros(B.shape[1], 2, dtype=torch.float64)
+    c[4 * k : 4 * k + 4] = torch.tensor([0.01, -0.02], dtype=torch.float64)
+    H = b.handle_positions(rest, torch.zeros(5, 2, dtype=torch.float64), local=c)
+    d = H[: len(b.moving_idx)] - rest[b.moving_idx]
+    only_eyes = b.weights[:, k] == 1
+    assert torch.allclose(d[only_eyes], torch.tensor([0.01, -0.02, 0.0], dtype=torch.float64))
+    untouched = b.weights[:, k] == 0
+    assert float(d[untouched].abs().max()) == 0.0
+    with pytest.raises(DrlabInputError, match="local must be"):
+        b.deform(rest, torch.zeros(5, 2, dtype=torch.float64), local=torch.zeros(3, 2))
+
+
 def test_label_png_round_trip(tmp_path, fm):
     cam = default_camera(32)
     lm = np.zeros((32, 32), np.int64)

@@ -1,43 +1,57 @@
-"""NEO-3DF 3D-to-2D segment alignment: fit the 10 part offsets to a face's segment masks.
+"""NEO-3DF 3D-to-2D segment alignment when nobody tells the fit who the person is: identity
+coefficients, expression and the 10 part offsets recovered together from segment masks.
 
 ``drlab run neo3df [key=value ...] --out DIR`` (``quick=true``: a smoke run for tests/sweeps).
 
-Per case (deterministic from ``seed`` and the case index):
-1. a ground-truth face: an identity ``beta`` of the builtin face model plus per-part offsets
-   along y and z of eyebrows, eyes, nose, upper lip and lower lip (the 10 numbers of the seed's
-   offset regressor), blended into the face by the differentiable ARAP with the cotangent
-   Laplacian (`runs.neo3df.part_blend.PartBlend`: part vertices are handles, the skin is solved);
-2. its target: the rendered segment coverage, as is (``clean``), Gaussian-blurred (``blur``:
-   a parser's soft probabilities) or blurred + smooth label noise + argmax (``noise``: a
-   parser's hard label map with ragged borders), cycling through ``target_kinds``;
-3. the start: the same identity with zero offsets;
-4. the fit: Adam on the 10 offsets minimising the soft IoU loss (``losses.silhouette``) between
-   the rendered segments (`scenes.face_segments.FaceSegments`, projective boundary gradients)
-   and the target, both Gaussian-blurred with a width annealed to ``blur_end`` (a wider basin
-   first), coarse resolution first; the ARAP blend uses the combinatorial Laplacian while
-   fitting and the cotangent one for the final result, as in the seed;
+Per case (deterministic from ``seed`` and the case index; ``target_kinds`` cycle):
+1. a ground-truth face. The model's OWN faces (kinds ``clean``, ``blur``, ``noise``): an identity
+   ``beta`` ~ N(0, identity_scale^2) of the face model, a mild expression (``target_expression``)
+   and per-part offsets along y and z of eyebrows, eyes, nose, upper lip and lower lip (the 10
+   numbers of the seed's offset regressor), blended into the face by the differentiable ARAP
+   with the cotangent Laplacian (`runs.neo3df.part_blend.PartBlend`). Faces OUTSIDE the model's
+   span (kind ``edited``): such a face further edited by ARAP handle moves no coefficient or
+   offset reproduces (left-right asymmetries: `runs.neo3df.cases.edit_out_of_span`);
+2. its target per view (``views``: the front camera, optionally a side one): the rendered
+   segment coverage as is (``clean``, ``edited``), Gaussian-blurred (``blur``: a parser's soft
+   probabilities) or blurred + smooth label noise + argmax (``noise``: a parser's hard label map
+   with ragged borders);
+3. the start: the MEAN face (beta = 0, neutral expression, zero offsets) -- identity unknown;
+4. the fit (`runs.neo3df.fit.JointFit`): Adam on the normalised identity, expression and offsets
+   minimising the registered ``losses`` (soft IoU) between the rendered segments
+   (``scene``: `scenes.face_segments.FaceSegments`, projective boundary gradients) and the
+   target, both Gaussian-blurred, plus Gaussian priors; staged: identity alone on the coarse,
+   strongly blurred target, then the parts (and expression) with the identity fixed (optionally
+   from several starts, the best kept), then everything at full resolution with sharp edges. The
+   ARAP blend uses the combinatorial Laplacian while fitting and the cotangent one for the final
+   result, as in the seed;
 5. evaluation: hard IoU per segment (and the mean) of the final render against the clean
-   ground-truth segments (``iou_*``; ``iou_*_vs_target`` against what the fit saw), RMS offset
-   error over the 10 numbers (model units; the face is ~1.1 wide).
+   ground-truth segments, averaged over the views (``iou_*``; per view in ``iou_after_views``;
+   ``*_vs_target``: against what the fit saw); for the model's own faces also the errors of
+   what was recovered: identity (RMS over the coefficients, and RMS vertex distance of the
+   identity shape over the face's front half), expression, offsets (RMS over the 10 numbers and
+   per axis; model units, the face is ~1.1 wide).
 
-Writes per case ``images/caseNN/{umi_before,umi_after}.png`` (union-minus-intersection maps
-vs the ground truth with the IoU printed, NEO-3DF Fig. 3), segment renders
-``render_{gt,target,before,after}.png`` (+ ``after_segments.exr``), the target as a label PNG +
-camera JSON (``target_labels.png``, ``camera.json``: the external-target format of
-`scenes.face_segments.load_target`), ``result.json``; ``metrics.jsonl`` (one record per step);
-and ``summary.json`` (means over cases).
+Outputs (all through `RunContext` or atomic writes): ``images/caseNN/`` with the UMI maps
+(union minus intersection vs the ground truth, IoU printed, NEO-3DF Fig. 3) ``umi_before``,
+``umi_after``, segment pictures ``render_{gt,target,before,after}`` (EXR + PNG each; other views
+get a ``_VIEW`` suffix), ``after_segments.exr`` (coverage per label), the target as a label PNG +
+camera JSON (``target_labels.png``, ``camera.json``; ``..._side``: the external-target format of
+`scenes.face_segments.load_target`), ``result.json``; ``metrics.jsonl`` (one record per step); the
+summary (means over cases, per target kind and per family: ``own`` = clean, ``degraded`` = blur +
+noise, ``out_of_span`` = edited).
 
-External target: ``target_png=FILE target_camera=FILE.json`` fits one case to that label map
-(identity ``beta`` zero, no offset ground truth: IoU is measured against the given target).
+External target: ``target_png=FILE[,FILE...] target_camera=FILE.json[,FILE.json...]`` fits one
+case to that label map (or several views of one face) from the mean face; IoU is measured
+against the given target (no ground truth for identity or offsets).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
-from typing import List
+from pathlib import Path
+from typing import Dict, List
 
 import numpy as np
 import torch
@@ -45,362 +59,573 @@ import torch
 from drlab.framework.errors import ConfigError
 from drlab.framework.lab.experiment import RunContext, experiment
 
-TARGET_KINDS = ("clean", "blur", "noise")
+#: target kinds and the family each belongs to
+TARGET_KINDS = {"clean": "own", "blur": "degraded", "noise": "degraded", "edited": "out_of_span"}
+#: camera names of the default cases
+VIEW_NAMES = ("front", "side")
 
 
 @dataclass
 class Neo3dfConfig:
-    seed: int = 0
-    quick: bool = False
-    cases: int = 6
-    target_kinds: List[str] = field(default_factory=lambda: ["clean", "blur", "noise"])
-    steps: int = 40  # Adam steps per case
-    lr: float = 0.005  # offsets, model units per step (Adam)
-    lr_end: float = 0.05  # final lr as a fraction of lr (cosine decay)
+    seed: int = 0  # cases are drawn from it; 0 (the default) is the held-out set, tuning used 1, 2
+    quick: bool = False  # smoke run: 2 cases, a few steps per stage, 96 px, no coarse level
+    cases: int = 8  # number of cases (target kinds cycle through `target_kinds`)
+    target_kinds: List[str] = field(default_factory=lambda: ["clean", "blur", "noise", "edited"])
+    """kinds of target, cycled over the cases: clean, blur, noise (the model's own faces, as is /
+    blurred / parser-noised) and edited (faces outside the model's span)"""
+    views: List[str] = field(default_factory=lambda: ["front"])
+    """cameras of the default cases: front (the seed's 224 px frontal view) and/or side (the
+    same camera turned by side_azimuth_deg about the face, toward the subject's left)"""
+    side_azimuth_deg: float = 60.0  # azimuth of the `side` view (degrees; 90 = profile)
+    scene: str = "face_segments"  # registered scene: scene(face_model, camera, spp=, sppp=)
+    losses: Dict[str, float] = field(default_factory=lambda: {"soft_iou": 1.0})
+    """data terms {registered loss: weight}, each called fn(pred, target) on the blurred (L, H, W)
+    segments of a view, averaged over the views"""
+    identity_steps: int = 30  # Adam steps of stage 1: identity alone, coarse, strongly blurred
+    parts_steps: int = 30  # stage 2: offsets (+ expression), identity fixed, coarse
+    joint_steps: int = 40  # stage 3: identity + offsets (+ expression), full resolution
+    starts: int = 1  # multi-start: stage 2 (the parts) runs from this many starts, the best kept
+    start_offsets: float = 0.5  # offsets of the extra starts (y of every part, offset_scale units)
+    lr: float = 0.1  # Adam lr in normalised units (beta/identity_scale, offsets/offset_scale, ...)
+    lr_end: float = 0.1  # final lr of every stage as a fraction of lr (cosine decay)
+    blur_identity: List[float] = field(default_factory=lambda: [4.0, 2.0])
+    """loss blur sigma of stage 1 at its start and end (pixels of a 224 px view)"""
+    blur_parts: List[float] = field(default_factory=lambda: [3.0, 1.0])  # ... of stage 2
+    blur_joint: List[float] = field(default_factory=lambda: [1.0, 0.5])  # ... of stage 3
+    blur_frac: float = 0.7  # the blur reaches its end value at this fraction of a stage
+    identity_prior: float = 1e-3  # weight w of the prior 0.5 w |beta / identity_scale|^2
+    offset_prior: float = 1e-3  # weight of 0.5 w |offsets / offset_scale|^2 (z is barely seen)
+    expression_prior: float = 1e-3  # weight of 0.5 w |psi / expression_scale|^2
+    expression: List[str] = field(default_factory=list)
+    """expression components the fit recovers (e.g. [jaw_open, smile, eye_close, brow_raise];
+    empty: the expression stays neutral)"""
+    target_expression: float = 0.0
+    """scale of the targets' expression: jaw_open, smile, eye_close, brow_raise ~ |N(0, s^2)|
+    (0: neutral targets)"""
+    expression_scale: float = 0.3  # normalisation (and prior sigma) of the fitted psi
+    offset_scale: float = 0.03  # normalisation of the fitted offsets (model units)
     res: int = 224  # the seed's 224 px frontal view
-    coarse_res: int = 112  # first `coarse_frac` of the steps at this resolution (0: off)
-    coarse_frac: float = 0.6
-    fov_deg: float = 22.0
-    distance: float = 3.0
-    elevation_deg: float = 0.0
+    coarse_res: int = 112  # resolution of stages 1-2 (0: full resolution throughout)
+    fov_deg: float = 22.0  # horizontal field of view of the default cameras (degrees)
+    distance: float = 3.0  # camera distance from the origin (model units)
+    elevation_deg: float = 0.0  # camera elevation (degrees, > 0 looks from above)
     spp: int = 2  # primal samples per pixel while fitting
     sppp: int = 1  # projective samples per pixel (boundary gradients)
     eval_spp: int = 16  # ground truth / evaluation renders
-    blur_start: float = 3.0  # loss blur sigma at the start, pixels of `res`
-    blur_end: float = 0.5  # ... and from `blur_frac` of the steps on
-    blur_frac: float = 0.7
-    identity_scale: float = 0.7  # beta ~ N(0, identity_scale^2)
-    offset_max_y: float = 0.035  # |offset| in [offset_min_frac, 1] * max (model units)
-    offset_max_z: float = 0.03
-    offset_min_frac: float = 0.4
+    identity_scale: float = 0.7  # targets' beta ~ N(0, identity_scale^2); also the prior sigma
+    offset_max_y: float = 0.035  # targets' |offset| in [offset_min_frac, 1] * max (model units)
+    offset_max_z: float = 0.03  # ... along z
+    offset_min_frac: float = 0.4  # smallest |offset| as a fraction of the max
     reach: float = 0.6  # y offsets also <= reach * the part's height (reachable)
     anchor_radius: float = 0.25  # skin this far from every part stays put (0: all skin free)
-    arap_iters: int = 2
-    target_blur_px: float = 1.5  # blur of the `blur` and `noise` targets
+    arap_iters: int = 2  # ARAP rotation re-estimations (iters + 1 solves)
+    edit_strength: float = 1.0  # scale of the `edited` targets' asymmetric edits
+    target_blur_px: float = 1.5  # blur of the `blur` and `noise` targets (pixels at 224)
     target_noise: float = 0.2  # amplitude of the `noise` targets' label noise
-    target_png: str = ""  # external target (label PNG) ...
-    target_camera: str = ""  # ... and its camera JSON (drlab render manifest format)
-    checkpoint_every: int = 20
+    target_png: str = ""  # external target: label PNG(s), comma-separated for several views
+    target_camera: str = ""  # ... and camera JSON(s) (one per PNG, or one manifest)
+    torch_threads: int = 1
+    """torch intra-op threads during the run (the fit's tensors are small; more threads cost
+    more than they give on a busy machine); 0 keeps the backend's setting"""
+
+    def __post_init__(self):
+        _validate(self)
+
+
+def _bad(key: str, value, problem: str) -> ConfigError:
+    if isinstance(value, (list, tuple)):
+        value = "[" + ",".join(str(v) for v in value) + "]"
+    return ConfigError(f"{key}={value}: {problem}")
 
 
 def _validate(cfg: Neo3dfConfig) -> None:
+    """Every value checked when the config is built (ConfigError "KEY=VALUE: problem")."""
     bad = [k for k in cfg.target_kinds if k not in TARGET_KINDS]
     if bad or not cfg.target_kinds:
-        raise ConfigError(f"target_kinds: unknown {bad} (use {', '.join(TARGET_KINDS)})")
-    if cfg.cases < 1 or cfg.steps < 1:
-        raise ConfigError("cases and steps must be >= 1")
+        raise _bad("target_kinds", cfg.target_kinds, f"use {', '.join(TARGET_KINDS)}")
+    badv = [v for v in cfg.views if v not in VIEW_NAMES]
+    if badv or not cfg.views or len(set(cfg.views)) != len(cfg.views):
+        raise _bad("views", cfg.views, f"distinct names from {', '.join(VIEW_NAMES)}")
+    for key in ("cases", "res", "eval_spp", "spp", "sppp"):
+        if getattr(cfg, key) < 1:
+            raise _bad(key, getattr(cfg, key), "must be >= 1")
+    for key in ("identity_steps", "parts_steps", "joint_steps", "arap_iters"):
+        if getattr(cfg, key) < 0:
+            raise _bad(key, getattr(cfg, key), "must be >= 0")
+    if cfg.identity_steps + cfg.parts_steps + cfg.joint_steps < 1:
+        raise _bad("joint_steps", cfg.joint_steps, "no fitting steps at all")
+    if cfg.starts < 1:
+        raise _bad("starts", cfg.starts, "must be >= 1")
+    if not 8 <= cfg.res <= 4096:
+        raise _bad("res", cfg.res, "must be between 8 and 4096")
+    if cfg.coarse_res and not 8 <= cfg.coarse_res <= cfg.res:
+        raise _bad("coarse_res", cfg.coarse_res, f"must be 0 or between 8 and res ({cfg.res})")
+    for key in ("lr", "identity_scale", "expression_scale", "offset_scale", "distance"):
+        v = getattr(cfg, key)
+        if not (math.isfinite(v) and v > 0):
+            raise _bad(key, v, "must be > 0")
+    for key in (
+        "identity_prior",
+        "offset_prior",
+        "expression_prior",
+        "target_expression",
+        "edit_strength",
+        "target_blur_px",
+        "target_noise",
+        "offset_max_y",
+        "offset_max_z",
+        "anchor_radius",
+        "start_offsets",
+    ):
+        v = getattr(cfg, key)
+        if not (math.isfinite(v) and v >= 0):
+            raise _bad(key, v, "must be >= 0")
+    for key in ("lr_end", "blur_frac", "offset_min_frac", "reach"):
+        v = getattr(cfg, key)
+        if not (math.isfinite(v) and 0 <= v <= 1):
+            raise _bad(key, v, "must be in [0, 1]")
+    for key in ("blur_identity", "blur_parts", "blur_joint"):
+        v = list(getattr(cfg, key))
+        if len(v) != 2 or not all(math.isfinite(x) and x >= 0 for x in v):
+            raise _bad(key, v, "must be [start, end] with values >= 0 (pixels at 224)")
+    if not 0.5 < cfg.fov_deg < 170:
+        raise _bad("fov_deg", cfg.fov_deg, "must be in (0.5, 170)")
+    if not -89 <= cfg.elevation_deg <= 89:
+        raise _bad("elevation_deg", cfg.elevation_deg, "must be in [-89, 89]")
+    if not -180 <= cfg.side_azimuth_deg <= 180:
+        raise _bad("side_azimuth_deg", cfg.side_azimuth_deg, "must be in [-180, 180]")
+    if cfg.torch_threads < 0:
+        raise _bad("torch_threads", cfg.torch_threads, "must be >= 0")
+    if cfg.expression:
+        from drlab.framework.faces.builtin import builtin_face
+
+        known = builtin_face().expression_names
+        badx = [e for e in cfg.expression if e not in known]
+        if badx:
+            raise _bad("expression", cfg.expression, f"unknown {badx}; known: {', '.join(known)}")
+    if not cfg.losses or not any(float(w) != 0 for w in cfg.losses.values()):
+        raise ConfigError("losses: no data term with a non-zero weight (e.g. losses.soft_iou=1)")
     if bool(cfg.target_png) != bool(cfg.target_camera):
-        raise ConfigError("give both target_png and target_camera (or neither)")
-    if cfg.coarse_res and cfg.coarse_res > cfg.res:
-        raise ConfigError(f"coarse_res {cfg.coarse_res} must be <= res {cfg.res}")
+        which = "target_camera" if cfg.target_png else "target_png"
+        raise ConfigError(f"{which}=: give both target_png and target_camera (or neither)")
+    if cfg.target_png:
+        from drlab.scenes.face_segments import split_list
+
+        for key in ("target_png", "target_camera"):
+            for p in split_list(getattr(cfg, key)):
+                if not Path(p).is_file():
+                    what = "label PNG" if key == "target_png" else "camera JSON"
+                    raise ConfigError(f"{key}={p}: {what} not found")
 
 
 def _effective(cfg: Neo3dfConfig) -> dict:
-    """Settings after `quick` (a ~1 minute smoke run)."""
+    """Settings after `quick` (a smoke run of well under a minute)."""
     e = dict(
         cases=cfg.cases,
-        steps=cfg.steps,
+        identity_steps=cfg.identity_steps,
+        parts_steps=cfg.parts_steps,
+        joint_steps=cfg.joint_steps,
         res=cfg.res,
         coarse_res=cfg.coarse_res,
         eval_spp=cfg.eval_spp,
-        lr=cfg.lr,
     )
     if cfg.quick:
         e.update(
             cases=min(cfg.cases, 2),
-            steps=min(cfg.steps, 8),
+            identity_steps=min(cfg.identity_steps, 3),
+            parts_steps=min(cfg.parts_steps, 5),
+            joint_steps=min(cfg.joint_steps, 4),
             res=min(cfg.res, 96),
             coarse_res=0,
             eval_spp=min(cfg.eval_spp, 4),
-            lr=max(cfg.lr, 0.006),
         )
     if cfg.target_png:
         e["cases"] = 1
     return e
 
 
-def _sample_offsets(gen: torch.Generator, cfg: Neo3dfConfig, part_y: dict, parts) -> torch.Tensor:
-    """(5, 2) ground-truth offsets with reachable magnitudes and no part crossing another."""
-    ext = {p: part_y[p][1] - part_y[p][0] for p in parts}
-    pairs = [
-        (a, b)
-        for a, b in (("eyebrows", "eyes"), ("nose", "upper_lip"), ("upper_lip", "lower_lip"))
-        if a in parts and b in parts
-    ]
-    for _ in range(200):
-        u = torch.rand(len(parts), 2, generator=gen)
-        sign = torch.where(torch.rand(len(parts), 2, generator=gen) < 0.5, -1.0, 1.0)
-        mag = cfg.offset_min_frac + (1 - cfg.offset_min_frac) * u
-        ymax = torch.tensor([min(cfg.offset_max_y, cfg.reach * ext[p]) for p in parts])
-        off = torch.stack(
-            [sign[:, 0] * mag[:, 0] * ymax, sign[:, 1] * mag[:, 1] * cfg.offset_max_z], 1
-        )
-        k = {p: i for i, p in enumerate(parts)}
-        ok = all(
-            (part_y[a][0] + off[k[a], 0]) - (part_y[b][1] + off[k[b], 0])
-            >= 0.5 * (part_y[a][0] - part_y[b][1])
-            for a, b in pairs
-        )
-        if ok:
-            return off
-    return off * 0.5
+def _stages(cfg: Neo3dfConfig, eff: dict):
+    from drlab.runs.neo3df.fit import Stage
 
-
-def _downsample(masks: torch.Tensor, res_hw) -> torch.Tensor:
-    if tuple(masks.shape[-2:]) == tuple(res_hw):
-        return masks
-    return torch.nn.functional.interpolate(masks[None], size=tuple(res_hw), mode="area")[0]
+    out = []
+    for name, steps, fit, coarse, blur in (
+        ("identity", eff["identity_steps"], ("identity",), True, cfg.blur_identity),
+        ("parts", eff["parts_steps"], ("parts", "expression"), True, cfg.blur_parts),
+        ("joint", eff["joint_steps"], ("identity", "expression", "parts"), False, cfg.blur_joint),
+    ):
+        if steps > 0:
+            out.append(Stage(name, steps, fit, coarse, float(blur[0]), float(blur[1])))
+    return out
 
 
 def _iou_dict(names, iou) -> dict:
     return {n: float(v) for n, v in zip(names, iou)}
 
 
+def _mean(vals):
+    vals = [v for v in vals if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def _group_means(results: list, key: str) -> dict:
+    """{group: means of the main metrics over its cases} with group = r[key]."""
+    out = {}
+    for g in dict.fromkeys(r[key] for r in results):
+        rs = [r for r in results if r[key] == g]
+        out[g] = {
+            "cases": len(rs),
+            "miou_before": _mean([r["miou_before"] for r in rs]),
+            "miou_after": _mean([r["miou_after"] for r in rs]),
+            "min_segment_iou_after": float(min(min(r["iou_after"].values()) for r in rs)),
+            "iou_after": {n: _mean([r["iou_after"][n] for r in rs]) for n in rs[0]["iou_after"]},
+            **{
+                k: _mean([r[k] for r in rs])
+                for k in (
+                    "identity_error_before",
+                    "identity_error_after",
+                    "identity_vertex_error_before",
+                    "identity_vertex_error_after",
+                    "offset_error_before",
+                    "offset_error_after",
+                    "offset_error_z_before",
+                    "offset_error_z_after",
+                    "target_miou_vs_unedited",
+                )
+            },
+        }
+    return out
+
+
 @experiment("neo3df", config=Neo3dfConfig)
 def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
-    """Fit the 10 NEO-3DF part offsets (y, z of five parts) by soft IoU through ARAP + segments."""
+    """Recover identity, expression and the 10 NEO-3DF part offsets from segment masks."""
+    old_threads = torch.get_num_threads()
+    try:
+        return _run(cfg, run)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     from drlab.framework.faces.builtin import builtin_face
-    from drlab.framework.imaging.files import write_exr, write_png_preview
-    from drlab.losses.silhouette import hard_iou, mean_iou, soft_iou_loss, write_umi_png
+    from drlab.framework.geometry.arap import clear_cache
+    from drlab.framework.imaging.files import write_exr
+    from drlab.framework.imaging.srgb import srgb_to_linear
+    from drlab.framework.lab.files import write_json
+    from drlab.framework.lab.registry import get_scene, resolve_losses
+    from drlab.losses.silhouette import hard_iou, mean_iou, umi_image
+    from drlab.runs.neo3df import cases as C
+    from drlab.runs.neo3df.fit import FitSettings, JointFit, View, downsample
     from drlab.runs.neo3df.part_blend import PARTS, PartBlend, offset_names
     from drlab.scenes.face_segments import (
-        FaceSegments,
         default_camera,
-        gaussian_blur,
-        load_target,
+        load_targets,
         parser_like,
         save_target,
+        segments_rgb,
     )
 
-    _validate(cfg)
     eff = _effective(cfg)
-    n_cases, steps, res = eff["cases"], eff["steps"], eff["res"]
+    n_cases, res = eff["cases"], eff["res"]
+    losses = resolve_losses(cfg.losses)
+    scene_cls = get_scene(cfg.scene)
     run.seed_everything()
     t_start = time.time()
     fm = builtin_face()
     names = tuple(fm.label_names)
     external = None
     if cfg.target_png:
-        external = load_target(cfg.target_png, cfg.target_camera, label_names=names)
-        camera = external.camera
+        external = load_targets(cfg.target_png, cfg.target_camera, label_names=names)
+        cameras = [t.camera for t in external]
+        view_names = [t.camera.name or f"view{i}" for i, t in enumerate(external)]
+        view_names = [n if n not in view_names[:i] else f"{n}{i}" for i, n in enumerate(view_names)]
     else:
-        camera = default_camera(res, cfg.distance, cfg.fov_deg, elevation_deg=cfg.elevation_deg)
-    full_hw = (camera.height, camera.width)
-    fit_full = FaceSegments(fm, camera, spp=cfg.spp, sppp=cfg.sppp)
-    coarse = None
-    if eff["coarse_res"] and eff["coarse_res"] < camera.width and cfg.coarse_frac > 0:
-        ch = max(8, round(camera.height * eff["coarse_res"] / camera.width))
-        coarse = FaceSegments(
-            fm, camera.with_resolution(eff["coarse_res"], ch), spp=cfg.spp, sppp=cfg.sppp
-        )
-    evaluator = FaceSegments(fm, camera, spp=eff["eval_spp"], sppp=1)
+        az = {"front": 0.0, "side": cfg.side_azimuth_deg}
+        view_names = list(cfg.views)
+        cameras = [
+            default_camera(
+                res,
+                cfg.distance,
+                cfg.fov_deg,
+                elevation_deg=cfg.elevation_deg,
+                azimuth_deg=az[v],
+                name=v,
+            )
+            for v in cfg.views
+        ]
+
+    def coarse_camera(cam):
+        if not eff["coarse_res"] or eff["coarse_res"] >= cam.width:
+            return None
+        h = max(8, round(cam.height * eff["coarse_res"] / cam.width))
+        return cam.with_resolution(eff["coarse_res"], h)
+
+    fit_scenes = [scene_cls(fm, c, spp=cfg.spp, sppp=cfg.sppp) for c in cameras]
+    coarse_scenes = [
+        None
+        if coarse_camera(c) is None
+        else scene_cls(fm, coarse_camera(c), spp=cfg.spp, sppp=cfg.sppp)
+        for c in cameras
+    ]
+    evaluators = [scene_cls(fm, c, spp=eff["eval_spp"], sppp=1) for c in cameras]
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
     blend = PartBlend(fm, PARTS, anchor_radius=cfg.anchor_radius, iters=cfg.arap_iters)
-    T = fm.template
-    part_y = {
-        p: (
-            float(T[fm.labels == names.index(p), 1].min()),
-            float(T[fm.labels == names.index(p), 1].max()),
-        )
-        for p in PARTS
-    }
+    part_y = C.part_extents(fm, PARTS)
     onames = offset_names(PARTS)
-    n_coarse = int(round(cfg.coarse_frac * steps)) if coarse is not None else 0
-    n_blur = max(1, int(round(cfg.blur_frac * steps)))
+    settings = FitSettings(
+        identity_scale=cfg.identity_scale,
+        expression_scale=cfg.expression_scale,
+        offset_scale=cfg.offset_scale,
+        lr=cfg.lr,
+        lr_end=cfg.lr_end,
+        blur_frac=cfg.blur_frac,
+        identity_prior=cfg.identity_prior,
+        expression_prior=cfg.expression_prior,
+        offset_prior=cfg.offset_prior,
+        expression_components=tuple(cfg.expression),
+        starts=cfg.starts,
+        start_offsets=cfg.start_offsets,
+        laplacian="combinatorial",
+    )
+    stages = _stages(cfg, eff)
+    front_half = fm.template[:, 2] > 0  # where the identity error is measured
 
     def render_eval(V, seed):
         with torch.no_grad():
-            return evaluator.render(V, seed=seed)
+            return [ev.render(V, seed=seed + 101 * i).detach() for i, ev in enumerate(evaluators)]
 
     def make_case(c: int) -> dict:
         gen = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + 7919 * c + 1)
         if external is not None:
-            rest = fm.vertices()
-            target = external.masks
-            return dict(kind="external", rest=rest, gt_off=None, gt=target, target=target)
-        beta, _ = fm.sample_codes(1, generator=gen, scale=cfg.identity_scale)
-        rest = fm.vertices(beta[0]).detach()
-        gt_off = _sample_offsets(gen, cfg, part_y, PARTS)
-        with torch.no_grad():
-            gt_v = blend.deform(rest.double(), gt_off.double(), laplacian="cotangent").float()
-        gt = render_eval(gt_v, seed=10_000 + c)
+            targets = [t.masks for t in external]
+            return dict(kind="external", gt=targets, targets=targets, beta=None, psi=None, off=None)
         kind = cfg.target_kinds[c % len(cfg.target_kinds)]
-        if kind == "clean":
-            target = gt
-        elif kind == "blur":
-            target = parser_like(gt, blur_px=cfg.target_blur_px * res / 224)
+        beta, _ = fm.sample_codes(1, generator=gen, scale=cfg.identity_scale)
+        beta = beta[0]
+        psi = C.sample_expression(fm, gen, cfg.target_expression)
+        off = C.sample_offsets(
+            gen,
+            part_y,
+            PARTS,
+            cfg.offset_max_y,
+            cfg.offset_max_z,
+            cfg.offset_min_frac,
+            cfg.reach,
+        )
+        with torch.no_grad():
+            V = blend.deform(fm.vertices(beta, psi).double(), off.double(), laplacian="cotangent")
+        case = dict(kind=kind, beta=beta, psi=psi, off=off, edit=None, unedited=None)
+        if kind == "edited":
+            case["unedited"] = render_eval(V.float(), seed=40_000 + c)
+            V, case["edit"] = C.edit_out_of_span(fm, V, blend, gen, strength=cfg.edit_strength)
+            case.update(beta=None, psi=None, off=None)  # no ground truth for the fit to match
+        gt = render_eval(V.float(), seed=10_000 + c)
+        blur_px = cfg.target_blur_px * res / 224
+        if kind == "blur":
+            targets = [parser_like(g, blur_px=blur_px) for g in gt]
+        elif kind == "noise":
+            targets = [
+                parser_like(
+                    g,
+                    blur_px=blur_px,
+                    noise=cfg.target_noise,
+                    noise_scale_px=3.0 * res / 224,
+                    generator=gen,
+                )
+                for g in gt
+            ]
         else:
-            target = parser_like(
-                gt,
-                blur_px=cfg.target_blur_px * res / 224,
-                noise=cfg.target_noise,
-                noise_scale_px=3.0 * res / 224,
-                generator=gen,
-            )
-        return dict(kind=kind, rest=rest, gt_off=gt_off, gt=gt, target=target, gt_vertices=gt_v)
+            targets = gt
+        case.update(gt=gt, targets=targets)
+        return case
 
-    def offset_err(off, gt_off):
-        if gt_off is None:
-            return None, None, None
-        d = (off.detach() - gt_off).double()
-        return (
-            float(d.pow(2).mean().sqrt()),
-            float(d[:, 0].pow(2).mean().sqrt()),
-            float(d[:, 1].pow(2).mean().sqrt()),
+    def iou_views(preds, refs):
+        """(per-segment IoU averaged over the views (L,), per-view mIoU list)."""
+        ious = [hard_iou(p, r) for p, r in zip(preds, refs)]
+        return torch.stack(ious).mean(0), [float(mean_iou(p, r)) for p, r in zip(preds, refs)]
+
+    def errors(fit_beta, fit_psi, fit_off, case) -> dict:
+        """Errors of what was recovered (None where there is no ground truth)."""
+        if case["beta"] is None:
+            return dict(identity=None, identity_vertex=None, expression=None, off=None)
+        db = fit_beta - case["beta"]
+        dv = torch.einsum("nck,k->nc", fm.shapedirs, db)[front_half]
+        d = (fit_off - case["off"]).double()
+        return dict(
+            identity=float(db.pow(2).mean().sqrt()),
+            identity_vertex=float(dv.pow(2).sum(1).mean().sqrt()),
+            expression=float((fit_psi - case["psi"]).pow(2).mean().sqrt())
+            if cfg.expression
+            else None,
+            off=(
+                float(d.pow(2).mean().sqrt()),
+                float(d[:, 0].pow(2).mean().sqrt()),
+                float(d[:, 1].pow(2).mean().sqrt()),
+            ),
         )
 
-    def seg_hw(masks):  # (L,H,W) -> (H,W,L) numpy
-        return masks.detach().permute(1, 2, 0).cpu().numpy()
+    def sfx(i):
+        return "" if i == 0 else f"_{view_names[i]}"
+
+    def log_pictures(c, tag, preds, refs, with_umi=True):
+        for i, (p, r) in enumerate(zip(preds, refs)):
+            run.log_image(f"case{c:02d}/render_{tag}{sfx(i)}", segments_rgb(p))
+            if with_umi:
+                img, _ = umi_image(p, r, names, scale=2)
+                run.log_image(f"case{c:02d}/umi_{tag}{sfx(i)}", srgb_to_linear(img / 255.0))
 
     state = run.restore()
     results: list = list(state["results"]) if state else []
-    resume_off = state.get("offsets") if state else None
-    resume_opt = state.get("opt") if state else None
-    case_id, case, offsets, opt, before = -1, None, None, None, None
+    fit = JointFit(fm, blend, [], stages, settings, losses)  # for the step count
+    spc = fit.n_steps
+    first_case = run.start_step // spc if state else 0
 
-    def lr_at(s):
-        f = s / max(1, steps - 1)
-        return eff["lr"] * (cfg.lr_end + (1 - cfg.lr_end) * 0.5 * (1 + math.cos(math.pi * f)))
-
-    for gstep in run.steps(run.start_step, n_cases * steps, desc="fit"):
-        c, s = divmod(gstep, steps)
-        if c != case_id:
-            case_id, t_case = c, time.time()
-            case = make_case(c)
-            cdir = run.out / "images" / f"case{c:02d}"
-            cdir.mkdir(parents=True, exist_ok=True)
-            gt_hard = case["gt"]
-            start_v = case["rest"]
-            pred0 = render_eval(start_v, seed=20_000 + c)
-            before = dict(
-                iou=hard_iou(pred0, gt_hard),
-                miou=float(mean_iou(pred0, gt_hard)),
-                iou_t=hard_iou(pred0, case["target"]),
-                miou_t=float(mean_iou(pred0, case["target"])),
-                err=offset_err(torch.zeros(len(PARTS), 2), case["gt_off"]),
-            )
-            write_umi_png(cdir / "umi_before.png", pred0, gt_hard, names, scale=2)
-            write_png_preview(cdir / "render_before.png", seg_hw(pred0), "segments")
-            write_png_preview(cdir / "render_gt.png", seg_hw(case["gt"]), "segments")
-            write_png_preview(cdir / "render_target.png", seg_hw(case["target"]), "segments")
-            save_target(
-                cdir / "target_labels.png", cdir / "camera.json", case["target"], camera, names
-            )
-            targets = {full_hw: case["target"]}
-            if coarse is not None:
-                targets[coarse.shape] = _downsample(case["target"], coarse.shape)
-            offsets = torch.zeros(len(PARTS), 2, requires_grad=True)
-            opt = torch.optim.Adam([offsets], lr=eff["lr"])
-            if resume_off is not None and s > 0:
-                with torch.no_grad():
-                    offsets.copy_(torch.as_tensor(resume_off))
-                opt.load_state_dict(resume_opt)
-            resume_off = resume_opt = None
-        scene = coarse if s < n_coarse else fit_full
-        hw = scene.shape
-        sigma = cfg.blur_start + (cfg.blur_end - cfg.blur_start) * min(1.0, s / n_blur)
-        sigma_px = sigma * hw[1] / 224.0
-        for g in opt.param_groups:
-            g["lr"] = lr_at(s)
-        V = blend.deform(case["rest"], offsets, laplacian="combinatorial")
-        pred = scene.render(V, seed=gstep + 1)
-        tgt = targets[hw]
-        loss = soft_iou_loss(gaussian_blur(pred, sigma_px), gaussian_blur(tgt, sigma_px))
-        run.check_finite(gstep, {"soft_iou": loss})
-        opt.zero_grad()
-        loss.backward()
-        run.check_finite_grads(gstep, {"offsets": offsets})
-        opt.step()
-        rec = {
-            "case": c,
-            "loss/soft_iou": float(loss.detach()),
-            "fit/blur_px": sigma_px,
-            "fit/res": hw[1],
-            "fit/lr": lr_at(s),
-            "fit/miou_vs_target": float(mean_iou(pred.detach(), tgt)),
-        }
-        err = offset_err(offsets, case["gt_off"])
-        if err[0] is not None:
-            rec["offsets/rms_error"] = err[0]
-        for n, v in zip(onames, offsets.detach().flatten().tolist()):
-            rec[f"offsets/{n}"] = v
-        if s == steps - 1:
-            with torch.no_grad():
-                Vf = blend.deform(
-                    case["rest"].double(), offsets.detach().double(), laplacian="cotangent"
-                ).float()
-            pred1 = render_eval(Vf, seed=30_000 + c)
-            gt_hard = case["gt"]
-            iou1, miou1 = hard_iou(pred1, gt_hard), float(mean_iou(pred1, gt_hard))
-            iou1_t, miou1_t = (
-                hard_iou(pred1, case["target"]),
-                float(mean_iou(pred1, case["target"])),
-            )
-            err1 = offset_err(offsets, case["gt_off"])
-            cdir = run.out / "images" / f"case{c:02d}"
-            write_umi_png(cdir / "umi_after.png", pred1, gt_hard, names, scale=2)
-            write_png_preview(cdir / "render_after.png", seg_hw(pred1), "segments")
-            write_exr(cdir / "after_segments.exr", seg_hw(pred1), list(names))
-            r = {
-                "case": c,
-                "kind": case["kind"],
-                "iou_before": _iou_dict(names, before["iou"]),
-                "iou_after": _iou_dict(names, iou1),
-                "miou_before": before["miou"],
-                "miou_after": miou1,
-                "miou_before_vs_target": before["miou_t"],
-                "miou_after_vs_target": miou1_t,
-                "iou_after_vs_target": _iou_dict(names, iou1_t),
-                "target_miou_vs_gt": float(mean_iou(case["target"], gt_hard)),
-                "offset_error_before": before["err"][0],
-                "offset_error_after": err1[0],
-                "offset_error_y_before": before["err"][1],
-                "offset_error_y_after": err1[1],
-                "offset_error_z_before": before["err"][2],
-                "offset_error_z_after": err1[2],
-                "offsets_fit": dict(zip(onames, offsets.detach().flatten().tolist())),
-                "offsets_gt": None
-                if case["gt_off"] is None
-                else dict(zip(onames, case["gt_off"].flatten().tolist())),
-                "seconds": time.time() - t_case,
-            }
-            (cdir / "result.json").write_text(json.dumps(r, indent=2))
-            results.append(r)
-            rec.update({"eval/miou_before": before["miou"], "eval/miou_after": miou1})
-            if err1[0] is not None:
-                rec.update(
-                    {
-                        "eval/offset_error_before": before["err"][0],
-                        "eval/offset_error_after": err1[0],
-                    }
+    for c in range(first_case, n_cases):
+        t_case = time.time()
+        case = make_case(c)
+        cdir = run.out / "images" / f"case{c:02d}"
+        cdir.mkdir(parents=True, exist_ok=True)
+        gt, targets = case["gt"], case["targets"]
+        views = []
+        for i, (cam, tgt) in enumerate(zip(cameras, targets)):
+            cs = coarse_scenes[i]
+            views.append(
+                View(
+                    view_names[i],
+                    fit_scenes[i],
+                    tgt,
+                    cs,
+                    None if cs is None else downsample(tgt, cs.shape),
                 )
-        run.log_scalars(gstep, rec)
-        if s == steps - 1:
-            run.checkpoint(gstep, {"results": results})
-        elif cfg.checkpoint_every > 0 and (s + 1) % cfg.checkpoint_every == 0:
-            run.checkpoint(
-                gstep,
-                {"results": results, "offsets": offsets.detach().clone(), "opt": opt.state_dict()},
             )
+            save_target(
+                cdir / f"target_labels{sfx(i)}.png", cdir / f"camera{sfx(i)}.json", tgt, cam, names
+            )
+        fit = JointFit(fm, blend, views, stages, settings, losses)
+        pred0 = render_eval(fm.template, seed=20_000 + c)
+        iou0, views0 = iou_views(pred0, gt)
+        iou0_t, _ = iou_views(pred0, targets)
+        err0 = errors(
+            torch.zeros(fm.n_shape), torch.zeros(fm.n_expr), torch.zeros(len(PARTS), 2), case
+        )
+        log_pictures(c, "before", pred0, gt)
+        log_pictures(c, "gt", gt, gt, with_umi=False)
+        log_pictures(c, "target", targets, targets, with_umi=False)
 
-    # drop the last autograd graph (it holds ARAP factors) before the solver cache goes
-    V = pred = loss = None
-    from drlab.framework.geometry.arap import clear_cache
+        def guard(terms, params, gstep=None):
+            if terms is not None:
+                run.check_finite(gstep, terms)
+            if params is not None:
+                run.check_finite_grads(gstep, params)
 
-    clear_cache()
+        for gstep in run.steps(c * spc, (c + 1) * spc, desc=f"case {c}"):
+            s = gstep - c * spc
+            rec = fit.step(s, seed=gstep + 1, guard=lambda t, p: guard(t, p, gstep))
+            rec["case"] = c
+            for n, v in zip(onames, fit.offsets().flatten().tolist()):
+                rec[f"offsets/{n}"] = v
+            if case["beta"] is not None:
+                e = errors(fit.beta(), fit.psi(), fit.offsets(), case)
+                rec["fit/identity_error"] = e["identity"]
+                rec["fit/offset_error"] = e["off"][0]
+            if s == spc - 1:
+                Vf = fit.vertices("cotangent", torch.float64).float()
+                pred1 = render_eval(Vf, seed=30_000 + c)
+                iou1, views1 = iou_views(pred1, gt)
+                iou1_t, views1_t = iou_views(pred1, targets)
+                err1 = errors(fit.beta(), fit.psi(), fit.offsets(), case)
+                log_pictures(c, "after", pred1, gt)
+                write_exr(
+                    cdir / "after_segments.exr", pred1[0].permute(1, 2, 0).numpy(), list(names)
+                )
+                r = {
+                    "case": c,
+                    "kind": case["kind"],
+                    "family": TARGET_KINDS.get(case["kind"], "external"),
+                    "iou_before": _iou_dict(names, iou0),
+                    "iou_after": _iou_dict(names, iou1),
+                    "miou_before": float(iou0.mean()),
+                    "miou_after": float(iou1.mean()),
+                    "miou_before_views": dict(zip(view_names, views0)),
+                    "miou_after_views": dict(zip(view_names, views1)),
+                    "iou_after_views": {
+                        view_names[i]: _iou_dict(names, hard_iou(p, g))
+                        for i, (p, g) in enumerate(zip(pred1, gt))
+                    },
+                    "miou_before_vs_target": float(iou0_t.mean()),
+                    "miou_after_vs_target": float(iou1_t.mean()),
+                    "iou_after_vs_target": _iou_dict(names, iou1_t),
+                    "target_miou_vs_gt": float(iou_views(targets, gt)[0].mean()),
+                    "target_miou_vs_unedited": None
+                    if case.get("unedited") is None
+                    else float(iou_views(case["unedited"], gt)[0].mean()),
+                    "identity_error_before": err0["identity"],
+                    "identity_error_after": err1["identity"],
+                    "identity_vertex_error_before": err0["identity_vertex"],
+                    "identity_vertex_error_after": err1["identity_vertex"],
+                    "expression_error_before": err0["expression"],
+                    "expression_error_after": err1["expression"],
+                    "offset_error_before": None if err0["off"] is None else err0["off"][0],
+                    "offset_error_after": None if err1["off"] is None else err1["off"][0],
+                    "offset_error_y_before": None if err0["off"] is None else err0["off"][1],
+                    "offset_error_y_after": None if err1["off"] is None else err1["off"][1],
+                    "offset_error_z_before": None if err0["off"] is None else err0["off"][2],
+                    "offset_error_z_after": None if err1["off"] is None else err1["off"][2],
+                    "offsets_fit": dict(zip(onames, fit.offsets().flatten().tolist())),
+                    "offsets_gt": None
+                    if case.get("off") is None
+                    else dict(zip(onames, case["off"].flatten().tolist())),
+                    "beta_fit": fit.beta().tolist(),
+                    "beta_gt": None if case["beta"] is None else case["beta"].tolist(),
+                    "psi_fit": {
+                        n: float(fit.psi()[fm.expression_index(n)]) for n in cfg.expression
+                    },
+                    "edit": case.get("edit"),
+                    "start_chosen": fit.chosen_start,
+                    "start_losses": fit.start_losses() if cfg.starts > 1 else None,
+                    "seconds": time.time() - t_case,
+                }
+                write_json(cdir / "result.json", r)
+                results.append(r)
+                rec.update(
+                    {"eval/miou_before": r["miou_before"], "eval/miou_after": r["miou_after"]}
+                )
+                if r["offset_error_after"] is not None:
+                    rec.update(
+                        {
+                            "eval/offset_error_before": r["offset_error_before"],
+                            "eval/offset_error_after": r["offset_error_after"],
+                            "eval/identity_error_before": r["identity_error_before"],
+                            "eval/identity_error_after": r["identity_error_after"],
+                        }
+                    )
+            run.log_scalars(gstep, rec)
+        run.checkpoint((c + 1) * spc - 1, {"results": results})
+        fit = views = None
+
+    clear_cache()  # the ARAP solvers (their factors) of this run
 
     def mean(key):
-        vals = [r[key] for r in results if r[key] is not None]
-        return float(np.mean(vals)) if vals else None
+        return _mean([r[key] for r in results])
 
     def mean_iou_dict(key):
         return {n: float(np.mean([r[key][n] for r in results])) for n in names}
 
+    fam = _group_means(results, "family")
+    in_span = [r for r in results if r["family"] in ("own", "degraded")]
     return {
         "cases": len(results),
         "iou_before": mean_iou_dict("iou_before"),
         "iou_after": mean_iou_dict("iou_after"),
         "miou_before": mean("miou_before"),
         "miou_after": mean("miou_after"),
+        "identity_error_before": mean("identity_error_before"),
+        "identity_error_after": mean("identity_error_after"),
+        "identity_vertex_error_before": mean("identity_vertex_error_before"),
+        "identity_vertex_error_after": mean("identity_vertex_error_after"),
+        "expression_error_before": mean("expression_error_before"),
+        "expression_error_after": mean("expression_error_after"),
         "offset_error_before": mean("offset_error_before"),
         "offset_error_after": mean("offset_error_after"),
         "offset_error_y_before": mean("offset_error_y_before"),
@@ -409,7 +634,15 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
         "offset_error_z_after": mean("offset_error_z_after"),
         "miou_before_vs_target": mean("miou_before_vs_target"),
         "miou_after_vs_target": mean("miou_after_vs_target"),
+        "miou_after_in_span": _mean([r["miou_after"] for r in in_span]),
+        "min_segment_iou_after_in_span": float(min(min(r["iou_after"].values()) for r in in_span))
+        if in_span
+        else None,
+        "miou_after_out_of_span": fam.get("out_of_span", {}).get("miou_after"),
+        "per_kind": _group_means(results, "kind"),
+        "per_family": fam,
         "target_kinds": [r["kind"] for r in results],
+        "views": view_names,
         "per_case": [
             {
                 k: r[k]
@@ -418,13 +651,15 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "kind",
                     "miou_before",
                     "miou_after",
+                    "identity_error_before",
+                    "identity_error_after",
                     "offset_error_before",
                     "offset_error_after",
                 )
             }
             for r in results
         ],
-        "steps_per_case": steps,
-        "res": camera.width,
+        "steps_per_case": spc,
+        "res": cameras[0].width,
         "seconds": time.time() - t_start,
     }

@@ -1,4 +1,5 @@
-"""`drlab run neo3df quick=true`: the smoke run end to end (schema, files, the fit helps)."""
+"""`drlab run neo3df quick=true`: the smoke run end to end (schema, files, the fit helps), the
+external path with two views, config and input errors (exit 2, one line, nothing written)."""
 
 import json
 import math
@@ -13,7 +14,7 @@ DRLAB = ROOT / ".venv" / "bin" / "drlab"
 SEGMENTS = ("skin", "eyebrows", "eyes", "nose", "upper_lip", "lower_lip")
 
 
-def _drlab(*args, timeout=300):
+def _drlab(*args, timeout=600):
     cmd = [str(DRLAB)] if DRLAB.exists() else [sys.executable, "-m", "drlab"]
     return subprocess.run(
         cmd + list(args), cwd=ROOT, capture_output=True, text=True, timeout=timeout
@@ -22,8 +23,18 @@ def _drlab(*args, timeout=300):
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
+    """Two cases: a model's own face (clean) and one outside the span (edited), front + side."""
     out = tmp_path_factory.mktemp("neo3df") / "run"
-    r = _drlab("run", "neo3df", "quick=true", "--no-tensorboard", "--out", str(out))
+    r = _drlab(
+        "run",
+        "neo3df",
+        "quick=true",
+        "target_kinds=[clean,edited]",
+        "views=[front,side]",
+        "--no-tensorboard",
+        "--out",
+        str(out),
+    )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     return out
 
@@ -38,21 +49,34 @@ def test_summary_schema_and_improvement(quick_run):
         "miou_after",
         "offset_error_before",
         "offset_error_after",
+        "identity_error_before",
+        "identity_error_after",
+        "miou_after_model",
+        "miou_after_in_span",
+        "miou_after_out_of_span",
+        "per_kind",
+        "per_family",
     ):
         assert key in s, key
-    assert s["cases"] == 2
+    assert s["cases"] == 2 and s["views"] == ["front", "side"]
     for key in ("iou_before", "iou_after"):
         assert set(s[key]) == set(SEGMENTS)
         assert all(0.0 <= v <= 1.0 for v in s[key].values())
-    # means over cases, consistent with the per-case numbers
     per = s["per_case"]
-    assert len(per) == 2
+    assert [c["kind"] for c in per] == ["clean", "edited"]
     assert math.isclose(s["miou_after"], sum(c["miou_after"] for c in per) / 2, rel_tol=1e-6)
     assert abs(s["miou_before"] - sum(s["iou_before"].values()) / 6) < 1e-6
-    # even the 8-step smoke run moves the parts toward the target
-    assert s["miou_after"] > s["miou_before"] + 0.05
-    assert s["offset_error_y_after"] < s["offset_error_y_before"]
-    assert s["offset_error_before"] > 0
+    assert set(s["per_kind"]) == {"clean", "edited"}
+    assert set(s["per_family"]) == {"own", "out_of_span"}
+    assert s["miou_after_in_span"] == pytest.approx(per[0]["miou_after"])
+    assert s["miou_after_out_of_span"] == pytest.approx(per[1]["miou_after"])
+    # the model's own face has ground truth for identity and offsets, the edited one has not
+    assert per[0]["identity_error_before"] > 0 and per[0]["offset_error_before"] > 0
+    assert per[1]["identity_error_before"] is None and per[1]["offset_error_after"] is None
+    assert s["identity_error_before"] == pytest.approx(per[0]["identity_error_before"])
+    # even the smoke run moves the face toward the targets, from the mean face
+    for c in per:
+        assert c["miou_after"] > c["miou_before"] + 0.05, c
 
 
 def test_per_case_files(quick_run):
@@ -61,43 +85,95 @@ def test_per_case_files(quick_run):
     for c in range(2):
         d = quick_run / "images" / f"case{c:02d}"
         umis = sorted(p.name for p in d.glob("*umi*.png"))
-        assert umis == ["umi_after.png", "umi_before.png"]
-        for name in (
-            "render_before.png",
-            "render_after.png",
-            "render_gt.png",
-            "render_target.png",
-            "after_segments.exr",
-            "result.json",
-        ):
-            assert (d / name).is_file(), name
-        # the target is written in the external-target format and loads back
-        t = load_target(d / "target_labels.png", d / "camera.json", label_names=SEGMENTS)
-        assert t.masks.shape == (6, t.camera.height, t.camera.width)
-        assert float(t.masks.sum()) > 0
+        assert umis == [
+            "umi_after.png",
+            "umi_after_side.png",
+            "umi_before.png",
+            "umi_before_side.png",
+        ]
+        for stem in ("render_before", "render_after", "render_gt", "render_target"):
+            for suffix in ("", "_side"):
+                for ext in (".png", ".exr"):
+                    assert (d / f"{stem}{suffix}{ext}").is_file(), stem + suffix + ext
+        assert (d / "after_segments.exr").is_file() and (d / "result.json").is_file()
+        # the targets are written in the external-target format and load back
+        for suffix in ("", "_side"):
+            t = load_target(
+                d / f"target_labels{suffix}.png", d / f"camera{suffix}.json", label_names=SEGMENTS
+            )
+            assert t.masks.shape == (6, t.camera.height, t.camera.width)
+            assert float(t.masks.sum()) > 0
+        r = json.loads((d / "result.json").read_text())
+        assert set(r["miou_after_views"]) == {"front", "side"}
+    assert not list(quick_run.rglob(".*.tmp*"))  # no torn atomic writes left behind
+    s = json.loads((quick_run / "summary.json").read_text())
     recs = [
         json.loads(line)
         for line in (quick_run / "metrics.jsonl").read_text().splitlines()
         if line.strip()
     ]
-    assert len(recs) == 16
+    assert len(recs) == 2 * s["steps_per_case"]
     assert all("loss/soft_iou" in r and math.isfinite(r["loss/soft_iou"]) for r in recs)
     assert sum("eval/miou_after" in r for r in recs) == 2
-    assert (
-        json.loads((quick_run / "images" / "case00" / "result.json").read_text())["kind"] == "clean"
-    )
+    edit = json.loads((quick_run / "images" / "case01" / "result.json").read_text())["edit"]
+    assert edit["brow_dy_left"] == pytest.approx(-edit["brow_dy_right"])
 
 
-def test_bad_external_target_is_a_one_line_input_error(tmp_path):
+def test_external_target_with_two_views(quick_run, tmp_path):
+    """The external path: two label maps + cameras, from the mean face (identity unknown)."""
+    d = quick_run / "images" / "case00"
     r = _drlab(
         "run",
         "neo3df",
         "quick=true",
+        f"target_png={d / 'target_labels.png'},{d / 'target_labels_side.png'}",
+        f"target_camera={d / 'camera.json'},{d / 'camera_side.json'}",
         "--no-tensorboard",
-        "target_png=/nonexistent/labels.png",
-        "target_camera=/nonexistent/camera.json",
         "--out",
-        str(tmp_path / "bad"),
+        str(tmp_path / "ext"),
     )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    s = json.loads((tmp_path / "ext" / "summary.json").read_text())
+    assert s["cases"] == 1 and s["views"] == ["front", "side"] and s["target_kinds"] == ["external"]
+    assert s["identity_error_before"] is None
+    assert s["miou_after"] > s["miou_before"] + 0.05
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (
+            ["target_png=/nonexistent/labels.png", "target_camera=/nonexistent/camera.json"],
+            "target_png=/nonexistent/labels.png: label PNG not found",
+        ),
+        (["lr=-1"], "lr=-1.0: must be > 0"),
+        (["views=[front,top]"], "views=[front,top]: distinct names from front, side"),
+        (["target_kinds=[clean,bogus]"], "target_kinds=[clean,bogus]"),
+        (["expression=[jaw_open,wink]"], "unknown ['wink']"),
+        (["coarse_res=500"], "coarse_res=500: must be 0 or between 8 and res"),
+        (["losses.nope=1"], "losses.nope"),
+        (["target_png=a.png"], "target_camera=: give both"),
+    ],
+)
+def test_bad_config_is_a_one_line_error_before_anything_is_written(tmp_path, args, message):
+    out = tmp_path / "bad"
+    r = _drlab("run", "neo3df", "quick=true", "--no-tensorboard", *args, "--out", str(out))
     assert r.returncode == 2, r.stdout + r.stderr
-    assert "camera JSON not found" in r.stdout + r.stderr
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and message in err[0], r.stderr
+    assert "Traceback" not in r.stdout + r.stderr
+    assert not out.exists()
+
+
+def test_help_documents_every_field():
+    from dataclasses import fields
+
+    from drlab.framework.lab.config import field_docs
+    from drlab.runs.neo3df.experiment import Neo3dfConfig
+
+    docs = field_docs(Neo3dfConfig)
+    missing = [f.name for f in fields(Neo3dfConfig) if not docs.get(f.name)]
+    assert not missing, missing
+    r = _drlab("run", "neo3df", "--help")
+    assert r.returncode == 0
+    assert "identity_steps" in r.stdout and "multi-start" in r.stdout

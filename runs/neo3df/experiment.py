@@ -77,6 +77,7 @@ class Neo3dfConfig:
     """cameras of the default cases: front (the seed's 224 px frontal view) and/or side (the
     same camera turned by side_azimuth_deg about the face, toward the subject's left)"""
     side_azimuth_deg: float = 60.0  # azimuth of the `side` view (degrees; 90 = profile)
+    side_target_z: float = 0.55  # the side view aims at (0, 0, this): the parts' depth
     scene: str = "face_segments"  # registered scene: scene(face_model, camera, spp=, sppp=)
     losses: Dict[str, float] = field(default_factory=lambda: {"soft_iou": 1.0})
     """data terms {registered loss: weight}, each called fn(pred, target) on the blurred (L, H, W)
@@ -84,6 +85,13 @@ class Neo3dfConfig:
     identity_steps: int = 30  # Adam steps of stage 1: identity alone, coarse, strongly blurred
     parts_steps: int = 30  # stage 2: offsets (+ expression), identity fixed, coarse
     joint_steps: int = 40  # stage 3: identity + offsets (+ expression), full resolution
+    local_steps: int = 30
+    """stage 4: the local part field alone (identity, expression, offsets fixed), full resolution
+    (0: off; the summary's *_model numbers are the fit before it)"""
+    local_centres: int = 4  # local field: Gaussian centres per part (PartBlend.local_basis)
+    local_width: float = 1.0  # ... their sigma as a multiple of the centre spacing
+    local_scale: float = 0.01  # normalisation of the local coefficients (model units)
+    local_prior: float = 1e-3  # weight of 0.5 w |local / local_scale|^2
     starts: int = 1  # multi-start: stage 2 (the parts) runs from this many starts, the best kept
     start_offsets: float = 0.5  # offsets of the extra starts (y of every part, offset_scale units)
     lr: float = 0.1  # Adam lr in normalised units (beta/identity_scale, offsets/offset_scale, ...)
@@ -92,6 +100,7 @@ class Neo3dfConfig:
     """loss blur sigma of stage 1 at its start and end (pixels of a 224 px view)"""
     blur_parts: List[float] = field(default_factory=lambda: [3.0, 1.0])  # ... of stage 2
     blur_joint: List[float] = field(default_factory=lambda: [1.0, 0.5])  # ... of stage 3
+    blur_local: List[float] = field(default_factory=lambda: [1.0, 0.5])  # ... of stage 4
     blur_frac: float = 0.7  # the blur reaches its end value at this fraction of a stage
     identity_prior: float = 1e-3  # weight w of the prior 0.5 w |beta / identity_scale|^2
     offset_prior: float = 1e-3  # weight of 0.5 w |offsets / offset_scale|^2 (z is barely seen)
@@ -149,10 +158,10 @@ def _validate(cfg: Neo3dfConfig) -> None:
     for key in ("cases", "res", "eval_spp", "spp", "sppp"):
         if getattr(cfg, key) < 1:
             raise _bad(key, getattr(cfg, key), "must be >= 1")
-    for key in ("identity_steps", "parts_steps", "joint_steps", "arap_iters"):
+    for key in ("identity_steps", "parts_steps", "joint_steps", "local_steps", "arap_iters"):
         if getattr(cfg, key) < 0:
             raise _bad(key, getattr(cfg, key), "must be >= 0")
-    if cfg.identity_steps + cfg.parts_steps + cfg.joint_steps < 1:
+    if cfg.identity_steps + cfg.parts_steps + cfg.joint_steps + cfg.local_steps < 1:
         raise _bad("joint_steps", cfg.joint_steps, "no fitting steps at all")
     if cfg.starts < 1:
         raise _bad("starts", cfg.starts, "must be >= 1")
@@ -160,7 +169,15 @@ def _validate(cfg: Neo3dfConfig) -> None:
         raise _bad("res", cfg.res, "must be between 8 and 4096")
     if cfg.coarse_res and not 8 <= cfg.coarse_res <= cfg.res:
         raise _bad("coarse_res", cfg.coarse_res, f"must be 0 or between 8 and res ({cfg.res})")
-    for key in ("lr", "identity_scale", "expression_scale", "offset_scale", "distance"):
+    for key in (
+        "lr",
+        "identity_scale",
+        "expression_scale",
+        "offset_scale",
+        "local_scale",
+        "local_width",
+        "distance",
+    ):
         v = getattr(cfg, key)
         if not (math.isfinite(v) and v > 0):
             raise _bad(key, v, "must be > 0")
@@ -176,6 +193,7 @@ def _validate(cfg: Neo3dfConfig) -> None:
         "offset_max_z",
         "anchor_radius",
         "start_offsets",
+        "local_prior",
     ):
         v = getattr(cfg, key)
         if not (math.isfinite(v) and v >= 0):
@@ -184,7 +202,9 @@ def _validate(cfg: Neo3dfConfig) -> None:
         v = getattr(cfg, key)
         if not (math.isfinite(v) and 0 <= v <= 1):
             raise _bad(key, v, "must be in [0, 1]")
-    for key in ("blur_identity", "blur_parts", "blur_joint"):
+    if cfg.local_centres < 1:
+        raise _bad("local_centres", cfg.local_centres, "must be >= 1")
+    for key in ("blur_identity", "blur_parts", "blur_joint", "blur_local"):
         v = list(getattr(cfg, key))
         if len(v) != 2 or not all(math.isfinite(x) and x >= 0 for x in v):
             raise _bad(key, v, "must be [start, end] with values >= 0 (pixels at 224)")
@@ -225,6 +245,7 @@ def _effective(cfg: Neo3dfConfig) -> dict:
         identity_steps=cfg.identity_steps,
         parts_steps=cfg.parts_steps,
         joint_steps=cfg.joint_steps,
+        local_steps=cfg.local_steps,
         res=cfg.res,
         coarse_res=cfg.coarse_res,
         eval_spp=cfg.eval_spp,
@@ -235,6 +256,7 @@ def _effective(cfg: Neo3dfConfig) -> dict:
             identity_steps=min(cfg.identity_steps, 3),
             parts_steps=min(cfg.parts_steps, 5),
             joint_steps=min(cfg.joint_steps, 4),
+            local_steps=min(cfg.local_steps, 2),
             res=min(cfg.res, 96),
             coarse_res=0,
             eval_spp=min(cfg.eval_spp, 4),
@@ -252,6 +274,7 @@ def _stages(cfg: Neo3dfConfig, eff: dict):
         ("identity", eff["identity_steps"], ("identity",), True, cfg.blur_identity),
         ("parts", eff["parts_steps"], ("parts", "expression"), True, cfg.blur_parts),
         ("joint", eff["joint_steps"], ("identity", "expression", "parts"), False, cfg.blur_joint),
+        ("local", eff["local_steps"], ("local",), False, cfg.blur_local),
     ):
         if steps > 0:
             out.append(Stage(name, steps, fit, coarse, float(blur[0]), float(blur[1])))
@@ -276,6 +299,7 @@ def _group_means(results: list, key: str) -> dict:
             "cases": len(rs),
             "miou_before": _mean([r["miou_before"] for r in rs]),
             "miou_after": _mean([r["miou_after"] for r in rs]),
+            "miou_after_model": _mean([r["miou_after_model"] for r in rs]),
             "min_segment_iou_after": float(min(min(r["iou_after"].values()) for r in rs)),
             "iou_after": {n: _mean([r["iou_after"][n] for r in rs]) for n in rs[0]["iou_after"]},
             **{
@@ -340,15 +364,19 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         view_names = [t.camera.name or f"view{i}" for i, t in enumerate(external)]
         view_names = [n if n not in view_names[:i] else f"{n}{i}" for i, n in enumerate(view_names)]
     else:
-        az = {"front": 0.0, "side": cfg.side_azimuth_deg}
+        aim = {
+            "front": (0.0, (0.0, 0.0, 0.0)),
+            "side": (cfg.side_azimuth_deg, (0, 0, cfg.side_target_z)),
+        }
         view_names = list(cfg.views)
         cameras = [
             default_camera(
                 res,
                 cfg.distance,
                 cfg.fov_deg,
+                target=aim[v][1],
                 elevation_deg=cfg.elevation_deg,
-                azimuth_deg=az[v],
+                azimuth_deg=aim[v][0],
                 name=v,
             )
             for v in cfg.views
@@ -371,6 +399,8 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     blend = PartBlend(fm, PARTS, anchor_radius=cfg.anchor_radius, iters=cfg.arap_iters)
+    if eff["local_steps"]:
+        blend.local_basis(cfg.local_centres, cfg.local_width)
     part_y = C.part_extents(fm, PARTS)
     onames = offset_names(PARTS)
     settings = FitSettings(
@@ -387,6 +417,8 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         starts=cfg.starts,
         start_offsets=cfg.start_offsets,
         laplacian="combinatorial",
+        local_scale=cfg.local_scale,
+        local_prior=cfg.local_prior,
     )
     stages = _stages(cfg, eff)
     front_half = fm.template[:, 2] > 0  # where the identity error is measured
@@ -503,6 +535,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                 cdir / f"target_labels{sfx(i)}.png", cdir / f"camera{sfx(i)}.json", tgt, cam, names
             )
         fit = JointFit(fm, blend, views, stages, settings, losses)
+        iou_m = None  # IoU before the local stage (set when it starts)
         pred0 = render_eval(fm.template, seed=20_000 + c)
         iou0, views0 = iou_views(pred0, gt)
         iou0_t, _ = iou_views(pred0, targets)
@@ -529,6 +562,11 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                 e = errors(fit.beta(), fit.psi(), fit.offsets(), case)
                 rec["fit/identity_error"] = e["identity"]
                 rec["fit/offset_error"] = e["off"][0]
+            done = fit.last_step_of_stage(s)
+            if done is not None and done + 1 < len(stages) and stages[done + 1].name == "local":
+                Vm = fit.vertices("cotangent", torch.float64).float()  # the model's own fit
+                iou_m, _ = iou_views(render_eval(Vm, seed=35_000 + c), gt)
+                rec["eval/miou_after_model"] = float(iou_m.mean())
             if s == spc - 1:
                 Vf = fit.vertices("cotangent", torch.float64).float()
                 pred1 = render_eval(Vf, seed=30_000 + c)
@@ -547,6 +585,8 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "iou_after": _iou_dict(names, iou1),
                     "miou_before": float(iou0.mean()),
                     "miou_after": float(iou1.mean()),
+                    "miou_after_model": float((iou1 if iou_m is None else iou_m).mean()),
+                    "iou_after_model": _iou_dict(names, iou1 if iou_m is None else iou_m),
                     "miou_before_views": dict(zip(view_names, views0)),
                     "miou_after_views": dict(zip(view_names, views1)),
                     "iou_after_views": {
@@ -620,6 +660,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         "iou_after": mean_iou_dict("iou_after"),
         "miou_before": mean("miou_before"),
         "miou_after": mean("miou_after"),
+        "miou_after_model": mean("miou_after_model"),
         "identity_error_before": mean("identity_error_before"),
         "identity_error_after": mean("identity_error_after"),
         "identity_vertex_error_before": mean("identity_vertex_error_before"),
@@ -651,6 +692,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "kind",
                     "miou_before",
                     "miou_after",
+                    "miou_after_model",
                     "identity_error_before",
                     "identity_error_after",
                     "offset_error_before",

@@ -1,0 +1,183 @@
+"""runs.neo3df.fit (JointFit) and runs.neo3df.cases without the renderer: a splatting stand-in
+scene (differentiable, pure torch) so the fit's mechanics and its recovery of known parameters
+are checked in seconds; the real renderer is exercised by test_neo3df_run.py."""
+
+import math
+
+import pytest
+import torch
+
+from drlab.framework.faces.builtin import builtin_face
+from drlab.losses.silhouette import soft_iou_loss
+from drlab.runs.neo3df import cases as C
+from drlab.runs.neo3df.fit import FitSettings, JointFit, Stage, View, start_patterns
+from drlab.runs.neo3df.part_blend import PARTS, PartBlend
+
+RES = 32
+
+
+class SplatScene:
+    """(L, RES, RES) soft segments: up to 120 front vertices of each label (a fixed subset)
+    splat Gaussians (orthographic view of x, y in [-0.6, 0.6]); differentiable in the vertices."""
+
+    def __init__(self, fm, sigma_px=1.5):
+        t = (torch.arange(RES, dtype=torch.float32) + 0.5) / RES * 1.2 - 0.6
+        self.gy, self.gx = torch.meshgrid(-t, t, indexing="ij")
+        self.s = sigma_px * 1.2 / RES
+        front = fm.template[:, 2] > 0.1
+        self.idx = []
+        for k in range(len(fm.label_names)):
+            i = torch.nonzero((fm.labels == k) & front).flatten()
+            self.idx.append(i[:: max(1, len(i) // 120)])
+        self.calls = 0
+
+    @property
+    def shape(self):
+        return RES, RES
+
+    def render(self, V, seed=0):
+        self.calls += 1
+        out = []
+        for i in self.idx:  # a loop over the 6 labels
+            v = V[i]
+            d2 = (self.gx[..., None] - v[:, 0]) ** 2 + (self.gy[..., None] - v[:, 1]) ** 2
+            out.append(1 - torch.exp(-0.5 * torch.exp(-0.5 * d2 / self.s**2).sum(-1)))
+        return torch.stack(out)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Small tensors: one torch thread (as the experiment runs) is faster on a busy machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def fm():
+    return builtin_face()
+
+
+@pytest.fixture(scope="module")
+def blend(fm):
+    return PartBlend(fm)
+
+
+def _losses(w=1.0):
+    return {"soft_iou": (soft_iou_loss, w)}
+
+
+def _target(fm, blend, scene, beta=None, off=None):
+    with torch.no_grad():
+        rest = fm.vertices(beta)
+        V = rest if off is None else blend.deform(rest, off)
+        return scene.render(V)
+
+
+def test_stages_fit_only_their_parameters_and_recover_offsets(fm, blend):
+    """Identity alone, then the offsets alone, then both; each stage leaves the others' values
+    exactly as they were; the y offsets of a target made with known offsets are recovered."""
+    scene = SplatScene(fm)
+    off_gt = torch.zeros(5, 2)
+    off_gt[:, 0] = torch.tensor([0.02, -0.015, 0.01, -0.012, 0.015])
+    tgt = _target(fm, blend, scene, off=off_gt)
+    stages = [
+        Stage("identity", 4, ("identity",), False, 1.0, 0.5),
+        Stage("parts", 30, ("parts",), False, 1.0, 0.5),
+        Stage("joint", 4, ("identity", "parts"), False, 0.5, 0.5),
+    ]
+    st = FitSettings(lr=0.1, identity_prior=1e-2, offset_prior=1e-4)
+    fit = JointFit(fm, blend, [View("front", scene, tgt)], stages, st, _losses())
+    assert fit.n_steps == 38
+    snap = {}
+    for s in range(fit.n_steps):
+        rec = fit.step(s, seed=s)
+        snap[s] = (fit.beta().clone(), fit.offsets().clone())
+        assert math.isfinite(rec["loss/total"])
+    b3, o3 = snap[3]
+    assert float(o3.abs().max()) == 0.0  # identity stage: offsets untouched
+    assert float(b3.abs().max()) > 0.0
+    b33, o33 = snap[33]
+    assert torch.equal(b33, b3)  # parts stage: identity frozen
+    err = (o33[:, 0] - off_gt[:, 0]).abs()
+    assert float(err.max()) < 0.006, err  # every part's y within ~0.3 of its offset
+    assert float(snap[37][0].sub(b33).abs().max()) > 0  # joint: identity moves again
+
+
+def test_loss_weight_scales_the_data_term(fm, blend):
+    """loss/total = w * data + priors: the weight of the `losses` dict is used."""
+    scene = SplatScene(fm)
+    tgt = _target(fm, blend, scene, off=torch.full((5, 2), 0.01))
+    stages = [Stage("parts", 1, ("parts",), False, 1.0, 1.0)]
+    recs = []
+    for w in (1.0, 3.0):
+        fit = JointFit(fm, blend, [View("f", scene, tgt)], stages, FitSettings(), _losses(w))
+        recs.append(fit.step(0, seed=0))
+    for w, r in zip((1.0, 3.0), recs):
+        priors = sum(v for k, v in r.items() if k.endswith("_prior"))
+        assert r["loss/total"] == pytest.approx(w * r["loss/soft_iou"] + priors, rel=1e-6)
+    assert recs[0]["loss/soft_iou"] == pytest.approx(recs[1]["loss/soft_iou"], rel=1e-6)
+
+
+def test_multi_start_keeps_the_best_start(fm, blend):
+    """Three starts of the parts stage (zero, all parts up, all down); the target has every
+    part moved DOWN by more than the basin of the zero start; the kept start is the one with
+    the lowest score and its parameters are the ones carried on."""
+    scene = SplatScene(fm)
+    off_gt = torch.zeros(5, 2)
+    off_gt[:, 0] = -0.03
+    tgt = _target(fm, blend, scene, off=off_gt)
+    st = FitSettings(lr=0.05, starts=3, start_offsets=1.0)
+    stages = [
+        Stage("parts", 6, ("parts",), False, 0.5, 0.5),
+        Stage("j", 1, ("parts",), False, 0, 0),
+    ]
+    fit = JointFit(fm, blend, [View("f", scene, tgt)], stages, st, _losses())
+    assert fit.n_steps == 3 * 6 + 1
+    assert torch.equal(start_patterns(3, 5)[2, :, 0], -torch.ones(5))
+    for s in range(18):
+        fit.step(s, seed=s)
+    scores = fit.start_losses()
+    assert set(scores) == {0, 1, 2}
+    assert fit.chosen_start == min(scores, key=scores.get) == 2
+    assert float(fit.offsets()[:, 0].mean()) < -0.02  # carried on from the "down" start
+    fit.step(18, seed=18)
+
+
+def test_out_of_span_edit_is_asymmetric_and_local(fm, blend):
+    """The edited faces leave the model's (symmetric) span: the left and right brows / eyes
+    move by different amounts; anchors stay; the same generator seed gives the same face."""
+    V = fm.template.double()
+
+    def edit(seed):
+        return C.edit_out_of_span(fm, V, blend, torch.Generator().manual_seed(seed))
+
+    E, info = edit(3)
+    E2, _ = edit(3)
+    assert torch.equal(E, E2)
+    assert info["brow_dy_left"] == pytest.approx(-info["brow_dy_right"])
+    assert 0.0035 <= abs(info["brow_dy_left"]) <= 0.01
+    names = fm.label_names
+    d = E - V
+    for part in ("eyebrows", "eyes"):
+        m = fm.labels == names.index(part)
+        left, right = m & (V[:, 0] > 0), m & (V[:, 0] < 0)
+        dl, dr = float(d[left, 1].mean()), float(d[right, 1].mean())
+        assert abs(dl - dr) > 0.003, (part, dl, dr)  # no symmetric offset reproduces this
+    assert float(d[blend.anchor_idx].abs().max()) < 1e-9
+    assert float(d.norm(dim=1).max()) < 0.05  # local, everyday-sized edits
+    assert torch.isfinite(E).all()
+
+
+def test_sampled_codes_are_deterministic_and_bounded(fm):
+    part_y = C.part_extents(fm, PARTS)
+    a = C.sample_offsets(torch.Generator().manual_seed(1), part_y, PARTS, 0.035, 0.03, 0.4, 0.6)
+    b = C.sample_offsets(torch.Generator().manual_seed(1), part_y, PARTS, 0.035, 0.03, 0.4, 0.6)
+    assert torch.equal(a, b) and a.shape == (5, 2)
+    assert float(a[:, 0].abs().max()) <= 0.035 and float(a[:, 1].abs().min()) >= 0.4 * 0.03 - 1e-7
+    psi = C.sample_expression(fm, torch.Generator().manual_seed(0), 0.3)
+    on = [fm.expression_index(n) for n in C.EXPRESSION_PARTS]
+    assert (psi[on] >= 0).all() and float(psi[on].sum()) > 0
+    assert float(psi.abs().sum()) == pytest.approx(float(psi[on].sum()))
+    assert float(C.sample_expression(fm, torch.Generator(), 0.0).abs().sum()) == 0.0

@@ -5,7 +5,10 @@ Masks are per label: ``(L, H, W)`` or batched ``(B, L, H, W)``; values in [0, 1]
 
 * :func:`hard_iou`      -- thresholded IoU per label, ``(L,)`` (batch pooled) or ``(B, L)``.
 * :func:`mean_iou`      -- mean over labels of :func:`hard_iou` (labels empty in both ignored).
-* :func:`soft_iou_loss` -- ``1 - sum(x y) / sum(x + y - x y)`` per label, differentiable.
+* :func:`soft_iou_loss` -- ``1 - sum(x y) / sum(x + y - x y)`` per label, differentiable (the
+  seed's definition; for soft masks its minimum is NOT at x = y: it prefers a dilated x).
+* :func:`fuzzy_iou_loss` -- ``1 - sum(min(x, y)) / sum(max(x, y))`` per label (the fuzzy-set
+  Jaccard index): 0 exactly when x = y, so fitting blurred masks is unbiased.
 * :func:`umi_map`       -- union-minus-intersection image (uint8 ``H x W x 3``).
 * :func:`umi_image`     -- the UMI image with the IoU printed on it (uint8 sRGB), NEO-3DF Fig. 3.
 * :func:`write_umi_png` -- :func:`umi_image` as a PNG (atomic).
@@ -26,6 +29,7 @@ __all__ = [
     "hard_iou",
     "mean_iou",
     "soft_iou_loss",
+    "fuzzy_iou_loss",
     "umi_map",
     "umi_image",
     "write_umi_png",
@@ -99,6 +103,33 @@ def soft_iou_loss(
     dims = (-2, -1) if (per_image or pred.ndim == 3) else (0, -2, -1)
     inter = (pred * target).sum(dim=dims)
     union = (pred + target - pred * target).sum(dim=dims)
+    loss = 1.0 - inter / (union + eps)
+    loss = torch.where(union > 0, loss, torch.zeros_like(loss))
+    if reduction in ("none", "none_per_image"):
+        return loss
+    if reduction == "mean":
+        return loss.mean()
+    if reduction == "sum":
+        return loss.sum()
+    raise ValueError(f"unknown reduction {reduction!r}")
+
+
+@register_loss("fuzzy_iou")
+def fuzzy_iou_loss(
+    pred: torch.Tensor, target: torch.Tensor, reduction: str = "mean", eps: float = 1e-6
+) -> torch.Tensor:
+    """Fuzzy IoU loss ``1 - sum(min(x, y)) / (sum(max(x, y)) + eps)`` per label.
+
+    The Jaccard index of fuzzy sets: equal to the IoU for hard masks, and for soft masks 0 only
+    at x = y (min <= max pixelwise), unlike :func:`soft_iou_loss`, whose product form rewards
+    growing x past a soft y (d/dx of sum(xy)/sum(x + y - xy) at x = y is > 0 where 0 < y < 1),
+    which biases fits of blurred masks toward dilated shapes. Same shapes, reductions and
+    empty-label handling as :func:`soft_iou_loss`; (sub)differentiable in pred and target."""
+    _check(pred, target)
+    per_image = reduction == "none_per_image"
+    dims = (-2, -1) if (per_image or pred.ndim == 3) else (0, -2, -1)
+    inter = torch.minimum(pred, target).sum(dim=dims)
+    union = torch.maximum(pred, target).sum(dim=dims)
     loss = 1.0 - inter / (union + eps)
     loss = torch.where(union > 0, loss, torch.zeros_like(loss))
     if reduction in ("none", "none_per_image"):

@@ -17,9 +17,11 @@ from drlab.scenes.face_segments import (
     gaussian_blur,
     label_map_to_masks,
     load_target,
+    load_targets,
     masks_to_label_map,
     parser_like,
     save_target,
+    segments_rgb,
 )
 
 RES = 64
@@ -281,6 +283,36 @@ def test_bad_target_files_give_clear_errors(tmp_path, fm):
     grey = np.repeat(masks_to_label_map(masks).astype(np.uint8)[..., None], 3, axis=2)
     Image.fromarray(grey).save(tmp_path / "grey.png")
     assert torch.equal(load_target(tmp_path / "grey.png", ok_json).masks, masks)
+
+
+def test_several_views_of_one_face(tmp_path, fm):
+    """load_targets: comma-separated PNGs with one camera JSON each, or one manifest holding a
+    view per PNG (in order); count mismatches are one-line input errors."""
+    cams = [default_camera(16, name="front"), default_camera(16, azimuth_deg=60, name="side")]
+    masks = []
+    for i, cam in enumerate(cams):
+        m = torch.zeros(6, 16, 16)
+        m[1 + i, 2:6, 3:9] = 1
+        masks.append(m)
+        save_target(
+            tmp_path / f"{cam.name}.png", tmp_path / f"{cam.name}.json", m, cam, fm.label_names
+        )
+    pngs = f"{tmp_path / 'front.png'}, {tmp_path / 'side.png'}"
+    ts = load_targets(pngs, f"{tmp_path / 'front.json'},{tmp_path / 'side.json'}", fm.label_names)
+    assert [t.camera.name for t in ts] == ["front", "side"]
+    assert all(torch.equal(t.masks, m) for t, m in zip(ts, masks))
+    doc = json.loads((tmp_path / "front.json").read_text())
+    doc["views"] += json.loads((tmp_path / "side.json").read_text())["views"]
+    (tmp_path / "both.json").write_text(json.dumps(doc))
+    ts2 = load_targets(pngs, str(tmp_path / "both.json"), fm.label_names)
+    assert np.allclose(ts2[1].camera.to_world, cams[1].to_world)
+    with pytest.raises(DrlabInputError, match="2 label PNGs need 2 views"):
+        load_targets(pngs, str(tmp_path / "front.json"), fm.label_names)
+    with pytest.raises(DrlabInputError, match="3 camera JSONs for 2 label PNGs"):
+        load_targets(pngs, ",".join(str(tmp_path / "front.json") for _ in range(3)))
+    rgb = segments_rgb(masks[0])
+    assert rgb.shape == (16, 16, 3) and rgb.dtype == np.float32
+    assert float(rgb[0, 0].max()) == 0.0 and float(rgb[3, 4].min()) > 0.0
 
 
 def test_parser_like_degradations(fm, scene):

@@ -8,6 +8,7 @@ from PIL import Image
 from drlab.losses.silhouette import (
     FACE_SEGMENTS,
     SEGMENT_COLOURS,
+    fuzzy_iou_loss,
     hard_iou,
     mean_iou,
     soft_iou_loss,
@@ -86,6 +87,33 @@ def test_soft_iou_gradient_finite_differences():
     y = (torch.rand(3, 6, 7, generator=g, dtype=torch.float64) > 0.5).double()
     assert torch.autograd.gradcheck(lambda a: soft_iou_loss(a, y), (x,))
     assert torch.autograd.gradcheck(lambda a: soft_iou_loss(a, y, reduction="none"), (x,))
+
+
+def test_fuzzy_iou_is_the_iou_on_hard_masks_and_unbiased_on_soft_ones():
+    p, t = _squares()
+    assert torch.allclose(fuzzy_iou_loss(p, t, reduction="none"), 1 - hard_iou(p, t), atol=1e-5)
+    # a blurred disc as target: the fuzzy loss is minimal (0) at the target itself, while the
+    # product soft IoU prefers a dilated prediction (the bias that pulls fits off the truth)
+    yy, xx = torch.meshgrid(torch.arange(40.0), torch.arange(40.0), indexing="ij")
+    r = ((yy - 19.5) ** 2 + (xx - 19.5) ** 2).sqrt()
+
+    def disc(radius):
+        return torch.sigmoid((radius - r) / 1.5)[None]
+
+    target = disc(8.0)
+    radii = [7.0, 8.0, 9.0, 10.0]
+    fz = [float(fuzzy_iou_loss(disc(a), target)) for a in radii]
+    sf = [float(soft_iou_loss(disc(a), target)) for a in radii]
+    assert fz[1] < 1e-6 and min(fz) == fz[1]
+    assert sf[2] < sf[1]  # soft IoU: the dilated disc scores better than the truth
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(2, 5, 6, generator=g, dtype=torch.float64).requires_grad_()
+    y = torch.rand(2, 5, 6, generator=g, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda a: fuzzy_iou_loss(a, y), (x,))
+    z = torch.zeros(6, 5, 5, requires_grad=True)
+    loss = fuzzy_iou_loss(z, torch.zeros(6, 5, 5))
+    loss.backward()
+    assert float(loss) == 0.0 and torch.isfinite(z.grad).all()
 
 
 def test_umi_colours():

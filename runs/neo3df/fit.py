@@ -48,6 +48,7 @@ class Stage:
     coarse: bool  # render at the coarse resolution (else the full one)
     blur_start: float  # loss blur sigma at the stage's start, pixels of a 224 px view
     blur_end: float  # ... reached at `blur_frac` of the stage and kept
+    losses: Optional[Dict[str, tuple]] = None  # {name: (fn, weight)}; None: the fit's losses
 
 
 @dataclass
@@ -260,8 +261,10 @@ class JointFit:
             self.st.lr_end + (1 - self.st.lr_end) * 0.5 * (1 + math.cos(math.pi * f))
         )
 
-    def data_loss(self, V: torch.Tensor, coarse: bool, sigma224: float, seed: int):
-        """(total data loss, {name: mean over views}, [rendered (L,H,W) per view])."""
+    def data_loss(self, V: torch.Tensor, coarse: bool, sigma224: float, seed: int, losses=None):
+        """(total data loss, {name: mean over views}, [rendered (L,H,W) per view]); `losses`
+        {name: (fn, weight)} (default: the fit's)."""
+        losses = self.losses if losses is None else losses
         terms: Dict[str, torch.Tensor] = {}
         preds = []
         for v in self.views:
@@ -270,9 +273,9 @@ class JointFit:
             preds.append(pred)
             sig = sigma224 * pred.shape[-1] / 224.0
             pb, tb = gaussian_blur(pred, sig), gaussian_blur(tgt, sig)
-            for name, (fn, w) in self.losses.items():
+            for name, (fn, w) in losses.items():
                 terms[name] = terms.get(name, 0.0) + fn(pb, tb) / len(self.views)
-        total = sum(w * terms[n] for n, (_, w) in self.losses.items())
+        total = sum(w * terms[n] for n, (_, w) in losses.items())
         return total, terms, preds
 
     def prior_terms(self) -> Dict[str, torch.Tensor]:
@@ -309,7 +312,7 @@ class JointFit:
                 g["lr"] = lr
         sigma = self.blur_at(s)
         V = self._vertices()
-        data, terms, preds = self.data_loss(V, stg.coarse, sigma, seed)
+        data, terms, preds = self.data_loss(V, stg.coarse, sigma, seed, stg.losses)
         priors = self.prior_terms()
         loss = data + sum(priors.values())
         if guard is not None:

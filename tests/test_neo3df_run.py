@@ -142,20 +142,39 @@ def test_external_target_with_two_views(quick_run, tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (
-            ["target_png=/nonexistent/labels.png", "target_camera=/nonexistent/camera.json"],
-            "target_png=/nonexistent/labels.png: label PNG not found",
-        ),
         (["lr=-1"], "lr=-1.0: must be > 0"),
         (["views=[front,top]"], "views=[front,top]: distinct names from front, side"),
         (["target_kinds=[clean,bogus]"], "target_kinds=[clean,bogus]"),
         (["expression=[jaw_open,wink]"], "unknown ['wink']"),
         (["coarse_res=500"], "coarse_res=500: must be 0 or between 8 and res"),
-        (["losses.nope=1"], "losses.nope"),
+        (["blur_joint=[1.0]"], "blur_joint=[1.0]: must be [start, end]"),
+        (["losses.soft_iou=0"], "losses: no data term"),
+        (["joint_losses.nope=1"], "joint_losses.nope=1.0: unknown loss 'nope'"),
         (["target_png=a.png"], "target_camera=: give both"),
+        (["target_png=/no/a.png", "target_camera=/no/a.json"], "target_png=/no/a.png: label PNG"),
     ],
 )
-def test_bad_config_is_a_one_line_error_before_anything_is_written(tmp_path, args, message):
+def test_config_values_are_checked_when_the_config_is_built(args, message):
+    from drlab.framework.errors import ConfigError
+    from drlab.framework.lab.config import load_experiment_config
+    from drlab.framework.lab.registry import get_experiment
+
+    with pytest.raises(ConfigError) as exc:
+        load_experiment_config(get_experiment("neo3df"), args)
+    assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (
+            ["target_png=/nonexistent/labels.png", "target_camera=/nonexistent/camera.json"],
+            "target_png=/nonexistent/labels.png: label PNG not found",
+        ),
+        (["losses.nope=1"], "losses.nope"),
+    ],
+)
+def test_bad_input_is_a_one_line_cli_error_before_anything_is_written(tmp_path, args, message):
     out = tmp_path / "bad"
     r = _drlab("run", "neo3df", "quick=true", "--no-tensorboard", *args, "--out", str(out))
     assert r.returncode == 2, r.stdout + r.stderr
@@ -169,11 +188,12 @@ def test_help_documents_every_field():
     from dataclasses import fields
 
     from drlab.framework.lab.config import field_docs
+    from drlab.framework.lab.registry import get_experiment
+    from drlab.framework.lab.runner import describe
     from drlab.runs.neo3df.experiment import Neo3dfConfig
 
     docs = field_docs(Neo3dfConfig)
     missing = [f.name for f in fields(Neo3dfConfig) if not docs.get(f.name)]
     assert not missing, missing
-    r = _drlab("run", "neo3df", "--help")
-    assert r.returncode == 0
-    assert "identity_steps" in r.stdout and "multi-start" in r.stdout
+    text = describe(get_experiment("neo3df"))
+    assert "identity_steps" in text and "multi-start" in text

@@ -82,6 +82,9 @@ class Neo3dfConfig:
     losses: Dict[str, float] = field(default_factory=lambda: {"soft_iou": 1.0})
     """data terms {registered loss: weight}, each called fn(pred, target) on the blurred (L, H, W)
     segments of a view, averaged over the views"""
+    joint_losses: Dict[str, float] = field(default_factory=dict)
+    """data terms of stages 3-4 if not empty (e.g. {fuzzy_iou: 1}: unbiased at the optimum,
+    helps two-view fits); empty: `losses` throughout"""
     identity_steps: int = 30  # Adam steps of stage 1: identity alone, coarse, strongly blurred
     parts_steps: int = 30  # stage 2: offsets (+ expression), identity fixed, coarse
     joint_steps: int = 40  # stage 3: identity + offsets (+ expression), full resolution
@@ -225,6 +228,16 @@ def _validate(cfg: Neo3dfConfig) -> None:
             raise _bad("expression", cfg.expression, f"unknown {badx}; known: {', '.join(known)}")
     if not cfg.losses or not any(float(w) != 0 for w in cfg.losses.values()):
         raise ConfigError("losses: no data term with a non-zero weight (e.g. losses.soft_iou=1)")
+    if cfg.joint_losses:
+        from drlab.framework.lab.registry import RegistryError, get_loss
+
+        for name, w in cfg.joint_losses.items():
+            try:
+                get_loss(name)
+            except RegistryError as exc:
+                raise ConfigError(f"joint_losses.{name}={w}: {exc}") from None
+        if not any(float(w) != 0 for w in cfg.joint_losses.values()):
+            raise ConfigError("joint_losses: no data term with a non-zero weight")
     if bool(cfg.target_png) != bool(cfg.target_camera):
         which = "target_camera" if cfg.target_png else "target_png"
         raise ConfigError(f"{which}=: give both target_png and target_camera (or neither)")
@@ -267,8 +280,10 @@ def _effective(cfg: Neo3dfConfig) -> dict:
 
 
 def _stages(cfg: Neo3dfConfig, eff: dict):
+    from drlab.framework.lab.registry import resolve_losses
     from drlab.runs.neo3df.fit import Stage
 
+    late = resolve_losses(cfg.joint_losses) if cfg.joint_losses else None
     out = []
     for name, steps, fit, coarse, blur in (
         ("identity", eff["identity_steps"], ("identity",), True, cfg.blur_identity),
@@ -277,7 +292,8 @@ def _stages(cfg: Neo3dfConfig, eff: dict):
         ("local", eff["local_steps"], ("local",), False, cfg.blur_local),
     ):
         if steps > 0:
-            out.append(Stage(name, steps, fit, coarse, float(blur[0]), float(blur[1])))
+            losses = late if name in ("joint", "local") else None
+            out.append(Stage(name, steps, fit, coarse, float(blur[0]), float(blur[1]), losses))
     return out
 
 

@@ -123,7 +123,7 @@ def test_segment_gradient_wrt_part_offset(fm, blend):
 
     off = torch.zeros(5, 2, requires_grad=True)
     g = torch.stack(
-        [torch.autograd.grad(moment(grad_scene, off, 100 + s), off)[0] for s in range(4)]
+        [torch.autograd.grad(moment(grad_scene, off, 100 + s), off)[0] for s in range(8)]
     ).mean(0)
     h = 0.01
     with torch.no_grad():
@@ -135,7 +135,7 @@ def test_segment_gradient_wrt_part_offset(fm, blend):
     depth = 3.0 - float(rest[fm.labels == k, 2].mean())
     model = -area * fy / depth
     assert abs(fd - model) < 0.1 * abs(model), (fd, model)
-    assert abs(float(g[0, 0]) - fd) < 0.2 * abs(fd), (float(g[0, 0]), fd)
+    assert abs(float(g[0, 0]) / fd - 1) < 0.1, (float(g[0, 0]), fd)  # slope, 8 gradient seeds
     # the other parts' y offsets barely change the eyebrows' moment
     assert abs(float(g[2, 0])) < 0.1 * abs(float(g[0, 0]))
 

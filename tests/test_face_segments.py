@@ -17,9 +17,11 @@ from drlab.scenes.face_segments import (
     gaussian_blur,
     label_map_to_masks,
     load_target,
+    load_targets,
     masks_to_label_map,
     parser_like,
     save_target,
+    segments_rgb,
 )
 
 RES = 64
@@ -121,7 +123,7 @@ def test_segment_gradient_wrt_part_offset(fm, blend):
 
     off = torch.zeros(5, 2, requires_grad=True)
     g = torch.stack(
-        [torch.autograd.grad(moment(grad_scene, off, 100 + s), off)[0] for s in range(4)]
+        [torch.autograd.grad(moment(grad_scene, off, 100 + s), off)[0] for s in range(8)]
     ).mean(0)
     h = 0.01
     with torch.no_grad():
@@ -133,9 +135,67 @@ def test_segment_gradient_wrt_part_offset(fm, blend):
     depth = 3.0 - float(rest[fm.labels == k, 2].mean())
     model = -area * fy / depth
     assert abs(fd - model) < 0.1 * abs(model), (fd, model)
-    assert abs(float(g[0, 0]) - fd) < 0.2 * abs(fd), (float(g[0, 0]), fd)
+    assert abs(float(g[0, 0]) / fd - 1) < 0.1, (float(g[0, 0]), fd)  # slope, 8 gradient seeds
     # the other parts' y offsets barely change the eyebrows' moment
     assert abs(float(g[2, 0])) < 0.1 * abs(float(g[0, 0]))
+
+
+@pytest.mark.parametrize("laplacian", ["combinatorial", "cotangent"])
+def test_blend_gradient_through_free_skin_vertices(fm, blend, laplacian):
+    """A loss on the FREE (skin) vertices the ARAP solve places (no handle in it): its gradient
+    w.r.t. the part offsets (through the handles' coupling to the free block) and w.r.t. the
+    identity (through the rest shape: right-hand sides, rotations, cotangent weights) vs central
+    differences; slope |AD/FD - 1| < 0.1 along random directions (float64, so it is ~1e-6).
+    A sign flip in the adjoint of the free-vertex solve makes the slope -1."""
+    n = fm.n_vertices
+    free = torch.ones(n, dtype=torch.bool)
+    free[blend.handle_idx] = False
+    assert int(free.sum()) > 500
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(int(free.sum()), 3, generator=g, dtype=torch.float64)
+    S = fm.shapedirs.double()
+
+    def loss(off, beta):
+        rest = fm.template.double() + torch.einsum("nck,k->nc", S, beta)
+        V = blend.deform(rest, off, laplacian=laplacian)
+        return (w * V[free]).sum()
+
+    off0 = 0.02 * torch.randn(5, 2, generator=g, dtype=torch.float64)
+    beta0 = 0.5 * torch.randn(fm.n_shape, generator=g, dtype=torch.float64)
+    off = off0.clone().requires_grad_()
+    beta = beta0.clone().requires_grad_()
+    g_off, g_beta = torch.autograd.grad(loss(off, beta), (off, beta))
+    for grad, x0, which in ((g_off, off0, "offsets"), (g_beta, beta0, "beta")):
+        d = torch.randn(x0.shape, generator=g, dtype=torch.float64)
+        h = 1e-4 if which == "offsets" else 1e-3
+        with torch.no_grad():
+            if which == "offsets":
+                fd = (loss(off0 + h * d, beta0) - loss(off0 - h * d, beta0)) / (2 * h)
+            else:
+                fd = (loss(off0, beta0 + h * d) - loss(off0, beta0 - h * d)) / (2 * h)
+        ad = (grad * d).sum()
+        assert abs(float(fd)) > 1e-3, (which, float(fd))
+        assert abs(float(ad / fd) - 1) < 0.1, (which, laplacian, float(ad), float(fd))
+
+
+def test_local_basis_is_a_partition_of_unity(fm):
+    """The local field: a constant coefficient on all of one part's centres translates exactly
+    that part's handles (the other parts stay), and the field is smooth across a part."""
+    b = PartBlend(fm)
+    B = b.local_basis(centres_per_part=4)
+    assert B.shape == (len(b.moving_idx), 4 * len(PARTS))
+    rest = fm.template.double()
+    k = PARTS.index("eyes")
+    c = torch.zeros(B.shape[1], 2, dtype=torch.float64)
+    c[4 * k : 4 * k + 4] = torch.tensor([0.01, -0.02], dtype=torch.float64)
+    H = b.handle_positions(rest, torch.zeros(5, 2, dtype=torch.float64), local=c)
+    d = H[: len(b.moving_idx)] - rest[b.moving_idx]
+    only_eyes = b.weights[:, k] == 1
+    assert torch.allclose(d[only_eyes], torch.tensor([0.01, -0.02, 0.0], dtype=torch.float64))
+    untouched = b.weights[:, k] == 0
+    assert float(d[untouched].abs().max()) == 0.0
+    with pytest.raises(DrlabInputError, match="local must be"):
+        b.deform(rest, torch.zeros(5, 2, dtype=torch.float64), local=torch.zeros(3, 2))
 
 
 def test_label_png_round_trip(tmp_path, fm):
@@ -223,6 +283,36 @@ def test_bad_target_files_give_clear_errors(tmp_path, fm):
     grey = np.repeat(masks_to_label_map(masks).astype(np.uint8)[..., None], 3, axis=2)
     Image.fromarray(grey).save(tmp_path / "grey.png")
     assert torch.equal(load_target(tmp_path / "grey.png", ok_json).masks, masks)
+
+
+def test_several_views_of_one_face(tmp_path, fm):
+    """load_targets: comma-separated PNGs with one camera JSON each, or one manifest holding a
+    view per PNG (in order); count mismatches are one-line input errors."""
+    cams = [default_camera(16, name="front"), default_camera(16, azimuth_deg=60, name="side")]
+    masks = []
+    for i, cam in enumerate(cams):
+        m = torch.zeros(6, 16, 16)
+        m[1 + i, 2:6, 3:9] = 1
+        masks.append(m)
+        save_target(
+            tmp_path / f"{cam.name}.png", tmp_path / f"{cam.name}.json", m, cam, fm.label_names
+        )
+    pngs = f"{tmp_path / 'front.png'}, {tmp_path / 'side.png'}"
+    ts = load_targets(pngs, f"{tmp_path / 'front.json'},{tmp_path / 'side.json'}", fm.label_names)
+    assert [t.camera.name for t in ts] == ["front", "side"]
+    assert all(torch.equal(t.masks, m) for t, m in zip(ts, masks))
+    doc = json.loads((tmp_path / "front.json").read_text())
+    doc["views"] += json.loads((tmp_path / "side.json").read_text())["views"]
+    (tmp_path / "both.json").write_text(json.dumps(doc))
+    ts2 = load_targets(pngs, str(tmp_path / "both.json"), fm.label_names)
+    assert np.allclose(ts2[1].camera.to_world, cams[1].to_world)
+    with pytest.raises(DrlabInputError, match="2 label PNGs need 2 views"):
+        load_targets(pngs, str(tmp_path / "front.json"), fm.label_names)
+    with pytest.raises(DrlabInputError, match="3 camera JSONs for 2 label PNGs"):
+        load_targets(pngs, ",".join(str(tmp_path / "front.json") for _ in range(3)))
+    rgb = segments_rgb(masks[0])
+    assert rgb.shape == (16, 16, 3) and rgb.dtype == np.float32
+    assert float(rgb[0, 0].max()) == 0.0 and float(rgb[3, 4].min()) > 0.0
 
 
 def test_parser_like_degradations(fm, scene):

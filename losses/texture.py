@@ -154,6 +154,20 @@ def raw_statistics(img, n_scales: int = 4, n_orient: int = 4) -> List[tuple]:
     return out
 
 
+def raw_statistics_batch(imgs, n_scales: int = 4, n_orient: int = 4) -> List[tuple]:
+    """`raw_statistics` of a batch: imgs (B, H, W) / (B, C, H, W) -> per level
+    (mean (B, C'), covariance (B, C', C'), mean |.| (B, C')), the layout `loss_raw` takes."""
+    x = torch.as_tensor(imgs, dtype=torch.float32)
+    x = x[:, None] if x.ndim == 3 else x.mean(1, keepdim=True)
+    out = []
+    for f in filter_bank(x, n_scales, n_orient):
+        flat = f.reshape(f.shape[0], f.shape[1], -1)
+        mean = flat.mean(-1)
+        cen = flat - mean[..., None]
+        out.append((mean, cen @ cen.transpose(1, 2) / flat.shape[-1], flat.abs().mean(-1)))
+    return out
+
+
 def _loss_raw(self, raws: List[tuple]) -> torch.Tensor:
     """Texture loss of (batched) raw statistics: raws[l] = (mean (N, C), cov (N, C, C),
     absmean (N, C)); returns (N,). Equals `loss(image)` for the image's raw statistics."""
@@ -189,11 +203,23 @@ def texture_loss(
     return TextureTarget(target, kind, n_scales, n_orient, gram_weight).loss(pred)
 
 
+texture_loss.prepare = lambda target, **kw: TextureTarget(target, **kw).loss
+
+
 @register_loss("shading_mse")
 def shading_mse(pred, target) -> torch.Tensor:
     """Mean squared error of two images divided by the target's mean intensity squared."""
     x, y = torch.as_tensor(pred, dtype=torch.float32), torch.as_tensor(target, dtype=torch.float32)
     return ((x - y) ** 2).mean() / y.mean().detach().clamp_min(1e-8) ** 2
+
+
+def _prepare_mse(target):
+    y = torch.as_tensor(target, dtype=torch.float32)
+    scale = y.mean().clamp_min(1e-8) ** 2
+    return lambda pred: ((torch.as_tensor(pred, dtype=torch.float32) - y) ** 2).mean() / scale
+
+
+shading_mse.prepare = _prepare_mse
 
 
 def texture_plus_mse(pred, target, mse_weight: float = 0.01, **kw) -> torch.Tensor:

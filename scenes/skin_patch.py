@@ -22,6 +22,7 @@ place without recompilation. Skin albedo is given in sRGB and decoded with colou
 
 from __future__ import annotations
 
+import math
 from typing import Optional, Sequence
 
 import numpy as np
@@ -50,6 +51,36 @@ def albedo_to_linear(rgb) -> np.ndarray:
     if a.shape != (3,) or np.any(a < 0) or np.any(a > 1):
         raise DrlabInputError(f"albedo_srgb must be 3 values in [0, 1], got {rgb!r}")
     return srgb_to_linear(a)
+
+
+def analytic_shading(
+    height,
+    light_pos,
+    side: float = 0.6,
+    height_scale: float = 0.004,
+    intensity: float = 4.0,
+    albedo: float = 1.0,
+) -> torch.Tensor:
+    """Lambert radiance (..., H, W) of the surface z = height_scale * height (torch, batched
+    over leading dims, differentiable) under a point light, with the normals of periodic central
+    differences and the pixel points of `SkinPatch.pixel_points` (the torch twin of
+    `SkinPatch.shading`, independent of Mitsuba). light_pos: (3,) or (..., 3)."""
+    h = torch.as_tensor(height, dtype=torch.float32) * float(height_scale)
+    n = h.shape[-1]
+    px = side / n
+    dx = (torch.roll(h, -1, -1) - torch.roll(h, 1, -1)) / (2 * px)
+    dy = (torch.roll(h, 1, -2) - torch.roll(h, -1, -2)) / (2 * px)
+    nrm = torch.rsqrt(dx * dx + dy * dy + 1.0)
+    c = (torch.arange(n, dtype=torch.float32) + 0.5) / n
+    xs = ((c - 0.5) * side)[None, :]
+    ys = ((0.5 - c) * side)[:, None]
+    P = torch.as_tensor(light_pos, dtype=torch.float32)
+    lead = P.shape[:-1]
+    P = P.reshape(*lead, 1, 1, 3)
+    lx, ly, lz = P[..., 0] - xs, P[..., 1] - ys, P[..., 2]
+    r2 = lx * lx + ly * ly + lz * lz
+    cos = (-dx * lx - dy * ly + lz) * nrm / torch.sqrt(r2)
+    return albedo / math.pi * intensity * torch.clamp(cos, min=0.0) / r2
 
 
 def patch_camera(size: int, side: float) -> Camera:

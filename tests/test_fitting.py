@@ -1,4 +1,6 @@
-"""Texture loss and the optimisers: analytic checks, database look-up equivalence, budgets."""
+"""Texture loss and the fits: analytic checks, database look-up equivalence, the loss registry,
+evaluation budgets of every method (a gradient step counts 2), the depth-scale start, and the
+gradient fit lowering its loss through G and the differentiable render."""
 
 import numpy as np
 import pytest
@@ -12,9 +14,9 @@ from drlab.losses.texture import (
     texture_plus_mse,
 )
 from drlab.runs.wrinkles.fitting import (
+    GRADIENT_METHODS,
     METHODS,
     ShadingObjective,
-    SyntheticDatabase,
     cmaes,
     fit,
     param_error,
@@ -94,24 +96,106 @@ def test_param_error_ignores_orientation_sign():
     assert param_error(p.to_unit(), SimParams(orient_u=0.0, orient_v=0.6).to_unit()) > 0
 
 
-def test_every_method_fits_within_budget_on_a_tiny_patch():
+@pytest.fixture(scope="module")
+def build(tmp_path_factory):
+    """The quick (tiny) build, cached for the session (shared with the CLI and run tests)."""
+    import os
+
+    from drlab.runs.wrinkles.build import build_all
+    from drlab.runs.wrinkles.experiment import WrinklesConfig, effective
+
+    cache = tmp_path_factory.getbasetemp() / "wrinkles-cache"
+    old = os.environ.get("DRLAB_CACHE_DIR")
+    os.environ["DRLAB_CACHE_DIR"] = str(cache)
+    try:
+        return build_all(effective(WrinklesConfig(quick=True)).build, progress=False)
+    finally:
+        if old is None:
+            os.environ.pop("DRLAB_CACHE_DIR")
+        else:
+            os.environ["DRLAB_CACHE_DIR"] = old
+
+
+@pytest.fixture(scope="module")
+def tiny():
     from drlab.scenes.skin_patch import SkinPatch
 
-    sp = SkinPatch(48, spp=2)
+    sp = SkinPatch(64, spp=2)
     lights = [[0.6, 0.2, 1.5]]
     P = SimParams(pore_distance=0.12)
     with torch.no_grad():
-        tg = [sp.render(simulate(P, 48, seed=9), light_pos=lights[0])]
-    db = SyntheticDatabase.build(ShadingObjective(sp, lights, tg), n_samples=12, seed=5)
-    assert db.z.shape == (12, 11)
+        tg = [sp.render(simulate(P, 64, seed=9), light_pos=lights[0])]
+    return sp, lights, tg, P
+
+
+def test_every_method_fits_within_budget(build, tiny):
+    from drlab.runs.wrinkles.nearest import NearestNeighbour
+
+    sp, lights, tg, P = tiny
+    nn = NearestNeighbour.from_maps(build.database.maps, build.database.z, lights)
     for m in METHODS:
         obj = ShadingObjective(sp, lights, tg, sim_seed=1)
-        r = fit(m, obj, budget=15, popsize=5, database=db, seed=0)
-        assert 0 < r.evaluations <= 15
-        assert np.isfinite(r.loss) and r.loss == pytest.approx(min(obj.history))
-        assert r.params.validate() is not None
+        r = fit(
+            m,
+            obj,
+            budget=11,
+            popsize=5,
+            regressor=build.regressor,
+            generator=build.generator,
+            nearest=nn,
+            seed=0,
+        )
+        assert 0 < r.evaluations <= 11 and len(obj.history) == r.evaluations
+        if m in GRADIENT_METHODS:
+            assert r.evaluations == 2 * 5 + 1 and r.extra["steps"] == 5  # 5 steps + the check
+        if m in ("regressor", "nearest_neighbour"):
+            assert r.evaluations == 1
+        assert np.isfinite(r.loss) and r.params.validate() is not None
+        assert 0 <= param_error(r.z, P.to_unit()) <= 1
         with pytest.raises(Exception):
-            fit(m, obj, budget=15, database=db)  # not a fresh objective
+            fit(m, obj, budget=11, regressor=build.regressor, generator=build.generator, nearest=nn)
+
+
+def test_unknown_depth_and_albedo(build, tiny):
+    """fit_depth adds a 12th coordinate started from the shading contrast: a target made with a
+    2x deeper relief starts near 2; fit_albedo rescales the renders' colour to the target's."""
+    from drlab.runs.wrinkles.fitting import contrast_depth
+
+    sp, lights, _, P = tiny
+    with torch.no_grad():
+        deep = [sp.render(simulate(P, 64, seed=1) * 2.0, light_pos=lights[0]) * 0.7]
+    obj = ShadingObjective(sp, lights, deep, sim_seed=1, fit_depth=True, fit_albedo=True)
+    s0 = contrast_depth(obj, P)
+    assert obj.evaluations == 1 and 1.6 < s0 < 2.5
+    imgs = obj.render(P, depth=2.0, correct=False)
+    assert np.allclose(obj.albedo_factor(imgs), 0.7, rtol=0.02)
+    r = fit("pso", ShadingObjective(sp, lights, deep, sim_seed=1, fit_depth=True), 10, popsize=5)
+    assert len(r.z) == 12 and 0.25 <= r.depth <= 4.0
+
+
+def test_gradient_fit_lowers_its_loss(build, tiny):
+    from drlab.runs.wrinkles.fitting import gradient_fit
+
+    sp, lights, tg, P = tiny
+    obj = ShadingObjective(sp, lights, tg, sim_seed=1)
+    z0 = SimParams(pore_distance=0.06, pore_width=0.3).to_unit()
+    z, info = gradient_fit(obj, build.generator, z0, budget=21, lr=0.05)
+    gl = info["generator_losses"]
+    assert info["steps"] == 10 and obj.evaluations == 20
+    assert min(gl[1:]) < 0.8 * gl[0]
+
+
+def test_losses_come_from_the_registry(tiny):
+    from drlab.framework.errors import DrlabInputError
+    from drlab.losses.texture import shading_mse, texture_loss
+
+    sp, lights, tg, P = tiny
+    obj = ShadingObjective(sp, lights, tg, losses={"texture": 1.0, "shading_mse": 0.5})
+    imgs = obj.render(P, seed=3)
+    want = float(texture_loss(imgs[0], tg[0]) + 0.5 * shading_mse(imgs[0], tg[0]))
+    assert float(obj.loss_of(imgs)) == pytest.approx(want, rel=1e-5)
+    with pytest.raises(DrlabInputError, match="nonexistent"):
+        ShadingObjective(sp, lights, tg, losses={"nonexistent": 1.0})
 
 
 def test_shading_targets_from_an_exr_displacement_map(tmp_path):

@@ -68,12 +68,58 @@ def test_refinement_keeps_the_estimate_within_one_percent(rig):
     P = LIGHTS[0]
     imgs = rig.render(P, seed=11)
     p0 = estimate_point_light(imgs, rig.cameras, rig.spheres) + np.array([0.02, -0.015, 0.03])
-    est, hist = refine_point_light(imgs, rig, p0, iters=2, seed=5)
+    est, info = refine_point_light(imgs, rig, p0, iters=2, seed=5)
+    hist = info["history"]
     rel0 = np.linalg.norm(p0 - P) / np.linalg.norm(P)
     rel = np.linalg.norm(est - P) / np.linalg.norm(P)
-    print(f"perturbed start {rel0:.3%} -> refined {rel:.3%}; rms px {hist}")
+    print(f"perturbed start {rel0:.3%} -> refined {rel:.3%}; rms px {hist}; {info}")
     assert hist[-1] < hist[0]
     assert rel < 0.01 < rel0
+    assert info["kept"] == "refined"
+    assert info["rerender_error_refined"] < info["rerender_error_plain"]
+
+
+class _FakeRig:
+    """A 'rig' whose renders are the light position itself; `detect_all` is patched so that a
+    render's highlight is A p plus Monte Carlo-like noise that depends on (seed, spp)."""
+
+    cameras, spheres, spp = [None], [None], 8
+
+    def render(self, p, spp=None, seed=0):
+        return [np.array([*p, seed, spp or self.spp], np.float64)]
+
+
+def _fake_detect(imgs, cams, sph):
+    x = imgs[0]
+    p, seed, spp = x[:3], int(x[3]), x[4]
+    A = np.array([[40.0, 3, 1], [-2, 35, 4], [1, -3, 30], [20, 10, -5]])
+    noise = np.random.default_rng(seed).normal(size=4) * 0.5 / np.sqrt(spp / 8)
+    c = A @ p + noise
+    return [(0, 0, c[:2]), (0, 1, c[2:])]
+
+
+def test_refinement_never_returns_a_worse_rerender_error(monkeypatch):
+    """Keep-the-better: started at the true light, Gauss-Newton on one seed's noisy renders
+    moves away; the independent re-render exposes it and the plain estimate is returned. From
+    a clearly wrong start the refined point is kept. Either way the returned point's verified
+    re-render error is the smaller one."""
+    from drlab.runs.wrinkles import lightcal
+
+    monkeypatch.setattr(lightcal, "detect_all", _fake_detect)
+    rig = _FakeRig()
+    P = np.array([0.3, 0.4, 2.0])
+    obs_imgs = rig.render(P, spp=10**6, seed=99)  # a noise-free capture
+    kept = []
+    for start in (P, P + [0.05, -0.04, 0.06]):
+        for seed in range(4):
+            est, info = lightcal.refine_point_light(obs_imgs, rig, start, iters=3, seed=seed)
+            kept.append(info["kept"])
+            e_plain, e_ref = info["rerender_error_plain"], info["rerender_error_refined"]
+            if info["kept"] == "plain":
+                assert np.array_equal(est, start) and e_ref >= e_plain
+            else:
+                assert e_ref < e_plain
+    assert "plain" in kept[:4] and kept[4:] == ["refined"] * 4
 
 
 def test_missing_highlight_names_camera_and_sphere(rig):

@@ -142,3 +142,28 @@ def test_uv_interpolation_is_smooth_and_respects_anchors():
     fl = np.mean([_mean_frequency(m[r : r + 32, :32]) for r in (0, 32, 64, 96)])
     fr = np.mean([_mean_frequency(m[r : r + 32, -32:]) for r in (0, 32, 64, 96)])
     assert fl > fr
+
+
+# ------------------------------------------------------- the independent generator (targets)
+def test_other_generator_is_deterministic_and_resolution_independent():
+    from drlab.runs.wrinkles.othergen import other_height, random_other_params
+
+    p = random_other_params(np.random.default_rng(3))
+    a, b = other_height(p, 128, seed=2), other_height(p, 128, seed=2)
+    assert np.array_equal(a, b) and not np.array_equal(a, other_height(p, 128, seed=3))
+    big = other_height(p, 256, seed=2).reshape(128, 2, 128, 2).mean((1, 3))
+    assert np.corrcoef(a.ravel(), big.ravel())[0, 1] > 0.97
+    with pytest.raises(DrlabInputError, match="size"):
+        other_height(p, 8)
+
+
+def test_other_generator_grooves_follow_their_angle():
+    from drlab.runs.wrinkles.othergen import OtherParams, other_height
+
+    kw = dict(groove_count=80, groove_kappa=50.0, pore_depth=0.0, furrow_depth=0.0, noise_amp=0.0)
+    horiz = other_height(OtherParams(groove_angle=0.0, **kw), 128, seed=0)
+    vert = other_height(OtherParams(groove_angle=math.pi / 2, **kw), 128, seed=0)
+    ex, ey = _grad_energy(horiz)
+    assert ey > 3 * ex
+    ex, ey = _grad_energy(vert)
+    assert ex > 3 * ey

@@ -1,5 +1,6 @@
-"""Photometric stereo: exact recovery on analytic Lambertian images, < 3 degrees on patches
-rendered by Mitsuba, and normal integration (Frankot-Chellappa, Poisson)."""
+"""Photometric stereo: exact recovery on analytic Lambertian images, cast-shadow detection
+(analytic and on a displaced mesh), < 3 degrees on patches rendered by Mitsuba, and normal
+integration (Frankot-Chellappa, Poisson) checked in absolute units (a scale error fails)."""
 
 import numpy as np
 import pytest
@@ -60,7 +61,9 @@ def test_frankot_chellappa_inverts_periodic_central_differences():
     p = (np.roll(z, -1, 1) - np.roll(z, 1, 1)) / 2
     q = (np.roll(z, -1, 0) - np.roll(z, 1, 0)) / 2
     rec = frankot_chellappa(p, q)
-    assert np.corrcoef(rec.ravel(), z.ravel())[0, 1] > 0.999
+    # absolute agreement, not only correlation: a height (or gradient) off by a factor fails
+    assert np.abs(rec - z).max() < 1e-3 * np.ptp(z)
+    assert np.abs(frankot_chellappa(2 * p, 2 * q) - z).max() > 0.3 * np.ptp(z)
 
 
 def test_poisson_integration_of_a_non_periodic_surface():
@@ -88,4 +91,63 @@ def test_rendered_patch_normals_within_three_degrees_and_height_recovered():
     assert np.nanmedian(alb) == pytest.approx(sp.albedo_linear.mean(), rel=0.02)
     z = integrate_normals(n, sp.side / sp.size)
     zt = h * sp.height_scale
-    assert np.corrcoef(z.ravel(), (zt - zt.mean()).ravel())[0, 1] > 0.98
+    zt = zt - zt.mean()
+    assert np.corrcoef(z.ravel(), zt.ravel())[0, 1] > 0.98
+    # in world units: the least-squares scale of the reconstruction is 1 (+-10%)
+    scale = float(np.sum(z * zt) / np.sum(zt * zt))
+    print(f"height scale ratio {scale:.3f}")
+    assert 0.9 < scale < 1.1
+
+
+def test_partial_cast_shadows_are_detected_and_left_out():
+    """Analytic Lambertian images under 5 lights; one light's image is darkened to 30% in a
+    band (a soft cast shadow, above the attached-shadow threshold). Plain least squares is
+    biased there; with cast-shadow detection the darkened observations are left out and the
+    normals are exact again."""
+    rng = np.random.default_rng(2)
+    H = W = 24
+    n = rng.normal(size=(H, W, 3)) * [0.3, 0.3, 0.2] + [0, 0, 1]
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    alb = np.full((H, W), 0.5)
+    ys, xs = np.mgrid[0:H, 0:W]
+    pts = np.stack([(xs - W / 2) * 0.02, (H / 2 - ys) * 0.02, np.zeros((H, W))], -1)
+    lights = np.concatenate([LIGHTS, [[0.0, 0.0, 2.0]]])
+    E = np.array([3.0, 4.0, 5.0, 2.0, 4.0])
+    imgs = _analytic(n, alb, pts, lights, E)
+    assert (imgs > 0).all()  # no attached shadows: only the cast shadow below
+    shadow = np.zeros((H, W), bool)
+    shadow[8:14] = True
+    imgs[1][shadow] *= 0.3
+    plain, _, _ = photometric_stereo(imgs, lights, pts, E)
+    est, _, valid, used = photometric_stereo(
+        imgs, lights, pts, E, cast_shadows=True, return_mask=True
+    )
+    e_plain = angular_error_deg(plain, n)[shadow].mean()
+    e_cast = angular_error_deg(est, n)[shadow].mean()
+    print(f"in the shadow: {e_plain:.2f} deg plain, {e_cast:.4f} deg with detection")
+    assert e_plain > 3.0 and e_cast < 1e-3
+    assert not used[1][shadow].any() and used[:, ~shadow].all()
+
+
+def test_geometry_mode_patch_with_cast_shadows():
+    """A displaced mesh (real geometry) under grazing-ish lights casts shadows: detection leaves
+    observations out and does not do worse than thresholding alone."""
+    from drlab.scenes.skin_patch import SkinPatch
+
+    sp = SkinPatch(96, mode="geometry", spp=16, height_scale=0.008)
+    h = simulate(SimParams(pore_distance=0.12, noise_strength=0.1), 96, seed=4)
+    L = np.array([[1.2, 0.0, 0.8], [-0.7, 1.0, 0.9], [-0.6, -1.0, 0.9], [0.2, 0.3, 1.8]])
+    imgs = np.stack([sp.render(h, light_pos=l).numpy() for l in L])
+    E = [sp.intensity] * 4
+    ref = sp.normals(h)
+    n0, _, v0 = photometric_stereo(imgs, L, sp.pixel_points(), E)
+    n1, _, v1, used = photometric_stereo(
+        imgs, L, sp.pixel_points(), E, cast_shadows=True, return_mask=True
+    )
+    e0 = np.nanmean(angular_error_deg(n0, ref, v0))
+    e1 = np.nanmean(angular_error_deg(n1, ref, v1))
+    print(
+        f"geometry mode: {e0:.3f} deg threshold only, {e1:.3f} deg with detection, "
+        f"{1 - used.mean():.4f} of the observations left out"
+    )
+    assert 1 - used.mean() > 0.001 and e1 <= 1.02 * e0 + 0.02 and e1 < 6.0

@@ -75,3 +75,21 @@ def test_height_gradient_matches_finite_differences(bump):
         fd.append((fp - fm) / (2 * eps))
     print(f"AD {np.mean(ad):.4f} +- {np.std(ad):.4f}   FD {np.mean(fd):.4f} +- {np.std(fd):.4f}")
     assert abs(np.mean(ad) - np.mean(fd)) < 0.1 * abs(np.mean(fd))
+
+
+def test_torch_analytic_shading_matches_the_numpy_reference(bump):
+    """`analytic_shading` (torch, batched, used to train the shading regressor) equals
+    `SkinPatch.shading` (numpy) and follows Mitsuba's bump render."""
+    from drlab.scenes.skin_patch import analytic_shading
+
+    h = _smooth_height()
+    L = [0.3, 0.4, 2.0]
+    ref = bump.shading(h, L)[..., 0] / bump.albedo_linear[0]
+    a = analytic_shading(torch.as_tensor(h), L, bump.side, bump.height_scale, bump.intensity)
+    assert np.allclose(a.numpy(), ref, rtol=1e-4, atol=1e-7)
+    both = analytic_shading(
+        torch.stack([torch.as_tensor(h)] * 2), torch.tensor([L, [-0.8, 0.2, 1.2]])
+    )
+    assert both.shape == (2, N, N) and torch.allclose(both[0], a, rtol=1e-5)
+    img = bump.render(h, light_pos=L).numpy()[..., 0] / bump.albedo_linear[0]
+    assert np.abs(img - a.numpy()).mean() / a.numpy().mean() < 0.02

@@ -1,29 +1,95 @@
-"""`drlab run wrinkles quick=true`: the summary schema of the issue and the artefacts."""
+"""`drlab run wrinkles quick=true`: the summary schema of the issue (both target families, the
+seed's four methods, evaluations within the budget, build seconds apart, photometric stereo in
+both modes), config validation (one line naming KEY=VALUE) and documented config fields."""
 
 import json
 
+import pytest
+
+from drlab.framework.cli.main import main
 from drlab.framework.lab.runner import cli_run
 
 
-def test_quick_wrinkles_run(tmp_path):
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.getbasetemp() / "wrinkles-cache"
+
+
+def test_quick_wrinkles_run(tmp_path, cache, monkeypatch):
+    monkeypatch.setenv("DRLAB_CACHE_DIR", str(cache))
     out = tmp_path / "wr"
-    assert cli_run(["wrinkles", "quick=true", "--out", str(out)]) == 0
+    assert cli_run(["wrinkles", "quick=true", "--out", str(out), "--no-tensorboard"]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert set(s) >= {"light", "photometric_stereo", "fits"}
+    assert set(s) >= {"light", "build", "photometric_stereo", "fits", "comparison", "targets"}
     assert 0 <= s["light"]["relative_error"] < 0.02
-    assert s["photometric_stereo"]["mean_angular_error_deg"] < 3.0
-    assert "pso" in s["fits"]
-    methods = list(s["fits"])
-    assert len(methods) >= 2
-    for m in methods:
-        assert set(s["fits"][m]) >= {
-            "texture_loss",
-            "shading_mse",
-            "param_error",
-            "evaluations",
-            "seconds",
-        }
-        assert s["fits"][m]["evaluations"] <= s["fits"]["pso"]["evaluations"]
+    assert set(s["photometric_stereo"]) >= {"bump", "geometry"}
+    for mode in ("bump", "geometry"):
+        ps = s["photometric_stereo"][mode]
+        for k in ("threshold_only", "cast_shadow_detection"):
+            assert ps[k]["mean_angular_error_deg"] < 6.0
+    assert s["photometric_stereo"]["bump"]["cast_shadow_detection"]["mean_angular_error_deg"] < 3.0
+    for part in ("database", "regressor", "generator"):
+        assert s["build"][part]["seconds"] >= 0 and "cached" in s["build"][part]
+    assert "texture_test" in s["build"]["generator"]
+    assert "val_param_error_nearest_neighbour" in s["build"]["regressor"]
+    assert set(s["fits"]) == {"simulator", "other"}
+    budget = s["config"]["budget"]
+    for fam, fits in s["fits"].items():
+        assert set(fits) >= {"pso", "regressor", "generator_fit", "regressor_generator_fit"}
+        for m, r in fits.items():
+            assert set(r) >= {
+                "texture_loss",
+                "shading_mse",
+                "param_error",
+                "evaluations",
+                "seconds",
+            }
+            assert 0 < r["evaluations"] <= budget
+        assert (fits["pso"]["param_error"] is None) == (fam == "other")
+    assert set(s["comparison"]["simulator"]) >= {"beats_pso_texture_loss", "beats_pso_param_error"}
     assert (out / "metrics.jsonl").stat().st_size > 0
     pngs = list((out / "images" / "fits").glob("*.png"))
-    assert pngs, "side-by-side fit renders missing"
+    assert len(pngs) == 2, "side-by-side fit renders missing"
+
+
+@pytest.mark.parametrize(
+    "override,words",
+    [
+        ("methods=[pso,magic]", "methods=['pso', 'magic']: unknown"),
+        ("methods=[regressor]", "must include pso"),
+        ("budget=3", "budget=3: must be >= popsize"),
+        ("families=[simulator,real]", "families="),
+        ("losses={texture: 1.0, nope: 2.0}", "losses.nope=2.0"),
+        ("size=100", "size=100: must be a multiple of 32"),
+        ("build.regressor.crop=48", "build.regressor.crop=48"),
+        ("build.database.size=64", "build.database.size=64: must equal size"),
+        ("target_mode=wood", "target_mode=wood"),
+    ],
+)
+def test_bad_config_values_are_one_line_errors(override, words, tmp_path, capsys):
+    out = tmp_path / "never"
+    assert main(["run", "wrinkles", override, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and words in err, err
+    assert not out.exists()
+
+
+def test_every_config_field_is_documented(capsys):
+    import dataclasses
+
+    from drlab.framework.lab.config import field_docs
+    from drlab.runs.wrinkles.experiment import WrinklesConfig
+
+    docs = field_docs(WrinklesConfig)
+    keys = [f.name for f in dataclasses.fields(WrinklesConfig)]
+    import typing
+
+    from drlab.runs.wrinkles.build import BuildConfig
+
+    for sub, cls in typing.get_type_hints(BuildConfig).items():
+        keys += [f"build.{sub}"] + [f"build.{sub}.{f.name}" for f in dataclasses.fields(cls)]
+    missing = [k for k in keys if k != "build" and not docs.get(k)]
+    assert not missing, f"undocumented config fields: {missing}"
+    assert main(["run", "wrinkles", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "build.generator.steps" in text and "regressor prior" in text

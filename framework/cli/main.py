@@ -4,6 +4,7 @@
     drlab render MESH --rig front|orbit:N|hierarchical --passes normals,mask --res 64 --out DIR
     drlab bench NAME --json FILE [...]
     drlab run EXPERIMENT [...] --out DIR      drlab sweep SPEC.yaml --out DIR
+    drlab fit wrinkles IMAGE [IMAGE ...] --lights LIGHTS.json --out DIR
     drlab report DIR                          drlab demo [--out DIR]
     drlab --version                           drlab COMMAND --help
 
@@ -26,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("drlab.framework.cli.render", "cmd_render"),
     "bench": ("drlab.framework.cli.bench", "cmd_bench"),
     "run": ("drlab.framework.lab.runner", "cli_run"),
+    "fit": ("drlab.framework.cli.fit", "cmd_fit"),
     "sweep": ("drlab.framework.lab.sweep", "cli_sweep"),
     "report": ("drlab.framework.lab.report", "cli_report"),
     "demo": ("drlab.framework.lab.demo", "cli_demo"),

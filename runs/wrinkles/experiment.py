@@ -1,109 +1,224 @@
 """Wrinkles: light estimation on a rendered mirror-sphere rig, photometric stereo of a synthetic
-scan, and fits of the 11 micro-geometry parameters to held-out simulated targets by re-rendered
-shading (PSO baseline vs stronger methods at the same evaluation budget).
+scan, and fits of the 11 micro-geometry parameters by re-rendered shading: the PSO baseline
+against the seed's learned, gradient-based pipeline (regressor, differentiable generator, Adam
+through the patch's differentiable render) at the same evaluation budget.
 
 Stages (one checkpointed step each, so `--resume` skips finished ones):
   0  light: each of `n_lights` true point-light positions is rendered on the rig
-     (scenes.light_rig), estimated from the mirror-sphere highlights (framework.lightcal,
-     seed eqs. 1-4) and, with `refine=true`, refined by re-rendering the rig;
-  1  photometric stereo: a simulated scan is rendered under the true lights and its normals
-     recovered with the ESTIMATED lights; angular error against the true normals;
-  2+ fits: target i (random held-out parameters and simulation seed) is rendered under the true
-     lights (first `fit_lights`), and every method fits it with the estimated lights.
+     (scenes.light_rig), estimated from the mirror-sphere highlights (lightcal, seed eqs. 1-4)
+     and, with `refine=true`, refined by re-rendering the rig (the better of plain and refined
+     by an independent re-render is kept);
+  1  build: the database, the regressor and the generator (cached on disk by config hash; the
+     first build's seconds are reported apart from the fits);
+  2  photometric stereo: a simulated scan is rendered under the true lights in each of
+     `ps_modes` (bump: shading only; geometry: a displaced mesh with cast shadows) and its
+     normals recovered with the ESTIMATED lights, with and without cast-shadow detection;
+     the map regressor is applied to the integrated height;
+  3+ fits: target i of each family in `families` ("simulator": held-out parameters and seed of
+     the simulator; "other": the independent generator `othergen`, never fitted with) is
+     rendered under the true lights in `target_mode` at `target_size` px, resampled to the fit
+     size, and every method fits it with the estimated lights (bump mode, `size` px).
 
-summary.json: {"light": {"relative_error", ...}, "photometric_stereo":
-{"mean_angular_error_deg", ...}, "fits": {METHOD: {"texture_loss", "shading_mse",
-"param_error", "evaluations", "seconds"}, ...}, ...} with means over the targets.
+summary.json: {"light": {...}, "build": {...}, "photometric_stereo": {MODE: {...}},
+"fits": {FAMILY: {METHOD: {"texture_loss", "shading_mse", "param_error", "evaluations",
+"seconds", ...}}}, "comparison": {FAMILY: {...}}, "targets": [...]} with means over targets.
 """
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass, field
-from typing import List
+from dataclasses import dataclass, field, replace
+from typing import Dict, List
 
 import numpy as np
 import torch
 
 from drlab.framework.errors import ConfigError
 from drlab.framework.lab.experiment import RunContext, experiment
+from drlab.runs.wrinkles.build import BuildConfig
 
 TRUE_LIGHTS = [[0.8, 0.0, 1.5], [-0.4, 0.7, 1.6], [-0.5, -0.6, 1.7], [0.35, 0.75, 1.9]]
+FAMILIES = ("simulator", "other")
 
 
 @dataclass
 class WrinklesConfig:
-    seed: int = 0
-    quick: bool = False
-    size: int = 128  # patch resolution (fits and photometric stereo), px
-    mode: str = "bump"  # skin patch: bump | geometry
-    spp: int = 4  # samples per pixel of patch renders
+    seed: int = 0  # seeds of targets, fits and renders
+    quick: bool = False  # smoke run: tiny build, one target per family, small budget
+    scene: str = "skin_patch"  # registered scene of the patch renders (get_scene)
+    size: int = 128  # fit resolution in px (the database's and the generator's)
+    spp: int = 4  # samples per pixel of the fits' patch renders
     n_lights: int = 4  # lights estimated on the rig (photometric stereo uses all)
-    rig_spp: int = 8
-    refine: bool = True  # analysis-by-synthesis refinement of the light estimate
-    refine_iters: int = 2
+    rig_spp: int = 8  # samples per pixel of the rig renders
+    refine: bool = True  # re-render refinement of the light estimate (keeps the better)
+    refine_iters: int = 2  # Gauss-Newton steps of the refinement
     fit_lights: int = 2  # lights of the shading fits (the first n of n_lights)
-    n_targets: int = 5
-    budget: int = 100  # evaluations per fit (same for every method)
-    popsize: int = 10
-    database_size: int = 300  # synthetic database of the database_* methods
-    methods: List[str] = field(default_factory=lambda: ["pso", "cmaes", "database_pso"])
-    mse_weight: float = 0.01
+    ps_modes: List[str] = field(default_factory=lambda: ["bump", "geometry"])
+    """skin-patch modes of the photometric-stereo scan (bump: no cast shadows)"""
+    families: List[str] = field(default_factory=lambda: ["simulator", "other"])
+    """target families: simulator (held-out seeds) and other (the independent generator)"""
+    n_targets: int = 4  # targets per family
+    target_mode: str = "geometry"  # skin-patch mode of the target renders (cast shadows)
+    target_size: int = 256  # target render resolution (resampled to `size` for the fits)
+    budget: int = 100  # evaluations per fit (the same for every method)
+    reference_budgets: List[int] = field(default_factory=list)
+    """extra PSO budgets reported as pso_N (e.g. [400]; the issue's goal reference)"""
+    popsize: int = 10  # PSO swarm / CMA-ES population
+    methods: List[str] = field(
+        default_factory=lambda: [
+            "pso",
+            "regressor",
+            "generator_fit",
+            "regressor_generator_fit",
+            "nearest_neighbour",
+        ]
+    )
+    """fit methods (runs/wrinkles/fitting.py METHODS); pso is the baseline and required"""
+    losses: Dict[str, float] = field(default_factory=lambda: {"texture": 1.0, "shading_mse": 0.01})
+    """fit objective: registered loss name -> weight (the seed: style loss + small MSE)"""
+    lr: float = 0.03  # Adam learning rate of the gradient fits (unit-cube parameters)
+    prior_weight: float = 0.05  # weight of the regressor prior in regressor_generator_fit
+    fit_noise: bool = False  # also optimise G's noise field in the gradient fits
+    nn_entries: int = 1000  # database maps of the nearest-neighbour initialiser
+    build: BuildConfig = field(default_factory=BuildConfig)
+    """the one-off build (database, regressor, generator), cached by config hash"""
+
+    def __post_init__(self):
+        validate(self)
 
 
-def _effective(cfg: WrinklesConfig) -> WrinklesConfig:
+def validate(cfg: WrinklesConfig) -> None:
+    """ConfigError("KEY=VALUE: problem") for every unusable value (called when the config is
+    built, before anything is written)."""
+    from drlab.framework.lab.registry import get_loss
     from drlab.runs.wrinkles.fitting import METHODS
-    from drlab.scenes.skin_patch import MODES
 
-    bad = [m for m in cfg.methods if m not in METHODS]
-    if bad:
-        raise ConfigError(f"wrinkles: unknown fit method(s) {bad}; available: {', '.join(METHODS)}")
+    def bad(key, value, problem):
+        raise ConfigError(f"{key}={value}: {problem}")
+
+    unknown = [m for m in cfg.methods if m not in METHODS]
+    if unknown:
+        bad("methods", list(cfg.methods), f"unknown {unknown}; available: {', '.join(METHODS)}")
     if "pso" not in cfg.methods:
-        raise ConfigError("wrinkles: methods must include pso (the baseline)")
-    if cfg.mode not in MODES:
-        raise ConfigError(f"wrinkles: mode {cfg.mode!r}: choose one of {', '.join(MODES)}")
+        bad("methods", list(cfg.methods), "must include pso (the baseline)")
+    fams = [f for f in cfg.families if f not in FAMILIES]
+    if fams or not cfg.families:
+        bad("families", list(cfg.families), f"choose from {', '.join(FAMILIES)}")
+    for key in ("target_mode",):
+        if getattr(cfg, key) not in ("bump", "geometry"):
+            bad(key, getattr(cfg, key), "choose bump or geometry")
+    modes = [m for m in cfg.ps_modes if m not in ("bump", "geometry")]
+    if modes:
+        bad("ps_modes", list(cfg.ps_modes), "choose from bump, geometry")
     if not 3 <= cfg.n_lights <= len(TRUE_LIGHTS):
-        raise ConfigError(f"wrinkles: n_lights={cfg.n_lights} must be in [3, {len(TRUE_LIGHTS)}]")
+        bad("n_lights", cfg.n_lights, f"must be in [3, {len(TRUE_LIGHTS)}]")
     if not 1 <= cfg.fit_lights <= cfg.n_lights:
-        raise ConfigError(f"wrinkles: fit_lights={cfg.fit_lights} must be in [1, n_lights]")
+        bad("fit_lights", cfg.fit_lights, "must be in [1, n_lights]")
+    if cfg.size % 32 or not 32 <= cfg.size <= 512:
+        bad("size", cfg.size, "must be a multiple of 32 in [32, 512]")
+    if cfg.target_size < 32 or cfg.target_size > 1024:
+        bad("target_size", cfg.target_size, "must be in [32, 1024]")
     if cfg.budget < cfg.popsize:
-        raise ConfigError(f"wrinkles: budget {cfg.budget} < popsize {cfg.popsize}")
-    if cfg.quick:
-        from dataclasses import replace
+        bad("budget", cfg.budget, f"must be >= popsize ({cfg.popsize})")
+    if any(b < cfg.popsize for b in cfg.reference_budgets):
+        bad("reference_budgets", list(cfg.reference_budgets), "every budget must be >= popsize")
+    for key in ("spp", "rig_spp", "n_targets", "popsize", "refine_iters", "nn_entries"):
+        if getattr(cfg, key) < 1:
+            bad(key, getattr(cfg, key), "must be >= 1")
+    if not math.isfinite(cfg.lr) or cfg.lr <= 0:
+        bad("lr", cfg.lr, "must be > 0")
+    if cfg.prior_weight < 0:
+        bad("prior_weight", cfg.prior_weight, "must be >= 0")
+    if not cfg.losses or "texture" not in cfg.losses:
+        bad("losses", dict(cfg.losses), "must contain texture (the reported fit loss)")
+    for name, w in cfg.losses.items():
+        try:
+            get_loss(name)
+        except Exception as exc:
+            bad(f"losses.{name}", w, str(exc).splitlines()[0])
+        if not math.isfinite(float(w)) or float(w) < 0:
+            bad(f"losses.{name}", w, "weight must be finite and >= 0")
+    db = getattr(cfg.build, "database", None)
+    if db is not None and not isinstance(db, dict) and db.size != cfg.size:
+        bad("build.database.size", db.size, f"must equal size ({cfg.size})")
 
-        cfg = replace(
-            cfg,
-            size=min(cfg.size, 64),
-            n_lights=3,
-            rig_spp=4,
-            refine_iters=1,
-            fit_lights=1,
-            n_targets=1,
-            budget=min(cfg.budget, 20),
-            popsize=min(cfg.popsize, 5),
-            database_size=min(cfg.database_size, 16),
-        )
-    return cfg
+
+def effective(cfg: WrinklesConfig) -> WrinklesConfig:
+    """The config a run uses: `quick=true` shrinks everything (tiny build included)."""
+    if not cfg.quick:
+        return cfg
+    from drlab.runs.wrinkles.database import DatabaseConfig
+    from drlab.runs.wrinkles.generator import GeneratorConfig
+    from drlab.runs.wrinkles.regressor import RegressorConfig
+
+    b = cfg.build
+    build = BuildConfig(  # the same for every quick run, so one cached build serves them all
+        DatabaseConfig(n_maps=40, size=64, seed=b.database.seed, workers=1),
+        RegressorConfig(width=4, fc=32, crop=32, steps=30, batch=8, seed=b.regressor.seed),
+        GeneratorConfig(
+            hidden=16, param_samples=6, edges_per_level=200, steps=100, batch=512, test_params=2
+        ),
+    )
+    return replace(
+        cfg,
+        size=64,
+        n_lights=3,
+        rig_spp=4,
+        refine_iters=1,
+        fit_lights=1,
+        ps_modes=list(cfg.ps_modes)[:2],
+        n_targets=1,
+        target_size=96,
+        budget=min(cfg.budget, 20),
+        reference_budgets=[],
+        popsize=min(cfg.popsize, 5),
+        nn_entries=min(cfg.nn_entries, 40),
+        build=build,
+    )
 
 
+# ---------------------------------------------------------------------------------- helpers
+def resample(img: torch.Tensor, size: int) -> torch.Tensor:
+    """(H, W, C) or (H, W) image -> (size, size[, C]), antialiased bilinear (area-like)."""
+    x = torch.as_tensor(img, dtype=torch.float32)
+    if x.shape[0] == size:
+        return x
+    chw = x[None, None] if x.ndim == 2 else x.permute(2, 0, 1)[None]
+    y = torch.nn.functional.interpolate(
+        chw, size=(size, size), mode="bilinear", antialias=True, align_corners=False
+    )[0]
+    return y[0] if x.ndim == 2 else y.permute(1, 2, 0)
+
+
+def make_patch(cfg, size: int, mode: str = "bump", spp=None, **kw):
+    """The registered patch scene (`get_scene(cfg.scene)`)."""
+    from drlab.framework.lab.registry import get_scene
+
+    return get_scene(cfg.scene)(size, mode=mode, spp=cfg.spp if spp is None else spp, **kw)
+
+
+# ------------------------------------------------------------------------------------ stages
 def _stage_light(cfg, run: RunContext) -> dict:
+    from drlab.framework.lab.registry import get_scene
     from drlab.runs.wrinkles.lightcal import estimate_point_light, refine_point_light
-    from drlab.scenes.light_rig import LightRig
 
-    rig = LightRig(spp=cfg.rig_spp)
-    est, plain, refined, secs = [], [], [], []
+    size = {"width": 400, "height": 240} if cfg.quick else {}  # quick: a smaller rig image
+    rig = get_scene("light_rig")(spp=cfg.rig_spp, **size)
+    est, plain, refined, secs, kept, rr = [], [], [], [], [], []
     for k, P in enumerate(TRUE_LIGHTS[: cfg.n_lights]):
         P = np.asarray(P)
         t0 = time.time()
         imgs = rig.render(P, seed=cfg.seed * 101 + 17 * k)
         e = estimate_point_light(imgs, rig.cameras, rig.spheres)
         plain.append(float(np.linalg.norm(e - P) / np.linalg.norm(P)))
+        e2 = e
         if cfg.refine and (not cfg.quick or k == 0):
-            e2, _ = refine_point_light(
+            e2, info = refine_point_light(
                 imgs, rig, e, iters=cfg.refine_iters, seed=cfg.seed * 101 + 17 * k + 5
             )
-        else:
-            e2 = e
+            kept.append(info["kept"])
+            rr.append([info["rerender_error_plain"], info["rerender_error_refined"]])
         refined.append(float(np.linalg.norm(e2 - P) / np.linalg.norm(P)))
         est.append(e2.tolist())
         secs.append(time.time() - t0)
@@ -119,134 +234,263 @@ def _stage_light(cfg, run: RunContext) -> dict:
         "refined": bool(cfg.refine),
         "per_light": refined,
         "per_light_plain": plain,
+        "refinement_kept": kept,
+        "rerender_error_px_plain_refined": rr,
         "estimated": est,
         "true": [list(map(float, p)) for p in TRUE_LIGHTS[: cfg.n_lights]],
         "seconds": float(np.sum(secs)),
-        "definition": "|P_est - P| / |P| (distance of the light from the patch centre)",
+        "definition": "|P_est - P| / |P| (distance of the light from the patch centre); "
+        "refinement kept only where an independent re-render confirms a smaller highlight error",
     }
 
 
-def _stage_ps(cfg, run: RunContext, light: dict) -> dict:
+def _stage_build(cfg, run: RunContext, ctx: dict) -> dict:
+    from drlab.runs.wrinkles.build import build_all
+
+    b = build_all(cfg.build, log=lambda m: print(f"[wrinkles] {m}", flush=True))
+    ctx["build"] = b
+    return b.info
+
+
+def _stage_ps(cfg, run: RunContext, light: dict, ctx: dict) -> dict:
+    from drlab.runs.wrinkles.fitting import param_error
     from drlab.runs.wrinkles.microgeometry import SimParams, simulate
     from drlab.runs.wrinkles.photometric_stereo import (
         angular_error_deg,
         integrate_normals,
         photometric_stereo,
     )
-    from drlab.scenes.skin_patch import SkinPatch
 
-    t0 = time.time()
-    sp = SkinPatch(cfg.size, mode=cfg.mode, spp=max(cfg.spp, 16))
-    scan = simulate(
-        SimParams(pore_distance=0.09, orient_u=0.4, orient_v=0.3), cfg.size, seed=cfg.seed + 100
-    )
+    out = {}
+    P = SimParams(pore_distance=0.09, orient_u=0.4, orient_v=0.3)
+    scan = simulate(P, cfg.size, seed=cfg.seed + 100)
     true_l = np.asarray(light["true"])
-    with torch.no_grad():
-        imgs = np.stack(
-            [sp.render(scan, light_pos=l, seed=cfg.seed + i).numpy() for i, l in enumerate(true_l)]
+    for mode in cfg.ps_modes:
+        t0 = time.time()
+        sp = make_patch(cfg, cfg.size, mode=mode, spp=max(cfg.spp, 16))
+        with torch.no_grad():
+            imgs = np.stack(
+                [
+                    sp.render(scan, light_pos=l, seed=cfg.seed + i).numpy()
+                    for i, l in enumerate(true_l)
+                ]
+            )
+        E = [sp.intensity] * len(true_l)
+        ref = sp.normals(scan)
+        res = {"mode": mode, "n_images": int(len(true_l))}
+        for key, cast in (("threshold_only", False), ("cast_shadow_detection", True)):
+            n, alb, valid, used = photometric_stereo(
+                imgs,
+                np.asarray(light["estimated"]),
+                sp.pixel_points(),
+                E,
+                cast_shadows=cast,
+                return_mask=True,
+            )
+            err = angular_error_deg(n, ref, valid)
+            res[key] = {
+                "mean_angular_error_deg": float(np.nanmean(err)),
+                "median_angular_error_deg": float(np.nanmedian(err)),
+                "valid_fraction": float(valid.mean()),
+                "observations_left_out": float(1.0 - used.mean()),
+                "albedo_median": float(np.median(alb)),
+            }
+        n_true, _, _ = photometric_stereo(imgs, true_l, sp.pixel_points(), E, cast_shadows=True)
+        res["mean_angular_error_deg_true_lights"] = float(
+            np.nanmean(angular_error_deg(n_true, ref))
         )
-    n, alb, valid = photometric_stereo(
-        imgs, np.asarray(light["estimated"]), sp.pixel_points(), [sp.intensity] * len(true_l)
-    )
-    n_true, _, _ = photometric_stereo(imgs, true_l, sp.pixel_points(), [sp.intensity] * len(true_l))
-    ref = sp.normals(scan)
-    err = angular_error_deg(n, ref, valid)
-    err_true = angular_error_deg(n_true, ref, valid)
-    z = integrate_normals(n, sp.side / sp.size)
-    zt = scan * sp.height_scale
-    corr = float(np.corrcoef(z.ravel(), (zt - zt.mean()).ravel())[0, 1])
-    run.log_image("photometric_stereo/inputs", np.concatenate(list(imgs), 1))
-    run.log_image(
-        "photometric_stereo/normals_est_vs_true",
-        np.concatenate([n * 0.5 + 0.5, ref * 0.5 + 0.5], 1),
-    )
-    zn = lambda a: (a - a.min()) / max(np.ptp(a), 1e-12)
-    run.log_image(
-        "photometric_stereo/height_est_vs_true",
-        np.repeat(np.concatenate([zn(z), zn(zt)], 1)[..., None], 3, -1),
-    )
-    run.log_scalars(100, {"ps/mean_angular_error_deg": float(np.nanmean(err))})
-    return {
-        "mean_angular_error_deg": float(np.nanmean(err)),
-        "median_angular_error_deg": float(np.nanmedian(err)),
-        "mean_angular_error_deg_true_lights": float(np.nanmean(err_true)),
-        "valid_fraction": float(valid.mean()),
-        "height_correlation": corr,
-        "albedo_median": float(np.median(alb)),
-        "albedo_true": float(sp.albedo_linear.mean()),
-        "n_images": int(len(true_l)),
-        "mode": cfg.mode,
-        "seconds": time.time() - t0,
-    }
-
-
-def _stage_fit(cfg, run: RunContext, light: dict, ti: int, ctx: dict) -> dict:
-    from drlab.runs.wrinkles.fitting import ShadingObjective, SyntheticDatabase, fit, param_error
-    from drlab.runs.wrinkles.microgeometry import random_params, simulate
-    from drlab.scenes.skin_patch import SkinPatch
-
-    if "patch" not in ctx:
-        ctx["patch"] = SkinPatch(cfg.size, mode=cfg.mode, spp=cfg.spp)
-    sp = ctx["patch"]
-    true_l = light["true"][: cfg.fit_lights]
-    est_l = light["estimated"][: cfg.fit_lights]
-    if "db" not in ctx and any(m.startswith("database") for m in cfg.methods):
-        dummy = ShadingObjective(
-            sp,
-            est_l,
-            [torch.full((cfg.size, cfg.size, 3), 0.1)] * len(est_l),
-            sim_seed=cfg.seed + 1,
+        n, _, _ = photometric_stereo(
+            imgs, np.asarray(light["estimated"]), sp.pixel_points(), E, cast_shadows=True
         )
-        ctx["db"] = SyntheticDatabase.build(dummy, cfg.database_size, seed=cfg.seed * 7919 + 100000)
-    rng = np.random.default_rng(cfg.seed * 1000 + 4242 + ti)
-    P = random_params(rng)
-    h = simulate(P, cfg.size, seed=cfg.seed * 1000 + 50000 + ti)
-    with torch.no_grad():
-        targets = [sp.render(h, light_pos=l, seed=cfg.seed + 3) for l in true_l]
-    out = {"target_params": P.as_dict()}
-    row = [targets[0].numpy()]
-    for m in cfg.methods:
-        obj = ShadingObjective(
-            sp, est_l, targets, sim_seed=cfg.seed + 1, spp=cfg.spp, mse_weight=cfg.mse_weight
+        z = integrate_normals(n, sp.side / sp.size)
+        zt = scan * sp.height_scale
+        zt = zt - zt.mean()
+        res["height_correlation"] = float(np.corrcoef(z.ravel(), zt.ravel())[0, 1])
+        res["height_scale_ratio"] = float(np.sum(z * zt) / np.sum(zt * zt))
+        res["albedo_true"] = float(sp.albedo_linear.mean())
+        # the map regressor on the reconstructed height (depth scale does not matter to it)
+        zr = ctx["build"].regressor.predict_map(torch.as_tensor(z, dtype=torch.float32))
+        res["map_regressor_param_error"] = param_error(zr, P.to_unit())
+        res["seconds"] = time.time() - t0
+        out[mode] = res
+        run.log_image(f"photometric_stereo/{mode}_inputs", np.concatenate(list(imgs), 1))
+        run.log_image(
+            f"photometric_stereo/{mode}_normals_est_vs_true",
+            np.concatenate([n * 0.5 + 0.5, ref * 0.5 + 0.5], 1),
         )
-        r = fit(
-            m, obj, cfg.budget, seed=cfg.seed * 31 + ti, database=ctx.get("db"), popsize=cfg.popsize
-        )
-        c = obj.components(r.params)
-        out[m] = {
-            "texture_loss": c["texture_loss"],
-            "shading_mse": c["shading_mse"],
-            "param_error": param_error(r.z, P.to_unit()),
-            "evaluations": int(r.evaluations),
-            "seconds": float(r.seconds),
-            "params": r.params.as_dict(),
-            "history": [float(v) for v in r.history[:: max(1, len(r.history) // 20)]],
-        }
-        row.append(c["images"][0].numpy())
         run.log_scalars(
-            1000 + 100 * ti + cfg.methods.index(m),
+            100 + cfg.ps_modes.index(mode),
             {
-                f"fit/{m}/texture_loss": c["texture_loss"],
-                f"fit/{m}/param_error": out[m]["param_error"],
-                f"fit/{m}/evaluations": r.evaluations,
+                f"ps/{mode}/mean_angular_error_deg": res["cast_shadow_detection"][
+                    "mean_angular_error_deg"
+                ]
             },
         )
-    run.log_image(
-        f"fits/target{ti}_" + "_".join(["target"] + list(cfg.methods)), np.concatenate(row, 1)
+    out["mean_angular_error_deg"] = float(
+        np.mean([out[m]["cast_shadow_detection"]["mean_angular_error_deg"] for m in cfg.ps_modes])
     )
     return out
 
 
-@experiment("wrinkles", config=WrinklesConfig, flags={"--budget": "budget", "--mode": "mode"})
+def _target(cfg, family: str, ti: int, light: dict, ctx: dict) -> dict:
+    """Target images (true lights, target_mode, target_size -> size) and what is known."""
+    from drlab.runs.wrinkles.microgeometry import random_params, simulate
+    from drlab.runs.wrinkles.othergen import other_height, random_other_params
+
+    key = ("target_patch", cfg.target_mode, cfg.target_size)
+    if key not in ctx:
+        ctx[key] = make_patch(cfg, cfg.target_size, mode=cfg.target_mode, spp=max(cfg.spp, 8))
+    tp = ctx[key]
+    true_l = light["true"][: cfg.fit_lights]
+    if family == "simulator":
+        rng = np.random.default_rng(cfg.seed * 1000 + 4242 + ti)
+        P = random_params(rng)
+        h = simulate(P, cfg.target_size, seed=cfg.seed * 1000 + 50000 + ti)
+        info = {"params": P.as_dict(), "z": P.to_unit(), "depth_known": True}
+    else:
+        rng = np.random.default_rng(cfg.seed * 1000 + 8484 + ti)
+        Q = random_other_params(rng)
+        h = other_height(Q, cfg.target_size, seed=cfg.seed * 1000 + 90000 + ti)
+        info = {"params": Q.as_dict(), "z": None, "depth_known": False}
+    with torch.no_grad():
+        imgs = [resample(tp.render(h, light_pos=l, seed=cfg.seed + 3), cfg.size) for l in true_l]
+    info["images"] = imgs
+    return info
+
+
+def _stage_fit(cfg, run: RunContext, light: dict, family: str, ti: int, ctx: dict) -> dict:
+    from drlab.runs.wrinkles.fitting import ShadingObjective, fit, param_error
+
+    if "patch" not in ctx:
+        ctx["patch"] = make_patch(cfg, cfg.size, mode="bump")
+    sp = ctx["patch"]
+    b = ctx["build"]
+    est_l = light["estimated"][: cfg.fit_lights]
+    if "nn" not in ctx and any(m in ("nearest_neighbour", "database_pso") for m in cfg.methods):
+        from drlab.runs.wrinkles.nearest import NearestNeighbour
+
+        n = min(cfg.nn_entries, len(b.database))
+        ctx["nn"] = NearestNeighbour.from_maps(
+            b.database.maps[:n], b.database.z[:n], est_l, sp.side, sp.height_scale
+        )
+    tgt = _target(cfg, family, ti, light, ctx)
+    out = {"family": family, "index": ti, "target_params": tgt["params"]}
+    row = [tgt["images"][0].numpy()]
+    runs = [(m, cfg.budget) for m in cfg.methods] + [("pso", B) for B in cfg.reference_budgets]
+    for m, budget in runs:
+        name = m if budget == cfg.budget else f"{m}_{budget}"
+        obj = ShadingObjective(
+            sp,
+            est_l,
+            tgt["images"],
+            sim_seed=cfg.seed + 1,
+            spp=cfg.spp,
+            losses=cfg.losses,
+            fit_depth=not tgt["depth_known"],
+        )
+        r = fit(
+            m,
+            obj,
+            budget,
+            seed=cfg.seed * 31 + ti,
+            popsize=cfg.popsize,
+            regressor=b.regressor,
+            generator=b.generator,
+            nearest=ctx.get("nn"),
+            lr=cfg.lr,
+            prior_weight=cfg.prior_weight,
+            fit_noise=cfg.fit_noise,
+        )
+        c = obj.components(r.params, depth=r.depth)
+        out[name] = {
+            "texture_loss": c["texture_loss"],
+            "shading_mse": c["shading_mse"],
+            "param_error": None if tgt["z"] is None else param_error(r.z, tgt["z"]),
+            "evaluations": int(r.evaluations),
+            "seconds": float(r.seconds),
+            "depth_scale": float(r.depth),
+            "params": r.params.as_dict(),
+        }
+        if name in cfg.methods:
+            row.append(c["images"][0].numpy())
+        run.log_scalars(
+            1000 + 100 * (FAMILIES.index(family) * 50 + ti) + len(out),
+            {
+                f"fit/{family}/{name}/texture_loss": c["texture_loss"],
+                f"fit/{family}/{name}/evaluations": r.evaluations,
+            },
+        )
+    run.log_image(
+        f"fits/{family}_target{ti}_" + "_".join(["target"] + list(cfg.methods)),
+        np.concatenate(row, 1),
+    )
+    return out
+
+
+def _summarise(cfg, targets: list) -> tuple[dict, dict]:
+    fits, comparison = {}, {}
+    for fam in cfg.families:
+        rows = [t for t in targets if t["family"] == fam]
+        if not rows:
+            continue
+        names = [
+            k for k in rows[0] if isinstance(rows[0][k], dict) and "texture_loss" in rows[0][k]
+        ]
+        fam_fits = {}
+        for m in names:
+            per = [t[m] for t in rows]
+            d = {
+                k: float(np.mean([p[k] for p in per]))
+                for k in ("texture_loss", "shading_mse", "evaluations", "seconds")
+            }
+            d["evaluations"] = int(max(p["evaluations"] for p in per))
+            pe = [p["param_error"] for p in per if p["param_error"] is not None]
+            d["param_error"] = float(np.mean(pe)) if pe else None
+            d["per_target_texture_loss"] = [p["texture_loss"] for p in per]
+            fam_fits[m] = d
+        for m in names:
+            if m == "pso":
+                continue
+            wins = sum(t[m]["texture_loss"] < t["pso"]["texture_loss"] for t in rows)
+            fam_fits[m]["targets_beating_pso"] = int(wins)
+        fits[fam] = fam_fits
+        if "regressor_generator_fit" in fam_fits:
+            ours, base = fam_fits["regressor_generator_fit"], fam_fits["pso"]
+            c = {
+                "budget": cfg.budget,
+                "texture_loss_ours_vs_pso": [ours["texture_loss"], base["texture_loss"]],
+                "beats_pso_texture_loss": bool(ours["texture_loss"] < base["texture_loss"]),
+            }
+            if ours["param_error"] is not None:
+                c["param_error_ours_vs_pso"] = [ours["param_error"], base["param_error"]]
+                c["beats_pso_param_error"] = bool(ours["param_error"] < base["param_error"])
+            for B in cfg.reference_budgets:
+                ref = fam_fits.get(f"pso_{B}")
+                if ref:
+                    c[f"reaches_pso_{B}_texture_loss"] = bool(
+                        ours["texture_loss"] <= ref["texture_loss"]
+                    )
+                    c[f"pso_{B}_texture_loss"] = ref["texture_loss"]
+            comparison[fam] = c
+    return fits, comparison
+
+
+@experiment(
+    "wrinkles", config=WrinklesConfig, flags={"--budget": "budget", "--mode": "target_mode"}
+)
 def run_wrinkles(cfg: WrinklesConfig, run: RunContext) -> dict:
-    """Light estimation (mirror spheres), photometric stereo and micro-geometry fits."""
+    """Light estimation, photometric stereo and micro-geometry fits (PSO vs regressor +
+    differentiable generator + Adam through the differentiable render)."""
+    from drlab.framework.render.backend import init
     from drlab.runs.wrinkles.fitting import torch_threads
 
-    cfg = _effective(cfg)
+    init()  # before torch_threads: the backend's init sets torch's thread count
+    cfg = effective(cfg)
     run.seed_everything()
     state = run.restore() or {"results": {}}
     res = state["results"]
-    n_steps = 2 + cfg.n_targets
+    jobs = [(f, i) for f in cfg.families for i in range(cfg.n_targets)]
+    n_steps = 3 + len(jobs)
     ctx: dict = {}
     t_start = time.time()
     with torch_threads(1):
@@ -254,62 +498,38 @@ def run_wrinkles(cfg: WrinklesConfig, run: RunContext) -> dict:
             if step == 0:
                 res["light"] = _stage_light(cfg, run)
             elif step == 1:
-                res["photometric_stereo"] = _stage_ps(cfg, run, res["light"])
+                res["build"] = _stage_build(cfg, run, ctx)
             else:
-                res.setdefault("targets", []).append(
-                    _stage_fit(cfg, run, res["light"], step - 2, ctx)
-                )
+                if "build" not in ctx:  # resumed: the build comes back from the cache
+                    _stage_build(cfg, run, ctx)
+                if step == 2:
+                    res["photometric_stereo"] = _stage_ps(cfg, run, res["light"], ctx)
+                else:
+                    fam, ti = jobs[step - 3]
+                    res.setdefault("targets", []).append(
+                        _stage_fit(cfg, run, res["light"], fam, ti, ctx)
+                    )
             run.checkpoint(step, {"results": res})
-    fits = {}
-    targets = res["targets"]
-    for m in cfg.methods:
-        per = [t[m] for t in targets]
-        fits[m] = {
-            k: float(np.mean([p[k] for p in per]))
-            for k in ("texture_loss", "shading_mse", "param_error", "evaluations", "seconds")
-        }
-        fits[m]["evaluations"] = int(max(p["evaluations"] for p in per))
-        fits[m]["per_target_texture_loss"] = [p["texture_loss"] for p in per]
-    for m in cfg.methods:
-        if m != "pso":
-            wins = sum(t[m]["texture_loss"] < t["pso"]["texture_loss"] for t in targets)
-            fits[m]["targets_beating_pso"] = int(wins)
-            fits[m]["beats_pso_mean_texture_loss"] = bool(
-                fits[m]["texture_loss"] < fits["pso"]["texture_loss"]
-            )
-    database = None
-    if "db" in ctx:
-        database = {
-            "entries": cfg.database_size,
-            "seconds": float(ctx["db"].seconds),
-            "note": "offline synthetic renders shared by all targets; "
-            "not counted as fit evaluations",
-        }
+    targets = res.get("targets", [])
+    fits, comparison = _summarise(cfg, targets)
     summary = {
         "light": res["light"],
+        "build": res["build"],
         "photometric_stereo": res["photometric_stereo"],
         "fits": fits,
-        "database": database,
+        "comparison": comparison,
         "targets": targets,
         "config": {
             "size": cfg.size,
-            "mode": cfg.mode,
             "budget": cfg.budget,
             "n_targets": cfg.n_targets,
+            "families": list(cfg.families),
+            "target_mode": cfg.target_mode,
+            "target_size": cfg.target_size,
             "quick": cfg.quick,
         },
+        "evaluation_definition": "one render of all fit lights + the loss; a gradient step "
+        "counts 2 (forward and backward); gradient fits end with 1 simulator evaluation",
         "seconds_this_session": time.time() - t_start,
     }
-    try:
-        from drlab.runs.wrinkles.presets import save_preset
-
-        best = min((m for m in cfg.methods), key=lambda m: fits[m]["texture_loss"])
-        for i, t in enumerate(targets):
-            save_preset(
-                run.out / "presets" / f"fitted_target{i}",
-                t[best]["params"],
-                meta={"method": best, "texture_loss": t[best]["texture_loss"]},
-            )
-    except ImportError:
-        pass
     return summary

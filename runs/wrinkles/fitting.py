@@ -1,27 +1,33 @@
-"""Fitting the 11 micro-geometry parameters by re-rendered shading.
+"""Fitting the 11 micro-geometry parameters (and, when unknown, the depth scale and the albedo)
+to target shading images under known point lights.
 
-Objective (`ShadingObjective`): simulate the patch with parameters z (unit cube, see
-`SimParams.from_unit`), render it under the same point light(s) as the target, and compare
-with the target shading: texture loss over the weight-free filter bank
-(losses.texture) + `mse_weight` x shading MSE, averaged over lights. The simulation seed of the
-fit differs from the target's (a held-out realisation), so only statistics can match.
+Objective (`ShadingObjective`): a displacement map -> the skin patch's shading render under
+each light -> the weighted loss terms of `losses` (`{name: weight}` of registered losses,
+default `{"texture": 1.0, "shading_mse": 0.01}`: the seed's style loss + a small MSE), averaged
+over the lights. One *evaluation* is one render of all lights + the loss; a gradient step is
+two (its forward and its backward pass). The simulation seed of the fit differs from the
+target's (a held-out realisation), so only statistics can match.
 
-Methods, all with an evaluation budget (one evaluation = one simulation + renders + loss):
-- `pso`: global-best particle swarm (the baseline of Weiss et al. 2023), inertia 0.72,
-  c1 = c2 = 1.49, positions clamped to the cube;
-- `cmaes`: CMA-ES (`cma` package) with box bounds [0, 1], started at the cube centre;
-- `database_pso`: the same PSO, but the swarm starts at the `popsize` database entries
-  (see below) with the smallest texture loss against the target instead of uniformly at random;
-- `database_cmaes`: a nearest-neighbour initialiser in the spirit of seed B.1's classifier:
-  an offline database of synthetic patches rendered under the same lights stores the raw
-  filter-bank statistics of each render; the target's texture loss against every entry is
-  computed from those statistics alone (no rendering); the `n_candidates` best entries are
-  evaluated (counted in the budget) and CMA-ES starts from the log-rank-weighted mean and
-  per-coordinate spread of the 15 best entries with the rest of the budget. The database is
-  built once per light set and shared by all targets;
-  its renders are not counted in a fit's budget (like B.1's 50k-map database) and are reported
-  separately. (`ParamRegressor`, a ridge regressor on texture statistics, is kept as a
-  simpler alternative initialiser.)
+Methods (`fit`, the seed's four first):
+- `pso`: global-best particle swarm over the unit cube (the baseline of Weiss et al. 2023,
+  inertia 0.72, c1 = c2 = 1.49), one evaluation per particle move;
+- `regressor`: the CNN regressor's prediction from the target images (`regressor.Regressor`,
+  no evaluation), checked once by the simulator (1 evaluation);
+- `generator_fit`: Adam on the parameters through the differentiable generator G
+  (`generator.Generator`), the patch's differentiable render (`DiffScene`) and the loss, from
+  the default parameters (the seed's "StyleGAN-only");
+- `regressor_generator_fit`: the same, started from the regressor's prediction, with the
+  regressor's held-out error as a Gaussian prior (weight `prior_weight`) on the parameters
+  the shading does not determine (the seed's "classifier initialisation + StyleGAN");
+- references: `cmaes` (CMA-ES), `nearest_neighbour` (the database entry with the smallest
+  texture loss, 1 evaluation) and `database_pso` (PSO started at the `popsize` best entries).
+
+A gradient fit takes (budget - 1) // 2 steps and ends with one evaluation of the simulator at
+the best parameters seen (so every method reports the simulator's map, scored the same way).
+With an unknown depth scale (`fit_depth`), the search space gets a 12th unit coordinate
+(log-uniform in `DEPTH_RANGE` x the patch's height scale); gradient fits optimise it too and
+start it from the shading contrast (1 evaluation). With an unknown albedo (`fit_albedo`), each
+render's colour is rescaled per channel to the targets' means (closed form, no search).
 """
 
 from __future__ import annotations
@@ -30,15 +36,28 @@ import contextlib
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Callable, Dict, Optional, Sequence
 
 import numpy as np
 import torch
 
 from drlab.framework.errors import DrlabInputError
-from drlab.runs.wrinkles.microgeometry import N_PARAMS, SimParams, random_params, simulate
+from drlab.runs.wrinkles.microgeometry import N_PARAMS, SimParams, simulate
 
-METHODS = ("pso", "cmaes", "database_cmaes", "database_pso")
+METHODS = (
+    "pso",
+    "regressor",
+    "generator_fit",
+    "regressor_generator_fit",
+    "nearest_neighbour",
+    "database_pso",
+    "cmaes",
+)
+GRADIENT_METHODS = ("generator_fit", "regressor_generator_fit")
+NEEDS_REGRESSOR = ("regressor", "regressor_generator_fit")
+NEEDS_DATABASE = ("nearest_neighbour", "database_pso")
+DEFAULT_LOSSES = {"texture": 1.0, "shading_mse": 0.01}
+DEPTH_RANGE = (0.25, 4.0)  # depth-scale search range, multiples of the patch's height scale
 
 
 @contextlib.contextmanager
@@ -57,8 +76,8 @@ def param_error(z_fit, z_true) -> float:
     """Mean absolute error in the unit cube over the 11 parameters. The orientation (u, v)
     and (-u, -v) describe the same line field (angles are modulo pi), so the smaller of the
     two (u, v) errors is used."""
-    a = np.asarray(SimParams.from_unit(z_fit).to_unit())
-    b = np.asarray(SimParams.from_unit(z_true).to_unit())
+    a = np.asarray(SimParams.from_unit(np.asarray(z_fit)[:N_PARAMS]).to_unit())
+    b = np.asarray(SimParams.from_unit(np.asarray(z_true)[:N_PARAMS]).to_unit())
     d = np.abs(a - b)
     flipped = np.abs((1.0 - a[1:3]) - b[1:3])  # u -> -u maps unit x -> 1 - x
     if flipped.sum() < d[1:3].sum():
@@ -66,8 +85,37 @@ def param_error(z_fit, z_true) -> float:
     return float(d.mean())
 
 
+def depth_from_unit(t: float) -> float:
+    """Unit coordinate -> depth-scale multiplier (log-uniform over DEPTH_RANGE)."""
+    lo, hi = math.log(DEPTH_RANGE[0]), math.log(DEPTH_RANGE[1])
+    return float(math.exp(lo + float(np.clip(t, 0.0, 1.0)) * (hi - lo)))
+
+
+def depth_to_unit(s: float) -> float:
+    lo, hi = math.log(DEPTH_RANGE[0]), math.log(DEPTH_RANGE[1])
+    return float(np.clip((math.log(max(s, 1e-12)) - lo) / (hi - lo), 0.0, 1.0))
+
+
+def prepare_losses(losses: Optional[Dict[str, float]]) -> dict:
+    """{name: (prepare(target) -> (pred -> scalar tensor), weight)} from registered losses
+    (`framework.lab.registry.resolve_losses`; a loss with a `prepare` attribute caches its
+    target statistics, others are called as fn(pred, target))."""
+    from drlab.framework.lab.registry import resolve_losses
+
+    out = {}
+    for name, (fn, w) in resolve_losses(dict(losses or DEFAULT_LOSSES)).items():
+        prep = getattr(fn, "prepare", None)
+        if prep is None:
+
+            def prep(target, fn=fn):
+                return lambda pred: fn(pred, target)
+
+        out[name] = (prep, w)
+    return out
+
+
 class ShadingObjective:
-    """f(z) for z in [0, 1]^11; counts evaluations and keeps the best point."""
+    """f(z) for z in [0, 1]^11 (12 with `fit_depth`); counts evaluations, keeps the best."""
 
     def __init__(
         self,
@@ -77,58 +125,116 @@ class ShadingObjective:
         sim_seed: int = 1,
         spp: int = 4,
         render_seed: int = 0,
-        mse_weight: float = 0.01,
-        kind: str = "both",
+        losses: Optional[Dict[str, float]] = None,
+        intensities: Optional[Sequence[float]] = None,
+        fit_depth: bool = False,
+        fit_albedo: bool = False,
         levels: int = 2,
     ):
         from drlab.losses.texture import TextureTarget
 
-        if len(lights) != len(targets) or not lights:
+        if len(lights) != len(targets) or len(lights) == 0:
             raise DrlabInputError(f"{len(targets)} target images for {len(lights)} lights")
         self.patch, self.lights = patch, [np.asarray(l, np.float64) for l in lights]
         self.targets = [torch.as_tensor(t, dtype=torch.float32) for t in targets]
-        self.tex = [TextureTarget(t, kind=kind) for t in self.targets]
+        self.intensities = (
+            [float(patch.intensity)] * len(lights) if intensities is None else list(intensities)
+        )
+        self.loss_terms = prepare_losses(losses)
+        self.prepared = {n: [p(t) for t in self.targets] for n, (p, _) in self.loss_terms.items()}
+        self.tex = [TextureTarget(t) for t in self.targets]  # reported texture loss
         self.sim_seed, self.spp, self.render_seed = int(sim_seed), int(spp), int(render_seed)
-        self.mse_weight, self.levels = float(mse_weight), int(levels)
+        self.fit_depth, self.fit_albedo, self.levels = (
+            bool(fit_depth),
+            bool(fit_albedo),
+            int(levels),
+        )
+        self.dim = N_PARAMS + (1 if fit_depth else 0)
+        self.target_means = torch.stack([t.reshape(-1, t.shape[-1]).mean(0) for t in self.targets])
         self.evaluations = 0
         self.best = (math.inf, None)
         self.history: list = []
 
-    def render(self, params: SimParams, seed: Optional[int] = None) -> list:
-        h = simulate(
+    # ------------------------------------------------------------------ pieces
+    def split(self, z) -> tuple[SimParams, float]:
+        """Unit vector -> (parameters, depth multiplier)."""
+        z = np.clip(np.asarray(z, np.float64), 0.0, 1.0)
+        s = depth_from_unit(z[N_PARAMS]) if self.fit_depth else 1.0
+        return SimParams.from_unit(z[:N_PARAMS]), s
+
+    def height(self, params: SimParams, seed: Optional[int] = None, size=None) -> np.ndarray:
+        return simulate(
             params,
-            self.patch.size,
+            self.patch.size if size is None else size,
             seed=self.sim_seed if seed is None else seed,
             levels=self.levels,
         )
-        with torch.no_grad():
-            return [
-                self.patch.render(h, light_pos=l, spp=self.spp, seed=self.render_seed)
-                for l in self.lights
-            ]
 
-    def components(self, params: SimParams, seed: Optional[int] = None) -> dict:
+    def render_height(self, h, seed: Optional[int] = None, correct: bool = True) -> list:
+        """Renders (one per light) of a height map (numpy or torch, differentiable), colour
+        corrected with `fit_albedo` unless `correct` is False."""
+        seed = self.render_seed if seed is None else seed
+        imgs = [
+            self.patch.render(h, light_pos=l, intensity=e, spp=self.spp, seed=seed)
+            for l, e in zip(self.lights, self.intensities)
+        ]
+        return self.albedo_correct(imgs) if correct else imgs
+
+    def albedo_correct(self, imgs: list) -> list:
+        """With `fit_albedo`: scale each channel so the mean over lights matches the targets'."""
+        if not self.fit_albedo:
+            return imgs
+        m = torch.stack([i.reshape(-1, i.shape[-1]).mean(0) for i in imgs])
+        k = self.target_means.sum(0) / m.sum(0).clamp_min(1e-12)
+        return [i * k for i in imgs]
+
+    def albedo_factor(self, imgs: list) -> np.ndarray:
+        """Per-channel factor `albedo_correct` applies to uncorrected renders `imgs` (1 without
+        `fit_albedo`)."""
+        if not self.fit_albedo:
+            return np.ones(3)
+        m = torch.stack([i.reshape(-1, i.shape[-1]).mean(0) for i in imgs])
+        return (self.target_means.sum(0) / m.sum(0).clamp_min(1e-12)).detach().numpy()
+
+    def loss_of(self, imgs: list) -> torch.Tensor:
+        """Weighted loss terms, averaged over the lights (differentiable)."""
+        total = 0.0
+        for name, (_, w) in self.loss_terms.items():
+            total = total + w * sum(f(i) for f, i in zip(self.prepared[name], imgs)) / len(imgs)
+        return total
+
+    def render(
+        self, params: SimParams, seed: Optional[int] = None, depth: float = 1.0, correct=True
+    ) -> list:
+        h = self.height(params, seed) * float(depth)
+        with torch.no_grad():
+            return self.render_height(h, correct=correct)
+
+    def components(self, params: SimParams, seed: Optional[int] = None, depth: float = 1.0) -> dict:
+        """Reported numbers of one parameter set (not counted): texture loss, shading MSE,
+        the total objective and the images."""
         from drlab.losses.texture import shading_mse
 
-        imgs = self.render(params, seed)
+        imgs = self.render(params, seed, depth)
         with torch.no_grad():
             tl = float(np.mean([t.loss(i) for t, i in zip(self.tex, imgs)]))
             mse = float(np.mean([shading_mse(i, t) for i, t in zip(imgs, self.targets)]))
-        return {
-            "texture_loss": tl,
-            "shading_mse": mse,
-            "total": tl + self.mse_weight * mse,
-            "images": imgs,
-        }
+            total = float(self.loss_of(imgs))
+        return {"texture_loss": tl, "shading_mse": mse, "total": total, "images": imgs}
+
+    def count(self, value: float, z) -> None:
+        """Book one evaluation of `z` with objective `value`."""
+        self.evaluations += 1
+        if value < self.best[0]:
+            self.best = (float(value), np.asarray(z, np.float64).copy())
+        self.history.append(self.best[0])
 
     def __call__(self, z) -> float:
         z = np.clip(np.asarray(z, np.float64), 0.0, 1.0)
-        c = self.components(SimParams.from_unit(z))
-        f = c["total"]
-        self.evaluations += 1
-        if f < self.best[0]:
-            self.best = (f, z.copy())
-        self.history.append(self.best[0])
+        p, s = self.split(z)
+        with torch.no_grad():
+            f = float(self.loss_of(self.render(p, depth=s)))
+        self.count(f, z)
         return f
 
 
@@ -137,8 +243,7 @@ def shading_targets(
 ) -> list:
     """Target images for a fit from a displacement map (numpy/torch (H, W), a path to an EXR
     file (channels averaged), or a photometric-stereo reconstruction in world units with
-    `height_scale`
-    set to 1 / patch.height_scale): the map rendered under each light."""
+    `height_scale` set to 1 / patch.height_scale): the map rendered under each light."""
     if isinstance(height, (str, bytes)) or hasattr(height, "__fspath__"):
         from drlab.framework.imaging.files import read_exr
 
@@ -156,7 +261,7 @@ def shading_targets(
 @dataclass
 class FitResult:
     method: str
-    z: np.ndarray
+    z: np.ndarray  # unit vector (11 or 12 values)
     loss: float
     evaluations: int
     seconds: float
@@ -165,9 +270,14 @@ class FitResult:
 
     @property
     def params(self) -> SimParams:
-        return SimParams.from_unit(self.z)
+        return SimParams.from_unit(self.z[:N_PARAMS])
+
+    @property
+    def depth(self) -> float:
+        return depth_from_unit(self.z[N_PARAMS]) if len(self.z) > N_PARAMS else 1.0
 
 
+# ------------------------------------------------------------------------------ optimisers
 def pso(
     f: Callable,
     budget: int,
@@ -179,8 +289,8 @@ def pso(
     c1: float = 1.49,
     c2: float = 1.49,
 ) -> tuple[np.ndarray, float]:
-    """x0: None, one start point (particle 0) or (k, dim) start points (particles 0..k-1)."""
-    """Global-best PSO in [0, 1]^dim with at most `budget` evaluations of f."""
+    """Global-best PSO in [0, 1]^dim with at most `budget` evaluations of f.
+    x0: None, one start point (particle 0) or (k, dim) start points (particles 0..k-1)."""
     if budget < 1:
         raise DrlabInputError(f"PSO budget {budget} must be >= 1")
     rng = np.random.default_rng(seed)
@@ -188,7 +298,7 @@ def pso(
     x = rng.uniform(size=(swarm, dim))
     if x0 is not None:
         x0 = np.atleast_2d(np.clip(np.asarray(x0, np.float64), 0, 1))[:swarm]
-        x[: len(x0)] = x0
+        x[: len(x0), : x0.shape[1]] = x0
     v = rng.uniform(-0.1, 0.1, size=(swarm, dim))
     pbest, pval = x.copy(), np.full(swarm, np.inf)
     g, gval = x[0].copy(), np.inf
@@ -221,7 +331,6 @@ def cmaes(
     sigma0: float = 0.3,
     popsize: int = 10,
     seed: int = 0,
-    stds=None,
 ) -> tuple[np.ndarray, float]:
     """CMA-ES (package `cma`) in [0, 1]^dim; full generations only, so <= `budget` evaluations."""
     import cma
@@ -240,7 +349,6 @@ def cmaes(
             "maxfevals": budget,
             "tolfun": 1e-12,
             "tolx": 1e-8,
-            **({"CMA_stds": list(map(float, stds))} if stds is not None else {}),
         },
     )
     used = 0
@@ -256,154 +364,198 @@ def cmaes(
     return best[1], float(best[0])
 
 
-# ----------------------------------------------------------------------------------------------
-class ParamRegressor:
-    """Ridge regression from standardised texture statistics to unit parameters."""
-
-    def __init__(self, alpha: float = 1.0):
-        self.alpha = alpha
-
-    def fit(self, feats: np.ndarray, z: np.ndarray) -> "ParamRegressor":
-        self.mu, self.sd = feats.mean(0), feats.std(0) + 1e-8
-        X = (feats - self.mu) / self.sd
-        X = np.concatenate([X, np.ones((len(X), 1))], 1)
-        A = X.T @ X + self.alpha * np.eye(X.shape[1])
-        self.W = np.linalg.solve(A, X.T @ z)
-        return self
-
-    def predict(self, feats: np.ndarray) -> np.ndarray:
-        X = (np.atleast_2d(feats) - self.mu) / self.sd
-        X = np.concatenate([X, np.ones((len(X), 1))], 1)
-        return np.clip(X @ self.W, 0.0, 1.0)
+# --------------------------------------------------------------------------- gradient fit
+def _target_space(z: torch.Tensor) -> torch.Tensor:
+    """Differentiable `regressor.to_target` of (11,) unit parameters (orientation as the doubled
+    angle, so the prior does not care about the sign of (u, v))."""
+    u, v = 2 * z[1] - 1, 2 * z[2] - 1
+    r = torch.sqrt(u * u + v * v + 1e-8)
+    c2, s2 = (u * u - v * v) / r, 2 * u * v / r
+    return torch.cat([z[:1], ((c2 + 1) / 2)[None], ((s2 + 1) / 2)[None], z[3:]])
 
 
-def shading_features(images: Sequence) -> np.ndarray:
-    from drlab.losses.texture import texture_statistics
+def contrast_depth(objective: ShadingObjective, params: SimParams) -> float:
+    """Depth multiplier that matches the targets' relief contrast (std of the grey shading
+    divided by the flat patch's, over its mean) with the simulator's map at `params` (one
+    render, counted as an evaluation)."""
+    from drlab.runs.wrinkles.regressor import normalise_shading
 
+    side = objective.patch.side
+
+    def contrast(imgs):
+        return float(
+            np.mean(
+                [float(normalise_shading(i, l, side).std()) for i, l in zip(imgs, objective.lights)]
+            )
+        )
+
+    imgs = objective.render(params)
+    c_t, c_r = contrast(objective.targets), contrast(imgs)
     with torch.no_grad():
-        return torch.cat([texture_statistics(i) for i in images], 1)[0].double().numpy()
+        f = float(objective.loss_of(imgs))
+    objective.count(f, np.concatenate([params.to_unit(), [depth_to_unit(1.0)]]))
+    s = c_t / max(c_r, 1e-9)  # shading contrast is ~linear in the slopes
+    return float(np.clip(s, *DEPTH_RANGE)) if np.isfinite(s) else 1.0
 
 
-def train_regressor(
-    objective: ShadingObjective, n_samples: int = 200, seed: int = 1000, alpha: float = 1.0
-) -> tuple[ParamRegressor, float]:
-    """Synthetic database rendered under the objective's lights (seeds disjoint from fits and
-    targets). Returns (regressor, seconds)."""
-    t0 = time.time()
-    rng = np.random.default_rng(seed)
-    feats, zs = [], []
-    for k in range(n_samples):
-        p = random_params(rng)
-        imgs = objective.render(p, seed=seed + 1 + k)
-        feats.append(shading_features(imgs))
-        zs.append(p.to_unit())
-    reg = ParamRegressor(alpha).fit(np.stack(feats), np.stack(zs))
-    return reg, time.time() - t0
+def gradient_fit(
+    objective: ShadingObjective,
+    G,
+    z0,
+    budget: int,
+    lr: float = 0.03,
+    prior: Optional[tuple] = None,
+    fit_noise: bool = False,
+    noise_lr: float = 0.01,
+) -> tuple[np.ndarray, dict]:
+    """Adam on the unit parameters (and the depth scale with `fit_depth`; G's white noise with
+    `fit_noise`) through G, the patch's differentiable render and the objective's loss.
 
+    z0: start (11 values, or 12 with the depth). prior: (target-space mean (11,), sigma (11,),
+    weight) adds weight * mean(((t(z) - mean) / sigma)^2). Takes (budget - 1) // 2 steps (2
+    evaluations each) and returns (best unit vector seen, info); the caller spends the last
+    evaluation on the simulator at that point."""
+    from drlab.runs.wrinkles.generator import GeneratorNoise
 
-class SyntheticDatabase:
-    """Random parameter samples with the raw filter-bank statistics of their shading renders
-    under the objective's lights (see `losses.texture.raw_statistics`)."""
-
-    def __init__(self, z: np.ndarray, raws: list, seconds: float):
-        self.z, self.raws, self.seconds = z, raws, seconds
-
-    @classmethod
-    def build(cls, objective: "ShadingObjective", n_samples: int = 300, seed: int = 1000):
-        from drlab.losses.texture import raw_statistics
-
-        t0 = time.time()
-        rng = np.random.default_rng(seed)
-        zs, per = [], []
-        with torch_threads(1), torch.no_grad():
-            for k in range(n_samples):
-                p = random_params(rng)
-                imgs = objective.render(p, seed=seed + 1 + k)
-                per.append([raw_statistics(i) for i in imgs])
-                zs.append(p.to_unit())
-        # raws[light][level] = (mean (N, C), cov (N, C, C), absmean (N, C))
-        n_l, n_lv = len(per[0]), len(per[0][0])
-        raws = [
-            [
-                tuple(torch.stack([per[s][li][lv][q] for s in range(n_samples)]) for q in range(3))
-                for lv in range(n_lv)
-            ]
-            for li in range(n_l)
-        ]
-        return cls(np.stack(zs), raws, time.time() - t0)
-
-    def rank(self, objective: "ShadingObjective", k: int = 3) -> tuple[np.ndarray, np.ndarray]:
-        """The k entries with the smallest texture loss against the objective's targets."""
+    steps = max(0, (budget - 1) // 2)
+    z0 = np.asarray(z0, np.float64)
+    x = torch.tensor(z0[:N_PARAMS], dtype=torch.float32, requires_grad=True)
+    groups = [{"params": [x], "lr": lr}]
+    dvar = None
+    if objective.fit_depth:
+        d0 = z0[N_PARAMS] if len(z0) > N_PARAMS else 0.5
+        dvar = torch.tensor(float(d0), dtype=torch.float32, requires_grad=True)
+        groups.append({"params": [dvar], "lr": lr})
+    noise = GeneratorNoise(objective.sim_seed)
+    if fit_noise:
+        noise.white.requires_grad_(True)
+        groups.append({"params": [noise.white], "lr": noise_lr})
+    opt = torch.optim.Adam(groups)
+    if prior is not None:
+        pm = torch.as_tensor(prior[0], dtype=torch.float32)
+        ps = torch.as_tensor(np.maximum(prior[1], 0.05), dtype=torch.float32)
+        pw = float(prior[2])
+    lo, hi = math.log(DEPTH_RANGE[0]), math.log(DEPTH_RANGE[1])
+    best = (math.inf, z0.copy())
+    losses = []
+    for k in range(steps):
+        zc = x.clamp(0.0, 1.0)
+        h = G(zc, noise, objective.patch.size)
+        if dvar is not None:
+            h = h * torch.exp(lo + dvar.clamp(0.0, 1.0) * (hi - lo))
+        imgs = objective.render_height(h, seed=objective.render_seed + k)
+        loss = objective.loss_of(imgs)
+        data = float(loss.detach())
+        if prior is not None:
+            loss = loss + pw * (((_target_space(zc) - pm) / ps) ** 2).mean()
+        val = float(loss.detach())
+        z_now = zc.detach().double().numpy()
+        if dvar is not None:
+            z_now = np.concatenate([z_now, [float(dvar.detach().clamp(0, 1))]])
+        objective.count(val, z_now)  # forward
+        if val < best[0]:
+            best = (val, z_now.copy())
+        losses.append(data)
+        opt.zero_grad()
+        loss.backward()
+        objective.count(val, z_now)  # backward
+        opt.step()
         with torch.no_grad():
-            loss = sum(t.loss_raw(r) for t, r in zip(objective.tex, self.raws)) / len(self.raws)
-        order = torch.argsort(loss)[:k].numpy()
-        return self.z[order], loss[order].numpy()
-
-    def elite_distribution(self, objective: "ShadingObjective", mu: int = 15):
-        """Mean and per-coordinate std of the `mu` best entries (log-rank weights): a warm
-        start of CMA-ES from the database's free (proxy) evaluations."""
-        z, _ = self.rank(objective, mu)
-        w = np.log(mu + 0.5) - np.log(np.arange(1, len(z) + 1))
-        w /= w.sum()
-        m = (w[:, None] * z).sum(0)
-        sd = np.sqrt((w[:, None] * (z - m) ** 2).sum(0))
-        return m, sd
+            x.clamp_(0.0, 1.0)
+            u, v = 2 * x[1] - 1, 2 * x[2] - 1
+            r = torch.sqrt(u * u + v * v)
+            if r > 1:
+                x[1], x[2] = (u / r + 1) / 2, (v / r + 1) / 2
+            if dvar is not None:
+                dvar.clamp_(0.0, 1.0)
+    return best[1], {"steps": steps, "generator_losses": losses}
 
 
+# ------------------------------------------------------------------------------------ fit
 def fit(
     method: str,
     objective: ShadingObjective,
     budget: int,
     seed: int = 0,
-    database: Optional[SyntheticDatabase] = None,
     popsize: int = 10,
-    n_candidates: int = 3,
+    regressor=None,
+    generator=None,
+    nearest=None,
+    lr: float = 0.03,
+    prior_weight: float = 0.05,
+    fit_noise: bool = False,
 ) -> FitResult:
-    """Run one method on a fresh objective (its evaluation counter must be 0)."""
+    """Run one method on a fresh objective (its evaluation counter must be 0); the result's z
+    is the method's answer (for gradient methods: the simulator-checked best G iterate)."""
     if method not in METHODS:
         raise DrlabInputError(f"fit method {method!r}: choose one of {', '.join(METHODS)}")
     if objective.evaluations:
         raise DrlabInputError("fit() needs a fresh ShadingObjective (evaluation count is not 0)")
+    if method in NEEDS_REGRESSOR and regressor is None:
+        raise DrlabInputError(f"fit method {method} needs the regressor")
+    if method in GRADIENT_METHODS and generator is None:
+        raise DrlabInputError(f"fit method {method} needs the generator")
+    if method in NEEDS_DATABASE and nearest is None:
+        raise DrlabInputError(f"fit method {method} needs the nearest-neighbour database")
     t0 = time.time()
-    extra = {}
+    extra: dict = {}
+    dim = objective.dim
+    z = None
     with torch_threads(1):
         if method == "pso":
-            pso(objective, budget, swarm=popsize, seed=seed)
+            pso(objective, budget, dim=dim, swarm=popsize, seed=seed)
         elif method == "cmaes":
-            cmaes(objective, budget, popsize=popsize, seed=seed)
+            cmaes(objective, budget, dim=dim, popsize=popsize, seed=seed)
         elif method == "database_pso":
-            if database is None:
-                raise DrlabInputError("database_pso needs a SyntheticDatabase")
-            # the whole swarm starts at the best database entries (their re-simulations at the
-            # fit's seed are the first `popsize` counted evaluations)
-            cands, proxy = database.rank(objective, popsize)
+            cands, proxy = nearest.rank(objective.targets, popsize)
             extra["database_proxy_losses"] = proxy.tolist()
-            pso(objective, budget, swarm=popsize, seed=seed, x0=cands)
+            pso(objective, budget, dim=dim, swarm=popsize, seed=seed, x0=cands)
         else:
-            if database is None:
-                raise DrlabInputError("database_cmaes needs a SyntheticDatabase")
-            cands, proxy = database.rank(objective, n_candidates)
-            for c in cands:  # the candidates are evaluated (and counted) first
-                objective(c)
-            m, sd = database.elite_distribution(objective)
-            extra["database_start"] = m.tolist()
-            extra["database_proxy_losses"] = proxy.tolist()
-            rest = budget - len(cands)
-            pop = min(popsize, max(4, rest // 6))
-            if rest >= pop:
-                cmaes(
-                    objective,
-                    rest,
-                    x0=m,
-                    sigma0=1.0,
-                    stds=np.clip(sd, 0.03, 0.3),
-                    popsize=pop,
-                    seed=seed,
+            if method == "nearest_neighbour":
+                z11, proxy = nearest.query(objective.targets)
+                extra["database_proxy_loss"] = proxy
+            elif method in NEEDS_REGRESSOR:
+                t_reg = regressor.predict_targets_shading(
+                    objective.targets, objective.lights, objective.patch.side
                 )
-    loss, z = objective.best
+                from drlab.runs.wrinkles.regressor import from_target
+
+                z11 = from_target(t_reg)
+                extra["regressor_prediction"] = z11.tolist()
+            else:  # generator_fit: the default parameters
+                z11 = SimParams().to_unit()
+            zs = z11
+            if objective.fit_depth:
+                s0 = contrast_depth(objective, SimParams.from_unit(z11))
+                zs = np.concatenate([z11, [depth_to_unit(s0)]])
+                extra["initial_depth"] = s0
+            if method in GRADIENT_METHODS:
+                prior = None
+                if method == "regressor_generator_fit" and prior_weight > 0:
+                    prior = (t_reg, regressor.sigma, prior_weight)
+                zs, info = gradient_fit(
+                    objective,
+                    generator,
+                    zs,
+                    budget - objective.evaluations,
+                    lr=lr,
+                    prior=prior,
+                    fit_noise=fit_noise,
+                )
+                extra.update(info)
+            # the answer, checked (and counted) once by the simulator
+            z = np.clip(np.asarray(zs, np.float64), 0.0, 1.0)
+            p, s = objective.split(z)
+            with torch.no_grad():
+                f = float(objective.loss_of(objective.render(p, depth=s)))
+            objective.count(f, z)
+    if z is None:
+        loss, z = objective.best
+    else:
+        loss = f
     return FitResult(
         method,
-        z,
+        np.asarray(z, np.float64),
         float(loss),
         objective.evaluations,
         time.time() - t0,

@@ -13,8 +13,10 @@ pixel (col, row) has its centre at (col + 0.5, row + 0.5).
 
 `refine_point_light` goes beyond the seed: it re-renders the rig (scenes.light_rig) at the
 current estimate and moves the light until the highlights detected in the renders coincide with
-those detected in the captured images (Gauss-Newton, Jacobian by central differences of
-renders). Detector and pixel-quantisation biases are the same in both, so they cancel.
+those detected in the captured images (Gauss-Newton, Jacobian by forward differences of
+renders). Detector and pixel-quantisation biases are the same in both, so they cancel. It never
+returns a point whose (independently re-rendered) highlight error is larger than the plain
+estimate's: it keeps the better of the two.
 """
 
 from __future__ import annotations
@@ -165,22 +167,40 @@ def estimate_point_light(images, cameras, spheres) -> np.ndarray:
 
 
 def refine_point_light(
-    images, rig, p0, iters: int = 4, step: float = 0.03, spp: int = None, seed: int = 1
-) -> tuple[np.ndarray, list]:
+    images,
+    rig,
+    p0,
+    iters: int = 4,
+    step: float = 0.03,
+    spp: int = None,
+    seed: int = 1,
+    verify_spp: int = None,
+    verify_seeds: int = 2,
+) -> tuple[np.ndarray, dict]:
     """Analysis-by-synthesis refinement: render `rig` (scenes.light_rig.LightRig with the same
     cameras and spheres) at the estimate, detect its highlights the same way and solve
     min_P sum |c_render(P) - c_image|^2 by Gauss-Newton. The Jacobian comes from forward
     differences of renders at `p0` (3 renders) and is reused (the map is smooth and nearly
-    linear over the few mm of correction), so the cost is 4 + `iters` renders of the rig.
-    Returns (P, rms pixel residual before each step and after the last)."""
+    linear over the few mm of correction).
+
+    Keep-the-better: the Gauss-Newton iterates are chosen on the renders of one seed, so the
+    choice can follow Monte Carlo noise; the plain estimate `p0` and the chosen iterate are
+    therefore re-rendered with `verify_seeds` fresh seeds at `verify_spp` (default 4 x the
+    rig's spp) and the refined point is returned only if its mean re-render error (rms pixel
+    distance of the highlights) is smaller than p0's. Cost: 4 + iters + 2 verify_seeds renders.
+
+    Returns (P, info) with info = {"history": rms before each step and after the last,
+    "rerender_error_plain", "rerender_error_refined" (verified, px), "kept": "refined" or
+    "plain"}."""
     cams, sph = rig.cameras, rig.spheres
     obs = np.concatenate([c for _, _, c in detect_all(images, cams, sph)])
 
-    def centroids(p):
+    def centroids(p, spp=spp, seed=seed):
         imgs = rig.render(p, spp=spp, seed=seed)
         return np.concatenate([c for _, _, c in detect_all(imgs, cams, sph)])
 
-    p = np.asarray(p0, np.float64).copy()
+    p0 = np.asarray(p0, np.float64).copy()
+    p = p0.copy()
     c0 = centroids(p)
     J = np.zeros((len(c0), 3))
     for a in range(3):
@@ -200,4 +220,22 @@ def refine_point_light(
             break
         p = p - Jp @ r
         c0 = centroids(p)
-    return best[1], hist
+    vspp = verify_spp or 4 * (spp or getattr(rig, "spp", 8))
+
+    def verified(q):
+        errs = [
+            np.sqrt(np.mean((centroids(q, vspp, seed + 1000 + 17 * k) - obs) ** 2))
+            for k in range(verify_seeds)
+        ]
+        return float(np.mean(errs))
+
+    e_plain = verified(p0)
+    e_ref = verified(best[1]) if not np.allclose(best[1], p0) else e_plain
+    keep = e_ref < e_plain
+    info = {
+        "history": hist,
+        "rerender_error_plain": e_plain,
+        "rerender_error_refined": e_ref,
+        "kept": "refined" if keep else "plain",
+    }
+    return (best[1] if keep else p0), info

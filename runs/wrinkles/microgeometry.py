@@ -319,7 +319,12 @@ def _trails(rng, edges, direc, length, inc, isg, p: SimParams, d: float) -> np.n
     return w
 
 
-def _level(rng: np.random.Generator, p: SimParams, d: float, size: int) -> np.ndarray:
+def level_graph(rng: np.random.Generator, p: SimParams, d: float) -> dict:
+    """Pores and trail-weighted wrinkle edges of one level (steps 1-3 of the module docstring).
+
+    Returns {"pores" (n, 2) in [0, 1)^2 as (x, y) = (col, row) / size, "depth" (n,),
+    "edges" (m, 2) pore indices, "direc" (m, 2) unit vectors, "length" (m,),
+    "weight" (m,) in [0, 1]} for all candidate edges (weight 0 where no wrinkle formed)."""
     n_side = max(3, int(round(1.0 / d)))
     cell = 1.0 / n_side
     gy, gx = np.mgrid[0:n_side, 0:n_side]
@@ -328,8 +333,22 @@ def _level(rng: np.random.Generator, p: SimParams, d: float, size: int) -> np.nd
     pdepth = rng.uniform(0.5, 1.0, size=len(pores))
     edges, direc, length, inc, isg = _graph(pores)
     w = _trails(rng, edges, direc, length, inc, isg, p, d)
-    keep = w > 0
-    edges, direc, length, w = edges[keep], direc[keep], length[keep], w[keep]
+    return {
+        "pores": pores,
+        "depth": pdepth,
+        "edges": edges,
+        "direc": direc,
+        "length": length,
+        "weight": w,
+        "incidence": inc,
+    }
+
+
+def _level(rng: np.random.Generator, p: SimParams, d: float, size: int) -> np.ndarray:
+    g = level_graph(rng, p, d)
+    pores, pdepth = g["pores"], g["depth"]
+    keep = g["weight"] > 0
+    edges, direc, length, w = (g[k][keep] for k in ("edges", "direc", "length", "weight"))
     # wrinkles: sample along edges (~2 samples per pixel)
     px = 1.0 / size
     m = max(2, int(math.ceil(length.max() / px * 2.0)) + 1) if len(edges) else 2
@@ -352,6 +371,26 @@ def _level(rng: np.random.Generator, p: SimParams, d: float, size: int) -> np.nd
     return (1.0 - b) * np.maximum(pr, wr) + b * (pr + wr)
 
 
+def level_rngs(seed: int, levels: int) -> list:
+    """The `levels + 1` generators of `simulate` (one per level, the last for the noise)."""
+    ss = np.random.SeedSequence(int(seed))
+    return [np.random.default_rng(s) for s in ss.spawn(levels + 1)]
+
+
+def level_graphs(params: SimParams, seed: int = 0, levels: int = 2) -> list:
+    """The graphs (`level_graph`) that `simulate(params, seed=seed, levels=levels)` rasterises,
+    each with its pore distance "d"; deterministic per seed and independent of the size."""
+    params = SimParams(**asdict(params)).validate()
+    rngs = level_rngs(seed, levels)
+    out = []
+    for lv in range(levels):
+        d = params.pore_distance * 0.5**lv
+        g = level_graph(rngs[lv], params, d)
+        g["d"] = d
+        out.append(g)
+    return out
+
+
 def simulate(params: SimParams, size: int = 256, seed: int = 0, levels: int = 2) -> np.ndarray:
     """Height map (size, size) float32, dents negative, in depth units (about [-2, 0.5]).
 
@@ -366,8 +405,7 @@ def simulate(params: SimParams, size: int = 256, seed: int = 0, levels: int = 2)
     if levels not in (1, 2, 3):
         raise DrlabInputError(f"levels={levels!r} must be 1, 2 or 3")
     size = int(size)
-    ss = np.random.SeedSequence(int(seed))
-    rngs = [np.random.default_rng(s) for s in ss.spawn(levels + 1)]
+    rngs = level_rngs(seed, levels)
     depth = np.zeros((size, size))
     d = params.pore_distance
     for lv in range(levels):

@@ -6,8 +6,10 @@ Lambertian model under K point lights at known positions P_k with intensities E_
 
 so y_k = I_k |P_k - x|^2 / E_k = l_k . b with b = rho n / pi. Per pixel, b is the weighted
 least-squares solution over the lights that are not shadowed (I_k > `shadow_threshold` times
-the pixel's brightest observation; at least 3 lights, otherwise all are used). Per-pixel light
-directions and fall-off are used (near light), all vectorised in torch.
+the pixel's brightest observation; at least 3 lights, otherwise all are used). With
+`cast_shadows=True` (real geometry: a relief shadows itself), observations much darker than the
+Lambertian prediction are left out too, one per pass, while more than 3 lights remain.
+Per-pixel light directions and fall-off are used (near light), all vectorised in torch.
 
 `integrate_normals` turns normals into a height map: Frankot-Chellappa (FFT, periodic) or a
 Poisson solve with Neumann boundaries (scipy sparse, non-periodic patches).
@@ -22,7 +24,14 @@ from drlab.framework.errors import DrlabInputError
 
 
 def photometric_stereo(
-    images, light_positions, points, intensities=None, shadow_threshold: float = 0.05
+    images,
+    light_positions,
+    points,
+    intensities=None,
+    shadow_threshold: float = 0.05,
+    cast_shadows: bool = False,
+    shadow_tolerance: float = 0.15,
+    return_mask: bool = False,
 ):
     """Normals and albedo from >= 3 images.
 
@@ -31,10 +40,18 @@ def photometric_stereo(
         light_positions: (K, 3) world positions.
         points: (H, W, 3) world position of the surface seen by each pixel.
         intensities: (K,) light intensities (default 1).
-        shadow_threshold: observations below this fraction of the pixel's maximum are masked.
+        shadow_threshold: observations below this fraction of the pixel's maximum are masked
+            (attached shadows and dark cast shadows).
+        cast_shadows: also detect cast shadows that are not black (penumbrae, partially
+            shadowed pixels): with more than 3 usable lights, each light is left out in turn;
+            the light whose removal leaves the most consistent fit of the others, and that is
+            more than `shadow_tolerance` (relative) darker than that fit predicts, is dropped
+            and the pixel solved again; repeated while more than 3 lights remain. Shadows only
+            darken, so only lights darker than predicted are candidates.
+        return_mask: also return the (K, H, W) bool mask of the observations used.
     Returns:
         normals (H, W, 3) unit (numpy), albedo (H, W) (numpy, rho of the channel mean), and
-        valid (H, W) bool (pixels with >= 3 unshadowed lights).
+        valid (H, W) bool (pixels with >= 3 unshadowed lights) [, used (K, H, W)].
     """
     I = torch.as_tensor(np.asarray(images, dtype=np.float64))
     if I.ndim == 4:
@@ -69,14 +86,52 @@ def photometric_stereo(
     Lf = L.permute(1, 2, 0, 3).reshape(-1, K, 3)  # (HW, K, 3)
     yf = y.permute(1, 2, 0).reshape(-1, K, 1)
     wf = w.permute(1, 2, 0).reshape(-1, K, 1)
-    A = (Lf * wf).transpose(1, 2) @ Lf  # (HW, 3, 3)
-    rhs = (Lf * wf).transpose(1, 2) @ yf
-    A = A + 1e-12 * torch.eye(3, dtype=A.dtype)
-    b = torch.linalg.solve(A, rhs)[..., 0].reshape(H, W, 3)
+
+    def solve(wf):
+        A = (Lf * wf).transpose(1, 2) @ Lf  # (HW, 3, 3)
+        rhs = (Lf * wf).transpose(1, 2) @ yf
+        A = A + 1e-12 * torch.eye(3, dtype=A.dtype)
+        return torch.linalg.solve(A, rhs)  # (HW, 3, 1)
+
+    b = solve(wf)
+    if cast_shadows:
+        scale = (yf * wf).sum(1, keepdim=True) / wf.sum(1, keepdim=True).clamp_min(1)
+        floor = 0.05 * scale  # relative residuals are taken against at least 5% of the mean
+        for _ in range(K - 3):
+            n_used = wf.sum(1, keepdim=True)
+            if not bool((n_used > 3).any()):
+                break
+            # leave-one-out: solve without light k, measure how well the others fit and how much
+            # darker than predicted light k is; the shadowed light is the one whose removal
+            # leaves a consistent fit and that is too dark
+            fits, dark = [], []
+            for k in range(K):
+                wk = wf.clone()
+                wk[:, k] = 0.0
+                bk = solve(wk)
+                pred = (Lf @ bk).clamp_min(0.0)
+                r = (yf - pred) / torch.maximum(pred, floor)
+                fits.append(((r**2) * wk).sum(1) / wk.sum(1).clamp_min(1))  # (HW, 1)
+                dark.append(r[:, k])  # (HW, 1): the removed light's relative residual
+            fits = torch.cat(fits, 1)  # (HW, K)
+            dark = torch.cat(dark, 1)
+            ok = (wf[..., 0] > 0) & (dark < -shadow_tolerance)
+            fits = torch.where(ok, fits, torch.full_like(fits, np.inf))
+            best = fits.argmin(1, keepdim=True)  # (HW, 1)
+            drop = torch.isfinite(fits.gather(1, best)) & (n_used[..., 0] > 3)
+            if not bool(drop.any()):
+                break
+            keep = torch.ones_like(wf[..., 0]).scatter(1, best, 0.0)
+            wf = torch.where(drop[..., None], (wf[..., 0] * keep)[..., None], wf)
+            b = solve(wf)
+    b = b[..., 0].reshape(H, W, 3)
     norm = b.norm(dim=-1)
     n = b / norm.clamp_min(1e-20)[..., None]
     n = torch.where(n[..., 2:3] < 0, -n, n)
-    return n.numpy(), (np.pi * norm).numpy(), valid.numpy()
+    out = (n.numpy(), (np.pi * norm).numpy(), valid.numpy())
+    if return_mask:
+        out = out + ((wf[..., 0] > 0).reshape(H, W, K).permute(2, 0, 1).numpy(),)
+    return out
 
 
 def angular_error_deg(n_est, n_ref, mask=None) -> np.ndarray:

@@ -1,0 +1,139 @@
+"""`drlab fit wrinkles`: end to end on a synthetic capture (the independent generator's relief,
+rendered with cast shadows at another resolution, PNG and EXR inputs, an albedo and a depth
+scale the fit does not know), and bad inputs (exit 2, one line, nothing written)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from drlab.framework.cli.main import main
+
+LIGHTS = [
+    {"position": [0.8, 0.1, 1.5], "intensity": 3.0},
+    {"position": [-0.4, 0.7, 1.6], "intensity": 5.0},
+]
+ALBEDO_SRGB = (0.7, 0.5, 0.45)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One cache for the session's tiny (quick) builds."""
+    return tmp_path_factory.getbasetemp() / "wrinkles-cache"
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    """Two 96 px images of the other generator's relief (geometry mode: cast shadows)."""
+    import torch
+
+    from drlab.framework.imaging.files import write_exr
+    from drlab.framework.imaging.srgb import linear_to_srgb
+    from drlab.runs.wrinkles.othergen import OtherParams, other_height
+    from drlab.scenes.skin_patch import SkinPatch
+
+    d = tmp_path_factory.mktemp("capture")
+    sp = SkinPatch(96, mode="geometry", spp=8, albedo_srgb=ALBEDO_SRGB, height_scale=0.006)
+    h = other_height(OtherParams(groove_angle=0.4, pore_count=120), 96, seed=4)
+    paths = []
+    with torch.no_grad():
+        imgs = [
+            sp.render(h, light_pos=l["position"], intensity=l["intensity"]).numpy() for l in LIGHTS
+        ]
+    write_exr(d / "k0.exr", imgs[0])
+    from PIL import Image
+
+    Image.fromarray((linear_to_srgb(imgs[1]) * 255 + 0.5).astype(np.uint8)).save(d / "k1.png")
+    paths = [d / "k0.exr", d / "k1.png"]
+    (d / "lights.json").write_text(json.dumps(LIGHTS))
+    return d, paths, imgs, sp.albedo_linear
+
+
+def test_fit_a_synthetic_capture_end_to_end(capture, cache, tmp_path, monkeypatch, capsys):
+    from drlab.framework.imaging.files import read_exr
+
+    monkeypatch.setenv("DRLAB_CACHE_DIR", str(cache))
+    d, paths, imgs, albedo = capture
+    out = tmp_path / "fit"
+    rc = main(
+        [
+            "fit",
+            "wrinkles",
+            *map(str, paths),
+            "--lights",
+            str(d / "lights.json"),
+            "--budget",
+            "9",
+            "--out",
+            str(out),
+            "quick=true",
+        ]
+    )
+    assert rc == 0, capsys.readouterr().err
+    names = {p.name for p in out.iterdir()}
+    assert names == {
+        "params.json",
+        "displacement.exr",
+        "summary.json",
+        "rerender_0.exr",
+        "rerender_0.png",
+        "rerender_1.exr",
+        "rerender_1.png",
+    }
+    p = json.loads((out / "params.json").read_text())
+    assert len(p["params"]) == 11 and p["depth_scale"] > 0 and len(p["albedo_linear"]) == 3
+    s = json.loads((out / "summary.json").read_text())
+    assert s["method"] == "regressor_generator_fit" and 0 < s["evaluations"] <= 9
+    assert np.isfinite(s["texture_loss"]) and s["input_size"] == 96 and s["fit_size"] == 64
+    disp, _ = read_exr(out / "displacement.exr")
+    assert disp.shape == (96, 96, 1) and np.isfinite(disp).all() and disp.std() > 0
+    for k, img in enumerate(imgs):
+        r, _ = read_exr(out / f"rerender_{k}.exr")
+        assert r.shape == (96, 96, 3)
+    # the albedo is unknown to the fit; the re-renders' colour matches the inputs'
+    r0 = np.mean(
+        [read_exr(out / f"rerender_{k}.exr")[0].reshape(-1, 3).mean(0) for k in range(2)], 0
+    )
+    i0 = np.mean([a.reshape(-1, 3).mean(0) for a in imgs], 0)
+    assert np.allclose(r0, i0, rtol=0.03)
+    assert np.allclose(p["albedo_linear"], albedo, rtol=0.15)  # shading mean ~ matched too
+
+
+def _bad(args, capsys, out):
+    rc = main(["fit", "wrinkles", *map(str, args), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and err.startswith("drlab fit")
+    assert not out.exists()
+    return err
+
+
+def test_bad_inputs_exit_2_and_write_nothing(capture, tmp_path, capsys):
+    from PIL import Image
+
+    d, paths, imgs, _ = capture
+    lights = d / "lights.json"
+    out = tmp_path / "never"
+    assert "no such file" in _bad([d / "missing.png", paths[1], "--lights", lights], capsys, out)
+    Image.fromarray(np.zeros((80, 80, 3), np.uint8) + 50).save(tmp_path / "flat.png")
+    small = tmp_path / "small.png"
+    Image.fromarray(
+        (np.random.default_rng(0).uniform(size=(72, 72, 3)) * 255).astype(np.uint8)
+    ).save(small)
+    assert "sizes must agree" in _bad([paths[0], small, "--lights", lights], capsys, out)
+    (tmp_path / "one.json").write_text(json.dumps(LIGHTS[:1]))
+    assert "no contrast" in _bad(
+        [tmp_path / "flat.png", "--lights", tmp_path / "one.json"], capsys, out
+    )
+    (tmp_path / "bad.json").write_text("[{position: 1}")
+    assert "invalid JSON" in _bad([*paths, "--lights", tmp_path / "bad.json"], capsys, out)
+    assert "one per image" in _bad([*paths, "--lights", tmp_path / "one.json"], capsys, out)
+    (tmp_path / "below.json").write_text(
+        json.dumps([LIGHTS[0], {"position": [0, 0, -1], "intensity": 1}])
+    )
+    assert "above the patch" in _bad([*paths, "--lights", tmp_path / "below.json"], capsys, out)
+    assert "--method" in _bad([*paths, "--lights", lights, "--method", "magic"], capsys, out)
+    tiny = tmp_path / "tiny.png"
+    Image.fromarray(
+        (np.random.default_rng(0).uniform(size=(32, 32, 3)) * 255).astype(np.uint8)
+    ).save(tiny)
+    assert "at least 64" in _bad([tiny, "--lights", tmp_path / "one.json"], capsys, out)

@@ -144,10 +144,14 @@ def test_every_method_fits_within_budget(build, tiny):
             generator=build.generator,
             nearest=nn,
             seed=0,
+            polish=0.3,
         )
         assert 0 < r.evaluations <= 11 and len(obj.history) == r.evaluations
-        if m in GRADIENT_METHODS:
-            assert r.evaluations == 2 * 5 + 1 and r.extra["steps"] == 5  # 5 steps + the check
+        if m in GRADIENT_METHODS:  # 2 per step + the simulator checks along the way
+            n_checks = len(r.extra["simulator_checks"])
+            polished = r.extra.get("polish_evaluations", 0)
+            assert polished > 0 and r.evaluations == 2 * r.extra["steps"] + n_checks + polished
+            assert n_checks >= 2 and r.loss <= min(f for _, f in r.extra["simulator_checks"])
         if m in ("regressor", "nearest_neighbour"):
             assert r.evaluations == 1
         assert np.isfinite(r.loss) and r.params.validate() is not None
@@ -179,10 +183,12 @@ def test_gradient_fit_lowers_its_loss(build, tiny):
     sp, lights, tg, P = tiny
     obj = ShadingObjective(sp, lights, tg, sim_seed=1)
     z0 = SimParams(pore_distance=0.06, pore_width=0.3).to_unit()
-    z, info = gradient_fit(obj, build.generator, z0, budget=21, lr=0.05)
+    z, f, info = gradient_fit(obj, build.generator, z0, budget=22, lr=0.05, checks=2)
     gl = info["generator_losses"]
-    assert info["steps"] == 10 and obj.evaluations == 20
+    assert info["steps"] == 10 and obj.evaluations == 22
+    assert [k for k, _ in info["simulator_checks"]] == [0, 10]  # the start and the end
     assert min(gl[1:]) < 0.8 * gl[0]
+    assert f == min(v for _, v in info["simulator_checks"])
 
 
 def test_losses_come_from_the_registry(tiny):

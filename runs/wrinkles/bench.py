@@ -1,16 +1,18 @@
-"""Wrinkles benchmark: shading re-render + texture loss, simulation, and full fits per method.
+"""Wrinkles benchmark: shading render + loss, one objective evaluation, one gradient step
+through G and the differentiable render, and whole fits per method at one budget.
 
-    drlab bench wrinkles --json FILE [--res 128,256] [--spp 4] [--steps 10] [--budget 60]
-                         [--fit-res 128] [--methods pso,cmaes,database_pso] [--database 100]
-                         [--no-fits]
+    drlab bench wrinkles --json FILE [--res 128,256] [--spp 4] [--steps 10] [--budget 100]
+                         [--fit-res 128] [--methods pso,regressor_generator_fit] [--no-fits]
+                         [key=value ...]   (drlab run wrinkles config keys, e.g. quick=true)
 
-`render_loss_s` (per resolution): median over `--steps` warm steps of one bump-map shading render
-of a fixed simulated patch (forward only, as in the fits) + the texture+MSE loss against a
-cached target; `render_s` and `loss_s` are its parts, `simulate_s` the simulation of one
-256 px map (all 11 parameters at their defaults, 2 levels), `eval_s` one full objective
-evaluation (simulate + render + loss). `fits` times one fit per method at `--fit-res` with
-`--budget` evaluations (the database build of the database_* methods is timed separately).
-torch runs with 1 thread inside the timed region (see framework.fitting.torch_threads).
+Per resolution: `render_loss_s`, the median over `--steps` warm steps of one bump-map shading
+render (forward only, as in PSO) + the texture+MSE loss; `eval_s`, one full objective
+evaluation (simulate + render + loss); `grad_step_s`, one gradient step of the gradient fits
+(G forward, differentiable render, loss, backward: 2 evaluations); `simulate_s`, one simulation.
+`fits` times one fit per method at `--fit-res` with `--budget` evaluations on one target
+(2 lights) with the cached build of the config (its first-build seconds reported apart);
+`ratio_vs_pso` = seconds / PSO's seconds in the same run, and `meets_20s_target` for the
+issue's "one fit at 128 px <= 20 s". torch runs with 1 thread (see fitting.torch_threads).
 """
 
 from __future__ import annotations
@@ -38,74 +40,114 @@ def run(argv) -> dict:
     ap.add_argument("--res", default="128,256")
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--budget", type=int, default=60)
+    ap.add_argument("--budget", type=int, default=100)
     ap.add_argument("--fit-res", type=int, default=128)
-    ap.add_argument("--methods", default="pso,cmaes,database_pso")
-    ap.add_argument("--database", type=int, default=100)
+    ap.add_argument("--methods", default="pso,regressor,regressor_generator_fit")
     ap.add_argument("--no-fits", action="store_true")
-    a = ap.parse_args(argv)
+    a, overrides = ap.parse_known_args(argv)
     from drlab.framework.render import backend
 
     info = backend.init()
     from drlab.losses.texture import TextureTarget, shading_mse
-    from drlab.runs.wrinkles.fitting import ShadingObjective, SyntheticDatabase, fit, torch_threads
+    from drlab.runs.wrinkles.cli import load_config
+    from drlab.runs.wrinkles.fitting import ShadingObjective, fit, torch_threads
+    from drlab.runs.wrinkles.generator import GeneratorNoise
     from drlab.runs.wrinkles.microgeometry import SimParams, random_params, simulate
     from drlab.scenes.skin_patch import SkinPatch
 
+    cfg = load_config([], overrides)
     out = {"backend": info.variant, "threads": info.threads, "spp": a.spp, "cases": []}
     light = [0.8, 0.0, 1.5]
-    with torch_threads(1), torch.no_grad():
+    lights = [light, [-0.4, 0.7, 1.6]]
+    with torch_threads(1):
+        from drlab.runs.wrinkles.build import build_all
+
+        t0 = time.time()
+        build = build_all(cfg.build, log=lambda m: print(f"[bench] {m}", flush=True))
+        out["build"] = {
+            "first_build_seconds": build.info["seconds_total_first_build"],
+            "load_seconds": time.time() - t0,
+            "size": cfg.build.database.size,
+        }
         for res in [int(r) for r in a.res.split(",") if r]:
             sp = SkinPatch(res, spp=a.spp)
             h = simulate(SimParams(), res, seed=0)
-            tgt_img = sp.render(
-                simulate(SimParams(orient_u=0.0, orient_v=0.7), res, seed=1), light_pos=light
-            )
+            with torch.no_grad():
+                tgt_img = sp.render(
+                    simulate(SimParams(orient_u=0.0, orient_v=0.7), res, seed=1), light_pos=light
+                )
             tgt = TextureTarget(tgt_img)
             parts = {"render": [], "loss": []}
 
             def step(i):
-                t0 = time.perf_counter()
-                img = sp.render(h, light_pos=light, seed=i)
-                t1 = time.perf_counter()
-                float(tgt.loss(img) + 0.01 * shading_mse(img, tgt_img))
+                with torch.no_grad():
+                    t0 = time.perf_counter()
+                    img = sp.render(h, light_pos=light, seed=i)
+                    t1 = time.perf_counter()
+                    float(tgt.loss(img) + 0.01 * shading_mse(img, tgt_img))
                 parts["render"].append(t1 - t0)
                 parts["loss"].append(time.perf_counter() - t1)
 
             tot = _median_time(step, a.steps)
             obj = ShadingObjective(sp, [light], [tgt_img])
             ev = _median_time(lambda i: obj(np.full(11, 0.5)), max(3, a.steps // 2), warmup=1)
-            out["cases"].append(
-                {
-                    "res": res,
-                    "render_loss_s": tot,
-                    "render_s": statistics.median(parts["render"][2:]),
-                    "loss_s": statistics.median(parts["loss"][2:]),
-                    "eval_s": ev,
-                    "target_render_loss_s": 0.05,
-                    "meets_target": bool(tot <= 0.05),
-                }
-            )
-        out["simulate_256_s"] = _median_time(lambda i: simulate(SimParams(), 256, seed=i), a.steps)
+            case = {
+                "res": res,
+                "render_loss_s": tot,
+                "render_s": statistics.median(parts["render"][2:]),
+                "loss_s": statistics.median(parts["loss"][2:]),
+                "eval_s": ev,
+                "simulate_s": _median_time(lambda i: simulate(SimParams(), res, seed=i), 3, 1),
+            }
+            G, noise = build.generator, GeneratorNoise(1)
+            obj2 = ShadingObjective(sp, lights, [tgt_img, tgt_img])
+
+            def gstep(i):
+                z = torch.tensor(SimParams().to_unit(), dtype=torch.float32, requires_grad=True)
+                loss = obj2.loss_of(obj2.render_height(G(z, noise, res), seed=i))
+                loss.backward()
+
+            case["grad_step_s_2_lights"] = _median_time(gstep, max(3, a.steps // 2), 1)
+            out["cases"].append(case)
         if not a.no_fits:
             sp = SkinPatch(a.fit_res, spp=a.spp)
-            lights = [light, [-0.4, 0.7, 1.6]]
             P = random_params(np.random.default_rng(123))
-            tg = [sp.render(simulate(P, a.fit_res, seed=999), light_pos=l) for l in lights]
+            with torch.no_grad():
+                tg = [sp.render(simulate(P, a.fit_res, seed=999), light_pos=l) for l in lights]
             methods = [m for m in a.methods.split(",") if m]
-            db = None
             fits = {}
-            if any(m.startswith("database") for m in methods):
-                db = SyntheticDatabase.build(ShadingObjective(sp, lights, tg), a.database, seed=77)
-                fits["database_build"] = {"entries": a.database, "seconds": db.seconds}
+            nearest = None
+            if any(m in ("nearest_neighbour", "database_pso") for m in methods):
+                from drlab.runs.wrinkles.nearest import NearestNeighbour
+
+                n = min(cfg.nn_entries, len(build.database))
+                nearest = NearestNeighbour.from_maps(
+                    build.database.maps[:n], build.database.z[:n], lights
+                )
+                fits["nearest_neighbour_index_s"] = nearest.seconds
             for m in methods:
                 obj = ShadingObjective(sp, lights, tg, sim_seed=1)
-                r = fit(m, obj, a.budget, database=db)
+                r = fit(
+                    m,
+                    obj,
+                    a.budget,
+                    regressor=build.regressor,
+                    generator=build.generator,
+                    nearest=nearest,
+                    lr=cfg.lr,
+                    prior_weight=cfg.prior_weight,
+                    checks=cfg.checks,
+                    polish=cfg.polish,
+                )
                 fits[m] = {
                     "seconds": r.seconds,
                     "evaluations": r.evaluations,
                     "seconds_per_evaluation": r.seconds / max(1, r.evaluations),
-                    "loss": r.loss,
+                    "texture_loss": obj.components(r.params)["texture_loss"],
+                    "meets_20s_target": bool(r.seconds <= 20.0),
                 }
+            if "pso" in fits:
+                for m in methods:
+                    fits[m]["ratio_vs_pso"] = fits[m]["seconds"] / max(fits["pso"]["seconds"], 1e-9)
             out["fits"] = {"res": a.fit_res, "budget": a.budget, **fits}
     return out

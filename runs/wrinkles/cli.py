@@ -276,6 +276,8 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
             lr=cfg.lr,
             prior_weight=cfg.prior_weight,
             fit_noise=cfg.fit_noise,
+            checks=cfg.checks,
+            polish=cfg.polish,
         )
         c = obj.components(r.params, depth=r.depth)
         k_fit = obj.albedo_factor(obj.render(r.params, depth=r.depth, correct=False))

@@ -19,8 +19,10 @@ budget: 100
 popsize: 10
 methods: [pso, regressor, generator_fit, regressor_generator_fit, nearest_neighbour]
 losses: {texture: 1.0, shading_mse: 0.01}
-lr: 0.03
+lr: 0.04
 prior_weight: 0.05
 nn_entries: 1000
 build:
   database: {n_maps: 2000, size: 128, seed: 7, levels: 2, workers: 2}
+checks: 10
+polish: 0.3

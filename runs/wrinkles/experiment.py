@@ -77,9 +77,13 @@ class WrinklesConfig:
     """fit methods (runs/wrinkles/fitting.py METHODS); pso is the baseline and required"""
     losses: Dict[str, float] = field(default_factory=lambda: {"texture": 1.0, "shading_mse": 0.01})
     """fit objective: registered loss name -> weight (the seed: style loss + small MSE)"""
-    lr: float = 0.03  # Adam learning rate of the gradient fits (unit-cube parameters)
+    lr: float = 0.04  # Adam learning rate of the gradient fits (unit-cube parameters)
     prior_weight: float = 0.05  # weight of the regressor prior in regressor_generator_fit
     fit_noise: bool = False  # also optimise G's noise field in the gradient fits
+    checks: int = (
+        10  # simulator evaluations along a gradient fit's trajectory (the answer is the best)
+    )
+    polish: float = 0.3  # fraction of a gradient fit's budget for the final simulator local search
     nn_entries: int = 1000  # database maps of the nearest-neighbour initialiser
     build: BuildConfig = field(default_factory=BuildConfig)
     """the one-off build (database, regressor, generator), cached by config hash"""
@@ -130,6 +134,10 @@ def validate(cfg: WrinklesConfig) -> None:
         bad("lr", cfg.lr, "must be > 0")
     if cfg.prior_weight < 0:
         bad("prior_weight", cfg.prior_weight, "must be >= 0")
+    if not 0.0 <= cfg.polish < 1.0:
+        bad("polish", cfg.polish, "must be in [0, 1)")
+    if cfg.checks < 1:
+        bad("checks", cfg.checks, "must be >= 1")
     if not cfg.losses or "texture" not in cfg.losses:
         bad("losses", dict(cfg.losses), "must contain texture (the reported fit loss)")
     for name, w in cfg.losses.items():
@@ -400,6 +408,8 @@ def _stage_fit(cfg, run: RunContext, light: dict, family: str, ti: int, ctx: dic
             lr=cfg.lr,
             prior_weight=cfg.prior_weight,
             fit_noise=cfg.fit_noise,
+            checks=cfg.checks,
+            polish=cfg.polish,
         )
         c = obj.components(r.params, depth=r.depth)
         out[name] = {
@@ -512,6 +522,21 @@ def run_wrinkles(cfg: WrinklesConfig, run: RunContext) -> dict:
             run.checkpoint(step, {"results": res})
     targets = res.get("targets", [])
     fits, comparison = _summarise(cfg, targets)
+    # the fitted presets (seed C): the seed's method where it ran, else the best by texture loss
+    from drlab.runs.wrinkles.presets import save_preset
+
+    for t in targets:
+        names = [m for m in cfg.methods if m in t]
+        best = (
+            "regressor_generator_fit"
+            if "regressor_generator_fit" in names
+            else min(names, key=lambda m: t[m]["texture_loss"])
+        )
+        save_preset(
+            run.out / "presets" / f"{t['family']}_target{t['index']}",
+            t[best]["params"],
+            meta={"method": best, "texture_loss": t[best]["texture_loss"], "family": t["family"]},
+        )
     summary = {
         "light": res["light"],
         "build": res["build"],

@@ -19,11 +19,15 @@ Methods (`fit`, the seed's four first):
 - `regressor_generator_fit`: the same, started from the regressor's prediction, with the
   regressor's held-out error as a Gaussian prior (weight `prior_weight`) on the parameters
   the shading does not determine (the seed's "classifier initialisation + StyleGAN");
+  both gradient methods end with a local search on the simulator itself (`local_search`,
+  a fraction `polish` of the budget) around the best simulator-checked iterate;
 - references: `cmaes` (CMA-ES), `nearest_neighbour` (the database entry with the smallest
   texture loss, 1 evaluation) and `database_pso` (PSO started at the `popsize` best entries).
 
-A gradient fit takes (budget - 1) // 2 steps and ends with one evaluation of the simulator at
-the best parameters seen (so every method reports the simulator's map, scored the same way).
+A gradient fit takes (budget - checks) // 2 steps and spends `checks` evaluations on the
+simulator along its trajectory; its answer is the best simulator-checked iterate (G is a
+surrogate, and the descent can find parameters that only G scores well). Every method thus
+reports the simulator's map, scored the same way.
 With an unknown depth scale (`fit_depth`), the search space gets a 12th unit coordinate
 (log-uniform in `DEPTH_RANGE` x the patch's height scale); gradient fits optimise it too and
 start it from the shading contrast (1 evaluation). With an unknown albedo (`fit_albedo`), each
@@ -398,6 +402,16 @@ def contrast_depth(objective: ShadingObjective, params: SimParams) -> float:
     return float(np.clip(s, *DEPTH_RANGE)) if np.isfinite(s) else 1.0
 
 
+def sim_check(objective: ShadingObjective, z) -> float:
+    """One counted evaluation of the simulator objective at unit vector z."""
+    z = np.clip(np.asarray(z, np.float64), 0.0, 1.0)
+    p, s = objective.split(z)
+    with torch.no_grad():
+        f = float(objective.loss_of(objective.render(p, depth=s)))
+    objective.count(f, z)
+    return f
+
+
 def gradient_fit(
     objective: ShadingObjective,
     G,
@@ -407,17 +421,28 @@ def gradient_fit(
     prior: Optional[tuple] = None,
     fit_noise: bool = False,
     noise_lr: float = 0.01,
-) -> tuple[np.ndarray, dict]:
-    """Adam on the unit parameters (and the depth scale with `fit_depth`; G's white noise with
-    `fit_noise`) through G, the patch's differentiable render and the objective's loss.
+    checks: int = 10,
+) -> tuple[np.ndarray, float, dict]:
+    """Adam (cosine learning-rate decay to 10%) on the unit parameters (and the depth scale
+    with `fit_depth`; G's white noise with `fit_noise`) through G, the patch's differentiable
+    render and the objective's loss, with the answer chosen by the simulator.
+
+    G is a surrogate: where it is wrong, the descent can reach parameters that G scores well and
+    the simulator does not. So `checks` evaluations of the real objective (simulator + render +
+    loss, 1 evaluation each) are spread evenly over the trajectory, from the start to the last
+    iterate, and the best *simulator-checked* iterate is the answer.
 
     z0: start (11 values, or 12 with the depth). prior: (target-space mean (11,), sigma (11,),
-    weight) adds weight * mean(((t(z) - mean) / sigma)^2). Takes (budget - 1) // 2 steps (2
-    evaluations each) and returns (best unit vector seen, info); the caller spends the last
-    evaluation on the simulator at that point."""
+    weight) adds weight * mean(((t(z) - mean) / sigma)^2). Takes (budget - checks) // 2 steps
+    (2 evaluations each: forward and backward; fewer checks when the budget is small, at most
+    one per iterate). Returns (z, its simulator loss, info)."""
     from drlab.runs.wrinkles.generator import GeneratorNoise
 
-    steps = max(0, (budget - 1) // 2)
+    checks = max(1, min(int(checks), budget))
+    while checks > 1 and (budget - checks) // 2 + 1 < checks:  # small budgets: fewer checks
+        checks -= 1
+    steps = max(0, (budget - checks) // 2)
+    check_at = set(np.round(np.linspace(0, steps, checks)).astype(int).tolist())
     z0 = np.asarray(z0, np.float64)
     x = torch.tensor(z0[:N_PARAMS], dtype=torch.float32, requires_grad=True)
     groups = [{"params": [x], "lr": lr}]
@@ -431,35 +456,49 @@ def gradient_fit(
         noise.white.requires_grad_(True)
         groups.append({"params": [noise.white], "lr": noise_lr})
     opt = torch.optim.Adam(groups)
+    # cosine decay to 10%: big moves first, then settle (the loss is noisy)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k: 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(k, steps) / max(steps, 1)))
+    )
     if prior is not None:
         pm = torch.as_tensor(prior[0], dtype=torch.float32)
         ps = torch.as_tensor(np.maximum(prior[1], 0.05), dtype=torch.float32)
         pw = float(prior[2])
     lo, hi = math.log(DEPTH_RANGE[0]), math.log(DEPTH_RANGE[1])
     best = (math.inf, z0.copy())
-    losses = []
-    for k in range(steps):
+    losses, checked = [], []
+
+    def current() -> np.ndarray:
+        z = x.detach().clamp(0, 1).double().numpy()
+        if dvar is not None:
+            z = np.concatenate([z, [float(dvar.detach().clamp(0, 1))]])
+        return z
+
+    for k in range(steps + 1):
+        if k in check_at:
+            z_now = current()
+            f = sim_check(objective, z_now)
+            checked.append((k, f))
+            if f < best[0]:
+                best = (f, z_now)
+        if k == steps:
+            break
         zc = x.clamp(0.0, 1.0)
         h = G(zc, noise, objective.patch.size)
         if dvar is not None:
             h = h * torch.exp(lo + dvar.clamp(0.0, 1.0) * (hi - lo))
         imgs = objective.render_height(h, seed=objective.render_seed + k)
         loss = objective.loss_of(imgs)
-        data = float(loss.detach())
+        losses.append(float(loss.detach()))
         if prior is not None:
             loss = loss + pw * (((_target_space(zc) - pm) / ps) ** 2).mean()
         val = float(loss.detach())
-        z_now = zc.detach().double().numpy()
-        if dvar is not None:
-            z_now = np.concatenate([z_now, [float(dvar.detach().clamp(0, 1))]])
-        objective.count(val, z_now)  # forward
-        if val < best[0]:
-            best = (val, z_now.copy())
-        losses.append(data)
+        objective.count(val, current())  # forward
         opt.zero_grad()
         loss.backward()
-        objective.count(val, z_now)  # backward
+        objective.count(val, current())  # backward
         opt.step()
+        sched.step()
         with torch.no_grad():
             x.clamp_(0.0, 1.0)
             u, v = 2 * x[1] - 1, 2 * x[2] - 1
@@ -468,7 +507,27 @@ def gradient_fit(
                 x[1], x[2] = (u / r + 1) / 2, (v / r + 1) / 2
             if dvar is not None:
                 dvar.clamp_(0.0, 1.0)
-    return best[1], {"steps": steps, "generator_losses": losses}
+    info = {"steps": steps, "generator_losses": losses, "simulator_checks": checked}
+    return best[1], best[0], info
+
+
+def local_search(
+    objective: ShadingObjective, z0, f0: float, budget: int, sigma: float = 0.05, seed: int = 0
+) -> tuple[np.ndarray, float]:
+    """(1+lambda)-style local search on the simulator objective around z0 (loss f0, already
+    evaluated): Gaussian steps of `sigma` (unit cube), the step size growing on success and
+    shrinking on failure (1/5th rule); at most `budget` evaluations."""
+    rng = np.random.default_rng(seed + 7)
+    z, f = np.asarray(z0, np.float64).copy(), float(f0)
+    for _ in range(max(0, budget)):
+        cand = np.clip(z + sigma * rng.normal(size=z.shape), 0.0, 1.0)
+        fc = sim_check(objective, cand)
+        if fc < f:
+            z, f = cand, fc
+            sigma = min(sigma * 1.5, 0.2)
+        else:
+            sigma = max(sigma * 0.9, 0.005)
+    return z, f
 
 
 # ------------------------------------------------------------------------------------ fit
@@ -481,9 +540,11 @@ def fit(
     regressor=None,
     generator=None,
     nearest=None,
-    lr: float = 0.03,
+    lr: float = 0.04,
     prior_weight: float = 0.05,
     fit_noise: bool = False,
+    checks: int = 10,
+    polish: float = 0.0,
 ) -> FitResult:
     """Run one method on a fresh objective (its evaluation counter must be 0); the result's z
     is the method's answer (for gradient methods: the simulator-checked best G iterate)."""
@@ -533,22 +594,26 @@ def fit(
                 prior = None
                 if method == "regressor_generator_fit" and prior_weight > 0:
                     prior = (t_reg, regressor.sigma, prior_weight)
-                zs, info = gradient_fit(
+                rest = budget - objective.evaluations
+                n_polish = int(round(polish * rest))
+                z, f, info = gradient_fit(
                     objective,
                     generator,
                     zs,
-                    budget - objective.evaluations,
+                    rest - n_polish,
                     lr=lr,
                     prior=prior,
                     fit_noise=fit_noise,
+                    checks=checks,
                 )
                 extra.update(info)
-            # the answer, checked (and counted) once by the simulator
-            z = np.clip(np.asarray(zs, np.float64), 0.0, 1.0)
-            p, s = objective.split(z)
-            with torch.no_grad():
-                f = float(objective.loss_of(objective.render(p, depth=s)))
-            objective.count(f, z)
+                if n_polish > 0:
+                    before = objective.evaluations
+                    z, f = local_search(objective, z, f, budget - before, seed=seed)
+                    extra["polish_evaluations"] = objective.evaluations - before
+            else:  # the answer, checked (and counted) once by the simulator
+                z = np.clip(np.asarray(zs, np.float64), 0.0, 1.0)
+                f = sim_check(objective, z)
     if z is None:
         loss, z = objective.best
     else:

@@ -52,15 +52,16 @@ def preview_image(params: SimParams, size: int = 128, seed: int = 0) -> np.ndarr
 
 def save_preset(path, params, meta: Optional[dict] = None, preview_size: int = 128) -> Path:
     """Write `path/preset.json` and `path/preview.png`; returns the directory."""
-    from PIL import Image
+    from drlab.framework.atomic import atomic_write_text
+    from drlab.framework.imaging.files import write_png
 
     p = _as_params(params)
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    (path / "preset.json").write_text(
-        json.dumps({"params": p.as_dict(), "meta": meta or {}}, indent=2)
+    atomic_write_text(
+        path / "preset.json", json.dumps({"params": p.as_dict(), "meta": meta or {}}, indent=2)
     )
-    Image.fromarray(preview_image(p, preview_size)).save(path / "preview.png")
+    write_png(path / "preview.png", preview_image(p, preview_size))
     return path
 
 

@@ -76,7 +76,7 @@ def test_refinement_keeps_the_estimate_within_one_percent(rig):
     assert hist[-1] < hist[0]
     assert rel < 0.01 < rel0
     assert info["kept"] == "refined"
-    assert info["rerender_error_refined"] < info["rerender_error_plain"]
+    assert info["rerender_error_refined"] < 0.8 * info["rerender_error_plain"]
 
 
 class _FakeRig:
@@ -116,9 +116,9 @@ def test_refinement_never_returns_a_worse_rerender_error(monkeypatch):
             kept.append(info["kept"])
             e_plain, e_ref = info["rerender_error_plain"], info["rerender_error_refined"]
             if info["kept"] == "plain":
-                assert np.array_equal(est, start) and e_ref >= e_plain
+                assert np.array_equal(est, start) and e_ref >= 0.8 * e_plain
             else:
-                assert e_ref < e_plain
+                assert e_ref < 0.8 * e_plain
     assert "plain" in kept[:4] and kept[4:] == ["refined"] * 4
 
 

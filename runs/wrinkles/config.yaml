@@ -7,7 +7,7 @@ size: 128
 spp: 4
 n_lights: 4
 rig_spp: 8
-refine: true
+refine: false
 refine_iters: 2
 fit_lights: 2
 ps_modes: [bump, geometry]

@@ -51,7 +51,7 @@ class WrinklesConfig:
     spp: int = 4  # samples per pixel of the fits' patch renders
     n_lights: int = 4  # lights estimated on the rig (photometric stereo uses all)
     rig_spp: int = 8  # samples per pixel of the rig renders
-    refine: bool = True  # re-render refinement of the light estimate (keeps the better)
+    refine: bool = False  # re-render refinement of the light estimate (keeps the better)
     refine_iters: int = 2  # Gauss-Newton steps of the refinement
     fit_lights: int = 2  # lights of the shading fits (the first n of n_lights)
     ps_modes: List[str] = field(default_factory=lambda: ["bump", "geometry"])

@@ -176,6 +176,7 @@ def refine_point_light(
     seed: int = 1,
     verify_spp: int = None,
     verify_seeds: int = 2,
+    margin: float = 0.2,
 ) -> tuple[np.ndarray, dict]:
     """Analysis-by-synthesis refinement: render `rig` (scenes.light_rig.LightRig with the same
     cameras and spheres) at the estimate, detect its highlights the same way and solve
@@ -185,9 +186,10 @@ def refine_point_light(
 
     Keep-the-better: the Gauss-Newton iterates are chosen on the renders of one seed, so the
     choice can follow Monte Carlo noise; the plain estimate `p0` and the chosen iterate are
-    therefore re-rendered with `verify_seeds` fresh seeds at `verify_spp` (default 4 x the
+    therefore re-rendered with `verify_seeds` fresh seeds at `verify_spp` (default 2 x the
     rig's spp) and the refined point is returned only if its mean re-render error (rms pixel
-    distance of the highlights) is smaller than p0's. Cost: 4 + iters + 2 verify_seeds renders.
+    distance of the highlights) is smaller than p0's by more than `margin` (relative: smaller
+    differences are within the renders' noise). Cost: 4 + iters + 2 verify_seeds renders.
 
     Returns (P, info) with info = {"history": rms before each step and after the last,
     "rerender_error_plain", "rerender_error_refined" (verified, px), "kept": "refined" or
@@ -220,7 +222,7 @@ def refine_point_light(
             break
         p = p - Jp @ r
         c0 = centroids(p)
-    vspp = verify_spp or 4 * (spp or getattr(rig, "spp", 8))
+    vspp = verify_spp or 2 * (spp or getattr(rig, "spp", 8))
 
     def verified(q):
         errs = [
@@ -231,7 +233,7 @@ def refine_point_light(
 
     e_plain = verified(p0)
     e_ref = verified(best[1]) if not np.allclose(best[1], p0) else e_plain
-    keep = e_ref < e_plain
+    keep = e_ref < (1.0 - margin) * e_plain
     info = {
         "history": hist,
         "rerender_error_plain": e_plain,

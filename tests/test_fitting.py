@@ -215,3 +215,14 @@ def test_shading_targets_from_an_exr_displacement_map(tmp_path):
     a = shading_targets(sp, tmp_path / "disp.exr", [[0.5, 0.2, 1.5]])
     b = shading_targets(sp, h, [[0.5, 0.2, 1.5]])
     assert len(a) == 1 and torch.allclose(a[0], b[0])
+
+
+def test_gradient_fit_can_optimise_the_noise_and_the_depth(build, tiny):
+    from drlab.runs.wrinkles.fitting import gradient_fit
+
+    sp, lights, tg, P = tiny
+    obj = ShadingObjective(sp, lights, tg, sim_seed=1, fit_depth=True)
+    z0 = np.concatenate([P.to_unit(), [0.3]])
+    z, f, info = gradient_fit(obj, build.generator, z0, budget=9, fit_noise=True, checks=1)
+    assert len(z) == 12 and info["steps"] == 4 and obj.evaluations == 9
+    assert np.isfinite(f) and all(np.isfinite(info["generator_losses"]))

@@ -93,6 +93,9 @@ def test_noise_is_deterministic_and_stratified():
     spec = np.abs(np.fft.fft2(a.white.double().numpy()))
     assert np.allclose(spec, 256.0, rtol=1e-3)  # phases only: the expected white spectrum
     jit, depth = a.lattice(1, 20)
+    # the simulator's distributions: jitter uniform in +-0.4 cells, depth uniform in [0.5, 1]
+    assert -0.4 <= float(jit.min()) < -0.39 and 0.39 < float(jit.max()) <= 0.4
+    assert 0.5 <= float(depth.min()) < 0.505 and 0.995 < float(depth.max()) <= 1.0
     for col in (jit[:, 0], jit[:, 1], depth):  # evenly spread over the simulator's ranges
         v = np.sort(col.numpy())
         lo, hi = v[0], v[-1]
@@ -123,6 +126,24 @@ def test_texture_test_passes_the_simulator_and_fails_a_wrong_generator(monkeypat
     assert not bad["passes"]
     assert bad["shading_G_vs_sim"] > 3 * good["shading_G_vs_sim"]
     assert good["shading_G_vs_sim"] < 2 * good["shading_sim_vs_sim"]
+
+
+def test_generator_with_the_simulators_trails_is_the_simulator_in_distribution(tiny_generator):
+    """With trails="simulator" only G's noise differs from the simulator's: the map statistics
+    agree (mean and std over seeds within a few standard errors)."""
+    G, _ = tiny_generator
+    Gs = Generator(G.edge_model, trails="simulator")
+    p = SimParams(pore_distance=0.08, orient_u=0.6, orient_v=0.5, continuation=0.8)
+    with torch.no_grad():
+        g = np.array(
+            [
+                [float(m.mean()), float(m.std())]
+                for m in (Gs(torch.tensor(p.to_unit()), GeneratorNoise(s), 64) for s in range(8))
+            ]
+        )
+    sim = np.array([[m.mean(), m.std()] for m in (simulate(p, 64, seed=100 + s) for s in range(8))])
+    se = np.sqrt(g.var(0) / 8 + sim.var(0) / 8)
+    assert (np.abs(g.mean(0) - sim.mean(0)) < 4 * se + 1e-3).all()
 
 
 def test_generator_maps_shape_and_depth_scale(tiny_generator):

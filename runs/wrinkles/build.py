@@ -69,6 +69,13 @@ def validate_build(b: BuildConfig, prefix: str = "build") -> None:
         gn,
         ("hidden", "param_samples", "edges_per_level", "steps", "batch", "test_params"),
     )
+    _positive(f"{prefix}.generator", gn, ("finetune_batch",))
+    if gn.finetune_steps < 0:
+        raise ConfigError(f"{prefix}.generator.finetune_steps={gn.finetune_steps}: must be >= 0")
+    if gn.finetune_lr <= 0 or gn.finetune_map_weight < 0:
+        raise ConfigError(
+            f"{prefix}.generator.finetune_lr={gn.finetune_lr}: must be > 0 (map weight >= 0)"
+        )
 
 
 @dataclass
@@ -97,7 +104,13 @@ def build_all(cfg: BuildConfig, cache=None, log=print, progress: Optional[bool] 
         reg = build_regressor(db, h, cfg.regressor, cache=cache, log=log, progress=progress)
         t2 = time.time()
         gen, ginfo = build_generator(
-            cfg.generator, cfg.database.size, cache=cache, log=log, progress=progress
+            cfg.generator,
+            cfg.database.size,
+            cache=cache,
+            log=log,
+            progress=progress,
+            db=db,
+            db_hash=h,
         )
         t3 = time.time()
 

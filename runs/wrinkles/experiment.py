@@ -165,7 +165,14 @@ def effective(cfg: WrinklesConfig) -> WrinklesConfig:
         DatabaseConfig(n_maps=40, size=64, seed=b.database.seed, workers=1),
         RegressorConfig(width=4, fc=32, crop=32, steps=30, batch=8, seed=b.regressor.seed),
         GeneratorConfig(
-            hidden=16, param_samples=6, edges_per_level=200, steps=100, batch=512, test_params=2
+            hidden=16,
+            param_samples=6,
+            edges_per_level=200,
+            steps=100,
+            batch=512,
+            test_params=2,
+            finetune_steps=3,
+            finetune_batch=1,
         ),
     )
     return replace(

@@ -17,7 +17,8 @@ differentiable surrogate of the simulator (`microgeometry`), built in two parts:
   uniform noise value u to the u-quantile of the simulator's edge weight. It is trained by
   quantile (pinball) regression on the simulator's own trails (`train_generator`), so sampling
   u ~ U(0, 1) per edge reproduces the conditional distribution of the weights; the u are
-  stratified (`GeneratorNoise`).
+  stratified (`GeneratorNoise`). A short texture-loss fine-tuning on the database's maps
+  (`finetune_edge_model`) then corrects what independent edges miss (chains of wrinkles).
 
 G's noise (`GeneratorNoise`) holds the pore jitter and depth tables, the salt of the per-edge
 uniforms and the white noise field of the band-pass noise; it is fixed per seed (the white
@@ -56,7 +57,7 @@ BASE_NOISE = 256  # the simulator's band-pass noise is drawn on this grid
 MAX_SIDE = (34, 68)  # largest lattice per level (pore distance 0.03, and half of it)
 N_FEATURES = 14
 EDGE_BLOCK = 8  # edges per stratification run of the edge uniforms
-JITTER = 0.65  # pore jitter amplitude in cells (the simulator's)
+JITTER = 0.8  # pore jitter amplitude in cells (the simulator's)
 _LO = torch.tensor([RANGES[n][0] for n in PARAM_NAMES], dtype=torch.float64)
 _HI = torch.tensor([RANGES[n][1] for n in PARAM_NAMES], dtype=torch.float64)
 
@@ -70,7 +71,11 @@ class GeneratorConfig:
     batch: int = 4096  # edges per step
     lr: float = 3e-3  # Adam learning rate (cosine decay to 5%)
     seed: int = 0  # parameter draws, simulator seeds, initial weights, batches
-    test_params: int = 16  # parameter draws of the texture-statistics test
+    test_params: int = 48  # held-out parameter draws of the texture-statistics test
+    finetune_steps: int = 1200  # Adam steps of texture-loss fine-tuning on database maps
+    finetune_batch: int = 2  # database maps per fine-tuning step
+    finetune_lr: float = 1e-4  # fine-tuning learning rate
+    finetune_map_weight: float = 0.1  # weight of the map-domain texture loss when fine-tuning
 
 
 # ----------------------------------------------------------------------------------- params
@@ -382,11 +387,19 @@ def _edge_uniforms(noise: GeneratorNoise, lv: int, pores, edges) -> torch.Tensor
 # -------------------------------------------------------------------------------- generator
 class Generator(torch.nn.Module):
     """G(z, noise, size) -> height map (size, size), dents negative, depth units (as
-    `microgeometry.simulate`); z: (11,) unit-cube parameters (torch, differentiable)."""
+    `microgeometry.simulate`); z: (11,) unit-cube parameters (torch, differentiable).
 
-    def __init__(self, edge_model: Optional[EdgeModel] = None):
+    trails="learned": the edge weights are the edge model's samples (a learned generator).
+    trails="simulator": the forward pass uses the simulator's own trail formation on G's graph
+    (exact statistics) and the edge model only supplies the gradient (straight-through:
+    w = w_sim + w_model - stop_gradient(w_model))."""
+
+    def __init__(self, edge_model: Optional[EdgeModel] = None, trails: str = "learned"):
         super().__init__()
+        if trails not in ("learned", "simulator"):
+            raise ValueError(f"trails={trails!r}: choose learned or simulator")
         self.edge_model = edge_model or EdgeModel()
+        self.trails = trails
 
     def level_depth(self, x: dict, noise: GeneratorNoise, lv: int, size: int) -> torch.Tensor:
         d = x["pore_distance"] * 0.5**lv
@@ -396,6 +409,19 @@ class Generator(torch.nn.Module):
         feats = edge_features(pores, edges, inc, isg, x, d)
         u = _edge_uniforms(noise, lv, pores, edges)
         w = self.edge_model(feats, u).to(pores.dtype)
+        if self.trails == "simulator":
+            from drlab.runs.wrinkles.microgeometry import SimParams, _trails
+
+            P = pores.detach().double().numpy()
+            e = edges_np
+            vec = P[e[:, 1]] - P[e[:, 0]]
+            vec -= np.round(vec)
+            length = np.linalg.norm(vec, axis=1)
+            direc = vec / np.maximum(length[:, None], 1e-12)
+            sp = SimParams(**{k: float(v.detach()) for k, v in x.items()})
+            rng = np.random.default_rng(np.random.SeedSequence([noise.seed, 0x7A11, lv, len(P)]))
+            ws = _trails(rng, e, direc, length, inc, isg, sp, float(d.detach()))
+            w = torch.as_tensor(ws, dtype=w.dtype) + (w - w.detach())
         return rasterise_level(pores, depth, edges, w, x, d, size)
 
     def forward(self, z: torch.Tensor, noise: GeneratorNoise, size: int = 128) -> torch.Tensor:
@@ -564,22 +590,72 @@ def _off(progress):
     return None if progress is None else not progress
 
 
-def config_hash(cfg: GeneratorConfig) -> str:
-    blob = json.dumps(
-        {"generator": asdict(cfg), "version": 3, "features": N_FEATURES}, sort_keys=True
-    )
+def finetune_edge_model(G: Generator, db, cfg: GeneratorConfig, progress=None) -> dict:
+    """Texture-loss fine-tuning of G's edge model on the database: for a random entry i and a
+    random light, G(z_i, fresh noise) is compared with the entry's simulated map by the
+    texture loss of their analytic shadings + `finetune_map_weight` x that of the standardised
+    maps (the statistics the texture test and the fits compare). The pinball regression fits
+    each edge's weight distribution on its own; this corrects what independent edges miss
+    (chains, the spatial arrangement of strong wrinkles). Returns {"final_finetune_loss"}."""
+    from drlab.losses.texture import texture_loss
+    from drlab.runs.wrinkles.regressor import random_lights
+    from drlab.scenes.skin_patch import analytic_shading
+
+    em = G.edge_model
+    em.train()
+    opt = torch.optim.Adam(em.parameters(), lr=cfg.finetune_lr)
+    g = torch.Generator().manual_seed(cfg.seed + 2)
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0xF17E]))
+    losses = []
+    it = range(cfg.finetune_steps)
+    if progress is not None:
+        it = progress(it)
+    for _ in it:
+        loss = 0.0
+        for _ in range(cfg.finetune_batch):
+            i = int(rng.integers(len(db)))
+            ref = torch.as_tensor(np.asarray(db.maps[i], np.float32))
+            light = random_lights(g, 1, canonical=False)[0]
+            noise = GeneratorNoise(int(rng.integers(1 << 30)))
+            h = G(torch.as_tensor(db.z[i]), noise, ref.shape[-1])
+            t = texture_loss(analytic_shading(h, light), analytic_shading(ref, light))
+            t = t + cfg.finetune_map_weight * texture_loss(
+                standardised_map(h, ref), standardised_map(ref, ref)
+            )
+            loss = loss + t / cfg.finetune_batch
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    em.eval()
+    return {"final_finetune_loss": float(np.mean(losses[-100:])) if losses else None}
+
+
+def config_hash(cfg: GeneratorConfig, db_hash: Optional[str] = None) -> str:
+    d = {"generator": asdict(cfg), "version": 5, "features": N_FEATURES, "jitter": JITTER}
+    if cfg.finetune_steps > 0:
+        d["database"] = db_hash
+    blob = json.dumps(d, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def build_generator(
-    cfg: GeneratorConfig, size: int = 128, cache=None, log=print, progress=None
+    cfg: GeneratorConfig,
+    size: int = 128,
+    cache=None,
+    log=print,
+    progress=None,
+    db=None,
+    db_hash: Optional[str] = None,
 ) -> tuple:
     """The trained generator for `cfg` (from the cache when present) and its build info
-    {"seconds", "cached", "texture_test", ...}."""
+    {"seconds", "cached", "texture_test", ...}: pinball regression of the edge model on the
+    simulator's trails, then (`finetune_steps` > 0) texture-loss fine-tuning on the database
+    `db` (its hash `db_hash` is part of the cache key)."""
     from drlab.runs.wrinkles.database import cache_dir, load_blob, save_blob
 
     d = cache_dir() if cache is None else cache
-    path = d / f"generator-{config_hash(cfg)}-{size}.pt"
+    path = d / f"generator-{config_hash(cfg, db_hash)}-{size}.pt"
     blob = load_blob(path)
     if blob is not None:
         em = EdgeModel(blob["hidden"])
@@ -601,8 +677,14 @@ def build_generator(
         cfg,
         progress=lambda it: tqdm(it, desc="generator fit", leave=False, disable=_off(progress)),
     )
-    t2 = time.time()
     G = Generator(em)
+    if cfg.finetune_steps > 0:
+        if db is None:
+            raise ValueError("generator fine-tuning needs the database")
+        log(f"generator: texture-loss fine-tuning ({cfg.finetune_steps} steps)")
+        bar = lambda it: tqdm(it, desc="generator finetune", leave=False, disable=_off(progress))  # noqa: E731
+        tinfo.update(finetune_edge_model(G, db, cfg, progress=bar))
+    t2 = time.time()
     log(f"generator: texture-statistics test on {cfg.test_params} held-out draws")
     test = texture_test(G, cfg.test_params, size, seed=cfg.seed + 999)
     info = {

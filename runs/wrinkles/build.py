@@ -70,6 +70,8 @@ def validate_build(b: BuildConfig, prefix: str = "build") -> None:
         ("hidden", "param_samples", "edges_per_level", "steps", "batch", "test_params"),
     )
     _positive(f"{prefix}.generator", gn, ("finetune_batch",))
+    if gn.trails not in ("learned", "simulator"):
+        raise ConfigError(f"{prefix}.generator.trails={gn.trails}: choose learned or simulator")
     if gn.finetune_steps < 0:
         raise ConfigError(f"{prefix}.generator.finetune_steps={gn.finetune_steps}: must be >= 0")
     if gn.finetune_lr <= 0 or gn.finetune_map_weight < 0:

@@ -72,6 +72,7 @@ class GeneratorConfig:
     lr: float = 3e-3  # Adam learning rate (cosine decay to 5%)
     seed: int = 0  # parameter draws, simulator seeds, initial weights, batches
     test_params: int = 48  # held-out parameter draws of the texture-statistics test
+    trails: str = "learned"  # G's forward edge weights: learned (the edge model) | simulator
     finetune_steps: int = 1200  # Adam steps of texture-loss fine-tuning on database maps
     finetune_batch: int = 2  # database maps per fine-tuning step
     finetune_lr: float = 1e-4  # fine-tuning learning rate
@@ -575,9 +576,19 @@ def texture_test(
             )
     out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
     out.update({f"{k}_median": float(np.median([r[k] for r in rows])) for k in rows[0]})
+    for dom in ("shading", "map"):  # paired difference and its standard error
+        dd = np.array([r[f"{dom}_G_vs_sim"] - r[f"{dom}_sim_vs_sim"] for r in rows])
+        out[f"{dom}_difference"] = float(dd.mean())
+        out[f"{dom}_difference_se"] = (
+            float(dd.std(ddof=1) / np.sqrt(len(dd))) if len(dd) > 1 else None
+        )
     out["passes"] = bool(
         out["shading_G_vs_sim"] <= out["shading_sim_vs_sim"]
         and out["map_G_vs_sim"] <= out["map_sim_vs_sim"]
+    )
+    se = [out[f"{d}_difference_se"] or 0.0 for d in ("shading", "map")]
+    out["within_2se"] = bool(
+        out["shading_difference"] <= 2 * se[0] and out["map_difference"] <= 2 * se[1]
     )
     out["n"] = int(n)
     out["size"] = int(size)
@@ -632,7 +643,9 @@ def finetune_edge_model(G: Generator, db, cfg: GeneratorConfig, progress=None) -
 
 
 def config_hash(cfg: GeneratorConfig, db_hash: Optional[str] = None) -> str:
-    d = {"generator": asdict(cfg), "version": 5, "features": N_FEATURES, "jitter": JITTER}
+    g = asdict(cfg)
+    g.pop("trails")  # chosen at load time; the build tests both
+    d = {"generator": g, "version": 5, "features": N_FEATURES, "jitter": JITTER}
     if cfg.finetune_steps > 0:
         d["database"] = db_hash
     blob = json.dumps(d, sort_keys=True)
@@ -661,7 +674,7 @@ def build_generator(
         em = EdgeModel(blob["hidden"])
         em.load_state_dict(blob["state"])
         em.eval()
-        return Generator(em), dict(blob["info"], cached=True, path=str(path))
+        return Generator(em, cfg.trails), dict(blob["info"], cached=True, path=str(path))
     from tqdm import tqdm
 
     t0 = time.time()
@@ -687,6 +700,7 @@ def build_generator(
     t2 = time.time()
     log(f"generator: texture-statistics test on {cfg.test_params} held-out draws")
     test = texture_test(G, cfg.test_params, size, seed=cfg.seed + 999)
+    test_sim = texture_test(Generator(em, "simulator"), cfg.test_params, size, seed=cfg.seed + 999)
     info = {
         "seconds": time.time() - t0,
         "data_seconds": t1 - t0,
@@ -695,10 +709,11 @@ def build_generator(
         "edges": int(len(ws)),
         **tinfo,
         "texture_test": test,
+        "texture_test_simulator_trails": test_sim,
         "config": asdict(cfg),
     }
     save_blob(path, {"hidden": em.hidden, "state": em.state_dict(), "info": info})
-    return G, dict(info, cached=False, path=str(path))
+    return Generator(em, cfg.trails), dict(info, cached=False, path=str(path))
 
 
 __all__ = [

@@ -68,7 +68,7 @@ def test_refinement_keeps_the_estimate_within_one_percent(rig):
     P = LIGHTS[0]
     imgs = rig.render(P, seed=11)
     p0 = estimate_point_light(imgs, rig.cameras, rig.spheres) + np.array([0.02, -0.015, 0.03])
-    est, info = refine_point_light(imgs, rig, p0, iters=2, seed=5)
+    est, info = refine_point_light(imgs, rig, p0, iters=2, seed=5, verify_seeds=1, verify_spp=8)
     hist = info["history"]
     rel0 = np.linalg.norm(p0 - P) / np.linalg.norm(P)
     rel = np.linalg.norm(est - P) / np.linalg.norm(P)

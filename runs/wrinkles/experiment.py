@@ -80,9 +80,7 @@ class WrinklesConfig:
     lr: float = 0.04  # Adam learning rate of the gradient fits (unit-cube parameters)
     prior_weight: float = 0.05  # weight of the regressor prior in regressor_generator_fit
     fit_noise: bool = False  # also optimise G's noise field in the gradient fits
-    checks: int = (
-        10  # simulator evaluations along a gradient fit's trajectory (the answer is the best)
-    )
+    checks: int = 10  # simulator evaluations along a gradient fit (its answer: the best)
     polish: float = 0.3  # fraction of a gradient fit's budget for the final simulator local search
     nn_entries: int = 1000  # database maps of the nearest-neighbour initialiser
     build: BuildConfig = field(default_factory=BuildConfig)

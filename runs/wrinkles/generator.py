@@ -278,30 +278,14 @@ class EdgeModel(torch.nn.Module):
 
 
 # ------------------------------------------------------------------------------------ noise
-def _hash_uniform(a: np.ndarray, b: np.ndarray, salt: int) -> np.ndarray:
-    """Deterministic uniforms in (0, 1) from integer pairs (splitmix64 finaliser)."""
-    with np.errstate(over="ignore"):
-        x = (a.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) ^ (
-            b.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F) + np.uint64(salt)
-        )
-        x ^= x >> np.uint64(30)
-        x *= np.uint64(0xBF58476D1CE4E5B9)
-        x ^= x >> np.uint64(27)
-        x *= np.uint64(0x94D049BB133111EB)
-        x ^= x >> np.uint64(31)
-    return ((x >> np.uint64(11)).astype(np.float64) + 0.5) / float(1 << 53)
-
-
 class GeneratorNoise:
-    """G's noise for one seed. Drawn with variance reduction, so that G's maps carry the
-    simulator's *expected* statistics with less realisation spread than a simulator seed:
-    the white field of the band-pass noise keeps only random Fourier phases (its power spectrum
-    is exactly the expected one), and per lattice size n the pore jitters (x and y) and depths
-    are spatially stratified samples of the simulator's uniform distributions (every run of
-    PORE_BLOCK neighbouring pores holds one value from each stratum: `spatially_stratified`;
-    `lattice(lv, n)`, cached).
-    Edge uniforms are stratified too (`edge_uniforms`). `white` may be made a leaf tensor with
-    requires_grad (optimised noise)."""
+    """G's noise for one seed, drawn with variance reduction (the same distributions as the
+    simulator's, less realisation spread): the white field of the band-pass noise keeps only
+    random Fourier phases (its power spectrum is exactly the expected one), and per lattice size
+    n the pore jitters (x and y, uniform in +-JITTER/2 cells) and depths (uniform in [0.5, 1])
+    are Latin-hypercube samples (`lattice(lv, n)`, cached). Edge uniforms are spatially
+    stratified (`_edge_uniforms`). `white` may be made a leaf tensor with requires_grad
+    (optimised noise)."""
 
     def __init__(self, seed: int = 0, dtype=torch.float32):
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x6E01]))
@@ -404,7 +388,7 @@ class Generator(torch.nn.Module):
 
     def level_depth(self, x: dict, noise: GeneratorNoise, lv: int, size: int) -> torch.Tensor:
         d = x["pore_distance"] * 0.5**lv
-        pores, depth, keys = _lattice(noise, lv, d)
+        pores, depth, _ = _lattice(noise, lv, d)
         edges_np, _, _, inc, isg = _graph(pores.detach().numpy())
         edges = torch.as_tensor(edges_np, dtype=torch.long)
         feats = edge_features(pores, edges, inc, isg, x, d)

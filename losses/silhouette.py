@@ -99,19 +99,10 @@ def soft_iou_loss(
     gives loss 0 with zero gradient; ``eps`` keeps the ratio finite near that case.
     Differentiable in pred (and target)."""
     _check(pred, target)
-    per_image = reduction == "none_per_image"
-    dims = (-2, -1) if (per_image or pred.ndim == 3) else (0, -2, -1)
+    dims = _iou_dims(pred, reduction)
     inter = (pred * target).sum(dim=dims)
     union = (pred + target - pred * target).sum(dim=dims)
-    loss = 1.0 - inter / (union + eps)
-    loss = torch.where(union > 0, loss, torch.zeros_like(loss))
-    if reduction in ("none", "none_per_image"):
-        return loss
-    if reduction == "mean":
-        return loss.mean()
-    if reduction == "sum":
-        return loss.sum()
-    raise ValueError(f"unknown reduction {reduction!r}")
+    return _iou_reduce(inter, union, reduction, eps)
 
 
 @register_loss("fuzzy_iou")
@@ -126,10 +117,20 @@ def fuzzy_iou_loss(
     which biases fits of blurred masks toward dilated shapes. Same shapes, reductions and
     empty-label handling as :func:`soft_iou_loss`; (sub)differentiable in pred and target."""
     _check(pred, target)
-    per_image = reduction == "none_per_image"
-    dims = (-2, -1) if (per_image or pred.ndim == 3) else (0, -2, -1)
+    dims = _iou_dims(pred, reduction)
     inter = torch.minimum(pred, target).sum(dim=dims)
     union = torch.maximum(pred, target).sum(dim=dims)
+    return _iou_reduce(inter, union, reduction, eps)
+
+
+def _iou_dims(pred: torch.Tensor, reduction: str) -> tuple:
+    """Dimensions summed per label: (H, W), plus the batch unless per image or (L, H, W)."""
+    per_image = reduction == "none_per_image"
+    return (-2, -1) if (per_image or pred.ndim == 3) else (0, -2, -1)
+
+
+def _iou_reduce(inter, union, reduction: str, eps: float) -> torch.Tensor:
+    """1 - inter / (union + eps) per label (0 for labels empty in both), then `reduction`."""
     loss = 1.0 - inter / (union + eps)
     loss = torch.where(union > 0, loss, torch.zeros_like(loss))
     if reduction in ("none", "none_per_image"):

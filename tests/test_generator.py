@@ -20,13 +20,7 @@ from drlab.runs.wrinkles.generator import (
 )
 from drlab.runs.wrinkles.microgeometry import SimParams, level_graphs, level_rngs, simulate
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_torch_rasterisation_reproduces_the_simulator():

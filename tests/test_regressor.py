@@ -13,14 +13,7 @@ from drlab.runs.wrinkles.regressor import (
     to_target,
 )
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread (the machine is shared; small convolutions gain nothing from two)."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _orientation(h):

@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Dict, List
 
@@ -257,6 +257,19 @@ def _validate(cfg: Neo3dfConfig) -> None:
                     raise ConfigError(f"{key}={p}: {what} not found")
 
 
+def _fit_settings(cfg: Neo3dfConfig):
+    """`fit.FitSettings` from the config's fields of the same names; the fit's free expression
+    components are `cfg.expression`, and it uses the combinatorial Laplacian (the result is
+    re-solved with the cotangent one)."""
+    from drlab.runs.neo3df.fit import FitSettings
+
+    own = {"expression_components", "laplacian"}
+    same = {f.name: getattr(cfg, f.name) for f in fields(FitSettings) if f.name not in own}
+    return FitSettings(
+        **same, expression_components=tuple(cfg.expression), laplacian="combinatorial"
+    )
+
+
 def _effective(cfg: Neo3dfConfig) -> dict:
     """Settings after `quick` (a smoke run of well under a minute)."""
     e = dict(
@@ -361,7 +374,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     from drlab.framework.lab.registry import get_scene, resolve_losses
     from drlab.losses.silhouette import hard_iou, mean_iou, umi_image
     from drlab.runs.neo3df import cases as C
-    from drlab.runs.neo3df.fit import FitSettings, JointFit, View, downsample
+    from drlab.runs.neo3df.fit import JointFit, View, downsample
     from drlab.runs.neo3df.part_blend import PARTS, PartBlend, offset_names
     from drlab.scenes.face_segments import (
         default_camera,
@@ -427,23 +440,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         blend.local_basis(cfg.local_centres, cfg.local_width)
     part_y = C.part_extents(fm, PARTS)
     onames = offset_names(PARTS)
-    settings = FitSettings(
-        identity_scale=cfg.identity_scale,
-        expression_scale=cfg.expression_scale,
-        offset_scale=cfg.offset_scale,
-        lr=cfg.lr,
-        lr_end=cfg.lr_end,
-        blur_frac=cfg.blur_frac,
-        identity_prior=cfg.identity_prior,
-        expression_prior=cfg.expression_prior,
-        offset_prior=cfg.offset_prior,
-        expression_components=tuple(cfg.expression),
-        starts=cfg.starts,
-        start_offsets=cfg.start_offsets,
-        laplacian="combinatorial",
-        local_scale=cfg.local_scale,
-        local_prior=cfg.local_prior,
-    )
+    settings = _fit_settings(cfg)
     stages = _stages(cfg, eff)
     front_half = fm.template[:, 2] > 0  # where the identity error is measured
 

@@ -50,6 +50,7 @@ def run(argv) -> dict:
     info = backend.init()
     from drlab.losses.texture import TextureTarget, shading_mse
     from drlab.runs.wrinkles.cli import load_config
+    from drlab.runs.wrinkles.experiment import fit_options
     from drlab.runs.wrinkles.fitting import ShadingObjective, fit, torch_threads
     from drlab.runs.wrinkles.generator import GeneratorNoise
     from drlab.runs.wrinkles.microgeometry import SimParams, random_params, simulate
@@ -131,13 +132,7 @@ def run(argv) -> dict:
                     m,
                     obj,
                     a.budget,
-                    regressor=build.regressor,
-                    generator=build.generator,
-                    nearest=nearest,
-                    lr=cfg.lr,
-                    prior_weight=cfg.prior_weight,
-                    checks=cfg.checks,
-                    polish=cfg.polish,
+                    **fit_options(cfg, build, nearest),
                 )
                 fits[m] = {
                     "seconds": r.seconds,

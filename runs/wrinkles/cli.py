@@ -233,7 +233,7 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
 
     from drlab.framework.render.backend import init
     from drlab.runs.wrinkles.build import build_all
-    from drlab.runs.wrinkles.experiment import make_patch, resample
+    from drlab.runs.wrinkles.experiment import fit_options, make_patch, resample
     from drlab.runs.wrinkles.fitting import ShadingObjective, fit, torch_threads
     from drlab.runs.wrinkles.microgeometry import simulate
 
@@ -270,14 +270,7 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
             budget,
             seed=cfg.seed,
             popsize=min(cfg.popsize, budget),
-            regressor=b.regressor,
-            generator=b.generator,
-            nearest=nearest,
-            lr=cfg.lr,
-            prior_weight=cfg.prior_weight,
-            fit_noise=cfg.fit_noise,
-            checks=cfg.checks,
-            polish=cfg.polish,
+            **fit_options(cfg, b, nearest),
         )
         c = obj.components(r.params, depth=r.depth)
         k_fit = obj.albedo_factor(obj.render(r.params, depth=r.depth, correct=False))

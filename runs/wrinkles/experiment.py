@@ -371,6 +371,22 @@ def _target(cfg, family: str, ti: int, light: dict, ctx: dict) -> dict:
     return info
 
 
+def fit_options(cfg, build, nearest=None) -> dict:
+    """The keyword arguments of `fitting.fit` taken from a `WrinklesConfig` and its build
+    (`build.build_all`): the regressor, G, the nearest-neighbour index and the gradient-fit
+    settings (lr, prior_weight, fit_noise, checks, polish)."""
+    return dict(
+        regressor=build.regressor,
+        generator=build.generator,
+        nearest=nearest,
+        lr=cfg.lr,
+        prior_weight=cfg.prior_weight,
+        fit_noise=cfg.fit_noise,
+        checks=cfg.checks,
+        polish=cfg.polish,
+    )
+
+
 def _stage_fit(cfg, run: RunContext, light: dict, family: str, ti: int, ctx: dict) -> dict:
     from drlab.runs.wrinkles.fitting import ShadingObjective, fit, param_error
 
@@ -407,14 +423,7 @@ def _stage_fit(cfg, run: RunContext, light: dict, family: str, ti: int, ctx: dic
             budget,
             seed=cfg.seed * 31 + ti,
             popsize=cfg.popsize,
-            regressor=b.regressor,
-            generator=b.generator,
-            nearest=ctx.get("nn"),
-            lr=cfg.lr,
-            prior_weight=cfg.prior_weight,
-            fit_noise=cfg.fit_noise,
-            checks=cfg.checks,
-            polish=cfg.polish,
+            **fit_options(cfg, b, ctx.get("nn")),
         )
         c = obj.components(r.params, depth=r.depth)
         out[name] = {

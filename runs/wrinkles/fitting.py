@@ -404,12 +404,7 @@ def contrast_depth(objective: ShadingObjective, params: SimParams) -> float:
 
 def sim_check(objective: ShadingObjective, z) -> float:
     """One counted evaluation of the simulator objective at unit vector z."""
-    z = np.clip(np.asarray(z, np.float64), 0.0, 1.0)
-    p, s = objective.split(z)
-    with torch.no_grad():
-        f = float(objective.loss_of(objective.render(p, depth=s)))
-    objective.count(f, z)
-    return f
+    return objective(z)
 
 
 def gradient_fit(

@@ -201,6 +201,21 @@ def _splat(pos: np.ndarray, w: np.ndarray, size: int) -> np.ndarray:
     return img.reshape(size, size)
 
 
+def fourier_resample(spec: np.ndarray, size: int) -> np.ndarray:
+    """The (base, base) spectrum `spec` (np.fft.fft2 layout) cropped or zero-padded to
+    (size, size) around frequency 0 and rescaled, so that ifft2 of the result samples the same
+    field on a size x size grid."""
+    base = spec.shape[0]
+    if size == base:
+        return spec
+    sh = np.fft.fftshift(spec)
+    out = np.zeros((size, size), dtype=complex)
+    m = min(size, base)
+    so, bo = (size - m) // 2, (base - m) // 2
+    out[so : so + m, so : so + m] = sh[bo : bo + m, bo : bo + m]
+    return np.fft.ifftshift(out) * (size / base) ** 2
+
+
 def _freqs(size: int):
     k = np.fft.fftfreq(size) * size  # cycles per patch
     return k[None, :], k[:, None]  # kx (cols), ky (rows)
@@ -231,14 +246,7 @@ def _bandpass_noise(
     tf = np.exp(-0.5 * ((kr - freq) / bw) ** 2)
     tf[0, 0] = 0.0
     spec = np.fft.fft2(rng.standard_normal((base, base))) * tf
-    if size != base:
-        sh = np.fft.fftshift(spec)
-        out = np.zeros((size, size), dtype=complex)
-        m = min(size, base)
-        so, bo = (size - m) // 2, (base - m) // 2
-        out[so : so + m, so : so + m] = sh[bo : bo + m, bo : bo + m]
-        spec = np.fft.ifftshift(out) * (size / base) ** 2
-    n = np.real(np.fft.ifft2(spec))
+    n = np.real(np.fft.ifft2(fourier_resample(spec, size)))
     sd = np.sqrt(np.sum(tf**2)) / base  # analytic std of the base field
     return n / sd if sd > 0 else n
 

@@ -25,6 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from drlab.framework.errors import DrlabInputError
+from drlab.runs.wrinkles.microgeometry import fourier_resample
 
 
 @dataclass
@@ -124,14 +125,7 @@ def _aniso_noise(rng, p: OtherParams, size: int, base: int = 256) -> np.ndarray:
     sa, sb = f0 / p.noise_anisotropy, f0
     tf = np.exp(-0.5 * ((ka / sa) ** 2 + (kb / sb) ** 2)) * (1 - np.exp(-0.5 * (kx**2 + ky**2) / 4))
     spec = np.fft.fft2(rng.standard_normal((base, base))) * tf
-    if size != base:
-        sh = np.fft.fftshift(spec)
-        out = np.zeros((size, size), dtype=complex)
-        m = min(size, base)
-        so, bo = (size - m) // 2, (base - m) // 2
-        out[so : so + m, so : so + m] = sh[bo : bo + m, bo : bo + m]
-        spec = np.fft.ifftshift(out) * (size / base) ** 2
-    n = np.real(np.fft.ifft2(spec))
+    n = np.real(np.fft.ifft2(fourier_resample(spec, size)))
     sd = np.sqrt(np.sum(tf**2)) / base
     return p.noise_amp * n / max(sd, 1e-12)
 

@@ -226,3 +226,24 @@ def test_gradient_fit_can_optimise_the_noise_and_the_depth(build, tiny):
     z, f, info = gradient_fit(obj, build.generator, z0, budget=9, fit_noise=True, checks=1)
     assert len(z) == 12 and info["steps"] == 4 and obj.evaluations == 9
     assert np.isfinite(f) and all(np.isfinite(info["generator_losses"]))
+
+
+def test_gradient_fit_skips_a_non_finite_gradient(build, tiny):
+    """A NaN gradient (seen once in a default run, at one target) skips that Adam step instead of
+    turning the parameters into NaN."""
+    from drlab.runs.wrinkles.fitting import gradient_fit
+
+    sp, lights, tg, P = tiny
+    calls = []
+
+    def G(z, noise, size):
+        h = build.generator(z, noise, size)
+        calls.append(1)
+        if len(calls) == 2:
+            h.register_hook(lambda g: g * float("nan"))
+        return h
+
+    obj = ShadingObjective(sp, lights, tg, sim_seed=1)
+    z, f, info = gradient_fit(obj, G, P.to_unit(), budget=9, checks=1)
+    assert info["skipped_steps"] == 1 and obj.evaluations == 9
+    assert np.isfinite(z).all() and np.isfinite(f)

@@ -462,6 +462,7 @@ def gradient_fit(
     lo, hi = math.log(DEPTH_RANGE[0]), math.log(DEPTH_RANGE[1])
     best = (math.inf, z0.copy())
     losses, checked = [], []
+    skipped = 0
 
     def current() -> np.ndarray:
         z = x.detach().clamp(0, 1).double().numpy()
@@ -492,7 +493,10 @@ def gradient_fit(
         opt.zero_grad()
         loss.backward()
         objective.count(val, current())  # backward
-        opt.step()
+        if _finite_step(val, groups):
+            opt.step()
+        else:  # a non-finite loss or gradient (rare, at degenerate G graphs): no step taken
+            skipped += 1
         sched.step()
         with torch.no_grad():
             x.clamp_(0.0, 1.0)
@@ -502,8 +506,19 @@ def gradient_fit(
                 x[1], x[2] = (u / r + 1) / 2, (v / r + 1) / 2
             if dvar is not None:
                 dvar.clamp_(0.0, 1.0)
-    info = {"steps": steps, "generator_losses": losses, "simulator_checks": checked}
+    info = {
+        "steps": steps,
+        "generator_losses": losses,
+        "simulator_checks": checked,
+        "skipped_steps": skipped,
+    }
     return best[1], best[0], info
+
+
+def _finite_step(loss: float, groups: list) -> bool:
+    """True when the loss and every gradient of the optimiser's parameter groups are finite."""
+    grads = [p.grad for g in groups for p in g["params"] if p.grad is not None]
+    return math.isfinite(loss) and all(bool(torch.isfinite(g).all()) for g in grads)
 
 
 def local_search(

@@ -8,4 +8,3 @@ build:
   regressor: {width: 8, steps: 4000}
   generator: {param_samples: 800, steps: 4000, test_params: 48}
 refine: true
-refine: true

@@ -50,6 +50,14 @@ def test_quick_wrinkles_run(tmp_path, cache, monkeypatch):
     assert (out / "metrics.jsonl").stat().st_size > 0
     pngs = list((out / "images" / "fits").glob("*.png"))
     assert len(pngs) == 2, "side-by-side fit renders missing"
+    # the same config gives the same numbers (renders on one Dr.Jit thread: `deterministic`)
+    out2 = tmp_path / "wr2"
+    assert cli_run(["wrinkles", "quick=true", "--out", str(out2), "--no-tensorboard"]) == 0
+    s2 = json.loads((out2 / "summary.json").read_text())
+    for fam, fits in s["fits"].items():
+        for m, r in fits.items():
+            assert s2["fits"][fam][m]["texture_loss"] == r["texture_loss"], (fam, m)
+    assert s2["light"]["relative_error"] == s["light"]["relative_error"]
 
 
 @pytest.mark.parametrize(

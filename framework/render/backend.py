@@ -179,6 +179,27 @@ def torch_single_thread():
         torch.set_num_threads(n)
 
 
+@contextlib.contextmanager
+def render_threads(n: Optional[int]):
+    """Run Dr.Jit's CPU kernels on `n` threads inside the block (None: unchanged). With one
+    thread its kernels are bit-reproducible: with several, the samples a pixel accumulates
+    and the gradients scattered into a texture or vertex buffer are added in the order the
+    threads happen to finish, so two runs differ in the 7th digit, which an optimiser can
+    amplify. No effect on the GPU variant (its atomics are not ordered either)."""
+    info = init()
+    import drjit as dr
+
+    if n is None or info.variant.startswith("cuda"):
+        yield
+        return
+    old = dr.thread_count()
+    dr.set_thread_count(int(n))
+    try:
+        yield
+    finally:
+        dr.set_thread_count(old)
+
+
 def torch_device() -> "str":
     """Device for torch tensors that go to the renderer ('cuda' with the CUDA variant)."""
     return "cuda" if init().variant.startswith("cuda") else "cpu"

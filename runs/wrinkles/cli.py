@@ -231,7 +231,7 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
     """Fit and re-render; returns {"params", "height", "rerenders", "summary"} (in memory)."""
     import torch
 
-    from drlab.framework.render.backend import init
+    from drlab.framework.render.backend import init, render_threads
     from drlab.runs.wrinkles.build import build_all
     from drlab.runs.wrinkles.experiment import fit_options, make_patch, resample
     from drlab.runs.wrinkles.fitting import ShadingObjective, fit, torch_threads
@@ -239,7 +239,7 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
 
     init()
     n_in = images[0].shape[0]
-    with torch_threads(1):
+    with torch_threads(1), render_threads(1 if cfg.deterministic else None):
         t0 = time.time()
         b = build_all(cfg.build, log=log)
         t_build = time.time() - t0

@@ -82,6 +82,10 @@ class WrinklesConfig:
     fit_noise: bool = False  # also optimise G's noise field in the gradient fits
     checks: int = 10  # simulator evaluations along a gradient fit (its answer: the best)
     polish: float = 0.3  # fraction of a gradient fit's budget for the final simulator local search
+    deterministic: bool = True
+    """Renders on one Dr.Jit thread during the run and `drlab fit wrinkles` (with several,
+    sample accumulation and gradient scatters add in thread order: the fits then differ run to
+    run); false: all threads, faster, not bit-reproducible"""
     nn_entries: int = 1000  # database maps of the nearest-neighbour initialiser
     build: BuildConfig = field(default_factory=BuildConfig)
     """the one-off build (database, regressor, generator), cached by config hash"""
@@ -505,7 +509,7 @@ def _summarise(cfg, targets: list) -> tuple[dict, dict]:
 def run_wrinkles(cfg: WrinklesConfig, run: RunContext) -> dict:
     """Light estimation, photometric stereo and micro-geometry fits (PSO vs regressor +
     differentiable generator + Adam through the differentiable render)."""
-    from drlab.framework.render.backend import init
+    from drlab.framework.render.backend import init, render_threads
     from drlab.runs.wrinkles.fitting import torch_threads
 
     init()  # before torch_threads: the backend's init sets torch's thread count
@@ -517,7 +521,7 @@ def run_wrinkles(cfg: WrinklesConfig, run: RunContext) -> dict:
     n_steps = 3 + len(jobs)
     ctx: dict = {}
     t_start = time.time()
-    with torch_threads(1):
+    with torch_threads(1), render_threads(1 if cfg.deterministic else None):
         for step in run.steps(run.start_step, n_steps, desc="wrinkles"):
             if step == 0:
                 res["light"] = _stage_light(cfg, run)

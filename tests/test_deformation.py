@@ -1,4 +1,7 @@
-"""Deformation networks: identity at init, closed-form D_S fit, cache reuse, styles."""
+"""Deformation networks and the style zoo: identity at init, closed-form D_S start, training
+determinism and caching, code fits, and styles that operate on each face's own geometry."""
+
+import math
 
 import torch
 
@@ -9,13 +12,19 @@ from drlab.runs.lego.deformation import (
     PretrainConfig,
     barycentric_samples,
     blend,
+    fine_tune_copy,
+    fit_code,
+    hyper_parameters,
     least_squares_init,
     load_or_pretrain_source,
+    parameter_digest,
+    pretrain_source,
     source_error,
 )
-from drlab.runs.lego.styles import BUILTIN, STYLES, get_style
+from drlab.runs.lego.styles import EXTRAS, STYLES, ZOO, get_style
 
-SMALL = DeformConfig(width=32, hidden_layers=1, shape_code=8, expr_code=8, hyper_hidden=16)
+SMALL = DeformConfig(width=32, rank=4, shape_code=8, expr_code=8, hyper_hidden=16)
+TINY_PRE = PretrainConfig(steps=3, batch=2, points=64, ls_samples=500)
 
 
 def test_untrained_network_is_identity_and_batched():
@@ -33,100 +42,106 @@ def test_barycentric_blend_is_on_the_triangles():
     p = blend(fm.template, fm.faces, fi, lam)
     tri = fm.template[fm.faces[fi]]
     assert torch.allclose(p, (tri * lam[:, :, None]).sum(1))
-    # the face model is linear per triangle: blending deformed vertices = deforming the blend
-    beta = torch.randn(fm.n_shape)
-    V = fm.vertices(beta)
-    assert torch.allclose(
-        blend(V, fm.faces, fi, lam),
-        blend(fm.template, fm.faces, fi, lam) + blend(V - fm.template, fm.faces, fi, lam),
-        atol=1e-6,
-    )
 
 
-def test_least_squares_init_fits_face_model_far_better_than_identity():
+def test_least_squares_start_and_adam_make_hidden_layers_code_dependent():
     fm = builtin_face(10)
-    net = HyperSiren(fm.n_shape, fm.n_expr, DeformConfig(width=64, hidden_layers=1))
+    net = HyperSiren(fm.n_shape, fm.n_expr, DeformConfig(width=64, rank=8))
     before = source_error(net, fm)
     least_squares_init(net, fm, n_samples=2000)
     after = source_error(net, fm)
     assert after < 0.35 * before, (before, after)
-    # linear in the code: D(2z) - x == 2 (D(z) - x) for the closed-form network
+    # the closed-form start is linear in the code (hidden heads at zero) ...
     z, e = torch.randn(fm.n_shape), torch.zeros(fm.n_expr)
     d1 = net(fm.template, z, e)[0] - fm.template
     d2 = net(fm.template, 2 * z, e)[0] - fm.template
     assert torch.allclose(d2, 2 * d1, atol=1e-5)
+    # ... and Adam training moves every head: the hidden SIREN layers then depend on the code
+    trained, info = pretrain_source(fm, DeformConfig(width=64, rank=8), TINY_PRE)
+    assert info["hidden_head_max"] > 0
+    w0 = trained.siren_weights(torch.zeros(1, fm.n_shape), torch.zeros(1, fm.n_expr))[0][0]
+    w1 = trained.siren_weights(torch.ones(1, fm.n_shape), torch.zeros(1, fm.n_expr))[0][0]
+    assert float((w1 - w0).abs().max()) > 0
 
 
-def test_source_cache_is_reused(tmp_path):
+def test_training_is_deterministic_and_cached(tmp_path):
     fm = builtin_face(10)
-    pcfg = PretrainConfig(steps=2, max_seconds=30, batch=2, points=64)
-    net1, info1 = load_or_pretrain_source(fm, SMALL, pcfg, log=None, directory=tmp_path)
+    a, _ = pretrain_source(fm, SMALL, TINY_PRE)
+    b, _ = pretrain_source(fm, SMALL, TINY_PRE)
+    assert parameter_digest(a) == parameter_digest(b)
+    net1, info1 = load_or_pretrain_source(fm, SMALL, TINY_PRE, log=None, directory=tmp_path)
     assert not info1["cached"] and len(list(tmp_path.glob("lego_ds_*.pt"))) == 1
-    net2, info2 = load_or_pretrain_source(fm, SMALL, pcfg, log=None, directory=tmp_path)
-    assert info2["cached"]
-    x = fm.template[:50]
-    z, e = torch.randn(2, fm.n_shape), torch.randn(2, fm.n_expr)
-    assert torch.equal(net1(x, z, e), net2(x, z, e))
-    # another config -> another cache entry
-    load_or_pretrain_source(
-        fm,
-        SMALL,
-        PretrainConfig(steps=1, max_seconds=30, batch=2, points=64),
-        log=None,
-        directory=tmp_path,
-    )
+    assert parameter_digest(net1) == parameter_digest(a)
+    net2, info2 = load_or_pretrain_source(fm, SMALL, TINY_PRE, log=None, directory=tmp_path)
+    assert info2["cached"] and parameter_digest(net2) == parameter_digest(net1)
+    other = PretrainConfig(steps=2, batch=2, points=64, ls_samples=500)
+    load_or_pretrain_source(fm, SMALL, other, log=None, directory=tmp_path)
     assert len(list(tmp_path.glob("lego_ds_*.pt"))) == 2
 
 
-def test_builtin_styles_are_identity_dependent_and_keep_expressions():
+def test_fine_tuned_subset_is_the_code_dependent_hypernetwork():
+    net = HyperSiren(5, 3, SMALL)
+    dt = fine_tune_copy(net)
+    names = {n for n, p in dt.named_parameters() if p.requires_grad}
+    assert names and not any(n.startswith("base_") for n in names)
+    assert {id(p) for p in hyper_parameters(dt)} == {
+        id(p) for p in dt.parameters() if p.requires_grad
+    }
+
+
+def test_fit_code_recovers_a_face_model_code():
     fm = builtin_face(10)
-    assert len(BUILTIN) >= 3
-    g = torch.Generator().manual_seed(0)
-    b1, b2 = torch.randn(fm.n_shape, generator=g), torch.randn(fm.n_shape, generator=g)
-    psi = fm.expression(jaw_open=0.5)
-    for name in BUILTIN:
-        st = get_style(name)
-        d1 = st.apply(fm, b1) - fm.vertices(b1)
-        d2 = st.apply(fm, b2) - fm.vertices(b2)
-        assert float(d1.norm(dim=-1).max()) > 1e-3, name
-        # displacement transfer is wrong for another identity
-        assert float((d1 - d2).norm(dim=-1).max()) > 1e-3, name
-        # relative-to-mean styles do not change the expression displacement
-        gt = st.apply(fm, b1, psi) - st.apply(fm, b1)
-        assert torch.allclose(gt, fm.vertices(b1, psi) - fm.vertices(b1), atol=1e-5), name
-        # the mean face is a fixed point
-        assert torch.allclose(st.apply(fm, torch.zeros(fm.n_shape)), fm.template, atol=1e-6), name
-    assert "big_nose" in STYLES
-
-
-def test_modulation_is_code_independent_and_generalises_from_one_exemplar():
-    """The closed-form style modulation (fitted on ONE exemplar pair) stylises a far identity
-    much better than displacement transfer for a relative-to-mean style, and leaves the mean face
-    (zero identity code) unchanged whatever the expression."""
-    from drlab.runs.lego.deformation import init_modulation
-
-    fm = builtin_face(10)
-    net = HyperSiren(fm.n_shape, fm.n_expr, DeformConfig(width=128, hidden_layers=1))
+    net = HyperSiren(fm.n_shape, fm.n_expr, DeformConfig(width=64, rank=8))
     least_squares_init(net, fm, n_samples=2000)
-    g = torch.Generator().manual_seed(0)
-    b_ex, b_far = torch.randn(fm.n_shape, generator=g), -2 * torch.randn(fm.n_shape, generator=g)
-    z0 = torch.zeros(fm.n_expr)
-    st = get_style("caricature")
-    MI, MT = fm.vertices(b_ex), st.apply(fm, b_ex)
-    src = net(fm.template, b_far, z0)[0]
-    init_modulation(net, fm, b_ex, z0, MT)
-    assert float(net.mod_w.detach().abs().sum()) > 0 and net.modulated()
-    out = net(fm.template, b_far, z0)[0]
-    gt = st.apply(fm, b_far)
-    err = float((out - gt).detach().norm(dim=-1).mean())
-    transfer = float((fm.vertices(b_far) + MT - MI - gt).norm(dim=-1).mean())
-    source = float((src - gt).detach().norm(dim=-1).mean())
-    assert err < 0.5 * min(transfer, source), (err, transfer, source)
-    # identity part is zero at the mean face: modulation changes nothing there
-    psi = fm.expression(jaw_open=0.5)
+    beta = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(3))
+    psi = fm.expression(jaw_open=0.4)
+    V = fm.vertices(beta, psi)
+    zs, ze = fit_code(net, fm, V, steps=20)
     with torch.no_grad():
-        unmod = (
-            net._displacement(fm.template[None], torch.zeros(1, fm.n_shape), psi[None])[0]
-            + fm.template
-        )
-    assert torch.allclose(net(fm.template, torch.zeros(fm.n_shape), psi)[0], unmod, atol=1e-6)
+        err = float((net(fm.template, zs, ze)[0] - V).norm(dim=-1).mean())
+    assert err < 1.5 * source_error(net, fm, expr_scale=0.2) + 1e-4
+
+
+# ------------------------------------------------------------------------------------ styles
+
+
+def _rot(a):
+    c, s = math.cos(a), math.sin(a)
+    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def test_zoo_styles_act_on_each_face_itself():
+    """Every kind of the paper's list is in the zoo; each recipe changes the face, differently
+    for another identity (so displacement transfer is not exact), and measures everything on
+    the face it edits: moving and turning the face moves and turns the result (translation and
+    rotation equivariance), whatever the identity and expression. A recipe reading template
+    coordinates or the code instead of the face would fail."""
+    kinds = [STYLES[n].kind for n in ZOO]
+    assert len(ZOO) >= 8
+    for k, n in (("additive", 2), ("removal", 2), ("proportion", 2), ("expression", 1)):
+        assert kinds.count(k) >= n, k
+    assert "mean-relative" in kinds and set(EXTRAS) >= {"nose_chin", "babyface"}
+    fm = builtin_face(16)
+    g = torch.Generator().manual_seed(1)
+    b1, b2 = torch.randn(fm.n_shape, generator=g), torch.randn(fm.n_shape, generator=g)
+    psi = fm.expression(jaw_open=0.4, smile=0.5)
+    V1, V2 = fm.vertices(b1, psi), fm.vertices(b2, psi)
+    R, t = _rot(0.3), torch.tensor([0.2, -0.1, 0.05])
+    for name in ZOO:
+        st = get_style(name)
+        if st.modulation_form:
+            continue  # mean-relative: defined through the codes (test below)
+        out1 = st.apply_vertices(fm, V1)
+        d1, d2 = out1 - V1, st.apply_vertices(fm, V2) - V2
+        assert torch.isfinite(d1).all() and float(d1.norm(dim=-1).max()) > 0.01, name
+        assert float((d1 - d2).norm(dim=-1).max()) > 1e-3, name
+        moved = st.apply_vertices(fm, V1 @ R.T + t)
+        assert torch.allclose(moved, out1 @ R.T + t, atol=2e-4), name
+
+
+def test_mean_relative_styles_fix_the_mean_face():
+    fm = builtin_face(10)
+    for name in ("caricature", "nose_chin", "babyface"):
+        st = get_style(name)
+        assert st.modulation_form
+        assert torch.allclose(st.apply(fm, torch.zeros(fm.n_shape)), fm.template, atol=1e-6)

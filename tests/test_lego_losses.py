@@ -1,4 +1,5 @@
-"""LeGO losses: known values, invariances, and finite-difference gradients (no rendering)."""
+"""LeGO losses and metrics: known values, invariances, the directional terms, finite differences,
+the penetration count (no rendering)."""
 
 import math
 
@@ -20,32 +21,42 @@ def test_vertex_loss_known_value():
     assert math.isclose(float(L.vertex_loss(a, b)), 4.0)
 
 
-def test_style_loss_zero_for_same_and_two_for_flipped():
+def test_style_loss_sees_orientation():
+    """Same normals -> 0; every face inside out -> 2. A loss blind to orientation (|cos| or
+    cos^2) gives 0 for the mirrored mesh and fails here."""
     v, f = _tri_mesh()
     assert float(L.style_loss(v, v, f)) < 1e-7
-    # translation and uniform scale keep normals
-    assert float(L.style_loss(2 * v + 1, v, f)) < 1e-6
-    # reversing the orientation of every face gives cos = -1
-    flipped = (1 - (L.face_normals(v, f[:, [0, 2, 1]]) * L.face_normals(v, f)).sum(-1)).mean()
-    assert math.isclose(float(flipped), 2.0, rel_tol=1e-6)
+    assert float(L.style_loss(2 * v + 1, v, f)) < 1e-6  # translation and scale keep normals
+    flat = v.clone()
+    flat[:, 2] = 0.0
+    # swapping x and y mirrors the flat mesh: every face normal reverses
+    assert math.isclose(float(L.style_loss(flat[:, [1, 0, 2]], flat, f)), 2.0, rel_tol=1e-6)
+    # a half-turn about the x axis keeps the line of each normal but flips its direction
+    rot = flat * torch.tensor([1.0, -1.0, -1.0])
+    assert math.isclose(float(L.style_loss(rot, flat, f)), 2.0, rel_tol=1e-6)
 
 
-def test_style_loss_gradient_matches_finite_differences():
+def test_style_loss_gradient_slope_matches_finite_differences():
     v, f = _tri_mesh()
     t = v.clone()
     t[3, 2] = -0.3
     x = v.clone().double().requires_grad_(True)
     L.style_loss(x, t.double(), f).backward()
     eps = 1e-6
-    for i, j in [(3, 2), (1, 0), (2, 1)]:
-        p, m = v.clone().double(), v.clone().double()
-        p[i, j] += eps
-        m[i, j] -= eps
-        fd = (L.style_loss(p, t.double(), f) - L.style_loss(m, t.double(), f)) / (2 * eps)
-        assert abs(float(fd) - float(x.grad[i, j])) < 1e-6
+    ad, fd = [], []
+    for i in range(4):
+        for j in range(3):
+            p, m = v.clone().double(), v.clone().double()
+            p[i, j] += eps
+            m[i, j] -= eps
+            fd.append(float(L.style_loss(p, t.double(), f) - L.style_loss(m, t.double(), f)) / 2e-6)
+            ad.append(float(x.grad[i, j]))
+    ad, fd = torch.tensor(ad), torch.tensor(fd)
+    slope = float((ad * fd).sum() / (fd * fd).sum())
+    assert abs(slope - 1) < 0.1 and float((ad - fd).abs().max()) < 1e-5
 
 
-def _renders(seed, n=2, h=16):
+def _renders(seed, n=3, h=16):
     g = torch.Generator().manual_seed(seed)
     out = []
     for _ in range(n):
@@ -59,33 +70,72 @@ def _renders(seed, n=2, h=16):
     return out
 
 
-def test_geometric_embedding_deterministic_linear_and_level_balanced():
+def test_embedding_blocks_are_unit_deterministic_and_nonlinear():
+    E = L.GeometricEmbedding(levels=3, channels=4, seed=0)
     r1, r2 = _renders(0), _renders(1)
-    e1 = L.geometric_embedding(r1, levels=3)
-    assert torch.equal(e1, L.geometric_embedding(r1, levels=3))
-    # it is a linear map of the images (blur + decimate + scale): E(a r1 + b r2) = a E1 + b E2
-    mix = [{k: 0.3 * a[k] + 0.7 * b[k] for k in a} for a, b in zip(r1, r2)]
-    e_mix = L.geometric_embedding(mix, levels=3)
-    assert torch.allclose(e_mix, 0.3 * e1 + 0.7 * L.geometric_embedding(r2, levels=3), atol=1e-5)
-    # constant images: each level block has |block|^2 = mean(x^2) whatever its resolution:
-    # mask 1 per level, unit normals 1/3 per level -> 3 levels * (1 + 1/3) = 4
-    const = [{"normals": torch.ones(16, 16, 3) / math.sqrt(3), "mask": torch.ones(16, 16, 1)}]
-    e = L.geometric_embedding(const, levels=3)
-    assert abs(float((e**2).sum()) - 4.0) < 1e-4
+    e1 = E(r1)
+    assert len(e1) == 3 * 3  # views x levels
+    assert all(abs(float(b.norm()) - 1) < 1e-5 for b in e1)
+    assert all(torch.equal(a, b) for a, b in zip(e1, L.GeometricEmbedding(3, 4, seed=0)(r1)))
+    # not a linear map: the direction of E(a + t d) - E(a) turns with t (constant if linear)
+    d = r2
+    small = E([{k: a[k] + 0.1 * b[k] for k in a} for a, b in zip(r1, d)])
+    big = E([{k: a[k] + 3.0 * b[k] for k in a} for a, b in zip(r1, d)])
+    turn = [float(1 - L.safe_cos(b - a, s - a)) for a, s, b in zip(e1, small, big)]
+    assert sum(turn) / len(turn) > 0.05, turn
+    # a brighter copy of the same image has the same (normalised) block
+    scaled = [{k: 2.0 * v[k] for k in v} for v in r1]
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(e1, E(scaled)))
 
 
-def test_embedding_losses_zero_at_their_optimum_and_in_equals_across():
-    eT, eI, eS = torch.randn(50), torch.randn(50), torch.randn(50)
-    e_t = eS + (eT - eI)  # D_T(z_s) = D_S(z_s) + the exemplar's style direction
-    assert float(L.across_loss(eT, eI, e_t, eS)) < 1e-10
-    assert float(L.in_loss(eT, eI, e_t, eS)) < 1e-10
-    x = torch.randn(50)
-    assert math.isclose(
-        float(L.across_loss(eT, eI, x, eS)), float(L.in_loss(eT, eI, x, eS)), rel_tol=1e-5
-    )
-    assert math.isclose(
-        float(L.embedding_loss(eT, eI, n_views=2)), float(((eT - eI) ** 2).sum() / 2), rel_tol=1e-6
-    )
+def _unit_blocks(seed, n=6, d=20):
+    g = torch.Generator().manual_seed(seed)
+    return [b / b.norm() for b in torch.randn(n, d, generator=g)]
+
+
+def test_in_and_across_are_different_functions_with_their_own_optima():
+    eT, eI, eS, x = (_unit_blocks(s) for s in range(4))
+    a, i = L.across_loss(eT, eI, x, eS), L.in_loss(eT, eI, x, eS)
+    assert abs(float(a) - float(i)) > 1e-2, (float(a), float(i))
+    # across is 0 when D_T(z_s) - D_S(z_s) points like M_T - M_I (any positive length)...
+    t_across = [s + 0.37 * (st - ii) for st, ii, s in zip(eT, eI, eS)]
+    assert float(L.across_loss(eT, eI, t_across, eS)) < 1e-4
+    # ... which leaves L_in > 0; in is 0 when D_T(z_s) - M_T points like D_S(z_s) - M_I
+    assert float(L.in_loss(eT, eI, t_across, eS)) > 1e-2
+    t_in = [st + 2.0 * (s - ii) for st, ii, s in zip(eT, eI, eS)]
+    assert float(L.in_loss(eT, eI, t_in, eS)) < 1e-4
+    assert float(L.across_loss(eT, eI, t_in, eS)) > 1e-2
+    # directions, not lengths: opposite direction -> 2
+    t_opp = [s - (st - ii) for st, ii, s in zip(eT, eI, eS)]
+    assert abs(float(L.across_loss(eT, eI, t_opp, eS)) - 2.0) < 1e-4
+
+
+def test_directional_losses_bounded_at_zero_difference():
+    """D_T = D_S at initialisation: the across difference is exactly 0, the loss 1, and the
+    gradient finite."""
+    eT, eI, eS = (_unit_blocks(s) for s in range(3))
+    x = [b.clone().requires_grad_(True) for b in eS]
+    loss = L.across_loss(eT, eI, x, eS)
+    loss.backward()
+    assert abs(float(loss.detach()) - 1.0) < 1e-6
+    assert all(torch.isfinite(b.grad).all() for b in x)
+
+
+def test_embedding_loss_known_value():
+    a, b = _unit_blocks(0), _unit_blocks(1)
+    want = sum(float(((x - y) ** 2).sum()) for x, y in zip(a, b)) / len(a)
+    assert math.isclose(float(L.embedding_loss(a, b)), want, rel_tol=1e-6)
+    assert float(L.embedding_loss(a, a)) == 0.0
+
+
+def test_registered_terms_resolve_and_render_terms_vanish_without_renders():
+    from drlab.framework.lab.registry import resolve_losses
+
+    terms = resolve_losses({n: 1.0 for n in ("lego_vert", "lego_geo", "lego_in", "lego_across")})
+    v, f = _tri_mesh()
+    t = L.LegoTerms(out_ex=v, target=v + 1, out_style=v[None], faces=f)
+    vals = {k: float(fn(t)) for k, (fn, _) in terms.items()}
+    assert vals == {"lego_vert": 3.0, "lego_geo": 0.0, "lego_in": 0.0, "lego_across": 0.0}
 
 
 def test_metrics():
@@ -98,3 +148,27 @@ def test_metrics():
     assert math.isclose(
         float(L.mean_vertex_distance(v + torch.tensor([3.0, 4, 0]), v)), 5.0, rel_tol=1e-6
     )
+
+
+def test_penetration_count_on_the_face_model():
+    """Eye and mouth vertices inside the head: none on plausible faces (open jaw, closed eyes),
+    many when the lower lip is pushed up through the upper one (jaw_open < 0); and the winding
+    number is 1 inside, 0 outside."""
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.losses.mesh import penetration_count, winding_numbers
+    from drlab.runs.lego.evaluate import eye_mouth_vertices
+
+    fm = builtin_face(16)
+    q = eye_mouth_vertices(fm)
+    wn = winding_numbers(torch.tensor([[0.0, 0, 0], [3.0, 0, 0]]), fm.template.double(), fm.faces)
+    assert abs(float(wn[0]) - 1) < 1e-6 and abs(float(wn[1])) < 1e-6
+    beta = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(0))
+    for kw in ({}, {"jaw_open": 1.0}, {"eye_close": 1.0}, {"smile": 1.0}):
+        assert penetration_count(fm.vertices(beta, fm.expression(**kw)), fm.faces, q) == 0, kw
+    bad = fm.vertices(beta, fm.expression(jaw_open=-1.0))
+    assert penetration_count(bad, fm.faces, q) >= 3
+    # a smooth dent over the eye is not a penetration: its bottom is reachable from outside
+    V = fm.vertices(beta)
+    c = V[q[0]]
+    dent = V - torch.tensor([0.0, 0.0, 0.06]) * torch.exp(-((V - c) ** 2).sum(-1) / 0.005)[:, None]
+    assert penetration_count(dent, fm.faces, q) == 0

@@ -5,6 +5,8 @@
     drlab bench NAME --json FILE [...]
     drlab run EXPERIMENT [...] --out DIR      drlab sweep SPEC.yaml --out DIR
     drlab report DIR                          drlab demo [--out DIR]
+    drlab face sample --n N --seed S [--expressions K] --out DIR
+    drlab lego apply RUN_DIR MESH [MESH ...] --out DIR
     drlab --version                           drlab COMMAND --help
 
 Bad input (a missing file, an unknown pass, a wrong config key...) prints ONE line on stderr,
@@ -29,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("drlab.framework.lab.sweep", "cli_sweep"),
     "report": ("drlab.framework.lab.report", "cli_report"),
     "demo": ("drlab.framework.lab.demo", "cli_demo"),
+    "face": ("drlab.framework.cli.face", "cmd_face"),
+    "lego": ("drlab.runs.lego.cli", "cmd_lego"),
 }
 
 

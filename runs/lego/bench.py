@@ -1,20 +1,28 @@
 """LeGO fine-tuning step benchmark: seconds per D_T step (10 views, 128 px per level by default).
 
-    drlab bench lego --json FILE [--res 128] [--steps 3] [--width 256] [--finetune modulation]
+    drlab bench lego --json FILE [--res 128] [--steps 3] [--width 256] [--no-baseline]
 
-One step = what `runs/lego/experiment.py` does on a render step: D_T on the exemplar code and on a
-sampled
-code, the no-grad renders of M_T, M_I and D_S(z_s), the two differentiable renders, the
-embeddings and all five loss terms (`forward_s`), then backward + Adam (`backward_s`).
-Reported: median over `--steps` timed steps after one warm-up step (kernel compilation).
-Target: <= 0.6 s per step on 2 cores.
+One step = what `runs/lego/experiment.py` does on a render step (`train.make_terms`): D_T on
+the exemplar code, on `style_codes` sampled identities and on a sampled code; the no-grad
+renders of M_T, M_I and D_S(z_s); the two differentiable renders; the embeddings; all five loss
+terms (`forward_s`); then backward + Adam on the whole hypernetwork (`backward_s`). D_S is the
+closed-form initialisation (no training: the bench times a step, not a network). Reported: the
+median over `--steps` timed steps after one warm-up step (kernel compilation).
+
+In-run baseline: one `drlab bench render` step (10 views, normals + mask, 4 spp, the built-in
+face, forward + backward) at the same resolution, timed in the same process; `ratio` =
+step_s / baseline step_s. Target (issue 9): step_s <= 1.92 s on a quiet 2-core machine
+(the closed-form D_T of the previous version; 4.2x one render step then).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
+
+TARGET_STEP_S = 1.92
 
 
 def run(argv) -> dict:
@@ -22,24 +30,29 @@ def run(argv) -> dict:
     ap.add_argument("--res", type=int, default=128)
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--width", type=int, default=256)
-    ap.add_argument("--finetune", default="modulation", choices=("modulation", "last_head"))
-    ap.add_argument("--json", default=None)
+    ap.add_argument("--style-codes", type=int, default=2)
+    ap.add_argument("--no-baseline", action="store_true")
     a = ap.parse_args(list(argv))
     import torch
 
     from drlab.framework.render import backend
 
     binfo = backend.init()
+    from types import SimpleNamespace
+
     from drlab.framework.faces.builtin import builtin_face
-    from drlab.runs.lego import losses as L
+    from drlab.framework.lab.registry import resolve_losses
     from drlab.runs.lego.deformation import (
         DeformConfig,
         HyperSiren,
         fine_tune_copy,
-        init_modulation,
+        hyper_parameters,
         least_squares_init,
     )
+    from drlab.runs.lego.experiment import DEFAULT_LOSSES
+    from drlab.runs.lego.losses import GeometricEmbedding
     from drlab.runs.lego.styles import get_style
+    from drlab.runs.lego.train import make_terms, weighted_terms
     from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
 
     fm = builtin_face()
@@ -48,45 +61,27 @@ def run(argv) -> dict:
     for p in ds.parameters():
         p.requires_grad_(False)
     dt = fine_tune_copy(ds)
-    for p in dt.parameters():
-        p.requires_grad_(False)
-    beta = torch.randn(fm.n_shape)
-    MI = fm.vertices(beta)
-    MT = get_style("nose_chin").apply(fm, beta)
-    z0, e0 = beta, torch.zeros(fm.n_expr)
-    if a.finetune == "modulation":  # the run's default: code-independent style modulation
-        init_modulation(dt, fm, z0, e0, MT)
-        params = [dt.mod_w]
-    else:
-        params = list(dt.heads[-1].parameters())
-    for p in params:
-        p.requires_grad_(True)
+    params = hyper_parameters(dt)
     opt = torch.optim.Adam(params, lr=3e-5)
+    beta = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(5))
+    MI = fm.vertices(beta)
+    MT = get_style("caricature").apply(fm, beta)
+    z_ex = (beta, torch.zeros(fm.n_expr))
     scene = HierarchicalFaceScene(
         fm.faces, fm.n_vertices, fm.pivots, HierarchicalFaceConfig(a.res, a.res, a.res)
     )
+    embed = GeometricEmbedding(3, 8)
+    terms_cfg = resolve_losses(DEFAULT_LOSSES)
+    cfg = SimpleNamespace(
+        style_codes=a.style_codes, zs_scale=0.8, ze_scale=0.5, style_variant="ours"
+    )
+    gen = torch.Generator().manual_seed(0)
     fw, bw = [], []
+    cpu0 = os.times()
     for step in range(a.steps + 1):
         t0 = time.perf_counter()
-        zs, ze = torch.randn(fm.n_shape) * 0.8, torch.randn(fm.n_expr) * 0.5
-        cams = scene.jittered(step)
-        out_ex = dt(fm.template, z0, e0)[0]
-        with torch.no_grad():
-            eT = L.geometric_embedding(scene.render(MT, seed=step, cameras=cams))
-            eI = L.geometric_embedding(scene.render(MI, seed=step, cameras=cams))
-            eS = L.geometric_embedding(
-                scene.render(ds(fm.template, zs, ze)[0], seed=step, cameras=cams)
-            )
-        out_s = dt(fm.template, zs, ze)[0]
-        e_ex = L.geometric_embedding(scene.render(out_ex, seed=step, cameras=cams))
-        e_s = L.geometric_embedding(scene.render(out_s, seed=step, cameras=cams))
-        total = (
-            80 * L.vertex_loss(out_ex, MT)
-            + 2e-3 * L.embedding_loss(e_ex, eT)
-            + 6e-3 * L.in_loss(eT, eI, e_s, eS)
-            + 6e-3 * L.across_loss(eT, eI, e_s, eS)
-            + 4e-3 * L.style_loss(dt(fm.template, zs, e0)[0], MT, fm.faces)
-        )
+        terms = make_terms(cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, step, gen, True)
+        total = sum(weighted_terms(terms, terms_cfg).values())
         t1 = time.perf_counter()
         opt.zero_grad()
         total.backward()
@@ -95,27 +90,38 @@ def run(argv) -> dict:
         if step > 0:
             fw.append(t1 - t0)
             bw.append(t2 - t1)
+    cpu1 = os.times()
     f, b = statistics.median(fw), statistics.median(bw)
-    return {
+    out = {
         "benchmark": "lego",
         "views": scene.n_views,
         "res": a.res,
         "width": a.width,
-        "finetune": a.finetune,
+        "style_codes": a.style_codes,
+        "trained_parameters": int(sum(p.numel() for p in params)),
         "steps": a.steps,
         "forward_s": f,
         "backward_s": b,
         "step_s": f + b,
-        "target_step_s": 0.6,
-        "meets_target": (f + b) <= 0.6,
+        "cpu_s_per_step": (cpu1.user + cpu1.system - cpu0.user - cpu0.system) / (a.steps + 1),
+        "target_step_s": TARGET_STEP_S,
+        "meets_target": (f + b) <= TARGET_STEP_S,
         "threads": binfo.threads,
         "variant": binfo.variant,
+        "load_average": list(os.getloadavg()),
     }
+    if not a.no_baseline:
+        from drlab.framework.bench.render import bench_bridge
+
+        base = bench_bridge(fm, a.res, spp=4, sppp=1, steps=max(2, a.steps))
+        out["baseline"] = {"what": "drlab bench render step (10 views, normals+mask, 4 spp)"}
+        out["baseline"].update(base)
+        out["ratio"] = out["step_s"] / base["step_s"]
+    return out
 
 
 if __name__ == "__main__":
     import json
     import sys
 
-    res = run(sys.argv[1:])
-    print(json.dumps(res, indent=2))
+    print(json.dumps(run(sys.argv[1:]), indent=2))

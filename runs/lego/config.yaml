@@ -1,20 +1,18 @@
-# Default config of the LeGO experiment (merged over runs/lego/experiment.py:LegoConfig).
-# 64 px per rig level (the bench measures 128 px); see runs/lego/experiment.py for the reasons of each choice.
-style: nose_chin
-steps: 150
+# Default config of the LeGO experiment (merged over runs/lego/experiment.py:LegoConfig; every key
+# is documented by `drlab run lego --help`). 64 px per rig level; 300 D_T steps (the seed's 2,000
+# are in runs/lego/full.yaml).
+style: no_nose
+steps: 300
 lr: 3.0e-5
 lr_end: 1.0e-5
-finetune: modulation
-w_vert: 80.0
-w_geo: 2.0e-3
-w_in: 6.0e-3
-w_across: 6.0e-3
-w_style: 4.0e-3
+losses:
+  lego_vert: 80.0
+  lego_geo: 2.0e-3
+  lego_in: 6.0e-3
+  lego_across: 6.0e-3
+  lego_style: 4.0e-3
 style_variant: ours
 res_part: 64
 res_closeup: 64
 res_full: 64
-width: 256
-hidden_layers: 1
-pretrain_seconds: 60.0
-render_every: 2
+render_every: 1

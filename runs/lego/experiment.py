@@ -1,41 +1,26 @@
-"""LeGO with CLIP-free geometric losses: `drlab run lego [--style NAME] [key=value ...] --out DIR`.
+"""LeGO with CLIP-free geometric losses: `drlab run lego --style NAME|zoo [key=value] --out DIR`.
 
-1. D_S: the cached source deformation network (framework.deformation), pretrained on the face model.
-2. The exemplar: M_I = the face model at a fixed identity (neutral expression), M_T = a built-in
-   style applied to it (framework.styles), or a user pair (identity_mesh= / stylized_mesh=).
-3. z of M_I is fitted through the frozen D_S (Adam on the code, vertex MSE).
-4. D_T = copy of D_S, fine-tuned with Adam (lr 3e-5 decaying geometrically to 1e-5) on
-   w_vert L_vert + w_geo L_geo + w_in L_in + w_across L_across + w_style L_style, the
-   embeddings E computed from the hierarchical 10-view renders (scenes.hierarchical_face),
-   the rig jittered every step, z_s sampled every step.
-5. Held-out evaluation on identities drawn far from the exemplar x expressions against the
-   style's ground truth, for LeGO (D_T(z)), displacement transfer (target + M_T - M_I) and the
-   source (D_S(z), unstylised). summary.json:
-   {"exemplar": {"vertex_error"}, "heldout": {"cases", "lego", "displacement_transfer", "source"}}.
-6. Applications: style interpolation strip and a retargeting sequence (frames + GIF).
-
-Deviations from the seed, with reasons:
-- `finetune=modulation` (default): D_T fine-tunes only a code-INDEPENDENT style modulation m(x)
-  of the identity part of the displacement, D_T = D + m(x) * (D(z_s, z_e) - D(0, z_e)), m linear
-  in the SIREN's shared features, initialised in closed form from the exemplar pair
-  (`framework.deformation.init_modulation`, ridge `modulation_ridge`) and then fine-tuned by Adam
-  on all loss terms with the seed's schedule; the hypernetwork and SIREN of D_S are unchanged.
-  Reason (measured, 10 held-out identities x 3 expressions): fine-tuning the last hypernetwork
-  head from ONE exemplar code is a rank-one update in code space, so far identities barely get
-  the style (held-out style_error nose_chin 0.0199 / caricature 0.0255 / babyface 0.0203 vs
-  transfer 0.0059 / 0.0157 / 0.0118). The seed's choice (`finetune=hyper`, whole hypernetwork)
-  diverges at 3e-5; `finetune=last_head` is the previous default. The modulation encodes an
-  inductive bias: a style acts on each identity's own deviation from the mean face (right for
-  the built-in relative-to-mean styles, approximate for others such as `big_nose`).
-- D_S size: width 256, one hidden layer (closed-form D_S error 0.0021 mean vertex distance; the
-  former 128 x 2 had 0.0039, as large as the style signal itself).
-- Loss weights: the seed's (80, 2e-3, 6e-3, 6e-3, 4e-3) unchanged. E here is an image-space
-  vector whose per-level blocks are scaled to unit weight (|E|^2 ~ 60 for 10 views, CLIP's is
-  a unit vector per view): the measured embedding losses are O(1e-2..1), so with the seed's
-  weights the render terms are the same order as the vertex term (80 x O(1e-5)); see
-  metrics.jsonl loss/* for the logged values.
-- Default resolution 64 px per level (128 px is the bench's setting): 10 views at 64 px keep a
-  step within the 20-minute budget on 2 cores.
+1. D_S (`deformation.py`): hypernetwork -> SIREN, trained by Adam on sampled (identity,
+   expression) codes of the face model with vertex AND surface-point targets for a fixed number
+   of steps, cached by a hash of its config and the face model; its held-out reconstruction
+   error is reported (`ds` in extra_metrics.json).
+2. The exemplar pair: M_I = the face model at `exemplar_seed`'s identity (neutral), M_T = a style
+   of the zoo applied to it (`styles.py`, `zoo.py`), or a user pair (identity_mesh= /
+   stylized_mesh=; no held-out ground truth then).
+3. z_ex of M_I is fitted through the frozen D_S (`deformation.fit_code`).
+4. D_T = a copy of D_S whose hypernetwork is fine-tuned by Adam (lr 3e-5 decaying geometrically
+   to 1e-5, the seed's schedule) on sum_k w_k L_k over the `losses:` dict (registered terms
+   lego_vert, lego_geo, lego_in, lego_across, lego_style; `losses.py`), the embeddings computed
+   from the 10-view hierarchical renders of the registered scene `scene` (jittered every step).
+   No closed-form stylisation is involved.
+5. Held-out evaluation (`evaluate.py`): `heldout_identities` random identities, neutral and under
+   `heldout_expressions` expressions; methods lego, displacement_transfer, modulation (the
+   closed-form baseline, `baselines.py`), source.
+   summary.json of one style: {"exemplar": {"vertex_error"}, "heldout": {"cases", "lego",
+   "displacement_transfer", "modulation", "source"}}; of `--style zoo`: {"styles": {NAME: that},
+   "mean": {METHOD: {metric: value}}} (the mean over the zoo styles; the old styles are extra
+   rows, not in the mean). extra_metrics.json: D_S, timings, raw network errors, diagnostics.
+6. Applications (one style): a style interpolation strip and a retargeting sequence.
 """
 
 from __future__ import annotations
@@ -43,76 +28,232 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from typing import Dict, List
 
 import numpy as np
 import torch
 
 from drlab.framework.errors import ConfigError
 from drlab.framework.lab.experiment import RunContext, experiment
+from drlab.runs.lego import losses as _losses  # noqa: F401  (registers the lego_* loss terms)
+
+DEFAULT_LOSSES = {
+    "lego_vert": 80.0,
+    "lego_geo": 2e-3,
+    "lego_in": 6e-3,
+    "lego_across": 6e-3,
+    "lego_style": 4e-3,
+}
 
 
 @dataclass
 class LegoConfig:
     seed: int = 0
+    """Seed of the sampled codes, the rig jitter and the render sampling."""
     quick: bool = False
-    style: str = "nose_chin"
-    identity_mesh: str = ""  # user exemplar (template topology); with stylized_mesh
+    """Smoke run for tests: a tiny D_S, 3 D_T steps at 32 px, 2 held-out identities."""
+    style: str = "no_nose"
+    """A style name (runs/lego/styles.py; `zoo` runs every style of zoo_styles)."""
+    zoo_styles: List[str] = field(default_factory=list)
+    """Styles of `style=zoo` (empty: the zoo, then the old styles as extra rows)."""
+    identity_mesh: str = ""
+    """User exemplar M_I (the face model's topology); needs stylized_mesh, no held-out metrics."""
     stylized_mesh: str = ""
-    steps: int = 150
+    """User exemplar M_T (the face model's topology), with identity_mesh."""
+    scene: str = "hierarchical_face"
+    """Registered scene rendering the views (builder(faces, n_vertices, pivots, config))."""
+    losses: Dict[str, float] = field(default_factory=lambda: dict(DEFAULT_LOSSES))
+    """Eq. 9: {registered loss name: weight} (seed A weights; 0 switches a term off)."""
+    steps: int = 300
+    """D_T Adam steps (the seed's full run: 2000, runs/lego/full.yaml)."""
     lr: float = 3e-5
+    """D_T Adam learning rate at step 0 (seed: 3e-5)."""
     lr_end: float = 1e-5
-    finetune: str = "modulation"  # modulation | last_head | hyper (see the module docstring)
-    modulation_ridge: float = 1e-4  # ridge of the closed-form modulation init (finetune=modulation)
-    w_vert: float = 80.0
-    w_geo: float = 2e-3
-    w_in: float = 6e-3
-    w_across: float = 6e-3
-    w_style: float = 4e-3
-    style_variant: str = "ours"  # ours (z_e of the reference) | direct (z_e sampled)
-    render_every: int = 2  # render-based losses every k steps (1: every step)
+    """... decayed geometrically to this at the last step (seed: 1e-5)."""
+    style_variant: str = "ours"
+    """ours: L_style on D_T([z_s; z_e of the reference]); direct: z_e sampled too (seed C.2)."""
+    style_codes: int = 2
+    """Sampled identities per step in L_style."""
+    render_every: int = 1
+    """Render (L_geo, L_in, L_across) every k-th step; 0 never."""
     res_part: int = 64
+    """Pixels of the 4 part views."""
     res_closeup: int = 64
+    """Pixels of the 3 close-up views."""
     res_full: int = 64
-    depth: bool = False
+    """Pixels of the 3 full views."""
     pyramid_levels: int = 3
-    zs_scale: float = 0.8  # z_s ~ N(0, zs_scale^2) (reference: 0.8)
-    ze_scale: float = 0.5  # z_e ~ N(0, ze_scale^2) for the sampled code
+    """Gaussian-pyramid levels of the embedding (blocks per view)."""
+    embed_channels: int = 8
+    """Random filters per pyramid level of the embedding."""
+    zs_scale: float = 0.8
+    """Sampled identity codes ~ N(0, zs_scale^2) (reference: 0.8)."""
+    ze_scale: float = 0.5
+    """Sampled expression codes ~ N(0, ze_scale^2) (jaw_open, eye_close one-sided)."""
     width: int = 256
+    """D_S / D_T SIREN width."""
     hidden_layers: int = 1
+    """D_S / D_T SIREN hidden layers."""
     omega0: float = 6.0
+    """SIREN frequency."""
+    first_bound: float = 1.0
+    """First SIREN layer weights ~ U(-b, b)."""
+    rank: int = 32
+    """Rank of the hypernetwork head of each width x width SIREN tensor."""
     shape_code: int = 32
+    """Identity encoder width of the hypernetwork."""
     expr_code: int = 16
+    """Expression encoder width of the hypernetwork."""
     hyper_hidden: int = 64
-    pretrain_steps: int = 100
-    pretrain_seconds: float = 60.0
-    pretrain_lr: float = 1e-6
-    fit_steps: int = 200
+    """Hypernetwork hidden width."""
+    pretrain_steps: int = 600
+    """D_S Adam steps (fixed; no wall-clock budget)."""
+    pretrain_lr: float = 1e-5
+    """D_S Adam learning rate at step 0."""
+    pretrain_lr_end: float = 2e-6
+    """D_S Adam learning rate at the last step."""
+    pretrain_batch: int = 8
+    """D_S codes per step."""
+    pretrain_points: int = 1024
+    """D_S vertices per code and step (plus as many surface samples)."""
+    fit_steps: int = 100
+    """Adam steps fitting a mesh's code through D_S (after a least-squares start)."""
     exemplar_seed: int = 5
+    """Seed of the exemplar identity M_I."""
+    heldout_seed: int = 77
+    """Seed of the held-out identities (random draws, independent of the exemplar)."""
     heldout_identities: int = 10
+    """Held-out identities (neutral: style_error)."""
     heldout_expressions: int = 3
-    heldout_candidates: int = 200
-    interp_style: str = (
-        "caricature"  # second D_T (vertex + style losses) for the blend strip; "" = D_S
-    )
+    """Expressions per held-out identity (expression_error)."""
+    self_intersection_cases: int = 20
+    """Held-out cases per method checked for self-intersections."""
+    modulation_ridge: float = 1e-4
+    """Ridge of the closed-form `modulation` baseline."""
+    interp_style: str = "caricature"
+    """Second D_T for the interpolation strip (fine-tuned with L_vert only); '' = D_S."""
     interp_steps: int = 100
+    """Adam steps of that second D_T."""
     interp_alphas: int = 5
+    """Tiles of the interpolation strip."""
     retarget_frames: int = 12
-    checkpoint_every: int = 25
-    self_intersection_cases: int = 30  # cases (per method) checked for self-intersections
+    """Frames of the retargeting sequence."""
+    checkpoint_every: int = 50
+    """D_T steps between checkpoints."""
+    log_grads_every: int = 100
+    """Steps between per-term gradient-norm diagnostics (metrics.jsonl grad/*); 0 never."""
+
+    def __post_init__(self):
+        from drlab.runs.lego.styles import STYLES
+
+        def bad(key, value, problem):
+            raise ConfigError(f"{key}={value}: {problem}")
+
+        user = bool(self.identity_mesh or self.stylized_mesh)
+        if user and not (self.identity_mesh and self.stylized_mesh):
+            bad(
+                "identity_mesh",
+                self.identity_mesh,
+                "a user exemplar needs both identity_mesh= and stylized_mesh=",
+            )
+        if not user and self.style != "zoo" and self.style not in STYLES:
+            bad("style", self.style, f"unknown style; styles: {', '.join(STYLES)}, zoo")
+        for s in self.zoo_styles:
+            if s not in STYLES:
+                bad("zoo_styles", s, f"unknown style; styles: {', '.join(STYLES)}")
+        if self.style_variant not in ("ours", "direct"):
+            bad("style_variant", self.style_variant, "must be ours or direct")
+        for k in ("lr", "lr_end", "pretrain_lr", "pretrain_lr_end", "zs_scale", "ze_scale"):
+            v = getattr(self, k)
+            if not (v > 0 and math.isfinite(v)):
+                bad(k, v, "must be > 0")
+        for k in (
+            "steps",
+            "res_part",
+            "res_closeup",
+            "res_full",
+            "pyramid_levels",
+            "embed_channels",
+            "width",
+            "shape_code",
+            "expr_code",
+            "hyper_hidden",
+            "pretrain_batch",
+            "pretrain_points",
+            "style_codes",
+            "heldout_identities",
+            "heldout_expressions",
+            "interp_alphas",
+            "retarget_frames",
+            "checkpoint_every",
+        ):
+            v = getattr(self, k)
+            if not v > 0:
+                bad(k, v, "must be > 0")
+        for k in (
+            "hidden_layers",
+            "rank",
+            "pretrain_steps",
+            "fit_steps",
+            "render_every",
+            "interp_steps",
+            "self_intersection_cases",
+            "log_grads_every",
+        ):
+            v = getattr(self, k)
+            if v < 0:
+                bad(k, v, "must be >= 0")
+        for name, w in self.losses.items():
+            if not (math.isfinite(float(w)) and float(w) >= 0):
+                bad(f"losses.{name}", w, "weights must be finite and >= 0")
+        if self.interp_style and self.interp_style not in STYLES:
+            bad("interp_style", self.interp_style, "unknown style")
 
 
 def _quick(cfg: LegoConfig) -> LegoConfig:
-    cfg.steps = min(cfg.steps, 4)
+    cfg.steps = min(cfg.steps, 3)
     cfg.res_part = cfg.res_closeup = cfg.res_full = min(cfg.res_full, 32)
-    cfg.pretrain_seconds = 0.0
-    cfg.pretrain_steps = 0
-    cfg.fit_steps = min(cfg.fit_steps, 60)
-    cfg.interp_steps = min(cfg.interp_steps, 10)
+    cfg.width, cfg.rank, cfg.hyper_hidden = min(cfg.width, 32), min(cfg.rank, 4), 16
+    cfg.shape_code = cfg.expr_code = 8
+    cfg.pretrain_steps = min(cfg.pretrain_steps, 3)
+    cfg.pretrain_points = min(cfg.pretrain_points, 64)
+    cfg.fit_steps = min(cfg.fit_steps, 10)
+    cfg.heldout_identities = min(cfg.heldout_identities, 2)
+    cfg.heldout_expressions = min(cfg.heldout_expressions, 3)
+    cfg.self_intersection_cases = min(cfg.self_intersection_cases, 2)
+    cfg.interp_steps = min(cfg.interp_steps, 2)
     cfg.interp_alphas = min(cfg.interp_alphas, 3)
     cfg.retarget_frames = min(cfg.retarget_frames, 3)
-    cfg.self_intersection_cases = min(cfg.self_intersection_cases, 3)
     return cfg
+
+
+def deform_config(cfg: LegoConfig):
+    from drlab.runs.lego.deformation import DeformConfig
+
+    return DeformConfig(
+        width=cfg.width,
+        hidden_layers=cfg.hidden_layers,
+        omega0=cfg.omega0,
+        first_bound=cfg.first_bound,
+        rank=cfg.rank,
+        shape_code=cfg.shape_code,
+        expr_code=cfg.expr_code,
+        hyper_hidden=cfg.hyper_hidden,
+    )
+
+
+def pretrain_config(cfg: LegoConfig):
+    from drlab.runs.lego.deformation import PretrainConfig
+
+    return PretrainConfig(
+        steps=cfg.pretrain_steps,
+        batch=cfg.pretrain_batch,
+        points=cfg.pretrain_points,
+        lr=cfg.pretrain_lr,
+        lr_end=cfg.pretrain_lr_end,
+        ls_samples=2000 if cfg.quick else 12000,
+    )
 
 
 def _normals_image(views, key="normals") -> np.ndarray:
@@ -128,281 +269,320 @@ def _normals_image(views, key="normals") -> np.ndarray:
     return np.concatenate(tiles, 1)
 
 
-def _fit_code(ds, fm, target, steps: int):
-    beta = torch.zeros(fm.n_shape, requires_grad=True)
-    psi = torch.zeros(fm.n_expr, requires_grad=True)
-    opt = torch.optim.Adam([beta, psi], lr=0.05)
-    for _ in range(steps):
-        loss = ((ds(fm.template, beta, psi)[0] - target) ** 2).sum(-1).mean()
+def _save_torch(path, obj) -> None:
+    from drlab.framework.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+
+
+class _Ctx:
+    """What every style of a run shares: face model, D_S, scene, embedding, loss terms."""
+
+    def __init__(self, cfg: LegoConfig, run: RunContext, log):
+        from drlab.framework.faces.builtin import builtin_face
+        from drlab.framework.lab.registry import get_scene, resolve_losses
+        from drlab.runs.lego.deformation import load_or_pretrain_source
+        from drlab.runs.lego.losses import GeometricEmbedding
+        from drlab.scenes.hierarchical_face import HierarchicalFaceConfig
+
+        self.cfg, self.run, self.log = cfg, run, log
+        self.terms = resolve_losses(cfg.losses)
+        self.fm = fm = builtin_face()
+        self.dcfg, self.pcfg = deform_config(cfg), pretrain_config(cfg)
+        self.ds, self.ds_info = load_or_pretrain_source(fm, self.dcfg, self.pcfg, log=log)
+        for p in self.ds.parameters():
+            p.requires_grad_(False)
+        builder = get_scene(cfg.scene)
+        self.scene = builder(
+            fm.faces,
+            fm.n_vertices,
+            fm.pivots,
+            HierarchicalFaceConfig(cfg.res_part, cfg.res_closeup, cfg.res_full, seed=cfg.seed),
+        )
+        self.embed = GeometricEmbedding(cfg.pyramid_levels, cfg.embed_channels, seed=cfg.seed)
+        log(
+            f"D_S: held-out vertex error {self.ds_info['val_error']:.5f} "
+            f"(neutral {self.ds_info['val_error_neutral']:.5f}); loss terms "
+            + ", ".join(f"{k}={w:g}" for k, (_, w) in self.terms.items())
+        )
+
+
+def exemplar(ctx: _Ctx, style_name: str):
+    """(style or None, M_I, M_T) of a built-in style or of the user's pair."""
+    from drlab.runs.lego.styles import ExemplarPair, get_style
+
+    cfg, fm = ctx.cfg, ctx.fm
+    if cfg.identity_mesh:
+        pair = ExemplarPair.load(cfg.identity_mesh, cfg.stylized_mesh, fm)
+        return None, pair.identity, pair.stylized
+    style = get_style(style_name)
+    g = torch.Generator().manual_seed(cfg.exemplar_seed)
+    beta_ex = torch.randn(fm.n_shape, generator=g)
+    return style, fm.vertices(beta_ex), style.apply(fm, beta_ex)
+
+
+def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: str = ""):
+    """Fine-tune a fresh D_T (copy of D_S) for cfg.steps steps; metrics/checkpoints are logged
+    at global steps step0 + s. `state` resumes a checkpointed D_T. Returns (D_T, info)."""
+    from drlab.runs.lego.deformation import fine_tune_copy, hyper_parameters
+    from drlab.runs.lego.train import (
+        lr_at,
+        make_terms,
+        param_change,
+        term_gradient_norms,
+        weighted_terms,
+    )
+
+    cfg, run, fm = ctx.cfg, ctx.run, ctx.fm
+    dt = fine_tune_copy(ctx.ds)
+    params = hyper_parameters(dt)
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    start = 0
+    if state is not None:
+        dt.load_state_dict(state["dt"])
+        opt.load_state_dict(state["opt"])
+        start = int(state["local_step"]) + 1
+    gen = torch.Generator().manual_seed(cfg.seed * 1000 + 17 + step0)
+    for _ in range(start):  # a resumed run continues the same code stream
+        fm.sample_codes(cfg.style_codes + 1, generator=gen)
+    t0 = time.time()
+    first_grads = None
+    desc = f"D_T {tag}".strip()
+    for s in run.steps(start, cfg.steps, desc=desc):
+        g = step0 + s
+        for gp in opt.param_groups:
+            gp["lr"] = lr_at(s, cfg.steps, cfg.lr, cfg.lr_end)
+        render = cfg.render_every > 0 and s % cfg.render_every == 0
+        terms = make_terms(cfg, fm, ctx.ds, dt, ctx.scene, ctx.embed, MI, MT, z_ex, g, gen, render)
+        parts = weighted_terms(terms, ctx.terms)
+        total_loss = sum(parts.values())
+        vals = {f"loss/{k}": float(v.detach()) for k, v in parts.items()}
+        vals["loss/total"] = float(total_loss.detach())
+        vals["lr"] = opt.param_groups[0]["lr"]
+        if cfg.log_grads_every and (s % cfg.log_grads_every == 0 or s == cfg.steps - 1):
+            gn = term_gradient_norms(parts, params)
+            vals.update({f"grad/{k}": v for k, v in gn.items()})
+            if first_grads is None:
+                first_grads = gn
+        run.log_scalars(g, vals)
+        run.check_finite(g, {"total": total_loss, **parts})
         opt.zero_grad()
-        loss.backward()
+        total_loss.backward()
+        run.check_finite_grads(g, {f"p{i}": p for i, p in enumerate(params)})
         opt.step()
-    return beta.detach(), psi.detach()
-
-
-def _make_dt(ds, fm, cfg, zs_ex, ze_ex, MT):
-    """D_T = copy of D_S and the list of its fine-tuned parameters for `cfg.finetune`:
-    modulation: the code-independent style modulation only (closed-form init from the exemplar,
-    `framework.deformation.init_modulation`); last_head: the head of the last SIREN layer;
-    hyper: the whole hypernetwork."""
-    from drlab.runs.lego.deformation import fine_tune_copy, hyper_parameters, init_modulation
-
-    dt = fine_tune_copy(ds)
-    for p in dt.parameters():
-        p.requires_grad_(False)
-    if cfg.finetune == "modulation":
-        init_modulation(dt, fm, zs_ex, ze_ex, MT, ridge=cfg.modulation_ridge)
-        params = [dt.mod_w]
-    elif cfg.finetune == "last_head":
-        params = list(dt.heads[-1].parameters())
-    else:
-        params = hyper_parameters(dt)
-    for p in params:
-        p.requires_grad_(True)
-    return dt, params
-
-
-def _metrics(out, gt, out0, gt0, faces, n_si: int) -> dict:
-    from drlab.framework.geometry.mesh import self_intersections
-    from drlab.runs.lego.losses import flipped_fraction, mean_vertex_distance
-
-    si = [
-        len(self_intersections(out[i].numpy(), faces.numpy())) for i in range(min(n_si, len(out)))
-    ]
-    return {
-        "style_error": float(mean_vertex_distance(out, gt)),
-        "expression_error": float(mean_vertex_distance(out - out0, gt - gt0)),
-        "flipped_faces": float(flipped_fraction(out, gt, faces)),
-        "self_intersections": float(np.mean(si)) if si else 0.0,
+        if (s + 1) % cfg.checkpoint_every == 0 or s == cfg.steps - 1:
+            run.checkpoint(
+                g,
+                {
+                    "dt": dt.state_dict(),
+                    "opt": opt.state_dict(),
+                    "local_step": s,
+                    "tag": tag,
+                    **ctx.resume_extra,
+                },
+            )
+    seconds = time.time() - t0
+    info = {
+        "finetune_seconds": seconds,
+        "seconds_per_step": seconds / max(1, cfg.steps - start),
+        "hyper_relative_change": param_change(dt, ctx.ds),
+        "first_step_grad_norms": first_grads,
     }
+    return dt, info
+
+
+def run_style(ctx: _Ctx, style_name: str, step0: int, state=None, prefix: str = ""):
+    """Exemplar -> z_ex -> D_T -> held-out evaluation for one style. Returns (summary, extra,
+    D_T, objects for the applications)."""
+    from drlab.runs.lego.baselines import fit_modulation
+    from drlab.runs.lego.deformation import fit_code
+    from drlab.runs.lego.evaluate import evaluate_style, heldout_codes
+
+    cfg, run, fm, log = ctx.cfg, ctx.run, ctx.fm, ctx.log
+    style, MI, MT = exemplar(ctx, style_name)
+    zs_ex, ze_ex = fit_code(ctx.ds, fm, MI, steps=cfg.fit_steps)
+    with torch.no_grad():
+        fit_err = float((ctx.ds(fm.template, zs_ex, ze_ex)[0] - MI).norm(dim=-1).mean())
+    dt, info = finetune(ctx, MI, MT, (zs_ex, ze_ex), step0, cfg.steps, state, tag=style_name)
+    _save_torch(
+        run.out / (f"dt/{style_name}.pt" if prefix else "dt.pt"),
+        {
+            "dt": dt.state_dict(),
+            "ds": ctx.ds.state_dict(),
+            "net": asdict(ctx.dcfg),
+            "face_model": {"name": ctx.fm.name, "n_vertices": fm.n_vertices},
+            "face_model_digest": _digest(fm),
+            "z_exemplar": [zs_ex, ze_ex],
+            "style": style_name if style is not None else "user",
+        },
+    )
+    with torch.no_grad():
+        out_ex = dt(fm.template, zs_ex, ze_ex)[0]
+        summary = {"exemplar": {"vertex_error": float((out_ex - MT).norm(dim=-1).mean())}}
+        extra = {"fit_error": fit_err, **info}
+        first = {}
+        if style is not None:
+            mod = fit_modulation(ctx.ds, fm.template, zs_ex, ze_ex, MT, cfg.modulation_ridge)
+            ids, exprs = heldout_codes(
+                fm, cfg.heldout_identities, cfg.heldout_expressions, cfg.heldout_seed
+            )
+            held, ex2, first = evaluate_style(
+                fm,
+                style,
+                ctx.ds,
+                dt,
+                mod,
+                MI,
+                MT,
+                ids,
+                exprs,
+                cfg.self_intersection_cases,
+                progress=lambda m: log(f"{style_name}: {m}"),
+            )
+            summary["heldout"] = held
+            extra.update(ex2)
+        else:
+            summary["heldout"] = {"cases": 0}
+        rows = {"exemplar_identity": MI, "exemplar_style": MT, "lego_exemplar": out_ex}
+        for k in ("ground_truth", "lego", "displacement_transfer", "modulation"):
+            if k in first:
+                rows[f"heldout0_{k}"] = first[k]
+        for name, v in rows.items():
+            run.log_image(f"renders/{prefix}{name}", _normals_image(ctx.scene.render(v, seed=1)))
+    return summary, extra, dt, (zs_ex, ze_ex)
+
+
+def _digest(fm) -> str:
+    from drlab.runs.lego.deformation import face_model_digest
+
+    return face_model_digest(fm)
+
+
+def _mean(summaries: Dict[str, dict], names) -> dict:
+    from drlab.runs.lego.evaluate import METHODS, METRICS
+
+    out = {}
+    for m in METHODS:
+        out[m] = {
+            k: float(np.mean([summaries[n]["heldout"][m][k] for n in names])) for k in METRICS
+        }
+    return out
+
+
+def zoo_table(styles: Dict[str, dict], mean: dict, extras_names=()) -> str:
+    """A markdown table: one row per style (and the mean), style_error of each method plus
+    LeGO's and transfer's penetrations / self-intersections."""
+    from drlab.runs.lego.evaluate import METHODS
+
+    head = (
+        "| style | " + " | ".join(METHODS) + " | lego pen / si | transfer pen / si |\n"
+        "|---|" + "---|" * (len(METHODS) + 2) + "\n"
+    )
+    rows = []
+    for name, s in list(styles.items()) + [("**mean (zoo)**", {"heldout": mean})]:
+        h = s["heldout"]
+        cells = [f"{h[m]['style_error']:.5f}" for m in METHODS]
+        pens = [
+            f"{h[m]['penetrations']:.1f} / {h[m]['self_intersections']:.1f}"
+            for m in ("lego", "displacement_transfer")
+        ]
+        label = f"{name} (extra)" if name in extras_names else name
+        rows.append(f"| {label} | " + " | ".join(cells + pens) + " |")
+    return head + "\n".join(rows) + "\n"
 
 
 @experiment("lego", config=LegoConfig, flags={"--style": "style"})
 def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     """LeGO: one-exemplar stylisation of a surface deformation network with geometric losses."""
-    from drlab.framework.faces.builtin import builtin_face
-    from drlab.runs.lego import losses as L
-    from drlab.runs.lego.deformation import DeformConfig, PretrainConfig, load_or_pretrain_source
-    from drlab.runs.lego.styles import ExemplarPair, get_style
-    from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
+    from drlab.framework.atomic import atomic_write_text
+    from drlab.runs.lego.styles import EXTRAS, ZOO
 
     if cfg.quick:
         cfg = _quick(cfg)
-    if cfg.finetune not in ("modulation", "last_head", "hyper"):
-        raise ConfigError(f"finetune must be modulation, last_head or hyper, got {cfg.finetune!r}")
-    if cfg.style_variant not in ("ours", "direct"):
-        raise ConfigError(f"style_variant must be ours or direct, got {cfg.style_variant!r}")
     run.seed_everything()
     t_start = time.time()
-    fm = builtin_face()
-    faces = fm.faces
-    log = lambda s: print(f"[lego] {s}", flush=True)
-
-    # 1. D_S (cached)
-    dcfg = DeformConfig(
-        width=cfg.width,
-        hidden_layers=cfg.hidden_layers,
-        omega0=cfg.omega0,
-        shape_code=cfg.shape_code,
-        expr_code=cfg.expr_code,
-        hyper_hidden=cfg.hyper_hidden,
-    )
-    pcfg = PretrainConfig(
-        steps=cfg.pretrain_steps,
-        max_seconds=cfg.pretrain_seconds,
-        lr=cfg.pretrain_lr,
-        lr_end=cfg.pretrain_lr / 3,
-    )
-    ds, ds_info = load_or_pretrain_source(fm, dcfg, pcfg, log=log)
-    for p in ds.parameters():
-        p.requires_grad_(False)
-
-    # 2. exemplar
-    style = None
-    if cfg.identity_mesh or cfg.stylized_mesh:
-        if not (cfg.identity_mesh and cfg.stylized_mesh):
-            raise ConfigError("a user exemplar needs both identity_mesh= and stylized_mesh=")
-        pair = ExemplarPair.load(cfg.identity_mesh, cfg.stylized_mesh, fm)
-        MI, MT = pair.identity, pair.stylized
-        beta_ex = None
-    else:
-        style = get_style(cfg.style)
-        g = torch.Generator().manual_seed(cfg.exemplar_seed)
-        beta_ex = torch.randn(fm.n_shape, generator=g)
-        MI = fm.vertices(beta_ex, torch.zeros(fm.n_expr))
-        MT = style.apply(fm, beta_ex)
-
-    # 3. z of M_I through the frozen D_S
-    zs_ex, ze_ex = _fit_code(ds, fm, MI, cfg.fit_steps)
-    with torch.no_grad():
-        fit_err = float((ds(fm.template, zs_ex, ze_ex)[0] - MI).norm(dim=-1).mean())
-    log(
-        f"D_S: {ds_info.get('val_error', float('nan')):.4f} mean vertex error; "
-        f"fit of M_I {fit_err:.4f}"
-    )
-
-    # 4. fine-tune D_T
-    dt, params = _make_dt(ds, fm, cfg, zs_ex, ze_ex, MT)
-    opt = torch.optim.Adam(params, lr=cfg.lr)
-    gamma = (cfg.lr_end / cfg.lr) ** (1.0 / max(1, cfg.steps - 1))
+    log = lambda s: print(f"[lego] {s}", flush=True)  # noqa: E731
+    ctx = _Ctx(cfg, run, log)
     state = run.restore()
+    ctx.resume_extra = {}
+    if cfg.style != "zoo" or cfg.identity_mesh:
+        summary, extra, dt, z_ex = run_style(ctx, cfg.style, 0, state)
+        extra.update(ds=_ds_info(ctx), total_seconds=time.time() - t_start)
+        atomic_write_text(run.out / "extra_metrics.json", json.dumps(extra, indent=2))
+        with torch.no_grad():
+            show = torch.randn(ctx.fm.n_shape, generator=torch.Generator().manual_seed(99))
+            _applications(ctx, dt, show)
+        log(f"done in {time.time() - t_start:.0f}s")
+        return summary
+
+    names = list(cfg.zoo_styles) or list(ZOO) + list(EXTRAS)
+    zoo_names = [n for n in names if n in ZOO] or names
+    done: Dict[str, dict] = {}
+    extras: Dict[str, dict] = {}
+    si0, st = 0, None
     if state is not None:
-        dt.load_state_dict(state["dt"])
-        opt.load_state_dict(state["opt"])
-    scene = HierarchicalFaceScene(
-        faces,
-        fm.n_vertices,
-        fm.pivots,
-        HierarchicalFaceConfig(
-            cfg.res_part, cfg.res_closeup, cfg.res_full, depth=cfg.depth, seed=cfg.seed
+        done, extras = state.get("done", {}), state.get("extras", {})
+        si0 = int(state["style_index"])
+        if names[si0] in done:  # that style is evaluated: go on with the next
+            si0, st = si0 + 1, None
+        else:  # resume its fine-tuning (possibly with no step left) and evaluate it
+            st = state
+    for si in range(si0, len(names)):
+        name = names[si]
+        log(f"style {si + 1}/{len(names)}: {name}")
+        ctx.resume_extra = {"style_index": si, "done": done, "extras": extras}
+        s, e, _, _ = run_style(ctx, name, si * cfg.steps, st, prefix=f"{name}/")
+        st = None
+        done[name], extras[name] = s, e
+        h = s["heldout"]
+        log(
+            f"{name}: style_error lego {h['lego']['style_error']:.5f} transfer "
+            f"{h['displacement_transfer']['style_error']:.5f} modulation "
+            f"{h['modulation']['style_error']:.5f} source {h['source']['style_error']:.5f}"
+        )
+        ctx.resume_extra = {"style_index": si, "done": done, "extras": extras}
+        run.checkpoint(
+            (si + 1) * cfg.steps - 1,
+            {"style_index": si, "local_step": cfg.steps - 1, "tag": name, **ctx.resume_extra},
+        )
+    mean = _mean(done, zoo_names)
+    table = zoo_table(done, mean, [n for n in names if n not in zoo_names])
+    print(table, flush=True)
+    atomic_write_text(run.out / "zoo_table.md", table)
+    atomic_write_text(
+        run.out / "extra_metrics.json",
+        json.dumps(
+            {"styles": extras, "ds": _ds_info(ctx), "total_seconds": time.time() - t_start},
+            indent=2,
         ),
     )
-    nv = scene.n_views
-    E = lambda r: L.geometric_embedding(r, cfg.pyramid_levels)
-    gen = torch.Generator().manual_seed(cfg.seed + 1000)
-    t_ft = time.time()
-    for step in run.steps(run.start_step, cfg.steps, desc="D_T"):
-        for gp in opt.param_groups:
-            gp["lr"] = cfg.lr * gamma**step
-        zs = torch.randn(fm.n_shape, generator=gen) * cfg.zs_scale
-        ze = torch.randn(fm.n_expr, generator=gen) * cfg.ze_scale
-        out_ex = dt(fm.template, zs_ex, ze_ex)[0]
-        l_vert = L.vertex_loss(out_ex, MT)
-        ze_style = ze if cfg.style_variant == "direct" else ze_ex
-        out_style = dt(fm.template, zs, ze_style)[0]
-        l_style = L.style_loss(out_style, MT, faces)
-        zero = torch.zeros(())
-        l_geo = l_in = l_across = zero
-        if cfg.render_every > 0 and step % cfg.render_every == 0:
-            cams = scene.jittered(step)
-            with torch.no_grad():
-                e_T = E(scene.render(MT, seed=4 * step, cameras=cams))
-                e_I = E(scene.render(MI, seed=4 * step + 1, cameras=cams))
-                e_S = E(scene.render(ds(fm.template, zs, ze)[0], seed=4 * step + 2, cameras=cams))
-            e_ex = E(scene.render(out_ex, seed=4 * step + 3, cameras=cams))
-            out_s = dt(fm.template, zs, ze)[0]
-            e_s = E(scene.render(out_s, seed=4 * step + 2, cameras=cams))
-            l_geo = L.embedding_loss(e_ex, e_T, nv)
-            l_in = L.in_loss(e_T, e_I, e_s, e_S, nv)
-            l_across = L.across_loss(e_T, e_I, e_s, e_S, nv)
-        total = (
-            cfg.w_vert * l_vert
-            + cfg.w_geo * l_geo
-            + cfg.w_in * l_in
-            + cfg.w_across * l_across
-            + cfg.w_style * l_style
-        )
-        f = lambda t: float(t.detach())
-        run.log_scalars(
-            step,
-            {
-                "loss/vert": f(l_vert),
-                "loss/geo": f(l_geo),
-                "loss/in": f(l_in),
-                "loss/across": f(l_across),
-                "loss/style": f(l_style),
-                "loss/total": f(total),
-                "lr": opt.param_groups[0]["lr"],
-            },
-        )
-        run.check_finite(step, {"total": total})
-        opt.zero_grad()
-        total.backward()
-        run.check_finite_grads(step, {f"p{i}": p for i, p in enumerate(params)})
-        opt.step()
-        if (step + 1) % max(1, cfg.checkpoint_every) == 0 or step == cfg.steps - 1:
-            run.checkpoint(step, {"dt": dt.state_dict(), "opt": opt.state_dict()})
-    ft_seconds = time.time() - t_ft
-    torch.save(
-        {"state": dt.state_dict(), "net": asdict(dcfg), "z_exemplar": [zs_ex, ze_ex]},
-        run.out / "dt.pt",
-    )
-
-    # 5. evaluation
-    with torch.no_grad():
-        ex_err = float((dt(fm.template, zs_ex, ze_ex)[0] - MT).norm(dim=-1).mean())
-        summary = {"exemplar": {"vertex_error": ex_err}}
-        if style is not None:
-            g = torch.Generator().manual_seed(cfg.exemplar_seed + 77)
-            cand = torch.randn(cfg.heldout_candidates, fm.n_shape, generator=g)
-            far = cand[
-                (cand - beta_ex).norm(dim=1).argsort(descending=True)[: cfg.heldout_identities]
-            ]
-            base_ex = [
-                fm.expression(jaw_open=0.6),
-                fm.expression(smile=1.0, brow_raise=0.5),
-                fm.expression(pucker=0.8, eye_close=0.5),
-            ]
-            while len(base_ex) < cfg.heldout_expressions:
-                base_ex.append(torch.randn(fm.n_expr, generator=g) * 0.5)
-            exprs = torch.stack(base_ex[: cfg.heldout_expressions])
-            ni, ne = len(far), len(exprs)
-            B = far.repeat_interleave(ne, 0)
-            P = exprs.repeat(ni, 1)
-            P0 = torch.zeros_like(P)
-            gt, gt0 = style.apply(fm, B, P), style.apply(fm, B, P0)
-            tgt, tgt0 = fm.vertices(B, P), fm.vertices(B, P0)
-            disp = MT - MI
-            outs = {
-                "lego": (dt(fm.template, B, P), dt(fm.template, B, P0)),
-                "displacement_transfer": (tgt + disp, tgt0 + disp),
-                "source": (ds(fm.template, B, P), ds(fm.template, B, P0)),
-            }
-            held = {"cases": int(len(B))}
-            for k, (o, o0) in outs.items():
-                held[k] = _metrics(o, gt, o0, gt0, faces, cfg.self_intersection_cases)
-            summary["heldout"] = held
-            # extra (not in summary.json's schema): LeGO's stylisation applied to the target mesh
-            resid = tgt + outs["lego"][0] - outs["source"][0]
-            extra = {
-                "lego_residual_style_error": float(L.mean_vertex_distance(resid, gt)),
-                "source_floor_style_error": float(
-                    L.mean_vertex_distance(outs["source"][0] + gt - tgt, gt)
-                ),
-                "ds": {k: v for k, v in ds_info.items() if isinstance(v, (int, float, str, bool))},
-                "fit_error": fit_err,
-                "finetune_seconds": ft_seconds,
-                "seconds_per_step": ft_seconds / max(1, cfg.steps - run.start_step),
-                "total_seconds": time.time() - t_start,
-            }
-            (run.out / "extra_metrics.json").write_text(json.dumps(extra, indent=2))
-        else:
-            summary["heldout"] = {"cases": 0, "lego": {}, "displacement_transfer": {}, "source": {}}
-
-        # renders through the (unjittered) rig
-        rows = {
-            "exemplar_identity": MI,
-            "exemplar_style": MT,
-            "lego_exemplar": dt(fm.template, zs_ex, ze_ex)[0],
-        }
-        if style is not None:
-            rows.update(
-                {
-                    "heldout0_gt": gt[0],
-                    "heldout0_lego": outs["lego"][0][0],
-                    "heldout0_transfer": outs["displacement_transfer"][0][0],
-                }
-            )
-        for name, v in rows.items():
-            run.log_image(f"renders/{name}", _normals_image(scene.render(v, seed=1)))
-
-        # 6. applications
-        _applications(cfg, run, fm, ds, dt, dcfg, far[0] if style is not None else zs_ex, log)
     log(f"done in {time.time() - t_start:.0f}s")
-    return summary
+    return {"styles": done, "mean": mean}
 
 
-def _applications(cfg, run, fm, ds, dt, dcfg, beta_show, log) -> None:
-    """Style interpolation strip (blend of two D_T) and a retargeting sequence (frames + GIF)."""
+def _ds_info(ctx: _Ctx) -> dict:
+    return {k: v for k, v in ctx.ds_info.items() if isinstance(v, (int, float, str, bool))}
+
+
+def _applications(ctx: _Ctx, dt, beta_show) -> None:
+    """Style interpolation strip (weights of two D_T blended) and a retargeting sequence."""
     from PIL import Image
 
+    from drlab.framework.atomic import atomic_path
     from drlab.framework.render.mesh_renderer import MeshRenderer
     from drlab.framework.render.rigs import front_rig
     from drlab.framework.render.settings import RenderSettings
-    from drlab.runs.lego import losses as L
-    from drlab.runs.lego.deformation import fine_tune_copy, interpolate_state
+    from drlab.runs.lego.deformation import (
+        fine_tune_copy,
+        fit_code,
+        hyper_parameters,
+        interpolate_state,
+    )
+    from drlab.runs.lego.losses import vertex_loss
     from drlab.runs.lego.styles import get_style
 
+    cfg, run, fm, ds = ctx.cfg, ctx.run, ctx.fm, ctx.ds
     rend = MeshRenderer(
         fm.faces.numpy(),
         fm.n_vertices,
@@ -410,19 +590,17 @@ def _applications(cfg, run, fm, ds, dt, dcfg, beta_show, log) -> None:
         passes=["normals"],
         settings=RenderSettings(spp=2),
     )
-    other = ds.state_dict()
-    other_name = "source"
+    other, other_name = ds.state_dict(), "source"
     if cfg.interp_style and cfg.interp_style != cfg.style:
         with torch.enable_grad():
             st = get_style(cfg.interp_style)
-            g = torch.Generator().manual_seed(cfg.exemplar_seed)
-            b = torch.randn(fm.n_shape, generator=g)
+            b = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(cfg.exemplar_seed))
             MT2 = st.apply(fm, b)
-            zs2, ze2 = _fit_code(ds, fm, fm.vertices(b, torch.zeros(fm.n_expr)), cfg.fit_steps)
-            dt2, ps = _make_dt(ds, fm, cfg, zs2, ze2, MT2)
-            opt = torch.optim.Adam(ps, lr=cfg.lr)
-            for s in range(cfg.interp_steps):
-                loss = cfg.w_vert * L.vertex_loss(dt2(fm.template, zs2, ze2)[0], MT2)
+            zs2, ze2 = fit_code(ds, fm, fm.vertices(b), steps=cfg.fit_steps)
+            dt2 = fine_tune_copy(ds)
+            opt = torch.optim.Adam(hyper_parameters(dt2), lr=cfg.lr)
+            for _ in range(cfg.interp_steps):
+                loss = vertex_loss(dt2(fm.template, zs2, ze2)[0], MT2)
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
@@ -439,7 +617,6 @@ def _applications(cfg, run, fm, ds, dt, dcfg, beta_show, log) -> None:
         f"applications/interpolation_{other_name}_to_{cfg.style or 'user'}",
         np.concatenate(tiles, 1),
     )
-    # retargeting: the held-out identity follows an expression sequence
     frames = []
     n = max(2, cfg.retarget_frames)
     for i in range(n):
@@ -454,5 +631,6 @@ def _applications(cfg, run, fm, ds, dt, dcfg, beta_show, log) -> None:
         run.log_image(f"applications/retarget/frame_{i:03d}", img)
     gif = run.out / "images" / "applications" / "retarget.gif"
     ims = [Image.fromarray(np.round(np.clip(f, 0, 1) * 255).astype(np.uint8)) for f in frames]
-    ims[0].save(gif, save_all=True, append_images=ims[1:], duration=100, loop=0)
-    log(f"applications written ({gif})")
+    with atomic_path(gif) as tmp:
+        ims[0].save(tmp, format="GIF", save_all=True, append_images=ims[1:], duration=100, loop=0)
+    ctx.log(f"applications written ({gif})")

@@ -1,86 +1,158 @@
-"""LeGO losses with CLIP-free geometric embeddings (pure torch functions).
+"""LeGO losses (Eq. 9) with a CLIP-free embedding of the hierarchical renders (pure torch).
 
 Shapes: vertices (N, 3) or (B, N, 3) in normalised units (head inside the unit sphere); faces
 (F, 3) long; `renders` is the list per view of {pass: (H, W, C)} that
-`drlab.scenes.hierarchical_face.HierarchicalFaceScene.render` / `drlab.MeshRenderer`
-return (passes `normals` (C=3, unit world normals, 0 on background) and `mask` (C=1, coverage)).
+`drlab.scenes.hierarchical_face.HierarchicalFaceScene.render` returns (`normals`: unit world
+normals, 0 on background; `mask`: coverage in [0, 1]).
 
-The embedding E(renders) stands in for LeGO's stacked 10-view CLIP image embedding: for every
-view, a kornia Gaussian pyramid (`levels` levels, each a 5x5 Gaussian blur and 2x decimation)
-of the normal image and of the mask, every level flattened and divided by sqrt(its number of
-elements) so each level (and each view) weighs the same whatever its resolution; the views'
-vectors are concatenated. It has no weights and is deterministic (a fixed linear map of the
-images), so it is differentiable wherever the renders are.
+The embedding E (`GeometricEmbedding`) stands in for LeGO's stacked 10-view CLIP embedding. Per
+view, the 4-channel image [normals; mask] goes through a Gaussian pyramid (`levels` levels,
+kornia: 5x5 Gaussian blur + 2x decimation); at each level a FIXED random 3x3 filter bank
+(seeded, `channels` filters, no training, no data) is applied and rectified into both signs,
+[relu(K*x); relu(-K*x)] (a concatenated ReLU: nonlinear, yet nothing of the image is lost, since
+relu(a) - relu(-a) = a), flattened, and divided by its norm. So E is a list of unit vectors, one
+per (view, level) "block": every block weighs the same whatever its resolution and content, and
+E(a) - E(b) is a direction on the unit sphere of that block, not a linear image difference.
 
-All embedding losses are MSE (sum of squared differences of the embedding vectors, divided by
-the number of views), as in the reference code (not cosine).
+Loss terms (registered with `@register_loss`, resolved from the experiment's `losses:` dict;
+each takes one `LegoTerms` of a D_T step and returns a scalar):
+
+- `lego_vert`:   L_vert   = mean_v |D_T(z_ex) - M_T|^2              (units^2)
+- `lego_geo`:    L_geo    = mean_blocks |E(D_T(z_ex)) - E(M_T)|^2     (L_CLIP; in [0, 4])
+- `lego_across`: L_across = mean_blocks 1 - cos(E(D_T(z_s)) - E(D_S(z_s)), E(M_T) - E(M_I))
+                 (the networks' style direction on a sampled code vs the exemplar pair's)
+- `lego_in`:     L_in     = mean_blocks 1 - cos(E(D_T(z_s)) - E(M_T), E(D_S(z_s)) - E(M_I))
+                 (the identity direction inside the stylised domain vs inside the source one)
+- `lego_style`:  L_style  = mean_faces 1 - n(D_T([z_s; z_e_ref])) . n(M_T)     (in [0, 2])
+
+The public LeGO code computes L_in and L_across as MSE of linear differences of stacked CLIP
+embeddings, which makes them algebraically the same number ((a-b)-(c-d) = (d-b)-(c-a) up to
+sign); as cosines of differences of normalised blocks they are different functions
+(tests/test_lego_losses.py). Cosines are "safe": cos(a, b) = a.b / sqrt((|a|^2+d^2)(|b|^2+d^2))
+with d = `COS_DELTA`, so a zero difference (D_T = D_S at initialisation, a view the style does
+not touch) gives cos 0 and a bounded gradient.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from dataclasses import dataclass, field
+from typing import List, Optional, Sequence
 
 import torch
 
 from drlab.framework.geometry.normals import face_normals
+from drlab.framework.lab.registry import register_loss
 from drlab.losses.mesh import flipped_fraction, mean_vertex_distance, vertex_mse
 
-__all__ = ["flipped_fraction", "mean_vertex_distance"]  # re-exported evaluation metrics
+__all__ = ["flipped_fraction", "mean_vertex_distance", "face_normals"]
+
+COS_DELTA = 1e-3  # the safe cosine's d (embedding blocks are unit vectors)
+Embedding = List[torch.Tensor]  # one unit vector per (view, level) block
 
 
-def vertex_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """L_vert: mean over vertices of the squared distance |pred - target|^2 (units^2).
-    pred, target (..., N, 3) -> scalar (`losses.mesh.vertex_mse`)."""
-    return vertex_mse(pred, target)
+class GeometricEmbedding:
+    """E(renders) -> list of unit vectors, one per (view, pyramid level); see the module doc.
+
+    levels: pyramid levels (1 = the full image only); channels: random filters per level (the
+    block has 2 * channels * h * w entries); seed: of the filter bank (fixed: E is a fixed
+    function); passes: render passes stacked as the input channels."""
+
+    def __init__(
+        self,
+        levels: int = 3,
+        channels: int = 8,
+        seed: int = 0,
+        passes: Sequence[str] = ("normals", "mask"),
+    ):
+        if levels < 1 or channels < 1:
+            raise ValueError("GeometricEmbedding needs levels >= 1 and channels >= 1")
+        self.levels, self.channels, self.passes = int(levels), int(channels), tuple(passes)
+        self.seed = int(seed)
+        self._filters: dict = {}
+
+    def filters(self, in_ch: int) -> torch.Tensor:
+        """(channels, in_ch, 3, 3) unit-norm Gaussian random filters (seeded)."""
+        if in_ch not in self._filters:
+            g = torch.Generator().manual_seed(self.seed)
+            k = torch.randn(self.channels, in_ch, 3, 3, generator=g)
+            self._filters[in_ch] = k / k.flatten(1).norm(dim=1)[:, None, None, None]
+        return self._filters[in_ch]
+
+    def __call__(self, renders: Sequence[dict]) -> Embedding:
+        import kornia
+
+        imgs = [torch.cat([v[p].float() for p in self.passes], -1) for v in renders]
+        blocks: list = [None] * (len(imgs) * self.levels)
+        groups: dict = {}
+        for i, im in enumerate(imgs):  # views of one resolution go through as one batch
+            groups.setdefault(tuple(im.shape), []).append(i)
+        for idx in groups.values():
+            x = torch.stack([imgs[i] for i in idx]).permute(0, 3, 1, 2).contiguous()
+            k = self.filters(x.shape[1])
+            for li, lev in enumerate(kornia.geometry.transform.build_pyramid(x, self.levels)):
+                y = torch.nn.functional.conv2d(lev, k, padding=1)
+                f = torch.cat([torch.relu(y), torch.relu(-y)], 1).flatten(1)  # (V, D)
+                f = f / f.norm(dim=1, keepdim=True).clamp_min(1e-8)
+                for j, i in enumerate(idx):
+                    blocks[i * self.levels + li] = f[j]
+        return blocks
 
 
-def geometric_embedding(
-    renders: Sequence[dict], levels: int = 3, passes: Sequence[str] = ("normals", "mask")
-) -> torch.Tensor:
-    """E(renders): (D,) multi-scale Gaussian-pyramid features of each view's normals and mask.
-
-    Each view contributes, per pass and pyramid level l (l = 0 the full image), the image
-    flattened and scaled by 1/sqrt(numel), so |E| ~ sqrt(n_views * n_passes * levels) for unit
-    images. D depends only on the resolutions, not on the content.
-    """
-    import kornia
-
-    feats = []
-    for view in renders:
-        for p in passes:
-            img = view[p]
-            x = img.permute(2, 0, 1)[None].float()  # (1, C, H, W)
-            pyr = kornia.geometry.transform.build_pyramid(x, levels)
-            for lev in pyr:
-                feats.append(lev.reshape(-1) / lev.numel() ** 0.5)
-    return torch.cat(feats)
+def safe_cos(a: torch.Tensor, b: torch.Tensor, delta: float = COS_DELTA) -> torch.Tensor:
+    """a.b / sqrt((|a|^2 + delta^2)(|b|^2 + delta^2)) for 1-D tensors (0 when either is 0)."""
+    return (a * b).sum() / torch.sqrt((a.square().sum() + delta**2) * (b.square().sum() + delta**2))
 
 
-def embedding_loss(e_pred: torch.Tensor, e_target: torch.Tensor, n_views: int = 10) -> torch.Tensor:
-    """L_geo (stands in for L_CLIP): |E(pred) - E(target)|^2 / n_views."""
-    return ((e_pred - e_target) ** 2).sum() / n_views
+def embedding_loss(e_pred: Embedding, e_target: Embedding) -> torch.Tensor:
+    """L_geo (stands in for L_CLIP): mean over blocks of |e_pred - e_target|^2 (= 2 - 2 cos for
+    unit blocks), in [0, 4]."""
+    return torch.stack([((a - b) ** 2).sum() for a, b in zip(e_pred, e_target)]).mean()
 
 
 def across_loss(
-    e_style, e_identity, e_target_sampled, e_source_sampled, n_views: int = 10
+    e_style: Embedding,
+    e_identity: Embedding,
+    e_target_sampled: Embedding,
+    e_source_sampled: Embedding,
+    delta: float = COS_DELTA,
 ) -> torch.Tensor:
-    """L_across: the style direction of the exemplar pair, E(M_T) - E(M_I), against the one of the
-    networks on a sampled code, E(D_T(z_s)) - E(D_S(z_s)): |(a - b) - (c - d)|^2 / n_views."""
-    return (((e_style - e_identity) - (e_target_sampled - e_source_sampled)) ** 2).sum() / n_views
+    """L_across: mean over blocks of 1 - cos(E(D_T(z_s)) - E(D_S(z_s)), E(M_T) - E(M_I)), in
+    [0, 2]: the style direction across the two networks on a sampled code should be the one of
+    the exemplar pair."""
+    return torch.stack(
+        [
+            1.0 - safe_cos(t - s, st - i, delta)
+            for st, i, t, s in zip(e_style, e_identity, e_target_sampled, e_source_sampled)
+        ]
+    ).mean()
 
 
 def in_loss(
-    e_style, e_identity, e_target_sampled, e_source_sampled, n_views: int = 10
+    e_style: Embedding,
+    e_identity: Embedding,
+    e_target_sampled: Embedding,
+    e_source_sampled: Embedding,
+    delta: float = COS_DELTA,
 ) -> torch.Tensor:
-    """L_in: the identity direction within each network, E(D_S(z_s)) - E(M_I) against
-    E(D_T(z_s)) - E(M_T): |(d - b) - (c - a)|^2 / n_views. (With MSE it equals L_across
-    numerically - the two differ only in which differences they name; both are kept, as in the
-    paper, so their weights can be set separately.)"""
-    return (((e_source_sampled - e_identity) - (e_target_sampled - e_style)) ** 2).sum() / n_views
+    """L_in: mean over blocks of 1 - cos(E(D_T(z_s)) - E(M_T), E(D_S(z_s)) - E(M_I)), in [0, 2]:
+    the identity direction inside the stylised domain (from the style exemplar to the sampled
+    stylised face) should be the one inside the source domain (identity exemplar to D_S(z_s))."""
+    return torch.stack(
+        [
+            1.0 - safe_cos(t - st, s - i, delta)
+            for st, i, t, s in zip(e_style, e_identity, e_target_sampled, e_source_sampled)
+        ]
+    ).mean()
+
+
+def vertex_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """L_vert: mean over vertices of |pred - target|^2 (units^2); (..., N, 3) -> scalar."""
+    return vertex_mse(pred, target)
 
 
 def style_loss(pred: torch.Tensor, target: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """L_style: mean over faces of 1 - cos(n_pred, n_target) (dimensionless, in [0, 2]).
+    """L_style: mean over faces of 1 - cos(n_pred, n_target) (dimensionless, in [0, 2]); a face
+    turned inside out costs 2, so the loss sees orientation, not only the normal's line.
 
     "Ours" (seed): pred = D_T([z_s sampled; z_e of the reference]), target = M_T, which keeps
     animatability; the "direct" variant (seed C.2) passes pred = D_T([z_s; z_e sampled]).
@@ -88,8 +160,65 @@ def style_loss(pred: torch.Tensor, target: torch.Tensor, faces: torch.Tensor) ->
     return (1.0 - (face_normals(pred, faces) * face_normals(target, faces)).sum(-1)).mean()
 
 
-def direct_style_loss(
-    pred: torch.Tensor, target: torch.Tensor, faces: torch.Tensor
-) -> torch.Tensor:
-    """The direct L_style variant of seed C.2 (same formula; the caller samples z_e too)."""
-    return style_loss(pred, target, faces)
+# ---------------------------------------------------------------------------- registered terms
+
+
+@dataclass
+class LegoTerms:
+    """What one D_T step hands to every registered LeGO loss term.
+
+    out_ex (N,3) = D_T(z_ex); target (N,3) = M_T; out_style (K,N,3) = D_T([z_s; z_e_ref]);
+    faces (F,3). Embeddings (lists of unit blocks) of M_T, M_I, D_S(z_s), D_T(z_ex), D_T(z_s)
+    when this step renders, else None (the render terms are then 0)."""
+
+    out_ex: torch.Tensor
+    target: torch.Tensor
+    out_style: torch.Tensor
+    faces: torch.Tensor
+    e_T: Optional[Embedding] = None
+    e_I: Optional[Embedding] = None
+    e_S: Optional[Embedding] = None
+    e_ex: Optional[Embedding] = None
+    e_s: Optional[Embedding] = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def rendered(self) -> bool:
+        return self.e_T is not None
+
+
+def _zero() -> torch.Tensor:
+    return torch.zeros(())
+
+
+@register_loss("lego_vert")
+def lego_vert(t: LegoTerms) -> torch.Tensor:
+    """L_vert: vertices of D_T(z_ex) vs M_T (mean squared distance)."""
+    return vertex_loss(t.out_ex, t.target)
+
+
+@register_loss("lego_geo")
+def lego_geo(t: LegoTerms) -> torch.Tensor:
+    """L_geo (L_CLIP): embedding of D_T(z_ex) vs that of M_T."""
+    return embedding_loss(t.e_ex, t.e_T) if t.rendered else _zero()
+
+
+@register_loss("lego_in")
+def lego_in(t: LegoTerms) -> torch.Tensor:
+    """L_in: directional, E(D_T(z_s)) - E(M_T) vs E(D_S(z_s)) - E(M_I)."""
+    return in_loss(t.e_T, t.e_I, t.e_s, t.e_S) if t.rendered else _zero()
+
+
+@register_loss("lego_across")
+def lego_across(t: LegoTerms) -> torch.Tensor:
+    """L_across: directional, E(D_T(z_s)) - E(D_S(z_s)) vs E(M_T) - E(M_I)."""
+    return across_loss(t.e_T, t.e_I, t.e_s, t.e_S) if t.rendered else _zero()
+
+
+@register_loss("lego_style")
+def lego_style(t: LegoTerms) -> torch.Tensor:
+    """L_style: face normals of D_T([z_s; z_e_ref]) vs those of M_T."""
+    return style_loss(t.out_style, t.target, t.faces)
+
+
+RENDER_TERMS = ("lego_geo", "lego_in", "lego_across")

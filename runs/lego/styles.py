@@ -1,21 +1,23 @@
 """Style operators for LeGO: M_T from M_I, and a ground-truth stylisation for ANY identity and
 expression of the face model (evaluation only).
 
-A style is `Style.apply(fm, beta, psi) -> (..., N, 3)` vertices (differentiable, batched like
-`FaceModel.vertices`). Built-in styles (all identity-dependent: plain displacement transfer of
-M_T - M_I to another identity is wrong for them, seed B.2 / Fig. 4):
+A style is `Style.apply(fm, beta, psi) -> (..., N, 3)` vertices (batched like
+`FaceModel.vertices`): the face V(beta, psi) is built, then the style's operator is applied to
+V itself (its own landmarks, labels and local frames; `runs/lego/zoo.py`).
 
-- `nose_chin`: exaggerate the nose and the chin relative to the mean face (caricature of two
-  parts): V + k w(x) (V(beta, psi) - V(0, psi)), k = 1.5, w a smooth template-space mask.
-- `caricature`: the same over the whole front of the face with k = 0.8 (a classic caricature).
-- `babyface`: the opposite, pull the whole face toward the mean face (k = -0.6).
+- `ZOO` (the evaluation set, >= 8 operators modelled on the paper's hand-made styles, see
+  runs/lego/zoo.py): unicorn_horn, cat_ears, orc_brow (additive); no_nose, flat_lips
+  (removal / flattening); pixar_child, long_chin (proportions about the identity's own
+  landmarks); big_smile (expression-like, from the face's own mouth corners); caricature
+  (mean-relative, V + 0.8 w (V - V_mean)).
+- `EXTRAS` (the old built-ins, kept as extra rows): nose_chin (V + 1.5 w (V - V_mean) on nose and
+  chin), babyface (k = -0.6 over the face), big_nose (the nose x1.5 about its own centroid).
 
-`big_nose` (enlarge the nose about the identity's own nose centroid, s = 1.5) is available as an
-extra, NOT built-in: its displacement is mostly the same for every identity, so plain
-displacement transfer is already nearly right there (measured 5e-4 mean vertex error).
+`caricature`, `nose_chin` and `babyface` share the functional form of the closed-form
+`modulation` baseline, D + m(x) (D(z) - D(0, z_e)); no other style does.
 
 User exemplars: `ExemplarPair.load(identity_mesh, stylized_mesh, fm)` reads two meshes with the
-template's topology (same vertex count and faces) - there is no ground truth for other identities
+template's topology (same vertex count and faces); there is no ground truth for other identities
 then, so held-out metrics need a built-in style.
 """
 
@@ -29,6 +31,8 @@ import numpy as np
 import torch
 
 from drlab.framework.errors import DrlabInputError
+
+KINDS = ("additive", "removal", "proportion", "expression", "mean-relative")
 
 
 def _smooth(d2: torch.Tensor, r: float) -> torch.Tensor:
@@ -64,8 +68,10 @@ def region_weights(fm, name: str) -> torch.Tensor:
 @dataclass
 class Style:
     name: str
-    fn: Callable  # fn(fm, V, beta, psi) -> stylised V
+    fn: Callable  # fn(fm, V, beta, psi) -> stylised V (..., N, 3)
+    kind: str
     doc: str = ""
+    modulation_form: bool = False  # exactly the closed-form modulation's functional form
 
     def apply(self, fm, beta, psi=None) -> torch.Tensor:
         beta = torch.as_tensor(beta, dtype=torch.float32)
@@ -74,6 +80,13 @@ class Style:
         psi = torch.as_tensor(psi, dtype=torch.float32)
         V = fm.vertices(beta, psi)
         return self.fn(fm, V, beta, psi)
+
+    def apply_vertices(self, fm, V: torch.Tensor) -> torch.Tensor:
+        """The style of a mesh given by its vertices (N,3) (mean-relative styles need codes and
+        are refused)."""
+        if self.modulation_form:
+            raise DrlabInputError(f"style {self.name!r} needs the face's code, not vertices")
+        return self.fn(fm, V, None, None)
 
 
 def _relative_to_mean(region: str, k: float):
@@ -94,34 +107,61 @@ def _scale_about_centroid(region: str, s: float):
     return fn
 
 
-STYLES: Dict[str, Style] = {
-    "nose_chin": Style(
-        "nose_chin",
-        _relative_to_mean("nose_chin", 1.5),
-        "exaggerate nose and chin relative to the mean face (k=1.5)",
-    ),
-    "caricature": Style(
-        "caricature",
-        _relative_to_mean("face", 0.8),
-        "exaggerate the whole face relative to the mean face (k=0.8)",
-    ),
-    "babyface": Style(
-        "babyface",
-        _relative_to_mean("face", -0.6),
-        "pull the whole face toward the mean face (k=-0.6)",
-    ),
-}
-BUILTIN = tuple(STYLES)
+def _recipe(name: str):
+    def fn(fm, V, beta, psi):
+        from drlab.runs.lego.zoo import apply_recipe
+
+        return apply_recipe(name, fm, V)
+
+    return fn
+
+
+def _zoo_styles() -> Dict[str, Style]:
+    from drlab.runs.lego.zoo import RECIPES
+
+    out = {}
+    for name, (kind, fn) in RECIPES.items():
+        doc = " ".join((fn.__doc__ or "").split())
+        out[name] = Style(name, _recipe(name), kind, doc.split("; ")[0].split(". ")[0])
+    return out
+
+
+STYLES: Dict[str, Style] = _zoo_styles()
+STYLES["caricature"] = Style(
+    "caricature",
+    _relative_to_mean("face", 0.8),
+    "mean-relative",
+    "exaggerate the whole face relative to the mean face (k=0.8)",
+    modulation_form=True,
+)
+ZOO = tuple(STYLES)
+STYLES["nose_chin"] = Style(
+    "nose_chin",
+    _relative_to_mean("nose_chin", 1.5),
+    "mean-relative",
+    "exaggerate nose and chin relative to the mean face (k=1.5); old built-in",
+    modulation_form=True,
+)
+STYLES["babyface"] = Style(
+    "babyface",
+    _relative_to_mean("face", -0.6),
+    "mean-relative",
+    "pull the whole face toward the mean face (k=-0.6); old built-in",
+    modulation_form=True,
+)
 STYLES["big_nose"] = Style(
     "big_nose",
     _scale_about_centroid("nose", 1.5),
-    "enlarge the nose about the identity's own nose centroid (s=1.5); extra",
+    "proportion",
+    "enlarge the nose about the identity's own nose centroid (s=1.5); old extra",
 )
+EXTRAS = ("nose_chin", "babyface", "big_nose")
+BUILTIN = ("nose_chin", "caricature", "babyface")  # the three styles of the previous version
 
 
 def get_style(name: str) -> Style:
     if name not in STYLES:
-        raise DrlabInputError(f"unknown style {name!r}; styles: {', '.join(STYLES)}")
+        raise DrlabInputError(f"unknown style {name!r}; styles: {', '.join(STYLES)}, zoo")
     return STYLES[name]
 
 
@@ -135,19 +175,28 @@ class ExemplarPair:
 
     @staticmethod
     def load(identity_path, stylized_path, fm) -> "ExemplarPair":
-        from drlab.framework.geometry.mesh import load_mesh
-
-        out = []
-        for p in (identity_path, stylized_path):
-            m = load_mesh(p)
-            if (
-                m.vertices.shape[0] != fm.n_vertices
-                or m.faces.shape != tuple(fm.faces.shape)
-                or not np.array_equal(np.asarray(m.faces), fm.faces.numpy())
-            ):
-                raise DrlabInputError(
-                    f"{p}: exemplar meshes must have the template's topology "
-                    f"({fm.n_vertices} vertices, {fm.faces.shape[0]} faces in the same order)"
-                )
-            out.append(torch.as_tensor(np.asarray(m.vertices), dtype=torch.float32))
+        out = [load_template_mesh(p, fm) for p in (identity_path, stylized_path)]
         return ExemplarPair(out[0], out[1], name=Path(stylized_path).stem)
+
+
+def load_template_mesh(path, fm, what: str = "mesh") -> torch.Tensor:
+    """Vertices (N,3) float32 of a mesh file in `fm`'s topology (same vertex count and the
+    same faces in the same order); a `DrlabInputError` naming the file otherwise."""
+    from drlab.framework.geometry.mesh import load_mesh
+
+    m = load_mesh(path)
+    faces = np.asarray(m.faces)
+    if (
+        m.vertices.shape[0] != fm.n_vertices
+        or faces.shape != tuple(fm.faces.shape)
+        or not np.array_equal(faces, fm.faces.numpy())
+    ):
+        raise DrlabInputError(
+            f"{path}: {what} must have the face model's topology ({fm.n_vertices} vertices, "
+            f"{fm.faces.shape[0]} faces in the same order); got {m.vertices.shape[0]} vertices, "
+            f"{faces.shape[0]} faces"
+        )
+    v = np.asarray(m.vertices, dtype=np.float64)
+    if not np.isfinite(v).all():
+        raise DrlabInputError(f"{path}: {what} has non-finite vertex coordinates")
+    return torch.as_tensor(v, dtype=torch.float32)

@@ -1,0 +1,111 @@
+"""``drlab face sample --n N --seed S [--expressions K] --out DIR``: identities of the built-in
+face model as OBJ files in its topology (the topology `drlab lego apply` and LeGO's user
+exemplars need), so a user can sculpt an exemplar pair in any tool.
+
+Writes ``DIR/face_000.obj`` ... (neutral), with ``--expressions K`` also
+``DIR/face_000_expr_00.obj`` ... (K random expressions per identity), and ``DIR/codes.json``
+(the identity and expression codes, the model, the vertex and face counts). Codes: identity
+beta ~ N(0, scale^2) from ``--seed``; expressions psi ~ N(0, 0.5^2) with jaw_open / eye_close
+one-sided. Bad input (N < 1, K < 0, a DIR that is a file or not empty): one line, exit 2,
+nothing written. Files go to a temporary folder beside DIR and are moved in when all are
+written.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+from drlab.framework.cli.args import ArgumentParser
+from drlab.framework.errors import DrlabInputError
+
+
+def _parse(argv):
+    p = ArgumentParser(prog="drlab face", description="Built-in face model utilities.")
+    sub = p.add_subparsers(dest="action")
+    s = sub.add_parser(
+        "sample",
+        help="write N identities of the built-in face model as OBJ",
+        description="Write N identities of the built-in face model as OBJ (its topology).",
+    )
+    s.add_argument("--n", type=int, required=True, help="number of identities (1-10000)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the identity codes")
+    s.add_argument(
+        "--expressions", type=int, default=0, help="random expressions per identity (0-100)"
+    )
+    s.add_argument("--scale", type=float, default=1.0, help="identity codes ~ N(0, scale^2)")
+    s.add_argument("--out", required=True, help="output folder (new or empty)")
+    a = p.parse_args(list(argv))
+    if a.action != "sample":
+        raise DrlabInputError("usage: drlab face sample --n N --seed S [--expressions K] --out DIR")
+    if not 1 <= a.n <= 10000:
+        raise DrlabInputError(f"--n {a.n}: must be 1..10000")
+    if not 0 <= a.expressions <= 100:
+        raise DrlabInputError(f"--expressions {a.expressions}: must be 0..100")
+    if not (a.scale > 0 and a.scale < 100):
+        raise DrlabInputError(f"--scale {a.scale}: must be > 0")
+    out = Path(a.out)
+    if out.exists() and not out.is_dir():
+        raise DrlabInputError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        raise DrlabInputError(f"--out {out}: exists and is not empty")
+    return a, out
+
+
+def sample_faces(n: int, seed: int, expressions: int, scale: float, out: Path) -> dict:
+    """Write the OBJ files and codes.json into `out` (through a temporary folder)."""
+    import torch
+
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.framework.geometry.mesh import save_mesh
+    from drlab.framework.lab.files import write_json
+
+    fm = builtin_face()
+    g = torch.Generator().manual_seed(int(seed))
+    beta = torch.randn(n, fm.n_shape, generator=g) * scale
+    psi = None
+    if expressions:
+        _, psi = fm.sample_codes(n * expressions, generator=g, expr_scale=0.5)
+        psi = psi.reshape(n, expressions, fm.n_expr)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    files = []
+    try:
+        for i in range(n):
+            name = f"face_{i:03d}.obj"
+            save_mesh(tmp / name, fm.mesh(beta[i]))
+            files.append({"file": name, "identity": i, "expression": None})
+            for k in range(expressions):
+                name = f"face_{i:03d}_expr_{k:02d}.obj"
+                save_mesh(tmp / name, fm.mesh(beta[i], psi[i, k]))
+                files.append({"file": name, "identity": i, "expression": k})
+        write_json(
+            tmp / "codes.json",
+            {
+                "model": fm.name,
+                "n_vertices": fm.n_vertices,
+                "n_faces": int(fm.faces.shape[0]),
+                "seed": int(seed),
+                "scale": float(scale),
+                "shape_names": list(fm.shape_names),
+                "expression_names": list(fm.expression_names),
+                "identities": beta.tolist(),
+                "expressions": None if psi is None else psi.tolist(),
+                "files": files,
+            },
+        )
+        out.mkdir(parents=True, exist_ok=True)
+        for f in sorted(tmp.iterdir()):
+            shutil.move(str(f), out / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {"files": len(files), "out": str(out)}
+
+
+def cmd_face(argv: Sequence[str]) -> int:
+    a, out = _parse(argv)
+    res = sample_faces(a.n, a.seed, a.expressions, a.scale, out)
+    print(f"wrote {res['files']} meshes of the built-in face model to {out} (codes.json)")
+    return 0

@@ -1,0 +1,186 @@
+"""``drlab lego apply RUN_DIR MESH [MESH ...] --out DIR [--style NAME]``: stylise a user's
+meshes with the D_T of a finished `drlab run lego` run.
+
+Each MESH (.obj / .ply in the built-in face model's topology, e.g. from ``drlab face sample``)
+gets its code z fitted through the run's D_S (`deformation.fit_code`), and ``DIR/<stem>.obj`` is
+written with the input's vertex count and order: V + D_T(z) - D_S(z), i.e. the style that D_T
+adds on top of D_S, added to the input's own vertices (D_S's reconstruction error stays out of
+the result). ``DIR/apply.json`` lists, per mesh, the fit error |D_S(z) - V| (a large one means
+the mesh is far from what the face model can express) and the mean displacement added.
+
+A run of ``--style zoo`` holds one D_T per style (``dt/NAME.pt``): pick one with ``--style``.
+Bad input (missing run dir or D_T, a run of another face model, a bad or foreign-topology mesh,
+two inputs with the same stem, a non-empty DIR): one line, exit 2, nothing written; every input
+is checked before anything is computed.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+from drlab.framework.cli.args import ArgumentParser
+from drlab.framework.errors import DrlabInputError
+
+
+def _parse(argv):
+    p = ArgumentParser(prog="drlab lego", description="LeGO utilities.")
+    sub = p.add_subparsers(dest="action")
+    s = sub.add_parser(
+        "apply",
+        help="stylise meshes with a run's D_T",
+        description="Stylise meshes (the built-in face model's topology) with a run's D_T.",
+    )
+    s.add_argument("run_dir", help="directory of a finished `drlab run lego` run")
+    s.add_argument("meshes", nargs="+", help=".obj / .ply files in the face model's topology")
+    s.add_argument("--out", required=True, help="output folder (new or empty)")
+    s.add_argument("--style", default="", help="which D_T of a `--style zoo` run")
+    s.add_argument("--fit-steps", type=int, default=100, help="Adam steps of the code fit")
+    a = p.parse_args(list(argv))
+    if a.action != "apply":
+        raise DrlabInputError("usage: drlab lego apply RUN_DIR MESH [MESH ...] --out DIR")
+    if a.fit_steps < 0:
+        raise DrlabInputError(f"--fit-steps {a.fit_steps}: must be >= 0")
+    return a
+
+
+def find_dt(run_dir: Path, style: str = "") -> Path:
+    """The D_T file of a run: RUN_DIR/dt.pt, or RUN_DIR/dt/STYLE.pt of a zoo run."""
+    if not run_dir.is_dir():
+        raise DrlabInputError(f"{run_dir}: no such run directory")
+    if style:
+        p = run_dir / "dt" / f"{style}.pt"
+        if p.is_file():
+            return p
+        if (run_dir / "dt.pt").is_file():
+            blob_style = _peek_style(run_dir / "dt.pt")
+            if blob_style == style:
+                return run_dir / "dt.pt"
+        raise DrlabInputError(f"{run_dir}: no D_T of style {style!r} ({_available(run_dir)})")
+    if (run_dir / "dt.pt").is_file():
+        return run_dir / "dt.pt"
+    zoo = sorted((run_dir / "dt").glob("*.pt")) if (run_dir / "dt").is_dir() else []
+    if len(zoo) == 1:
+        return zoo[0]
+    if zoo:
+        raise DrlabInputError(
+            f"{run_dir}: a zoo run with {len(zoo)} D_T; pick one with --style "
+            f"({_available(run_dir)})"
+        )
+    raise DrlabInputError(f"{run_dir}: no dt.pt (not a finished `drlab run lego` run)")
+
+
+def _available(run_dir: Path) -> str:
+    names = (
+        [p.stem for p in sorted((run_dir / "dt").glob("*.pt"))] if (run_dir / "dt").is_dir() else []
+    )
+    return "styles: " + (", ".join(names) if names else "none")
+
+
+def _peek_style(path: Path) -> str:
+    import torch
+
+    try:
+        return str(torch.load(path, map_location="cpu", weights_only=False).get("style", ""))
+    except Exception:
+        return ""
+
+
+def load_networks(path: Path, fm):
+    """(D_S, D_T) of a saved run file; a `DrlabInputError` for an unreadable file or another
+    face model."""
+    import torch
+
+    from drlab.runs.lego.deformation import DeformConfig, HyperSiren, face_model_digest
+
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=False)
+        dcfg = DeformConfig(**blob["net"])
+    except Exception as exc:
+        raise DrlabInputError(f"{path}: unreadable D_T file ({type(exc).__name__})") from None
+    if blob.get("face_model_digest") != face_model_digest(fm):
+        raise DrlabInputError(f"{path}: trained on another face model than the built-in one")
+    nets = []
+    for key in ("ds", "dt"):
+        net = HyperSiren(fm.n_shape, fm.n_expr, dcfg)
+        try:
+            net.load_state_dict(blob[key])
+        except Exception as exc:
+            raise DrlabInputError(f"{path}: bad {key} state ({type(exc).__name__})") from None
+        for p in net.parameters():
+            p.requires_grad_(False)
+        nets.append(net)
+    return nets[0], nets[1]
+
+
+def apply_style(ds, dt, fm, vertices, fit_steps: int = 100):
+    """(stylised vertices (N,3), fit error, mean added displacement) for one mesh."""
+    import torch
+
+    from drlab.runs.lego.deformation import fit_code
+
+    zs, ze = fit_code(ds, fm, vertices, steps=fit_steps)
+    with torch.no_grad():
+        s = ds(fm.template, zs, ze)[0]
+        d = dt(fm.template, zs, ze)[0] - s
+        fit = float((s - vertices).norm(dim=-1).mean())
+    return vertices + d, fit, float(d.norm(dim=-1).mean())
+
+
+def cmd_lego(argv: Sequence[str]) -> int:
+    a = _parse(argv)
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.framework.geometry.mesh import Mesh, save_mesh
+    from drlab.framework.lab.files import write_json
+    from drlab.runs.lego.styles import load_template_mesh
+
+    run_dir, out = Path(a.run_dir), Path(a.out)
+    dt_path = find_dt(run_dir, a.style)
+    if out.exists() and not out.is_dir():
+        raise DrlabInputError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        raise DrlabInputError(f"--out {out}: exists and is not empty")
+    stems = [Path(m).stem for m in a.meshes]
+    dup = sorted({s for s in stems if stems.count(s) > 1})
+    if dup:
+        raise DrlabInputError(f"two inputs would both write {dup[0]}.obj")
+    fm = builtin_face()
+    meshes = [load_template_mesh(m, fm) for m in a.meshes]  # all checked before any work
+    ds, dt = load_networks(dt_path, fm)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    report = []
+    try:
+        for src, stem, V in zip(a.meshes, stems, meshes):
+            res, fit, added = apply_style(ds, dt, fm, V, a.fit_steps)
+            save_mesh(tmp / f"{stem}.obj", Mesh(res.double().numpy(), fm.faces.numpy(), name=stem))
+            report.append(
+                {
+                    "input": str(src),
+                    "output": f"{stem}.obj",
+                    "fit_error": fit,
+                    "mean_added_displacement": added,
+                }
+            )
+            print(f"{src} -> {out / (stem + '.obj')} (fit error {fit:.5f}, added {added:.5f})")
+        write_json(tmp / "apply.json", {"run": str(run_dir), "dt": str(dt_path), "meshes": report})
+        out.mkdir(parents=True, exist_ok=True)
+        for f in sorted(tmp.iterdir()):
+            shutil.move(str(f), out / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+def main(argv=None) -> int:  # python -m drlab.runs.lego.cli apply ...
+    import sys
+
+    from drlab.framework.cli.main import main as drlab_main
+
+    return drlab_main(["lego", *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,105 @@
+"""D_T fine-tuning (seed A "Training D_T", Eq. 9): one step and its pieces.
+
+Every step draws codes from the seed's prior, z ~ N(0, zs_scale^2) (shape) with expression
+codes ~ N(0, ze_scale^2) (jaw_open / eye_close one-sided), and evaluates the loss terms named in
+the experiment's `losses:` dict on a `LegoTerms`:
+
+- D_T(z_ex) (the identity exemplar's code fitted through the frozen D_S) against M_T (L_vert)
+  and, on render steps, its embedding against M_T's (L_geo);
+- `style_codes` sampled identities with the reference expression, D_T([z_s; z_e_ref]), against
+  M_T's face normals (L_style; `style_variant=direct` samples z_e too, seed C.2);
+- on render steps, one sampled code z_s: the embeddings of D_T(z_s) and D_S(z_s) with those of
+  M_T and M_I (L_in, L_across).
+All five renders of a step use one jittered rig and one sampling seed, so embedding differences
+come from geometry only (common random numbers).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Dict, Optional
+
+import torch
+
+from drlab.runs.lego.losses import LegoTerms
+
+
+def lr_at(step: int, steps: int, lr: float, lr_end: float) -> float:
+    """The seed's schedule: lr at step 0 decaying geometrically to lr_end at the last step."""
+    if steps <= 1:
+        return lr
+    return lr * (lr_end / lr) ** (step / (steps - 1))
+
+
+def sample_codes(fm, gen: torch.Generator, n: int, zs_scale: float, ze_scale: float):
+    """(beta (n, K_s), psi (n, K_e)) from the seed's prior (one-sided jaw_open / eye_close)."""
+    return fm.sample_codes(n, generator=gen, scale=zs_scale, expr_scale=ze_scale)
+
+
+def make_terms(
+    cfg,
+    fm,
+    ds,
+    dt,
+    scene,
+    embed: Callable,
+    MI: torch.Tensor,
+    MT: torch.Tensor,
+    z_ex: tuple,
+    step: int,
+    gen: torch.Generator,
+    render: bool,
+) -> LegoTerms:
+    """Forward pass of one D_T step -> `LegoTerms` (graph attached to D_T's parameters)."""
+    x = fm.template
+    zs_ex, ze_ex = z_ex
+    beta, psi = sample_codes(fm, gen, cfg.style_codes + 1, cfg.zs_scale, cfg.ze_scale)
+    out_ex = dt(x, zs_ex, ze_ex)[0]
+    k = cfg.style_codes
+    ze_style = psi[:k] if cfg.style_variant == "direct" else ze_ex.expand(k, -1)
+    out_style = dt(x, beta[:k], ze_style)
+    terms = LegoTerms(out_ex=out_ex, target=MT, out_style=out_style, faces=fm.faces)
+    if render:
+        cams = scene.jittered(step)
+        seed = 2 * int(step) + 1
+        zs, ze = beta[k], psi[k]
+        with torch.no_grad():
+            terms.e_T = embed(scene.render(MT, seed=seed, cameras=cams))
+            terms.e_I = embed(scene.render(MI, seed=seed, cameras=cams))
+            terms.e_S = embed(scene.render(ds(x, zs, ze)[0], seed=seed, cameras=cams))
+        terms.e_ex = embed(scene.render(out_ex, seed=seed, cameras=cams))
+        terms.e_s = embed(scene.render(dt(x, zs, ze)[0], seed=seed, cameras=cams))
+    return terms
+
+
+def weighted_terms(terms: LegoTerms, resolved: Dict[str, tuple]) -> Dict[str, torch.Tensor]:
+    """{name: weight * loss(terms)} for the resolved `losses:` dict ({name: (fn, weight)})."""
+    return {name: w * fn(terms) for name, (fn, w) in resolved.items()}
+
+
+def term_gradient_norms(
+    parts: Dict[str, torch.Tensor], params: list, retain: bool = True
+) -> Dict[str, float]:
+    """|d(weighted term)/d(params)| per term (diagnostics: which term drives Adam)."""
+    out = {}
+    for name, v in parts.items():
+        if not v.requires_grad:
+            out[name] = 0.0
+            continue
+        g = torch.autograd.grad(v, params, retain_graph=retain, allow_unused=True)
+        out[name] = float(torch.sqrt(sum((gi.detach() ** 2).sum() for gi in g if gi is not None)))
+    return out
+
+
+def param_change(dt, ds, names: Optional[list] = None) -> float:
+    """Relative change |theta_T - theta_S| / |theta_S| over the fine-tuned (hypernetwork)
+    parameters."""
+    num, den = 0.0, 0.0
+    sd = dict(ds.named_parameters())
+    for n, p in dt.named_parameters():
+        if names is not None and n not in names:
+            continue
+        if n.startswith("base_"):
+            continue
+        num += float(((p.detach() - sd[n].detach()) ** 2).sum())
+        den += float((sd[n].detach() ** 2).sum())
+    return (num / max(den, 1e-30)) ** 0.5

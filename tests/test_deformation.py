@@ -17,13 +17,14 @@ from drlab.runs.lego.deformation import (
     hyper_parameters,
     least_squares_init,
     load_or_pretrain_source,
+    make_network,
     parameter_digest,
     pretrain_source,
     source_error,
 )
 from drlab.runs.lego.styles import EXTRAS, STYLES, ZOO, get_style
 
-SMALL = DeformConfig(width=32, rank=4, shape_code=8, expr_code=8, hyper_hidden=16)
+SMALL = DeformConfig(width=32, rank=4, shape_code=8, expr_code=8, hyper_hidden=16, rbf_centres=32)
 TINY_PRE = PretrainConfig(steps=3, batch=2, points=64, ls_samples=500)
 
 
@@ -46,7 +47,7 @@ def test_barycentric_blend_is_on_the_triangles():
 
 def test_least_squares_start_and_adam_make_hidden_layers_code_dependent():
     fm = builtin_face(10)
-    net = HyperSiren(fm.n_shape, fm.n_expr, DeformConfig(width=64, rank=8))
+    net = make_network(fm, DeformConfig(width=64, rank=8, rbf_centres=128))
     before = source_error(net, fm)
     least_squares_init(net, fm, n_samples=2000)
     after = source_error(net, fm)
@@ -57,7 +58,7 @@ def test_least_squares_start_and_adam_make_hidden_layers_code_dependent():
     d2 = net(fm.template, 2 * z, e)[0] - fm.template
     assert torch.allclose(d2, 2 * d1, atol=1e-5)
     # ... and Adam training moves every head: the hidden SIREN layers then depend on the code
-    trained, info = pretrain_source(fm, DeformConfig(width=64, rank=8), TINY_PRE)
+    trained, info = pretrain_source(fm, DeformConfig(width=64, rank=8, rbf_centres=128), TINY_PRE)
     assert info["hidden_head_max"] > 0
     w0 = trained.siren_weights(torch.zeros(1, fm.n_shape), torch.zeros(1, fm.n_expr))[0][0]
     w1 = trained.siren_weights(torch.ones(1, fm.n_shape), torch.zeros(1, fm.n_expr))[0][0]
@@ -91,7 +92,7 @@ def test_fine_tuned_subset_is_the_code_dependent_hypernetwork():
 
 def test_fit_code_recovers_a_face_model_code():
     fm = builtin_face(10)
-    net = HyperSiren(fm.n_shape, fm.n_expr, DeformConfig(width=64, rank=8))
+    net = make_network(fm, DeformConfig(width=64, rank=8, rbf_centres=128))
     least_squares_init(net, fm, n_samples=2000)
     beta = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(3))
     psi = fm.expression(jaw_open=0.4)

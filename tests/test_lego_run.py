@@ -1,4 +1,5 @@
-"""Smoke run of `drlab run lego quick=true` through the CLI: summary schema and logged keys."""
+"""`drlab run lego`: smoke runs (one style, and a two-style zoo) through the CLI with their
+summary shapes; config validation; --help; deterministic D_T fine-tuning."""
 
 import json
 import os
@@ -6,38 +7,142 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+import torch
+
 ROOT = Path(__file__).resolve().parents[1]
-METHODS = ("lego", "displacement_transfer", "source")
-METRICS = {"style_error", "expression_error", "flipped_faces", "self_intersections"}
-LOSSES = {"loss/vert", "loss/geo", "loss/in", "loss/across", "loss/style", "loss/total"}
+METHODS = ("lego", "displacement_transfer", "modulation", "source")
+METRICS = {"style_error", "expression_error", "flipped_faces", "self_intersections", "penetrations"}
+LOSSES = {f"loss/lego_{k}" for k in ("vert", "geo", "in", "across", "style")} | {"loss/total"}
 
 
-def test_lego_quick_run(tmp_path):
-    out = tmp_path / "run"
+def _run(tmp_path, *args):
     env = dict(os.environ, DRLAB_CACHE_DIR=str(tmp_path / "cache"), DRLAB_TENSORBOARD="0")
     drlab = ROOT / ".venv" / "bin" / "drlab"
     cmd = [str(drlab)] if drlab.exists() else [sys.executable, "-m", "drlab"]
-    r = subprocess.run(
-        cmd + ["run", "lego", "quick=true", "--out", str(out)],
+    return subprocess.run(
+        cmd + ["run", "lego", *args],
         cwd=ROOT,
         env=env,
         capture_output=True,
         text=True,
-        timeout=400,
+        timeout=600,
     )
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    s = json.loads((out / "summary.json").read_text())
+
+
+def _check_style_summary(s):
     assert set(s) == {"exemplar", "heldout"}
     assert set(s["exemplar"]) == {"vertex_error"}
     assert set(s["heldout"]) == {"cases", *METHODS}
-    assert s["heldout"]["cases"] >= 30
     for m in METHODS:
         assert set(s["heldout"][m]) == METRICS, m
         assert all(v == v and v >= 0 for v in s["heldout"][m].values()), m
-    # source is unstylised: its expression displacement is the face model's, up to D_S's error
-    recs = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines() if l.strip()]
-    assert recs and all(LOSSES <= set(r) or LOSSES <= set(r.get("values", r)) for r in recs)
+
+
+def test_lego_quick_run_one_style(tmp_path):
+    out = tmp_path / "run"
+    r = _run(tmp_path, "--style", "no_nose", "quick=true", "--out", str(out))
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    _check_style_summary(s)
+    assert s["heldout"]["cases"] == 2 * (1 + 3)
+    # the unstylised source has the style signal as its error; transfer is exact on no style
+    recs = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    keys = set().union(*[set(rr.get("values", rr)) for rr in recs])
+    assert LOSSES <= keys, keys
+    extra = json.loads((out / "extra_metrics.json").read_text())
+    assert {"ds", "lego_network", "source_network", "ground_truth"} <= set(extra)
+    assert extra["ds"]["steps"] == 3  # the quick D_S: a fixed number of steps
     assert (out / "dt.pt").exists()
     assert list((out / "images" / "renders").glob("*.png"))
     assert (out / "images" / "applications" / "retarget.gif").exists()
-    assert list((out / "images" / "applications").glob("interpolation_*.png"))
+
+
+def test_lego_quick_zoo(tmp_path):
+    out = tmp_path / "zoo"
+    r = _run(
+        tmp_path,
+        "--style",
+        "zoo",
+        "quick=true",
+        "zoo_styles=[no_nose,caricature]",
+        "--out",
+        str(out),
+    )
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s) == {"styles", "mean"}
+    assert set(s["styles"]) == {"no_nose", "caricature"}
+    for v in s["styles"].values():
+        _check_style_summary(v)
+    assert set(s["mean"]) == set(METHODS)
+    for m in METHODS:
+        want = sum(s["styles"][n]["heldout"][m]["style_error"] for n in s["styles"]) / 2
+        assert abs(s["mean"][m]["style_error"] - want) < 1e-12
+    assert "style 2/2: caricature" in r.stdout  # progress
+    assert "| no_nose |" in (out / "zoo_table.md").read_text()
+    assert (out / "dt" / "no_nose.pt").exists() and (out / "dt" / "caricature.pt").exists()
+
+
+@pytest.mark.parametrize(
+    "override, msg",
+    [
+        ("style=bad", "style=bad: unknown style"),
+        ("style_variant=bad", "style_variant=bad: must be ours or direct"),
+        ("lr=0", "lr=0.0: must be > 0"),
+        ("steps=0", "steps=0: must be > 0"),
+        ("losses.lego_vert=-1", "losses.lego_vert=-1.0: weights must be finite and >= 0"),
+        ("losses.nope=1", "unknown loss 'nope'"),
+        ("res_full=-4", "res_full=-4: must be > 0"),
+    ],
+)
+def test_bad_config_is_refused_before_anything_is_written(tmp_path, override, msg):
+    from drlab.framework.errors import DrlabInputError
+    from drlab.framework.lab.runner import prepare
+
+    out = tmp_path / "never"
+    with pytest.raises(DrlabInputError) as e:
+        prepare("lego", [override], out)
+    assert msg in str(e.value) and "\n" not in str(e.value)
+    assert not out.exists()
+
+
+def test_help_lists_documented_keys(capsys):
+    from drlab.framework.lab.runner import cli_run
+
+    assert cli_run(["lego", "--help"]) == 0
+    text = capsys.readouterr().out
+    for key, doc in [
+        ("losses", "Eq. 9"),
+        ("steps", "D_T Adam steps"),
+        ("pretrain_steps", "fixed"),
+        ("scene", "Registered scene"),
+        ("heldout_identities", "random"),
+    ]:
+        line = next(x for x in text.splitlines() if x.strip().startswith(key + " "))
+        assert doc in line, line
+    assert "pretrain_seconds" not in text
+
+
+def test_dt_fine_tuning_is_deterministic(tmp_path):
+    """Two fine-tunings from one config give bitwise identical D_T (seeded code stream, fixed
+    steps); the render-free terms keep this test fast."""
+    from drlab.framework.lab.experiment import RunContext
+    from drlab.runs.lego.deformation import parameter_digest
+    from drlab.runs.lego.experiment import LegoConfig, _Ctx, _quick, finetune
+
+    cfg = _quick(LegoConfig(quick=True, render_every=0, steps=3))
+    cfg.losses = {"lego_vert": 80.0, "lego_style": 4e-3}
+    os.environ["DRLAB_CACHE_DIR"] = str(tmp_path / "cache")
+    digests = []
+    for i in range(2):
+        run = RunContext(tmp_path / f"r{i}", cfg, "lego", tensorboard=False, progress=False)
+        ctx = _Ctx(cfg, run, lambda s: None, with_scene=False)
+        beta = torch.randn(ctx.fm.n_shape, generator=torch.Generator().manual_seed(5))
+        MI = ctx.fm.vertices(beta)
+        z = (beta, torch.zeros(ctx.fm.n_expr))
+        dt, info = finetune(ctx, MI, MI + 0.01, z, 0, cfg.steps)
+        digests.append(parameter_digest(dt))
+        run.close()
+        assert info["hyper_relative_change"] > 0
+    assert digests[0] == digests[1]

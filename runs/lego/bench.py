@@ -5,7 +5,8 @@
 One step = what `runs/lego/experiment.py` does on a render step (`train.make_terms`): D_T on
 the exemplar code, on `style_codes` sampled identities and on a sampled code; the no-grad
 renders of M_T, M_I and D_S(z_s); the two differentiable renders; the embeddings; all five loss
-terms (`forward_s`); then backward + Adam on the whole hypernetwork (`backward_s`). D_S is the
+terms (`forward_s`); then backward + Adam on the fine-tuned subset (`--finetune`, the run's
+default output_head, or hyper; `backward_s`). D_S is the
 closed-form initialisation (no training: the bench times a step, not a network). Reported: the
 median over `--steps` timed steps after one warm-up step (kernel compilation).
 
@@ -31,6 +32,7 @@ def run(argv) -> dict:
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--width", type=int, default=256)
     ap.add_argument("--style-codes", type=int, default=2)
+    ap.add_argument("--finetune", default="output_head", choices=("output_head", "hyper"))
     ap.add_argument("--no-baseline", action="store_true")
     a = ap.parse_args(list(argv))
     import torch
@@ -44,10 +46,9 @@ def run(argv) -> dict:
     from drlab.framework.lab.registry import resolve_losses
     from drlab.runs.lego.deformation import (
         DeformConfig,
-        HyperSiren,
         fine_tune_copy,
-        hyper_parameters,
         least_squares_init,
+        make_network,
     )
     from drlab.runs.lego.experiment import DEFAULT_LOSSES
     from drlab.runs.lego.losses import GeometricEmbedding
@@ -56,13 +57,13 @@ def run(argv) -> dict:
     from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
 
     fm = builtin_face()
-    ds = HyperSiren(fm.n_shape, fm.n_expr, DeformConfig(width=a.width))
+    ds = make_network(fm, DeformConfig(width=a.width))
     least_squares_init(ds, fm, n_samples=2000)
     for p in ds.parameters():
         p.requires_grad_(False)
-    dt = fine_tune_copy(ds)
-    params = hyper_parameters(dt)
-    opt = torch.optim.Adam(params, lr=3e-5)
+    dt = fine_tune_copy(ds, a.finetune)
+    params = [p for p in dt.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=3e-4, eps=1e-4)
     beta = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(5))
     MI = fm.vertices(beta)
     MT = get_style("caricature").apply(fm, beta)
@@ -98,6 +99,7 @@ def run(argv) -> dict:
         "res": a.res,
         "width": a.width,
         "style_codes": a.style_codes,
+        "finetune": a.finetune,
         "trained_parameters": int(sum(p.numel() for p in params)),
         "steps": a.steps,
         "forward_s": f,

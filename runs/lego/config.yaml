@@ -1,10 +1,12 @@
 # Default config of the LeGO experiment (merged over runs/lego/experiment.py:LegoConfig; every key
-# is documented by `drlab run lego --help`). 64 px per rig level; 300 D_T steps (the seed's 2,000
-# are in runs/lego/full.yaml).
+# is documented by `drlab run lego --help`). 150 D_T steps at 64 px per view, every step
+# rendered; the seed's 2,000-step schedule is runs/lego/full.yaml.
 style: no_nose
-steps: 300
-lr: 3.0e-5
-lr_end: 1.0e-5
+steps: 150
+finetune: output_head
+lr: 3.0e-4
+lr_end: 1.0e-4
+adam_eps: 1.0e-4
 losses:
   lego_vert: 80.0
   lego_geo: 2.0e-3

@@ -3,31 +3,44 @@
 A SIREN MLP maps a point x of the template surface to x + d(x); every SIREN weight tensor is
 predicted by a hypernetwork from the code z = [z_s; z_e] (identity, expression):
 
-    D(x; z_s, z_e) = x + SIREN_{theta(z)}(x),   theta_l(z) = theta_l0 + g * A_l f(z),
+    D(x; z_s, z_e) = x + SIREN_{theta(z)}(x),    theta_l(z) = theta_l0 + g * A_l f(z) + a_l,
 
 with f(z) = [relu(H c); c], c = [enc_s(z_s); enc_e(z_e); z_s; z_e] (two small ReLU encoders, as
 the reference's shape / expression encoders, a ReLU hidden layer H, and the raw codes), one
-linear head A_l per SIREN tensor (weight and bias of layer l), and a fixed head gain
-g = 1 / n_feat. The gain is a parametrisation choice, not a loss weight: Adam moves every
-parameter by about lr per step whatever its fan-in, so without it one Adam step on a head
-(n_feat inputs, width^2 outputs) changes a SIREN weight n_feat times more than one on the SIREN
-itself; with it both move by O(lr) (see `docs/lego.md`, "why the seed's 3e-5 diverged").
-`DeformConfig(width=256, hidden_layers=3, omega0=30, ...)` is the reference size; the defaults
-are sized for a 2-core CPU.
+linear head (A_l, a_l) per SIREN tensor (weight and bias of layer l; the width x width tensor's
+head is factorised, W += U diag(g A f + a) V^T with rank `rank`), and a fixed gain
+g = 1 / n_feat on the code features. The gain is a parametrisation choice, not a loss weight:
+Adam moves every parameter by about lr per step whatever its fan-in, so without it one Adam step
+on a head (n_feat inputs) changes a SIREN weight n_feat times more than one on the SIREN itself.
+
+Deviation from the reference (measured, docs/lego.md): the output layer sees, besides the last
+hidden SIREN features phi(x), a fixed Gaussian RBF encoding of the template point,
+rbf_k(x) = exp(-|x - c_k|^2 / (2 sigma^2)) over `rbf_centres` template vertices (farthest-point
+sampling). A CPU-sized SIREN's features are global plane-wave mixtures: the best least-squares
+fit of a sculpted style (a horn, a removed nose) in their span has a mean vertex error larger
+than the style itself, and the face model's lip and eye fields are fitted to 0.002. The RBF skip
+gives the network local basis functions (D_S closed-form error 0.0007, neutral 0.0003).
+`DeformConfig(width=256, hidden_layers=3, omega0=30, rbf_centres=0)` is the reference layout.
 
 D_S (`pretrain_source`) is trained self-supervised on the face model for a FIXED number of Adam
 steps: random codes (beta, psi), targets at template vertices AND at random barycentric surface
 points (the face model is linear per triangle, so a surface point's target is the same
 barycentric blend of the deformed triangle), MSE. It starts from a closed-form initialisation of
-the last layer (`least_squares_init`: with the hidden heads at zero the SIREN features do not
-depend on the code, so a last layer linear in the raw code is a linear least-squares problem);
-Adam then trains every parameter (SIREN base tensors, all heads, encoders), so the hidden layers
-become code-dependent. The trained D_S is cached under `cache_dir()` keyed by a hash of both
-configs, the face model and `CACHE_VERSION` (`load_or_pretrain_source`); nothing depends on
-wall-clock time, so one config gives one network.
+the output layer (`least_squares_init`: with the hidden heads at zero the features do not depend
+on the code, so an output layer linear in the raw code is a linear least-squares problem); Adam
+then trains every parameter but the head biases (SIREN base tensors, every head's A_l, the
+encoders), so the hidden layers become code-dependent. The trained D_S is cached under
+`cache_dir()` keyed by a hash of both configs, the face model and `CACHE_VERSION`
+(`load_or_pretrain_source`); nothing depends on wall-clock time: one config, one network.
 
-D_T (runs/lego/experiment.py) is a copy of D_S whose hypernetwork (`hyper_parameters`: encoders,
-hidden layer and heads; the SIREN base tensors stay) is fine-tuned with the LeGO losses.
+D_T (runs/lego/experiment.py) is a copy of D_S whose hypernetwork is fine-tuned with the LeGO
+losses (`hyper_parameters`: encoders, hidden layer, heads with their biases a_l, as the
+reference fine-tunes its hypernetwork MLPs with their biases; or the documented subset
+`output_head_parameters`). The head biases a_l are 0 in D_S (there the SIREN base is the
+code-independent part) and are the path along which a style shared by all codes enters D_T;
+the A_l (through f(z)) make it code-dependent. Without them a one-exemplar fine-tune reaches
+other codes only through sum_k sign(f_k(z_ex)) f_k(z) and gives other identities the style
+with random signs (measured: held-out error above the unstylised source).
 """
 
 from __future__ import annotations
@@ -44,7 +57,7 @@ from typing import Callable, Optional
 import torch
 from torch import nn
 
-CACHE_VERSION = 4  # bump when training code changes what a config produces
+CACHE_VERSION = 5  # bump when training code changes what a config produces
 
 
 @dataclass
@@ -56,6 +69,8 @@ class DeformConfig:
     omega0: float = 6.0  # SIREN frequency (the reference uses 30; 6 suits this face model)
     first_bound: float = 1.0  # first SIREN layer weights ~ U(-b, b) (SIREN: 1/3; see docs)
     rank: int = 32  # rank of the head of each width x width tensor (factorised: R f -> W)
+    rbf_centres: int = 1024  # Gaussian RBF encoding of x fed to the output layer (0: none)
+    rbf_sigma: float = 0.035  # its width (normalised units; the face's edges are ~0.03)
     shape_code: int = 32  # identity encoder output width
     expr_code: int = 16  # expression encoder output width
     hyper_hidden: int = 64  # hypernetwork hidden width
@@ -83,10 +98,22 @@ def _mlp(i: int, h: int, o: int) -> nn.Sequential:
 class HyperSiren(nn.Module):
     """x (P,3) or (B,P,3) + codes z_s (B,K_s), z_e (B,K_e) -> deformed points (B,P,3)."""
 
-    def __init__(self, n_shape: int, n_expr: int, cfg: Optional[DeformConfig] = None):
+    def __init__(
+        self,
+        n_shape: int,
+        n_expr: int,
+        cfg: Optional[DeformConfig] = None,
+        centres: Optional[torch.Tensor] = None,
+    ):
         super().__init__()
         self.cfg = cfg = cfg or DeformConfig()
         self.n_shape, self.n_expr = int(n_shape), int(n_expr)
+        K = int(cfg.rbf_centres)
+        if centres is None:
+            centres = torch.zeros(K, 3)  # placeholder: filled by load_state_dict
+        if centres.shape != (K, 3):
+            raise ValueError(f"HyperSiren: centres must be ({K}, 3), got {tuple(centres.shape)}")
+        self.register_buffer("centres", centres.detach().clone().float())
         self.enc_s = _mlp(n_shape, max(cfg.shape_code, 8), cfg.shape_code)
         self.enc_e = _mlp(n_expr, max(cfg.expr_code, 8), cfg.expr_code)
         feat_in = cfg.shape_code + cfg.expr_code + n_shape + n_expr
@@ -96,6 +123,7 @@ class HyperSiren(nn.Module):
         self.gain = 1.0 / self.n_feat
         dims = [3] + [cfg.width] * (cfg.hidden_layers + 1) + [3]
         self.shapes = [(dims[i + 1], dims[i]) for i in range(len(dims) - 1)]
+        self.shapes[-1] = (3, cfg.width + K)  # the output layer also sees rbf(x)
         self.base_w = nn.ParameterList()
         self.base_b = nn.ParameterList()
         self.heads = nn.ModuleList()  # f(z) -> [weights or rank coefficients; biases]
@@ -113,9 +141,10 @@ class HyperSiren(nn.Module):
             fact = 0 < cfg.rank < min(o, i) and not last and li > 0
             self.factorised.append(fact)
             n_w = cfg.rank if fact else o * i
-            head = nn.Linear(self.n_feat, n_w + o, bias=False)
+            head = nn.Linear(self.n_feat, n_w + o)
             with torch.no_grad():
                 head.weight.zero_()  # the code enters through training (and the last layer's LS)
+                head.bias.zero_()
             if fact:
                 self.head_u.append(nn.Parameter(torch.randn(o, cfg.rank) * bound))
                 self.head_v.append(nn.Parameter(torch.randn(i, cfg.rank) / math.sqrt(i)))
@@ -135,7 +164,7 @@ class HyperSiren(nn.Module):
         for li, ((o, i), bw, bb, head) in enumerate(
             zip(self.shapes, self.base_w, self.base_b, self.heads)
         ):
-            h = head(f) * self.gain
+            h = torch.nn.functional.linear(f, head.weight) * self.gain + head.bias
             if self.factorised[li]:
                 r = self.cfg.rank
                 u, v = self.head_u[k], self.head_v[k]
@@ -156,37 +185,90 @@ class HyperSiren(nn.Module):
         h = x.expand(B, -1, -1) if x.dim() == 2 else x
         layers = self.siren_weights(z_s, z_e)
         for li, (w, b) in enumerate(layers):
+            if li == len(layers) - 1 and self.cfg.rbf_centres:
+                r = self.rbf(x)
+                h = torch.cat([h, r.expand(B, -1, -1) if r.dim() == 2 else r], -1)
             h = torch.baddbmm(b[:, None, :], h, w.transpose(1, 2))
             if li < len(layers) - 1:
                 h = torch.sin(self.cfg.omega0 * h)
         return h
+
+    def rbf(self, x: torch.Tensor) -> torch.Tensor:
+        """Gaussian RBF encoding exp(-|x - c_k|^2 / (2 sigma^2)) of points x (..., P, 3) ->
+        (..., P, K) (K = 0: an empty tensor)."""
+        if not self.cfg.rbf_centres:
+            return x[..., :0]
+        d2 = (x.unsqueeze(-2) - self.centres).square().sum(-1)
+        return torch.exp(-0.5 * d2 / self.cfg.rbf_sigma**2)
 
     def forward(self, x: torch.Tensor, z_s: torch.Tensor, z_e: torch.Tensor) -> torch.Tensor:
         d = self.displacement(x, z_s, z_e)
         return (x.expand(d.shape[0], -1, -1) if x.dim() == 2 else x) + d
 
     def base_features(self, x: torch.Tensor) -> torch.Tensor:
-        """[phi(x); 1] (P, width+1): the last hidden SIREN features with the base (code-free)
-        tensors only (the basis of the closed-form `modulation` baseline)."""
+        """[phi(x); rbf(x); 1] (P, width+K+1): what the output layer sees, with the base
+        (code-free) tensors only (the closed-form start's and the `modulation` baseline's basis)."""
         h = x
         for li in range(len(self.shapes) - 1):
             h = torch.sin(self.cfg.omega0 * (h @ self.base_w[li].T + self.base_b[li]))
-        return torch.cat([h, torch.ones(*h.shape[:-1], 1, dtype=h.dtype)], -1)
+        return torch.cat([h, self.rbf(x), torch.ones(*h.shape[:-1], 1, dtype=h.dtype)], -1)
+
+
+def rbf_centres(template: torch.Tensor, k: int) -> torch.Tensor:
+    """k template vertices by farthest-point sampling from vertex 0 (deterministic), (k, 3)."""
+    P = template.detach().double()
+    if k <= 0:
+        return torch.zeros(0, 3)
+    idx = [0]
+    d = (P - P[0]).norm(dim=-1)
+    for _ in range(min(k, len(P)) - 1):  # k sequential picks, each vectorised over vertices
+        i = int(d.argmax())
+        idx.append(i)
+        d = torch.minimum(d, (P - P[i]).norm(dim=-1))
+    return P[idx].float()
+
+
+def make_network(fm, cfg: Optional[DeformConfig] = None) -> "HyperSiren":
+    """An untrained HyperSiren for face model `fm` (RBF centres from its template)."""
+    cfg = cfg or DeformConfig()
+    return HyperSiren(fm.n_shape, fm.n_expr, cfg, rbf_centres(fm.template, cfg.rbf_centres))
 
 
 def hyper_parameters(net: HyperSiren) -> list:
-    """The hypernetwork's parameters (encoders, hidden layer, every head): what D_T fine-tunes.
-    All of them act through f(z), i.e. they are code-dependent; the SIREN base tensors (the
-    code-free part theta_0) are not included."""
+    """The whole hypernetwork (encoders, hidden layer, every head with its bias): what the
+    reference fine-tunes. The SIREN base tensors theta_l0 are not included."""
     return [p for name, p in net.named_parameters() if not name.startswith("base_")]
 
 
-def fine_tune_copy(ds: HyperSiren) -> HyperSiren:
-    """D_T initialised as a copy of D_S, only its hypernetwork trainable (D_S stays frozen)."""
+def output_head_parameters(net: HyperSiren) -> list:
+    """The hypernetwork head of the output layer (A_L, a_L): the SIREN's output weights become
+    W_L(z) = W_L0 + g A_L f(z) + a_L, code-dependent through A_L; the features (first and hidden
+    layers) stay D_S's, so every code keeps the identity D_S gave it."""
+    head = net.heads[len(net.shapes) - 1]
+    return [head.weight, head.bias]
+
+
+def output_weight_parameters(net: HyperSiren) -> list:
+    """Only A_L, the code-dependent weights of the output layer's head: the change
+    W_L(z) - W_L0 = g A_L f(z) is linear in the code features f(z), with no code-independent
+    part."""
+    return [net.heads[len(net.shapes) - 1].weight]
+
+
+FINETUNE_SUBSETS = {
+    "hyper": hyper_parameters,
+    "output_head": output_head_parameters,
+    "output_weights": output_weight_parameters,
+}
+
+
+def fine_tune_copy(ds: HyperSiren, subset: str = "hyper") -> HyperSiren:
+    """D_T initialised as a copy of D_S with only `subset` (FINETUNE_SUBSETS) trainable; D_S
+    stays frozen."""
     dt = copy.deepcopy(ds)
     for p in dt.parameters():
         p.requires_grad_(False)
-    for p in hyper_parameters(dt):
+    for p in FINETUNE_SUBSETS[subset](dt):
         p.requires_grad_(True)
     return dt
 
@@ -315,12 +397,14 @@ def pretrain_source(
     for a given config (seeded generators, fixed step count). Returns (net, info)."""
     torch.manual_seed(pcfg.seed)
     gen = torch.Generator().manual_seed(pcfg.seed)
-    net = HyperSiren(fm.n_shape, fm.n_expr, dcfg)
+    net = make_network(fm, dcfg)
     ls_resid = least_squares_init(net, fm, n_samples=pcfg.ls_samples, seed=pcfg.seed)
     err0 = source_error(net, fm)
     if log:
         log(f"D_S closed-form init: relative residual {ls_resid:.3f}, vertex error {err0:.5f}")
-    opt = torch.optim.Adam(net.parameters(), lr=pcfg.lr)
+    for h in net.heads:  # D_S's code-independent part is the SIREN base; head biases stay 0
+        h.bias.requires_grad_(False)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=pcfg.lr)
     T, faces = fm.template, fm.faces
     N = T.shape[0]
     loss_v = float("nan")
@@ -351,6 +435,8 @@ def pretrain_source(
         "val_error_neutral": source_error(net, fm, expr_scale=0.0),
         "hidden_head_max": hidden_head,
     }
+    for h in net.heads:
+        h.bias.requires_grad_(True)
     return net, info
 
 
@@ -384,7 +470,7 @@ def load_or_pretrain_source(
         try:
             blob = torch.load(path, map_location="cpu", weights_only=False)
             net = HyperSiren(fm.n_shape, fm.n_expr, dcfg)
-            net.load_state_dict(blob["state"])
+            net.load_state_dict(blob["state"])  # includes the RBF centres
             info = dict(blob["info"], cached=True, path=str(path), key=key)
             if log:
                 log(f"D_S loaded from cache {path}")

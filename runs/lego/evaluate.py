@@ -26,7 +26,7 @@ Metrics (per method):
 
 from __future__ import annotations
 
-from typing import Callable, Dict
+from typing import Callable
 
 import numpy as np
 import torch
@@ -68,21 +68,24 @@ def batched(net, x, B, P, chunk: int = 8) -> torch.Tensor:
     return torch.cat([net(x, B[i : i + chunk], P[i : i + chunk]) for i in range(0, len(B), chunk)])
 
 
-def _metrics(out0, outx, gt0, gtx, rep, faces, query, n_si: int) -> Dict[str, float]:
+def _metrics(out0, outx, gt0, gtx, rep, faces, query, n_si: int, full: bool = True):
+    """The METRICS of one method (`full=False`: only the three cheap ones)."""
     from drlab.framework.geometry.mesh import self_intersections
 
     allo = torch.cat([out0, outx])
     allg = torch.cat([gt0, gtx])
-    f = faces.numpy()
-    si = [len(self_intersections(allo[i].numpy(), f)) for i in range(min(n_si, len(allo)))]
-    pen = [penetration_count(allo[i], faces, query) for i in range(len(allo))]
-    return {
+    res = {
         "style_error": float(mean_vertex_distance(out0, gt0)),
         "expression_error": float(mean_vertex_distance(outx - out0[rep], gtx - gt0[rep])),
         "flipped_faces": float(flipped_fraction(allo, allg, faces)),
-        "self_intersections": float(np.mean(si)) if si else 0.0,
-        "penetrations": float(np.mean(pen)),
     }
+    if full:
+        f = faces.numpy()
+        si = [len(self_intersections(allo[i].numpy(), f)) for i in range(min(n_si, len(allo)))]
+        pen = [penetration_count(allo[i], faces, query) for i in range(len(allo))]
+        res["self_intersections"] = float(np.mean(si)) if si else 0.0
+        res["penetrations"] = float(np.mean(pen))
+    return res
 
 
 @torch.no_grad()
@@ -126,7 +129,8 @@ def evaluate_style(
     for k, (o0, ox) in outs.items():
         if progress:
             progress(f"metrics of {k}")
-        res[k] = _metrics(o0, ox, gt0, gtx, rep, fm.faces, query, n_si)
+        full = k in METHODS or k == "ground_truth"
+        res[k] = _metrics(o0, ox, gt0, gtx, rep, fm.faces, query, n_si, full)
     held = {"cases": int(ni * (1 + ne))}
     held.update({k: res[k] for k in METHODS})
     extra = {k: res[k] for k in res if k not in METHODS}

@@ -65,12 +65,18 @@ class LegoConfig:
     """Registered scene rendering the views (builder(faces, n_vertices, pivots, config))."""
     losses: Dict[str, float] = field(default_factory=lambda: dict(DEFAULT_LOSSES))
     """Eq. 9: {registered loss name: weight} (seed A weights; 0 switches a term off)."""
-    steps: int = 300
+    steps: int = 150
     """D_T Adam steps (the seed's full run: 2000, runs/lego/full.yaml)."""
-    lr: float = 3e-5
-    """D_T Adam learning rate at step 0 (seed: 3e-5)."""
-    lr_end: float = 1e-5
+    finetune: str = "output_head"
+    """What D_T fine-tunes: output_head (the hypernetwork head of the SIREN output layer,
+    code-dependent), hyper (the whole hypernetwork, as the reference) or output_weights."""
+    lr: float = 3e-4
+    """D_T Adam learning rate at step 0 (seed: 3e-5, which leaves M_T unfitted here)."""
+    lr_end: float = 1e-4
     """... decayed geometrically to this at the last step (seed: 1e-5)."""
+    adam_eps: float = 1e-4
+    """Adam's epsilon for D_T (torch: 1e-8); above the tiny gradients of far-away output
+    coefficients, so they are not moved by lr per step (docs/lego.md)."""
     style_variant: str = "ours"
     """ours: L_style on D_T([z_s; z_e of the reference]); direct: z_e sampled too (seed C.2)."""
     style_codes: int = 2
@@ -101,13 +107,17 @@ class LegoConfig:
     """First SIREN layer weights ~ U(-b, b)."""
     rank: int = 32
     """Rank of the hypernetwork head of each width x width SIREN tensor."""
+    rbf_centres: int = 1024
+    """Gaussian RBF encoding of the template point fed to the output layer (0: plain SIREN)."""
+    rbf_sigma: float = 0.035
+    """Width of those RBFs (normalised units)."""
     shape_code: int = 32
     """Identity encoder width of the hypernetwork."""
     expr_code: int = 16
     """Expression encoder width of the hypernetwork."""
     hyper_hidden: int = 64
     """Hypernetwork hidden width."""
-    pretrain_steps: int = 600
+    pretrain_steps: int = 300
     """D_S Adam steps (fixed; no wall-clock budget)."""
     pretrain_lr: float = 1e-5
     """D_S Adam learning rate at step 0."""
@@ -124,7 +134,7 @@ class LegoConfig:
     heldout_seed: int = 77
     """Seed of the held-out identities (random draws, independent of the exemplar)."""
     heldout_identities: int = 10
-    """Held-out identities (neutral: style_error)."""
+    """Held-out identities, drawn at random (neutral: style_error)."""
     heldout_expressions: int = 3
     """Expressions per held-out identity (expression_error)."""
     self_intersection_cases: int = 20
@@ -162,9 +172,19 @@ class LegoConfig:
         for s in self.zoo_styles:
             if s not in STYLES:
                 bad("zoo_styles", s, f"unknown style; styles: {', '.join(STYLES)}")
+        if self.finetune not in ("hyper", "output_head", "output_weights"):
+            bad("finetune", self.finetune, "must be hyper, output_head or output_weights")
         if self.style_variant not in ("ours", "direct"):
             bad("style_variant", self.style_variant, "must be ours or direct")
-        for k in ("lr", "lr_end", "pretrain_lr", "pretrain_lr_end", "zs_scale", "ze_scale"):
+        for k in (
+            "lr",
+            "lr_end",
+            "adam_eps",
+            "pretrain_lr",
+            "pretrain_lr_end",
+            "zs_scale",
+            "ze_scale",
+        ):
             v = getattr(self, k)
             if not (v > 0 and math.isfinite(v)):
                 bad(k, v, "must be > 0")
@@ -191,9 +211,12 @@ class LegoConfig:
             v = getattr(self, k)
             if not v > 0:
                 bad(k, v, "must be > 0")
+        if not self.rbf_sigma > 0:
+            bad("rbf_sigma", self.rbf_sigma, "must be > 0")
         for k in (
             "hidden_layers",
             "rank",
+            "rbf_centres",
             "pretrain_steps",
             "fit_steps",
             "render_every",
@@ -216,6 +239,7 @@ def _quick(cfg: LegoConfig) -> LegoConfig:
     cfg.res_part = cfg.res_closeup = cfg.res_full = min(cfg.res_full, 32)
     cfg.width, cfg.rank, cfg.hyper_hidden = min(cfg.width, 32), min(cfg.rank, 4), 16
     cfg.shape_code = cfg.expr_code = 8
+    cfg.rbf_centres = min(cfg.rbf_centres, 128)
     cfg.pretrain_steps = min(cfg.pretrain_steps, 3)
     cfg.pretrain_points = min(cfg.pretrain_points, 64)
     cfg.fit_steps = min(cfg.fit_steps, 10)
@@ -237,6 +261,8 @@ def deform_config(cfg: LegoConfig):
         omega0=cfg.omega0,
         first_bound=cfg.first_bound,
         rank=cfg.rank,
+        rbf_centres=cfg.rbf_centres,
+        rbf_sigma=cfg.rbf_sigma,
         shape_code=cfg.shape_code,
         expr_code=cfg.expr_code,
         hyper_hidden=cfg.hyper_hidden,
@@ -279,7 +305,7 @@ def _save_torch(path, obj) -> None:
 class _Ctx:
     """What every style of a run shares: face model, D_S, scene, embedding, loss terms."""
 
-    def __init__(self, cfg: LegoConfig, run: RunContext, log):
+    def __init__(self, cfg: LegoConfig, run: RunContext, log, with_scene: bool = True):
         from drlab.framework.faces.builtin import builtin_face
         from drlab.framework.lab.registry import get_scene, resolve_losses
         from drlab.runs.lego.deformation import load_or_pretrain_source
@@ -293,14 +319,17 @@ class _Ctx:
         self.ds, self.ds_info = load_or_pretrain_source(fm, self.dcfg, self.pcfg, log=log)
         for p in self.ds.parameters():
             p.requires_grad_(False)
-        builder = get_scene(cfg.scene)
-        self.scene = builder(
-            fm.faces,
-            fm.n_vertices,
-            fm.pivots,
-            HierarchicalFaceConfig(cfg.res_part, cfg.res_closeup, cfg.res_full, seed=cfg.seed),
-        )
+        self.scene = None  # render-free runs (render_every=0, e.g. the vertex-only ablation)
+        if cfg.render_every > 0 or with_scene:
+            builder = get_scene(cfg.scene)
+            self.scene = builder(
+                fm.faces,
+                fm.n_vertices,
+                fm.pivots,
+                HierarchicalFaceConfig(cfg.res_part, cfg.res_closeup, cfg.res_full, seed=cfg.seed),
+            )
         self.embed = GeometricEmbedding(cfg.pyramid_levels, cfg.embed_channels, seed=cfg.seed)
+        self.resume_extra: dict = {}
         log(
             f"D_S: held-out vertex error {self.ds_info['val_error']:.5f} "
             f"(neutral {self.ds_info['val_error_neutral']:.5f}); loss terms "
@@ -325,7 +354,7 @@ def exemplar(ctx: _Ctx, style_name: str):
 def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: str = ""):
     """Fine-tune a fresh D_T (copy of D_S) for cfg.steps steps; metrics/checkpoints are logged
     at global steps step0 + s. `state` resumes a checkpointed D_T. Returns (D_T, info)."""
-    from drlab.runs.lego.deformation import fine_tune_copy, hyper_parameters
+    from drlab.runs.lego.deformation import fine_tune_copy
     from drlab.runs.lego.train import (
         lr_at,
         make_terms,
@@ -335,9 +364,9 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     )
 
     cfg, run, fm = ctx.cfg, ctx.run, ctx.fm
-    dt = fine_tune_copy(ctx.ds)
-    params = hyper_parameters(dt)
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    dt = fine_tune_copy(ctx.ds, cfg.finetune)
+    params = [p for p in dt.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps)
     start = 0
     if state is not None:
         dt.load_state_dict(state["dt"])
@@ -576,7 +605,6 @@ def _applications(ctx: _Ctx, dt, beta_show) -> None:
     from drlab.runs.lego.deformation import (
         fine_tune_copy,
         fit_code,
-        hyper_parameters,
         interpolate_state,
     )
     from drlab.runs.lego.losses import vertex_loss
@@ -597,8 +625,8 @@ def _applications(ctx: _Ctx, dt, beta_show) -> None:
             b = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(cfg.exemplar_seed))
             MT2 = st.apply(fm, b)
             zs2, ze2 = fit_code(ds, fm, fm.vertices(b), steps=cfg.fit_steps)
-            dt2 = fine_tune_copy(ds)
-            opt = torch.optim.Adam(hyper_parameters(dt2), lr=cfg.lr)
+            dt2 = fine_tune_copy(ds, cfg.finetune)
+            opt = torch.optim.Adam([p for p in dt2.parameters() if p.requires_grad], lr=cfg.lr)
             for _ in range(cfg.interp_steps):
                 loss = vertex_loss(dt2(fm.template, zs2, ze2)[0], MT2)
                 opt.zero_grad()

@@ -93,7 +93,7 @@ def load_networks(path: Path, fm):
     face model."""
     import torch
 
-    from drlab.runs.lego.deformation import DeformConfig, HyperSiren, face_model_digest
+    from drlab.runs.lego.deformation import DeformConfig, face_model_digest, make_network
 
     try:
         blob = torch.load(path, map_location="cpu", weights_only=False)
@@ -104,7 +104,7 @@ def load_networks(path: Path, fm):
         raise DrlabInputError(f"{path}: trained on another face model than the built-in one")
     nets = []
     for key in ("ds", "dt"):
-        net = HyperSiren(fm.n_shape, fm.n_expr, dcfg)
+        net = make_network(fm, dcfg)
         try:
             net.load_state_dict(blob[key])
         except Exception as exc:

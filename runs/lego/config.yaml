@@ -4,9 +4,10 @@
 style: no_nose
 steps: 150
 finetune: output_head
-lr: 3.0e-4
-lr_end: 1.0e-4
-adam_eps: 1.0e-4
+lr: 1.0e-3
+lr_end: 3.3e-4
+code_lr_scale: 0.1
+adam_eps: 1.0e-8
 losses:
   lego_vert: 80.0
   lego_geo: 2.0e-3

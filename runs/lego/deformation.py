@@ -69,8 +69,8 @@ class DeformConfig:
     omega0: float = 6.0  # SIREN frequency (the reference uses 30; 6 suits this face model)
     first_bound: float = 1.0  # first SIREN layer weights ~ U(-b, b) (SIREN: 1/3; see docs)
     rank: int = 32  # rank of the head of each width x width tensor (factorised: R f -> W)
-    rbf_centres: int = 1024  # Gaussian RBF encoding of x fed to the output layer (0: none)
-    rbf_sigma: float = 0.035  # its width (normalised units; the face's edges are ~0.03)
+    rbf_centres: int = -1  # RBF centres fed to the output layer (0: none; -1: every vertex)
+    rbf_sigma: float = 0.02  # their width (normalised units; the built-in face's median edge 0.037)
     shape_code: int = 32  # identity encoder output width
     expr_code: int = 16  # expression encoder output width
     hyper_hidden: int = 64  # hypernetwork hidden width
@@ -108,11 +108,13 @@ class HyperSiren(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or DeformConfig()
         self.n_shape, self.n_expr = int(n_shape), int(n_expr)
-        K = int(cfg.rbf_centres)
-        if centres is None:
-            centres = torch.zeros(K, 3)  # placeholder: filled by load_state_dict
-        if centres.shape != (K, 3):
-            raise ValueError(f"HyperSiren: centres must be ({K}, 3), got {tuple(centres.shape)}")
+        if centres is None:  # placeholder of cfg.rbf_centres rows: filled by load_state_dict
+            if cfg.rbf_centres < 0:
+                raise ValueError("HyperSiren: rbf_centres=-1 (every vertex) needs the centres")
+            centres = torch.zeros(int(cfg.rbf_centres), 3)
+        if centres.dim() != 2 or centres.shape[1] != 3 or (cfg.rbf_centres and not len(centres)):
+            raise ValueError(f"HyperSiren: centres must be (K, 3), got {tuple(centres.shape)}")
+        K = len(centres) if cfg.rbf_centres else 0
         self.register_buffer("centres", centres.detach().clone().float())
         self.enc_s = _mlp(n_shape, max(cfg.shape_code, 8), cfg.shape_code)
         self.enc_e = _mlp(n_expr, max(cfg.expr_code, 8), cfg.expr_code)
@@ -196,10 +198,17 @@ class HyperSiren(nn.Module):
     def rbf(self, x: torch.Tensor) -> torch.Tensor:
         """Gaussian RBF encoding exp(-|x - c_k|^2 / (2 sigma^2)) of points x (..., P, 3) ->
         (..., P, K) (K = 0: an empty tensor)."""
-        if not self.cfg.rbf_centres:
+        if not self.centres.shape[0]:
             return x[..., :0]
-        d2 = (x.unsqueeze(-2) - self.centres).square().sum(-1)
-        return torch.exp(-0.5 * d2 / self.cfg.rbf_sigma**2)
+        memo = getattr(self, "_rbf_memo", None)  # the template is encoded at every step
+        key = (x._version, self.centres._version)
+        if memo is not None and memo[0] is x and memo[1] == key and memo[2] is self.centres:
+            return memo[3]
+        d2 = (x.unsqueeze(-2) - self.centres).square().sum(-1)  # (..., P, K)
+        r = torch.exp(-0.5 * d2 / self.cfg.rbf_sigma**2)
+        if not x.requires_grad:
+            self._rbf_memo = (x, key, self.centres, r)
+        return r
 
     def forward(self, x: torch.Tensor, z_s: torch.Tensor, z_e: torch.Tensor) -> torch.Tensor:
         d = self.displacement(x, z_s, z_e)
@@ -215,10 +224,13 @@ class HyperSiren(nn.Module):
 
 
 def rbf_centres(template: torch.Tensor, k: int) -> torch.Tensor:
-    """k template vertices by farthest-point sampling from vertex 0 (deterministic), (k, 3)."""
+    """k template vertices by farthest-point sampling from vertex 0 (deterministic), (k, 3);
+    k < 0 or k >= the vertex count: every vertex, in template order."""
     P = template.detach().double()
-    if k <= 0:
+    if k == 0:
         return torch.zeros(0, 3)
+    if k < 0 or k >= len(P):
+        return P.float().clone()
     idx = [0]
     d = (P - P[0]).norm(dim=-1)
     for _ in range(min(k, len(P)) - 1):  # k sequential picks, each vectorised over vertices
@@ -469,7 +481,7 @@ def load_or_pretrain_source(
     if path.exists():
         try:
             blob = torch.load(path, map_location="cpu", weights_only=False)
-            net = HyperSiren(fm.n_shape, fm.n_expr, dcfg)
+            net = make_network(fm, dcfg)
             net.load_state_dict(blob["state"])  # includes the RBF centres
             info = dict(blob["info"], cached=True, path=str(path), key=key)
             if log:

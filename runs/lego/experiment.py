@@ -74,6 +74,12 @@ class LegoConfig:
     """D_T Adam learning rate at step 0 (seed: 3e-5, which leaves M_T unfitted here)."""
     lr_end: float = 1e-4
     """... decayed geometrically to this at the last step (seed: 1e-5)."""
+    code_lr_scale: float = 0.1
+    """Adam lr of the code-dependent parameters (the heads' weights A_l, encoders) relative to
+    lr; the heads' biases a_l (the style every code shares) get lr. One exemplar pins down only
+    the sum W(z_ex); at equal rates Adam puts half of it into A_l f(z_ex), which reaches other
+    codes with the signs of f(z_ex) (noise), so the code-dependent part is left to the
+    sampled-code terms (L_in, L_across, L_style), which see many codes."""
     adam_eps: float = 1e-4
     """Adam's epsilon for D_T (torch: 1e-8); above the tiny gradients of far-away output
     coefficients, so they are not moved by lr per step (docs/lego.md)."""
@@ -107,9 +113,11 @@ class LegoConfig:
     """First SIREN layer weights ~ U(-b, b)."""
     rank: int = 32
     """Rank of the hypernetwork head of each width x width SIREN tensor."""
-    rbf_centres: int = 1024
-    """Gaussian RBF encoding of the template point fed to the output layer (0: plain SIREN)."""
-    rbf_sigma: float = 0.035
+    rbf_centres: int = -1
+    """Gaussian RBFs of the template point fed to the output layer: -1 one per template vertex
+    (a local basis fine enough for sculpted styles), k > 0 k centres by farthest-point
+    sampling, 0 a plain SIREN."""
+    rbf_sigma: float = 0.02
     """Width of those RBFs (normalised units)."""
     shape_code: int = 32
     """Identity encoder width of the hypernetwork."""
@@ -180,6 +188,7 @@ class LegoConfig:
             "lr",
             "lr_end",
             "adam_eps",
+            "code_lr_scale",
             "pretrain_lr",
             "pretrain_lr_end",
             "zs_scale",
@@ -211,12 +220,13 @@ class LegoConfig:
             v = getattr(self, k)
             if not v > 0:
                 bad(k, v, "must be > 0")
+        if self.rbf_centres < -1:
+            bad("rbf_centres", self.rbf_centres, "must be -1 (every vertex), 0 or > 0")
         if not self.rbf_sigma > 0:
             bad("rbf_sigma", self.rbf_sigma, "must be > 0")
         for k in (
             "hidden_layers",
             "rank",
-            "rbf_centres",
             "pretrain_steps",
             "fit_steps",
             "render_every",
@@ -239,7 +249,7 @@ def _quick(cfg: LegoConfig) -> LegoConfig:
     cfg.res_part = cfg.res_closeup = cfg.res_full = min(cfg.res_full, 32)
     cfg.width, cfg.rank, cfg.hyper_hidden = min(cfg.width, 32), min(cfg.rank, 4), 16
     cfg.shape_code = cfg.expr_code = 8
-    cfg.rbf_centres = min(cfg.rbf_centres, 128)
+    cfg.rbf_centres = 128 if cfg.rbf_centres < 0 else min(cfg.rbf_centres, 128)
     cfg.pretrain_steps = min(cfg.pretrain_steps, 3)
     cfg.pretrain_points = min(cfg.pretrain_points, 64)
     cfg.fit_steps = min(cfg.fit_steps, 10)
@@ -359,6 +369,7 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
         lr_at,
         make_terms,
         param_change,
+        param_groups,
         term_gradient_norms,
         weighted_terms,
     )
@@ -366,7 +377,7 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     cfg, run, fm = ctx.cfg, ctx.run, ctx.fm
     dt = fine_tune_copy(ctx.ds, cfg.finetune)
     params = [p for p in dt.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps)
+    opt = torch.optim.Adam(param_groups(dt, params, cfg.code_lr_scale), lr=cfg.lr, eps=cfg.adam_eps)
     start = 0
     if state is not None:
         dt.load_state_dict(state["dt"])
@@ -381,7 +392,7 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     for s in run.steps(start, cfg.steps, desc=desc):
         g = step0 + s
         for gp in opt.param_groups:
-            gp["lr"] = lr_at(s, cfg.steps, cfg.lr, cfg.lr_end)
+            gp["lr"] = gp["scale"] * lr_at(s, cfg.steps, cfg.lr, cfg.lr_end)
         render = cfg.render_every > 0 and s % cfg.render_every == 0
         terms = make_terms(cfg, fm, ctx.ds, dt, ctx.scene, ctx.embed, MI, MT, z_ex, g, gen, render)
         parts = weighted_terms(terms, ctx.terms)

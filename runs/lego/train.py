@@ -30,6 +30,18 @@ def lr_at(step: int, steps: int, lr: float, lr_end: float) -> float:
     return lr * (lr_end / lr) ** (step / (steps - 1))
 
 
+def param_groups(dt, params: list, code_scale: float) -> list:
+    """Adam parameter groups of D_T: the heads' biases a_l (code-independent: the style every
+    code shares) at the base lr (`scale` 1), every other trainable parameter (code-dependent:
+    head weights A_l, encoders, hidden layer) at `code_scale` times it. The caller sets
+    group["lr"] = group["scale"] * lr each step."""
+    biases = {id(h.bias) for h in dt.heads}
+    shared = [p for p in params if id(p) in biases]
+    coded = [p for p in params if id(p) not in biases]
+    groups = [{"params": shared, "scale": 1.0}, {"params": coded, "scale": float(code_scale)}]
+    return [g for g in groups if g["params"]]
+
+
 def sample_codes(fm, gen: torch.Generator, n: int, zs_scale: float, ze_scale: float):
     """(beta (n, K_s), psi (n, K_e)) from the seed's prior (one-sided jaw_open / eye_close)."""
     return fm.sample_codes(n, generator=gen, scale=zs_scale, expr_scale=ze_scale)

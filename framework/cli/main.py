@@ -4,6 +4,7 @@
     drlab render MESH --rig front|orbit:N|hierarchical --passes normals,mask --res 64 --out DIR
     drlab bench NAME --json FILE [...]
     drlab run EXPERIMENT [...] --out DIR      drlab sweep SPEC.yaml --out DIR
+    drlab fit wrinkles IMAGE [IMAGE ...] --lights LIGHTS.json --out DIR
     drlab report DIR                          drlab demo [--out DIR]
     drlab face sample --n N --seed S [--expressions K] --out DIR
     drlab lego apply RUN_DIR MESH [MESH ...] --out DIR
@@ -18,6 +19,7 @@ from __future__ import annotations
 import importlib
 import signal
 import sys
+import warnings
 from typing import Callable, Optional, Sequence
 
 from drlab.framework.errors import DrlabInputError
@@ -28,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "render": ("drlab.framework.cli.render", "cmd_render"),
     "bench": ("drlab.framework.cli.bench", "cmd_bench"),
     "run": ("drlab.framework.lab.runner", "cli_run"),
+    "fit": ("drlab.framework.cli.fit", "cmd_fit"),
     "sweep": ("drlab.framework.lab.sweep", "cli_sweep"),
     "report": ("drlab.framework.lab.report", "cli_report"),
     "demo": ("drlab.framework.lab.demo", "cli_demo"),
@@ -50,6 +53,17 @@ def _fail(cmd: str, msg: str) -> int:
     return 2
 
 
+def _one_line_warnings(cmd: str) -> None:
+    """Python warnings (a degenerate face, a library's deprecation...) as ONE stderr line each,
+    ``drlab COMMAND: warning: ...``, instead of two lines with a source excerpt."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = " ".join(str(message).split())
+        print(f"drlab {cmd}: warning: {text}", file=file or sys.stderr)
+
+    warnings.showwarning = show
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if hasattr(signal, "SIGPIPE"):  # `drlab doctor | head` ends quietly, like other CLI tools
@@ -65,6 +79,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     cmd, rest = argv[0], argv[1:]
     if cmd not in COMMANDS:
         return _fail("", f"unknown command {cmd!r} (commands: {', '.join(COMMANDS)})")
+    _one_line_warnings(cmd)
     try:
         return int(_command(cmd)(rest) or 0)
     except DrlabInputError as exc:

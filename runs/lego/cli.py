@@ -83,7 +83,7 @@ def _peek_style(path: Path) -> str:
     import torch
 
     try:
-        return str(torch.load(path, map_location="cpu", weights_only=False).get("style", ""))
+        return str(torch.load(path, map_location="cpu", weights_only=True).get("style", ""))
     except Exception:
         return ""
 
@@ -96,7 +96,7 @@ def load_networks(path: Path, fm):
     from drlab.runs.lego.deformation import DeformConfig, face_model_digest, make_network
 
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=False)
+        blob = torch.load(path, map_location="cpu", weights_only=True)
         dcfg = DeformConfig(**blob["net"])
     except Exception as exc:
         raise DrlabInputError(f"{path}: unreadable D_T file ({type(exc).__name__})") from None

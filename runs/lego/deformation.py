@@ -480,7 +480,7 @@ def load_or_pretrain_source(
     path = d / f"lego_ds_{key}.pt"
     if path.exists():
         try:
-            blob = torch.load(path, map_location="cpu", weights_only=False)
+            blob = torch.load(path, map_location="cpu", weights_only=True)
             net = make_network(fm, dcfg)
             net.load_state_dict(blob["state"])  # includes the RBF centres
             info = dict(blob["info"], cached=True, path=str(path), key=key)

@@ -146,3 +146,31 @@ def test_mean_relative_styles_fix_the_mean_face():
         st = get_style(name)
         assert st.modulation_form
         assert torch.allclose(st.apply(fm, torch.zeros(fm.n_shape)), fm.template, atol=1e-6)
+
+
+def test_every_vertex_rbf_and_its_memo_follow_the_centres():
+    fm = builtin_face()
+    cfg = DeformConfig(width=16, rank=4, shape_code=8, expr_code=8, hyper_hidden=16, rbf_centres=-1)
+    net = make_network(fm, cfg)
+    assert net.centres.shape == (fm.n_vertices, 3)
+    x = fm.template
+    r = net.rbf(x)
+    assert torch.allclose(r.diagonal(), torch.ones(fm.n_vertices))  # centre k = vertex k
+    other = make_network(fm, cfg)
+    with torch.no_grad():
+        other.centres.mul_(1.5)  # a different network's centres
+    net.load_state_dict(other.state_dict())  # copies into the buffer in place
+    d2 = (x[:, None] - net.centres[None]).square().sum(-1)
+    assert torch.allclose(net.rbf(x), torch.exp(-0.5 * d2 / cfg.rbf_sigma**2))
+
+
+def test_param_groups_split_shared_and_code_dependent():
+    from drlab.runs.lego.train import param_groups
+
+    fm = builtin_face()
+    net = fine_tune_copy(make_network(fm, SMALL), "output_head")
+    params = [p for p in net.parameters() if p.requires_grad]
+    groups = param_groups(net, params, 0.1)
+    last = net.heads[len(net.shapes) - 1]
+    assert [g["scale"] for g in groups] == [1.0, 0.1]
+    assert groups[0]["params"] == [last.bias] and groups[1]["params"] == [last.weight]

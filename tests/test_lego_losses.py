@@ -172,3 +172,32 @@ def test_penetration_count_on_the_face_model():
     c = V[q[0]]
     dent = V - torch.tensor([0.0, 0.0, 0.06]) * torch.exp(-((V - c) ** 2).sum(-1) / 0.005)[:, None]
     assert penetration_count(dent, fm.faces, q) == 0
+
+
+def test_style_weights_mark_only_where_the_exemplar_pair_differs():
+    v, f = _tri_mesh()
+    w = L.style_weights(v, v, f, tau=0.05)
+    assert torch.equal(w, torch.zeros(2))
+    moved = v.clone()
+    moved[3, 2] += 0.5  # only the second face changes its normal
+    w = L.style_weights(moved, v, f, tau=0.05)
+    assert float(w[0]) == 0.0 and float(w[1]) == 1.0
+    assert torch.equal(L.style_weights(moved, v, f, tau=0.0), torch.ones(2))
+
+
+def test_masked_style_loss_keeps_the_sampled_identity_outside_the_style():
+    """Zero when the prediction has M_T's normals where the pair differs and the source's
+    elsewhere; the unmasked seed form is not (it pulls the second face to M_T's normal)."""
+    v, f = _tri_mesh()
+    target = v.clone()
+    target[3, 2] += 0.5  # the style turns face 1
+    source = v.clone()
+    source[0, 2] += 0.3  # the sampled identity differs from the exemplar at face 0
+    pred = source.clone()
+    pred[3, 2] += 0.5 + (source[3, 2] - v[3, 2])  # the style applied to the identity
+    w = torch.tensor([0.0, 1.0])
+    # face 1 of pred: vertices 1, 3, 2 -- same as target's (vertex 0 is not on face 1)
+    assert float(L.masked_style_loss(pred, target, source, f, w)) < 1e-7
+    assert float(L.style_loss(pred, target, f)) > 1e-3
+    # off the style, a prediction that copies M_T's normals is penalised
+    assert float(L.masked_style_loss(target, target, source, f, w)) > 1e-3

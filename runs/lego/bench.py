@@ -1,6 +1,7 @@
 """LeGO fine-tuning step benchmark: seconds per D_T step (10 views, 128 px per level by default).
 
     drlab bench lego --json FILE [--res 128] [--steps 3] [--width 256] [--no-baseline]
+                     [--memory-steps 2000]
 
 One step = what `runs/lego/experiment.py` does on a render step (`train.make_terms`): D_T on
 the exemplar code, on `style_codes` sampled identities and on a sampled code; the no-grad
@@ -26,6 +27,18 @@ import time
 TARGET_STEP_S = 1.92
 
 
+def _rss_mb() -> float:
+    """Current resident set size (VmRSS) of this process in MB (Linux; 0 elsewhere)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
 def run(argv) -> dict:
     ap = argparse.ArgumentParser(prog="drlab bench lego")
     ap.add_argument("--res", type=int, default=128)
@@ -34,6 +47,12 @@ def run(argv) -> dict:
     ap.add_argument("--style-codes", type=int, default=2)
     ap.add_argument("--finetune", default="output_head", choices=("output_head", "hyper"))
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument(
+        "--memory-steps",
+        type=int,
+        default=0,
+        help="also run this many steps and report the RSS growth (issue 13: 2000 steps)",
+    )
     a = ap.parse_args(list(argv))
     import torch
 
@@ -51,9 +70,9 @@ def run(argv) -> dict:
         make_network,
     )
     from drlab.runs.lego.experiment import DEFAULT_LOSSES
-    from drlab.runs.lego.losses import GeometricEmbedding
+    from drlab.runs.lego.losses import GeometricEmbedding, style_weights
     from drlab.runs.lego.styles import get_style
-    from drlab.runs.lego.train import make_terms, weighted_terms
+    from drlab.runs.lego.train import make_terms, param_groups, weighted_terms
     from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
 
     fm = builtin_face()
@@ -63,11 +82,12 @@ def run(argv) -> dict:
         p.requires_grad_(False)
     dt = fine_tune_copy(ds, a.finetune)
     params = [p for p in dt.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=3e-4, eps=1e-4)
+    opt = torch.optim.Adam(param_groups(dt, params, 0.01), lr=1e-3, eps=1e-8)
     beta = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(5))
     MI = fm.vertices(beta)
     MT = get_style("caricature").apply(fm, beta)
     z_ex = (beta, torch.zeros(fm.n_expr))
+    style_w = style_weights(MT, MI, fm.faces, 0.035)  # the run's 2-degree mask
     scene = HierarchicalFaceScene(
         fm.faces, fm.n_vertices, fm.pivots, HierarchicalFaceConfig(a.res, a.res, a.res)
     )
@@ -81,7 +101,7 @@ def run(argv) -> dict:
     cpu0 = os.times()
     for step in range(a.steps + 1):
         t0 = time.perf_counter()
-        terms = make_terms(cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, step, gen, True)
+        terms = make_terms(cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, step, gen, True, style_w)
         total = sum(weighted_terms(terms, terms_cfg).values())
         t1 = time.perf_counter()
         opt.zero_grad()
@@ -92,6 +112,17 @@ def run(argv) -> dict:
             fw.append(t1 - t0)
             bw.append(t2 - t1)
     cpu1 = os.times()
+    rss = []
+    for step in range(a.memory_steps):  # same loop, nothing timed: RSS only
+        terms = make_terms(
+            cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, a.steps + 1 + step, gen, True, style_w
+        )
+        total = sum(weighted_terms(terms, terms_cfg).values())
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        if step in (min(50, a.memory_steps - 1), a.memory_steps - 1):
+            rss.append(_rss_mb())
     f, b = statistics.median(fw), statistics.median(bw)
     out = {
         "benchmark": "lego",
@@ -112,6 +143,14 @@ def run(argv) -> dict:
         "variant": binfo.variant,
         "load_average": list(os.getloadavg()),
     }
+    if a.memory_steps:
+        out["memory"] = {
+            "steps": a.memory_steps,
+            "rss_mb_at_step_50": rss[0],
+            "rss_mb_at_end": rss[-1],
+            "growth_mb": rss[-1] - rss[0],
+            "target_growth_mb": 50.0,
+        }
     if not a.no_baseline:
         from drlab.framework.bench.render import bench_bridge
 

@@ -6,13 +6,13 @@ steps: 150
 finetune: output_head
 lr: 1.0e-3
 lr_end: 3.3e-4
-code_lr_scale: 0.1
+code_lr_scale: 0.01
 adam_eps: 1.0e-8
 losses:
   lego_vert: 80.0
   lego_geo: 2.0e-3
-  lego_in: 6.0e-3
-  lego_across: 6.0e-3
+  lego_in: 6.0e-4
+  lego_across: 6.0e-4
   lego_style: 4.0e-3
 style_variant: ours
 res_part: 64

@@ -41,8 +41,8 @@ from drlab.runs.lego import losses as _losses  # noqa: F401  (registers the lego
 DEFAULT_LOSSES = {
     "lego_vert": 80.0,
     "lego_geo": 2e-3,
-    "lego_in": 6e-3,
-    "lego_across": 6e-3,
+    "lego_in": 6e-4,
+    "lego_across": 6e-4,
     "lego_style": 4e-3,
 }
 
@@ -74,7 +74,7 @@ class LegoConfig:
     """D_T Adam learning rate at step 0 (seed: 3e-5, which leaves M_T unfitted here)."""
     lr_end: float = 1e-4
     """... decayed geometrically to this at the last step (seed: 1e-5)."""
-    code_lr_scale: float = 0.1
+    code_lr_scale: float = 0.01
     """Adam lr of the code-dependent parameters (the heads' weights A_l, encoders) relative to
     lr; the heads' biases a_l (the style every code shares) get lr. One exemplar pins down only
     the sum W(z_ex); at equal rates Adam puts half of it into A_l f(z_ex), which reaches other
@@ -85,6 +85,11 @@ class LegoConfig:
     coefficients, so they are not moved by lr per step (docs/lego.md)."""
     style_variant: str = "ours"
     """ours: L_style on D_T([z_s; z_e of the reference]); direct: z_e sampled too (seed C.2)."""
+    style_mask_angle: float = 2.0
+    """L_style compares a sampled face's normals with M_T's only where the exemplar pair's
+    normals differ (weight min(1, |n_T - n_I| / angle), angle in degrees) and with D_S's at the
+    same code elsewhere; 0: the seed's unmasked form, which pulls every sampled identity's
+    normals to the exemplar's (measured: held-out error 0.0042 vs 0.00034 without L_style)."""
     style_codes: int = 2
     """Sampled identities per step in L_style."""
     render_every: int = 1
@@ -222,6 +227,8 @@ class LegoConfig:
                 bad(k, v, "must be > 0")
         if self.rbf_centres < -1:
             bad("rbf_centres", self.rbf_centres, "must be -1 (every vertex), 0 or > 0")
+        if not (self.style_mask_angle >= 0 and math.isfinite(self.style_mask_angle)):
+            bad("style_mask_angle", self.style_mask_angle, "must be >= 0 (degrees)")
         if not self.rbf_sigma > 0:
             bad("rbf_sigma", self.rbf_sigma, "must be > 0")
         for k in (
@@ -365,6 +372,7 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     """Fine-tune a fresh D_T (copy of D_S) for cfg.steps steps; metrics/checkpoints are logged
     at global steps step0 + s. `state` resumes a checkpointed D_T. Returns (D_T, info)."""
     from drlab.runs.lego.deformation import fine_tune_copy
+    from drlab.runs.lego.losses import style_weights
     from drlab.runs.lego.train import (
         lr_at,
         make_terms,
@@ -386,6 +394,9 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + 17 + step0)
     for _ in range(start):  # a resumed run continues the same code stream
         fm.sample_codes(cfg.style_codes + 1, generator=gen)
+    style_w = None
+    if cfg.style_mask_angle > 0:
+        style_w = style_weights(MT, MI, fm.faces, math.radians(cfg.style_mask_angle))
     t0 = time.time()
     first_grads = None
     desc = f"D_T {tag}".strip()
@@ -394,7 +405,9 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
         for gp in opt.param_groups:
             gp["lr"] = gp["scale"] * lr_at(s, cfg.steps, cfg.lr, cfg.lr_end)
         render = cfg.render_every > 0 and s % cfg.render_every == 0
-        terms = make_terms(cfg, fm, ctx.ds, dt, ctx.scene, ctx.embed, MI, MT, z_ex, g, gen, render)
+        terms = make_terms(
+            cfg, fm, ctx.ds, dt, ctx.scene, ctx.embed, MI, MT, z_ex, g, gen, render, style_w
+        )
         parts = weighted_terms(terms, ctx.terms)
         total_loss = sum(parts.values())
         vals = {f"loss/{k}": float(v.detach()) for k, v in parts.items()}

@@ -19,8 +19,9 @@ each takes one `LegoTerms` of a D_T step and returns a scalar):
 
 - `lego_vert`:   L_vert   = mean_v |D_T(z_ex) - M_T|^2              (units^2)
 - `lego_geo`:    L_geo    = mean_blocks |E(D_T(z_ex)) - E(M_T)|^2     (L_CLIP; in [0, 4])
-- `lego_across`: L_across = mean_blocks 1 - cos(E(D_T(z_s)) - E(D_S(z_s)), E(M_T) - E(M_I))
-                 (the networks' style direction on a sampled code vs the exemplar pair's)
+- `lego_across`: L_across = sum_blocks w_b (1 - cos(E(D_T(z_s)) - E(D_S(z_s)), E(M_T) - E(M_I)))
+                 (the networks' style direction on a sampled code vs the exemplar pair's;
+                 w_b proportional to |E(M_T) - E(M_I)| in block b, summing to 1)
 - `lego_in`:     L_in     = mean_blocks 1 - cos(E(D_T(z_s)) - E(M_T), E(D_S(z_s)) - E(M_I))
                  (the identity direction inside the stylised domain vs inside the source one)
 - `lego_style`:  L_style  = mean_faces 1 - n(D_T([z_s; z_e_ref])) . n(M_T)     (in [0, 2])
@@ -116,15 +117,18 @@ def across_loss(
     e_source_sampled: Embedding,
     delta: float = COS_DELTA,
 ) -> torch.Tensor:
-    """L_across: mean over blocks of 1 - cos(E(D_T(z_s)) - E(D_S(z_s)), E(M_T) - E(M_I)), in
-    [0, 2]: the style direction across the two networks on a sampled code should be the one of
-    the exemplar pair."""
-    return torch.stack(
-        [
-            1.0 - safe_cos(t - s, st - i, delta)
-            for st, i, t, s in zip(e_style, e_identity, e_target_sampled, e_source_sampled)
-        ]
-    ).mean()
+    """L_across: 1 - cos(E(D_T(z_s)) - E(D_S(z_s)), E(M_T) - E(M_I)) per block, in [0, 2]: the
+    style direction across the two networks on a sampled code should be the one of the
+    exemplar pair. Blocks are weighted by |E(M_T) - E(M_I)| (normalised to sum 1): a view the
+    style does not touch (the eyes' part view for a nose edit) has no style direction, only
+    render noise, and an unweighted mean lets that noise steer D_T."""
+    ref = [st - i for st, i in zip(e_style, e_identity)]
+    w = torch.stack([r.norm() for r in ref]).detach()
+    w = w / w.sum().clamp_min(1e-12)
+    cos = torch.stack(
+        [safe_cos(t - s, r, delta) for r, t, s in zip(ref, e_target_sampled, e_source_sampled)]
+    )
+    return (w * (1.0 - cos)).sum()
 
 
 def in_loss(
@@ -150,6 +154,36 @@ def vertex_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return vertex_mse(pred, target)
 
 
+def style_weights(
+    style: torch.Tensor, identity: torch.Tensor, faces: torch.Tensor, tau: float
+) -> torch.Tensor:
+    """Per-face weight in [0, 1] of the exemplar pair's style: w_f = min(1, |n_T - n_I| / tau),
+    1 where the style exemplar's normal turned by more than ~tau radians against the identity
+    exemplar's, 0 where the pair agrees. (F,) for vertices (N, 3); tau <= 0: all ones."""
+    if tau <= 0:
+        return torch.ones(faces.shape[0], dtype=style.dtype)
+    d = (face_normals(style, faces) - face_normals(identity, faces)).norm(dim=-1)
+    return (d / tau).clamp(max=1.0)
+
+
+def masked_style_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    source: torch.Tensor,
+    faces: torch.Tensor,
+    weights: torch.Tensor,
+) -> torch.Tensor:
+    """L_style restricted to the exemplar's style: mean over faces of
+    w_f (1 - n_pred . n_T) + (1 - w_f)(1 - n_pred . n_source), with n_T the style exemplar's
+    normals and n_source those of D_S at the same (sampled) code. Where the pair does not
+    differ the sampled face keeps its own normals instead of being pulled to the exemplar's
+    identity. pred, source (..., N, 3); target (N, 3); weights (F,)."""
+    n = face_normals(pred, faces)
+    on = 1.0 - (n * face_normals(target, faces)).sum(-1)
+    off = 1.0 - (n * face_normals(source, faces)).sum(-1)
+    return (weights * on + (1.0 - weights) * off).mean()
+
+
 def style_loss(pred: torch.Tensor, target: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """L_style: mean over faces of 1 - cos(n_pred, n_target) (dimensionless, in [0, 2]); a face
     turned inside out costs 2, so the loss sees orientation, not only the normal's line.
@@ -168,13 +202,17 @@ class LegoTerms:
     """What one D_T step hands to every registered LeGO loss term.
 
     out_ex (N,3) = D_T(z_ex); target (N,3) = M_T; out_style (K,N,3) = D_T([z_s; z_e_ref]);
-    faces (F,3). Embeddings (lists of unit blocks) of M_T, M_I, D_S(z_s), D_T(z_ex), D_T(z_s)
-    when this step renders, else None (the render terms are then 0)."""
+    faces (F,3); src_style (K,N,3) = D_S at the same codes and style_w (F,) the per-face style
+    weights (`style_weights`; None: the unmasked seed form). Embeddings (lists of unit blocks)
+    of M_T, M_I, D_S(z_s), D_T(z_ex), D_T(z_s) when this step renders, else None (the render
+    terms are then 0)."""
 
     out_ex: torch.Tensor
     target: torch.Tensor
     out_style: torch.Tensor
     faces: torch.Tensor
+    src_style: Optional[torch.Tensor] = None
+    style_w: Optional[torch.Tensor] = None
     e_T: Optional[Embedding] = None
     e_I: Optional[Embedding] = None
     e_S: Optional[Embedding] = None
@@ -217,8 +255,11 @@ def lego_across(t: LegoTerms) -> torch.Tensor:
 
 @register_loss("lego_style")
 def lego_style(t: LegoTerms) -> torch.Tensor:
-    """L_style: face normals of D_T([z_s; z_e_ref]) vs those of M_T."""
-    return style_loss(t.out_style, t.target, t.faces)
+    """L_style: face normals of D_T([z_s; z_e_ref]) vs those of M_T (where the exemplar pair
+    differs, when `style_w` is given; elsewhere vs D_S's at the same code)."""
+    if t.style_w is None or t.src_style is None:
+        return style_loss(t.out_style, t.target, t.faces)
+    return masked_style_loss(t.out_style, t.target, t.src_style, t.faces, t.style_w)
 
 
 RENDER_TERMS = ("lego_geo", "lego_in", "lego_across")

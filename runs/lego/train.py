@@ -60,6 +60,7 @@ def make_terms(
     step: int,
     gen: torch.Generator,
     render: bool,
+    style_w: Optional[torch.Tensor] = None,
 ) -> LegoTerms:
     """Forward pass of one D_T step -> `LegoTerms` (graph attached to D_T's parameters)."""
     x = fm.template
@@ -70,6 +71,10 @@ def make_terms(
     ze_style = psi[:k] if cfg.style_variant == "direct" else ze_ex.expand(k, -1)
     out_style = dt(x, beta[:k], ze_style)
     terms = LegoTerms(out_ex=out_ex, target=MT, out_style=out_style, faces=fm.faces)
+    if style_w is not None:
+        with torch.no_grad():
+            terms.src_style = ds(x, beta[:k], ze_style)
+        terms.style_w = style_w
     if render:
         cams = scene.jittered(step)
         seed = 2 * int(step) + 1

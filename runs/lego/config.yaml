@@ -1,20 +1,21 @@
-# Default config of the LeGO experiment (merged over runs/lego/experiment.py:LegoConfig).
-# 64 px per rig level (the bench measures 128 px); see runs/lego/experiment.py for the reasons of each choice.
-style: nose_chin
+# Default config of the LeGO experiment (merged over runs/lego/experiment.py:LegoConfig; every key
+# is documented by `drlab run lego --help`). 150 D_T steps at 64 px per view, every step
+# rendered; the seed's 2,000-step schedule is runs/lego/full.yaml.
+style: no_nose
 steps: 150
-lr: 3.0e-5
-lr_end: 1.0e-5
-finetune: modulation
-w_vert: 80.0
-w_geo: 2.0e-3
-w_in: 6.0e-3
-w_across: 6.0e-3
-w_style: 4.0e-3
+finetune: output_head
+lr: 1.0e-3
+lr_end: 3.3e-4
+code_lr_scale: 0.01
+adam_eps: 1.0e-8
+losses:
+  lego_vert: 80.0
+  lego_geo: 2.0e-3
+  lego_in: 6.0e-4
+  lego_across: 6.0e-4
+  lego_style: 4.0e-3
 style_variant: ours
 res_part: 64
 res_closeup: 64
 res_full: 64
-width: 256
-hidden_layers: 1
-pretrain_seconds: 60.0
-render_every: 2
+render_every: 1

@@ -137,3 +137,11 @@ def test_bad_inputs_exit_2_and_write_nothing(capture, tmp_path, capsys):
         (np.random.default_rng(0).uniform(size=(32, 32, 3)) * 255).astype(np.uint8)
     ).save(tiny)
     assert "at least 64" in _bad([tiny, "--lights", tmp_path / "one.json"], capsys, out)
+
+
+def test_fit_lists_only_packages_that_define_a_fitter(capsys):
+    """runs/lego has a cli module (lego apply) but no cmd_fit: not a fitter."""
+    assert main(["fit", "--help"]) == 0
+    assert capsys.readouterr().out.strip().endswith("fitters: wrinkles")
+    assert main(["fit", "lego"]) == 2
+    assert "no fitter 'lego'" in capsys.readouterr().err

@@ -16,13 +16,16 @@ from drlab.framework.errors import DrlabInputError
 
 
 def fitters() -> list[str]:
-    """Method packages under drlab.runs with a `cli` module (their cmd_fit is checked on use)."""
+    """Method packages under drlab.runs whose `cli` module defines `cmd_fit` (a method's cli
+    module may hold other commands only, e.g. `drlab lego apply`)."""
     import drlab.runs as runs
 
     out = []
     for info in pkgutil.iter_modules(runs.__path__):
-        if info.ispkg and importlib.util.find_spec(f"drlab.runs.{info.name}.cli") is not None:
-            out.append(info.name)
+        name = f"drlab.runs.{info.name}.cli"
+        if info.ispkg and importlib.util.find_spec(name) is not None:
+            if callable(getattr(importlib.import_module(name), "cmd_fit", None)):
+                out.append(info.name)
     return sorted(out)
 
 
@@ -35,7 +38,5 @@ def cmd_fit(argv: Sequence[str]) -> int:
     name, rest = argv[0], argv[1:]
     if name not in fitters():
         raise DrlabInputError(f"no fitter {name!r} (available: {', '.join(fitters())})")
-    fn = getattr(importlib.import_module(f"drlab.runs.{name}.cli"), "cmd_fit", None)
-    if fn is None:
-        raise DrlabInputError(f"no fitter {name!r} (available: {', '.join(fitters())})")
+    fn = getattr(importlib.import_module(f"drlab.runs.{name}.cli"), "cmd_fit")
     return int(fn(rest) or 0)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import time
 
 TARGET_STEP_S = 1.92
@@ -56,6 +55,8 @@ def run(argv) -> dict:
     a = ap.parse_args(list(argv))
     import torch
 
+    from drlab.framework.bench import machine_info
+    from drlab.framework.bench.render import _time_interleaved, bridge_step
     from drlab.framework.render import backend
 
     binfo = backend.init()
@@ -97,20 +98,23 @@ def run(argv) -> dict:
         style_codes=a.style_codes, zs_scale=0.8, ze_scale=0.5, style_variant="ours"
     )
     gen = torch.Generator().manual_seed(0)
-    fw, bw = [], []
-    cpu0 = os.times()
-    for step in range(a.steps + 1):
+
+    def lego_step(i):
         t0 = time.perf_counter()
-        terms = make_terms(cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, step, gen, True, style_w)
+        terms = make_terms(cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, i, gen, True, style_w)
         total = sum(weighted_terms(terms, terms_cfg).values())
         t1 = time.perf_counter()
         opt.zero_grad()
         total.backward()
         opt.step()
-        t2 = time.perf_counter()
-        if step > 0:
-            fw.append(t1 - t0)
-            bw.append(t2 - t1)
+        return t1 - t0, time.perf_counter() - t1
+
+    fns = {"lego": lego_step}
+    if not a.no_baseline:  # one `drlab bench render` step, interleaved with ours
+        fns["render"] = bridge_step(fm, a.res, spp=4, sppp=1)
+    cpu0 = os.times()
+    timed = _time_interleaved(fns, a.steps, warmup=1)
+    f, b = timed["lego"]["forward_s"], timed["lego"]["backward_s"]
     cpu1 = os.times()
     rss = []
     for step in range(a.memory_steps):  # same loop, nothing timed: RSS only
@@ -123,7 +127,6 @@ def run(argv) -> dict:
         opt.step()
         if step in (min(50, a.memory_steps - 1), a.memory_steps - 1):
             rss.append(_rss_mb())
-    f, b = statistics.median(fw), statistics.median(bw)
     out = {
         "benchmark": "lego",
         "views": scene.n_views,
@@ -136,12 +139,14 @@ def run(argv) -> dict:
         "forward_s": f,
         "backward_s": b,
         "step_s": f + b,
-        "cpu_s_per_step": (cpu1.user + cpu1.system - cpu0.user - cpu0.system) / (a.steps + 1),
+        "cpu_s_per_step_incl_baseline": (cpu1.user + cpu1.system - cpu0.user - cpu0.system)
+        / (a.steps + 1),
         "target_step_s": TARGET_STEP_S,
         "meets_target": (f + b) <= TARGET_STEP_S,
         "threads": binfo.threads,
         "variant": binfo.variant,
         "load_average": list(os.getloadavg()),
+        "machine": machine_info(),
     }
     if a.memory_steps:
         out["memory"] = {
@@ -152,12 +157,9 @@ def run(argv) -> dict:
             "target_growth_mb": 50.0,
         }
     if not a.no_baseline:
-        from drlab.framework.bench.render import bench_bridge
-
-        base = bench_bridge(fm, a.res, spp=4, sppp=1, steps=max(2, a.steps))
         out["baseline"] = {"what": "drlab bench render step (10 views, normals+mask, 4 spp)"}
-        out["baseline"].update(base)
-        out["ratio"] = out["step_s"] / base["step_s"]
+        out["baseline"].update(timed["render"])
+        out["ratio"] = out["step_s"] / timed["render"]["step_s"]
     return out
 
 

@@ -1,0 +1,28 @@
+"""`drlab bench NAME --json F` runs end to end at toy sizes and writes its in-run baseline and
+ratio (the numbers themselves are measured by the benches, never asserted here)."""
+
+import json
+import math
+
+from drlab.framework.cli.main import main
+
+
+def test_bench_lego_writes_ratio_and_memory(tmp_path):
+    out = tmp_path / "lego.json"
+    args = ["bench", "lego", "--json", str(out), "--res", "16", "--steps", "1", "--width", "16"]
+    assert main(args + ["--memory-steps", "2"]) == 0
+    b = json.loads(out.read_text())
+    assert b["step_s"] > 0 and b["baseline"]["step_s"] > 0
+    assert math.isclose(b["ratio"], b["step_s"] / b["baseline"]["step_s"])
+    assert set(b["memory"]) >= {"steps", "growth_mb", "rss_mb_at_end"} and b["memory"]["steps"] == 2
+    assert b["machine"]["cores"] >= 1
+
+
+def test_bench_render_runs(tmp_path):
+    """(Its naive-loop baseline is timed at 128 px only: not at this size.)"""
+    out = tmp_path / "render.json"
+    args = ["bench", "render", "--json", str(out), "--res", "16", "--steps", "1"]
+    assert main(args + ["--no-compile-count"]) == 0
+    b = json.loads(out.read_text())
+    assert b["cases"] and all(c["step_s"] > 0 for c in b["cases"])
+    assert b["machine"]["cores"] >= 1

@@ -8,10 +8,12 @@
    of the zoo applied to it (`styles.py`, `zoo.py`), or a user pair (identity_mesh= /
    stylized_mesh=; no held-out ground truth then).
 3. z_ex of M_I is fitted through the frozen D_S (`deformation.fit_code`).
-4. D_T = a copy of D_S whose hypernetwork is fine-tuned by Adam (lr 3e-5 decaying geometrically
-   to 1e-5, the seed's schedule) on sum_k w_k L_k over the `losses:` dict (registered terms
-   lego_vert, lego_geo, lego_in, lego_across, lego_style; `losses.py`), the embeddings computed
-   from the 10-view hierarchical renders of the registered scene `scene` (jittered every step).
+4. D_T = a copy of D_S whose hypernetwork (`finetune`) is fine-tuned by Adam (lr 1e-3 decaying
+   geometrically to 3.3e-4, the code-dependent part at `code_lr_scale` x lr; the seed's 3e-5 ->
+   1e-5 over 2,000 steps is runs/lego/full.yaml, see docs/lego.md) on sum_k w_k L_k over the
+   `losses:` dict (registered terms lego_vert, lego_geo, lego_in, lego_across, lego_style;
+   `losses.py`), the embeddings computed from the 10-view hierarchical renders of the
+   registered scene `scene` (jittered every step).
    No closed-form stylisation is involved.
 5. Held-out evaluation (`evaluate.py`): `heldout_identities` random identities, neutral and under
    `heldout_expressions` expressions; methods lego, displacement_transfer, modulation (the
@@ -64,7 +66,8 @@ class LegoConfig:
     scene: str = "hierarchical_face"
     """Registered scene rendering the views (builder(faces, n_vertices, pivots, config))."""
     losses: Dict[str, float] = field(default_factory=lambda: dict(DEFAULT_LOSSES))
-    """Eq. 9: {registered loss name: weight} (seed A weights; 0 switches a term off)."""
+    """Eq. 9: {registered loss name: weight} (seed A weights, L_in / L_across at a tenth of
+    them: docs/lego.md; 0 switches a term off)."""
     steps: int = 150
     """D_T Adam steps (the seed's full run: 2000, runs/lego/full.yaml)."""
     finetune: str = "output_head"

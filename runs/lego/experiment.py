@@ -273,20 +273,12 @@ def _quick(cfg: LegoConfig) -> LegoConfig:
 
 
 def deform_config(cfg: LegoConfig):
+    """The network architecture: LegoConfig's fields of the same names as DeformConfig's."""
+    from dataclasses import fields
+
     from drlab.runs.lego.deformation import DeformConfig
 
-    return DeformConfig(
-        width=cfg.width,
-        hidden_layers=cfg.hidden_layers,
-        omega0=cfg.omega0,
-        first_bound=cfg.first_bound,
-        rank=cfg.rank,
-        rbf_centres=cfg.rbf_centres,
-        rbf_sigma=cfg.rbf_sigma,
-        shape_code=cfg.shape_code,
-        expr_code=cfg.expr_code,
-        hyper_hidden=cfg.hyper_hidden,
-    )
+    return DeformConfig(**{f.name: getattr(cfg, f.name) for f in fields(DeformConfig)})
 
 
 def pretrain_config(cfg: LegoConfig):

@@ -10,6 +10,8 @@ from drlab.runs.lego.deformation import (
     DeformConfig,
     HyperSiren,
     PretrainConfig,
+    anchor_output_head,
+    bake_anchor,
     barycentric_samples,
     blend,
     fine_tune_copy,
@@ -174,3 +176,35 @@ def test_param_groups_split_shared_and_code_dependent():
     last = net.heads[len(net.shapes) - 1]
     assert [g["scale"] for g in groups] == [1.0, 0.1]
     assert groups[0]["params"] == [last.bias] and groups[1]["params"] == [last.weight]
+
+
+def test_anchored_head_learns_nothing_code_dependent_at_the_exemplar():
+    """code_anchor: any change of the head's weights leaves D_T(z_ex) at D_S(z_ex) (only the
+    shared bias moves it) but changes other codes; baking keeps every output and drops the
+    anchor, so the saved state is a plain HyperSiren."""
+    g = torch.Generator().manual_seed(3)
+    net = HyperSiren(5, 3, SMALL, centres=torch.randn(32, 3, generator=g) * 0.1)
+    with torch.no_grad():
+        for p in net.parameters():
+            p += 0.01 * torch.randn(p.shape, generator=g)
+    zs_ex, ze_ex = torch.randn(5, generator=g), torch.randn(3, generator=g)
+    dt = anchor_output_head(fine_tune_copy(net, "output_head"), zs_ex, ze_ex)
+    head = dt.heads[len(dt.shapes) - 1]
+    x = torch.randn(40, 3, generator=g) * 0.1
+    with torch.no_grad():
+        head.weight += 0.1 * torch.randn(head.weight.shape, generator=g)
+        assert torch.allclose(dt(x, zs_ex, ze_ex), net(x, zs_ex, ze_ex), atol=1e-5)
+        zs, ze = torch.randn(4, 5, generator=g), torch.randn(4, 3, generator=g)
+        before = dt(x, zs, ze)
+        assert (before - net(x, zs, ze)).abs().max() > 1e-2
+        head.bias[:3] += 0.5  # a shared change reaches the exemplar too
+        moved = dt(x, zs_ex, ze_ex)
+        assert (moved - net(x, zs_ex, ze_ex)).abs().max() > 1e-2
+        before = dt(x, zs, ze)
+        bake_anchor(dt)
+        assert dt.anchor is None
+        assert torch.allclose(dt(x, zs, ze), before, atol=1e-5)
+        assert torch.allclose(dt(x, zs_ex, ze_ex), moved, atol=1e-5)
+        fresh = HyperSiren(5, 3, SMALL, centres=net.centres)
+        fresh.load_state_dict(dt.state_dict())
+        assert torch.allclose(fresh(x, zs, ze), before, atol=1e-5)

@@ -176,3 +176,29 @@ def test_lego_apply_refuses_bad_input_writing_nothing(fake_run, tmp_path, capsys
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert "not empty" in r.stderr
     assert sorted(p.name for p in taken.iterdir()) == ["x.txt"]
+
+
+def test_prefer_reports_which_losses_point_at_the_ground_truth(tmp_path, capsys):
+    """`drlab lego prefer` on no_nose at 32 px: the masked normal loss scores each identity's
+    own flattened nose far below transfer's (which leaves the difference of the noses), and the
+    JSON and the table agree; bad arguments exit 2 and write nothing."""
+    out = tmp_path / "prefer.json"
+    rc = main(["lego", "prefer", "--styles", "no_nose", "--identities", "2", "--res", "32",
+               "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    r = json.loads(out.read_text())["styles"]["no_nose"]
+    assert set(r) == {"lego_across", "lego_in", "lego_style", "lego_geo"}
+    assert r["lego_style"]["gt_lower"] == 1.0
+    assert r["lego_style"]["gt"] < 0.5 * r["lego_style"]["transfer"]
+    assert "| no_nose | " in capsys.readouterr().out
+    for args, msg in (
+        (["--styles", "nope"], "unknown style nope"),
+        (["--identities", "0"], "--identities 0: must be >= 1"),
+        (["--out", str(out)], "exists"),
+    ):
+        bad = tmp_path / "never.json"
+        argv = ["lego", "prefer", "--out", str(bad), *args]
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert msg in err and len(err.splitlines()) == 1
+        assert not bad.exists()

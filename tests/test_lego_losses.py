@@ -201,3 +201,34 @@ def test_masked_style_loss_keeps_the_sampled_identity_outside_the_style():
     assert float(L.style_loss(pred, target, f)) > 1e-3
     # off the style, a prediction that copies M_T's normals is penalised
     assert float(L.masked_style_loss(target, target, source, f, w)) > 1e-3
+
+
+def test_transfer_prior_anchors_what_normals_cannot_see():
+    """A translation and a uniform scale of a sampled face leave L_style unchanged (the drift
+    the prior exists for) and cost the prior |delta|^2; the prior is 0 at displacement transfer
+    and known in value."""
+    v, f = _tri_mesh()
+    style = torch.zeros_like(v)
+    style[3, 2] = 0.5
+    target, identity = v + style, v
+    source = v.clone()
+    source[0, 2] += 0.3
+    pred = (source + style)[None]
+    t = L.LegoTerms(
+        out_ex=target, target=target, out_style=pred, faces=f, src_style=source[None], identity=v
+    )
+    t.style_w = torch.ones(2)
+    assert float(L.lego_transfer_prior(t)) == 0.0
+    shift = torch.tensor([0.1, -0.2, 0.2])
+    for moved in (pred + shift, pred * 1.5):
+        t2 = L.LegoTerms(
+            out_ex=target, target=target, out_style=moved, faces=f, src_style=source[None]
+        )
+        t2.identity, t2.style_w = identity, t.style_w
+        assert abs(float(L.lego_style(t2)) - float(L.lego_style(t))) < 1e-6
+        assert float(L.lego_transfer_prior(t2)) > 1e-3
+    t3 = L.LegoTerms(
+        out_ex=target, target=target, out_style=pred + shift, faces=f, src_style=source[None]
+    )
+    t3.identity = identity
+    assert abs(float(L.lego_transfer_prior(t3)) - float(shift.square().sum())) < 1e-6

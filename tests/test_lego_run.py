@@ -94,6 +94,7 @@ def test_lego_quick_zoo(tmp_path):
         ("losses.lego_vert=-1", "losses.lego_vert=-1.0: weights must be finite and >= 0"),
         ("losses.nope=1", "unknown loss 'nope'"),
         ("res_full=-4", "res_full=-4: must be > 0"),
+        ("exemplar_frame=world", "exemplar_frame=world: must be ds or mesh"),
     ],
 )
 def test_bad_config_is_refused_before_anything_is_written(tmp_path, override, msg):
@@ -105,6 +106,29 @@ def test_bad_config_is_refused_before_anything_is_written(tmp_path, override, ms
         prepare("lego", [override], out)
     assert msg in str(e.value) and "\n" not in str(e.value)
     assert not out.exists()
+
+
+def test_code_anchor_with_the_whole_hypernetwork_is_refused(tmp_path):
+    from drlab.framework.errors import DrlabInputError
+    from drlab.framework.lab.runner import prepare
+
+    with pytest.raises(DrlabInputError, match="code_anchor=True: needs finetune output_head"):
+        prepare("lego", ["finetune=hyper", "code_anchor=true"], tmp_path / "never")
+    assert not (tmp_path / "never").exists()
+
+
+def test_training_pair_keeps_the_style_and_drops_the_reconstruction_error():
+    """exemplar_frame=ds: the pair D_T is fitted to is D_S's reconstruction of M_I and that plus
+    the style's own displacement; mesh: the pair as given."""
+    from drlab.runs.lego.experiment import training_pair
+
+    g = torch.Generator().manual_seed(0)
+    MI, d, rec = (torch.randn(30, 3, generator=g) for _ in range(3))
+    MT = MI + d
+    mi, mt = training_pair(MI, MT, rec, "ds")
+    assert torch.equal(mi, rec) and torch.allclose(mt - mi, d, atol=1e-6)
+    mi, mt = training_pair(MI, MT, rec, "mesh")
+    assert mi is MI and mt is MT
 
 
 def test_help_lists_documented_keys(capsys):

@@ -98,6 +98,29 @@ def test_fit_a_synthetic_capture_end_to_end(capture, cache, tmp_path, monkeypatc
     assert np.allclose(r0, i0, rtol=0.03)
     assert np.allclose(p["albedo_linear"], albedo, rtol=0.15)  # shading mean ~ matched too
 
+    # a second fit into the same folder: refused without --overwrite (nothing touched); with it,
+    # the earlier fit is replaced (a one-light fit leaves no stale rerender_1) and other files stay
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    (d / "one.json").write_text(json.dumps(LIGHTS[:1]))
+    again = [*map(str, paths[:1]), "--lights", str(d / "one.json"), "--budget", "3"]
+    capsys.readouterr()
+    rc = main(["fit", "wrinkles", *again, "--out", str(out), "quick=true"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "exists and is not empty" in err and len(err.splitlines()) == 1
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before
+    (out / "notes.txt").write_text("mine")
+    rc = main(["fit", "wrinkles", *again, "--out", str(out), "--overwrite", "quick=true"])
+    assert rc == 0, capsys.readouterr().err
+    names = {f.name for f in out.iterdir()}
+    assert "rerender_1.exr" not in names and "rerender_0.exr" in names and "notes.txt" in names
+    assert json.loads((out / "summary.json").read_text())["evaluations"] <= 3
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "x.txt").write_text("x")
+    rc = main(["fit", "wrinkles", *again, "--out", str(other), "--overwrite", "quick=true"])
+    assert rc == 2 and "params.json is missing" in capsys.readouterr().err
+    assert [f.name for f in other.iterdir()] == ["x.txt"]
+
 
 def _bad(args, capsys, out):
     rc = main(["fit", "wrinkles", *map(str, args), "--out", str(out)])

@@ -8,6 +8,7 @@
     drlab report DIR                          drlab demo [--out DIR]
     drlab face sample --n N --seed S [--expressions K] --out DIR
     drlab lego apply RUN_DIR MESH [MESH ...] --out DIR
+    drlab lego prefer [--styles zoo] --out FILE.json
     drlab --version                           drlab COMMAND --help
 
 Bad input (a missing file, an unknown pass, a wrong config key...) prints ONE line on stderr,

@@ -1,5 +1,7 @@
 """``drlab lego apply RUN_DIR MESH [MESH ...] --out DIR [--style NAME]``: stylise a user's
-meshes with the D_T of a finished `drlab run lego` run.
+meshes with the D_T of a finished `drlab run lego` run. (``drlab lego prefer --out F.json``:
+whether the sampled-code losses prefer each identity's ground truth over displacement transfer,
+`diagnostics.py`.)
 
 Each MESH (.obj / .ply in the built-in face model's topology, e.g. from ``drlab face sample``)
 gets its code z fitted through the run's D_S (`deformation.fit_code`), and ``DIR/<stem>.obj`` is
@@ -38,12 +40,64 @@ def _parse(argv):
     s.add_argument("--out", required=True, help="output folder (new or empty)")
     s.add_argument("--style", default="", help="which D_T of a `--style zoo` run")
     s.add_argument("--fit-steps", type=int, default=100, help="Adam steps of the code fit")
+    q = sub.add_parser(
+        "prefer",
+        help="do the sampled-code losses prefer the ground truth over displacement transfer?",
+        description="Per style and loss (L_across, L_in, L_style, L_geo): the fraction of "
+        "held-out identities whose ground-truth stylisation scores lower than displacement "
+        "transfer's (runs/lego/diagnostics.py).",
+    )
+    q.add_argument("--styles", default="zoo", help="comma-separated style names, or zoo")
+    q.add_argument("--identities", type=int, default=8, help="held-out identities per style")
+    q.add_argument("--seed", type=int, default=2026, help="seed of the identities")
+    q.add_argument("--res", type=int, default=64, help="pixels per view")
+    q.add_argument("--out", required=True, help="JSON file to write (new)")
     a = p.parse_args(list(argv))
+    if a.action == "prefer":
+        return _check_prefer(a)
     if a.action != "apply":
-        raise DrlabInputError("usage: drlab lego apply RUN_DIR MESH [MESH ...] --out DIR")
+        raise DrlabInputError(
+            "usage: drlab lego apply RUN_DIR MESH [MESH ...] --out DIR | drlab lego prefer "
+            "--out FILE.json"
+        )
     if a.fit_steps < 0:
         raise DrlabInputError(f"--fit-steps {a.fit_steps}: must be >= 0")
     return a
+
+
+def _check_prefer(a):
+    from drlab.framework.atomic import check_writable_dir
+    from drlab.runs.lego.styles import STYLES, ZOO
+
+    names = list(ZOO) if a.styles == "zoo" else [s.strip() for s in a.styles.split(",")]
+    bad = [n for n in names if n not in STYLES]
+    if bad or not names:
+        raise DrlabInputError(
+            f"--styles: unknown style {bad[0] if bad else '(none)'}; styles: {', '.join(STYLES)}"
+        )
+    a.styles = names
+    if a.identities < 1:
+        raise DrlabInputError(f"--identities {a.identities}: must be >= 1")
+    if not 16 <= a.res <= 1024:
+        raise DrlabInputError(f"--res {a.res}: must be between 16 and 1024")
+    out = Path(a.out)
+    if out.exists():
+        raise DrlabInputError(f"--out {out}: exists")
+    check_writable_dir(out.parent if str(out.parent) else Path("."), "--out")
+    return a
+
+
+def cmd_prefer(a) -> int:
+    """`drlab lego prefer`: the loss-preference table (stdout) and JSON (--out)."""
+    from drlab.framework.lab.files import write_json
+    from drlab.runs.lego.diagnostics import preference_table, run_preference
+
+    res = run_preference(
+        a.styles, a.identities, a.seed, res=a.res, progress=lambda m: print(f"[lego prefer] {m}")
+    )
+    write_json(Path(a.out), {"identities": a.identities, "seed": a.seed, "styles": res})
+    print(preference_table(res), end="")
+    return 0
 
 
 def find_dt(run_dir: Path, style: str = "") -> Path:
@@ -131,6 +185,8 @@ def apply_style(ds, dt, fm, vertices, fit_steps: int = 100):
 
 def cmd_lego(argv: Sequence[str]) -> int:
     a = _parse(argv)
+    if a.action == "prefer":
+        return cmd_prefer(a)
     from drlab.framework.faces.builtin import builtin_face
     from drlab.framework.geometry.mesh import Mesh, save_mesh
     from drlab.framework.lab.files import write_json

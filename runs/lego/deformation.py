@@ -107,6 +107,8 @@ class HyperSiren(nn.Module):
     ):
         super().__init__()
         self.cfg = cfg = cfg or DeformConfig()
+        # (f(z_ex) (1, n_feat), W_0): set by `anchor_output_head` while D_T trains; not state
+        self.anchor: Optional[tuple] = None
         self.n_shape, self.n_expr = int(n_shape), int(n_expr)
         if centres is None:  # placeholder of cfg.rbf_centres rows: filled by load_state_dict
             if cfg.rbf_centres < 0:
@@ -167,6 +169,9 @@ class HyperSiren(nn.Module):
             zip(self.shapes, self.base_w, self.base_b, self.heads)
         ):
             h = torch.nn.functional.linear(f, head.weight) * self.gain + head.bias
+            if li == len(self.shapes) - 1 and self.anchor is not None:
+                f_ex, w0 = self.anchor  # the head's change acts on f(z) - f(z_ex) only
+                h = h - torch.nn.functional.linear(f_ex, head.weight - w0) * self.gain
             if self.factorised[li]:
                 r = self.cfg.rank
                 u, v = self.head_u[k], self.head_v[k]
@@ -282,6 +287,33 @@ def fine_tune_copy(ds: HyperSiren, subset: str = "hyper") -> HyperSiren:
         p.requires_grad_(False)
     for p in FINETUNE_SUBSETS[subset](dt):
         p.requires_grad_(True)
+    return dt
+
+
+@torch.no_grad()
+def anchor_output_head(dt: HyperSiren, z_s: torch.Tensor, z_e: torch.Tensor) -> HyperSiren:
+    """Make the change of D_T's output-layer head weights act on f(z) - f(z_ex) (z_ex = (z_s,
+    z_e), one code): W_L(z) = W_L^S(z) + g (A - A_0)(f(z) - f(z_ex)) + (a - a_0). At the
+    exemplar's code only the shared bias a moves the output, so L_vert (the one exemplar)
+    cannot put its fit into the code-dependent weights A, which then learn only from the
+    sampled-code terms. Needs frozen features (finetune output_head / output_weights). In place;
+    `bake_anchor` folds it into the bias for saving."""
+    head = dt.heads[len(dt.shapes) - 1]
+    f_ex = dt.features(z_s.reshape(1, -1), z_e.reshape(1, -1)).detach().clone()
+    dt.anchor = (f_ex, head.weight.detach().clone())
+    return dt
+
+
+@torch.no_grad()
+def bake_anchor(dt: HyperSiren) -> HyperSiren:
+    """Fold `anchor_output_head`'s shift into the head's bias (same outputs for every code) and
+    drop the anchor: a plain HyperSiren whose state_dict loads anywhere. In place."""
+    if dt.anchor is None:
+        return dt
+    f_ex, w0 = dt.anchor
+    head = dt.heads[len(dt.shapes) - 1]
+    head.bias -= (torch.nn.functional.linear(f_ex, head.weight - w0) * dt.gain)[0]
+    dt.anchor = None
     return dt
 
 

@@ -95,6 +95,17 @@ class LegoConfig:
     normals to the exemplar's (measured: held-out error 0.0042 vs 0.00034 without L_style)."""
     style_codes: int = 2
     """Sampled identities per step in L_style."""
+    code_anchor: bool = False
+    """The code-dependent change of the output head acts on f(z) - f(z_ex) (deformation.py:
+    anchor_output_head): at the exemplar's code only the shared biases move D_T, so L_vert's one
+    exemplar cannot leak into the code-dependent weights and those learn from the sampled-code
+    terms alone. Needs finetune output_head or output_weights."""
+    exemplar_frame: str = "ds"
+    """The exemplar pair D_T is trained on. ds: re-expressed through the frozen D_S,
+    M_I' = D_S(z_ex), M_T' = D_S(z_ex) + (M_T - M_I), so D_T(z_ex) - D_S(z_ex) is trained
+    towards the style's own displacement and D_S's reconstruction error at the exemplar
+    (0.0001-0.0002) is not learned as part of the style and carried to every target; mesh: the
+    pair as given (the seed's form: L_vert = |D_T(z_ex) - M_T|^2)."""
     render_every: int = 1
     """Render (L_geo, L_in, L_across) every k-th step; 0 never."""
     res_part: int = 64
@@ -192,6 +203,10 @@ class LegoConfig:
             bad("finetune", self.finetune, "must be hyper, output_head or output_weights")
         if self.style_variant not in ("ours", "direct"):
             bad("style_variant", self.style_variant, "must be ours or direct")
+        if self.code_anchor and self.finetune == "hyper":
+            bad("code_anchor", self.code_anchor, "needs finetune output_head or output_weights")
+        if self.exemplar_frame not in ("ds", "mesh"):
+            bad("exemplar_frame", self.exemplar_frame, "must be ds or mesh")
         for k in (
             "lr",
             "lr_end",
@@ -366,7 +381,7 @@ def exemplar(ctx: _Ctx, style_name: str):
 def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: str = ""):
     """Fine-tune a fresh D_T (copy of D_S) for cfg.steps steps; metrics/checkpoints are logged
     at global steps step0 + s. `state` resumes a checkpointed D_T. Returns (D_T, info)."""
-    from drlab.runs.lego.deformation import fine_tune_copy
+    from drlab.runs.lego.deformation import anchor_output_head, bake_anchor, fine_tune_copy
     from drlab.runs.lego.losses import style_weights
     from drlab.runs.lego.train import (
         lr_at,
@@ -379,6 +394,8 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
 
     cfg, run, fm = ctx.cfg, ctx.run, ctx.fm
     dt = fine_tune_copy(ctx.ds, cfg.finetune)
+    if cfg.code_anchor:
+        anchor_output_head(dt, *z_ex)
     params = [p for p in dt.parameters() if p.requires_grad]
     opt = torch.optim.Adam(param_groups(dt, params, cfg.code_lr_scale), lr=cfg.lr, eps=cfg.adam_eps)
     start = 0
@@ -431,6 +448,7 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
                 },
             )
     seconds = time.time() - t0
+    bake_anchor(dt)  # the saved D_T is a plain HyperSiren
     info = {
         "finetune_seconds": seconds,
         "seconds_per_step": seconds / max(1, cfg.steps - start),
@@ -438,6 +456,16 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
         "first_step_grad_norms": first_grads,
     }
     return dt, info
+
+
+def training_pair(MI, MT, rec_ex, frame: str):
+    """(M_I', M_T') (N,3) the D_T fine-tuning (and the modulation baseline) are fitted to:
+    `frame` "mesh": the exemplar pair itself; "ds": rec_ex = D_S(z_ex) with the style's
+    displacement M_T - M_I added, so only the style (not D_S's reconstruction error at the
+    exemplar) is learned."""
+    if frame == "mesh":
+        return MI, MT
+    return rec_ex, rec_ex + (MT - MI)
 
 
 def run_style(ctx: _Ctx, style_name: str, step0: int, state=None, prefix: str = ""):
@@ -451,8 +479,10 @@ def run_style(ctx: _Ctx, style_name: str, step0: int, state=None, prefix: str = 
     style, MI, MT = exemplar(ctx, style_name)
     zs_ex, ze_ex = fit_code(ctx.ds, fm, MI, steps=cfg.fit_steps)
     with torch.no_grad():
-        fit_err = float((ctx.ds(fm.template, zs_ex, ze_ex)[0] - MI).norm(dim=-1).mean())
-    dt, info = finetune(ctx, MI, MT, (zs_ex, ze_ex), step0, cfg.steps, state, tag=style_name)
+        rec_ex = ctx.ds(fm.template, zs_ex, ze_ex)[0]
+    fit_err = float((rec_ex - MI).norm(dim=-1).mean())
+    MI_fit, MT_fit = training_pair(MI, MT, rec_ex, cfg.exemplar_frame)
+    dt, info = finetune(ctx, MI_fit, MT_fit, (zs_ex, ze_ex), step0, cfg.steps, state, style_name)
     _save_torch(
         run.out / (f"dt/{style_name}.pt" if prefix else "dt.pt"),
         {
@@ -467,11 +497,13 @@ def run_style(ctx: _Ctx, style_name: str, step0: int, state=None, prefix: str = 
     )
     with torch.no_grad():
         out_ex = dt(fm.template, zs_ex, ze_ex)[0]
-        summary = {"exemplar": {"vertex_error": float((out_ex - MT).norm(dim=-1).mean())}}
+        # the exemplar stylised as every target is (`drlab lego apply`): M_I + D_T - D_S
+        applied_ex = MI + out_ex - rec_ex
+        summary = {"exemplar": {"vertex_error": float((applied_ex - MT).norm(dim=-1).mean())}}
         extra = {"fit_error": fit_err, **info}
         first = {}
         if style is not None:
-            mod = fit_modulation(ctx.ds, fm.template, zs_ex, ze_ex, MT, cfg.modulation_ridge)
+            mod = fit_modulation(ctx.ds, fm.template, zs_ex, ze_ex, MT_fit, cfg.modulation_ridge)
             ids, exprs = heldout_codes(
                 fm, cfg.heldout_identities, cfg.heldout_expressions, cfg.heldout_seed
             )
@@ -492,7 +524,7 @@ def run_style(ctx: _Ctx, style_name: str, step0: int, state=None, prefix: str = 
             extra.update(ex2)
         else:
             summary["heldout"] = {"cases": 0}
-        rows = {"exemplar_identity": MI, "exemplar_style": MT, "lego_exemplar": out_ex}
+        rows = {"exemplar_identity": MI, "exemplar_style": MT, "lego_exemplar": applied_ex}
         for k in ("ground_truth", "lego", "displacement_transfer", "modulation"):
             if k in first:
                 rows[f"heldout0_{k}"] = first[k]

@@ -25,6 +25,8 @@ each takes one `LegoTerms` of a D_T step and returns a scalar):
 - `lego_in`:     L_in     = mean_blocks 1 - cos(E(D_T(z_s)) - E(M_T), E(D_S(z_s)) - E(M_I))
                  (the identity direction inside the stylised domain vs inside the source one)
 - `lego_style`:  L_style  = mean_faces 1 - n(D_T([z_s; z_e_ref])) . n(M_T)     (in [0, 2])
+- `lego_transfer_prior`: mean |(D_T(z_s) - D_S(z_s)) - (M_T - M_I)|^2 on the L_style codes
+                 (units^2; not in the seed: the positional anchor L_style's normals lack)
 
 The public LeGO code computes L_in and L_across as MSE of linear differences of stacked CLIP
 embeddings, which makes them algebraically the same number ((a-b)-(c-d) = (d-b)-(c-a) up to
@@ -154,6 +156,12 @@ def vertex_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return vertex_mse(pred, target)
 
 
+def transfer_prior(pred: torch.Tensor, source: torch.Tensor, style: torch.Tensor) -> torch.Tensor:
+    """mean |(pred - source) - style|^2 over codes and vertices (units^2): how far the style
+    displacement pred - source (..., N, 3) of each code is from the exemplar's style (N, 3)."""
+    return ((pred - source) - style).square().sum(-1).mean()
+
+
 def style_weights(
     style: torch.Tensor, identity: torch.Tensor, faces: torch.Tensor, tau: float
 ) -> torch.Tensor:
@@ -203,7 +211,7 @@ class LegoTerms:
 
     out_ex (N,3) = D_T(z_ex); target (N,3) = M_T; out_style (K,N,3) = D_T([z_s; z_e_ref]);
     faces (F,3); src_style (K,N,3) = D_S at the same codes and style_w (F,) the per-face style
-    weights (`style_weights`; None: the unmasked seed form). Embeddings (lists of unit blocks)
+    weights (`style_weights`; None: the unmasked seed form); identity (N,3) = M_I. Embeddings (lists of unit blocks)
     of M_T, M_I, D_S(z_s), D_T(z_ex), D_T(z_s) when this step renders, else None (the render
     terms are then 0)."""
 
@@ -213,6 +221,7 @@ class LegoTerms:
     faces: torch.Tensor
     src_style: Optional[torch.Tensor] = None
     style_w: Optional[torch.Tensor] = None
+    identity: Optional[torch.Tensor] = None
     e_T: Optional[Embedding] = None
     e_I: Optional[Embedding] = None
     e_S: Optional[Embedding] = None
@@ -260,6 +269,19 @@ def lego_style(t: LegoTerms) -> torch.Tensor:
     if t.style_w is None or t.src_style is None:
         return style_loss(t.out_style, t.target, t.faces)
     return masked_style_loss(t.out_style, t.target, t.src_style, t.faces, t.style_w)
+
+
+@register_loss("lego_transfer_prior")
+def lego_transfer_prior(t: LegoTerms) -> torch.Tensor:
+    """Prior on the sampled codes' style displacement: mean over codes and vertices of
+    |(D_T(z_s) - D_S(z_s)) - (M_T - M_I)|^2 (units^2; not in the seed). L_style compares normals
+    only, which a translation or a uniform scale of the face leaves unchanged: without a
+    positional anchor the code-dependent weights drift along those directions on held-out
+    codes. The prior keeps every code's displacement at the exemplar's (displacement
+    transfer) unless the other terms pay for a change."""
+    if t.src_style is None or t.identity is None:
+        raise ValueError("lego_transfer_prior needs src_style and identity (make_terms sets them)")
+    return transfer_prior(t.out_style, t.src_style, t.target - t.identity)
 
 
 RENDER_TERMS = ("lego_geo", "lego_in", "lego_across")

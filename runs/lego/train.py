@@ -70,11 +70,10 @@ def make_terms(
     k = cfg.style_codes
     ze_style = psi[:k] if cfg.style_variant == "direct" else ze_ex.expand(k, -1)
     out_style = dt(x, beta[:k], ze_style)
-    terms = LegoTerms(out_ex=out_ex, target=MT, out_style=out_style, faces=fm.faces)
-    if style_w is not None:
-        with torch.no_grad():
-            terms.src_style = ds(x, beta[:k], ze_style)
-        terms.style_w = style_w
+    terms = LegoTerms(out_ex=out_ex, target=MT, out_style=out_style, faces=fm.faces, identity=MI)
+    with torch.no_grad():
+        terms.src_style = ds(x, beta[:k], ze_style)
+    terms.style_w = style_w
     if render:
         cams = scene.jittered(step)
         seed = 2 * int(step) + 1

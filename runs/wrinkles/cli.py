@@ -1,5 +1,5 @@
 """``drlab fit wrinkles IMAGE [IMAGE ...] --lights LIGHTS.json [--side S] [--method NAME]
-[--budget N] --out DIR [--config FILE.yaml] [KEY=VALUE ...]``: fit the 11 micro-geometry
+[--budget N] --out DIR [--overwrite] [--config FILE.yaml] [KEY=VALUE ...]``: fit the 11 micro-geometry
 parameters, the depth scale and the albedo to photographs of a flat skin patch. KEY=VALUE are
 `drlab run wrinkles` config keys (`quick=true`: the tiny build and 64 px fits, for tests).
 
@@ -18,6 +18,8 @@ use). Writes, into DIR:
   displacement.exr   the fitted height (world units along +z, the input's size);
   rerender_K.exr/.png the fitted patch re-rendered under light K (linear, the input's size);
   summary.json       texture loss, shading MSE, evaluations, seconds (fit; build apart).
+DIR must be new or empty; `--overwrite` replaces an earlier fit there (DIR holds its
+params.json; the earlier fit's rerender files are removed with it, other files are kept).
 Everything is written to a temporary folder beside DIR and moved into place at the end. Bad
 input (a missing or unreadable image, sizes that differ, an image without contrast, a bad or
 mismatched lights file, an unknown method) exits with code 2 and one line, writing nothing.
@@ -190,7 +192,13 @@ def parse(argv: Sequence[str]):
     p.add_argument(
         "--budget", type=int, default=None, help="evaluations (default: the config's budget)"
     )
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder (new or empty)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier fit in --out (its params.json, summary.json, displacement.exr, "
+        "rerender_*)",
+    )
     p.add_argument(
         "--config", action="append", default=[], help="extra YAML over runs/wrinkles/config.yaml"
     )
@@ -210,7 +218,19 @@ def parse(argv: Sequence[str]):
     if args.budget is not None and args.budget < 1:
         raise DrlabInputError(f"--budget {args.budget}: must be >= 1")
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise DrlabInputError(f"--out {out}: exists and is not a directory")
     check_writable_dir(out, "--out")
+    if out.is_dir() and any(out.iterdir()):
+        if not args.overwrite:
+            raise DrlabInputError(
+                f"--out {out}: exists and is not empty (add --overwrite to replace an earlier "
+                "fit there)"
+            )
+        if not (out / "params.json").is_file():
+            raise DrlabInputError(
+                f"--out {out}: --overwrite replaces a drlab fit, and params.json is missing"
+            )
     return args, overrides, out
 
 
@@ -341,6 +361,9 @@ def write_outputs(out: Path, result: dict) -> None:
         if not out.exists():
             os.replace(tmp, out)
             return
+        for f in out.glob("rerender_*"):  # an earlier fit's, possibly of more lights
+            if f.is_file() and not (tmp / f.name).exists():
+                f.unlink()
         for f in sorted(tmp.iterdir()):
             os.replace(f, out / f.name)
         tmp.rmdir()

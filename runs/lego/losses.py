@@ -211,9 +211,9 @@ class LegoTerms:
 
     out_ex (N,3) = D_T(z_ex); target (N,3) = M_T; out_style (K,N,3) = D_T([z_s; z_e_ref]);
     faces (F,3); src_style (K,N,3) = D_S at the same codes and style_w (F,) the per-face style
-    weights (`style_weights`; None: the unmasked seed form); identity (N,3) = M_I. Embeddings (lists of unit blocks)
-    of M_T, M_I, D_S(z_s), D_T(z_ex), D_T(z_s) when this step renders, else None (the render
-    terms are then 0)."""
+    weights (`style_weights`; None: the unmasked seed form); identity (N,3) = M_I. Embeddings
+    (lists of unit blocks) of M_T, M_I, D_S(z_s), D_T(z_ex), D_T(z_s) when this step renders,
+    else None (the render terms are then 0)."""
 
     out_ex: torch.Tensor
     target: torch.Tensor

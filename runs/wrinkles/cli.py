@@ -1,7 +1,8 @@
 """``drlab fit wrinkles IMAGE [IMAGE ...] --lights LIGHTS.json [--side S] [--method NAME]
-[--budget N] --out DIR [--overwrite] [--config FILE.yaml] [KEY=VALUE ...]``: fit the 11 micro-geometry
-parameters, the depth scale and the albedo to photographs of a flat skin patch. KEY=VALUE are
-`drlab run wrinkles` config keys (`quick=true`: the tiny build and 64 px fits, for tests).
+[--budget N] --out DIR [--overwrite] [--config FILE.yaml] [KEY=VALUE ...]``: fit the 11
+micro-geometry parameters, the depth scale and the albedo to photographs of a flat skin patch.
+KEY=VALUE are `drlab run wrinkles` config keys (`quick=true`: the tiny build and 64 px fits,
+for tests).
 
 Inputs: one image per point light, of a flat skin patch seen straight from above: linear EXR or
 sRGB PNG, square, any size >= 64 px, all the same size, in the patch frame of

@@ -208,3 +208,27 @@ def test_anchored_head_learns_nothing_code_dependent_at_the_exemplar():
         fresh = HyperSiren(5, 3, SMALL, centres=net.centres)
         fresh.load_state_dict(dt.state_dict())
         assert torch.allclose(fresh(x, zs, ze), before, atol=1e-5)
+
+
+def test_shared_template_and_per_code_points_give_the_same_displacement():
+    """The output layer's RBF part is computed as one (P, K) x (K, 3B) product when every code
+    shares the template and per code otherwise; both equal the layer applied to [h; rbf(x)]."""
+    g = torch.Generator().manual_seed(7)
+    net = HyperSiren(5, 3, SMALL, centres=torch.randn(32, 3, generator=g) * 0.1)
+    with torch.no_grad():
+        for p in net.parameters():
+            p += 0.05 * torch.randn(p.shape, generator=g)
+    x = torch.randn(50, 3, generator=g) * 0.1
+    zs, ze = torch.randn(3, 5, generator=g), torch.randn(3, 3, generator=g)
+    with torch.no_grad():
+        shared = net.displacement(x, zs, ze)
+        per_code = net.displacement(x.expand(3, -1, -1).clone(), zs, ze)
+        # the layer written out: W_L(z) [h; rbf(x)] + b_L(z)
+        layers = net.siren_weights(zs, ze)
+        h = x.expand(3, -1, -1)
+        for w, b in layers[:-1]:
+            h = torch.sin(net.cfg.omega0 * (h @ w.transpose(1, 2) + b[:, None]))
+        w, b = layers[-1]
+        full = torch.cat([h, net.rbf(x).expand(3, -1, -1)], -1) @ w.transpose(1, 2) + b[:, None]
+    assert shared.abs().max() > 1e-3
+    assert torch.allclose(shared, full, atol=1e-6) and torch.allclose(per_code, full, atol=1e-6)

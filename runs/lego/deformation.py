@@ -191,14 +191,25 @@ class HyperSiren(nn.Module):
         B = z_s.shape[0]
         h = x.expand(B, -1, -1) if x.dim() == 2 else x
         layers = self.siren_weights(z_s, z_e)
-        for li, (w, b) in enumerate(layers):
-            if li == len(layers) - 1 and self.cfg.rbf_centres:
-                r = self.rbf(x)
-                h = torch.cat([h, r.expand(B, -1, -1) if r.dim() == 2 else r], -1)
-            h = torch.baddbmm(b[:, None, :], h, w.transpose(1, 2))
-            if li < len(layers) - 1:
-                h = torch.sin(self.cfg.omega0 * h)
-        return h
+        last = len(layers) - 1
+        for li, (w, b) in enumerate(layers[:last]):
+            h = torch.sin(self.cfg.omega0 * torch.baddbmm(b[:, None, :], h, w.transpose(1, 2)))
+        w, b = layers[last]
+        width = h.shape[-1]
+        out = torch.baddbmm(b[:, None, :], h, w[:, :, :width].transpose(1, 2))
+        if self.cfg.rbf_centres:
+            # the output layer sees [h; rbf(x)]: its RBF part as a product of its own instead of
+            # a concatenated (B, P, width + K) input, which would be copied (and differentiated)
+            # at every call although rbf(x) is a constant of the template
+            r = self.rbf(x)
+            w_r = w[:, :, width:]  # (B, 3, K)
+            if r.dim() == 2:  # one template for every code: one (P, K) x (K, 3B) product
+                o = w_r.shape[1]
+                rw = (r @ w_r.reshape(B * o, -1).T).reshape(r.shape[0], B, o).transpose(0, 1)
+            else:
+                rw = torch.bmm(r, w_r.transpose(1, 2))
+            out = out + rw
+        return out
 
     def rbf(self, x: torch.Tensor) -> torch.Tensor:
         """Gaussian RBF encoding exp(-|x - c_k|^2 / (2 sigma^2)) of points x (..., P, 3) ->

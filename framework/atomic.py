@@ -71,3 +71,23 @@ def check_writable_dir(path, what: str = "--out") -> None:
         from drlab.framework.errors import DrlabInputError
 
         raise DrlabInputError(f"{what} {path}: {why}")
+
+
+def check_output_dir(path, what: str = "--out", overwrite: bool = False, hint: str = "") -> bool:
+    """Check an output folder before anything is written: new or empty, creatable and writable.
+    A folder holding files is refused (one-line `DrlabInputError`, `hint` appended, e.g. "add
+    --overwrite to replace an earlier render there") unless `overwrite`; returns True when it
+    holds files (the caller then replaces its own earlier result there), False otherwise."""
+    from drlab.framework.errors import DrlabInputError
+
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise DrlabInputError(f"{what} {p}: exists and is not a directory")
+    check_writable_dir(p, what)
+    if not (p.is_dir() and any(p.iterdir())):
+        return False
+    if not overwrite:
+        raise DrlabInputError(
+            f"{what} {p}: exists and is not empty" + (f" ({hint})" if hint else "")
+        )
+    return True

@@ -18,6 +18,7 @@ import tempfile
 from pathlib import Path
 from typing import Sequence
 
+from drlab.framework.atomic import check_output_dir
 from drlab.framework.cli.args import ArgumentParser
 from drlab.framework.errors import DrlabInputError
 
@@ -47,10 +48,7 @@ def _parse(argv):
     if not (a.scale > 0 and a.scale < 100):
         raise DrlabInputError(f"--scale {a.scale}: must be > 0")
     out = Path(a.out)
-    if out.exists() and not out.is_dir():
-        raise DrlabInputError(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
-        raise DrlabInputError(f"--out {out}: exists and is not empty")
+    check_output_dir(out)
     return a, out
 
 

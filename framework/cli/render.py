@@ -18,7 +18,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from drlab.framework.atomic import check_writable_dir
+from drlab.framework.atomic import check_output_dir
 from drlab.framework.cli.args import ArgumentParser
 from drlab.framework.errors import DrlabInputError
 
@@ -81,16 +81,9 @@ def _parse_render_args(argv):
     if not 1 <= a.sppp <= 4096:
         raise DrlabInputError(f"--sppp {a.sppp}: must be between 1 and 4096")
     out = Path(a.out)
-    if out.exists() and not out.is_dir():
-        raise DrlabInputError(f"--out {out}: exists and is not a directory")
-    check_writable_dir(out, "--out")
     a.old_files = None
-    if out.is_dir() and any(out.iterdir()):
-        if not a.overwrite:
-            raise DrlabInputError(
-                f"--out {out}: exists and is not empty (add --overwrite to replace an earlier "
-                "render there)"
-            )
+    hint = "add --overwrite to replace an earlier render there"
+    if check_output_dir(out, "--out", a.overwrite, hint):
         a.old_files = render_files(out)
     return a, passes, out
 

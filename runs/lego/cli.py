@@ -23,6 +23,7 @@ import tempfile
 from pathlib import Path
 from typing import Sequence
 
+from drlab.framework.atomic import check_output_dir
 from drlab.framework.cli.args import ArgumentParser
 from drlab.framework.errors import DrlabInputError
 
@@ -194,10 +195,7 @@ def cmd_lego(argv: Sequence[str]) -> int:
 
     run_dir, out = Path(a.run_dir), Path(a.out)
     dt_path = find_dt(run_dir, a.style)
-    if out.exists() and not out.is_dir():
-        raise DrlabInputError(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
-        raise DrlabInputError(f"--out {out}: exists and is not empty")
+    check_output_dir(out)
     stems = [Path(m).stem for m in a.meshes]
     dup = sorted({s for s in stems if stems.count(s) > 1})
     if dup:

@@ -71,9 +71,10 @@ def make_terms(
     ze_style = psi[:k] if cfg.style_variant == "direct" else ze_ex.expand(k, -1)
     out_style = dt(x, beta[:k], ze_style)
     terms = LegoTerms(out_ex=out_ex, target=MT, out_style=out_style, faces=fm.faces, identity=MI)
-    with torch.no_grad():
-        terms.src_style = ds(x, beta[:k], ze_style)
     terms.style_w = style_w
+    if style_w is not None or getattr(cfg, "losses", {}).get("lego_transfer_prior", 0) > 0:
+        with torch.no_grad():  # D_S at the style codes: read by the masked L_style and the prior
+            terms.src_style = ds(x, beta[:k], ze_style)
     if render:
         cams = scene.jittered(step)
         seed = 2 * int(step) + 1

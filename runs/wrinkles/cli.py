@@ -40,7 +40,7 @@ from typing import Sequence
 
 import numpy as np
 
-from drlab.framework.atomic import check_writable_dir
+from drlab.framework.atomic import check_output_dir
 from drlab.framework.errors import DrlabInputError
 
 FIT_METHODS = (
@@ -219,15 +219,8 @@ def parse(argv: Sequence[str]):
     if args.budget is not None and args.budget < 1:
         raise DrlabInputError(f"--budget {args.budget}: must be >= 1")
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise DrlabInputError(f"--out {out}: exists and is not a directory")
-    check_writable_dir(out, "--out")
-    if out.is_dir() and any(out.iterdir()):
-        if not args.overwrite:
-            raise DrlabInputError(
-                f"--out {out}: exists and is not empty (add --overwrite to replace an earlier "
-                "fit there)"
-            )
+    hint = "add --overwrite to replace an earlier fit there"
+    if check_output_dir(out, "--out", args.overwrite, hint):
         if not (out / "params.json").is_file():
             raise DrlabInputError(
                 f"--out {out}: --overwrite replaces a drlab fit, and params.json is missing"

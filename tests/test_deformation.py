@@ -210,6 +210,18 @@ def test_anchored_head_learns_nothing_code_dependent_at_the_exemplar():
         assert torch.allclose(fresh(x, zs, ze), before, atol=1e-5)
 
 
+def _written_out_layers(net, x, zs, ze):
+    """The displacement with every layer written out, the output layer as W_L(z) [h; rbf(x)]
+    + b_L(z) on the concatenated input (dense): (B, P, 3) for x (P, 3), codes (B, K)."""
+    layers = net.siren_weights(zs, ze)
+    h = x.expand(zs.shape[0], -1, -1)
+    for w, b in layers[:-1]:
+        h = torch.sin(net.cfg.omega0 * (h @ w.transpose(1, 2) + b[:, None]))
+    w, b = layers[-1]
+    r = net.rbf(x).expand(zs.shape[0], -1, -1)
+    return torch.cat([h, r], -1) @ w.transpose(1, 2) + b[:, None]
+
+
 def test_shared_template_and_per_code_points_give_the_same_displacement():
     """The output layer's RBF part is computed as one (P, K) x (K, 3B) product when every code
     shares the template and per code otherwise; both equal the layer applied to [h; rbf(x)]."""
@@ -223,12 +235,35 @@ def test_shared_template_and_per_code_points_give_the_same_displacement():
     with torch.no_grad():
         shared = net.displacement(x, zs, ze)
         per_code = net.displacement(x.expand(3, -1, -1).clone(), zs, ze)
-        # the layer written out: W_L(z) [h; rbf(x)] + b_L(z)
-        layers = net.siren_weights(zs, ze)
-        h = x.expand(3, -1, -1)
-        for w, b in layers[:-1]:
-            h = torch.sin(net.cfg.omega0 * (h @ w.transpose(1, 2) + b[:, None]))
-        w, b = layers[-1]
-        full = torch.cat([h, net.rbf(x).expand(3, -1, -1)], -1) @ w.transpose(1, 2) + b[:, None]
+        full = _written_out_layers(net, x, zs, ze)
     assert shared.abs().max() > 1e-3
     assert torch.allclose(shared, full, atol=1e-6) and torch.allclose(per_code, full, atol=1e-6)
+
+
+def test_sparse_template_rbf_product_matches_the_dense_layer_and_its_gradient():
+    """With every vertex an RBF centre, the template's (P, K) encoding is applied as a sparse
+    CSR product (entries > RBF_SPARSE_EPS): outputs and the gradient of the output head equal
+    the written-out dense layer's, and the kept entries are a few percent of P x K."""
+    from drlab.runs.lego.deformation import RBF_SPARSE_EPS
+
+    fm = builtin_face()
+    cfg = DeformConfig(width=16, rank=4, shape_code=8, expr_code=8, hyper_hidden=16, rbf_centres=-1)
+    net = fine_tune_copy(make_network(fm, cfg), "output_head")
+    g = torch.Generator().manual_seed(11)
+    head = net.heads[len(net.shapes) - 1]
+    with torch.no_grad():
+        head.bias += 0.05 * torch.randn(head.bias.shape, generator=g)
+        head.weight += 0.05 * torch.randn(head.weight.shape, generator=g)
+    zs, ze = torch.randn(3, fm.n_shape, generator=g), torch.randn(3, fm.n_expr, generator=g)
+    x = fm.template
+    w_out = torch.randn(3, fm.n_vertices, 3, generator=g)
+    sparse = net.displacement(x, zs, ze)
+    assert net._rbf_sparse_memo[0] is net.rbf(x)  # the sparse path ran
+    (gs,) = torch.autograd.grad((sparse * w_out).sum(), head.weight)
+    dense = _written_out_layers(net, x, zs, ze)
+    (gd,) = torch.autograd.grad((dense * w_out).sum(), head.weight)
+    assert sparse.abs().max() > 1e-2
+    assert torch.allclose(sparse, dense, atol=1e-5)
+    assert torch.allclose(gs, gd, rtol=1e-4, atol=1e-4 * float(gd.abs().max()))
+    kept = float((net.rbf(x) > RBF_SPARSE_EPS).float().mean())
+    assert kept < 0.05, kept

@@ -232,3 +232,26 @@ def test_transfer_prior_anchors_what_normals_cannot_see():
     )
     t3.identity = identity
     assert abs(float(L.lego_transfer_prior(t3)) - float(shift.square().sum())) < 1e-6
+
+
+def test_batched_embedding_and_block_losses_equal_the_per_block_forms():
+    """`many` gives each mesh the embedding a call of its own gives, and the vectorised losses
+    equal their per-block definitions written out as loops (blocks of different sizes)."""
+    E = L.GeometricEmbedding(levels=2, channels=4, seed=1)
+    meshes = [_renders(s, n=3) for s in range(4)]
+    meshes = [m + [{k: v[:8, :8] for k, v in m[0].items()}] for m in meshes]  # 2 resolutions
+    batched = E.many(meshes)
+    for m, e in zip(meshes, batched):
+        single = E(m)
+        assert len(e) == len(single) == 4 * 2
+        assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(e, single))
+    eT, eI, eS, x = batched
+    ref = [t - i for t, i in zip(eT, eI)]
+    w = torch.stack([r.norm() for r in ref])
+    w = w / w.sum()
+    across = sum(wb * (1 - L.safe_cos(a - s, r)) for wb, a, s, r in zip(w, x, eS, ref))
+    inn = sum(1 - L.safe_cos(a - t, s - i) for a, t, s, i in zip(x, eT, eS, eI)) / len(x)
+    geo = sum(((a - t) ** 2).sum() for a, t in zip(x, eT)) / len(x)
+    assert math.isclose(float(L.across_loss(eT, eI, x, eS)), float(across), rel_tol=1e-5)
+    assert math.isclose(float(L.in_loss(eT, eI, x, eS)), float(inn), rel_tol=1e-5)
+    assert math.isclose(float(L.embedding_loss(x, eT)), float(geo), rel_tol=1e-5)

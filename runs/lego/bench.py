@@ -4,10 +4,12 @@
                      [--memory-steps 2000]
 
 One step = what `runs/lego/experiment.py` does on a render step (`train.make_terms`): D_T on
-the exemplar code, on `style_codes` sampled identities and on a sampled code; the no-grad
-renders of M_T, M_I and D_S(z_s); the two differentiable renders; the embeddings; all five loss
-terms (`forward_s`); then backward + Adam on the fine-tuned subset (`--finetune`, the run's
-default output_head, or hyper; `backward_s`). D_S is the
+the exemplar code, on `style_codes` sampled identities and on a sampled code (one batched call;
+the output layer's RBF part a sparse product), D_S likewise without grad; the no-grad renders
+of M_T, M_I and D_S(z_s) and their embeddings as one batch; the two differentiable renders and
+theirs; all five loss terms, each reducing every embedding block at once (`forward_s`); then
+backward + Adam on the fine-tuned subset (`--finetune`, the run's default output_head, or
+hyper; `backward_s`). D_S is the
 closed-form initialisation (no training: the bench times a step, not a network). Reported: the
 median over `--steps` timed steps after one warm-up step (kernel compilation).
 

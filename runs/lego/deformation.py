@@ -50,6 +50,7 @@ import hashlib
 import json
 import math
 import os
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Optional
@@ -58,6 +59,7 @@ import torch
 from torch import nn
 
 CACHE_VERSION = 5  # bump when training code changes what a config produces
+RBF_SPARSE_EPS = 1e-8  # RBF entries below this are dropped from the template's sparse encoding
 
 
 @dataclass
@@ -205,7 +207,10 @@ class HyperSiren(nn.Module):
             w_r = w[:, :, width:]  # (B, 3, K)
             if r.dim() == 2:  # one template for every code: one (P, K) x (K, 3B) product
                 o = w_r.shape[1]
-                rw = (r @ w_r.reshape(B * o, -1).T).reshape(r.shape[0], B, o).transpose(0, 1)
+                sp = self._rbf_sparse(x, r)
+                wk = w_r.reshape(B * o, -1).T  # (K, 3B)
+                rw = _SparseConstMM.apply(sp[0], sp[1], wk) if sp is not None else r @ wk
+                rw = rw.reshape(r.shape[0], B, o).transpose(0, 1)
             else:
                 rw = torch.bmm(r, w_r.transpose(1, 2))
             out = out + rw
@@ -226,6 +231,33 @@ class HyperSiren(nn.Module):
             self._rbf_memo = (x, key, self.centres, r)
         return r
 
+    def __getstate__(self):
+        # the memoised template encodings are caches: copies and pickles rebuild them (and a
+        # sparse CSR tensor cannot be deep-copied)
+        state = super().__getstate__()
+        return {k: v for k, v in state.items() if k not in ("_rbf_memo", "_rbf_sparse_memo")}
+
+    def _rbf_sparse(self, x: torch.Tensor, r: torch.Tensor):
+        """(R, R^T) as CSR matrices for the memoised template encoding r (P, K), or None.
+
+        The Gaussians are local (sigma 0.02 against a face ~1 unit wide): at every vertex about 50
+        of the 4,058 entries exceed RBF_SPARSE_EPS, so the product with the output layer's RBF
+        weights costs by those (measured: 7 ms instead of 25 ms forward + backward per call).
+        Dropped entries are < RBF_SPARSE_EPS each, below float32 resolution of the kept sum.
+        """
+        memo = getattr(self, "_rbf_memo", None)
+        if memo is None or memo[3] is not r or r.requires_grad:
+            return None
+        cached = getattr(self, "_rbf_sparse_memo", None)
+        if cached is not None and cached[0] is r:
+            return cached[1]
+        keep = torch.where(r > RBF_SPARSE_EPS, r, torch.zeros((), dtype=r.dtype))
+        with warnings.catch_warnings():  # "sparse CSR support is in beta": R @ W is all we use
+            warnings.simplefilter("ignore", UserWarning)
+            pair = (keep.to_sparse_csr(), keep.T.contiguous().to_sparse_csr())
+        self._rbf_sparse_memo = (r, pair)
+        return pair
+
     def forward(self, x: torch.Tensor, z_s: torch.Tensor, z_e: torch.Tensor) -> torch.Tensor:
         d = self.displacement(x, z_s, z_e)
         return (x.expand(d.shape[0], -1, -1) if x.dim() == 2 else x) + d
@@ -237,6 +269,19 @@ class HyperSiren(nn.Module):
         for li in range(len(self.shapes) - 1):
             h = torch.sin(self.cfg.omega0 * (h @ self.base_w[li].T + self.base_b[li]))
         return torch.cat([h, self.rbf(x), torch.ones(*h.shape[:-1], 1, dtype=h.dtype)], -1)
+
+
+class _SparseConstMM(torch.autograd.Function):
+    """R @ W for a constant sparse R (P, K) given with its transpose, differentiable in W (K, M)."""
+
+    @staticmethod
+    def forward(ctx, r, rt, w):
+        ctx.rt = rt
+        return r @ w
+
+    @staticmethod
+    def backward(ctx, g):
+        return None, None, ctx.rt @ g.contiguous()
 
 
 def rbf_centres(template: torch.Tensor, k: int) -> torch.Tensor:

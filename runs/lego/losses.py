@@ -10,9 +10,11 @@ view, the 4-channel image [normals; mask] goes through a Gaussian pyramid (`leve
 kornia: 5x5 Gaussian blur + 2x decimation); at each level a FIXED random 3x3 filter bank
 (seeded, `channels` filters, no training, no data) is applied and rectified into both signs,
 [relu(K*x); relu(-K*x)] (a concatenated ReLU: nonlinear, yet nothing of the image is lost, since
-relu(a) - relu(-a) = a), flattened, and divided by its norm. So E is a list of unit vectors, one
+relu(a) - relu(-a) = a), flattened, and divided by its norm. So E is a set of unit vectors, one
 per (view, level) "block": every block weighs the same whatever its resolution and content, and
 E(a) - E(b) is a direction on the unit sphere of that block, not a linear image difference.
+The blocks are stored end to end in one tensor (`BlockEmbedding`) and every loss reduces all
+blocks at once; `GeometricEmbedding.many` embeds several meshes' renders in one batch.
 
 Loss terms (registered with `@register_loss`, resolved from the experiment's `losses:` dict;
 each takes one `LegoTerms` of a D_T step and returns a scalar):
@@ -50,11 +52,68 @@ from drlab.losses.mesh import flipped_fraction, mean_vertex_distance, vertex_mse
 __all__ = ["flipped_fraction", "mean_vertex_distance", "face_normals"]
 
 COS_DELTA = 1e-3  # the safe cosine's d (embedding blocks are unit vectors)
-Embedding = List[torch.Tensor]  # one unit vector per (view, level) block
+
+
+class BlockEmbedding:
+    """E of one mesh's renders: unit vectors ("blocks", one per (view, pyramid level)) stored
+    end to end in one flat tensor, so the losses below reduce every block at once (one row sum
+    per run of equal-sized blocks) instead of looping over blocks in Python.
+
+    flat (D,): the blocks' entries; offsets: n + 1 block boundaries into flat. Iterating (or
+    indexing) gives the blocks as 1-D views, in the order (resolution group, level, view)."""
+
+    def __init__(self, flat: torch.Tensor, offsets: Sequence[int]):
+        self.flat = flat
+        self.offsets = tuple(int(o) for o in offsets)
+        self._runs: Optional[tuple] = None
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        return self.flat[self.offsets[i] : self.offsets[i + 1]]
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    @property
+    def runs(self) -> tuple:
+        """((start, count, size), ...): maximal runs of consecutive blocks of one size (one per
+        resolution group and level for `GeometricEmbedding`): each is a (count, size) matrix."""
+        if self._runs is None:
+            runs, o = [], self.offsets
+            for i in range(len(self)):
+                size = o[i + 1] - o[i]
+                if runs and runs[-1][2] == size:
+                    runs[-1][1] += 1
+                else:
+                    runs.append([o[i], 1, size])
+            self._runs = tuple(tuple(r) for r in runs)
+        return self._runs
+
+    @staticmethod
+    def of(blocks) -> "BlockEmbedding":
+        """A BlockEmbedding as it is, or one made from a sequence of 1-D block tensors."""
+        if isinstance(blocks, BlockEmbedding):
+            return blocks
+        flat = torch.cat([b.reshape(-1) for b in blocks])
+        return BlockEmbedding.from_sizes(flat, [int(b.numel()) for b in blocks])
+
+    @staticmethod
+    def from_sizes(flat: torch.Tensor, sizes: Sequence[int]) -> "BlockEmbedding":
+        """flat (D,) cut into consecutive blocks of the given sizes (summing to D)."""
+        offsets = [0]
+        for n in sizes:
+            offsets.append(offsets[-1] + int(n))
+        return BlockEmbedding(flat, offsets)
+
+
+Embedding = BlockEmbedding  # what the losses take (a list of 1-D blocks is converted)
 
 
 class GeometricEmbedding:
-    """E(renders) -> list of unit vectors, one per (view, pyramid level); see the module doc.
+    """E(renders) -> `BlockEmbedding`, one unit vector per (view, pyramid level); see the module
+    doc. `many` embeds several meshes' renders (same views) in one batched pass.
 
     levels: pyramid levels (1 = the full image only); channels: random filters per level (the
     block has 2 * channels * h * w entries); seed: of the filter bank (fixed: E is a fixed
@@ -81,24 +140,35 @@ class GeometricEmbedding:
             self._filters[in_ch] = k / k.flatten(1).norm(dim=1)[:, None, None, None]
         return self._filters[in_ch]
 
-    def __call__(self, renders: Sequence[dict]) -> Embedding:
+    def __call__(self, renders: Sequence[dict]) -> BlockEmbedding:
+        return self.many([renders])[0]
+
+    def many(self, meshes: Sequence[Sequence[dict]]) -> List[BlockEmbedding]:
+        """E of M meshes' renders (each a list of V view dicts, the same cameras): the views of
+        one resolution of every mesh go through the pyramid and the filters as one batch."""
         import kornia
 
-        imgs = [torch.cat([v[p].float() for p in self.passes], -1) for v in renders]
-        blocks: list = [None] * (len(imgs) * self.levels)
+        M = len(meshes)
+        first = meshes[0]
         groups: dict = {}
-        for i, im in enumerate(imgs):  # views of one resolution go through as one batch
-            groups.setdefault(tuple(im.shape), []).append(i)
+        for i, v in enumerate(first):  # views of one resolution go through as one batch
+            groups.setdefault(tuple(v[self.passes[0]].shape[:2]), []).append(i)
+        pieces: list = [[] for _ in range(M)]  # per mesh: (V_g * D_l,) per (group, level)
+        sizes: list = []
         for idx in groups.values():
-            x = torch.stack([imgs[i] for i in idx]).permute(0, 3, 1, 2).contiguous()
+            x = torch.stack(
+                [torch.cat([r[i][p].float() for p in self.passes], -1) for r in meshes for i in idx]
+            ).permute(0, 3, 1, 2)  # (M * V_g, C, H, W), mesh-major
             k = self.filters(x.shape[1])
-            for li, lev in enumerate(kornia.geometry.transform.build_pyramid(x, self.levels)):
+            for lev in kornia.geometry.transform.build_pyramid(x.contiguous(), self.levels):
                 y = torch.nn.functional.conv2d(lev, k, padding=1)
-                f = torch.cat([torch.relu(y), torch.relu(-y)], 1).flatten(1)  # (V, D)
+                f = torch.cat([torch.relu(y), torch.relu(-y)], 1).flatten(1)  # (M * V_g, D_l)
                 f = f / f.norm(dim=1, keepdim=True).clamp_min(1e-8)
-                for j, i in enumerate(idx):
-                    blocks[i * self.levels + li] = f[j]
-        return blocks
+                f = f.reshape(M, len(idx) * f.shape[1])
+                sizes += [f.shape[1] // len(idx)] * len(idx)
+                for m in range(M):
+                    pieces[m].append(f[m])
+        return [BlockEmbedding.from_sizes(torch.cat(p), sizes) for p in pieces]
 
 
 def safe_cos(a: torch.Tensor, b: torch.Tensor, delta: float = COS_DELTA) -> torch.Tensor:
@@ -106,10 +176,22 @@ def safe_cos(a: torch.Tensor, b: torch.Tensor, delta: float = COS_DELTA) -> torc
     return (a * b).sum() / torch.sqrt((a.square().sum() + delta**2) * (b.square().sum() + delta**2))
 
 
+def block_sum(x: torch.Tensor, e: BlockEmbedding) -> torch.Tensor:
+    """(n,) per-block sums of x (D,), laid out like e.flat."""
+    return torch.cat([x[o : o + n * d].reshape(n, d).sum(1) for o, n, d in e.runs])
+
+
+def block_cos(a: torch.Tensor, b: torch.Tensor, e: BlockEmbedding, delta: float = COS_DELTA):
+    """(n,) `safe_cos` of every block of the flat vectors a, b (D,) (layout of e)."""
+    ab, aa, bb = block_sum(a * b, e), block_sum(a * a, e), block_sum(b * b, e)
+    return ab / torch.sqrt((aa + delta**2) * (bb + delta**2))
+
+
 def embedding_loss(e_pred: Embedding, e_target: Embedding) -> torch.Tensor:
     """L_geo (stands in for L_CLIP): mean over blocks of |e_pred - e_target|^2 (= 2 - 2 cos for
     unit blocks), in [0, 4]."""
-    return torch.stack([((a - b) ** 2).sum() for a, b in zip(e_pred, e_target)]).mean()
+    p, t = BlockEmbedding.of(e_pred), BlockEmbedding.of(e_target)
+    return (p.flat - t.flat).square().sum() / len(p)
 
 
 def across_loss(
@@ -124,13 +206,13 @@ def across_loss(
     exemplar pair. Blocks are weighted by |E(M_T) - E(M_I)| (normalised to sum 1): a view the
     style does not touch (the eyes' part view for a nose edit) has no style direction, only
     render noise, and an unweighted mean lets that noise steer D_T."""
-    ref = [st - i for st, i in zip(e_style, e_identity)]
-    w = torch.stack([r.norm() for r in ref]).detach()
-    w = w / w.sum().clamp_min(1e-12)
-    cos = torch.stack(
-        [safe_cos(t - s, r, delta) for r, t, s in zip(ref, e_target_sampled, e_source_sampled)]
+    st, i, t, s = (
+        BlockEmbedding.of(e) for e in (e_style, e_identity, e_target_sampled, e_source_sampled)
     )
-    return (w * (1.0 - cos)).sum()
+    ref = st.flat - i.flat
+    w = block_sum(ref.square(), st).sqrt().detach()
+    w = w / w.sum().clamp_min(1e-12)
+    return (w * (1.0 - block_cos(t.flat - s.flat, ref, st, delta))).sum()
 
 
 def in_loss(
@@ -143,12 +225,10 @@ def in_loss(
     """L_in: mean over blocks of 1 - cos(E(D_T(z_s)) - E(M_T), E(D_S(z_s)) - E(M_I)), in [0, 2]:
     the identity direction inside the stylised domain (from the style exemplar to the sampled
     stylised face) should be the one inside the source domain (identity exemplar to D_S(z_s))."""
-    return torch.stack(
-        [
-            1.0 - safe_cos(t - st, s - i, delta)
-            for st, i, t, s in zip(e_style, e_identity, e_target_sampled, e_source_sampled)
-        ]
-    ).mean()
+    st, i, t, s = (
+        BlockEmbedding.of(e) for e in (e_style, e_identity, e_target_sampled, e_source_sampled)
+    )
+    return (1.0 - block_cos(t.flat - st.flat, s.flat - i.flat, st, delta)).mean()
 
 
 def vertex_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

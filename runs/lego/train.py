@@ -66,25 +66,33 @@ def make_terms(
     x = fm.template
     zs_ex, ze_ex = z_ex
     beta, psi = sample_codes(fm, gen, cfg.style_codes + 1, cfg.zs_scale, cfg.ze_scale)
-    out_ex = dt(x, zs_ex, ze_ex)[0]
     k = cfg.style_codes
     ze_style = psi[:k] if cfg.style_variant == "direct" else ze_ex.expand(k, -1)
-    out_style = dt(x, beta[:k], ze_style)
+    # every D_T evaluation of the step in one batched call (one SIREN pass, one RBF product):
+    # row 0 the exemplar, rows 1..k the L_style codes, row k+1 the rendered sampled code
+    zs_all = torch.cat([zs_ex.reshape(1, -1), beta[:k]] + ([beta[k : k + 1]] if render else []))
+    ze_all = torch.cat([ze_ex.reshape(1, -1), ze_style] + ([psi[k : k + 1]] if render else []))
+    out_all = dt(x, zs_all, ze_all)
+    out_ex, out_style = out_all[0], out_all[1 : k + 1]
     terms = LegoTerms(out_ex=out_ex, target=MT, out_style=out_style, faces=fm.faces, identity=MI)
     terms.style_w = style_w
-    if style_w is not None or getattr(cfg, "losses", {}).get("lego_transfer_prior", 0) > 0:
-        with torch.no_grad():  # D_S at the style codes: read by the masked L_style and the prior
-            terms.src_style = ds(x, beta[:k], ze_style)
+    need_src = style_w is not None or getattr(cfg, "losses", {}).get("lego_transfer_prior", 0) > 0
+    src_rows = ([beta[:k]] if need_src else []) + ([beta[k : k + 1]] if render else [])
+    if src_rows:
+        with torch.no_grad():  # D_S at the style codes (masked L_style, the prior) and at z_s
+            src_e = ([ze_style] if need_src else []) + ([psi[k : k + 1]] if render else [])
+            src_all = ds(x, torch.cat(src_rows), torch.cat(src_e))
+        if need_src:
+            terms.src_style = src_all[:k]
     if render:
         cams = scene.jittered(step)
         seed = 2 * int(step) + 1
-        zs, ze = beta[k], psi[k]
-        with torch.no_grad():
-            terms.e_T = embed(scene.render(MT, seed=seed, cameras=cams))
-            terms.e_I = embed(scene.render(MI, seed=seed, cameras=cams))
-            terms.e_S = embed(scene.render(ds(x, zs, ze)[0], seed=seed, cameras=cams))
-        terms.e_ex = embed(scene.render(out_ex, seed=seed, cameras=cams))
-        terms.e_s = embed(scene.render(dt(x, zs, ze)[0], seed=seed, cameras=cams))
+        many = getattr(embed, "many", None) or (lambda rs: [embed(r) for r in rs])
+        with torch.no_grad():  # the fixed meshes and D_S(z_s): forward only, one embedding batch
+            fixed = [scene.render(v, seed=seed, cameras=cams) for v in (MT, MI, src_all[-1])]
+            terms.e_T, terms.e_I, terms.e_S = many(fixed)
+        moving = [scene.render(v, seed=seed, cameras=cams) for v in (out_ex, out_all[k + 1])]
+        terms.e_ex, terms.e_s = many(moving)
     return terms
 
 

@@ -207,7 +207,7 @@ class HyperSiren(nn.Module):
             w_r = w[:, :, width:]  # (B, 3, K)
             if r.dim() == 2:  # one template for every code: one (P, K) x (K, 3B) product
                 o = w_r.shape[1]
-                sp = self._rbf_sparse(x, r)
+                sp = self._rbf_sparse(r)
                 wk = w_r.reshape(B * o, -1).T  # (K, 3B)
                 rw = _SparseConstMM.apply(sp[0], sp[1], wk) if sp is not None else r @ wk
                 rw = rw.reshape(r.shape[0], B, o).transpose(0, 1)
@@ -237,7 +237,7 @@ class HyperSiren(nn.Module):
         state = super().__getstate__()
         return {k: v for k, v in state.items() if k not in ("_rbf_memo", "_rbf_sparse_memo")}
 
-    def _rbf_sparse(self, x: torch.Tensor, r: torch.Tensor):
+    def _rbf_sparse(self, r: torch.Tensor):
         """(R, R^T) as CSR matrices for the memoised template encoding r (P, K), or None.
 
         The Gaussians are local (sigma 0.02 against a face ~1 unit wide): at every vertex about 50

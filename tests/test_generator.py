@@ -117,7 +117,7 @@ def test_texture_test_passes_the_simulator_and_fails_a_wrong_generator(monkeypat
 
     good = texture_test(SimAsG(), n=4, size=48, seed=1)
     bad = texture_test(Wrong(), n=4, size=48, seed=1)
-    assert not bad["passes"]
+    assert not bad["passes"] and not bad["maps_pass"]
     assert bad["shading_G_vs_sim"] > 3 * good["shading_G_vs_sim"]
     assert good["shading_G_vs_sim"] < 2 * good["shading_sim_vs_sim"]
 

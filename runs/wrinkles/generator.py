@@ -73,7 +73,7 @@ class GeneratorConfig:
     seed: int = 0  # parameter draws, simulator seeds, initial weights, batches
     test_params: int = 48  # held-out parameter draws of the texture-statistics test
     trails: str = "learned"  # G's forward edge weights: learned (the edge model) | simulator
-    finetune_steps: int = 1200  # Adam steps of texture-loss fine-tuning on database maps
+    finetune_steps: int = 3000  # Adam steps of texture-loss fine-tuning (maps pass from ~3,000)
     finetune_batch: int = 2  # database maps per fine-tuning step
     finetune_lr: float = 1e-4  # fine-tuning learning rate
     finetune_map_weight: float = 0.1  # weight of the map-domain texture loss when fine-tuning
@@ -531,8 +531,9 @@ def texture_test(
 ) -> dict:
     """Texture loss between G's maps and the simulator's at the same parameters vs between two
     simulator seeds, over `n` held-out random parameter draws, in two domains: the analytic
-    Lambert shading under `light` ("shading") and the standardised maps ("map"). Pass: G's mean
-    is no larger than the simulator's in both domains."""
+    Lambert shading under `light` ("shading") and the standardised maps ("map"). `maps_pass`:
+    G's mean is no larger than the simulator's on the maps (the issue's test); `passes`: in both
+    domains (stricter: the shading as well)."""
     from drlab.losses.texture import texture_loss
     from drlab.scenes.skin_patch import analytic_shading
 
@@ -566,6 +567,7 @@ def texture_test(
         out[f"{dom}_difference_se"] = (
             float(dd.std(ddof=1) / np.sqrt(len(dd))) if len(dd) > 1 else None
         )
+    out["maps_pass"] = bool(out["map_G_vs_sim"] <= out["map_sim_vs_sim"])
     out["passes"] = bool(
         out["shading_G_vs_sim"] <= out["shading_sim_vs_sim"]
         and out["map_G_vs_sim"] <= out["map_sim_vs_sim"]

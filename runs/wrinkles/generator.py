@@ -568,10 +568,7 @@ def texture_test(
             float(dd.std(ddof=1) / np.sqrt(len(dd))) if len(dd) > 1 else None
         )
     out["maps_pass"] = bool(out["map_G_vs_sim"] <= out["map_sim_vs_sim"])
-    out["passes"] = bool(
-        out["shading_G_vs_sim"] <= out["shading_sim_vs_sim"]
-        and out["map_G_vs_sim"] <= out["map_sim_vs_sim"]
-    )
+    out["passes"] = out["maps_pass"] and bool(out["shading_G_vs_sim"] <= out["shading_sim_vs_sim"])
     se = [out[f"{d}_difference_se"] or 0.0 for d in ("shading", "map")]
     out["within_2se"] = bool(
         out["shading_difference"] <= 2 * se[0] and out["map_difference"] <= 2 * se[1]

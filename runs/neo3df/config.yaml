@@ -7,7 +7,7 @@ views: [front]
 losses: {soft_iou: 1.0}
 identity_steps: 30
 parts_steps: 30
-joint_steps: 40
+joint_steps: 120
 local_steps: 30
 starts: 1
 lr: 0.1

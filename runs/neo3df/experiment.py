@@ -90,7 +90,10 @@ class Neo3dfConfig:
     helps two-view fits); empty: `losses` throughout"""
     identity_steps: int = 30  # Adam steps of stage 1: identity alone, coarse, strongly blurred
     parts_steps: int = 30  # stage 2: offsets (+ expression), identity fixed, coarse
-    joint_steps: int = 40  # stage 3: identity + offsets (+ expression), full resolution
+    joint_steps: int = 120
+    """stage 3: identity + offsets (+ expression), full resolution; 40 steps left the offsets
+    unconverged (tuning seeds 1-2, two views: y error 0.0052 / 0.0043 at 40, 0.0028 / 0.0030 at
+    120, 200 gives no more)"""
     local_steps: int = 30
     """stage 4: the local part field alone (identity, expression, offsets fixed), full resolution
     (0: off; the summary's *_model numbers are the fit before it)"""

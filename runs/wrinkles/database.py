@@ -31,7 +31,7 @@ VERSION = 1
 
 @dataclass
 class DatabaseConfig:
-    n_maps: int = 2000  # simulated maps (>= 5000 in full.yaml)
+    n_maps: int = 5000  # simulated maps (the issue asks >= 5,000; fewer do not let G's maps pass)
     size: int = 128  # map resolution in px (the fit's resolution)
     seed: int = 7  # parameter draws and simulation seeds
     levels: int = 2  # simulation levels (the seed found 2 best)

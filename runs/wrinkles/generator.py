@@ -65,9 +65,9 @@ _HI = torch.tensor([RANGES[n][1] for n in PARAM_NAMES], dtype=torch.float64)
 @dataclass
 class GeneratorConfig:
     hidden: int = 64  # width of the edge-weight MLP (two hidden layers)
-    param_samples: int = 400  # simulator parameter draws whose trails train the edge model
+    param_samples: int = 800  # simulator parameter draws whose trails train the edge model
     edges_per_level: int = 1500  # edges kept per draw and level (uniform subsample)
-    steps: int = 2500  # Adam steps of the quantile regression
+    steps: int = 4000  # Adam steps of the quantile regression
     batch: int = 4096  # edges per step
     lr: float = 3e-3  # Adam learning rate (cosine decay to 5%)
     seed: int = 0  # parameter draws, simulator seeds, initial weights, batches

@@ -56,7 +56,7 @@ class RegressorConfig:
     fc: int = 256  # width of the two fully connected layers
     dropout: float = 0.1  # dropout after each fully connected layer
     crop: int = 64  # training crop in px (inference uses the whole map)
-    steps: int = 2000  # Adam steps per mode
+    steps: int = 4000  # Adam steps per mode
     batch: int = 32  # maps per step
     lr: float = 3e-3  # Adam learning rate (cosine decay to 5%)
     val_fraction: float = 0.1  # last fraction of the database held out for the report

@@ -20,6 +20,7 @@ popsize: 10
 methods: [pso, regressor, generator_fit, regressor_generator_fit, nearest_neighbour]
 losses: {texture: 1.0, shading_mse: 0.01}
 lr: 0.04
+adam_betas: [0.5, 0.9]
 prior_weight: 0.05
 nn_entries: 1000
 # The build is the full one (5,000 maps; 4,000-step regressor; G's trails from 800 draws): with

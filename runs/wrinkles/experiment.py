@@ -78,6 +78,11 @@ class WrinklesConfig:
     losses: Dict[str, float] = field(default_factory=lambda: {"texture": 1.0, "shading_mse": 0.01})
     """fit objective: registered loss name -> weight (the seed: style loss + small MSE)"""
     lr: float = 0.04  # Adam learning rate of the gradient fits (unit-cube parameters)
+    adam_betas: List[float] = field(default_factory=lambda: [0.5, 0.9])
+    """Adam's (beta1, beta2) of the gradient fits. Less momentum than torch's (0.9, 0.999):
+    from a poor start (the regressor on a capture it was not trained on) the first steps' large
+    gradients carried the parameters past the basin for many steps (tuning seeds 1-2, 16 + 16
+    targets, texture loss simulator / other: 0.046 / 0.103 -> 0.047 / 0.069)"""
     prior_weight: float = 0.05  # weight of the regressor prior in regressor_generator_fit
     fit_noise: bool = False  # also optimise G's noise field in the gradient fits
     checks: int = 10  # simulator evaluations along a gradient fit (its answer: the best)
@@ -134,6 +139,8 @@ def validate(cfg: WrinklesConfig) -> None:
             bad(key, getattr(cfg, key), "must be >= 1")
     if not math.isfinite(cfg.lr) or cfg.lr <= 0:
         bad("lr", cfg.lr, "must be > 0")
+    if len(cfg.adam_betas) != 2 or not all(0.0 <= float(b) < 1.0 for b in cfg.adam_betas):
+        bad("adam_betas", list(cfg.adam_betas), "need two values in [0, 1)")
     if cfg.prior_weight < 0:
         bad("prior_weight", cfg.prior_weight, "must be >= 0")
     if not 0.0 <= cfg.polish < 1.0:
@@ -378,12 +385,13 @@ def _target(cfg, family: str, ti: int, light: dict, ctx: dict) -> dict:
 def fit_options(cfg, build, nearest=None) -> dict:
     """The keyword arguments of `fitting.fit` taken from a `WrinklesConfig` and its build
     (`build.build_all`): the regressor, G, the nearest-neighbour index and the gradient-fit
-    settings (lr, prior_weight, fit_noise, checks, polish)."""
+    settings (lr, adam_betas, prior_weight, fit_noise, checks, polish)."""
     return dict(
         regressor=build.regressor,
         generator=build.generator,
         nearest=nearest,
         lr=cfg.lr,
+        betas=tuple(float(b) for b in cfg.adam_betas),
         prior_weight=cfg.prior_weight,
         fit_noise=cfg.fit_noise,
         checks=cfg.checks,

@@ -413,6 +413,7 @@ def gradient_fit(
     z0,
     budget: int,
     lr: float = 0.03,
+    betas: tuple = (0.5, 0.9),
     prior: Optional[tuple] = None,
     fit_noise: bool = False,
     noise_lr: float = 0.01,
@@ -427,10 +428,10 @@ def gradient_fit(
     loss, 1 evaluation each) are spread evenly over the trajectory, from the start to the last
     iterate, and the best *simulator-checked* iterate is the answer.
 
-    z0: start (11 values, or 12 with the depth). prior: (target-space mean (11,), sigma (11,),
-    weight) adds weight * mean(((t(z) - mean) / sigma)^2). Takes (budget - checks) // 2 steps
-    (2 evaluations each: forward and backward; fewer checks when the budget is small, at most
-    one per iterate). Returns (z, its simulator loss, info)."""
+    betas: Adam's (beta1, beta2). z0: start (11 values, or 12 with the depth). prior:
+    (target-space mean (11,), sigma (11,), weight) adds weight * mean(((t(z) - mean) / sigma)^2).
+    Takes (budget - checks) // 2 steps (2 evaluations each: forward and backward; fewer checks
+    when the budget is small, at most one per iterate). Returns (z, its simulator loss, info)."""
     from drlab.runs.wrinkles.generator import GeneratorNoise
 
     checks = max(1, min(int(checks), budget))
@@ -450,7 +451,7 @@ def gradient_fit(
     if fit_noise:
         noise.white.requires_grad_(True)
         groups.append({"params": [noise.white], "lr": noise_lr})
-    opt = torch.optim.Adam(groups)
+    opt = torch.optim.Adam(groups, betas=tuple(betas))
     # cosine decay to 10%: big moves first, then settle (the loss is noisy)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda k: 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(k, steps) / max(steps, 1)))
@@ -551,6 +552,7 @@ def fit(
     generator=None,
     nearest=None,
     lr: float = 0.04,
+    betas: tuple = (0.5, 0.9),
     prior_weight: float = 0.05,
     fit_noise: bool = False,
     checks: int = 10,
@@ -612,6 +614,7 @@ def fit(
                     zs,
                     rest - n_polish,
                     lr=lr,
+                    betas=betas,
                     prior=prior,
                     fit_noise=fit_noise,
                     checks=checks,

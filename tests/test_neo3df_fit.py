@@ -177,3 +177,30 @@ def test_sampled_codes_are_deterministic_and_bounded(fm):
     assert (psi[on] >= 0).all() and float(psi[on].sum()) > 0
     assert float(psi.abs().sum()) == pytest.approx(float(psi[on].sum()))
     assert float(C.sample_expression(fm, torch.Generator(), 0.0).abs().sum()) == 0.0
+
+
+def test_prior_annealing_scales_the_priors_within_its_stage(fm, blend):
+    """A stage with prior_start 1 -> prior_end 0.1: the prior terms of its first step are the
+    unscaled ones, they fall geometrically (half-way at half of blur_frac of the stage) and
+    stay at 0.1 x from blur_frac on; a stage with the defaults keeps 1."""
+    scene = SplatScene(fm)
+    tgt = _target(fm, blend, scene, off=torch.full((5, 2), 0.01))
+    stages = [
+        Stage("parts", 2, ("parts",), False, 1.0, 1.0),
+        Stage("joint", 10, ("identity", "parts"), False, 1.0, 1.0, prior_start=1.0, prior_end=0.1),
+    ]
+    st = FitSettings(blur_frac=0.5, identity_prior=1e-2, offset_prior=1e-2)
+    fit = JointFit(fm, blend, [View("f", scene, tgt)], stages, st, _losses())
+    scales = [fit.prior_scale_at(s) for s in range(fit.n_steps)]
+    assert scales[:3] == [1.0, 1.0, 1.0]  # stage 1 and the joint stage's first step
+    assert scales[2 + 5 :] == pytest.approx([0.1] * 5)  # from blur_frac * 10 = 5 steps on
+    assert scales[2 + 2] == pytest.approx(0.1 ** (2 / 5))
+    assert all(a > b for a, b in zip(scales[2:7], scales[3:8]))
+    for s in range(fit.n_steps):
+        rec = fit.step(s, seed=s)
+        # each step logs the factor it used
+        assert rec["fit/prior_scale"] == scales[s]
+    on = fit.on.detach()
+    expected = 0.5 * 0.1 * 1e-2 * float((on**2).sum())
+    assert fit.prior_terms(0.1)["offset_prior"].item() == pytest.approx(expected, rel=1e-6)
+    assert fit.prior_terms(1.0)["offset_prior"].item() == pytest.approx(10 * expected, rel=1e-6)

@@ -148,6 +148,7 @@ def test_external_target_with_two_views(quick_run, tmp_path):
         (["expression=[jaw_open,wink]"], "unknown ['wink']"),
         (["coarse_res=500"], "coarse_res=500: must be 0 or between 8 and res"),
         (["blur_joint=[1.0]"], "blur_joint=[1.0]: must be [start, end]"),
+        (["prior_joint=[1.0,0.0]"], "prior_joint=[1.0,0.0]: must be [start, end] with factors > 0"),
         (["losses.soft_iou=0"], "losses: no data term"),
         (["joint_losses.nope=1"], "joint_losses.nope=1.0: unknown loss 'nope'"),
         (["target_png=a.png"], "target_camera=: give both"),

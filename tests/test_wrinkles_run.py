@@ -72,6 +72,7 @@ def test_quick_wrinkles_run(tmp_path, cache, monkeypatch):
         ("build.regressor.crop=48", "build.regressor.crop=48"),
         ("build.database.size=64", "build.database.size=64: must equal size"),
         ("target_mode=wood", "target_mode=wood"),
+        ("adam_betas=[0.5,1.0]", "adam_betas=[0.5, 1.0]: need two values in [0, 1)"),
     ],
 )
 def test_bad_config_values_are_one_line_errors(override, words, tmp_path, capsys):

@@ -8,6 +8,7 @@ losses: {soft_iou: 1.0}
 identity_steps: 30
 parts_steps: 30
 joint_steps: 120
+prior_joint: [1.0, 0.1]  # the priors let go to 10 % over stage 3 (see the dataclass)
 local_steps: 30
 starts: 1
 lr: 0.1

@@ -22,10 +22,12 @@ Per case (deterministic from ``seed`` and the case index; ``target_kinds`` cycle
    target, both Gaussian-blurred, plus Gaussian priors; staged: (1) identity alone on the
    coarse, strongly blurred target, (2) the parts (and expression) with the identity fixed
    (optionally from several starts, the best kept), (3) everything at full resolution with
-   sharp edges, (4) a smooth local field on the parts' ARAP handles alone
-   (`PartBlend.local_basis`: what the model's span cannot express, e.g. asymmetries; the
-   ``*_model`` metrics are the fit before it). The ARAP blend uses the combinatorial
-   Laplacian while fitting and the cotangent one for the final result, as in the seed;
+   sharp edges, the priors' weights letting go to ``prior_joint[1]`` of theirs (they lead the
+   fit into the basin, then would only shrink the answer), (4) a smooth local field on the
+   parts' ARAP handles alone (`PartBlend.local_basis`: what the model's span cannot express,
+   e.g. asymmetries; the ``*_model`` metrics are the fit before it). The ARAP blend uses the
+   combinatorial Laplacian while fitting and the cotangent one for the final result, as in the
+   seed;
 5. evaluation: hard IoU per segment (and the mean) of the final render against the clean
    ground-truth segments, averaged over the views (``iou_*``; per view in ``iou_after_views``;
    ``*_vs_target``: against what the fit saw); for the model's own faces also the errors of
@@ -111,6 +113,14 @@ class Neo3dfConfig:
     blur_joint: List[float] = field(default_factory=lambda: [1.0, 0.5])  # ... of stage 3
     blur_local: List[float] = field(default_factory=lambda: [1.0, 0.5])  # ... of stage 4
     blur_frac: float = 0.7  # the blur reaches its end value at this fraction of a stage
+    prior_joint: List[float] = field(default_factory=lambda: [1.0, 0.1])
+    """factor on the priors' weights at the start and end of stage 3 (geometric, over
+    blur_frac of it; stages 1-2 keep 1). The priors lead the fit from the mean face into the
+    right basin, but at the optimum they cost shrinkage: started AT the ground truth, the fit
+    drifted to the same z error as from the mean face (tuning seed 1, two views: 0.0063), and
+    without priors it stayed at 0.0036 (clean targets 0.0011). Letting go of them in stage 3
+    (tuning seeds 1 / 2, two views: z 0.0064 / 0.0073 at [1, 1] -> 0.0053 / 0.0064 at [1, 0.1],
+    0.0058 (seed 1) at [1, 0.01]; front only, seed 1: 0.0165 -> 0.0145)"""
     identity_prior: float = 1e-3  # weight w of the prior 0.5 w |beta / identity_scale|^2
     offset_prior: float = 1e-3  # weight of 0.5 w |offsets / offset_scale|^2 (z is barely seen)
     expression_prior: float = 1e-3  # weight of 0.5 w |psi / expression_scale|^2
@@ -220,6 +230,9 @@ def _validate(cfg: Neo3dfConfig) -> None:
         v = list(getattr(cfg, key))
         if len(v) != 2 or not all(math.isfinite(x) and x >= 0 for x in v):
             raise _bad(key, v, "must be [start, end] with values >= 0 (pixels at 224)")
+    pj = list(cfg.prior_joint)
+    if len(pj) != 2 or not all(math.isfinite(x) and x > 0 for x in pj):
+        raise _bad("prior_joint", pj, "must be [start, end] with factors > 0")
     if not 0.5 < cfg.fov_deg < 170:
         raise _bad("fov_deg", cfg.fov_deg, "must be in (0.5, 170)")
     if not -89 <= cfg.elevation_deg <= 89:
@@ -315,7 +328,20 @@ def _stages(cfg: Neo3dfConfig, eff: dict):
     ):
         if steps > 0:
             losses = late if name in ("joint", "local") else None
-            out.append(Stage(name, steps, fit, coarse, float(blur[0]), float(blur[1]), losses))
+            pr = cfg.prior_joint if name == "joint" else (1.0, 1.0)
+            out.append(
+                Stage(
+                    name,
+                    steps,
+                    fit,
+                    coarse,
+                    float(blur[0]),
+                    float(blur[1]),
+                    losses,
+                    prior_start=float(pr[0]),
+                    prior_end=float(pr[1]),
+                )
+            )
     return out
 
 

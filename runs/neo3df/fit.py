@@ -49,6 +49,8 @@ class Stage:
     blur_start: float  # loss blur sigma at the stage's start, pixels of a 224 px view
     blur_end: float  # ... reached at `blur_frac` of the stage and kept
     losses: Optional[Dict[str, tuple]] = None  # {name: (fn, weight)}; None: the fit's losses
+    prior_start: float = 1.0  # factor on the Gaussian priors' weights at the stage's start
+    prior_end: float = 1.0  # ... reached (geometrically) at `blur_frac` of the stage and kept
 
 
 @dataclass
@@ -254,6 +256,18 @@ class JointFit:
         t = min(1.0, (s - a) / max(1.0, self.st.blur_frac * n))
         return stg.blur_start + (stg.blur_end - stg.blur_start) * t
 
+    def prior_scale_at(self, s: int) -> float:
+        """Factor on the prior weights at step s: the stage's prior_start -> prior_end,
+        geometric over the same fraction of the stage as the blur (a continuation: the priors
+        guide the early steps into the right basin, then let go, as the data term sharpens,
+        of the shrinkage they cost at the optimum)."""
+        i, _, a, n = self.stage_of(s)
+        stg = self.stages[i]
+        t = min(1.0, (s - a) / max(1.0, self.st.blur_frac * n))
+        if stg.prior_start <= 0 or stg.prior_end <= 0:
+            return stg.prior_start + (stg.prior_end - stg.prior_start) * t
+        return stg.prior_start * (stg.prior_end / stg.prior_start) ** t
+
     def lr_at(self, s: int) -> float:
         _, _, a, n = self.stage_of(s)
         f = (s - a) / max(1, n - 1)
@@ -278,19 +292,20 @@ class JointFit:
         total = sum(w * terms[n] for n, (_, w) in losses.items())
         return total, terms, preds
 
-    def prior_terms(self) -> Dict[str, torch.Tensor]:
+    def prior_terms(self, scale: float = 1.0) -> Dict[str, torch.Tensor]:
+        """{name: 0.5 * scale * w * |normalised parameters|^2} of the Gaussian priors."""
         st = self.st
         out = {}
         if st.identity_prior:
-            out["identity_prior"] = 0.5 * st.identity_prior * (self.bn**2).sum()
+            out["identity_prior"] = 0.5 * scale * st.identity_prior * (self.bn**2).sum()
         if st.expression_prior and float(self.expr_mask.sum()) > 0:
             out["expression_prior"] = (
-                0.5 * st.expression_prior * ((self.pn * self.expr_mask) ** 2).sum()
+                0.5 * scale * st.expression_prior * ((self.pn * self.expr_mask) ** 2).sum()
             )
         if st.offset_prior:
-            out["offset_prior"] = 0.5 * st.offset_prior * (self.on**2).sum()
+            out["offset_prior"] = 0.5 * scale * st.offset_prior * (self.on**2).sum()
         if st.local_prior and self.ln.numel() > 0:
-            out["local_prior"] = 0.5 * st.local_prior * (self.ln**2).sum()
+            out["local_prior"] = 0.5 * scale * st.local_prior * (self.ln**2).sum()
         return out
 
     def last_step_of_stage(self, s: int) -> Optional[int]:
@@ -313,7 +328,8 @@ class JointFit:
         sigma = self.blur_at(s)
         V = self._vertices()
         data, terms, preds = self.data_loss(V, stg.coarse, sigma, seed, stg.losses)
-        priors = self.prior_terms()
+        prior_scale = self.prior_scale_at(s)
+        priors = self.prior_terms(prior_scale)
         loss = data + sum(priors.values())
         if guard is not None:
             guard({"total": loss, **terms, **priors}, None)
@@ -335,6 +351,7 @@ class JointFit:
             "fit/stage": i,
             "fit/start": k,
             "fit/blur_px": sigma,
+            "fit/prior_scale": prior_scale,
             "fit/res": preds[0].shape[-1],
             "fit/lr": lr,
         }

@@ -251,19 +251,21 @@ class JointFit:
     # ------------------------------------------------------------------------------ step
     def blur_at(self, s: int) -> float:
         """Loss blur sigma (pixels of a 224 px view) at step s."""
-        i, _, a, n = self.stage_of(s)
-        stg = self.stages[i]
-        t = min(1.0, (s - a) / max(1.0, self.st.blur_frac * n))
+        stg, t = self._anneal(s)
         return stg.blur_start + (stg.blur_end - stg.blur_start) * t
+
+    def _anneal(self, s: int) -> Tuple[Stage, float]:
+        """(the stage of step s, its annealing progress in [0, 1]: 1 from `blur_frac` of the
+        stage on)."""
+        i, _, a, n = self.stage_of(s)
+        return self.stages[i], min(1.0, (s - a) / max(1.0, self.st.blur_frac * n))
 
     def prior_scale_at(self, s: int) -> float:
         """Factor on the prior weights at step s: the stage's prior_start -> prior_end,
         geometric over the same fraction of the stage as the blur (a continuation: the priors
         guide the early steps into the right basin, then let go, as the data term sharpens,
         of the shrinkage they cost at the optimum)."""
-        i, _, a, n = self.stage_of(s)
-        stg = self.stages[i]
-        t = min(1.0, (s - a) / max(1.0, self.st.blur_frac * n))
+        stg, t = self._anneal(s)
         if stg.prior_start <= 0 or stg.prior_end <= 0:
             return stg.prior_start + (stg.prior_end - stg.prior_start) * t
         return stg.prior_start * (stg.prior_end / stg.prior_start) ** t

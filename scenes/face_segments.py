@@ -164,6 +164,32 @@ def gaussian_blur(masks: torch.Tensor, sigma: float) -> torch.Tensor:
     return y[0] if masks.ndim == 2 else y
 
 
+def border_softness_px(masks: torch.Tensor, max_px: float = 6.0, step_px: float = 0.05) -> float:
+    """Softness of the label borders of `masks` (L, H, W): the Gaussian sigma (pixels) that,
+    applied to the masks thresholded at 0.5, best reproduces them (least squares over a grid of
+    `step_px` up to `max_px`). 0 for a one-hot label map (a parser's argmax); an anti-aliased
+    render of `FaceSegments` measures ~0.5 px (its box-filtered border pixels), a render
+    blurred by s measures ~sqrt(s^2 + 0.5^2). A fit compares like with like by blurring its
+    renders by sqrt(target^2 - render^2) more than the target (see `runs/neo3df/fit.py`).
+    ~0.5 s at 224 px with 10 labels (one separable convolution per grid sigma)."""
+    x = masks.detach().float()
+    if x.ndim != 3:
+        raise ValueError(f"border_softness_px: masks must be (L, H, W), got {tuple(x.shape)}")
+    if not bool(((x > 1e-3) & (x < 1 - 1e-3)).any()):
+        return 0.0
+    hard = (x >= 0.5).float()
+    grid = np.arange(0.0, max_px + 1e-9, step_px)
+    errs = [float(((gaussian_blur(hard, float(s)) - x) ** 2).sum()) for s in grid]
+    return float(grid[int(np.argmin(errs))])
+
+
+def extra_blur_px(target_softness: float, render_softness: float) -> float:
+    """Blur sigma (pixels) to add to a render so its borders are as soft as a target's (softness
+    from `border_softness_px`; Gaussian variances add). 0 when the target is as sharp or
+    sharper."""
+    return float(math.sqrt(max(0.0, target_softness**2 - render_softness**2)))
+
+
 def segments_rgb(masks: torch.Tensor) -> np.ndarray:
     """(L, H, W) coverage -> (H, W, 3) float32 LINEAR RGB picture, one fixed colour per label
     (`imaging.previews.segment_palette`, read as sRGB), for `RunContext.log_image` (whose PNG

@@ -13,7 +13,9 @@ from drlab.framework.faces.builtin import builtin_face
 from drlab.runs.neo3df.part_blend import PARTS, PartBlend, offset_names
 from drlab.scenes.face_segments import (
     FaceSegments,
+    border_softness_px,
     default_camera,
+    extra_blur_px,
     gaussian_blur,
     label_map_to_masks,
     load_target,
@@ -340,3 +342,19 @@ def test_parser_like_degradations(fm, scene):
         generator=torch.Generator().manual_seed(0),
     )
     assert torch.equal(noisy, noisy2)
+
+
+def test_border_softness_measures_how_much_a_target_was_blurred(fm, scene):
+    """A render's own (anti-aliased) borders measure about half a pixel, a one-hot label map 0;
+    a render blurred by s measures s more (extra_blur_px within 12 %), at a different face."""
+    clean = scene.render(fm.template, seed=3).detach()
+    own = border_softness_px(clean)
+    assert 0.3 <= own <= 0.7, own
+    assert border_softness_px(parser_like(clean, blur_px=1.0, hard=True)) == 0.0
+    assert extra_blur_px(own, own) == 0.0 and extra_blur_px(0.2, own) == 0.0
+    other = scene.render(fm.vertices(torch.full((fm.n_shape,), 0.4)), seed=5).detach()
+    for s in (1.0, 2.0):
+        got = extra_blur_px(border_softness_px(gaussian_blur(other, s)), own)
+        assert got == pytest.approx(s, rel=0.12), (s, got)
+    with pytest.raises(ValueError, match="L, H, W"):
+        border_softness_px(clean[0])

@@ -8,9 +8,10 @@ import pytest
 import torch
 
 from drlab.framework.faces.builtin import builtin_face
-from drlab.losses.silhouette import soft_iou_loss
+from drlab.losses.silhouette import fuzzy_iou_loss, soft_iou_loss
 from drlab.runs.neo3df import cases as C
 from drlab.runs.neo3df.fit import FitSettings, JointFit, Stage, View, start_patterns
+from drlab.scenes.face_segments import gaussian_blur
 from drlab.runs.neo3df.part_blend import PARTS, PartBlend
 
 RES = 32
@@ -204,3 +205,23 @@ def test_prior_annealing_scales_the_priors_within_its_stage(fm, blend):
     expected = 0.5 * 0.1 * 1e-2 * float((on**2).sum())
     assert fit.prior_terms(0.1)["offset_prior"].item() == pytest.approx(expected, rel=1e-6)
     assert fit.prior_terms(1.0)["offset_prior"].item() == pytest.approx(10 * expected, rel=1e-6)
+
+
+def test_target_blur_compares_a_blurred_target_with_an_equally_blurred_render(fm, blend):
+    """A target blurred by 1.5 px: with View.target_blur = 1.5 the renders get that much more
+    blur, so the (unbiased) fuzzy IoU is ~0 at the true face; without it the sharp render
+    leaves a loss many times larger there."""
+    scene = SplatScene(fm, sigma_px=0.5)
+    off = torch.full((5, 2), 0.01)
+    tgt = gaussian_blur(_target(fm, blend, scene, off=off), 1.5)
+    stages = [Stage("parts", 1, ("parts",), False, 0.5, 0.5)]
+    fuzzy = {"fuzzy_iou": (fuzzy_iou_loss, 1.0)}
+    V = blend.deform(fm.vertices(), off)
+    loss = {}
+    for tb in (0.0, 1.5):
+        fit = JointFit(
+            fm, blend, [View("f", scene, tgt, target_blur=tb)], stages, FitSettings(), fuzzy
+        )
+        loss[tb] = float(fit.data_loss(V, False, 0.5, seed=0)[0])
+    assert loss[1.5] < 0.15 * loss[0.0], loss
+    assert loss[1.5] < 0.02, loss

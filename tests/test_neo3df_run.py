@@ -74,6 +74,9 @@ def test_summary_schema_and_improvement(quick_run):
     assert per[0]["identity_error_before"] > 0 and per[0]["offset_error_before"] > 0
     assert per[1]["identity_error_before"] is None and per[1]["offset_error_after"] is None
     assert s["identity_error_before"] == pytest.approx(per[0]["identity_error_before"])
+    assert per[0]["part_z_error_before"] > 0 and per[0]["part_y_error_after"] >= 0
+    assert per[1]["part_z_error_after"] is None
+    assert s["part_z_error_after"] == pytest.approx(per[0]["part_z_error_after"])
     # even the smoke run moves the face toward the targets, from the mean face
     for c in per:
         assert c["miou_after"] > c["miou_before"] + 0.05, c
@@ -113,7 +116,10 @@ def test_per_case_files(quick_run):
         if line.strip()
     ]
     assert len(recs) == 2 * s["steps_per_case"]
-    assert all("loss/soft_iou" in r and math.isfinite(r["loss/soft_iou"]) for r in recs)
+    # stages 1-2 log the soft IoU, stages 3-4 their own joint_losses (fuzzy IoU by default)
+    data = [r.get("loss/soft_iou", r.get("loss/fuzzy_iou")) for r in recs]
+    assert all(v is not None and math.isfinite(v) for v in data)
+    assert any("loss/soft_iou" in r for r in recs) and any("loss/fuzzy_iou" in r for r in recs)
     assert sum("eval/miou_after" in r for r in recs) == 2
     edit = json.loads((quick_run / "images" / "case01" / "result.json").read_text())["edit"]
     assert edit["brow_dy_left"] == pytest.approx(-edit["brow_dy_right"])
@@ -198,3 +204,21 @@ def test_help_documents_every_field():
     assert not missing, missing
     text = describe(get_experiment("neo3df"))
     assert "identity_steps" in text and "multi-start" in text
+
+
+def test_part_placement_error_is_the_rms_of_the_parts_mean_shift():
+    """Moving one part's vertices by (dx, dy, dz) and the other vertices anyhow: the placement
+    error is (|dy|, |dz|) / sqrt(n_parts) (only the parts' mean displacement counts)."""
+    import torch
+
+    from drlab.runs.neo3df.experiment import part_placement_error
+
+    g = torch.Generator().manual_seed(0)
+    V = torch.randn(50, 3, generator=g, dtype=torch.float64)
+    masks = [torch.arange(50) < 10, (torch.arange(50) >= 10) & (torch.arange(50) < 25)]
+    W = V.clone()
+    W[masks[0]] += torch.tensor([0.3, -0.02, 0.05], dtype=torch.float64)
+    W[30:] += 1.0  # not a part
+    y, z = part_placement_error(W, V, masks)
+    assert y == pytest.approx(0.02 / math.sqrt(2)) and z == pytest.approx(0.05 / math.sqrt(2))
+    assert part_placement_error(V, V, masks) == (0.0, 0.0)

@@ -5,6 +5,8 @@ cases: 8
 target_kinds: [clean, blur, noise, edited]
 views: [front]
 losses: {soft_iou: 1.0}
+joint_losses: {fuzzy_iou: 1.0}  # stages 3-4: unbiased where render = target (see the dataclass)
+match_target_blur: true  # renders as soft as each target view's borders
 identity_steps: 30
 parts_steps: 30
 joint_steps: 120

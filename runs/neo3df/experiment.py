@@ -33,7 +33,12 @@ Per case (deterministic from ``seed`` and the case index; ``target_kinds`` cycle
    ``*_vs_target``: against what the fit saw); for the model's own faces also the errors of
    what was recovered: identity (RMS over the coefficients, and RMS vertex distance of the
    identity shape over the face's front half), expression, offsets (RMS over the 10 numbers and
-   per axis; model units, the face is ~1.1 wide).
+   per axis; model units, the face is ~1.1 wide) and the parts' placement (``part_y_error``,
+   ``part_z_error``: RMS over the 5 parts of the mean y / z displacement of the part's vertices,
+   fitted face minus the truth). The placement is what the views observe; the offsets are its
+   split into identity and offset, which the data determine only weakly in depth (identity
+   components move the inner face in z too: a fit can place every part at the right depth
+   with the identity and the offsets wrong by opposite amounts).
 
 Outputs (all through `RunContext` or atomic writes): ``images/caseNN/`` with the UMI maps
 (union minus intersection vs the ground truth, IoU printed, NEO-3DF Fig. 3) ``umi_before``,
@@ -87,9 +92,13 @@ class Neo3dfConfig:
     losses: Dict[str, float] = field(default_factory=lambda: {"soft_iou": 1.0})
     """data terms {registered loss: weight}, each called fn(pred, target) on the blurred (L, H, W)
     segments of a view, averaged over the views"""
-    joint_losses: Dict[str, float] = field(default_factory=dict)
-    """data terms of stages 3-4 if not empty (e.g. {fuzzy_iou: 1}: unbiased at the optimum,
-    helps two-view fits); empty: `losses` throughout"""
+    joint_losses: Dict[str, float] = field(default_factory=lambda: {"fuzzy_iou": 1.0})
+    """data terms of stages 3-4 ({} : `losses` throughout). fuzzy_iou (1 - sum min / sum max) is
+    0 exactly where the blurred render equals the blurred target, which the product soft IoU
+    is not for soft masks; with `match_target_blur` that point is the true face for blurred
+    targets too (tuning seeds 1 / 2, two views: part depth error 0.00136 / 0.00124 with soft
+    IoU throughout -> 0.00114 / 0.00083, mIoU 0.947 / 0.948 -> 0.951 / 0.952; matching the
+    blur without fuzzy_iou made blurred targets worse, 0.0010 -> 0.0014)"""
     identity_steps: int = 30  # Adam steps of stage 1: identity alone, coarse, strongly blurred
     parts_steps: int = 30  # stage 2: offsets (+ expression), identity fixed, coarse
     joint_steps: int = 120
@@ -113,6 +122,10 @@ class Neo3dfConfig:
     blur_joint: List[float] = field(default_factory=lambda: [1.0, 0.5])  # ... of stage 3
     blur_local: List[float] = field(default_factory=lambda: [1.0, 0.5])  # ... of stage 4
     blur_frac: float = 0.7  # the blur reaches its end value at this fraction of a stage
+    match_target_blur: bool = True
+    """blur the renders by as much as each target view's borders are softer than a render's
+    (`scenes.face_segments.border_softness_px`, measured on the target itself: ~1.5 px for the
+    `blur` targets, 0 for one-hot label maps), on top of the stage's loss blur"""
     prior_joint: List[float] = field(default_factory=lambda: [1.0, 0.1])
     """factor on the priors' weights at the start and end of stage 3 (geometric, over
     blur_frac of it; stages 1-2 keep 1). The priors lead the fit from the mean face into the
@@ -345,6 +358,16 @@ def _stages(cfg: Neo3dfConfig, eff: dict):
     return out
 
 
+def part_placement_error(V_fit: torch.Tensor, V_gt: torch.Tensor, part_masks) -> tuple:
+    """(y, z): RMS over the parts of the mean y (z) displacement of each part's vertices,
+    V_fit - V_gt ((N, 3) each, model units; part_masks: (N,) bools, one per part): where the
+    parts ended up, identity and offset together. Identity components move the inner face in
+    depth too, so the split of a part's depth into identity and offset is weakly determined
+    (its common mode over the parts above all), while the placement is what the views see."""
+    d = torch.stack([(V_fit[m] - V_gt[m]).double().mean(0) for m in part_masks])
+    return float(d[:, 1].pow(2).mean().sqrt()), float(d[:, 2].pow(2).mean().sqrt())
+
+
 def _iou_dict(names, iou) -> dict:
     return {n: float(v) for n, v in zip(names, iou)}
 
@@ -377,6 +400,8 @@ def _group_means(results: list, key: str) -> dict:
                     "offset_error_after",
                     "offset_error_z_before",
                     "offset_error_z_after",
+                    "part_z_error_before",
+                    "part_z_error_after",
                     "target_miou_vs_unedited",
                 )
             },
@@ -406,7 +431,9 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     from drlab.runs.neo3df.fit import JointFit, View, downsample
     from drlab.runs.neo3df.part_blend import PARTS, PartBlend, offset_names
     from drlab.scenes.face_segments import (
+        border_softness_px,
         default_camera,
+        extra_blur_px,
         load_targets,
         parser_like,
         save_target,
@@ -497,11 +524,11 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         )
         with torch.no_grad():
             V = blend.deform(fm.vertices(beta, psi).double(), off.double(), laplacian="cotangent")
-        case = dict(kind=kind, beta=beta, psi=psi, off=off, edit=None, unedited=None)
+        case = dict(kind=kind, beta=beta, psi=psi, off=off, V=V, edit=None, unedited=None)
         if kind == "edited":
             case["unedited"] = render_eval(V.float(), seed=40_000 + c)
             V, case["edit"] = C.edit_out_of_span(fm, V, blend, gen, strength=cfg.edit_strength)
-            case.update(beta=None, psi=None, off=None)  # no ground truth for the fit to match
+            case.update(beta=None, psi=None, off=None, V=None)  # no ground truth to match
         gt = render_eval(V.float(), seed=10_000 + c)
         blur_px = cfg.target_blur_px * res / 224
         if kind == "blur":
@@ -527,10 +554,13 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         ious = [hard_iou(p, r) for p, r in zip(preds, refs)]
         return torch.stack(ious).mean(0), [float(mean_iou(p, r)) for p, r in zip(preds, refs)]
 
-    def errors(fit_beta, fit_psi, fit_off, case) -> dict:
-        """Errors of what was recovered (None where there is no ground truth)."""
+    part_masks = [fm.labels == names.index(p) for p in PARTS]
+
+    def errors(fit_beta, fit_psi, fit_off, case, V_fit=None) -> dict:
+        """Errors of what was recovered (None where there is no ground truth); the parts'
+        placement only with the fitted face V_fit (N, 3) (the per-step log skips its solve)."""
         if case["beta"] is None:
-            return dict(identity=None, identity_vertex=None, expression=None, off=None)
+            return dict(identity=None, identity_vertex=None, expression=None, off=None, part=None)
         db = fit_beta - case["beta"]
         dv = torch.einsum("nck,k->nc", fm.shapedirs, db)[front_half]
         d = (fit_off - case["off"]).double()
@@ -545,6 +575,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                 float(d[:, 0].pow(2).mean().sqrt()),
                 float(d[:, 1].pow(2).mean().sqrt()),
             ),
+            part=None if V_fit is None else part_placement_error(V_fit, case["V"], part_masks),
         )
 
     def sfx(i):
@@ -569,6 +600,13 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         cdir = run.out / "images" / f"case{c:02d}"
         cdir.mkdir(parents=True, exist_ok=True)
         gt, targets = case["gt"], case["targets"]
+        pred0 = render_eval(fm.template, seed=20_000 + c)
+        target_blur = [
+            extra_blur_px(border_softness_px(t), border_softness_px(p))
+            if cfg.match_target_blur
+            else 0.0
+            for t, p in zip(targets, pred0)
+        ]
         views = []
         for i, (cam, tgt) in enumerate(zip(cameras, targets)):
             cs = coarse_scenes[i]
@@ -579,6 +617,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     tgt,
                     cs,
                     None if cs is None else downsample(tgt, cs.shape),
+                    target_blur=target_blur[i],
                 )
             )
             save_target(
@@ -586,11 +625,14 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
             )
         fit = JointFit(fm, blend, views, stages, settings, losses)
         iou_m = None  # IoU before the local stage (set when it starts)
-        pred0 = render_eval(fm.template, seed=20_000 + c)
         iou0, views0 = iou_views(pred0, gt)
         iou0_t, _ = iou_views(pred0, targets)
         err0 = errors(
-            torch.zeros(fm.n_shape), torch.zeros(fm.n_expr), torch.zeros(len(PARTS), 2), case
+            torch.zeros(fm.n_shape),
+            torch.zeros(fm.n_expr),
+            torch.zeros(len(PARTS), 2),
+            case,
+            fm.template.double(),
         )
         log_pictures(c, "before", pred0, gt)
         log_pictures(c, "gt", gt, gt, with_umi=False)
@@ -622,7 +664,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                 pred1 = render_eval(Vf, seed=30_000 + c)
                 iou1, views1 = iou_views(pred1, gt)
                 iou1_t, views1_t = iou_views(pred1, targets)
-                err1 = errors(fit.beta(), fit.psi(), fit.offsets(), case)
+                err1 = errors(fit.beta(), fit.psi(), fit.offsets(), case, Vf.double())
                 log_pictures(c, "after", pred1, gt)
                 write_exr(
                     cdir / "after_segments.exr", pred1[0].permute(1, 2, 0).numpy(), list(names)
@@ -647,6 +689,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "miou_after_vs_target": float(iou1_t.mean()),
                     "iou_after_vs_target": _iou_dict(names, iou1_t),
                     "target_miou_vs_gt": float(iou_views(targets, gt)[0].mean()),
+                    "target_blur_px": dict(zip(view_names, target_blur)),
                     "target_miou_vs_unedited": None
                     if case.get("unedited") is None
                     else float(iou_views(case["unedited"], gt)[0].mean()),
@@ -662,6 +705,10 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "offset_error_y_after": None if err1["off"] is None else err1["off"][1],
                     "offset_error_z_before": None if err0["off"] is None else err0["off"][2],
                     "offset_error_z_after": None if err1["off"] is None else err1["off"][2],
+                    "part_y_error_before": None if err0["part"] is None else err0["part"][0],
+                    "part_y_error_after": None if err1["part"] is None else err1["part"][0],
+                    "part_z_error_before": None if err0["part"] is None else err0["part"][1],
+                    "part_z_error_after": None if err1["part"] is None else err1["part"][1],
                     "offsets_fit": dict(zip(onames, fit.offsets().flatten().tolist())),
                     "offsets_gt": None
                     if case.get("off") is None
@@ -723,6 +770,10 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         "offset_error_y_after": mean("offset_error_y_after"),
         "offset_error_z_before": mean("offset_error_z_before"),
         "offset_error_z_after": mean("offset_error_z_after"),
+        "part_y_error_before": mean("part_y_error_before"),
+        "part_y_error_after": mean("part_y_error_after"),
+        "part_z_error_before": mean("part_z_error_before"),
+        "part_z_error_after": mean("part_z_error_after"),
         "miou_before_vs_target": mean("miou_before_vs_target"),
         "miou_after_vs_target": mean("miou_after_vs_target"),
         "miou_after_in_span": _mean([r["miou_after"] for r in in_span]),
@@ -747,6 +798,9 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "identity_error_after",
                     "offset_error_before",
                     "offset_error_after",
+                    "part_z_error_before",
+                    "part_z_error_after",
+                    "part_y_error_after",
                 )
             }
             for r in results

@@ -84,6 +84,11 @@ class View:
     target: torch.Tensor
     coarse: object = None
     target_coarse: Optional[torch.Tensor] = None
+    target_blur: float = 0.0
+    """how much softer the target's borders are than a render's (Gaussian sigma, pixels of the
+    full view; `scenes.face_segments.extra_blur_px`): renders get this much more blur than the
+    target in the loss, so a blurred target is compared with an equally blurred render instead
+    of a sharp one (whose best soft IoU against it is a shrunken shape)"""
 
     def pick(self, coarse: bool):
         if coarse and self.coarse is not None:
@@ -288,7 +293,9 @@ class JointFit:
             pred = scene.render(V, seed=seed)
             preds.append(pred)
             sig = sigma224 * pred.shape[-1] / 224.0
-            pb, tb = gaussian_blur(pred, sig), gaussian_blur(tgt, sig)
+            sig_t = v.target_blur * pred.shape[-1] / v.target.shape[-1]
+            pb = gaussian_blur(pred, math.sqrt(sig**2 + sig_t**2))
+            tb = gaussian_blur(tgt, sig)
             for name, (fn, w) in losses.items():
                 terms[name] = terms.get(name, 0.0) + fn(pb, tb) / len(self.views)
         total = sum(w * terms[n] for n, (_, w) in losses.items())

@@ -11,8 +11,8 @@ from drlab.framework.faces.builtin import builtin_face
 from drlab.losses.silhouette import fuzzy_iou_loss, soft_iou_loss
 from drlab.runs.neo3df import cases as C
 from drlab.runs.neo3df.fit import FitSettings, JointFit, Stage, View, start_patterns
-from drlab.scenes.face_segments import gaussian_blur
 from drlab.runs.neo3df.part_blend import PARTS, PartBlend
+from drlab.scenes.face_segments import gaussian_blur
 
 RES = 32
 

@@ -17,17 +17,18 @@ Per case (deterministic from ``seed`` and the case index; ``target_kinds`` cycle
    with ragged borders);
 3. the start: the MEAN face (beta = 0, neutral expression, zero offsets) -- identity unknown;
 4. the fit (`runs.neo3df.fit.JointFit`): Adam on the normalised identity, expression and offsets
-   minimising the registered ``losses`` (soft IoU) between the rendered segments
-   (``scene``: `scenes.face_segments.FaceSegments`, projective boundary gradients) and the
-   target, both Gaussian-blurred, plus Gaussian priors; staged: (1) identity alone on the
-   coarse, strongly blurred target, (2) the parts (and expression) with the identity fixed
-   (optionally from several starts, the best kept), (3) everything at full resolution with
-   sharp edges, the priors' weights letting go to ``prior_joint[1]`` of theirs (they lead the
-   fit into the basin, then would only shrink the answer), (4) a smooth local field on the
-   parts' ARAP handles alone (`PartBlend.local_basis`: what the model's span cannot express,
-   e.g. asymmetries; the ``*_model`` metrics are the fit before it). The ARAP blend uses the
-   combinatorial Laplacian while fitting and the cotangent one for the final result, as in the
-   seed;
+   minimising the registered ``losses`` (soft IoU; ``joint_losses``, fuzzy IoU, in stages 3-4)
+   between the rendered segments (``scene``: `scenes.face_segments.FaceSegments`, edge-sampled
+   boundary gradients) and the target, both Gaussian-blurred (the renders by as much more as
+   the target's own borders are softer: ``match_target_blur``), plus Gaussian priors; staged:
+   (1) identity alone on the coarse, strongly blurred target, (2) the parts (and expression)
+   with the identity fixed (optionally from several starts, the best kept), (3) everything at
+   full resolution with sharp edges, the priors' weights letting go to ``prior_joint[1]`` of
+   theirs (they lead the fit into the basin, then would only shrink the answer), (4) a smooth
+   local field on the parts' ARAP handles alone (`PartBlend.local_basis`: what the model's
+   span cannot express, e.g. asymmetries; the ``*_model`` metrics are the fit before it). The
+   ARAP blend uses the combinatorial Laplacian while fitting and the cotangent one for the
+   final result, as in the seed;
 5. evaluation: hard IoU per segment (and the mean) of the final render against the clean
    ground-truth segments, averaged over the views (``iou_*``; per view in ``iou_after_views``;
    ``*_vs_target``: against what the fit saw); for the model's own faces also the errors of

@@ -94,7 +94,9 @@ class Neo3dfConfig:
     """data terms {registered loss: weight}, each called fn(pred, target) on the blurred (L, H, W)
     segments of a view, averaged over the views"""
     joint_losses: Dict[str, float] = field(default_factory=lambda: {"fuzzy_iou": 1.0})
-    """data terms of stages 3-4 ({} : `losses` throughout). fuzzy_iou (1 - sum min / sum max) is
+    """data terms of stages 3-4 (`joint_losses: {}` in a config file: `losses` throughout; on the
+    command line an override adds to the dict, e.g. joint_losses.fuzzy_iou=0
+    joint_losses.soft_iou=1). fuzzy_iou (1 - sum min / sum max) is
     0 exactly where the blurred render equals the blurred target, which the product soft IoU
     is not for soft masks; with `match_target_blur` that point is the true face for blurred
     targets too (tuning seeds 1 / 2, two views: part depth error 0.00136 / 0.00124 with soft

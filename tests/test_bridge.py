@@ -498,3 +498,64 @@ def test_memory_stays_bounded_over_many_steps():
     marks = json.loads(out.stdout.strip().splitlines()[-1])
     growth = marks["259"] - marks["60"]
     assert growth < 25, f"RSS grew by {growth:.1f} MB over 200 steps ({marks})"
+
+
+@pytest.mark.parametrize("pname", ["normals", "shaded"])
+def test_every_backward_through_a_render_gets_its_own_gradient(pname):
+    """A render differentiated several times (per-term gradients with retain_graph, then the
+    total, as LeGO's gradient diagnostics do) gives each loss its own gradient, equal to a
+    fresh render's. Through dr.wrap every later backward returned the first one's gradient."""
+    v, f = sphere(2)
+    light = PointLight((1.0, 2.0, 3.0), (12.0, 12.0, 12.0))
+    params = {"lights": [light]} if pname == "shaded" else {}
+    r = MeshRenderer(f, len(v), cams(), [pname], settings=RenderSettings(spp=4), **params)
+    gen = torch.Generator().manual_seed(0)
+    out0 = r.render(torch.as_tensor(v), seed=3)
+    ws = [[torch.randn(o[pname].shape, generator=gen) for o in out0] for _ in range(2)]
+
+    def loss(out, w):
+        return sum((wi * o[pname]).sum() for wi, o in zip(w, out))
+
+    def fresh(w):
+        V = torch.as_tensor(v).clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(loss(r.render(V, seed=3), w), V)
+        return g
+
+    refs = [fresh(w) for w in ws]
+    V = torch.as_tensor(v).clone().requires_grad_(True)
+    out = r.render(V, seed=3)
+    parts = [loss(out, w) for w in ws]
+    got = [torch.autograd.grad(p, V, retain_graph=True)[0] for p in parts]
+    sum(parts).backward()
+    scale = float(max(g.abs().max() for g in refs))
+    assert float((refs[0] - refs[1]).abs().max()) > 0.1 * scale  # two different gradients
+    for g, ref in zip(got, refs):
+        assert torch.allclose(g, ref, atol=1e-4 * scale), float((g - ref).abs().max())
+    assert torch.allclose(V.grad, refs[0] + refs[1], atol=1e-4 * scale)
+
+
+def test_bridge_backward_is_exact_and_repeatable():
+    """`torch_bridge.bridge` on a closed-form Dr.Jit function: each backward gives w * 2x for
+    its own upstream gradient w (not the first call's, not their sum); int32 inputs pass
+    through undifferentiated."""
+    import drjit as dr
+
+    from drlab.framework.render.backend import init
+    from drlab.framework.render.torch_bridge import bridge
+
+    init()
+
+    @bridge
+    def f(x, idx, scale=1.0):
+        xi = dr.gather(type(x.array), x.array, idx.array)
+        return type(x)(xi * xi * scale)
+
+    x = torch.tensor([1.0, -2.0, 3.0], requires_grad=True)
+    idx = torch.tensor([2, 0, 1], dtype=torch.int32)
+    y = f(x, idx, scale=2.0)
+    assert torch.allclose(y, 2.0 * x.detach()[[2, 0, 1]] ** 2)
+    for w in (torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 5.0, -1.0])):
+        (g,) = torch.autograd.grad(y, x, w, retain_graph=True)
+        want = torch.zeros(3)
+        want[[2, 0, 1]] = w * 4.0 * x.detach()[[2, 0, 1]]
+        assert torch.allclose(g, want), (g, want)

@@ -10,8 +10,10 @@ from drlab.runs.lego.deformation import (
     DeformConfig,
     HyperSiren,
     PretrainConfig,
+    add_vertex_bias,
     anchor_output_head,
     bake_anchor,
+    bake_vertex_bias,
     barycentric_samples,
     blend,
     fine_tune_copy,
@@ -206,6 +208,41 @@ def test_anchored_head_learns_nothing_code_dependent_at_the_exemplar():
         assert torch.allclose(dt(x, zs, ze), before, atol=1e-5)
         assert torch.allclose(dt(x, zs_ex, ze_ex), moved, atol=1e-5)
         fresh = HyperSiren(5, 3, SMALL, centres=net.centres)
+        fresh.load_state_dict(dt.state_dict())
+        assert torch.allclose(fresh(x, zs, ze), before, atol=1e-5)
+
+
+def test_vertex_space_shared_bias_moves_each_centre_by_delta_and_bakes_exactly():
+    """shared_space=vertex: delta moves D_T at every RBF centre by exactly delta for every code
+    (it is the shared bias's RBF part in vertex space), the bias's own RBF coefficients get no
+    gradient meanwhile, and baking folds it into the bias: same outputs everywhere, a plain
+    HyperSiren."""
+    g = torch.Generator().manual_seed(4)
+    c = torch.randn(32, 3, generator=g) * 0.1
+    net = HyperSiren(5, 3, SMALL, centres=c)
+    with torch.no_grad():
+        for p in net.parameters():
+            p += 0.01 * torch.randn(p.shape, generator=g)
+    dt = fine_tune_copy(net, "output_head")
+    delta = add_vertex_bias(dt)
+    with torch.no_grad():
+        delta += 0.02 * torch.randn(delta.shape, generator=g)
+    zs, ze = torch.randn(3, 5, generator=g), torch.randn(3, 3, generator=g)
+    out = dt(c, zs, ze)
+    assert torch.allclose(out - net(c, zs, ze), delta.expand(3, -1, -1), atol=1e-4)
+    out.square().sum().backward()
+    head = dt.heads[len(dt.shapes) - 1]
+    width = dt.shapes[-1][1] - 32
+    coeffs = head.bias.grad[: 3 * (width + 32)].view(3, width + 32)
+    assert coeffs[:, width:].abs().max() == 0 and coeffs[:, :width].abs().max() > 0
+    assert delta.grad.abs().max() > 0
+    x = torch.randn(50, 3, generator=g) * 0.1
+    with torch.no_grad():
+        before = dt(x, zs, ze)
+        bake_vertex_bias(dt)
+        assert dt.vertex_bias is None
+        assert torch.allclose(dt(x, zs, ze), before, atol=1e-5)
+        fresh = HyperSiren(5, 3, SMALL, centres=c)
         fresh.load_state_dict(dt.state_dict())
         assert torch.allclose(fresh(x, zs, ze), before, atol=1e-5)
 

@@ -190,7 +190,11 @@ def test_prefer_reports_which_losses_point_at_the_ground_truth(tmp_path, capsys)
     assert set(r) == {"lego_across", "lego_in", "lego_style", "lego_geo"}
     assert r["lego_style"]["gt_lower"] == 1.0
     assert r["lego_style"]["gt"] < 0.5 * r["lego_style"]["transfer"]
-    assert "| no_nose | " in capsys.readouterr().out
+    for k in r:  # each loss's descent from transfer's result: a cosine, and the error after it
+        assert -1 <= r[k]["descent_cos"] <= 1 and r[k]["step_error"] > 0 < r[k]["transfer_error"]
+    assert r["lego_style"]["descent_cos"] > 0.2  # the normal loss's gradient points towards GT
+    out_text = capsys.readouterr().out
+    assert "| no_nose | " in out_text and "Descent from TR" in out_text
     for args, msg in (
         (["--styles", "nope"], "unknown style nope"),
         (["--identities", "0"], "--identities 0: must be >= 1"),

@@ -255,3 +255,30 @@ def test_batched_embedding_and_block_losses_equal_the_per_block_forms():
     assert math.isclose(float(L.across_loss(eT, eI, x, eS)), float(across), rel_tol=1e-5)
     assert math.isclose(float(L.in_loss(eT, eI, x, eS)), float(inn), rel_tol=1e-5)
     assert math.isclose(float(L.embedding_loss(x, eT)), float(geo), rel_tol=1e-5)
+
+
+def test_descent_check_measures_where_a_gradient_moves_towards_the_truth():
+    """`drlab lego prefer`'s descent columns: a gradient pointing from the truth to x (x - GT)
+    has cosine 1 and its best step lands on GT; one pointing away gets cosine -1 and no step
+    (the error stays x's); an orthogonal one cosine 0; the best step is the least-squares one."""
+    from drlab.runs.lego.diagnostics import descent_check
+
+    g = torch.Generator().manual_seed(0)
+    x, gt = torch.randn(20, 3, generator=g), torch.randn(20, 3, generator=g)
+    err_x = float((x - gt).norm(dim=-1).mean())
+    cos, t, e = descent_check(x, 0.5 * (x - gt), gt)
+    assert abs(cos - 1) < 1e-9 and abs(t - 2) < 1e-9 and e < 1e-6
+    cos, t, e = descent_check(x, gt - x, gt)
+    assert abs(cos + 1) < 1e-9 and t == 0 and abs(e - err_x) < 1e-6
+    d = (gt - x).flatten()
+    o = torch.randn(60, generator=g)
+    o = (o - (o @ d) / (d @ d) * d).reshape(20, 3)  # orthogonal to gt - x
+    cos, t, e = descent_check(x, o, gt)
+    assert abs(cos) < 1e-5 and abs(e - err_x) < 1e-4
+    mixed = -(gt - x) - o  # descent direction (gt - x) + o: best step t = |d|^2 / |-g|^2
+    cos, t, e = descent_check(x, mixed, gt)
+    want = float(d @ d) / float(mixed.flatten() @ mixed.flatten())
+    assert abs(t - want) < 1e-6 and 0 < cos < 1
+    ts = torch.linspace(0, 2 * want, 201, dtype=torch.float64)
+    sq = [float((x.double() - s * mixed.double() - gt.double()).square().sum()) for s in ts]
+    assert abs(float(ts[int(torch.tensor(sq).argmin())]) - t) <= float(ts[1] - ts[0])

@@ -148,14 +148,16 @@ def test_help_lists_documented_keys(capsys):
     assert "pretrain_seconds" not in text
 
 
-def test_dt_fine_tuning_is_deterministic(tmp_path):
+@pytest.mark.parametrize("space", ["rbf", "vertex"])
+def test_dt_fine_tuning_is_deterministic(tmp_path, space):
     """Two fine-tunings from one config give bitwise identical D_T (seeded code stream, fixed
-    steps); the render-free terms keep this test fast."""
+    steps); the render-free terms keep this test fast. shared_space=vertex returns a plain
+    HyperSiren too (the vertex-space bias baked into the head)."""
     from drlab.framework.lab.experiment import RunContext
     from drlab.runs.lego.deformation import parameter_digest
     from drlab.runs.lego.experiment import LegoConfig, _Ctx, _quick, finetune
 
-    cfg = _quick(LegoConfig(quick=True, render_every=0, steps=3))
+    cfg = _quick(LegoConfig(quick=True, render_every=0, steps=3, shared_space=space))
     cfg.losses = {"lego_vert": 80.0, "lego_style": 4e-3}
     os.environ["DRLAB_CACHE_DIR"] = str(tmp_path / "cache")
     digests = []
@@ -169,4 +171,5 @@ def test_dt_fine_tuning_is_deterministic(tmp_path):
         digests.append(parameter_digest(dt))
         run.close()
         assert info["hyper_relative_change"] > 0
+        assert dt.vertex_bias is None
     assert digests[0] == digests[1]

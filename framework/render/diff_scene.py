@@ -8,6 +8,7 @@ from typing import Mapping, Optional
 import torch
 
 from drlab.framework.render import backend
+from drlab.framework.render.torch_bridge import bridge
 
 
 class DiffScene:
@@ -58,9 +59,9 @@ class DiffScene:
         self.params.update()
 
     def _make_wrapped(self):
-        dr, mi = self._dr, self._mi
+        mi = self._mi
 
-        @dr.wrap(source="torch", target="drjit")
+        @bridge  # dr.wrap, differentiable more than once (torch_bridge.py)
         def fn(*tensors, sensor=0, spp=16, seed=0):
             self._assign(tensors)
             return mi.render(

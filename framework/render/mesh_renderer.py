@@ -49,6 +49,7 @@ from drlab.framework.render.mitsuba_objects import (
 )
 from drlab.framework.render.raycast import BatchedRayCast
 from drlab.framework.render.settings import BOUNDARIES, PASSES, PointLight, RenderSettings
+from drlab.framework.render.torch_bridge import bridge
 
 
 class MeshRenderer:
@@ -228,7 +229,7 @@ class MeshRenderer:
         dr, mi = self._dr, self._mi
         tex_names = list(self._texture_keys)
 
-        @dr.wrap(source="torch", target="drjit")
+        @bridge  # dr.wrap, differentiable more than once (torch_bridge.py)
         def fn(vertices, *textures, seed=0):
             params = self._params["shaded"]
             params["mesh.vertex_positions"] = vertices.array

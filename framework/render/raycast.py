@@ -23,6 +23,7 @@ from drlab.framework.geometry.normals import vertex_normals
 from drlab.framework.render import backend
 from drlab.framework.render.cameras import Camera
 from drlab.framework.render.mitsuba_objects import mesh_object
+from drlab.framework.render.torch_bridge import bridge
 
 
 class BatchedRayCast:
@@ -250,7 +251,7 @@ class BatchedRayCast:
         spp = self.spp
         faces = mi.UInt32(self.faces.astype(np.uint32).ravel())
 
-        @dr.wrap(source="torch", target="drjit")
+        @bridge  # dr.wrap, differentiable more than once (torch_bridge.py)
         def shade(vflat, nflat, o, d, prim):
             hit = prim.array >= 0
             f = mi.UInt32(dr.select(hit, prim.array, 0))

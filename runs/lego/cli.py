@@ -1,7 +1,7 @@
 """``drlab lego apply RUN_DIR MESH [MESH ...] --out DIR [--style NAME]``: stylise a user's
 meshes with the D_T of a finished `drlab run lego` run. (``drlab lego prefer --out F.json``:
 whether the sampled-code losses prefer each identity's ground truth over displacement transfer,
-`diagnostics.py`.)
+and whether their gradients lead there, `diagnostics.py`.)
 
 Each MESH (.obj / .ply in the built-in face model's topology, e.g. from ``drlab face sample``)
 gets its code z fitted through the run's D_S (`deformation.fit_code`), and ``DIR/<stem>.obj`` is
@@ -46,7 +46,8 @@ def _parse(argv):
         help="do the sampled-code losses prefer the ground truth over displacement transfer?",
         description="Per style and loss (L_across, L_in, L_style, L_geo): the fraction of "
         "held-out identities whose ground-truth stylisation scores lower than displacement "
-        "transfer's (runs/lego/diagnostics.py).",
+        "transfer's, and where the loss's gradient at transfer's result points (cosine with "
+        "GT - TR, mean vertex distance to GT after the best step; runs/lego/diagnostics.py).",
     )
     q.add_argument("--styles", default="zoo", help="comma-separated style names, or zoo")
     q.add_argument("--identities", type=int, default=8, help="held-out identities per style")

@@ -111,6 +111,8 @@ class HyperSiren(nn.Module):
         self.cfg = cfg = cfg or DeformConfig()
         # (f(z_ex) (1, n_feat), W_0): set by `anchor_output_head` while D_T trains; not state
         self.anchor: Optional[tuple] = None
+        # (delta (K, 3) parameter, R^-1 (K, K)): set by `add_vertex_bias` while D_T trains
+        self.vertex_bias: Optional[tuple] = None
         self.n_shape, self.n_expr = int(n_shape), int(n_expr)
         if centres is None:  # placeholder of cfg.rbf_centres rows: filled by load_state_dict
             if cfg.rbf_centres < 0:
@@ -205,6 +207,9 @@ class HyperSiren(nn.Module):
             # at every call although rbf(x) is a constant of the template
             r = self.rbf(x)
             w_r = w[:, :, width:]  # (B, 3, K)
+            if self.vertex_bias is not None:  # the shared RBF bias in vertex space: R^-1 delta
+                delta, r_inv = self.vertex_bias
+                w_r = w_r + (r_inv @ delta).T[None]
             if r.dim() == 2:  # one template for every code: one (P, K) x (K, 3B) product
                 o = w_r.shape[1]
                 sp = self._rbf_sparse(r)
@@ -370,6 +375,53 @@ def bake_anchor(dt: HyperSiren) -> HyperSiren:
     head = dt.heads[len(dt.shapes) - 1]
     head.bias -= (torch.nn.functional.linear(f_ex, head.weight - w0) * dt.gain)[0]
     dt.anchor = None
+    return dt
+
+
+def add_vertex_bias(dt: HyperSiren) -> torch.nn.Parameter:
+    """Give D_T a shared displacement delta (K, 3) at its K RBF centres (with `rbf_centres=-1`
+    the template's vertices), a trainable parameter starting at 0, and return it.
+
+    It is the code-independent RBF part of the output head's bias written in vertex space:
+    the output layer's RBF weights get R^-1 delta added (R = rbf(centres), K x K, symmetric
+    positive definite), so D_T moves each centre by exactly delta (every template vertex with
+    rbf_centres=-1). Same function class as the bias a_L's RBF coefficients, which are frozen
+    meanwhile (their gradient is masked): only the parametrisation changes. Why: in
+    coefficient space the exemplar's vertex loss is a least-squares problem with R's
+    conditioning (~700 on the built-in face), which Adam's diagonal scaling does not fix (150
+    steps left the exemplar fitted to 0.0001-0.0002, docs/lego.md); in vertex space it is
+    diagonal. `bake_vertex_bias` folds delta back into
+    the bias (same outputs for every code and point)."""
+    K = dt.centres.shape[0]
+    if not dt.cfg.rbf_centres or not K:
+        raise ValueError("add_vertex_bias needs RBF centres (rbf_centres=-1: every vertex)")
+    c = dt.centres.double()
+    R = torch.exp(-0.5 * (c[:, None] - c[None]).square().sum(-1) / dt.cfg.rbf_sigma**2)
+    r_inv = torch.linalg.inv(R).float()
+    delta = torch.nn.Parameter(torch.zeros(K, 3))
+    dt.vertex_bias = (delta, r_inv)
+    head = dt.heads[len(dt.shapes) - 1]
+    width = dt.shapes[-1][1] - K
+    mask = torch.ones_like(head.bias)
+    mask[: 3 * (width + K)].view(3, width + K)[:, width:] = 0.0
+    dt._vertex_bias_hook = head.bias.register_hook(lambda g: g * mask)
+    return delta
+
+
+@torch.no_grad()
+def bake_vertex_bias(dt: HyperSiren) -> HyperSiren:
+    """Fold `add_vertex_bias`'s delta into the output head's bias (R^-1 delta added to its RBF
+    coefficients) and drop it: a plain HyperSiren. In place."""
+    if dt.vertex_bias is None:
+        return dt
+    delta, r_inv = dt.vertex_bias
+    head = dt.heads[len(dt.shapes) - 1]
+    K = dt.centres.shape[0]
+    width = dt.shapes[-1][1] - K
+    head.bias[: 3 * (width + K)].view(3, width + K)[:, width:] += (r_inv @ delta).T
+    dt.vertex_bias = None
+    dt._vertex_bias_hook.remove()
+    del dt._vertex_bias_hook
     return dt
 
 

@@ -13,6 +13,14 @@ M_s standing in for D_S(z_s) (so D_S's reconstruction error plays no part) and G
 D_T(z_s). Per style and loss: the fraction of identities where GT is lower (`gt_lower`) and the
 mean values at GT and TR; L_geo here is the embedding distance to M_T (what the seed's L_CLIP
 would say about each candidate).
+
+Preferring GT is not yet being able to reach it. So each loss is also asked where it would
+move TR (`descent_check`): the cosine between its vertex gradient's descent direction at TR and
+GT - TR (`descent_cos`; 1: it points straight at GT), and the mean vertex distance to GT after
+the best step along that direction (`step_error`, the step length chosen with GT known:
+optimistic) against TR's own (`transfer_error`). A `step_error` above `transfer_error` says
+that even the best first-order move the loss asks for makes the held-out error (mean vertex
+distance, the evaluation's `style_error`) worse.
 """
 
 from __future__ import annotations
@@ -33,7 +41,24 @@ from drlab.runs.lego.losses import (
 LOSSES = ("lego_across", "lego_in", "lego_style", "lego_geo")
 
 
-@torch.no_grad()
+def descent_check(x: torch.Tensor, grad: torch.Tensor, target: torch.Tensor) -> tuple:
+    """Where does a loss's gradient descent move x, relative to the right answer?
+
+    x, grad, target: (N, 3) vertices, the loss's gradient at x, the ground truth.
+    Returns (cos, t, step_error): the cosine between -grad and target - x (over all 3N
+    coordinates; 0 for a zero gradient), the step t >= 0 along -grad closest to target in the
+    least-squares sense, and the mean vertex distance |x - t grad - target| after it."""
+    d, g = (target - x).flatten().double(), -grad.flatten().double()
+    gg = float(g @ g)
+    if gg == 0.0 or float(d @ d) == 0.0:
+        cos, t = 0.0, 0.0
+    else:
+        cos = float(d @ g) / math.sqrt(float(d @ d) * gg)
+        t = max(0.0, float(d @ g) / gg)
+    moved = x.double() - t * grad.double()
+    return cos, t, float((moved - target.double()).norm(dim=-1).mean())
+
+
 def loss_preference(
     fm,
     style,
@@ -49,42 +74,65 @@ def loss_preference(
     MI = fm.vertices(beta_ex)
     MT = style.apply(fm, beta_ex)
     sw = style_weights(MT, MI, fm.faces, math.radians(mask_angle_deg))
-    vals = {k: [] for k in LOSSES}
+    vals = {k: [] for k in LOSSES}  # per identity: (at GT, at TR, cos, step_error, TR error)
     for i, b in enumerate(identities):
-        S = fm.vertices(b)
-        GT, TR = style.apply(fm, b), S + (MT - MI)
+        with torch.no_grad():
+            S = fm.vertices(b)
+            GT, TR = style.apply(fm, b), S + (MT - MI)
         cams, seed = scene.jittered(i), 2 * i + 1
-        eT, eI, eS, eG, eR = (
-            embed(scene.render(v, seed=seed, cameras=cams)) for v in (MT, MI, S, GT, TR)
-        )
-        vals["lego_across"].append([float(across_loss(eT, eI, e, eS)) for e in (eG, eR)])
-        vals["lego_in"].append([float(in_loss(eT, eI, e, eS)) for e in (eG, eR)])
-        vals["lego_style"].append(
-            [float(masked_style_loss(v, MT, S, fm.faces, sw)) for v in (GT, TR)]
-        )
-        vals["lego_geo"].append([float(embedding_loss(e, eT)) for e in (eG, eR)])
+        with torch.no_grad():
+            eT, eI, eS, eG = (
+                embed(scene.render(v, seed=seed, cameras=cams)) for v in (MT, MI, S, GT)
+            )
+        V = TR.detach().clone().requires_grad_(True)  # TR, differentiable: each loss's gradient
+        eR = embed(scene.render(V, seed=seed, cameras=cams))
+        at_tr = {
+            "lego_across": across_loss(eT, eI, eR, eS),
+            "lego_in": in_loss(eT, eI, eR, eS),
+            "lego_style": masked_style_loss(V, MT, S, fm.faces, sw),
+            "lego_geo": embedding_loss(eR, eT),
+        }
+        with torch.no_grad():
+            at_gt = {
+                "lego_across": across_loss(eT, eI, eG, eS),
+                "lego_in": in_loss(eT, eI, eG, eS),
+                "lego_style": masked_style_loss(GT, MT, S, fm.faces, sw),
+                "lego_geo": embedding_loss(eG, eT),
+            }
+        tr_error = float((TR - GT).norm(dim=-1).mean())
+        for k in LOSSES:
+            (g,) = torch.autograd.grad(at_tr[k], V, retain_graph=True, allow_unused=True)
+            cos, _, step_error = descent_check(TR, torch.zeros_like(TR) if g is None else g, GT)
+            vals[k].append((float(at_gt[k]), float(at_tr[k].detach()), cos, step_error, tr_error))
     n = max(1, len(identities))
     return {
         k: {
-            "gt_lower": sum(g < t for g, t in v) / n,
-            "gt": sum(g for g, _ in v) / n,
-            "transfer": sum(t for _, t in v) / n,
+            "gt_lower": sum(v[0] < v[1] for v in rows) / n,
+            "gt": sum(v[0] for v in rows) / n,
+            "transfer": sum(v[1] for v in rows) / n,
+            "descent_cos": sum(v[2] for v in rows) / n,
+            "step_error": sum(v[3] for v in rows) / n,
+            "transfer_error": sum(v[4] for v in rows) / n,
         }
-        for k, v in vals.items()
+        for k, rows in vals.items()
     }
 
 
 def preference_table(result: Dict[str, Dict[str, dict]]) -> str:
-    """Markdown table: per style, each loss's gt_lower fraction (GT value vs TR value)."""
-    lines = [
-        "| style | " + " | ".join(LOSSES) + " |",
-        "|---|" + "---|" * len(LOSSES),
-    ]
+    """Markdown tables: per style, each loss's gt_lower fraction (GT value vs TR value); then
+    each loss's descent cosine and best-step error against transfer's error."""
+    head = ["| style | " + " | ".join(LOSSES) + " |", "|---|" + "---|" * len(LOSSES)]
+    lines = ["GT scores lower than transfer (fraction; mean at GT vs at TR):", *head]
     for name, r in result.items():
         cells = [
             f"{r[k]['gt_lower']:.2f} ({r[k]['gt']:.3g} vs {r[k]['transfer']:.3g})" for k in LOSSES
         ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "Descent from TR: cos(-grad, GT - TR); error after the best step (TR's):", *head]
+    for name, r in result.items():
+        err = next(iter(r.values()))["transfer_error"]
+        cells = [f"{r[k]['descent_cos']:+.2f}; {r[k]['step_error']:.3g}" for k in LOSSES]
+        lines.append(f"| {name} ({err:.3g}) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

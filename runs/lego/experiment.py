@@ -86,6 +86,18 @@ class LegoConfig:
     adam_eps: float = 1e-4
     """Adam's epsilon for D_T (torch: 1e-8); above the tiny gradients of far-away output
     coefficients, so they are not moved by lr per step (docs/lego.md)."""
+    shared_space: str = "rbf"
+    """How the output head's shared (code-independent) RBF bias is parametrised while D_T trains:
+    rbf (its coefficients, as D_S has them) or vertex (the displacement it adds at each RBF
+    centre, i.e. each template vertex with rbf_centres=-1; deformation.py: add_vertex_bias):
+    the same function class, but L_vert is diagonal in it (docs/lego.md)."""
+    shared_lr_scale: float = 1.0
+    """Adam lr of the vertex-space shared bias (shared_space=vertex) relative to lr."""
+    sampled_shared_grad: bool = True
+    """With shared_space=vertex: whether the sampled codes' terms also train the shared
+    displacement (false: only the exemplar's L_vert / L_geo do; the sampled codes train the
+    code-dependent weights)."""
+    """Adam lr of the vertex-space shared bias (shared_space=vertex) relative to lr."""
     style_variant: str = "ours"
     """ours: L_style on D_T([z_s; z_e of the reference]); direct: z_e sampled too (seed C.2)."""
     style_mask_angle: float = 2.0
@@ -201,6 +213,8 @@ class LegoConfig:
                 bad("zoo_styles", s, f"unknown style; styles: {', '.join(STYLES)}")
         if self.finetune not in ("hyper", "output_head", "output_weights"):
             bad("finetune", self.finetune, "must be hyper, output_head or output_weights")
+        if self.shared_space not in ("rbf", "vertex"):
+            bad("shared_space", self.shared_space, "must be rbf or vertex")
         if self.style_variant not in ("ours", "direct"):
             bad("style_variant", self.style_variant, "must be ours or direct")
         if self.code_anchor and self.finetune == "hyper":
@@ -381,7 +395,13 @@ def exemplar(ctx: _Ctx, style_name: str):
 def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: str = ""):
     """Fine-tune a fresh D_T (copy of D_S) for cfg.steps steps; metrics/checkpoints are logged
     at global steps step0 + s. `state` resumes a checkpointed D_T. Returns (D_T, info)."""
-    from drlab.runs.lego.deformation import anchor_output_head, bake_anchor, fine_tune_copy
+    from drlab.runs.lego.deformation import (
+        add_vertex_bias,
+        anchor_output_head,
+        bake_anchor,
+        bake_vertex_bias,
+        fine_tune_copy,
+    )
     from drlab.runs.lego.losses import style_weights
     from drlab.runs.lego.train import (
         lr_at,
@@ -397,10 +417,19 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     if cfg.code_anchor:
         anchor_output_head(dt, *z_ex)
     params = [p for p in dt.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(param_groups(dt, params, cfg.code_lr_scale), lr=cfg.lr, eps=cfg.adam_eps)
+    groups = param_groups(dt, params, cfg.code_lr_scale)
+    delta = None
+    if cfg.shared_space == "vertex":
+        delta = add_vertex_bias(dt)
+        params.append(delta)
+        groups.append({"params": [delta], "scale": float(cfg.shared_lr_scale)})
+    opt = torch.optim.Adam(groups, lr=cfg.lr, eps=cfg.adam_eps)
     start = 0
     if state is not None:
         dt.load_state_dict(state["dt"])
+        if delta is not None:
+            with torch.no_grad():
+                delta.copy_(state["vertex_bias"])
         opt.load_state_dict(state["opt"])
         start = int(state["local_step"]) + 1
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + 17 + step0)
@@ -444,11 +473,13 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
                     "opt": opt.state_dict(),
                     "local_step": s,
                     "tag": tag,
+                    **({"vertex_bias": delta.detach().clone()} if delta is not None else {}),
                     **ctx.resume_extra,
                 },
             )
     seconds = time.time() - t0
     bake_anchor(dt)  # the saved D_T is a plain HyperSiren
+    bake_vertex_bias(dt)
     info = {
         "finetune_seconds": seconds,
         "seconds_per_step": seconds / max(1, cfg.steps - start),

@@ -73,6 +73,15 @@ def make_terms(
     zs_all = torch.cat([zs_ex.reshape(1, -1), beta[:k]] + ([beta[k : k + 1]] if render else []))
     ze_all = torch.cat([ze_ex.reshape(1, -1), ze_style] + ([psi[k : k + 1]] if render else []))
     out_all = dt(x, zs_all, ze_all)
+    vb = getattr(dt, "vertex_bias", None)
+    if vb is not None and not getattr(cfg, "sampled_shared_grad", True):
+        # the sampled codes' terms do not train the shared displacement (the exemplar's alone):
+        # D_T(template) = ... + delta exactly, so subtracting delta - delta.detach() keeps the
+        # values and drops that gradient path for rows 1..
+        d = vb[0]
+        keep = torch.zeros(out_all.shape[0], 1, 1)
+        keep[0] = 1.0
+        out_all = out_all - (1.0 - keep) * (d - d.detach())
     out_ex, out_style = out_all[0], out_all[1 : k + 1]
     terms = LegoTerms(out_ex=out_ex, target=MT, out_style=out_style, faces=fm.faces, identity=MI)
     terms.style_w = style_w

@@ -1,0 +1,99 @@
+"""Calling a Dr.Jit function on torch tensors, differentiably, as often as torch asks.
+
+`dr.wrap(source="torch", target="drjit")` runs its backward with Dr.Jit's default AD flags,
+which destroy the recorded graph: a second backward through the same output (torch's
+`retain_graph=True`, `torch.autograd.grad` once per loss term, a Hessian-vector product) then
+silently returns the FIRST call's input gradient, whatever gradient arrives from above
+(measured on the normals pass: every later call returned the first gradient exactly). `bridge`
+is the same conversion with a backward that keeps the graph's edges and clears only the
+gradients (`dr.ADFlag.ClearVertices`, and the inputs' own gradients, which Dr.Jit otherwise
+accumulates across traversals), so every backward propagates its own output gradient.
+The graph lives as long as torch's does (until the output tensor and its autograd node go).
+
+    @bridge
+    def shade(verts, prim, seed=0):   # Dr.Jit tensors in (mi.TensorXf / TensorXi), one out
+        ...
+    img = shade(verts_torch, prim_torch, seed=3)   # a torch tensor, differentiable in verts
+
+Tensor arguments are positional (float32 or int32 torch tensors); keyword arguments are passed
+through unchanged (seeds, flags). The function returns one Dr.Jit tensor.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable
+
+import torch
+
+
+def _to_drjit(t: torch.Tensor):
+    import mitsuba as mi
+
+    t = t.detach().contiguous()
+    if t.dtype == torch.float32:
+        return mi.TensorXf(t)
+    if t.dtype == torch.int32:
+        return mi.TensorXi(t)
+    raise TypeError(f"bridge: tensors must be float32 or int32, got {t.dtype}")
+
+
+def _new_scope() -> None:
+    """A fresh Dr.Jit variable scope (as dr.wrap opens): no common-subexpression reuse of
+    variables mapped onto torch memory that torch may since have reused."""
+    import drjit as dr
+
+    for b in (dr.JitBackend.LLVM, dr.JitBackend.CUDA):
+        if dr.has_backend(b):
+            dr.detail.new_scope(b)
+
+
+class _Bridge(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, fn, kwargs, *tensors):
+        import drjit as dr
+
+        _new_scope()
+        inputs = [_to_drjit(t) for t in tensors]
+        ctx.diff = [t.requires_grad and t.dtype.is_floating_point for t in tensors]
+        for x, d in zip(inputs, ctx.diff):
+            if d:
+                dr.enable_grad(x)
+        with torch.enable_grad():  # the function may itself use torch
+            out = fn(*inputs, **kwargs)
+        ctx.inputs, ctx.output = inputs, out
+        res = out.torch().clone()  # own memory: Dr.Jit may reuse the output's buffer
+        _new_scope()
+        return res
+
+    @staticmethod
+    def backward(ctx, grad):
+        import drjit as dr
+        import mitsuba as mi
+
+        wanted = [x for x, d in zip(ctx.inputs, ctx.diff) if d]
+        if not wanted:
+            return (None, None) + (None,) * len(ctx.inputs)
+        _new_scope()
+        dr.set_grad(ctx.output, mi.TensorXf(grad.detach().float().contiguous()))
+        # keep the edges (a later backward traverses them again), clear the gradients
+        got = dr.backward_to(*wanted, flags=dr.ADFlag.ClearVertices)
+        got = got if isinstance(got, tuple) else (got,)
+        it = iter(got)
+        out = [next(it).torch().clone() if d else None for d in ctx.diff]
+        for x in wanted:  # the inputs' gradients accumulate across traversals: reset them
+            dr.clear_grad(x)
+        _new_scope()
+        return (None, None, *out)
+
+
+def bridge(fn: Callable) -> Callable:
+    """Decorate a Dr.Jit function of Dr.Jit tensors (returning one Dr.Jit tensor) so that it
+    takes and returns torch tensors and can be differentiated any number of times (module
+    docstring)."""
+
+    @functools.wraps(fn)
+    def call(*tensors: torch.Tensor, **kwargs):
+        return _Bridge.apply(fn, kwargs, *tensors)
+
+    return call

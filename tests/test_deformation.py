@@ -304,3 +304,40 @@ def test_sparse_template_rbf_product_matches_the_dense_layer_and_its_gradient():
     assert torch.allclose(gs, gd, rtol=1e-4, atol=1e-4 * float(gd.abs().max()))
     kept = float((net.rbf(x) > RBF_SPARSE_EPS).float().mean())
     assert kept < 0.05, kept
+
+
+def test_support_mask_confines_every_change_of_dt_to_where_the_exemplar_moved():
+    """support_mask: the per-vertex weight is min(1, |M_T - M_I| / (frac max)); Adam steps
+    through the masks leave D_T = D_S wherever no RBF centre within reach is in the support
+    (and move it inside), for the exemplar's code and any other alike."""
+    from drlab.runs.lego.train import masked_step, support_step_masks, support_weights
+
+    MI = torch.zeros(4, 3)
+    MT = MI.clone()
+    MT[1, 0], MT[2, 1] = 1.0, 0.05
+    w = support_weights(MT, MI, 0.1)
+    assert torch.allclose(w, torch.tensor([0.0, 1.0, 0.5, 0.0]))
+
+    g = torch.Generator().manual_seed(5)
+    c = torch.cat(
+        [torch.randn(16, 3, generator=g) * 0.01, torch.randn(16, 3, generator=g) * 0.01 + 1.0]
+    )
+    cfg = DeformConfig(
+        width=32, rank=4, shape_code=8, expr_code=8, hyper_hidden=16, rbf_centres=32, rbf_sigma=0.02
+    )
+    net = HyperSiren(5, 3, cfg, centres=c)
+    dt = fine_tune_copy(net, "output_head")
+    support = torch.cat(
+        [torch.ones(16), torch.zeros(16)]
+    )  # the cluster at 0 moved, not the one at 1
+    masks = support_step_masks(dt, support)
+    opt = torch.optim.Adam([p for p in dt.parameters() if p.requires_grad], lr=1e-2)
+    zs, ze = torch.randn(3, 5, generator=g), torch.randn(3, 3, generator=g)
+    for _ in range(5):
+        opt.zero_grad()
+        (dt(c, zs, ze) - torch.randn(3, 32, 3, generator=g)).square().sum().backward()
+        masked_step(opt, masks)
+    with torch.no_grad():
+        moved = (dt(c, zs, ze) - net(c, zs, ze)).norm(dim=-1)  # (3, 32)
+    assert moved[:, :16].min() > 1e-3  # inside the support D_T learned
+    assert moved[:, 16:].max() < 1e-6  # outside it nothing moved, for every code

@@ -198,6 +198,7 @@ def test_prefer_reports_which_losses_point_at_the_ground_truth(tmp_path, capsys)
     for args, msg in (
         (["--styles", "nope"], "unknown style nope"),
         (["--identities", "0"], "--identities 0: must be >= 1"),
+        (["--support-mask", "-1"], "--support-mask -1.0: must be finite and >= 0"),
         (["--out", str(out)], "exists"),
     ):
         bad = tmp_path / "never.json"

@@ -95,6 +95,9 @@ def test_lego_quick_zoo(tmp_path):
         ("losses.nope=1", "unknown loss 'nope'"),
         ("res_full=-4", "res_full=-4: must be > 0"),
         ("exemplar_frame=world", "exemplar_frame=world: must be ds or mesh"),
+        ("support_mask=-1", "support_mask=-1.0: must be finite and >= 0"),
+        ("finetune=hyper", "support_mask=0.05: confines the output head only"),
+        ("shared_space=coeffs", "shared_space=coeffs: must be rbf or vertex"),
     ],
 )
 def test_bad_config_is_refused_before_anything_is_written(tmp_path, override, msg):

@@ -1,7 +1,7 @@
 """LeGO fine-tuning step benchmark: seconds per D_T step (10 views, 128 px per level by default).
 
     drlab bench lego --json FILE [--res 128] [--steps 3] [--width 256] [--no-baseline]
-                     [--memory-steps 2000]
+                     [--memory-steps 2000] [--support-mask 0.05]
 
 One step = what `runs/lego/experiment.py` does on a render step (`train.make_terms`): D_T on
 the exemplar code, on `style_codes` sampled identities and on a sampled code (one batched call;
@@ -9,7 +9,8 @@ the output layer's RBF part a sparse product), D_S likewise without grad; the no
 of M_T, M_I and D_S(z_s) and their embeddings as one batch; the two differentiable renders and
 theirs; all five loss terms, each reducing every embedding block at once (`forward_s`); then
 backward + Adam on the fine-tuned subset (`--finetune`, the run's default output_head, or
-hyper; `backward_s`). D_S is the
+hyper), its steps confined to the exemplar's support as the run's are (`--support-mask`,
+default 0.05; `backward_s`). D_S is the
 closed-form initialisation (no training: the bench times a step, not a network). Reported: the
 median over `--steps` timed steps after one warm-up step (kernel compilation).
 
@@ -47,6 +48,12 @@ def run(argv) -> dict:
     ap.add_argument("--width", type=int, default=256)
     ap.add_argument("--style-codes", type=int, default=2)
     ap.add_argument("--finetune", default="output_head", choices=("output_head", "hyper"))
+    ap.add_argument(
+        "--support-mask",
+        type=float,
+        default=0.05,
+        help="the run's support_mask (0: plain Adam steps; needs --finetune output_head)",
+    )
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument(
         "--memory-steps",
@@ -75,7 +82,15 @@ def run(argv) -> dict:
     from drlab.runs.lego.experiment import DEFAULT_LOSSES
     from drlab.runs.lego.losses import GeometricEmbedding, style_weights
     from drlab.runs.lego.styles import get_style
-    from drlab.runs.lego.train import make_terms, param_groups, weighted_terms
+    from drlab.runs.lego.train import (
+        at_centres,
+        make_terms,
+        masked_step,
+        param_groups,
+        support_step_masks,
+        support_weights,
+        weighted_terms,
+    )
     from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
 
     fm = builtin_face()
@@ -91,6 +106,17 @@ def run(argv) -> dict:
     MT = get_style("caricature").apply(fm, beta)
     z_ex = (beta, torch.zeros(fm.n_expr))
     style_w = style_weights(MT, MI, fm.faces, 0.035)  # the run's 2-degree mask
+    masks = {}
+    if a.support_mask > 0 and a.finetune == "output_head":  # the run's support-confined steps
+        sup = at_centres(support_weights(MT, MI, a.support_mask), fm.template, dt.centres)
+        masks = support_step_masks(dt, sup)
+
+    def step():
+        if masks:
+            masked_step(opt, masks)
+        else:
+            opt.step()
+
     scene = HierarchicalFaceScene(
         fm.faces, fm.n_vertices, fm.pivots, HierarchicalFaceConfig(a.res, a.res, a.res)
     )
@@ -108,7 +134,7 @@ def run(argv) -> dict:
         t1 = time.perf_counter()
         opt.zero_grad()
         total.backward()
-        opt.step()
+        step()
         return t1 - t0, time.perf_counter() - t1
 
     fns = {"lego": lego_step}
@@ -119,15 +145,15 @@ def run(argv) -> dict:
     f, b = timed["lego"]["forward_s"], timed["lego"]["backward_s"]
     cpu1 = os.times()
     rss = []
-    for step in range(a.memory_steps):  # same loop, nothing timed: RSS only
+    for k in range(a.memory_steps):  # same loop, nothing timed: RSS only
         terms = make_terms(
-            cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, a.steps + 1 + step, gen, True, style_w
+            cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, a.steps + 1 + k, gen, True, style_w
         )
         total = sum(weighted_terms(terms, terms_cfg).values())
         opt.zero_grad()
         total.backward()
-        opt.step()
-        if step in (min(50, a.memory_steps - 1), a.memory_steps - 1):
+        step()
+        if k in (min(50, a.memory_steps - 1), a.memory_steps - 1):
             rss.append(_rss_mb())
     out = {
         "benchmark": "lego",
@@ -136,6 +162,7 @@ def run(argv) -> dict:
         "width": a.width,
         "style_codes": a.style_codes,
         "finetune": a.finetune,
+        "support_mask": a.support_mask if masks else 0.0,
         "trained_parameters": int(sum(p.numel() for p in params)),
         "steps": a.steps,
         "forward_s": f,

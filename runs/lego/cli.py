@@ -18,6 +18,7 @@ is checked before anything is computed.
 
 from __future__ import annotations
 
+import math
 import shutil
 import tempfile
 from pathlib import Path
@@ -53,6 +54,12 @@ def _parse(argv):
     q.add_argument("--identities", type=int, default=8, help="held-out identities per style")
     q.add_argument("--seed", type=int, default=2026, help="seed of the identities")
     q.add_argument("--res", type=int, default=64, help="pixels per view")
+    q.add_argument(
+        "--support-mask",
+        type=float,
+        default=0.0,
+        help="weight each gradient by the exemplar's support first (the run's support_mask)",
+    )
     q.add_argument("--out", required=True, help="JSON file to write (new)")
     a = p.parse_args(list(argv))
     if a.action == "prefer":
@@ -80,6 +87,8 @@ def _check_prefer(a):
     a.styles = names
     if a.identities < 1:
         raise DrlabInputError(f"--identities {a.identities}: must be >= 1")
+    if not (a.support_mask >= 0 and math.isfinite(a.support_mask)):
+        raise DrlabInputError(f"--support-mask {a.support_mask}: must be finite and >= 0")
     if not 16 <= a.res <= 1024:
         raise DrlabInputError(f"--res {a.res}: must be between 16 and 1024")
     out = Path(a.out)
@@ -95,9 +104,15 @@ def cmd_prefer(a) -> int:
     from drlab.runs.lego.diagnostics import preference_table, run_preference
 
     res = run_preference(
-        a.styles, a.identities, a.seed, res=a.res, progress=lambda m: print(f"[lego prefer] {m}")
+        a.styles,
+        a.identities,
+        a.seed,
+        res=a.res,
+        progress=lambda m: print(f"[lego prefer] {m}"),
+        support_mask=a.support_mask,
     )
-    write_json(Path(a.out), {"identities": a.identities, "seed": a.seed, "styles": res})
+    meta = {"identities": a.identities, "seed": a.seed, "support_mask": a.support_mask}
+    write_json(Path(a.out), {**meta, "styles": res})
     print(preference_table(res), end="")
     return 0
 

@@ -7,6 +7,9 @@ finetune: output_head
 lr: 1.0e-3
 lr_end: 3.3e-4
 code_lr_scale: 0.01
+# D_T changes only where the exemplar pair differs (docs/lego.md: the losses' gradients spread
+# over the whole face, their steps confined to the style's support lower the held-out error)
+support_mask: 0.05
 adam_eps: 1.0e-8
 losses:
   lego_vert: 80.0

@@ -67,13 +67,20 @@ def loss_preference(
     scene,
     embed: Callable,
     mask_angle_deg: float = 2.0,
+    support_mask: float = 0.0,
 ) -> Dict[str, dict]:
-    """{loss: {"gt_lower", "gt", "transfer"}} for one style (`styles.Style`), the exemplar
+    """{loss: {"gt_lower", "gt", "transfer", "descent_cos", "step_error", "transfer_error"}} for
+    one style (`styles.Style`), the exemplar
     identity beta_ex (K_s,) and held-out identities (I, K_s) (neutral); `scene` renders (N,3)
-    vertices (`render(V, seed=, cameras=)`, `jittered(step)`), `embed` maps renders to blocks."""
+    vertices (`render(V, seed=, cameras=)`, `jittered(step)`), `embed` maps renders to blocks.
+    support_mask > 0: each gradient is first weighted per vertex by the exemplar's support
+    (`train.support_weights`, as D_T's steps are with the experiment's `support_mask`)."""
+    from drlab.runs.lego.train import support_weights
+
     MI = fm.vertices(beta_ex)
     MT = style.apply(fm, beta_ex)
     sw = style_weights(MT, MI, fm.faces, math.radians(mask_angle_deg))
+    sup = support_weights(MT, MI, support_mask)[:, None] if support_mask > 0 else 1.0
     vals = {k: [] for k in LOSSES}  # per identity: (at GT, at TR, cos, step_error, TR error)
     for i, b in enumerate(identities):
         with torch.no_grad():
@@ -102,7 +109,8 @@ def loss_preference(
         tr_error = float((TR - GT).norm(dim=-1).mean())
         for k in LOSSES:
             (g,) = torch.autograd.grad(at_tr[k], V, retain_graph=True, allow_unused=True)
-            cos, _, step_error = descent_check(TR, torch.zeros_like(TR) if g is None else g, GT)
+            g = torch.zeros_like(TR) if g is None else g * sup
+            cos, _, step_error = descent_check(TR, g, GT)
             vals[k].append((float(at_gt[k]), float(at_tr[k].detach()), cos, step_error, tr_error))
     n = max(1, len(identities))
     return {
@@ -144,6 +152,7 @@ def run_preference(
     res: int = 64,
     mask_angle_deg: float = 2.0,
     progress: Optional[Callable[[str], None]] = None,
+    support_mask: float = 0.0,
 ) -> Dict[str, Dict[str, dict]]:
     """`loss_preference` for each named style on the built-in face, with the experiment's
     exemplar (identity of `exemplar_seed`), embedding (3 levels x 8 filters, seed 0) and
@@ -165,5 +174,7 @@ def run_preference(
     for k, name in enumerate(styles):
         if progress:
             progress(f"style {k + 1}/{len(styles)}: {name}")
-        out[name] = loss_preference(fm, get_style(name), beta_ex, ids, scene, embed, mask_angle_deg)
+        out[name] = loss_preference(
+            fm, get_style(name), beta_ex, ids, scene, embed, mask_angle_deg, support_mask
+        )
     return out

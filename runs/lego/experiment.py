@@ -93,6 +93,11 @@ class LegoConfig:
     the same function class, but L_vert is diagonal in it (docs/lego.md)."""
     shared_lr_scale: float = 1.0
     """Adam lr of the vertex-space shared bias (shared_space=vertex) relative to lr."""
+    support_mask: float = 0.0
+    """> 0: D_T may change only where the exemplar pair differs. Every Adam step of the output
+    head's rows weighing centre k's RBF is scaled by min(1, |M_T - M_I|_k / (support_mask x
+    max |M_T - M_I|)); its rows of the SIREN features and the output bias (which move every
+    point) are frozen (train.support_step_masks; docs/lego.md). 0: off."""
     sampled_shared_grad: bool = True
     """With shared_space=vertex: whether the sampled codes' terms also train the shared
     displacement (false: only the exemplar's L_vert / L_geo do; the sampled codes train the
@@ -219,6 +224,15 @@ class LegoConfig:
             bad("style_variant", self.style_variant, "must be ours or direct")
         if self.code_anchor and self.finetune == "hyper":
             bad("code_anchor", self.code_anchor, "needs finetune output_head or output_weights")
+        if self.support_mask < 0 or not math.isfinite(self.support_mask):
+            bad("support_mask", self.support_mask, "must be finite and >= 0")
+        if self.support_mask > 0 and self.finetune == "hyper":
+            bad(
+                "support_mask",
+                self.support_mask,
+                "confines the output head only: use finetune output_head or output_weights, "
+                "or support_mask=0 with finetune=hyper",
+            )
         if self.exemplar_frame not in ("ds", "mesh"):
             bad("exemplar_frame", self.exemplar_frame, "must be ds or mesh")
         for k in (
@@ -404,10 +418,14 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     )
     from drlab.runs.lego.losses import style_weights
     from drlab.runs.lego.train import (
+        at_centres,
         lr_at,
         make_terms,
+        masked_step,
         param_change,
         param_groups,
+        support_step_masks,
+        support_weights,
         term_gradient_norms,
         weighted_terms,
     )
@@ -435,6 +453,10 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + 17 + step0)
     for _ in range(start):  # a resumed run continues the same code stream
         fm.sample_codes(cfg.style_codes + 1, generator=gen)
+    step_masks = {}
+    if cfg.support_mask > 0:
+        support = at_centres(support_weights(MT, MI, cfg.support_mask), fm.template, dt.centres)
+        step_masks = support_step_masks(dt, support, delta)
     style_w = None
     if cfg.style_mask_angle > 0:
         style_w = style_weights(MT, MI, fm.faces, math.radians(cfg.style_mask_angle))
@@ -464,7 +486,10 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
         opt.zero_grad()
         total_loss.backward()
         run.check_finite_grads(g, {f"p{i}": p for i, p in enumerate(params)})
-        opt.step()
+        if step_masks:
+            masked_step(opt, step_masks)
+        else:
+            opt.step()
         if (s + 1) % cfg.checkpoint_every == 0 or s == cfg.steps - 1:
             run.checkpoint(
                 g,

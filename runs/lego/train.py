@@ -42,6 +42,52 @@ def param_groups(dt, params: list, code_scale: float) -> list:
     return [g for g in groups if g["params"]]
 
 
+def support_weights(MT: torch.Tensor, MI: torch.Tensor, frac: float) -> torch.Tensor:
+    """Per vertex (N,) in [0, 1]: min(1, |M_T - M_I| / (frac * max |M_T - M_I|)), where the
+    exemplar pair differs (1 once a vertex moves by frac of the largest displacement, 0 where it
+    does not move at all)."""
+    d = (MT - MI).detach().norm(dim=-1)
+    top = float(d.max())
+    if top == 0.0:
+        return torch.zeros_like(d)
+    return (d / (frac * top)).clamp(max=1.0)
+
+
+def at_centres(values: torch.Tensor, vertices: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """Per-vertex values (N,) read at RBF centres (K, 3): each centre takes its nearest vertex's
+    value (the centres are template vertices, so with rbf_centres=-1 this is the identity)."""
+    if centres.shape[0] == vertices.shape[0] and torch.equal(centres, vertices.float()):
+        return values
+    return values[torch.cdist(centres.float(), vertices.float()).argmin(1)]
+
+
+def support_step_masks(dt, support: torch.Tensor, delta=None) -> dict:
+    """{parameter: step mask} confining D_T's changes to the exemplar's support (`support`,
+    (K,) per RBF centre = per template vertex with rbf_centres=-1): the output head's rows
+    that weigh centre k's RBF (code-dependent weights A and shared bias a) step by support[k];
+    its rows of the SIREN features and of the output bias, which move every point, are frozen;
+    the vertex-space shared displacement `delta` (K, 3) steps by support per vertex."""
+    head = dt.heads[len(dt.shapes) - 1]
+    K = dt.centres.shape[0]
+    width = dt.shapes[-1][1] - K
+    rows = torch.zeros(head.bias.shape[0])
+    rows[: 3 * (width + K)].view(3, width + K)[:, width:] = support.reshape(1, K)
+    masks = {head.weight: rows[:, None], head.bias: rows}
+    if delta is not None:
+        masks[delta] = support.reshape(K, 1)
+    return {p: m for p, m in masks.items() if p.requires_grad}
+
+
+def masked_step(opt: torch.optim.Optimizer, masks: dict) -> None:
+    """opt.step() with each masked parameter's step scaled elementwise by its mask (Adam's
+    normalisation would undo a scaled gradient, so the step itself is scaled)."""
+    prev = {p: p.detach().clone() for p in masks}
+    opt.step()
+    with torch.no_grad():
+        for p, m in masks.items():
+            p.copy_(prev[p] + m * (p - prev[p]))
+
+
 def sample_codes(fm, gen: torch.Generator, n: int, zs_scale: float, ze_scale: float):
     """(beta (n, K_s), psi (n, K_e)) from the seed's prior (one-sided jaw_open / eye_close)."""
     return fm.sample_codes(n, generator=gen, scale=zs_scale, expr_scale=ze_scale)

@@ -102,7 +102,6 @@ class LegoConfig:
     """With shared_space=vertex: whether the sampled codes' terms also train the shared
     displacement (false: only the exemplar's L_vert / L_geo do; the sampled codes train the
     code-dependent weights)."""
-    """Adam lr of the vertex-space shared bias (shared_space=vertex) relative to lr."""
     style_variant: str = "ours"
     """ours: L_style on D_T([z_s; z_e of the reference]); direct: z_e sampled too (seed C.2)."""
     style_mask_angle: float = 2.0

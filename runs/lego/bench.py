@@ -111,12 +111,6 @@ def run(argv) -> dict:
         sup = at_centres(support_weights(MT, MI, a.support_mask), fm.template, dt.centres)
         masks = support_step_masks(dt, sup)
 
-    def step():
-        if masks:
-            masked_step(opt, masks)
-        else:
-            opt.step()
-
     scene = HierarchicalFaceScene(
         fm.faces, fm.n_vertices, fm.pivots, HierarchicalFaceConfig(a.res, a.res, a.res)
     )
@@ -134,7 +128,7 @@ def run(argv) -> dict:
         t1 = time.perf_counter()
         opt.zero_grad()
         total.backward()
-        step()
+        masked_step(opt, masks)
         return t1 - t0, time.perf_counter() - t1
 
     fns = {"lego": lego_step}
@@ -152,7 +146,7 @@ def run(argv) -> dict:
         total = sum(weighted_terms(terms, terms_cfg).values())
         opt.zero_grad()
         total.backward()
-        step()
+        masked_step(opt, masks)
         if k in (min(50, a.memory_steps - 1), a.memory_steps - 1):
             rss.append(_rss_mb())
     out = {

@@ -485,10 +485,7 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
         opt.zero_grad()
         total_loss.backward()
         run.check_finite_grads(g, {f"p{i}": p for i, p in enumerate(params)})
-        if step_masks:
-            masked_step(opt, step_masks)
-        else:
-            opt.step()
+        masked_step(opt, step_masks)  # no masks: a plain Adam step
         if (s + 1) % cfg.checkpoint_every == 0 or s == cfg.steps - 1:
             run.checkpoint(
                 g,

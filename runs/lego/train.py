@@ -80,7 +80,8 @@ def support_step_masks(dt, support: torch.Tensor, delta=None) -> dict:
 
 def masked_step(opt: torch.optim.Optimizer, masks: dict) -> None:
     """opt.step() with each masked parameter's step scaled elementwise by its mask (Adam's
-    normalisation would undo a scaled gradient, so the step itself is scaled)."""
+    normalisation would undo a scaled gradient, so the step itself is scaled); no masks: a
+    plain step."""
     prev = {p: p.detach().clone() for p in masks}
     opt.step()
     with torch.no_grad():

@@ -98,6 +98,9 @@ def test_lego_quick_zoo(tmp_path):
         ("support_mask=-1", "support_mask=-1.0: must be finite and >= 0"),
         ("finetune=hyper", "support_mask=0.05: confines the output head only"),
         ("shared_space=coeffs", "shared_space=coeffs: must be rbf or vertex"),
+        ("shared_lr_scale=0", "shared_lr_scale=0.0: must be > 0"),
+        ("finetune=output_weights", "shared_space=vertex: vertex trains the shared bias"),
+        ("rbf_centres=0", "shared_space=vertex: vertex needs RBF centres"),
     ],
 )
 def test_bad_config_is_refused_before_anything_is_written(tmp_path, override, msg):

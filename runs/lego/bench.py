@@ -1,7 +1,8 @@
 """LeGO fine-tuning step benchmark: seconds per D_T step (10 views, 128 px per level by default).
 
     drlab bench lego --json FILE [--res 128] [--steps 3] [--width 256] [--no-baseline]
-                     [--memory-steps 2000] [--support-mask 0.05]
+                     [--memory-steps 2000] [--support-mask 0.05] [--shared-space vertex]
+                     [--shared-lr-scale 4]
 
 One step = what `runs/lego/experiment.py` does on a render step (`train.make_terms`): D_T on
 the exemplar code, on `style_codes` sampled identities and on a sampled code (one batched call;
@@ -10,7 +11,8 @@ of M_T, M_I and D_S(z_s) and their embeddings as one batch; the two differentiab
 theirs; all five loss terms, each reducing every embedding block at once (`forward_s`); then
 backward + Adam on the fine-tuned subset (`--finetune`, the run's default output_head, or
 hyper), its steps confined to the exemplar's support as the run's are (`--support-mask`,
-default 0.05; `backward_s`). D_S is the
+default 0.05) and its shared bias trained as a per-vertex displacement as the run's is
+(`--shared-space vertex`, `--shared-lr-scale 4`; `backward_s`). D_S is the
 closed-form initialisation (no training: the bench times a step, not a network). Reported: the
 median over `--steps` timed steps after one warm-up step (kernel compilation).
 
@@ -54,6 +56,13 @@ def run(argv) -> dict:
         default=0.05,
         help="the run's support_mask (0: plain Adam steps; needs --finetune output_head)",
     )
+    ap.add_argument(
+        "--shared-space",
+        default="vertex",
+        choices=("rbf", "vertex"),
+        help="the run's shared_space (vertex: the shared bias as a per-vertex displacement)",
+    )
+    ap.add_argument("--shared-lr-scale", type=float, default=4.0, help="the run's shared_lr_scale")
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument(
         "--memory-steps",
@@ -75,6 +84,7 @@ def run(argv) -> dict:
     from drlab.framework.lab.registry import resolve_losses
     from drlab.runs.lego.deformation import (
         DeformConfig,
+        add_vertex_bias,
         fine_tune_copy,
         least_squares_init,
         make_network,
@@ -100,7 +110,15 @@ def run(argv) -> dict:
         p.requires_grad_(False)
     dt = fine_tune_copy(ds, a.finetune)
     params = [p for p in dt.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(param_groups(dt, params, 0.01), lr=1e-3, eps=1e-8)
+    groups = param_groups(dt, params, 0.01)
+    delta = None
+    if a.shared_space == "vertex":  # the run's parametrisation (experiment.finetune)
+        delta = add_vertex_bias(dt)
+        params.append(delta)
+        groups.append({"params": [delta], "scale": a.shared_lr_scale})
+    for g in groups:
+        g["lr"] = 1e-3 * g["scale"]
+    opt = torch.optim.Adam(groups, lr=1e-3, eps=1e-8)
     beta = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(5))
     MI = fm.vertices(beta)
     MT = get_style("caricature").apply(fm, beta)
@@ -109,7 +127,7 @@ def run(argv) -> dict:
     masks = {}
     if a.support_mask > 0 and a.finetune == "output_head":  # the run's support-confined steps
         sup = at_centres(support_weights(MT, MI, a.support_mask), fm.template, dt.centres)
-        masks = support_step_masks(dt, sup)
+        masks = support_step_masks(dt, sup, delta)
 
     scene = HierarchicalFaceScene(
         fm.faces, fm.n_vertices, fm.pivots, HierarchicalFaceConfig(a.res, a.res, a.res)
@@ -157,6 +175,7 @@ def run(argv) -> dict:
         "style_codes": a.style_codes,
         "finetune": a.finetune,
         "support_mask": a.support_mask if masks else 0.0,
+        "shared_space": a.shared_space,
         "trained_parameters": int(sum(p.numel() for p in params)),
         "steps": a.steps,
         "forward_s": f,

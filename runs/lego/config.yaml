@@ -10,6 +10,10 @@ code_lr_scale: 0.01
 # D_T changes only where the exemplar pair differs (docs/lego.md: the losses' gradients spread
 # over the whole face, their steps confined to the style's support lower the held-out error)
 support_mask: 0.05
+# the shared displacement in vertex space, where L_vert is diagonal, at 4x lr so the exemplar's
+# large displacements (0.1-0.2) are reached in 150 steps (docs/lego.md)
+shared_space: vertex
+shared_lr_scale: 4.0
 adam_eps: 1.0e-8
 losses:
   lego_vert: 80.0

@@ -92,7 +92,9 @@ class LegoConfig:
     centre, i.e. each template vertex with rbf_centres=-1; deformation.py: add_vertex_bias):
     the same function class, but L_vert is diagonal in it (docs/lego.md)."""
     shared_lr_scale: float = 1.0
-    """Adam lr of the vertex-space shared bias (shared_space=vertex) relative to lr."""
+    """Adam lr of the vertex-space shared bias (shared_space=vertex) relative to lr (the run's
+    config: 4, so the exemplar's 0.1-0.2 displacements are reached in 150 steps: Adam moves an
+    entry by at most about its lr a step)."""
     support_mask: float = 0.0
     """> 0: D_T may change only where the exemplar pair differs. Every Adam step of the output
     head's rows weighing centre k's RBF is scaled by min(1, |M_T - M_I|_k / (support_mask x
@@ -219,6 +221,20 @@ class LegoConfig:
             bad("finetune", self.finetune, "must be hyper, output_head or output_weights")
         if self.shared_space not in ("rbf", "vertex"):
             bad("shared_space", self.shared_space, "must be rbf or vertex")
+        if self.shared_space == "vertex" and self.finetune == "output_weights":
+            bad(
+                "shared_space",
+                self.shared_space,
+                "vertex trains the shared bias, which "
+                "finetune=output_weights freezes: use shared_space=rbf or finetune output_head",
+            )
+        if self.shared_space == "vertex" and self.rbf_centres == 0:
+            bad(
+                "shared_space",
+                self.shared_space,
+                "vertex needs RBF centres (rbf_centres -1 "
+                "or > 0): use shared_space=rbf with rbf_centres=0",
+            )
         if self.style_variant not in ("ours", "direct"):
             bad("style_variant", self.style_variant, "must be ours or direct")
         if self.code_anchor and self.finetune == "hyper":
@@ -239,6 +255,7 @@ class LegoConfig:
             "lr_end",
             "adam_eps",
             "code_lr_scale",
+            "shared_lr_scale",
             "pretrain_lr",
             "pretrain_lr_end",
             "zs_scale",

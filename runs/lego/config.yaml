@@ -15,8 +15,11 @@ support_mask: 0.05
 shared_space: vertex
 shared_lr_scale: 4.0
 adam_eps: 1.0e-8
+# the seed's weights but L_vert 4x (80 -> 320): with the steps confined and the shared part in
+# vertex space, the exemplar's residual is set by L_vert against the sampled-code terms
+# (docs/lego.md, stop 24)
 losses:
-  lego_vert: 80.0
+  lego_vert: 320.0
   lego_geo: 2.0e-3
   lego_in: 6.0e-4
   lego_across: 6.0e-4

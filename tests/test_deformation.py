@@ -66,7 +66,7 @@ def test_least_squares_start_and_adam_make_hidden_layers_code_dependent():
     assert info["hidden_head_max"] > 0
     w0 = trained.siren_weights(torch.zeros(1, fm.n_shape), torch.zeros(1, fm.n_expr))[0][0]
     w1 = trained.siren_weights(torch.ones(1, fm.n_shape), torch.zeros(1, fm.n_expr))[0][0]
-    assert float((w1 - w0).abs().max()) > 0
+    assert float((w1 - w0).detach().abs().max()) > 0
 
 
 def test_training_is_deterministic_and_cached(tmp_path):

@@ -225,15 +225,15 @@ class LegoConfig:
             bad(
                 "shared_space",
                 self.shared_space,
-                "vertex trains the shared bias, which "
-                "finetune=output_weights freezes: use shared_space=rbf or finetune output_head",
+                "vertex trains the shared bias, which finetune=output_weights freezes: "
+                "use shared_space=rbf or finetune output_head",
             )
         if self.shared_space == "vertex" and self.rbf_centres == 0:
             bad(
                 "shared_space",
                 self.shared_space,
-                "vertex needs RBF centres (rbf_centres -1 "
-                "or > 0): use shared_space=rbf with rbf_centres=0",
+                "vertex needs RBF centres (rbf_centres -1 or > 0): "
+                "use shared_space=rbf with rbf_centres=0",
             )
         if self.style_variant not in ("ours", "direct"):
             bad("style_variant", self.style_variant, "must be ours or direct")

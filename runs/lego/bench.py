@@ -84,7 +84,6 @@ def run(argv) -> dict:
     from drlab.framework.lab.registry import resolve_losses
     from drlab.runs.lego.deformation import (
         DeformConfig,
-        add_vertex_bias,
         fine_tune_copy,
         least_squares_init,
         make_network,
@@ -94,9 +93,9 @@ def run(argv) -> dict:
     from drlab.runs.lego.styles import get_style
     from drlab.runs.lego.train import (
         at_centres,
+        make_optimizer,
         make_terms,
         masked_step,
-        param_groups,
         support_step_masks,
         support_weights,
         weighted_terms,
@@ -109,16 +108,8 @@ def run(argv) -> dict:
     for p in ds.parameters():
         p.requires_grad_(False)
     dt = fine_tune_copy(ds, a.finetune)
-    params = [p for p in dt.parameters() if p.requires_grad]
-    groups = param_groups(dt, params, 0.01)
-    delta = None
-    if a.shared_space == "vertex":  # the run's parametrisation (experiment.finetune)
-        delta = add_vertex_bias(dt)
-        params.append(delta)
-        groups.append({"params": [delta], "scale": a.shared_lr_scale})
-    for g in groups:
-        g["lr"] = 1e-3 * g["scale"]
-    opt = torch.optim.Adam(groups, lr=1e-3, eps=1e-8)
+    # the run's optimiser and parametrisation (experiment.finetune)
+    opt, params, delta = make_optimizer(dt, 0.01, a.shared_space, a.shared_lr_scale, 1e-3, 1e-8)
     beta = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(5))
     MI = fm.vertices(beta)
     MT = get_style("caricature").apply(fm, beta)

@@ -426,7 +426,6 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     """Fine-tune a fresh D_T (copy of D_S) for cfg.steps steps; metrics/checkpoints are logged
     at global steps step0 + s. `state` resumes a checkpointed D_T. Returns (D_T, info)."""
     from drlab.runs.lego.deformation import (
-        add_vertex_bias,
         anchor_output_head,
         bake_anchor,
         bake_vertex_bias,
@@ -436,10 +435,10 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     from drlab.runs.lego.train import (
         at_centres,
         lr_at,
+        make_optimizer,
         make_terms,
         masked_step,
         param_change,
-        param_groups,
         support_step_masks,
         support_weights,
         term_gradient_norms,
@@ -450,14 +449,9 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     dt = fine_tune_copy(ctx.ds, cfg.finetune)
     if cfg.code_anchor:
         anchor_output_head(dt, *z_ex)
-    params = [p for p in dt.parameters() if p.requires_grad]
-    groups = param_groups(dt, params, cfg.code_lr_scale)
-    delta = None
-    if cfg.shared_space == "vertex":
-        delta = add_vertex_bias(dt)
-        params.append(delta)
-        groups.append({"params": [delta], "scale": float(cfg.shared_lr_scale)})
-    opt = torch.optim.Adam(groups, lr=cfg.lr, eps=cfg.adam_eps)
+    opt, params, delta = make_optimizer(
+        dt, cfg.code_lr_scale, cfg.shared_space, cfg.shared_lr_scale, cfg.lr, cfg.adam_eps
+    )
     start = 0
     if state is not None:
         dt.load_state_dict(state["dt"])

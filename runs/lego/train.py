@@ -42,6 +42,27 @@ def param_groups(dt, params: list, code_scale: float) -> list:
     return [g for g in groups if g["params"]]
 
 
+def make_optimizer(
+    dt, code_scale: float, shared_space: str, shared_scale: float, lr: float, eps: float
+):
+    """Adam over D_T's trainable parameters in `param_groups`' groups; with shared_space
+    "vertex" the shared RBF bias is trained as a per-vertex displacement delta
+    (`deformation.add_vertex_bias`) in its own group at `shared_scale` x lr. Each group starts
+    at group["scale"] * lr. Returns (optimiser, trained parameters incl. delta, delta or None)."""
+    from drlab.runs.lego.deformation import add_vertex_bias
+
+    params = [p for p in dt.parameters() if p.requires_grad]
+    groups = param_groups(dt, params, code_scale)
+    delta = None
+    if shared_space == "vertex":
+        delta = add_vertex_bias(dt)
+        params.append(delta)
+        groups.append({"params": [delta], "scale": float(shared_scale)})
+    for g in groups:
+        g["lr"] = lr * g["scale"]
+    return torch.optim.Adam(groups, lr=lr, eps=eps), params, delta
+
+
 def support_weights(MT: torch.Tensor, MI: torch.Tensor, frac: float) -> torch.Tensor:
     """Per vertex (N,) in [0, 1]: min(1, |M_T - M_I| / (frac * max |M_T - M_I|)), where the
     exemplar pair differs (1 once a vertex moves by frac of the largest displacement, 0 where it

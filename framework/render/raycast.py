@@ -243,8 +243,12 @@ class BatchedRayCast:
         return prim, out[: 3 * n].reshape(n, 3), out[3 * n :]
 
     def split(self, flat: torch.Tensor, channels: int) -> list[torch.Tensor]:
-        """Per-view (H, W, channels) images of a view-major (P, channels) or (P,) tensor."""
-        return [flat[s : s + h * w].reshape(h, w, channels) for s, h, w in self.layout]
+        """Per-view (H, W, channels) images of a view-major (P, channels) or (P,) tensor.
+
+        One `torch.split` (its backward is one concatenation) rather than a slice per view,
+        whose backwards would each fill a zero buffer of the whole (P, channels) tensor."""
+        parts = torch.split(flat, [h * w for _, h, w in self.layout])
+        return [p.reshape(h, w, channels) for p, (_, h, w) in zip(parts, self.layout)]
 
     def _make_shading_kernel(self):
         dr, mi = self._dr, self._mi

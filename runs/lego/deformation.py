@@ -207,9 +207,15 @@ class HyperSiren(nn.Module):
             # at every call although rbf(x) is a constant of the template
             r = self.rbf(x)
             w_r = w[:, :, width:]  # (B, 3, K)
+            shared = None
             if self.vertex_bias is not None:  # the shared RBF bias in vertex space: R^-1 delta
                 delta, r_inv = self.vertex_bias
-                w_r = w_r + (r_inv @ delta).T[None]
+                if x.shape == self.centres.shape and torch.equal(x, self.centres):
+                    # at the centres themselves R R^-1 delta = delta: no (K, K) product (a
+                    # 66 MB read each way at K = 4,058), and exact where the sparse R is not
+                    shared = delta
+                else:
+                    w_r = w_r + (r_inv @ delta).T[None]
             if r.dim() == 2:  # one template for every code: one (P, K) x (K, 3B) product
                 o = w_r.shape[1]
                 sp = self._rbf_sparse(r)
@@ -219,6 +225,8 @@ class HyperSiren(nn.Module):
             else:
                 rw = torch.bmm(r, w_r.transpose(1, 2))
             out = out + rw
+            if shared is not None:
+                out = out + shared
         return out
 
     def rbf(self, x: torch.Tensor) -> torch.Tensor:
@@ -378,6 +386,12 @@ def bake_anchor(dt: HyperSiren) -> HyperSiren:
     return dt
 
 
+def _rbf_gram(net: HyperSiren) -> torch.Tensor:
+    """R = rbf(centres) (K, K) in float64: the RBF encoding of the centres themselves."""
+    c = net.centres.double()
+    return torch.exp(-0.5 * (c[:, None] - c[None]).square().sum(-1) / net.cfg.rbf_sigma**2)
+
+
 def add_vertex_bias(dt: HyperSiren) -> torch.nn.Parameter:
     """Give D_T a shared displacement delta (K, 3) at its K RBF centres (with `rbf_centres=-1`
     the template's vertices), a trainable parameter starting at 0, and return it.
@@ -385,7 +399,8 @@ def add_vertex_bias(dt: HyperSiren) -> torch.nn.Parameter:
     It is the code-independent RBF part of the output head's bias written in vertex space:
     the output layer's RBF weights get R^-1 delta added (R = rbf(centres), K x K, symmetric
     positive definite), so D_T moves each centre by exactly delta (every template vertex with
-    rbf_centres=-1). Same function class as the bias a_L's RBF coefficients, which are frozen
+    rbf_centres=-1; evaluated at the centres themselves, `displacement` adds delta directly).
+    Same function class as the bias a_L's RBF coefficients, which are frozen
     meanwhile (their gradient is masked): only the parametrisation changes. Why: in
     coefficient space the exemplar's vertex loss is a least-squares problem with R's
     conditioning (~700 on the built-in face), which Adam's diagonal scaling does not fix (150
@@ -395,9 +410,7 @@ def add_vertex_bias(dt: HyperSiren) -> torch.nn.Parameter:
     K = dt.centres.shape[0]
     if not dt.cfg.rbf_centres or not K:
         raise ValueError("add_vertex_bias needs RBF centres (rbf_centres=-1: every vertex)")
-    c = dt.centres.double()
-    R = torch.exp(-0.5 * (c[:, None] - c[None]).square().sum(-1) / dt.cfg.rbf_sigma**2)
-    r_inv = torch.linalg.inv(R).float()
+    r_inv = torch.linalg.inv(_rbf_gram(dt)).float()
     delta = torch.nn.Parameter(torch.zeros(K, 3))
     dt.vertex_bias = (delta, r_inv)
     head = dt.heads[len(dt.shapes) - 1]
@@ -414,11 +427,14 @@ def bake_vertex_bias(dt: HyperSiren) -> HyperSiren:
     coefficients) and drop it: a plain HyperSiren. In place."""
     if dt.vertex_bias is None:
         return dt
-    delta, r_inv = dt.vertex_bias
+    delta, _ = dt.vertex_bias
     head = dt.heads[len(dt.shapes) - 1]
     K = dt.centres.shape[0]
     width = dt.shapes[-1][1] - K
-    head.bias[: 3 * (width + K)].view(3, width + K)[:, width:] += (r_inv @ delta).T
+    # solved in float64: D_T trained with delta added exactly at the centres (`displacement`),
+    # and R's conditioning (~700) would turn float32 rounding of R^-1 into ~1e-7 of vertex error
+    coef = torch.linalg.solve(_rbf_gram(dt), delta.double()).float()
+    head.bias[: 3 * (width + K)].view(3, width + K)[:, width:] += coef.T
     dt.vertex_bias = None
     dt._vertex_bias_hook.remove()
     del dt._vertex_bias_hook

@@ -145,30 +145,86 @@ class GeometricEmbedding:
 
     def many(self, meshes: Sequence[Sequence[dict]]) -> List[BlockEmbedding]:
         """E of M meshes' renders (each a list of V view dicts, the same cameras): the views of
-        one resolution of every mesh go through the pyramid and the filters as one batch."""
-        import kornia
+        one resolution of every mesh go through the pyramid and the filters as one batch.
 
+        The entries of a block are stored pixel-major ((h, w, sign, filter), the layout the
+        channels-last convolution writes, so nothing is copied to reorder them): every loss
+        reads a block through dot products and norms only, which no fixed permutation of its
+        entries changes."""
         M = len(meshes)
         first = meshes[0]
         groups: dict = {}
         for i, v in enumerate(first):  # views of one resolution go through as one batch
             groups.setdefault(tuple(v[self.passes[0]].shape[:2]), []).append(i)
-        pieces: list = [[] for _ in range(M)]  # per mesh: (V_g * D_l,) per (group, level)
+        rows: list = []  # (M, V_g * D_l) per (group, level)
         sizes: list = []
         for idx in groups.values():
+            # (M * V_g, C, H, W) mesh-major, stored channels-last (a view of the stacked images)
             x = torch.stack(
                 [torch.cat([r[i][p].float() for p in self.passes], -1) for r in meshes for i in idx]
-            ).permute(0, 3, 1, 2)  # (M * V_g, C, H, W), mesh-major
+            ).permute(0, 3, 1, 2)
             k = self.filters(x.shape[1])
-            for lev in kornia.geometry.transform.build_pyramid(x.contiguous(), self.levels):
-                y = torch.nn.functional.conv2d(lev, k, padding=1)
-                f = torch.cat([torch.relu(y), torch.relu(-y)], 1).flatten(1)  # (M * V_g, D_l)
-                f = f / f.norm(dim=1, keepdim=True).clamp_min(1e-8)
-                f = f.reshape(M, len(idx) * f.shape[1])
-                sizes += [f.shape[1] // len(idx)] * len(idx)
-                for m in range(M):
-                    pieces[m].append(f[m])
-        return [BlockEmbedding.from_sizes(torch.cat(p), sizes) for p in pieces]
+            lev = x
+            for level in range(self.levels):
+                if level:
+                    lev = pyramid_down(lev)
+                y = torch.nn.functional.conv2d(
+                    lev.contiguous(memory_format=torch.channels_last), k, padding=1
+                )
+                f = _UnitCRelu.apply(y.permute(0, 2, 3, 1))  # (M * V_g, h, w, 2, channels)
+                rows.append(f.reshape(M, -1))
+                sizes += [rows[-1].shape[1] // len(idx)] * len(idx)
+        flat = torch.cat(rows, 1) if len(rows) > 1 else rows[0]
+        return [BlockEmbedding.from_sizes(t, sizes) for t in flat.unbind(0)]
+
+
+# the 5x5 binomial blur of kornia's pyrdown followed by its exact 2x downsampling (bilinear at
+# half size = the mean of each 2x2 block) is one stride-2 correlation with this 6x6 kernel
+_PYR6 = torch.tensor([1.0, 5.0, 10.0, 10.0, 5.0, 1.0]) / 32.0
+
+
+def pyramid_down(x: torch.Tensor) -> torch.Tensor:
+    """One Gaussian pyramid level down, (B, C, H, W) -> (B, C, H // 2, W // 2): kornia's
+    `pyrdown` (5x5 binomial blur, reflected border, bilinear resize to half size), computed for
+    even H, W > 2 as one stride-2 6x6 correlation per channel (the blur at the pixels the
+    resize reads only: a quarter of kornia's work; equal to it up to float rounding,
+    tests/test_lego_losses.py). Other sizes go through kornia itself."""
+    B, C, H, W = x.shape
+    if H % 2 or W % 2 or H <= 2 or W <= 2:
+        import kornia
+
+        return kornia.geometry.transform.pyrdown(x.contiguous())
+    xp = torch.nn.functional.pad(x.contiguous(), (2, 2, 2, 2), mode="reflect")
+    k = (_PYR6[:, None] * _PYR6[None]).to(x)[None, None]
+    y = torch.nn.functional.conv2d(xp.reshape(B * C, 1, H + 4, W + 4), k, stride=2)
+    return y.reshape(B, C, H // 2, W // 2)
+
+
+class _UnitCRelu(torch.autograd.Function):
+    """y (B, ..., C) -> [relu(y); relu(-y)] / |y| (B, ..., 2, C), |y| the norm of each sample
+    y[b] (= the norm of its concatenated ReLU, since relu(a)^2 + relu(-a)^2 = a^2; clamped at
+    1e-8). One pass forward and three backward over y, instead of the five of writing it out
+    (neg, two relus, cat, norm and divide) and their backwards over 2C entries."""
+
+    @staticmethod
+    def forward(ctx, y):
+        dims = tuple(range(1, y.dim()))
+        n = torch.linalg.vector_norm(y, dim=dims).clamp_min(1e-8)
+        scale = n.reshape((-1,) + (1,) * (y.dim() - 1))
+        sign = torch.tensor([[1.0], [-1.0]], dtype=y.dtype, device=y.device)
+        ctx.save_for_backward(y, scale)
+        return (y.unsqueeze(-2) * (sign / scale.unsqueeze(-1))).clamp_min_(0.0)
+
+    @staticmethod
+    def backward(ctx, g):
+        y, scale = ctx.saved_tensors
+        dims = tuple(range(1, y.dim()))
+        zero = torch.zeros((), dtype=y.dtype, device=y.device)
+        # d/du of [relu(u); relu(-u)] (0 at u = 0, as relu's), then the unit-norm projection
+        gu = torch.where(y > 0, g.select(-2, 0), zero) - torch.where(y < 0, g.select(-2, 1), zero)
+        u = y / scale
+        dot = (u * gu).sum(dims, keepdim=True)
+        return (gu - u * dot) / scale
 
 
 def safe_cos(a: torch.Tensor, b: torch.Tensor, delta: float = COS_DELTA) -> torch.Tensor:

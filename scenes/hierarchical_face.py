@@ -58,16 +58,24 @@ class HierarchicalFaceScene:
         )
         self.rig_cfg = HierarchicalRigConfig(cfg.res_part, cfg.res_closeup, cfg.res_full)
         self.cameras = hierarchical_rig(self.pivots, self.rig_cfg)
-        passes = ["normals", "mask"] + (["depth"] if cfg.depth else [])
-        f = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
-        self.renderer = MeshRenderer(
-            f,
-            int(n_vertices),
-            self.cameras,
-            passes=passes,
-            settings=RenderSettings(spp=cfg.spp, sppp=cfg.sppp),
-        )
+        self._passes = ["normals", "mask"] + (["depth"] if cfg.depth else [])
+        self._faces = faces.cpu().numpy() if torch.is_tensor(faces) else np.asarray(faces)
+        self._n_vertices = int(n_vertices)
+        self._renderers: dict = {}
+        self.renderer = self._renderer(0)
         self._rng = np.random.default_rng(cfg.seed)
+
+    def _renderer(self, slot) -> MeshRenderer:
+        """The renderer of `slot` (built on first use; slot 0 is `self.renderer`)."""
+        if slot not in self._renderers:
+            self._renderers[slot] = MeshRenderer(
+                self._faces,
+                self._n_vertices,
+                self.cameras,
+                passes=self._passes,
+                settings=RenderSettings(spp=self.cfg.spp, sppp=self.cfg.sppp),
+            )
+        return self._renderers[slot]
 
     @property
     def n_views(self) -> int:
@@ -81,9 +89,20 @@ class HierarchicalFaceScene:
         return hierarchical_rig(self.pivots, self.rig_cfg, rng=rng)
 
     def render(
-        self, vertices: torch.Tensor, seed: int = 0, cameras: Optional[Sequence[Camera]] = None
+        self,
+        vertices: torch.Tensor,
+        seed: int = 0,
+        cameras: Optional[Sequence[Camera]] = None,
+        slot=0,
     ) -> list[dict]:
-        """10 views of {normals (H,W,3), mask (H,W,1)[, depth (H,W,1)]}; differentiable."""
-        return self.renderer.render(
+        """10 views of {normals (H,W,3), mask (H,W,1)[, depth (H,W,1)]}; differentiable.
+
+        slot: which of the scene's renderers draws the mesh (any hashable; each holds its own
+        copy of the mesh and its BVH, rebuilt only when the vertices it holds change). Meshes
+        that alternate through one renderer rebuild its BVH at every call, and again in the
+        backward of the boundary gradient; a mesh that stays the same between steps (M_T, M_I
+        of a LeGO run) given a slot of its own is built once. The images do not depend on the
+        slot."""
+        return self._renderer(slot).render(
             vertices, seed=int(seed), cameras=cameras if cameras is not None else self.cameras
         )

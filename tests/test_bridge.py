@@ -559,3 +559,48 @@ def test_bridge_backward_is_exact_and_repeatable():
         want = torch.zeros(3)
         want[[2, 0, 1]] = w * 4.0 * x.detach()[[2, 0, 1]]
         assert torch.allclose(g, want), (g, want)
+
+
+def test_scene_slots_give_the_same_images_and_build_a_fixed_mesh_once():
+    """`HierarchicalFaceScene.render(..., slot=S)`: a mesh in a slot of its own renders the
+    same images (and gradients) as through the shared renderer, and its BVH is built once
+    while other meshes alternate through slot 0 (counted on the renderers' scene updates)."""
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
+
+    fm = builtin_face()
+    scene = HierarchicalFaceScene(
+        fm.faces, fm.n_vertices, fm.pivots, HierarchicalFaceConfig(16, 16, 16)
+    )
+    g = torch.Generator().manual_seed(0)
+    fixed = fm.vertices(0.8 * torch.randn(fm.n_shape, generator=g))
+    builds = {}
+
+    def counting(slot):
+        caster = scene._renderer(slot)._caster
+        update = caster._params.update
+
+        def counted(*a, **k):
+            builds[slot] = builds.get(slot, 0) + 1
+            return update(*a, **k)
+
+        caster._params.update = counted
+
+    counting(0)
+    counting("fixed")
+    for step in range(3):
+        cams = scene.jittered(step)
+        other = fm.vertices(0.8 * torch.randn(fm.n_shape, generator=g)).requires_grad_(True)
+        x = fixed.clone().requires_grad_(True)
+        shared = scene.render(x, seed=step, cameras=cams)
+        scene.render(other, seed=step, cameras=cams)  # slot 0 now holds another mesh
+        own = scene.render(fixed, seed=step, cameras=cams, slot="fixed")
+        assert all(torch.equal(a[p], b[p]) for a, b in zip(shared, own) for p in a)
+        w = [torch.rand(a["mask"].shape, generator=g) for a in shared]
+        (g_shared,) = torch.autograd.grad(sum((a["mask"] * c).sum() for a, c in zip(shared, w)), x)
+        y = fixed.clone().requires_grad_(True)
+        own = scene.render(y, seed=step, cameras=cams, slot="fixed")
+        (g_own,) = torch.autograd.grad(sum((a["mask"] * c).sum() for a, c in zip(own, w)), y)
+        assert torch.equal(g_shared, g_own) and float(g_own.abs().sum()) > 0
+    assert builds["fixed"] == 1, builds
+    assert builds[0] >= 6, builds  # two meshes alternating: rebuilt at (nearly) every call

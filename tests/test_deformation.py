@@ -239,9 +239,12 @@ def test_vertex_space_shared_bias_moves_each_centre_by_delta_and_bakes_exactly()
     x = torch.randn(50, 3, generator=g) * 0.1
     with torch.no_grad():
         before = dt(x, zs, ze)
+        at_centres = dt(c, zs, ze)  # delta added directly, no R R^-1 product
         bake_vertex_bias(dt)
         assert dt.vertex_bias is None
         assert torch.allclose(dt(x, zs, ze), before, atol=1e-5)
+        # the baked bias reproduces at the centres what training saw there
+        assert torch.allclose(dt(c, zs, ze), at_centres, atol=1e-5)
         fresh = HyperSiren(5, 3, SMALL, centres=c)
         fresh.load_state_dict(dt.state_dict())
         assert torch.allclose(fresh(x, zs, ze), before, atol=1e-5)

@@ -88,6 +88,85 @@ def test_embedding_blocks_are_unit_deterministic_and_nonlinear():
     assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(e1, E(scaled)))
 
 
+def _written_out_embedding(E, renders):
+    """E's definition written out with kornia's own pyramid: per view and level, the 3x3
+    filter bank, [relu(y); relu(-y)] flattened channel-major, divided by its norm."""
+    import kornia
+
+    x = torch.stack([torch.cat([r[p] for p in E.passes], -1) for r in renders])
+    x = x.permute(0, 3, 1, 2).contiguous()
+    blocks = []
+    for lev in kornia.geometry.transform.build_pyramid(x, E.levels):
+        y = torch.nn.functional.conv2d(lev, E.filters(x.shape[1]), padding=1)
+        f = torch.cat([torch.relu(y), torch.relu(-y)], 1).flatten(1)
+        blocks += list(f / f.norm(dim=1, keepdim=True))
+    return blocks
+
+
+def test_embedding_is_its_written_out_definition_up_to_the_order_inside_a_block():
+    """The batched, fused embedding (stride-2 pyramid, one-function concatenated ReLU,
+    pixel-major blocks) equals the definition written with kornia: each block holds the same
+    entries (sorted), every dot product between two meshes' blocks (all a loss reads) is the
+    same, and so are the gradients of a loss of them w.r.t. the images."""
+    E = L.GeometricEmbedding(levels=3, channels=4, seed=2)
+    meshes = [_renders(s, n=3, h=32) for s in (5, 6)]
+    for m in meshes:
+        for r in m:
+            r["mask"][:6] = 0.0  # background: zero entries, where the ReLUs' kinks sit
+            r["normals"][:6] = 0.0
+            for t in r.values():
+                t.requires_grad_(True)
+    got = E.many(meshes)
+    ref = [_written_out_embedding(E, m) for m in meshes]
+    for e, r in zip(got, ref):
+        assert len(e) == len(r) == 3 * 3
+        for a, b in zip(e, r):
+            assert torch.allclose(a.sort().values, b.sort().values, atol=1e-6)
+    for a0, a1, b0, b1 in zip(got[0], got[1], ref[0], ref[1]):
+        assert abs(float((a0 * a1).sum().detach() - (b0 * b1).sum().detach())) < 1e-5
+    loss_got = L.embedding_loss(got[0], got[1]) + L.in_loss(got[0], got[1], got[1], got[0])
+    loss_ref = L.embedding_loss(ref[0], ref[1]) + L.in_loss(ref[0], ref[1], ref[1], ref[0])
+    imgs = [t for m in meshes for r in m for t in r.values()]
+    g_got = torch.autograd.grad(loss_got, imgs)
+    g_ref = torch.autograd.grad(loss_ref, imgs)
+    num = sum(float((a - b).square().sum()) for a, b in zip(g_got, g_ref)) ** 0.5
+    den = sum(float(b.square().sum()) for b in g_ref) ** 0.5
+    assert den > 0 and num / den < 1e-4, num / den
+
+
+def test_pyramid_level_is_kornias_pyrdown():
+    """One stride-2 6x6 correlation = kornia's blur + bilinear half-size resize (even sizes);
+    odd sizes are kornia's own."""
+    import kornia
+
+    g = torch.Generator().manual_seed(3)
+    for shape in ((2, 4, 16, 16), (1, 3, 8, 12), (2, 4, 15, 14), (1, 1, 2, 2)):
+        x = torch.randn(shape, generator=g)
+        ref = kornia.geometry.transform.pyrdown(x)
+        assert torch.allclose(L.pyramid_down(x), ref, atol=1e-6), shape
+
+
+def test_unit_crelu_gradient_is_the_written_out_ones():
+    """`_UnitCRelu` = [relu(y); relu(-y)] / |y| per sample, with the same gradient (float64
+    gradcheck, and against autograd of the written-out form including exact zeros)."""
+    g = torch.Generator().manual_seed(4)
+    y = torch.randn(3, 4, 5, 2, dtype=torch.float64, generator=g)
+    y[:, 0] = 0.0
+    y.requires_grad_(True)
+
+    def written(v):
+        f = torch.stack([torch.relu(v), torch.relu(-v)], -2)
+        return f / v.flatten(1).norm(dim=1).reshape(-1, 1, 1, 1, 1)
+
+    assert torch.allclose(L._UnitCRelu.apply(y), written(y))
+    w = torch.randn(3, 4, 5, 2, 2, dtype=torch.float64, generator=g)
+    (a,) = torch.autograd.grad((L._UnitCRelu.apply(y) * w).sum(), y)
+    (b,) = torch.autograd.grad((written(y) * w).sum(), y)
+    assert torch.allclose(a, b, atol=1e-12)
+    y2 = torch.randn(2, 3, 4, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(L._UnitCRelu.apply, (y2,))
+
+
 def _unit_blocks(seed, n=6, d=20):
     g = torch.Generator().manual_seed(seed)
     return [b / b.norm() for b in torch.randn(n, d, generator=g)]

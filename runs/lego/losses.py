@@ -233,8 +233,11 @@ def safe_cos(a: torch.Tensor, b: torch.Tensor, delta: float = COS_DELTA) -> torc
 
 
 def block_sum(x: torch.Tensor, e: BlockEmbedding) -> torch.Tensor:
-    """(n,) per-block sums of x (D,), laid out like e.flat."""
-    return torch.cat([x[o : o + n * d].reshape(n, d).sum(1) for o, n, d in e.runs])
+    """(n,) per-block sums of x (D,), laid out like e.flat. The runs cut by one `torch.split`
+    (its backward is one concatenation; a slice per run would fill a zero buffer of all D
+    entries for each run's gradient)."""
+    parts = torch.split(x, [n * d for _, n, d in e.runs])
+    return torch.cat([p.reshape(n, d).sum(1) for p, (_, n, d) in zip(parts, e.runs)])
 
 
 def block_cos(a: torch.Tensor, b: torch.Tensor, e: BlockEmbedding, delta: float = COS_DELTA):

@@ -165,12 +165,31 @@ def make_terms(
         cams = scene.jittered(step)
         seed = 2 * int(step) + 1
         many = getattr(embed, "many", None) or (lambda rs: [embed(r) for r in rs])
+        # each mesh in a renderer slot of its own (`HierarchicalFaceScene.render`): M_T and M_I
+        # never change, so their BVHs are built once, and the two differentiable meshes' BVHs
+        # are still in place when the boundary gradient casts its visibility rays
+        draw = slotted_render(scene)
         with torch.no_grad():  # the fixed meshes and D_S(z_s): forward only, one embedding batch
-            fixed = [scene.render(v, seed=seed, cameras=cams) for v in (MT, MI, src_all[-1])]
+            fixed = [
+                draw(v, seed, cams, s) for v, s in ((MT, "M_T"), (MI, "M_I"), (src_all[-1], 0))
+            ]
             terms.e_T, terms.e_I, terms.e_S = many(fixed)
-        moving = [scene.render(v, seed=seed, cameras=cams) for v in (out_ex, out_all[k + 1])]
+        moving = [
+            draw(v, seed, cams, s) for v, s in ((out_ex, "D_T(z_ex)"), (out_all[k + 1], "D_T(z_s)"))
+        ]
         terms.e_ex, terms.e_s = many(moving)
     return terms
+
+
+def slotted_render(scene) -> Callable:
+    """(vertices, seed, cameras, slot) -> renders: `scene.render` with a renderer slot per
+    mesh where the scene takes one (`HierarchicalFaceScene`), else without (a registered
+    scene of a user's that renders every mesh through one renderer)."""
+    import inspect
+
+    if "slot" in inspect.signature(scene.render).parameters:
+        return lambda v, seed, cams, slot: scene.render(v, seed=seed, cameras=cams, slot=slot)
+    return lambda v, seed, cams, slot: scene.render(v, seed=seed, cameras=cams)
 
 
 def weighted_terms(terms: LegoTerms, resolved: Dict[str, tuple]) -> Dict[str, torch.Tensor]:

@@ -6,9 +6,11 @@ as torch vertices, rendering normals + differentiable masks (+ depth optionally)
     cams = scene.jittered(step)          # per-step jitter, like the reference (azimuth/elevation)
     renders = scene.render(V, seed=step, cameras=cams)   # list of 10 {pass: (H, W, C)}
 
-The rig comes from `framework.cameras.hierarchical_rig`; a scene keeps one `MeshRenderer`
-(scenes load once, cameras are re-posed in place), so several meshes (M_T, M_I, D_T(z), ...)
-can be rendered through the same jittered rig in one step by calling `render` repeatedly.
+The rig comes from `framework.cameras.hierarchical_rig`; a scene keeps one `MeshRenderer` per
+slot (scenes load once, cameras are re-posed in place), so several meshes (M_T, M_I, D_T(z),
+...) can be rendered through the same jittered rig in one step by calling `render` repeatedly,
+each in a slot of its own (`render(..., slot=name)`) so that a mesh that does not change keeps
+its BVH.
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ from drlab.runs.lego.deformation import (
     barycentric_samples,
     blend,
     fine_tune_copy,
+    same_hidden_layers,
     fit_code,
     hyper_parameters,
     least_squares_init,
@@ -344,3 +345,27 @@ def test_support_mask_confines_every_change_of_dt_to_where_the_exemplar_moved():
         moved = (dt(c, zs, ze) - net(c, zs, ze)).norm(dim=-1)  # (3, 32)
     assert moved[:, :16].min() > 1e-3  # inside the support D_T learned
     assert moved[:, 16:].max() < 1e-6  # outside it nothing moved, for every code
+
+
+def test_shared_hidden_features_give_d_s_its_own_output_bit_for_bit():
+    """D_S evaluated on hidden features D_T computed for a larger batch of codes equals D_S on
+    its own (bit for bit: the LeGO step reuses them), and `same_hidden_layers` holds exactly
+    when D_T's hidden layers are frozen copies of D_S's (output_head, not hyper, not after a
+    hidden parameter changed)."""
+    g = torch.Generator().manual_seed(6)
+    c = torch.randn(32, 3, generator=g) * 0.1
+    ds = HyperSiren(5, 3, SMALL, centres=c)
+    with torch.no_grad():
+        for p in ds.parameters():
+            p += 0.05 * torch.randn(p.shape, generator=g)
+    dt = fine_tune_copy(ds, "output_head")
+    assert same_hidden_layers(dt, ds)
+    assert not same_hidden_layers(fine_tune_copy(ds, "hyper"), ds)
+    zs, ze = torch.randn(4, 5, generator=g), torch.randn(4, 3, generator=g)
+    with torch.no_grad():
+        h = dt.hidden_features(c, zs, ze)
+        assert torch.equal(dt(c, zs, ze, hidden=h), dt(c, zs, ze))
+        assert torch.equal(ds(c, zs[1:], ze[1:], hidden=h[1:]), ds(c, zs[1:], ze[1:]))
+        other = fine_tune_copy(ds, "output_head")
+        other.base_w[0] += 1e-3  # a hidden layer changed: no longer the same features
+    assert not same_hidden_layers(other, ds)

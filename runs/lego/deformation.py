@@ -186,18 +186,39 @@ class HyperSiren(nn.Module):
                 out.append((bw + h[:, : o * i].reshape(-1, o, i), bb + h[:, o * i :]))
         return out
 
-    def displacement(self, x: torch.Tensor, z_s: torch.Tensor, z_e: torch.Tensor) -> torch.Tensor:
-        """d(x; z) (B,P,3) for x (P,3) or (B,P,3) and codes (B,K) or (K,)."""
+    def _hidden(self, x: torch.Tensor, layers: list, B: int) -> torch.Tensor:
+        """The last hidden SIREN features (B, P, width) at x for the layers' weights."""
+        h = x.expand(B, -1, -1) if x.dim() == 2 else x
+        for w, b in layers[:-1]:
+            h = torch.sin(self.cfg.omega0 * torch.baddbmm(b[:, None, :], h, w.transpose(1, 2)))
+        return h
+
+    def hidden_features(self, x: torch.Tensor, z_s: torch.Tensor, z_e: torch.Tensor):
+        """The last hidden SIREN features (B, P, width) at x (P,3) or (B,P,3) for codes (B,K):
+        what the output layer reads (`displacement(..., hidden=...)` takes them)."""
+        z_s, z_e = (z[None] if z.dim() == 1 else z for z in (z_s, z_e))
+        return self._hidden(x, self.siren_weights(z_s, z_e), z_s.shape[0])
+
+    def displacement(
+        self,
+        x: torch.Tensor,
+        z_s: torch.Tensor,
+        z_e: torch.Tensor,
+        hidden: Optional[torch.Tensor] = None,
+    ) -> torch.Tensor:
+        """d(x; z) (B,P,3) for x (P,3) or (B,P,3) and codes (B,K) or (K,).
+
+        hidden: the last hidden features (B, P, width) at these points and codes, when already
+        computed by a network with the same hidden layers (`same_hidden_layers`: D_S and a D_T
+        that fine-tunes only its output head); None computes them."""
         if z_s.dim() == 1:
             z_s = z_s[None]
         if z_e.dim() == 1:
             z_e = z_e[None]
         B = z_s.shape[0]
-        h = x.expand(B, -1, -1) if x.dim() == 2 else x
         layers = self.siren_weights(z_s, z_e)
         last = len(layers) - 1
-        for li, (w, b) in enumerate(layers[:last]):
-            h = torch.sin(self.cfg.omega0 * torch.baddbmm(b[:, None, :], h, w.transpose(1, 2)))
+        h = self._hidden(x, layers, B) if hidden is None else hidden
         w, b = layers[last]
         width = h.shape[-1]
         out = torch.baddbmm(b[:, None, :], h, w[:, :, :width].transpose(1, 2))
@@ -271,8 +292,14 @@ class HyperSiren(nn.Module):
         self._rbf_sparse_memo = (r, pair)
         return pair
 
-    def forward(self, x: torch.Tensor, z_s: torch.Tensor, z_e: torch.Tensor) -> torch.Tensor:
-        d = self.displacement(x, z_s, z_e)
+    def forward(
+        self,
+        x: torch.Tensor,
+        z_s: torch.Tensor,
+        z_e: torch.Tensor,
+        hidden: Optional[torch.Tensor] = None,
+    ) -> torch.Tensor:
+        d = self.displacement(x, z_s, z_e, hidden)
         return (x.expand(d.shape[0], -1, -1) if x.dim() == 2 else x) + d
 
     def base_features(self, x: torch.Tensor) -> torch.Tensor:
@@ -282,6 +309,23 @@ class HyperSiren(nn.Module):
         for li in range(len(self.shapes) - 1):
             h = torch.sin(self.cfg.omega0 * (h @ self.base_w[li].T + self.base_b[li]))
         return torch.cat([h, self.rbf(x), torch.ones(*h.shape[:-1], 1, dtype=h.dtype)], -1)
+
+
+def same_hidden_layers(a: HyperSiren, b: HyperSiren) -> bool:
+    """Whether a and b compute the same hidden SIREN features for every code and point, with
+    no gradient flowing into them in a: every parameter before the output layer (encoders,
+    hypernetwork, the hidden layers' heads, factors and base tensors) frozen in a and equal to
+    b's. True for D_S and a D_T fine-tuning output_head or output_weights."""
+    if a.shapes != b.shapes or a.cfg != b.cfg:
+        return False
+    last = len(a.shapes) - 1
+    ours, theirs = dict(a.named_parameters()), dict(b.named_parameters())
+    for name, p in ours.items():
+        if name.startswith((f"heads.{last}.", f"base_w.{last}", f"base_b.{last}")):
+            continue  # the output layer's
+        if p.requires_grad or name not in theirs or not torch.equal(p, theirs[name]):
+            return False
+    return True
 
 
 class _SparseConstMM(torch.autograd.Function):

@@ -20,6 +20,7 @@ from typing import Callable, Dict, Optional
 
 import torch
 
+from drlab.runs.lego.deformation import same_hidden_layers
 from drlab.runs.lego.losses import LegoTerms
 
 
@@ -140,7 +141,13 @@ def make_terms(
     # row 0 the exemplar, rows 1..k the L_style codes, row k+1 the rendered sampled code
     zs_all = torch.cat([zs_ex.reshape(1, -1), beta[:k]] + ([beta[k : k + 1]] if render else []))
     ze_all = torch.cat([ze_ex.reshape(1, -1), ze_style] + ([psi[k : k + 1]] if render else []))
-    out_all = dt(x, zs_all, ze_all)
+    # D_S and a D_T that fine-tunes only its output head share the hidden SIREN features:
+    # computed once, for D_T's rows, and read by D_S at its rows below
+    hidden = None
+    if same_hidden_layers(dt, ds):
+        with torch.no_grad():
+            hidden = dt.hidden_features(x, zs_all, ze_all)
+    out_all = dt(x, zs_all, ze_all, hidden=hidden)
     vb = getattr(dt, "vertex_bias", None)
     if vb is not None and not getattr(cfg, "sampled_shared_grad", True):
         # the sampled codes' terms do not train the shared displacement (the exemplar's alone):
@@ -158,7 +165,10 @@ def make_terms(
     if src_rows:
         with torch.no_grad():  # D_S at the style codes (masked L_style, the prior) and at z_s
             src_e = ([ze_style] if need_src else []) + ([psi[k : k + 1]] if render else [])
-            src_all = ds(x, torch.cat(src_rows), torch.cat(src_e))
+            # D_T's rows 1..k are the style codes, row k + 1 the rendered one
+            rows = (list(range(1, k + 1)) if need_src else []) + ([k + 1] if render else [])
+            h_src = None if hidden is None else hidden[rows]
+            src_all = ds(x, torch.cat(src_rows), torch.cat(src_e), hidden=h_src)
         if need_src:
             terms.src_style = src_all[:k]
     if render:

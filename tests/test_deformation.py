@@ -17,7 +17,6 @@ from drlab.runs.lego.deformation import (
     barycentric_samples,
     blend,
     fine_tune_copy,
-    same_hidden_layers,
     fit_code,
     hyper_parameters,
     least_squares_init,
@@ -25,6 +24,7 @@ from drlab.runs.lego.deformation import (
     make_network,
     parameter_digest,
     pretrain_source,
+    same_hidden_layers,
     source_error,
 )
 from drlab.runs.lego.styles import EXTRAS, STYLES, ZOO, get_style

@@ -113,7 +113,7 @@ def test_fuzzy_iou_is_the_iou_on_hard_masks_and_unbiased_on_soft_ones():
     z = torch.zeros(6, 5, 5, requires_grad=True)
     loss = fuzzy_iou_loss(z, torch.zeros(6, 5, 5))
     loss.backward()
-    assert float(loss) == 0.0 and torch.isfinite(z.grad).all()
+    assert float(loss.detach()) == 0.0 and torch.isfinite(z.grad).all()
 
 
 def test_umi_colours():

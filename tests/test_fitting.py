@@ -18,6 +18,7 @@ from drlab.runs.wrinkles.fitting import (
     METHODS,
     ShadingObjective,
     cmaes,
+    depth_to_unit,
     fit,
     param_error,
     pso,
@@ -161,16 +162,19 @@ def test_every_method_fits_within_budget(build, tiny):
 
 
 def test_unknown_depth_and_albedo(build, tiny):
-    """fit_depth adds a 12th coordinate started from the shading contrast: a target made with a
-    2x deeper relief starts near 2; fit_albedo rescales the renders' colour to the target's."""
-    from drlab.runs.wrinkles.fitting import contrast_depth
+    """fit_depth adds a 12th coordinate whose start is searched on the simulator: a target made
+    with a 2x deeper relief is found at ~2 within the search's evaluations (the shading-contrast
+    start it replaced overshoots on cast-shadow targets); fit_albedo rescales the renders'
+    colour to the target's."""
+    from drlab.runs.wrinkles.fitting import search_depth
 
     sp, lights, _, P = tiny
     with torch.no_grad():
         deep = [sp.render(simulate(P, 64, seed=1) * 2.0, light_pos=lights[0]) * 0.7]
     obj = ShadingObjective(sp, lights, deep, sim_seed=1, fit_depth=True, fit_albedo=True)
-    s0 = contrast_depth(obj, P)
-    assert obj.evaluations == 1 and 1.6 < s0 < 2.5
+    s0 = search_depth(obj, P, evals=8)
+    assert obj.evaluations == 8 and 1.8 < s0 < 2.2
+    assert obj.best[0] == pytest.approx(obj(np.concatenate([P.to_unit(), [depth_to_unit(s0)]])))
     imgs = obj.render(P, depth=2.0, correct=False)
     assert np.allclose(obj.albedo_factor(imgs), 0.7, rtol=0.02)
     r = fit("pso", ShadingObjective(sp, lights, deep, sim_seed=1, fit_depth=True), 10, popsize=5)

@@ -87,6 +87,9 @@ class WrinklesConfig:
     fit_noise: bool = False  # also optimise G's noise field in the gradient fits
     checks: int = 10  # simulator evaluations along a gradient fit (its answer: the best)
     polish: float = 0.3  # fraction of a gradient fit's budget for the final simulator local search
+    depth_evals: int = 8
+    """simulator evaluations of the depth search that starts a fit with an unknown depth scale
+    (regressor and gradient methods; `fitting.search_depth`)"""
     deterministic: bool = True
     """Renders on one Dr.Jit thread during the run and `drlab fit wrinkles` (with several,
     sample accumulation and gradient scatters add in thread order: the fits then differ run to
@@ -147,6 +150,8 @@ def validate(cfg: WrinklesConfig) -> None:
         bad("polish", cfg.polish, "must be in [0, 1)")
     if cfg.checks < 1:
         bad("checks", cfg.checks, "must be >= 1")
+    if cfg.depth_evals < 1:
+        bad("depth_evals", cfg.depth_evals, "must be >= 1")
     if not cfg.losses or "texture" not in cfg.losses:
         bad("losses", dict(cfg.losses), "must contain texture (the reported fit loss)")
     for name, w in cfg.losses.items():
@@ -385,7 +390,7 @@ def _target(cfg, family: str, ti: int, light: dict, ctx: dict) -> dict:
 def fit_options(cfg, build, nearest=None) -> dict:
     """The keyword arguments of `fitting.fit` taken from a `WrinklesConfig` and its build
     (`build.build_all`): the regressor, G, the nearest-neighbour index and the gradient-fit
-    settings (lr, adam_betas, prior_weight, fit_noise, checks, polish)."""
+    settings (lr, adam_betas, prior_weight, fit_noise, checks, polish, depth_evals)."""
     return dict(
         regressor=build.regressor,
         generator=build.generator,
@@ -396,6 +401,7 @@ def fit_options(cfg, build, nearest=None) -> dict:
         fit_noise=cfg.fit_noise,
         checks=cfg.checks,
         polish=cfg.polish,
+        depth_evals=cfg.depth_evals,
     )
 
 

@@ -30,7 +30,8 @@ surrogate, and the descent can find parameters that only G scores well). Every m
 reports the simulator's map, scored the same way.
 With an unknown depth scale (`fit_depth`), the search space gets a 12th unit coordinate
 (log-uniform in `DEPTH_RANGE` x the patch's height scale); gradient fits optimise it too and
-start it from the shading contrast (1 evaluation). With an unknown albedo (`fit_albedo`), each
+start it where the simulator's objective at the regressor's parameters is lowest along the
+depth (`search_depth`, `depth_evals` evaluations). With an unknown albedo (`fit_albedo`), each
 render's colour is rescaled per channel to the targets' means (closed form, no search).
 """
 
@@ -378,28 +379,32 @@ def _target_space(z: torch.Tensor) -> torch.Tensor:
     return torch.cat([z[:1], ((c2 + 1) / 2)[None], ((s2 + 1) / 2)[None], z[3:]])
 
 
-def contrast_depth(objective: ShadingObjective, params: SimParams) -> float:
-    """Depth multiplier that matches the targets' relief contrast (std of the grey shading
-    divided by the flat patch's, over its mean) with the simulator's map at `params` (one
-    render, counted as an evaluation)."""
-    from drlab.runs.wrinkles.regressor import normalise_shading
+def search_depth(objective: ShadingObjective, params: SimParams, evals: int = 8) -> float:
+    """Depth multiplier in DEPTH_RANGE that minimises the simulator objective at fixed
+    `params`: Brent's bounded search on the log depth (scipy), `evals` counted evaluations.
 
-    side = objective.patch.side
+    Why a search and not the shading contrast (the previous start): a target rendered with
+    cast shadows has more contrast than the bump-mode renders the fit makes, so the contrast
+    ratio overshot the depth by 1.2-1.9x on the other generator's targets (tuning seed 1), where
+    the objective grows steeply (f 0.13-0.63 at the best of 9 depths, 0.9-3.0 at the contrast's);
+    the loss is unimodal in log depth at fixed parameters, which Brent's method needs."""
+    from scipy.optimize import minimize_scalar
 
-    def contrast(imgs):
-        return float(
-            np.mean(
-                [float(normalise_shading(i, l, side).std()) for i, l in zip(imgs, objective.lights)]
-            )
-        )
+    z11 = params.to_unit()
+    best = [math.inf, 1.0]
 
-    imgs = objective.render(params)
-    c_t, c_r = contrast(objective.targets), contrast(imgs)
-    with torch.no_grad():
-        f = float(objective.loss_of(imgs))
-    objective.count(f, np.concatenate([params.to_unit(), [depth_to_unit(1.0)]]))
-    s = c_t / max(c_r, 1e-9)  # shading contrast is ~linear in the slopes
-    return float(np.clip(s, *DEPTH_RANGE)) if np.isfinite(s) else 1.0
+    def f(u: float) -> float:
+        s = math.exp(u)
+        v = objective(np.concatenate([z11, [depth_to_unit(s)]]))
+        if v < best[0]:
+            best[:] = [v, s]
+        return v if math.isfinite(v) else 1e30
+
+    lo, hi = math.log(DEPTH_RANGE[0]), math.log(DEPTH_RANGE[1])
+    minimize_scalar(
+        f, bounds=(lo, hi), method="bounded", options={"maxiter": max(1, int(evals)), "xatol": 1e-3}
+    )
+    return float(best[1])
 
 
 def sim_check(objective: ShadingObjective, z) -> float:
@@ -557,6 +562,7 @@ def fit(
     fit_noise: bool = False,
     checks: int = 10,
     polish: float = 0.0,
+    depth_evals: int = 8,
 ) -> FitResult:
     """Run one method on a fresh objective (its evaluation counter must be 0); the result's z
     is the method's answer (for gradient methods: the simulator-checked best G iterate)."""
@@ -599,7 +605,8 @@ def fit(
                 z11 = SimParams().to_unit()
             zs = z11
             if objective.fit_depth:
-                s0 = contrast_depth(objective, SimParams.from_unit(z11))
+                n_depth = min(int(depth_evals), max(1, budget // 5))  # small budgets: fewer
+                s0 = search_depth(objective, SimParams.from_unit(z11), n_depth)
                 zs = np.concatenate([z11, [depth_to_unit(s0)]])
                 extra["initial_depth"] = s0
             if method in GRADIENT_METHODS:

@@ -89,7 +89,7 @@ class WrinklesConfig:
     polish: float = 0.3  # fraction of a gradient fit's budget for the final simulator local search
     depth_evals: int = 8
     """simulator evaluations of the depth search that starts a fit with an unknown depth scale
-    (regressor and gradient methods; `fitting.search_depth`)"""
+    (regressor, nearest-neighbour and gradient methods; `fitting.search_depth`)"""
     deterministic: bool = True
     """Renders on one Dr.Jit thread during the run and `drlab fit wrinkles` (with several,
     sample accumulation and gradient scatters add in thread order: the fits then differ run to

@@ -347,9 +347,11 @@ def test_support_mask_confines_every_change_of_dt_to_where_the_exemplar_moved():
     assert moved[:, 16:].max() < 1e-6  # outside it nothing moved, for every code
 
 
-def test_shared_hidden_features_give_d_s_its_own_output_bit_for_bit():
+def test_shared_hidden_features_give_d_s_its_own_output():
     """D_S evaluated on hidden features D_T computed for a larger batch of codes equals D_S on
-    its own (bit for bit: the LeGO step reuses them), and `same_hidden_layers` holds exactly
+    its own (the LeGO step reuses them) to float32 rounding: bit for bit on one machine, ~2e-7
+    apart on another, where MKL blocks the hypernetwork's matmul by batch size; features of the
+    wrong code rows are ~7e-2 off. `same_hidden_layers` holds exactly
     when D_T's hidden layers are frozen copies of D_S's (output_head, not hyper, not after a
     hidden parameter changed)."""
     g = torch.Generator().manual_seed(6)
@@ -365,7 +367,9 @@ def test_shared_hidden_features_give_d_s_its_own_output_bit_for_bit():
     with torch.no_grad():
         h = dt.hidden_features(c, zs, ze)
         assert torch.equal(dt(c, zs, ze, hidden=h), dt(c, zs, ze))
-        assert torch.equal(ds(c, zs[1:], ze[1:], hidden=h[1:]), ds(c, zs[1:], ze[1:]))
+        torch.testing.assert_close(
+            ds(c, zs[1:], ze[1:], hidden=h[1:]), ds(c, zs[1:], ze[1:]), rtol=1e-6, atol=1e-6
+        )
         other = fine_tune_copy(ds, "output_head")
         other.base_w[0] += 1e-3  # a hidden layer changed: no longer the same features
     assert not same_hidden_layers(other, ds)

@@ -11,6 +11,24 @@ from pathlib import Path
 from typing import Iterator, Optional
 
 
+def _umask() -> int:
+    """The process's file-mode creation mask (read by setting and restoring it)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def staging_dir(out) -> Path:
+    """A new, empty temporary folder beside the output folder `out` (created with its parents),
+    with the permissions a plain `mkdir` would give: `tempfile.mkdtemp` makes it 0700, which
+    would leave a result that is moved into place unreadable to the user's group."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    os.chmod(tmp, 0o777 & ~_umask())
+    return tmp
+
+
 @contextmanager
 def atomic_path(path) -> Iterator[Path]:
     """Yield a temporary path beside `path` (same suffix, so writers that pick a format from
@@ -21,6 +39,7 @@ def atomic_path(path) -> Iterator[Path]:
         prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent
     )
     os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600, not what open() would have made
     try:
         yield Path(tmp)
         os.replace(tmp, path)

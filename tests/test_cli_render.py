@@ -283,3 +283,41 @@ def test_golden_helper_on_a_low_res_render(tmp_path, golden):
     assert compare_images(shifted, read_exr(tmp_path / "tmp_img.exr")[0]).max_abs_error == 0
     with pytest.raises(AssertionError, match="does not exist"):
         check_golden("missing", shifted, tmp_path, update=False)
+
+
+def test_outputs_get_the_umasks_permissions_not_mkstemps(tmp_path):
+    """Results are staged in a temporary folder and renamed into place; mkdtemp/mkstemp make
+    them 0700/0600, which would hide a render from the user's group. Under umask 022 the
+    folder must be 0755 and every file 0644, as a plain mkdir/open gives."""
+    import os
+    import stat
+
+    out = tmp_path / "d"
+    r = subprocess.run(
+        [
+            "sh",
+            "-c",
+            'umask 022 && exec "$@"',
+            "sh",
+            *DRLAB,
+            "render",
+            "builtin:face",
+            "--rig",
+            "front",
+            "--passes",
+            "mask",
+            "--res",
+            "16",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    assert stat.S_IMODE(os.stat(out).st_mode) == 0o755
+    files = sorted(out.iterdir())
+    assert files and all(stat.S_IMODE(f.stat().st_mode) == 0o644 for f in files), [
+        (f.name, oct(stat.S_IMODE(f.stat().st_mode))) for f in files
+    ]

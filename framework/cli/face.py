@@ -14,11 +14,10 @@ written.
 from __future__ import annotations
 
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
-from drlab.framework.atomic import check_output_dir
+from drlab.framework.atomic import check_output_dir, staging_dir
 from drlab.framework.cli.args import ArgumentParser
 from drlab.framework.errors import DrlabInputError
 
@@ -67,8 +66,7 @@ def sample_faces(n: int, seed: int, expressions: int, scale: float, out: Path) -
     if expressions:
         _, psi = fm.sample_codes(n * expressions, generator=g, expr_scale=0.5)
         psi = psi.reshape(n, expressions, fm.n_expr)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = staging_dir(out)
     files = []
     try:
         for i in range(n):

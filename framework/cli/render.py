@@ -11,14 +11,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
 
-from drlab.framework.atomic import check_output_dir
+from drlab.framework.atomic import check_output_dir, staging_dir
 from drlab.framework.cli.args import ArgumentParser
 from drlab.framework.errors import DrlabInputError
 
@@ -211,8 +210,7 @@ def render_to_dir(
         for view in images
     ]
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+        tmp = staging_dir(out)
     except OSError as exc:
         raise DrlabInputError(f"--out {out}: cannot write there ({exc.strerror})") from None
     try:

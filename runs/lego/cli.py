@@ -20,11 +20,10 @@ from __future__ import annotations
 
 import math
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
-from drlab.framework.atomic import check_output_dir
+from drlab.framework.atomic import check_output_dir, staging_dir
 from drlab.framework.cli.args import ArgumentParser
 from drlab.framework.errors import DrlabInputError
 
@@ -219,8 +218,7 @@ def cmd_lego(argv: Sequence[str]) -> int:
     fm = builtin_face()
     meshes = [load_template_mesh(m, fm) for m in a.meshes]  # all checked before any work
     ds, dt = load_networks(dt_path, fm)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = staging_dir(out)
     report = []
     try:
         for src, stem, V in zip(a.meshes, stems, meshes):

@@ -33,14 +33,13 @@ import math
 import os
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from drlab.framework.atomic import check_output_dir
+from drlab.framework.atomic import check_output_dir, staging_dir
 from drlab.framework.errors import DrlabInputError
 
 FIT_METHODS = (
@@ -344,8 +343,7 @@ def write_outputs(out: Path, result: dict) -> None:
     from drlab.framework.imaging.files import write_exr, write_image
 
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = staging_dir(out)
     try:
         (tmp / "params.json").write_text(json.dumps(result["params"], indent=2))
         write_exr(tmp / "displacement.exr", np.asarray(result["height"], np.float32))

@@ -142,6 +142,56 @@ def test_lego_apply_adds_dt_minus_ds_to_the_input(fake_run, tmp_path, capsys):
     assert [m["output"] for m in rep["meshes"]] == ["face_000.obj", "face_001.obj"]
 
 
+def test_lego_apply_brings_a_mesh_in_other_units_and_pose_into_the_models_frame(
+    fake_run, tmp_path, capsys
+):
+    """A sample of the face model exported in millimetres-like units, turned and moved, gets
+    the style the model-frame mesh gets, mapped back: the fake D_T's constant offset comes
+    back rotated and scaled by the inverse of the mesh's similarity (to 2 % of its size; the
+    model's own shape codes can take up part of a scale, so the fitted scale is not exact)."""
+    from scipy.spatial.transform import Rotation
+
+    from drlab.framework.geometry.mesh import Mesh, load_mesh, save_mesh
+
+    run_dir, fm = fake_run
+    src = tmp_path / "in"
+    assert main(["face", "sample", "--n", "1", "--seed", "2", "--out", str(src)]) == 0
+    a = load_mesh(src / "face_000.obj")
+    R = Rotation.from_euler("xyz", [80.0, -20.0, 35.0], degrees=True).as_matrix()
+    s, t = 40.0, np.array([120.0, -35.0, 9.0])
+    save_mesh(tmp_path / "moved.obj", Mesh(s * a.vertices @ R.T + t, a.faces, name="moved"))
+    out = tmp_path / "out"
+    args = ["lego", "apply", str(run_dir), str(src / "face_000.obj"), str(tmp_path / "moved.obj")]
+    assert main(args + ["--out", str(out), "--fit-steps", "2"]) == 0
+    offset = np.array([0.0, 0.01, 0.02])
+    b = load_mesh(out / "moved.obj")
+    added = b.vertices - s * a.vertices @ R.T - t
+    expected = s * offset @ R.T
+    assert np.abs(added - expected).max() < 0.02 * np.linalg.norm(expected)
+    rep = {m["output"]: m for m in json.loads((out / "apply.json").read_text())["meshes"]}
+    assert rep["face_000.obj"]["alignment"] is None  # in the frame: used as it is
+    assert abs(rep["moved.obj"]["alignment"]["scale"] * s - 1) < 0.02
+    # fitted in the model's frame, the moved copy fits no worse than the original
+    assert rep["moved.obj"]["fit_error"] <= 1.1 * rep["face_000.obj"]["fit_error"]
+
+
+def test_similarity_transform_recovers_a_known_one_and_never_reflects():
+    from scipy.spatial.transform import Rotation
+
+    from drlab.framework.geometry.alignment import similarity_transform
+
+    g = torch.Generator().manual_seed(0)
+    X = torch.randn(50, 3, generator=g, dtype=torch.float64)
+    R = torch.as_tensor(Rotation.from_euler("zyx", [170.0, 40.0, -65.0], degrees=True).as_matrix())
+    t = torch.tensor([3.0, -1.0, 0.5], dtype=torch.float64)
+    sim = similarity_transform(X, 2.5 * X @ R.T + t)
+    assert sim.scale == pytest.approx(2.5, rel=1e-10)
+    assert torch.allclose(sim.rotation, R, atol=1e-10) and torch.allclose(sim.translation, t)
+    assert torch.allclose(sim.apply_inverse_to_vectors(sim.apply(X) - t), X, atol=1e-10)
+    mirrored = X * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    assert torch.linalg.det(similarity_transform(X, mirrored).rotation) == pytest.approx(1.0)
+
+
 def test_lego_apply_refuses_bad_input_writing_nothing(fake_run, tmp_path, capsys):
     from drlab.framework.faces.builtin import builtin_face
     from drlab.framework.geometry.mesh import save_mesh
@@ -207,3 +257,24 @@ def test_prefer_reports_which_losses_point_at_the_ground_truth(tmp_path, capsys)
         err = capsys.readouterr().err.strip()
         assert msg in err and len(err.splitlines()) == 1
         assert not bad.exists()
+
+
+def test_a_user_exemplar_pair_in_other_units_is_moved_into_the_frame_together(tmp_path):
+    """Both meshes of an exemplar pair get the identity mesh's similarity, so the style (their
+    difference) arrives in the model's frame rotated and rescaled, not distorted."""
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.framework.geometry.mesh import Mesh, save_mesh
+    from drlab.runs.lego.styles import ExemplarPair, get_style
+
+    fm = builtin_face()
+    beta = torch.randn(1, fm.n_shape, generator=torch.Generator().manual_seed(3))
+    ident = fm.vertices(beta)[0].double()
+    styl = get_style("no_nose").apply(fm, beta, None)[0].double()
+    faces = fm.faces.numpy()
+    R = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    for name, v in (("i", ident), ("s", styl)):
+        save_mesh(tmp_path / f"{name}.obj", Mesh((10 * v @ R.T + 3).numpy(), faces, name=name))
+    pair = ExemplarPair.load(tmp_path / "i.obj", tmp_path / "s.obj", fm)
+    assert pair.alignment is not None and abs(pair.alignment.scale * 10 - 1) < 0.02
+    style_in, style_out = styl - ident, (pair.stylized - pair.identity).double()
+    assert (style_out - style_in).norm(dim=-1).max() < 0.03 * style_in.norm(dim=-1).max()

@@ -7,8 +7,12 @@ Each MESH (.obj / .ply in the built-in face model's topology, e.g. from ``drlab 
 gets its code z fitted through the run's D_S (`deformation.fit_code`), and ``DIR/<stem>.obj`` is
 written with the input's vertex count and order: V + D_T(z) - D_S(z), i.e. the style that D_T
 adds on top of D_S, added to the input's own vertices (D_S's reconstruction error stays out of
-the result). ``DIR/apply.json`` lists, per mesh, the fit error |D_S(z) - V| (a large one means
-the mesh is far from what the face model can express) and the mean displacement added.
+the result). A mesh outside the face model's frame (other units, turned or moved: scale off by
+more than 20 %, turned by more than 10 degrees or moved by more than a tenth of the face's
+size) is brought into it by a similarity (`styles.to_model_frame`), and the style's displacement
+is mapped back into the mesh's own frame. ``DIR/apply.json`` lists, per mesh, the fit error
+|D_S(z) - V| in model units (a large one means the mesh is far from what the face model can
+express), the mean displacement added and the alignment used (null when none was needed).
 
 A run of ``--style zoo`` holds one D_T per style (``dt/NAME.pt``): pick one with ``--style``.
 Bad input (missing run dir or D_T, a run of another face model, a bad or foreign-topology mesh,
@@ -186,17 +190,26 @@ def load_networks(path: Path, fm):
 
 
 def apply_style(ds, dt, fm, vertices, fit_steps: int = 100):
-    """(stylised vertices (N,3), fit error, mean added displacement) for one mesh."""
+    """(stylised vertices (N,3) in the input's frame, fit error, mean added displacement, the
+    alignment used or None) for one mesh (N,3) in the face model's topology. The code is fitted
+    in the model's frame (a mesh outside it is aligned first, `styles.to_model_frame`); the
+    style's displacement D_T(z) - D_S(z) is mapped back into the input's frame and added to the
+    input's own vertices. Fit error and displacement are mean vertex distances in model units."""
     import torch
 
     from drlab.runs.lego.deformation import fit_code
+    from drlab.runs.lego.styles import to_model_frame
 
-    zs, ze = fit_code(ds, fm, vertices, steps=fit_steps)
+    v_model, sim = to_model_frame(vertices, fm)
+    zs, ze = fit_code(ds, fm, v_model, steps=fit_steps)
     with torch.no_grad():
         s = ds(fm.template, zs, ze)[0]
         d = dt(fm.template, zs, ze)[0] - s
-        fit = float((s - vertices).norm(dim=-1).mean())
-    return vertices + d, fit, float(d.norm(dim=-1).mean())
+        fit = float((s - v_model).norm(dim=-1).mean())
+    added = float(d.norm(dim=-1).mean())
+    if sim is not None:
+        d = sim.apply_inverse_to_vectors(d.double()).to(vertices.dtype)
+    return vertices + d, fit, added, sim
 
 
 def cmd_lego(argv: Sequence[str]) -> int:
@@ -222,7 +235,7 @@ def cmd_lego(argv: Sequence[str]) -> int:
     report = []
     try:
         for src, stem, V in zip(a.meshes, stems, meshes):
-            res, fit, added = apply_style(ds, dt, fm, V, a.fit_steps)
+            res, fit, added, sim = apply_style(ds, dt, fm, V, a.fit_steps)
             save_mesh(tmp / f"{stem}.obj", Mesh(res.double().numpy(), fm.faces.numpy(), name=stem))
             report.append(
                 {
@@ -230,9 +243,13 @@ def cmd_lego(argv: Sequence[str]) -> int:
                     "output": f"{stem}.obj",
                     "fit_error": fit,
                     "mean_added_displacement": added,
+                    "alignment": None if sim is None else sim.as_dict(),
                 }
             )
-            print(f"{src} -> {out / (stem + '.obj')} (fit error {fit:.5f}, added {added:.5f})")
+            moved = "" if sim is None else f", aligned to the model's frame (scale {sim.scale:.4g})"
+            print(
+                f"{src} -> {out / (stem + '.obj')} (fit error {fit:.5f}, added {added:.5f}{moved})"
+            )
         write_json(tmp / "apply.json", {"run": str(run_dir), "dt": str(dt_path), "meshes": report})
         out.mkdir(parents=True, exist_ok=True)
         for f in sorted(tmp.iterdir()):

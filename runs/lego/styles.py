@@ -18,19 +18,22 @@ V itself (its own landmarks, labels and local frames; `runs/lego/zoo.py`).
 
 User exemplars: `ExemplarPair.load(identity_mesh, stylized_mesh, fm)` reads two meshes with the
 template's topology (same vertex count and faces); there is no ground truth for other identities
-then, so held-out metrics need a built-in style.
+then, so held-out metrics need a built-in style. A pair (or a mesh given to `drlab lego apply`)
+outside the face model's frame (other units, turned or moved) is brought into it by the
+similarity that maps the identity mesh onto the model's mean face (`to_model_frame`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict
+from typing import Callable, Dict, Optional
 
 import numpy as np
 import torch
 
 from drlab.framework.errors import DrlabInputError
+from drlab.framework.geometry.alignment import Similarity, similarity_transform
 
 KINDS = ("additive", "removal", "proportion", "expression", "mean-relative")
 
@@ -172,11 +175,55 @@ class ExemplarPair:
     identity: torch.Tensor
     stylized: torch.Tensor
     name: str = "user"
+    alignment: Optional[Similarity] = None  # file frame -> model frame, when they differ
 
     @staticmethod
     def load(identity_path, stylized_path, fm) -> "ExemplarPair":
+        """Both meshes in the model's frame: the similarity that aligns the identity mesh (when
+        it is outside the frame) moves the stylised one too, so the pair's difference (the style)
+        is only rotated and rescaled."""
         out = [load_template_mesh(p, fm) for p in (identity_path, stylized_path)]
-        return ExemplarPair(out[0], out[1], name=Path(stylized_path).stem)
+        ident, sim = to_model_frame(out[0], fm)
+        styl = out[1] if sim is None else sim.apply(out[1])
+        return ExemplarPair(ident, styl, name=Path(stylized_path).stem, alignment=sim)
+
+
+# A mesh whose best similarity onto the mean face is within these bounds is taken to be in the
+# model's frame and used as it is: the model's own identities and expressions need up to 6.4 %
+# scale, 2.3 degrees and 0.021 translation (100 sampled identities with and without expression),
+# and aligning those would remove part of the identity the codes must fit.
+IN_FRAME_SCALE = 0.2  # |s - 1|
+IN_FRAME_DEGREES = 10.0
+IN_FRAME_TRANSLATION = 0.1  # in units of the mean face's RMS radius
+
+
+def to_model_frame(
+    vertices: torch.Tensor, fm, rounds: int = 5
+) -> tuple[torch.Tensor, Optional[Similarity]]:
+    """(vertices in the model's frame (N, 3), the similarity applied or None). vertices: (N, 3)
+    in the face model's topology, in any frame. Meshes already in the frame (see the bounds
+    above) come back unchanged with None.
+
+    Others are aligned onto the model's mean face, then `rounds` times onto the model's own
+    least-squares fit of the aligned mesh (its blendshapes, the shape and expression the codes
+    will express): aligning to the mean alone would turn a long or wide face towards the mean
+    and leave that difference out of the code, so a mesh and a scaled copy would not get the
+    same code. The similarity is re-fitted from the original vertices each round."""
+    T = fm.template.double()
+    V = vertices.double()
+    sim = similarity_transform(V, T)
+    radius = float(((T - T.mean(0)) ** 2).sum(-1).mean().sqrt())
+    if (
+        abs(sim.scale - 1.0) <= IN_FRAME_SCALE
+        and sim.rotation_degrees <= IN_FRAME_DEGREES
+        and float(sim.translation.norm()) <= IN_FRAME_TRANSLATION * radius
+    ):
+        return vertices, None
+    D = torch.cat([fm.shapedirs, fm.exprdirs], -1).double().reshape(-1, fm.n_shape + fm.n_expr)
+    for _ in range(max(0, int(rounds))):
+        code = torch.linalg.lstsq(D, (sim.apply(V) - T).reshape(-1, 1)).solution
+        sim = similarity_transform(V, T + (D @ code).reshape(-1, 3))
+    return sim.apply(V).to(vertices.dtype), sim
 
 
 def load_template_mesh(path, fm, what: str = "mesh") -> torch.Tensor:

@@ -22,6 +22,12 @@ import os
 # threads (10x slower renders measured); this only works before torch is imported
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+# one CPU code path for MKL, oneDNN, ATen and OpenBLAS (AVX2), so trained networks and fits give
+# the same numbers on Intel and AMD machines; read when those libraries start, like the above
+from drlab.framework import numerics as _numerics  # noqa: E402  (light: os and platform only)
+
+_numerics.pin()
+
 __version__ = "0.2.0"
 
 # public name -> module that defines it

@@ -6,7 +6,9 @@ os.environ.setdefault("DRLAB_THREADS", "2")
 # before anything imports torch: its OpenMP workers must not spin between parallel regions,
 # or they starve Dr.Jit's threads (see framework/render/backend.py)
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-import pytest
+import pytest  # noqa: E402
+
+import drlab  # noqa: E402, F401  (pins the CPU numerics before torch or numpy start)
 
 pytest_plugins = ["drlab.framework.testing"]
 

@@ -25,7 +25,13 @@ def cmd_doctor(argv: Sequence[str]) -> int:
     print(f"mitsuba        {mi.__version__}")
     print(f"drjit          {dr.__version__}")
     print(f"torch          {torch.__version__}")
-    print(f"threads        {info.threads} (Dr.Jit and torch)")
+    from drlab.framework.numerics import signature
+
+    num = signature()
+    print(f"threads        {info.threads} (Dr.Jit), {torch.get_num_threads()} (torch)")
+    pins = ", ".join(f"{k}={v}" for k, v in num.items() if k != "torch_threads" and v)
+    cap = torch.backends.cpu.get_cpu_capability()
+    print(f"cpu numerics   {pins or 'not pinned (no AVX2)'}; torch kernels {cap}")
     print(f"gpu            {info.gpu or 'none'}")
     t = time.perf_counter()
     import trimesh

@@ -152,6 +152,14 @@ def environment() -> Dict[str, Any]:
         "variant": info.variant if info else os.environ.get("DRLAB_VARIANT"),
         "backend_initialised": info is not None,
         "threads": info.threads if info else None,
+        "numerics": _numerics_signature(),
         "git": git_revision(),
         "time": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
     }
+
+
+def _numerics_signature() -> dict:
+    """The pinned CPU code paths and torch's thread count (`framework.numerics`)."""
+    from drlab.framework.numerics import signature
+
+    return signature()

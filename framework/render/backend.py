@@ -140,8 +140,10 @@ def init(variant: Optional[str] = None, threads: Optional[int] = None) -> Backen
         os.environ["DRJIT_LIBLLVM_PATH"] = llvm_path
         variant = "llvm_ad_rgb"
         mi.set_variant(variant)
+    from drlab.framework.numerics import torch_threads
+
     dr.set_thread_count(threads)
-    torch.set_num_threads(threads)
+    torch.set_num_threads(torch_threads())  # fixed: the same sums on any machine (numerics.py)
     _INFO = BackendInfo(variant, llvm_path, llvm_version, threads, gpu)
     return _INFO
 

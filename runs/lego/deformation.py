@@ -58,6 +58,8 @@ from typing import Callable, Optional
 import torch
 from torch import nn
 
+from drlab.framework import numerics
+
 CACHE_VERSION = 5  # bump when training code changes what a config produces
 RBF_SPARSE_EPS = 1e-8  # RBF entries below this are dropped from the template's sparse encoding
 
@@ -554,6 +556,7 @@ def cache_key(fm, dcfg: DeformConfig, pcfg: PretrainConfig) -> str:
             "pre": asdict(pcfg),
             "fm": face_model_digest(fm),
             "v": CACHE_VERSION,
+            "numerics": numerics.signature(),  # trained on torch's pinned CPU path and threads
         },
         sort_keys=True,
     )

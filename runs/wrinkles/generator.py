@@ -41,6 +41,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from drlab.framework import numerics
 from drlab.runs.wrinkles.microgeometry import (
     N_PARAMS,
     PARAM_NAMES,
@@ -629,6 +630,7 @@ def config_hash(cfg: GeneratorConfig, db_hash: Optional[str] = None) -> str:
     g = asdict(cfg)
     g.pop("trails")  # chosen at load time; the build tests both
     d = {"generator": g, "version": 5, "features": N_FEATURES, "jitter": JITTER}
+    d["numerics"] = numerics.signature(threads=False)  # one torch thread (build.py)
     if cfg.finetune_steps > 0:
         d["database"] = db_hash
     blob = json.dumps(d, sort_keys=True)

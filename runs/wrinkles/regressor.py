@@ -43,6 +43,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from drlab.framework import numerics
 from drlab.runs.wrinkles.microgeometry import N_PARAMS
 
 MODES = ("map", "shading")
@@ -397,7 +398,9 @@ def evaluate(
 
 
 def config_hash(cfg: RegressorConfig, db_hash: str) -> str:
-    blob = json.dumps({"regressor": asdict(cfg), "database": db_hash, "version": 1}, sort_keys=True)
+    # trained on one torch thread (build.py); the CPU code path is part of the result
+    d = {"regressor": asdict(cfg), "database": db_hash, "version": 1}
+    blob = json.dumps({**d, "numerics": numerics.signature(threads=False)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

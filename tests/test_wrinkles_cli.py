@@ -168,3 +168,28 @@ def test_fit_lists_only_packages_that_define_a_fitter(capsys):
     assert capsys.readouterr().out.strip().endswith("fitters: wrinkles")
     assert main(["fit", "lego"]) == 2
     assert "no fitter 'lego'" in capsys.readouterr().err
+
+
+def test_read_capture_decodes_every_png_layout_to_the_same_linear_image(tmp_path):
+    """An sRGB grey ramp saved as 8-bit RGB, palette, grey, grey + alpha, RGBA and 16-bit grey:
+    every layout decodes to the same linear values (a palette's indices are not intensities)."""
+    from PIL import Image
+
+    from drlab.framework.imaging.srgb import srgb_to_linear
+    from drlab.runs.wrinkles.cli import read_capture
+
+    rng = np.random.default_rng(3)
+    g8 = rng.integers(0, 256, size=(64, 64)).astype(np.uint8)
+    want = srgb_to_linear(g8.astype(np.float64) / 255.0)
+    rgb = np.repeat(g8[..., None], 3, -1)
+    Image.fromarray(rgb).save(tmp_path / "rgb.png")
+    Image.fromarray(rgb).quantize(256, method=Image.Quantize.MAXCOVERAGE).save(tmp_path / "p.png")
+    Image.fromarray(g8).save(tmp_path / "l.png")
+    Image.fromarray(g8).convert("LA").save(tmp_path / "la.png")
+    Image.fromarray(rgb).convert("RGBA").save(tmp_path / "rgba.png")
+    Image.fromarray(g8.astype(np.uint16) * 257).save(tmp_path / "i16.png")
+    assert Image.open(tmp_path / "p.png").mode == "P"
+    for name in ("rgb", "p", "l", "la", "rgba", "i16"):
+        a = read_capture(tmp_path / f"{name}.png")
+        assert a.shape == (64, 64, 3), name
+        np.testing.assert_allclose(a, np.repeat(want[..., None], 3, -1), atol=2e-3, err_msg=name)

@@ -57,7 +57,8 @@ MIN_SIZE = 64
 # ------------------------------------------------------------------------------------ inputs
 def read_capture(path) -> np.ndarray:
     """A capture image as linear float32 (H, W, 3): EXR as stored (Y replicated), PNG decoded
-    from sRGB (8 or 16 bit; grey replicated, alpha dropped). One-line error on failure."""
+    from sRGB (8 or 16 bit; palette expanded, grey replicated, alpha dropped). One-line error
+    on failure."""
     p = Path(path)
     if not p.is_file():
         raise DrlabInputError(f"{p}: no such file")
@@ -80,6 +81,8 @@ def read_capture(path) -> np.ndarray:
             from drlab.framework.imaging.srgb import srgb_to_linear
 
             with Image.open(p) as im:
+                if im.mode in ("P", "PA"):  # palette: the indices are not intensities
+                    im = im.convert("RGBA")
                 mode = im.mode
                 arr = np.asarray(im)
             if arr.dtype == np.uint8:

@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Idempotent set-up for drlab: libLLVM >= 17 (Mitsuba's CPU backend), Chromium (report tests),
-# a .venv with torch installed first (CPU build when there is no NVIDIA GPU), then drlab[test].
+# a .venv with torch installed first (CPU build when there is no NVIDIA GPU), then drlab[test]
+# with the numeric libraries at the releases of scripts/constraints.txt.
 # The second run is quick: every step checks before it acts, and pip is skipped while
-# pyproject.toml is unchanged since the last successful install (stamp file in .venv).
+# pyproject.toml and the constraints are unchanged since the last successful install (stamp
+# file in .venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -29,7 +31,7 @@ fi
 
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 stamp=.venv/.drlab-installed
-want=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
+want=$(cat pyproject.toml scripts/setup.sh scripts/constraints.txt | sha256sum | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c "import drlab.framework, torch, mitsuba" 2>/dev/null; then
   echo "setup: up to date"; exit 0
 fi
@@ -42,6 +44,7 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
     .venv/bin/pip install -q torch==2.13.0
   fi
 fi
-.venv/bin/pip install -q -e ".[test]"
+# the numeric libraries at the releases the recorded numbers were measured with
+.venv/bin/pip install -q -c scripts/constraints.txt -e ".[test]"
 echo "$want" > "$stamp"
 echo "setup: done"

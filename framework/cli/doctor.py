@@ -31,7 +31,16 @@ def cmd_doctor(argv: Sequence[str]) -> int:
     print(f"threads        {info.threads} (Dr.Jit), {torch.get_num_threads()} (torch)")
     pins = ", ".join(f"{k}={v}" for k, v in num.items() if k != "torch_threads" and v)
     cap = torch.backends.cpu.get_cpu_capability()
-    print(f"cpu numerics   {pins or 'not pinned (no AVX2)'}; torch kernels {cap}")
+    npy = {True: "on", False: "off", None: "unknown"}[num.get("numpy_avx512", False)]
+    print(
+        f"cpu numerics   {pins or 'not pinned (no AVX2)'}; torch kernels {cap}; "
+        f"numpy AVX-512 kernels {npy}"
+    )
+    if info.variant.startswith("llvm"):
+        from drlab.framework.numerics import drjit_llvm_target
+
+        cpu, width = drjit_llvm_target() or ("unknown", 0)
+        print(f"dr.jit kernels {cpu}, {width} lanes")
     print(f"gpu            {info.gpu or 'none'}")
     t = time.perf_counter()
     import trimesh

@@ -153,9 +153,20 @@ def environment() -> Dict[str, Any]:
         "backend_initialised": info is not None,
         "threads": info.threads if info else None,
         "numerics": _numerics_signature(),
+        "drjit_llvm_target": _drjit_target(info),
         "git": git_revision(),
         "time": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
     }
+
+
+def _drjit_target(info) -> Optional[list]:
+    """[cpu, lanes] of Dr.Jit's LLVM kernels (None before the backend starts or on the GPU)."""
+    if info is None or not info.variant.startswith("llvm"):
+        return None
+    from drlab.framework.numerics import drjit_llvm_target
+
+    t = drjit_llvm_target()
+    return list(t) if t else None
 
 
 def _numerics_signature() -> dict:

@@ -24,6 +24,7 @@ import re
 import shutil
 import subprocess
 import sys
+import warnings
 from dataclasses import dataclass
 from typing import Optional
 
@@ -140,8 +141,12 @@ def init(variant: Optional[str] = None, threads: Optional[int] = None) -> Backen
         os.environ["DRJIT_LIBLLVM_PATH"] = llvm_path
         variant = "llvm_ad_rgb"
         mi.set_variant(variant)
-    from drlab.framework.numerics import torch_threads
+    from drlab.framework.numerics import pin_drjit_llvm, torch_threads
 
+    if variant.startswith("llvm"):  # one kernel target on every AVX2 machine (numerics.py)
+        why = pin_drjit_llvm()
+        if why:
+            warnings.warn(f"drlab: Dr.Jit's LLVM target not pinned: {why}", stacklevel=2)
     dr.set_thread_count(threads)
     torch.set_num_threads(torch_threads())  # fixed: the same sums on any machine (numerics.py)
     _INFO = BackendInfo(variant, llvm_path, llvm_version, threads, gpu)

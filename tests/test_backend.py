@@ -214,3 +214,11 @@ def test_drjit_kernels_target_one_cpu_on_every_avx2_machine(tmp_path):
     assert host_target[0] != "haswell" or not _has_cpu_flag("avx512f")
     assert np.abs(pinned).max() > 0.5  # a real normals image
     np.testing.assert_allclose(pinned, host, atol=1e-5)
+    # the Dr.Jit-only path (ARAP's rotation fit, no Mitsuba variant) gets the same target
+    code = (
+        "import drlab\nfrom drlab.framework.render import backend\nbackend.drjit_only()\n"
+        "from drlab.framework import numerics\nprint('TARGET', *numerics.drjit_llvm_target())"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "DRLAB_LLVM_TARGET"}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert "TARGET haswell 8" in r.stdout, r.stdout + r.stderr

@@ -141,28 +141,39 @@ def init(variant: Optional[str] = None, threads: Optional[int] = None) -> Backen
         os.environ["DRJIT_LIBLLVM_PATH"] = llvm_path
         variant = "llvm_ad_rgb"
         mi.set_variant(variant)
-    from drlab.framework.numerics import pin_drjit_llvm, torch_threads
+    from drlab.framework.numerics import torch_threads
 
-    if variant.startswith("llvm"):  # one kernel target on every AVX2 machine (numerics.py)
-        why = pin_drjit_llvm()
-        if why:
-            warnings.warn(f"drlab: Dr.Jit's LLVM target not pinned: {why}", stacklevel=2)
+    if variant.startswith("llvm"):
+        _pin_llvm_target()
     dr.set_thread_count(threads)
     torch.set_num_threads(torch_threads())  # fixed: the same sums on any machine (numerics.py)
     _INFO = BackendInfo(variant, llvm_path, llvm_version, threads, gpu)
     return _INFO
 
 
+def _pin_llvm_target() -> None:
+    """One kernel target for Dr.Jit's LLVM backend on every AVX2 machine (numerics.py); a
+    warning when the library does not let it be set."""
+    from drlab.framework.numerics import pin_drjit_llvm
+
+    why = pin_drjit_llvm()
+    if why:
+        warnings.warn(f"drlab: Dr.Jit's LLVM target not pinned: {why}", stacklevel=3)
+
+
 def drjit_only():
     """The `drjit` module for array kernels that need no Mitsuba (e.g. ARAP's rotation fit):
-    libLLVM located first (when `init` has not run), Dr.Jit's thread count as `init` sets it,
-    no variant chosen (a later `init` still works). Raises `BackendError` without libLLVM."""
+    libLLVM located first (when `init` has not run), Dr.Jit's thread count and LLVM kernel
+    target as `init` sets them, no variant chosen (a later `init` still works). Raises
+    `BackendError` without libLLVM."""
     if _INFO is None and "drjit" not in sys.modules:
         if not os.environ.get("DRJIT_LIBLLVM_PATH"):
             os.environ["DRJIT_LIBLLVM_PATH"] = find_libllvm()[0]
         import drjit as dr
 
         dr.set_thread_count(default_threads())
+        if dr.has_backend(dr.JitBackend.LLVM):  # starts the LLVM backend, which the pin needs
+            _pin_llvm_target()
     import drjit as dr
 
     return dr

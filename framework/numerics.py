@@ -206,6 +206,39 @@ def torch_threads() -> int:
     return max(1, int(env)) if env else TORCH_THREADS
 
 
+def torch_deterministic_wanted() -> bool:
+    """Whether drlab turns on torch's deterministic algorithms (CPU work; not with
+    ``DRLAB_TORCH_DETERMINISTIC=0``)."""
+    return os.environ.get("DRLAB_TORCH_DETERMINISTIC", "1").strip().lower() not in ("0", "false")
+
+
+def pin_torch(cuda: bool = False) -> None:
+    """torch on `torch_threads()` threads and, for CPU work (not `cuda`), on its deterministic
+    algorithms (``torch.use_deterministic_algorithms(True, warn_only=True)``) unless
+    ``DRLAB_TORCH_DETERMINISTIC=0``.
+
+    Why: the backward of an indexing gather (``verts[faces]``: vertex normals, edge lengths,
+    per-sample triangle corners) is a scatter-add into the vertices, which torch's CPU kernel
+    runs on all its threads with atomic adds, so the sums come in the order the threads
+    finish: measured, the vertex-normal backward of the built-in face gave 3 different bit
+    patterns in 4 calls. The deterministic mode runs that scatter serially (the same bits
+    every run, those of one thread) and costs LeGO's step nothing measurable. torch's fill of
+    uninitialised memory, which that mode also turns on, is left off: nothing of drlab reads
+    it, and it would cost a write per allocation. On the GPU the mode would make cuBLAS
+    demand ``CUBLAS_WORKSPACE_CONFIG`` and its atomics stay unordered anyway: not set."""
+    import torch
+
+    torch.set_num_threads(torch_threads())  # fixed: the same sums on any machine
+    if not cuda and torch_deterministic_wanted():
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        try:
+            import torch.utils.deterministic as tud
+
+            tud.fill_uninitialized_memory = False
+        except (ImportError, AttributeError):  # older torch: no such switch
+            pass
+
+
 def signature(threads: bool = True) -> dict:
     """The numerics settings in effect ({variable: value or None}, and torch's thread count
     unless `threads` is False: for work that sets its own), for cache keys of trained networks
@@ -214,4 +247,6 @@ def signature(threads: bool = True) -> dict:
     npy = numpy_avx512()
     if npy is not False:  # named only off the pinned path, so keys made on it stay valid
         out["numpy_avx512"] = npy
+    if not torch_deterministic_wanted():  # likewise (D_S and the wrinkles build: same bits)
+        out["torch_deterministic"] = False
     return {**out, "torch_threads": torch_threads()} if threads else out

@@ -128,7 +128,6 @@ def init(variant: Optional[str] = None, threads: Optional[int] = None) -> Backen
     threads = threads or default_threads()
     import drjit as dr  # noqa: E402  (after DRJIT_LIBLLVM_PATH)
     import mitsuba as mi
-    import torch
 
     if variant not in mi.variants():
         raise BackendError(f"Mitsuba variant {variant!r} is not available; have {mi.variants()}")
@@ -141,12 +140,12 @@ def init(variant: Optional[str] = None, threads: Optional[int] = None) -> Backen
         os.environ["DRJIT_LIBLLVM_PATH"] = llvm_path
         variant = "llvm_ad_rgb"
         mi.set_variant(variant)
-    from drlab.framework.numerics import torch_threads
+    from drlab.framework.numerics import pin_torch
 
     if variant.startswith("llvm"):
         _pin_llvm_target()
     dr.set_thread_count(threads)
-    torch.set_num_threads(torch_threads())  # fixed: the same sums on any machine (numerics.py)
+    pin_torch(cuda=variant.startswith("cuda"))  # threads, deterministic scatters (numerics.py)
     _INFO = BackendInfo(variant, llvm_path, llvm_version, threads, gpu)
     return _INFO
 

@@ -3,6 +3,7 @@ light rigs, anything `MeshRenderer` does not cover)."""
 
 from __future__ import annotations
 
+import functools
 from typing import Mapping, Optional
 
 import torch
@@ -16,11 +17,17 @@ class DiffScene:
 
     `params` maps input names to Mitsuba parameter keys; `render(inputs)` sets them from torch
     tensors (vertex-position keys take (N, 3), textures (H, W, C), colours (3,) or scalars)
-    and renders one sensor differentiably. The scene is loaded once.
+    and renders one sensor differentiably. The scene is loaded once. `ordered_backward`: the
+    backward on one Dr.Jit thread, so gradients have the same bits in every run
+    (`RenderSettings.ordered_backward`); False uses every thread.
     """
 
     def __init__(
-        self, scene_dict: dict, params: Mapping[str, str], integrator: Optional[dict] = None
+        self,
+        scene_dict: dict,
+        params: Mapping[str, str],
+        integrator: Optional[dict] = None,
+        ordered_backward: bool = True,
     ):
         backend.init()
         import drjit as dr
@@ -37,6 +44,7 @@ class DiffScene:
             if key not in self.params:
                 raise KeyError(f"DiffScene: input {name!r}: no scene parameter {key!r}")
         self.device = backend.torch_device()
+        self.ordered_backward = bool(ordered_backward)
         self._names = list(self.keys)
         self._fn = self._make_wrapped()
 
@@ -61,7 +69,8 @@ class DiffScene:
     def _make_wrapped(self):
         mi = self._mi
 
-        @bridge  # dr.wrap, differentiable more than once (torch_bridge.py)
+        # dr.wrap, differentiable more than once; `ordered`: a one-thread backward
+        @functools.partial(bridge, ordered=self.ordered_backward)
         def fn(*tensors, sensor=0, spp=16, seed=0):
             self._assign(tensors)
             return mi.render(

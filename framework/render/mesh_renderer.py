@@ -25,6 +25,7 @@ first compile no kernels (moving cameras included) and do not grow memory.
 
 from __future__ import annotations
 
+import functools
 from typing import Optional, Sequence
 
 import numpy as np
@@ -145,6 +146,7 @@ class MeshRenderer:
                 self.cameras,
                 self.settings.spp,
                 with_normals_depth=want_nd,
+                ordered_backward=self.settings.ordered_backward,
             )
             if want_nd or want_cover
             else None
@@ -229,7 +231,8 @@ class MeshRenderer:
         dr, mi = self._dr, self._mi
         tex_names = list(self._texture_keys)
 
-        @bridge  # dr.wrap, differentiable more than once (torch_bridge.py)
+        # dr.wrap, differentiable more than once (torch_bridge.py)
+        @functools.partial(bridge, ordered=self.settings.ordered_backward)
         def fn(vertices, *textures, seed=0):
             params = self._params["shaded"]
             params["mesh.vertex_positions"] = vertices.array

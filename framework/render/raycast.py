@@ -14,6 +14,7 @@ row per view) and the seed is opaque, so moving cameras or new seeds reuse the c
 
 from __future__ import annotations
 
+import functools
 from typing import Optional, Sequence
 
 import numpy as np
@@ -34,6 +35,8 @@ class BatchedRayCast:
         cameras: the views (resolutions fixed; poses may change through `set_cameras`).
         spp: jittered samples per pixel.
         with_normals_depth: False when only the coverage is wanted (no differentiable kernel).
+        ordered_backward: the differentiable kernel's backward on one Dr.Jit thread (the same
+            gradient bits in every run; `RenderSettings.ordered_backward`).
     """
 
     def __init__(
@@ -43,6 +46,7 @@ class BatchedRayCast:
         cameras: Sequence[Camera],
         spp: int,
         with_normals_depth: bool = True,
+        ordered_backward: bool = True,
     ):
         backend.init()
         import drjit as dr
@@ -55,6 +59,7 @@ class BatchedRayCast:
         self.spp = int(spp)
         self.device = backend.torch_device()
         self.with_normals_depth = with_normals_depth
+        self.ordered_backward = bool(ordered_backward)
         v0 = np.zeros((int(n_vertices), 3), np.float32)
         # hit search only (no AD): the differentiable part is a separate kernel
         self._scene = mi.load_dict(
@@ -255,7 +260,9 @@ class BatchedRayCast:
         spp = self.spp
         faces = mi.UInt32(self.faces.astype(np.uint32).ravel())
 
-        @bridge  # dr.wrap, differentiable more than once (torch_bridge.py)
+        # dr.wrap, differentiable more than once; a one-thread backward: its gathers' adjoint
+        # scatter-adds every sample's gradient into the vertices (torch_bridge.py)
+        @functools.partial(bridge, ordered=self.ordered_backward)
         def shade(vflat, nflat, o, d, prim):
             hit = prim.array >= 0
             f = mi.UInt32(dr.select(hit, prim.array, 0))

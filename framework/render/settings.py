@@ -34,6 +34,13 @@ class RenderSettings:
         sweet spot for optimisation; tests that compare with finite differences use more).
     shading_max_depth: path depth of the `shaded` pass (2 = direct light only).
     spp_grad: samples per pixel of the backward pass of `shaded` (0: same as spp).
+    ordered_backward: run the Dr.Jit backward kernels (normals / depth, `shaded`) on one
+        thread, so a gradient has the same bits in every run: with several threads, the
+        contributions of the samples that meet at one vertex (or texel) are scatter-added in
+        the order the threads finish (measured: the built-in face's normals gradient differed
+        in the last bits in every run). False: every thread (faster backward on a many-core
+        machine; no effect on the GPU variant, whose atomics are unordered either way, nor on
+        `boundary="projective"`, whose backward is Mitsuba's).
     """
 
     spp: int = 4
@@ -42,3 +49,4 @@ class RenderSettings:
     sppp: int = 1
     shading_max_depth: int = 2
     spp_grad: int = 0
+    ordered_backward: bool = True

@@ -16,7 +16,8 @@ The graph lives as long as torch's does (until the output tensor and its autogra
     img = shade(verts_torch, prim_torch, seed=3)   # a torch tensor, differentiable in verts
 
 Tensor arguments are positional (float32 or int32 torch tensors); keyword arguments are passed
-through unchanged (seeds, flags). The function returns one Dr.Jit tensor.
+through unchanged (seeds, flags). The function returns one Dr.Jit tensor. `bridge(fn,
+ordered=True)` runs the backward on one Dr.Jit thread (gradients with the same bits every run).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ def _new_scope() -> None:
 
 class _Bridge(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, fn, kwargs, *tensors):
+    def forward(ctx, fn, ordered, kwargs, *tensors):
         import drjit as dr
 
         _new_scope()
@@ -61,7 +62,7 @@ class _Bridge(torch.autograd.Function):
                 dr.enable_grad(x)
         with torch.enable_grad():  # the function may itself use torch
             out = fn(*inputs, **kwargs)
-        ctx.inputs, ctx.output = inputs, out
+        ctx.inputs, ctx.output, ctx.ordered = inputs, out, ordered
         res = out.torch().clone()  # own memory: Dr.Jit may reuse the output's buffer
         _new_scope()
         return res
@@ -71,29 +72,35 @@ class _Bridge(torch.autograd.Function):
         import drjit as dr
         import mitsuba as mi
 
+        from drlab.framework.render.backend import render_threads
+
         wanted = [x for x, d in zip(ctx.inputs, ctx.diff) if d]
         if not wanted:
-            return (None, None) + (None,) * len(ctx.inputs)
+            return (None, None, None) + (None,) * len(ctx.inputs)
         _new_scope()
-        dr.set_grad(ctx.output, mi.TensorXf(grad.detach().float().contiguous()))
-        # keep the edges (a later backward traverses them again), clear the gradients
-        got = dr.backward_to(*wanted, flags=dr.ADFlag.ClearVertices)
-        got = got if isinstance(got, tuple) else (got,)
-        it = iter(got)
-        out = [next(it).torch().clone() if d else None for d in ctx.diff]
+        with render_threads(1 if ctx.ordered else None):
+            dr.set_grad(ctx.output, mi.TensorXf(grad.detach().float().contiguous()))
+            # keep the edges (a later backward traverses them again), clear the gradients
+            got = dr.backward_to(*wanted, flags=dr.ADFlag.ClearVertices)
+            got = got if isinstance(got, tuple) else (got,)
+            it = iter(got)
+            out = [next(it).torch().clone() if d else None for d in ctx.diff]
         for x in wanted:  # the inputs' gradients accumulate across traversals: reset them
             dr.clear_grad(x)
         _new_scope()
-        return (None, None, *out)
+        return (None, None, None, *out)
 
 
-def bridge(fn: Callable) -> Callable:
+def bridge(fn: Callable, ordered: bool = False) -> Callable:
     """Decorate a Dr.Jit function of Dr.Jit tensors (returning one Dr.Jit tensor) so that it
     takes and returns torch tensors and can be differentiated any number of times (module
-    docstring)."""
+    docstring). `ordered`: its backward runs on one Dr.Jit thread, so that the gradients
+    scatter-added into an input (a gather's adjoint: every sample that reads vertex i adds to
+    vertex i's gradient) are summed in one order and have the same bits in every run; with
+    several threads they are added in the order the threads finish."""
 
     @functools.wraps(fn)
     def call(*tensors: torch.Tensor, **kwargs):
-        return _Bridge.apply(fn, kwargs, *tensors)
+        return _Bridge.apply(fn, ordered, kwargs, *tensors)
 
     return call

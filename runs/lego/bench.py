@@ -87,6 +87,7 @@ def run(argv) -> dict:
         fine_tune_copy,
         least_squares_init,
         make_network,
+        parameter_digest,
     )
     from drlab.runs.lego.experiment import DEFAULT_LOSSES
     from drlab.runs.lego.losses import GeometricEmbedding, style_weights
@@ -103,6 +104,7 @@ def run(argv) -> dict:
     from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
 
     fm = builtin_face()
+    torch.manual_seed(0)  # the network's initialisation: the same D_T step in every run
     ds = make_network(fm, DeformConfig(width=a.width))
     least_squares_init(ds, fm, n_samples=2000)
     for p in ds.parameters():
@@ -176,6 +178,7 @@ def run(argv) -> dict:
         / (a.steps + 1),
         "target_step_s": TARGET_STEP_S,
         "meets_target": (f + b) <= TARGET_STEP_S,
+        "dt_digest": parameter_digest(dt),
         "threads": binfo.threads,
         "variant": binfo.variant,
         "load_average": list(os.getloadavg()),

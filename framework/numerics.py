@@ -38,10 +38,16 @@ pyproject.toml; a library without the symbol keeps the host target and says so).
 All of them are read once, when each library starts, so `pin` must run before torch and numpy
 are imported: ``import drlab`` does it (drlab/__init__.py). Where numpy was imported first, its
 AVX-512 kernels stay on; `signature` then reports them (``numpy_avx512``), so a cache key never
-mixes the two. Dr.Jit's kernels are not affected by these variables (see `pin_drjit_llvm`);
-drlab's wrinkle fits run them on one thread (`render.backend.render_threads`) because several
-threads add gradients in the order they finish. Machines without AVX2 (and non-x86 ones) are
-left as they are.
+mixes the two. Dr.Jit's kernels are not affected by these variables (see `pin_drjit_llvm`).
+Machines without AVX2 (and non-x86 ones) are left as they are.
+
+Scatter-adds are the other place where the sums change order: with several threads, every
+thread adds its part into the shared entries in the order the threads finish, so the same
+config gave other last bits in every run (LeGO's exemplar residual in its 6th digit). torch's
+CPU scatter of an indexing gather's backward is made serial by its deterministic mode
+(`pin_torch`, called by `render.backend.init`); the renderers' Dr.Jit backwards run on one
+thread (`RenderSettings.ordered_backward`), as drlab's wrinkle fits run all of Dr.Jit
+(`render.backend.render_threads`).
 
 The thread count matters too: MKL's reproducibility holds for a fixed number of threads, and
 ATen splits a reduction between its threads. So torch runs on `torch_threads()` threads (2, or

@@ -222,3 +222,32 @@ def test_drjit_kernels_target_one_cpu_on_every_avx2_machine(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "DRLAB_LLVM_TARGET"}
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert "TARGET haswell 8" in r.stdout, r.stdout + r.stderr
+
+
+def test_torch_deterministic_mode_is_on_after_init_and_named_in_keys_only_when_off(monkeypatch):
+    """`backend.init` turns torch's deterministic algorithms on for CPU work (`pin_torch`);
+    ``DRLAB_TORCH_DETERMINISTIC=0`` leaves them as they are and is named in the numerics
+    signature (cache keys), which otherwise keeps its earlier form."""
+    import torch
+
+    from drlab.framework import numerics
+    from drlab.framework.render.backend import init
+
+    if init().variant.startswith("llvm"):
+        assert torch.are_deterministic_algorithms_enabled()
+    assert "torch_deterministic" not in numerics.signature()
+    monkeypatch.setenv("DRLAB_TORCH_DETERMINISTIC", "0")
+    assert numerics.signature()["torch_deterministic"] is False
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import drlab, torch\nfrom drlab.framework.render.backend import init\ninit()\n"
+            "print('DET', torch.are_deterministic_algorithms_enabled())",
+        ],
+        env=dict(os.environ, DRLAB_TORCH_DETERMINISTIC="0"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert "DET False" in r.stdout, r.stdout + r.stderr

@@ -604,3 +604,78 @@ def test_scene_slots_give_the_same_images_and_build_a_fixed_mesh_once():
         assert torch.equal(g_shared, g_own) and float(g_own.abs().sum()) > 0
     assert builds["fixed"] == 1, builds
     assert builds[0] >= 6, builds  # two meshes alternating: rebuilt at (nearly) every call
+
+
+def _face_gradient_bits(settings: RenderSettings, reps: int = 4) -> list:
+    """Digests of the vertex gradient of one weighted normals + depth + mask loss of the
+    built-in face through the 10-view hierarchical rig (48 px), `reps` backwards in a row with
+    torch on 2 threads and Dr.Jit on its default pool."""
+    import hashlib
+
+    from drlab import HierarchicalRigConfig, builtin_face, hierarchical_rig
+
+    face = builtin_face()
+    rig = hierarchical_rig(face.pivots, HierarchicalRigConfig(48, 48, 48))
+    r = MeshRenderer(
+        face.faces, face.n_vertices, rig, ["normals", "depth", "mask"], settings=settings
+    )
+    V0 = face.vertices(torch.randn(face.n_shape, generator=torch.Generator().manual_seed(1)))
+    old = torch.get_num_threads()
+    torch.set_num_threads(2)
+    out = []
+    try:
+        for _ in range(reps):
+            V = V0.detach().clone().requires_grad_(True)
+            views = r.render(V, seed=7)
+            loss = 0.0
+            for k, v in enumerate(views):
+                for p in ("normals", "depth", "mask"):
+                    w = torch.linspace(-1.0, 1.0 + k, v[p].numel()).reshape(v[p].shape)
+                    loss = loss + (w * v[p]).sum()
+            loss.backward()
+            out.append(hashlib.sha1(V.grad.numpy().tobytes()).hexdigest())
+    finally:
+        torch.set_num_threads(old)
+    return out
+
+
+def test_face_gradients_have_the_same_bits_in_every_backward():
+    """The same render and loss give bit-identical vertex gradients every time. Two things
+    had broken that (measured: four backwards, four different last bits): the normals kernel's
+    Dr.Jit backward scatter-adding the samples' gradients into the vertices on several threads
+    (`RenderSettings.ordered_backward` runs it on one), and torch's CPU scatter of an indexing
+    gather's backward (`verts[faces]` in the vertex normals) with atomic adds on its threads
+    (`numerics.pin_torch`: torch's deterministic algorithms)."""
+    from drlab.framework.render.backend import init
+
+    init()
+    assert torch.are_deterministic_algorithms_enabled()
+    bits = _face_gradient_bits(RenderSettings(spp=4))
+    assert len(set(bits)) == 1, bits
+
+
+def test_vertex_normals_backward_is_deterministic_on_two_torch_threads():
+    """torch alone: the backward of `vertex_normals` (an indexing gather, whose adjoint
+    scatter-adds into the vertices) gives the same bits every time on 2 threads once drlab
+    has started (its deterministic mode; with torch's default, 3 patterns in 4 calls)."""
+    import hashlib
+
+    from drlab import builtin_face
+    from drlab.framework.geometry.normals import vertex_normals
+    from drlab.framework.render.backend import init
+
+    init()
+    face = builtin_face()
+    faces = torch.as_tensor(face.faces).long()
+    g = torch.randn(face.n_vertices, 3, generator=torch.Generator().manual_seed(0))
+    old = torch.get_num_threads()
+    torch.set_num_threads(2)
+    bits = set()
+    try:
+        for _ in range(6):
+            V = face.vertices(torch.zeros(face.n_shape)).detach().requires_grad_(True)
+            vertex_normals(V, faces).backward(g)
+            bits.add(hashlib.sha1(V.grad.numpy().tobytes()).hexdigest())
+    finally:
+        torch.set_num_threads(old)
+    assert len(bits) == 1, bits

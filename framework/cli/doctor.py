@@ -34,7 +34,8 @@ def cmd_doctor(argv: Sequence[str]) -> int:
     npy = {True: "on", False: "off", None: "unknown"}[num.get("numpy_avx512", False)]
     print(
         f"cpu numerics   {pins or 'not pinned (no AVX2)'}; torch kernels {cap}; "
-        f"numpy AVX-512 kernels {npy}"
+        f"numpy AVX-512 kernels {npy}; torch deterministic algorithms "
+        f"{'on' if torch.are_deterministic_algorithms_enabled() else 'off'}"
     )
     if info.variant.startswith("llvm"):
         from drlab.framework.numerics import drjit_llvm_target

@@ -154,6 +154,7 @@ def environment() -> Dict[str, Any]:
         "threads": info.threads if info else None,
         "numerics": _numerics_signature(),
         "drjit_llvm_target": _drjit_target(info),
+        "torch_deterministic": _torch_deterministic(),
         "git": git_revision(),
         "time": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
     }
@@ -167,6 +168,15 @@ def _drjit_target(info) -> Optional[list]:
 
     t = drjit_llvm_target()
     return list(t) if t else None
+
+
+def _torch_deterministic() -> Optional[bool]:
+    """Whether torch runs its deterministic algorithms (`numerics.pin_torch`); None when
+    torch is not imported."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    return bool(torch.are_deterministic_algorithms_enabled()) if torch else None
 
 
 def _numerics_signature() -> dict:

@@ -373,3 +373,61 @@ def test_shared_hidden_features_give_d_s_its_own_output():
         other = fine_tune_copy(ds, "output_head")
         other.base_w[0] += 1e-3  # a hidden layer changed: no longer the same features
     assert not same_hidden_layers(other, ds)
+
+
+def test_exemplar_projection_meets_the_exemplar_and_shifts_every_code_alike():
+    """exemplar_projection: after training, adding M_T - D_T(z_ex) to the vertex-space shared
+    displacement makes D_T(z_ex) = M_T at the centres, moves D_T at every other code by the same
+    residual (the code-dependent weights are left as trained), reports the residual's mean
+    length, and survives baking into a plain HyperSiren."""
+    from drlab.runs.lego.train import project_exemplar
+
+    g = torch.Generator().manual_seed(8)
+    c = torch.randn(32, 3, generator=g) * 0.1
+    net = HyperSiren(5, 3, SMALL, centres=c)
+    dt = fine_tune_copy(net, "output_head")
+    delta = add_vertex_bias(dt)
+    with torch.no_grad():
+        for p in dt.parameters():  # a "trained" D_T: code-dependent weights moved too
+            if p.requires_grad:
+                p += 0.01 * torch.randn(p.shape, generator=g)
+    z_ex = (torch.randn(1, 5, generator=g), torch.randn(1, 3, generator=g))
+    MT = c + 0.03 * torch.randn(c.shape, generator=g)
+    zs, ze = torch.randn(3, 5, generator=g), torch.randn(3, 3, generator=g)
+    with torch.no_grad():
+        res = MT - dt(c, *z_ex)[0]
+        before = dt(c, zs, ze)
+    removed = project_exemplar(dt, delta, c, z_ex, MT)
+    assert abs(removed - float(res.norm(dim=-1).mean())) < 1e-7 and removed > 1e-3
+    with torch.no_grad():
+        assert torch.allclose(dt(c, *z_ex)[0], MT, atol=1e-6)
+        assert torch.allclose(dt(c, zs, ze) - before, res.expand(3, -1, -1), atol=1e-6)
+        bake_vertex_bias(dt)
+        assert torch.allclose(dt(c, *z_ex)[0], MT, atol=1e-5)
+
+
+def test_exemplar_projection_with_fewer_centres_is_the_vertex_loss_minimiser():
+    """With K < N RBF centres, delta moves the template's vertices through the RBF: the
+    projection is then L_vert's least-squares minimiser over delta (its gradient vanishes there,
+    and the exemplar's vertex loss falls) while the code-dependent weights stay as they were."""
+    from drlab.runs.lego.train import project_exemplar
+
+    g = torch.Generator().manual_seed(9)
+    template = torch.randn(60, 3, generator=g) * 0.1
+    net = HyperSiren(5, 3, SMALL, centres=template[::4].clone())  # 15 centres
+    dt = fine_tune_copy(net, "output_head")
+    delta = add_vertex_bias(dt)
+    z_ex = (torch.randn(1, 5, generator=g), torch.randn(1, 3, generator=g))
+    MT = template + 0.03 * torch.randn(template.shape, generator=g)
+    frozen = {k: v.clone() for k, v in dt.state_dict().items()}
+
+    def vert_loss():
+        return (dt(template, *z_ex)[0] - MT).square().sum()
+
+    before = float(vert_loss().detach())
+    project_exemplar(dt, delta, template, z_ex, MT)
+    loss = vert_loss()
+    (grad,) = torch.autograd.grad(loss, delta)
+    assert float(loss) < 0.9 * before
+    assert float(grad.abs().max()) < 1e-4 * before
+    assert all(torch.equal(v, dt.state_dict()[k]) for k, v in frozen.items())

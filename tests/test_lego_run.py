@@ -123,6 +123,15 @@ def test_code_anchor_with_the_whole_hypernetwork_is_refused(tmp_path):
     assert not (tmp_path / "never").exists()
 
 
+def test_exemplar_projection_without_the_vertex_shared_part_is_refused(tmp_path):
+    from drlab.framework.errors import DrlabInputError
+    from drlab.framework.lab.runner import prepare
+
+    with pytest.raises(DrlabInputError, match="exemplar_projection=True: projects onto the vertex"):
+        prepare("lego", ["shared_space=rbf", "exemplar_projection=true"], tmp_path / "never")
+    assert not (tmp_path / "never").exists()
+
+
 def test_training_pair_keeps_the_style_and_drops_the_reconstruction_error():
     """exemplar_frame=ds: the pair D_T is fitted to is D_S's reconstruction of M_I and that plus
     the style's own displacement; mesh: the pair as given."""

@@ -14,6 +14,10 @@ support_mask: 0.05
 # large displacements (0.1-0.2) are reached in 150 steps (docs/lego.md)
 shared_space: vertex
 shared_lr_scale: 4.0
+# after the last step, the exemplar's remaining residual is added to that shared displacement, so
+# D_T(z_ex) meets the exemplar exactly and LeGO differs from transfer only by what the
+# code-dependent weights learned (docs/lego.md, stop 28; chosen on held-out seed 77)
+exemplar_projection: true
 adam_eps: 1.0e-8
 # the seed's weights but L_vert 4x (80 -> 320): with the steps confined and the shared part in
 # vertex space, the exemplar's residual is set by L_vert against the sampled-code terms

@@ -100,6 +100,12 @@ class LegoConfig:
     head's rows weighing centre k's RBF is scaled by min(1, |M_T - M_I|_k / (support_mask x
     max |M_T - M_I|)); its rows of the SIREN features and the output bias (which move every
     point) are frozen (train.support_step_masks; docs/lego.md). 0: off."""
+    exemplar_projection: bool = False
+    """With shared_space=vertex: after the last Adam step, add the exemplar's remaining residual
+    M_T' - D_T(z_ex) to the shared displacement delta (train.project_exemplar), so D_T(z_ex)
+    meets the exemplar exactly. L_vert is diagonal in delta, so this is L_vert's own minimiser
+    over delta with every other parameter fixed (the seed's soft L_vert at infinite weight for
+    the shared part); what the sampled-code terms taught the code-dependent weights is kept."""
     sampled_shared_grad: bool = True
     """With shared_space=vertex: whether the sampled codes' terms also train the shared
     displacement (false: only the exemplar's L_vert / L_geo do; the sampled codes train the
@@ -227,6 +233,12 @@ class LegoConfig:
                 self.shared_space,
                 "vertex trains the shared bias, which finetune=output_weights freezes: "
                 "use shared_space=rbf or finetune output_head",
+            )
+        if self.exemplar_projection and self.shared_space != "vertex":
+            bad(
+                "exemplar_projection",
+                self.exemplar_projection,
+                "projects onto the vertex-space shared displacement: needs shared_space=vertex",
             )
         if self.shared_space == "vertex" and self.rbf_centres == 0:
             bad(
@@ -439,6 +451,7 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
         make_terms,
         masked_step,
         param_change,
+        project_exemplar,
         support_step_masks,
         support_weights,
         term_gradient_norms,
@@ -510,6 +523,9 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
                 },
             )
     seconds = time.time() - t0
+    projected = None
+    if cfg.exemplar_projection:
+        projected = project_exemplar(dt, delta, fm.template, z_ex, MT)
     bake_anchor(dt)  # the saved D_T is a plain HyperSiren
     bake_vertex_bias(dt)
     info = {
@@ -517,6 +533,7 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
         "seconds_per_step": seconds / max(1, cfg.steps - start),
         "hyper_relative_change": param_change(dt, ctx.ds),
         "first_step_grad_norms": first_grads,
+        **({"projected_residual": projected} if projected is not None else {}),
     }
     return dt, info
 

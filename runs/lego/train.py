@@ -111,6 +111,27 @@ def masked_step(opt: torch.optim.Optimizer, masks: dict) -> None:
             p.copy_(prev[p] + m * (p - prev[p]))
 
 
+@torch.no_grad()
+def project_exemplar(dt, delta: torch.Tensor, template: torch.Tensor, z_ex: tuple, MT) -> float:
+    """Move the vertex-space shared displacement `delta` (`deformation.add_vertex_bias`, (K, 3)
+    at D_T's K RBF centres) to L_vert's minimiser over delta alone, every other parameter held:
+    the same shift for every code. With the centres at the template's vertices (rbf_centres=-1)
+    D_T adds delta exactly there, so delta += M_T - D_T(z_ex) and afterwards D_T(z_ex) = M_T;
+    with fewer centres the vertices move by A delta (A = rbf(template) R^-1, (N, K)) and the
+    least-squares step is solved in float64. template, MT: (N, 3). In place; returns the mean
+    vertex distance of the exemplar's residual before the projection (world units)."""
+    if delta is None:
+        raise ValueError("exemplar_projection needs shared_space=vertex")
+    residual = MT - dt(template, z_ex[0], z_ex[1])[0]  # (N, 3)
+    if template.shape == dt.centres.shape and torch.equal(template, dt.centres):
+        delta.add_(residual)
+    else:
+        _, r_inv = dt.vertex_bias
+        A = dt.rbf(template).double() @ r_inv.double()  # (N, K): how delta moves the vertices
+        delta.add_(torch.linalg.lstsq(A, residual.double()).solution.float())
+    return float(residual.norm(dim=-1).mean())
+
+
 def sample_codes(fm, gen: torch.Generator, n: int, zs_scale: float, ze_scale: float):
     """(beta (n, K_s), psi (n, K_e)) from the seed's prior (one-sided jaw_open / eye_close)."""
     return fm.sample_codes(n, generator=gen, scale=zs_scale, expr_scale=ze_scale)

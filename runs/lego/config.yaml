@@ -18,10 +18,8 @@ shared_lr_scale: 4.0
 # D_T(z_ex) meets the exemplar exactly and LeGO differs from transfer only by what the
 # code-dependent weights learned (docs/lego.md, stop 28; chosen on held-out seed 77)
 exemplar_projection: true
-# and L_vert cannot leak into the code-dependent weights (they change f(z) - f(z_ex)): with the
-# projection, the vertex loss alone gives displacement transfer exactly and every difference
-# from it is the render terms' (docs/lego.md, stop 28; seed 77: mean 0.0001472 -> 0.0001471)
-code_anchor: true
+# (code_anchor=true as well, where the vertex loss alone gives transfer exactly, tied on seed 77,
+# 0.0001471 vs 0.0001472, and was worse on seed 2026, 0.0018223 vs 0.0018183: off; docs/lego.md)
 adam_eps: 1.0e-8
 # the seed's weights but L_vert 4x (80 -> 320): with the steps confined and the shared part in
 # vertex space, the exemplar's residual is set by L_vert against the sampled-code terms

@@ -96,10 +96,7 @@ def test_lego_quick_zoo(tmp_path):
         ("res_full=-4", "res_full=-4: must be > 0"),
         ("exemplar_frame=world", "exemplar_frame=world: must be ds or mesh"),
         ("support_mask=-1", "support_mask=-1.0: must be finite and >= 0"),
-        (
-            ("finetune=hyper", "code_anchor=false"),
-            "support_mask=0.05: confines the output head only",
-        ),
+        ("finetune=hyper", "support_mask=0.05: confines the output head only"),
         ("shared_space=coeffs", "shared_space=coeffs: must be rbf or vertex"),
         ("shared_lr_scale=0", "shared_lr_scale=0.0: must be > 0"),
         ("finetune=output_weights", "shared_space=vertex: vertex trains the shared bias"),
@@ -112,7 +109,7 @@ def test_bad_config_is_refused_before_anything_is_written(tmp_path, override, ms
 
     out = tmp_path / "never"
     with pytest.raises(DrlabInputError) as e:
-        prepare("lego", [override] if isinstance(override, str) else list(override), out)
+        prepare("lego", [override], out)
     assert msg in str(e.value) and "\n" not in str(e.value)
     assert not out.exists()
 

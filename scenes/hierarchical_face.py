@@ -10,7 +10,7 @@ The rig comes from `framework.cameras.hierarchical_rig`; a scene keeps one `Mesh
 slot (scenes load once, cameras are re-posed in place), so several meshes (M_T, M_I, D_T(z),
 ...) can be rendered through the same jittered rig in one step by calling `render` repeatedly,
 each in a slot of its own (`render(..., slot=name)`) so that a mesh that does not change keeps
-its BVH.
+its BVH; `render_many` draws several such meshes through one rig with their rays cast once.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import torch
 
 from drlab.framework.lab.registry import register_scene
 from drlab.framework.render.cameras import Camera
-from drlab.framework.render.mesh_renderer import MeshRenderer
+from drlab.framework.render.mesh_renderer import MeshRenderer, render_many
 from drlab.framework.render.rigs import HierarchicalRigConfig, hierarchical_rig
 from drlab.framework.render.settings import RenderSettings
 
@@ -107,4 +107,25 @@ class HierarchicalFaceScene:
         slot."""
         return self._renderer(slot).render(
             vertices, seed=int(seed), cameras=cameras if cameras is not None else self.cameras
+        )
+
+    def render_many(
+        self,
+        meshes: Sequence[tuple],
+        seed: int = 0,
+        cameras: Optional[Sequence[Camera]] = None,
+    ) -> list[list[dict]]:
+        """`render` of several meshes through the same rig and seed, one list of 10 view dicts
+        per (vertices, slot) pair of `meshes`, with the rays generated once and every mesh's
+        hit search in one kernel (`mesh_renderer.render_many`; the images and gradients are
+        those of separate `render` calls). Each mesh is differentiable where its vertices
+        require grad; slots as in `render` (one per mesh, or meshes evict each other's BVH)."""
+        slots = [slot for _, slot in meshes]
+        if len(set(slots)) != len(slots):
+            raise ValueError(f"render_many: each mesh needs a slot of its own, got {slots}")
+        return render_many(
+            [self._renderer(slot) for slot in slots],
+            [v for v, _ in meshes],
+            seed=int(seed),
+            cameras=cameras if cameras is not None else self.cameras,
         )

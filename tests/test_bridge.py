@@ -679,3 +679,52 @@ def test_vertex_normals_backward_is_deterministic_on_two_torch_threads():
     finally:
         torch.set_num_threads(old)
     assert len(bits) == 1, bits
+
+
+def test_render_many_equals_separate_renders_bit_for_bit():
+    """`HierarchicalFaceScene.render_many`: meshes through one jittered rig with their rays cast
+    once (`raycast.hit_search_many`) give the images and gradients of separate `render` calls,
+    bit for bit, for meshes with and without gradients; two meshes in one slot, or casters
+    that do not share their cameras, are refused."""
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.framework.render.raycast import hit_search_many
+    from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
+
+    fm = builtin_face()
+    cfg = HierarchicalFaceConfig(16, 16, 24)
+    batched = HierarchicalFaceScene(fm.faces, fm.n_vertices, fm.pivots, cfg)
+    single = HierarchicalFaceScene(fm.faces, fm.n_vertices, fm.pivots, cfg)
+    g = torch.Generator().manual_seed(1)
+    fixed = fm.vertices(0.8 * torch.randn(fm.n_shape, generator=g))
+    for step in range(2):
+        cams = batched.jittered(step)
+        moving = [fm.vertices(0.8 * torch.randn(fm.n_shape, generator=g)) for _ in range(2)]
+        xa = [m.clone().requires_grad_(True) for m in moving]
+        xb = [m.clone().requires_grad_(True) for m in moving]
+        got = batched.render_many(
+            [(fixed, "fixed"), (xa[0], "a"), (xa[1], "b")], seed=step, cameras=cams
+        )
+        ref = [
+            single.render(v, seed=step, cameras=cams, slot=s)
+            for v, s in ((fixed, "fixed"), (xb[0], "a"), (xb[1], "b"))
+        ]
+        for a, b in zip(got, ref):
+            assert all(torch.equal(x[p], y[p]) for x, y in zip(a, b) for p in x)
+        w = [[torch.rand(v["mask"].shape, generator=g) for v in ref[0]] for _ in range(2)]
+
+        def loss(rs):
+            return sum(
+                ((v["mask"] * c).sum() + (v["normals"] * c).sum())
+                for r, ws in zip(rs[1:], w)
+                for v, c in zip(r, ws)
+            )
+
+        ga = torch.autograd.grad(loss(got), xa)
+        gb = torch.autograd.grad(loss(ref), xb)
+        assert all(torch.equal(a, b) and float(a.abs().sum()) > 0 for a, b in zip(ga, gb))
+    with pytest.raises(ValueError, match="slot of its own"):
+        batched.render_many([(fixed, "a"), (fixed, "a")], seed=0)
+    other = HierarchicalFaceScene(fm.faces, fm.n_vertices, fm.pivots, cfg)
+    casters = [batched._renderer("a")._caster, other._renderer(0)._caster]
+    with pytest.raises(ValueError, match="do not share"):
+        hit_search_many(casters, [fixed, fixed], 0)

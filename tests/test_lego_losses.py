@@ -361,3 +361,69 @@ def test_descent_check_measures_where_a_gradient_moves_towards_the_truth():
     ts = torch.linspace(0, 2 * want, 201, dtype=torch.float64)
     sq = [float((x.double() - s * mixed.double() - gt.double()).square().sum()) for s in ts]
     assert abs(float(ts[int(torch.tensor(sq).argmin())]) - t) <= float(ts[1] - ts[0])
+
+
+def test_registered_render_terms_equal_the_written_out_losses():
+    """lego_geo, lego_in and lego_across read one shared set of per-block dot products
+    (`render_term_dots`); their values and their gradients w.r.t. every image equal those of
+    `embedding_loss`, `in_loss` and `across_loss` written out (blocks of two sizes, nearly
+    equal meshes as late in a fit), and the dot products' own backward passes a float64
+    gradcheck."""
+    E = L.GeometricEmbedding(levels=2, channels=4, seed=1)
+    base = _renders(7, n=3)
+    meshes = []
+    for s in range(5):  # T, I, S, X, Z: X 1e-3 away from T, the others far
+        noise = _renders(20 + s, n=3)
+        k = {0: 0.0, 3: 1e-3}.get(s, 0.5)
+        m = [{p: base[i][p] + k * noise[i][p] for p in base[i]} for i in range(3)]
+        m += [{p: v[:8, :8] for p, v in m[0].items()}]  # a second resolution
+        for r in m:
+            for t in r.values():
+                t.requires_grad_(True)
+        meshes.append(m)
+    eT, eI, eS, eX, eZ = E.many(meshes)
+    terms = L.LegoTerms(
+        out_ex=torch.zeros(1, 3),
+        target=torch.zeros(1, 3),
+        out_style=torch.zeros(1, 1, 3),
+        faces=torch.zeros(0, 3, dtype=torch.long),
+        e_T=eT,
+        e_I=eI,
+        e_S=eS,
+        e_ex=eX,
+        e_s=eZ,
+    )
+    got = [L.lego_geo(terms), L.lego_in(terms), L.lego_across(terms)]
+    ref = [L.embedding_loss(eX, eT), L.in_loss(eT, eI, eZ, eS), L.across_loss(eT, eI, eZ, eS)]
+    imgs = [t for m in meshes for r in m for t in r.values()]
+    for a, b in zip(got, ref):
+        assert math.isclose(a.item(), b.item(), rel_tol=1e-5), (a.item(), b.item())
+        ga = torch.autograd.grad(a, imgs, retain_graph=True, allow_unused=True)
+        gb = torch.autograd.grad(b, imgs, retain_graph=True, allow_unused=True)
+        z = lambda g, t: torch.zeros_like(t) if g is None else g  # noqa: E731
+        num = sum(float((z(x, t) - z(y, t)).square().sum()) for x, y, t in zip(ga, gb, imgs))
+        den = sum(float(z(y, t).square().sum()) for y, t in zip(gb, imgs))
+        assert den > 0 and (num / den) ** 0.5 < 1e-4, (num / den) ** 0.5
+    assert got[0].item() < 1e-3 < got[1].item()  # the near pair is near
+    g = torch.Generator().manual_seed(3)
+    sizes = [5, 5, 3, 3, 3]
+    flats = [
+        torch.randn(sum(sizes), dtype=torch.float64, generator=g).requires_grad_(True)
+        for _ in range(5)
+    ]
+    layout = L.BlockEmbedding.from_sizes(flats[0].detach(), sizes)
+    assert torch.autograd.gradcheck(lambda *f: L._RenderTermDots.apply(layout, *f), flats)
+
+
+def test_unit_crelu_rows_is_the_concatenated_unit_crelu():
+    """`_UnitCReluRows` writes what `torch.cat([_UnitCRelu(y).reshape(M, -1) ...], 1)`
+    computes, bit for bit, and its gradient passes a float64 gradcheck."""
+    g = torch.Generator().manual_seed(5)
+    M = 3
+    ys = [torch.randn(M * 2, 4, 4, 3, generator=g), torch.randn(M * 1, 2, 2, 3, generator=g)]
+    ys[0][1, :2] = 0.0  # the ReLUs' kinks
+    ref = torch.cat([L._UnitCRelu.apply(y).reshape(M, -1) for y in ys], 1)
+    assert torch.equal(L._UnitCReluRows.apply(M, *ys), ref)
+    y64 = [y.double().requires_grad_(True) for y in ys]
+    y64[0].data[1, :2] += 0.3  # off the kinks, where gradcheck's differences are defined
+    assert torch.autograd.gradcheck(lambda *y: L._UnitCReluRows.apply(M, *y), y64)

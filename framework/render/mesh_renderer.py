@@ -333,21 +333,24 @@ class MeshRenderer:
             One dict per view: pass name -> (H, W, C) float32 tensor on the renderer's device;
             `segments` has one channel per label (in `label_names` order).
         """
+        self._check_vertices(vertices)
+        with backend.torch_single_thread():
+            return self._render(vertices, seed, cameras, bump, albedo_texture, light_intensity)
+
+    def _check_vertices(self, vertices: torch.Tensor) -> None:
         if vertices.ndim != 2 or vertices.shape != (self.n_vertices, 3):
             raise ValueError(
                 f"vertices must have shape ({self.n_vertices}, 3), got {tuple(vertices.shape)}"
             )
-        with backend.torch_single_thread():
-            return self._render(vertices, seed, cameras, bump, albedo_texture, light_intensity)
 
-    def _render(self, vertices, seed, cameras, bump, albedo_texture, light_intensity):
+    def _render(self, vertices, seed, cameras, bump, albedo_texture, light_intensity, hits=None):
         if cameras is not None:
             self._update_cameras(cameras)
         verts = vertices.to(device=self.device, dtype=torch.float32).contiguous()
         seed = int(seed)
         out: list[dict[str, torch.Tensor]] = [dict() for _ in self.cameras]
         if self._caster is not None:
-            prim, normals, depth = self._caster.cast(verts, seed)
+            prim, normals, depth = self._caster.cast(verts, seed, hits)
             per_view = {}
             if "normals" in self.passes:
                 per_view["normals"] = self._caster.split(normals, 3)
@@ -379,3 +382,48 @@ class MeshRenderer:
             out[i]["shaded"] = flat[o : o + hw3].reshape(c.height, c.width, 3)
             o += hw3
         assert o == flat.numel(), (o, flat.numel())
+
+
+def render_many(
+    renderers: Sequence[MeshRenderer],
+    vertices: Sequence[torch.Tensor],
+    *,
+    seed: int = 0,
+    cameras: Optional[Sequence[Camera]] = None,
+) -> list[list[dict[str, torch.Tensor]]]:
+    """Several meshes through the same views, each in its own renderer:
+    `[r.render(v, seed=seed, cameras=cameras) for r, v in zip(renderers, vertices)]`, with the
+    rays generated once and every mesh's hit search in one Dr.Jit kernel
+    (`raycast.hit_search_many`): the meshes see the same rays (same cameras, spp and seed), so
+    the images and gradients are those of the separate calls, bit for bit. Each mesh keeps its
+    own gradient (a tensor that does not require grad renders forward only).
+
+    Renderers with a `shaded` pass, or that do not share their rays (other cameras or spp),
+    are rendered one by one. vertices: one (N_k, 3) tensor per renderer."""
+    if len(renderers) != len(vertices):
+        raise ValueError(f"{len(renderers)} renderers for {len(vertices)} vertex tensors")
+    for r, v in zip(renderers, vertices):
+        r._check_vertices(v)
+    if cameras is not None:
+        for r in renderers:
+            r._update_cameras(cameras)
+    casters = [r._caster for r in renderers]
+    batched = (
+        len(renderers) > 1
+        and all(r._fn is None and c is not None for r, c in zip(renderers, casters))
+        and all(casters[0].shares_rays(c) for c in casters[1:])
+    )
+    if not batched:
+        return [r.render(v, seed=seed) for r, v in zip(renderers, vertices)]
+    from drlab.framework.render.raycast import hit_search_many
+
+    with backend.torch_single_thread():
+        verts = [
+            v.to(device=r.device, dtype=torch.float32).contiguous()
+            for r, v in zip(renderers, vertices)
+        ]
+        o, d, prims = hit_search_many(casters, verts, int(seed))
+        return [
+            r._render(v, seed, None, None, None, None, hits=(o, d, p))
+            for r, v, p in zip(renderers, verts, prims)
+        ]

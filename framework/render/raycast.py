@@ -153,32 +153,35 @@ class BatchedRayCast:
         pi = self._scene.ray_intersect_preliminary(ray, coherent=True)
         return dr.select(pi.is_valid() & (pi.t > near), mi.Int32(pi.prim_index), -1)
 
+    def _sample_rays(self, seed: int):
+        """Every view's jittered rays for `seed` (Dr.Jit, not evaluated): (ray, near clip)."""
+        dr, mi = self._dr, self._mi
+        v, p = self._ray_view, self._ray_pixel
+        w = dr.gather(mi.Float, self._cam_table, v * self._cam_stride + 14)
+        # an opaque seed: a literal would be baked into the kernel and recompile every step
+        sampler = mi.PCG32(
+            size=dr.width(p), initstate=dr.opaque(mi.UInt64, seed) * 0x9E3779B97F4A7C15 + 1
+        )
+        px = mi.Float(p % mi.UInt32(w)) + sampler.next_float32()
+        py = mi.Float(p // mi.UInt32(w)) + sampler.next_float32()
+        return self._rays(v, px, py)
+
+    def shares_rays(self, other: "BatchedRayCast") -> bool:
+        """Whether `other` casts the same rays for a seed: the same camera objects (poses set
+        by `set_cameras` from one list) and samples per pixel."""
+        return (
+            self.spp == other.spp
+            and len(self.cameras) == len(other.cameras)
+            and all(a is b for a, b in zip(self.cameras, other.cameras))
+        )
+
     def hit_search(self, verts: torch.Tensor, seed: int):
         """Generate every view's jittered rays and find the first triangle each one hits.
 
         One Dr.Jit kernel, no AD. Returns torch tensors: origins (R, 3), unit directions (R, 3)
         and the hit triangle index (R,) (-1 for none), R = pixels x spp."""
-        dr, mi = self._dr, self._mi
-        self.upload(verts)
-        with torch.no_grad():
-            v, p = self._ray_view, self._ray_pixel
-            w = dr.gather(mi.Float, self._cam_table, v * self._cam_stride + 14)
-            # an opaque seed: a literal would be baked into the kernel and recompile every step
-            sampler = mi.PCG32(
-                size=dr.width(p), initstate=dr.opaque(mi.UInt64, seed) * 0x9E3779B97F4A7C15 + 1
-            )
-            px = mi.Float(p % mi.UInt32(w)) + sampler.next_float32()
-            py = mi.Float(p // mi.UInt32(w)) + sampler.next_float32()
-            ray, near = self._rays(v, px, py)
-            prim = self._first_hit(ray, near)
-            o, d = ray.o, ray.d
-            dr.eval(prim, o, d)
-            to = lambda x: x.torch().to(self.device)  # noqa: E731
-            return (
-                torch.stack([to(o.x), to(o.y), to(o.z)], 1),
-                torch.stack([to(d.x), to(d.y), to(d.z)], 1),
-                to(prim).long(),
-            )
+        o, d, (prim,) = hit_search_many([self], [verts], seed)
+        return o, d, prim
 
     def first_hit(self, view: torch.Tensor, px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
         """Triangle index (M,) long (-1: background) seen through film points `px`, `py` (M,)
@@ -233,13 +236,14 @@ class BatchedRayCast:
         counts = torch.bincount(idx, minlength=n * channels).to(torch.float32)
         return counts.reshape(n, channels) / self.spp
 
-    def cast(self, verts: torch.Tensor, seed: int):
+    def cast(self, verts: torch.Tensor, seed: int, hits: Optional[tuple] = None):
         """(prim (R,), normals (P, 3) or None, depth (P,) or None) of every pixel of every
         view, view-major (P = total pixels, R = P x spp; split per view with `layout`).
 
         `prim` is each sample's hit triangle (-1: none; see `coverage`); normals and depth are
-        differentiable in `verts` (N, 3)."""
-        o, d, prim = self.hit_search(verts, seed)
+        differentiable in `verts` (N, 3). hits: this mesh's (origins, directions, prim) from
+        `hit_search_many` when already found (else the hit search runs here)."""
+        o, d, prim = self.hit_search(verts, seed) if hits is None else hits
         if self._shade is None:
             return prim, None, None
         vn = vertex_normals(verts, self._faces_t)
@@ -311,3 +315,31 @@ class BatchedRayCast:
             return mi.TensorXf(dr.concat([npx, dep]))
 
         return shade
+
+
+def hit_search_many(casters: Sequence[BatchedRayCast], verts: Sequence[torch.Tensor], seed: int):
+    """`BatchedRayCast.hit_search` of several meshes, each in its own caster, for one seed.
+
+    The casters must share their rays (`shares_rays`: the same views and spp), so the rays
+    are generated once and every mesh's first hits are found in one Dr.Jit kernel instead of
+    one ray generation and kernel launch per mesh (a LeGO step casts 5 meshes through one
+    rig). The results equal each caster's own `hit_search`, bit for bit
+    (tests/test_bridge.py). verts: one (N_k, 3) tensor per caster. Returns (origins (R, 3),
+    unit directions (R, 3), [hit triangle (R,) long, -1 for none, per mesh])."""
+    first = casters[0]
+    if not all(first.shares_rays(c) for c in casters[1:]):
+        raise ValueError("hit_search_many: the casters do not share their cameras and spp")
+    dr = first._dr
+    for c, v in zip(casters, verts):
+        c.upload(v)
+    with torch.no_grad():
+        ray, near = first._sample_rays(seed)
+        prims = [c._first_hit(ray, near) for c in casters]
+        o, d = ray.o, ray.d
+        dr.eval(*prims, o, d)
+        to = lambda x: x.torch().to(first.device)  # noqa: E731
+        return (
+            torch.stack([to(o.x), to(o.y), to(o.z)], 1),
+            torch.stack([to(d.x), to(d.y), to(d.z)], 1),
+            [to(p).long() for p in prims],
+        )

@@ -6,9 +6,11 @@
 
 One step = what `runs/lego/experiment.py` does on a render step (`train.make_terms`): D_T on
 the exemplar code, on `style_codes` sampled identities and on a sampled code (one batched call;
-the output layer's RBF part a sparse product), D_S likewise without grad; the no-grad renders
-of M_T, M_I and D_S(z_s) and their embeddings as one batch; the two differentiable renders and
-theirs; all five loss terms, each reducing every embedding block at once (`forward_s`); then
+the output layer's RBF part a sparse product), D_S likewise without grad; the five renders
+(M_T, M_I and D_S(z_s) forward only, D_T(z_ex) and D_T(z_s) differentiable) through one rig with
+their rays cast once (`HierarchicalFaceScene.render_many`); the embeddings of the fixed three
+and of the two as one batch each; all five loss terms, the three render terms reading one set of
+per-block dot products (`losses.render_term_dots`) (`forward_s`); then
 backward + Adam on the fine-tuned subset (`--finetune`, the run's default output_head, or
 hyper), its steps confined to the exemplar's support as the run's are (`--support-mask`,
 default 0.05) and its shared bias trained as a per-vertex displacement as the run's is
@@ -17,9 +19,9 @@ closed-form initialisation (no training: the bench times a step, not a network).
 median over `--steps` timed steps after one warm-up step (kernel compilation).
 
 In-run baseline: one `drlab bench render` step (10 views, normals + mask, 4 spp, the built-in
-face, forward + backward) at the same resolution, timed in the same process; `ratio` =
-step_s / baseline step_s. Target (issue 9): step_s <= 1.92 s on a quiet 2-core machine
-(the closed-form D_T of the previous version; 4.2x one render step then).
+face, forward + backward) at the same resolution, timed in the same process, interleaved with
+ours; `ratio` = step_s / baseline step_s. Target (issue 13): ratio <= 2 (`meets_target`; null
+with `--no-baseline`). Absolute times differ by machine; the ratio is what compares.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import argparse
 import os
 import time
 
-TARGET_STEP_S = 1.92
+TARGET_RATIO = 2.0  # issue 13: one D_T step <= 2x one render-bench step
 
 
 def _rss_mb() -> float:
@@ -176,8 +178,8 @@ def run(argv) -> dict:
         "step_s": f + b,
         "cpu_s_per_step_incl_baseline": (cpu1.user + cpu1.system - cpu0.user - cpu0.system)
         / (a.steps + 1),
-        "target_step_s": TARGET_STEP_S,
-        "meets_target": (f + b) <= TARGET_STEP_S,
+        "target_ratio": TARGET_RATIO,
+        "meets_target": None,
         "dt_digest": parameter_digest(dt),
         "threads": binfo.threads,
         "variant": binfo.variant,
@@ -196,6 +198,7 @@ def run(argv) -> dict:
         out["baseline"] = {"what": "drlab bench render step (10 views, normals+mask, 4 spp)"}
         out["baseline"].update(timed["render"])
         out["ratio"] = out["step_s"] / timed["render"]["step_s"]
+        out["meets_target"] = bool(out["ratio"] <= TARGET_RATIO)
     return out
 
 

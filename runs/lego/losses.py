@@ -156,7 +156,7 @@ class GeometricEmbedding:
         groups: dict = {}
         for i, v in enumerate(first):  # views of one resolution go through as one batch
             groups.setdefault(tuple(v[self.passes[0]].shape[:2]), []).append(i)
-        rows: list = []  # (M, V_g * D_l) per (group, level)
+        ys: list = []  # the filter responses (M * V_g, h, w, channels) per (group, level)
         sizes: list = []
         for idx in groups.values():
             # (M * V_g, C, H, W) mesh-major, stored channels-last (a view of the stacked images)
@@ -171,10 +171,11 @@ class GeometricEmbedding:
                 y = torch.nn.functional.conv2d(
                     lev.contiguous(memory_format=torch.channels_last), k, padding=1
                 )
-                f = _UnitCRelu.apply(y.permute(0, 2, 3, 1))  # (M * V_g, h, w, 2, channels)
-                rows.append(f.reshape(M, -1))
-                sizes += [rows[-1].shape[1] // len(idx)] * len(idx)
-        flat = torch.cat(rows, 1) if len(rows) > 1 else rows[0]
+                ys.append(y.permute(0, 2, 3, 1))  # contiguous: the channels-last memory
+                sizes += [2 * ys[-1][0].numel()] * len(idx)
+        # every (group, level)'s normalised concatenated ReLU written into one (M, D) tensor,
+        # row m mesh m's embedding (blocks in the order (group, level, view))
+        flat = _UnitCReluRows.apply(M, *ys)
         return [BlockEmbedding.from_sizes(t, sizes) for t in flat.unbind(0)]
 
 
@@ -195,9 +196,10 @@ def pyramid_down(x: torch.Tensor) -> torch.Tensor:
 
         return kornia.geometry.transform.pyrdown(x.contiguous())
     xp = torch.nn.functional.pad(x.contiguous(), (2, 2, 2, 2), mode="reflect")
-    k = (_PYR6[:, None] * _PYR6[None]).to(x)[None, None]
-    y = torch.nn.functional.conv2d(xp.reshape(B * C, 1, H + 4, W + 4), k, stride=2)
-    return y.reshape(B, C, H // 2, W // 2)
+    k = (_PYR6[:, None] * _PYR6[None]).to(x)[None, None].expand(C, 1, 6, 6).contiguous()
+    # one depthwise convolution (groups=C): the same sums as a one-channel convolution of the
+    # B * C planes, with a backward 3x faster (measured, 20 x 4 x 128 x 128)
+    return torch.nn.functional.conv2d(xp, k, stride=2, groups=C)
 
 
 class _UnitCRelu(torch.autograd.Function):
@@ -225,6 +227,56 @@ class _UnitCRelu(torch.autograd.Function):
         u = y / scale
         dot = (u * gu).sum(dims, keepdim=True)
         return (gu - u * dot) / scale
+
+
+def _unit_crelu_rows_shape(y: torch.Tensor, M: int):
+    """(M, V, h, w, C) view of a (M * V, h, w, C) response and its per-sample norms
+    (M, V, 1, 1, 1) (clamped at 1e-8)."""
+    yv = y.view(M, -1, *y.shape[1:])
+    n = torch.linalg.vector_norm(yv, dim=(2, 3, 4), keepdim=True).clamp_min(1e-8)
+    return yv, n
+
+
+class _UnitCReluRows(torch.autograd.Function):
+    """`_UnitCRelu` of several responses y_l (M * V_l, h_l, w_l, C) (M meshes' views,
+    mesh-major) written straight into one (M, D) tensor: row m is mesh m's chunks end to end,
+    chunk l its V_l views' blocks (h_l, w_l, sign, C) each, the layout
+    `torch.cat([_UnitCRelu(y_l).reshape(M, -1) for l], 1)` has, with the same values and
+    without that copy (nor its backward's)."""
+
+    @staticmethod
+    def forward(ctx, M, *ys):
+        lens = [2 * y.numel() // M for y in ys]
+        out = torch.empty(M, sum(lens), dtype=ys[0].dtype, device=ys[0].device)
+        off, saved = 0, []
+        for y, n_l in zip(ys, lens):
+            yv, scale = _unit_crelu_rows_shape(y, M)
+            ov = out[:, off : off + n_l].view(*yv.shape[:-1], 2, yv.shape[-1])
+            torch.mul(yv, 1.0 / scale, out=ov[..., 0, :])  # y / |y|, then its negative
+            torch.neg(ov[..., 0, :], out=ov[..., 1, :])
+            saved += [y, scale]
+            off += n_l
+        out.clamp_min_(0.0)
+        ctx.M, ctx.lens = M, lens
+        ctx.save_for_backward(*saved)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        saved, M = ctx.saved_tensors, ctx.M
+        grads, off = [], 0
+        zero = torch.zeros((), dtype=g.dtype, device=g.device)
+        for l, n_l in enumerate(ctx.lens):
+            y, scale = saved[2 * l], saved[2 * l + 1]
+            yv = y.view(M, -1, *y.shape[1:])
+            gv = g[:, off : off + n_l].view(*yv.shape[:-1], 2, yv.shape[-1])
+            # as `_UnitCRelu.backward`: relu's derivative per sign, then the unit-norm projection
+            gu = torch.where(yv > 0, gv[..., 0, :], zero) - torch.where(yv < 0, gv[..., 1, :], zero)
+            u = yv / scale
+            dot = (u * gu).sum((2, 3, 4), keepdim=True)
+            grads.append(((gu - u * dot) / scale).view(y.shape))
+            off += n_l
+        return (None, *grads)
 
 
 def safe_cos(a: torch.Tensor, b: torch.Tensor, delta: float = COS_DELTA) -> torch.Tensor:
@@ -288,6 +340,114 @@ def in_loss(
         BlockEmbedding.of(e) for e in (e_style, e_identity, e_target_sampled, e_source_sampled)
     )
     return (1.0 - block_cos(t.flat - st.flat, s.flat - i.flat, st, delta)).mean()
+
+
+# The render terms' per-block dot products from the five embeddings (T, I, S, X, Z) = (E(M_T),
+# E(M_I), E(D_S(z_s)), E(D_T(z_ex)), E(D_T(z_s))): the differences each term compares ...
+_DIFFS = ((3, 0), (4, 0), (2, 1), (4, 2), (0, 1))  # X-T, Z-T, S-I, Z-S, T-I
+# ... and the dot products of those differences, one row of `render_term_dots` each
+_PAIRS = ((0, 0), (1, 2), (1, 1), (2, 2), (3, 4), (3, 3), (4, 4))
+
+
+def _run_segments(e: BlockEmbedding):
+    """[(first block, slice of entries, count, size)] per run of equal-sized blocks of e."""
+    out, block = [], 0
+    for start, count, size in e.runs:
+        out.append((block, slice(start, start + count * size), count, size))
+        block += count
+    return out
+
+
+class _RenderTermDots(torch.autograd.Function):
+    """(7, n) per-block dot products of the embedding differences `_DIFFS` (`_PAIRS`), from
+    the five flat embeddings (D,) laid out as `layout`. Each difference is formed once,
+    elementwise (accurate where two meshes nearly agree, which a difference of dot products is
+    not), each dot product is one pass, and the backward writes each input's gradient once:
+    the three render terms then cost a few passes over the embeddings instead of the dozens of
+    temporaries (and their backwards) of writing each term out."""
+
+    @staticmethod
+    def forward(ctx, layout, *flats):
+        segs = _run_segments(layout)
+        diffs = [flats[u] - flats[v] for u, v in _DIFFS]
+        rows = []
+        for i, j in _PAIRS:
+            rows.append(
+                torch.cat(
+                    [
+                        torch.linalg.vecdot(
+                            diffs[i][sl].view(c, d), diffs[j][sl].view(c, d), dim=-1
+                        )
+                        for _, sl, c, d in segs
+                    ]
+                )
+            )
+        ctx.segs = segs
+        ctx.save_for_backward(*diffs)
+        return torch.stack(rows)
+
+    @staticmethod
+    def backward(ctx, g):
+        diffs = ctx.saved_tensors
+        # d(row p)/d(diff k): the other factor (twice the factor itself on the diagonal)
+        coef: dict = {}  # (diff k, factor q) -> per-block coefficient (n,)
+        for p, (i, j) in enumerate(_PAIRS):
+            for k, q in ((i, j), (j, i)) if i != j else ((i, i),):
+                w = g[p] * (2.0 if i == j else 1.0)
+                coef[(k, q)] = coef[(k, q)] + w if (k, q) in coef else w
+        grads = []
+        for m in range(5):
+            if not ctx.needs_input_grad[1 + m]:
+                grads.append(None)
+                continue
+            # input m enters diff k = (u, v) with sign +1 (u = m) or -1 (v = m)
+            terms: dict = {}
+            for (k, q), w in coef.items():
+                u, v = _DIFFS[k]
+                sgn = 1.0 if u == m else -1.0 if v == m else 0.0
+                if sgn:
+                    terms[q] = terms[q] + sgn * w if q in terms else sgn * w
+            out = torch.zeros_like(diffs[0])
+            for b0, sl, c, d in ctx.segs:
+                seg = out[sl].view(c, d)
+                for q, w in terms.items():
+                    seg.addcmul_(diffs[q][sl].view(c, d), w[b0 : b0 + c, None])
+            grads.append(out)
+        return (None, *grads)
+
+
+def render_term_dots(e_T, e_I, e_S, e_ex, e_s) -> Optional[torch.Tensor]:
+    """(7, n) per-block dot products of the render terms (`_PAIRS` of the differences
+    `_DIFFS`: |X-T|^2, (Z-T).(S-I), |Z-T|^2, |S-I|^2, (Z-S).(T-I), |Z-S|^2, |T-I|^2 with
+    T, I, S, X, Z = E(M_T), E(M_I), E(D_S(z_s)), E(D_T(z_ex)), E(D_T(z_s))), differentiable in
+    every embedding; None when the five are not laid out alike (then the terms are written
+    out: `embedding_loss`, `in_loss`, `across_loss`)."""
+    es = [BlockEmbedding.of(e) for e in (e_T, e_I, e_S, e_ex, e_s)]
+    if any(e.offsets != es[0].offsets for e in es[1:]):
+        return None
+    return _RenderTermDots.apply(es[0], *(e.flat for e in es))
+
+
+def _dots_cos(ab: torch.Tensor, aa: torch.Tensor, bb: torch.Tensor, delta: float = COS_DELTA):
+    """`block_cos` from the per-block dot products."""
+    return ab / torch.sqrt((aa + delta**2) * (bb + delta**2))
+
+
+def geo_from_dots(q: torch.Tensor) -> torch.Tensor:
+    """`embedding_loss`(E(D_T(z_ex)), E(M_T)) from `render_term_dots`' rows."""
+    return q[0].sum() / q.shape[1]
+
+
+def in_from_dots(q: torch.Tensor, delta: float = COS_DELTA) -> torch.Tensor:
+    """`in_loss` from `render_term_dots`' rows."""
+    return (1.0 - _dots_cos(q[1], q[2], q[3], delta)).mean()
+
+
+def across_from_dots(q: torch.Tensor, delta: float = COS_DELTA) -> torch.Tensor:
+    """`across_loss` from `render_term_dots`' rows (blocks weighted by |E(M_T) - E(M_I)|)."""
+    w = q[6].sqrt().detach()
+    w = w / w.sum().clamp_min(1e-12)
+    return (w * (1.0 - _dots_cos(q[4], q[5], q[6], delta))).sum()
 
 
 def vertex_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -367,10 +527,22 @@ class LegoTerms:
     e_ex: Optional[Embedding] = None
     e_s: Optional[Embedding] = None
     extra: dict = field(default_factory=dict)
+    # `render_dots`' memo: (the five embeddings it was computed from, its rows)
+    _dots: Optional[tuple] = field(default=None, init=False, repr=False)
 
     @property
     def rendered(self) -> bool:
         return self.e_T is not None
+
+    def render_dots(self) -> Optional[torch.Tensor]:
+        """`render_term_dots` of this step's embeddings, computed once for the three render
+        terms (None when not rendered, or when the embeddings are not laid out alike)."""
+        if not self.rendered:
+            return None
+        es = (self.e_T, self.e_I, self.e_S, self.e_ex, self.e_s)
+        if self._dots is None or any(a is not b for a, b in zip(self._dots[0], es)):
+            self._dots = (es, render_term_dots(*es))
+        return self._dots[1]
 
 
 def _zero() -> torch.Tensor:
@@ -386,19 +558,28 @@ def lego_vert(t: LegoTerms) -> torch.Tensor:
 @register_loss("lego_geo")
 def lego_geo(t: LegoTerms) -> torch.Tensor:
     """L_geo (L_CLIP): embedding of D_T(z_ex) vs that of M_T."""
-    return embedding_loss(t.e_ex, t.e_T) if t.rendered else _zero()
+    if not t.rendered:
+        return _zero()
+    q = t.render_dots()
+    return embedding_loss(t.e_ex, t.e_T) if q is None else geo_from_dots(q)
 
 
 @register_loss("lego_in")
 def lego_in(t: LegoTerms) -> torch.Tensor:
     """L_in: directional, E(D_T(z_s)) - E(M_T) vs E(D_S(z_s)) - E(M_I)."""
-    return in_loss(t.e_T, t.e_I, t.e_s, t.e_S) if t.rendered else _zero()
+    if not t.rendered:
+        return _zero()
+    q = t.render_dots()
+    return in_loss(t.e_T, t.e_I, t.e_s, t.e_S) if q is None else in_from_dots(q)
 
 
 @register_loss("lego_across")
 def lego_across(t: LegoTerms) -> torch.Tensor:
     """L_across: directional, E(D_T(z_s)) - E(D_S(z_s)) vs E(M_T) - E(M_I)."""
-    return across_loss(t.e_T, t.e_I, t.e_s, t.e_S) if t.rendered else _zero()
+    if not t.rendered:
+        return _zero()
+    q = t.render_dots()
+    return across_loss(t.e_T, t.e_I, t.e_s, t.e_S) if q is None else across_from_dots(q)
 
 
 @register_loss("lego_style")

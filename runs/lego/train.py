@@ -198,29 +198,30 @@ def make_terms(
         many = getattr(embed, "many", None) or (lambda rs: [embed(r) for r in rs])
         # each mesh in a renderer slot of its own (`HierarchicalFaceScene.render`): M_T and M_I
         # never change, so their BVHs are built once, and the two differentiable meshes' BVHs
-        # are still in place when the boundary gradient casts its visibility rays
-        draw = slotted_render(scene)
+        # are still in place when the boundary gradient casts its visibility rays; the five
+        # share one rig and seed, so their rays are cast once (`render_many`)
+        meshes = [(MT.detach(), "M_T"), (MI.detach(), "M_I"), (src_all[-1].detach(), 0)]
+        meshes += [(out_ex, "D_T(z_ex)"), (out_all[k + 1], "D_T(z_s)")]
+        renders = draw_many(scene, meshes, seed, cams)
         with torch.no_grad():  # the fixed meshes and D_S(z_s): forward only, one embedding batch
-            fixed = [
-                draw(v, seed, cams, s) for v, s in ((MT, "M_T"), (MI, "M_I"), (src_all[-1], 0))
-            ]
-            terms.e_T, terms.e_I, terms.e_S = many(fixed)
-        moving = [
-            draw(v, seed, cams, s) for v, s in ((out_ex, "D_T(z_ex)"), (out_all[k + 1], "D_T(z_s)"))
-        ]
-        terms.e_ex, terms.e_s = many(moving)
+            terms.e_T, terms.e_I, terms.e_S = many(renders[:3])
+        terms.e_ex, terms.e_s = many(renders[3:])
     return terms
 
 
-def slotted_render(scene) -> Callable:
-    """(vertices, seed, cameras, slot) -> renders: `scene.render` with a renderer slot per
-    mesh where the scene takes one (`HierarchicalFaceScene`), else without (a registered
-    scene of a user's that renders every mesh through one renderer)."""
+def draw_many(scene, meshes: list, seed: int, cams) -> list:
+    """Renders of each (vertices, slot) of `meshes` through the cameras `cams` with one
+    sampling seed: `scene.render_many` where the scene has it (`HierarchicalFaceScene`: the
+    rays cast once for all meshes), else `scene.render` per mesh, with a slot of its own where
+    the scene takes one (a registered scene of a user's may render every mesh through one
+    renderer)."""
     import inspect
 
+    if hasattr(scene, "render_many"):
+        return scene.render_many(meshes, seed=seed, cameras=cams)
     if "slot" in inspect.signature(scene.render).parameters:
-        return lambda v, seed, cams, slot: scene.render(v, seed=seed, cameras=cams, slot=slot)
-    return lambda v, seed, cams, slot: scene.render(v, seed=seed, cameras=cams)
+        return [scene.render(v, seed=seed, cameras=cams, slot=s) for v, s in meshes]
+    return [scene.render(v, seed=seed, cameras=cams) for v, _ in meshes]
 
 
 def weighted_terms(terms: LegoTerms, resolved: Dict[str, tuple]) -> Dict[str, torch.Tensor]:

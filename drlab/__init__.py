@@ -34,6 +34,7 @@ __version__ = "0.2.0"
 _API = {
     # render core
     "MeshRenderer": "drlab.framework.render.mesh_renderer",
+    "render_many": "drlab.framework.render.mesh_renderer",
     "RenderSettings": "drlab.framework.render.settings",
     "PointLight": "drlab.framework.render.settings",
     "DiffScene": "drlab.framework.render.diff_scene",

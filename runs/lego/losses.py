@@ -220,13 +220,18 @@ class _UnitCRelu(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         y, scale = ctx.saved_tensors
-        dims = tuple(range(1, y.dim()))
-        zero = torch.zeros((), dtype=y.dtype, device=y.device)
-        # d/du of [relu(u); relu(-u)] (0 at u = 0, as relu's), then the unit-norm projection
-        gu = torch.where(y > 0, g.select(-2, 0), zero) - torch.where(y < 0, g.select(-2, 1), zero)
-        u = y / scale
-        dot = (u * gu).sum(dims, keepdim=True)
-        return (gu - u * dot) / scale
+        return _unit_crelu_backward(y, scale, g, tuple(range(1, y.dim())))
+
+
+def _unit_crelu_backward(y: torch.Tensor, scale: torch.Tensor, g: torch.Tensor, dims: tuple):
+    """The gradient in y of [relu(y); relu(-y)] / |y| for the output gradient g (y's shape
+    with a sign axis (2) before the last), |y| = scale the norm over `dims` of each sample:
+    relu's derivative per sign (0 at y = 0), then the unit-norm projection."""
+    zero = torch.zeros((), dtype=y.dtype, device=y.device)
+    gu = torch.where(y > 0, g.select(-2, 0), zero) - torch.where(y < 0, g.select(-2, 1), zero)
+    u = y / scale
+    dot = (u * gu).sum(dims, keepdim=True)
+    return (gu - u * dot) / scale
 
 
 def _unit_crelu_rows_shape(y: torch.Tensor, M: int):
@@ -265,16 +270,11 @@ class _UnitCReluRows(torch.autograd.Function):
     def backward(ctx, g):
         saved, M = ctx.saved_tensors, ctx.M
         grads, off = [], 0
-        zero = torch.zeros((), dtype=g.dtype, device=g.device)
         for l, n_l in enumerate(ctx.lens):
             y, scale = saved[2 * l], saved[2 * l + 1]
             yv = y.view(M, -1, *y.shape[1:])
             gv = g[:, off : off + n_l].view(*yv.shape[:-1], 2, yv.shape[-1])
-            # as `_UnitCRelu.backward`: relu's derivative per sign, then the unit-norm projection
-            gu = torch.where(yv > 0, gv[..., 0, :], zero) - torch.where(yv < 0, gv[..., 1, :], zero)
-            u = yv / scale
-            dot = (u * gu).sum((2, 3, 4), keepdim=True)
-            grads.append(((gu - u * dot) / scale).view(y.shape))
+            grads.append(_unit_crelu_backward(yv, scale, gv, (2, 3, 4)).view(y.shape))
             off += n_l
         return (None, *grads)
 

@@ -16,6 +16,10 @@ def test_bench_lego_writes_ratio_and_memory(tmp_path):
     assert math.isclose(b["ratio"], b["step_s"] / b["baseline"]["step_s"])
     assert set(b["memory"]) >= {"steps", "growth_mb", "rss_mb_at_end"} and b["memory"]["steps"] == 2
     assert b["machine"]["cores"] >= 1
+    floor = b["renders_only"]  # the step's renders alone, against the same baseline
+    assert 0 < floor["step_s"] and math.isclose(
+        floor["ratio"], floor["step_s"] / b["baseline"]["step_s"]
+    )
 
 
 def test_bench_render_runs(tmp_path):

@@ -22,6 +22,9 @@ In-run baseline: one `drlab bench render` step (10 views, normals + mask, 4 spp,
 face, forward + backward) at the same resolution, timed in the same process, interleaved with
 ours; `ratio` = step_s / baseline step_s. Target (issue 13): ratio <= 2 (`meets_target`; null
 with `--no-baseline`). Absolute times differ by machine; the ratio is what compares.
+`renders_only` (interleaved too): the step's five renders and the two differentiable ones'
+backward without the networks, embedding and losses, as a ratio to the same baseline and as
+a share of the step: the floor of `ratio` that no change outside the renderer can lower.
 """
 
 from __future__ import annotations
@@ -43,6 +46,38 @@ def _rss_mb() -> float:
     except OSError:
         pass
     return 0.0
+
+
+def renders_only_step(fm, ds, scene_cfg, MI, MT):
+    """A step function (i -> (forward s, backward s)) of what a LeGO step renders and nothing
+    else: the five meshes through the step's jittered rig and seed (`train.make_terms`), the
+    two differentiable ones (leaf tensors near M_I) with a loss on their normals and masks and
+    its backward. It measures the renders' share of a step: the part of the issue-13 ratio that
+    no change to the networks, embedding or losses can remove."""
+    import torch
+
+    from drlab.scenes.hierarchical_face import HierarchicalFaceScene
+
+    scene = HierarchicalFaceScene(fm.faces, fm.n_vertices, fm.pivots, scene_cfg)
+    gen = torch.Generator().manual_seed(11)
+    with torch.no_grad():
+        zs, ze = torch.randn(1, fm.n_shape, generator=gen), torch.zeros(1, fm.n_expr)
+        MS = ds(fm.template, zs, ze)[0]
+    moving = [
+        (MI + 1e-3 * torch.randn(MI.shape, generator=gen)).requires_grad_(True) for _ in range(2)
+    ]
+
+    def step(i):
+        t0 = time.perf_counter()
+        meshes = [(MT.detach(), "M_T"), (MI.detach(), "M_I"), (MS, 0)]
+        meshes += [(moving[0], "D_T(z_ex)"), (moving[1], "D_T(z_s)")]
+        renders = scene.render_many(meshes, seed=2 * int(i) + 1, cameras=scene.jittered(i))
+        loss = sum(v["normals"].square().mean() + v["mask"].mean() for r in renders[3:] for v in r)
+        t1 = time.perf_counter()
+        loss.backward()
+        return t1 - t0, time.perf_counter() - t1
+
+    return step
 
 
 def run(argv) -> dict:
@@ -147,6 +182,7 @@ def run(argv) -> dict:
     fns = {"lego": lego_step}
     if not a.no_baseline:  # one `drlab bench render` step, interleaved with ours
         fns["render"] = bridge_step(fm, a.res, spp=4, sppp=1)
+        fns["renders_only"] = renders_only_step(fm, ds, scene.cfg, MI, MT)
     cpu0 = os.times()
     timed = _time_interleaved(fns, a.steps, warmup=1)
     f, b = timed["lego"]["forward_s"], timed["lego"]["backward_s"]
@@ -198,6 +234,15 @@ def run(argv) -> dict:
         out["baseline"] = {"what": "drlab bench render step (10 views, normals+mask, 4 spp)"}
         out["baseline"].update(timed["render"])
         out["ratio"] = out["step_s"] / timed["render"]["step_s"]
+        floor = timed["renders_only"]
+        out["renders_only"] = {
+            "what": "the step's five renders alone (M_T, M_I, D_S(z) forward only; two "
+            "differentiable meshes, normals + mask, with their backward): no network, "
+            "embedding or loss",
+            **floor,
+            "ratio": floor["step_s"] / timed["render"]["step_s"],
+            "share_of_step": floor["step_s"] / out["step_s"],
+        }
         out["meets_target"] = bool(out["ratio"] <= TARGET_RATIO)
     return out
 

@@ -428,6 +428,6 @@ def test_exemplar_projection_with_fewer_centres_is_the_vertex_loss_minimiser():
     project_exemplar(dt, delta, template, z_ex, MT)
     loss = vert_loss()
     (grad,) = torch.autograd.grad(loss, delta)
-    assert float(loss) < 0.9 * before
+    assert float(loss.detach()) < 0.9 * before
     assert float(grad.abs().max()) < 1e-4 * before
     assert all(torch.equal(v, dt.state_dict()[k]) for k, v in frozen.items())

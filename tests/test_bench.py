@@ -10,7 +10,7 @@ from drlab.framework.cli.main import main
 def test_bench_lego_writes_ratio_and_memory(tmp_path):
     out = tmp_path / "lego.json"
     args = ["bench", "lego", "--json", str(out), "--res", "16", "--steps", "1", "--width", "16"]
-    assert main(args + ["--memory-steps", "2"]) == 0
+    assert main(args + ["--memory-steps", "2", "--sections", "2"]) == 0
     b = json.loads(out.read_text())
     assert b["step_s"] > 0 and b["baseline"]["step_s"] > 0
     assert math.isclose(b["ratio"], b["step_s"] / b["baseline"]["step_s"])
@@ -20,6 +20,10 @@ def test_bench_lego_writes_ratio_and_memory(tmp_path):
     assert 0 < floor["step_s"] and math.isclose(
         floor["ratio"], floor["step_s"] / b["baseline"]["step_s"]
     )
+    sec = b["sections"]  # every part timed once: none counted inside another
+    parts = ("hidden", "dt", "ds", "renders", "embedding", "losses", "backward", "optimizer")
+    assert sec["steps"] == 2 and all(sec[p] > 0 for p in parts)
+    assert sec["make_terms_other"] > -1e-3 and sum(sec[p] for p in parts) < 1.05 * sec["total"]
 
 
 def test_bench_render_runs(tmp_path):

@@ -1,8 +1,8 @@
 """LeGO fine-tuning step benchmark: seconds per D_T step (10 views, 128 px per level by default).
 
     drlab bench lego --json FILE [--res 128] [--steps 3] [--width 256] [--no-baseline]
-                     [--memory-steps 2000] [--support-mask 0.05] [--shared-space vertex]
-                     [--shared-lr-scale 4]
+                     [--sections N] [--memory-steps 2000] [--support-mask 0.05]
+                     [--shared-space vertex] [--shared-lr-scale 4]
 
 One step = what `runs/lego/experiment.py` does on a render step (`train.make_terms`): D_T on
 the exemplar code, on `style_codes` sampled identities and on a sampled code (one batched call;
@@ -22,6 +22,9 @@ In-run baseline: one `drlab bench render` step (10 views, normals + mask, 4 spp,
 face, forward + backward) at the same resolution, timed in the same process, interleaved with
 ours; `ratio` = step_s / baseline step_s. Target (issue 13): ratio <= 2 (`meets_target`; null
 with `--no-baseline`). Absolute times differ by machine; the ratio is what compares.
+`--sections N`: N more steps (after the timed ones) with the step's parts timed (`sections`:
+median seconds of the hidden features, D_T and D_S, the renders, the embedding, the rest of
+`make_terms`, the losses, the backward and the optimiser step).
 `renders_only` (interleaved too): the step's five renders and the two differentiable ones'
 backward without the networks, embedding and losses, as a ratio to the same baseline and as
 a share of the step: the floor of `ratio` that no change outside the renderer can lower.
@@ -80,6 +83,60 @@ def renders_only_step(fm, ds, scene_cfg, MI, MT):
     return step
 
 
+class _SectionTimer:
+    """Wall seconds per named part of a LeGO step, by wrapping the objects the step calls
+    (instance attributes and module hooks: `train.make_terms` itself is untouched). Parts:
+    hidden (D_T's hidden SIREN features), dt / ds (their forward passes, hidden features
+    excluded where they were passed in), renders (`scene.render_many`), embedding
+    (`embed.many`); the caller times losses, backward and the optimiser step."""
+
+    PARTS = ("hidden", "dt", "ds", "renders", "embedding")
+
+    def __init__(self, dt, ds, scene, embed):
+        self.t = dict.fromkeys(self.PARTS, 0.0)
+        self._undo = []
+        for obj, attr, part in (
+            (dt, "hidden_features", "hidden"),
+            (scene, "render_many", "renders"),
+            (embed, "many", "embedding"),
+        ):
+            if hasattr(obj, attr):
+                self._wrap(obj, attr, part)
+        for net, part in ((dt, "dt"), (ds, "ds")):
+            start = {}
+
+            def pre(mod, args, start=start):
+                start["t"] = time.perf_counter()
+
+            def post(mod, args, out, start=start, part=part):
+                self.t[part] += time.perf_counter() - start["t"]
+
+            h1, h2 = net.register_forward_pre_hook(pre), net.register_forward_hook(post)
+            self._undo += [h1.remove, h2.remove]
+
+    def _wrap(self, obj, attr, part):
+        fn = getattr(obj, attr)
+
+        def timed(*args, **kw):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kw)
+            finally:
+                self.t[part] += time.perf_counter() - t0
+
+        setattr(obj, attr, timed)
+        self._undo.append(lambda: delattr(obj, attr))
+
+    def take(self) -> dict:
+        """The parts' seconds since the last call, and reset them."""
+        out, self.t = self.t, dict.fromkeys(self.PARTS, 0.0)
+        return out
+
+    def close(self) -> None:
+        for undo in self._undo:
+            undo()
+
+
 def run(argv) -> dict:
     ap = argparse.ArgumentParser(prog="drlab bench lego")
     ap.add_argument("--res", type=int, default=128)
@@ -101,6 +158,12 @@ def run(argv) -> dict:
     )
     ap.add_argument("--shared-lr-scale", type=float, default=4.0, help="the run's shared_lr_scale")
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument(
+        "--sections",
+        type=int,
+        default=0,
+        help="also run this many steps with each part of the step timed (`sections` in the JSON)",
+    )
     ap.add_argument(
         "--memory-steps",
         type=int,
@@ -198,6 +261,33 @@ def run(argv) -> dict:
         masked_step(opt, masks)
         if k in (min(50, a.memory_steps - 1), a.memory_steps - 1):
             rss.append(_rss_mb())
+    sections = None
+    if a.sections:  # after the timed steps, so the wrappers never touch `step_s`
+        import statistics
+
+        timer = _SectionTimer(dt, ds, scene, embed)
+        rows = []
+        for k in range(a.sections):
+            t0 = time.perf_counter()
+            step = a.steps + 1 + a.memory_steps + k
+            terms = make_terms(
+                cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, step, gen, True, style_w
+            )
+            t1 = time.perf_counter()
+            total = sum(weighted_terms(terms, terms_cfg).values())
+            t2 = time.perf_counter()
+            opt.zero_grad()
+            total.backward()
+            t3 = time.perf_counter()
+            masked_step(opt, masks)
+            t4 = time.perf_counter()
+            row = timer.take()
+            row["make_terms_other"] = (t1 - t0) - sum(row.values())
+            row.update(losses=t2 - t1, backward=t3 - t2, optimizer=t4 - t3, total=t4 - t0)
+            rows.append(row)
+        timer.close()
+        sections = {n: statistics.median(r[n] for r in rows) for n in rows[0]}
+        sections["steps"] = a.sections
     out = {
         "benchmark": "lego",
         "views": scene.n_views,
@@ -222,6 +312,8 @@ def run(argv) -> dict:
         "load_average": list(os.getloadavg()),
         "machine": machine_info(),
     }
+    if sections is not None:
+        out["sections"] = sections
     if a.memory_steps:
         out["memory"] = {
             "steps": a.memory_steps,

@@ -85,7 +85,7 @@ def renders_only_step(fm, ds, scene_cfg, MI, MT):
 
 class _SectionTimer:
     """Wall seconds per named part of a LeGO step, by wrapping the objects the step calls
-    (instance attributes and module hooks: `train.make_terms` itself is untouched). Parts:
+    (instance attributes and forward hooks: `train.make_terms` itself is untouched). Parts:
     hidden (D_T's hidden SIREN features), dt / ds (their forward passes, hidden features
     excluded where they were passed in), renders (`scene.render_many`), embedding
     (`embed.many`); the caller times losses, backward and the optimiser step."""
@@ -171,6 +171,8 @@ def run(argv) -> dict:
         help="also run this many steps and report the RSS growth (issue 13: 2000 steps)",
     )
     a = ap.parse_args(list(argv))
+    if a.sections < 0:
+        ap.error(f"--sections must be >= 0, got {a.sections}")
     import torch
 
     from drlab.framework.bench import machine_info

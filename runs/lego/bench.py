@@ -234,15 +234,24 @@ def run(argv) -> dict:
     )
     gen = torch.Generator().manual_seed(0)
 
-    def lego_step(i):
-        t0 = time.perf_counter()
+    def timed_step(i) -> list:
+        """One run step (`make_terms`, the weighted terms, backward, the masked Adam step);
+        returns the clock before each of the four parts and after the last."""
+        t = [time.perf_counter()]
         terms = make_terms(cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, i, gen, True, style_w)
+        t.append(time.perf_counter())
         total = sum(weighted_terms(terms, terms_cfg).values())
-        t1 = time.perf_counter()
+        t.append(time.perf_counter())
         opt.zero_grad()
         total.backward()
+        t.append(time.perf_counter())
         masked_step(opt, masks)
-        return t1 - t0, time.perf_counter() - t1
+        t.append(time.perf_counter())
+        return t
+
+    def lego_step(i):
+        t = timed_step(i)
+        return t[2] - t[0], t[4] - t[2]
 
     fns = {"lego": lego_step}
     if not a.no_baseline:  # one `drlab bench render` step, interleaved with ours
@@ -254,13 +263,7 @@ def run(argv) -> dict:
     cpu1 = os.times()
     rss = []
     for k in range(a.memory_steps):  # same loop, nothing timed: RSS only
-        terms = make_terms(
-            cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, a.steps + 1 + k, gen, True, style_w
-        )
-        total = sum(weighted_terms(terms, terms_cfg).values())
-        opt.zero_grad()
-        total.backward()
-        masked_step(opt, masks)
+        timed_step(a.steps + 1 + k)
         if k in (min(50, a.memory_steps - 1), a.memory_steps - 1):
             rss.append(_rss_mb())
     sections = None
@@ -270,19 +273,7 @@ def run(argv) -> dict:
         timer = _SectionTimer(dt, ds, scene, embed)
         rows = []
         for k in range(a.sections):
-            t0 = time.perf_counter()
-            step = a.steps + 1 + a.memory_steps + k
-            terms = make_terms(
-                cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, step, gen, True, style_w
-            )
-            t1 = time.perf_counter()
-            total = sum(weighted_terms(terms, terms_cfg).values())
-            t2 = time.perf_counter()
-            opt.zero_grad()
-            total.backward()
-            t3 = time.perf_counter()
-            masked_step(opt, masks)
-            t4 = time.perf_counter()
+            t0, t1, t2, t3, t4 = timed_step(a.steps + 1 + a.memory_steps + k)
             row = timer.take()
             row["make_terms_other"] = (t1 - t0) - sum(row.values())
             row.update(losses=t2 - t1, backward=t3 - t2, optimizer=t4 - t3, total=t4 - t0)

@@ -728,3 +728,28 @@ def test_render_many_equals_separate_renders_bit_for_bit():
     casters = [batched._renderer("a")._caster, other._renderer(0)._caster]
     with pytest.raises(ValueError, match="do not share"):
         hit_search_many(casters, [fixed, fixed], 0)
+
+
+def test_ordered_forward_runs_the_film_render_on_one_thread():
+    """`bridge(..., ordered_forward=True)` (the shaded pass, DiffScene: Mitsuba's film sums a
+    pixel's samples by scatter-add, and 1 `drlab render --passes shaded` in ~5 had other last
+    bits) traces and evaluates the function on one Dr.Jit thread, and restores the count."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from drlab.framework.render.backend import init
+    from drlab.framework.render.torch_bridge import bridge
+
+    init()  # the variant
+    seen = []
+
+    def fn(x):
+        seen.append(dr.thread_count())
+        return mi.TensorXf(x.array * 2.0)
+
+    before = dr.thread_count()
+    x = torch.ones(8)
+    for ordered, want in ((False, before), (True, 1)):
+        y = bridge(fn, ordered=True, ordered_forward=ordered)(x)
+        assert seen[-1] == want and torch.equal(y, 2 * x)
+        assert dr.thread_count() == before

@@ -259,3 +259,45 @@ def test_config_values_checked_when_built(toy_run, tmp_path):
     spec.write_text(yaml.safe_dump({"experiment": "toy", "grid": {"steps": [5, 0]}}))
     assert cli_sweep([str(spec), "--out", str(tmp_path / "sw")]) == 2
     assert not (tmp_path / "sw").exists()
+
+
+def test_user_files_of_a_config_checked_before_the_run_dir(tmp_path):
+    """A user's exemplar meshes (lego) or label maps (neo3df) that do not load: exit 2, one
+    line naming the file, and no run directory (they used to fail inside the run, leaving a
+    half-written one with status failed)."""
+    import trimesh
+
+    ico = tmp_path / "ico.obj"
+    trimesh.creation.icosphere(subdivisions=1).export(ico)
+    bad_png, cam = tmp_path / "bad.png", tmp_path / "cam.json"
+    bad_png.write_bytes(b"not a png")
+    cam.write_text("{}")
+    cases = [
+        ("lego", [f"identity_mesh={tmp_path / 'none.obj'}", f"stylized_mesh={ico}"], "none.obj"),
+        ("lego", [f"identity_mesh={ico}", f"stylized_mesh={ico}"], "topology"),
+        ("neo3df", [f"target_png={bad_png}", f"target_camera={cam}"], "cam.json"),
+    ]
+    for k, (name, overrides, what) in enumerate(cases):
+        out = tmp_path / f"run{k}"
+        r = drlab("run", name, "quick=true", *overrides, "--out", out)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and what in lines[0], r.stderr
+        assert not out.exists(), sorted(p.name for p in out.iterdir())
+
+
+def test_quick_says_which_set_keys_it_caps(tmp_path):
+    """quick=true keeps its caps, but a key the user set that it runs at another value is named
+    in one warning (it used to be ignored silently); keys left at their defaults are not."""
+    import warnings
+
+    for name, given, key in (
+        ("toy", "steps=50", "steps=50 -> 20"),
+        ("lego", "steps=10", "steps=10 -> 3"),
+        ("wrinkles", "n_targets=3", "n_targets=3 -> 1"),
+    ):
+        with pytest.warns(UserWarning, match=key):
+            runner.prepare(name, ["quick=true", given], tmp_path / f"{name}_run")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # nothing set: nothing to say
+            runner.prepare(name, ["quick=true"], tmp_path / f"{name}_run")
+        assert not (tmp_path / f"{name}_run").exists()  # prepare writes nothing

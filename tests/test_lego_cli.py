@@ -278,3 +278,40 @@ def test_a_user_exemplar_pair_in_other_units_is_moved_into_the_frame_together(tm
     assert pair.alignment is not None and abs(pair.alignment.scale * 10 - 1) < 0.02
     style_in, style_out = styl - ident, (pair.stylized - pair.identity).double()
     assert (style_out - style_in).norm(dim=-1).max() < 0.03 * style_in.norm(dim=-1).max()
+
+
+def test_lego_apply_collapsed_unfit_and_wrong_style(fake_run, tmp_path, capsys):
+    """A mesh collapsed to a point is refused before the alignment (it used to fail inside the
+    similarity fit with a traceback); a mesh the codes cannot express (flattened) is stylised
+    with a warning naming it; --style of another run lists the style the run has."""
+    from drlab.framework.geometry.mesh import Mesh, save_mesh
+
+    run_dir, fm = fake_run
+    faces = fm.faces.numpy()
+    collapsed = tmp_path / "collapsed.obj"
+    save_mesh(collapsed, Mesh(np.ones((fm.n_vertices, 3)), faces))
+    rc = main(["lego", "apply", str(run_dir), str(collapsed), "--out", str(tmp_path / "o1")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "collapsed.obj" in err[-1] and not (tmp_path / "o1").exists(), err
+    flat = tmp_path / "flat.obj"
+    v = fm.template.double().numpy().copy()
+    v[:, 2] = 0.0  # the face pressed flat: no code expresses it
+    save_mesh(flat, Mesh(v, faces))
+    rc = main(["lego", "apply", str(run_dir), str(flat), "--out", str(tmp_path / "o2")])
+    err = capsys.readouterr().err
+    assert rc == 0 and "flat.obj: fit error" in err and "warning" in err, err
+    assert (tmp_path / "o2" / "flat.obj").exists()
+    rc = main(
+        [
+            "lego",
+            "apply",
+            str(run_dir),
+            str(flat),
+            "--style",
+            "cat_ears",
+            "--out",
+            str(tmp_path / "o3"),
+        ]
+    )
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "styles: fake" in err, err

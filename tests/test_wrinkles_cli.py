@@ -193,3 +193,32 @@ def test_read_capture_decodes_every_png_layout_to_the_same_linear_image(tmp_path
         a = read_capture(tmp_path / f"{name}.png")
         assert a.shape == (64, 64, 3), name
         np.testing.assert_allclose(a, np.repeat(want[..., None], 3, -1), atol=2e-3, err_msg=name)
+
+
+def test_read_capture_keeps_16_bit_rgb_precision(tmp_path):
+    """A 16-bit RGB PNG (written by pypng, as a camera pipeline would) decodes at 16 bits: values
+    between two 8-bit levels stay there (Pillow keeps only the high byte of such files)."""
+    import png
+
+    from drlab.framework.imaging.srgb import srgb_to_linear
+    from drlab.runs.wrinkles.cli import read_capture
+
+    rng = np.random.default_rng(4)
+    v16 = rng.integers(0, 65536, size=(64, 64, 3)).astype(np.uint16)
+    with open(tmp_path / "rgb16.png", "wb") as f:
+        png.Writer(64, 64, greyscale=False, bitdepth=16).write(f, v16.reshape(64, -1).tolist())
+    a = read_capture(tmp_path / "rgb16.png")
+    want = srgb_to_linear(v16.astype(np.float64) / 65535.0)
+    # 8-bit rounding would be off by up to half a level, ~2e-3 in sRGB
+    np.testing.assert_allclose(a, want, atol=1e-5)
+
+
+def test_lights_refuse_booleans(tmp_path):
+    """JSON `true` is not an intensity (Python would read it as 1.0)."""
+    from drlab.framework.errors import DrlabInputError
+    from drlab.runs.wrinkles.cli import read_lights
+
+    f = tmp_path / "l.json"
+    f.write_text(json.dumps([{"position": [0, 0, 1], "intensity": True}]))
+    with pytest.raises(DrlabInputError, match="boolean"):
+        read_lights(f, 1)

@@ -68,6 +68,12 @@ class ExperimentSpec:
     flags: Dict[str, str] = field(default_factory=dict)
     yaml_path: Optional[Path] = None
     doc: str = ""
+    # check(cfg): the inputs the config names (user files), checked before the run directory
+    # is written; raises DrlabInputError naming the key and file
+    check: Optional[Callable[[Any], None]] = None
+    # quick(cfg): the settings a quick=true run uses (a config or a dict by key), so that
+    # `drlab run` can say which of the keys a user set quick=true caps
+    quick: Optional[Callable[[Any], Any]] = None
 
     @property
     def module(self) -> str:
@@ -75,14 +81,23 @@ class ExperimentSpec:
 
 
 def experiment(
-    name: str, config: type, flags: Optional[Mapping[str, str]] = None, yaml: Optional[str] = None
+    name: str,
+    config: type,
+    flags: Optional[Mapping[str, str]] = None,
+    yaml: Optional[str] = None,
+    check: Optional[Callable[[Any], None]] = None,
+    quick: Optional[Callable[[Any], Any]] = None,
 ):
     """Register `fn(cfg, run) -> dict` as experiment `name` with dataclass config `config`.
 
     `flags` maps extra CLI flags to config keys (``{"--style": "style"}``: ``--style X`` is
     ``style=X``; a flag for a bool key takes no value). ``--quick`` and ``--seed N`` always
     exist. `yaml` overrides the default config file, ``config.yaml`` beside the defining module
-    (``runs/NAME/config.yaml``).
+    (``runs/NAME/config.yaml``). `check(cfg)` validates the files a config names (a user's
+    meshes, images) before anything is written: `drlab run` exits 2 on its `DrlabInputError`
+    and leaves no run directory behind (the config dataclass's `__post_init__` checks values;
+    this is for what needs loading). `quick(cfg)`: the settings a ``quick=true`` run uses (a
+    config or a dict by key); `drlab run` warns when they differ from a key the user set.
     """
     check_config_class(config)
     flags = dict(flags or {})
@@ -98,6 +113,8 @@ def experiment(
             flags=flags,
             yaml_path=Path(yaml) if yaml else None,
             doc=(fn.__doc__ or "").strip(),
+            check=check,
+            quick=quick,
         )
         registry.register_experiment(name, spec)
         fn.__drlab_experiment__ = spec

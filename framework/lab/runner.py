@@ -21,7 +21,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence
 
 from drlab.framework.atomic import atomic_write_text, check_writable_dir
 from drlab.framework.errors import DrlabInputError
@@ -243,6 +243,10 @@ def prepare(
         base_where=None if resume is None else f"saved config {Path(resume) / 'config.yaml'}",
     )
     check_loss_names(cfg_dict)
+    if spec.check is not None:  # the files the config names, before the run dir is written
+        spec.check(cfg)
+    if spec.quick is not None and getattr(cfg, "quick", False):
+        warn_quick_caps(spec.quick, cfg, ovr)
     already_done = False
     checkpoint = None
     if resume is None:
@@ -273,6 +277,29 @@ def prepare(
         already_done,
         checkpoint,
     )
+
+
+def warn_quick_caps(quick: Callable, cfg: Any, overrides: Sequence[str]) -> None:
+    """One warning naming each top-level key given as `key=value` that ``quick=true`` runs at
+    another value (`quick(cfg)`: the experiment's quick settings, a config or a dict); a
+    smoke run keeps its caps, but not silently."""
+    import copy
+    import warnings
+
+    eff = quick(copy.deepcopy(cfg))
+    used = eff if isinstance(eff, dict) else vars(eff)
+    asked = {o.split("=", 1)[0].strip() for o in overrides if "=" in o}
+    capped = [
+        f"{k}={getattr(cfg, k)!r} -> {used[k]!r}"
+        for k in sorted(asked)
+        if k in used and hasattr(cfg, k) and used[k] != getattr(cfg, k)
+    ]
+    if capped:
+        warnings.warn(
+            f"quick=true runs {', '.join(capped)} (a smoke run's caps; without quick=true "
+            "they run as set)",
+            stacklevel=2,
+        )
 
 
 def check_loss_names(cfg_dict: dict, prefix: str = "") -> None:

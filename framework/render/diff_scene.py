@@ -69,8 +69,11 @@ class DiffScene:
     def _make_wrapped(self):
         mi = self._mi
 
-        # dr.wrap, differentiable more than once; `ordered`: a one-thread backward
-        @functools.partial(bridge, ordered=self.ordered_backward)
+        # dr.wrap, differentiable more than once; `ordered`: a one-thread backward, and a
+        # one-thread forward (the film scatter-adds each pixel's samples)
+        ordered = self.ordered_backward
+
+        @functools.partial(bridge, ordered=ordered, ordered_forward=ordered)
         def fn(*tensors, sensor=0, spp=16, seed=0):
             self._assign(tensors)
             return mi.render(

@@ -232,7 +232,9 @@ class MeshRenderer:
         tex_names = list(self._texture_keys)
 
         # dr.wrap, differentiable more than once (torch_bridge.py)
-        @functools.partial(bridge, ordered=self.settings.ordered_backward)
+        ordered = self.settings.ordered_backward  # a film's scatter-adds: forward too
+
+        @functools.partial(bridge, ordered=ordered, ordered_forward=ordered)
         def fn(vertices, *textures, seed=0):
             params = self._params["shaded"]
             params["mesh.vertex_positions"] = vertices.array

@@ -38,9 +38,11 @@ class RenderSettings:
         thread, so a gradient has the same bits in every run: with several threads, the
         contributions of the samples that meet at one vertex (or texel) are scatter-added in
         the order the threads finish (measured: the built-in face's normals gradient differed
-        in the last bits in every run). False: every thread (faster backward on a many-core
-        machine; no effect on the GPU variant, whose atomics are unordered either way, nor on
-        `boundary="projective"`, whose backward is Mitsuba's).
+        in the last bits in every run); and the forward of the passes Mitsuba renders into a
+        film (`shaded`, `DiffScene`), whose pixels sum their samples by scatter-add (measured:
+        1 run in 5 had other last bits in ~1 % of the shaded pixels). False: every thread
+        (faster on a many-core machine; no effect on the GPU variant, whose atomics are
+        unordered either way, nor on `boundary="projective"`, whose backward is Mitsuba's).
     """
 
     spp: int = 4

@@ -54,16 +54,22 @@ class _Bridge(torch.autograd.Function):
     def forward(ctx, fn, ordered, kwargs, *tensors):
         import drjit as dr
 
+        from drlab.framework.render.backend import render_threads
+
+        ordered_backward, ordered_forward = ordered
         _new_scope()
         inputs = [_to_drjit(t) for t in tensors]
         ctx.diff = [t.requires_grad and t.dtype.is_floating_point for t in tensors]
         for x, d in zip(inputs, ctx.diff):
             if d:
                 dr.enable_grad(x)
-        with torch.enable_grad():  # the function may itself use torch
-            out = fn(*inputs, **kwargs)
-        ctx.inputs, ctx.output, ctx.ordered = inputs, out, ordered
-        res = out.torch().clone()  # own memory: Dr.Jit may reuse the output's buffer
+        # the function's kernels are traced here and run at .torch(): both on one thread when
+        # the forward is ordered
+        with render_threads(1 if ordered_forward else None):
+            with torch.enable_grad():  # the function may itself use torch
+                out = fn(*inputs, **kwargs)
+            res = out.torch().clone()  # own memory: Dr.Jit may reuse the output's buffer
+        ctx.inputs, ctx.output, ctx.ordered = inputs, out, ordered_backward
         _new_scope()
         return res
 
@@ -91,16 +97,19 @@ class _Bridge(torch.autograd.Function):
         return (None, None, None, *out)
 
 
-def bridge(fn: Callable, ordered: bool = False) -> Callable:
+def bridge(fn: Callable, ordered: bool = False, ordered_forward: bool = False) -> Callable:
     """Decorate a Dr.Jit function of Dr.Jit tensors (returning one Dr.Jit tensor) so that it
     takes and returns torch tensors and can be differentiated any number of times (module
     docstring). `ordered`: its backward runs on one Dr.Jit thread, so that the gradients
     scatter-added into an input (a gather's adjoint: every sample that reads vertex i adds to
     vertex i's gradient) are summed in one order and have the same bits in every run; with
-    several threads they are added in the order the threads finish."""
+    several threads they are added in the order the threads finish. `ordered_forward`: the
+    forward too, for functions whose forward scatter-adds (`mi.render` accumulating a pixel's
+    samples into its film: measured, 1 run in 5 of `drlab render --passes shaded` had other
+    last bits in ~1 % of the pixels)."""
 
     @functools.wraps(fn)
     def call(*tensors: torch.Tensor, **kwargs):
-        return _Bridge.apply(fn, ordered, kwargs, *tensors)
+        return _Bridge.apply(fn, (ordered, ordered_forward), kwargs, *tensors)
 
     return call

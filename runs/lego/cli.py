@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import shutil
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -147,9 +148,13 @@ def find_dt(run_dir: Path, style: str = "") -> Path:
 
 
 def _available(run_dir: Path) -> str:
+    """The styles of a run's D_T files, for messages: a zoo run's dt/*.pt, a one-style run's
+    dt.pt (its style read from the file)."""
     names = (
         [p.stem for p in sorted((run_dir / "dt").glob("*.pt"))] if (run_dir / "dt").is_dir() else []
     )
+    if not names and (run_dir / "dt.pt").is_file():
+        names = [_peek_style(run_dir / "dt.pt") or "dt.pt, style unknown"]
     return "styles: " + (", ".join(names) if names else "none")
 
 
@@ -187,6 +192,13 @@ def load_networks(path: Path, fm):
             p.requires_grad_(False)
         nets.append(net)
     return nets[0], nets[1]
+
+
+# A fitted code whose D_S mesh is further than this (mean vertex distance, model units; the
+# built-in face is ~1 unit across, its median edge 0.037) from the input does not describe it:
+# the model's own faces fit to ~0.0002 with the full D_S and ~0.01 with a quick run's, while a
+# mirrored or flattened face or one with an outlier vertex fit to 0.15-0.28
+FIT_WARN = 0.05
 
 
 def apply_style(ds, dt, fm, vertices, fit_steps: int = 100):
@@ -246,6 +258,13 @@ def cmd_lego(argv: Sequence[str]) -> int:
                     "alignment": None if sim is None else sim.as_dict(),
                 }
             )
+            if fit > FIT_WARN:
+                warnings.warn(
+                    f"{src}: fit error {fit:.3f} (> {FIT_WARN}): the face model's codes do not "
+                    "express this mesh (mirrored, flattened, an outlier vertex?); the style was "
+                    "added to it anyway, check the result",
+                    stacklevel=1,
+                )
             moved = "" if sim is None else f", aligned to the model's frame (scale {sim.scale:.4g})"
             print(
                 f"{src} -> {out / (stem + '.obj')} (fit error {fit:.5f}, added {added:.5f}{moved})"

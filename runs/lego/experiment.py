@@ -652,7 +652,22 @@ def zoo_table(styles: Dict[str, dict], mean: dict, extras_names=()) -> str:
     return head + "\n".join(rows) + "\n"
 
 
-@experiment("lego", config=LegoConfig, flags={"--style": "style"})
+def check_inputs(cfg: LegoConfig) -> None:
+    """A user exemplar pair (identity_mesh=, stylized_mesh=) loads in the face model's topology:
+    checked before the run directory is written (`DrlabInputError` naming the key and file)."""
+    if not cfg.identity_mesh:
+        return
+    from drlab.framework.errors import DrlabInputError
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.runs.lego.styles import ExemplarPair
+
+    try:
+        ExemplarPair.load(cfg.identity_mesh, cfg.stylized_mesh, builtin_face())
+    except DrlabInputError as exc:
+        raise DrlabInputError(f"identity_mesh= / stylized_mesh=: {exc}") from None
+
+
+@experiment("lego", config=LegoConfig, flags={"--style": "style"}, check=check_inputs, quick=_quick)
 def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     """LeGO: one-exemplar stylisation of a surface deformation network with geometric losses."""
     from drlab.framework.atomic import atomic_write_text

@@ -412,7 +412,18 @@ def _group_means(results: list, key: str) -> dict:
     return out
 
 
-@experiment("neo3df", config=Neo3dfConfig)
+def check_inputs(cfg: Neo3dfConfig) -> None:
+    """An external target (target_png=, target_camera=) reads as label maps with cameras: checked
+    before the run directory is written (`DrlabInputError` naming the file)."""
+    if cfg.target_png:
+        from drlab.framework.faces.builtin import builtin_face
+        from drlab.scenes.face_segments import load_targets
+
+        names = tuple(builtin_face().label_names)
+        load_targets(cfg.target_png, cfg.target_camera, label_names=names)
+
+
+@experiment("neo3df", config=Neo3dfConfig, check=check_inputs, quick=lambda cfg: _effective(cfg))
 def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
     """Recover identity, expression and the 10 NEO-3DF part offsets from segment masks."""
     old_threads = torch.get_num_threads()

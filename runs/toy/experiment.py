@@ -35,6 +35,9 @@ def toy_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).abs().mean()
 
 
+QUICK_STEPS = 20  # quick=true: at most this many steps
+
+
 @dataclass
 class ToyConfig:
     seed: int = 0  # seeds torch, numpy and random (data, init and batches)
@@ -87,10 +90,15 @@ def _grid(n: int) -> torch.Tensor:
     return torch.stack([xx.flatten(), yy.flatten()], dim=1)
 
 
-@experiment("toy", config=ToyConfig, flags={"--steps": "steps", "--lr": "lr"})
+@experiment(
+    "toy",
+    config=ToyConfig,
+    flags={"--steps": "steps", "--lr": "lr"},
+    quick=lambda cfg: {"steps": min(cfg.steps, QUICK_STEPS)},
+)
 def run_toy(cfg: ToyConfig, run: RunContext) -> dict:
     """Fit a 2-layer MLP colour field to noisy samples (render-free example)."""
-    steps = min(cfg.steps, 20) if cfg.quick else cfg.steps
+    steps = min(cfg.steps, QUICK_STEPS) if cfg.quick else cfg.steps
     terms = resolve_losses(cfg.losses)
     run.seed_everything()
     gen = torch.Generator().manual_seed(cfg.seed)  # the data set does not depend on resume

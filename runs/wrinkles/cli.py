@@ -60,6 +60,8 @@ def read_capture(path) -> np.ndarray:
     from sRGB (8 or 16 bit; palette expanded, grey replicated, alpha dropped). One-line error
     on failure."""
     p = Path(path)
+    if p.is_dir():
+        raise DrlabInputError(f"{p}: is a directory, not an image")
     if not p.is_file():
         raise DrlabInputError(f"{p}: no such file")
     suffix = p.suffix.lower()
@@ -76,24 +78,10 @@ def read_capture(path) -> np.ndarray:
             else:
                 raise DrlabInputError(f"{p}: EXR channels {names} (need Y or R, G, B)")
         elif suffix == ".png":
-            from PIL import Image
-
             from drlab.framework.imaging.srgb import srgb_to_linear
 
-            with Image.open(p) as im:
-                if im.mode in ("P", "PA"):  # palette: the indices are not intensities
-                    im = im.convert("RGBA")
-                mode = im.mode
-                arr = np.asarray(im)
-            if arr.dtype == np.uint8:
-                x = arr.astype(np.float64) / 255.0
-            elif arr.dtype in (np.uint16, np.int32) or mode.startswith("I"):
-                x = arr.astype(np.float64) / 65535.0
-            else:
-                raise DrlabInputError(f"{p}: unsupported PNG pixel type {arr.dtype} ({mode})")
-            if x.ndim == 2:
-                x = np.repeat(x[..., None], 3, -1)
-            elif x.shape[-1] == 2:  # grey + alpha
+            x = _read_png(p)
+            if x.shape[-1] <= 2:  # grey (+ alpha)
                 x = np.repeat(x[..., :1], 3, -1)
             else:
                 x = x[..., :3]
@@ -105,6 +93,18 @@ def read_capture(path) -> np.ndarray:
     except Exception as exc:
         raise DrlabInputError(f"{p}: cannot read image ({str(exc).splitlines()[0]})") from None
     return a
+
+
+def _read_png(p: Path) -> np.ndarray:
+    """A PNG's pixels as float64 (H, W, planes) in [0, 1], at the file's own bit depth (1-16;
+    palette expanded). pypng, not Pillow: Pillow opens 16-bit RGB PNGs as 8-bit, keeping only
+    the high byte (a capture's shading would be quantised to 1/255)."""
+    import png
+
+    w, h, rows, info = png.Reader(filename=str(p)).asDirect()
+    planes = int(info["planes"])
+    x = np.vstack([np.asarray(r, dtype=np.float64) for r in rows]).reshape(h, w, planes)
+    return x / float(2 ** int(info["bitdepth"]) - 1)
 
 
 def check_images(paths: Sequence, images: Sequence[np.ndarray]) -> int:
@@ -158,6 +158,9 @@ def read_lights(path, n_images: int) -> tuple[np.ndarray, np.ndarray]:
     for k, d in enumerate(data):
         if not isinstance(d, dict) or "position" not in d or "intensity" not in d:
             raise DrlabInputError(f"--lights {p}: light {k} needs 'position' and 'intensity'")
+        values = [d["intensity"], *(d["position"] if isinstance(d["position"], list) else [])]
+        if any(isinstance(v, bool) for v in values):  # JSON true/false are not numbers here
+            raise DrlabInputError(f"--lights {p}: light {k} has a boolean where a number goes")
         try:
             xyz = [float(v) for v in d["position"]]
             s = float(d["intensity"])

@@ -518,7 +518,10 @@ def _summarise(cfg, targets: list) -> tuple[dict, dict]:
 
 
 @experiment(
-    "wrinkles", config=WrinklesConfig, flags={"--budget": "budget", "--mode": "target_mode"}
+    "wrinkles",
+    config=WrinklesConfig,
+    flags={"--budget": "budget", "--mode": "target_mode"},
+    quick=effective,
 )
 def run_wrinkles(cfg: WrinklesConfig, run: RunContext) -> dict:
     """Light estimation, photometric stereo and micro-geometry fits (PSO vs regressor +

@@ -200,6 +200,80 @@ def write(path: Path, text: str) -> Path:
     return path
 
 
+def write_obj(path: Path, v, f, sep=" ") -> Path:
+    """An OBJ with coordinates written by repr (exact float64) and 1-based faces."""
+    lines = [sep.join(["v", *(repr(float(x)) for x in p)]) for p in np.asarray(v)]
+    lines += [sep.join(["f", *(str(int(i) + 1) for i in t)]) for t in np.asarray(f)]
+    return write(path, "\n".join(lines) + "\n")
+
+
+def _ellipsoid():
+    """(vertices, faces) of an off-centre ellipsoid: no symmetry hides a misplaced frame."""
+    import trimesh
+
+    ico = trimesh.creation.icosphere(subdivisions=2)
+    return np.asarray(ico.vertices) * [1.0, 0.8, 0.6] + [0.3, -0.2, 0.1], np.asarray(ico.faces)
+
+
+def test_far_meshes_and_unreferenced_vertices_render_like_the_plain_mesh(tmp_path):
+    """Read in float64 and normalised before the float32 rounding: the mesh offset by 1e4 or
+    1e5, and a 1e-3 copy at 1e6 (float32 steps there: 0.06), render like the plain one; so does
+    the plain one with 50 unreferenced points in [0, 10]^3 (the faces' vertices set the frame)."""
+    from drlab.framework.cli.render import render_to_dir
+    from drlab.framework.geometry.mesh import load_mesh
+
+    v, f = _ellipsoid()
+    extra = np.random.default_rng(0).uniform(0, 10, (50, 3))
+    meshes = {
+        "plain": (v, f),
+        "off1e4": (v + 1e4, f),
+        "off1e5": (v + 1e5, f),
+        "small_far": (v * 1e-3 + 1e6, f),
+        "unreferenced": (np.r_[extra[:20], v, extra[20:]], f + 20),
+    }
+    res = {}
+    for name, (vv, ff) in meshes.items():
+        mesh = load_mesh(write_obj(tmp_path / f"{name}.obj", vv, ff))
+        m = render_to_dir(mesh, None, name, "front", ["mask", "normals"], 24, 2, 1, tmp_path / name)
+        res[name] = {
+            p: read_exr(tmp_path / name / f"front_{p}.exr")[0] for p in ("mask", "normals")
+        }
+        res[name]["center"] = np.asarray(m["normalization"]["center"])
+    plain = res["plain"]
+    assert 0.1 < plain["mask"].mean() < 0.9
+    for name in meshes:
+        for p in ("mask", "normals"):
+            assert np.abs(res[name][p] - plain[p]).max() < 1e-4, (name, p)
+    assert np.allclose(res["off1e5"]["center"], plain["center"] + 1e5, rtol=0, atol=1e-9)
+    assert np.allclose(res["unreferenced"]["center"], plain["center"], rtol=0, atol=1e-12)
+
+
+def test_render_manifest_records_the_absolute_mesh_path(tmp_path):
+    """The mesh as typed is relative to where drlab ran: manifest.json gets the absolute,
+    resolved path (here of a tab-separated OBJ, which parses like a space-separated one)."""
+    v, f = _ellipsoid()
+    (tmp_path / "m").mkdir()
+    (tmp_path / "w").mkdir()
+    write_obj(tmp_path / "m" / "sphere.obj", v, f, sep="\t")
+    r = drlab(
+        "render",
+        "../m/sphere.obj",
+        "--passes",
+        "mask",
+        "--res",
+        "8",
+        "--spp",
+        "1",
+        "--out",
+        "o",
+        cwd=tmp_path / "w",
+    )
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "w" / "o" / "manifest.json").read_text())
+    assert m["mesh"] == str((tmp_path / "m" / "sphere.obj").resolve())
+    assert read_exr(tmp_path / "w" / "o" / "front_mask.exr")[0].mean() > 0.1
+
+
 @pytest.mark.parametrize(
     "case",
     [
@@ -213,6 +287,9 @@ def write(path: Path, text: str) -> Path:
         "bad_rig",
         "bad_res",
         "no_labels",
+        "huge",
+        "no_area",
+        "ply_no_faces",
     ],
 )
 def test_render_bad_input_exit_2_one_line_nothing_written(tmp_path, case):
@@ -228,6 +305,16 @@ def test_render_bad_input_exit_2_one_line_nothing_written(tmp_path, case):
         write(mesh, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n")
     elif case == "empty":
         write(mesh, "# nothing\n")
+    elif case == "huge":  # squares of 1e200 overflow: the radius is checked before
+        write(mesh, "v 0 0 0\nv 1e200 0 0\nv 0 1e200 0\nf 1 2 3\n")
+    elif case == "no_area":  # every face zero-area: blank images, refused
+        write(mesh, "v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\n")
+    elif case == "ply_no_faces":
+        mesh = tmp_path / "m.ply"
+        mesh.write_text(
+            "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+            "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n"
+        )
     elif case == "garbage_ply":
         mesh = tmp_path / "m.ply"
         mesh.write_bytes(
@@ -248,6 +335,12 @@ def test_render_bad_input_exit_2_one_line_nothing_written(tmp_path, case):
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     if case not in ("bad_pass", "bad_rig", "bad_res"):
         assert mesh.name in lines[0], lines[0]
+    want = {
+        "huge": "mesh radius 7.07e+199",
+        "no_area": "no face has area",
+        "ply_no_faces": "3 vertices",
+    }
+    assert want.get(case, "") in lines[0], lines[0]
     assert not out.exists(), f"{case}: output written"
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")], (
         "temporary folder left behind"

@@ -1,5 +1,6 @@
 """framework.mesh: loading/validation of OBJ/PLY, saving, unit-sphere normalisation."""
 
+import re
 import warnings
 
 import numpy as np
@@ -243,3 +244,150 @@ def test_self_intersection_detector():
     b.apply_translation([2.0, 0, 0])  # apart again
     v = np.concatenate([a.vertices, b.vertices])
     assert len(self_intersections(v, f)) == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# coordinates far from 1, unreferenced vertices, separators and index types of the input path
+
+
+def _obj(path, v, f, sep=" "):
+    """An OBJ with coordinates written by repr (exact float64) and 1-based faces."""
+    lines = [sep.join(["v", *(repr(float(x)) for x in p)]) for p in np.asarray(v)]
+    lines += [sep.join(["f", *(str(int(i) + 1) for i in t)]) for t in np.asarray(f)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _ico(subdivisions=1):
+    s = trimesh.creation.icosphere(subdivisions=subdivisions)
+    return np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int64)
+
+
+def test_huge_and_tiny_coordinates_refused_before_anything_overflows(tmp_path):
+    """Squares of 1e200 overflow float64 (the degenerate-face check raised OverflowError): the
+    radius is checked first, overflow-free, and past float32 a coordinate is refused too."""
+    v, f = _ico()
+    for scale in (1e200, 1e-200, 1e35, 1e300):
+        p = _obj(tmp_path / f"sc_{scale:g}.obj", v * scale, f)
+        _one_line_error(
+            p, rf"mesh radius {re.escape(f'{scale:.3g}')} is outside .*\(1e-30 to 1e30\)"
+        )
+    # a unit mesh whose one unreferenced vertex is past float32: it would be inf in `vertices`
+    p = _obj(tmp_path / "far_unused.obj", np.r_[v, [[1e200, 0, 0]]], f)
+    _one_line_error(p, r"1 vertex position\(s\) are beyond float32's range")
+    # the overflow-free extent agrees with the plain one and stays finite near float64's top
+    from drlab.framework.geometry.mesh import extent
+
+    c, r = extent(np.array([[-1.7e308, 0, 0], [1.7e308, 0, 0]]))
+    assert np.array_equal(c, [0, 0, 0]) and r == 1.7e308
+    c, r = extent(v * 1e200)
+    assert r == pytest.approx(1e200, rel=1e-12)
+
+
+def test_tab_separated_obj(tmp_path):
+    v, f = _ico()
+    spaces = load_mesh(_obj(tmp_path / "spaces.obj", v, f))
+    tabs = load_mesh(_obj(tmp_path / "tabs.obj", v, f, sep="\t"))
+    assert np.array_equal(tabs.vertices, spaces.vertices) and np.array_equal(tabs.faces, f)
+    mixed = tmp_path / "mixed.obj"
+    mixed.write_text("v\t0 0\t0\nv 1\t\t0 0\nv  0\f1 0\n\tf\t1\t2 3\n")
+    m = load_mesh(mixed)
+    assert m.n_vertices == 3 and np.array_equal(m.faces, [[0, 1, 2]])
+
+
+def test_unreferenced_vertices_do_not_move_the_normalisation(tmp_path):
+    """The faces' vertices set the centre and scale; unreferenced ones stay in the arrays (lego
+    apply needs the file's vertex count and order) and a NaN among them is still a bad file."""
+    from drlab.framework.geometry.mesh import normalization_for
+
+    v, f = _ico()
+    extra = np.random.default_rng(0).uniform(0, 10, (50, 3))
+    m = load_mesh(_obj(tmp_path / "unref.obj", np.r_[extra[:3], v, extra[3:]], f + 3))
+    assert m.n_vertices == len(v) + 50 and np.allclose(m.vertices[3 : 3 + len(v)], v)
+    norm = normalization_for(m.positions64(), m.faces)
+    assert np.allclose(norm.center, 0, atol=1e-12) and norm.scale == pytest.approx(1.0)
+    assert normalization_for(m.positions64()).scale < 0.2  # all points: the old framing
+    p = _obj(tmp_path / "nan_unused.obj", np.r_[v, [[np.nan, 0, 0]]], f)
+    msg = _one_line_error(p, r"1 vertex position\(s\) are NaN or infinite")
+    assert f"vertex {len(v) + 1} of {len(v) + 1}" in msg and "which no face uses" in msg
+
+
+def test_coordinates_read_and_normalised_in_float64(tmp_path):
+    """A radius-1e-3 sphere at 1e6 (float32 steps there: 0.06) keeps its shape: the file's
+    float64 values are kept and centred before rounding; no face is called degenerate."""
+    v, f = _ico(2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m = load_mesh(_obj(tmp_path / "small_far.obj", v * 1e-3 + 1e6, f))
+    assert m.vertices.dtype == np.float32 and len(np.unique(m.vertices, axis=0)) < 10
+    assert m.positions64().dtype == np.float64 and np.array_equal(m.positions64(), v * 1e-3 + 1e6)
+    assert m.face_areas().min() > 0
+    unit, norm = normalize_unit_sphere(m)
+    assert np.abs(unit.vertices - v).max() < 1e-6 and norm.scale == pytest.approx(1e3)
+    # an edit of `vertices` wins over the file's values; with_vertices drops them
+    m.vertices[:] = 0
+    assert not m.positions64().any() and m.with_vertices(v).source_vertices is None
+
+
+def test_no_face_with_area_refused_some_degenerate_warn(tmp_path):
+    v, f = _ico()
+    for name, vv, ff in [
+        ("collinear.obj", [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], [[0, 1, 2], [1, 2, 3]]),
+        ("repeated.obj", v, [[0, 0, 1], [2, 2, 2]]),
+    ]:
+        _one_line_error(_obj(tmp_path / name, vv, ff), r"no face has area \(all 2 faces")
+    _one_line_error(_obj(tmp_path / "point.obj", np.ones((3, 3)), [[0, 1, 2]]), "no face has area")
+    with pytest.warns(UserWarning, match=r"2 degenerate \(zero-area\) face"):
+        m = load_mesh(_obj(tmp_path / "some.obj", v, np.r_[f, [[0, 0, 1], [2, 2, 2]]]))
+    assert m.n_faces == len(f) + 2
+
+
+def test_ply_without_faces_and_indices_past_their_type(tmp_path):
+    head = "ply\nformat ascii 1.0\nelement vertex 4\n" + "".join(
+        f"property float {c}\n" for c in "xyz"
+    )
+    body = "0 0 0\n1 0 0\n1 1 0\n0 1 0\n"
+    p = tmp_path / "points.ply"
+    p.write_text(
+        head + "element face 0\nproperty list uchar int vertex_indices\nend_header\n" + body
+    )
+    _one_line_error(p, "empty mesh: 4 vertices but no faces")
+    p.write_text(head + "end_header\n" + body)
+    _one_line_error(p, "empty mesh: 4 vertices but no faces")
+    # trimesh casts ASCII indices to the declared type: 3000000000000 wraps to -2147483648 in
+    # an int, 259 to a valid-looking 3 in a uchar; the file's number is checked and named
+    for itype, bad, faces in [
+        ("int", "3000000000000", "3 0 1 2\n4 0 1 2 3000000000000\n"),  # mixed sizes: per line
+        ("int", "3000000000000", "3 0 1 2\n3 0 2 3000000000000\n"),
+        ("uchar", "259", "3 0 1 2\n3 0 2 259\n"),
+        ("int", "-1", "3 0 1 2\n3 0 2 -1\n"),
+    ]:
+        p = tmp_path / f"big_{itype}.ply"
+        p.write_text(
+            head
+            + f"element face 2\nproperty list uchar {itype} vertex_indices\nend_header\n"
+            + body
+            + faces
+        )
+        _one_line_error(p, rf"face index out of range \({bad} with 4 vertices\)")
+    # other face properties around the index list
+    p = tmp_path / "props.ply"
+    p.write_text(
+        head + "element face 1\nproperty uchar flags\nproperty list uchar int vertex_indices\n"
+        "property float quality\nend_header\n" + body + "7 3 0 2 99999999999999999999 0.5\n"
+    )
+    _one_line_error(p, r"face index out of range \(99999999999999999999 with 4 vertices\)")
+    p.write_text(p.read_text().replace("99999999999999999999", "3"))
+    assert np.array_equal(load_mesh(p).faces, [[0, 2, 3]])
+
+
+def test_small_faces_beside_one_far_vertex_are_not_degenerate(tmp_path):
+    """One vertex moved to 1e6: the other faces are small next to the mesh's extent, not
+    zero-area (a threshold from the bounding box called 8104 of the face's 8112 degenerate)."""
+    v, f = _ico(3)
+    v = v.copy()
+    v[7] = [1e6, 2.5e5, -1.5e5]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m = load_mesh(_obj(tmp_path / "outlier.obj", v, f))
+    assert m.n_faces == len(f)

@@ -38,6 +38,12 @@ def load_mesh_arg(spec: str):
     return load_mesh(spec), None
 
 
+def mesh_source(spec: str) -> str:
+    """What manifest.json records as the mesh: `builtin:...` as given, a file as its absolute,
+    resolved path (the path as typed is relative to where the render ran, not to the manifest)."""
+    return spec if spec.startswith("builtin:") else str(Path(spec).resolve())
+
+
 def _parse_render_args(argv):
     from drlab.framework.render.settings import PASSES
 
@@ -147,26 +153,29 @@ def render_to_dir(
     sppp: int,
     out: Path,
     old_files: Optional[Sequence[str]] = None,
+    source: Optional[str] = None,
 ) -> dict:
     """Render `mesh` through a rig and write EXRs, PNG previews and manifest.json into `out`.
 
     The rig is placed in the mesh's normalised frame and mapped back, so cameras and depth are
     in the input mesh's coordinates. Files are written to a temporary folder first and moved
     into `out` only when everything succeeded. `old_files` (from `render_files`): the earlier
-    render's files, removed (manifest.json first) just before the new files move in.
-    """
-    from drlab.framework.geometry.mesh import Normalization, normalization_for
+    render's files, removed (manifest.json first) just before the new files move in. `mesh_spec`
+    names the mesh in messages; `source` is what manifest.json records (default `mesh_spec`;
+    `cmd_render` passes `mesh_source(spec)`).
 
+    The normalisation comes from the vertices the faces use (unreferenced ones would move the
+    framing) in float64 (`Mesh.positions64`: a small mesh far from the origin keeps its shape);
+    the vertices are rounded to float32 only in the normalised frame.
+    """
+    from drlab.framework.geometry.mesh import Normalization, check_radius, normalization_for
+
+    v64 = mesh.positions64()
     try:
-        norm = normalization_for(mesh.vertices)
+        norm = normalization_for(v64, mesh.faces)
     except DrlabInputError as exc:
         raise DrlabInputError(f"{mesh_spec}: {exc}") from None
-    radius = 1.0 / norm.scale
-    if not 1e-30 <= radius <= 1e30:
-        raise DrlabInputError(
-            f"{mesh_spec}: mesh radius {radius:.3g} is outside what float32 rendering supports "
-            "(1e-30 to 1e30)"
-        )
+    check_radius(mesh_spec, 1.0 / norm.scale)
     import torch
 
     from drlab.framework.imaging.files import write_exr, write_png_preview
@@ -191,7 +200,12 @@ def render_to_dir(
     # rendered in the normalised frame (unit sphere) whatever the mesh's units, so clip planes
     # and intersection epsilons (absolute numbers) fit every scale; images are invariant under
     # the similarity, except depth, which is mapped back to the input units below
-    v_n = norm.apply(np.asarray(mesh.vertices, np.float64))
+    v_n = norm.apply(v64)
+    # unreferenced vertices are not drawn, yet far ones could leave float32's range in this
+    # frame (and widen the renderer's bounds): park them at the centre; indices stay as they are
+    unused = np.ones(mesh.n_vertices, bool)
+    unused[np.asarray(mesh.faces).reshape(-1)] = False
+    v_n[unused] = 0.0
     renderer = MeshRenderer(
         mesh.faces,
         mesh.n_vertices,
@@ -233,7 +247,7 @@ def render_to_dir(
                 {**cam.as_dict(), "files": files, "previews": previews, "level": cam.level}
             )
         manifest = {
-            "mesh": mesh_spec,
+            "mesh": mesh_spec if source is None else source,
             "normalization": norm.as_dict(),
             "rig": rig,
             "passes": list(passes),
@@ -270,7 +284,17 @@ def cmd_render(argv: Sequence[str]) -> int:
     mesh, pivots = load_mesh_arg(a.mesh)
     t = time.perf_counter()
     manifest = render_to_dir(
-        mesh, pivots, a.mesh, a.rig, passes, a.res, a.spp, a.sppp, out, old_files=a.old_files
+        mesh,
+        pivots,
+        a.mesh,
+        a.rig,
+        passes,
+        a.res,
+        a.spp,
+        a.sppp,
+        out,
+        old_files=a.old_files,
+        source=mesh_source(a.mesh),
     )
     print(
         f"wrote {len(manifest['views'])} views x {len(passes)} passes to {out} "

@@ -6,11 +6,15 @@
     back = norm.invert(unit.vertices)             # input coordinates again
 
 Every validation error is a `MeshError` whose message is ONE line naming the file and the
-problem (the CLI prints it and exits with code 2). Degenerate (zero-area) faces only warn.
+problem (the CLI prints it and exits with code 2). Degenerate (zero-area) faces only warn,
+unless no face has area. Coordinates are read and checked in float64; `Mesh.vertices` holds
+their float32 rounding, and `normalize_unit_sphere` centres and scales the float64 values
+(`Mesh.positions64`) before rounding, so a mesh far from the origin keeps its shape.
 """
 
 from __future__ import annotations
 
+import io
 import re
 import warnings
 from dataclasses import dataclass, field, replace
@@ -33,6 +37,8 @@ class Mesh:
     vertices: (N, 3) float32. faces: (F, 3) int64, counter-clockwise = outward.
     uvs: optional (N, 2) float32 per-vertex texture coordinates.
     labels: optional (N,) int64 indices into `label_names`.
+    source_vertices: optional (N, 3) float64, the positions as read from the file (`load_mesh`
+    sets it); `vertices` is their float32 rounding. See `positions64`.
     """
 
     vertices: np.ndarray
@@ -41,6 +47,7 @@ class Mesh:
     labels: Optional[np.ndarray] = None
     label_names: tuple = ()
     name: str = ""
+    source_vertices: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         self.vertices = np.ascontiguousarray(
@@ -52,6 +59,24 @@ class Mesh:
         if self.labels is not None:
             self.labels = np.ascontiguousarray(np.asarray(self.labels, dtype=np.int64).reshape(-1))
         self.label_names = tuple(self.label_names)
+        if self.source_vertices is not None:
+            self.source_vertices = np.ascontiguousarray(
+                np.asarray(self.source_vertices, dtype=np.float64).reshape(-1, 3)
+            )
+
+    def positions64(self) -> np.ndarray:
+        """(N, 3) float64 vertex positions: the file's own values when the mesh was loaded by
+        `load_mesh` (float32 steps are 0.06 at 1e6: too coarse to centre a small mesh far from
+        the origin), else `vertices` widened. The file's values are used only while `vertices`
+        is still their rounding, so a caller that edits `vertices` in place gets its edit."""
+        s = self.source_vertices
+        if (
+            s is not None
+            and s.shape == self.vertices.shape
+            and np.array_equal(s.astype(np.float32), self.vertices)
+        ):
+            return s
+        return self.vertices.astype(np.float64)
 
     @property
     def n_vertices(self) -> int:
@@ -67,8 +92,8 @@ class Mesh:
         return trimesh.Trimesh(self.vertices.astype(np.float64), self.faces, process=False)
 
     def face_areas(self) -> np.ndarray:
-        """(F,) triangle areas."""
-        v = self.vertices.astype(np.float64)
+        """(F,) float64 triangle areas, from `positions64` (in the mesh's units, squared)."""
+        v = self.positions64()
         tri = v[self.faces]
         return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
@@ -93,7 +118,7 @@ class Mesh:
             raise ValueError(
                 f"with_vertices: expected {self.n_vertices} vertices, got {vertices.shape[0]}"
             )
-        return replace(self, vertices=vertices)
+        return replace(self, vertices=vertices, source_vertices=None)  # no longer the file's
 
     def label_mask(self, name: str) -> np.ndarray:
         """(N,) bool: vertices carrying label `name`."""
@@ -115,6 +140,18 @@ _OBJ_V = re.compile(rb"^[ \t]*v[ \t]", re.M)
 _OBJ_V_OK = re.compile(rb"^[ \t]*v[ \t]+\S+[ \t]+\S+[ \t]+\S+", re.M)
 _OBJ_F = re.compile(rb"^[ \t]*f[ \t]", re.M)
 _OBJ_F_OK = re.compile(rb"^[ \t]*f[ \t]+\S+[ \t]+\S+[ \t]+\S+", re.M)
+
+
+# OBJ fields are separated by any whitespace; trimesh splits on spaces only (a tab-separated
+# file loads as empty) and skips indented lines, so tabs, vertical tabs and form feeds become
+# spaces and indentation goes, first (`_obj_plain_whitespace`)
+_OBJ_WHITESPACE = bytes.maketrans(b"\t\v\f", b"   ")
+_OBJ_INDENT = re.compile(rb"^ +", re.M)
+
+
+def _obj_plain_whitespace(data: bytes) -> bytes:
+    """OBJ text with single-space-separable fields: what trimesh parses."""
+    return _OBJ_INDENT.sub(b"", data.translate(_OBJ_WHITESPACE))
 
 
 def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, int]:
@@ -152,10 +189,7 @@ def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, int]:
     n = raw_v.shape[0]
     huge = next((i for i in ints if i > n or i < -n), None)  # also past int64: check in Python
     if huge is not None:
-        shown = (
-            str(huge) if len(str(huge)) <= 24 else f"{str(huge)[:20]}... ({len(str(huge))} digits)"
-        )
-        _fail(path, f"face index out of range ({shown} with {n} vertices)")
+        _fail(path, f"face index out of range ({_shown(huge)} with {n} vertices)")
     refs = np.array(ints, dtype=np.int64)
     if refs.size:
         n = raw_v.shape[0]
@@ -166,14 +200,15 @@ def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, int]:
 
 
 def _ply_header(path, data: bytes) -> dict:
-    """Parse a PLY header: {'format': str, 'elements': {name: count}, 'header_len': int}."""
+    """Parse a PLY header: {'format': str, 'elements': {name: count} (in file order),
+    'properties': {element name: [(property name, is_list)]}, 'header_len': int}."""
     if not data.startswith(b"ply"):
         _fail(path, "not a PLY file (missing 'ply' magic)")
     end = data.find(b"end_header")
     if end < 0:
         _fail(path, "truncated or corrupt PLY: no 'end_header' line")
     header = data[:end].decode("ascii", errors="replace").splitlines()
-    fmt, elements = None, {}
+    fmt, elements, properties, current = None, {}, {}, None
     for line in header:
         tok = line.split()
         if not tok:
@@ -185,10 +220,19 @@ def _ply_header(path, data: bytes) -> dict:
                 elements[tok[1]] = int(tok[2])
             except ValueError:
                 _fail(path, f"corrupt PLY header line: {line.strip()!r}")
+            current = tok[1]
+            properties[current] = []
+        elif tok[0] == "property" and len(tok) >= 3 and current is not None:
+            properties[current].append((tok[-1], tok[1] == "list"))
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         _fail(path, f"corrupt PLY header: unknown format {fmt!r}")
     nl = data.find(b"\n", end)
-    return {"format": fmt, "elements": elements, "header_len": (nl + 1) if nl >= 0 else len(data)}
+    return {
+        "format": fmt,
+        "elements": elements,
+        "properties": properties,
+        "header_len": (nl + 1) if nl >= 0 else len(data),
+    }
 
 
 def _check_ply_ascii_body(path, data: bytes, info: dict):
@@ -197,6 +241,91 @@ def _check_ply_ascii_body(path, data: bytes, info: dict):
     expected = sum(info["elements"].values())
     if n_lines < expected:
         _fail(path, f"truncated PLY: header promises {expected} element lines, file has {n_lines}")
+
+
+def _check_ply_ascii_faces(path, data: bytes, info: dict):
+    """Face indices of an ASCII PLY must lie in 0..(vertex count - 1), checked on the file's
+    own numbers.
+
+    trimesh parses the body as float64 and casts it to the declared index type, so an index
+    past that type arrives wrapped (3000000000000 as -2147483648; with a `uchar` type, 259 as a
+    valid-looking 3). Here the numbers are compared before any cast: as float64 (exact below
+    2**53, and past it still above any vertex count), line by line as Python ints where the
+    lines differ in layout, and the message shows the file's number. A line that does not parse
+    is left to trimesh (it reports it as unreadable)."""
+    n_v = info["elements"].get("vertex", 0)
+    n_f = info["elements"].get("face", 0)
+    props = info["properties"].get("face", [])
+    lines = [ln for ln in data[info["header_len"] :].splitlines() if ln.strip()]
+    start = 0
+    for element, count in info["elements"].items():
+        if element == "face":
+            break
+        start += count
+    face_lines = lines[start : start + n_f]
+    rows = _ply_face_rows(face_lines, props)
+    if rows is not None:
+        table, cols = rows
+        idx = table[:, cols]
+        suspect = np.flatnonzero(~((idx >= 0) & (idx < n_v)).all(axis=1))
+    else:  # polygons of several sizes: the lines one by one
+        suspect = range(len(face_lines))
+    for r in suspect:
+        bad = _ply_face_line_bad_index(face_lines[r].split(), props, n_v)
+        if bad is not None:
+            _fail(path, f"face index out of range ({_shown(bad)} with {n_v} vertices)")
+
+
+def _ply_face_rows(face_lines: list, props: list) -> Optional[tuple]:
+    """(the face lines as a float64 table (F, W), the columns holding vertex indices) when
+    every line has the layout of the first (say all triangles), else None."""
+    if not face_lines:
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a line that does not parse: None, trimesh says why
+        flat = np.fromstring(b" ".join(face_lines), dtype=np.float64, sep=" ")
+    if flat.size % len(face_lines):
+        return None
+    table = flat.reshape(len(face_lines), -1)
+    col, cols = 0, []
+    for pname, is_list in props:
+        if col >= table.shape[1]:
+            return None
+        if not is_list:
+            col += 1
+            continue
+        k = table[0, col]
+        if not (k >= 0 and k == int(k)) or not (table[:, col] == k).all():
+            return None
+        if pname in ("vertex_indices", "vertex_index"):
+            cols += range(col + 1, col + 1 + int(k))
+        col += 1 + int(k)
+    return (table, cols) if col == table.shape[1] else None
+
+
+def _ply_face_line_bad_index(tok: list, props: list, n_v: int) -> Optional[int]:
+    """The first vertex index outside 0..n_v-1 on one ASCII PLY face line (its tokens, the face
+    element's (name, is_list) properties), or None (also when the line does not parse)."""
+    i = 0
+    try:
+        for pname, is_list in props:
+            if not is_list:
+                i += 1
+                continue
+            k = int(tok[i])
+            refs = [int(t) for t in tok[i + 1 : i + 1 + k]]
+            i += 1 + k
+            if pname in ("vertex_indices", "vertex_index"):
+                return next((r for r in refs if not 0 <= r < n_v), None)
+    except (ValueError, IndexError):
+        pass
+    return None
+
+
+def _shown(i: int) -> str:
+    """An index for a message: in full, or its first digits when it is huge (past int64)."""
+    t = str(i)
+    return t if len(t) <= 24 else f"{t[:20]}... ({len(t)} digits)"
 
 
 def _same_order(loaded, raw_v) -> bool:
@@ -211,7 +340,10 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
     missing .mtl is ignored; UVs are kept when they are per-vertex (one `vt` per `v`, or a PLY
     with `s,t`/`u,v` vertex properties). Raises `MeshError` (one line naming the file) for: a
     missing file, an unsupported extension, an unreadable/garbage/truncated file, an empty mesh,
-    NaN/inf vertices and face indices out of range. Warns (`UserWarning`) on degenerate faces.
+    NaN/inf vertices, face indices out of range, a radius outside 1e-30..1e30 (of the vertices
+    the faces use), coordinates past float32 and a mesh where no face has area. Warns
+    (`UserWarning`) when only some faces are degenerate. The float64 coordinates of the file
+    are kept in `Mesh.source_vertices` (see `Mesh.positions64`).
     """
     import trimesh
 
@@ -238,6 +370,7 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
     if ext == ".obj":
         if b"\x00" in data[:4096]:
             _fail(p, "not a text OBJ file (binary data)")
+        data = _obj_plain_whitespace(data)
         raw_v, n_face_refs = _check_obj_text(p, data)
         expect_v = raw_v.shape[0]
         if expect_v == 0:
@@ -247,20 +380,31 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
     else:
         ply_info = _ply_header(p, data)
         expect_v = ply_info["elements"].get("vertex", 0)
+        # trimesh turns a PLY without faces into a mesh without vertices: say what is missing
+        if expect_v == 0:
+            _fail(p, "empty mesh: no vertices")
+        if not any(ply_info["elements"].get(e, 0) for e in ("face", "tristrips")):
+            _fail(p, f"empty mesh: {expect_v} vertices but no faces")
         if ply_info["format"] == "ascii":
             _check_ply_ascii_body(p, data, ply_info)
+            _check_ply_ascii_faces(p, data, ply_info)
 
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             kwargs = dict(process=False, force="mesh")
-            if ext == ".obj":
-                kwargs.update(skip_materials=True)  # a missing/broken .mtl never matters
-            loaded = trimesh.load(str(p), **kwargs)
+            if ext == ".obj":  # a missing/broken .mtl never matters
+                kwargs.update(skip_materials=True, file_type="obj")
+
+            def source():
+                """An OBJ from its whitespace-normalised bytes (a fresh stream per load)."""
+                return io.BytesIO(data) if ext == ".obj" else str(p)
+
+            loaded = trimesh.load(source(), **kwargs)
             if ext == ".obj" and not _same_order(loaded, raw_v):
                 # trimesh re-indexed vertices to make UVs per-vertex (v/vt indices differ):
                 # keep the file's vertex order instead and drop the (per-corner) UVs
-                loaded = trimesh.load(str(p), maintain_order=True, **kwargs)
+                loaded = trimesh.load(source(), maintain_order=True, **kwargs)
                 corner_uvs = True
     except MeshError:
         raise
@@ -274,7 +418,7 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
     if not isinstance(loaded, trimesh.Trimesh):
         _fail(p, f"file contains no triangle mesh (got {type(loaded).__name__})")
 
-    vertices = np.asarray(loaded.vertices, dtype=np.float64)
+    vertices = np.asarray(loaded.vertices, dtype=np.float64)  # the file's values, unrounded
     faces = (
         np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3)
         if len(loaded.faces)
@@ -304,30 +448,90 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
             p, f"truncated OBJ: {expect_v} vertex lines but only {vertices.shape[0]} vertices read"
         )
 
-    if not np.isfinite(vertices).all():
-        bad = int((~np.isfinite(vertices).all(axis=1)).sum())
-        _fail(p, f"{bad} vertex position(s) are NaN or infinite")
     if faces.min() < 0 or faces.max() >= vertices.shape[0]:
         _fail(
             p,
             f"face index out of range (indices {faces.min()}..{faces.max()}, "
             f"{vertices.shape[0]} vertices)",
         )
+    _check_finite(p, vertices, faces)
+    # the extent first: every later step squares coordinates (past 1e154 that overflows)
+    center, radius = extent(vertices[np.unique(faces)])
+    if radius == 0:
+        _fail(p, f"no face has area (the {np.unique(faces).size} vertices the faces use coincide)")
+    check_radius(p, radius)
+    _check_float32_range(p, vertices)
+    degenerate = _degenerate_faces(vertices, faces, center, radius)
+    if degenerate.all():
+        _fail(p, f"no face has area (all {faces.shape[0]} faces are degenerate)")
 
     uvs = None
     uv = getattr(getattr(loaded, "visual", None), "uv", None)
     if uv is not None and not corner_uvs and len(uv) == len(vertices):
         uvs = np.asarray(uv, dtype=np.float32)
-    mesh = Mesh(vertices=vertices, faces=faces, uvs=uvs, name=name if name is not None else p.stem)
-    if warn_degenerate:
-        n_deg = int(
-            (
-                mesh.face_areas() <= 1e-12 * max(float(np.ptp(vertices, axis=0).max()), 1e-30) ** 2
-            ).sum()
-        )
-        if n_deg:
-            warnings.warn(f"{p}: {n_deg} degenerate (zero-area) face(s)", UserWarning, stacklevel=2)
+    mesh = Mesh(
+        vertices=vertices,
+        faces=faces,
+        uvs=uvs,
+        name=name if name is not None else p.stem,
+        source_vertices=vertices,
+    )
+    n_deg = int(degenerate.sum())
+    if warn_degenerate and n_deg:
+        warnings.warn(f"{p}: {n_deg} degenerate (zero-area) face(s)", UserWarning, stacklevel=2)
     return mesh
+
+
+# radius (largest distance of a vertex the faces use from the bounding-box centre) of the meshes
+# drlab accepts: rendering and fitting work in float32, whose squares leave its range past these
+RADIUS_RANGE = (1e-30, 1e30)
+
+
+def check_radius(where, radius: float):
+    """`MeshError` naming `where` unless `radius` (input units) lies in `RADIUS_RANGE`."""
+    lo, hi = RADIUS_RANGE
+    if not lo <= radius <= hi:
+        bounds = f"{lo:.0e} to {hi:.0e}".replace("e+", "e")  # "1e-30 to 1e30"
+        _fail(
+            where, f"mesh radius {radius:.3g} is outside what float32 rendering supports ({bounds})"
+        )
+
+
+def _check_finite(path, vertices: np.ndarray, faces: np.ndarray):
+    """Every vertex (N, 3) finite, used by a face or not: a NaN anywhere marks a bad file."""
+    ok = np.isfinite(vertices).all(axis=1)
+    if ok.all():
+        return
+    first = int(np.flatnonzero(~ok)[0])
+    unused = "" if (faces == first).any() else ", which no face uses"
+    _fail(
+        path,
+        f"{int((~ok).sum())} vertex position(s) are NaN or infinite (the first is vertex "
+        f"{first + 1} of {vertices.shape[0]}, counting from 1{unused})",
+    )
+
+
+def _check_float32_range(path, vertices: np.ndarray):
+    """`Mesh.vertices` is float32: a coordinate past its range (3.4e38) would become inf."""
+    big = np.abs(vertices) > np.finfo(np.float32).max
+    if big.any():
+        _fail(
+            path,
+            f"{int(big.any(axis=1).sum())} vertex position(s) are beyond float32's range "
+            f"(|coordinate| up to {float(np.abs(vertices).max()):.3g}, float32 holds 3.4e38)",
+        )
+
+
+def _degenerate_faces(vertices, faces, center, radius) -> np.ndarray:
+    """(F,) bool: faces with no area, judged in float64 on the mesh centred and scaled to unit
+    radius (so nothing overflows), against each face's own longest edge: area <= 1e-12 x the
+    longest edge squared (collinear or coincident corners). Relative to the face and not to the
+    mesh's extent, so small faces beside one far outlier vertex are not degenerate."""
+    tri = (np.asarray(vertices, np.float64)[faces] - center) / radius  # (F, 3 corners, 3)
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+    longest2 = np.max([(e1 * e1).sum(1), (e2 * e2).sum(1), ((e2 - e1) ** 2).sum(1)], axis=0)
+    return area <= 1e-12 * longest2
 
 
 def validate_mesh(mesh: Mesh, where: str = "mesh") -> Mesh:
@@ -453,26 +657,47 @@ def _torch_like(a: np.ndarray, ref):
     return torch.as_tensor(a, dtype=ref.dtype, device=ref.device)
 
 
-def normalization_for(vertices) -> Normalization:
-    """The unit-sphere normalisation of a point set.
+def extent(vertices) -> tuple[np.ndarray, float]:
+    """(bounding-box centre (3,) float64, radius: the largest distance of a point from it) of
+    finite points (N, 3), in their units, without overflow for any finite input (a radius past
+    float64's range comes back as inf)."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    center = 0.5 * lo + 0.5 * hi  # equals 0.5 * (lo + hi), which overflows past 9e307
+    d = v - center
+    m = float(np.abs(d).max())
+    if m == 0 or 1e-150 < m < 1e150:  # squares stay in range: the plain norm
+        return center, float(np.linalg.norm(d, axis=1).max())
+    with np.errstate(over="ignore"):
+        return center, m * float(np.linalg.norm(d / m, axis=1).max())
+
+
+def normalization_for(vertices, faces=None) -> Normalization:
+    """The unit-sphere normalisation of a point set (N, 3), or of the vertices `faces` (F, 3)
+    use when given (unreferenced vertices are not drawn: they must not move the framing).
 
     center = the axis-aligned bounding-box centre (not the vertex mean: it does not depend on
     how densely a region is tessellated, and it is what LeGO's "centre then divide by the
     largest radius" amounts to for a symmetric head); scale = 1 / (largest distance of a vertex
-    from that centre), so every vertex lies in the closed unit ball and one touches the sphere.
+    from that centre), so every (used) vertex lies in the closed unit ball and one touches the
+    sphere. Pass float64 vertices (`Mesh.positions64`) for a mesh far from the origin.
     """
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    center = 0.5 * (v.min(axis=0) + v.max(axis=0))
-    radius = float(np.linalg.norm(v - center, axis=1).max())
+    if faces is not None:
+        v = v[np.unique(np.asarray(faces, dtype=np.int64))]
+    center, radius = extent(v)
     if not np.isfinite(radius) or radius <= 0:
         raise MeshError("cannot normalise a mesh whose vertices all coincide")
     return Normalization(center=center, scale=1.0 / radius)
 
 
 def normalize_unit_sphere(mesh: Mesh) -> tuple[Mesh, Normalization]:
-    """(mesh in normalised coordinates, the transform). See `normalization_for` for the choice."""
-    norm = normalization_for(mesh.vertices)
-    return mesh.with_vertices(norm.apply(mesh.vertices.astype(np.float64))), norm
+    """(mesh in normalised coordinates, the transform) of all its vertices, as a point set (see
+    `normalization_for`; `drlab render` frames by the vertices the faces use instead). Centred
+    and scaled in float64 (`positions64`), rounded to float32 only afterwards."""
+    v = mesh.positions64()
+    norm = normalization_for(v)
+    return mesh.with_vertices(norm.apply(v)), norm
 
 
 def self_intersections(vertices, faces, max_report: Optional[int] = None) -> np.ndarray:

@@ -37,9 +37,12 @@ def _rows(db):
     try:
         assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
         con.row_factory = sqlite3.Row
-        return [dict(r) for r in con.execute("SELECT * FROM trials ORDER BY idx")]
+        rows = [dict(r) for r in con.execute("SELECT * FROM trials ORDER BY idx")]
     finally:
         con.close()
+    for r in rows:  # a sweep's own trials are stored relative to its folder (``trials/ID``)
+        r["run_dir"] = str(Path(db).parent / r["run_dir"])
+    return rows
 
 
 def test_expand_grid_and_random():

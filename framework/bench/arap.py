@@ -158,25 +158,54 @@ def _case(sub: int, system: str, laplacian: str, iters: int, repeats: int, dtype
     return out
 
 
-def run(argv: list[str]) -> dict:
-    ap = argparse.ArgumentParser(prog="drlab bench arap")
+SYSTEMS, LAPLACIANS = ("sorkine", "neo3df"), ("cotangent", "combinatorial")
+
+
+def _cases(text: str) -> list:
+    """``--cases``: comma-separated SYSTEM:LAPLACIAN pairs, each checked (argparse ``type=``)."""
+    out = []
+    for spec in str(text).split(","):
+        system, _, lap = spec.strip().partition(":")
+        if system not in SYSTEMS or lap not in LAPLACIANS:
+            raise argparse.ArgumentTypeError(
+                f"expected comma-separated SYSTEM:LAPLACIAN (system {'/'.join(SYSTEMS)}, "
+                f"laplacian {'/'.join(LAPLACIANS)}), got {spec!r}"
+            )
+        out.append((system, lap))
+    return out
+
+
+def parse_args(argv):
+    """The bench's options, each checked before any case runs (a one-line `DrlabInputError`
+    naming it); an unknown option is refused rather than ignored."""
+    from drlab.framework.cli.args import ArgumentParser, int_list, int_range
+
+    ap = ArgumentParser(prog="drlab bench arap", description="ARAP benchmark (see its doc).")
+    # subdivision 0 has no vertex near the poles (no handles); 8 is ~655k vertices
     ap.add_argument(
-        "--sizes", default="5,6", help="icosphere subdivisions (5: 10242 v, 6: 40962 v)"
+        "--sizes",
+        type=int_list(1, 8),
+        default="5,6",
+        help="icosphere subdivisions (5: 10242 v, 6: 40962 v)",
     )
-    ap.add_argument("--iters", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--iters", type=int_range(1, 1000), default=2)
+    ap.add_argument("--repeats", type=int_range(1, 1000), default=5)
     ap.add_argument("--dtype", default="float64", choices=["float32", "float64"])
     ap.add_argument(
         "--threads",
-        type=int,
+        type=int_range(1, 1024),
         default=1,
         help="torch/BLAS threads per case (1: like libigl's serial solve; on a shared, "
         "loaded machine more OpenMP threads only add barrier waits)",
     )
-    ap.add_argument("--cases", default=",".join(f"{s}:{l}" for s, l in CASES))
+    ap.add_argument("--cases", type=_cases, default=",".join(f"{s}:{l}" for s, l in CASES))
     ap.add_argument("--json", default=None, help="(python -m only) write the result here")
     ap.add_argument("--_case", default=None, help=argparse.SUPPRESS)
-    a = ap.parse_args(argv)
+    return ap.parse_args(list(argv))
+
+
+def run(argv: list[str]) -> dict:
+    a = parse_args(argv)
     if a._case:
         import torch
 
@@ -194,9 +223,8 @@ def run(argv: list[str]) -> dict:
     env = dict(os.environ)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "DRLAB_THREADS"):
         env[var] = str(a.threads)
-    for sub in [int(x) for x in a.sizes.split(",")]:
-        for spec in a.cases.split(","):
-            system, lap = spec.split(":")
+    for sub in a.sizes:
+        for system, lap in a.cases:
             cmd = [
                 sys.executable,
                 "-m",

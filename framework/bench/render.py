@@ -26,7 +26,6 @@ of a mask loss, edge sampling vs projective (what a speed-up costs in gradient n
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -252,19 +251,39 @@ def gradient_noise(model, res: int, spp: int, seeds: int = 6) -> dict:
     return out
 
 
-def run(argv) -> dict:
-    p = argparse.ArgumentParser(prog="drlab bench render")
-    p.add_argument("--res", default="64,128,256")
+#: the ranges every option is checked against before the bench starts: `drlab render`'s for
+#: pixels and samples, builtin_face's minimum subdivisions (8; 256 is ~400k vertices)
+RES_RANGE, SPP_RANGE, SIZE_RANGE, STEPS_RANGE = (4, 4096), (1, 4096), (8, 256), (1, 10000)
+
+
+def parse_args(argv):
+    """The bench's options, each checked (a one-line `DrlabInputError` naming it, before any
+    work): an unknown option is refused rather than ignored, so a typo never times the
+    default case under the user's name for it."""
+    from drlab.framework.cli.args import ArgumentParser, int_list, int_range
+
+    p = ArgumentParser(prog="drlab bench render", description="Render benchmark (see its doc).")
+    p.add_argument("--res", type=int_list(*RES_RANGE), default="64,128,256", help="pixels per side")
     p.add_argument(
-        "--sizes", default="13,26,52", help="face model subdivisions (~1k, ~4k, ~16k vertices)"
+        "--sizes",
+        type=int_list(*SIZE_RANGE),
+        default="13,26,52",
+        help="face model subdivisions (~1k, ~4k, ~16k vertices)",
     )
-    p.add_argument("--spp", type=int, default=4)
-    p.add_argument("--sppp", type=int, default=1, help="projective baselines' sppp")
-    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--spp", type=int_range(*SPP_RANGE), default=4, help="samples per pixel")
+    # sppp 0 would give the projective estimator no silhouette samples: nothing to time
+    p.add_argument(
+        "--sppp", type=int_range(*SPP_RANGE), default=1, help="projective baselines' sppp"
+    )
+    p.add_argument("--steps", type=int_range(*STEPS_RANGE), default=5, help="timed steps")
     p.add_argument("--no-baseline", action="store_true")
     p.add_argument("--no-compile-count", action="store_true")
     p.add_argument("--noise", action="store_true", help="also measure gradient noise")
-    a = p.parse_args(argv)
+    return p.parse_args(list(argv))
+
+
+def run(argv) -> dict:
+    a = parse_args(argv)
     info = backend.init()
     from drlab.framework.faces.builtin import builtin_face
 
@@ -276,9 +295,9 @@ def run(argv) -> dict:
         "cases": [],
     }
     ref = None
-    for sub in (int(s) for s in a.sizes.split(",")):
+    for sub in a.sizes:
         model = builtin_face(sub)
-        for res in (int(r) for r in a.res.split(",")):
+        for res in a.res:
             fns = {"ours": bridge_step(model, res, a.spp, a.sppp)}
             is_ref = res == 128 and abs(model.template.shape[0] - 4000) < 1500
             if is_ref and not a.no_baseline:

@@ -37,13 +37,39 @@ def _bench_module(name: str):
     raise DrlabInputError(f"unknown benchmark {name!r} (available: {', '.join(available())})")
 
 
+def _bench_help(name: str) -> int:
+    """``drlab bench NAME --help``: the bench's own options (its parser prints them and exits)."""
+    try:
+        _bench_module(name).run(["--help"])
+    except SystemExit as exc:  # argparse's help action: printed, then exit(0)
+        return int(exc.code or 0)
+    return 0
+
+
 def cmd_bench(argv: Sequence[str]) -> int:
-    p = ArgumentParser(prog="drlab bench", description="Run a benchmark and write its JSON.")
-    p.add_argument("name", help="benchmark: " + ", ".join(available()))
-    p.add_argument("--json", required=True, dest="json_path", help="output JSON file")
+    """Parse NAME and --json here, hand the rest to the bench (which checks every option of its
+    own before it starts, so a bad one is exit 2 and one line before anything is written);
+    ``--help`` after NAME shows the bench's options, without NAME the benches."""
+    p = ArgumentParser(
+        prog="drlab bench",
+        description="Run a benchmark and write its JSON (drlab bench NAME --help: its options).",
+        add_help=False,  # -h goes to the bench when a NAME is given
+    )
+    p.add_argument("-h", "--help", action="store_true", help="show this help (or NAME's)")
+    p.add_argument("name", nargs="?", help="benchmark: " + ", ".join(available()))
+    p.add_argument("--json", dest="json_path", help="output JSON file (required)")
     a, rest = p.parse_known_args(argv)
-    if not a.name.isidentifier():
+    if a.name is not None and not a.name.isidentifier():
         raise DrlabInputError(f"unknown benchmark {a.name!r} (available: {', '.join(available())})")
+    if a.help:
+        if a.name is None:
+            p.print_help()
+            return 0
+        return _bench_help(a.name)
+    if a.name is None:
+        raise DrlabInputError("missing NAME; usage: drlab bench NAME --json FILE [options]")
+    if a.json_path is None:
+        raise DrlabInputError(f"missing --json FILE; usage: drlab bench {a.name} --json FILE")
     path = Path(a.json_path)
     if path.is_dir():
         raise DrlabInputError(f"--json {path}: is a directory")

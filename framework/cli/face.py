@@ -21,6 +21,11 @@ from drlab.framework.atomic import check_output_dir, staging_dir
 from drlab.framework.cli.args import ArgumentParser
 from drlab.framework.errors import DrlabInputError
 
+#: the seeds torch.Generator.manual_seed takes (a negative one is taken modulo 2^64, as it has
+#: always been here); outside it torch raises an overflow error
+SEED_RANGE = (-(2**63), 2**64 - 1)
+SCALE_MAX = 100.0  # the bound --scale has always had; the message now states it
+
 
 def _parse(argv):
     p = ArgumentParser(prog="drlab face", description="Built-in face model utilities.")
@@ -35,7 +40,12 @@ def _parse(argv):
     s.add_argument(
         "--expressions", type=int, default=0, help="random expressions per identity (0-100)"
     )
-    s.add_argument("--scale", type=float, default=1.0, help="identity codes ~ N(0, scale^2)")
+    s.add_argument(
+        "--scale",
+        type=float,
+        default=1.0,
+        help=f"identity codes ~ N(0, scale^2), 0 < scale < {SCALE_MAX:g}",
+    )
     s.add_argument("--out", required=True, help="output folder (new or empty)")
     a = p.parse_args(list(argv))
     if a.action != "sample":
@@ -44,8 +54,12 @@ def _parse(argv):
         raise DrlabInputError(f"--n {a.n}: must be 1..10000")
     if not 0 <= a.expressions <= 100:
         raise DrlabInputError(f"--expressions {a.expressions}: must be 0..100")
-    if not (a.scale > 0 and a.scale < 100):
-        raise DrlabInputError(f"--scale {a.scale}: must be > 0")
+    if not SEED_RANGE[0] <= a.seed <= SEED_RANGE[1]:
+        raise DrlabInputError(
+            f"--seed {a.seed}: must be between {SEED_RANGE[0]} and {SEED_RANGE[1]} (a 64-bit seed)"
+        )
+    if not (a.scale > 0 and a.scale < SCALE_MAX):  # (nan fails both)
+        raise DrlabInputError(f"--scale {a.scale}: must be > 0 and < {SCALE_MAX:g}")
     out = Path(a.out)
     check_output_dir(out)
     return a, out

@@ -12,14 +12,17 @@
     drlab --version                           drlab COMMAND --help
 
 Bad input (a missing file, an unknown pass, a wrong config key...) prints ONE line on stderr,
-``drlab COMMAND: problem``, and exits with code 2, writing nothing.
+``drlab COMMAND: problem``, and exits with code 2, writing nothing. Interrupted: exit 130
+(SIGINT) or 143 (SIGTERM), after the command's cleanup ran (no temporary folder is left).
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import signal
 import sys
+import threading
 import warnings
 from typing import Callable, Optional, Sequence
 
@@ -65,6 +68,37 @@ def _one_line_warnings(cmd: str) -> None:
     warnings.showwarning = show
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread like KeyboardInterrupt for SIGINT, so that every
+    ``finally`` and context manager on the way out runs (a command's hidden temporary folder
+    beside --out is removed) before drlab exits with 143. A BaseException, so that no
+    ``except Exception`` of a command swallows it."""
+
+
+_MAIN_PID = os.getpid()
+
+
+def _on_sigterm(signum, frame):
+    if os.getpid() != _MAIN_PID:  # a forked child (not exec'd) inherits the handler: die as usual
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return
+    raise Terminated()
+
+
+def _catch_sigterm() -> Callable[[], None]:
+    """Turn SIGTERM into `Terminated` for the command's duration; returns the function that
+    puts the previous handler back (main() called in-process, by tests, leaves it as found).
+    Outside the main thread Python cannot install a handler: nothing changes there."""
+    global _MAIN_PID
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    _MAIN_PID = os.getpid()
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    # None: the old handler was set outside Python and cannot be reinstalled; the default then
+    return lambda: signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if hasattr(signal, "SIGPIPE"):  # `drlab doctor | head` ends quietly, like other CLI tools
@@ -81,12 +115,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if cmd not in COMMANDS:
         return _fail("", f"unknown command {cmd!r} (commands: {', '.join(COMMANDS)})")
     _one_line_warnings(cmd)
+    restore_sigterm = _catch_sigterm()
     try:
         return int(_command(cmd)(rest) or 0)
     except DrlabInputError as exc:
         return _fail(cmd, str(exc) or type(exc).__name__)
     except KeyboardInterrupt:
         return 130
+    except Terminated:
+        return 143
+    finally:
+        restore_sigterm()
 
 
 if __name__ == "__main__":

@@ -47,6 +47,16 @@ def _parse(argv: Sequence[str]) -> dict:
     return vars(p.parse_args(list(argv)))
 
 
+def _check_out(out: Path) -> None:
+    """--out must be new, empty or an earlier demo's folder, and writable (a one-line
+    `DrlabInputError` before anything is written; a file there is refused, not listed)."""
+    if out.exists() and not out.is_dir():
+        raise DrlabInputError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not (out / "demo.json").exists():
+        raise DrlabInputError(f"--out {out}: exists and is not a demo directory")
+    check_writable_dir(out, "--out")
+
+
 def cli_demo(argv: Sequence[str]) -> int:
     from drlab.framework.lab import report, runner, sweep
 
@@ -59,10 +69,11 @@ def cli_demo(argv: Sequence[str]) -> int:
         print(__doc__)
         return 0
     out = a["out"] or Path.cwd() / "runs" / "out" / f"demo-{_dt.datetime.now():%Y%m%d-%H%M%S}"
-    if out.exists() and any(out.iterdir()) and not (out / "demo.json").exists():
-        print(f"drlab demo: --out {out}: exists and is not a demo directory", file=sys.stderr)
+    try:
+        _check_out(out)
+    except DrlabInputError as exc:
+        print(f"drlab demo: {exc}", file=sys.stderr)
         return 2
-    check_writable_dir(out, "--out")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "demo.json", '{"demo": true}\n')
     t0 = time.time()
@@ -94,6 +105,8 @@ def cli_demo(argv: Sequence[str]) -> int:
             f": {res['error']}" if res.get("error") else ""
         )
         print(f"demo: {name} {note}", flush=True)
+        if res.get("rc") in (130, 143):  # the run caught SIGINT/SIGTERM itself: stop the demo too
+            return int(res["rc"])
         ok &= res["status"] == "done"
         rep = report.write_run_report(out / name) if (out / name / "run.json").exists() else None
         entries.append((name, rep, note))

@@ -32,7 +32,6 @@ a share of the step: the floor of `ratio` that no change outside the renderer ca
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
@@ -137,16 +136,21 @@ class _SectionTimer:
             undo()
 
 
-def run(argv) -> dict:
-    ap = argparse.ArgumentParser(prog="drlab bench lego")
-    ap.add_argument("--res", type=int, default=128)
-    ap.add_argument("--steps", type=int, default=3)
-    ap.add_argument("--width", type=int, default=256)
-    ap.add_argument("--style-codes", type=int, default=2)
+def parse_args(argv):
+    """The bench's options, each checked before anything is built (a one-line
+    `DrlabInputError` naming it); an unknown option is refused rather than ignored."""
+    from drlab.framework.bench.render import RES_RANGE, STEPS_RANGE
+    from drlab.framework.cli.args import ArgumentParser, float_range, int_range
+
+    ap = ArgumentParser(prog="drlab bench lego", description="LeGO step benchmark (see its doc).")
+    ap.add_argument("--res", type=int_range(*RES_RANGE), default=128, help="pixels per level")
+    ap.add_argument("--steps", type=int_range(*STEPS_RANGE), default=3, help="timed steps")
+    ap.add_argument("--width", type=int_range(1, 65536), default=256, help="network width")
+    ap.add_argument("--style-codes", type=int_range(1, 1024), default=2)
     ap.add_argument("--finetune", default="output_head", choices=("output_head", "hyper"))
     ap.add_argument(
         "--support-mask",
-        type=float,
+        type=float_range(0.0),
         default=0.05,
         help="the run's support_mask (0: plain Adam steps; needs --finetune output_head)",
     )
@@ -156,23 +160,30 @@ def run(argv) -> dict:
         choices=("rbf", "vertex"),
         help="the run's shared_space (vertex: the shared bias as a per-vertex displacement)",
     )
-    ap.add_argument("--shared-lr-scale", type=float, default=4.0, help="the run's shared_lr_scale")
+    ap.add_argument(
+        "--shared-lr-scale",
+        type=float_range(0.0, lo_open=True),
+        default=4.0,
+        help="the run's shared_lr_scale",
+    )
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument(
         "--sections",
-        type=int,
+        type=int_range(0),
         default=0,
         help="also run this many steps with each part of the step timed (`sections` in the JSON)",
     )
     ap.add_argument(
         "--memory-steps",
-        type=int,
+        type=int_range(0),
         default=0,
         help="also run this many steps and report the RSS growth (issue 13: 2000 steps)",
     )
-    a = ap.parse_args(list(argv))
-    if a.sections < 0:
-        ap.error(f"--sections must be >= 0, got {a.sections}")
+    return ap.parse_args(list(argv))
+
+
+def run(argv) -> dict:
+    a = parse_args(argv)
     import torch
 
     from drlab.framework.bench import machine_info

@@ -35,28 +35,57 @@ def _median_time(fn, steps: int, warmup: int = 2) -> float:
     return statistics.median(ts)
 
 
-def run(argv) -> dict:
-    ap = argparse.ArgumentParser(prog="drlab bench wrinkles")
-    ap.add_argument("--res", default="128,256")
-    ap.add_argument("--spp", type=int, default=4)
-    ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--budget", type=int, default=100)
-    ap.add_argument("--fit-res", type=int, default=128)
-    ap.add_argument("--methods", default="pso,regressor,regressor_generator_fit")
+def _methods(text: str) -> list:
+    """``--methods``: comma-separated fit methods, each one `fitting.fit` knows."""
+    from drlab.runs.wrinkles.fitting import METHODS
+
+    methods = [m.strip() for m in str(text).split(",") if m.strip()]
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise argparse.ArgumentTypeError(
+            f"unknown fit method {', '.join(bad) or '(none)'}; choose from {', '.join(METHODS)}"
+        )
+    return methods
+
+
+def parse_args(argv):
+    """(options, config) with every option and KEY=VALUE checked before anything is built (a
+    one-line `DrlabInputError` naming it). The leftovers of argparse are the config overrides:
+    one that looks like an option is refused as unknown, not passed on as a config key."""
+    from drlab.framework.cli.args import ArgumentParser, int_list, int_range
+    from drlab.framework.errors import DrlabInputError
+    from drlab.runs.wrinkles.cli import load_config
+
+    res, spp, steps = (16, 4096), (1, 4096), (1, 10000)  # 16: the simulation's smallest size
+    ap = ArgumentParser(prog="drlab bench wrinkles", description="Wrinkles benchmark (see doc).")
+    ap.add_argument("--res", type=int_list(*res), default="128,256", help="patch sizes")
+    ap.add_argument("--spp", type=int_range(*spp), default=4, help="samples per pixel")
+    ap.add_argument("--steps", type=int_range(*steps), default=10, help="timed steps")
+    ap.add_argument("--budget", type=int_range(1), default=100, help="evaluations per fit")
+    ap.add_argument("--fit-res", type=int_range(*res), default=128, help="patch size of the fits")
+    ap.add_argument("--methods", type=_methods, default="pso,regressor,regressor_generator_fit")
     ap.add_argument("--no-fits", action="store_true")
-    a, overrides = ap.parse_known_args(argv)
+    a, overrides = ap.parse_known_args(list(argv))  # KEY=VALUE anywhere among the options
+    bad = [o for o in overrides if o.startswith("-") or "=" not in o]
+    if bad:
+        raise DrlabInputError(
+            f"unrecognized arguments: {' '.join(bad)} (config keys go as KEY=VALUE)"
+        )
+    return a, load_config([], overrides)
+
+
+def run(argv) -> dict:
+    a, cfg = parse_args(argv)
     from drlab.framework.render import backend
 
     info = backend.init()
     from drlab.losses.texture import TextureTarget, shading_mse
-    from drlab.runs.wrinkles.cli import load_config
     from drlab.runs.wrinkles.experiment import fit_options
     from drlab.runs.wrinkles.fitting import ShadingObjective, fit, torch_threads
     from drlab.runs.wrinkles.generator import GeneratorNoise
     from drlab.runs.wrinkles.microgeometry import SimParams, random_params, simulate
     from drlab.scenes.skin_patch import SkinPatch
 
-    cfg = load_config([], overrides)
     out = {"backend": info.variant, "threads": info.threads, "spp": a.spp, "cases": []}
     light = [0.8, 0.0, 1.5]
     lights = [light, [-0.4, 0.7, 1.6]]
@@ -70,7 +99,7 @@ def run(argv) -> dict:
             "load_seconds": time.time() - t0,
             "size": cfg.build.database.size,
         }
-        for res in [int(r) for r in a.res.split(",") if r]:
+        for res in a.res:
             sp = SkinPatch(res, spp=a.spp)
             h = simulate(SimParams(), res, seed=0)
             with torch.no_grad():
@@ -115,7 +144,7 @@ def run(argv) -> dict:
             P = random_params(np.random.default_rng(123))
             with torch.no_grad():
                 tg = [sp.render(simulate(P, a.fit_res, seed=999), light_pos=l) for l in lights]
-            methods = [m for m in a.methods.split(",") if m]
+            methods = a.methods
             fits = {}
             nearest = None
             if any(m in ("nearest_neighbour", "database_pso") for m in methods):

@@ -23,7 +23,8 @@ Each trial is its own run directory ``DIR/trials/ID`` (ID: a hash of its paramet
 output goes to ``DIR/logs/ID.log``. The index ``DIR/index.sqlite`` (WAL journal, busy
 timeouts, one short transaction per update) has the table
 ``trials(id, idx, status, params, config, run_dir, metrics, metric, error, attempts, pid,
-started, finished, updated)``; ``config``, ``params`` and ``metrics`` are JSON. Workers write
+started, finished, updated)``; ``config``, ``params`` and ``metrics`` are JSON, ``run_dir``
+is relative to DIR (``trials/ID``: a moved or copied DIR reads its own trials). Workers write
 their own rows (running -> done/failed); the parent reconciles from the results. Re-running the
 same command resumes: ``done`` trials are skipped, the others (killed, failed, pending) run
 again and continue from their last checkpoint.

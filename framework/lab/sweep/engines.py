@@ -129,6 +129,28 @@ class LocalEngine:
     def close(self) -> None:
         self.ex.shutdown(wait=True, cancel_futures=True)
 
+    def abort(self) -> None:
+        """The sweep was interrupted (SIGINT/SIGTERM): kill the workers rather than wait for
+        their trials (`close` would), as their PR_SET_PDEATHSIG does when the sweep is killed;
+        the trials stay 'running' in the index and the next run resumes them."""
+        import signal
+
+        # the pool's threads then write to the dead workers' pipes: with SIGPIPE at its
+        # default (drlab's CLI sets it, for `| head`) that would kill the sweep with 141
+        # instead of letting it end with its own exit code; ignored, it is an EPIPE error
+        # the pool handles
+        old = None
+        with contextlib.suppress(ValueError, AttributeError):  # (not the main thread; Windows)
+            old = signal.signal(signal.SIGPIPE, signal.SIG_IGN)
+        try:
+            for proc in list((getattr(self.ex, "_processes", None) or {}).values()):
+                with contextlib.suppress(Exception):
+                    proc.kill()
+            self.ex.shutdown(wait=True, cancel_futures=True)
+        finally:
+            if old is not None:
+                signal.signal(signal.SIGPIPE, old)
+
 
 class RayEngine:
     def __init__(self, workers: int, address: Optional[str]):
@@ -186,3 +208,7 @@ class RayEngine:
     def close(self) -> None:
         if self.started:
             self.ray.shutdown()
+
+    def abort(self) -> None:
+        """Interrupted: as `close` (a local Ray takes its tasks down with it)."""
+        self.close()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import sqlite3
 import time
 from pathlib import Path
@@ -117,10 +118,32 @@ class Index:
                     trial["idx"],
                     json.dumps(trial["params"]),
                     json.dumps(trial["config"]),
-                    trial["run_dir"],
+                    self.stored_run_dir(trial["run_dir"]),
                     time.time(),
                 ),
             )
+
+    def stored_run_dir(self, run_dir) -> str:
+        """`run_dir` as the index stores it: relative to the index's folder when inside it
+        (``trials/ID``), so the sweep folder can be moved or copied and read from any working
+        directory; absolute otherwise."""
+        here = os.path.abspath(self.path.parent)
+        there = os.path.abspath(run_dir)
+        rel = os.path.relpath(there, here)
+        return there if rel == os.pardir or rel.startswith(os.pardir + os.sep) else rel
+
+    def resolve_run_dir(self, stored) -> Optional[str]:
+        """A stored ``run_dir`` as a path to open: ``trials/ID`` against the index's folder.
+        Indexes written before drlab stored that form hold the path as the sweep's command line
+        named it (relative to the directory it ran in, or absolute); a sweep always puts its
+        trials in ``DIR/trials/ID``, so such a path is read as this folder's ``trials/ID``
+        too (a moved or copied sweep reads its own trials, never the original's)."""
+        if not stored:
+            return stored
+        p = Path(str(stored))
+        if p.parent.name == "trials":
+            return str(self.path.parent / "trials" / p.name)
+        return str(p if p.is_absolute() else self.path.parent / p)
 
     def mark_running(self, tid: str, pid: int) -> None:
         with self._tx() as c:
@@ -163,7 +186,7 @@ class Index:
 
     def trials(self) -> List[Dict[str, Any]]:
         """Every row, ``params``/``config``/``metrics`` decoded (a cell that is not valid JSON
-        of the right type reads as None)."""
+        of the right type reads as None), ``run_dir`` resolved (`resolve_run_dir`)."""
         with self._tx(write=False) as c:
             rows = c.execute("SELECT * FROM trials ORDER BY idx, id").fetchall()
         out = []
@@ -177,6 +200,7 @@ class Index:
                 d[k] = v if isinstance(v, dict) else None
             if not isinstance(d.get("metric"), (int, float)) or isinstance(d.get("metric"), bool):
                 d["metric"] = None
+            d["run_dir"] = self.resolve_run_dir(d.get("run_dir"))
             out.append(d)
         return out
 

@@ -85,6 +85,35 @@ def best_trial(
     return dict(t, metric=m)
 
 
+def _metric_keys(rows: List[Dict[str, Any]]) -> List[str]:
+    """The dotted keys with a finite number in the done trials' summaries (what a spec's
+    metric could name), sorted."""
+    from drlab.framework.lab.sweep.spec import _flat
+
+    keys = set()
+    for r in rows:
+        if r["status"] == "done":
+            for k in _flat(r.get("metrics") or {}):
+                if trial_metric(r, k) is not None:
+                    keys.add(k)
+    return sorted(keys)
+
+
+def missing_metric_warning(rows: List[Dict[str, Any]], metric_name: Optional[str]) -> Optional[str]:
+    """A one-line warning when trials finished but none has the spec's metric (a typo in
+    ``metric.name``, or a key the experiment does not log), naming the metrics they do have;
+    None otherwise (no metric, or no trial done: the failures say why)."""
+    done = [r for r in rows if r["status"] == "done"]
+    if not metric_name or not done or any(trial_metric(r, metric_name) is not None for r in done):
+        return None
+    keys = _metric_keys(done)
+    have = ", ".join(keys[:20]) + (", ..." if len(keys) > 20 else "") if keys else "none"
+    return (
+        f"warning: metric {metric_name!r}: none of the {len(done)} finished trial(s) has it, "
+        f"so there is no best trial (their metrics: {have})"
+    )
+
+
 def read_existing(out: Path) -> Optional[Dict[str, Any]]:
     """The meta of the sweep already in `out` (read-only), or None when there is none; a
     `SweepError` naming the file when index.sqlite is not a readable sweep index."""
@@ -118,7 +147,12 @@ def run_sweep(
     spec (done trials with the same resolved config, i.e. the same id, are reused) and leaves
     the trials of the old spec out of its results (they stay in the index and on disk); the
     changed keys are printed. An optuna sweep's study depends on its spec, so an edited optuna
-    spec (or a switch between optuna and grid/random) is refused."""
+    spec (or a switch between optuna and grid/random) is refused.
+
+    A metric that no finished trial has (``metric: {name: typo}``) is a one-line warning on
+    stderr naming the metrics they have, and the exit code stays what the trials make it (0
+    when all are done): which keys a trial's summary holds is known only once it ran, the
+    trials themselves succeeded, and fixing the spec's metric and rerunning reuses them."""
     spec = load_spec(spec_path)
     registry.load_plugins(plugins)
     exp = registry.get_experiment(spec["experiment"])
@@ -273,8 +307,13 @@ def run_sweep(
                 )
                 if todo:
                     run_batch(todo)
-        finally:
-            eng.close()
+        except BaseException as exc:
+            if not isinstance(exc, Exception):  # SIGINT / SIGTERM: don't wait for the trials
+                eng.abort()
+            else:
+                eng.close()
+            raise
+        eng.close()
         rows = current_trials(index)
         n_done = sum(r["status"] == "done" for r in rows)
         log(
@@ -282,6 +321,9 @@ def run_sweep(
             f"index {out / 'index.sqlite'}"
         )
         best = best_trial(rows, metric_name, mode) if metric_name else None
+        warn = missing_metric_warning(rows, metric_name)
+        if warn:  # (stderr: the log may go to a file)
+            print(f"drlab sweep: {warn}", file=sys.stderr, flush=True)
         if best:
             log(
                 f"sweep: best {best['id']} {metric_name}={best['metric']:.6g} "

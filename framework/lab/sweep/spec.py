@@ -36,17 +36,40 @@ def overrides_list(ov: Any) -> List[tuple]:
     raise SweepError(f"overrides must be a mapping or a list of key=value, got {type(ov).__name__}")
 
 
+#: the distributions of a random or optuna search space, with their arguments
+DISTRIBUTIONS = {
+    "choice": "a list of values",
+    "uniform": "[low, high]",
+    "loguniform": "[low, high], both > 0",
+    "randint": "[low, high], integers",
+}
+
+
+def _distribution(dist: Any, where: str) -> tuple:
+    """(kind, args) of one space entry (a bare list is a choice); a `SweepError` naming the
+    key when it is not one known distribution with its arguments. Checked apart from the
+    arguments, so an unknown name is reported as such, with the known ones."""
+    if isinstance(dist, list):
+        dist = {"choice": dist}
+    known = ", ".join(DISTRIBUTIONS)
+    if not isinstance(dist, dict) or len(dist) != 1:
+        raise SweepError(f"{where}: expected one of {known} with its arguments, got {dist!r}")
+    ((kind, args),) = dist.items()
+    if kind not in DISTRIBUTIONS:
+        raise SweepError(f"{where}: unknown distribution {kind!r} (known: {known})")
+    return kind, args
+
+
+def _bad_args(where: str, kind: str, args: Any) -> SweepError:
+    return SweepError(
+        f"{where}: bad arguments {args!r} for {kind} (expected {DISTRIBUTIONS[kind]})"
+    )
+
+
 def sample_space(space: Dict[str, Any], rng: _random.Random, where: str) -> Dict[str, Any]:
     out = {}
     for key, dist in space.items():
-        if isinstance(dist, list):
-            dist = {"choice": dist}
-        if not isinstance(dist, dict) or len(dist) != 1:
-            raise SweepError(
-                f"{where}.{key}: expected one of choice/uniform/loguniform/randint "
-                f"with its arguments, got {dist!r}"
-            )
-        ((kind, args),) = dist.items()
+        kind, args = _distribution(dist, f"{where}.{key}")
         try:
             if kind == "choice":
                 out[key] = rng.choice(list(args))
@@ -54,35 +77,28 @@ def sample_space(space: Dict[str, Any], rng: _random.Random, where: str) -> Dict
                 out[key] = rng.uniform(float(args[0]), float(args[1]))
             elif kind == "loguniform":
                 out[key] = math.exp(rng.uniform(math.log(float(args[0])), math.log(float(args[1]))))
-            elif kind == "randint":
+            else:  # randint
                 out[key] = rng.randint(int(args[0]), int(args[1]))
-            else:
-                raise SweepError(
-                    f"{where}.{key}: unknown distribution {kind!r} "
-                    "(choice, uniform, loguniform, randint)"
-                )
-        except (TypeError, ValueError, IndexError):
-            raise SweepError(f"{where}.{key}: bad arguments {args!r} for {kind}") from None
+        except (TypeError, ValueError, IndexError, KeyError):
+            raise _bad_args(f"{where}.{key}", kind, args) from None
     return out
 
 
 def optuna_distribution(key: str, dist: Any):
     import optuna.distributions as od
 
-    if isinstance(dist, list):
-        dist = {"choice": dist}
-    if not isinstance(dist, dict) or len(dist) != 1:
-        raise SweepError(f"optuna.space.{key}: expected one of choice/uniform/loguniform/randint")
-    ((kind, a),) = dist.items()
-    if kind == "choice":
-        return od.CategoricalDistribution(list(a))
-    if kind == "uniform":
-        return od.FloatDistribution(float(a[0]), float(a[1]))
-    if kind == "loguniform":
-        return od.FloatDistribution(float(a[0]), float(a[1]), log=True)
-    if kind == "randint":
+    where = f"optuna.space.{key}"
+    kind, a = _distribution(dist, where)
+    try:
+        if kind == "choice":
+            return od.CategoricalDistribution(list(a))
+        if kind == "uniform":
+            return od.FloatDistribution(float(a[0]), float(a[1]))
+        if kind == "loguniform":
+            return od.FloatDistribution(float(a[0]), float(a[1]), log=True)
         return od.IntDistribution(int(a[0]), int(a[1]))
-    raise SweepError(f"optuna.space.{key}: unknown distribution {kind!r}")
+    except (TypeError, ValueError, IndexError, KeyError):  # (optuna: ValueError for low > high)
+        raise _bad_args(where, kind, a) from None
 
 
 def trial_id(params: Dict[str, Any], tag: str = "") -> str:

@@ -246,9 +246,4 @@ def load_template_mesh(path, fm, what: str = "mesh") -> torch.Tensor:
     v = np.asarray(m.vertices, dtype=np.float64)
     if not np.isfinite(v).all():
         raise DrlabInputError(f"{path}: {what} has non-finite vertex coordinates")
-    # a mesh collapsed to a point (all zeros, or written with too few digits for its scale)
-    # cannot be aligned to the face model: refused here, not inside the similarity fit
-    spread = float(np.sqrt(((v - v.mean(0)) ** 2).sum(-1).mean()))
-    if not spread > 1e-9 * float(np.abs(v).max()):
-        raise DrlabInputError(f"{path}: {what}'s vertices all coincide (spread {spread:.3g})")
     return torch.as_tensor(v, dtype=torch.float32)

@@ -423,7 +423,7 @@ def check_inputs(cfg: Neo3dfConfig) -> None:
         load_targets(cfg.target_png, cfg.target_camera, label_names=names)
 
 
-@experiment("neo3df", config=Neo3dfConfig, check=check_inputs, quick=lambda cfg: _effective(cfg))
+@experiment("neo3df", config=Neo3dfConfig, check=check_inputs, quick=_effective)
 def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
     """Recover identity, expression and the 10 NEO-3DF part offsets from segment masks."""
     old_threads = torch.get_num_threads()

@@ -307,11 +307,11 @@ def run_sweep(
                 )
                 if todo:
                     run_batch(todo)
-        except BaseException as exc:
-            if not isinstance(exc, Exception):  # SIGINT / SIGTERM: don't wait for the trials
-                eng.abort()
-            else:
-                eng.close()
+        except Exception:
+            eng.close()
+            raise
+        except BaseException:  # SIGINT / SIGTERM: don't wait for the trials
+            eng.abort()
             raise
         eng.close()
         rows = current_trials(index)

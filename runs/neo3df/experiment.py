@@ -52,7 +52,14 @@ noise, ``out_of_span`` = edited).
 
 External target: ``target_png=FILE[,FILE...] target_camera=FILE.json[,FILE.json...]`` fits one
 case to that label map (or several views of one face) from the mean face; IoU is measured
-against the given target (no ground truth for identity or offsets).
+against the given target (no ground truth for identity or offsets). A label PNG holds one id
+per pixel (8/16-bit grey, R = G = B, or palette indices): 0 background, k = the k-th name of
+the camera JSON's ``label_names`` (else skin, eyebrows, eyes, nose, upper_lip, lower_lip). A
+camera JSON is a `drlab render` manifest or one of its views (to_world, fov_deg, fov_axis,
+width, height). `runs.neo3df.targets.load_external` checks them before the run directory
+exists (a PNG, 16..4096 px, an orthonormal rotation, the face model in view), maps a
+manifest's cameras of a head in other units / elsewhere onto the model (its
+``normalization``), and the fit adds a similarity pose (``fit_pose``) for a turned head.
 """
 
 from __future__ import annotations
@@ -169,6 +176,11 @@ class Neo3dfConfig:
     target_noise: float = 0.2  # amplitude of the `noise` targets' label noise
     target_png: str = ""  # external target: label PNG(s), comma-separated for several views
     target_camera: str = ""  # ... and camera JSON(s) (one per PNG, or one manifest)
+    fit_pose: bool = True
+    """external targets only: also fit a similarity pose of the face (rotation about the
+    model's centre, translation, scale; stages 1 and 3), since a user's head is seldom exactly
+    where the camera JSON's frame puts the model (the built-in cases' cameras are exact)"""
+    pose_prior: float = 1e-3  # weight of 0.5 w |pose / (0.1 rad, 0.05, 0.05)|^2
     torch_threads: int = 1
     """torch intra-op threads during the run (the fit's tensors are small; more threads cost
     more than they give on a busy machine); 0 keeps the backend's setting"""
@@ -232,6 +244,7 @@ def _validate(cfg: Neo3dfConfig) -> None:
         "anchor_radius",
         "start_offsets",
         "local_prior",
+        "pose_prior",
     ):
         v = getattr(cfg, key)
         if not (math.isfinite(v) and v >= 0):
@@ -279,6 +292,12 @@ def _validate(cfg: Neo3dfConfig) -> None:
     if bool(cfg.target_png) != bool(cfg.target_camera):
         which = "target_camera" if cfg.target_png else "target_png"
         raise ConfigError(f"{which}=: give both target_png and target_camera (or neither)")
+    if cfg.target_png and list(cfg.views) != ["front"]:
+        raise _bad(
+            "views",
+            cfg.views,
+            "with target_png the views are the cameras of target_camera (one PNG per view)",
+        )
     if cfg.target_png:
         from drlab.scenes.face_segments import split_list
 
@@ -295,7 +314,7 @@ def _fit_settings(cfg: Neo3dfConfig):
     re-solved with the cotangent one)."""
     from drlab.runs.neo3df.fit import FitSettings
 
-    own = {"expression_components", "laplacian"}
+    own = {"expression_components", "laplacian", "pose_scale"}
     same = {f.name: getattr(cfg, f.name) for f in fields(FitSettings) if f.name not in own}
     return FitSettings(
         **same, expression_components=tuple(cfg.expression), laplacian="combinatorial"
@@ -325,8 +344,8 @@ def _effective(cfg: Neo3dfConfig) -> dict:
             coarse_res=0,
             eval_spp=min(cfg.eval_spp, 4),
         )
-    if cfg.target_png:
-        e["cases"] = 1
+    if cfg.target_png:  # one case at the cameras' own resolution: quick caps neither
+        e.update(cases=cfg.cases, res=cfg.res)
     return e
 
 
@@ -335,11 +354,13 @@ def _stages(cfg: Neo3dfConfig, eff: dict):
     from drlab.runs.neo3df.fit import Stage
 
     late = resolve_losses(cfg.joint_losses) if cfg.joint_losses else None
+    pose = ("pose",) if cfg.fit_pose and cfg.target_png else ()
+    joint = ("identity", "expression", "parts") + pose
     out = []
     for name, steps, fit, coarse, blur in (
-        ("identity", eff["identity_steps"], ("identity",), True, cfg.blur_identity),
+        ("identity", eff["identity_steps"], ("identity",) + pose, True, cfg.blur_identity),
         ("parts", eff["parts_steps"], ("parts", "expression"), True, cfg.blur_parts),
-        ("joint", eff["joint_steps"], ("identity", "expression", "parts"), False, cfg.blur_joint),
+        ("joint", eff["joint_steps"], joint, False, cfg.blur_joint),
         ("local", eff["local_steps"], ("local",), False, cfg.blur_local),
     ):
         if steps > 0:
@@ -417,10 +438,9 @@ def check_inputs(cfg: Neo3dfConfig) -> None:
     before the run directory is written (`DrlabInputError` naming the file)."""
     if cfg.target_png:
         from drlab.framework.faces.builtin import builtin_face
-        from drlab.scenes.face_segments import load_targets
+        from drlab.runs.neo3df.targets import load_external
 
-        names = tuple(builtin_face().label_names)
-        load_targets(cfg.target_png, cfg.target_camera, label_names=names)
+        load_external(cfg.target_png, cfg.target_camera, builtin_face(), warn=True)
 
 
 @experiment("neo3df", config=Neo3dfConfig, check=check_inputs, quick=_effective)
@@ -444,11 +464,11 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     from drlab.runs.neo3df import cases as C
     from drlab.runs.neo3df.fit import JointFit, View, downsample
     from drlab.runs.neo3df.part_blend import PARTS, PartBlend, offset_names
+    from drlab.runs.neo3df.targets import load_external
     from drlab.scenes.face_segments import (
         border_softness_px,
         default_camera,
         extra_blur_px,
-        load_targets,
         parser_like,
         save_target,
         segments_rgb,
@@ -464,7 +484,8 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     names = tuple(fm.label_names)
     external = None
     if cfg.target_png:
-        external = load_targets(cfg.target_png, cfg.target_camera, label_names=names)
+        external = load_external(cfg.target_png, cfg.target_camera, fm, warn=False)
+        n_cases = 1
         cameras = [t.camera for t in external]
         view_names = [t.camera.name or f"view{i}" for i, t in enumerate(external)]
         view_names = [n if n not in view_names[:i] else f"{n}{i}" for i, n in enumerate(view_names)]
@@ -728,6 +749,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     if case.get("off") is None
                     else dict(zip(onames, case["off"].flatten().tolist())),
                     "beta_fit": fit.beta().tolist(),
+                    "pose_fit": fit.pose().tolist(),
                     "beta_gt": None if case["beta"] is None else case["beta"].tolist(),
                     "psi_fit": {
                         n: float(fit.psi()[fm.expression_index(n)]) for n in cfg.expression

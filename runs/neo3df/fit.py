@@ -35,7 +35,9 @@ import torch
 from drlab.scenes.face_segments import gaussian_blur
 
 #: what a stage may fit
-GROUPS = ("identity", "expression", "parts", "local")
+GROUPS = ("identity", "expression", "parts", "local", "pose")
+#: pose parameters: rotation vector (3, radians), translation (3, model units), log scale (1)
+POSE_DIM = 7
 
 
 @dataclass
@@ -72,6 +74,9 @@ class FitSettings:
     laplacian: str = "combinatorial"
     local_scale: float = 0.01  # normalisation of the local-field coefficients (model units)
     local_prior: float = 1e-3
+    pose_scale: Tuple[float, float, float] = (0.1, 0.05, 0.05)
+    """normalisation of the pose: rotation (radians), translation (model units), log scale"""
+    pose_prior: float = 1e-3  # weight of 0.5 w |pose / pose_scale|^2
 
 
 @dataclass
@@ -94,6 +99,23 @@ class View:
         if coarse and self.coarse is not None:
             return self.coarse, self.target_coarse
         return self.full, self.target
+
+
+def apply_pose(V: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """(N, 3) vertices under the similarity `pose` (7,): exp(pose[6]) * R V + pose[3:6], R the
+    rotation of the rotation vector pose[:3] (radians, about the origin: the model's centre);
+    differentiable (matrix exponential, no singularity at 0)."""
+    r = pose[:3]
+    z = torch.zeros((), dtype=pose.dtype)
+    K = torch.stack(
+        [
+            torch.stack([z, -r[2], r[1]]),
+            torch.stack([r[2], z, -r[0]]),
+            torch.stack([-r[1], r[0], z]),
+        ]
+    )
+    R = torch.linalg.matrix_exp(K)
+    return torch.exp(pose[6]) * (V @ R.T) + pose[3:6]
 
 
 def downsample(masks: torch.Tensor, hw) -> torch.Tensor:
@@ -153,6 +175,7 @@ class JointFit:
         if any("local" in g.fit for g in stages) and n_local == 0:
             raise ValueError("JointFit: a 'local' stage needs blend.local_basis() first")
         self.ln = torch.zeros(n_local, 2)
+        self.qn = torch.zeros(POSE_DIM)
         self._cand: List[dict] = []
         self._base: Optional[dict] = None
         # the multi-start stage: the first one that fits the parts
@@ -187,6 +210,14 @@ class JointFit:
         """(K, 2) local-field coefficients (model units; empty without a local basis)."""
         return self.ln.detach() * self.st.local_scale
 
+    def pose(self) -> torch.Tensor:
+        """(7,) similarity pose: rotation vector (radians), translation, log scale."""
+        return self.qn.detach() * self._pose_scales()
+
+    def _pose_scales(self) -> torch.Tensor:
+        r, t, s = self.st.pose_scale
+        return torch.tensor([r] * 3 + [t] * 3 + [s], dtype=self.qn.dtype)
+
     def vertices(self, laplacian: Optional[str] = None, dtype=torch.float32) -> torch.Tensor:
         """(N, 3) face of the current parameters (no gradient); `laplacian` of the blend
         (default: the fitting one; the experiment evaluates with "cotangent")."""
@@ -200,12 +231,16 @@ class JointFit:
         )
         use_local = ln.numel() > 0 and (ln.requires_grad or float(ln.abs().max()) > 0)
         if not use_local and not on.requires_grad and float(on.abs().max()) == 0.0:
-            return rest.to(dtype)  # zero offsets: the ARAP blend returns the rest shape exactly
-        off = (on * st.offset_scale).to(dtype)
-        local = (ln * st.local_scale).to(dtype) if use_local else None
-        return self.blend.deform(
-            rest.to(dtype), off, laplacian=laplacian or st.laplacian, local=local
-        )
+            V = rest.to(dtype)  # zero offsets: the ARAP blend returns the rest shape exactly
+        else:
+            off = (on * st.offset_scale).to(dtype)
+            local = (ln * st.local_scale).to(dtype) if use_local else None
+            V = self.blend.deform(
+                rest.to(dtype), off, laplacian=laplacian or st.laplacian, local=local
+            )
+        if not self.qn.requires_grad and float(self.qn.abs().max()) == 0.0:
+            return V
+        return apply_pose(V, (self.qn * self._pose_scales()).to(dtype))
 
     # ---------------------------------------------------------------------------- stages
     def stage_of(self, s: int) -> Tuple[int, int, int, int]:
@@ -217,7 +252,12 @@ class JointFit:
 
     def _state(self, k: int) -> dict:
         return dict(
-            bn=self.bn.detach(), pn=self.pn.detach(), on=self.on.detach(), ln=self.ln.detach(), k=k
+            bn=self.bn.detach(),
+            pn=self.pn.detach(),
+            on=self.on.detach(),
+            ln=self.ln.detach(),
+            qn=self.qn.detach(),
+            k=k,
         )
 
     def _begin(self, i: int, k: int) -> None:
@@ -228,9 +268,16 @@ class JointFit:
             else:  # the previous start is done: keep it as a candidate, go back to the base
                 self._cand.append(self._state(k - 1))
                 self.bn, self.pn, self.ln = self._base["bn"], self._base["pn"], self._base["ln"]
+                self.qn = self._base["qn"]
             self.on = self._base["on"] + self._patterns[k] * self.st.start_offsets
         groups, self._params = [], {}
-        for g, name in (("identity", "bn"), ("expression", "pn"), ("parts", "on"), ("local", "ln")):
+        for g, name in (
+            ("identity", "bn"),
+            ("expression", "pn"),
+            ("parts", "on"),
+            ("local", "ln"),
+            ("pose", "qn"),
+        ):
             t = getattr(self, name).detach().clone()
             if g in stg.fit and not (g == "expression" and float(self.expr_mask.sum()) == 0):
                 t.requires_grad_(True)
@@ -245,6 +292,7 @@ class JointFit:
         self._cand.append(self._state(self.n_starts - 1))
         best = min(self._cand, key=lambda c: self._last_loss.get(c["k"], math.inf))
         self.bn, self.pn, self.on, self.ln = best["bn"], best["pn"], best["on"], best["ln"]
+        self.qn = best["qn"]
         self.chosen_start = best["k"]
         self._cand, self._base = [], None
         self._active = None  # the next step starts a new stage (fresh Adam)
@@ -315,6 +363,8 @@ class JointFit:
             out["offset_prior"] = 0.5 * scale * st.offset_prior * (self.on**2).sum()
         if st.local_prior and self.ln.numel() > 0:
             out["local_prior"] = 0.5 * scale * st.local_prior * (self.ln**2).sum()
+        if st.pose_prior and self.qn.requires_grad:
+            out["pose_prior"] = 0.5 * scale * st.pose_prior * (self.qn**2).sum()
         return out
 
     def last_step_of_stage(self, s: int) -> Optional[int]:

@@ -414,3 +414,49 @@ def test_outputs_get_the_umasks_permissions_not_mkstemps(tmp_path):
     assert files and all(stat.S_IMODE(f.stat().st_mode) == 0o644 for f in files), [
         (f.name, oct(stat.S_IMODE(f.stat().st_mode))) for f in files
     ]
+
+
+def test_a_mesh_in_the_built_in_topology_gets_its_labels_and_own_pivots(tmp_path):
+    """An OBJ of the built-in face model's topology (`drlab face sample`, or an edit in any
+    units and pose that keeps the vertex order) renders the segments pass and the hierarchical
+    rig: the model's labels, and pivots measured on the mesh's own vertices (a similarity copy
+    of the mesh gets the similarity-mapped pivots); a mesh of other faces gets neither."""
+    from drlab.framework.cli.render import builtin_topology
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.framework.faces.model import compute_pivots
+
+    fm = builtin_face()
+    g = torch.Generator().manual_seed(4)
+    mesh = fm.mesh(torch.randn(fm.n_shape, generator=g))
+    _, piv = builtin_topology(mesh)
+    own = compute_pivots(mesh.vertices, mesh.faces, mesh.labels, mesh.label_names)
+    for k in own:  # in the model's frame already: the template's similarity is ~identity
+        assert np.abs(piv[k] - own[k]).max() < 2e-3, k
+    a = 0.4
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([12.0, -30.0, 5.0])
+    moved = mesh.with_vertices(100.0 * mesh.vertices.astype(np.float64) @ R.T + t)
+    moved.labels = None
+    found = builtin_topology(moved)
+    assert found is not None and np.array_equal(found[0].labels, mesh.labels)
+    for k in piv:
+        want = 100.0 * piv[k] @ R.T + t
+        assert np.abs(found[1][k] - want).max() < 1e-3 * 100, k
+    other = mesh.with_vertices(mesh.vertices)
+    other.faces = other.faces[:, [0, 2, 1]].copy()  # same vertices, other faces
+    assert builtin_topology(other) is None
+
+    write_obj(tmp_path / "face.obj", moved.vertices, moved.faces)
+    r = drlab(
+        *"render face.obj --rig hierarchical --passes segments,mask --res 16 --spp 1".split(),
+        "--out",
+        "o",
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "built-in face's topology" in r.stderr
+    seg, names = read_exr(tmp_path / "o" / "part_nose_segments.exr")
+    nose = seg[..., list(names).index("nose")]
+    mask = read_exr(tmp_path / "o" / "part_nose_mask.exr")[0][..., 0]
+    assert nose.mean() > 0.1  # the nose view is centred on the mesh's own nose
+    assert np.abs(seg.sum(-1) - mask).max() < 1e-4  # the labels partition the coverage

@@ -272,9 +272,12 @@ def test_user_files_of_a_config_checked_before_the_run_dir(tmp_path):
     bad_png, cam = tmp_path / "bad.png", tmp_path / "cam.json"
     bad_png.write_bytes(b"not a png")
     cam.write_text("{}")
+    assert drlab("face", "sample", "--n", "1", "--out", tmp_path / "fs").returncode == 0
+    face = tmp_path / "fs" / "face_000.obj"
     cases = [
         ("lego", [f"identity_mesh={tmp_path / 'none.obj'}", f"stylized_mesh={ico}"], "none.obj"),
         ("lego", [f"identity_mesh={ico}", f"stylized_mesh={ico}"], "topology"),
+        ("lego", [f"identity_mesh={face}", f"stylized_mesh={face}"], "no style to learn"),
         ("neo3df", [f"target_png={bad_png}", f"target_camera={cam}"], "cam.json"),
     ]
     for k, (name, overrides, what) in enumerate(cases):

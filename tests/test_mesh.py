@@ -391,3 +391,62 @@ def test_small_faces_beside_one_far_vertex_are_not_degenerate(tmp_path):
         warnings.simplefilter("error")
         m = load_mesh(_obj(tmp_path / "outlier.obj", v, f))
     assert m.n_faces == len(f)
+
+
+def _tri_grid_obj(n=4) -> tuple[list, list]:
+    """`v` and `f` lines of an n x n vertex grid in the z=0 plane, two triangles a cell."""
+    v = [f"v {i} {j} {0.1 * i * j}" for j in range(n) for i in range(n)]
+    f = []
+    for j in range(n - 1):
+        for i in range(n - 1):
+            a = j * n + i + 1
+            f += [f"f {a} {a + 1} {a + n + 1}", f"f {a} {a + n + 1} {a + n}"]
+    return v, f
+
+
+def test_obj_of_several_materials_keeps_the_files_vertices(tmp_path):
+    """A Blender-like OBJ whose faces switch material (`usemtl`) halfway: trimesh splits it by
+    material and repeats the shared vertices (16 became 24 here); load_mesh keeps the file's
+    16 vertices in file order and its faces."""
+    v, f = _tri_grid_obj()
+    p = tmp_path / "mats.obj"
+    p.write_text("\n".join(["mtllib m.mtl", "o Grid", *v, "usemtl A", *f[:9], "usemtl B", *f[9:]]))
+    plain = tmp_path / "plain.obj"
+    plain.write_text("\n".join([*v, *f]) + "\n")
+    a, b = load_mesh(p), load_mesh(plain)
+    assert a.vertices.shape == (16, 3) and np.array_equal(a.vertices, b.vertices)
+    assert np.array_equal(a.faces, b.faces)
+
+
+def test_obj_negative_indices_count_from_their_own_line(tmp_path):
+    """OBJ's negative indices are relative to the vertices read before the face line (an
+    exporter writing each object's faces after its own vertices relies on it)."""
+    p = tmp_path / "rel.obj"
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\nv 5 0 0\nv 6 0 0\nv 5 1 1\nf -3 -2 -1\n")
+    assert load_mesh(p).faces.tolist() == [[0, 1, 2], [3, 4, 5]]
+    p.write_text("v 0 0 0\nv 1 0 0\nf -3 -2 -1\nv 0 1 0\n")
+    _one_line_error(p, r"face index out of range \(-3 with 2 vertices read before it\)")
+
+
+def test_obj_with_a_utf8_bom_keeps_its_first_vertex(tmp_path):
+    """A UTF-8 byte-order mark (Windows tools) before the first `v` line used to hide that
+    vertex, so every face index was off by one vertex ('face index out of range')."""
+    v, f = _tri_grid_obj()
+    text = "\r\n".join([*v, *f]) + "\r\n"
+    p = tmp_path / "bom.obj"
+    p.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    plain = tmp_path / "plain.obj"
+    plain.write_text(text)
+    a, b = load_mesh(p), load_mesh(plain)
+    assert a.vertices.shape == (16, 3) and np.array_equal(a.vertices, b.vertices)
+    assert np.array_equal(a.faces, b.faces)
+
+
+def test_obj_polygons_split_as_trimesh_splits_them(tmp_path):
+    """Quads and larger polygons: the triangles of the own parser (used when trimesh's result is
+    not the file's) are those trimesh makes, in line order."""
+    from drlab.framework.geometry.mesh import _split_polygons
+
+    refs = np.array([0, 1, 2, 3, 4, 0, 1, 2, 3, 0, 1, 5])
+    tris = _split_polygons(refs, np.array([5, 4, 3]))
+    assert tris.tolist() == [[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 1, 2], [2, 3, 0], [0, 1, 5]]

@@ -6,9 +6,9 @@ Writes ``DIR/face_000.obj`` ... (neutral), with ``--expressions K`` also
 ``DIR/face_000_expr_00.obj`` ... (K random expressions per identity), and ``DIR/codes.json``
 (the identity and expression codes, the model, the vertex and face counts). Codes: identity
 beta ~ N(0, scale^2) from ``--seed``; expressions psi ~ N(0, 0.5^2) with jaw_open / eye_close
-one-sided. Bad input (N < 1, K < 0, a DIR that is a file or not empty): one line, exit 2,
-nothing written. Files go to a temporary folder beside DIR and are moved in when all are
-written.
+one-sided. Bad input (N < 1, K < 0, more than 10000 meshes N x (1 + K) in all, a DIR that
+is a file or not empty): one line, exit 2, nothing written. Files go to a temporary folder
+beside DIR and are moved in when all are written.
 """
 
 from __future__ import annotations
@@ -25,6 +25,9 @@ from drlab.framework.errors import DrlabInputError
 #: always been here); outside it torch raises an overflow error
 SEED_RANGE = (-(2**63), 2**64 - 1)
 SCALE_MAX = 100.0  # the bound --scale has always had; the message now states it
+#: meshes one call writes, N x (1 + K): each OBJ of the built-in face is ~0.3 MB, so the
+#: bounds of --n and --expressions alone (10000 x 101 files) would be ~300 GB
+MAX_MESHES = 10000
 
 
 def _parse(argv):
@@ -54,6 +57,12 @@ def _parse(argv):
         raise DrlabInputError(f"--n {a.n}: must be 1..10000")
     if not 0 <= a.expressions <= 100:
         raise DrlabInputError(f"--expressions {a.expressions}: must be 0..100")
+    total = a.n * (1 + a.expressions)
+    if total > MAX_MESHES:
+        raise DrlabInputError(
+            f"--n {a.n} --expressions {a.expressions}: {total} meshes (N x (1 + K)), at most "
+            f"{MAX_MESHES} a call"
+        )
     if not SEED_RANGE[0] <= a.seed <= SEED_RANGE[1]:
         raise DrlabInputError(
             f"--seed {a.seed}: must be between {SEED_RANGE[0]} and {SEED_RANGE[1]} (a 64-bit seed)"

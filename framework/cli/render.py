@@ -11,7 +11,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -35,7 +37,47 @@ def load_mesh_arg(spec: str):
         return fm.mesh(), pivots
     from drlab.framework.geometry.mesh import load_mesh
 
-    return load_mesh(spec), None
+    mesh = load_mesh(spec)
+    if mesh.labels is None:
+        found = builtin_topology(mesh)
+        if found is not None:
+            mesh, pivots = found
+            print(
+                f"{spec}: the built-in face's topology: its labels and pivots are used "
+                "(segments pass, hierarchical rig)",
+                file=sys.stderr,
+            )
+            return mesh, pivots
+    return mesh, None
+
+
+def builtin_topology(mesh):
+    """(mesh with the built-in face's labels, pivots (name -> (3,)) in the mesh's coordinates)
+    when `mesh` has the built-in face model's topology (the same faces, vertex for vertex: what
+    `drlab face sample` writes, or an edit of it that kept the vertex order), else None.
+
+    The pivots are measured on the mesh's own vertices, in the model's frame: the mesh is
+    brought there by the similarity that best maps the model's template onto it (a head in
+    millimetres, turned or moved keeps its own eyes, nose and mouth), then mapped back."""
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.framework.faces.model import compute_pivots
+    from drlab.framework.geometry.alignment import similarity_transform
+
+    fm = builtin_face()
+    faces = fm.faces.cpu().numpy() if hasattr(fm.faces, "cpu") else np.asarray(fm.faces)
+    if mesh.n_vertices != fm.n_vertices or not np.array_equal(mesh.faces, faces):
+        return None
+    import torch
+
+    v = torch.from_numpy(mesh.positions64())  # (N, 3) the file's coordinates, float64
+    sim = similarity_transform(fm.template.detach().double(), v)  # model frame -> mesh's
+    canonical = sim.apply_inverse_to_vectors(v - sim.translation)  # (N, 3) in the model frame
+    labels = fm.labels.cpu().numpy()
+    piv = compute_pivots(canonical.numpy(), faces, labels, tuple(fm.label_names))
+    pivots = {
+        k: sim.apply(torch.from_numpy(np.asarray(p, np.float64))).numpy() for k, p in piv.items()
+    }
+    return replace(mesh, labels=labels, label_names=tuple(fm.label_names)), pivots
 
 
 def mesh_source(spec: str) -> str:

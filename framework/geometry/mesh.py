@@ -154,10 +154,11 @@ def _obj_plain_whitespace(data: bytes) -> bytes:
     return _OBJ_INDENT.sub(b"", data.translate(_OBJ_WHITESPACE))
 
 
-def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, int]:
+def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     """Cheap structural checks trimesh does not do (it silently drops malformed lines).
 
-    Returns (the `v` positions in file order, number of triangles the `f` lines describe)."""
+    Returns (the `v` positions (N, 3) float64 in file order, the triangles (T, 3) int64, 0-based,
+    that the `f` lines describe: see `_obj_triangles`)."""
     n_v = len(_OBJ_V.findall(data))
     n_f = len(_OBJ_F.findall(data))
     bad_v = n_v - len(_OBJ_V_OK.findall(data))
@@ -179,24 +180,56 @@ def _check_obj_text(path, data: bytes) -> tuple[np.ndarray, int]:
         _fail(
             path, "malformed OBJ: a vertex coordinate is not a number (file truncated or corrupt?)"
         )
-    # face references: 1-based, negative = relative to the vertices read so far (here: all)
-    face_lines = [ln.split()[1:] for ln in data.splitlines() if ln.lstrip()[:2] in (b"f ", b"f\t")]
-    tri = sum(len(t) - 2 for t in face_lines)
-    try:
-        ints = [int(tok.split(b"/")[0]) for t in face_lines for tok in t]
-    except ValueError:
-        _fail(path, "malformed OBJ: a face index is not an integer (file truncated or corrupt?)")
-    n = raw_v.shape[0]
-    huge = next((i for i in ints if i > n or i < -n), None)  # also past int64: check in Python
-    if huge is not None:
-        _fail(path, f"face index out of range ({_shown(huge)} with {n} vertices)")
-    refs = np.array(ints, dtype=np.int64)
-    if refs.size:
-        n = raw_v.shape[0]
-        bad = (refs == 0) | (refs > n) | (refs < -n)
-        if bad.any():
-            _fail(path, f"face index out of range ({int(refs[bad][0])} with {n} vertices)")
-    return raw_v, tri
+    return raw_v, _obj_triangles(path, data, raw_v.shape[0])
+
+
+def _obj_triangles(path, data: bytes, n: int) -> np.ndarray:
+    """(T, 3) int64 0-based triangles of the `f` lines of OBJ text with `n` `v` lines, in line
+    order, polygons split as trimesh splits them (a quad a b c d into (a, b, c), (c, d, a),
+    larger ones as a fan from their first corner). A positive index counts from 1 over all the
+    file's vertices, a negative one back from the last vertex read BEFORE its line (the OBJ
+    rule; an exporter that writes each object's faces after its vertices relies on it)."""
+    seen, refs, sizes = 0, [], []
+    for ln in data.splitlines():
+        head = ln.lstrip()[:2]
+        if head in (b"v ", b"v\t"):
+            seen += 1
+        elif head in (b"f ", b"f\t"):
+            tok = ln.split()[1:]
+            try:
+                ints = [int(t.split(b"/")[0]) for t in tok]
+            except ValueError:
+                _fail(
+                    path,
+                    "malformed OBJ: a face index is not an integer (file truncated or corrupt?)",
+                )
+            for i in ints:  # Python ints: also past int64
+                if i == 0 or i > n or i < -seen:
+                    count, more = (seen, " read before it") if i < 0 else (n, "")
+                    _fail(
+                        path, f"face index out of range ({_shown(i)} with {count} vertices{more})"
+                    )
+            refs += [i - 1 if i > 0 else seen + i for i in ints]
+            sizes.append(len(ints))
+    return _split_polygons(np.asarray(refs, np.int64), np.asarray(sizes, np.int64))
+
+
+def _split_polygons(refs: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """(T, 3) triangles of polygons given as their corners `refs` (sum(sizes),) back to back
+    and their corner counts `sizes` (P,), in polygon order: quads as (a, b, c), (c, d, a), other
+    polygons as the fan (a, b, c), (a, c, d), ... (trimesh's OBJ convention)."""
+    start = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    tris, keys = [], []
+    for k in np.unique(sizes).tolist():
+        poly = np.flatnonzero(sizes == k)  # (P_k,)
+        corners = refs[start[poly][:, None] + np.arange(k)]  # (P_k, k)
+        pick = [[0, 1, 2], [2, 3, 0]] if k == 4 else [[0, i, i + 1] for i in range(1, k - 1)]
+        tris.append(corners[:, pick].reshape(-1, 3))  # (P_k * (k - 2), 3)
+        keys.append((poly[:, None] * sizes.max() + np.arange(k - 2)).reshape(-1))
+    if not tris:
+        return np.zeros((0, 3), np.int64)
+    order = np.argsort(np.concatenate(keys), kind="stable")
+    return np.concatenate(tris)[order]
 
 
 def _ply_header(path, data: bytes) -> dict:
@@ -333,6 +366,17 @@ def _same_order(loaded, raw_v) -> bool:
     return v.shape == raw_v.shape and bool(np.array_equal(v, raw_v, equal_nan=True))
 
 
+def _same_mesh(loaded, raw_v: np.ndarray, tris: np.ndarray) -> bool:
+    """Whether trimesh's result holds the file's vertices (N, 3) in file order and its
+    triangles (T, 3): it splits an OBJ by material (`usemtl`), repeating the shared vertices,
+    and counts a negative index from the end of the file, not from its own line."""
+    f = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
+    return _same_order(loaded, raw_v) and f.shape == tris.shape and bool(np.array_equal(f, tris))
+
+
+_UTF8_BOM = b"\xef\xbb\xbf"
+
+
 def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True) -> Mesh:
     """Load a triangle mesh from .obj or .ply with validation.
 
@@ -365,17 +409,17 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
     expect_v = None
     raw_v = None
     corner_uvs = False
-    n_face_refs = 0
+    tris = None
     ply_info = None
     if ext == ".obj":
         if b"\x00" in data[:4096]:
             _fail(p, "not a text OBJ file (binary data)")
-        data = _obj_plain_whitespace(data)
-        raw_v, n_face_refs = _check_obj_text(p, data)
+        data = _obj_plain_whitespace(data.removeprefix(_UTF8_BOM))  # a BOM hid the first line
+        raw_v, tris = _check_obj_text(p, data)
         expect_v = raw_v.shape[0]
         if expect_v == 0:
             _fail(p, "empty mesh: no vertices")
-        if n_face_refs == 0:
+        if len(tris) == 0:
             _fail(p, f"empty mesh: {expect_v} vertices but no faces")
     else:
         ply_info = _ply_header(p, data)
@@ -405,6 +449,10 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
                 # trimesh re-indexed vertices to make UVs per-vertex (v/vt indices differ):
                 # keep the file's vertex order instead and drop the (per-corner) UVs
                 loaded = trimesh.load(source(), maintain_order=True, **kwargs)
+                corner_uvs = True
+            if ext == ".obj" and not _same_mesh(loaded, raw_v, tris):
+                # the file's own vertices and triangles (no UVs): see `_same_mesh`
+                loaded = trimesh.Trimesh(raw_v, tris, process=False)
                 corner_uvs = True
     except MeshError:
         raise

@@ -17,7 +17,10 @@ express), the mean displacement added and the alignment used (null when none was
 A run of ``--style zoo`` holds one D_T per style (``dt/NAME.pt``): pick one with ``--style``.
 Bad input (missing run dir or D_T, a run of another face model, a bad or foreign-topology mesh,
 two inputs with the same stem, a non-empty DIR): one line, exit 2, nothing written; every input
-is checked before anything is computed.
+is checked before anything is computed. A mesh's faces may be the model's triangles in another
+order or starting at another corner (the output has the model's faces); another vertex or
+triangle count, flipped winding or other triangles are refused, saying which. A D_T that adds
+nothing (an exemplar pair of equal meshes) or moves the whole head warns once.
 """
 
 from __future__ import annotations
@@ -199,6 +202,28 @@ def load_networks(path: Path, fm):
 # the model's own faces fit to ~0.0002 with the full D_S and ~0.01 with a quick run's, while a
 # mirrored or flattened face or one with an outlier vertex fit to 0.15-0.28
 FIT_WARN = 0.05
+# the style a D_T adds (mean vertex distance, model units) below which it adds nothing (an
+# exemplar pair of two equal meshes trains D_T = D_S: 0 to ~1e-6), and above which (a fraction of
+# the mean face's RMS radius, ~0.6) it is more a move of the whole head than a style (a stylised
+# exemplar translated or turned as a whole in the sculpting tool)
+STYLE_EMPTY = 1e-5
+STYLE_WHOLE_HEAD = 0.25
+
+
+def style_warning(added: float, radius: float):
+    """A warning (str) about a D_T's added displacement `added` (model units) on a face of RMS
+    radius `radius` (model units), or None when it looks like a style."""
+    if added < STYLE_EMPTY:
+        return (
+            f"the run's D_T adds nothing (mean {added:.2g}): were its exemplar meshes "
+            "identical? the outputs equal the inputs"
+        )
+    if added > STYLE_WHOLE_HEAD * radius:
+        return (
+            f"the run's style moves every vertex by {added:.3g} on average ({added / radius:.0%} "
+            "of the face's radius): was the stylised exemplar moved or turned as a whole?"
+        )
+    return None
 
 
 def apply_style(ds, dt, fm, vertices, fit_steps: int = 100):
@@ -222,6 +247,12 @@ def apply_style(ds, dt, fm, vertices, fit_steps: int = 100):
     if sim is not None:
         d = sim.apply_inverse_to_vectors(d.double()).to(vertices.dtype)
     return vertices + d, fit, added, sim
+
+
+def _model_radius(fm) -> float:
+    """RMS distance (model units) of the mean face's vertices from their centroid."""
+    t = fm.template.double()
+    return float(((t - t.mean(0)) ** 2).sum(-1).mean().sqrt())
 
 
 def cmd_lego(argv: Sequence[str]) -> int:
@@ -258,6 +289,9 @@ def cmd_lego(argv: Sequence[str]) -> int:
                     "alignment": None if sim is None else sim.as_dict(),
                 }
             )
+            note = style_warning(added, _model_radius(fm))
+            if note and not report[:-1]:  # the same D_T for every mesh: once
+                warnings.warn(f"{dt_path}: {note}", stacklevel=1)
             if fit > FIT_WARN:
                 warnings.warn(
                     f"{src}: fit error {fit:.3f} (> {FIT_WARN}): the face model's codes do not "

@@ -682,7 +682,8 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     state = run.restore()
     ctx.resume_extra = {}
     if cfg.style != "zoo" or cfg.identity_mesh:
-        summary, extra, dt, z_ex = run_style(ctx, cfg.style, 0, state)
+        name = "user" if cfg.identity_mesh else cfg.style  # what the log and dt.pt call it
+        summary, extra, dt, z_ex = run_style(ctx, name, 0, state)
         extra.update(ds=_ds_info(ctx), total_seconds=time.time() - t_start)
         atomic_write_text(run.out / "extra_metrics.json", json.dumps(extra, indent=2))
         with torch.no_grad():

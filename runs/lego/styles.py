@@ -25,6 +25,7 @@ similarity that maps the identity mesh onto the model's mean face (`to_model_fra
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, Optional
@@ -183,9 +184,44 @@ class ExemplarPair:
         it is outside the frame) moves the stylised one too, so the pair's difference (the style)
         is only rotated and rescaled."""
         out = [load_template_mesh(p, fm) for p in (identity_path, stylized_path)]
+        problem = pair_problem(out[0], out[1])
+        if problem:
+            raise DrlabInputError(f"{stylized_path}: {problem}")
+        note = pair_warning(out[0], out[1])
+        if note:
+            warnings.warn(f"{stylized_path}: {note}", stacklevel=2)
         ident, sim = to_model_frame(out[0], fm)
         styl = out[1] if sim is None else sim.apply(out[1])
         return ExemplarPair(ident, styl, name=Path(stylized_path).stem, alignment=sim)
+
+
+# an exemplar pair whose difference a similarity (a move, turn or scale of the whole head)
+# explains but for this fraction of it is warned about (the zoo's styles leave 1.1-2.4 of it)
+WHOLE_HEAD_FRACTION = 0.2
+
+
+def pair_problem(identity: torch.Tensor, stylized: torch.Tensor) -> str:
+    """'' or why an exemplar pair (N, 3) + (N, 3) cannot be learned from: identical meshes have
+    no style (D_T would equal D_S and every output its input)."""
+    if bool((identity == stylized).all()):
+        return "the stylised mesh equals the identity mesh: there is no style to learn"
+    return ""
+
+
+def pair_warning(identity: torch.Tensor, stylized: torch.Tensor) -> Optional[str]:
+    """A warning (str) when the exemplar pair's difference is mostly a similarity of the whole
+    head (the stylised mesh moved, turned or scaled in the sculpting tool): LeGO would learn
+    that move as the style. None otherwise. identity, stylized: (N, 3)."""
+    raw = float((stylized.double() - identity.double()).norm(dim=-1).mean())
+    sim = similarity_transform(identity, stylized)
+    left = float((stylized.double() - sim.apply(identity.double())).norm(dim=-1).mean())
+    if raw > 0 and left < WHOLE_HEAD_FRACTION * raw:
+        return (
+            f"it differs from the identity mesh by {raw:.3g} on average, and all but {left:.3g} "
+            "of that is a move, turn or scale of the whole head: LeGO learns it as the style "
+            "(was the stylised mesh moved in the sculpting tool?)"
+        )
+    return None
 
 
 # A mesh whose best similarity onto the mean face is within these bounds is taken to be in the
@@ -226,24 +262,63 @@ def to_model_frame(
     return sim.apply(V).to(vertices.dtype), sim
 
 
-def load_template_mesh(path, fm, what: str = "mesh") -> torch.Tensor:
-    """Vertices (N,3) float32 of a mesh file in `fm`'s topology (same vertex count and the
-    same faces in the same order); a `DrlabInputError` naming the file otherwise."""
+def load_template_mesh(path, fm) -> torch.Tensor:
+    """Vertices (N, 3) float32 of a user's mesh file in `fm`'s vertex order; a one-line
+    `DrlabInputError` naming the file and the problem otherwise. Only the vertices are used
+    (training and `drlab lego apply` write the model's faces), so the file's faces only have to
+    be the model's triangles: in any order, each starting at any corner (as some exporters and
+    quad round trips write them)."""
     from drlab.framework.geometry.mesh import load_mesh
 
     m = load_mesh(path)
-    faces = np.asarray(m.faces)
-    if (
-        m.vertices.shape[0] != fm.n_vertices
-        or faces.shape != tuple(fm.faces.shape)
-        or not np.array_equal(faces, fm.faces.numpy())
-    ):
+    if m.n_vertices != fm.n_vertices:
         raise DrlabInputError(
-            f"{path}: {what} must have the face model's topology ({fm.n_vertices} vertices, "
-            f"{fm.faces.shape[0]} faces in the same order); got {m.vertices.shape[0]} vertices, "
-            f"{faces.shape[0]} faces"
+            f"{path}: {m.n_vertices} vertices, the face model has {fm.n_vertices} (not its "
+            "topology: another mesh, or vertices merged, split or added by an export; keep the "
+            "vertex order: trimesh process=False, no merge by distance or subdivision)"
         )
-    v = np.asarray(m.vertices, dtype=np.float64)
+    problem = topology_problem(np.asarray(m.faces), fm.faces.numpy())
+    if problem:
+        raise DrlabInputError(f"{path}: {problem}")
+    v = m.positions64()
     if not np.isfinite(v).all():
-        raise DrlabInputError(f"{path}: {what} has non-finite vertex coordinates")
+        raise DrlabInputError(f"{path}: non-finite vertex coordinates")
     return torch.as_tensor(v, dtype=torch.float32)
+
+
+def _oriented_rows(faces):
+    """(F, 3) triangles, each rotated to start at its smallest index (orientation kept), rows
+    sorted: equal for two triangle lists that differ only in face order and starting corner."""
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    k = f.argmin(axis=1)
+    rot = f[np.arange(len(f))[:, None], (k[:, None] + np.arange(3)) % 3]
+    return rot[np.lexsort(rot.T[::-1])]
+
+
+def topology_problem(faces, model_faces) -> str:
+    """'' when `faces` (F, 3) are the model's triangles `model_faces` (F_m, 3) over the same
+    vertices (any face order, any starting corner), else one sentence saying how they differ:
+    the count, the winding (flipped normals or a mirroring export) or the triangles (a
+    re-triangulation or vertices renumbered)."""
+    if faces.shape == model_faces.shape and np.array_equal(faces, model_faces):
+        return ""
+    if len(faces) != len(model_faces):
+        return (
+            f"{len(faces)} triangles, the face model has {len(model_faces)}: faces were added, "
+            "removed or split (it must keep the model's topology)"
+        )
+    mine, model = _oriented_rows(faces), _oriented_rows(model_faces)
+    if np.array_equal(mine, model):
+        return ""
+    if np.array_equal(_oriented_rows(faces[:, ::-1]), model):
+        return (
+            "every face is wound the other way round (flipped normals, a mirroring export or "
+            "renumbered vertices)"
+        )
+    unsorted = np.sort(faces, axis=1)
+    known = {tuple(r) for r in np.sort(model_faces, axis=1).tolist()}
+    n_bad = sum(tuple(r) not in known for r in unsorted.tolist())
+    return (
+        f"{n_bad} of {len(faces)} triangles are not the face model's (re-triangulated, or the "
+        "vertices renumbered by the export): the vertex order must be the model's"
+    )

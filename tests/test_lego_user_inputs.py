@@ -1,0 +1,205 @@
+"""`drlab lego apply` and `drlab face sample` on meshes as a user's own tools write them: the
+exports that keep the model's vertices are stylised like the original, those that do not are
+refused in one line naming the file and the problem (exit 2, nothing written), and a run whose
+style is empty or moves the whole head says so."""
+
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+import torch
+
+from drlab.framework.cli.main import main
+
+
+def _fake_run(path, fm, offset):
+    """A run directory whose D_T adds the constant `offset` (3,) to D_S (model units)."""
+    from drlab.runs.lego.deformation import (
+        DeformConfig,
+        face_model_digest,
+        least_squares_init,
+        make_network,
+    )
+
+    dcfg = DeformConfig(
+        width=32, rank=4, shape_code=8, expr_code=8, hyper_hidden=16, rbf_centres=32
+    )
+    ds = make_network(fm, dcfg)
+    least_squares_init(ds, fm, n_samples=500)
+    dt = make_network(fm, dcfg)
+    dt.load_state_dict(ds.state_dict())
+    with torch.no_grad():
+        dt.base_b[-1] += torch.tensor(offset, dtype=torch.float32)
+    path.mkdir()
+    blob = {"dt": dt.state_dict(), "ds": ds.state_dict(), "net": asdict(dcfg)}
+    torch.save({**blob, "face_model_digest": face_model_digest(fm), "style": "f"}, path / "dt.pt")
+    return path
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """(runs by name: offset, none, far; a sampled face's OBJ text, its vertices, the model)."""
+    from drlab.framework.faces.builtin import builtin_face
+
+    fm = builtin_face()
+    d = tmp_path_factory.mktemp("user")
+    runs = {
+        name: _fake_run(d / name, fm, off)
+        for name, off in (("offset", [0.0, 0.01, 0.02]), ("none", [0.0, 0.0, 0.0]),
+                          ("far", [10.0, 0.0, 0.0]))
+    }  # fmt: skip
+    assert main(["face", "sample", "--n", "1", "--seed", "5", "--out", str(d / "faces")]) == 0
+    src = d / "faces" / "face_000.obj"
+    return runs, src, fm, d
+
+
+def _exports(text: str, v: np.ndarray, f: np.ndarray) -> dict:
+    """{name: OBJ bytes} of one mesh as other tools write it, all with the same vertices."""
+    V = [f"v {a:.9g} {b:.9g} {c:.9g}" for a, b, c in v.tolist()]
+    F = [f"f {a} {b} {c}" for a, b, c in (f + 1).tolist()]
+    h = len(F) // 2
+    perm = np.random.default_rng(0).permutation(len(F))
+    rot = [f"f {b} {c} {a}" for a, b, c in (f + 1).tolist()]
+    n = len(V)
+    neg = [f"f {a - n - 1} {b - n - 1} {c - n - 1}" for a, b, c in (f + 1).tolist()]
+    blender = ["# Blender", "mtllib face.mtl", "o Face", *V, "s 0", "usemtl Skin", *F[:h],
+               "usemtl Lips", *F[h:]]  # fmt: skip
+    return {
+        "bom_crlf": b"\xef\xbb\xbf" + "\r\n".join([*V, *F, ""]).encode(),
+        "two_materials": "\n".join([*blender, ""]).encode(),
+        "faces_shuffled": "\n".join([*V, *[F[i] for i in perm], ""]).encode(),
+        "corners_rotated": "\n".join([*V, *rot, ""]).encode(),
+        "negative": "\n".join([*V, *neg, ""]).encode(),
+        "sampled": text.encode(),
+    }
+
+
+def test_exports_that_keep_the_vertices_get_the_same_style(setup, tmp_path, capsys):
+    """BOM + CRLF, two materials (trimesh repeats their shared vertices), shuffled faces,
+    rotated corners, negative indices: each output equals the plain sample's, vertex for
+    vertex (before: the BOM and the materials were refused or mis-read, the face order and
+    corners refused as 'not the topology' with equal counts)."""
+    from drlab.framework.geometry.mesh import load_mesh
+
+    runs, src, fm, _ = setup
+    m = load_mesh(src)
+    files = []
+    for name, data in _exports(src.read_text(), m.positions64(), fm.faces.numpy()).items():
+        files.append(tmp_path / f"{name}.obj")
+        files[-1].write_bytes(data)
+    out = tmp_path / "out"
+    argv = ["lego", "apply", str(runs["offset"]), *map(str, files), "--out", str(out)]
+    assert main(argv + ["--fit-steps", "2"]) == 0, capsys.readouterr().err
+    want = load_mesh(out / "sampled.obj").vertices
+    assert np.abs(want - m.vertices - np.array([0.0, 0.01, 0.02])).max() < 1e-5
+    for p in files:
+        got = load_mesh(out / p.name)
+        assert np.abs(got.vertices - want).max() < 1e-6, p.name
+        assert np.array_equal(got.faces, fm.faces.numpy())
+
+
+@pytest.mark.parametrize(
+    "edit, msg",
+    [
+        ("flip", "every face is wound the other way round"),
+        ("extra_vertex", "4059 vertices, the face model has 4058"),
+        ("drop_face", "8111 triangles, the face model has 8112"),
+        ("retriangulate", "of 8112 triangles are not the face model's"),
+    ],
+)
+def test_exports_that_change_the_vertices_are_refused_in_one_line(
+    setup, tmp_path, capsys, edit, msg
+):
+    """Refusals that say what differs (before, each said 'must have the face model's
+    topology ... got 4058 vertices, 8112 faces', the same counts it asked for)."""
+    from drlab.framework.geometry.mesh import load_mesh
+
+    runs, src, fm, _ = setup
+    v, f = load_mesh(src).positions64(), fm.faces.numpy().copy()
+    if edit == "flip":
+        f = f[:, ::-1]
+    elif edit == "extra_vertex":
+        v = np.vstack([v, v[:1]])
+    elif edit == "drop_face":
+        f = f[:-1]
+    else:  # the shared edge of the first two triangles flipped where they form a quad
+        f = _flip_one_diagonal(f)
+    p = tmp_path / f"{edit}.obj"
+    lines = [f"v {a:.9g} {b:.9g} {c:.9g}" for a, b, c in v.tolist()]
+    p.write_text("\n".join(lines + [f"f {a} {b} {c}" for a, b, c in (f + 1).tolist()]) + "\n")
+    out = tmp_path / "out"
+    assert main(["lego", "apply", str(runs["offset"]), str(p), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{p}: " in err[0] and msg in err[0], err
+    assert not out.exists()
+
+
+def _flip_one_diagonal(f: np.ndarray) -> np.ndarray:
+    """(F, 3) faces with the diagonal of one quad (two triangles sharing an edge) flipped."""
+    a, b, c = f[0]
+    for j in range(1, len(f)):
+        t = f[j].tolist()
+        if a in t and c in t and b not in t:  # across the edge c-a: (c, a, d) in some rotation
+            d = next(x for x in t if x not in (a, c))
+            out = f.copy()
+            out[0], out[j] = [a, b, d], [b, c, d]
+            return out
+    raise AssertionError("no quad found")
+
+
+def test_an_empty_or_whole_head_style_is_named_in_a_warning(setup, tmp_path, capsys):
+    """A D_T that adds nothing (an exemplar pair of equal meshes) and one that moves every
+    vertex by 10 (a stylised exemplar translated as a whole) each warn once, naming the run's
+    file; a real style does not warn."""
+    runs, src, _, _ = setup
+    for name, msg in (("none", "adds nothing"), ("far", "moved or turned as a whole")):
+        out = tmp_path / name
+        argv = ["lego", "apply", str(runs[name]), str(src), "--out", str(out), "--fit-steps", "1"]
+        assert main(argv) == 0
+        err = capsys.readouterr().err
+        assert err.count("warning") == 1 and msg in err and "dt.pt" in err, err
+    out = tmp_path / "offset"
+    assert main(["lego", "apply", str(runs["offset"]), str(src), "--out", str(out)]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_face_sample_refuses_more_than_its_total_of_meshes(tmp_path, capsys):
+    """--n 10000 --expressions 100 would have written 1,010,000 OBJ files (~300 GB)."""
+    out = tmp_path / "o"
+    argv = ["face", "sample", "--n", "10000", "--expressions", "100", "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "1010000 meshes" in err[0] and "at most 10000" in err[0], err
+    assert not out.exists()
+
+
+def test_an_exemplar_pair_in_the_models_triangles_trains_and_a_moved_one_warns(setup, tmp_path):
+    """The training side of a user pair (`ExemplarPair.load`, behind identity_mesh= /
+    stylized_mesh=): faces in another order load with the same vertices; a stylised mesh that
+    is the identity moved as a whole warns that the move is what would be learned; the zoo's
+    styles, local edits, do not warn."""
+    import warnings
+
+    from drlab.framework.geometry.mesh import load_mesh, save_mesh
+    from drlab.runs.lego.styles import ZOO, ExemplarPair, get_style, pair_warning
+
+    _, src, fm, _ = setup
+    m = load_mesh(src)
+    bumped = m.vertices.copy()
+    bumped[fm.label_mask("nose").numpy()] += np.array([0.0, 0.0, 0.02], np.float32)
+    shuffled = m.with_vertices(bumped)
+    order = np.random.default_rng(0).permutation(len(m.faces))
+    shuffled.faces = np.roll(m.faces[order], 1, axis=1).copy()
+    save_mesh(tmp_path / "shuffled.obj", shuffled)
+    moved = m.with_vertices(m.vertices + np.array([0.3, 0.0, 0.0], np.float32))
+    save_mesh(tmp_path / "moved.obj", moved)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pair = ExemplarPair.load(src, tmp_path / "shuffled.obj", fm)
+    assert torch.allclose(pair.stylized, torch.from_numpy(bumped), atol=1e-6)
+    with pytest.warns(UserWarning, match="moved.obj: .*whole head"):
+        ExemplarPair.load(src, tmp_path / "moved.obj", fm)
+    g = torch.Generator().manual_seed(1)
+    for name in ZOO:
+        beta = torch.randn(fm.n_shape, generator=g)
+        assert pair_warning(fm.vertices(beta), get_style(name).apply(fm, beta)) is None, name

@@ -222,3 +222,53 @@ def test_lights_refuse_booleans(tmp_path):
     f.write_text(json.dumps([{"position": [0, 0, 1], "intensity": True}]))
     with pytest.raises(DrlabInputError, match="boolean"):
         read_lights(f, 1)
+
+
+def _fit_exrs(d, imgs, lights, side, out, capsys):
+    """Fit the linear images `imgs` (written as EXRs into `d`) under `lights`; (params,
+    summary, re-render 0) of the fit in `out`."""
+    from drlab.framework.imaging.files import read_exr, write_exr
+
+    d.mkdir()
+    paths = [str(write_exr(d / f"k{k}.exr", a)) for k, a in enumerate(imgs)]
+    (d / "lights.json").write_text(json.dumps(lights))
+    args = [*paths, "--lights", str(d / "lights.json"), "--side", str(side), "--budget", "4"]
+    rc = main(["fit", "wrinkles", *args, "--out", str(out), "quick=true"])
+    assert rc == 0, capsys.readouterr().err
+    strict = {"parse_constant": lambda c: pytest.fail(f"{c} in a JSON output")}
+    return (
+        json.loads((out / "params.json").read_text(), **strict),
+        json.loads((out / "summary.json").read_text(), **strict),
+        read_exr(out / "rerender_0.exr")[0],
+    )
+
+
+def test_fit_does_not_depend_on_units_or_exposure(capture, cache, tmp_path, monkeypatch, capsys):
+    """The same capture in millimetres (side, positions x 1000, intensities x 1e6: the same
+    radiance) with an exposure of 1e-7, or with an exposure of 1e25, is the same fit: the
+    same parameters and texture loss, depth scale x 1000, albedo and re-renders x exposure
+    (the fit used to run in the capture's units: a 0.004-unit relief on a 600-unit patch, a
+    shading MSE clamped at tiny means and float32 squares overflowing into NaN), and the
+    PNG previews look the same (they were all white past an exposure of 1)."""
+    from PIL import Image
+
+    monkeypatch.setenv("DRLAB_CACHE_DIR", str(cache))
+    _, _, imgs, _ = capture
+    p0, s0, r0 = _fit_exrs(tmp_path / "m", imgs, LIGHTS, 0.6, tmp_path / "o0", capsys)
+    mm = [
+        {"position": [v * 1000 for v in l["position"]], "intensity": l["intensity"] * 1e6}
+        for l in LIGHTS
+    ]
+    for scale, lights, side, f in ((1e-7, mm, 600.0, 1000.0), (1e25, LIGHTS, 0.6, 1.0)):
+        out = tmp_path / f"o{scale:g}"
+        dim = [a * np.float32(scale) for a in imgs]
+        p, s, r = _fit_exrs(tmp_path / f"in{scale:g}", dim, lights, side, out, capsys)
+        assert p["params"] == pytest.approx(p0["params"], rel=1e-4)
+        assert s["texture_loss"] == pytest.approx(s0["texture_loss"], rel=1e-3)
+        assert p["depth_scale"] == pytest.approx(p0["depth_scale"] * f, rel=1e-4)
+        assert np.allclose(p["albedo_linear"], np.multiply(p0["albedo_linear"], scale), rtol=1e-3)
+        assert np.isfinite(r).all() and np.allclose(r, r0 * scale, rtol=1e-3, atol=1e-6 * scale)
+        # the PNG previews show the same picture (not all white or black)
+        png0 = np.asarray(Image.open(tmp_path / "o0" / "rerender_0.png"), np.int16)
+        png = np.asarray(Image.open(out / "rerender_0.png"), np.int16)
+        assert np.abs(png - png0).max() <= 1 and 40 < png0.mean() < 215

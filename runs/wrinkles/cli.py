@@ -4,12 +4,16 @@ micro-geometry parameters, the depth scale and the albedo to photographs of a fl
 KEY=VALUE are `drlab run wrinkles` config keys (`quick=true`: the tiny build and 64 px fits,
 for tests).
 
-Inputs: one image per point light, of a flat skin patch seen straight from above: linear EXR or
-sRGB PNG, square, any size >= 64 px, all the same size, in the patch frame of
-`scenes/skin_patch.py` (patch centred at the origin in z = 0, side S world units (default
-0.6), orthographic camera on +z, row 0 at +y). LIGHTS.json lists the point lights in that frame,
-one per image in the same order: ``[{"position": [x, y, z], "intensity": s}, ...]`` (z > 0,
-intensity > 0, in W/sr, the patch scene's unit).
+Inputs: one image per point light, of a flat skin patch seen straight from above: linear EXR
+(R, G, B or Y, half or float, plain or one layer's) or PNG (sRGB, or the power law its gAMA
+chunk names), square, any size >= 64 px, all the same size, opaque (an alpha channel must be 1
+everywhere), in the patch frame of `scenes/skin_patch.py` (patch centred at the origin in
+z = 0, side S world units in [1e-6, 1e6] (default 0.6), orthographic camera on +z, row 0 at
++y). Values in any linear unit (the fit is exposure-free; noise below zero down to -0.1 x an
+image's mean is kept). LIGHTS.json lists the point lights in that frame, one per image in the
+same order: ``[{"position": [x, y, z], "intensity": s}, ...]`` (JSON numbers; z > 0, at most
+1e6 world units away; intensity > 0 in W/sr, the patch scene's unit; no other keys). The fit
+runs in the frame of the build (side 0.6): a capture in millimetres is the same fit.
 
 The images are resampled to the fit size (`size`, 128 px) and fitted by the chosen method
 (default regressor_generator_fit) with the build of `drlab run wrinkles` (cached; built on first
@@ -17,7 +21,9 @@ use). Writes, into DIR:
   params.json        the 11 named parameters, the depth scale (world units per simulator depth
                      unit) and multiplier, the albedo (linear and sRGB), the method;
   displacement.exr   the fitted height (world units along +z, the input's size);
-  rerender_K.exr/.png the fitted patch re-rendered under light K (linear, the input's size);
+  rerender_K.exr/.png the fitted patch re-rendered under light K (linear, the capture's units,
+                     the input's size; the PNG as the input PNGs, or EXR captures' 99.9th
+                     percentile at white: summary.json's preview_exposure);
   summary.json       texture loss, shading MSE, evaluations, seconds (fit; build apart).
 DIR must be new or empty; `--overwrite` replaces an earlier fit there (DIR holds its
 params.json; the earlier fit's rerender files are removed with it, other files are kept).
@@ -35,7 +41,7 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -52,13 +58,19 @@ FIT_METHODS = (
     "cmaes",
 )
 MIN_SIZE = 64
+MAX_BUDGET = 1_000_000  # evaluations (about a day at the default size)
+SIDE_RANGE = (1e-6, 1e6)  # world units: float32 renders of the patch stay exact enough
 
 
 # ------------------------------------------------------------------------------------ inputs
+OPAQUE = 1.0 - 1e-3  # alpha below this anywhere: the patch does not fill the image
+
+
 def read_capture(path) -> np.ndarray:
-    """A capture image as linear float32 (H, W, 3): EXR as stored (Y replicated), PNG decoded
-    from sRGB (8 or 16 bit; palette expanded, grey replicated, alpha dropped). One-line error
-    on failure."""
+    """A capture image as linear float32 (H, W, 3): EXR as stored (R, G, B, or Y replicated;
+    one layer's R, G, B such as ``diffuse.R``), PNG decoded from sRGB, or by its gAMA chunk's
+    power law where it names another gamma (8 or 16 bit; palette expanded, grey replicated).
+    An alpha channel must be opaque everywhere. One-line error on failure."""
     p = Path(path)
     if p.is_dir():
         raise DrlabInputError(f"{p}: is a directory, not an image")
@@ -67,49 +79,117 @@ def read_capture(path) -> np.ndarray:
     suffix = p.suffix.lower()
     try:
         if suffix == ".exr":
-            from drlab.framework.imaging.files import read_exr
-
-            a, names = read_exr(p)
-            a = np.asarray(a, np.float32)
-            if a.shape[-1] == 1:
-                a = np.repeat(a, 3, -1)
-            elif a.shape[-1] >= 3:
-                a = a[..., :3]
-            else:
-                raise DrlabInputError(f"{p}: EXR channels {names} (need Y or R, G, B)")
+            a, alpha = _read_exr_capture(p)
         elif suffix == ".png":
-            from drlab.framework.imaging.srgb import srgb_to_linear
-
-            x = _read_png(p)
-            if x.shape[-1] <= 2:  # grey (+ alpha)
-                x = np.repeat(x[..., :1], 3, -1)
-            else:
-                x = x[..., :3]
-            a = srgb_to_linear(np.clip(x, 0, 1)).astype(np.float32)
+            a, alpha = _read_png_capture(p)
         else:
             raise DrlabInputError(f"{p}: unsupported image type {p.suffix!r} (use .exr or .png)")
     except DrlabInputError:
         raise
     except Exception as exc:
         raise DrlabInputError(f"{p}: cannot read image ({str(exc).splitlines()[0]})") from None
+    if alpha is not None and float(np.min(alpha)) < OPAQUE:
+        n = int(np.count_nonzero(alpha < OPAQUE))
+        raise DrlabInputError(
+            f"{p}: alpha below 1 at {n} pixel(s) (min {float(np.min(alpha)):.3g}); the patch "
+            "must fill the whole image (save it without alpha)"
+        )
     return a
 
 
-def _read_png(p: Path) -> np.ndarray:
+def exr_capture_channels(names: Sequence[str]) -> tuple[list[str], Optional[str]]:
+    """The colour channels of a capture among an EXR's channel names, and its alpha (or None):
+    R, G, B (other channels such as Z ignored) or Y alone (grey), plain or in one layer
+    ``LAYER.R`` ..., with A of the same layer. Raises DrlabInputError (without the file name)
+    for anything else: X, Y, Z, luminance/chroma Y, RY, BY, several layers, unnamed sets."""
+    names = list(names)
+    layers: dict = {}
+    for n in names:
+        layer, _, base = n.rpartition(".")
+        layers.setdefault(layer, {})[base] = n
+    found = []
+    for layer, chans in layers.items():
+        for want in (("R", "G", "B"), ("Y",)):
+            if set(want) <= set(chans) and (want != ("Y",) or set(chans) <= {"Y", "A"}):
+                found.append((layer, [chans[c] for c in want], chans.get("A")))
+                break
+    plain = [f for f in found if f[0] == ""]
+    if len(found) == 1 or plain:
+        _, colour, alpha = (plain or found)[0]
+        return colour, alpha
+    if found:
+        raise DrlabInputError(
+            f"EXR has several colour layers ({', '.join(f[0] for f in found)}); "
+            "save the capture's layer alone"
+        )
+    raise DrlabInputError(f"EXR channels {sorted(names)}: need R, G, B or Y (linear radiance)")
+
+
+def _read_exr_capture(p: Path) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """(linear float32 (H, W, 3), alpha (H, W) or None) of an EXR capture; float or half
+    channels only (UINT channels hold ids or counts, not radiance)."""
+    import OpenEXR
+
+    chans = OpenEXR.File(str(p), separate_channels=True).channels()
+    try:
+        colour, alpha = exr_capture_channels(list(chans))
+    except DrlabInputError as exc:
+        raise DrlabInputError(f"{p}: {exc}") from None
+
+    def plane(name):
+        px = np.asarray(chans[name].pixels)
+        if px.dtype.kind != "f":
+            raise DrlabInputError(f"{p}: EXR channel {name} is {px.dtype} (need float or half)")
+        return (px if px.ndim == 2 else px[..., 0]).astype(np.float32)
+
+    a = np.stack([plane(n) for n in colour], -1)
+    if a.shape[-1] == 1:
+        a = np.repeat(a, 3, -1)
+    return a, None if alpha is None else plane(alpha)
+
+
+def _read_png_capture(p: Path) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """(linear float32 (H, W, 3), alpha (H, W) or None) of a PNG capture (`_read_png`)."""
+    x, gamma = _read_png(p)
+    planes = x.shape[-1]
+    alpha = x[..., -1] if planes in (2, 4) else None
+    x = np.repeat(x[..., :1], 3, -1) if planes <= 2 else x[..., :3]
+    return png_to_linear(np.clip(x, 0, 1), gamma).astype(np.float32), alpha
+
+
+def png_to_linear(x: np.ndarray, gamma: Optional[float]) -> np.ndarray:
+    """Encoded PNG values in [0, 1] -> linear: the sRGB curve, unless the file's gAMA chunk
+    names a gamma other than sRGB's 1/2.2 (1.0: linear data; else value ** (1 / gamma))."""
+    from drlab.framework.imaging.srgb import srgb_to_linear
+
+    if gamma is None or abs(gamma - 1 / 2.2) < 0.02:
+        return srgb_to_linear(x)
+    return np.power(x, 1.0 / gamma)
+
+
+def _read_png(p: Path) -> tuple[np.ndarray, Optional[float]]:
     """A PNG's pixels as float64 (H, W, planes) in [0, 1], at the file's own bit depth (1-16;
-    palette expanded). pypng, not Pillow: Pillow opens 16-bit RGB PNGs as 8-bit, keeping only
-    the high byte (a capture's shading would be quantised to 1/255)."""
+    palette expanded), and its gAMA (file gamma, e.g. 0.45455) or None. pypng, not Pillow:
+    Pillow opens 16-bit RGB PNGs as 8-bit, keeping only the high byte (a capture's shading
+    would be quantised to 1/255)."""
     import png
 
     w, h, rows, info = png.Reader(filename=str(p)).asDirect()
     planes = int(info["planes"])
     x = np.vstack([np.asarray(r, dtype=np.float64) for r in rows]).reshape(h, w, planes)
-    return x / float(2 ** int(info["bitdepth"]) - 1)
+    gamma = info.get("gamma")
+    return x / float(2 ** int(info["bitdepth"]) - 1), None if gamma is None else float(gamma)
+
+
+NEGATIVE_TOLERANCE = 0.1
+"""Negative values down to -0.1 x an image's mean are kept (sensor noise around a subtracted
+black level); below that the image is refused (not linear radiance)."""
 
 
 def check_images(paths: Sequence, images: Sequence[np.ndarray]) -> int:
-    """The common size; one-line errors for sizes, non-square or small images, non-finite or
-    negative values, and images without contrast."""
+    """The common size; one-line errors for sizes, non-square or small images, non-finite
+    values, values far below zero (`NEGATIVE_TOLERANCE`) and images without contrast. The
+    statistics are float64 (a float32 variance of values near 1e-20 underflows to 0)."""
     size = None
     for p, a in zip(paths, images):
         h, w = a.shape[:2]
@@ -125,28 +205,35 @@ def check_images(paths: Sequence, images: Sequence[np.ndarray]) -> int:
             )
         if not np.isfinite(a).all():
             raise DrlabInputError(f"{p}: image has non-finite values")
-        if (a < 0).any():
-            raise DrlabInputError(f"{p}: image has negative values (expected linear radiance)")
-        g = a.mean(-1)
-        m = float(g.mean())
+        g = np.asarray(a, np.float64).mean(-1)
+        m, lo = float(g.mean()), float(np.min(a))
+        if lo < -NEGATIVE_TOLERANCE * max(m, 0.0):
+            raise DrlabInputError(
+                f"{p}: image has values down to {lo:.3g}, below -{NEGATIVE_TOLERANCE:g} x its "
+                f"mean {m:.3g} (expected linear radiance)"
+            )
         if m <= 0 or float(g.std()) / m < 1e-3:
             raise DrlabInputError(
-                f"{p}: image has no contrast (std/mean {float(g.std()) / max(m, 1e-30):.2g}); "
+                f"{p}: image has no contrast (std/mean {float(g.std()) / max(m, 1e-300):.2g}); "
                 "nothing to fit"
             )
     return int(size)
 
 
+LIGHT_KEYS = ("position", "intensity")
+MAX_LIGHTS_BYTES = 1 << 20  # a lights file is a few hundred bytes a light
+MAX_LIGHT_DISTANCE = 1e6  # world units; farther, float32 renders lose the light's direction
+
+
 def read_lights(path, n_images: int) -> tuple[np.ndarray, np.ndarray]:
-    """(positions (K, 3), intensities (K,)) from LIGHTS.json; one-line errors."""
+    """(positions (K, 3), intensities (K,)) from LIGHTS.json (a list, or {"lights": list});
+    one-line errors naming the light and the key."""
     p = Path(path)
-    if not p.is_file():
-        raise DrlabInputError(f"--lights {p}: no such file")
-    try:
-        data = json.loads(p.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DrlabInputError(f"--lights {p}: invalid JSON ({str(exc).splitlines()[0]})") from None
+    data = _load_lights_json(p)
     if isinstance(data, dict) and "lights" in data:
+        extra = sorted(set(data) - {"lights"})
+        if extra:
+            raise DrlabInputError(f"--lights {p}: unknown key {extra[0]!r} (only 'lights')")
         data = data["lights"]
     if not isinstance(data, list) or not data:
         raise DrlabInputError(f"--lights {p}: expected a list of {{position, intensity}} objects")
@@ -154,29 +241,71 @@ def read_lights(path, n_images: int) -> tuple[np.ndarray, np.ndarray]:
         raise DrlabInputError(
             f"--lights {p}: {len(data)} light(s) for {n_images} image(s); need one per image"
         )
-    pos, inten = [], []
-    for k, d in enumerate(data):
-        if not isinstance(d, dict) or "position" not in d or "intensity" not in d:
-            raise DrlabInputError(f"--lights {p}: light {k} needs 'position' and 'intensity'")
-        values = [d["intensity"], *(d["position"] if isinstance(d["position"], list) else [])]
-        if any(isinstance(v, bool) for v in values):  # JSON true/false are not numbers here
-            raise DrlabInputError(f"--lights {p}: light {k} has a boolean where a number goes")
-        try:
-            xyz = [float(v) for v in d["position"]]
-            s = float(d["intensity"])
-        except (TypeError, ValueError):
-            raise DrlabInputError(f"--lights {p}: light {k} has non-numeric values") from None
-        if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
-            raise DrlabInputError(f"--lights {p}: light {k} position must be 3 finite numbers")
-        if xyz[2] <= 0:
-            raise DrlabInputError(
-                f"--lights {p}: light {k} is at z={xyz[2]:g}; must be above the patch (z > 0)"
-            )
-        if not math.isfinite(s) or s <= 0:
-            raise DrlabInputError(f"--lights {p}: light {k} intensity {s:g} must be > 0")
-        pos.append(xyz)
-        inten.append(s)
-    return np.asarray(pos, np.float64), np.asarray(inten, np.float64)
+    lights = [_light(p, k, d) for k, d in enumerate(data)]
+    return (
+        np.asarray([xyz for xyz, _ in lights], np.float64),
+        np.asarray([s for _, s in lights], np.float64),
+    )
+
+
+def _load_lights_json(p: Path):
+    """The parsed JSON of a lights file (UTF-8, a BOM allowed, at most `MAX_LIGHTS_BYTES`)."""
+    if p.is_dir():
+        raise DrlabInputError(f"--lights {p}: is a directory, not a JSON file")
+    if not p.is_file():
+        raise DrlabInputError(f"--lights {p}: no such file")
+    size = p.stat().st_size
+    if size > MAX_LIGHTS_BYTES:
+        raise DrlabInputError(
+            f"--lights {p}: file is {size} bytes; a lights file is at most {MAX_LIGHTS_BYTES}"
+        )
+    try:
+        return json.loads(p.read_text(encoding="utf-8-sig"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        why = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+        raise DrlabInputError(f"--lights {p}: invalid JSON ({why.splitlines()[0]})") from None
+
+
+def _number(p: Path, k: int, key: str, v) -> float:
+    """A JSON number as a float; one-line errors for strings, booleans and the rest."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        what = "a boolean" if isinstance(v, bool) else f"{type(v).__name__} {v!r}"[:60]
+        raise DrlabInputError(f"--lights {p}: light {k} {key} has {what} where a number goes")
+    try:
+        return float(v)
+    except OverflowError:  # a JSON integer past float64
+        raise DrlabInputError(f"--lights {p}: light {k} {key} {v} is out of range") from None
+
+
+def _light(p: Path, k: int, d) -> tuple[list, float]:
+    """(position [x, y, z], intensity) of light `k`, checked: only the keys `LIGHT_KEYS`,
+    3 finite numbers with z > 0 within `MAX_LIGHT_DISTANCE`, a finite intensity > 0."""
+    if not isinstance(d, dict) or any(key not in d for key in LIGHT_KEYS):
+        raise DrlabInputError(f"--lights {p}: light {k} needs 'position' and 'intensity'")
+    extra = sorted(set(d) - set(LIGHT_KEYS))
+    if extra:
+        raise DrlabInputError(
+            f"--lights {p}: light {k} has unknown key {extra[0]!r} (only position, intensity)"
+        )
+    if not isinstance(d["position"], list) or len(d["position"]) != 3:
+        raise DrlabInputError(f"--lights {p}: light {k} position must be 3 finite numbers")
+    xyz = [_number(p, k, "position", v) for v in d["position"]]
+    s = _number(p, k, "intensity", d["intensity"])
+    if not all(math.isfinite(v) for v in xyz):
+        raise DrlabInputError(f"--lights {p}: light {k} position must be 3 finite numbers")
+    if xyz[2] <= 0:
+        raise DrlabInputError(
+            f"--lights {p}: light {k} is at z={xyz[2]:g}; must be above the patch (z > 0)"
+        )
+    dist = math.hypot(*xyz)
+    if dist > MAX_LIGHT_DISTANCE:
+        raise DrlabInputError(
+            f"--lights {p}: light {k} is {dist:.3g} world units away; at most "
+            f"{MAX_LIGHT_DISTANCE:g} (move it nearer, intensity scaled by distance squared)"
+        )
+    if not math.isfinite(s) or s <= 0:
+        raise DrlabInputError(f"--lights {p}: light {k} intensity {s:g} must be > 0")
+    return xyz, s
 
 
 def parse(argv: Sequence[str]):
@@ -219,10 +348,12 @@ def parse(argv: Sequence[str]):
         raise DrlabInputError("give at least one image")
     if args.method not in FIT_METHODS:
         raise DrlabInputError(f"--method {args.method}: choose one of {', '.join(FIT_METHODS)}")
-    if not math.isfinite(args.side) or args.side <= 0:
-        raise DrlabInputError(f"--side {args.side}: must be > 0")
-    if args.budget is not None and args.budget < 1:
-        raise DrlabInputError(f"--budget {args.budget}: must be >= 1")
+    if not math.isfinite(args.side) or not SIDE_RANGE[0] <= args.side <= SIDE_RANGE[1]:
+        raise DrlabInputError(
+            f"--side {args.side:g}: must be in [{SIDE_RANGE[0]:g}, {SIDE_RANGE[1]:g}] world units"
+        )
+    if args.budget is not None and not 1 <= args.budget <= MAX_BUDGET:
+        raise DrlabInputError(f"--budget {args.budget}: must be in [1, {MAX_BUDGET}]")
     out = Path(args.out)
     hint = "add --overwrite to replace an earlier fit there"
     if check_output_dir(out, "--out", args.overwrite, hint):
@@ -246,8 +377,41 @@ def load_config(config_files, overrides):
 
 
 # ------------------------------------------------------------------------------------- fit
+REF_SIDE = 0.6  # the fits run in the frame of the build: side 0.6 world units ...
+REF_INTENSITY = 4.0  # ... and the brightest light at the patch scene's default intensity
+
+
+def canonical_lights(lights, intensities, side: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """The capture's lights in the fit's frame, where the patch side is `REF_SIDE` (a capture
+    in millimetres or micrometres is the same fit): (positions (K, 3), intensities (K,), q).
+    Lengths scale by c = REF_SIDE / side, intensities by c^2 (the same radiance) and then by
+    q = REF_INTENSITY / max (so the renders stay in float32's range); a render under the
+    fit's lights with albedo rho is the capture's radiance with albedo rho * q."""
+    c = REF_SIDE / float(side)
+    e = np.asarray(intensities, np.float64) * c * c
+    q = REF_INTENSITY / float(np.max(e))
+    return np.asarray(lights, np.float64) * c, e * q, q
+
+
+def target_scale(images, lights, intensities, albedo, size: int) -> float:
+    """One factor for all images (capture units -> fit units): their mean radiance over that of
+    the flat patch (albedo `albedo` (3,) linear) under the fit's `lights` (K, 3) and
+    `intensities` (K,) at `size` px. The fit sees images / factor, whatever the capture's
+    exposure or units (the losses clamp tiny means; float32 squares overflow past 1e19)."""
+    from drlab.scenes.skin_patch import analytic_shading
+
+    flat = [
+        float(analytic_shading(np.zeros((size, size)), l, REF_SIDE, intensity=float(e)).mean())
+        for l, e in zip(lights, intensities)
+    ]
+    mean_in = np.mean([np.asarray(a, np.float64).mean() for a in images])
+    return float(mean_in / (np.mean(flat) * float(np.mean(albedo))))
+
+
 def fit_capture(images, lights, intensities, side, method, budget, cfg, log=print) -> dict:
-    """Fit and re-render; returns {"params", "height", "rerenders", "summary"} (in memory)."""
+    """Fit and re-render; returns {"params", "height", "rerenders", "summary"} (in memory).
+    The fit runs in the canonical frame (`canonical_lights`, `target_scale`); the outputs are
+    in the capture's units (world lengths, radiance)."""
     import torch
 
     from drlab.framework.render.backend import init, render_threads
@@ -258,28 +422,36 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
 
     init()
     n_in = images[0].shape[0]
+    lights_c, e_fit, q = canonical_lights(lights, intensities, side)
+    c = REF_SIDE / float(side)
     with torch_threads(1), render_threads(1 if cfg.deterministic else None):
         t0 = time.time()
         b = build_all(cfg.build, log=log)
         t_build = time.time() - t0
-        sp = make_patch(cfg, cfg.size, mode="bump", side=side)
-        targets = [resample(torch.as_tensor(a), cfg.size) for a in images]
+        sp = make_patch(cfg, cfg.size, mode="bump", side=REF_SIDE)
+        scale = target_scale(images, lights_c, e_fit, sp.albedo_linear, cfg.size)
+        targets = [
+            resample(
+                torch.as_tensor((np.asarray(a, np.float64) / scale).astype(np.float32)), cfg.size
+            )
+            for a in images
+        ]
         nearest = None
         if method in ("nearest_neighbour", "database_pso"):
             from drlab.runs.wrinkles.nearest import NearestNeighbour
 
             n = min(cfg.nn_entries, len(b.database))
             nearest = NearestNeighbour.from_maps(
-                b.database.maps[:n], b.database.z[:n], lights, side, sp.height_scale
+                b.database.maps[:n], b.database.z[:n], lights_c, REF_SIDE, sp.height_scale
             )
         obj = ShadingObjective(
             sp,
-            lights,
+            lights_c,
             targets,
             sim_seed=cfg.seed + 1,
             spp=cfg.spp,
             losses=cfg.losses,
-            intensities=intensities,
+            intensities=e_fit,
             fit_depth=True,
             fit_albedo=True,
         )
@@ -291,26 +463,32 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
             popsize=min(cfg.popsize, budget),
             **fit_options(cfg, b, nearest),
         )
-        c = obj.components(r.params, depth=r.depth)
+        comp = obj.components(r.params, depth=r.depth)
         k_fit = obj.albedo_factor(obj.render(r.params, depth=r.depth, correct=False))
         # outputs at the input's size: the same geometry (the simulator is resolution-free)
-        spn = sp if n_in == cfg.size else make_patch(cfg, n_in, mode="bump", side=side)
-        h = simulate(r.params, n_in, seed=obj.sim_seed) * r.depth
+        spn = sp if n_in == cfg.size else make_patch(cfg, n_in, mode="bump", side=REF_SIDE)
+        h_sim = np.asarray(simulate(r.params, n_in, seed=obj.sim_seed), np.float64)
         with torch.no_grad():
             ren = [
-                spn.render(h, light_pos=l, intensity=float(e), seed=cfg.seed)
-                for l, e in zip(lights, intensities)
+                spn.render(h_sim * r.depth, light_pos=l, intensity=float(e), seed=cfg.seed)
+                for l, e in zip(lights_c, e_fit)
             ]
-        m_in = np.sum([a.reshape(-1, 3).mean(0) for a in images], 0)
-        m_r = np.sum([x.reshape(-1, 3).mean(0).numpy() for x in ren], 0)
-        k = m_in / np.maximum(m_r, 1e-12)
-        ren = [(x * torch.as_tensor(k, dtype=torch.float32)).numpy() for x in ren]
-    albedo = np.clip(sp.albedo_linear * k, 0.0, None)
+        k = rerender_factor(images, ren)
+        ren = [(x.numpy().astype(np.float64) * k).astype(np.float32) for x in ren]
+    albedo = np.clip(sp.albedo_linear * k * q, 0.0, None)
+    depth_scale = float(sp.height_scale * r.depth / c)  # world units per simulator unit
+    if float(np.max(albedo)) > 1.0:
+        import warnings
+
+        warnings.warn(
+            f"fitted albedo {np.round(albedo, 3).tolist()} is above 1 (more light than a white "
+            "patch reflects): check LIGHTS.json's intensities and the images' exposure/units"
+        )
     from drlab.framework.imaging.srgb import linear_to_srgb
 
     params = {
         "params": r.params.as_dict(),
-        "depth_scale": float(sp.height_scale * r.depth),
+        "depth_scale": depth_scale,
         "depth_multiplier": float(r.depth),
         "albedo_linear": albedo.tolist(),
         "albedo_srgb": linear_to_srgb(np.clip(albedo, 0, 1)).tolist(),
@@ -323,8 +501,8 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
     }
     summary = {
         "method": method,
-        "texture_loss": c["texture_loss"],
-        "shading_mse": c["shading_mse"],
+        "texture_loss": comp["texture_loss"],
+        "shading_mse": comp["shading_mse"],
         "evaluations": int(r.evaluations),
         "budget": int(budget),
         "seconds": float(r.seconds),
@@ -341,21 +519,63 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
         ],
         "evaluation_definition": "one render of all lights + the loss; a gradient step counts 2",
     }
-    return {"params": params, "height": h * sp.height_scale, "rerenders": ren, "summary": summary}
+    return {
+        "params": params,
+        "height": (h_sim * depth_scale).astype(np.float32),
+        "rerenders": ren,
+        "summary": summary,
+    }
 
 
-def write_outputs(out: Path, result: dict) -> None:
-    """All files into a temporary folder beside `out`, then moved into place."""
-    from drlab.framework.imaging.files import write_exr, write_image
+def rerender_factor(images, renders) -> np.ndarray:
+    """Per-channel factor (3,) float64 that gives the re-renders (fit units, default albedo)
+    the captures' mean colour, summed over the lights (the fit's own albedo correction)."""
+    m_in = np.sum([np.asarray(a, np.float64).reshape(-1, 3).mean(0) for a in images], 0)
+    m_r = np.sum([np.asarray(x, np.float64).reshape(-1, 3).mean(0) for x in renders], 0)
+    return m_in / np.maximum(m_r, 1e-300)
+
+
+def json_text(obj) -> str:
+    """Strict JSON of `obj` (indented): a non-finite float becomes null (Python's NaN and
+    Infinity are not JSON; other readers reject the file)."""
+
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    return json.dumps(clean(obj), indent=2, allow_nan=False)
+
+
+def preview_exposure(paths: Sequence, images: Sequence[np.ndarray]) -> float:
+    """The factor of the re-renders' PNG previews: 1 when an input is a PNG (the previews then
+    match it); for EXR captures, whose units are anyone's (raw counts, 1e-7 exposures), the
+    one that maps the captures' 99.9th percentile to white."""
+    if any(Path(p).suffix.lower() == ".png" for p in paths):
+        return 1.0
+    top = float(np.percentile(np.concatenate([np.ravel(a) for a in images]), 99.9))
+    return 1.0 / top if top > 0 else 1.0
+
+
+def write_outputs(out: Path, result: dict, exposure: float = 1.0) -> None:
+    """All files into a temporary folder beside `out`, then moved into place; the re-renders'
+    PNG previews are scaled by `exposure` (`preview_exposure`), their EXRs are as fitted."""
+    from drlab.framework.imaging.files import write_exr, write_png
+    from drlab.framework.imaging.previews import srgb8_image
 
     out = Path(out)
     tmp = staging_dir(out)
     try:
-        (tmp / "params.json").write_text(json.dumps(result["params"], indent=2))
+        (tmp / "params.json").write_text(json_text(result["params"]))
         write_exr(tmp / "displacement.exr", np.asarray(result["height"], np.float32))
         for k, img in enumerate(result["rerenders"]):
-            write_image(tmp / f"rerender_{k}", img)
-        (tmp / "summary.json").write_text(json.dumps(result["summary"], indent=2))
+            write_exr(tmp / f"rerender_{k}.exr", img)
+            write_png(tmp / f"rerender_{k}.png", srgb8_image(img, exposure))
+        (tmp / "summary.json").write_text(json_text(result["summary"]))
         if not out.exists():
             os.replace(tmp, out)
             return
@@ -382,6 +602,8 @@ def cmd_fit(argv: Sequence[str]) -> int:
     lights, intensities = read_lights(args.lights, len(images))
     cfg = load_config(args.config, overrides)
     budget = int(args.budget if args.budget is not None else cfg.budget)
+    if not 1 <= budget <= MAX_BUDGET:
+        raise DrlabInputError(f"budget={budget}: must be in [1, {MAX_BUDGET}]")
     if args.method in ("pso", "database_pso", "cmaes") and budget < 2:
         raise DrlabInputError(f"--budget {budget}: {args.method} needs at least 2 evaluations")
 
@@ -389,7 +611,9 @@ def cmd_fit(argv: Sequence[str]) -> int:
         print(f"[drlab fit wrinkles] {msg}", file=sys.stderr, flush=True)
 
     result = fit_capture(images, lights, intensities, args.side, args.method, budget, cfg, log)
-    write_outputs(out, result)
+    exposure = preview_exposure(args.images, images)
+    result["summary"]["preview_exposure"] = exposure
+    write_outputs(out, result, exposure)
     s = result["summary"]
     print(
         f"drlab fit wrinkles: {s['method']} texture loss {s['texture_loss']:.4g}, "

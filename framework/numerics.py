@@ -67,6 +67,8 @@ from __future__ import annotations
 
 import os
 import platform
+import sys
+import warnings
 from typing import Optional
 
 #: environment variable -> value, applied by `pin` on x86-64 CPUs with AVX2 and FMA
@@ -124,8 +126,17 @@ def numpy_avx512_targets(version: Optional[str] = None) -> Optional[str]:
 
 def pin() -> None:
     """Set `PINS` and numpy's AVX-512 switch-off in the environment (user settings kept) when
-    the CPU has AVX2. numpy's setting takes effect only if numpy is not imported yet."""
+    the CPU has AVX2. numpy's setting takes effect only if numpy is not imported yet, MKL's,
+    ATen's and oneDNN's only if torch is not: one warning says so when they were."""
     if cpu_has_avx2():
+        early = [m for m in ("numpy", "torch") if m in sys.modules]
+        if early:
+            warnings.warn(
+                f"drlab was imported after {' and '.join(early)}: their CPU code paths are not "
+                "pinned, so results (and the face model's arrays) may differ in the last bits "
+                "from drlab's own runs and caches are keyed apart; import drlab first",
+                stacklevel=3,
+            )
         for key, value in PINS.items():
             os.environ.setdefault(key, value)
         npy = numpy_avx512_targets()

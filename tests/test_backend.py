@@ -152,6 +152,22 @@ def test_import_drlab_turns_numpys_avx512_kernels_off_so_the_face_model_is_the_s
     assert mine == str(_has_cpu_flag("avx512f"))
 
 
+def test_import_drlab_after_numpy_or_torch_says_the_pins_missed_them():
+    """The pins are read when numpy and torch start, so a script that imported either before
+    drlab runs unpinned: one warning at `import drlab` names them (on AVX2 machines, where
+    there is something to pin); importing drlab first is silent."""
+    from drlab.framework.numerics import cpu_has_avx2
+
+    def stderr(code):
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        return r.stderr
+
+    late = stderr("import numpy\nimport torch\nimport drlab\n")
+    assert ("imported after numpy and torch" in late) == cpu_has_avx2(), late
+    assert "imported after" not in stderr("import drlab\nimport numpy\nimport torch\n")
+
+
 def test_numpy_avx512_targets_follow_numpys_names():
     from drlab.framework.numerics import numpy_avx512_targets
 

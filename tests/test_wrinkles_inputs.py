@@ -143,6 +143,23 @@ def test_lights_file_size_bom_and_directory(tmp_path):
         read_lights(tmp_path, 1)
 
 
+def test_two_lights_at_one_position_warn(tmp_path):
+    """Two lights at the same place (a copy-paste slip) give no new direction: one warning
+    naming the pair; lights apart by a millimetre of a 1.5 m distance do not warn."""
+    import warnings
+
+    f = tmp_path / "l.json"
+    other = {"position": [-0.8, 0.0, 1.5], "intensity": 3.0}
+    f.write_text(json.dumps([LIGHT, other, dict(LIGHT, intensity=5.0)]))
+    with pytest.warns(UserWarning, match="lights 0 and 2 are at the same position"):
+        read_lights(f, 3)
+    near = dict(LIGHT, position=[LIGHT["position"][0] + 1e-3, *LIGHT["position"][1:]])
+    f.write_text(json.dumps([LIGHT, other, near]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_lights(f, 3)
+
+
 @pytest.mark.parametrize(
     "extra, why",
     [

@@ -183,7 +183,11 @@ def load_networks(path: Path, fm):
     except Exception as exc:
         raise DrlabInputError(f"{path}: unreadable D_T file ({type(exc).__name__})") from None
     if blob.get("face_model_digest") != face_model_digest(fm):
-        raise DrlabInputError(f"{path}: trained on another face model than the built-in one")
+        raise DrlabInputError(
+            f"{path}: trained on another face model than the built-in one (or under other CPU "
+            "numerics: a script that imported torch or numpy before drlab builds the model's "
+            "arrays with other last bits; import drlab first)"
+        )
     nets = []
     for key in ("ds", "dt"):
         net = make_network(fm, dcfg)

@@ -242,10 +242,26 @@ def read_lights(path, n_images: int) -> tuple[np.ndarray, np.ndarray]:
             f"--lights {p}: {len(data)} light(s) for {n_images} image(s); need one per image"
         )
     lights = [_light(p, k, d) for k, d in enumerate(data)]
-    return (
-        np.asarray([xyz for xyz, _ in lights], np.float64),
-        np.asarray([s for _, s in lights], np.float64),
-    )
+    pos = np.asarray([xyz for xyz, _ in lights], np.float64)
+    same = same_positions(pos)
+    if same:
+        import warnings
+
+        warnings.warn(
+            f"--lights {p}: lights {same[0]} and {same[1]} are at the same position: their "
+            "images add no new light direction (a copy-paste slip in the file?)",
+            stacklevel=2,
+        )
+    return pos, np.asarray([s for _, s in lights], np.float64)
+
+
+def same_positions(positions: np.ndarray) -> Optional[tuple[int, int]]:
+    """The first pair (i, j), i < j, of light positions (K, 3) that coincide (to 1e-9 of their
+    distance from the patch centre), else None."""
+    d = np.linalg.norm(positions[:, None] - positions[None], axis=-1)  # (K, K)
+    tol = 1e-9 * np.maximum(np.linalg.norm(positions, axis=-1).max(), 1e-300)
+    i, j = np.nonzero(np.triu(d <= tol, k=1))
+    return (int(i[0]), int(j[0])) if len(i) else None
 
 
 def _load_lights_json(p: Path):

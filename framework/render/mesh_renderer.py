@@ -53,6 +53,20 @@ from drlab.framework.render.settings import BOUNDARIES, PASSES, PointLight, Rend
 from drlab.framework.render.torch_bridge import bridge
 
 
+def _triangle_indices(faces) -> np.ndarray:
+    """(F, 3) int64 triangle indices of `faces` (array-like of integers); a ValueError for
+    polygons other than triangles or indices that are not whole numbers."""
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must be (F, 3) triangles, got shape {tuple(f.shape)}")
+    if f.dtype.kind == "f":
+        if not (np.isfinite(f).all() and np.array_equal(f, np.round(f))):
+            raise ValueError("faces must be whole-number vertex indices")
+    elif f.dtype.kind not in "iu":
+        raise ValueError(f"faces must be integer vertex indices, got dtype {f.dtype}")
+    return f.astype(np.int64)
+
+
 class MeshRenderer:
     """Differentiable multi-view, multi-pass renderer of one triangle mesh (fixed topology).
 
@@ -104,7 +118,7 @@ class MeshRenderer:
 
         mi = backend.mitsuba()
         self._dr, self._mi = dr, mi
-        self.faces = np.asarray(faces, dtype=np.int64)
+        self.faces = _triangle_indices(faces)
         self.n_vertices = int(n_vertices)
         if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= self.n_vertices):
             raise ValueError("face index out of range")
@@ -340,10 +354,23 @@ class MeshRenderer:
             return self._render(vertices, seed, cameras, bump, albedo_texture, light_intensity)
 
     def _check_vertices(self, vertices: torch.Tensor) -> None:
+        """(N, 3) real, finite torch tensor. A NaN vertex is refused here: its triangles are
+        seldom hit, so it need not reach any pixel or loss (where a NaN guard would see it)."""
+        if not isinstance(vertices, torch.Tensor):
+            raise ValueError(
+                f"vertices must be a torch tensor (N, 3), got {type(vertices).__name__} "
+                "(torch.as_tensor(array) first)"
+            )
+        if vertices.is_complex() or vertices.dtype == torch.bool:
+            raise ValueError(f"vertices must be real numbers, got dtype {vertices.dtype}")
         if vertices.ndim != 2 or vertices.shape != (self.n_vertices, 3):
             raise ValueError(
                 f"vertices must have shape ({self.n_vertices}, 3), got {tuple(vertices.shape)}"
             )
+        finite = torch.isfinite(vertices.detach()).all(dim=1)
+        if not bool(finite.all()):
+            row = int((~finite).nonzero()[0, 0])
+            raise ValueError(f"vertices contain NaN or inf (first at row {row})")
 
     def _render(self, vertices, seed, cameras, bump, albedo_texture, light_intensity, hits=None):
         if cameras is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -52,3 +53,13 @@ class RenderSettings:
     shading_max_depth: int = 2
     spp_grad: int = 0
     ordered_backward: bool = True
+
+    def __post_init__(self):
+        """A ValueError naming the setting out of range (before any scene is built)."""
+        for key, low in (("spp", 1), ("sppp", 1), ("shading_max_depth", 1), ("spp_grad", 0)):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+                raise ValueError(f"RenderSettings.{key}={v!r}: must be an integer >= {low}")
+        d = self.edge_density
+        if isinstance(d, bool) or not isinstance(d, numbers.Real) or not 0 < d < float("inf"):
+            raise ValueError(f"RenderSettings.edge_density={d!r}: must be a number > 0")

@@ -241,3 +241,46 @@ def test_nan_vertices_are_refused_naming_the_row():
     faces, v = _sphere()
     with pytest.raises(ValueError, match="NaN or inf \\(first at row 0\\)"):
         _renderer(faces, v, ["normals"], res=8).render(_nan_vertex(v))
+
+
+def test_diffscene_names_an_unknown_or_wrong_size_input():
+    """`DiffScene.render` with an input name the scene does not have, or a colour of 2 values,
+    says which input and what it takes (they were ignored / an opaque Dr.Jit error)."""
+    from drlab.framework.render import backend
+
+    backend.init()
+    look = (
+        backend.mitsuba()
+        .ScalarTransform4f()
+        .look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0])
+    )
+    scene = {
+        "type": "scene",
+        "integrator": {"type": "direct"},
+        "plane": {
+            "type": "rectangle",
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.5, 0.5, 0.5]}},
+        },
+        "grey": {
+            "type": "rectangle",
+            "to_world": backend.mitsuba().ScalarTransform4f().translate([0, 0, -5]),
+            "bsdf": {"type": "diffuse"},  # a uniform (one-value) reflectance
+        },
+        "light": {"type": "point", "position": [0, 0, 2], "intensity": {"type": "rgb", "value": 3}},
+        "cam": {
+            "type": "orthographic",
+            "to_world": look,
+            "film": {"type": "hdrfilm", "width": 4, "height": 4, "rfilter": {"type": "box"}},
+        },
+    }
+    ds = DiffScene(
+        scene, {"albedo": "plane.bsdf.reflectance.value", "grey": "grey.bsdf.reflectance.value"}
+    )
+    good = ds.render({"albedo": torch.tensor([0.5, 0.5, 0.5]), "grey": torch.tensor(0.3)}, spp=1)
+    assert good.shape[:2] == (4, 4) and float(good.mean()) > 0
+    with pytest.raises(KeyError, match="unknown inputs \\['albedoo'\\]"):
+        ds.render({"albedo": torch.ones(3), "grey": torch.ones(1), "albedoo": torch.ones(3)}, spp=1)
+    with pytest.raises(ValueError, match="'albedo' .* has 2 values"):
+        ds.render({"albedo": torch.ones(2), "grey": torch.ones(1)}, spp=1)
+    with pytest.raises(ValueError, match="'grey' .* has 3 values .* takes 1"):
+        ds.render({"albedo": torch.ones(3), "grey": torch.ones(3)}, spp=1)

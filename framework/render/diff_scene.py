@@ -46,7 +46,33 @@ class DiffScene:
         self.device = backend.torch_device()
         self.ordered_backward = bool(ordered_backward)
         self._names = list(self.keys)
+        self._sizes = {n: self._allowed_sizes(self.keys[n]) for n in self._names}
         self._fn = self._make_wrapped()
+
+    def _allowed_sizes(self, key: str) -> tuple:
+        """The element counts an input for scene parameter `key` may have: a vertex array's or a
+        texture's own size, 3 or 1 for a colour (1 is broadcast), 1 for a scalar."""
+        dr, mi = self._dr, self._mi
+        cur = self.params[key]
+        if isinstance(cur, mi.TensorXf):
+            return (int(dr.prod(cur.shape)) if cur.shape else 1,)
+        if isinstance(cur, mi.Color3f):
+            return (3, 1)
+        return (int(dr.width(cur)),) if key.endswith("vertex_positions") else (1,)
+
+    def _check_inputs(self, inputs: Mapping[str, torch.Tensor], ts: list) -> None:
+        """KeyError for an unknown input name, ValueError naming an input of the wrong size.
+        NaN passes (an image of NaN; derivative-free fits score it as a failed evaluation)."""
+        unknown = [n for n in inputs if n not in self.keys]
+        if unknown:
+            raise KeyError(f"DiffScene.render: unknown inputs {unknown}; inputs: {self._names}")
+        for n, t in zip(self._names, ts):
+            if t.numel() not in self._sizes[n]:
+                want = " or ".join(str(k) for k in self._sizes[n])
+                raise ValueError(
+                    f"DiffScene.render: input {n!r} ({self.keys[n]}) has {t.numel()} values "
+                    f"(shape {tuple(t.shape)}); it takes {want}"
+                )
 
     def _assign(self, tensors) -> None:
         """Write Dr.Jit tensors into the scene parameters, keeping their AD links (flat storage
@@ -98,6 +124,7 @@ class DiffScene:
             torch.as_tensor(inputs[n], dtype=torch.float32, device=self.device).contiguous()
             for n in self._names
         ]
+        self._check_inputs(inputs, ts)
         if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
             return self._fn(*ts, sensor=int(sensor), spp=int(spp), seed=int(seed))
         # forward only: no AD graph and no dr.wrap round trip (several times faster for the

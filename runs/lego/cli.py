@@ -10,9 +10,13 @@ adds on top of D_S, added to the input's own vertices (D_S's reconstruction erro
 the result). A mesh outside the face model's frame (other units, turned or moved: scale off by
 more than 20 %, turned by more than 10 degrees or moved by more than a tenth of the face's
 size) is brought into it by a similarity (`styles.to_model_frame`), and the style's displacement
-is mapped back into the mesh's own frame. ``DIR/apply.json`` lists, per mesh, the fit error
-|D_S(z) - V| in model units (a large one means the mesh is far from what the face model can
-express), the mean displacement added and the alignment used (null when none was needed).
+is mapped back into the mesh's own frame. The alignment's scale is ambiguous with the model's
+shape codes, so the same face in other units gets a style up to ~2 % different from the
+in-frame face's (measured: 2.3e-4 of the head's size); a mesh in the frame is used as it is,
+so that apply writes what the held-out evaluation measures. ``DIR/apply.json`` lists, per
+mesh, the fit error |D_S(z) - V| in model units (a large one means the mesh is far from what
+the face model can express), the mean displacement added and the alignment used (null when
+none was needed).
 
 A run of ``--style zoo`` holds one D_T per style (``dt/NAME.pt``): pick one with ``--style``.
 Bad input (missing run dir or D_T, a run of another face model, a bad or foreign-topology mesh,

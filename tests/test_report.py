@@ -132,3 +132,37 @@ def test_svg_plot_scales():
     svg = svg_plot([("a", [0, 1, 2], [1.0, 0.1, 0.001])], "loss")
     assert svg.startswith("<svg") and "(log)" in svg and svg.count("<polyline") == 1
     assert svg_plot([("a", [], [])], "empty") == ""
+
+
+def test_a_killed_run_is_shown_stopped_not_running(sweep_dir, tmp_path, capsys):
+    """A 'running' status that no process holds the lock of (SIGKILL, a crashed machine) is
+    reported as stopped with how to resume; one whose lock is held is still running. Before,
+    both read 'running', in a run's report and in a killed sweep's trials table."""
+    import sqlite3
+
+    from drlab.framework.lab.rundir import RunLock
+
+    sw = tmp_path / "sw"
+    shutil.copytree(sweep_dir, sw)
+    trial = sorted((sw / "trials").iterdir())[0]
+    (trial / "status").write_text("running\npid 999999\n")
+    con = sqlite3.connect(sw / "index.sqlite")
+    con.execute("UPDATE trials SET status='running' WHERE run_dir=?", (f"trials/{trial.name}",))
+    con.commit()
+    con.close()
+    assert cli_report([str(trial)]) == 0
+    page = (trial / "report.html").read_text()
+    assert "status-stopped'>stopped<" in page and f"--resume {trial}" in page
+    assert cli_report([str(sw)]) == 0
+    row = [
+        t for t in re.findall(r"<tr.*?</tr>", (sw / "report.html").read_text()) if trial.name in t
+    ]
+    assert len(row) == 1 and "status-stopped" in row[0] and "rerun the sweep" in row[0]
+    lock = RunLock(trial).acquire()  # a live process runs it
+    try:
+        assert cli_report([str(trial)]) == 0
+        assert "status-running'>running<" in (trial / "report.html").read_text()
+        assert cli_report([str(sw)]) == 0
+        assert "status-running" in (sw / "report.html").read_text()
+    finally:
+        lock.release()

@@ -88,3 +88,45 @@ def test_resume_refuses_bad_dirs(tmp_path, capsys):
     # resuming a finished run is a no-op
     assert cli_run(["toy", "--resume", str(out)]) == 0
     assert (out / "metrics.jsonl").read_text() == before
+
+
+def _tree(d):
+    return {
+        p.relative_to(d): p.read_bytes()
+        for p in Path(d).rglob("*")
+        if p.is_file() and p.name != ".lock"
+    }
+
+
+def test_resume_of_a_done_run_with_overrides_that_run_no_step(tmp_path, capsys):
+    """A finished run resumed with overrides under which no step runs (a new lr, fewer steps)
+    is refused with exit 2 and every file kept: before, its summary.json was rewritten from a
+    run that never happened (``final_loss: "nan"``, ``steps`` of the override) and config.yaml
+    claimed the new value. Overrides equal to the saved config are a no-op; more steps extend."""
+    out = tmp_path / "r"
+    assert cli_run(["toy", "--out", str(out), "steps=6", "checkpoint_every=3"]) == 0
+    before = _tree(out)
+    capsys.readouterr()
+    for ovr in (["lr=0.5"], ["steps=4"]):
+        assert cli_run(["toy", "--resume", str(out), *ovr]) == 2
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(err) == 1 and "ran no further step" in err[0] and ovr[0] in err[0], err
+        assert _tree(out) == before
+    assert cli_run(["toy", "--resume", str(out), "steps=6", "lr=0.02"]) == 0  # the saved values
+    assert "nothing to do" in capsys.readouterr().out and _tree(out) == before
+    assert cli_run(["toy", "--resume", str(out), "steps=8", "--no-tensorboard"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 8 and isinstance(summary["final_loss"], float)
+    assert [r["step"] for r in _records(out)] == list(range(8))
+
+
+def test_resume_with_overrides_says_what_they_change(tmp_path, capsys):
+    """``--resume DIR key=value`` names each key it changes in the saved config (before, the
+    run continued with the new value without a word)."""
+    out = tmp_path / "r"
+    assert cli_run(["toy", "--out", str(out), "steps=4", "--no-tensorboard"]) == 0
+    (out / "status").write_text("failed\nkilled\n")
+    capsys.readouterr()
+    assert cli_run(["toy", "--resume", str(out), "lr=0.05", "steps=4", "--no-tensorboard"]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert "changed from its config.yaml: lr 0.02 -> 0.05" in first and "steps" not in first

@@ -144,3 +144,24 @@ def test_same_step_merged_into_one_record(tmp_path):
     run.close()
     recs = read_metrics(tmp_path / "m")
     assert [(r["step"], r.get("a"), r.get("b")) for r in recs] == [(0, 1, 2), (1, 3, None)]
+
+
+def test_tensorboard_restart_from_step_0_drops_the_old_events(tmp_path):
+    """A run killed before its first checkpoint restarts at step 0 on --resume; metrics.jsonl
+    drops the old records, and TensorBoard readers must drop the old events too (before:
+    every redone step was in the event files twice, 50 scalars for 30 steps)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from drlab.framework.lab.metrics import TensorBoardLog
+
+    first = TensorBoardLog(tmp_path / "tb")  # the killed attempt: steps 0..4
+    for step in range(5):
+        first.scalars(step, {"loss": 10.0 + step})
+    first.close()
+    again = TensorBoardLog(tmp_path / "tb")  # the restart: steps 0..2
+    for step in range(3):
+        again.scalars(step, {"loss": float(step)})
+    again.close()
+    ea = EventAccumulator(str(tmp_path / "tb"))
+    ea.Reload()
+    assert [(e.step, e.value) for e in ea.Scalars("loss")] == [(0, 0.0), (1, 1.0), (2, 2.0)]

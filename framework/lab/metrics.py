@@ -155,9 +155,16 @@ class MetricsLog:
 
 
 class TensorBoardLog:
+    """TensorBoard event files of a run. `purge_step`: the step a resumed run continues from;
+    readers drop the earlier files' events from that step on. When `log_dir` already holds
+    event files and no step is given, the run starts over (killed before its first
+    checkpoint), so all of them are dropped (step 0): else every redone step shows twice."""
+
     def __init__(self, log_dir: Path, purge_step: Optional[int] = None):
         from torch.utils.tensorboard import SummaryWriter
 
+        if purge_step is None and any(Path(log_dir).glob("events.out.tfevents.*")):
+            purge_step = 0
         self.w = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step, flush_secs=10)
 
     def scalars(self, step: int, values: Dict[str, float]) -> None:

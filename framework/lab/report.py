@@ -21,7 +21,7 @@ from drlab.framework.atomic import atomic_write_text
 from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab.files import read_json_strict, read_text_strict
 from drlab.framework.lab.metrics import read_metrics, scan_metrics
-from drlab.framework.lab.rundir import is_run_dir, read_status
+from drlab.framework.lab.rundir import STATUS_RUNNING, is_run_dir, live_status, lock_held
 from drlab.framework.lab.sweep.index import trial_metric
 
 COLORS = [
@@ -44,7 +44,7 @@ td,th{border:1px solid #ddd;padding:3px 8px;text-align:left}
 th{background:#f4f4f4}tr.best{background:#eaffea}.fig{display:inline-block;margin:6px;vertical-align:top;text-align:center;font-size:12px}
 .fig img{image-rendering:pixelated;width:192px;border:1px solid #ccc}
 .status-done{color:#080}.status-failed{color:#b00}
-.status-running{color:#a60}pre{background:#f7f7f7;padding:8px;font-size:12px;overflow:auto}svg{margin:4px}
+.status-running{color:#a60}.status-stopped{color:#b60}pre{background:#f7f7f7;padding:8px;font-size:12px;overflow:auto}svg{margin:4px}
 """
 ORDER = ("before", "init", "initial", "start", "target", "reference", "gt", "after", "final", "fit")
 
@@ -231,7 +231,7 @@ def run_report_html(run_dir: Path, out_html: Path) -> str:
     run_dir = Path(run_dir)
     rdir = Path(out_html).parent
     info = read_json_strict(run_dir / "run.json", dict, ReportError) or {}
-    state, err = read_status(run_dir)
+    state, err = live_status(run_dir)
     summary = read_json_strict(run_dir / "summary.json", dict, ReportError)
     env = read_json_strict(run_dir / "env.json", dict, ReportError) or {}
     cfg = read_text_strict(run_dir / "config.yaml", ReportError) or ""
@@ -299,6 +299,7 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
     sign = 1 if mode == "min" else -1
     for r in rows:  # the sweep's metric, from each trial's stored summary
         r["metric"] = trial_metric(r, mname)
+        mark_stopped(r)
     rows.sort(key=lambda r: (r["metric"] is None, sign * (r["metric"] or 0.0), r["idx"] or 0))
     best = best_trial(rows, mname, mode) if mname else None
     pkeys: List[str] = []
@@ -383,6 +384,14 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
         atomic_write_text(path, page)
     atomic_write_text(out, _page(f"drlab sweep {meta.get('experiment', '')}", "".join(body)))
     return out
+
+
+def mark_stopped(row: Dict[str, Any]) -> None:
+    """A trial the index calls 'running' that no process runs (its run directory's lock is not
+    held: the sweep was killed) is shown as 'stopped', with what to do, not as running."""
+    if row.get("status") == STATUS_RUNNING and not lock_held(Path(str(row.get("run_dir")))):
+        row["status"] = "stopped"
+        row["error"] = "stopped mid-way (no process runs it); rerun the sweep to resume it"
 
 
 def write_index_report(

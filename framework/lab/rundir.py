@@ -32,6 +32,8 @@ from drlab.framework.atomic import atomic_write_text
 from drlab.framework.errors import DrlabInputError
 
 STATUS_RUNNING, STATUS_DONE, STATUS_FAILED = "running", "done", "failed"
+#: how reports show a 'running' run that no process runs (never written to a status file)
+STATUS_STOPPED = "stopped"
 #: the source checkout (for env.json's git revision)
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -91,6 +93,36 @@ class RunLock:
             finally:
                 os.close(self.fd)
                 self.fd = None
+
+
+def lock_held(run_dir: Path) -> bool:
+    """Whether a live process holds ``DIR/.lock`` (a run in progress), tested without creating
+    or changing any file; False when there is no lock file (a killed run's flock is released
+    with its process, so a 'running' status with an unheld lock is a run that died)."""
+    try:
+        fd = os.open(Path(run_dir) / ".lock", os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)  # (closing drops the shared lock it may have taken)
+    return False
+
+
+def live_status(run_dir: Path) -> tuple:
+    """`read_status`, with a 'running' status whose lock no process holds read as
+    ``("stopped", why)``: the run was killed (or its machine went down) mid-way."""
+    state, err = read_status(run_dir)
+    if state == STATUS_RUNNING and not lock_held(run_dir):
+        why = (
+            "the status file says running, but no process holds its lock: the run was "
+            f"stopped mid-way; continue it with drlab run --resume {run_dir}"
+        )
+        return STATUS_STOPPED, why
+    return state, err
 
 
 def _version(dist: str) -> Optional[str]:

@@ -76,10 +76,16 @@ def _take_value(argv: List[str], i: int, opt: str) -> tuple:
     return argv[i + 1], i + 2
 
 
+def tensorboard_from_env() -> bool:
+    """TensorBoard logging unless ``DRLAB_TENSORBOARD`` is 0, false or no (``drlab run`` and
+    ``drlab sweep``; ``--no-tensorboard`` turns it off too)."""
+    return os.environ.get("DRLAB_TENSORBOARD", "1").strip().lower() not in ("0", "false", "no")
+
+
 def parse_args(argv: Sequence[str]) -> RunArgs:
     """First pass: the options every experiment has; experiment flags stay in `rest`."""
     argv = list(argv)
-    a = RunArgs(tensorboard=os.environ.get("DRLAB_TENSORBOARD", "1") not in ("0", "false", "no"))
+    a = RunArgs(tensorboard=tensorboard_from_env())
     i = 0
     while i < len(argv):
         arg = argv[i]
@@ -173,6 +179,8 @@ class Prepared:
     tensorboard: bool = True
     already_done: bool = False
     checkpoint: Optional[dict] = None  # the newest checkpoint of a resumed run, loaded as data
+    was_done: bool = False  # resuming a finished run (status done, summary.json) to change it
+    changed: List[str] = field(default_factory=list)  # resume: "key old -> new" vs config.yaml
 
 
 def load_saved_config(path: Path) -> dict:
@@ -262,7 +270,9 @@ def prepare(
     else:
         check_writable_dir(resume, "--resume")
         state, _ = read_status(resume)
-        already_done = state == STATUS_DONE and not ovr and (Path(resume) / "summary.json").exists()
+        was_done = state == STATUS_DONE and (Path(resume) / "summary.json").exists()
+        # overrides that resolve to the saved config change nothing: a no-op as well
+        already_done = was_done and (not ovr or _same_config(cfg_dict, base))
         if not already_done:  # data-only load, refused before anything is written
             checkpoint = load_latest_checkpoint(resume)
     return Prepared(
@@ -276,7 +286,74 @@ def prepare(
         tensorboard,
         already_done,
         checkpoint,
+        was_done=resume is not None and was_done and not already_done,
+        changed=config_changes(base, cfg_dict) if resume is not None else [],
     )
+
+
+def config_changes(saved: Optional[dict], cfg_dict: dict) -> List[str]:
+    """``["key old -> new", ...]``: the dotted keys a resume's overrides change in the saved
+    config (what the resumed run does differently), sorted."""
+    from drlab.framework.lab.sweep.spec import _flat
+
+    norm = lambda d: _flat(json.loads(json.dumps(jsonable(d or {}))))  # noqa: E731
+    a, b = norm(saved), norm(cfg_dict)
+    return [
+        f"{k} {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)
+    ]
+
+
+def _same_config(cfg_dict: dict, saved: Optional[dict]) -> bool:
+    """Whether a resolved config equals a run's saved ``config.yaml`` (compared as JSON, so
+    1 and 1.0 are the same value)."""
+    norm = lambda d: json.loads(json.dumps(jsonable(d), sort_keys=True))  # noqa: E731
+    return saved is not None and norm(cfg_dict) == norm(saved)
+
+
+#: the files a resume of a finished run puts back when it ran no further step
+DONE_RUN_FILES = ("config.yaml", "run.json", "env.json", "status", "summary.json")
+
+
+def _snapshot(out: Path, names: Sequence[str]) -> Dict[str, Any]:
+    """{name: bytes} of the files of `out` that exist, and the TensorBoard files there."""
+    snap: Dict[str, Any] = {n: (out / n).read_bytes() for n in names if (out / n).is_file()}
+    return {"files": snap, "tb": set((out / "tb").glob("*")) if (out / "tb").is_dir() else set()}
+
+
+def _put_back(out: Path, snap: Dict[str, Any]) -> None:
+    """Write the snapshot's files back (atomically) and drop TensorBoard files made since."""
+    from drlab.framework.atomic import atomic_write_bytes
+
+    for name, data in snap["files"].items():
+        atomic_write_bytes(out / name, data)
+    if (out / "tb").is_dir():
+        for f in set((out / "tb").glob("*")) - snap["tb"]:
+            f.unlink(missing_ok=True)
+
+
+def _newest_step(out: Path) -> Optional[int]:
+    """The step of the newest checkpoint in `out`, or None."""
+    from drlab.framework.lab.checkpoints import list_checkpoints
+
+    cks = list_checkpoints(out)
+    return int(cks[-1][0]) if cks else None
+
+
+def _no_step_error(p: Prepared, step: int) -> Dict[str, Any]:
+    """The result of a finished run resumed with overrides under which it ran no step."""
+    msg = (
+        f"RunDirError: --resume {p.out}: the run is done (last checkpoint step {step}) and "
+        f"with {' '.join(p.overrides)} it ran no further step, so its results were kept as "
+        "they were; start a new run with --out for another config"
+    )
+    return {
+        "status": STATUS_FAILED,
+        "rc": 2,
+        "summary": None,
+        "error": msg,
+        "run_dir": str(p.out),
+        "refused": True,  # nothing changed: the status file still says done
+    }
 
 
 def warn_quick_caps(quick: Callable, cfg: Any, overrides: Sequence[str]) -> None:
@@ -351,6 +428,10 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
 
     run = None
     committed = False
+    # a finished run resumed with overrides: if they make it run no further step (lr=..., a
+    # smaller steps=...), its summary would describe a run that never happened
+    done_snap = _snapshot(out, DONE_RUN_FILES) if p.was_done else None
+    done_step = (p.checkpoint or {}).get("step") if p.was_done else None
 
     def commit() -> None:
         """run.json + config.yaml: at once for a new run; for a resumed one only when it has
@@ -387,6 +468,9 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
         if not isinstance(summary, dict):
             summary = {"result": summary}
         run.close()
+        if done_step is not None and _newest_step(out) == int(done_step):
+            _put_back(out, done_snap)
+            return _no_step_error(p, int(done_step))
         commit()
         write_json(out / "summary.json", summary)
         env = environment()  # now with the backend variant, if the run rendered
@@ -511,6 +595,8 @@ def cli_run(argv: Sequence[str]) -> int:
         print(f"run: {p.out} is already done (summary.json); nothing to do")
         return 0
     what = f"resuming {p.spec.name} in {p.out}" if p.resume else f"running {p.spec.name} -> {p.out}"
+    if p.changed:  # say what the overrides change on top of the saved config
+        what += f" (changed from its config.yaml: {', '.join(p.changed[:8])})"
     print(f"run: {what}", flush=True)
     try:
         res = execute(p)
@@ -521,6 +607,9 @@ def cli_run(argv: Sequence[str]) -> int:
         print(f"run: done {p.out}")
         print("summary: " + json.dumps(res["summary"], sort_keys=True))
         return 0
+    if res.get("refused"):
+        print(f"drlab run: {str(res['error']).split(': ', 1)[1]}", file=sys.stderr)
+        return 2
     one = " ".join(ln.strip() for ln in str(res["error"]).splitlines() if ln.strip()) or "error"
     one = one if len(one) <= 400 else one[:397] + "..."
     print(f"drlab run: failed: {one} (see {p.out}/status)", file=sys.stderr)

@@ -27,7 +27,20 @@ started, finished, updated)``; ``config``, ``params`` and ``metrics`` are JSON, 
 is relative to DIR (``trials/ID``: a moved or copied DIR reads its own trials). Workers write
 their own rows (running -> done/failed); the parent reconciles from the results. Re-running the
 same command resumes: ``done`` trials are skipped, the others (killed, failed, pending) run
-again and continue from their last checkpoint.
+again and continue from their last checkpoint. A sweep stopped by SIGINT/SIGTERM marks the
+trials it was running ``failed`` (``interrupted (SIGTERM)...``); a worker that dies (SIGKILL,
+out of memory) fails only the trial it ran, the others go on in a new pool. ``drlab report``
+shows a trial still ``running`` in the index that no process runs (a SIGKILLed sweep) as
+``stopped``. Each row's config values and final metrics in one query::
+
+    sqlite3 DIR/index.sqlite "SELECT id, status, json_extract(config, '$.lr'),
+        json_extract(metrics, '$.mse'), error FROM trials ORDER BY idx"
+
+A space entry is ``{choice: [...]}`` (or a bare list), ``{uniform: [low, high]}``,
+``{loguniform: [low, high]}`` (0 < low) or ``{randint: [low, high]}``, low <= high; a key
+may be in ``grid`` or in ``random.space``, not both; ``random.n`` >= 1. ``workers`` is capped
+at the number of trials. ``DRLAB_TENSORBOARD=0`` (or ``--no-tensorboard``) turns TensorBoard
+off for every trial.
 
 Engines: ``local`` (default) is a process pool (spawned worker processes that die with the
 sweep); ``ray`` submits Ray tasks to the cluster at ``--address`` (it must see DIR on a

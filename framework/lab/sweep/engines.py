@@ -8,11 +8,12 @@ import os
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 from drlab.framework.errors import DrlabInputError
-from drlab.framework.lab.rundir import STATUS_FAILED, is_run_dir
+from drlab.framework.lab.rundir import STATUS_DONE, STATUS_FAILED, is_run_dir
 from drlab.framework.lab.sweep.index import Index
 from drlab.framework.lab.sweep.spec import SweepError
 
@@ -99,32 +100,106 @@ def run_trial(
     return res
 
 
+def _failed(job: Dict[str, Any], error: str) -> Dict[str, Any]:
+    """The result of a job whose worker did not report one."""
+    return {
+        "id": job["tid"],
+        "status": STATUS_FAILED,
+        "rc": 1,
+        "summary": None,
+        "error": error,
+        "run_dir": job["run_dir"],
+    }
+
+
+def _killed_pids(procs: Optional[Dict[int, Any]]) -> Optional[set]:
+    """The pids of a broken pool's workers that a signal other than the pool's own SIGTERM
+    ended (the one that broke it: SIGKILL, SIGSEGV...); None when the pool does not say."""
+    import signal
+
+    if not procs:
+        return None
+    return {
+        pid
+        for pid, proc in procs.items()
+        if proc.exitcode is not None and proc.exitcode < 0 and proc.exitcode != -signal.SIGTERM
+    }
+
+
+def _died_in(row: Optional[Dict[str, Any]], killed: Optional[set]) -> bool:
+    """Whether the trial of index `row` was running in a worker that was killed (when the
+    pool does not say which worker, every trial still 'running' is taken for it)."""
+    if row is None or row.get("status") != "running":
+        return False
+    return killed is None or row.get("pid") in killed
+
+
+def _rows_of(jobs: List[Dict[str, Any]]) -> List[Optional[Dict[str, Any]]]:
+    """The index rows of `jobs` (None for one the index does not hold)."""
+    if not jobs:
+        return []
+    rows = {r["id"]: r for r in Index(Path(jobs[0]["index_path"])).trials()}
+    return [rows.get(j["tid"]) for j in jobs]
+
+
 # ----------------------------------------------------------------------------------- engines
 class LocalEngine:
     def __init__(self, workers: int):
+        self.workers = workers
+        self.ex = self._pool()
+
+    def _pool(self) -> ProcessPoolExecutor:
+        """Spawned (not forked: torch/OpenMP state) workers, reused across trials, so torch is
+        imported once per worker; every trial seeds itself."""
         import multiprocessing as mp
 
-        # spawned (not forked: torch/OpenMP state) and reused across trials, so torch is
-        # imported once per worker; every trial seeds itself
-        self.ex = ProcessPoolExecutor(
-            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=worker_init
+        return ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=mp.get_context("spawn"), initializer=worker_init
         )
 
     def run(self, jobs: List[Dict[str, Any]]):
-        futs = {self.ex.submit(run_trial, **j): j for j in jobs}
-        for f in as_completed(futs):
-            j = futs[f]
-            try:
-                yield f.result()
-            except Exception as exc:  # the worker process died (killed, segfault...)
-                yield {
-                    "id": j["tid"],
-                    "status": STATUS_FAILED,
-                    "rc": 1,
-                    "summary": None,
-                    "error": f"worker died: {type(exc).__name__}: {exc}",
-                    "run_dir": j["run_dir"],
-                }
+        """Yield each job's result. A worker that dies (SIGKILL, the OOM killer, a segfault)
+        breaks the whole pool: only the trial it was running fails ("worker died"); the
+        others, never started or stopped by the pool's shutdown, run again in a new pool."""
+        queue = list(jobs)
+        for _ in range(len(jobs) + 1):  # each broken pool fails at least one trial
+            if not queue:
+                return
+            futs = {self.ex.submit(run_trial, **j): j for j in queue}
+            procs = getattr(self.ex, "_processes", None)  # pid -> Process, kept after a break
+            queue = []
+            broken = []
+            for f in as_completed(futs):
+                try:
+                    yield f.result()
+                except BrokenProcessPool:
+                    broken.append(futs[f])
+                except Exception as exc:  # (a result that could not be sent back)
+                    yield _failed(futs[f], f"worker died: {type(exc).__name__}: {exc}")
+            if not broken:
+                return
+            self.ex.shutdown(wait=True, cancel_futures=True)
+            self.ex = self._pool()
+            killed = _killed_pids(procs)
+            for j, row in zip(broken, _rows_of(broken)):
+                if _died_in(row, killed):
+                    yield _failed(
+                        j,
+                        "worker died: its process was killed (SIGKILL, out of "
+                        "memory or a crash) while running this trial",
+                    )
+                elif row is not None and row.get("status") == STATUS_DONE:  # result lost
+                    yield dict(
+                        _failed(j, ""),
+                        status=STATUS_DONE,
+                        rc=0,
+                        error=None,
+                        summary=row.get("metrics") or {},
+                    )
+                else:  # not started, or stopped when the pool shut down: run it again
+                    queue.append(j)
+        for j in queue:
+            yield _failed(j, "worker died: the process pool kept breaking")
 
     def close(self) -> None:
         self.ex.shutdown(wait=True, cancel_futures=True)

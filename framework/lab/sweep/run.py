@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import random as _random
 import sqlite3
 import sys
@@ -17,7 +18,7 @@ from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab import config as cfgmod
 from drlab.framework.lab import registry
 from drlab.framework.lab.rundir import RunDirError, RunLock
-from drlab.framework.lab.runner import check_loss_names
+from drlab.framework.lab.runner import check_loss_names, tensorboard_from_env
 from drlab.framework.lab.sweep.engines import LocalEngine, RayEngine
 from drlab.framework.lab.sweep.index import Index, trial_metric
 from drlab.framework.lab.sweep.spec import (
@@ -60,6 +61,7 @@ def _parse(argv: Sequence[str]) -> Dict[str, Any]:
     p.add_argument("--plugin", dest="plugins", action="append", default=[])
     p.add_argument("--no-tensorboard", dest="tensorboard", action="store_false")
     a = vars(p.parse_args(list(argv)))
+    a["tensorboard"] = a["tensorboard"] and tensorboard_from_env()  # DRLAB_TENSORBOARD=0
     if not a["help"]:
         if a["spec"] is None:
             raise SweepError(f"missing SPEC.yaml; {USAGE}")
@@ -259,6 +261,9 @@ def run_sweep(
                 ),
                 flush=True,
             )
+        # no more worker processes than trials (each spawned worker imports torch)
+        n_jobs = int((spec.get("optuna") or {}).get("n_trials", 8)) if use_optuna else len(trials)
+        workers = max(1, min(workers, n_jobs))
         eng = RayEngine(workers, address) if engine == "ray" else LocalEngine(workers)
         t0 = time.time()
 
@@ -310,8 +315,15 @@ def run_sweep(
         except Exception:
             eng.close()
             raise
-        except BaseException:  # SIGINT / SIGTERM: don't wait for the trials
+        except BaseException as exc:  # SIGINT / SIGTERM: don't wait for the trials
             eng.abort()
+            n = mark_interrupted(index, exc)
+            print(
+                f"drlab sweep: interrupted: {n} trial(s) stopped and marked failed in "
+                f"{index.path}; rerun the same command to resume them",
+                file=sys.stderr,
+                flush=True,
+            )
             raise
         eng.close()
         rows = current_trials(index)
@@ -332,6 +344,26 @@ def run_sweep(
         return 0 if n_done == len(rows) else 1
     finally:
         lock.release()
+
+
+def mark_interrupted(index: Index, exc: BaseException) -> int:
+    """After the sweep killed its workers (SIGINT/SIGTERM), the trials they were running are
+    recorded as failed, with why, instead of staying 'running' with the pid of a dead process;
+    the next run of the sweep resumes them from their last checkpoint. Returns how many."""
+    why = "SIGINT" if isinstance(exc, KeyboardInterrupt) else type(exc).__name__
+    if type(exc).__name__ == "Terminated":
+        why = "SIGTERM"
+    res = {
+        "status": "failed",
+        "error": f"interrupted ({why}): the sweep was stopped; rerun it to resume this trial",
+    }
+    n = 0
+    with contextlib.suppress(sqlite3.Error):
+        for r in index.trials():
+            if r["status"] == "running":
+                index.mark_result(r["id"], res, None)
+                n += 1
+    return n
 
 
 def current_trials(index: Index, meta: Optional[Dict[str, Any]] = None) -> List[Dict[str, Any]]:

@@ -39,9 +39,9 @@ def overrides_list(ov: Any) -> List[tuple]:
 #: the distributions of a random or optuna search space, with their arguments
 DISTRIBUTIONS = {
     "choice": "a list of values",
-    "uniform": "[low, high]",
-    "loguniform": "[low, high], both > 0",
-    "randint": "[low, high], integers",
+    "uniform": "[low, high], low <= high",
+    "loguniform": "[low, high], 0 < low <= high",
+    "randint": "[low, high], integers, low <= high",
 }
 
 
@@ -64,6 +64,29 @@ def _bad_args(where: str, kind: str, args: Any) -> SweepError:
     return SweepError(
         f"{where}: bad arguments {args!r} for {kind} (expected {DISTRIBUTIONS[kind]})"
     )
+
+
+def check_space(space: Any, where: str) -> None:
+    """A `SweepError` naming the key for a space entry that is not a known distribution with
+    usable arguments (``[low, high]`` with ``low <= high``; loguniform: both > 0; randint:
+    integers; choice: a non-empty list), checked whether or not anything is sampled."""
+    if not isinstance(space, dict) or not space:
+        raise SweepError(f"{where}: expected a non-empty mapping {{key: {{dist: args}}}}")
+    for key, dist in space.items():
+        kind, args = _distribution(dist, f"{where}.{key}")
+        if kind == "choice":
+            if not isinstance(args, list) or not args:
+                raise _bad_args(f"{where}.{key}", kind, args)
+            continue
+        ok = isinstance(args, list) and len(args) == 2
+        ok = ok and all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args)
+        ok = ok and all(math.isfinite(a) for a in args) and args[0] <= args[1]
+        if kind == "loguniform":
+            ok = ok and args[0] > 0
+        if kind == "randint":
+            ok = ok and all(isinstance(a, int) for a in args)
+        if not ok:
+            raise _bad_args(f"{where}.{key}", kind, args)
 
 
 def sample_space(space: Dict[str, Any], rng: _random.Random, where: str) -> Dict[str, Any]:
@@ -130,8 +153,13 @@ def load_spec(path: Path) -> Dict[str, Any]:
             raise SweepError(f"sweep spec {path}: {k} must be a mapping, got {type(v).__name__}")
         for n in ("n", "n_trials", "seed"):
             x = (v or {}).get(n)
-            if x is not None and (isinstance(x, bool) or not isinstance(x, int) or x < 0):
-                raise SweepError(f"sweep spec {path}: {k}.{n} must be an integer >= 0, got {x!r}")
+            low = 0 if n == "seed" else 1  # a sweep of no trials is a mistake, not a no-op
+            if x is not None and (isinstance(x, bool) or not isinstance(x, int) or x < low):
+                raise SweepError(
+                    f"sweep spec {path}: {k}.{n} must be an integer >= {low}, got {x!r}"
+                )
+        if v is not None:
+            check_space(v.get("space"), f"sweep spec {path}: {k}.space")
     metric = spec.get("metric")
     if metric is not None:
         if isinstance(metric, str):
@@ -149,9 +177,23 @@ def load_spec(path: Path) -> Dict[str, Any]:
             not isinstance(g, dict) or not all(isinstance(v, list) and v for v in g.values())
         ):
             raise SweepError(f"sweep spec {path}: grid must map dotted keys to non-empty lists")
+    _check_no_double_keys(spec, path)
     if spec.get("optuna") is not None and not spec.get("metric"):
         raise SweepError(f"sweep spec {path}: optuna needs a metric")
     return spec
+
+
+def _check_no_double_keys(spec: Dict[str, Any], path: Path) -> None:
+    """A key swept by both ``grid`` and ``random.space`` (the random value would silently
+    replace every grid value, so the grid's points would be lost) is a `SweepError`."""
+    grid = spec.get("grid") or {}
+    space = (spec.get("random") or {}).get("space") or {}
+    both = sorted(set(grid) & set(space))
+    if both:
+        raise SweepError(
+            f"sweep spec {path}: key(s) {', '.join(both)} in both grid and random.space "
+            "(the random value would replace every grid value); sweep each key in one of them"
+        )
 
 
 def expand(spec: Dict[str, Any]) -> List[Dict[str, Any]]:

@@ -130,3 +130,18 @@ def test_resume_with_overrides_says_what_they_change(tmp_path, capsys):
     assert cli_run(["toy", "--resume", str(out), "lr=0.05", "steps=4", "--no-tensorboard"]) == 0
     first = capsys.readouterr().out.splitlines()[0]
     assert "changed from its config.yaml: lr 0.02 -> 0.05" in first and "steps" not in first
+
+
+def test_a_run_killed_after_its_last_checkpoint_resumes_to_the_same_summary(tmp_path):
+    """Killed after its final checkpoint but before summary.json (no step left to run), the
+    resumed toy run reports the last step's loss from the checkpoint (it reported nan)."""
+    from drlab.framework.lab.rundir import write_status
+
+    out = tmp_path / "r"
+    assert cli_run(["toy", "--out", str(out), "steps=6", "checkpoint_every=3"]) == 0
+    want = json.loads((out / "summary.json").read_text())
+    (out / "summary.json").unlink()
+    write_status(out, "running")  # as a SIGKILL right after the last checkpoint leaves it
+    assert cli_run(["toy", "--resume", str(out), "--no-tensorboard"]) == 0
+    got = json.loads((out / "summary.json").read_text())
+    assert got["final_loss"] == want["final_loss"] and got == want

@@ -122,7 +122,9 @@ def run_toy(cfg: ToyConfig, run: RunContext) -> dict:
     else:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["opt"])
-    loss = torch.tensor(float("nan"))
+    # the last step's loss: restored with its checkpoint, so a run resumed after its final
+    # checkpoint (no step left to run) reports it instead of nan
+    loss = torch.tensor(float("nan") if state is None else state.get("loss", float("nan")))
     for step in run.steps(run.start_step, steps, desc="fit"):
         idx = torch.randint(0, cfg.n_data, (cfg.batch,))
         jitter = 1.0 + 0.01 * (np.random.rand() - 0.5) + 0.01 * (random.random() - 0.5)
@@ -142,7 +144,8 @@ def run_toy(cfg: ToyConfig, run: RunContext) -> dict:
         if cfg.delay:
             time.sleep(cfg.delay)
         if (step + 1) % max(1, cfg.checkpoint_every) == 0 or step == steps - 1:
-            run.checkpoint(step, {"model": model.state_dict(), "opt": opt.state_dict()})
+            ck = {"model": model.state_dict(), "opt": opt.state_dict(), "loss": loss.item()}
+            run.checkpoint(step, ck)
     with torch.no_grad():
         full = float(((model(xy) - target) ** 2).mean())
         params = torch.cat([p.flatten() for p in model.parameters()])

@@ -249,6 +249,12 @@ def test_duplicate_grid_points_run_once(tmp_path, capsys):
     rows = _rows(out / "index.sqlite")
     assert len(rows) == 1 and rows[0]["attempts"] == 1
     assert [q["step"] for q in read_metrics(rows[0]["run_dir"])] == list(range(4))
+    # one row read back by id (what the sweep does after each trial) equals the full listing's
+    from drlab.framework.lab.sweep.index import Index
+
+    idx = Index(out / "index.sqlite", readonly=True)
+    assert [idx.trial(r["id"]) for r in idx.trials()] == idx.trials()
+    assert idx.trial("no-such-trial") is None
 
 
 def test_edited_optuna_spec_refused(tmp_path, capsys):

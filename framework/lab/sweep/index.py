@@ -189,20 +189,29 @@ class Index:
         of the right type reads as None), ``run_dir`` resolved (`resolve_run_dir`)."""
         with self._tx(write=False) as c:
             rows = c.execute("SELECT * FROM trials ORDER BY idx, id").fetchall()
-        out = []
-        for r in rows:
-            d = dict(r)
-            for k in ("params", "config", "metrics"):
-                try:
-                    v = json.loads(d[k]) if d[k] else None
-                except (TypeError, ValueError):
-                    v = None
-                d[k] = v if isinstance(v, dict) else None
-            if not isinstance(d.get("metric"), (int, float)) or isinstance(d.get("metric"), bool):
-                d["metric"] = None
-            d["run_dir"] = self.resolve_run_dir(d.get("run_dir"))
-            out.append(d)
-        return out
+        return [self._decode(r) for r in rows]
+
+    def trial(self, trial_id: str) -> Optional[Dict[str, Any]]:
+        """One row by id, decoded as `trials` decodes it, or None (one indexed lookup: a sweep
+        reads each finished trial back without decoding the whole index)."""
+        with self._tx(write=False) as c:
+            r = c.execute("SELECT * FROM trials WHERE id = ?", (trial_id,)).fetchone()
+        return None if r is None else self._decode(r)
+
+    def _decode(self, r) -> Dict[str, Any]:
+        """A row as a dict: ``params``/``config``/``metrics`` decoded (None unless a JSON
+        object), ``metric`` None unless a number, ``run_dir`` resolved."""
+        d = dict(r)
+        for k in ("params", "config", "metrics"):
+            try:
+                v = json.loads(d[k]) if d[k] else None
+            except (TypeError, ValueError):
+                v = None
+            d[k] = v if isinstance(v, dict) else None
+        if not isinstance(d.get("metric"), (int, float)) or isinstance(d.get("metric"), bool):
+            d["metric"] = None
+        d["run_dir"] = self.resolve_run_dir(d.get("run_dir"))
+        return d
 
 
 def trial_metric(row: Dict[str, Any], metric_name: Optional[str]) -> Optional[float]:

@@ -285,7 +285,7 @@ def run_sweep(
             for res in eng.run([job(t) for t in batch]):
                 index.mark_result(res["id"], res, metric_name)
                 results[res["id"]] = res
-                row = next(r for r in index.trials() if r["id"] == res["id"])
+                row = index.trial(res["id"])
                 mv = f" {metric_name}={row['metric']:.5g}" if row.get("metric") is not None else ""
                 log(
                     f"sweep: trial {res['id']} {res['status']}{mv} "
@@ -408,7 +408,7 @@ def _run_optuna(spec, exp, index, make_trial, run_batch, workers, metric_name, m
         res = run_batch(trials)
         for t in trials:
             r = res.get(t["id"])
-            row = next(x for x in index.trials() if x["id"] == t["id"])
+            row = index.trial(t["id"])
             if r and r["status"] == "done" and row["metric"] is not None:
                 study.add_trial(
                     optuna.trial.create_trial(
@@ -426,7 +426,7 @@ def _run_optuna(spec, exp, index, make_trial, run_batch, workers, metric_name, m
             batch.append(t)
         res = run_batch(batch)
         for tr, t in zip(asked, batch):
-            row = next(x for x in index.trials() if x["id"] == t["id"])
+            row = index.trial(t["id"])
             if row["status"] == "done" and row["metric"] is not None:
                 study.tell(tr, row["metric"])
             else:

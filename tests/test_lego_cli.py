@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lego_fakes import fake_lego_run
 
 from drlab.framework.cli.main import main
 
@@ -28,36 +29,9 @@ def fake_run(tmp_path_factory):
     """A run directory whose D_T adds a constant offset to D_S (so the expected output is
     known exactly): D_T's last SIREN bias is D_S's + OFFSET."""
     from drlab.framework.faces.builtin import builtin_face
-    from drlab.runs.lego.deformation import (
-        DeformConfig,
-        face_model_digest,
-        least_squares_init,
-        make_network,
-    )
 
     fm = builtin_face()
-    dcfg = DeformConfig(
-        width=32, rank=4, shape_code=8, expr_code=8, hyper_hidden=16, rbf_centres=32
-    )
-    ds = make_network(fm, dcfg)
-    least_squares_init(ds, fm, n_samples=500)
-    dt = make_network(fm, dcfg)
-    dt.load_state_dict(ds.state_dict())
-    with torch.no_grad():
-        dt.base_b[-1] += torch.tensor([0.0, 0.01, 0.02])
-    d = tmp_path_factory.mktemp("run")
-    from dataclasses import asdict
-
-    torch.save(
-        {
-            "dt": dt.state_dict(),
-            "ds": ds.state_dict(),
-            "net": asdict(dcfg),
-            "face_model_digest": face_model_digest(fm),
-            "style": "fake",
-        },
-        d / "dt.pt",
-    )
+    d = fake_lego_run(tmp_path_factory.mktemp("run"), fm, [0.0, 0.01, 0.02])
     return d, fm
 
 

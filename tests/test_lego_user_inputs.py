@@ -3,37 +3,17 @@ exports that keep the model's vertices are stylised like the original, those tha
 refused in one line naming the file and the problem (exit 2, nothing written), and a run whose
 style is empty or moves the whole head says so."""
 
-from dataclasses import asdict
-
 import numpy as np
 import pytest
 import torch
+from lego_fakes import fake_lego_run
 
 from drlab.framework.cli.main import main
 
 
 def _fake_run(path, fm, offset):
     """A run directory whose D_T adds the constant `offset` (3,) to D_S (model units)."""
-    from drlab.runs.lego.deformation import (
-        DeformConfig,
-        face_model_digest,
-        least_squares_init,
-        make_network,
-    )
-
-    dcfg = DeformConfig(
-        width=32, rank=4, shape_code=8, expr_code=8, hyper_hidden=16, rbf_centres=32
-    )
-    ds = make_network(fm, dcfg)
-    least_squares_init(ds, fm, n_samples=500)
-    dt = make_network(fm, dcfg)
-    dt.load_state_dict(ds.state_dict())
-    with torch.no_grad():
-        dt.base_b[-1] += torch.tensor(offset, dtype=torch.float32)
-    path.mkdir()
-    blob = {"dt": dt.state_dict(), "ds": ds.state_dict(), "net": asdict(dcfg)}
-    torch.save({**blob, "face_model_digest": face_model_digest(fm), "style": "f"}, path / "dt.pt")
-    return path
+    return fake_lego_run(path, fm, offset, style="f")
 
 
 @pytest.fixture(scope="module")

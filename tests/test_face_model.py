@@ -301,7 +301,7 @@ def test_flame_pkl_with_chumpy_objects_loads_without_chumpy(tmp_path, fake_chump
     # the loader must not need chumpy: remove the fake modules before loading
     for k in ("chumpy", "chumpy.ch", "chumpy.reordering"):
         sys.modules.pop(k, None)
-    fm = load_flame(path, n_shape=4)
+    fm = load_flame(path, n_shape=4, normalize=False)  # the file's units, to compare
     assert "chumpy" not in sys.modules
     assert fm.n_vertices == len(v) and fm.n_shape == 4 and fm.n_expr == 3
     assert np.allclose(fm.template.numpy(), v, atol=1e-7)
@@ -343,7 +343,7 @@ def test_flame_npz_labels_pivots_and_broken_files(tmp_path):
     piv = np.arange(12, dtype=np.float64).reshape(4, 3) * 0.01
     path = tmp_path / "model.npz"
     np.savez(path, v_template=v, shapedirs=sd, f=f.astype(np.int32), labels=labels, pivots=piv)
-    fm = load_flame(path, n_shape=5)
+    fm = load_flame(path, n_shape=5, normalize=False)  # pivots in the file's units
     assert fm.n_shape == 5 and fm.n_expr == 2
     assert np.array_equal(fm.labels.numpy(), labels)
     assert np.allclose(fm.pivots["nose"].numpy(), piv[2])

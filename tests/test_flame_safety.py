@@ -109,7 +109,7 @@ def test_valid_sparse_template_still_loads(tmp_path):
     p = tmp_path / "ok.pkl"
     model = _model(v_template=sp.csr_matrix(v), J_regressor=sp.csc_matrix(np.eye(2, 4)))
     p.write_bytes(pickle.dumps(model, protocol=2))
-    fm = load_flame(p)
+    fm = load_flame(p, normalize=False)
     assert np.allclose(fm.template.numpy(), v)
 
 

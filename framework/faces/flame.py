@@ -322,6 +322,8 @@ def safe_load_pickle(path) -> object:
         raise MeshError(f"{p}: {e}") from None
     except pickle.UnpicklingError as e:
         raise MeshError(f"{p}: {str(e).splitlines()[0] if str(e) else 'corrupt pickle'}") from None
+    except MemoryError:
+        raise MeshError(f"{p}: not enough memory to read the face model") from None
     except (
         EOFError,
         ValueError,
@@ -330,7 +332,6 @@ def safe_load_pickle(path) -> object:
         IndexError,
         KeyError,
         ImportError,
-        MemoryError,
         OverflowError,
         UnicodeDecodeError,
         RecursionError,
@@ -378,20 +379,85 @@ def _names(d, key, path, default):
     return tuple(x.decode("latin1") if isinstance(x, bytes) else x for x in v)
 
 
+#: the keys `load_flame` reads (model file and labels side-car); an .npz's other members (posedirs,
+#: J_regressor, weights, textures, ...) are never decompressed
+USED_KEYS = (
+    "v_template",
+    "shapedirs",
+    "exprdirs",
+    "f",
+    "labels",
+    "label_names",
+    "pivots",
+    "expression_names",
+)
+#: the largest face-model file read (FLAME 2020's generic_model.pkl: ~50 MB)
+MAX_FILE_BYTES = 2**31
+
+
+def _npz_member_shape(z, key: str) -> tuple:
+    """The shape an .npz member's .npy header declares, read without loading its data."""
+    with z.zip.open(f"{key}.npy") as fh:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            shape, _, _ = np.lib.format.read_array_header_1_0(fh)
+        else:
+            shape, _, _ = np.lib.format.read_array_header_2_0(fh)
+    return tuple(shape)
+
+
+def _check_member_size(path: Path, key: str, shape: tuple) -> None:
+    """Refuse an array whose declared shape exceeds `MAX_DENSE_ELEMENTS` before allocating it."""
+    n = int(np.prod([int(s) for s in shape], dtype=object)) if shape else 1
+    if n > MAX_DENSE_ELEMENTS:
+        raise MeshError(
+            f"{path}: key '{key}' is too large ({n} elements of shape {shape}; "
+            f"a face model may have at most {MAX_DENSE_ELEMENTS} per array)"
+        )
+
+
+def _read_npz(path: Path) -> dict:
+    """The `USED_KEYS` members of an .npz, each refused by its header when too large (a
+    compressed file of a few kB can declare gigabytes), without pickle."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            keys = [k for k in z.files if k in USED_KEYS]
+            for k in keys:
+                _check_member_size(path, k, _npz_member_shape(z, k))
+            return {k: z[k] for k in keys}
+    except MeshError:
+        raise
+    except MemoryError:
+        raise MeshError(f"{path}: not enough memory to read the face model") from None
+    except ValueError as e:
+        raise MeshError(
+            f"{path}: npz holds object arrays, which are not allowed "
+            f"({str(e).splitlines()[0][:120]})"
+        ) from None
+    except Exception as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise MeshError(f"{path}: unreadable or truncated npz file ({msg[:160]})") from None
+
+
+def _check_file_size(path: Path) -> None:
+    """Refuse a file over `MAX_FILE_BYTES` before reading it (one line, not a MemoryError)."""
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise MeshError(f"{path}: cannot read file ({e.strerror or e})") from None
+    if size > MAX_FILE_BYTES:
+        raise MeshError(
+            f"{path}: file is too large for a face model ({size / 2**30:.1f} GiB, "
+            f"at most {MAX_FILE_BYTES / 2**30:.0f} GiB)"
+        )
+
+
 def _read_any(path: Path) -> dict:
     ext = path.suffix.lower()
+    if ext in (".npz", ".pkl", ".pickle"):
+        _check_file_size(path)
     if ext == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                return {k: z[k] for k in z.files}
-        except ValueError as e:
-            raise MeshError(
-                f"{path}: npz holds object arrays, which are not allowed "
-                f"({str(e).splitlines()[0][:120]})"
-            ) from None
-        except Exception as e:
-            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise MeshError(f"{path}: unreadable or truncated npz file ({msg[:160]})") from None
+        return _read_npz(path)
     if ext in (".pkl", ".pickle"):
         obj = safe_load_pickle(path)
         if not isinstance(obj, dict):
@@ -405,7 +471,7 @@ def load_flame(
     n_shape: int = 300,
     n_expr: Optional[int] = None,
     labels_path=None,
-    normalize: bool = False,
+    normalize: bool = True,
     name: Optional[str] = None,
 ) -> FaceModel:
     """A `FaceModel` from a FLAME-layout file (see the module docstring).
@@ -413,8 +479,13 @@ def load_flame(
     n_shape: how many of `shapedirs`' components are identity (the rest are expression, capped
     by `n_expr`); FLAME 2020 = 300. A file with fewer components than `n_shape` gets all of them
     as shape and no expression unless it has `exprdirs`.
-    normalize: move the model into drlab's normalised coordinates (bounding-box centre at the
-    origin, farthest vertex on the unit sphere); directions are scaled by the same factor.
+    normalize (default True): move the model into drlab's normalised coordinates (bounding-box
+    centre at the origin, farthest vertex on the unit sphere), which `FaceModel`, the rigs'
+    camera distances and the experiments assume; directions and pivots are scaled by the same
+    factor and `FaceModel.normalization` maps results back (`.invert`: normalised -> the file's
+    units, metres for FLAME). False keeps the file's units: a FLAME head (radius ~0.1 m) is
+    then a speck in the rigs' full views, one in millimetres puts their cameras inside it.
+    Values that do not fit float32 (|x| > 3.4e38, after normalisation) are refused.
     Labels: `labels` key, else `labels_path` / `<stem>_labels.npz`, else all `skin`. Pivots:
     `pivots` key, else centroids of the eye/nose/lip labels, else LeGO's normalised positions
     (eyes (+-0.25, 0.2), nose (0, 0), mouth (0, -0.25)) mapped into the model's coordinates and
@@ -482,6 +553,7 @@ def load_flame(
     if norm is not None:
         v = norm.apply(v)
         shp, exp = shp * norm.scale, exp * norm.scale
+    _check_float32_range(p, {"v_template": v, "shapedirs": shp, "exprdirs": exp})
 
     # pivots
     piv_arr = _array(d, "pivots", p, required=False)
@@ -506,6 +578,7 @@ def load_flame(
         if missing:
             pivots.update({k: val for k, val in heuristic_pivots(v, f).items() if k in missing})
 
+    _check_float32_range(p, pivots)
     expr_names = _names(d, "expression_names", p, ())
     if len(expr_names) != exp.shape[2]:
         expr_names = tuple(f"expr_{i:03d}" for i in range(exp.shape[2]))
@@ -522,7 +595,18 @@ def load_flame(
         shape_names=tuple(f"shape_{i:03d}" for i in range(shp.shape[2])),
         uvs=None,
         name=name if name is not None else p.stem,
+        normalization=norm,
     )
+
+
+def _check_float32_range(path: Path, arrays: dict) -> None:
+    """Refuse arrays (name -> float64 array) with values past float32's range: the model is
+    used in float32, where they would become inf."""
+    big = float(np.finfo(np.float32).max)
+    for key, a in arrays.items():
+        a = np.asarray(a)
+        if a.size and np.abs(a).max() > big:
+            raise MeshError(f"{path}: '{key}' has values beyond float32's range (|x| > 3.4e38)")
 
 
 LEGO_PIVOTS_XY = {

@@ -43,6 +43,9 @@ class FaceModel:
     shape_names: tuple = ()
     uvs: Optional[torch.Tensor] = None
     name: str = "builtin:face"
+    #: the `geometry.mesh.Normalization` that brought a loaded model into normalised
+    #: coordinates (`.invert` maps vertices back to the file's units); None for the built-in face
+    normalization: Optional[object] = None
 
     @property
     def n_shape(self) -> int:
@@ -127,10 +130,12 @@ class FaceModel:
         return beta.to(self.device), psi.to(self.device)
 
     def label_mask(self, name: str) -> torch.Tensor:
-        return self.labels == self.label_names.index(name)
+        """(N,) bool: the vertices labelled `name`; ValueError naming the labels if unknown."""
+        return self.labels == _index_of(name, self.label_names, "label")
 
     def expression_index(self, name: str) -> int:
-        return list(self.expression_names).index(name)
+        """Index of the expression component `name` in psi; ValueError naming the known ones."""
+        return _index_of(name, self.expression_names, "expression")
 
     def expression(self, **weights) -> torch.Tensor:
         """psi vector from named weights, e.g. fm.expression(jaw_open=1.0, smile=0.5)."""
@@ -157,7 +162,17 @@ class FaceModel:
             shape_names=self.shape_names,
             uvs=mv(self.uvs),
             name=self.name,
+            normalization=self.normalization,
         )
+
+
+def _index_of(name: str, names, what: str) -> int:
+    """Position of `name` in `names`, else a one-line ValueError listing (a few of) them."""
+    names = tuple(names)
+    if name in names:
+        return names.index(name)
+    shown = ", ".join(names[:12]) + (f", ... ({len(names)} in all)" if len(names) > 12 else "")
+    raise ValueError(f"unknown {what} {name!r}; this face model has: {shown or 'none'}")
 
 
 def front_surface_z(v, f, xy):

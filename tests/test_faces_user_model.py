@@ -1,0 +1,228 @@
+"""A researcher's own face model in FLAME's file layout (synthetic files, no FLAME weights):
+the loader's framing, size limits, float32 range, Python-2 pickles, name errors, gradients."""
+
+import copy
+import io
+import pickle
+import pickletools
+import zipfile
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from drlab.framework.errors import MeshError
+from drlab.framework.faces import flame
+from drlab.framework.faces.flame import load_flame
+
+
+def _icosphere(n_sub: int = 1):
+    """(V (N,3) float64 unit sphere, F (M,3) uint32) by subdividing an icosahedron."""
+    t = (1 + 5**0.5) / 2
+    v = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t]]
+    v += [[0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
+    f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4]]
+    f += [[11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8]]
+    f += [[3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+    v = [np.array(p, float) / np.linalg.norm(p) for p in v]
+    for _ in range(n_sub):
+        mid, nf = {}, []
+        for a, b, c in f:
+            m = []
+            for i, j in ((a, b), (b, c), (c, a)):
+                key = (min(i, j), max(i, j))
+                if key not in mid:
+                    p = v[i] + v[j]
+                    v.append(p / np.linalg.norm(p))
+                    mid[key] = len(v) - 1
+                m.append(mid[key])
+            nf += [[a, m[0], m[2]], [b, m[1], m[0]], [c, m[2], m[1]], m]
+        f = nf
+    return np.array(v), np.array(f, dtype=np.uint32)
+
+
+def _flame_dict(scale=0.1, k=12, dtype=np.float64):
+    """A FLAME-layout dict: a head of radius `scale` (metres like FLAME), (N,3,k) shapedirs,
+    posedirs, a csc J_regressor, weights, kintree_table, bs_style / bs_type strings."""
+    v, f = _icosphere(1)
+    n = len(v)
+    rng = np.random.default_rng(0)
+    return {
+        "v_template": (v * scale).astype(dtype),
+        "f": f,
+        "shapedirs": rng.normal(scale=1e-2 * scale, size=(n, 3, k)).astype(dtype),
+        "posedirs": rng.normal(scale=1e-4, size=(n, 3, 36)).astype(dtype),
+        "J_regressor": sp.csc_matrix(np.eye(5, n)),
+        "weights": np.full((n, 5), 0.2, dtype=dtype),
+        "kintree_table": np.array([[4294967295, 0, 1, 1, 1], [0, 1, 2, 3, 4]], dtype=np.int64),
+        "bs_style": "lbs",
+        "bs_type": "lrotmin",
+    }
+
+
+class _Py2Pickler(pickle._Pickler):
+    """Pickles as Python 2's cPickle did (FLAME's files): str and bytes as 8-bit STRING opcodes
+    (read back with encoding='latin1'), Python 2 module names for numpy / scipy globals."""
+
+    dispatch = copy.copy(pickle._Pickler.dispatch)
+    MODULES = {
+        "numpy._core.multiarray": "numpy.core.multiarray",
+        "scipy.sparse._csc": "scipy.sparse.csc",
+    }
+
+    def _py2_string(self, raw: bytes, memo_obj):
+        n = len(raw)
+        head = (
+            pickle.SHORT_BINSTRING + bytes([n])
+            if n < 256
+            else pickle.BINSTRING + n.to_bytes(4, "little")
+        )
+        self.write(head + raw)
+        self.memoize(memo_obj)
+
+    def _save_bytes(self, obj):
+        self._py2_string(obj, obj)
+
+    def _save_str(self, obj):
+        self._py2_string(obj.encode("latin1"), obj)
+
+    def save_global(self, obj, name=None):  # classes and functions (numpy's _reconstruct)
+        module = self.MODULES.get(obj.__module__, obj.__module__)
+        self.write(pickle.GLOBAL + f"{module}\n{name or obj.__qualname__}\n".encode())
+        self.memoize(obj)
+
+    dispatch[bytes] = _save_bytes
+    dispatch[str] = _save_str
+    dispatch[type] = save_global
+
+
+def _py2_dumps(obj) -> bytes:
+    buf = io.BytesIO()
+    _Py2Pickler(buf, protocol=2).dump(obj)
+    return buf.getvalue()
+
+
+def test_python2_latin1_pickle_loads_like_the_npz(tmp_path):
+    d = _flame_dict()
+    raw = _py2_dumps(d)
+    opcodes = {op.name for op, _, _ in pickletools.genops(raw)}
+    assert b"numpy.core.multiarray\n_reconstruct" in raw and b"scipy.sparse.csc\n" in raw
+    assert "SHORT_BINSTRING" in opcodes and not any("UNICODE" in o for o in opcodes)
+    (tmp_path / "py2.pkl").write_bytes(raw)
+    arrays = {k: v for k, v in d.items() if isinstance(v, np.ndarray)}
+    np.savez(tmp_path / "same.npz", **arrays)
+    a = load_flame(tmp_path / "py2.pkl", n_shape=8)
+    b = load_flame(tmp_path / "same.npz", n_shape=8)
+    assert (a.n_shape, a.n_expr, a.n_vertices) == (8, 4, len(d["v_template"]))
+    for x, y in ((a.template, b.template), (a.shapedirs, b.shapedirs), (a.exprdirs, b.exprdirs)):
+        assert torch.equal(x, y)
+
+
+def test_default_is_normalised_and_maps_back(tmp_path):
+    """FaceModel and the rigs assume normalised coordinates; FLAME files are in metres."""
+    d = _flame_dict(scale=0.1)
+    np.savez(tmp_path / "m.npz", v_template=d["v_template"], f=d["f"], shapedirs=d["shapedirs"])
+    fm = load_flame(tmp_path / "m.npz", n_shape=12)
+    radius = fm.template.norm(dim=1).max().item()
+    assert radius == pytest.approx(1.0, abs=1e-6)
+    back = fm.normalization.invert(fm.template.double().numpy())
+    assert np.allclose(back, d["v_template"], atol=1e-8)
+    # the directions are scaled with the template: same shape change in the file's units
+    dv = fm.normalization.invert(fm.vertices(torch.ones(12)).double().numpy()) - back
+    assert np.allclose(dv, d["shapedirs"].sum(-1), atol=1e-7)
+    assert all(np.linalg.norm(p.numpy()) <= 1.0 + 1e-6 for p in fm.pivots.values())
+    raw = load_flame(tmp_path / "m.npz", n_shape=12, normalize=False)
+    assert raw.normalization is None and raw.template.norm(dim=1).max().item() == pytest.approx(0.1)
+
+
+def test_values_past_float32_are_refused(tmp_path):
+    d = _flame_dict()
+    v = d["v_template"].copy()
+    v[0, 0] = 1e300
+    np.savez(tmp_path / "big.npz", v_template=v, f=d["f"], shapedirs=d["shapedirs"])
+    with pytest.raises(MeshError, match=r"big\.npz: 'v_template' has values beyond float32") as e:
+        load_flame(tmp_path / "big.npz", normalize=False)
+    assert "\n" not in str(e.value)
+
+
+def _npz_declaring(path, key, shape, dtype="<u1"):
+    """An .npz whose member `key` declares `shape` in its header but holds 64 bytes."""
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        head, {"descr": dtype, "fortran_order": False, "shape": shape}
+    )
+    d = _flame_dict()
+    with zipfile.ZipFile(path, "w") as z:
+        for k in ("v_template", "f", "shapedirs"):
+            if k != key:
+                buf = io.BytesIO()
+                np.save(buf, d[k])
+                z.writestr(f"{k}.npy", buf.getvalue())
+        z.writestr(f"{key}.npy", head.getvalue() + bytes(64))
+
+
+def test_huge_npz_member_refused_by_its_header(tmp_path):
+    path = tmp_path / "huge.npz"
+    _npz_declaring(path, "shapedirs", (flame.MAX_DENSE_ELEMENTS + 1,))
+    with pytest.raises(MeshError, match=r"huge\.npz: key 'shapedirs' is too large") as e:
+        load_flame(path)
+    assert "\n" not in str(e.value)
+
+
+def test_unused_npz_members_are_not_read(tmp_path):
+    """posedirs, J_regressor, textures ... are not used: neither decompressed nor refused."""
+    path = tmp_path / "extra.npz"
+    _npz_declaring(path, "posedirs", (10**12,), dtype="<f8")  # truncated and huge
+    fm = load_flame(path, n_shape=4)
+    assert fm.n_shape == 4 and fm.n_expr == 8
+
+
+def test_file_over_the_size_limit_is_refused_before_reading(tmp_path, monkeypatch):
+    path = tmp_path / "big.pkl"
+    path.write_bytes(pickle.dumps(_flame_dict(), protocol=2))
+    monkeypatch.setattr(flame, "MAX_FILE_BYTES", 1000)
+    with pytest.raises(MeshError, match=r"big\.pkl: file is too large for a face model"):
+        load_flame(path)
+
+
+def test_unknown_expression_or_label_names_say_what_exists(tmp_path):
+    d = _flame_dict()
+    np.savez(tmp_path / "m.npz", v_template=d["v_template"], f=d["f"], shapedirs=d["shapedirs"])
+    fm = load_flame(tmp_path / "m.npz", n_shape=10)
+    with pytest.raises(ValueError, match=r"unknown expression 'jaw_open'.*expr_000, expr_001$"):
+        fm.expression(jaw_open=1.0)
+    with pytest.raises(ValueError, match=r"unknown label 'ears'.*skin, eyebrows"):
+        fm.label_mask("ears")
+    assert fm.label_mask("eyes").sum() == 0  # an unlabelled model: everything is skin
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_dvertices_dbeta_matches_central_differences(tmp_path, dtype):
+    d = _flame_dict(dtype=dtype)
+    np.savez(tmp_path / "m.npz", v_template=d["v_template"], f=d["f"], shapedirs=d["shapedirs"])
+    fm = load_flame(tmp_path / "m.npz", n_shape=12).to(dtype=torch.float64)
+    beta = torch.linspace(-0.5, 0.5, 12, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(
+        fm.n_vertices, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)
+    )
+    (grad,) = torch.autograd.grad((fm.vertices(beta) * w).sum(), beta)
+    h = 1e-3
+    for k in range(12):
+        e = torch.zeros(12, dtype=torch.float64)
+        e[k] = h
+        with torch.no_grad():
+            fd = ((fm.vertices(beta + e) - fm.vertices(beta - e)) * w).sum() / (2 * h)
+        assert (grad[k] / fd).item() == pytest.approx(1.0, abs=1e-9)
+
+
+def test_out_of_memory_while_unpickling_is_one_clear_line(tmp_path, monkeypatch):
+    class _NoMemory(flame.SafeUnpickler):
+        def load(self):
+            raise MemoryError("Unable to allocate 11.2 GiB")
+
+    path = tmp_path / "m.pkl"
+    path.write_bytes(pickle.dumps(_flame_dict(), protocol=2))
+    monkeypatch.setattr(flame, "SafeUnpickler", _NoMemory)
+    with pytest.raises(MeshError, match=r"m\.pkl: not enough memory to read the face model$"):
+        load_flame(path)

@@ -226,3 +226,30 @@ def test_out_of_memory_while_unpickling_is_one_clear_line(tmp_path, monkeypatch)
     monkeypatch.setattr(flame, "SafeUnpickler", _NoMemory)
     with pytest.raises(MeshError, match=r"m\.pkl: not enough memory to read the face model$"):
         load_flame(path)
+
+
+def test_drlab_render_takes_a_face_model_file(tmp_path):
+    """`drlab render MODEL.npz` renders the model's template (in the file's units: the render
+    frames it itself) with its labels; a model file with NaN is one line, exit 2, no output."""
+    import json
+    import subprocess
+    import sys
+
+    d = _flame_dict(scale=0.1)
+    np.savez(tmp_path / "m.npz", **{k: d[k] for k in ("v_template", "f", "shapedirs")})
+    cmd = [sys.executable, "-m", "drlab", "render", "m.npz", "--passes", "mask,segments"]
+    r = subprocess.run([*cmd, "--res", "16", "--spp", "1", "--out", "o"], cwd=tmp_path,
+                       capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    man = json.loads((tmp_path / "o" / "manifest.json").read_text())
+    from drlab.framework.imaging.files import read_exr
+
+    mask = read_exr(tmp_path / "o" / man["views"][0]["files"]["mask"])[0]
+    assert mask.mean() > 0.05 and man["normalization"]["scale"] > 5  # a 0.1-radius head
+    bad = {k: d[k].copy() for k in ("v_template", "f", "shapedirs")}
+    bad["v_template"][0, 0] = np.nan
+    np.savez(tmp_path / "bad.npz", **bad)
+    r = subprocess.run([*cmd[:4], "bad.npz", "--out", "o2"], cwd=tmp_path,
+                       capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not (tmp_path / "o2").exists()

@@ -25,7 +25,8 @@ from drlab.framework.errors import DrlabInputError
 
 
 def load_mesh_arg(spec: str):
-    """`builtin:face` or a .obj/.ply path -> (Mesh, pivots in the mesh's coordinates or None)."""
+    """`builtin:face`, a .obj/.ply path or a face-model file (.npz/.pkl, FLAME layout: its
+    template) -> (Mesh, pivots in the mesh's coordinates or None)."""
     if spec.startswith("builtin:"):
         what = spec.split(":", 1)[1]
         if what != "face":
@@ -37,6 +38,8 @@ def load_mesh_arg(spec: str):
         return fm.mesh(), pivots
     from drlab.framework.geometry.mesh import load_mesh
 
+    if Path(spec).suffix.lower() in (".npz", ".pkl", ".pickle"):
+        return face_model_arg(spec)
     mesh = load_mesh(spec)
     if mesh.labels is None:
         found = builtin_topology(mesh)
@@ -49,6 +52,16 @@ def load_mesh_arg(spec: str):
             )
             return mesh, pivots
     return mesh, None
+
+
+def face_model_arg(spec: str):
+    """A face-model file (FLAME layout, `faces.flame.load_flame`) as (its template mesh with
+    its labels, its pivots), both in the file's own units (the render normalises anyway)."""
+    from drlab.framework.faces.flame import load_flame
+
+    fm = load_flame(spec, normalize=False)
+    pivots = {k: v.detach().cpu().numpy() for k, v in fm.pivots.items()}
+    return fm.mesh(), pivots
 
 
 def builtin_topology(mesh):
@@ -94,7 +107,10 @@ def _parse_render_args(argv):
         description="Render a mesh through a camera rig: one float32 EXR per view and pass, "
         "sRGB PNG previews and manifest.json (cameras in the input mesh's coordinates).",
     )
-    p.add_argument("mesh", help="a .obj or .ply file, or builtin:face")
+    p.add_argument(
+        "mesh",
+        help="a .obj or .ply file, a face-model file (.npz/.pkl, FLAME layout), or builtin:face",
+    )
     p.add_argument(
         "--rig",
         default="front",

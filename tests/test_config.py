@@ -1,10 +1,11 @@
 """Configs: dataclass < YAML < overrides, dict fields, clear errors, CLI exit code 2."""
 
+import enum
 import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict
+from typing import Dict, List, Optional
 
 import pytest
 
@@ -135,3 +136,60 @@ def test_flags_map_to_keys(tmp_path):
         spec, ["--quick", "--steps", "5", "--lr=0.5", "--seed", "3", "a=1"]
     ) == ["quick=true", "steps=5", "lr=0.5", "seed=3", "a=1"]
     assert experiment_overrides(spec, ["--no-quick"]) == ["quick=false"]
+
+
+class Mode(enum.Enum):
+    fast = 1
+    slow = 2
+
+
+@dataclass
+class Typed:
+    seed: int = 0
+    quick: bool = False
+    mode: Mode = Mode.fast
+    maybe: Optional[float] = None
+    sizes: List[int] = field(default_factory=lambda: [1, 2])
+    optim: Optim = field(default_factory=Optim)
+    odd: int = 1
+
+    def __post_init__(self):
+        if self.odd % 2 == 0:
+            raise ValueError(f"odd={self.odd}\nmust be odd")
+
+
+def test_enum_keys_resolve_to_names_and_round_trip():
+    """config.yaml, run.json and sweep ids are plain YAML/JSON: an enum key is its name there
+    (an Enum object made every run with an enum key fail writing config.yaml)."""
+    from types import SimpleNamespace
+
+    from drlab.framework.lab.config import load_experiment_config, to_yaml
+
+    spec = SimpleNamespace(config=Typed, yaml_path=None, module=__name__)
+    cfg, d = load_experiment_config(spec, ["mode=slow"])
+    assert cfg.mode is Mode.slow and d["mode"] == "slow"
+    assert "mode: slow" in to_yaml(d)
+    again, _ = load_experiment_config(spec, base=d)  # a resume builds from the saved dict
+    assert again.mode is Mode.slow
+
+
+def test_wrong_type_and_section_errors_list_valid_keys():
+    for bad in ("maybe=str", "sizes=[a]", "optim=3", "mode=medium"):
+        with pytest.raises(ConfigError) as e:
+            build_config(Typed, [], [bad])
+        msg = str(e.value)
+        assert bad.split("=")[0] in msg and "valid keys: seed, quick, mode, maybe" in msg, msg
+
+
+def test_post_init_value_error_is_one_line_config_error():
+    with pytest.raises(ConfigError) as e:
+        build_config(Typed, [], ["odd=2"])
+    assert str(e.value) == "config for Typed: ValueError: odd=2 must be odd"
+
+
+def test_help_shows_annotations_and_enum_names():
+    from drlab.framework.lab.config import describe_config
+
+    text = describe_config(Typed)
+    assert "(Optional[float])" in text and "(List[int])" in text
+    assert "mode        = 'fast'   " in text

@@ -63,6 +63,25 @@ def _type_name(cfg: DictConfig, key: str) -> str:
         return "?"
 
 
+def _annotation_label(cls: type, key: str) -> Optional[str]:
+    """The dataclass annotation of dotted `key` as written (``Optional[float]``, ``List[int]``,
+    ``Literal['a', 'b']``), or None when `key` is not a field of `cls` (or its sections)."""
+    import typing
+
+    t: Any = cls
+    for part in key.split("."):
+        try:
+            hints = typing.get_type_hints(t) if dataclasses.is_dataclass(t) else {}
+        except Exception:
+            return None
+        if part not in hints:
+            return None
+        t = hints[part]
+    if isinstance(t, type) and not typing.get_args(t):
+        return t.__name__
+    return str(t).replace("typing.", "")
+
+
 def _err(cfg: DictConfig, key: str, problem: str, where: str) -> ConfigError:
     return ConfigError(f"{where}: {problem}; valid keys: {', '.join(valid_keys(cfg))}")
 
@@ -81,7 +100,7 @@ def _set(cfg: DictConfig, key: str, value: Any, where: str, replace_dicts: bool)
     try:
         if isinstance(current, DictConfig) and not _is_plain_dict(current):
             if not isinstance(value, dict):
-                raise ConfigError(f"{where}: config key {key!r} is a section, got {value!r}")
+                raise _err(cfg, key, f"config key {key!r} is a section, got {value!r}", where)
             for k, v in value.items():  # recurse so unknown nested keys are reported by name
                 _set(cfg, f"{key}.{k}", v, where, replace_dicts)
             return
@@ -95,10 +114,11 @@ def _set(cfg: DictConfig, key: str, value: Any, where: str, replace_dicts: bool)
     except ConfigError:
         raise
     except OmegaConfBaseException as exc:
-        raise ConfigError(
-            f"{where}: config key {key!r} expects {_type_name(cfg, key)}, "
+        problem = (
+            f"config key {key!r} expects {_type_name(cfg, key)}, "
             f"got {value!r} ({str(exc).splitlines()[0]})"
-        ) from None
+        )
+        raise _err(cfg, key, problem, where) from None
 
 
 def parse_override(text: str) -> tuple:
@@ -177,6 +197,11 @@ def build_config(
         OmegaConf.to_object(cfg)  # checks missing values (???) and builds the dataclass
     except OmegaConfBaseException as exc:
         raise ConfigError(f"config for {cls.__name__}: {str(exc).splitlines()[0]}") from None
+    except ConfigError:  # the convention: __post_init__ raises ConfigError("KEY=VALUE: ...")
+        raise
+    except (ValueError, TypeError, AssertionError) as exc:  # another __post_init__ check
+        text = " ".join(str(exc).split()) or "invalid value"
+        raise ConfigError(f"config for {cls.__name__}: {type(exc).__name__}: {text}") from None
     return cfg
 
 
@@ -212,7 +237,27 @@ def load_experiment_config(
             files.append(y)
     files += list(extra_yaml)
     cfg = build_config(spec.config, files, overrides, base=base, base_where=base_where)
-    return OmegaConf.to_object(cfg), OmegaConf.to_container(cfg, resolve=True)
+    check_scene_names(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
+    # enums as their names: config.yaml, run.json and sweep trial ids are plain YAML/JSON, and
+    # a name is what a resume or an override gives back
+    return OmegaConf.to_object(cfg), OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
+
+
+def check_scene_names(cfg_dict: dict, prefix: str = "") -> None:
+    """Every ``scene:`` name of a config (the key experiments select their registered scene
+    with, docs/CONVENTIONS.md, at any depth) must be registered: a `ConfigError` naming the key
+    and the registered scenes, before the run directory is written. A value that is not an
+    identifier (``my_scene.xml``) is left to the experiment."""
+    from drlab.framework.lab import registry
+
+    for k, v in cfg_dict.items():
+        if isinstance(v, dict):
+            check_scene_names(v, f"{prefix}{k}.")
+        elif k == "scene" and isinstance(v, str) and v.isidentifier():  # not a file path
+            try:
+                registry.get_scene(v)
+            except registry.RegistryError as exc:
+                raise ConfigError(f"config key {prefix}scene: {exc}") from None
 
 
 def to_yaml(d: dict) -> str:
@@ -293,6 +338,13 @@ def field_docs(cls: type) -> dict:
     return docs
 
 
+def _plain(value: Any) -> Any:
+    """An enum member as its name (what ``key=NAME`` takes); other values unchanged."""
+    import enum
+
+    return value.name if isinstance(value, enum.Enum) else value
+
+
 def describe_config(cls: type, cfg: Optional[DictConfig] = None) -> str:
     """One line per config key: ``key = default  (type)  documentation``."""
     cfg = cfg if cfg is not None else OmegaConf.structured(cls)
@@ -307,15 +359,15 @@ def describe_config(cls: type, cfg: Optional[DictConfig] = None) -> str:
                 walk(child, key + ".")
                 continue
             value = (
-                OmegaConf.to_container(child)
+                OmegaConf.to_container(child, enum_to_str=True)
                 if isinstance(child, (DictConfig, ListConfig))
-                else child._value()
+                else _plain(child._value())
             )
             rows.append(
                 (
                     key,
                     repr(value) if isinstance(value, str) else str(value),
-                    _type_name(cfg, key),
+                    _annotation_label(cls, key) or _type_name(cfg, key),
                     docs.get(key, ""),
                 )
             )

@@ -24,6 +24,7 @@ import os
 import pkgutil
 import sys
 import traceback
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, Optional
 
@@ -46,18 +47,57 @@ class RegistryError(DrlabInputError):
     """An unknown or duplicate name, or a plugin that cannot be loaded."""
 
 
+def _origin(obj: Any) -> tuple:
+    """(module, qualname) of what defines `obj`: an `ExperimentSpec`'s function, else `obj`."""
+    target = getattr(obj, "fn", obj) if hasattr(obj, "config") and hasattr(obj, "fn") else obj
+    return getattr(target, "__module__", None), getattr(target, "__qualname__", None)
+
+
+def _is_builtin(obj: Any) -> bool:
+    """Whether `obj` is defined inside the drlab package (not a plugin or another package)."""
+    mod = _origin(obj)[0] or ""
+    return mod == "drlab" or mod.startswith("drlab.")
+
+
+def _describe_origin(obj: Any) -> str:
+    """``module (file)`` of what registered `obj`, for clash messages."""
+    mod = _origin(obj)[0] or "?"
+    f = getattr(sys.modules.get(mod), "__file__", None)
+    return f"{mod} ({f})" if f and not mod.startswith("drlab.") else mod
+
+
+def _builtin_first(kind: str, name: str) -> None:
+    """Import the built-in definitions of `kind` that could hold `name`, so that a plugin
+    registering a built-in name clashes now, instead of shadowing it silently (or breaking
+    the built-in module that registers it later)."""
+    if kind == "experiment":
+        mod = f"{_BUILTIN_PACKAGES[kind]}.{name}.experiment"
+        try:
+            found = name.isidentifier() and importlib.util.find_spec(mod) is not None
+        except ImportError:
+            found = False
+        if found:
+            _import_quietly(mod)
+    else:
+        _scan_builtin(kind)
+
+
 def _register(kind: str, name: str, obj: Any, replace: bool = False) -> Any:
+    """Register `obj` as `name`; a name held by something else is a `RegistryError` unless
+    `replace` (a plugin's name is checked against the built-ins first)."""
+    if not isinstance(name, str) or not name:
+        raise RegistryError(f"{kind} name must be a non-empty string, got {name!r}")
     reg = _REG[kind]
+    if not _is_builtin(obj):
+        _builtin_first(kind, name)
     old = reg.get(name)
     if old is not None and old is not obj and not replace:
-        same = (getattr(old, "__module__", None), getattr(old, "__qualname__", None)) == (
-            getattr(obj, "__module__", None),
-            getattr(obj, "__qualname__", None),
-        )
-        if not same:  # a module imported twice (e.g. as __main__ and by name) re-registers itself
+        if _origin(old) != _origin(obj) or _origin(obj) == (None, None):
             raise RegistryError(
-                f"{kind} {name!r} is already registered by {getattr(old, '__module__', '?')}"
+                f"{kind} {name!r} is already registered by {_describe_origin(old)}; "
+                "choose another name, or pass replace=True to replace it"
             )
+        # the same definition again (a module imported twice, e.g. as __main__ and by name)
     reg[name] = obj
     return obj
 
@@ -97,7 +137,10 @@ def _import_quietly(modname: str) -> None:
     try:
         importlib.import_module(modname)
     except ModuleNotFoundError as exc:
-        if exc.name != modname:  # the module exists but one of its imports is missing
+        missing = exc.name or ""
+        # only when the module exists but one of its imports is missing (not the module itself
+        # or its package: `drlab.runs.NAME` of a plugin's experiment NAME)
+        if missing != modname and not modname.startswith(missing + "."):
             IMPORT_ERRORS[modname] = f"{type(exc).__name__}: {exc}"
     except Exception as exc:  # keep the others usable; report when the name is asked for
         IMPORT_ERRORS[modname] = f"{type(exc).__name__}: {exc}"
@@ -126,20 +169,27 @@ def _scan_builtin(kind: str) -> None:
         _scan_builtin("experiment")
 
 
+def _warn(msg: str) -> None:
+    """One-line warning (the CLI prints it as ``drlab COMMAND: warning: ...``)."""
+    warnings.warn(msg, RuntimeWarning, stacklevel=3)
+
+
 def _load_entry_points(kind: str) -> None:
+    """Import the installed packages' entry points of `kind`; a broken or clashing one is
+    skipped with a warning naming it (the others stay usable)."""
     if _EP_LOADED[kind]:
         return
     _EP_LOADED[kind] = True
     for ep in importlib.metadata.entry_points(group=GROUPS[kind]):
+        where = f"entry point {GROUPS[kind]}:{ep.name} = {ep.value}"
         try:
             obj = ep.load()
+            if kind != "experiment" and callable(obj):
+                # an experiment's module (or decorated function's) registered it on import
+                _register(kind, ep.name, obj)
         except Exception as exc:
-            IMPORT_ERRORS[f"entry point {GROUPS[kind]}:{ep.name}"] = f"{type(exc).__name__}: {exc}"
-            continue
-        if kind == "experiment":
-            continue  # importing the module (or the decorated function's module) registered it
-        if ep.name not in _REG[kind] and callable(obj):
-            _register(kind, ep.name, obj)
+            IMPORT_ERRORS[f"entry point {GROUPS[kind]}:{ep.name}"] = _one_line(exc)
+            _warn(f"{where}: skipped, {_one_line(exc)}")
 
 
 def _lookup(kind: str, name: str, hint_module: Optional[str] = None) -> Any:
@@ -161,6 +211,8 @@ def _lookup(kind: str, name: str, hint_module: Optional[str] = None) -> Any:
     errs = [f"{m} ({e})" for m, e in IMPORT_ERRORS.items() if name in m]
     if errs:
         msg += "; failed to import " + "; ".join(errs)
+    elif kind == "experiment":
+        msg += " (an experiment of a plugin needs --plugin FILE_OR_MODULE or DRLAB_PLUGINS)"
     raise RegistryError(msg)
 
 
@@ -223,12 +275,58 @@ def resolve_losses(weights: Dict[str, float]) -> Dict[str, tuple]:
 
 
 # ------------------------------------------------------------------------------------ plugins
+def _one_line(exc: BaseException) -> str:
+    """``Type: message`` of `exc` on one line."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _count() -> int:
+    return sum(len(r) for r in _REG.values())
+
+
+def _module_name(path: Path) -> str:
+    """A module name for plugin file `path`, ``drlab_plugin_STEM``, made unique when another
+    file of the same stem is loaded already (it must not replace that module)."""
+    base = name = f"drlab_plugin_{path.stem}"
+    n = 1
+    while name in sys.modules and Path(getattr(sys.modules[name], "__file__", "") or "") != path:
+        n += 1
+        name = f"{base}_{n}"
+    return name
+
+
+def _exec_file(path: Path) -> None:
+    modname = _module_name(path)
+    mspec = importlib.util.spec_from_file_location(modname, path)
+    mod = importlib.util.module_from_spec(mspec)
+    sys.modules[modname] = mod
+    try:
+        mspec.loader.exec_module(mod)
+    except BaseException:
+        sys.modules.pop(modname, None)
+        raise
+
+
+def _plugin_key(spec: str) -> str:
+    """What identifies a plugin: its resolved path for a file or folder, else the module."""
+    path = Path(spec).expanduser()
+    return str(path.resolve()) if spec.endswith(".py") or path.exists() else spec
+
+
 def load_plugin(spec: str) -> None:
-    """Import a plugin: a dotted module name, or a path to a ``.py`` file or a package folder."""
+    """Import a plugin: a dotted module name, or a path to a ``.py`` file or a package folder.
+
+    Each plugin is loaded once (a file by its resolved path). Failures are one-line
+    `RegistryError`s naming the plugin; a plugin that registers nothing is a warning."""
     spec = spec.strip()
-    if not spec or spec in _PLUGINS_LOADED:
+    if not spec:
+        return
+    key = _plugin_key(spec)
+    if key in _PLUGINS_LOADED:
         return
     path = Path(spec).expanduser()
+    before = _count()
     try:
         if spec.endswith(".py") or path.exists():
             if not path.exists():
@@ -238,18 +336,17 @@ def load_plugin(spec: str) -> None:
                 sys.path.insert(0, str(path.parent))
                 importlib.import_module(path.name)
             else:
-                modname = f"drlab_plugin_{path.stem}"
-                mspec = importlib.util.spec_from_file_location(modname, path)
-                mod = importlib.util.module_from_spec(mspec)
-                sys.modules[modname] = mod
-                mspec.loader.exec_module(mod)
+                _exec_file(path)
         else:
             importlib.import_module(spec)
-    except RegistryError:
-        raise
+    except RegistryError as exc:
+        msg = str(exc)
+        raise RegistryError(msg if msg.startswith("plugin ") else f"plugin {spec}: {msg}") from None
     except Exception as exc:
-        raise RegistryError(f"plugin {spec}: {type(exc).__name__}: {exc}") from None
-    _PLUGINS_LOADED.add(spec)
+        raise RegistryError(f"plugin {spec}: {_one_line(exc)}") from None
+    _PLUGINS_LOADED.add(key)
+    if _count() == before:
+        _warn(f"plugin {spec} registered no loss, scene or experiment")
 
 
 def load_plugins(specs: Iterable[str]) -> None:

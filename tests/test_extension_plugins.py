@@ -1,0 +1,209 @@
+"""Plugins from a researcher's own files: enum configs, name clashes with the built-ins and with
+each other, a plugin loaded twice, broken plugins and entry points, unknown scene names."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+ENUM_EXP = '''
+import enum
+from dataclasses import dataclass
+from drlab import experiment
+
+class Mode(enum.Enum):
+    fast = 1
+    slow = 2
+
+@dataclass
+class Cfg:
+    seed: int = 0
+    quick: bool = False
+    mode: Mode = Mode.fast
+    """How to run."""
+    scene: str = "hierarchical_face"
+    """Registered scene."""
+
+@experiment("NAME", config=Cfg)
+def run_it(cfg, run):
+    run.log_scalars(0, {"x": 1.0})
+    return {"mode": cfg.mode.name}
+'''
+
+
+PLAIN_EXP = ENUM_EXP.replace("mode: Mode = Mode.fast", 'mode: str = "fast"').replace(
+    "cfg.mode.name", "cfg.mode"
+)
+
+
+def _drlab(args, cwd=ROOT, env=None):
+    return subprocess.run(
+        [sys.executable, "-m", "drlab", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "DRLAB_TENSORBOARD": "0", **(env or {})},
+    )
+
+
+def _write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def _refused(r, out: Path, *words) -> None:
+    """Exit 2, one line on stderr holding `words`, and no run directory."""
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    assert not out.exists()
+
+
+def test_enum_config_key_runs_resumes_and_is_documented(tmp_path):
+    plug = _write(tmp_path / "enum_exp.py", ENUM_EXP.replace("NAME", "enum_exp"))
+    out = tmp_path / "r"
+    r = _drlab(["run", "enum_exp", "--plugin", str(plug), "mode=slow", "--out", str(out)])
+    assert r.returncode == 0, r.stderr
+    assert "mode: slow" in (out / "config.yaml").read_text()
+    assert json.loads((out / "summary.json").read_text()) == {"mode": "slow"}
+    r = _drlab(["run", "--plugin", str(plug), "--resume", str(out)])
+    assert r.returncode == 0 and "already done" in r.stdout, r.stderr
+    r = _drlab(["run", "enum_exp", "--plugin", str(plug), "--help"])
+    assert "mode  = 'fast'" in r.stdout, r.stdout
+
+
+def test_unknown_scene_name_refused_before_writing(tmp_path):
+    plug = _write(tmp_path / "scene_exp.py", PLAIN_EXP.replace("NAME", "scene_exp"))
+    out = tmp_path / "r"
+    r = _drlab(["run", "scene_exp", "--plugin", str(plug), "scene=nope", "--out", str(out)])
+    _refused(r, out, "scene", "'nope'", "hierarchical_face")
+
+
+def test_plugin_cannot_shadow_a_builtin_name(tmp_path):
+    """A plugin registering a built-in name is refused (it used to replace the built-in toy
+    experiment silently, or break the built-in module that registered the name later)."""
+    cases = {
+        "loss": ("from drlab import register_loss as reg", "toy_mse", "drlab.runs.toy"),
+        "scene": ("from drlab import register_scene as reg", "hierarchical_face", "drlab.scenes"),
+    }
+    for kind, (imp, name, owner) in cases.items():
+        plug = _write(tmp_path / f"{kind}.py", f"{imp}\n@reg('{name}')\ndef f(*a):\n    return 0\n")
+        out = tmp_path / kind
+        r = _drlab(["run", "toy", "--plugin", str(plug), "steps=1", "--out", str(out)])
+        _refused(r, out, str(plug), f"{kind} '{name}'", owner)
+    plug = _write(tmp_path / "exp.py", PLAIN_EXP.replace("NAME", "toy"))
+    out = tmp_path / "exp"
+    r = _drlab(["run", "toy", "--plugin", str(plug), "--out", str(out)])
+    _refused(r, out, str(plug), "experiment 'toy'", "drlab.runs.toy")
+
+
+def test_plugin_may_replace_a_builtin_when_it_says_so(tmp_path):
+    plug = _write(
+        tmp_path / "rep.py",
+        """
+        from drlab import register_loss
+
+        @register_loss("toy_l1", replace=True)
+        def toy_l1(pred, target):
+            return (pred - target).abs().mean() * 0 + 7.0
+        """,
+    )
+    out = tmp_path / "r"
+    r = _drlab(
+        ["run", "toy", "--plugin", str(plug), "steps=1", "losses.toy_l1=1", "--out", str(out)]
+    )
+    assert r.returncode == 0, r.stderr
+    rec = json.loads((out / "metrics.jsonl").read_text().splitlines()[0])
+    assert abs(rec["loss/toy_l1"] - 7.0) < 1e-6
+
+
+def test_two_plugins_registering_one_experiment_name_clash(tmp_path):
+    """Two files (even of the same file name) defining experiment `dup`: the second is refused
+    naming the first file (it used to replace it silently)."""
+    a = _write(tmp_path / "a" / "mine.py", PLAIN_EXP.replace("NAME", "dup"))
+    b = _write(tmp_path / "b" / "mine.py", PLAIN_EXP.replace("NAME", "dup").replace("fast", "f2"))
+    c = _write(tmp_path / "c" / "other.py", PLAIN_EXP.replace("NAME", "dup"))
+    for second in (b, c):
+        out = tmp_path / f"out_{second.parent.name}"
+        r = _drlab(["run", "dup", "--plugin", str(a), "--plugin", str(second), "--out", str(out)])
+        _refused(r, out, f"plugin {second}", "experiment 'dup'", str(a))
+
+
+def test_same_plugin_given_twice_runs_once(tmp_path):
+    log = tmp_path / "imports.txt"
+    plug = _write(
+        tmp_path / "once.py",
+        f"""
+        from drlab import register_loss
+        with open({str(log)!r}, "a") as f:
+            f.write("x")
+
+        @register_loss("once_loss")
+        def once_loss(pred, target):
+            return (pred - target).abs().mean()
+        """,
+    )
+    args = ["--plugin", "once.py", "--plugin", str(plug), "--plugin", "./once.py"]
+    r = _drlab(["run", "toy", *args, "steps=1", "--out", str(tmp_path / "r")], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert log.read_text() == "x"
+
+
+def test_broken_plugins_are_one_line(tmp_path):
+    bad = _write(tmp_path / "bad.py", 'raise ValueError("first line\\nsecond line")\n')
+    out = tmp_path / "r"
+    r = _drlab(["run", "toy", "--plugin", str(bad), "--out", str(out)])
+    _refused(r, out, f"plugin {bad}", "ValueError: first line second line")
+    syn = _write(tmp_path / "syn.py", "def f(:\n")
+    r = _drlab(["run", "toy", "--plugin", str(syn), "--out", str(out)])
+    _refused(r, out, f"plugin {syn}", "SyntaxError")
+    r = _drlab(["run", "toy", "--plugin", str(tmp_path / "missing.py"), "--out", str(out)])
+    _refused(r, out, "missing.py", "no such file")
+
+
+def test_plugin_registering_nothing_warns(tmp_path):
+    plug = _write(tmp_path / "empty.py", "X = 1\n")
+    r = _drlab(["run", "toy", "--plugin", str(plug), "steps=1", "--out", str(tmp_path / "r")])
+    assert r.returncode == 0, r.stderr
+    assert f"plugin {plug} registered no loss, scene or experiment" in r.stderr
+
+
+def test_broken_and_clashing_entry_points_warn(tmp_path):
+    site = tmp_path / "site"
+    _write(site / "ep_ok" / "__init__.py", "def f(pred, target):\n    return 0\n")
+    di = site / "ep_demo-0.1.dist-info"
+    _write(di / "METADATA", "Metadata-Version: 2.1\nName: ep-demo\nVersion: 0.1\n")
+    _write(
+        di / "entry_points.txt",
+        "[drlab.losses]\nghost = no_such_module_xyz:f\ntoy_mse = ep_ok:f\n",
+    )
+    env = {"PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
+    out = tmp_path / "r"
+    r = _drlab(["run", "toy", "losses.ext_none=1", "--out", str(out)], env=env)
+    assert r.returncode == 2 and not out.exists(), r.stderr
+    warn = [ln for ln in r.stderr.splitlines() if "warning" in ln]
+    assert any("drlab.losses:ghost" in w and "no_such_module_xyz" in w for w in warn), warn
+    assert any("drlab.losses:toy_mse" in w and "already registered" in w for w in warn), warn
+
+
+def test_resume_without_the_plugin_says_so(tmp_path):
+    """A plugin's run resumed without its plugin: one line saying a plugin is needed, not a
+    failed import of a `drlab.runs.NAME` package that never existed."""
+    plug = _write(tmp_path / "mine.py", PLAIN_EXP.replace("NAME", "mine_exp"))
+    out = tmp_path / "r"
+    r = _drlab(["run", "mine_exp", "--plugin", str(plug), "--out", str(out)])
+    assert r.returncode == 0, r.stderr
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    r = _drlab(["run", "--resume", str(out)])
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "unknown experiment 'mine_exp'" in r.stderr and "--plugin" in r.stderr
+    assert "failed to import" not in r.stderr
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before

@@ -207,3 +207,30 @@ def test_resume_without_the_plugin_says_so(tmp_path):
     assert "unknown experiment 'mine_exp'" in r.stderr and "--plugin" in r.stderr
     assert "failed to import" not in r.stderr
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_a_summary_with_nan_or_inf_warns_naming_the_keys(tmp_path):
+    """An experiment whose summary holds NaN / inf finishes (status done), with one warning
+    naming the keys: a sweep reads such a metric as missing, which used to go unsaid."""
+    plug = _write(
+        tmp_path / "nanexp.py",
+        textwrap.dedent(
+            """
+            from dataclasses import dataclass
+            from drlab import experiment
+
+            @dataclass
+            class C:
+                seed: int = 0
+                quick: bool = False
+
+            @experiment("nan_summary", config=C)
+            def run(cfg, run):
+                return {"metric": float("nan"), "nested": {"ok": 1.0, "bad": [1.0, float("inf")]}}
+            """
+        ),
+    )
+    r = _drlab(["run", "nan_summary", "--plugin", str(plug), "--out", str(tmp_path / "r")])
+    assert r.returncode == 0, r.stderr
+    warn = [ln for ln in r.stderr.splitlines() if "non-finite" in ln]
+    assert len(warn) == 1 and "metric=nan" in warn[0] and "nested.bad.1=inf" in warn[0], r.stderr

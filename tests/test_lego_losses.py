@@ -427,3 +427,42 @@ def test_unit_crelu_rows_is_the_concatenated_unit_crelu():
     y64 = [y.double().requires_grad_(True) for y in ys]
     y64[0].data[1, :2] += 0.3  # off the kinks, where gradcheck's differences are defined
     assert torch.autograd.gradcheck(lambda *y: L._UnitCReluRows.apply(M, *y), y64)
+
+
+def test_a_scene_of_another_layout_is_named_before_the_embedding():
+    """A registered scene whose renders are not what LeGO's losses read (a mask of (H, W)
+    instead of (H, W, 1), a missing pass, views of different sizes across meshes) fails in
+    `draw_many` with a ValueError naming the scene and the pass (it failed inside the embedding
+    with "Tensors must have same number of dimensions")."""
+    import pytest
+
+    from drlab.runs.lego.train import draw_many
+
+    class UserScene:
+        def __init__(self, mask_shape=(4, 4, 1), normals=True, grow=False):
+            self.mask_shape, self.normals, self.grow = mask_shape, normals, grow
+
+        def render(self, v, seed=0, cameras=None):
+            k = 1 + int(self.grow) * int(v.sum() > 0)  # a second mesh twice the size
+            view = {
+                "mask": torch.zeros(*[k * d for d in self.mask_shape[:2]], *self.mask_shape[2:])
+            }
+            if self.normals:
+                view["normals"] = torch.zeros(4 * k, 4 * k, 3)
+            return [view, dict(view)]
+
+    meshes = [(torch.zeros(3, 3), "a"), (torch.ones(3, 3), "b")]
+    assert len(draw_many(UserScene(), meshes, 0, None)) == 2
+    for scene, why in (
+        (
+            UserScene(mask_shape=(4, 4)),
+            "view 0 of mesh 0: pass 'mask' must be \\(H, W, 1\\), got \\(4, 4\\)",
+        ),
+        (
+            UserScene(normals=False),
+            "view 0 of mesh 0: pass 'normals' must be \\(H, W, 3\\), got NoneType",
+        ),
+        (UserScene(grow=True), "view 0: mesh 1's 'normals' is \\(8, 8\\), mesh 0's \\(4, 4\\)"),
+    ):
+        with pytest.raises(ValueError, match="scene .*UserScene: " + why):
+            draw_many(scene, meshes, 0, None)

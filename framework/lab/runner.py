@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import math
 import os
 import signal
 import sys
 import threading
 import time
 import traceback
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence
@@ -74,6 +76,20 @@ def _take_value(argv: List[str], i: int, opt: str) -> tuple:
     if i + 1 >= len(argv):
         raise DrlabInputError(f"option {opt} needs a value")
     return argv[i + 1], i + 2
+
+
+def nonfinite_keys(tree, prefix: str = "") -> List[str]:
+    """Dotted keys of the NaN / inf floats in a nested dict / list summary (list items as
+    ``key.0``)."""
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree)
+    out: List[str] = []
+    for k, v in items:
+        key = f"{prefix}{k}"
+        if isinstance(v, (dict, list, tuple)):
+            out += nonfinite_keys(v, key + ".")
+        elif isinstance(v, float) and not math.isfinite(v):
+            out.append(f"{key}={v}")
+    return out
 
 
 def tensorboard_from_env() -> bool:
@@ -467,6 +483,10 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
             summary = {}
         if not isinstance(summary, dict):
             summary = {"result": summary}
+        bad = nonfinite_keys(summary)
+        if bad:  # a sweep reads such a metric as missing; say so where the run ends
+            shown = ", ".join(bad[:6]) + (f" (+{len(bad) - 6} more)" if len(bad) > 6 else "")
+            warnings.warn(f"{p.spec.name}: the summary has non-finite values: {shown}")
         run.close()
         if done_step is not None and _newest_step(out) == int(done_step):
             _put_back(out, done_snap)

@@ -218,10 +218,47 @@ def draw_many(scene, meshes: list, seed: int, cams) -> list:
     import inspect
 
     if hasattr(scene, "render_many"):
-        return scene.render_many(meshes, seed=seed, cameras=cams)
-    if "slot" in inspect.signature(scene.render).parameters:
-        return [scene.render(v, seed=seed, cameras=cams, slot=s) for v, s in meshes]
-    return [scene.render(v, seed=seed, cameras=cams) for v, _ in meshes]
+        out = scene.render_many(meshes, seed=seed, cameras=cams)
+    elif "slot" in inspect.signature(scene.render).parameters:
+        out = [scene.render(v, seed=seed, cameras=cams, slot=s) for v, s in meshes]
+    else:
+        out = [scene.render(v, seed=seed, cameras=cams) for v, _ in meshes]
+    problem = renders_problem(out, len(meshes))
+    if problem:
+        who = f"{type(scene).__module__}.{type(scene).__qualname__}"
+        raise ValueError(f"scene {who}: {problem}")
+    return out
+
+
+#: what the LeGO embedding reads from every view: pass -> channels of its (H, W, C) image
+LEGO_PASSES = {"normals": 3, "mask": 1}
+
+
+def renders_problem(renders, n_meshes: int) -> str:
+    """'' when `renders` is what LeGO's losses read: one list per mesh (`n_meshes`) of the same
+    number of view dicts, each with `LEGO_PASSES` as (H, W, C) tensors of the same (H, W) per
+    view across meshes; else one sentence saying what is not (a user's registered scene that
+    returns another layout fails here, naming it, instead of inside the embedding)."""
+    if not isinstance(renders, (list, tuple)) or len(renders) != n_meshes:
+        return f"render_many must return one list of views per mesh ({n_meshes})"
+    n_views = None
+    for m, views in enumerate(renders):
+        if not isinstance(views, (list, tuple)) or not views:
+            return f"mesh {m}: expected a non-empty list of per-view dicts"
+        if n_views is not None and len(views) != n_views:
+            return f"mesh {m} has {len(views)} views, mesh 0 has {n_views}"
+        n_views = len(views)
+        for i, v in enumerate(views):
+            for name, c in LEGO_PASSES.items():
+                img = v.get(name) if isinstance(v, dict) else None
+                if not isinstance(img, torch.Tensor) or img.dim() != 3 or img.shape[-1] != c:
+                    got = tuple(img.shape) if isinstance(img, torch.Tensor) else type(img).__name__
+                    return f"view {i} of mesh {m}: pass {name!r} must be (H, W, {c}), got {got}"
+                ref = renders[0][i][name].shape[:2]
+                if img.shape[:2] != ref:
+                    hw = tuple(img.shape[:2])
+                    return f"view {i}: mesh {m}'s {name!r} is {hw}, mesh 0's {tuple(ref)}"
+    return ""
 
 
 def weighted_terms(terms: LegoTerms, resolved: Dict[str, tuple]) -> Dict[str, torch.Tensor]:

@@ -443,8 +443,11 @@ def test_a_mesh_in_the_built_in_topology_gets_its_labels_and_own_pivots(tmp_path
         want = 100.0 * piv[k] @ R.T + t
         assert np.abs(found[1][k] - want).max() < 1e-3 * 100, k
     other = mesh.with_vertices(mesh.vertices)
-    other.faces = other.faces[:, [0, 2, 1]].copy()  # same vertices, other faces
+    other.faces = other.faces[:, [0, 2, 1]].copy()  # same vertices, faces wound the other way
     assert builtin_topology(other) is None
+    shuffled = mesh.with_vertices(mesh.vertices)
+    shuffled.faces = np.roll(mesh.faces[::-1], 1, axis=1).copy()  # the model's, reordered
+    assert np.array_equal(builtin_topology(shuffled)[0].labels, mesh.labels)
 
     write_obj(tmp_path / "face.obj", moved.vertices, moved.faces)
     r = drlab(

@@ -66,8 +66,9 @@ def face_model_arg(spec: str):
 
 def builtin_topology(mesh):
     """(mesh with the built-in face's labels, pivots (name -> (3,)) in the mesh's coordinates)
-    when `mesh` has the built-in face model's topology (the same faces, vertex for vertex: what
-    `drlab face sample` writes, or an edit of it that kept the vertex order), else None.
+    when `mesh` has the built-in face model's topology (its triangles over the same vertices, in
+    any face order: what `drlab face sample` writes, or an edit of it that kept the vertex
+    order), else None.
 
     The pivots are measured on the mesh's own vertices, in the model's frame: the mesh is
     brought there by the similarity that best maps the model's template onto it (a head in
@@ -75,11 +76,12 @@ def builtin_topology(mesh):
     from drlab.framework.faces.builtin import builtin_face
     from drlab.framework.faces.model import compute_pivots
     from drlab.framework.geometry.alignment import similarity_transform
+    from drlab.framework.geometry.topology import topology_problem
 
     fm = builtin_face()
     faces = fm.faces.cpu().numpy() if hasattr(fm.faces, "cpu") else np.asarray(fm.faces)
-    if mesh.n_vertices != fm.n_vertices or not np.array_equal(mesh.faces, faces):
-        return None
+    if mesh.n_vertices != fm.n_vertices or topology_problem(np.asarray(mesh.faces), faces):
+        return None  # another mesh (labels are per vertex: any face order or corner is fine)
     import torch
 
     v = torch.from_numpy(mesh.positions64())  # (N, 3) the file's coordinates, float64

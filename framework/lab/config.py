@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from pathlib import Path
-from typing import Any, Iterable, List, Optional, Sequence
+from typing import Any, Dict, Iterable, List, Optional, Sequence
 
 import yaml
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -269,6 +269,16 @@ def set_dotted(d: dict, key: str, value: Any) -> None:
     for p in parts[:-1]:
         d = d.setdefault(p, {})
     d[parts[-1]] = value
+
+
+def flatten_dotted(d: Any, prefix: str = "") -> Dict[str, Any]:
+    """{dotted key: leaf value} of a nested dict (an empty dict is a leaf)."""
+    if isinstance(d, dict) and d:
+        out: Dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(flatten_dotted(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
 
 
 def get_dotted(d: dict, key: str, default: Any = None) -> Any:

@@ -310,9 +310,7 @@ def prepare(
 def config_changes(saved: Optional[dict], cfg_dict: dict) -> List[str]:
     """``["key old -> new", ...]``: the dotted keys a resume's overrides change in the saved
     config (what the resumed run does differently), sorted."""
-    from drlab.framework.lab.sweep.spec import _flat
-
-    norm = lambda d: _flat(json.loads(json.dumps(jsonable(d or {}))))  # noqa: E731
+    norm = lambda d: cfgmod.flatten_dotted(json.loads(json.dumps(jsonable(d or {}))))  # noqa: E731
     a, b = norm(saved), norm(cfg_dict)
     return [
         f"{k} {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)

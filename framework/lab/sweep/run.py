@@ -90,12 +90,12 @@ def best_trial(
 def _metric_keys(rows: List[Dict[str, Any]]) -> List[str]:
     """The dotted keys with a finite number in the done trials' summaries (what a spec's
     metric could name), sorted."""
-    from drlab.framework.lab.sweep.spec import _flat
+    from drlab.framework.lab.config import flatten_dotted
 
     keys = set()
     for r in rows:
         if r["status"] == "done":
-            for k in _flat(r.get("metrics") or {}):
+            for k in flatten_dotted(r.get("metrics") or {}):
                 if trial_metric(r, k) is not None:
                     keys.add(k)
     return sorted(keys)

@@ -219,15 +219,6 @@ def expand(spec: Dict[str, Any]) -> List[Dict[str, Any]]:
 SPEC_COSMETIC = ("workers", "name")
 
 
-def _flat(d: Any, prefix: str = "") -> Dict[str, Any]:
-    if isinstance(d, dict) and d:
-        out: Dict[str, Any] = {}
-        for k, v in d.items():
-            out.update(_flat(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: d}
-
-
 def spec_changes(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
     """The dotted keys whose values differ between two specs (cosmetic keys ignored), sorted.
 
@@ -235,5 +226,5 @@ def spec_changes(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
     norm = lambda s: json.loads(  # noqa: E731
         json.dumps({k: v for k, v in (s or {}).items() if k not in SPEC_COSMETIC}, default=str)
     )
-    a, b = _flat(norm(old)), _flat(norm(new))
+    a, b = cfgmod.flatten_dotted(norm(old)), cfgmod.flatten_dotted(norm(new))
     return sorted(k for k in set(a) | set(b) if a.get(k, "<unset>") != b.get(k, "<unset>"))

@@ -179,7 +179,8 @@ def test_matches_dense_kkt_reference(system, lap):
 
 # ---------------------------------------------------------------- libigl
 def test_converges_to_libigl_sorkine_cotangent_spokes():
-    igl = pytest.importorskip("igl")
+    import igl  # a test dependency: missing, the test fails instead of skipping
+
     V, F, hid, H = _mesh(sub=3, noise=0.0)
     Vn, Fn, b, Hn = V.numpy(), F.numpy(), hid.numpy().astype(np.int32), H.numpy()
     diag = np.linalg.norm(Vn.max(0) - Vn.min(0))

@@ -72,6 +72,11 @@ def test_values_parse():
     assert parse_override("x=true") == ("x", True)
     assert parse_override("x=[1,2]") == ("x", [1, 2])
     assert parse_override("x={a: 1}") == ("x", {"a": 1})
+    # a flow mapping without the space YAML needs after the colon (as Hydra users write it)
+    assert parse_override("losses={a:1,b:0.5}") == ("losses", {"a": 1, "b": 0.5})
+    assert parse_override("x={a:{b:2}}") == ("x", {"a": {"b": 2}})
+    assert parse_override("p=C:/data/x.png") == ("p", "C:/data/x.png")
+    assert parse_override('m={"a:b": null}') == ("m", {"a:b": None})  # quoted: kept as written
     cfg = build_config(Cfg, [], ["quick=true", "name=hello world"])
     assert cfg.quick is True and cfg.name == "hello world"
 

@@ -234,3 +234,50 @@ def test_a_summary_with_nan_or_inf_warns_naming_the_keys(tmp_path):
     assert r.returncode == 0, r.stderr
     warn = [ln for ln in r.stderr.splitlines() if "non-finite" in ln]
     assert len(warn) == 1 and "metric=nan" in warn[0] and "nested.bad.1=inf" in warn[0], r.stderr
+
+
+WRONG_LOSSES = """
+from drlab.framework.lab.registry import register_loss
+
+@register_loss("one_arg")
+def one_arg(a):
+    return a.abs().mean()
+
+@register_loss("two_args")
+def two_args(pred, target):
+    return ((pred - target) ** 2).mean()
+
+class Prepared:
+    def __call__(self, pred, target):
+        return ((pred - target) ** 2).mean()
+
+    def prepare(self, target, scale):  # wrong: the fit calls prepare(target)
+        return lambda pred: ((pred - target) ** 2).mean() * scale
+
+register_loss("bad_prepared")(Prepared())
+"""
+
+
+def test_a_loss_that_cannot_be_called_as_the_experiment_calls_it_is_refused(tmp_path):
+    """Each experiment declares how it calls its losses (`loss_args`); a user's loss with
+    another signature is refused before the run directory exists, naming the key and the
+    signature (it failed at the first step, after the run directory was written)."""
+    plug = _write(tmp_path / "losses_plug.py", WRONG_LOSSES)
+    cases = [
+        (["toy", "losses={one_arg:1}"], ["losses.one_arg", "one_arg(a)", "(pred, target)"]),
+        (["lego", "--quick", "losses.two_args=1"], ["losses.two_args", "(terms)"]),
+        (["neo3df", "--quick", "joint_losses.one_arg=1"], ["joint_losses.one_arg"]),
+        (["wrinkles", "--quick", "losses.bad_prepared=1"], ["bad_prepared", "prepare(target)"]),
+    ]
+    for i, (args, words) in enumerate(cases):
+        out = tmp_path / f"r{i}"
+        r = _drlab(["run", *args, "--plugin", str(plug), "--out", str(out)])
+        _refused(r, out, *words)
+    # a zero weight is not called, so not judged; a loss with the experiment's signature runs
+    out = tmp_path / "ok"
+    r = _drlab(
+        ["run", "toy", "losses={one_arg:0,two_args:1,toy_mse:0}", "steps=2", "--plugin", str(plug)]
+        + ["--out", str(out)]
+    )
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "summary.json").read_text())["losses"] == ["two_args"]

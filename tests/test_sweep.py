@@ -169,7 +169,8 @@ def test_sigkill_sweep_then_resume(tmp_path):
 def test_ray_engine_local_cluster(tmp_path):
     """Trials run in Ray worker processes: each trial's log names its Ray worker (written by
     the trial itself, from inside the worker) and its pid is neither the sweep's nor pytest's."""
-    pytest.importorskip("ray")
+    import ray  # noqa: F401  (a test dependency: missing, the test fails instead of skipping)
+
     spec = _spec(tmp_path, grid={"lr": [0.01, 0.03]}, overrides={"steps": 10})
     out = tmp_path / "ray"
     cmd = [sys.executable, "-m", "drlab", "sweep", str(spec), "--out", str(out)]
@@ -258,7 +259,8 @@ def test_duplicate_grid_points_run_once(tmp_path, capsys):
 
 
 def test_edited_optuna_spec_refused(tmp_path, capsys):
-    pytest.importorskip("optuna")
+    import optuna  # noqa: F401  (a test dependency: missing, the test fails instead of skipping)
+
     out = tmp_path / "opt"
     base = {"overrides": {"steps": 3}, "grid": None}
     a = _spec(tmp_path, **base, optuna={"n_trials": 1, "space": {"lr": {"uniform": [0.01, 0.1]}}})

@@ -11,6 +11,7 @@ wrong type raises `ConfigError` naming the key and listing the valid ones.
 from __future__ import annotations
 
 import dataclasses
+import re
 import warnings
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Optional, Sequence
@@ -137,7 +138,33 @@ def parse_override(text: str) -> tuple:
             value = yaml.safe_load(raw)
         except yaml.YAMLError:
             value = raw
+    if _colon_keys(value):
+        value = _reparse_flow_mapping(raw, value)
     return key, value
+
+
+def _colon_keys(value) -> bool:
+    """Whether a parsed value holds a mapping key like 'a:1' with no value: how YAML reads
+    ``{a:1}``, which needs ``{a: 1}`` (Hydra's override grammar, and users, write no space)."""
+    if isinstance(value, dict):
+        return any(
+            (isinstance(k, str) and ":" in k and v is None) or _colon_keys(v)
+            for k, v in value.items()
+        )
+    if isinstance(value, list):
+        return any(_colon_keys(v) for v in value)
+    return False
+
+
+def _reparse_flow_mapping(raw: str, value):
+    """``{a:1,b:{c:2}}`` read as ``{a: 1, b: {c: 2}}``; `value` (the first reading) when the
+    spaced text does not parse or still has such keys."""
+    spaced = re.sub(r":(?=\S)", ": ", raw)
+    try:
+        again = yaml.safe_load(spaced)
+    except yaml.YAMLError:
+        return value
+    return value if _colon_keys(again) else again
 
 
 def _flatten(d: dict, prefix: str = "") -> Iterable[tuple]:

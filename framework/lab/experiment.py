@@ -38,7 +38,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, Iterator, Mapping, Optional
+from typing import Any, Callable, Dict, Iterable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -74,6 +74,11 @@ class ExperimentSpec:
     # quick(cfg): the settings a quick=true run uses (a config or a dict by key), so that
     # `drlab run` can say which of the keys a user set quick=true caps
     quick: Optional[Callable[[Any], Any]] = None
+    # loss_args: the positional arguments the experiment passes to each loss of its top-level
+    # `losses:` (and `*_losses:`) dicts (("pred", "target"), ("terms",)...); a registered
+    # loss that cannot take them is refused before the run directory is written
+    # (`registry.loss_call_problem`)
+    loss_args: Optional[tuple] = None
 
     @property
     def module(self) -> str:
@@ -87,6 +92,7 @@ def experiment(
     yaml: Optional[str] = None,
     check: Optional[Callable[[Any], None]] = None,
     quick: Optional[Callable[[Any], Any]] = None,
+    loss_args: Optional[Sequence[str]] = None,
 ):
     """Register `fn(cfg, run) -> dict` as experiment `name` with dataclass config `config`.
 
@@ -98,6 +104,9 @@ def experiment(
     and leaves no run directory behind (the config dataclass's `__post_init__` checks values;
     this is for what needs loading). `quick(cfg)`: the settings a ``quick=true`` run uses (a
     config or a dict by key); `drlab run` warns when they differ from a key the user set.
+    `loss_args`: how the experiment calls the losses of its `losses:` (and `*_losses:`) dicts (e.g.
+    ``("pred", "target")`` for ``fn(pred, target)``); a loss that cannot be called so is refused
+    (exit 2, naming ``losses.NAME`` and the loss's signature) before anything is written.
     """
     check_config_class(config)
     flags = dict(flags or {})
@@ -115,6 +124,7 @@ def experiment(
             doc=(fn.__doc__ or "").strip(),
             check=check,
             quick=quick,
+            loss_args=None if loss_args is None else tuple(loss_args),
         )
         registry.register_experiment(name, spec)
         fn.__drlab_experiment__ = spec

@@ -20,6 +20,7 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import importlib.util
+import inspect
 import os
 import pkgutil
 import sys
@@ -272,6 +273,30 @@ def resolve_losses(weights: Dict[str, float]) -> Dict[str, tuple]:
         if float(w) != 0.0:
             out[name] = (fn, float(w))
     return out
+
+
+def loss_call_problem(fn: Callable, args: Iterable[str]) -> str:
+    """'' when `fn` can be called with the positional arguments named `args` (how an
+    experiment calls its losses, e.g. ("pred", "target")); else why not, in one clause.
+
+    A loss with a `prepare` attribute (a prepared loss: `prepare(target)` caches the target's
+    statistics and returns `pred -> scalar`) is judged by `prepare(target)` when `args` ends in
+    "target". A callable whose signature Python cannot read is not judged ('')."""
+    args = tuple(args)
+    call, names = fn, args
+    prep = getattr(fn, "prepare", None)
+    if prep is not None and args and args[-1] == "target":
+        call, names = prep, ("target",)
+    try:
+        sig = inspect.signature(call)
+    except (TypeError, ValueError):
+        return ""
+    try:
+        sig.bind(*names)
+    except TypeError as exc:
+        what = "prepare" if call is prep else getattr(fn, "__name__", type(fn).__name__)
+        return f"{what}{sig} cannot be called as {what}({', '.join(names)}): {exc}"
+    return ""
 
 
 # ------------------------------------------------------------------------------------ plugins

@@ -267,6 +267,7 @@ def prepare(
         base_where=None if resume is None else f"saved config {Path(resume) / 'config.yaml'}",
     )
     check_loss_names(cfg_dict)
+    check_loss_calls(cfg_dict, spec.loss_args)
     if spec.check is not None:  # the files the config names, before the run dir is written
         spec.check(cfg)
     if spec.quick is not None and getattr(cfg, "quick", False):
@@ -408,6 +409,30 @@ def check_loss_names(cfg_dict: dict, prefix: str = "") -> None:
                     raise ConfigError(f"config key {prefix}losses.{name}: {exc}") from None
         else:
             check_loss_names(v, f"{prefix}{k}.")
+
+
+def check_loss_calls(cfg_dict: dict, loss_args: Optional[tuple]) -> None:
+    """Every loss with a non-zero weight in the config's top-level ``losses:`` dict (and
+    ``*_losses:`` dicts such as NEO-3DF's ``joint_losses``) can be called as the experiment
+    calls it (`ExperimentSpec.loss_args`; None: not declared, not checked). A `ConfigError`
+    naming the key, before the run directory is written: a user's loss with the wrong signature
+    used to fail at the first step, after it."""
+    if loss_args is None:
+        return
+    from drlab.framework.errors import ConfigError
+
+    for key, losses in cfg_dict.items():
+        if not (key == "losses" or key.endswith("_losses")) or not isinstance(losses, dict):
+            continue
+        for name, w in losses.items():
+            try:
+                if float(w) == 0.0:
+                    continue
+            except (TypeError, ValueError):
+                pass  # the config's own check names a bad weight
+            problem = registry.loss_call_problem(registry.get_loss(name), loss_args)
+            if problem:
+                raise ConfigError(f"config key {key}.{name}: {problem}")
 
 
 class _Terminated(BaseException):

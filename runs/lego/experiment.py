@@ -667,7 +667,14 @@ def check_inputs(cfg: LegoConfig) -> None:
         raise DrlabInputError(f"identity_mesh= / stylized_mesh=: {exc}") from None
 
 
-@experiment("lego", config=LegoConfig, flags={"--style": "style"}, check=check_inputs, quick=_quick)
+@experiment(
+    "lego",
+    config=LegoConfig,
+    flags={"--style": "style"},
+    check=check_inputs,
+    quick=_quick,
+    loss_args=("terms",),
+)
 def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     """LeGO: one-exemplar stylisation of a surface deformation network with geometric losses."""
     from drlab.framework.atomic import atomic_write_text

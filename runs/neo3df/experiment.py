@@ -443,7 +443,13 @@ def check_inputs(cfg: Neo3dfConfig) -> None:
         load_external(cfg.target_png, cfg.target_camera, builtin_face(), warn=True)
 
 
-@experiment("neo3df", config=Neo3dfConfig, check=check_inputs, quick=_effective)
+@experiment(
+    "neo3df",
+    config=Neo3dfConfig,
+    check=check_inputs,
+    quick=_effective,
+    loss_args=("pred", "target"),
+)
 def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
     """Recover identity, expression and the 10 NEO-3DF part offsets from segment masks."""
     old_threads = torch.get_num_threads()

@@ -95,6 +95,7 @@ def _grid(n: int) -> torch.Tensor:
     config=ToyConfig,
     flags={"--steps": "steps", "--lr": "lr"},
     quick=lambda cfg: {"steps": min(cfg.steps, QUICK_STEPS)},
+    loss_args=("pred", "target"),
 )
 def run_toy(cfg: ToyConfig, run: RunContext) -> dict:
     """Fit a 2-layer MLP colour field to noisy samples (render-free example)."""

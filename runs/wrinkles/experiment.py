@@ -522,6 +522,7 @@ def _summarise(cfg, targets: list) -> tuple[dict, dict]:
     config=WrinklesConfig,
     flags={"--budget": "budget", "--mode": "target_mode"},
     quick=effective,
+    loss_args=("pred", "target"),
 )
 def run_wrinkles(cfg: WrinklesConfig, run: RunContext) -> dict:
     """Light estimation, photometric stereo and micro-geometry fits (PSO vs regressor +

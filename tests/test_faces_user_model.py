@@ -192,9 +192,19 @@ def test_unknown_expression_or_label_names_say_what_exists(tmp_path):
     fm = load_flame(tmp_path / "m.npz", n_shape=10)
     with pytest.raises(ValueError, match=r"unknown expression 'jaw_open'.*expr_000, expr_001$"):
         fm.expression(jaw_open=1.0)
+    # an unlabelled model has one label, skin: asking it for the eyes says so (it returned an
+    # empty mask, under drlab's six label names the file never had)
+    with pytest.raises(ValueError, match=r"unknown label 'eyes'; this face model has: skin$"):
+        fm.label_mask("eyes")
+    assert bool(fm.label_mask("skin").all())
+    lab = np.zeros(len(d["v_template"]), np.int64)
+    lab[:5] = 3
+    np.savez(tmp_path / "l.npz", v_template=d["v_template"], f=d["f"], shapedirs=d["shapedirs"],
+             labels=lab)  # fmt: skip
+    fm = load_flame(tmp_path / "l.npz", n_shape=10)
     with pytest.raises(ValueError, match=r"unknown label 'ears'.*skin, eyebrows"):
         fm.label_mask("ears")
-    assert fm.label_mask("eyes").sum() == 0  # an unlabelled model: everything is skin
+    assert int(fm.label_mask("nose").sum()) == 5
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -236,12 +246,21 @@ def test_drlab_render_takes_a_face_model_file(tmp_path):
     import sys
 
     d = _flame_dict(scale=0.1)
-    np.savez(tmp_path / "m.npz", **{k: d[k] for k in ("v_template", "f", "shapedirs")})
+    labels = (d["v_template"][:, 2] > 0.05).astype(np.int64) * 3  # the front as "nose"
+    model = {k: d[k] for k in ("v_template", "f", "shapedirs")}
+    np.savez(tmp_path / "m.npz", labels=labels, **model)
     cmd = [sys.executable, "-m", "drlab", "render", "m.npz", "--passes", "mask,segments"]
     r = subprocess.run([*cmd, "--res", "16", "--spp", "1", "--out", "o"], cwd=tmp_path,
                        capture_output=True, text=True)  # fmt: skip
     assert r.returncode == 0, r.stderr
     man = json.loads((tmp_path / "o" / "manifest.json").read_text())
+    assert man["label_names"][3] == "nose"
+    # without labels the segments pass is refused (it rendered six channels the file never had)
+    np.savez(tmp_path / "u.npz", **model)
+    r = subprocess.run([*cmd[:4], "u.npz", *cmd[5:], "--out", "o3"], cwd=tmp_path,
+                       capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 2 and "needs per-vertex labels" in r.stderr, r.stderr
+    assert not (tmp_path / "o3").exists()
     from drlab.framework.imaging.files import read_exr
 
     mask = read_exr(tmp_path / "o" / man["views"][0]["files"]["mask"])[0]

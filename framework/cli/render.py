@@ -61,7 +61,10 @@ def face_model_arg(spec: str):
 
     fm = load_flame(spec, normalize=False)
     pivots = {k: v.detach().cpu().numpy() for k, v in fm.pivots.items()}
-    return fm.mesh(), pivots
+    mesh = fm.mesh()
+    if len(fm.label_names) < 2:  # a model without labels: no segments to render
+        mesh = replace(mesh, labels=None, label_names=())
+    return mesh, pivots
 
 
 def builtin_topology(mesh):

@@ -7,9 +7,11 @@
 Layout: `v_template` (N,3), `shapedirs` (N,3,K) holding the shape components first and the
 expression components after them (FLAME 2020: K = 400 = 300 + 100; `n_shape` sets the split),
 `f` (F,3). An .npz may also hold `exprdirs` (N,3,K_e) (then `shapedirs` is shape only),
-`labels` (N,) ints into `label_names` (default: drlab's six labels), `pivots` (4,3) in the order
-left_eye, right_eye, nose, mouth, and `expression_names`. Labels may also come from a side-car
-file `<stem>_labels.npz` (keys `labels`, optional `label_names`, `pivots`) or `labels_path=`.
+`labels` (N,) ints into `label_names` (default: drlab's six labels; a model without labels has
+the one label skin, so asking it for "nose" is an error, not an empty mask), `pivots` (4,3) in
+the order left_eye, right_eye, nose, mouth, and `expression_names`. Labels may also come from a
+side-car file `<stem>_labels.npz` (keys `labels`, optional `label_names`, `pivots`) or
+`labels_path=`.
 
 FLAME's `generic_model.pkl` pickles chumpy objects (`chumpy.ch.Ch`) and scipy sparse matrices.
 It is read WITHOUT chumpy through `SafeUnpickler`: a restricted `pickle.Unpickler` whose
@@ -541,8 +543,8 @@ def load_flame(
         side = _read_any(sidecar)
         lab = _array(side, "labels", sidecar)
         names = _names(side, "label_names", sidecar, names)
-    if lab is None:
-        lab = np.zeros(N, dtype=np.int64)
+    if lab is None:  # no labels: one label, skin (not drlab's six, which would all be empty)
+        lab, names = np.zeros(N, dtype=np.int64), ("skin",)
     if lab.dtype.kind not in "iu":
         raise MeshError(f"{p}: labels must be integers, got {lab.dtype}")
     lab = np.asarray(lab).astype(np.int64).reshape(-1)

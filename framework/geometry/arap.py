@@ -454,6 +454,29 @@ class _HandleSolve(torch.autograd.Function):
 # ----------------------------------------------------------------------------------------
 
 
+def _check_components_have_handles(edges: np.ndarray, n: int, handles: np.ndarray) -> None:
+    """DrlabInputError when a connected component of the mesh (edges (E,2), n vertices) holds
+    no handle: its position is undetermined (a singular system; the sparse factorisation said
+    only "Matrix is not positive definite"). A vertex in no face is a component of its own."""
+    from scipy.sparse.csgraph import connected_components
+
+    graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    count, comp = connected_components(graph, directed=False)
+    held = np.zeros(count, dtype=bool)
+    held[comp[handles]] = True
+    if held.all():
+        return
+    loose = np.nonzero(~held)[0]
+    first = int(np.nonzero(comp == loose[0])[0][0])  # a vertex of the first such component
+    size = int((comp == loose[0]).sum())
+    what = "a vertex in no face" if size == 1 else f"{size} vertices"
+    raise DrlabInputError(
+        f"arap: {len(loose)} of the mesh's {count} connected components have no handle vertex "
+        f"(e.g. the one holding vertex {first}, {what}): their position is undetermined; "
+        "give each component a handle"
+    )
+
+
 class ArapSolver:
     """Precomputed topology and cached sparse factor(s) for one (mesh, handles, options).
 
@@ -501,6 +524,7 @@ class ArapSolver:
         he = np.sort(he, axis=1)
         edges, inv = np.unique(he, axis=0, return_inverse=True)
         self.edges_np = edges
+        _check_components_have_handles(edges, n, hidx)
         self.face_edge = torch.from_numpy(inv.reshape(-1, 3).astype(np.int64))
         self.faces = torch.from_numpy(f)
         self.edges = torch.from_numpy(edges)

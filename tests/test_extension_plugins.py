@@ -281,3 +281,15 @@ def test_a_loss_that_cannot_be_called_as_the_experiment_calls_it_is_refused(tmp_
     )
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "summary.json").read_text())["losses"] == ["two_args"]
+    # a sweep whose grid gives such a loss a weight is refused before any trial runs
+    spec = _write(
+        tmp_path / "spec.yaml",
+        """
+        experiment: toy
+        overrides: {steps: 2}
+        grid: {losses.one_arg: [0.0, 0.5]}
+        """,
+    )
+    out = tmp_path / "sweep"
+    r = _drlab(["sweep", str(spec), "--plugin", str(plug), "--out", str(out)])
+    _refused(r, out, "losses.one_arg=0.5", "one_arg(a)")

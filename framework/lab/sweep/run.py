@@ -18,7 +18,7 @@ from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab import config as cfgmod
 from drlab.framework.lab import registry
 from drlab.framework.lab.rundir import RunDirError, RunLock
-from drlab.framework.lab.runner import check_loss_names, tensorboard_from_env
+from drlab.framework.lab.runner import check_loss_calls, check_loss_names, tensorboard_from_env
 from drlab.framework.lab.sweep.engines import LocalEngine, RayEngine
 from drlab.framework.lab.sweep.index import Index, trial_metric
 from drlab.framework.lab.sweep.spec import (
@@ -179,6 +179,7 @@ def run_sweep(
         try:
             _, cfg_dict = cfgmod.load_experiment_config(exp, ovr)
             check_loss_names(cfg_dict)
+            check_loss_calls(cfg_dict, exp.loss_args)
         except DrlabInputError as e:
             raise SweepError(
                 f"sweep spec {spec_path}: trial {_fmt_params(params) or '(base)'}: {e}"

@@ -65,6 +65,42 @@ def _framed_sensors(cameras: Sequence[Camera], spp: int) -> dict:
     return {f"cam{i}": sensor_dict(c.with_to_world(np.eye(4)), spp) for i, c in enumerate(cameras)}
 
 
+def back_face_problem(faces: np.ndarray) -> str:
+    """'' for a closed, consistently wound mesh (F, 3); else what lets a camera outside it see
+    back faces: open (boundary) edges, or edges whose two faces run the same way."""
+    from drlab.framework.render.edge_gradient import edge_topology
+
+    f = np.asarray(faces, np.int64)
+    _, edge_faces = edge_topology(f)
+    n_open = int((edge_faces[:, 1] < 0).sum())
+    he = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2)
+    _, counts = np.unique(he, axis=0, return_counts=True)  # a directed edge twice: flipped faces
+    n_flipped = int((counts > 1).sum())
+    parts = []
+    if n_open:
+        parts.append(f"{n_open} open (boundary) edges")
+    if n_flipped:
+        parts.append(f"{n_flipped} edges whose two faces are wound the same way")
+    return " and ".join(parts)
+
+
+def warn_if_back_faces_can_show(faces: np.ndarray) -> None:
+    """Warn that boundary="projective" is wrong where back faces are seen: it differentiates an
+    emissive copy of the mesh, and Mitsuba's area emitters emit from the front side only, while
+    the coverage passes count both sides (an open sphere seen through its opening: AD/FD slopes
+    0.44 and 1.36, rim derivatives of the wrong sign; tests/test_render_other_meshes.py)."""
+    import warnings
+
+    problem = back_face_problem(faces)
+    if problem:
+        warnings.warn(
+            f'boundary="projective": the mesh has {problem}, so its back faces can be seen, '
+            "and the projective path's emissive copy is dark from behind: its gradients are "
+            'wrong where they show; boundary="edge" (the default) counts both sides',
+            stacklevel=3,
+        )
+
+
 class ProjectiveBoundary:
     """Emissive copies of a mesh whose `backward` returns d(loss)/d(vertices) for a loss
     gradient on the coverage channels of each view, through `prb_projective`.
@@ -94,6 +130,7 @@ class ProjectiveBoundary:
         self.segments = labels is not None
         self.channels = int(n_labels) if self.segments else 1
         self._faces_t = torch.as_tensor(self.faces)
+        warn_if_back_faces_can_show(self.faces)
         v0 = np.zeros((self.n_vertices, 3), np.float32)
         cams = _framed_sensors(cameras, spp)
         integ = projective_integrator(sppp)

@@ -206,6 +206,7 @@ def _nan_vertex(v):
         ("spp0", "spp=0"),
         ("complex_vertices", "real numbers"),
         ("edge_density", "edge_density"),
+        ("edge_side_px", "edge_side_px=0"),
         ("inf_vertices", "NaN or inf"),
     ],
 )
@@ -225,6 +226,7 @@ def test_bad_inputs_raise_a_value_error_naming_the_problem(case, why):
             v.to(torch.complex64)
         ),
         "edge_density": lambda: RenderSettings(edge_density=float("nan")),
+        "edge_side_px": lambda: RenderSettings(edge_side_px=0),
         "inf_vertices": lambda: render_many(
             [_renderer(faces, v, ["mask"], res=8)],
             [v.clone().index_fill_(0, torch.tensor([3]), float("inf"))],

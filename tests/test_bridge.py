@@ -534,6 +534,35 @@ def test_every_backward_through_a_render_gets_its_own_gradient(pname):
     assert torch.allclose(V.grad, refs[0] + refs[1], atol=1e-4 * scale)
 
 
+def test_shaded_renders_before_one_backward_keep_their_own_scene():
+    """Two `shaded` renders (other vertices, other cameras) before the first one's backward:
+    its gradient is the one it gets alone. Mitsuba's backward re-renders the scene as it is
+    when the backward runs, so the first render was differentiated with the second's vertices
+    and cameras, into the second's inputs (the first's gradient: zero)."""
+    v, f = sphere(2)
+    light = PointLight((1.0, 2.0, 3.0), (12.0, 12.0, 12.0))
+    r = MeshRenderer(f, len(v), cams(), ["shaded"], settings=RenderSettings(spp=4), lights=[light])
+    gen = torch.Generator().manual_seed(1)
+    w = [torch.randn(o["shaded"].shape, generator=gen) for o in r.render(torch.as_tensor(v))]
+
+    def loss(out):
+        return sum((wi * o["shaded"]).sum() for wi, o in zip(w, out))
+
+    A = torch.as_tensor(v).clone().requires_grad_(True)
+    (alone,) = torch.autograd.grad(loss(r.render(A, seed=3)), A)
+    out_a = r.render(A, seed=3)
+    B = (torch.as_tensor(v) * 1.2).requires_grad_(True)
+    moved = [Camera(c.name, look_at(c.to_world[:3, 3] + 0.3, (0, 0, 0)), c.fov_deg, c.width,
+                    c.height) for c in cams()]  # fmt: skip
+    out_b = r.render(B, seed=4, cameras=moved)
+    (first,) = torch.autograd.grad(loss(out_a), A)
+    scale = float(alone.abs().max())
+    assert scale > 0 and torch.allclose(first, alone, atol=1e-4 * scale), float(
+        (first - alone).abs().max()
+    )
+    assert float(loss(out_b).detach()) != float(loss(out_a).detach())  # another scene indeed
+
+
 def test_bridge_backward_is_exact_and_repeatable():
     """`torch_bridge.bridge` on a closed-form Dr.Jit function: each backward gives w * 2x for
     its own upstream gradient w (not the first call's, not their sum); int32 inputs pass

@@ -409,17 +409,18 @@ def assert_agreement(ad, fd, what):
     assert worst <= 0.2, msg
 
 
-#: a real defect, measured (see the report in the test's reason): on the crinkled sphere the
-#: edge estimator's silhouette jumps are read 0.01 px beside the edge (`edge_gradient.
-#: SIDE_EPS_PX`), beyond the sub-0.01 px wedges between stacked, nearly collinear silhouette
-#: edges, so an inner silhouette is taken for the outline and the jump is counted twice
-#: (slope 1.14 for mask and segments; 1.63 on a subdivision-4 crinkled sphere; with the offset
-#: at 1e-4 px, 1.00-1.02)
+#: the default beyond-the-silhouette offset (`RenderSettings.edge_side_px` = 0.01 px) on the
+#: crinkled sphere: its sub-0.01 px wedges between stacked, nearly collinear silhouette edges
+#: are stepped over, an inner silhouette is taken for the outline and its jump counted twice
+#: (slope 1.14 for mask and segments; 1.63 on a subdivision-4 crinkled sphere). The default is
+#: kept for meshes like the built-in face, where 1e-4 px moves the gradient away from FD at
+#: pixel steps (settings.py); `test_crinkled_surfaces_need_the_small_side_offset` below shows
+#: 1e-4 px passing here.
 EDGE_STACKED_SILHOUETTES = pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="edge_gradient.EdgeBoundary.jumps: side offset SIDE_EPS_PX=0.01 px wider than "
-    "the wedges between stacked silhouette edges: outline jumps counted twice (AD/FD ~1.14)",
+    reason="RenderSettings.edge_side_px=0.01 px (the default) is wider than the wedges between "
+    "stacked silhouette edges: outline jumps counted twice (AD/FD ~1.14)",
 )
 #: a real defect: `boundary="projective"` renders the mesh as a one-sided area emitter
 #: (`mask_gradient.ProjectiveBoundary`), so back faces seen through an opening are dark there
@@ -447,6 +448,15 @@ def test_mask_gradient_matches_finite_differences(name):
 def test_segments_gradient_matches_finite_differences(name):
     ad, fd = directional_derivatives(name, "segments")
     assert_agreement(ad, fd, (name, "segments"))
+
+
+@pytest.mark.parametrize("key", ["mask", "segments"])
+def test_crinkled_surfaces_need_the_small_side_offset(key):
+    """The crinkled sphere with the beyond-the-silhouette ray 1e-4 px beside the edge: the
+    stacked silhouettes are told apart and the derivative is exact."""
+    settings = RenderSettings(spp=256, edge_density=8, edge_side_px=1e-4)
+    ad, fd = directional_derivatives("crinkled", key, settings=settings)
+    assert_agreement(ad, fd, ("crinkled", key, "edge_side_px=1e-4"))
 
 
 @pytest.mark.parametrize(

@@ -93,3 +93,37 @@ def test_torch_analytic_shading_matches_the_numpy_reference(bump):
     assert both.shape == (2, N, N) and torch.allclose(both[0], a, rtol=1e-5)
     img = bump.render(h, light_pos=L).numpy()[..., 0] / bump.albedo_linear[0]
     assert np.abs(img - a.numpy()).mean() / a.numpy().mean() < 0.02
+
+
+@pytest.mark.parametrize("mode", ["bump", "geometry"])
+def test_renders_under_several_lights_before_one_backward_keep_their_own_light(mode):
+    """A fit's loss sums renders of one height map under each light (the light moved between
+    them), then runs one backward: the height gradient is the sum of each render's own gradient
+    (Mitsuba's backward re-renders the scene as it is at backward time, so before
+    `torch_bridge.scene_state` every render but the last got zero; in geometry mode the mesh's
+    normals, derived from the vertices, must come back too)."""
+    sp = SkinPatch(24, mode=mode, spp=2)
+    g = torch.Generator().manual_seed(0)
+    h0 = torch.rand(24, 24, generator=g)
+    lights = [(0.8, 0.0, 1.5), (-0.4, 0.7, 1.6), (0.1, -0.6, 1.2)]
+    w = [torch.randn(24, 24, 3, generator=g) for _ in lights]
+
+    def alone(k):
+        h = h0.clone().requires_grad_(True)
+        (gk,) = torch.autograd.grad((sp.render(h, light_pos=lights[k], seed=1) * w[k]).sum(), h)
+        return gk
+
+    refs = [alone(k) for k in range(len(lights))]
+    h = h0.clone().requires_grad_(True)
+    imgs = [sp.render(h, light_pos=p, seed=1) for p in lights]
+    (joint,) = torch.autograd.grad(sum((i * wk).sum() for i, wk in zip(imgs, w)), h)
+    scale = float(max(r.abs().max() for r in refs))
+    assert float((refs[0] - refs[1]).abs().max()) > 0.1 * scale  # the lights differ
+    assert torch.allclose(joint, sum(refs), atol=1e-5 * scale), float(
+        (joint - sum(refs)).abs().max()
+    )
+    # the backward leaves the scene as the caller left it: lit by the last light
+    with torch.no_grad():
+        after = sp.render(h0, seed=1)
+        last = sp.render(h0, light_pos=lights[-1], seed=1)
+    assert torch.equal(after, last)

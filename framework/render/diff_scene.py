@@ -6,10 +6,11 @@ from __future__ import annotations
 import functools
 from typing import Mapping, Optional
 
+import numpy as np
 import torch
 
 from drlab.framework.render import backend
-from drlab.framework.render.torch_bridge import bridge
+from drlab.framework.render.torch_bridge import bridge, scene_state
 
 
 class DiffScene:
@@ -47,6 +48,16 @@ class DiffScene:
         self.ordered_backward = bool(ordered_backward)
         self._names = list(self.keys)
         self._sizes = {n: self._allowed_sizes(self.keys[n]) for n in self._names}
+        # the parameters a render depends on that change between renders: the inputs', those
+        # `set` moves, and a differentiated mesh's normals, which Mitsuba derives from its
+        # positions (restored as the very variables the render saw: recomputed, they would be
+        # new AD nodes that the render's backward does not lead back through), for each
+        # render's backward (torch_bridge.scene_state)
+        self._touched = dict.fromkeys(self.keys.values())
+        for key in self.keys.values():  # a mesh's normals: derived from its positions (below)
+            normals = key[: -len("vertex_positions")] + "vertex_normals"
+            if key.endswith("vertex_positions") and normals in self.params:
+                self._touched[normals] = None
         self._fn = self._make_wrapped()
 
     def _allowed_sizes(self, key: str) -> tuple:
@@ -60,9 +71,25 @@ class DiffScene:
             return (3, 1)
         return (int(dr.width(cur)),) if key.endswith("vertex_positions") else (1,)
 
+    def _shape_problem(self, key: str, shape: tuple) -> str:
+        """'' when an input of `shape` fits scene parameter `key` as it is laid out (a texture
+        as its own (H, W, C), or (H, W) for one channel; vertex positions as (N, 3) or flat);
+        else what it takes. The value count alone let a (3, H, W) texture abort the process
+        and a (W, H, 3) one or (3, N) vertices render another scene."""
+        cur = self.params[key]
+        if isinstance(cur, self._mi.TensorXf):
+            want = tuple(int(d) for d in cur.shape)
+            ok = shape == want or (len(want) == 3 and want[2] == 1 and shape == want[:2])
+            return "" if ok else f"takes shape {want}"
+        if key.endswith("vertex_positions"):
+            n = int(self._dr.width(cur)) // 3
+            return "" if shape in ((n, 3), (3 * n,)) else f"takes shape ({n}, 3)"
+        return ""
+
     def _check_inputs(self, inputs: Mapping[str, torch.Tensor], ts: list) -> None:
-        """KeyError for an unknown input name, ValueError naming an input of the wrong size.
-        NaN passes (an image of NaN; derivative-free fits score it as a failed evaluation)."""
+        """KeyError for an unknown input name, ValueError naming an input of the wrong size or
+        shape. NaN passes (an image of NaN; derivative-free fits score it as a failed
+        evaluation)."""
         unknown = [n for n in inputs if n not in self.keys]
         if unknown:
             raise KeyError(f"DiffScene.render: unknown inputs {unknown}; inputs: {self._names}")
@@ -72,6 +99,12 @@ class DiffScene:
                 raise ValueError(
                     f"DiffScene.render: input {n!r} ({self.keys[n]}) has {t.numel()} values "
                     f"(shape {tuple(t.shape)}); it takes {want}"
+                )
+            problem = self._shape_problem(self.keys[n], tuple(t.shape))
+            if problem:
+                raise ValueError(
+                    f"DiffScene.render: input {n!r} ({self.keys[n]}) has shape "
+                    f"{tuple(t.shape)}; it {problem}"
                 )
 
     def _assign(self, tensors) -> None:
@@ -99,7 +132,12 @@ class DiffScene:
         # one-thread forward (the film scatter-adds each pixel's samples)
         ordered = self.ordered_backward
 
-        @functools.partial(bridge, ordered=ordered, ordered_forward=ordered)
+        @functools.partial(
+            bridge,
+            ordered=ordered,
+            ordered_forward=ordered,
+            state=lambda: scene_state(self.params, self._touched),
+        )
         def fn(*tensors, sensor=0, spp=16, seed=0):
             self._assign(tensors)
             return mi.render(
@@ -109,7 +147,9 @@ class DiffScene:
         return fn
 
     def set(self, key: str, value) -> None:
-        """Non-differentiable in-place update of any scene parameter (e.g. a light position)."""
+        """Non-differentiable in-place update of any scene parameter (e.g. a light position);
+        renders made before it are still differentiated with the value they saw."""
+        self._touched[key] = None
         self.params[key] = value
         self.params.update()
 
@@ -120,6 +160,10 @@ class DiffScene:
         missing = [n for n in self._names if n not in inputs]
         if missing:
             raise KeyError(f"DiffScene.render: missing inputs {missing}")
+        for n in self._names:
+            x = inputs[n]
+            if x.is_complex() if torch.is_tensor(x) else np.iscomplexobj(x):
+                raise ValueError(f"DiffScene.render: input {n!r} is complex; it takes real numbers")
         ts = [
             torch.as_tensor(inputs[n], dtype=torch.float32, device=self.device).contiguous()
             for n in self._names

@@ -42,7 +42,8 @@ import torch
 
 from drlab.framework.render.cameras import Camera
 
-#: offset (pixels) of the two side rays from a sampled edge point
+#: default offset (pixels) of the beyond-the-silhouette ray from a sampled edge point
+#: (`RenderSettings.edge_side_px` says what it trades)
 SIDE_EPS_PX = 1e-2
 
 
@@ -142,6 +143,8 @@ class EdgeBoundary:
             channel, coverage).
         channels: number of channels C.
         density: edge samples per pixel of projected silhouette length (stratified).
+        side_px: offset (pixels) beside a silhouette point of the ray that finds what lies
+            beyond it (`RenderSettings.edge_side_px`).
     """
 
     def __init__(
@@ -152,8 +155,10 @@ class EdgeBoundary:
         face_channel: Optional[np.ndarray],
         channels: int,
         density: float,
+        side_px: float = SIDE_EPS_PX,
     ):
         self.caster = caster
+        self.side_px = float(side_px)
         self.device = caster.device
         self.n_vertices = int(n_vertices)
         self.channels = int(channels)
@@ -291,7 +296,7 @@ class EdgeBoundary:
 
         # one ray cast for both: the visibility of the edge point (the edge's own faces do not
         # occlude it), and what lies beyond it just off the edge on the side away from its face
-        xo = x - (s_ff * SIDE_EPS_PX)[:, None] * nrm
+        xo = x - (s_ff * self.side_px)[:, None] * nrm
         d_out = film_direction(cams, view, xo)
         start = dist * (1 + 1e-4)
         m = len(view)

@@ -50,7 +50,7 @@ from drlab.framework.render.mitsuba_objects import (
 )
 from drlab.framework.render.raycast import BatchedRayCast
 from drlab.framework.render.settings import BOUNDARIES, PASSES, PointLight, RenderSettings
-from drlab.framework.render.torch_bridge import bridge
+from drlab.framework.render.torch_bridge import bridge, scene_state
 
 
 def _triangle_indices(faces) -> np.ndarray:
@@ -182,6 +182,7 @@ class MeshRenderer:
                     None if self._face_channel is None else fl,
                     self._channels,
                     self.settings.edge_density,
+                    self.settings.edge_side_px,
                 )
             else:
                 self._boundary = ProjectiveBoundary(
@@ -248,7 +249,19 @@ class MeshRenderer:
         # dr.wrap, differentiable more than once (torch_bridge.py)
         ordered = self.settings.ordered_backward  # a film's scatter-adds: forward too
 
-        @functools.partial(bridge, ordered=ordered, ordered_forward=ordered)
+        # what the shaded scene's renders read that changes between renders: restored for
+        # each render's backward (torch_bridge.scene_state)
+        touched = ["mesh.vertex_positions", *self._texture_keys.values()]
+        if "mesh.vertex_normals" in self._params["shaded"]:  # derived: see DiffScene
+            touched.append("mesh.vertex_normals")
+        touched += [f"cam{i}.to_world" for i in range(len(self.cameras))]
+
+        @functools.partial(
+            bridge,
+            ordered=ordered,
+            ordered_forward=ordered,
+            state=lambda: scene_state(self._params["shaded"], touched),
+        )
         def fn(vertices, *textures, seed=0):
             params = self._params["shaded"]
             params["mesh.vertex_positions"] = vertices.array

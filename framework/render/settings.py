@@ -31,6 +31,14 @@ class RenderSettings:
         label-border edges sampled directly, cost by silhouette length) or "projective"
         (Mitsuba's `prb_projective` per view, cost by pixels).
     edge_density: boundary="edge": stratified samples per pixel of projected edge length.
+    edge_side_px: boundary="edge": how far (pixels) beside a sampled silhouette point the ray
+        that finds what lies beyond the silhouette is cast; geometry closer to the silhouette
+        than this is stepped over. The default 1e-2 matches finite differences at pixel-scale
+        steps on meshes whose silhouette edges zigzag (the built-in face: 17 % of its silhouette
+        samples have geometry beyond them; at 1e-4 its boundary gradient changes by 25 % of its
+        norm, away from FD). 1e-4 gives the exact derivative where the silhouette edges of a
+        surface with sub-pixel creases stack closer than 1e-2 px (AD/FD 1.14 -> 1.00,
+        `tests/test_render_other_meshes.py`). Below ~1e-4 float32 rounding decides the side.
     sppp: boundary="projective": primary-silhouette samples per pixel (1 is the speed/noise
         sweet spot for optimisation; tests that compare with finite differences use more).
     shading_max_depth: path depth of the `shaded` pass (2 = direct light only).
@@ -49,6 +57,7 @@ class RenderSettings:
     spp: int = 4
     boundary: str = "edge"
     edge_density: float = 2.0
+    edge_side_px: float = 1e-2
     sppp: int = 1
     shading_max_depth: int = 2
     spp_grad: int = 0
@@ -63,3 +72,6 @@ class RenderSettings:
         d = self.edge_density
         if isinstance(d, bool) or not isinstance(d, numbers.Real) or not 0 < d < float("inf"):
             raise ValueError(f"RenderSettings.edge_density={d!r}: must be a number > 0")
+        e = self.edge_side_px
+        if isinstance(e, bool) or not isinstance(e, numbers.Real) or not 1e-6 <= e <= 0.5:
+            raise ValueError(f"RenderSettings.edge_side_px={e!r}: must be a number in [1e-6, 0.5]")

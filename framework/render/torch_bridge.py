@@ -18,12 +18,20 @@ The graph lives as long as torch's does (until the output tensor and its autogra
 Tensor arguments are positional (float32 or int32 torch tensors); keyword arguments are passed
 through unchanged (seeds, flags). The function returns one Dr.Jit tensor. `bridge(fn,
 ordered=True)` runs the backward on one Dr.Jit thread (gradients with the same bits every run).
+
+A Mitsuba render's backward (`mi.render`'s custom op) re-renders the scene as it is WHEN the
+backward runs, into the scene parameters it then holds. A function that renders a shared scene
+(`DiffScene`, the `shaded` pass) therefore passes `state=`: called right after each forward, it
+returns a `restore()` that puts that call's parameters back (returning an `undo()`), and the
+backward runs between the two. Without it, of two renders made before one backward the first got
+a gradient of exactly zero (its inputs were no longer in the scene): measured, a loss over two
+seeds got half its albedo gradient (`tests/test_diff_scene_user_scenes.py`).
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from typing import Callable, Iterable, Optional
 
 import torch
 
@@ -56,7 +64,7 @@ class _Bridge(torch.autograd.Function):
 
         from drlab.framework.render.backend import render_threads
 
-        ordered_backward, ordered_forward = ordered
+        ordered_backward, ordered_forward, state = ordered
         _new_scope()
         inputs = [_to_drjit(t) for t in tensors]
         ctx.diff = [t.requires_grad and t.dtype.is_floating_point for t in tensors]
@@ -70,6 +78,7 @@ class _Bridge(torch.autograd.Function):
                 out = fn(*inputs, **kwargs)
             res = out.torch().clone()  # own memory: Dr.Jit may reuse the output's buffer
         ctx.inputs, ctx.output, ctx.ordered = inputs, out, ordered_backward
+        ctx.restore = state() if state is not None else None
         _new_scope()
         return res
 
@@ -84,20 +93,56 @@ class _Bridge(torch.autograd.Function):
         if not wanted:
             return (None, None, None) + (None,) * len(ctx.inputs)
         _new_scope()
-        with render_threads(1 if ctx.ordered else None):
-            dr.set_grad(ctx.output, mi.TensorXf(grad.detach().float().contiguous()))
-            # keep the edges (a later backward traverses them again), clear the gradients
-            got = dr.backward_to(*wanted, flags=dr.ADFlag.ClearVertices)
-            got = got if isinstance(got, tuple) else (got,)
-            it = iter(got)
-            out = [next(it).torch().clone() if d else None for d in ctx.diff]
+        undo = ctx.restore() if ctx.restore is not None else None  # this call's scene
+        try:
+            with render_threads(1 if ctx.ordered else None):
+                dr.set_grad(ctx.output, mi.TensorXf(grad.detach().float().contiguous()))
+                # keep the edges (a later backward traverses them again), clear the gradients
+                got = dr.backward_to(*wanted, flags=dr.ADFlag.ClearVertices)
+                got = got if isinstance(got, tuple) else (got,)
+                it = iter(got)
+                out = [next(it).torch().clone() if d else None for d in ctx.diff]
+        finally:
+            if undo is not None:
+                undo()  # the scene as the caller last left it
         for x in wanted:  # the inputs' gradients accumulate across traversals: reset them
             dr.clear_grad(x)
         _new_scope()
         return (None, None, None, *out)
 
 
-def bridge(fn: Callable, ordered: bool = False, ordered_forward: bool = False) -> Callable:
+def _handle_copy(value):
+    """A new Dr.Jit array (or Transform) naming the same variables as `value`."""
+    return type(value)(value)
+
+
+def scene_state(params, keys: Iterable[str]) -> Callable[[], Callable[[], None]]:
+    """`restore` for the current values of `keys` in Mitsuba `SceneParameters` `params`:
+    `restore()` writes them back (and `params.update()`s) and returns an `undo()` that writes
+    back the values it replaced. For `bridge(..., state=lambda: scene_state(params, keys))`."""
+    # copies of the handles: `params[k]` is the scene's own field, which later updates change
+    # in place (the Dr.Jit variables it names are reference-counted, not copied)
+    saved = {k: _handle_copy(params[k]) for k in keys}
+
+    def put(values: dict) -> None:
+        for k, v in values.items():
+            params[k] = v  # a no-op where the same variable is still there
+        params.update()
+
+    def restore() -> Callable[[], None]:
+        now = {k: _handle_copy(params[k]) for k in saved}
+        put(saved)
+        return lambda: put(now)
+
+    return restore
+
+
+def bridge(
+    fn: Callable,
+    ordered: bool = False,
+    ordered_forward: bool = False,
+    state: Optional[Callable[[], Callable[[], Callable[[], None]]]] = None,
+) -> Callable:
     """Decorate a Dr.Jit function of Dr.Jit tensors (returning one Dr.Jit tensor) so that it
     takes and returns torch tensors and can be differentiated any number of times (module
     docstring). `ordered`: its backward runs on one Dr.Jit thread, so that the gradients
@@ -106,10 +151,12 @@ def bridge(fn: Callable, ordered: bool = False, ordered_forward: bool = False) -
     several threads they are added in the order the threads finish. `ordered_forward`: the
     forward too, for functions whose forward scatter-adds (`mi.render` accumulating a pixel's
     samples into its film: measured, 1 run in 5 of `drlab render --passes shaded` had other
-    last bits in ~1 % of the pixels)."""
+    last bits in ~1 % of the pixels). `state`: for functions that render a shared Mitsuba
+    scene, called after each forward; returns the `restore` its backward needs (module
+    docstring; `scene_state`)."""
 
     @functools.wraps(fn)
     def call(*tensors: torch.Tensor, **kwargs):
-        return _Bridge.apply(fn, (ordered, ordered_forward), kwargs, *tensors)
+        return _Bridge.apply(fn, (ordered, ordered_forward, state), kwargs, *tensors)
 
     return call

@@ -508,3 +508,16 @@ def test_texture_in_the_wrong_shape_is_refused_with_a_one_line_error(layout):
     assert "rendered without an error" not in result, result
     assert "ValueError" in result and "'tex'" in result, result
     assert f"LINES {layout}: 1" in out, out
+
+
+def test_spp_none_renders_with_the_scenes_own_sample_counts(lit_plane):
+    """spp=None leaves the sample count to the scene (its sampler; a projective integrator's
+    sppc / sppp / sppi, which an explicit spp overrides): the same image as spp=4 for the
+    4-sample sampler of `_cam`, forward and with a gradient, and not the same as spp=1."""
+    alb = LIT_BASE["alb"].clone().requires_grad_(True)
+    own = lit_plane.render({**LIT_BASE, "alb": alb}, spp=None, seed=3)
+    four = lit_plane.render(LIT_BASE, spp=4, seed=3)
+    one = lit_plane.render(LIT_BASE, spp=1, seed=3)
+    assert torch.equal(own.detach(), four) and not torch.equal(four, one)
+    own.sum().backward()
+    assert bool((alb.grad > 0).all())

@@ -154,9 +154,17 @@ class DiffScene:
         self.params.update()
 
     def render(
-        self, inputs: Mapping[str, torch.Tensor], sensor: int = 0, spp: int = 16, seed: int = 0
+        self,
+        inputs: Mapping[str, torch.Tensor],
+        sensor: int = 0,
+        spp: Optional[int] = 16,
+        seed: int = 0,
     ) -> torch.Tensor:
-        """(H, W, C) float32 image, differentiable w.r.t. every tensor in `inputs`."""
+        """(H, W, C) float32 image, differentiable w.r.t. every tensor in `inputs`.
+
+        spp: samples per pixel; None renders with the scene's own counts: the sensor's sampler
+        and a projective integrator's `sppc` / `sppp` / `sppi`, which an explicit spp
+        overrides (Mitsuba's `mi.render`)."""
         missing = [n for n in self._names if n not in inputs]
         if missing:
             raise KeyError(f"DiffScene.render: missing inputs {missing}")
@@ -169,11 +177,12 @@ class DiffScene:
             for n in self._names
         ]
         self._check_inputs(inputs, ts)
+        spp = 0 if spp is None else int(spp)  # 0: mi.render's "not given"
         if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
-            return self._fn(*ts, sensor=int(sensor), spp=int(spp), seed=int(seed))
+            return self._fn(*ts, sensor=int(sensor), spp=spp, seed=int(seed))
         # forward only: no AD graph and no dr.wrap round trip (several times faster for the
         # many evaluations of a derivative-free fit)
         mi = self._mi
         self._assign([mi.TensorXf(t.detach()) for t in ts])
-        img = mi.render(self.scene, sensor=int(sensor), spp=int(spp), seed=int(seed))
+        img = mi.render(self.scene, sensor=int(sensor), spp=spp, seed=int(seed))
         return img.torch().to(self.device)

@@ -20,6 +20,12 @@ Tolerances (Monte Carlo noise: compare at low resolution with enough spp):
 An image with NaN or inf values always fails (and is never written as a golden). A failure
 names the worst pixel, the box holding the bad pixels and, under pytest, where the rendered
 image and the per-pixel error were written (`<basetemp>/golden_failures/`).
+
+Gradient checks: `directional_derivatives(loss, n, eps)` gives the AD and central-FD
+derivatives of a scalar loss of n parameters (render with a fixed seed inside `loss`, so both
+sides of a difference see the same samples), and `gradient_agreement(ad, fd)` their
+least-squares slope (scale errors show here, not in a correlation), correlation and worst
+direction; drlab's own render tests assert slope within 0.1 of 1.
 """
 
 from __future__ import annotations
@@ -296,3 +302,34 @@ try:
         )
 except ImportError:  # pytest is a test-only dependency
     pass
+
+
+# ------------------------------------------------------------------------- gradient checks
+def directional_derivatives(loss, n: int, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """AD and central finite-difference derivatives of `loss` at theta = 0 along each of the n
+    coordinates. loss: (n,) float64 torch tensor -> scalar tensor (deform or set the inputs
+    from theta, render with a FIXED seed); eps: the FD step in theta's units. Returns
+    (ad (n,), fd (n,)) as float64 arrays; costs one backward and 2 n forward evaluations."""
+    import torch
+
+    th = torch.zeros(n, dtype=torch.float64, requires_grad=True)
+    loss(th).backward()
+    ad = th.grad.detach().double().numpy().copy()
+    fd = np.zeros(n)
+    with torch.no_grad():
+        for j in range(n):
+            e = torch.zeros(n, dtype=torch.float64)
+            e[j] = eps
+            fd[j] = (float(loss(e)) - float(loss(-e))) / (2 * eps)
+    return ad, fd
+
+
+def gradient_agreement(ad, fd) -> tuple[float, float, float]:
+    """(least-squares slope of AD on FD, their correlation, the worst |AD - FD| / rms(FD)) over
+    directional derivatives ad, fd (k,); a slope away from 1 is a scale error, which a
+    correlation alone does not show."""
+    ad, fd = np.asarray(ad, np.float64), np.asarray(fd, np.float64)
+    slope = float(ad @ fd / (fd @ fd))
+    corr = float(np.corrcoef(ad, fd)[0, 1]) if len(ad) > 2 else 1.0
+    worst = float(np.abs(ad - fd).max() / np.sqrt(np.mean(fd**2)))
+    return slope, corr, worst

@@ -11,6 +11,7 @@ import pytest
 import torch
 import trimesh
 
+from drlab.framework import testing
 from drlab.framework.render.cameras import Camera, look_at
 from drlab.framework.render.mesh_renderer import MeshRenderer
 from drlab.framework.render.settings import PointLight, RenderSettings
@@ -124,20 +125,10 @@ def _directional_check(
             + torch.stack([theta[0], theta[1], torch.zeros((), dtype=theta.dtype)])
         ).float()
 
-    theta = torch.zeros(3, dtype=torch.float64, requires_grad=True)
-    loss = make_loss(r.render(deform(theta), seed=seed))
-    loss.backward()
-    ad = theta.grad.numpy().copy()
-    eps = eps or 1.0 / res
-    fd = []
-    with torch.no_grad():
-        for k in range(3):
-            e = torch.zeros(3, dtype=torch.float64)
-            e[k] = eps
-            lp = make_loss(r.render(deform(e), seed=seed))
-            lm = make_loss(r.render(deform(-e), seed=seed))
-            fd.append(float(lp - lm) / (2 * eps))
-    return ad, np.array(fd)
+    def loss(theta):
+        return make_loss(r.render(deform(theta), seed=seed))
+
+    return testing.directional_derivatives(loss, 3, eps or 1.0 / res)
 
 
 def _weights(res, seed, channels=1, widths=None):
@@ -244,19 +235,19 @@ def test_face_occluding_contours_jittered_cameras_edge_vs_fd_and_projective():
             ads = []
             for k in range(2):
                 w = _weights(res, 40 + k, ch, widths=(res, res))
-                loss = lambda out: sum((wi * o[key]).sum() for wi, o in zip(w, out))
-                th = torch.zeros(len(dirs), dtype=torch.float64, requires_grad=True)
-                loss(r.render(deform(th), seed=k)).backward()
-                ads += list(th.grad.numpy())
+
+                def loss(th, w=w, k=k):
+                    out = r.render(deform(th), seed=k)
+                    return sum((wi * o[key]).sum() for wi, o in zip(w, out))
+
                 if boundary == "edge":
-                    eps = 1.0 / res
-                    with torch.no_grad():
-                        for j in range(len(dirs)):
-                            e = torch.zeros(len(dirs), dtype=torch.float64)
-                            e[j] = eps
-                            lp = loss(r.render(deform(e), seed=k))
-                            lm = loss(r.render(deform(-e), seed=k))
-                            fds.append(float(lp - lm) / (2 * eps))
+                    ad, fd = testing.directional_derivatives(loss, len(dirs), 1.0 / res)
+                    fds += list(fd)
+                else:  # compared with the edge estimator's AD only
+                    th = torch.zeros(len(dirs), dtype=torch.float64, requires_grad=True)
+                    loss(th).backward()
+                    ad = th.grad.numpy()
+                ads += list(ad)
             grads[boundary] = np.array(ads)
             if boundary == "edge":
                 r_edge = r

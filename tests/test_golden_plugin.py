@@ -206,3 +206,16 @@ def test_a_32px_render_golden_is_exact_over_five_renders(tmp_path):
     moved[int(v[:, 2].argmax()), 2] += 0.3  # the vertex facing the camera
     with pytest.raises(AssertionError, match=r"normals: .* pixels .* in rows"):
         _exact("normals", r.render(moved, seed=2)[0]["normals"], tmp_path, update=False)
+
+
+def test_gradient_check_helpers_measure_the_scale():
+    """`directional_derivatives` on a closed form (d/dth of sum(th^2 + c th) at 0 is c) gives AD
+    = FD = c; a gradient scaled by 1.3 reads as slope 1.3 with correlation 1 (what a
+    correlation-only check would pass)."""
+    from drlab.framework.testing import directional_derivatives, gradient_agreement
+
+    c = torch.tensor([3.0, -1.0, 0.5, 2.0], dtype=torch.float64)
+    ad, fd = directional_derivatives(lambda th: (th**2 + c * th).sum(), 4, 1e-3)
+    assert np.allclose(ad, c.numpy()) and np.allclose(fd, c.numpy(), rtol=1e-6)
+    slope, corr, worst = gradient_agreement(1.3 * ad, fd)
+    assert abs(slope - 1.3) < 1e-6 and corr > 0.999999 and worst > 0.1

@@ -26,7 +26,9 @@ import torch
 import trimesh
 
 from drlab import MeshRenderer, RenderSettings
+from drlab.framework import testing
 from drlab.framework.render.cameras import Camera, look_at
+from drlab.framework.testing import gradient_agreement
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -376,28 +378,14 @@ def directional_derivatives(name, key, settings=SETTINGS, seeds=(0, 1), eps_px=E
     for s in seeds:
         w = [_weights(c, 1000 * s + 17 * i + len(name), channels) for i, c in enumerate(cams)]
 
-        def loss(out):
+        def loss(th, w=w, s=s):
+            out = r.render(deform(th), seed=s)
             return sum((wi * o[key].double()).sum() for wi, o in zip(w, out))
 
-        th = torch.zeros(len(D), dtype=torch.float64, requires_grad=True)
-        loss(r.render(deform(th), seed=s)).backward()
-        ads += list(th.grad.numpy())
-        with torch.no_grad():
-            for j in range(len(D)):
-                e = torch.zeros(len(D), dtype=torch.float64)
-                e[j] = eps_px
-                lp = loss(r.render(deform(e), seed=s))
-                lm = loss(r.render(deform(-e), seed=s))
-                fds.append(float(lp - lm) / (2 * eps_px))
+        ad, fd = testing.directional_derivatives(loss, len(D), eps_px)
+        ads += list(ad)
+        fds += list(fd)
     return np.array(ads), np.array(fds)
-
-
-def gradient_agreement(ad, fd):
-    """(least-squares slope of AD on FD, correlation, the worst |AD - FD| / rms(FD))."""
-    slope = float(ad @ fd / (fd @ fd))
-    corr = float(np.corrcoef(ad, fd)[0, 1])
-    worst = float(np.abs(ad - fd).max() / np.sqrt(np.mean(fd**2)))
-    return slope, corr, worst
 
 
 def assert_agreement(ad, fd, what):

@@ -24,6 +24,7 @@ import torch
 from drlab import DiffScene
 from drlab.framework.render import backend
 from drlab.framework.render.mitsuba_objects import bitmap_dict, mesh_object
+from drlab.framework.testing import gradient_agreement
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -89,8 +90,7 @@ def _ad_fd(ds, base, name, dirs, eps, spp, seed=3, n_weights=3):
 
 
 def _check_scale(ad, fd, label, min_corr=0.99):
-    slope = float(ad @ fd / (fd @ fd))
-    corr = float(np.corrcoef(ad, fd)[0, 1]) if len(ad) > 2 else 1.0
+    slope, corr, _ = gradient_agreement(ad, fd)
     print(f"{label}: AD/FD slope {slope:.4f}  corr {corr:.4f}  (n={len(ad)})")
     assert np.all(np.isfinite(ad)) and np.abs(fd).max() > 0, (ad, fd)
     assert 0.9 <= slope <= 1.1, f"{label}: AD/FD slope {slope:.4f}\nAD {ad}\nFD {fd}"

@@ -112,8 +112,12 @@ class _Bridge(torch.autograd.Function):
 
 
 def _handle_copy(value):
-    """A new Dr.Jit array (or Transform) naming the same variables as `value`."""
-    return type(value)(value)
+    """A new Dr.Jit array (or Transform) naming the same variables as `value`; a value of a type
+    that cannot copy itself is kept as it is."""
+    try:
+        return type(value)(value)
+    except Exception:  # noqa: BLE001  (plain Python values and other parameter types)
+        return value
 
 
 def scene_state(params, keys: Iterable[str]) -> Callable[[], Callable[[], None]]:

@@ -73,14 +73,13 @@ class DiffScene:
 
     def _shape_problem(self, key: str, shape: tuple) -> str:
         """'' when an input of `shape` fits scene parameter `key` as it is laid out (a texture
-        as its own (H, W, C), or (H, W) for one channel; vertex positions as (N, 3) or flat);
+        as its own (H, W, C); vertex positions as (N, 3) or flat);
         else what it takes. The value count alone let a (3, H, W) texture abort the process
         and a (W, H, 3) one or (3, N) vertices render another scene."""
         cur = self.params[key]
         if isinstance(cur, self._mi.TensorXf):
             want = tuple(int(d) for d in cur.shape)
-            ok = shape == want or (len(want) == 3 and want[2] == 1 and shape == want[:2])
-            return "" if ok else f"takes shape {want}"
+            return "" if shape == want else f"takes shape {want}"
         if key.endswith("vertex_positions"):
             n = int(self._dr.width(cur)) // 3
             return "" if shape in ((n, 3), (3 * n,)) else f"takes shape ({n}, 3)"

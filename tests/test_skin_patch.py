@@ -122,8 +122,12 @@ def test_renders_under_several_lights_before_one_backward_keep_their_own_light(m
     assert torch.allclose(joint, sum(refs), atol=1e-5 * scale), float(
         (joint - sum(refs)).abs().max()
     )
-    # the backward leaves the scene as the caller left it: lit by the last light
+    # the backward leaves the scene as the caller left it: lit by the last light (up to the
+    # last bits a multi-threaded forward's film accumulation may change; another light moves
+    # the image by ~50 % of its scale)
     with torch.no_grad():
         after = sp.render(h0, seed=1)
         last = sp.render(h0, light_pos=lights[-1], seed=1)
-    assert torch.equal(after, last)
+        first = sp.render(h0, light_pos=lights[0], seed=1)
+    assert torch.allclose(after, last, atol=1e-5 * float(last.abs().max()))
+    assert float((first - last).abs().max()) > 0.1 * float(last.abs().max())

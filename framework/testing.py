@@ -26,12 +26,17 @@ derivatives of a scalar loss of n parameters (render with a fixed seed inside `l
 sides of a difference see the same samples), and `gradient_agreement(ad, fd)` their
 least-squares slope (scale errors show here, not in a correlation), correlation and worst
 direction; drlab's own render tests assert slope within 0.1 of 1.
+
+End-to-end checks of a plugin or config: `run_drlab(["run", "my_exp", "--out", d])` runs the
+`drlab` command line of this Python in a subprocess and returns its exit code and output.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Optional
@@ -333,3 +338,19 @@ def gradient_agreement(ad, fd) -> tuple[float, float, float]:
     corr = float(np.corrcoef(ad, fd)[0, 1]) if len(ad) > 2 else 1.0
     worst = float(np.abs(ad - fd).max() / np.sqrt(np.mean(fd**2)))
     return slope, corr, worst
+
+
+# ------------------------------------------------------------------------- the command line
+def run_drlab(args, cwd=None, env=None, timeout: float = 180) -> subprocess.CompletedProcess:
+    """`python -m drlab ARGS` with this interpreter (the drlab it imports, not whichever
+    `drlab` is first on PATH), text output captured. args: strings or paths; cwd: the working
+    directory (None: the caller's); env: variables set on top of os.environ; timeout in s.
+    Returns the CompletedProcess (returncode, stdout, stderr)."""
+    return subprocess.run(
+        [sys.executable, "-m", "drlab", *map(str, args)],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )

@@ -1,9 +1,8 @@
 """Configs: dataclass < YAML < overrides, dict fields, clear errors, CLI exit code 2."""
 
 import enum
-import subprocess
-import sys
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -12,6 +11,7 @@ import pytest
 from drlab.framework.errors import ConfigError
 from drlab.framework.lab.config import build_config, check_config_class, parse_override
 from drlab.framework.lab.registry import list_experiments
+from drlab.framework.testing import run_drlab
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -97,15 +97,7 @@ def test_every_registered_experiment_has_seed_and_quick():
         check_config_class(spec.config)
 
 
-def _cli(args, **kw):
-    return subprocess.run(
-        [sys.executable, "-m", "drlab", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        **kw,
-    )
+_cli = partial(run_drlab, cwd=ROOT)
 
 
 def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path, capsys):

@@ -2,12 +2,12 @@
 
 import json
 import os
-import subprocess
-import sys
 import textwrap
+from functools import partial
 from pathlib import Path
 
 from drlab.framework.lab.metrics import read_metrics
+from drlab.framework.testing import run_drlab
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -22,15 +22,7 @@ def my_cubic(pred, target):
 '''
 
 
-def _drlab(args, env=None, cwd=ROOT):
-    return subprocess.run(
-        [sys.executable, "-m", "drlab", *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=180,
-        env={**os.environ, **(env or {})},
-    )
+_drlab = partial(run_drlab, cwd=ROOT)
 
 
 def _check_loss_used(out: Path, name: str, weight: float, n_steps: int = 8) -> float:

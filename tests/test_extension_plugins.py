@@ -3,10 +3,10 @@ each other, a plugin loaded twice, broken plugins and entry points, unknown scen
 
 import json
 import os
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
+
+from drlab.framework.testing import run_drlab
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -41,14 +41,7 @@ PLAIN_EXP = ENUM_EXP.replace("mode: Mode = Mode.fast", 'mode: str = "fast"').rep
 
 
 def _drlab(args, cwd=ROOT, env=None):
-    return subprocess.run(
-        [sys.executable, "-m", "drlab", *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env={**os.environ, "DRLAB_TENSORBOARD": "0", **(env or {})},
-    )
+    return run_drlab(args, cwd=cwd, env={"DRLAB_TENSORBOARD": "0", **(env or {})})
 
 
 def _write(path: Path, text: str) -> Path:

@@ -6,8 +6,6 @@ import hashlib
 import json
 import os
 import random
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +24,7 @@ from drlab.framework.lab.checkpoints import (
 )
 from drlab.framework.lab.metrics import read_metrics, scan_metrics, truncate_metrics
 from drlab.framework.lab.runner import cli_run
+from drlab.framework.testing import run_drlab
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -40,13 +39,7 @@ def tree_hashes(d: Path) -> dict:
 
 
 def drlab(*args, timeout=120):
-    return subprocess.run(
-        [sys.executable, "-m", "drlab", *map(str, args)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+    return run_drlab(args, cwd=ROOT, timeout=timeout)
 
 
 class Payload:

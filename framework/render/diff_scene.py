@@ -17,8 +17,11 @@ class DiffScene:
     """Generic differentiable wrapper around a Mitsuba scene dict (skin patches, light rigs...).
 
     `params` maps input names to Mitsuba parameter keys; `render(inputs)` sets them from torch
-    tensors (vertex-position keys take (N, 3), textures (H, W, C), colours (3,) or scalars)
-    and renders one sensor differentiably. The scene is loaded once. `ordered_backward`: the
+    tensors and renders one sensor differentiably. What each kind of parameter takes: a
+    texture its own (H, W, C); a mesh's per-vertex array (N, C) or flat (N * C,), N its vertex
+    count (positions and normals C = 3, `vertex_texcoords` 2, a `vertex_*` attribute its own
+    C, e.g. a `mesh_attribute` albedo `vertex_color`), a `face_*` attribute (F, C); a colour
+    (3,) or one value; a scalar one value. The scene is loaded once. `ordered_backward`: the
     backward on one Dr.Jit thread, so gradients have the same bits in every run
     (`RenderSettings.ordered_backward`); False uses every thread.
     """
@@ -47,6 +50,7 @@ class DiffScene:
         self.device = backend.torch_device()
         self.ordered_backward = bool(ordered_backward)
         self._names = list(self.keys)
+        self._layouts = {k: self._mesh_array_layout(k) for k in self.keys.values()}
         self._sizes = {n: self._allowed_sizes(self.keys[n]) for n in self._names}
         # the parameters a render depends on that change between renders: the inputs', those
         # `set` moves, and a differentiated mesh's normals, which Mitsuba derives from its
@@ -60,8 +64,29 @@ class DiffScene:
                 self._touched[normals] = None
         self._fn = self._make_wrapped()
 
+    def _mesh_array_layout(self, key: str) -> Optional[tuple]:
+        """(rows, channels) of a mesh's array parameter `key` (`<mesh>.vertex_*`: rows = the
+        mesh's vertex count; `<mesh>.face_*`: its face count), None for any other parameter.
+        A ValueError for an array the mesh does not have (no values) or whose length is not a
+        whole number of channels per row."""
+        prefix, _, leaf = key.rpartition(".")
+        if not leaf.startswith(("vertex_", "face_")) or isinstance(
+            self.params[key], (self._mi.TensorXf, self._mi.Color3f)
+        ):
+            return None
+        own = f"{prefix}." if prefix else ""
+        count_key = own + ("vertex_positions" if leaf.startswith("vertex_") else "faces")
+        if count_key not in self.params:
+            return None
+        rows = int(self._dr.width(self.params[count_key])) // 3
+        width = int(self._dr.width(self.params[key]))
+        if width == 0 or rows == 0 or width % rows:
+            what = "no values (the mesh has no such array)" if width == 0 else f"{width} values"
+            raise ValueError(f"DiffScene: parameter {key!r} has {what}; it cannot be an input")
+        return rows, width // rows
+
     def _allowed_sizes(self, key: str) -> tuple:
-        """The element counts an input for scene parameter `key` may have: a vertex array's or a
+        """The element counts an input for scene parameter `key` may have: a mesh array's or a
         texture's own size, 3 or 1 for a colour (1 is broadcast), 1 for a scalar."""
         dr, mi = self._dr, self._mi
         cur = self.params[key]
@@ -69,20 +94,23 @@ class DiffScene:
             return (int(dr.prod(cur.shape)) if cur.shape else 1,)
         if isinstance(cur, mi.Color3f):
             return (3, 1)
-        return (int(dr.width(cur)),) if key.endswith("vertex_positions") else (1,)
+        layout = self._layouts.get(key)
+        return (layout[0] * layout[1],) if layout else (1,)
 
     def _shape_problem(self, key: str, shape: tuple) -> str:
         """'' when an input of `shape` fits scene parameter `key` as it is laid out (a texture
-        as its own (H, W, C); vertex positions as (N, 3) or flat);
-        else what it takes. The value count alone let a (3, H, W) texture abort the process
-        and a (W, H, 3) one or (3, N) vertices render another scene."""
+        as its own (H, W, C); a mesh array as (rows, C) or flat); else what it takes. The value
+        count alone let a (3, H, W) texture abort the process and a (W, H, 3) one or (3, N)
+        vertices render another scene."""
         cur = self.params[key]
         if isinstance(cur, self._mi.TensorXf):
             want = tuple(int(d) for d in cur.shape)
             return "" if shape == want else f"takes shape {want}"
-        if key.endswith("vertex_positions"):
-            n = int(self._dr.width(cur)) // 3
-            return "" if shape in ((n, 3), (3 * n,)) else f"takes shape ({n}, 3)"
+        layout = self._layouts.get(key)
+        if layout:
+            n, c = layout
+            ok = ((n, c), (n * c,)) + (((n,),) if c == 1 else ())
+            return "" if shape in ok else f"takes shape ({n}, {c})"
         return ""
 
     def _check_inputs(self, inputs: Mapping[str, torch.Tensor], ts: list) -> None:
@@ -108,14 +136,14 @@ class DiffScene:
 
     def _assign(self, tensors) -> None:
         """Write Dr.Jit tensors into the scene parameters, keeping their AD links (flat storage
-        for vertex positions; colours unravelled or broadcast, never indexed to Python)."""
+        for mesh arrays; colours unravelled or broadcast, never indexed to Python)."""
         dr, mi = self._dr, self._mi
         for name, t in zip(self._names, tensors):
             key = self.keys[name]
             cur = self.params[key]
             a = t.array
-            if key.endswith("vertex_positions"):
-                self.params[key] = a  # (N, 3) row-major = x0, y0, z0, x1...
+            if self._layouts[key]:
+                self.params[key] = a  # (N, C) row-major = x0, y0, z0, x1... (Mitsuba's layout)
             elif not isinstance(cur, (mi.TensorXf, mi.Color3f)):
                 self.params[key] = type(cur)(a) if dr.width(a) == 1 else a
             elif isinstance(cur, mi.TensorXf):

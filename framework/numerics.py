@@ -58,9 +58,11 @@ Measured on the AMD machine: MKL's default path gives other bits than any reprod
 branch; its AVX2 branch is not taken on AMD (MKL_VERBOSE reports ``CNR:AUTO``), so only
 ``COMPATIBLE`` (SSE2 without the approximate rcpps/rsqrtps, whose results differ between
 vendors) is documented to agree between Intel and AMD; it cost LeGO's step nothing measurable
-(0.73 s against 0.71-0.77 s with MKL's default path). oneDNN (torch's CPU convolutions) has no
-such mode: capping its ISA at AVX2 gives both vendors the same kernels. Not verified across
-vendors here (one machine type).
+when the step took 0.73 s (against 0.71-0.77 s with MKL's default path). Being SSE2, it runs a
+large GEMM at about 40 GFLOP/s on 2 cores; LeGO's no-grad SIREN layers therefore go through
+oneDNN's AVX2 1x1 convolutions instead (`runs/lego/deformation.py: _hidden_by_convolution`).
+oneDNN (torch's CPU convolutions) has no such mode: capping its ISA at AVX2 gives both vendors
+the same kernels. Not verified across vendors here (one machine type).
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ from drlab.runs.lego.deformation import (
     DeformConfig,
     HyperSiren,
     PretrainConfig,
+    _hidden_by_convolution,
     add_vertex_bias,
     anchor_output_head,
     bake_anchor,
@@ -373,6 +374,40 @@ def test_shared_hidden_features_give_d_s_its_own_output():
         other = fine_tune_copy(ds, "output_head")
         other.base_w[0] += 1e-3  # a hidden layer changed: no longer the same features
     assert not same_hidden_layers(other, ds)
+
+
+def test_no_grad_hidden_features_by_convolution_equal_the_batched_matmul():
+    """Without a gradient the SIREN's hidden layers run as oneDNN 1x1 convolutions
+    (`_hidden_by_convolution`); they compute the matmul path's features up to float rounding,
+    and the same bits every call. A layer applied with another code's weights is ~1e-1 off."""
+    fm = builtin_face(10)
+    g = torch.Generator().manual_seed(8)
+    net = make_network(fm, DeformConfig(width=64, rank=8, rbf_centres=128))
+    with torch.no_grad():
+        for p in net.parameters():
+            p += 0.05 * torch.randn(p.shape, generator=g)
+    zs, ze = torch.randn(3, fm.n_shape, generator=g), torch.randn(3, fm.n_expr, generator=g)
+    x = fm.template
+    ref = net.hidden_features(x, zs, ze)  # grad enabled: the batched matmul
+    assert ref.requires_grad
+    with torch.no_grad():
+        conv = net.hidden_features(x, zs, ze)
+        assert torch.equal(conv, net.hidden_features(x, zs, ze))
+        torch.testing.assert_close(conv, ref.detach(), rtol=0, atol=2e-5)
+        # and so do the network's outputs (D_S's no-grad forward passes)
+        out = net(x, zs, ze)
+    torch.testing.assert_close(out, net(x, zs, ze).detach(), rtol=0, atol=2e-5)
+    # each code's points through that code's own weights (random, strongly code-dependent)
+    h = torch.rand(3, 500, 3, generator=g) - 0.5
+    layers = [(torch.randn(3, 16, 3, generator=g), torch.randn(3, 16, generator=g))]
+    layers.append((torch.randn(3, 8, 16, generator=g) / 4, torch.randn(3, 8, generator=g)))
+    want = h
+    for w, b in layers:
+        want = torch.sin(2.0 * (want @ w.transpose(1, 2) + b[:, None]))
+    got = _hidden_by_convolution(h, layers, 2.0)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
+    other = _hidden_by_convolution(h, [(w.flip(0), b.flip(0)) for w, b in layers], 2.0)
+    assert float((other - want).abs().max()) > 0.1
 
 
 def test_exemplar_projection_meets_the_exemplar_and_shifts_every_code_alike():

@@ -191,6 +191,8 @@ class HyperSiren(nn.Module):
     def _hidden(self, x: torch.Tensor, layers: list, B: int) -> torch.Tensor:
         """The last hidden SIREN features (B, P, width) at x for the layers' weights."""
         h = x.expand(B, -1, -1) if x.dim() == 2 else x
+        if not torch.is_grad_enabled() and h.device.type == "cpu":
+            return _hidden_by_convolution(h, layers[:-1], self.cfg.omega0)
         for w, b in layers[:-1]:
             h = torch.sin(self.cfg.omega0 * torch.baddbmm(b[:, None, :], h, w.transpose(1, 2)))
         return h
@@ -311,6 +313,36 @@ class HyperSiren(nn.Module):
         for li in range(len(self.shapes) - 1):
             h = torch.sin(self.cfg.omega0 * (h @ self.base_w[li].T + self.base_b[li]))
         return torch.cat([h, self.rbf(x), torch.ones(*h.shape[:-1], 1, dtype=h.dtype)], -1)
+
+
+@torch.no_grad()
+def _hidden_by_convolution(h: torch.Tensor, layers: list, omega0: float) -> torch.Tensor:
+    """sin(omega0 (h W_l^T + b_l)) through the layers [(W (B, o, i), b (B, o))] for points
+    h (B, P, i), each code's layer as a 1x1 convolution over the P points: (B, P, o).
+
+    Why: drlab pins MKL to its reproducible COMPATIBLE branch (`framework.numerics`), whose SSE2
+    GEMM runs the width x width layer at ~40 GFLOP/s on 2 cores; oneDNN's AVX2 convolution
+    (pinned too, the same kernels on every AVX2 machine) computes the same product 4x faster
+    (measured: one code's 4,058 points x 256 x 256 layer with its sin, 4.3 ms against 16 ms for
+    the GEMM alone). No-grad only (D_T's
+    frozen features, D_S's forward passes): with a gradient the batched matmul stays, so D_S's
+    training, and with it its cache, is unchanged. The sums run in another order, so the
+    features differ from the matmul's by float rounding (~1e-6 relative)."""
+    out = h
+    for w, b in layers:
+        B, P, i = out.shape
+        o = w.shape[1]
+        nxt = torch.empty(B, P, o, dtype=out.dtype)
+        for k in range(B):  # one convolution per code (a grouped one is 10x slower in oneDNN)
+            # (P, i) row-major is the channels-last memory of a (1, i, P, 1) image, and these
+            # strides say so: oneDNN reads it without a copy and writes channels-last too, so
+            # the (P, o) result is a contiguous view (strided, the sin below was 10x slower)
+            img = out[k].reshape(1, P, 1, i).permute(0, 3, 1, 2)
+            y = torch.nn.functional.conv2d(img, w[k].reshape(o, i, 1, 1), b[k])
+            y = y.permute(0, 2, 3, 1).reshape(P, o)
+            torch.sin(y.mul_(omega0), out=nxt[k])
+        out = nxt
+    return out
 
 
 def same_hidden_layers(a: HyperSiren, b: HyperSiren) -> bool:

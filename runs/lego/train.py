@@ -188,7 +188,11 @@ def make_terms(
             src_e = ([ze_style] if need_src else []) + ([psi[k : k + 1]] if render else [])
             # D_T's rows 1..k are the style codes, row k + 1 the rendered one
             rows = (list(range(1, k + 1)) if need_src else []) + ([k + 1] if render else [])
-            h_src = None if hidden is None else hidden[rows]
+            # the rows are consecutive (1..k+1) whenever both parts are there: a view, not a
+            # copy of 3 x 4,058 x 256 features
+            consecutive = rows == list(range(rows[0], rows[0] + len(rows)))
+            pick = slice(rows[0], rows[0] + len(rows)) if consecutive else rows
+            h_src = None if hidden is None else hidden[pick]
             src_all = ds(x, torch.cat(src_rows), torch.cat(src_e), hidden=h_src)
         if need_src:
             terms.src_style = src_all[:k]

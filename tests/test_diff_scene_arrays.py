@@ -92,18 +92,25 @@ def test_vertex_colour_input_renders_its_barycentric_interpolation(colour_scene)
     assert torch.allclose(flat, torch.tensor(img), atol=1e-6)
 
 
-def test_vertex_colour_gradient_matches_central_differences(colour_scene):
-    g = torch.Generator().manual_seed(1)
+def _slope_and_correlation(ds, name, at, scale, seed):
+    """AD against central FD (6 random directions of size `scale` around the array `at`) of a
+    fixed random weighting of the image rendered with input `name` = the moved array."""
+    g = torch.Generator().manual_seed(seed)
     W = torch.rand(RES, RES, 3, generator=g)
-    dirs = torch.randn(6, 5, 3, generator=g, dtype=torch.float64) * 0.1
+    dirs = torch.randn(6, *at.shape, generator=g, dtype=torch.float64) * scale
 
     def loss(theta):
-        c = torch.tensor(C, dtype=torch.float64) + torch.einsum("k,kij->ij", theta, dirs)
-        return (colour_scene.render({"c": c.float()}, spp=16, seed=3) * W).sum()
+        x = torch.tensor(at, dtype=torch.float64) + torch.einsum("k,kij->ij", theta, dirs)
+        return (ds.render({name: x.float()}, spp=16, seed=3) * W).sum()
 
     ad, fd = directional_derivatives(loss, 6, 1e-2)
     slope, corr, _ = gradient_agreement(ad, fd)
-    assert abs(slope - 1) < 0.02 and corr > 0.999, (slope, corr, ad, fd)
+    return slope, corr
+
+
+def test_vertex_colour_gradient_matches_central_differences(colour_scene):
+    slope, corr = _slope_and_correlation(colour_scene, "c", C, 0.1, seed=1)
+    assert abs(slope - 1) < 0.02 and corr > 0.999, (slope, corr)
 
 
 def test_texcoord_gradient_matches_central_differences(tmp_path):
@@ -114,17 +121,8 @@ def test_texcoord_gradient_matches_central_differences(tmp_path):
     ply = _write_ply(tmp_path / "pyramid.ply", colours=False)
     bitmap = {"type": "bitmap", "bitmap": mi.Bitmap(tex.astype(np.float32)), "raw": True}
     ds = DiffScene(_scene(ply, bitmap), {"uv": "q.vertex_texcoords"}, integrator=INTEGRATOR)
-    g = torch.Generator().manual_seed(2)
-    W = torch.rand(RES, RES, 3, generator=g)
-    dirs = torch.randn(6, 5, 2, generator=g, dtype=torch.float64) * 0.05
-
-    def loss(theta):
-        uv = torch.tensor(UV, dtype=torch.float64) + torch.einsum("k,kij->ij", theta, dirs)
-        return (ds.render({"uv": uv.float()}, spp=16, seed=3) * W).sum()
-
-    ad, fd = directional_derivatives(loss, 6, 1e-2)
-    slope, corr, _ = gradient_agreement(ad, fd)
-    assert abs(slope - 1) < 0.1 and corr > 0.99, (slope, corr, ad, fd)
+    slope, corr = _slope_and_correlation(ds, "uv", UV, 0.05, seed=2)
+    assert abs(slope - 1) < 0.1 and corr > 0.99, (slope, corr)
 
 
 def test_mesh_array_inputs_of_the_wrong_layout_are_refused(colour_scene, tmp_path):

@@ -324,10 +324,10 @@ def _hidden_by_convolution(h: torch.Tensor, layers: list, omega0: float) -> torc
     GEMM runs the width x width layer at ~40 GFLOP/s on 2 cores; oneDNN's AVX2 convolution
     (pinned too, the same kernels on every AVX2 machine) computes the same product 4x faster
     (measured: one code's 4,058 points x 256 x 256 layer with its sin, 4.3 ms against 16 ms for
-    the GEMM alone). No-grad only (D_T's
-    frozen features, D_S's forward passes): with a gradient the batched matmul stays, so D_S's
-    training, and with it its cache, is unchanged. The sums run in another order, so the
-    features differ from the matmul's by float rounding (~1e-6 relative)."""
+    the GEMM alone). No-grad only (D_T's frozen features, D_S's forward passes): with a gradient
+    the batched matmul stays, so D_S's training, and with it its cache, is unchanged. The sums
+    run in another order, so the features differ from the matmul's by float rounding (~1e-6
+    relative)."""
     out = h
     for w, b in layers:
         B, P, i = out.shape

@@ -410,6 +410,39 @@ def test_no_grad_hidden_features_by_convolution_equal_the_batched_matmul():
     assert float((other - want).abs().max()) > 0.1
 
 
+def test_reused_exemplar_row_gives_the_fresh_features_bit_for_bit():
+    """hidden_features(..., reuse_first=True) (a LeGO step: row 0 the exemplar's code at every
+    step) keeps row 0's features on the network: every call returns what a fresh computation
+    returns, bit for bit, while the other rows change; a new first code or a changed hidden
+    layer is recomputed, not served from the memo."""
+    fm = builtin_face(10)
+    g = torch.Generator().manual_seed(9)
+    net = make_network(fm, DeformConfig(width=64, rank=8, rbf_centres=128))
+    with torch.no_grad():
+        for p in net.parameters():
+            p += 0.05 * torch.randn(p.shape, generator=g)
+    x = fm.template
+    z_ex = (torch.randn(1, fm.n_shape, generator=g), torch.randn(1, fm.n_expr, generator=g))
+
+    def codes(first_s, first_e):
+        zs = torch.cat([first_s, torch.randn(3, fm.n_shape, generator=g)])
+        return zs, torch.cat([first_e, torch.randn(3, fm.n_expr, generator=g)])
+
+    with torch.no_grad():
+        for first in (z_ex, z_ex, z_ex, (z_ex[0] + 0.1, z_ex[1]), z_ex):
+            zs, ze = codes(*first)
+            got = net.hidden_features(x, zs, ze, reuse_first=True)
+            assert torch.equal(got, net.hidden_features(x, zs, ze))
+        assert torch.equal(net._hidden_memo[1], z_ex[0][0])
+        zs, ze = codes(*z_ex)
+        net.base_w[1] += 1e-2  # a hidden layer changed in place: the memo is stale
+        got = net.hidden_features(x, zs, ze, reuse_first=True)
+        assert torch.equal(got, net.hidden_features(x, zs, ze))
+    # with a gradient the memo is not used (the features must carry the graph)
+    got = net.hidden_features(x, zs, ze, reuse_first=True)
+    assert got.requires_grad
+
+
 def test_exemplar_projection_meets_the_exemplar_and_shifts_every_code_alike():
     """exemplar_projection: after training, adding M_T - D_T(z_ex) to the vertex-space shared
     displacement makes D_T(z_ex) = M_T at the centres, moves D_T at every other code by the same

@@ -42,6 +42,9 @@ def cmd_doctor(argv: Sequence[str]) -> int:
 
         cpu, width = drjit_llvm_target() or ("unknown", 0)
         print(f"dr.jit kernels {cpu}, {width} lanes")
+    from drlab.framework.allocator import describe
+
+    print(f"allocator      {describe()}")
     print(f"gpu            {info.gpu or 'none'}")
     t = time.perf_counter()
     import trimesh

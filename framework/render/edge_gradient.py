@@ -40,6 +40,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from drlab.framework.geometry.indexing import take_rows as take
 from drlab.framework.render.cameras import Camera
 
 #: default offset (pixels) of the beyond-the-silhouette ray from a sampled edge point
@@ -73,43 +74,60 @@ def edge_topology(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class CameraStack:
     """Per-view camera constants as torch tensors on `device`: rotation R (V, 3, 3) (camera to
-    world), origin (V, 3), focal fx, fy, width, height, near and far clip (V,) each."""
+    world), origin (V, 3), focal fx, fy, width, height, near and far clip (V,) each.
+
+    All of them are views of one (V, 18) float32 `table`, so `at` gathers every constant of
+    many samples' views with one `index_select` instead of eight gathers."""
 
     def __init__(self, cameras: Sequence[Camera], device):
         m = np.stack([np.asarray(c.to_world, np.float64) for c in cameras])
         f = np.array([c.focal_px() for c in cameras], np.float64)
-        t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
-        self.R, self.o = t(m[:, :3, :3]), t(m[:, :3, 3])
-        self.fx, self.fy = t(f[:, 0]), t(f[:, 1])
-        self.w = t([c.width for c in cameras])
-        self.h = t([c.height for c in cameras])
-        self.near = t([c.near_clip for c in cameras])
-        self.far = t([c.far_clip for c in cameras])
+        sizes = np.array([[c.width, c.height, c.near_clip, c.far_clip] for c in cameras])
+        table = np.concatenate([m[:, :3, :3].reshape(-1, 9), m[:, :3, 3], f[:, :2], sizes], 1)
+        self._set(torch.as_tensor(table, dtype=torch.float32, device=device), rows=False)
+
+    def _set(self, table: torch.Tensor, rows: bool) -> None:
+        self.table, self.rows = table, rows  # rows: one row per sample (`at`), not per view
+        n = table.shape[0]
+        self.R = table[:, :9].reshape(n, 3, 3).contiguous()
+        self.o = table[:, 9:12].contiguous()
+        self.fx, self.fy, self.w, self.h, self.near, self.far = table[:, 12:18].unbind(1)
+
+    def at(self, view: torch.Tensor) -> "CameraStack":
+        """The constants of the views `view` (M,) long, one row per sample (a CameraStack of
+        M rows: `project` and `film_direction` take it with view=None)."""
+        out = CameraStack.__new__(CameraStack)
+        out._set(self.table.index_select(0, view), rows=True)
+        return out
 
 
 def project(points: torch.Tensor, cams: CameraStack, view=None):
     """Camera-space points and film positions (pixels) of world points.
 
-    points (V, N, 3) with view=None (one row of points per view), or (M, 3) with `view` (M,)
-    the view of each point. Returns (camera-space points (..., 3), film xy (..., 2))."""
-    if view is None:
+    points (V, N, 3) with the views' stack and view=None (one row of points per view); or
+    (M, 3) with `view` (M,) the view of each point, or with the samples' stack `cams.at(view)`
+    and view=None. Returns (camera-space points (..., 3), film xy (..., 2))."""
+    if view is not None:
+        cams = cams.at(view)
+    if cams.rows:
+        R, o, fx, fy, w, h = cams.R, cams.o, cams.fx, cams.fy, cams.w, cams.h
+    else:
         R, o = cams.R[:, None], cams.o[:, None]
         fx, fy, w, h = (a[:, None] for a in (cams.fx, cams.fy, cams.w, cams.h))
-    else:
-        R, o = cams.R[view], cams.o[view]
-        fx, fy, w, h = (a[view] for a in (cams.fx, cams.fy, cams.w, cams.h))
     pc = ((points - o)[..., None, :] @ R)[..., 0, :]  # R^T (p - o)
     z = pc[..., 2]
     xy = torch.stack([0.5 * w - fx * pc[..., 0] / z, 0.5 * h - fy * pc[..., 1] / z], -1)
     return pc, xy
 
 
-def film_direction(cams: CameraStack, view: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+def film_direction(cams: CameraStack, view, xy: torch.Tensor) -> torch.Tensor:
     """World-space unit ray directions (M, 3) through film points xy (M, 2) (pixels) of views
-    `view` (M,) (the inverse of `project`)."""
-    xc = -(xy[:, 0] - 0.5 * cams.w[view]) / cams.fx[view]
-    yc = -(xy[:, 1] - 0.5 * cams.h[view]) / cams.fy[view]
-    d = (cams.R[view] @ torch.stack([xc, yc, torch.ones_like(xc)], -1)[..., None])[..., 0]
+    `view` (M,) (the inverse of `project`); view=None for the samples' stack `cams.at(view)`."""
+    if view is not None:
+        cams = cams.at(view)
+    xc = -(xy[:, 0] - 0.5 * cams.w) / cams.fx
+    yc = -(xy[:, 1] - 0.5 * cams.h) / cams.fy
+    d = (cams.R @ torch.stack([xc, yc, torch.ones_like(xc)], -1)[..., None])[..., 0]
     return d / d.norm(dim=-1, keepdim=True)
 
 
@@ -190,25 +208,29 @@ class EdgeBoundary:
         """The candidate (view, edge) pairs, sorted by view: view (K,), edge (K,), projected
         endpoints a', b' (K, 2) in pixels, the clip range t0, t1 (K,) of the part inside the
         image, and that part's length (K,) in pixels."""
+        # (every gather is an index_select: framework/geometry/indexing.py says why)
         cams = self.cams
-        tri = verts[self.faces]  # (F, 3, 3)
+        tri = take(verts, self.faces)  # (F, 3, 3)
         n = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
         # face f faces camera k when n_f . (o_k - p_f) > 0
         front = (cams.o @ n.T) > (n * tri[:, 0]).sum(-1)[None]  # (V, F)
         f1, f2 = self.edge_faces[:, 0], self.edge_faces[:, 1].clamp_min(0)
-        fr1, fr2 = front[:, f1], front[:, f2]
+        fr1, fr2 = front.index_select(1, f1), front.index_select(1, f2)
         cand = self.boundary[None] | (fr1 != fr2)
         if self.label_border is not None:
             seen = torch.ones_like(fr1) if self.open_mesh else (fr1 | fr2)
             cand = cand | (self.label_border[None] & seen)
         cv, ce = cand.nonzero(as_tuple=True)
+        n_verts = verts.shape[0]
         pc, xy = project(verts[None].expand(len(cams.fx), -1, -1), cams)
-        ea, eb = self.edges[ce, 0], self.edges[ce, 1]
-        near = cams.near[cv]
-        ok = (pc[cv, ea, 2] > near) & (pc[cv, eb, 2] > near)
-        cv, ce, ea, eb = cv[ok], ce[ok], ea[ok], eb[ok]
-        a, b = xy[cv, ea], xy[cv, eb]
-        t0, t1 = clip_to_image(a, b, cams.w[cv], cams.h[cv])
+        e = take(self.edges, ce)
+        ia, ib = cv * n_verts + e[:, 0], cv * n_verts + e[:, 1]  # into the (V * N) points
+        z, near = pc[..., 2].reshape(-1), take(cams.near, cv)
+        keep = ((take(z, ia) > near) & (take(z, ib) > near)).nonzero()[:, 0]
+        cv, ce, ia, ib = (take(q, keep) for q in (cv, ce, ia, ib))
+        xy = xy.reshape(-1, 2)
+        a, b = take(xy, ia), take(xy, ib)
+        t0, t1 = clip_to_image(a, b, take(cams.w, cv), take(cams.h, cv))
         length = (b - a).norm(dim=-1) * (t1 - t0).clamp_min(0)
         return cv, ce, a, b, t0, t1, length
 
@@ -229,27 +251,30 @@ class EdgeBoundary:
         ends = torch.cumsum(counts, 0)
         view = torch.searchsorted(ends, torch.arange(total, device=dev), right=True)
         first = ends - counts
-        j = torch.arange(total, device=dev) - first[view]
+        j = torch.arange(total, device=dev) - take(first, view)
         g = torch.Generator(device=dev).manual_seed(int(seed) * 2654435761 % (2**61) + 17)
         xi = torch.rand(total, generator=g, device=dev, dtype=torch.float64)
         offs = torch.cumsum(lam, 0) - lam
-        u = offs[view] + (j.double() + xi) / counts[view].double() * lam[view]
+        counts_v, lam_v = take(counts, view).double(), take(lam, view)
+        u = take(offs, view) + (j.double() + xi) / counts_v * lam_v
         cum = torch.cumsum(length, 0)  # the pairs are sorted by view
         k = torch.searchsorted(cum, u, right=True)
         # keep each sample inside its own view's pairs (round-off at the view boundaries)
         per_view = torch.bincount(cv, minlength=n_views)
         lo = torch.cumsum(per_view, 0) - per_view
-        k = torch.minimum(torch.maximum(k, lo[view]), lo[view] + per_view[view] - 1)
-        le = length[k]
-        s = ((u - (cum[k] - le)) / le.clamp_min(1e-30)).clamp(0, 1)
-        t = (t0[k].double() + s * (t1[k] - t0[k]).double()).float()
-        pa, pb = a[k], b[k]
+        lo_v = take(lo, view)
+        k = torch.minimum(torch.maximum(k, lo_v), lo_v + take(per_view, view) - 1)
+        le = take(length, k)
+        s = ((u - (take(cum, k) - le)) / le.clamp_min(1e-30)).clamp(0, 1)
+        t0k, t1k = take(t0, k), take(t1, k)
+        t = (t0k.double() + s * (t1k - t0k).double()).float()
+        pa, pb = take(a, k), take(b, k)
         x = pa + t[:, None] * (pb - pa)
         d = pb - pa
         nrm = torch.stack([-d[:, 1], d[:, 0]], -1)
         nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-20)
-        weight = (lam[view] / counts[view].double()).float()
-        return view, ce[k], t, weight, x, nrm
+        weight = (lam_v / counts_v).float()
+        return view, take(ce, k), t, weight, x, nrm
 
     def jumps(self, verts, view, edge, t, x, nrm, grad: torch.Tensor) -> torch.Tensor:
         """(g f)(x - eps n) - (g f)(x + eps n) (M,) at the samples, g the pixel gradient (P, C)
@@ -263,29 +288,31 @@ class EdgeBoundary:
           just beside the edge meets beyond the edge point;
         - a label border between two faces that both face the same way shows each face's
           channel on its own side."""
-        c, cams = self.caster, self.cams
-        ea, eb = self.edges[edge, 0], self.edges[edge, 1]
-        va, vb = verts[ea], verts[eb]
-        pca, xya = project(va, cams, view)
-        pcb, _ = project(vb, cams, view)
+        c, cams = self.caster, self.cams.at(view)  # each sample's camera, gathered once
+        e = take(self.edges, edge)
+        ea, eb = e[:, 0], e[:, 1]
+        va, vb = take(verts, ea), take(verts, eb)
+        pca, xya = project(va, cams)
+        pcb, _ = project(vb, cams)
         za, zb = pca[:, 2], pcb[:, 2]
         s3 = t * za / ((1 - t) * zb + t * za)  # perspective-correct parameter in 3D
         p3 = va + s3[:, None] * (vb - va)
-        o = cams.o[view]
+        o = cams.o
         dvec = p3 - o
         dist = dvec.norm(dim=-1)
-        f1, f2 = self.edge_faces[edge, 0], self.edge_faces[edge, 1]
+        ef = take(self.edge_faces, edge)
+        f1, f2 = ef[:, 0], ef[:, 1]
         bnd = f2 < 0
         f2c = f2.clamp_min(0)
 
         def facing(f):
-            tri = verts[self.faces[f]]
+            tri = take(verts, take(self.faces, f))
             n = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
             return (n * (o - tri[:, 0])).sum(-1) > 0
 
         def side(f):  # +1 where face f lies on the +n side of the projected edge
-            opp = self.faces[f].sum(1) - ea - eb
-            _, xyc = project(verts[opp], cams, view)
+            opp = take(self.faces, f).sum(1) - ea - eb
+            _, xyc = project(take(verts, opp), cams)
             return torch.sign(((xyc - xya) * nrm).sum(-1))
 
         fr1, fr2 = facing(f1), facing(f2c)
@@ -297,29 +324,30 @@ class EdgeBoundary:
         # one ray cast for both: the visibility of the edge point (the edge's own faces do not
         # occlude it), and what lies beyond it just off the edge on the side away from its face
         xo = x - (s_ff * self.side_px)[:, None] * nrm
-        d_out = film_direction(cams, view, xo)
+        d_out = film_direction(cams, None, xo)
         start = dist * (1 + 1e-4)
         m = len(view)
         prims, _ = c.intersect(
             torch.cat([o, o + d_out * start[:, None]]),
             torch.cat([dvec / dist[:, None], d_out]),
-            torch.cat([dist * (1 - 1e-5), cams.far[view] - start]),
+            torch.cat([dist * (1 - 1e-5), cams.far - start]),
         )
         prim, prim_b = prims[:m], prims[m:]
         visible = (prim < 0) | (prim == f1) | (prim == f2)
 
-        w = cams.w[view].long()
-        h = cams.h[view].long()
+        w = cams.w.long()
+        h = cams.h.long()
         ix = torch.minimum(x[:, 0].floor().long().clamp(min=0), w - 1)
         iy = torch.minimum(x[:, 1].floor().long().clamp(min=0), h - 1)
         starts = torch.as_tensor([st for st, _, _ in c.layout], device=self.device)
-        gp = grad[starts[view] + iy * w + ix]  # (M, C)
+        gp = take(grad, take(starts, view) + iy * w + ix)  # (M, C)
 
         def gval(face, hit=None):
             if self.face_channel is None:
                 v = gp[:, 0]
             else:
-                v = torch.gather(gp, 1, self.face_channel[face.clamp_min(0)][:, None])[:, 0]
+                ch = take(self.face_channel, face.clamp_min(0))
+                v = torch.gather(gp, 1, ch[:, None])[:, 0]
             return v if hit is None else v * hit.to(v.dtype)
 
         g_face, g_behind = gval(ff), gval(prim_b, prim_b >= 0)
@@ -347,14 +375,15 @@ class EdgeBoundary:
                 return torch.zeros_like(verts)
             jump = self.jumps(verts_d, view, edge, t, x, nrm, grad)
             coef = weight * jump
-            keep = coef != 0
-            view, edge, t, coef, nrm = view[keep], edge[keep], t[keep], coef[keep], nrm[keep]
+            keep = (coef != 0).nonzero()[:, 0]
+            view, edge, t, coef, nrm = (take(q, keep) for q in (view, edge, t, coef, nrm))
+            cams = self.cams.at(view)
+            e = take(self.edges, edge)
         # first-order motion of the sampled points: (1 - t) P(a) + t P(b), along n
         with torch.enable_grad():
             v = verts_d.clone().requires_grad_(True)
-            ea, eb = self.edges[edge, 0], self.edges[edge, 1]
-            _, pa = project(v[ea], self.cams, view)
-            _, pb = project(v[eb], self.cams, view)
+            _, pa = project(take(v, e[:, 0]), cams)
+            _, pb = project(take(v, e[:, 1]), cams)
             xs = (1 - t)[:, None] * pa + t[:, None] * pb
             (g,) = torch.autograd.grad((coef[:, None] * nrm * xs).sum(), v)
         return g.to(verts.dtype)

@@ -197,11 +197,51 @@ class HyperSiren(nn.Module):
             h = torch.sin(self.cfg.omega0 * torch.baddbmm(b[:, None, :], h, w.transpose(1, 2)))
         return h
 
-    def hidden_features(self, x: torch.Tensor, z_s: torch.Tensor, z_e: torch.Tensor):
+    def hidden_features(
+        self, x: torch.Tensor, z_s: torch.Tensor, z_e: torch.Tensor, reuse_first: bool = False
+    ):
         """The last hidden SIREN features (B, P, width) at x (P,3) or (B,P,3) for codes (B,K):
-        what the output layer reads (`displacement(..., hidden=...)` takes them)."""
+        what the output layer reads (`displacement(..., hidden=...)` takes them).
+
+        reuse_first: row 0 is a code that comes back at every call (D_T's exemplar code in a
+        LeGO step): without a gradient, on the CPU and for a template x (P, 3), its features
+        are kept on the network and reused while that code, x and the hidden layers'
+        parameters stay the same (`_hidden_memo`). The features are those of a fresh call bit
+        for bit: every code's layers are convolved on their own (`_hidden_by_convolution`),
+        and the per-code weights are still generated for all B rows together, as without it
+        (MKL's GEMM gives other last bits for another row count)."""
         z_s, z_e = (z[None] if z.dim() == 1 else z for z in (z_s, z_e))
-        return self._hidden(x, self.siren_weights(z_s, z_e), z_s.shape[0])
+        layers = self.siren_weights(z_s, z_e)
+        B = z_s.shape[0]
+        if not reuse_first or torch.is_grad_enabled() or x.dim() != 2 or x.device.type != "cpu":
+            return self._hidden(x, layers, B)
+        key = (
+            x,
+            x._version,
+            tuple(p._version for p in self._hidden_parameters()),
+        )
+        memo = getattr(self, "_hidden_memo", None)
+        hit = (
+            memo is not None
+            and memo[0][0] is key[0]
+            and memo[0][1:] == key[1:]
+            and torch.equal(memo[1], z_s[0])
+            and torch.equal(memo[2], z_e[0])
+        )
+        h = x.expand(B, -1, -1)
+        out = torch.empty(B, x.shape[0], self.cfg.width, dtype=x.dtype)
+        if hit:
+            out[0] = memo[3]
+        _hidden_by_convolution(h, layers[:-1], self.cfg.omega0, out=out, first=1 if hit else 0)
+        if not hit:
+            self._hidden_memo = (key, z_s[0].clone(), z_e[0].clone(), out[0].clone())
+        return out
+
+    def _hidden_parameters(self) -> list:
+        """Every parameter the hidden SIREN features depend on (all but the output layer's)."""
+        last = len(self.shapes) - 1
+        prefixes = (f"heads.{last}.", f"base_w.{last}", f"base_b.{last}")
+        return [p for n, p in self.named_parameters() if not n.startswith(prefixes)]
 
     def displacement(
         self,
@@ -273,7 +313,8 @@ class HyperSiren(nn.Module):
         # the memoised template encodings are caches: copies and pickles rebuild them (and a
         # sparse CSR tensor cannot be deep-copied)
         state = super().__getstate__()
-        return {k: v for k, v in state.items() if k not in ("_rbf_memo", "_rbf_sparse_memo")}
+        memos = ("_rbf_memo", "_rbf_sparse_memo", "_hidden_memo")
+        return {k: v for k, v in state.items() if k not in memos}
 
     def _rbf_sparse(self, r: torch.Tensor):
         """(R, R^T) as CSR matrices for the memoised template encoding r (P, K), or None.
@@ -316,9 +357,19 @@ class HyperSiren(nn.Module):
 
 
 @torch.no_grad()
-def _hidden_by_convolution(h: torch.Tensor, layers: list, omega0: float) -> torch.Tensor:
+def _hidden_by_convolution(
+    h: torch.Tensor,
+    layers: list,
+    omega0: float,
+    out: Optional[torch.Tensor] = None,
+    first: int = 0,
+) -> torch.Tensor:
     """sin(omega0 (h W_l^T + b_l)) through the layers [(W (B, o, i), b (B, o))] for points
     h (B, P, i), each code's layer as a 1x1 convolution over the P points: (B, P, o).
+
+    out: a (B, P, o) tensor the last layer writes into (returned); first: codes before it are
+    skipped (their rows of `out` are left as they are: `HyperSiren.hidden_features` fills a
+    memoised row there).
 
     Why: drlab pins MKL to its reproducible COMPATIBLE branch (`framework.numerics`), whose SSE2
     GEMM runs the width x width layer at ~40 GFLOP/s on 2 cores; oneDNN's AVX2 convolution
@@ -328,21 +379,22 @@ def _hidden_by_convolution(h: torch.Tensor, layers: list, omega0: float) -> torc
     the batched matmul stays, so D_S's training, and with it its cache, is unchanged. The sums
     run in another order, so the features differ from the matmul's by float rounding (~1e-6
     relative)."""
-    out = h
-    for w, b in layers:
-        B, P, i = out.shape
+    cur = h
+    for li, (w, b) in enumerate(layers):
+        B, P, i = cur.shape
         o = w.shape[1]
-        nxt = torch.empty(B, P, o, dtype=out.dtype)
-        for k in range(B):  # one convolution per code (a grouped one is 10x slower in oneDNN)
+        last = li == len(layers) - 1
+        nxt = out if last and out is not None else torch.empty(B, P, o, dtype=cur.dtype)
+        for k in range(first, B):  # one convolution per code (grouped: 10x slower in oneDNN)
             # (P, i) row-major is the channels-last memory of a (1, i, P, 1) image, and these
             # strides say so: oneDNN reads it without a copy and writes channels-last too, so
             # the (P, o) result is a contiguous view (strided, the sin below was 10x slower)
-            img = out[k].reshape(1, P, 1, i).permute(0, 3, 1, 2)
+            img = cur[k].reshape(1, P, 1, i).permute(0, 3, 1, 2)
             y = torch.nn.functional.conv2d(img, w[k].reshape(o, i, 1, 1), b[k])
             y = y.permute(0, 2, 3, 1).reshape(P, o)
             torch.sin(y.mul_(omega0), out=nxt[k])
-        out = nxt
-    return out
+        cur = nxt
+    return cur
 
 
 def same_hidden_layers(a: HyperSiren, b: HyperSiren) -> bool:

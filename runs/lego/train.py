@@ -166,8 +166,8 @@ def make_terms(
     # computed once, for D_T's rows, and read by D_S at its rows below
     hidden = None
     if same_hidden_layers(dt, ds):
-        with torch.no_grad():
-            hidden = dt.hidden_features(x, zs_all, ze_all)
+        with torch.no_grad():  # row 0, the exemplar's code, is the same at every step
+            hidden = dt.hidden_features(x, zs_all, ze_all, reuse_first=True)
     out_all = dt(x, zs_all, ze_all, hidden=hidden)
     vb = getattr(dt, "vertex_bias", None)
     if vb is not None and not getattr(cfg, "sampled_shared_grad", True):

@@ -1,0 +1,20 @@
+"""Row gathers by a long index tensor, through `index_select` rather than ``x[idx]``.
+
+Why: on the CPU, torch's advanced indexing (``aten::index``) costs several times what
+`torch.index_select` costs for the same gather (measured on the project's 2-core machine,
+8,717 indices: 100 us against 13 us into a (10,) tensor, 179 us against 53 us into a (4,058, 3)
+one), and the edge-sampled boundary gradient and the normals do a few hundred such gathers at
+every LeGO step. The values are the same; the gradient of `index_select` is an `index_add`,
+which adds each row's contributions in index order, as the backward of ``x[idx]`` does.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def take_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x[idx] for x (N, ...) and a long index tensor idx of any shape S: (*S, ...)."""
+    if idx.dim() == 1:
+        return x.index_select(0, idx)
+    return x.index_select(0, idx.reshape(-1)).reshape(*idx.shape, *x.shape[1:])

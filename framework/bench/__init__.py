@@ -4,10 +4,12 @@
 
 def machine_info(variant=None, threads=None) -> dict:
     """Where bench numbers come from: cores, CPU model, Mitsuba variant, threads, GPU name (None
-    without one), 1-minute load average at the call."""
+    without one), 1-minute load average at the call, the C allocator's policy
+    (`framework.allocator`: it changes the speed of steps that allocate large tensors)."""
     import os
     import platform
 
+    from drlab.framework.allocator import describe
     from drlab.framework.render import backend
 
     cpu = platform.processor() or ""
@@ -23,4 +25,5 @@ def machine_info(variant=None, threads=None) -> dict:
         "threads": threads,
         "gpu": backend.cuda_gpu(),
         "loadavg_1min": os.getloadavg()[0],
+        "allocator": describe(),
     }

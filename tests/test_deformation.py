@@ -376,16 +376,23 @@ def test_shared_hidden_features_give_d_s_its_own_output():
     assert not same_hidden_layers(other, ds)
 
 
-def test_no_grad_hidden_features_by_convolution_equal_the_batched_matmul():
-    """Without a gradient the SIREN's hidden layers run as oneDNN 1x1 convolutions
-    (`_hidden_by_convolution`); they compute the matmul path's features up to float rounding,
-    and the same bits every call. A layer applied with another code's weights is ~1e-1 off."""
+def _perturbed_small_network(seed: int):
+    """(face model, a small HyperSiren with every parameter perturbed so that each code's
+    hidden layers differ, the generator that perturbed it) for the hidden-feature tests."""
     fm = builtin_face(10)
-    g = torch.Generator().manual_seed(8)
+    g = torch.Generator().manual_seed(seed)
     net = make_network(fm, DeformConfig(width=64, rank=8, rbf_centres=128))
     with torch.no_grad():
         for p in net.parameters():
             p += 0.05 * torch.randn(p.shape, generator=g)
+    return fm, net, g
+
+
+def test_no_grad_hidden_features_by_convolution_equal_the_batched_matmul():
+    """Without a gradient the SIREN's hidden layers run as oneDNN 1x1 convolutions
+    (`_hidden_by_convolution`); they compute the matmul path's features up to float rounding,
+    and the same bits every call. A layer applied with another code's weights is ~1e-1 off."""
+    fm, net, g = _perturbed_small_network(8)
     zs, ze = torch.randn(3, fm.n_shape, generator=g), torch.randn(3, fm.n_expr, generator=g)
     x = fm.template
     ref = net.hidden_features(x, zs, ze)  # grad enabled: the batched matmul
@@ -415,12 +422,7 @@ def test_reused_exemplar_row_gives_the_fresh_features_bit_for_bit():
     step) keeps row 0's features on the network: every call returns what a fresh computation
     returns, bit for bit, while the other rows change; a new first code or a changed hidden
     layer is recomputed, not served from the memo."""
-    fm = builtin_face(10)
-    g = torch.Generator().manual_seed(9)
-    net = make_network(fm, DeformConfig(width=64, rank=8, rbf_centres=128))
-    with torch.no_grad():
-        for p in net.parameters():
-            p += 0.05 * torch.randn(p.shape, generator=g)
+    fm, net, g = _perturbed_small_network(9)
     x = fm.template
     z_ex = (torch.randn(1, fm.n_shape, generator=g), torch.randn(1, fm.n_expr, generator=g))
 

@@ -29,7 +29,7 @@ from drlab.framework import numerics as _numerics  # noqa: E402  (light: os and 
 _numerics.pin()
 
 # large blocks kept in glibc's heap, not mapped and zeroed anew at every allocation (a LeGO step
-# allocates dozens of 14-41 MB blocks: 20 % of its time went to page faults)
+# allocates dozens of 14-41 MB blocks: about 15 % of its time went to page faults)
 from drlab.framework import allocator as _allocator  # noqa: E402  (ctypes only)
 
 _allocator.keep_large_blocks()

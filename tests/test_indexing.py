@@ -16,3 +16,12 @@ def test_take_rows_equals_advanced_indexing_with_the_same_gradient_bits():
         (ga,) = torch.autograd.grad((got * w).sum(), x)
         (gb,) = torch.autograd.grad((want * w).sum(), x)
         assert torch.equal(ga, gb)  # the rows' contributions added in the same order
+    # along dim -2 (batched vertices and faces): vertices[..., faces, :]
+    v = torch.randn(4, 50, 3, generator=g, requires_grad=True)
+    f = torch.randint(0, 50, (70, 3), generator=g)
+    got, want = take_rows(v, f, dim=-2), v[..., f, :]
+    assert got.shape == (4, 70, 3, 3) and torch.equal(got, want)
+    w = torch.randn(want.shape, generator=g)
+    (ga,) = torch.autograd.grad((got * w).sum(), v)
+    (gb,) = torch.autograd.grad((want * w).sum(), v)
+    assert torch.equal(ga, gb)

@@ -13,8 +13,11 @@ from __future__ import annotations
 import torch
 
 
-def take_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """x[idx] for x (N, ...) and a long index tensor idx of any shape S: (*S, ...)."""
+def take_rows(x: torch.Tensor, idx: torch.Tensor, dim: int = 0) -> torch.Tensor:
+    """x[idx] along `dim` for a long index tensor idx of any shape S: for dim=0, x (N, ...) ->
+    (*S, ...); for dim=-2, x (..., N, C) -> (..., *S, C) (e.g. vertices[..., faces, :])."""
     if idx.dim() == 1:
-        return x.index_select(0, idx)
-    return x.index_select(0, idx.reshape(-1)).reshape(*idx.shape, *x.shape[1:])
+        return x.index_select(dim, idx)
+    d = dim % x.dim()
+    flat = x.index_select(d, idx.reshape(-1))
+    return flat.reshape(*x.shape[:d], *idx.shape, *x.shape[d + 1 :])

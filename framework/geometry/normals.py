@@ -4,18 +4,13 @@ from __future__ import annotations
 
 import torch
 
-
-def _corners(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """The faces' corner positions (..., F, 3, 3) of vertices (..., N, 3): one `index_select`
-    (framework/geometry/indexing.py: several times faster than vertices[..., faces, :])."""
-    flat = vertices.index_select(-2, faces.reshape(-1))
-    return flat.reshape(*vertices.shape[:-2], faces.shape[0], 3, vertices.shape[-1])
+from drlab.framework.geometry.indexing import take_rows
 
 
 def face_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Unit face normals (..., F, 3) of vertices (..., N, 3) and faces (F, 3) long
     (counter-clockwise winding faces the viewer)."""
-    tri = _corners(vertices, faces)
+    tri = take_rows(vertices, faces, dim=-2)  # (..., F, 3, 3): vertices[..., faces, :]
     n = torch.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :], dim=-1)
     return n / n.norm(dim=-1, keepdim=True).clamp_min(eps)
 
@@ -25,7 +20,7 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-
 
     Each face adds its unnormalised normal (twice its area times the unit normal) to its three
     vertices; isolated vertices get a zero normal."""
-    tri = _corners(vertices, faces)
+    tri = take_rows(vertices, faces, dim=-2)  # (..., F, 3, 3): vertices[..., faces, :]
     fn = torch.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :], dim=-1)
     n = torch.zeros_like(vertices).index_add(-2, faces.reshape(-1), fn.repeat_interleave(3, dim=-2))
     return n / n.norm(dim=-1, keepdim=True).clamp_min(eps)

@@ -501,3 +501,25 @@ def test_exemplar_projection_with_fewer_centres_is_the_vertex_loss_minimiser():
     assert float(loss.detach()) < 0.9 * before
     assert float(grad.abs().max()) < 1e-4 * before
     assert all(torch.equal(v, dt.state_dict()[k]) for k, v in frozen.items())
+
+
+def test_frozen_feature_layer_gradients_are_autograds():
+    """The output layer over frozen features (`_FrozenFeatureLayer`, a LeGO D_T step's) gives
+    torch's own product and the weight and bias gradients autograd gives for it (the weight's
+    from the other operand order: equal to float rounding), and no gradient for the features."""
+    from drlab.runs.lego.deformation import _FrozenFeatureLayer
+
+    g = torch.Generator().manual_seed(11)
+    h = torch.randn(3, 50, 16, generator=g)
+    w0, b0 = torch.randn(3, 3, 16, generator=g), torch.randn(3, 3, generator=g)
+    up = torch.randn(3, 50, 3, generator=g)
+    grads = []
+    for fn in (_FrozenFeatureLayer.apply, lambda h, w, b: torch.baddbmm(b[:, None], h, w.mT)):
+        w, b = w0.clone().requires_grad_(True), b0.clone().requires_grad_(True)
+        out = fn(h, w, b)
+        (out * up).sum().backward()
+        grads.append((out.detach(), w.grad, b.grad))
+    (o1, w1, b1), (o2, w2, b2) = grads
+    assert torch.equal(o1, o2)
+    assert torch.allclose(w1, w2, rtol=1e-5, atol=1e-5) and torch.allclose(b1, b2, rtol=1e-6)
+    assert float(w1.abs().max()) > 1.0

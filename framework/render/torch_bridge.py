@@ -47,7 +47,7 @@ def _to_drjit(t: torch.Tensor):
     raise TypeError(f"bridge: tensors must be float32 or int32, got {t.dtype}")
 
 
-def _new_scope() -> None:
+def new_scope() -> None:
     """A fresh Dr.Jit variable scope (as dr.wrap opens): no common-subexpression reuse of
     variables mapped onto torch memory that torch may since have reused."""
     import drjit as dr
@@ -65,7 +65,7 @@ class _Bridge(torch.autograd.Function):
         from drlab.framework.render.backend import render_threads
 
         ordered_backward, ordered_forward, state = ordered
-        _new_scope()
+        new_scope()
         inputs = [_to_drjit(t) for t in tensors]
         ctx.diff = [t.requires_grad and t.dtype.is_floating_point for t in tensors]
         for x, d in zip(inputs, ctx.diff):
@@ -79,7 +79,7 @@ class _Bridge(torch.autograd.Function):
             res = out.torch().clone()  # own memory: Dr.Jit may reuse the output's buffer
         ctx.inputs, ctx.output, ctx.ordered = inputs, out, ordered_backward
         ctx.restore = state() if state is not None else None
-        _new_scope()
+        new_scope()
         return res
 
     @staticmethod
@@ -92,7 +92,7 @@ class _Bridge(torch.autograd.Function):
         wanted = [x for x, d in zip(ctx.inputs, ctx.diff) if d]
         if not wanted:
             return (None, None, None) + (None,) * len(ctx.inputs)
-        _new_scope()
+        new_scope()
         undo = ctx.restore() if ctx.restore is not None else None  # this call's scene
         try:
             with render_threads(1 if ctx.ordered else None):
@@ -107,7 +107,7 @@ class _Bridge(torch.autograd.Function):
                 undo()  # the scene as the caller last left it
         for x in wanted:  # the inputs' gradients accumulate across traversals: reset them
             dr.clear_grad(x)
-        _new_scope()
+        new_scope()
         return (None, None, None, *out)
 
 

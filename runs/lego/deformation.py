@@ -265,7 +265,10 @@ class HyperSiren(nn.Module):
         h = self._hidden(x, layers, B) if hidden is None else hidden
         w, b = layers[last]
         width = h.shape[-1]
-        out = torch.baddbmm(b[:, None, :], h, w[:, :, :width].transpose(1, 2))
+        if h.requires_grad or not torch.is_grad_enabled():
+            out = torch.baddbmm(b[:, None, :], h, w[:, :, :width].transpose(1, 2))
+        else:  # frozen features (a LeGO D_T step): the same product, a faster weight gradient
+            out = _FrozenFeatureLayer.apply(h, w[:, :, :width], b)
         if self.cfg.rbf_centres:
             # the output layer sees [h; rbf(x)]: its RBF part as a product of its own instead of
             # a concatenated (B, P, width + K) input, which would be copied (and differentiated)
@@ -412,6 +415,26 @@ def same_hidden_layers(a: HyperSiren, b: HyperSiren) -> bool:
         if p.requires_grad or name not in theirs or not torch.equal(p, theirs[name]):
             return False
     return True
+
+
+class _FrozenFeatureLayer(torch.autograd.Function):
+    """b + h W^T for constant features h (B, P, i) and per-code weights W (B, o, i), bias
+    b (B, o) -> (B, P, o): torch's own product forward; backward dL/dW = g^T h as a
+    (B, o, P) x (B, P, i) product, where autograd forms (h^T g)^T, a (B, i, P) x (B, P, o) one
+    that MKL's reproducible branch runs 8x slower for o = 3 (7.1 against 0.84 ms at
+    B = 4, P = 4,058, i = 256; the same values)."""
+
+    @staticmethod
+    def forward(ctx, h, w, b):
+        ctx.save_for_backward(h)
+        return torch.baddbmm(b[:, None, :], h, w.transpose(1, 2))
+
+    @staticmethod
+    def backward(ctx, g):
+        (h,) = ctx.saved_tensors
+        gw = torch.bmm(g.transpose(1, 2).contiguous(), h) if ctx.needs_input_grad[1] else None
+        gb = g.sum(1) if ctx.needs_input_grad[2] else None
+        return None, gw, gb
 
 
 class _SparseConstMM(torch.autograd.Function):

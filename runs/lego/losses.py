@@ -1,4 +1,5 @@
-"""LeGO losses (Eq. 9) with a CLIP-free embedding of the hierarchical renders (pure torch).
+"""LeGO losses (Eq. 9) with a CLIP-free embedding of the hierarchical renders (torch; the render
+terms' block dot products in two Dr.Jit kernels where a JIT variant is set, `response_dots.py`).
 
 Shapes: vertices (N, 3) or (B, N, 3) in normalised units (head inside the unit sphere); faces
 (F, 3) long; `renders` is the list per view of {pass: (H, W, C)} that
@@ -14,7 +15,9 @@ relu(a) - relu(-a) = a), flattened, and divided by its norm. So E is a set of un
 per (view, level) "block": every block weighs the same whatever its resolution and content, and
 E(a) - E(b) is a direction on the unit sphere of that block, not a linear image difference.
 The blocks are stored end to end in one tensor (`BlockEmbedding`) and every loss reduces all
-blocks at once; `GeometricEmbedding.many` embeds several meshes' renders in one batch.
+blocks at once; `GeometricEmbedding.many` embeds several meshes' renders in one batch, and its
+embeddings keep their filter responses: the three render terms read those directly
+(`render_term_dots`), and the unit CReLU blocks are written only when something reads `.flat`.
 
 Loss terms (registered with `@register_loss`, resolved from the experiment's `losses:` dict;
 each takes one `LegoTerms` of a D_T step and returns a scalar):
@@ -48,6 +51,7 @@ import torch
 from drlab.framework.geometry.normals import face_normals
 from drlab.framework.lab.registry import register_loss
 from drlab.losses.mesh import flipped_fraction, mean_vertex_distance, vertex_mse
+from drlab.runs.lego import response_dots
 
 __all__ = ["flipped_fraction", "mean_vertex_distance", "face_normals"]
 
@@ -62,10 +66,21 @@ class BlockEmbedding:
     flat (D,): the blocks' entries; offsets: n + 1 block boundaries into flat. Iterating (or
     indexing) gives the blocks as 1-D views, in the order (resolution group, level, view)."""
 
-    def __init__(self, flat: torch.Tensor, offsets: Sequence[int]):
-        self.flat = flat
+    def __init__(self, flat: Optional[torch.Tensor], offsets: Sequence[int], responses=None):
+        self._flat = flat
         self.offsets = tuple(int(o) for o in offsets)
         self._runs: Optional[tuple] = None
+        # (`_Responses`, row): the filter responses this embedding is the unit CReLU of, when it
+        # comes from `GeometricEmbedding.many` (flat is then made on first use: the render terms
+        # read the responses directly, `render_term_dots`)
+        self.responses = responses
+
+    @property
+    def flat(self) -> torch.Tensor:
+        if self._flat is None:
+            shared, row = self.responses
+            self._flat = shared.rows()[row]
+        return self._flat
 
     def __len__(self) -> int:
         return len(self.offsets) - 1
@@ -158,6 +173,7 @@ class GeometricEmbedding:
             groups.setdefault(tuple(v[self.passes[0]].shape[:2]), []).append(i)
         ys: list = []  # the filter responses (M * V_g, h, w, channels) per (group, level)
         sizes: list = []
+        views: list = []  # V_g per entry of ys
         for idx in groups.values():
             # (M * V_g, C, H, W) mesh-major, stored channels-last (a view of the stacked images):
             # each pass stacked once, then the passes side by side (one copy of each image, not
@@ -176,10 +192,30 @@ class GeometricEmbedding:
                 )
                 ys.append(y.permute(0, 2, 3, 1))  # contiguous: the channels-last memory
                 sizes += [2 * ys[-1][0].numel()] * len(idx)
-        # every (group, level)'s normalised concatenated ReLU written into one (M, D) tensor,
-        # row m mesh m's embedding (blocks in the order (group, level, view))
-        flat = _UnitCReluRows.apply(M, *ys)
-        return [BlockEmbedding.from_sizes(t, sizes) for t in flat.unbind(0)]
+                views.append(len(idx))
+        # every (group, level)'s normalised concatenated ReLU, row m mesh m's embedding (blocks in
+        # the order (group, level, view)), is written only if a loss reads it (`_Responses`)
+        shared = _Responses(M, ys, views)
+        offsets = BlockEmbedding.from_sizes(None, sizes).offsets
+        return [BlockEmbedding(None, offsets, (shared, m)) for m in range(M)]
+
+
+class _Responses:
+    """The filter responses ys[l] (M * V_l, h, w, C) (mesh-major) of M meshes' renders, one per
+    (resolution group, level), with the views per entry; `rows()` their unit CReLU embeddings
+    (M, D), made once, on first use."""
+
+    def __init__(self, M: int, ys: list, views: list):
+        self.M, self.ys, self.views = M, ys, views
+        self._rows = None
+
+    def rows(self) -> tuple:
+        if self._rows is None:
+            # with grad wherever the responses carry it, even when first read under no_grad:
+            # the rows are cached for every later reader
+            with torch.set_grad_enabled(any(y.requires_grad for y in self.ys)):
+                self._rows = _UnitCReluRows.apply(self.M, *self.ys).unbind(0)
+        return self._rows
 
 
 # the 5x5 binomial blur of kornia's pyrdown followed by its exact 2x downsampling (bilinear at
@@ -198,7 +234,12 @@ def pyramid_down(x: torch.Tensor) -> torch.Tensor:
         import kornia
 
         return kornia.geometry.transform.pyrdown(x.contiguous())
-    xp = torch.nn.functional.pad(x.contiguous(), (2, 2, 2, 2), mode="reflect")
+    # channels-last, the layout of the embedding's images and filter responses: oneDNN's
+    # depthwise convolution is 2.4x faster on it than on planes (1.6 against 3.9 ms forward,
+    # 3.0 against 3.8 backward at 20 x 4 x 128 x 128; the same values), and a channels-last
+    # input is not copied to planes first
+    xp = torch.nn.functional.pad(x, (2, 2, 2, 2), mode="reflect")
+    xp = xp.contiguous(memory_format=torch.channels_last)
     k = (_PYR6[:, None] * _PYR6[None]).to(x)[None, None].expand(C, 1, 6, 6).contiguous()
     # one depthwise convolution (groups=C): the same sums as a one-channel convolution of the
     # B * C planes, with a backward 3x faster (measured, 20 x 4 x 128 x 128)
@@ -428,7 +469,36 @@ def render_term_dots(e_T, e_I, e_S, e_ex, e_s) -> Optional[torch.Tensor]:
     es = [BlockEmbedding.of(e) for e in (e_T, e_I, e_S, e_ex, e_s)]
     if any(e.offsets != es[0].offsets for e in es[1:]):
         return None
+    fused = _response_plan(es)
+    if fused is not None:
+        return response_dots.ResponseDots.apply(*fused)
     return _RenderTermDots.apply(es[0], *(e.flat for e in es))
+
+
+def _response_plan(es: Sequence[BlockEmbedding]):
+    """(plan, *tensors) for `response_dots.ResponseDots` when every embedding carries its
+    filter responses, laid out alike (the same views and block shapes per level) and the
+    kernels can run on them; else None."""
+    if any(e.responses is None for e in es):
+        return None
+    groups: list = []  # the distinct `_Responses`, in order of first use
+    roles = []
+    for e in es:
+        shared, row = e.responses
+        g = next((i for i, x in enumerate(groups) if x is shared), None)
+        if g is None:
+            groups.append(shared)
+            g = len(groups) - 1
+        roles.append((g, row))
+    first = groups[0]
+    for x in groups[1:]:
+        if x.views != first.views or [y.shape[1:] for y in x.ys] != [y.shape[1:] for y in first.ys]:
+            return None
+    tensors = [y for x in groups for y in x.ys]
+    if not response_dots.available(tensors):
+        return None
+    levels = tuple((v, y[0].numel()) for v, y in zip(first.views, first.ys))
+    return (tuple(roles), levels, _DIFFS, _PAIRS), *tensors
 
 
 def _dots_cos(ab: torch.Tensor, aa: torch.Tensor, bb: torch.Tensor, delta: float = COS_DELTA):

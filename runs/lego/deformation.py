@@ -167,13 +167,22 @@ class HyperSiren(nn.Module):
         c = torch.cat([self.enc_s(z_s), self.enc_e(z_e), z_s, z_e], -1)
         return torch.cat([self.hyper(c), c], -1)
 
-    def siren_weights(self, z_s: torch.Tensor, z_e: torch.Tensor):
-        """[(W (B,o,i), b (B,o))] per SIREN layer."""
+    def siren_weights(self, z_s: torch.Tensor, z_e: torch.Tensor, only=None):
+        """[(W (B,o,i), b (B,o))] per SIREN layer.
+
+        only: the layer indices wanted (None: all); the others are None. Each layer's weights
+        are computed on their own, so asking for fewer changes no bit of those returned (the
+        output head alone is an (B, n_feat) x (n_feat, 3 (width + K + 1)) product, 8 MB of
+        weights at K = 4,058: not generated where only the hidden features are needed)."""
         f = self.features(z_s, z_e)
         out, k = [], 0
         for li, ((o, i), bw, bb, head) in enumerate(
             zip(self.shapes, self.base_w, self.base_b, self.heads)
         ):
+            if only is not None and li not in only:
+                k += int(self.factorised[li])
+                out.append(None)
+                continue
             h = torch.nn.functional.linear(f, head.weight) * self.gain + head.bias
             if li == len(self.shapes) - 1 and self.anchor is not None:
                 f_ex, w0 = self.anchor  # the head's change acts on f(z) - f(z_ex) only
@@ -211,7 +220,7 @@ class HyperSiren(nn.Module):
         and the per-code weights are still generated for all B rows together, as without it
         (MKL's GEMM gives other last bits for another row count)."""
         z_s, z_e = (z[None] if z.dim() == 1 else z for z in (z_s, z_e))
-        layers = self.siren_weights(z_s, z_e)
+        layers = self.siren_weights(z_s, z_e, only=range(len(self.shapes) - 1))
         B = z_s.shape[0]
         if not reuse_first or torch.is_grad_enabled() or x.dim() != 2 or x.device.type != "cpu":
             return self._hidden(x, layers, B)
@@ -260,8 +269,9 @@ class HyperSiren(nn.Module):
         if z_e.dim() == 1:
             z_e = z_e[None]
         B = z_s.shape[0]
-        layers = self.siren_weights(z_s, z_e)
-        last = len(layers) - 1
+        last = len(self.shapes) - 1
+        # given the hidden features, only the output layer's weights are read
+        layers = self.siren_weights(z_s, z_e, only=None if hidden is None else (last,))
         h = self._hidden(x, layers, B) if hidden is None else hidden
         w, b = layers[last]
         width = h.shape[-1]

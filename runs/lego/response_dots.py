@@ -232,6 +232,7 @@ class ResponseDots(torch.autograd.Function):
         return rows[: len(pairs)].clone()
 
     @staticmethod
+    @torch.autograd.function.once_differentiable  # (the kernels have no derivative of their own)
     def backward(ctx, g):
         from drlab.framework.render.torch_bridge import new_scope
 

@@ -4,6 +4,7 @@ CReLU embeddings, which passes a float64 gradcheck), and against central finite 
 
 import pytest
 import torch
+from test_lego_losses import _renders  # random unit normals and masks
 
 from drlab.framework.render import backend
 from drlab.runs.lego import losses as L
@@ -18,24 +19,10 @@ def _variant():
 def _meshes(n_views=3, h=16, near=1e-3, seed=0):
     """Five meshes' renders (T, I, S, X, Z), X `near` away from T, the others far, plus a view
     of a second resolution."""
-    g = torch.Generator().manual_seed(seed)
-
-    def views():
-        out = []
-        for _ in range(n_views):
-            nrm = torch.randn(h, h, 3, generator=g)
-            out.append(
-                {
-                    "normals": nrm / nrm.norm(dim=-1, keepdim=True),
-                    "mask": torch.rand(h, h, 1, generator=g),
-                }
-            )
-        return out
-
-    base = views()
+    base = _renders(100 * seed, n=n_views, h=h)
     meshes = []
     for s in range(5):
-        noise = views()
+        noise = _renders(100 * seed + 1 + s, n=n_views, h=h)
         k = {0: 0.0, 3: near}.get(s, 0.5)
         m = [{p: base[i][p] + k * noise[i][p] for p in base[i]} for i in range(n_views)]
         m += [{p: v[:8, :8] for p, v in m[0].items()}]  # a second resolution

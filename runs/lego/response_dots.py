@@ -134,8 +134,10 @@ def _rows_kernel(ys: List[torch.Tensor], inv_s: List[torch.Tensor], n: int, diff
     Float, UInt32, _ = _drjit_types()
     V = inv_s[0].shape[0]
     K = next(k for k in (_PER_THREAD, 4, 2, 1) if n % k == 0)
-    per = n // K  # threads per block; thread t of block b reads b * n + t + per * k, k < K,
-    new_scope()  # so that neighbouring threads read neighbouring entries
+    # per threads per block: thread t of block b reads entries b * n + t + per * k (k < K), so
+    # that neighbouring threads read neighbouring entries
+    per = n // K
+    new_scope()  # no reuse of variables over torch memory that torch may since have reused
     Y = [_flat_array(y) for y in ys]
     IS = [_flat_array(s.contiguous()) for s in inv_s]
     per_o = dr.opaque(UInt32, per)  # opaque: one kernel for every level and resolution

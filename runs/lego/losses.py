@@ -434,11 +434,7 @@ class _RenderTermDots(torch.autograd.Function):
     def backward(ctx, g):
         diffs = ctx.saved_tensors
         # d(row p)/d(diff k): the other factor (twice the factor itself on the diagonal)
-        coef: dict = {}  # (diff k, factor q) -> per-block coefficient (n,)
-        for p, (i, j) in enumerate(_PAIRS):
-            for k, q in ((i, j), (j, i)) if i != j else ((i, i),):
-                w = g[p] * (2.0 if i == j else 1.0)
-                coef[(k, q)] = coef[(k, q)] + w if (k, q) in coef else w
+        coef = response_dots.difference_coefficients(g, _PAIRS)  # (diff k, factor q) -> (n,)
         grads = []
         for m in range(5):
             if not ctx.needs_input_grad[1 + m]:

@@ -110,6 +110,18 @@ def extra_pairs(diffs, pairs, meshes: Sequence[int]) -> Tuple[Tuple[int, int], .
     return tuple(out)
 
 
+def difference_coefficients(g: torch.Tensor, pairs) -> dict:
+    """{(k, q): (n_blocks,)} with dL/dD_k = sum_q W[(k, q)] D_q per block, for rows
+    r_p = D_i . D_j (`pairs`) whose gradient is g (P, n_blocks): the other factor of each
+    product, twice the factor itself on the diagonal."""
+    W: dict = {}
+    for p, (i, j) in enumerate(pairs):
+        for k, q in ((i, j), (j, i)) if i != j else ((i, i),):
+            w = g[p] * (2.0 if i == j else 1.0)
+            W[(k, q)] = W[(k, q)] + w if (k, q) in W else w
+    return W
+
+
 def _drjit_types():
     import mitsuba as mi
 
@@ -275,12 +287,7 @@ def _coefficients(g, rows, s, n2, ctx, diffs, pairs) -> Dict[int, Dict[int, torc
     def row(i, j):
         return rows[index[tuple(sorted((i, j)))]]
 
-    # W[k][q]: dL/dD_k = sum_q W[k][q] D_q
-    W: dict = {}
-    for p, (i, j) in enumerate(pairs):
-        for k, q in ((i, j), (j, i)) if i != j else ((i, i),):
-            w = g[p] * (2.0 if i == j else 1.0)
-            W[(k, q)] = W[(k, q)] + w if (k, q) in W else w
+    W = difference_coefficients(g, pairs)
 
     def e_dot_d(m, q):
         """e_m . D_q per block."""

@@ -58,12 +58,14 @@ def _rel(a, b):
     return float((a - b).detach().norm() / b.detach().norm().clamp_min(1e-30))
 
 
-@pytest.mark.parametrize("channels", [4, 3])  # 3: blocks of 3 h w entries, not a multiple of 8
-def test_fused_rows_and_gradients_equal_the_torch_path(channels):
+# the kernel reduces 8 consecutive entries per thread where a block's size allows, else 4, 2 or
+# 1: h 10 with 3 channels gives blocks of 300 (4) and 75 (1) entries, beside the 8 x 8 view's
+@pytest.mark.parametrize("channels,h", [(4, 16), (3, 16), (3, 10)])
+def test_fused_rows_and_gradients_equal_the_torch_path(channels, h):
     """Rows to 1e-6 relative and image gradients to 1e-5, for a loss that reads every row (the
     three render terms, nearly equal meshes as late in a fit, blocks of two sizes)."""
     E = L.GeometricEmbedding(levels=2, channels=channels, seed=1)
-    (qf, imf), (qt, imt) = _both(E, _meshes())
+    (qf, imf), (qt, imt) = _both(E, _meshes(h=h))
     assert qf.shape == qt.shape == (7, 2 * 3 + 2)
     assert _rel(qf, qt) < 1e-6, _rel(qf, qt)
     assert float(qf[0].max()) < 1e-4 < float(qf[2].min())  # |X - T|^2 is small: X is near T

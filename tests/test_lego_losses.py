@@ -146,6 +146,24 @@ def test_pyramid_level_is_kornias_pyrdown():
         assert torch.allclose(L.pyramid_down(x), ref, atol=1e-6), shape
 
 
+def test_reflect_pad_is_torchs_with_its_gradient():
+    """`_ReflectPad2` = torch's reflection padding of 2, values equal bit for bit and the
+    gradient torch's (float64, both layouts, the smallest size the pyramid pads: 4)."""
+    g = torch.Generator().manual_seed(7)
+    for shape, last in (((2, 4, 16, 12), True), ((1, 3, 4, 6), False), ((2, 1, 4, 4), True)):
+        x = torch.randn(shape, generator=g, dtype=torch.float64)
+        if last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        x.requires_grad_(True)
+        got = L._ReflectPad2.apply(x)
+        ref = torch.nn.functional.pad(x, (2, 2, 2, 2), mode="reflect")
+        assert torch.equal(got, ref), shape
+        w = torch.randn(ref.shape, generator=g, dtype=torch.float64)
+        (ga,) = torch.autograd.grad((got * w).sum(), x)
+        (gb,) = torch.autograd.grad((ref * w).sum(), x)
+        assert torch.allclose(ga, gb, rtol=1e-12, atol=1e-12), shape
+
+
 def test_unit_crelu_gradient_is_the_written_out_ones():
     """`_UnitCRelu` = [relu(y); relu(-y)] / |y| per sample, with the same gradient (float64
     gradcheck, and against autograd of the written-out form including exact zeros)."""

@@ -238,12 +238,46 @@ def pyramid_down(x: torch.Tensor) -> torch.Tensor:
     # depthwise convolution is 2.4x faster on it than on planes (1.6 against 3.9 ms forward,
     # 3.0 against 3.8 backward at 20 x 4 x 128 x 128; the same values), and a channels-last
     # input is not copied to planes first
-    xp = torch.nn.functional.pad(x, (2, 2, 2, 2), mode="reflect")
-    xp = xp.contiguous(memory_format=torch.channels_last)
+    xp = _ReflectPad2.apply(x)
     k = (_PYR6[:, None] * _PYR6[None]).to(x)[None, None].expand(C, 1, 6, 6).contiguous()
     # one depthwise convolution (groups=C): the same sums as a one-channel convolution of the
     # B * C planes, with a backward 3x faster (measured, 20 x 4 x 128 x 128)
     return torch.nn.functional.conv2d(xp, k, stride=2, groups=C)
+
+
+class _ReflectPad2(torch.autograd.Function):
+    """`F.pad(x, (2, 2, 2, 2), mode="reflect")` of (B, C, H, W) x (H, W >= 3), the same values,
+    written channels-last whatever x's layout, and its backward. Slice copies on the
+    (B, H, W, C) memory: 0.3 against 1.0-2.7 ms forward and ~0.5 against 2.5-4.7 backward for
+    torch's own on 20-30 x 4 x 128 x 128 channels-last images (measured), whose reflection
+    kernels walk planes."""
+
+    @staticmethod
+    def forward(ctx, x):
+        B, C, H, W = x.shape
+        xn = x.permute(0, 2, 3, 1)
+        out = torch.empty(B, H + 4, W + 4, C, dtype=x.dtype, device=x.device)
+        out[:, 2 : H + 2, 2 : W + 2] = xn
+        # padded row p is row 2 - p (p < 2) or 2 H - p (p > H + 1) of the rows, columns alike;
+        # the columns are copied from the row-padded result, so the corners reflect both ways
+        for p, q in ((0, 2), (1, 1), (H + 2, H - 2), (H + 3, H - 3)):
+            out[:, p, 2 : W + 2] = xn[:, q]
+        for p, q in ((0, 4), (1, 3), (W + 2, W), (W + 3, W - 1)):
+            out[:, :, p] = out[:, :, q]
+        return out.permute(0, 3, 1, 2)
+
+    @staticmethod
+    def backward(ctx, g):
+        gn = g.permute(0, 2, 3, 1)  # (B, H + 4, W + 4, C)
+        H, W = gn.shape[1] - 4, gn.shape[2] - 4
+        # the forward in reverse: the columns folded back onto the ones they copied, then rows
+        gc = gn[:, :, 2 : W + 2].clone()
+        for p, q in ((0, 2), (1, 1), (W + 2, W - 2), (W + 3, W - 3)):
+            gc[:, :, q] += gn[:, :, p]
+        gx = gc[:, 2 : H + 2].clone()
+        for p, q in ((0, 2), (1, 1), (H + 2, H - 2), (H + 3, H - 3)):
+            gx[:, q] += gc[:, p]
+        return gx.permute(0, 3, 1, 2)
 
 
 class _UnitCRelu(torch.autograd.Function):

@@ -233,7 +233,7 @@ def _grad_kernel(
     b = j // dr.opaque(UInt32, per_block)
     y = {k: _packet(Y[k], j, K, T) for k in used}
     c = {m: {k: dr.gather(Float, a, b) for k, a in C[m].items()} for m in C}
-    out = []
+    vals = []  # entry e of every thread's packet
     for e in range(K):
         val = Float(0.0)
         for row, ms in rows.items():
@@ -246,13 +246,13 @@ def _grad_kernel(
                         yk = y[k][e]
                         f = dr.fma(dr.select(ym * yk > 0.0, yk, 0.0), c[m][k], f)
             val = dr.select(r == row, f, val)
-        out.append(val)
-    buf = dr.empty(Float, M * N)
-    _packet_store(buf, out, tid)
+        vals.append(val)
+    buf = dr.empty(Float, M * N)  # every entry written: T threads x K
+    _packet_store(buf, vals, tid)
     dr.eval(buf)
-    out = buf.torch()  # a view of the kernel's output, which it keeps alive (DLPack)
+    grad = buf.torch()  # a view of the kernel's output, which it keeps alive (DLPack)
     new_scope()
-    return out
+    return grad
 
 
 def _packet_store(buf, values: list, index) -> None:

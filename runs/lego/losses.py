@@ -1,5 +1,5 @@
 """LeGO losses (Eq. 9) with a CLIP-free embedding of the hierarchical renders (torch; the render
-terms' block dot products in two Dr.Jit kernels where a JIT variant is set, `response_dots.py`).
+terms' block dot products in Dr.Jit kernels where a JIT variant is set, `response_dots.py`).
 
 Shapes: vertices (N, 3) or (B, N, 3) in normalised units (head inside the unit sphere); faces
 (F, 3) long; `renders` is the list per view of {pass: (H, W, C)} that

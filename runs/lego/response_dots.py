@@ -187,15 +187,18 @@ def _packet(y, index, K: int, T: int) -> list:
     packet load per lane (K a power of two; 1: a plain gather)."""
     import drjit as dr
 
-    Float = type(y)
     if K == 1:
-        return [dr.gather(Float, y, index)]
+        return [dr.gather(type(y), y, index)]
+    p = dr.gather(_array_xf(y), y, index, shape=(K, T))
+    return [p[k] for k in range(K)]
+
+
+def _array_xf(like):
+    """The dynamic-size array of Floats of `like`'s Dr.Jit variant (drjit.llvm.ad.ArrayXf or
+    drjit.cuda.ad.ArrayXf): the type packet loads and stores go through."""
     import importlib
 
-    # the variant's dynamic-size array of Floats (drjit.llvm.ad / drjit.cuda.ad)
-    ArrayXf = importlib.import_module(type(y).__module__).ArrayXf
-    p = dr.gather(ArrayXf, y, index, shape=(K, T))
-    return [p[k] for k in range(K)]
+    return importlib.import_module(type(like).__module__).ArrayXf
 
 
 def _grad_kernel(
@@ -258,15 +261,9 @@ def _grad_kernel(
 def _packet_store(buf, values: list, index) -> None:
     """buf[K * i + e] = values[e][i] for every i of `index` (K = len(values)), in one scatter
     (a packet store per lane where K is a power of two)."""
-    import importlib
-
     import drjit as dr
 
-    if len(values) == 1:
-        dr.scatter(buf, values[0], index)
-        return
-    ArrayXf = importlib.import_module(type(buf).__module__).ArrayXf
-    dr.scatter(buf, ArrayXf(*values), index)
+    dr.scatter(buf, values[0] if len(values) == 1 else _array_xf(buf)(*values), index)
 
 
 class ResponseDots(torch.autograd.Function):

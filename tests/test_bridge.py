@@ -81,6 +81,32 @@ def test_mask_and_depth_match_independent_ray_caster():
         assert np.allclose(norms, 1, atol=1e-4)
 
 
+def test_hit_search_follows_a_moving_mesh_like_a_ray_triangle_test():
+    """The hit-search BVH (a shapegroup instanced once: Embree's MEDIUM build, not the top
+    level's HIGH one) is rebuilt whenever the vertices move: after each of three uploads of
+    other vertices, every ray's hit triangle equals the nearest hit of a brute-force
+    ray-triangle test over all triangles (trimesh, no BVH of Mitsuba's)."""
+    from drlab.framework.render.raycast import BatchedRayCast
+
+    v0, f = two_spheres()
+    cs = cams(16)
+    caster = BatchedRayCast(f, len(v0), cs, spp=2, with_normals_depth=False)
+    g = np.random.default_rng(3)
+    for k in range(3):
+        v = (v0 * (1 + 0.2 * k) + g.normal(0, 0.01, v0.shape)).astype(np.float32)
+        o, d, prim = caster.hit_search(torch.tensor(v), seed=k)
+        mesh = trimesh.Trimesh(v, f, process=False)
+        tri, ray_idx = trimesh.ray.ray_triangle.RayMeshIntersector(mesh).intersects_id(
+            o.numpy().astype(np.float64), d.numpy().astype(np.float64), multiple_hits=False
+        )
+        ref = np.full(len(o), -1)
+        ref[ray_idx] = tri
+        ours = prim.numpy()
+        assert (ours >= 0).mean() > 0.2  # the spheres fill part of the views
+        # rays through a shared edge or vertex may name either triangle: 1 in 2,000 allowed
+        assert (ours != ref).mean() < 5e-4, (k, int((ours != ref).sum()))
+
+
 def test_normals_point_outward_on_sphere():
     v, f = sphere(4, 0.5)
     cam = cams()[0]

@@ -64,12 +64,16 @@ def renders_only_step(fm, ds, scene_cfg, MI, MT):
     gen = torch.Generator().manual_seed(11)
     with torch.no_grad():
         zs, ze = torch.randn(1, fm.n_shape, generator=gen), torch.zeros(1, fm.n_expr)
-        MS = ds(fm.template, zs, ze)[0]
-    moving = [
-        (MI + 1e-3 * torch.randn(MI.shape, generator=gen)).requires_grad_(True) for _ in range(2)
-    ]
+        MS0 = ds(fm.template, zs, ze)[0]
 
     def step(i):
+        # D_S(z_s) and the two differentiable meshes move at every step, as in a LeGO step, so
+        # their BVHs are rebuilt (the renderer skips the rebuild for unchanged vertices)
+        MS = MS0 + 1e-3 * torch.randn(MS0.shape, generator=gen)
+        moving = [
+            (MI + 1e-3 * torch.randn(MI.shape, generator=gen)).requires_grad_(True)
+            for _ in range(2)
+        ]
         t0 = time.perf_counter()
         meshes = [(MT.detach(), "M_T"), (MI.detach(), "M_I"), (MS, 0)]
         meshes += [(moving[0], "D_T(z_ex)"), (moving[1], "D_T(z_s)")]

@@ -95,7 +95,7 @@ class CameraStack:
 
     def at(self, view: torch.Tensor) -> "CameraStack":
         """The constants of the views `view` (M,) long, one row per sample (a CameraStack of
-        M rows: `project` and `film_direction` take it with view=None)."""
+        M rows: `project` takes it with view=None)."""
         out = CameraStack.__new__(CameraStack)
         out._set(self.table.index_select(0, view), rows=True)
         return out
@@ -118,17 +118,6 @@ def project(points: torch.Tensor, cams: CameraStack, view=None):
     z = pc[..., 2]
     xy = torch.stack([0.5 * w - fx * pc[..., 0] / z, 0.5 * h - fy * pc[..., 1] / z], -1)
     return pc, xy
-
-
-def film_direction(cams: CameraStack, view, xy: torch.Tensor) -> torch.Tensor:
-    """World-space unit ray directions (M, 3) through film points xy (M, 2) (pixels) of views
-    `view` (M,) (the inverse of `project`); view=None for the samples' stack `cams.at(view)`."""
-    if view is not None:
-        cams = cams.at(view)
-    xc = -(xy[:, 0] - 0.5 * cams.w) / cams.fx
-    yc = -(xy[:, 1] - 0.5 * cams.h) / cams.fy
-    d = (cams.R @ torch.stack([xc, yc, torch.ones_like(xc)], -1)[..., None])[..., 0]
-    return d / d.norm(dim=-1, keepdim=True)
 
 
 def clip_to_image(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, h: torch.Tensor):
@@ -199,6 +188,7 @@ class EdgeBoundary:
             self.label_border = None
         self.set_cameras(caster.cameras)
         self.last_samples = 0  # edge samples drawn by the last backward (diagnostics)
+        self._topology_jit = None  # faces, edges, their faces, face channels as Dr.Jit arrays
 
     def set_cameras(self, cameras: Sequence[Camera]) -> None:
         self.cams = CameraStack(cameras, self.device)
@@ -287,79 +277,113 @@ class EdgeBoundary:
           side where that face's third vertex projects, and on the other side whatever a ray
           just beside the edge meets beyond the edge point;
         - a label border between two faces that both face the same way shows each face's
-          channel on its own side."""
-        c, cams = self.caster, self.cams.at(view)  # each sample's camera, gathered once
-        e = take(self.edges, edge)
-        ea, eb = e[:, 0], e[:, 1]
-        va, vb = take(verts, ea), take(verts, eb)
-        pca, xya = project(va, cams)
-        pcb, _ = project(vb, cams)
-        za, zb = pca[:, 2], pcb[:, 2]
-        s3 = t * za / ((1 - t) * zb + t * za)  # perspective-correct parameter in 3D
-        p3 = va + s3[:, None] * (vb - va)
-        o = cams.o
+          channel on its own side.
+
+        verts (N, 3), view / edge (M,) long, t (M,), x and nrm (M, 2) as `sample` returns them.
+        One Dr.Jit kernel, its two ray casts included: per sample it is a few hundred flops
+        and gathers, which as torch operations were ~300 launches over the M samples (7 of a
+        mesh's 16 ms of boundary backward at a LeGO step, measured). No scatter, so its result
+        does not depend on the thread count."""
+        c = self.caster
+        mi, dr = c._mi, c._dr
+        Float, UInt, Int = mi.Float, mi.UInt32, mi.Int32
+
+        def f32(a):
+            return Float(a.detach().to(self.device, torch.float32).reshape(-1).contiguous())
+
+        def i32(a):
+            return Int(a.detach().to(self.device, torch.int32).reshape(-1).contiguous())
+
+        if self._topology_jit is None:  # fixed: converted once
+            fc = None if self.face_channel is None else i32(self.face_channel)
+            self._topology_jit = (i32(self.faces), i32(self.edges), i32(self.edge_faces), fc)
+        faces_b, edges_b, ef_b, fc_b = self._topology_jit
+        verts_b, table, grad_b = f32(verts), f32(self.cams.table), f32(grad)
+        starts = i32(torch.as_tensor([st for st, _, _ in c.layout], device=self.device))
+        v, e = UInt(i32(view)), UInt(i32(edge))
+        tt, xx, xy, nx, ny = f32(t), f32(x[:, 0]), f32(x[:, 1]), f32(nrm[:, 0]), f32(nrm[:, 1])
+
+        cam = [dr.gather(Float, table, v * 18 + k) for k in range(18)]  # `CameraStack` rows
+        R, o = cam[:9], mi.Point3f(cam[9], cam[10], cam[11])
+        fx, fy, w, h, far = cam[12], cam[13], cam[14], cam[15], cam[17]
+
+        def point(i):
+            i = UInt(i)
+            return mi.Point3f(*(dr.gather(Float, verts_b, 3 * i + k) for k in range(3)))
+
+        def project_jit(p):  # camera space R^T (p - o) and film xy (pixels), as `project`
+            q = p - o
+            pc = [q.x * R[j] + q.y * R[3 + j] + q.z * R[6 + j] for j in range(3)]
+            return pc, (0.5 * w - fx * pc[0] / pc[2], 0.5 * h - fy * pc[1] / pc[2])
+
+        def corner(f, k):
+            return dr.gather(Int, faces_b, 3 * UInt(f) + k)
+
+        ea, eb = dr.gather(Int, edges_b, 2 * e), dr.gather(Int, edges_b, 2 * e + 1)
+        va, vb = point(ea), point(eb)
+        pca, (xa, ya) = project_jit(va)
+        pcb, _ = project_jit(vb)
+        za, zb = pca[2], pcb[2]
+        s3 = tt * za / ((1 - tt) * zb + tt * za)  # perspective-correct parameter in 3D
+        p3 = va + s3 * (vb - va)
         dvec = p3 - o
-        dist = dvec.norm(dim=-1)
-        ef = take(self.edge_faces, edge)
-        f1, f2 = ef[:, 0], ef[:, 1]
+        dist = dr.norm(dvec)
+        f1, f2 = dr.gather(Int, ef_b, 2 * e), dr.gather(Int, ef_b, 2 * e + 1)
         bnd = f2 < 0
-        f2c = f2.clamp_min(0)
+        f2c = dr.maximum(f2, 0)
 
         def facing(f):
-            tri = take(verts, take(self.faces, f))
-            n = torch.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
-            return (n * (o - tri[:, 0])).sum(-1) > 0
+            a, b, cc = (point(corner(f, k)) for k in range(3))
+            return dr.dot(dr.cross(b - a, cc - a), o - a) > 0
+
+        def sign(u):
+            return dr.select(u > 0, Float(1.0), dr.select(u < 0, Float(-1.0), Float(0.0)))
 
         def side(f):  # +1 where face f lies on the +n side of the projected edge
-            opp = take(self.faces, f).sum(1) - ea - eb
-            _, xyc = project(take(verts, opp), cams)
-            return torch.sign(((xyc - xya) * nrm).sum(-1))
+            opp = corner(f, 0) + corner(f, 1) + corner(f, 2) - ea - eb
+            _, (xc, yc) = project_jit(point(opp))
+            return sign((xc - xa) * nx + (yc - ya) * ny)
 
         fr1, fr2 = facing(f1), facing(f2c)
         sil = bnd | (fr1 != fr2)
-        ff = torch.where(bnd | fr1, f1, f2c)  # the face seen at a silhouette
-        s_ff = side(ff)
-        s_1 = side(f1)
+        ff = dr.select(bnd | fr1, f1, f2c)  # the face seen at a silhouette
+        s_ff, s_1 = side(ff), side(f1)
 
-        # one ray cast for both: the visibility of the edge point (the edge's own faces do not
-        # occlude it), and what lies beyond it just off the edge on the side away from its face
-        xo = x - (s_ff * self.side_px)[:, None] * nrm
-        d_out = film_direction(cams, None, xo)
-        start = dist * (1 + 1e-4)
-        m = len(view)
-        prims, _ = c.intersect(
-            torch.cat([o, o + d_out * start[:, None]]),
-            torch.cat([dvec / dist[:, None], d_out]),
-            torch.cat([dist * (1 - 1e-5), cams.far - start]),
+        # the visibility of the edge point (the edge's own faces do not occlude it), and what
+        # lies beyond it just off the edge on the side away from its face
+        ox, oy = xx - s_ff * self.side_px * nx, xy - s_ff * self.side_px * ny
+        qc = (-(ox - 0.5 * w) / fx, -(oy - 0.5 * h) / fy)  # the film point's ray, camera space
+        d_out = dr.normalize(
+            mi.Vector3f(*(R[3 * i] * qc[0] + R[3 * i + 1] * qc[1] + R[3 * i + 2] for i in range(3)))
         )
-        prim, prim_b = prims[:m], prims[m:]
+        start = dist * (1 + 1e-4)
+
+        prim = c.first_hits_jit(o, dvec / dist, dist * (1 - 1e-5))
+        prim_b = c.first_hits_jit(o + d_out * start, d_out, far - start)
         visible = (prim < 0) | (prim == f1) | (prim == f2)
 
-        w = cams.w.long()
-        h = cams.h.long()
-        ix = torch.minimum(x[:, 0].floor().long().clamp(min=0), w - 1)
-        iy = torch.minimum(x[:, 1].floor().long().clamp(min=0), h - 1)
-        starts = torch.as_tensor([st for st, _, _ in c.layout], device=self.device)
-        gp = take(grad, take(starts, view) + iy * w + ix)  # (M, C)
+        wi, hi = Int(w), Int(h)
+        ix = dr.minimum(dr.maximum(Int(dr.floor(xx)), 0), wi - 1)
+        iy = dr.minimum(dr.maximum(Int(dr.floor(xy)), 0), hi - 1)
+        pix = UInt(dr.gather(Int, starts, v) + iy * wi + ix)
+        C = self.channels
 
         def gval(face, hit=None):
-            if self.face_channel is None:
-                v = gp[:, 0]
+            if fc_b is None:
+                g = dr.gather(Float, grad_b, pix * C)
             else:
-                ch = take(self.face_channel, face.clamp_min(0))
-                v = torch.gather(gp, 1, ch[:, None])[:, 0]
-            return v if hit is None else v * hit.to(v.dtype)
+                ch = dr.gather(Int, fc_b, UInt(dr.maximum(face, 0)))
+                g = dr.gather(Float, grad_b, pix * C + UInt(ch))
+            return g if hit is None else dr.select(hit, g, 0.0)
 
         g_face, g_behind = gval(ff), gval(prim_b, prim_b >= 0)
         g_1, g_2 = gval(f1), gval(f2c)
-        plus = torch.where(
-            sil, torch.where(s_ff > 0, g_face, g_behind), torch.where(s_1 > 0, g_1, g_2)
-        )
-        minus = torch.where(
-            sil, torch.where(s_ff > 0, g_behind, g_face), torch.where(s_1 > 0, g_2, g_1)
-        )
-        ok = visible & torch.where(sil, s_ff != 0, s_1 != 0)
-        return torch.where(ok, minus - plus, torch.zeros_like(plus))
+        plus = dr.select(sil, dr.select(s_ff > 0, g_face, g_behind), dr.select(s_1 > 0, g_1, g_2))
+        minus = dr.select(sil, dr.select(s_ff > 0, g_behind, g_face), dr.select(s_1 > 0, g_2, g_1))
+        ok = visible & dr.select(sil, s_ff != 0, s_1 != 0)
+        out = dr.select(ok, minus - plus, 0.0)
+        dr.eval(out)
+        return out.torch().to(self.device)
 
     # ------------------------------------------------------------------ backward
     def backward(self, verts: torch.Tensor, grad: torch.Tensor, seed: int) -> torch.Tensor:

@@ -209,27 +209,16 @@ class BatchedRayCast:
             prim = self._first_hit(ray, near)
             return prim.torch().to(self.device).long()
 
-    def intersect(self, o: torch.Tensor, d: torch.Tensor, maxt: torch.Tensor):
-        """First hits of arbitrary rays o + t d, 0 < t < maxt (o, d (M, 3), maxt (M,)): the
-        triangle index (M,) long (-1: none) and the distance t (M,) (inf for none), for the
-        vertices last given to `upload`/`cast`."""
+    def first_hits_jit(self, origin, direction, maxt):
+        """The triangle (Dr.Jit Int32, -1: none) each ray origin + t direction, 0 < t < maxt,
+        hits first, for the vertices last given to `upload`/`cast`: Dr.Jit arrays in and out
+        (Point3f, Vector3f, Float), not evaluated, so the cast becomes part of the caller's
+        kernel (the edge-sampled boundary gradient's visibility rays)."""
         mi, dr = self._mi, self._dr
-        if o.shape[0] == 0:
-            z = torch.zeros(0, device=self.device)
-            return z.long(), z
-        with torch.no_grad():
-            f = lambda t: mi.Float(t.detach().to(self.device, torch.float32).contiguous())  # noqa: E731
-            ray = mi.Ray3f(
-                mi.Point3f(f(o[:, 0]), f(o[:, 1]), f(o[:, 2])),
-                mi.Vector3f(f(d[:, 0]), f(d[:, 1]), f(d[:, 2])),
-            )
-            ray.maxt = f(maxt)
-            pi = self._scene.ray_intersect_preliminary(ray, coherent=False)
-            valid = pi.is_valid()
-            prim = dr.select(valid, mi.Int32(pi.prim_index), -1)
-            t = dr.select(valid, pi.t, dr.inf)
-            dr.eval(prim, t)
-            return prim.torch().to(self.device).long(), t.torch().to(self.device)
+        ray = mi.Ray3f(origin, direction)
+        ray.maxt = maxt
+        pi = self._scene.ray_intersect_preliminary(ray, coherent=False)
+        return dr.select(pi.is_valid(), mi.Int32(pi.prim_index), -1)
 
     def coverage(
         self, prim: torch.Tensor, face_channel: Optional[torch.Tensor] = None, channels: int = 1

@@ -82,9 +82,8 @@ def test_mask_and_depth_match_independent_ray_caster():
 
 
 def test_hit_search_follows_a_moving_mesh_like_a_ray_triangle_test():
-    """The hit-search BVH (a shapegroup instanced once: Embree's MEDIUM build, not the top
-    level's HIGH one) is rebuilt whenever the vertices move: after each of three uploads of
-    other vertices, every ray's hit triangle equals the nearest hit of a brute-force
+    """The hit-search BVH is rebuilt whenever the vertices move: after each of three uploads
+    of other vertices, every ray's hit triangle equals the nearest hit of a brute-force
     ray-triangle test over all triangles (trimesh, no BVH of Mitsuba's)."""
     from drlab.framework.render.raycast import BatchedRayCast
 

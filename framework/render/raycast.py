@@ -61,24 +61,18 @@ class BatchedRayCast:
         self.with_normals_depth = with_normals_depth
         self.ordered_backward = bool(ordered_backward)
         v0 = np.zeros((int(n_vertices), 3), np.float32)
-        # hit search only (no AD): the differentiable part is a separate kernel.
-        # The mesh sits in a shapegroup seen through one identity instance: Mitsuba builds a
-        # top-level scene's BVH at Embree's HIGH quality (spatial splits), a shapegroup's at
-        # the default MEDIUM one. The hits are the same triangles (the nearest one along each
-        # ray; tests/test_raycast.py), and a moving mesh's rebuild takes 3.3 instead of 8.5 ms
-        # for the built-in face's 8,112 triangles (measured; LeGO rebuilds 3 BVHs a step).
+        # hit search only (no AD): the differentiable part is a separate kernel. (A shapegroup
+        # seen through an instance would build the BVH at Embree's MEDIUM quality, 3.3 instead
+        # of 8.5 ms a rebuild, but every Shape in the process joins the virtual calls of
+        # Mitsuba's integrators: with 5 such casters, a `prb_projective` render took 2.5x as
+        # long, measured. So the mesh stays at the top level.)
         self._scene = mi.load_dict(
             {
                 "type": "scene",
-                "group": {
-                    "type": "shapegroup",
-                    "mesh": mesh_object("mesh", v0, self.faces, None, {"type": "diffuse"}, None),
-                },
-                "instance": {"type": "instance", "shapegroup": {"type": "ref", "id": "group"}},
+                "mesh": mesh_object("mesh", v0, self.faces, None, {"type": "diffuse"}, None),
             }
         )
         self._params = mi.traverse(self._scene)
-        self._positions_key = "group.mesh.vertex_positions"
         self._faces_t = torch.as_tensor(self.faces, device=self.device)
         self.cameras = list(cameras)
         self._build_layout()
@@ -132,7 +126,7 @@ class BatchedRayCast:
         if last is not None and last.shape == verts.shape and torch.equal(last, verts.detach()):
             return
         with torch.no_grad():
-            self._params[self._positions_key] = self._mi.Float(
+            self._params["mesh.vertex_positions"] = self._mi.Float(
                 verts.detach().to(self.device, torch.float32).reshape(-1).contiguous()
             )
             self._params.update()

@@ -303,7 +303,8 @@ class EdgeBoundary:
         v, e = UInt(i32(view)), UInt(i32(edge))
         tt, xx, xy, nx, ny = f32(t), f32(x[:, 0]), f32(x[:, 1]), f32(nrm[:, 0]), f32(nrm[:, 1])
 
-        cam = [dr.gather(Float, table, v * 18 + k) for k in range(18)]  # `CameraStack` rows
+        n = self.cams.table.shape[1]  # a `CameraStack` row per view
+        cam = [dr.gather(Float, table, v * n + k) for k in range(n)]
         R, o = cam[:9], mi.Point3f(cam[9], cam[10], cam[11])
         fx, fy, w, h, far = cam[12], cam[13], cam[14], cam[15], cam[17]
 

@@ -106,6 +106,27 @@ def test_hit_search_follows_a_moving_mesh_like_a_ray_triangle_test():
         assert (ours != ref).mean() < 5e-4, (k, int((ours != ref).sum()))
 
 
+def test_hit_search_scene_stays_out_of_the_current_variant():
+    """The casters' Mitsuba scenes are built in the `*_ad_mono` sibling variant, so their
+    shapegroups and instances never join the virtual calls of the user's own renders in the
+    current variant (`backend.geometry_variant` says why); the current variant is unchanged."""
+    from drlab.framework.render import backend
+    from drlab.framework.render.raycast import BatchedRayCast
+
+    mi = backend.mitsuba()
+    current = mi.variant()
+    sibling = backend.geometry_variant()
+    if current.endswith("_ad_mono"):  # DRLAB_VARIANT chose the sibling itself
+        assert sibling is None
+        return
+    assert sibling == current.split("_")[0] + "_ad_mono"
+    v, f = two_spheres()
+    caster = BatchedRayCast(f, len(v), cams(8), spp=1, with_normals_depth=False)
+    assert mi.variant() == current
+    assert isinstance(caster._scene, getattr(mi, sibling).Scene)
+    assert not isinstance(caster._scene, mi.Scene)
+
+
 def test_normals_point_outward_on_sphere():
     v, f = sphere(4, 0.5)
     cam = cams()[0]

@@ -222,6 +222,24 @@ def torch_device() -> "str":
     return "cuda" if init().variant.startswith("cuda") else "cpu"
 
 
+def geometry_variant() -> Optional[str]:
+    """The variant in which drlab's own ray casts build their Mitsuba scenes: the `*_ad_mono`
+    sibling of the current variant (`llvm_ad_mono` beside `llvm_ad_rgb`), or None when the
+    current variant is that one or it is not installed.
+
+    Why: Mitsuba keeps one registry of shapes per variant, and every shape in the current
+    variant's registry takes part in the virtual calls of its integrators. A scene of another
+    variant stays out of them, whatever it holds (measured: five shapegroup casters in the
+    current variant made a `prb_projective` render 2.5x slower; in the sibling, no slower).
+    Its Float, Point3f and the other Dr.Jit arrays are the current variant's own types; only
+    Mitsuba's structs (`Ray3f`) are the sibling's."""
+    current = init().variant
+    import mitsuba as mi
+
+    sibling = current.split("_")[0] + "_ad_mono"
+    return sibling if sibling != current and sibling in mi.variants() else None
+
+
 def mitsuba():
     """The `mitsuba` module with the variant set."""
     init()

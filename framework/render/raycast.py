@@ -14,6 +14,7 @@ row per view) and the seed is opaque, so moving cameras or new seeds reuse the c
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from typing import Optional, Sequence
 
@@ -61,18 +62,26 @@ class BatchedRayCast:
         self.with_normals_depth = with_normals_depth
         self.ordered_backward = bool(ordered_backward)
         v0 = np.zeros((int(n_vertices), 3), np.float32)
-        # hit search only (no AD): the differentiable part is a separate kernel. (A shapegroup
-        # seen through an instance would build the BVH at Embree's MEDIUM quality, 3.3 instead
-        # of 8.5 ms a rebuild, but every Shape in the process joins the virtual calls of
-        # Mitsuba's integrators: with 5 such casters, a `prb_projective` render took 2.5x as
-        # long, measured. So the mesh stays at the top level.)
-        self._scene = mi.load_dict(
-            {
-                "type": "scene",
-                "mesh": mesh_object("mesh", v0, self.faces, None, {"type": "diffuse"}, None),
-            }
-        )
-        self._params = mi.traverse(self._scene)
+        # hit search only (no AD): the differentiable part is a separate kernel. The mesh sits
+        # in a shapegroup seen through one identity instance: Mitsuba builds a scene's own BVH at
+        # Embree's HIGH quality (spatial splits), a shapegroup's at the default MEDIUM one, with
+        # the same hit triangles (tests/test_bridge.py) and a moving mesh's rebuild in 3.3
+        # instead of 8.5 ms (the built-in face's 8,112 triangles; a LeGO step rebuilds three).
+        # The scene is built in the sibling variant (`backend.geometry_variant`), so that these
+        # shapes stay out of the user's own Mitsuba renders' virtual calls; without one, the
+        # mesh goes at the top level for the same reason.
+        sibling = backend.geometry_variant()
+        with mi.variant_context(sibling) if sibling else contextlib.nullcontext():
+            mesh = mesh_object("mesh", v0, self.faces, None, {"type": "diffuse"}, None)
+            scene = {"type": "scene", "mesh": mesh}
+            if sibling:
+                group = {"type": "shapegroup", "mesh": mesh}
+                instance = {"type": "instance", "shapegroup": {"type": "ref", "id": "group"}}
+                scene = {"type": "scene", "group": group, "instance": instance}
+            self._scene = mi.load_dict(scene)
+            self._params = mi.traverse(self._scene)
+        self._positions_key = "group.mesh.vertex_positions" if sibling else "mesh.vertex_positions"
+        self._Ray3f = getattr(mi, sibling).Ray3f if sibling else mi.Ray3f  # the scene's own
         self._faces_t = torch.as_tensor(self.faces, device=self.device)
         self.cameras = list(cameras)
         self._build_layout()
@@ -126,7 +135,7 @@ class BatchedRayCast:
         if last is not None and last.shape == verts.shape and torch.equal(last, verts.detach()):
             return
         with torch.no_grad():
-            self._params["mesh.vertex_positions"] = self._mi.Float(
+            self._params[self._positions_key] = self._mi.Float(
                 verts.detach().to(self.device, torch.float32).reshape(-1).contiguous()
             )
             self._params.update()
@@ -147,7 +156,7 @@ class BatchedRayCast:
                 r[2] * xc + r[5] * yc + r[8],
             )
         )
-        ray = mi.Ray3f(mi.Point3f(g(0), g(1), g(2)), d)
+        ray = self._Ray3f(mi.Point3f(g(0), g(1), g(2)), d)
         ray.maxt = far
         return ray, near
 
@@ -209,7 +218,7 @@ class BatchedRayCast:
         (Point3f, Vector3f, Float), not evaluated, so the cast becomes part of the caller's
         kernel (the edge-sampled boundary gradient's visibility rays)."""
         mi, dr = self._mi, self._dr
-        ray = mi.Ray3f(origin, direction)
+        ray = self._Ray3f(origin, direction)
         ray.maxt = maxt
         pi = self._scene.ray_intersect_preliminary(ray, coherent=False)
         return dr.select(pi.is_valid(), mi.Int32(pi.prim_index), -1)

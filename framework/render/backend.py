@@ -230,7 +230,8 @@ def geometry_variant() -> Optional[str]:
     Why: Mitsuba keeps one registry of shapes per variant, and every shape in the current
     variant's registry takes part in the virtual calls of its integrators. A scene of another
     variant stays out of them, whatever it holds (measured: five shapegroup casters in the
-    current variant made a `prb_projective` render 2.5x slower; in the sibling, no slower).
+    current variant made a `prb_projective` render 2.5x slower; in the sibling, 0.72 s against
+    the 0.79 s of five plain meshes in the current variant).
     Its Float, Point3f and the other Dr.Jit arrays are the current variant's own types; only
     Mitsuba's structs (`Ray3f`) are the sibling's."""
     current = init().variant

@@ -188,7 +188,8 @@ class EdgeBoundary:
             self.label_border = None
         self.set_cameras(caster.cameras)
         self.last_samples = 0  # edge samples drawn by the last backward (diagnostics)
-        self._topology_jit = None  # faces, edges, their faces, face channels as Dr.Jit arrays
+        # faces, edges, their faces, face channels, views' first pixels as Dr.Jit arrays
+        self._topology_jit = None
 
     def set_cameras(self, cameras: Sequence[Camera]) -> None:
         self.cams = CameraStack(cameras, self.device)
@@ -296,10 +297,16 @@ class EdgeBoundary:
 
         if self._topology_jit is None:  # fixed: converted once
             fc = None if self.face_channel is None else i32(self.face_channel)
-            self._topology_jit = (i32(self.faces), i32(self.edges), i32(self.edge_faces), fc)
-        faces_b, edges_b, ef_b, fc_b = self._topology_jit
+            starts = i32(torch.as_tensor([st for st, _, _ in c.layout], device=self.device))
+            self._topology_jit = (
+                i32(self.faces),
+                i32(self.edges),
+                i32(self.edge_faces),
+                fc,
+                starts,
+            )
+        faces_b, edges_b, ef_b, fc_b, starts = self._topology_jit
         verts_b, table, grad_b = f32(verts), f32(self.cams.table), f32(grad)
-        starts = i32(torch.as_tensor([st for st, _, _ in c.layout], device=self.device))
         v, e = UInt(i32(view)), UInt(i32(edge))
         tt, xx, xy, nx, ny = f32(t), f32(x[:, 0]), f32(x[:, 1]), f32(nrm[:, 0]), f32(nrm[:, 1])
 

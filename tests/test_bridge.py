@@ -796,6 +796,69 @@ def test_render_many_equals_separate_renders_bit_for_bit():
         hit_search_many(casters, [fixed, fixed], 0)
 
 
+@pytest.mark.parametrize("spp", [1, 4])
+def test_shading_forward_visits_every_sample_once(spp):
+    """The normals-and-depth forward (`BatchedRayCast.cast`) runs the per-sample work (the
+    gathers, the re-intersection, the interpolated normal) in ONE kernel over the samples: a
+    block sum reads an evaluated input, and a concatenation evaluates its parts one after the
+    other, so unguarded code repeats that work once per block-summed value (four kernels of
+    the whole sample count at spp 4) or once more for the depth. Its output matches a numpy
+    re-computation from the same hits."""
+    import drjit as dr
+
+    from drlab.framework.geometry.normals import vertex_normals
+    from drlab.framework.render.raycast import BatchedRayCast
+
+    v, f = two_spheres()
+    caster = BatchedRayCast(f, len(v), cams(), spp)
+    verts = torch.tensor(v)
+    with torch.no_grad():
+        o, d, prim = caster.hit_search(verts, 3)
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        try:
+            dr.kernel_history_clear()
+            _, normals, depth = caster.cast(verts, 3, (o, d, prim))
+            hist = dr.kernel_history()
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, False)
+    R = prim.numel()
+    # the per-sample work alone is > 100 operations (27 gathers, the intersection, the
+    # normal); what follows the block sums (the pixel normal's rescale, the copy into one
+    # output) is a few
+    heavy = [
+        h
+        for h in hist
+        if h["type"] == dr.KernelType.JIT and h["size"] == R and h["operation_count"] > 50
+    ]
+    assert len(heavy) == 1, [(h["size"], h["operation_count"]) for h in hist]
+    # the same shading in float64 numpy: barycentrics of each sample's hit triangle
+    vn = vertex_normals(verts, torch.as_tensor(f)).double().numpy()
+    hit = prim.numpy() >= 0
+    tri = f[np.where(hit, prim.numpy(), 0)]
+    p0, p1, p2 = (v[tri[:, k]].astype(np.float64) for k in range(3))
+    od, dd = o.double().numpy(), d.double().numpy()
+    e1, e2 = p1 - p0, p2 - p0
+    pv = np.cross(dd, e2)
+    inv = 1.0 / np.einsum("ij,ij->i", e1, pv)
+    tv = od - p0
+    qv = np.cross(tv, e1)
+    bu, bv = np.einsum("ij,ij->i", tv, pv) * inv, np.einsum("ij,ij->i", dd, qv) * inv
+    t = np.einsum("ij,ij->i", e2, qv) * inv
+    n = (1 - bu - bv)[:, None] * vn[tri[:, 0]] + bu[:, None] * vn[tri[:, 1]]
+    n = n + bv[:, None] * vn[tri[:, 2]]
+    n = np.where(hit[:, None], n / np.linalg.norm(n, axis=1, keepdims=True), 0.0)
+    nsum = n.reshape(-1, spp, 3).sum(1)
+    norm = np.linalg.norm(nsum, axis=1, keepdims=True)
+    want_n = np.where(norm > 0, nsum / np.maximum(norm, 1e-12), 0.0)
+    hits = hit.reshape(-1, spp).sum(1)
+    want_d = np.where(
+        hits > 0, np.where(hit, t, 0.0).reshape(-1, spp).sum(1) / np.maximum(hits, 1), 0.0
+    )
+    assert hits.sum() > 100
+    np.testing.assert_allclose(normals.numpy(), want_n, atol=2e-5)
+    np.testing.assert_allclose(depth.numpy(), want_d, atol=2e-5)
+
+
 def test_ordered_forward_runs_the_film_render_on_one_thread():
     """`bridge(..., ordered_forward=True)` (the shaded pass, DiffScene: Mitsuba's film sums a
     pixel's samples by scatter-add, and 1 `drlab render --passes shaded` in ~5 had other last

@@ -248,10 +248,24 @@ class BatchedRayCast:
         o, d, prim = self.hit_search(verts, seed) if hits is None else hits
         if self._shade is None:
             return prim, None, None
-        vn = vertex_normals(verts, self._faces_t)
+        vn = self._vertex_normals(verts)
         out = self._shade(verts.reshape(-1), vn.reshape(-1), o, d, prim.to(torch.int32))
         n = self.n_pixels
         return prim, out[: 3 * n].reshape(n, 3), out[3 * n :]
+
+    def _vertex_normals(self, verts: torch.Tensor) -> torch.Tensor:
+        """(N, 3) unit vertex normals of `verts` (N, 3); for vertices without a gradient that
+        have not moved since the last call (a fixed mesh seen through new cameras, as LeGO's
+        M_T and M_I at every step), the normals of that call."""
+        if verts.requires_grad and torch.is_grad_enabled():
+            return vertex_normals(verts, self._faces_t)
+        memo = getattr(self, "_normals_memo", None)
+        if memo is not None and memo[0].shape == verts.shape and torch.equal(memo[0], verts):
+            return memo[1]
+        with torch.no_grad():
+            vn = vertex_normals(verts, self._faces_t)
+        self._normals_memo = (verts.detach().clone(), vn)
+        return vn
 
     def split(self, flat: torch.Tensor, channels: int) -> list[torch.Tensor]:
         """Per-view (H, W, channels) images of a view-major (P, channels) or (P,) tensor.
@@ -306,15 +320,23 @@ class BatchedRayCast:
             v = dr.dot(rd, qvec) * inv
             t = dr.dot(e2, qvec) * inv
             nrm = dr.normalize((1 - u - v) * N[0] + u * N[1] + v * N[2])
-            hf = dr.select(hit, mi.Float(1.0), mi.Float(0.0))
-            nsum = [dr.block_sum(dr.select(hit, c, 0.0), spp) for c in (nrm.x, nrm.y, nrm.z)]
-            hsum = dr.block_sum(hf, spp)
-            dsum = dr.block_sum(dr.select(hit, t, 0.0), spp)
-            nn = dr.norm(mi.Vector3f(*nsum))
+            # a pixel's samples: the five per-sample values in one kernel. Each block sum reads
+            # an evaluated input, so left to itself every one of them would evaluate its own
+            # input, and each of those kernels repeat the gathers and the intersection above
+            # (measured: four 655,360-sample kernels of 4-6 ms each at spp 4 against one)
+            per_sample = [dr.select(hit, c, 0.0) for c in (nrm.x, nrm.y, nrm.z, t)]
+            per_sample.append(dr.select(hit, mi.Float(1.0), mi.Float(0.0)))
+            if spp > 1:
+                dr.eval(*per_sample)
+            nx, ny, nz, dsum, hsum = (dr.block_sum(x, spp) for x in per_sample)
+            nn = dr.norm(mi.Vector3f(nx, ny, nz))
             sc = dr.select(nn > 0, dr.rcp(dr.maximum(nn, 1e-12)), 0.0)
             dep = dr.select(hsum > 0, dsum / dr.maximum(hsum, 1.0), 0.0)
-            npx = dr.ravel(mi.Vector3f(nsum[0] * sc, nsum[1] * sc, nsum[2] * sc))
-            return mi.TensorXf(dr.concat([npx, dep]))
+            n3 = mi.Vector3f(nx * sc, ny * sc, nz * sc)
+            # the normals and the depth in one kernel: the concatenation below would evaluate
+            # the normals first and then the depth, repeating everything above for it
+            dr.eval(n3, dep)
+            return mi.TensorXf(dr.concat([dr.ravel(n3), dep]))
 
         return shade
 

@@ -134,6 +134,61 @@ def test_embedding_is_its_written_out_definition_up_to_the_order_inside_a_block(
     assert den > 0 and num / den < 1e-4, num / den
 
 
+def test_embedding_of_a_renderers_view_images_reads_them_in_place_with_the_same_gradients():
+    """Images that are consecutive views of one flat tensor per pass (how the renderer hands
+    out its views: `BatchedRayCast.split`) go into the embedding as one view of that tensor
+    (`losses._consecutive_views`); the embedding's responses and the gradients reaching the flat
+    tensors equal, bit for bit, those of the same images as separate tensors (stacked one by
+    one). Views in another order, or not covering their tensor end to end, take the stacking
+    path."""
+    E = L.GeometricEmbedding(levels=2, channels=4, seed=3)
+    g = torch.Generator().manual_seed(4)
+    V, h = 3, 16
+
+    def flat_renders():
+        nrm = torch.randn(4 * V * h * h, generator=g).requires_grad_(True)  # normals + depth
+        cov = torch.rand(V * h * h, 1, generator=g).requires_grad_(True)
+        n_views = torch.split(nrm[: 3 * V * h * h].reshape(-1, 3), [h * h] * V)
+        m_views = torch.split(cov, [h * h] * V)
+        views = [
+            {"normals": a.reshape(h, h, 3), "mask": b.reshape(h, h, 1)}
+            for a, b in zip(n_views, m_views)
+        ]
+        return views, (nrm, cov)
+
+    meshes, leaves = zip(*[flat_renders() for _ in range(2)])
+    blocks = [L._consecutive_views([v["normals"] for v in m]) for m in meshes]
+    assert all(b is not None and b._base is m[0]["normals"]._base for b, m in zip(blocks, meshes))
+    assert L._consecutive_views([v["normals"] for v in meshes[0][::-1]]) is None
+    assert L._consecutive_views([v["mask"] for v in meshes[0][:2]]) is not None
+    copies = [
+        [{p: t.detach().clone().requires_grad_(True) for p, t in v.items()} for v in m]
+        for m in meshes
+    ]
+    assert all(L._consecutive_views([v["normals"] for v in m]) is None for m in copies)
+    got, ref = E.many(list(meshes)), E.many(copies)
+    shared_got, shared_ref = got[0].responses[0], ref[0].responses[0]
+    assert all(torch.equal(a, b) for a, b in zip(shared_got.ys, shared_ref.ys))
+    w = [torch.randn(y.shape, generator=g) for y in shared_ref.ys]
+    ga = torch.autograd.grad(
+        sum((y * c).sum() for y, c in zip(shared_got.ys, w)), [t for lv in leaves for t in lv]
+    )
+    gb = torch.autograd.grad(
+        sum((y * c).sum() for y, c in zip(shared_ref.ys, w)),
+        [t for m in copies for v in m for t in v.values()],
+    )
+    # the copies' per-image gradients, laid out as the flat tensors
+    for k, m in enumerate(copies):
+        n_want = torch.cat([v["normals"].reshape(-1) for v in m])
+        m_want = torch.cat([v["mask"].reshape(-1) for v in m])
+        gn = torch.cat([gb[2 * (k * V + j)].reshape(-1) for j in range(V)])
+        gm = torch.cat([gb[2 * (k * V + j) + 1].reshape(-1) for j in range(V)])
+        assert torch.equal(ga[2 * k][: n_want.numel()], gn)
+        assert float(ga[2 * k][n_want.numel() :].abs().sum()) == 0.0  # the depth part
+        assert torch.equal(ga[2 * k + 1].reshape(-1), gm) and m_want.numel() == gm.numel()
+        assert float(gn.abs().sum()) > 0
+
+
 def test_pyramid_level_is_kornias_pyrdown():
     """One stride-2 6x6 correlation = kornia's blur + bilinear half-size resize (even sizes);
     odd sizes are kornia's own."""

@@ -175,13 +175,8 @@ class GeometricEmbedding:
         sizes: list = []
         views: list = []  # V_g per entry of ys
         for idx in groups.values():
-            # (M * V_g, C, H, W) mesh-major, stored channels-last (a view of the stacked images):
-            # each pass stacked once, then the passes side by side (one copy of each image, not
-            # a concatenation per image and a stack of those: 4 ms instead of 7 for 3 meshes)
-            x = torch.cat(
-                [torch.stack([r[i][p].float() for r in meshes for i in idx]) for p in self.passes],
-                -1,
-            ).permute(0, 3, 1, 2)
+            # (M * V_g, C, H, W) mesh-major, stored channels-last (a view of the stacked images)
+            x = _image_batch(meshes, idx, self.passes).permute(0, 3, 1, 2)
             k = self.filters(x.shape[1])
             lev = x
             for level in range(self.levels):
@@ -198,6 +193,55 @@ class GeometricEmbedding:
         shared = _Responses(M, ys, views)
         offsets = BlockEmbedding.from_sizes(None, sizes).offsets
         return [BlockEmbedding(None, offsets, (shared, m)) for m in range(M)]
+
+
+def _image_batch(meshes: Sequence[Sequence[dict]], idx: Sequence[int], passes) -> torch.Tensor:
+    """(M * V, H, W, C) float32: row m * V + j holds view idx[j] of mesh m, its passes side by
+    side along the channels (C their channel count), for M meshes' renders (lists of view dicts
+    {pass: (H, W, C_p)}) and V = len(idx) views of one resolution.
+
+    A renderer's views of one pass are usually consecutive blocks of one flat tensor
+    (`BatchedRayCast.split`): those come as one view of it (`_consecutive_views`), so the
+    passes are put side by side by one concatenation per pass over the meshes and one over the
+    passes. Any other images are stacked one by one first (measured, 10 views of 128 px:
+    2.5 -> 1.5 ms for three meshes without a gradient, 4.9 -> 3.5 ms forward and backward for
+    two with one; the same values and gradients)."""
+    per_pass = []
+    for p in passes:
+        blocks = [_consecutive_views([r[i][p] for i in idx]) for r in meshes]
+        if any(b is None for b in blocks):
+            per_pass.append(torch.stack([r[i][p].float() for r in meshes for i in idx]))
+        else:
+            per_pass.append(torch.cat(blocks))
+    return torch.cat(per_pass, -1)
+
+
+def _consecutive_views(images: Sequence[torch.Tensor]) -> Optional[torch.Tensor]:
+    """`torch.stack(images)` (V, *shape) without a copy where the float32 images are
+    contiguous views of one contiguous tensor lying end to end in this order; None otherwise.
+
+    The result is a view of that base tensor (`_base`), so gradients reach it exactly as through
+    the images; a stride trick on an image itself (`as_strided`) would not: measured, its
+    gradient reached the wrong entries."""
+    first = images[0]
+    base = first._base
+    if base is None or not base.is_contiguous() or base.dtype != torch.float32:
+        return None
+    n = first.numel()
+    start = first.storage_offset()
+    for k, t in enumerate(images):
+        if (
+            t._base is not base
+            or t.dtype != torch.float32
+            or t.shape != first.shape
+            or not t.is_contiguous()
+            or t.storage_offset() != start + k * n
+        ):
+            return None
+    flat = base.view(-1)
+    return flat.narrow(0, start - base.storage_offset(), len(images) * n).view(
+        len(images), *first.shape
+    )
 
 
 class _Responses:

@@ -537,6 +537,39 @@ def test_memory_stays_bounded_over_many_steps():
     assert growth < 25, f"RSS grew by {growth:.1f} MB over 200 steps ({marks})"
 
 
+_KEPT_UNTIL_EXIT_SCRIPT = """
+import drlab
+import numpy as np, torch, trimesh
+from drlab.framework.render.cameras import Camera, look_at
+from drlab.framework.render.mesh_renderer import MeshRenderer
+from drlab.framework.render.settings import RenderSettings
+
+m = trimesh.creation.icosphere(2, radius=0.5)
+v = torch.tensor(np.asarray(m.vertices, np.float32)).requires_grad_(True)
+cams = [Camera("a", look_at((0.1, 0.2, 2.5), (0, 0, 0)), 40.0, 16, 16)]
+r = MeshRenderer(np.asarray(m.faces), len(v), cams, ["normals", "mask"],
+                 settings=RenderSettings(spp=1))
+out = r.render(v, seed=0)  # kept, with its autograd graph, until the interpreter exits
+kept = r.render(v, seed=1)
+kept[0]["normals"].sum().backward(retain_graph=True)
+print("rendered")
+"""
+
+
+def test_renders_kept_until_the_interpreter_exits_do_not_crash_it():
+    """Renders whose autograd graphs live until exit (module-level variables of a script) are
+    released before Dr.Jit shuts down: the process exits with status 0 (the shading kernel's
+    packet gathers in a graph freed after Dr.Jit's shutdown were a segmentation fault)."""
+    out = subprocess.run(
+        [sys.executable, "-c", _KEPT_UNTIL_EXIT_SCRIPT],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "DRLAB_THREADS": "2"},
+        timeout=300,
+    )
+    assert out.returncode == 0 and "rendered" in out.stdout, (out.returncode, out.stderr[-2000:])
+
+
 @pytest.mark.parametrize("pname", ["normals", "shaded"])
 def test_every_backward_through_a_render_gets_its_own_gradient(pname):
     """A render differentiated several times (per-term gradients with retain_graph, then the

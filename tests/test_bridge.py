@@ -557,9 +557,9 @@ print("rendered")
 
 
 def test_renders_kept_until_the_interpreter_exits_do_not_crash_it():
-    """Renders whose autograd graphs live until exit (module-level variables of a script) are
-    released before Dr.Jit shuts down: the process exits with status 0 (the shading kernel's
-    packet gathers in a graph freed after Dr.Jit's shutdown were a segmentation fault)."""
+    """Renders whose autograd graphs live until the interpreter exits (module-level variables of
+    a script) let the process exit with status 0 (a shading kernel with packet gathers made
+    this a segmentation fault: the AD graph was freed after Dr.Jit had shut down)."""
     out = subprocess.run(
         [sys.executable, "-c", _KEPT_UNTIL_EXIT_SCRIPT],
         capture_output=True,

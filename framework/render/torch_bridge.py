@@ -30,9 +30,7 @@ seeds got half its albedo gradient (`tests/test_diff_scene_user_scenes.py`).
 
 from __future__ import annotations
 
-import atexit
 import functools
-import weakref
 from typing import Callable, Iterable, Optional
 
 import torch
@@ -59,29 +57,6 @@ def new_scope() -> None:
             dr.detail.new_scope(b)
 
 
-class _Graph:
-    """The Dr.Jit side of one bridged call (its input and output arrays, whose AD graph a
-    backward traverses), held by the torch autograd node that may still need it."""
-
-    __slots__ = ("inputs", "output", "__weakref__")
-
-    def __init__(self, inputs: list, output):
-        self.inputs, self.output = inputs, output
-
-
-# every `_Graph` a torch autograd node still holds. At interpreter exit, tensors that outlive
-# the script (a render kept in a module-level variable) free their nodes only after Dr.Jit has
-# shut down; an AD graph that holds a packet gather (the shading kernel's) then crashes the
-# interpreter (measured: a segmentation fault at exit). So the graphs are released first.
-_LIVE_GRAPHS: "weakref.WeakSet[_Graph]" = weakref.WeakSet()
-
-
-@atexit.register
-def _release_graphs() -> None:
-    for g in list(_LIVE_GRAPHS):
-        g.inputs, g.output = [], None
-
-
 class _Bridge(torch.autograd.Function):
     @staticmethod
     def forward(ctx, fn, ordered, kwargs, *tensors):
@@ -102,8 +77,7 @@ class _Bridge(torch.autograd.Function):
             with torch.enable_grad():  # the function may itself use torch
                 out = fn(*inputs, **kwargs)
             res = out.torch().clone()  # own memory: Dr.Jit may reuse the output's buffer
-        ctx.graph, ctx.ordered = _Graph(inputs, out), ordered_backward
-        _LIVE_GRAPHS.add(ctx.graph)
+        ctx.inputs, ctx.output, ctx.ordered = inputs, out, ordered_backward
         ctx.restore = state() if state is not None else None
         new_scope()
         return res
@@ -115,15 +89,14 @@ class _Bridge(torch.autograd.Function):
 
         from drlab.framework.render.backend import render_threads
 
-        inputs = ctx.graph.inputs
-        wanted = [x for x, d in zip(inputs, ctx.diff) if d]
+        wanted = [x for x, d in zip(ctx.inputs, ctx.diff) if d]
         if not wanted:
-            return (None, None, None) + (None,) * len(ctx.diff)
+            return (None, None, None) + (None,) * len(ctx.inputs)
         new_scope()
         undo = ctx.restore() if ctx.restore is not None else None  # this call's scene
         try:
             with render_threads(1 if ctx.ordered else None):
-                dr.set_grad(ctx.graph.output, mi.TensorXf(grad.detach().float().contiguous()))
+                dr.set_grad(ctx.output, mi.TensorXf(grad.detach().float().contiguous()))
                 # keep the edges (a later backward traverses them again), clear the gradients
                 got = dr.backward_to(*wanted, flags=dr.ADFlag.ClearVertices)
                 got = got if isinstance(got, tuple) else (got,)

@@ -285,9 +285,10 @@ class BatchedRayCast:
         # gathers on purpose: with each vertex's position and normal as one row of 8 floats, a
         # corner is one packet gather and its adjoint one packet scatter-add instead of six,
         # and a LeGO mesh's backward took 4 instead of 12 ms (stop 39), but Dr.Jit 1.5
-        # crashed with a segmentation fault in that AD graph: inside the backward of a
-        # `drlab run lego quick=true` step (32 px; rows of 8 or two packets of 4, any reduce
-        # mode), and at interpreter exit whenever such a graph outlived Dr.Jit
+        # crashed with a segmentation fault in that AD graph: in the 4th traversal of a
+        # retained graph (per-term gradients with retain_graph; rows of 8 or two packets of 4,
+        # any reduce mode), and at interpreter exit whenever such a graph outlived Dr.Jit
+        # (docs/speed.md, stop 39)
         @functools.partial(bridge, ordered=self.ordered_backward)
         def shade(vflat, nflat, o, d, prim):
             hit = prim.array >= 0

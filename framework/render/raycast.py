@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import importlib
 from typing import Optional, Sequence
 
 import numpy as np
@@ -249,7 +250,11 @@ class BatchedRayCast:
         if self._shade is None:
             return prim, None, None
         vn = self._vertex_normals(verts)
-        out = self._shade(verts.reshape(-1), vn.reshape(-1), o, d, prim.to(torch.int32))
+        # each vertex's position and normal as one row of 8 floats (x, y, z, 0, nx, ny, nz, 0):
+        # a triangle corner is one packet load, and its adjoint one packet scatter-add
+        pad = verts.new_zeros(verts.shape[0], 1)
+        rows = torch.cat([verts, pad, vn, pad], 1)
+        out = self._shade(rows.reshape(-1), o, d, prim.to(torch.int32))
         n = self.n_pixels
         return prim, out[: 3 * n].reshape(n, 3), out[3 * n :]
 
@@ -280,28 +285,24 @@ class BatchedRayCast:
         spp = self.spp
         faces = mi.UInt32(self.faces.astype(np.uint32).ravel())
 
-        # dr.wrap, differentiable more than once; a one-thread backward: its gathers' adjoint
-        # scatter-adds every sample's gradient into the vertices (torch_bridge.py). Scalar
-        # gathers on purpose: with each vertex's position and normal as one row of 8 floats, a
-        # corner is one packet gather and its adjoint one packet scatter-add instead of six,
-        # and a LeGO mesh's backward took 4 instead of 12 ms (stop 39), but Dr.Jit 1.5
-        # crashed with a segmentation fault in that AD graph: in the 4th traversal of a
-        # retained graph (per-term gradients with retain_graph; rows of 8 or two packets of 4,
-        # any reduce mode), and at interpreter exit whenever such a graph outlived Dr.Jit
-        # (docs/speed.md, stop 39)
-        @functools.partial(bridge, ordered=self.ordered_backward)
-        def shade(vflat, nflat, o, d, prim):
+        # a one-thread backward: its gathers' adjoint scatter-adds every sample's gradient into
+        # the vertices (torch_bridge.py). Retraced at every backward, each graph traversed
+        # once: Dr.Jit 1.5 crashed (a segmentation fault) in the 4th traversal of a retained
+        # graph with these packet gathers, and at interpreter exit when one outlived it
+        # (docs/speed.md, stop 39); the backward re-runs the forward kernel (~1 ms a LeGO mesh)
+        @functools.partial(bridge, ordered=self.ordered_backward, retrace=True)
+        def shade(rows, o, d, prim):
             hit = prim.array >= 0
             f = mi.UInt32(dr.select(hit, prim.array, 0))
             idx = [dr.gather(mi.UInt32, faces, 3 * f + k) for k in range(3)]
-            P = [
-                mi.Point3f(*(dr.gather(mi.Float, vflat.array, 3 * i + k) for k in range(3)))
-                for i in idx
-            ]
-            N = [
-                mi.Vector3f(*(dr.gather(mi.Float, nflat.array, 3 * i + k) for k in range(3)))
-                for i in idx
-            ]
+            # one packet of 8 floats per corner (`cast`'s rows: position, 0, normal, 0). Its
+            # adjoint is one packet scatter-add per corner instead of six scalar ones, each a
+            # loop that pre-reduces the lanes of a packet sharing an address: measured, the
+            # one-thread backward of a LeGO mesh 12 -> 4 ms (163,840 samples)
+            ArrayXf = importlib.import_module(type(f).__module__).ArrayXf
+            corner = [dr.gather(ArrayXf, rows.array, i, shape=(8, dr.width(f))) for i in idx]
+            P = [mi.Point3f(c[0], c[1], c[2]) for c in corner]
+            N = [mi.Vector3f(c[4], c[5], c[6]) for c in corner]
             oa, da = o.array, d.array
             ro = mi.Point3f(
                 *(

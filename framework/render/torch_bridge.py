@@ -64,20 +64,26 @@ class _Bridge(torch.autograd.Function):
 
         from drlab.framework.render.backend import render_threads
 
-        ordered_backward, ordered_forward, state = ordered
+        ordered_backward, ordered_forward, state, retrace = ordered
         new_scope()
         inputs = [_to_drjit(t) for t in tensors]
         ctx.diff = [t.requires_grad and t.dtype.is_floating_point for t in tensors]
-        for x, d in zip(inputs, ctx.diff):
-            if d:
-                dr.enable_grad(x)
+        if not retrace:
+            for x, d in zip(inputs, ctx.diff):
+                if d:
+                    dr.enable_grad(x)
         # the function's kernels are traced here and run at .torch(): both on one thread when
         # the forward is ordered
         with render_threads(1 if ordered_forward else None):
             with torch.enable_grad():  # the function may itself use torch
                 out = fn(*inputs, **kwargs)
             res = out.torch().clone()  # own memory: Dr.Jit may reuse the output's buffer
-        ctx.inputs, ctx.output, ctx.ordered = inputs, out, ordered_backward
+        ctx.ordered, ctx.retrace = ordered_backward, retrace
+        if retrace:  # no graph kept: the backward traces a fresh one from the same inputs
+            ctx.fn, ctx.kwargs, ctx.inputs, ctx.output = fn, kwargs, None, None
+            ctx.save_for_backward(*tensors)  # torch refuses the backward if one changed since
+        else:
+            ctx.inputs, ctx.output = inputs, out
         ctx.restore = state() if state is not None else None
         new_scope()
         return res
@@ -89,16 +95,28 @@ class _Bridge(torch.autograd.Function):
 
         from drlab.framework.render.backend import render_threads
 
-        wanted = [x for x, d in zip(ctx.inputs, ctx.diff) if d]
-        if not wanted:
-            return (None, None, None) + (None,) * len(ctx.inputs)
+        if not any(ctx.diff):
+            return (None, None, None) + (None,) * len(ctx.diff)
         new_scope()
         undo = ctx.restore() if ctx.restore is not None else None  # this call's scene
         try:
             with render_threads(1 if ctx.ordered else None):
-                dr.set_grad(ctx.output, mi.TensorXf(grad.detach().float().contiguous()))
-                # keep the edges (a later backward traverses them again), clear the gradients
-                got = dr.backward_to(*wanted, flags=dr.ADFlag.ClearVertices)
+                if ctx.retrace:
+                    inputs = [_to_drjit(t) for t in ctx.saved_tensors]
+                    for x, d in zip(inputs, ctx.diff):
+                        if d:
+                            dr.enable_grad(x)
+                    with torch.enable_grad():
+                        output = ctx.fn(*inputs, **ctx.kwargs)
+                    flags = dr.ADFlag.Default  # traversed once, then released
+                else:
+                    inputs, output = ctx.inputs, ctx.output
+                    # keep the edges (a later backward traverses them again), clear the
+                    # gradients
+                    flags = dr.ADFlag.ClearVertices
+                wanted = [x for x, d in zip(inputs, ctx.diff) if d]
+                dr.set_grad(output, mi.TensorXf(grad.detach().float().contiguous()))
+                got = dr.backward_to(*wanted, flags=flags)
                 got = got if isinstance(got, tuple) else (got,)
                 it = iter(got)
                 out = [next(it).torch().clone() if d else None for d in ctx.diff]
@@ -146,6 +164,7 @@ def bridge(
     ordered: bool = False,
     ordered_forward: bool = False,
     state: Optional[Callable[[], Callable[[], Callable[[], None]]]] = None,
+    retrace: bool = False,
 ) -> Callable:
     """Decorate a Dr.Jit function of Dr.Jit tensors (returning one Dr.Jit tensor) so that it
     takes and returns torch tensors and can be differentiated any number of times (module
@@ -157,10 +176,14 @@ def bridge(
     samples into its film: measured, 1 run in 5 of `drlab render --passes shaded` had other
     last bits in ~1 % of the pixels). `state`: for functions that render a shared Mitsuba
     scene, called after each forward; returns the `restore` its backward needs (module
-    docstring; `scene_state`)."""
+    docstring; `scene_state`). `retrace`: no AD graph is recorded in the forward; each backward
+    calls `fn` again on the saved inputs and traverses that fresh graph once (for a function
+    cheap to re-run whose graph Dr.Jit should not traverse more than once: the ray cast's
+    shading, whose packet gathers crashed Dr.Jit 1.5 in the 4th traversal of a retained
+    graph)."""
 
     @functools.wraps(fn)
     def call(*tensors: torch.Tensor, **kwargs):
-        return _Bridge.apply(fn, (ordered, ordered_forward, state), kwargs, *tensors)
+        return _Bridge.apply(fn, (ordered, ordered_forward, state, retrace), kwargs, *tensors)
 
     return call

@@ -556,6 +556,58 @@ print("rendered")
 """
 
 
+_MANY_TRAVERSALS_SCRIPT = """
+import drlab
+import json, torch
+from drlab.framework.faces.builtin import builtin_face
+from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
+
+fm = builtin_face()
+cfg = HierarchicalFaceConfig(32, 32, 32)
+scene = HierarchicalFaceScene(fm.faces, fm.n_vertices, fm.pivots, cfg)
+g = torch.Generator().manual_seed(0)
+v = [(fm.template * s).requires_grad_(True) for s in (1.0, 0.98)]
+cams = scene.jittered(0)
+
+def draw(x):
+    meshes = [(fm.template * 1.01, "f"), (x[0], "a"), (x[1], "b")]
+    return scene.render_many(meshes, seed=1, cameras=cams)
+
+outs = draw(v)
+ws = [[[torch.randn(o["normals"].shape, generator=g) for o in r] for r in outs[1:]]
+      for _ in range(5)]
+
+def loss(outs, w):
+    return sum((c * o["normals"]).sum() for r, wr in zip(outs[1:], w) for o, c in zip(r, wr))
+
+got = [torch.autograd.grad(loss(outs, w), v, retain_graph=True) for w in ws]
+sum(loss(outs, w) for w in ws).backward()
+errs = []
+for w, gr in zip(ws, got):
+    x = [t.detach().clone().requires_grad_(True) for t in v]
+    ref = torch.autograd.grad(loss(draw(x), w), x)
+    errs.append(max(float((a - b).abs().max() / b.abs().max()) for a, b in zip(gr, ref)))
+print(json.dumps(errs))
+"""
+
+
+def test_five_gradients_through_one_face_render_then_its_backward():
+    """Five per-term gradients with retain_graph through one `render_many` of two
+    differentiable meshes, then the total's backward (a fresh process: the 4th traversal of a
+    retained Dr.Jit graph with the shading kernel's packet gathers was a segmentation fault):
+    the process exits cleanly and each gradient equals a fresh render's."""
+    out = subprocess.run(
+        [sys.executable, "-c", _MANY_TRAVERSALS_SCRIPT],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "DRLAB_THREADS": "2"},
+        timeout=300,
+    )
+    assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
+    errs = json.loads(out.stdout.strip().splitlines()[-1])
+    assert len(errs) == 5 and max(errs) < 1e-5, errs
+
+
 def test_renders_kept_until_the_interpreter_exits_do_not_crash_it():
     """Renders whose autograd graphs live until the interpreter exits (module-level variables of
     a script) let the process exit with status 0 (a shading kernel with packet gathers made

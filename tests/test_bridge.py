@@ -591,18 +591,20 @@ print(json.dumps(errs))
 """
 
 
+def _fresh_process(script: str) -> subprocess.CompletedProcess:
+    """`script` run by a fresh Python (a crash there fails the test instead of pytest)."""
+    env = {**os.environ, "DRLAB_THREADS": "2"}
+    return subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300
+    )
+
+
 def test_five_gradients_through_one_face_render_then_its_backward():
     """Five per-term gradients with retain_graph through one `render_many` of two
     differentiable meshes, then the total's backward (a fresh process: the 4th traversal of a
     retained Dr.Jit graph with the shading kernel's packet gathers was a segmentation fault):
     the process exits cleanly and each gradient equals a fresh render's."""
-    out = subprocess.run(
-        [sys.executable, "-c", _MANY_TRAVERSALS_SCRIPT],
-        capture_output=True,
-        text=True,
-        env={**os.environ, "DRLAB_THREADS": "2"},
-        timeout=300,
-    )
+    out = _fresh_process(_MANY_TRAVERSALS_SCRIPT)
     assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
     errs = json.loads(out.stdout.strip().splitlines()[-1])
     assert len(errs) == 5 and max(errs) < 1e-5, errs
@@ -612,13 +614,7 @@ def test_renders_kept_until_the_interpreter_exits_do_not_crash_it():
     """Renders whose autograd graphs live until the interpreter exits (module-level variables of
     a script) let the process exit with status 0 (a shading kernel with packet gathers made
     this a segmentation fault: the AD graph was freed after Dr.Jit had shut down)."""
-    out = subprocess.run(
-        [sys.executable, "-c", _KEPT_UNTIL_EXIT_SCRIPT],
-        capture_output=True,
-        text=True,
-        env={**os.environ, "DRLAB_THREADS": "2"},
-        timeout=300,
-    )
+    out = _fresh_process(_KEPT_UNTIL_EXIT_SCRIPT)
     assert out.returncode == 0 and "rendered" in out.stdout, (out.returncode, out.stderr[-2000:])
 
 

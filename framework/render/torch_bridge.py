@@ -78,7 +78,7 @@ class _Bridge(torch.autograd.Function):
             with torch.enable_grad():  # the function may itself use torch
                 out = fn(*inputs, **kwargs)
             res = out.torch().clone()  # own memory: Dr.Jit may reuse the output's buffer
-        ctx.ordered, ctx.retrace = ordered_backward, retrace
+        ctx.ordered, ctx.ordered_forward, ctx.retrace = ordered_backward, ordered_forward, retrace
         if retrace:  # no graph kept: the backward traces a fresh one from the same inputs
             ctx.fn, ctx.kwargs, ctx.inputs, ctx.output = fn, kwargs, None, None
             ctx.save_for_backward(*tensors)  # torch refuses the backward if one changed since
@@ -100,20 +100,23 @@ class _Bridge(torch.autograd.Function):
         new_scope()
         undo = ctx.restore() if ctx.restore is not None else None  # this call's scene
         try:
-            with render_threads(1 if ctx.ordered else None):
-                if ctx.retrace:
-                    inputs = [_to_drjit(t) for t in ctx.saved_tensors]
-                    for x, d in zip(inputs, ctx.diff):
-                        if d:
-                            dr.enable_grad(x)
+            if ctx.retrace:
+                inputs = [_to_drjit(t) for t in ctx.saved_tensors]
+                for x, d in zip(inputs, ctx.diff):
+                    if d:
+                        dr.enable_grad(x)
+                # the forward again, on the forward's threads (the same values as then); only
+                # the traversal below runs on one thread when the backward is ordered
+                with render_threads(1 if ctx.ordered_forward else None):
                     with torch.enable_grad():
                         output = ctx.fn(*inputs, **ctx.kwargs)
-                    flags = dr.ADFlag.Default  # traversed once, then released
-                else:
-                    inputs, output = ctx.inputs, ctx.output
-                    # keep the edges (a later backward traverses them again), clear the
-                    # gradients
-                    flags = dr.ADFlag.ClearVertices
+                    dr.sync_thread()
+                flags = dr.ADFlag.Default  # traversed once, then released
+            else:
+                inputs, output = ctx.inputs, ctx.output
+                # keep the edges (a later backward traverses them again), clear the gradients
+                flags = dr.ADFlag.ClearVertices
+            with render_threads(1 if ctx.ordered else None):
                 wanted = [x for x, d in zip(inputs, ctx.diff) if d]
                 dr.set_grad(output, mi.TensorXf(grad.detach().float().contiguous()))
                 got = dr.backward_to(*wanted, flags=flags)

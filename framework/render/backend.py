@@ -247,3 +247,11 @@ def mitsuba():
     import mitsuba as mi
 
     return mi
+
+
+def array_xf(like):
+    """The dynamic-size array of Floats of `like`'s Dr.Jit variant (drjit.llvm.ad.ArrayXf or
+    drjit.cuda.ad.ArrayXf): the type packet loads and stores go through."""
+    import importlib
+
+    return importlib.import_module(type(like).__module__).ArrayXf

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import importlib
 from typing import Optional, Sequence
 
 import numpy as np
@@ -299,8 +298,9 @@ class BatchedRayCast:
             # adjoint is one packet scatter-add per corner instead of six scalar ones, each a
             # loop that pre-reduces the lanes of a packet sharing an address: measured, the
             # one-thread backward of a LeGO mesh 12 -> 4 ms (163,840 samples)
-            ArrayXf = importlib.import_module(type(f).__module__).ArrayXf
-            corner = [dr.gather(ArrayXf, rows.array, i, shape=(8, dr.width(f))) for i in idx]
+            corner = [
+                dr.gather(backend.array_xf(f), rows.array, i, shape=(8, dr.width(f))) for i in idx
+            ]
             P = [mi.Point3f(c[0], c[1], c[2]) for c in corner]
             N = [mi.Vector3f(c[4], c[5], c[6]) for c in corner]
             oa, da = o.array, d.array

@@ -40,6 +40,8 @@ from typing import Dict, List, Sequence, Tuple
 
 import torch
 
+from drlab.framework.render.backend import array_xf
+
 #: entries of a block each thread of the forward kernel reduces (8: measured fastest of 4-32 on
 #: 2 AVX2 cores; 16 spills registers)
 _PER_THREAD = 8
@@ -189,16 +191,8 @@ def _packet(y, index, K: int, T: int) -> list:
 
     if K == 1:
         return [dr.gather(type(y), y, index)]
-    p = dr.gather(_array_xf(y), y, index, shape=(K, T))
+    p = dr.gather(array_xf(y), y, index, shape=(K, T))
     return [p[k] for k in range(K)]
-
-
-def _array_xf(like):
-    """The dynamic-size array of Floats of `like`'s Dr.Jit variant (drjit.llvm.ad.ArrayXf or
-    drjit.cuda.ad.ArrayXf): the type packet loads and stores go through."""
-    import importlib
-
-    return importlib.import_module(type(like).__module__).ArrayXf
 
 
 def _grad_kernel(
@@ -263,7 +257,7 @@ def _packet_store(buf, values: list, index) -> None:
     (a packet store per lane where K is a power of two)."""
     import drjit as dr
 
-    dr.scatter(buf, values[0] if len(values) == 1 else _array_xf(buf)(*values), index)
+    dr.scatter(buf, values[0] if len(values) == 1 else array_xf(buf)(*values), index)
 
 
 class ResponseDots(torch.autograd.Function):

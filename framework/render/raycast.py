@@ -232,7 +232,10 @@ class BatchedRayCast:
         hit = prim >= 0
         n = self.n_pixels
         if face_channel is None:
-            return hit.to(torch.float32).reshape(n, self.spp).mean(1, keepdim=True)
+            cover = hit.to(torch.float32).reshape(n, self.spp)
+            # one sample a pixel (LeGO's renders) is its own mean: a reduction over a dimension
+            # of size 1 is still a full pass (0.4 ms for 163,840 pixels)
+            return cover if self.spp == 1 else cover.mean(1, keepdim=True)
         ch = face_channel[prim.clamp_min(0)]
         idx = (self._sample_pixel * channels + ch)[hit]
         counts = torch.bincount(idx, minlength=n * channels).to(torch.float32)
@@ -253,6 +256,9 @@ class BatchedRayCast:
         # a triangle corner is one packet load, and its adjoint one packet scatter-add
         pad = verts.new_zeros(verts.shape[0], 1)
         rows = torch.cat([verts, pad, vn, pad], 1)
+        # the rays as planes (x of every ray, then y, then z): `hit_search_many`'s (R, 3) views
+        # are transposes of that memory, so this is no copy for them
+        o, d = (t.T.contiguous().reshape(-1) for t in (o, d))
         out = self._shade(rows.reshape(-1), o, d, prim.to(torch.int32))
         n = self.n_pixels
         return prim, out[: 3 * n].reshape(n, 3), out[3 * n :]
@@ -303,18 +309,12 @@ class BatchedRayCast:
             ]
             P = [mi.Point3f(c[0], c[1], c[2]) for c in corner]
             N = [mi.Vector3f(c[4], c[5], c[6]) for c in corner]
-            oa, da = o.array, d.array
-            ro = mi.Point3f(
-                *(
-                    dr.gather(mi.Float, oa, 3 * dr.arange(mi.UInt32, dr.width(f)) + k)
-                    for k in range(3)
-                )
-            )
-            rd = mi.Vector3f(
-                *(
-                    dr.gather(mi.Float, da, 3 * dr.arange(mi.UInt32, dr.width(f)) + k)
-                    for k in range(3)
-                )
+            # o, d: (3 R,) planes; sample i's components at i, R + i and 2 R + i
+            n_rays = dr.width(f)
+            i_ray = dr.arange(mi.UInt32, n_rays)
+            ro, rd = (
+                cls(*(dr.gather(mi.Float, t.array, k * n_rays + i_ray) for k in range(3)))
+                for cls, t in ((mi.Point3f, o), (mi.Vector3f, d))
             )
             e1, e2 = P[1] - P[0], P[2] - P[0]
             pvec = dr.cross(rd, e2)
@@ -370,8 +370,10 @@ def hit_search_many(casters: Sequence[BatchedRayCast], verts: Sequence[torch.Ten
         o, d = ray.o, ray.d
         dr.eval(*prims, o, d)
         to = lambda x: x.torch().to(first.device)  # noqa: E731
+        # (R, 3) views of (3, R) planes: stacking the components side by side interleaves them
+        # (measured: 2.8 against 0.6 ms for 655,360 rays), and the shading kernel reads planes
         return (
-            torch.stack([to(o.x), to(o.y), to(o.z)], 1),
-            torch.stack([to(d.x), to(d.y), to(d.z)], 1),
+            torch.stack([to(o.x), to(o.y), to(o.z)]).T,
+            torch.stack([to(d.x), to(d.y), to(d.z)]).T,
             [to(p).long() for p in prims],
         )

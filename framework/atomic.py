@@ -34,6 +34,10 @@ def atomic_path(path) -> Iterator[Path]:
     """Yield a temporary path beside `path` (same suffix, so writers that pick a format from
     the extension still work); on success it replaces `path`, on error it is removed."""
     path = Path(path)
+    if path.is_dir():  # os.replace would fail only after the whole file was written
+        from drlab.framework.errors import DrlabInputError
+
+        raise DrlabInputError(f"{path}: is a directory, where a file is to be written")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(
         prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent

@@ -218,18 +218,25 @@ def _ellipsoid():
 def test_far_meshes_and_unreferenced_vertices_render_like_the_plain_mesh(tmp_path):
     """Read in float64 and normalised before the float32 rounding: the mesh offset by 1e4 or
     1e5, and a 1e-3 copy at 1e6 (float32 steps there: 0.06), render like the plain one; so does
-    the plain one with 50 unreferenced points in [0, 10]^3 (the faces' vertices set the frame)."""
+    the plain one with 50 unreferenced points in [0, 10]^3 (the faces' vertices set the frame),
+    and with zero-area faces out to a far point (not drawn: they do not set it either)."""
     from drlab.framework.cli.render import render_to_dir
     from drlab.framework.geometry.mesh import load_mesh
 
     v, f = _ellipsoid()
     extra = np.random.default_rng(0).uniform(0, 10, (50, 3))
+    n = len(v)
     meshes = {
         "plain": (v, f),
         "off1e4": (v + 1e4, f),
         "off1e5": (v + 1e5, f),
         "small_far": (v * 1e-3 + 1e6, f),
         "unreferenced": (np.r_[extra[:20], v, extra[20:]], f + 20),
+        # a point-like face and a needle one (collinear corners) reaching 100 units out
+        "zero_area_far": (
+            np.r_[v, [[100.0, 0, 0], [200.0, 0, 0], [150.0, 0, 0]]],
+            np.r_[f, [[n, n, n], [n, n + 1, n + 2]]],
+        ),
     }
     res = {}
     for name, (vv, ff) in meshes.items():
@@ -246,6 +253,17 @@ def test_far_meshes_and_unreferenced_vertices_render_like_the_plain_mesh(tmp_pat
             assert np.abs(res[name][p] - plain[p]).max() < 1e-4, (name, p)
     assert np.allclose(res["off1e5"]["center"], plain["center"] + 1e5, rtol=0, atol=1e-9)
     assert np.allclose(res["unreferenced"]["center"], plain["center"], rtol=0, atol=1e-12)
+
+
+def test_hierarchical_rig_on_a_mesh_without_pivots_says_where_it_aims(tmp_path, capsys):
+    """A mesh that is no face: the part views aim at the built-in face's pivots, and it says so."""
+    from drlab.framework.cli.render import render_to_dir
+    from drlab.framework.geometry.mesh import load_mesh
+
+    v, f = _ellipsoid()
+    mesh = load_mesh(write_obj(tmp_path / "e.obj", v, f))
+    render_to_dir(mesh, None, "e.obj", "hierarchical", ["mask"], 8, 1, 1, tmp_path / "out")
+    assert "e.obj: no face pivots" in capsys.readouterr().err
 
 
 def test_render_manifest_records_the_absolute_mesh_path(tmp_path):

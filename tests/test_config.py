@@ -124,6 +124,41 @@ def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["toy", "seed=-1"], "seed=-1: a seed must be an integer in 0..4294967295"),
+        (["wrinkles", "seed=4294967296"], "seed=4294967296"),
+        (["lego", "heldout_seed=-3"], "heldout_seed=-3"),
+        (["lego", "scene=face_segments"], "lego needs a HierarchicalFaceScene"),
+        (["lego", "scene=skin_patch"], "Usable here: hierarchical_face"),
+        (["neo3df", "scene=hierarchical_face"], "neo3df needs a FaceSegments"),
+        (["wrinkles", "scene=light_rig"], "wrinkles needs a SkinPatch"),
+        (["lego", "omega0=0"], "omega0=0.0: must be > 0"),
+        (["lego", "pyramid_levels=7"], "pyramid_levels=7: the smallest view is 32 px (quick=true)"),
+        (
+            [
+                "lego",
+                "losses={lego_vert: 0, lego_geo: 0, lego_in: 0, lego_across: 0, lego_style: 0}",
+            ],
+            "at least one weight must be > 0",
+        ),
+    ],
+)
+def test_values_a_run_would_fail_on_are_refused_before_its_directory(
+    tmp_path, capsys, args, needle
+):
+    """Found by a probe of the CLI: each of these passed the config checks and failed only after
+    the run directory was written (a traceback, exit 1, a `failed` run left behind)."""
+    from drlab.framework.lab.runner import cli_run
+
+    out = tmp_path / "run"
+    assert cli_run([args[0], "--out", str(out), "quick=true", *args[1:]]) == 2
+    lines = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
+    assert len(lines) == 1 and needle in lines[0], lines
+    assert not out.exists()
+
+
 def test_flags_map_to_keys(tmp_path):
     from drlab.framework.lab.registry import get_experiment
     from drlab.framework.lab.runner import experiment_overrides

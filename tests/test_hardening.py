@@ -202,6 +202,7 @@ def test_resume_keeps_history_after_a_corrupt_line(toy_run, tmp_path):
     r = drlab("report", out)
     assert r.returncode == 0, r.stderr
     assert "corrupt line" in (out / "report.html").read_text()
+    assert "warning" in r.stderr and "line 3" in r.stderr  # and on stderr, as its docs promise
 
 
 def test_failed_resume_keeps_config_yaml(toy_run, tmp_path, capsys):

@@ -61,6 +61,17 @@ def test_obj_with_uvs_and_missing_mtl(tmp_path):
     assert m.faces.max() == 3
 
 
+def test_obj_texture_coordinates_of_one_and_three_values(tmp_path):
+    """OBJ's `vt u [v [w]]`: v defaults to 0, w is dropped (a one-value vt crashed the reader)."""
+    tri = "v 0 0 0\nv 1 0 0\nv 0 1 0\n"
+    (tmp_path / "u.obj").write_text(tri + "vt 0.1\nvt 0.2\nvt 0.3\nf 1/1 2/2 3/3\n")
+    (tmp_path / "uvw.obj").write_text(
+        tri + "vt 0.1 0.4 0.9\nvt 0.2 0.5 0\nvt 0.3 0.6 1\nf 1/1 2/2 3/3\n"
+    )
+    assert np.allclose(load_mesh(tmp_path / "u.obj").uvs, [[0.1, 0], [0.2, 0], [0.3, 0]])
+    assert np.allclose(load_mesh(tmp_path / "uvw.obj").uvs, [[0.1, 0.4], [0.2, 0.5], [0.3, 0.6]])
+
+
 def test_obj_keeps_vertex_order_when_uv_indices_differ(tmp_path):
     p = tmp_path / "split.obj"
     p.write_text(

@@ -128,6 +128,19 @@ def test_report_bad_dir(tmp_path, capsys):
     assert not (tmp_path / "report.html").exists()
 
 
+def test_report_over_a_directory_named_report_html_is_refused(tmp_path, capsys):
+    """A folder where report.html goes: one line naming it, exit 2, the folder untouched."""
+    run = tmp_path / "run"
+    assert cli_run(["toy", "--out", str(run), "steps=2", "--no-tensorboard", "quick=true"]) == 0
+    capsys.readouterr()
+    (run / "report.html").mkdir()
+    assert cli_report([str(run)]) == 2
+    err = [l for l in capsys.readouterr().err.splitlines() if l]
+    assert len(err) == 1 and "report.html: is a directory" in err[0], err
+    assert list((run / "report.html").iterdir()) == []
+    assert not [p for p in run.iterdir() if p.name.startswith(".report")]
+
+
 def test_svg_plot_scales():
     svg = svg_plot([("a", [0, 1, 2], [1.0, 0.1, 0.001])], "loss")
     assert svg.startswith("<svg") and "(log)" in svg and svg.count("<polyline") == 1

@@ -162,6 +162,20 @@ def test_bad_inputs_exit_2_and_write_nothing(capture, tmp_path, capsys):
     assert "at least 64" in _bad([tiny, "--lights", tmp_path / "one.json"], capsys, out)
 
 
+def test_images_whose_exposures_disagree_with_the_lights_are_refused(capture, tmp_path, capsys):
+    """One image 1e30 times brighter than its light makes it: refused (it fitted to an infinite
+    loss and exit 0); all images 1e30 times brighter are one exposure, and fit (the end-to-end
+    test's capture in other units)."""
+    from drlab.framework.imaging.files import write_exr
+
+    d, paths, imgs, _ = capture
+    write_exr(tmp_path / "bright.exr", (imgs[0] * 1e30).astype(np.float32))
+    err = _bad(
+        [tmp_path / "bright.exr", paths[1], "--lights", d / "lights.json"], capsys, tmp_path / "o"
+    )
+    assert "bright.exr is 1e+30x brighter than" in err and "disagree" in err
+
+
 def test_fit_lists_only_packages_that_define_a_fitter(capsys):
     """runs/lego has a cli module (lego apply) but no cmd_fit: not a fitter."""
     assert main(["fit", "--help"]) == 0

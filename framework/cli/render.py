@@ -251,6 +251,13 @@ def render_to_dir(
         if pivots is None
         else {k: norm.apply(np.asarray(v, np.float64)[None])[0] for k, v in pivots.items()}
     )
+    if rig == "hierarchical" and pivots is None:
+        print(
+            f"{mesh_spec}: no face pivots (neither the built-in face's topology nor a face-model "
+            "file): the part views aim where the built-in face's eyes, nose and mouth lie in "
+            "the unit sphere",
+            file=sys.stderr,
+        )
     try:
         cams_n = list(parse_rig(rig, res, pivots_n))
     except ValueError as exc:

@@ -377,6 +377,16 @@ def _same_mesh(loaded, raw_v: np.ndarray, tris: np.ndarray) -> bool:
 _UTF8_BOM = b"\xef\xbb\xbf"
 
 
+def _uv_pairs(uv: np.ndarray) -> Optional[np.ndarray]:
+    """(N, 2) texture coordinates from a loader's per-vertex `vt` values (N, k): OBJ allows
+    `vt u [v [w]]`, v defaulting to 0 (k = 1) and w dropped (k = 3); None for anything else."""
+    if uv.ndim != 2 or uv.shape[1] == 0:
+        return None
+    if uv.shape[1] == 1:
+        return np.concatenate([uv, np.zeros_like(uv)], 1)
+    return uv[:, :2]
+
+
 def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True) -> Mesh:
     """Load a triangle mesh from .obj or .ply with validation.
 
@@ -458,6 +468,13 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
         raise
     except Exception as e:  # trimesh raises many types (ValueError, IndexError, KeyError, ...)
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if ply_info is not None and ply_info["format"] != "ascii" and "unexpected length" in msg:
+            # trimesh's binary reader takes every face list to have the first face's length
+            _fail(
+                p,
+                "binary PLY that is truncated or whose faces mix polygon sizes (triangles and "
+                "quads: not readable here); save it triangulated, as ASCII PLY or as OBJ",
+            )
         _fail(p, f"unreadable or truncated {ext[1:].upper()} file ({msg[:160]})")
 
     if isinstance(loaded, trimesh.Scene):  # force='mesh' on an empty scene
@@ -516,7 +533,7 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
     uvs = None
     uv = getattr(getattr(loaded, "visual", None), "uv", None)
     if uv is not None and not corner_uvs and len(uv) == len(vertices):
-        uvs = np.asarray(uv, dtype=np.float32)
+        uvs = _uv_pairs(np.asarray(uv, dtype=np.float32))
     mesh = Mesh(
         vertices=vertices,
         faces=faces,
@@ -722,7 +739,9 @@ def extent(vertices) -> tuple[np.ndarray, float]:
 
 def normalization_for(vertices, faces=None) -> Normalization:
     """The unit-sphere normalisation of a point set (N, 3), or of the vertices `faces` (F, 3)
-    use when given (unreferenced vertices are not drawn: they must not move the framing).
+    use when given: the faces with an area (`_degenerate_faces`) where there are any, since
+    neither unreferenced vertices nor zero-area faces are drawn, so they must not move the
+    framing (a zero-area face out to a far vertex shrank the mesh to nothing in the views).
 
     center = the axis-aligned bounding-box centre (not the vertex mean: it does not depend on
     how densely a region is tessellated, and it is what LeGO's "centre then divide by the
@@ -732,7 +751,14 @@ def normalization_for(vertices, faces=None) -> Normalization:
     """
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if faces is not None:
-        v = v[np.unique(np.asarray(faces, dtype=np.int64))]
+        f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+        used = v[np.unique(f)]
+        center, radius = extent(used)
+        if np.isfinite(radius) and radius > 0:
+            flat = _degenerate_faces(v, f, center, radius)
+            if flat.any() and not flat.all():
+                used = v[np.unique(f[~flat])]
+        v = used
     center, radius = extent(v)
     if not np.isfinite(radius) or radius <= 0:
         raise MeshError("cannot normalise a mesh whose vertices all coincide")

@@ -229,7 +229,26 @@ def build_config(
     except (ValueError, TypeError, AssertionError) as exc:  # another __post_init__ check
         text = " ".join(str(exc).split()) or "invalid value"
         raise ConfigError(f"config for {cls.__name__}: {type(exc).__name__}: {text}") from None
+    check_seeds(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
     return cfg
+
+
+SEED_RANGE = (0, 2**32 - 1)  # what every generator a run seeds takes (numpy's, Mitsuba's PCG32)
+
+
+def check_seeds(cfg_dict: dict, prefix: str = "") -> None:
+    """Every integer ``seed`` or ``*_seed`` key of a config (at any depth) lies in `SEED_RANGE`:
+    a `ConfigError` naming the key otherwise. numpy and Mitsuba's samplers refuse a negative
+    seed or one of 2^32 or more (torch would take it), which a run would only find out after
+    its directory was written."""
+    for k, v in cfg_dict.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            check_seeds(v, f"{key}.")
+        elif (k == "seed" or str(k).endswith("_seed")) and isinstance(v, int):
+            lo, hi = SEED_RANGE
+            if not lo <= v <= hi and not isinstance(v, bool):
+                raise ConfigError(f"{key}={v}: a seed must be an integer in {lo}..{hi}")
 
 
 def default_yaml(spec) -> Optional[Path]:

@@ -233,6 +233,33 @@ def get_scene(name: str) -> Callable:
     return _lookup("scene", name)
 
 
+def check_scene_kind(name: str, expected: type, experiment: str, key: str = "scene") -> None:
+    """A `ConfigError` (before the run directory is written) when `key`=`name` is one of drlab's
+    own scenes (`drlab.scenes`) that is not `expected` or a subclass of it: each experiment
+    calls its scene with its own arguments and methods, so another experiment's scene fails
+    only once the run is under way. A user's scene (registered from elsewhere) is not checked:
+    its interface is the user's to match."""
+    from drlab.framework.errors import ConfigError
+
+    try:
+        obj = get_scene(name)
+    except RegistryError:  # an unknown name: `config.check_scene_names` says so
+        return
+    builtin = str(getattr(obj, "__module__", "")).startswith("drlab.scenes.")
+    if builtin and not (isinstance(obj, type) and issubclass(obj, expected)):
+        mine = sorted(
+            n
+            for n, o in _REG["scene"].items()
+            if isinstance(o, type)
+            and issubclass(o, expected)
+            or not str(getattr(o, "__module__", "")).startswith("drlab.scenes.")
+        )
+        raise ConfigError(
+            f"{key}={name}: {experiment} needs a {expected.__name__} (or a scene of your own); "
+            f"{name} renders something else. Usable here: {', '.join(mine)}"
+        )
+
+
 def get_experiment(name: str):
     """The `ExperimentSpec` registered as `name` (``drlab.runs.NAME.experiment`` is tried first)."""
     return _lookup(

@@ -236,6 +236,9 @@ def run_report_html(run_dir: Path, out_html: Path) -> str:
     env = read_json_strict(run_dir / "env.json", dict, ReportError) or {}
     cfg = read_text_strict(run_dir / "config.yaml", ReportError) or ""
     scan = scan_metrics(run_dir)
+    problem = scan.problem(run_dir / "metrics.jsonl")
+    if problem:  # on stderr too, as every reader of the file says it (docs/PROMISES.md)
+        print(f"drlab: warning: {problem}", file=sys.stderr)
     name = info.get("experiment", "?")
     body = [
         f"<h1>Run {esc(name)}: <span class='status-{esc(state)}'>{esc(state)}</span></h1>",

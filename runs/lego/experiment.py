@@ -272,6 +272,7 @@ class LegoConfig:
             "pretrain_lr_end",
             "zs_scale",
             "ze_scale",
+            "omega0",
         ):
             v = getattr(self, k)
             if not (v > 0 and math.isfinite(v)):
@@ -321,6 +322,8 @@ class LegoConfig:
         for name, w in self.losses.items():
             if not (math.isfinite(float(w)) and float(w) >= 0):
                 bad(f"losses.{name}", w, "weights must be finite and >= 0")
+        if not any(float(w) > 0 for w in self.losses.values()):
+            bad("losses", dict(self.losses), "at least one weight must be > 0")
         if self.interp_style and self.interp_style not in STYLES:
             bad("interp_style", self.interp_style, "unknown style")
 
@@ -653,8 +656,27 @@ def zoo_table(styles: Dict[str, dict], mean: dict, extras_names=()) -> str:
 
 
 def check_inputs(cfg: LegoConfig) -> None:
-    """A user exemplar pair (identity_mesh=, stylized_mesh=) loads in the face model's topology:
-    checked before the run directory is written (`DrlabInputError` naming the key and file)."""
+    """Checked before the run directory is written: the scene is a hierarchical face scene
+    (`registry.check_scene_kind`), the embedding's pyramid fits the smallest view of the run
+    as it will run (quick=true caps the resolution), and a user exemplar pair (identity_mesh=,
+    stylized_mesh=) loads in the face model's topology (`DrlabInputError` naming the key and
+    file)."""
+    import copy
+
+    from drlab.framework.lab.registry import check_scene_kind
+    from drlab.scenes.hierarchical_face import HierarchicalFaceScene
+
+    if cfg.render_every > 0:
+        check_scene_kind(cfg.scene, HierarchicalFaceScene, "lego")
+    eff = _quick(copy.deepcopy(cfg)) if cfg.quick else cfg
+    smallest = min(eff.res_part, eff.res_closeup, eff.res_full)
+    most = smallest.bit_length()  # each level halves: the last one keeps >= 1 pixel
+    if cfg.pyramid_levels > most:
+        raise ConfigError(
+            f"pyramid_levels={cfg.pyramid_levels}: the smallest view is {smallest} px"
+            + (" (quick=true)" if cfg.quick else "")
+            + f", which halves to nothing after {most} levels; use pyramid_levels <= {most}"
+        )
     if not cfg.identity_mesh:
         return
     from drlab.framework.errors import DrlabInputError

@@ -435,7 +435,12 @@ def _group_means(results: list, key: str) -> dict:
 
 def check_inputs(cfg: Neo3dfConfig) -> None:
     """An external target (target_png=, target_camera=) reads as label maps with cameras: checked
-    before the run directory is written (`DrlabInputError` naming the file)."""
+    before the run directory is written (`DrlabInputError` naming the file); so is the scene's
+    kind (`registry.check_scene_kind`)."""
+    from drlab.framework.lab.registry import check_scene_kind
+    from drlab.scenes.face_segments import FaceSegments
+
+    check_scene_kind(cfg.scene, FaceSegments, "neo3df")
     if cfg.target_png:
         from drlab.framework.faces.builtin import builtin_face
         from drlab.runs.neo3df.targets import load_external

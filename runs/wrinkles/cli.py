@@ -424,8 +424,44 @@ def target_scale(images, lights, intensities, albedo, size: int) -> float:
     return float(mean_in / (np.mean(flat) * float(np.mean(albedo))))
 
 
-def fit_capture(images, lights, intensities, side, method, budget, cfg, log=print) -> dict:
-    """Fit and re-render; returns {"params", "height", "rerenders", "summary"} (in memory).
+#: the most the images' brightness, each over a flat patch's under its own light, may differ:
+#: a rough patch changes it by a few times at grazing light; 1e3 means exposures or the
+#: lights file's intensities disagree (measured: one image 1e30 brighter fitted to an infinite loss)
+EXPOSURE_SPREAD = 1e3
+
+
+def check_exposures(images, lights, intensities, names=None) -> None:
+    """`DrlabInputError` when the images (K, each (H, W, 3)) disagree with their lights (K, 3)
+    and intensities (K,) (the fit's frame, `canonical_lights`) by more than `EXPOSURE_SPREAD`:
+    each image's mean radiance over that of a flat white patch under its own light should be
+    about the albedo for all of them. names: the images' files, for the message."""
+    from drlab.framework.errors import DrlabInputError
+    from drlab.scenes.skin_patch import analytic_shading
+
+    ratio = np.array(
+        [
+            np.asarray(a, np.float64).mean()
+            / float(analytic_shading(np.zeros((16, 16)), l, REF_SIDE, intensity=float(e)).mean())
+            for a, l, e in zip(images, lights, intensities)
+        ]
+    )
+    if not np.all(np.isfinite(ratio)) or ratio.min() <= 0:
+        return  # a dark or unlit image: the image checks and the fit say so
+    hi, lo = int(np.argmax(ratio)), int(np.argmin(ratio))
+    name = (lambda k: str(names[k])) if names else (lambda k: f"image {k + 1}")  # noqa: E731
+    if ratio[hi] > EXPOSURE_SPREAD * ratio[lo]:
+        raise DrlabInputError(
+            f"{name(hi)} is {ratio[hi] / ratio[lo]:.3g}x brighter than {name(lo)} for "
+            f"its light (at most {EXPOSURE_SPREAD:g}x is shading): their exposures or the "
+            "lights file's intensities disagree"
+        )
+
+
+def fit_capture(
+    images, lights, intensities, side, method, budget, cfg, log=print, names=None
+) -> dict:
+    """Fit and re-render; returns {"params", "height", "rerenders", "summary"} (in memory);
+    names: the images' files (for the messages).
     The fit runs in the canonical frame (`canonical_lights`, `target_scale`); the outputs are
     in the capture's units (world lengths, radiance)."""
     import torch
@@ -439,6 +475,7 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
     init()
     n_in = images[0].shape[0]
     lights_c, e_fit, q = canonical_lights(lights, intensities, side)
+    check_exposures(images, lights_c, e_fit, names)
     c = REF_SIDE / float(side)
     with torch_threads(1), render_threads(1 if cfg.deterministic else None):
         t0 = time.time()
@@ -480,6 +517,11 @@ def fit_capture(images, lights, intensities, side, method, budget, cfg, log=prin
             **fit_options(cfg, b, nearest),
         )
         comp = obj.components(r.params, depth=r.depth)
+        if not all(math.isfinite(float(comp[k])) for k in ("texture_loss", "shading_mse")):
+            raise FloatingPointError(
+                f"the fit ended with a non-finite loss (texture {comp['texture_loss']}, shading "
+                f"MSE {comp['shading_mse']}): nothing written"
+            )
         k_fit = obj.albedo_factor(obj.render(r.params, depth=r.depth, correct=False))
         # outputs at the input's size: the same geometry (the simulator is resolution-free)
         spn = sp if n_in == cfg.size else make_patch(cfg, n_in, mode="bump", side=REF_SIDE)
@@ -626,7 +668,9 @@ def cmd_fit(argv: Sequence[str]) -> int:
     def log(msg):
         print(f"[drlab fit wrinkles] {msg}", file=sys.stderr, flush=True)
 
-    result = fit_capture(images, lights, intensities, args.side, args.method, budget, cfg, log)
+    result = fit_capture(
+        images, lights, intensities, args.side, args.method, budget, cfg, log, args.images
+    )
     exposure = preview_exposure(args.images, images)
     result["summary"]["preview_exposure"] = exposure
     write_outputs(out, result, exposure)

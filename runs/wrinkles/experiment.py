@@ -105,11 +105,14 @@ class WrinklesConfig:
 def validate(cfg: WrinklesConfig) -> None:
     """ConfigError("KEY=VALUE: problem") for every unusable value (called when the config is
     built, before anything is written)."""
-    from drlab.framework.lab.registry import get_loss
+    from drlab.framework.lab.registry import check_scene_kind, get_loss
     from drlab.runs.wrinkles.fitting import METHODS
+    from drlab.scenes.skin_patch import SkinPatch
 
     def bad(key, value, problem):
         raise ConfigError(f"{key}={value}: {problem}")
+
+    check_scene_kind(cfg.scene, SkinPatch, "wrinkles")
 
     unknown = [m for m in cfg.methods if m not in METHODS]
     if unknown:

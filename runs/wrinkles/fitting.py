@@ -40,6 +40,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Optional, Sequence
 
@@ -503,7 +504,11 @@ def gradient_fit(
             opt.step()
         else:  # a non-finite loss or gradient (rare, at degenerate G graphs): no step taken
             skipped += 1
-        sched.step()
+        with warnings.catch_warnings():
+            # the schedule counts iterations, skipped ones too: torch warns when the first
+            # iteration took no step, which is this case and no misuse
+            warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler\.step\(\)`")
+            sched.step()
         with torch.no_grad():
             x.clamp_(0.0, 1.0)
             u, v = 2 * x[1] - 1, 2 * x[2] - 1

@@ -57,8 +57,8 @@ def _exports(text: str, v: np.ndarray, f: np.ndarray) -> dict:
 def test_exports_that_keep_the_vertices_get_the_same_style(setup, tmp_path, capsys):
     """BOM + CRLF, two materials (trimesh repeats their shared vertices), shuffled faces,
     rotated corners, negative indices: each output equals the plain sample's, vertex for
-    vertex (before: the BOM and the materials were refused or mis-read, the face order and
-    corners refused as 'not the topology' with equal counts)."""
+    vertex, with the input's faces as they were (before: the BOM and the materials were refused
+    or mis-read, the face order and corners refused as 'not the topology' with equal counts)."""
     from drlab.framework.geometry.mesh import load_mesh
 
     runs, src, fm, _ = setup
@@ -75,7 +75,8 @@ def test_exports_that_keep_the_vertices_get_the_same_style(setup, tmp_path, caps
     for p in files:
         got = load_mesh(out / p.name)
         assert np.abs(got.vertices - want).max() < 1e-6, p.name
-        assert np.array_equal(got.faces, fm.faces.numpy())
+        # the input's own faces, in its order and from its corners
+        assert np.array_equal(got.faces, load_mesh(p).faces), p.name
 
 
 @pytest.mark.parametrize(

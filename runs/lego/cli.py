@@ -22,7 +22,7 @@ A run of ``--style zoo`` holds one D_T per style (``dt/NAME.pt``): pick one with
 Bad input (missing run dir or D_T, a run of another face model, a bad or foreign-topology mesh,
 two inputs with the same stem, a non-empty DIR): one line, exit 2, nothing written; every input
 is checked before anything is computed. A mesh's faces may be the model's triangles in another
-order or starting at another corner (the output has the model's faces); another vertex or
+order or starting at another corner (the output keeps them as they were); another vertex or
 triangle count, flipped winding or other triangles are refused, saying which. A D_T that adds
 nothing (an exemplar pair of equal meshes) or moves the whole head warns once.
 """
@@ -280,14 +280,15 @@ def cmd_lego(argv: Sequence[str]) -> int:
     if dup:
         raise DrlabInputError(f"two inputs would both write {dup[0]}.obj")
     fm = builtin_face()
-    meshes = [load_template_mesh(m, fm) for m in a.meshes]  # all checked before any work
+    # all checked before any work; each result is written with its input's own faces
+    meshes = [load_template_mesh(m, fm, with_faces=True) for m in a.meshes]
     ds, dt = load_networks(dt_path, fm)
     tmp = staging_dir(out)
     report = []
     try:
-        for src, stem, V in zip(a.meshes, stems, meshes):
+        for src, stem, (V, faces) in zip(a.meshes, stems, meshes):
             res, fit, added, sim = apply_style(ds, dt, fm, V, a.fit_steps)
-            save_mesh(tmp / f"{stem}.obj", Mesh(res.double().numpy(), fm.faces.numpy(), name=stem))
+            save_mesh(tmp / f"{stem}.obj", Mesh(res.double().numpy(), faces, name=stem))
             report.append(
                 {
                     "input": str(src),

@@ -263,12 +263,12 @@ def to_model_frame(
     return sim.apply(V).to(vertices.dtype), sim
 
 
-def load_template_mesh(path, fm) -> torch.Tensor:
+def load_template_mesh(path, fm, with_faces: bool = False):
     """Vertices (N, 3) float32 of a user's mesh file in `fm`'s vertex order; a one-line
-    `DrlabInputError` naming the file and the problem otherwise. Only the vertices are used
-    (training and `drlab lego apply` write the model's faces), so the file's faces only have to
+    `DrlabInputError` naming the file and the problem otherwise. The file's faces only have to
     be the model's triangles: in any order, each starting at any corner (as some exporters and
-    quad round trips write them)."""
+    quad round trips write them). with_faces: (vertices, the file's own faces (F, 3) int64),
+    for writing a result in the user's face order (`drlab lego apply`)."""
     from drlab.framework.geometry.mesh import load_mesh
 
     m = load_mesh(path)
@@ -284,4 +284,5 @@ def load_template_mesh(path, fm) -> torch.Tensor:
     v = m.positions64()
     if not np.isfinite(v).all():
         raise DrlabInputError(f"{path}: non-finite vertex coordinates")
-    return torch.as_tensor(v, dtype=torch.float32)
+    verts = torch.as_tensor(v, dtype=torch.float32)
+    return (verts, np.asarray(m.faces, np.int64)) if with_faces else verts

@@ -106,7 +106,10 @@ def test_bench_name_help_shows_its_options(capsys, name, option):
 
 
 # ------------------------------------------------------------------------------------ face
-@pytest.mark.parametrize("seed", [str(2**64), "99999999999999999999", str(-(2**63) - 1)])
+# 2^63 .. 2^64 - 1 are the negative seeds again (torch takes those modulo 2^64)
+@pytest.mark.parametrize(
+    "seed", [str(2**64), "99999999999999999999", str(-(2**63) - 1), str(2**63), str(2**64 - 1)]
+)
 def test_face_sample_refuses_a_seed_torch_cannot_take(tmp_path, capsys, seed):
     _refused(
         capsys, ["face", "sample", "--n", 1, "--seed", seed, "--out", tmp_path / "o"], "--seed"

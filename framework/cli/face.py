@@ -21,9 +21,10 @@ from drlab.framework.atomic import check_output_dir, staging_dir
 from drlab.framework.cli.args import ArgumentParser
 from drlab.framework.errors import DrlabInputError
 
-#: the seeds torch.Generator.manual_seed takes (a negative one is taken modulo 2^64, as it has
-#: always been here); outside it torch raises an overflow error
-SEED_RANGE = (-(2**63), 2**64 - 1)
+#: the 64-bit signed seeds: torch.Generator.manual_seed takes a negative one modulo 2^64 (as it
+#: has always been here), so -1 and 2^64 - 1 would name the same faces; within this range every
+#: seed names its own (torch raises an overflow error past 2^64 - 1)
+SEED_RANGE = (-(2**63), 2**63 - 1)
 SCALE_MAX = 100.0  # the bound --scale has always had; the message now states it
 #: meshes one call writes, N x (1 + K): each OBJ of the built-in face is ~0.3 MB, so the
 #: bounds of --n and --expressions alone (10000 x 101 files) would be ~300 GB

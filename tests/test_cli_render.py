@@ -266,6 +266,21 @@ def test_hierarchical_rig_on_a_mesh_without_pivots_says_where_it_aims(tmp_path, 
     assert "e.obj: no face pivots" in capsys.readouterr().err
 
 
+def test_segments_of_a_flipped_built_in_face_say_what_is_wrong(tmp_path):
+    """The built-in face with every triangle wound backwards gets no labels; the refusal says
+    why (it said only 'this mesh has none')."""
+    from drlab.framework.cli.render import render_to_dir
+    from drlab.framework.errors import DrlabInputError
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.framework.geometry.mesh import load_mesh
+
+    m = builtin_face().mesh()
+    mesh = load_mesh(write_obj(tmp_path / "f.obj", m.vertices, m.faces[:, ::-1]))
+    with pytest.raises(DrlabInputError, match="wound the other way round"):
+        render_to_dir(mesh, None, "f.obj", "front", ["segments"], 8, 1, 1, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
 def test_render_manifest_records_the_absolute_mesh_path(tmp_path):
     """The mesh as typed is relative to where drlab ran: manifest.json gets the absolute,
     resolved path (here of a tab-separated OBJ, which parses like a space-separated one)."""

@@ -67,6 +67,19 @@ def face_model_arg(spec: str):
     return mesh, pivots
 
 
+def _near_builtin(mesh) -> str:
+    """For a refusal: why a mesh with the built-in face's vertex count did not get its labels
+    (`topology_problem`, e.g. flipped winding), or '' for any other mesh."""
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.framework.geometry.topology import topology_problem
+
+    fm = builtin_face()
+    if mesh.n_vertices != fm.n_vertices:
+        return ""
+    problem = topology_problem(np.asarray(mesh.faces), fm.faces.cpu().numpy())
+    return f" (it has the built-in face's vertex count, but {problem})" if problem else ""
+
+
 def builtin_topology(mesh):
     """(mesh with the built-in face's labels, pivots (name -> (3,)) in the mesh's coordinates)
     when `mesh` has the built-in face model's topology (its triangles over the same vertices, in
@@ -266,6 +279,7 @@ def render_to_dir(
     if "segments" in passes and (mesh.labels is None or not mesh.label_names):
         raise DrlabInputError(
             f"{mesh_spec}: the segments pass needs per-vertex labels, and this mesh has none"
+            + _near_builtin(mesh)
         )
     # rendered in the normalised frame (unit sphere) whatever the mesh's units, so clip planes
     # and intersection epsilons (absolute numbers) fit every scale; images are invariant under

@@ -468,6 +468,8 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
         raise
     except Exception as e:  # trimesh raises many types (ValueError, IndexError, KeyError, ...)
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if isinstance(e, KeyError):  # trimesh indexes the properties it needs by name
+            msg = f"no {msg} property where one is needed"
         if ply_info is not None and ply_info["format"] != "ascii" and "unexpected length" in msg:
             # trimesh's binary reader takes every face list to have the first face's length
             _fail(

@@ -118,6 +118,51 @@ def test_ply_ascii_binary_and_save_roundtrip(tmp_path):
         m.with_vertices(np.zeros((3, 3)))
 
 
+def _mixed_ply(path, binary: bool, texcoord: bool = False):
+    """A square pyramid as a PLY: one quad (the base) and four triangles, faces in that order."""
+    import struct
+
+    v = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0.5, 0.5, 1)]
+    f = [(0, 3, 2, 1), (0, 1, 4), (1, 2, 4), (2, 3, 4), (3, 0, 4)]
+    fmt = "binary_little_endian" if binary else "ascii"
+    head = ["ply", f"format {fmt} 1.0", "element vertex 5", *[f"property float {c}" for c in "xyz"]]
+    head += ["element face 5", "property list uchar int vertex_indices"]
+    head += ["property list uchar float texcoord"] if texcoord else []
+    head += ["end_header"]
+    text = "\n".join(head) + "\n"
+    if binary:
+        body = b"".join(struct.pack("<3f", *p) for p in v)
+        body += b"".join(struct.pack(f"<B{len(q)}i", len(q), *q) for q in f)
+        path.write_bytes(text.encode() + body)
+    else:
+        tex = lambda q: f" {2 * len(q)}" + " 0.5" * (2 * len(q)) if texcoord else ""  # noqa: E731
+        rows = [" ".join(map(str, p)) for p in v]
+        rows += [f"{len(q)} " + " ".join(map(str, q)) + tex(q) for q in f]
+        path.write_text(text + "\n".join(rows) + "\n")
+    return path
+
+
+def test_ply_with_quads_and_triangles_binary_or_with_a_second_face_list(tmp_path):
+    """Faces of mixed sizes in a binary PLY (as Blender writes) and a per-face texcoord list
+    (as MeshLab writes) load as the same surface as the plain ASCII file (trimesh's reader
+    refused both): the quad fanned from its first corner, the faces in the file's order."""
+    from drlab.framework.geometry.topology import oriented_rows
+
+    want = load_mesh(_mixed_ply(tmp_path / "a.ply", binary=False))
+    for name, kw in (("b.ply", dict(binary=True)), ("t.ply", dict(binary=False, texcoord=True))):
+        got = load_mesh(_mixed_ply(tmp_path / name, **kw))
+        assert got.faces.tolist() == [
+            [0, 3, 2],
+            [0, 2, 1],
+            [0, 1, 4],
+            [1, 2, 4],
+            [2, 3, 4],
+            [3, 0, 4],
+        ]
+        assert np.array_equal(oriented_rows(got.faces), oriented_rows(want.faces))
+        assert np.allclose(got.vertices, want.vertices)
+
+
 def test_missing_file_and_unsupported_extension(tmp_path):
     _one_line_error(tmp_path / "nope.obj", "file not found")
     p = tmp_path / "mesh.stl"

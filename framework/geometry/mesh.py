@@ -377,6 +377,45 @@ def _same_mesh(loaded, raw_v: np.ndarray, tris: np.ndarray) -> bool:
 _UTF8_BOM = b"\xef\xbb\xbf"
 
 
+def _ply_by_plyfile(path: Path):
+    """The PLY's vertices and faces as a `trimesh.Trimesh` (process=False; polygons fanned into
+    triangles from their first corner, as trimesh does), read by plyfile; None when plyfile
+    cannot read it either (a truncated or malformed file: the caller reports trimesh's error).
+    For files trimesh's reader refuses: a binary one whose faces mix triangles and quads, or
+    one whose faces carry a second list (MeshLab's per-corner texcoord)."""
+    import trimesh
+
+    try:
+        import plyfile
+
+        data = plyfile.PlyData.read(str(path))
+        vert = data["vertex"].data
+        v = np.stack([np.asarray(vert[k], np.float64) for k in ("x", "y", "z")], 1)
+        face = data["face"].data
+        key = next(k for k in ("vertex_indices", "vertex_index") if k in face.dtype.names)
+        polys = face[key]
+    except Exception:  # noqa: BLE001 (plyfile raises many types on a bad file)
+        return None
+    if polys.dtype == object:
+        sizes = np.fromiter(map(len, polys), np.int64, count=len(polys))
+    else:  # every face the same size: one (F, k) array already
+        polys = np.asarray(polys).reshape(len(polys), -1)
+        sizes = np.full(len(polys), polys.shape[1], np.int64)
+    # per corner count k: its faces (their file positions) fanned into k - 2 triangles; then
+    # every triangle sorted by (face, fan step), so the faces keep the file's order
+    tris, keys = [], []
+    for k in np.unique(sizes[sizes >= 3]):
+        at = np.flatnonzero(sizes == k)
+        g = np.stack(polys[at]) if polys.dtype == object else polys[at]
+        for j in range(1, k - 1):
+            tris.append(np.stack([g[:, 0], g[:, j], g[:, j + 1]], 1))
+            keys.append(at * sizes.max() + j)
+    if not tris:
+        return None
+    order = np.argsort(np.concatenate(keys), kind="stable")
+    return trimesh.Trimesh(v, np.concatenate(tris)[order].astype(np.int64), process=False)
+
+
 def _uv_pairs(uv: np.ndarray) -> Optional[np.ndarray]:
     """(N, 2) texture coordinates from a loader's per-vertex `vt` values (N, k): OBJ allows
     `vt u [v [w]]`, v defaulting to 0 (k = 1) and w dropped (k = 3); None for anything else."""
@@ -454,7 +493,16 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
                 """An OBJ from its whitespace-normalised bytes (a fresh stream per load)."""
                 return io.BytesIO(data) if ext == ".obj" else str(p)
 
-            loaded = trimesh.load(source(), **kwargs)
+            try:
+                loaded = trimesh.load(source(), **kwargs)
+            except Exception:
+                if ext != ".ply":
+                    raise
+                # trimesh's PLY reader takes every face to have the first one's corner count
+                # in binary files and reads one list per face: plyfile reads any layout
+                loaded = _ply_by_plyfile(p)
+                if loaded is None:
+                    raise
             if ext == ".obj" and not _same_order(loaded, raw_v):
                 # trimesh re-indexed vertices to make UVs per-vertex (v/vt indices differ):
                 # keep the file's vertex order instead and drop the (per-corner) UVs
@@ -491,6 +539,12 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
         if len(loaded.faces)
         else np.zeros((0, 3), np.int64)
     )
+    if vertices.shape[0] == 0 and ply_info is not None:
+        _fail(
+            p,
+            f"none of the {expect_v} vertices its header declares could be read (triangle "
+            "strips or another layout the reader does not take: save it as plain triangles)",
+        )
     if vertices.shape[0] == 0:
         _fail(p, "empty mesh: no vertices")
     if faces.shape[0] == 0:

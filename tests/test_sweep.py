@@ -92,6 +92,17 @@ def _hammer(db, worker, n):
         idx.mark_result(tid, {"status": "done", "summary": {"m": i}}, "m")
 
 
+def test_spec_changes_reads_overrides_in_either_form():
+    """A mapping and a list of key=value that say the same are no change; a value is."""
+    from drlab.framework.lab.sweep.spec import spec_changes
+
+    old = {"experiment": "toy", "overrides": {"steps": 3, "lr": 0.1}}
+    assert spec_changes(old, {"experiment": "toy", "overrides": ["steps=3", "lr=0.1"]}) == []
+    assert spec_changes(old, {"experiment": "toy", "overrides": ["steps=4", "lr=0.1"]}) == [
+        "overrides.steps"
+    ]
+
+
 def test_index_safe_under_concurrent_writers(tmp_path):
     db = tmp_path / "index.sqlite"
     sweep.Index(db).create()

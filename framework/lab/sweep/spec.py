@@ -222,9 +222,17 @@ SPEC_COSMETIC = ("workers", "name")
 def spec_changes(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
     """The dotted keys whose values differ between two specs (cosmetic keys ignored), sorted.
 
-    Both are compared as JSON (so 1 and 1.0, tuples and lists, are the same value)."""
-    norm = lambda s: json.loads(  # noqa: E731
-        json.dumps({k: v for k, v in (s or {}).items() if k not in SPEC_COSMETIC}, default=str)
-    )
+    Both are compared as JSON (so 1 and 1.0, tuples and lists, are the same value), and their
+    overrides as {key: value} (a mapping and a list of key=value saying the same are equal)."""
+
+    def norm(s):
+        d = {k: v for k, v in (s or {}).items() if k not in SPEC_COSMETIC}
+        if d.get("overrides") is not None:
+            try:
+                d["overrides"] = dict(overrides_list(d["overrides"]))
+            except DrlabInputError:  # a bad list: compared as written
+                pass
+        return json.loads(json.dumps(d, default=str))
+
     a, b = cfgmod.flatten_dotted(norm(old)), cfgmod.flatten_dotted(norm(new))
     return sorted(k for k in set(a) | set(b) if a.get(k, "<unset>") != b.get(k, "<unset>"))

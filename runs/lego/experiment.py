@@ -666,8 +666,7 @@ def check_inputs(cfg: LegoConfig) -> None:
     from drlab.framework.lab.registry import check_scene_kind
     from drlab.scenes.hierarchical_face import HierarchicalFaceScene
 
-    if cfg.render_every > 0:
-        check_scene_kind(cfg.scene, HierarchicalFaceScene, "lego")
+    check_scene_kind(cfg.scene, HierarchicalFaceScene, "lego")
     eff = _quick(copy.deepcopy(cfg)) if cfg.quick else cfg
     smallest = min(eff.res_part, eff.res_closeup, eff.res_full)
     most = smallest.bit_length()  # each level halves: the last one keeps >= 1 pixel

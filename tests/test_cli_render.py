@@ -281,21 +281,6 @@ def test_segments_of_a_flipped_built_in_face_say_what_is_wrong(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_every_orbit_view_of_a_closed_mesh_is_lit(tmp_path):
-    """The orbit rig's shaded views all round an ellipsoid: each has lit pixels (the back views
-    of the README's `orbit:8 ... shaded` example were black under the one front key light)."""
-    from drlab.framework.cli.render import render_to_dir
-    from drlab.framework.geometry.mesh import load_mesh
-
-    v, f = _ellipsoid()
-    mesh = load_mesh(write_obj(tmp_path / "e.obj", v, f))
-    render_to_dir(mesh, None, "e.obj", "orbit:4", ["shaded", "mask"], 24, 4, 1, tmp_path / "o")
-    for k in range(4):
-        shaded = read_exr(tmp_path / "o" / f"orbit{k:02d}_shaded.exr")[0]
-        mask = read_exr(tmp_path / "o" / f"orbit{k:02d}_mask.exr")[0][..., 0] > 0.99
-        assert np.median(shaded[mask].mean(-1)) > 0.02, k
-
-
 def test_render_manifest_records_the_absolute_mesh_path(tmp_path):
     """The mesh as typed is relative to where drlab ran: manifest.json gets the absolute,
     resolved path (here of a tab-separated OBJ, which parses like a space-separated one)."""

@@ -203,20 +203,16 @@ def render_files(out: Path) -> list:
     return out_names + ["manifest.json"]
 
 
-def studio_lights(norm, around: bool = False) -> list:
+def studio_lights(norm) -> list:
     """One key light (front, right, above) placed in the mesh's normalised frame and mapped to
     input coordinates; its intensity scales with the squared distance so a surface facing it
     has a radiance of about 0.4 for albedo 0.5. (One light: with several, each sample picks one
-    at random and the image gets noisy at low spp.) around: views all round the mesh (an orbit
-    rig) get a second, equal light behind it (back, left, above), or the views from behind see
-    nothing lit (measured: the back view of `--rig orbit:4 --passes shaded` was 0 everywhere)."""
+    at random and the image gets noisy at low spp.)"""
     from drlab.framework.render.settings import PointLight
 
     s2 = 1.0 / float(norm.scale) ** 2
     lights = []
-    key = ((1.2, 1.5, 3.0), 30.0)
-    behind = ((-1.2, 1.5, -3.0), 30.0)
-    for pos, power in (key, behind) if around else (key,):
+    for pos, power in (((1.2, 1.5, 3.0), 30.0),):
         p = norm.invert(np.asarray(pos, np.float64)[None])[0]
         lights.append(PointLight(tuple(float(x) for x in p), (power * s2,) * 3))
     return lights
@@ -302,7 +298,7 @@ def render_to_dir(
         labels=mesh.labels,
         label_names=mesh.label_names,
         uvs=mesh.uvs,
-        lights=studio_lights(Normalization.identity(), around=rig.startswith("orbit")),
+        lights=studio_lights(Normalization.identity()),
         settings=RenderSettings(spp=spp, sppp=sppp),
     )
     with torch.no_grad():

@@ -245,15 +245,15 @@ def check_scene_kind(name: str, expected: type, experiment: str, key: str = "sce
         obj = get_scene(name)
     except RegistryError:  # an unknown name: `config.check_scene_names` says so
         return
-    builtin = str(getattr(obj, "__module__", "")).startswith("drlab.scenes.")
-    if builtin and not (isinstance(obj, type) and issubclass(obj, expected)):
-        mine = sorted(
-            n
-            for n, o in _REG["scene"].items()
-            if isinstance(o, type)
-            and issubclass(o, expected)
-            or not str(getattr(o, "__module__", "")).startswith("drlab.scenes.")
-        )
+
+    def builtin(o) -> bool:
+        return str(getattr(o, "__module__", "")).startswith("drlab.scenes.")
+
+    def fits(o) -> bool:
+        return not builtin(o) or (isinstance(o, type) and issubclass(o, expected))
+
+    if not fits(obj):
+        mine = sorted(n for n, o in _REG["scene"].items() if fits(o))
         raise ConfigError(
             f"{key}={name}: {experiment} needs a {expected.__name__} (or a scene of your own); "
             f"{name} renders something else. Usable here: {', '.join(mine)}"

@@ -409,17 +409,26 @@ def canonical_lights(lights, intensities, side: float) -> tuple[np.ndarray, np.n
     return np.asarray(lights, np.float64) * c, e * q, q
 
 
+def flat_means(lights, intensities, size: int) -> np.ndarray:
+    """(K,) mean radiance of a flat white patch (`size` px, side `REF_SIDE`) under each of the
+    fit's lights (K, 3) with its intensity (K,)."""
+    from drlab.scenes.skin_patch import analytic_shading
+
+    flat = np.zeros((size, size))
+    return np.array(
+        [
+            float(analytic_shading(flat, l, REF_SIDE, intensity=float(e)).mean())
+            for l, e in zip(lights, intensities)
+        ]
+    )
+
+
 def target_scale(images, lights, intensities, albedo, size: int) -> float:
     """One factor for all images (capture units -> fit units): their mean radiance over that of
     the flat patch (albedo `albedo` (3,) linear) under the fit's `lights` (K, 3) and
     `intensities` (K,) at `size` px. The fit sees images / factor, whatever the capture's
     exposure or units (the losses clamp tiny means; float32 squares overflow past 1e19)."""
-    from drlab.scenes.skin_patch import analytic_shading
-
-    flat = [
-        float(analytic_shading(np.zeros((size, size)), l, REF_SIDE, intensity=float(e)).mean())
-        for l, e in zip(lights, intensities)
-    ]
+    flat = flat_means(lights, intensities, size)
     mean_in = np.mean([np.asarray(a, np.float64).mean() for a in images])
     return float(mean_in / (np.mean(flat) * float(np.mean(albedo))))
 
@@ -436,15 +445,9 @@ def check_exposures(images, lights, intensities, names=None) -> None:
     each image's mean radiance over that of a flat white patch under its own light should be
     about the albedo for all of them. names: the images' files, for the message."""
     from drlab.framework.errors import DrlabInputError
-    from drlab.scenes.skin_patch import analytic_shading
 
-    ratio = np.array(
-        [
-            np.asarray(a, np.float64).mean()
-            / float(analytic_shading(np.zeros((16, 16)), l, REF_SIDE, intensity=float(e)).mean())
-            for a, l, e in zip(images, lights, intensities)
-        ]
-    )
+    means = np.array([np.asarray(a, np.float64).mean() for a in images])
+    ratio = means / flat_means(lights, intensities, 16)
     if not np.all(np.isfinite(ratio)) or ratio.min() <= 0:
         return  # a dark or unlit image: the image checks and the fit say so
     hi, lo = int(np.argmax(ratio)), int(np.argmin(ratio))

@@ -963,3 +963,50 @@ def test_ordered_forward_runs_the_film_render_on_one_thread():
         y = bridge(fn, ordered=True, ordered_forward=ordered)(x)
         assert seen[-1] == want and torch.equal(y, 2 * x)
         assert dr.thread_count() == before
+
+
+def test_lights_follow_cameras_light_each_view_as_its_own_world_light_does():
+    """`lights_follow_cameras`: a camera on +z sees the lights where they are given, and each
+    view (image AND vertex gradient) is that of a renderer whose lights stand, for every view,
+    where `turned_light_positions` puts them for that view's camera. The backward of every view
+    re-renders under its own lights: were the last view's lights left in place for all of
+    them, view 0's gradient would be taken under view 1's light."""
+    from drlab.framework.render.settings import turned_light_positions
+
+    front = Camera("f", look_at((0, 0, 2.5), (0, 0, 0)), 40.0, RES, RES)
+    light = PointLight((1.0, 1.5, 3.0), (12.0, 12.0, 12.0))
+    assert np.allclose(turned_light_positions([light], [front])[0, 0], light.position)
+    # a camera behind the object, level with the pivot: the light turns 180 degrees about y
+    back = Camera("b", look_at((0, 0, -2.5), (0, 0, 0)), 40.0, RES, RES)
+    assert np.allclose(turned_light_positions([light], [back])[0, 0], (-1.0, 1.5, -3.0))
+
+    v, f = sphere(2)
+    cs = cams()
+    pos = turned_light_positions([light], cs)
+    assert not np.allclose(pos[0], pos[1])
+    kw = dict(settings=RenderSettings(spp=4))
+    follow = MeshRenderer(
+        f, len(v), cs, ["shaded"], lights=[light], lights_follow_cameras=True, **kw
+    )
+    fixed = [
+        MeshRenderer(f, len(v), cs, ["shaded"], lights=[PointLight(tuple(p[0]), light.intensity)],
+                     **kw)
+        for p in pos
+    ]  # fmt: skip
+    gen = torch.Generator().manual_seed(2)
+    w = [torch.randn(RES, RES + 8 * i, 3, generator=gen) for i in range(2)]
+    A = torch.as_tensor(v).clone().requires_grad_(True)
+    out = follow.render(A, seed=3)
+    (g_follow,) = torch.autograd.grad(sum((wi * o["shaded"]).sum() for wi, o in zip(w, out)), A)
+    g_fixed = torch.zeros_like(A)
+    for i, r in enumerate(fixed):
+        B = torch.as_tensor(v).clone().requires_grad_(True)
+        img = r.render(B, seed=3)[i]["shaded"]
+        assert torch.equal(img, out[i]["shaded"].detach()), i  # the same view seed, same light
+        (g,) = torch.autograd.grad((w[i] * img).sum(), B)
+        g_fixed += g
+    scale = float(g_fixed.abs().max())
+    assert scale > 0
+    assert torch.allclose(g_follow, g_fixed, atol=1e-4 * scale), float(
+        (g_follow - g_fixed).abs().max() / scale
+    )

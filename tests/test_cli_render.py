@@ -195,6 +195,23 @@ def test_tiny_and_huge_meshes_render_like_unit_ones(tmp_path):
         assert np.abs(rel - 1).max() < 1e-3, scale
 
 
+def test_orbit_views_from_behind_are_lit_as_the_front_one(tmp_path):
+    """`drlab render --rig orbit:N --passes shaded` turns its key light with each camera: a
+    sphere (the same from every side) looks the same in all 4 views, up to sampling noise.
+    With the light left at the front, the back view was black (mean 0.0 against 0.16)."""
+    import trimesh
+
+    from drlab.framework.cli.render import render_to_dir
+    from drlab.framework.geometry.mesh import Mesh
+
+    ico = trimesh.creation.icosphere(subdivisions=3)
+    mesh = Mesh(np.asarray(ico.vertices) * 2.0 + [5.0, 1.0, -3.0], np.asarray(ico.faces), name="s")
+    render_to_dir(mesh, None, "s", "orbit:4", ["shaded"], 24, 16, 1, tmp_path / "o")
+    means = [read_exr(tmp_path / "o" / f"orbit{i:02d}_shaded.exr")[0].mean() for i in range(4)]
+    assert min(means) > 0.05, means
+    assert max(means) - min(means) < 0.03 * max(means), means
+
+
 def write(path: Path, text: str) -> Path:
     path.write_text(text)
     return path

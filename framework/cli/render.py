@@ -207,7 +207,9 @@ def studio_lights(norm) -> list:
     """One key light (front, right, above) placed in the mesh's normalised frame and mapped to
     input coordinates; its intensity scales with the squared distance so a surface facing it
     has a radiance of about 0.4 for albedo 0.5. (One light: with several, each sample picks one
-    at random and the image gets noisy at low spp.)"""
+    at random and the image gets noisy at low spp.) The positions are those for the front
+    camera; `render_to_dir` turns the light with each camera (`lights_follow_cameras`), so an
+    orbit's views from behind are lit as the front one is."""
     from drlab.framework.render.settings import PointLight
 
     s2 = 1.0 / float(norm.scale) ** 2
@@ -299,6 +301,7 @@ def render_to_dir(
         label_names=mesh.label_names,
         uvs=mesh.uvs,
         lights=studio_lights(Normalization.identity()),
+        lights_follow_cameras=True,  # about the mesh's centre, the normalised frame's origin
         settings=RenderSettings(spp=spp, sppp=sppp),
     )
     with torch.no_grad():

@@ -49,7 +49,13 @@ from drlab.framework.render.mitsuba_objects import (
     sensors,
 )
 from drlab.framework.render.raycast import BatchedRayCast
-from drlab.framework.render.settings import BOUNDARIES, PASSES, PointLight, RenderSettings
+from drlab.framework.render.settings import (
+    BOUNDARIES,
+    PASSES,
+    PointLight,
+    RenderSettings,
+    turned_light_positions,
+)
 from drlab.framework.render.torch_bridge import bridge, scene_state
 
 
@@ -83,6 +89,11 @@ class MeshRenderer:
         label_names: L names (channel names of `segments`).
         uvs: (N, 2) texture coordinates, required for textures (`bump`, `albedo_texture`).
         lights: point lights of the `shaded` pass.
+        lights_follow_cameras: the lights turn with each camera about `light_pivot` (3,)
+            (`settings.turned_light_positions`: their positions are given for a camera on +z),
+            so every view of an orbit is lit alike; each view is then its own Mitsuba render
+            call, whose backward re-renders under that view's lights. False: the lights stay
+            where they are for every view.
         albedo: constant diffuse albedo (linear RGB) when no albedo texture is given.
         bump_shape: (H, W) of the bump map (enables bump mapping in `shaded`); bump_scale its
             strength (Mitsuba `bumpmap` scale).
@@ -100,6 +111,8 @@ class MeshRenderer:
         label_names: Sequence[str] = (),
         uvs=None,
         lights: Sequence[PointLight] = (PointLight(),),
+        lights_follow_cameras: bool = False,
+        light_pivot: Sequence[float] = (0.0, 0.0, 0.0),
         albedo=(0.5, 0.5, 0.5),
         bump_shape: Optional[tuple[int, int]] = None,
         bump_scale: float = 1.0,
@@ -127,6 +140,8 @@ class MeshRenderer:
         self.settings = settings or RenderSettings()
         self.label_names = tuple(label_names)
         self.lights = list(lights)
+        self.lights_follow_cameras = bool(lights_follow_cameras) and bool(self.lights)
+        self.light_pivot = tuple(float(x) for x in np.asarray(light_pivot).reshape(3))
         self.device = backend.torch_device()
         if "segments" in self.passes:
             if labels is None or not self.label_names:
@@ -255,6 +270,8 @@ class MeshRenderer:
         if "mesh.vertex_normals" in self._params["shaded"]:  # derived: see DiffScene
             touched.append("mesh.vertex_normals")
         touched += [f"cam{i}.to_world" for i in range(len(self.cameras))]
+        if self.lights_follow_cameras:
+            touched += [f"light{k}.position" for k in range(len(self.lights))]
 
         @functools.partial(
             bridge,
@@ -262,7 +279,9 @@ class MeshRenderer:
             ordered_forward=ordered,
             state=lambda: scene_state(self._params["shaded"], touched),
         )
-        def fn(vertices, *textures, seed=0):
+        def fn(vertices, *textures, seed=0, view=None):
+            """Every view's shaded image, flat; `view`: that view alone, under the lights
+            turned with its camera (`lights_follow_cameras`)."""
             params = self._params["shaded"]
             params["mesh.vertex_positions"] = vertices.array
             for tname, t in zip(tex_names, textures):
@@ -271,10 +290,16 @@ class MeshRenderer:
                     params[key] = dr.unravel(mi.Color3f, t.array)
                 else:
                     params[key] = t
+            if view is not None:
+                pos = turned_light_positions(self.lights, [self.cameras[view]], self.light_pivot)
+                for k, p in enumerate(pos[0]):
+                    q = mi.Point3f(*(float(x) for x in p))
+                    dr.make_opaque(q)  # a literal would compile a kernel per view
+                    params[f"light{k}.position"] = q
             params.update()
             outs = []
             spp_grad = self.settings.spp_grad or self.settings.spp
-            for i in range(len(self.cameras)):
+            for i in range(len(self.cameras)) if view is None else (view,):
                 s = view_seed(seed, i)
                 img = mi.render(
                     self._scenes["shaded"],
@@ -413,7 +438,13 @@ class MeshRenderer:
                     out[i][pname] = img
         if self._fn is not None:
             tex = self._texture_inputs(bump, albedo_texture, light_intensity)
-            self._split(self._fn(verts, *tex, seed=seed), out)
+            if self.lights_follow_cameras:  # one call per view: its backward sees its lights
+                flat = torch.cat(
+                    [self._fn(verts, *tex, seed=seed, view=i) for i in range(len(self.cameras))]
+                )
+            else:
+                flat = self._fn(verts, *tex, seed=seed)
+            self._split(flat, out)
         return out
 
     def _split(self, flat: torch.Tensor, out: list[dict[str, torch.Tensor]]) -> None:

@@ -6,6 +6,8 @@ import numbers
 from dataclasses import dataclass
 from typing import Sequence
 
+import numpy as np
+
 #: every pass `MeshRenderer` can produce, each an (H, W, C) float32 image per view
 PASSES = ("normals", "depth", "mask", "segments", "shaded")
 #: channel count per pass (`segments` has one channel per label)
@@ -20,6 +22,25 @@ class PointLight:
 
     position: Sequence[float] = (0.0, 2.0, 3.0)
     intensity: Sequence[float] = (10.0, 10.0, 10.0)
+
+
+def turned_light_positions(lights: Sequence[PointLight], cameras, pivot=(0.0, 0.0, 0.0)):
+    """Each light's position (V, L, 3) float64 for each of the V `cameras`, turned with the
+    camera about `pivot` (3,): the positions are those the lights have for a camera on +z
+    looking at the pivot with +y up (`look_at` convention), and camera i sees them where that
+    camera would, rotated by R_i R_ref^T about the pivot. So every view of an orbit is lit
+    from the same side relative to itself (a fixed front light leaves the back views dark),
+    and a camera on +z (the front rig) sees the lights where they are given."""
+    from drlab.framework.render.cameras import look_at
+
+    c = np.asarray(pivot, np.float64).reshape(3)
+    ref = look_at(c + np.array([0.0, 0.0, 1.0]), c)[:3, :3]
+    p = np.asarray([np.asarray(l.position, np.float64).reshape(3) for l in lights]) - c
+    out = []
+    for cam in cameras:
+        turn = np.asarray(cam.to_world, np.float64)[:3, :3] @ ref.T
+        out.append(c + p @ turn.T)
+    return np.asarray(out).reshape(len(cameras), len(lights), 3)
 
 
 @dataclass

@@ -15,7 +15,7 @@ def test_bench_lego_writes_ratio_and_memory(tmp_path):
     assert b["step_s"] > 0 and b["baseline"]["step_s"] > 0
     assert math.isclose(b["ratio"], b["step_s"] / b["baseline"]["step_s"])
     assert set(b["memory"]) >= {"steps", "growth_mb", "rss_mb_at_end"} and b["memory"]["steps"] == 2
-    assert b["machine"]["cores"] >= 1
+    assert b["machine"]["cores"] >= 1 and b["machine"]["variant"] == b["variant"]
     floor = b["renders_only"]  # the step's renders alone, against the same baseline
     assert 0 < floor["step_s"] and math.isclose(
         floor["ratio"], floor["step_s"] / b["baseline"]["step_s"]
@@ -34,3 +34,18 @@ def test_bench_render_runs(tmp_path):
     b = json.loads(out.read_text())
     assert b["cases"] and all(c["step_s"] > 0 for c in b["cases"])
     assert b["machine"]["cores"] >= 1
+
+
+def test_bench_wrinkles_writes_its_patch_render_baseline_and_ratios(tmp_path):
+    """Issue 13: every bench holds its in-run baseline (wrinkles: one skin-patch render), the
+    ratios to it and the machine."""
+    out = tmp_path / "wrinkles.json"
+    args = ["bench", "wrinkles", "--json", str(out), "--res", "16", "--steps", "1", "--no-fits"]
+    assert main(args + ["quick=true"]) == 0
+    b = json.loads(out.read_text())
+    (case,) = b["cases"]
+    assert case["render_s"] > 0 and b["baseline"]["step_s"] == case["render_s"]
+    for k, r in case["ratios"].items():
+        assert math.isclose(r, case[k] / case["render_s"]), k
+    assert math.isclose(b["ratio"], case["render_loss_s"] / case["render_s"])
+    assert b["machine"]["cores"] >= 1 and b["machine"]["variant"] == b["backend"]

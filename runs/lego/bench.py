@@ -318,7 +318,7 @@ def run(argv) -> dict:
         "threads": binfo.threads,
         "variant": binfo.variant,
         "load_average": list(os.getloadavg()),
-        "machine": machine_info(),
+        "machine": machine_info(binfo.variant, binfo.threads),
     }
     if sections is not None:
         out["sections"] = sections

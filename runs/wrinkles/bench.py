@@ -13,6 +13,11 @@ evaluation (simulate + render + loss); `grad_step_s`, one gradient step of the g
 (2 lights) with the cached build of the config (its first-build seconds reported apart);
 `ratio_vs_pso` = seconds / PSO's seconds in the same run, and `meets_20s_target` for the
 issue's "one fit at 128 px <= 20 s". torch runs with 1 thread (see fitting.torch_threads).
+
+In-run baseline (issue 13): one skin-patch render, `render_s` of each case (the render part of
+the same timed steps). Each case's `ratios` are its times over it; the top-level `baseline` and
+`ratio` (render + loss over the render alone) are those of the first resolution. `machine`: cores,
+CPU, variant, threads, GPU.
 """
 
 from __future__ import annotations
@@ -79,6 +84,7 @@ def run(argv) -> dict:
     from drlab.framework.render import backend
 
     info = backend.init()
+    from drlab.framework.bench import machine_info
     from drlab.losses.texture import TextureTarget, shading_mse
     from drlab.runs.wrinkles.experiment import fit_options
     from drlab.runs.wrinkles.fitting import ShadingObjective, fit, torch_threads
@@ -138,7 +144,18 @@ def run(argv) -> dict:
                 loss.backward()
 
             case["grad_step_s_2_lights"] = _median_time(gstep, max(3, a.steps // 2), 1)
+            base = max(case["render_s"], 1e-12)
+            case["ratios"] = {
+                k: case[k] / base
+                for k in ("render_loss_s", "eval_s", "simulate_s", "grad_step_s_2_lights")
+            }
             out["cases"].append(case)
+        first = out["cases"][0]
+        out["baseline"] = {
+            "what": f"one skin-patch shading render ({first['res']} px, {a.spp} spp, forward)",
+            "step_s": first["render_s"],
+        }
+        out["ratio"] = first["ratios"]["render_loss_s"]
         if not a.no_fits:
             sp = SkinPatch(a.fit_res, spp=a.spp)
             P = random_params(np.random.default_rng(123))
@@ -174,4 +191,5 @@ def run(argv) -> dict:
                 for m in methods:
                     fits[m]["ratio_vs_pso"] = fits[m]["seconds"] / max(fits["pso"]["seconds"], 1e-9)
             out["fits"] = {"res": a.fit_res, "budget": a.budget, **fits}
+    out["machine"] = machine_info(info.variant, info.threads)
     return out

@@ -184,3 +184,101 @@ def test_an_exemplar_pair_in_the_models_triangles_trains_and_a_moved_one_warns(s
     for name in ZOO:
         beta = torch.randn(fm.n_shape, generator=g)
         assert pair_warning(fm.vertices(beta), get_style(name).apply(fm, beta)) is None, name
+
+
+def _similar(v: np.ndarray, deg: float, scale: float, shift) -> np.ndarray:
+    """v (N, 3) turned by `deg` about y through its centroid, scaled about it, then moved."""
+    a = np.deg2rad(deg)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    c = v.mean(0)
+    return c + scale * (v - c) @ R.T + np.asarray(shift, np.float64)
+
+
+def test_the_models_frame_depends_on_the_shape_only_and_keeps_the_models_own_faces(setup):
+    """`to_model_frame`: a face of the model comes back as it is (no alignment); any other mesh
+    gets the same model-frame vertices whatever its turn, scale or position, small ones
+    included. Before, a mesh within 10 degrees and 20 % of the mean face was used as it was."""
+    from drlab.framework.geometry.mesh import load_mesh
+    from drlab.runs.lego.styles import to_model_frame
+
+    _, src, fm, _ = setup
+    v = load_mesh(src).positions64()
+    same, sim = to_model_frame(torch.from_numpy(v), fm)
+    assert sim is None and torch.equal(same, torch.from_numpy(v))
+    sculpt = v.copy()
+    sculpt[fm.label_mask("nose").numpy()] += (0.0, 0.0, 0.02)  # not a face of the model
+    ref, sim = to_model_frame(torch.from_numpy(sculpt), fm)
+    assert sim is not None
+    for deg, scale, shift in ((3.0, 1.0, 0), (9.9, 1.0, 0), (0.0, 1.1, 0), (0.0, 0.9, 0.05),
+                              (30.0, 1000.0, (3e3, 0, 1e3)), (180.0, 1e-3, 0)):  # fmt: skip
+        got, _ = to_model_frame(torch.from_numpy(_similar(sculpt, deg, scale, shift)), fm)
+        assert float((got - ref).abs().max()) < 1e-9, (deg, scale)
+
+
+def test_lego_apply_gives_a_turned_or_scaled_face_the_turned_or_scaled_style(setup, tmp_path):
+    """`drlab lego apply` is equivariant: the same face turned by 3 or 10 degrees more, scaled
+    by 1.1 or moved 1e4 units away gets the first copy's style turned and scaled with it (to
+    1e-5 of the style: the networks run in float32), and the face far from the origin keeps
+    its float64 vertices but for what the style adds. Before, a face turned by less than 10
+    degrees got the style unturned (17 % of its size off at 9.9 degrees on a trained run), and
+    the far face came back rounded by float32 and a 7-digit OBJ (up to 5e-3 moved)."""
+    from drlab.framework.geometry.mesh import Mesh, load_mesh, save_mesh
+
+    runs, src, fm, _ = setup
+    m = load_mesh(src)
+    v = m.positions64()
+    # the first copy turned by 0.5 degree: not a face of the model as it is, so all are aligned
+    cases = {"a": (0.5, 1.0, 0), "b": (3.5, 1.0, 0), "c": (10.4, 1.0, 0), "d": (0.5, 1.1, 0),
+             "e": (0.5, 1.0, (1e4, -2e4, 5e3))}  # fmt: skip
+    for name, (deg, scale, shift) in cases.items():
+        w = _similar(v, deg, scale, shift)
+        save_mesh(tmp_path / f"{name}.obj", Mesh(w, m.faces, name=name, source_vertices=w))
+    out = tmp_path / "out"
+    inputs = [str(tmp_path / f"{name}.obj") for name in cases]
+    assert main(["lego", "apply", str(runs["offset"]), *inputs, "--out", str(out)]) == 0
+    added = {
+        name: load_mesh(out / f"{name}.obj").positions64()
+        - load_mesh(tmp_path / f"{name}.obj").positions64()
+        for name in cases
+    }
+    size = np.linalg.norm(added["a"], axis=1).max()
+    assert size > 0.01
+    for name, (deg, scale, _) in cases.items():
+        t = np.deg2rad(deg - 0.5)  # the turn from the first copy to this one
+        R = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])
+        want = scale * added["a"] @ R.T
+        assert np.abs(added[name] - want).max() < 1e-5 * size, name  # float32 networks
+
+
+def test_an_exemplar_pair_that_differs_by_rounding_only_is_refused(setup, tmp_path):
+    """identity_mesh= and a stylized_mesh= that is the same mesh written with 6 decimals: one
+    line naming the file, not a run that learns the rounding as a style."""
+    from drlab.framework.errors import DrlabInputError
+    from drlab.framework.geometry.mesh import load_mesh
+    from drlab.runs.lego.styles import ExemplarPair
+
+    _, src, fm, _ = setup
+    m = load_mesh(src)
+    lines = [f"v {a:.6f} {b:.6f} {c:.6f}" for a, b, c in m.positions64().tolist()]
+    lines += [f"f {a} {b} {c}" for a, b, c in (m.faces + 1).tolist()]
+    (tmp_path / "again.obj").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DrlabInputError, match="again.obj: .*rounding, not a style"):
+        ExemplarPair.load(src, tmp_path / "again.obj", fm)
+
+
+def test_a_whole_head_move_in_a_user_pair_warns_once(setup, tmp_path):
+    """The lego run checks the pair before its run directory exists and loads it again to run:
+    the whole-head warning comes from the run's load only (it was printed twice)."""
+    import warnings
+
+    from drlab.framework.geometry.mesh import load_mesh, save_mesh
+    from drlab.runs.lego.experiment import LegoConfig, check_inputs
+
+    _, src, fm, _ = setup
+    m = load_mesh(src)
+    save_mesh(tmp_path / "moved.obj", m.with_vertices(m.vertices + np.float32([0.3, 0, 0])))
+    cfg = LegoConfig(identity_mesh=str(src), stylized_mesh=str(tmp_path / "moved.obj"))
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        check_inputs(cfg)
+    assert not [w for w in seen if "whole head" in str(w.message)]

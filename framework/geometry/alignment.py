@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 
@@ -48,10 +49,13 @@ class Similarity:
         }
 
 
-def similarity_transform(source: torch.Tensor, target: torch.Tensor) -> Similarity:
+def similarity_transform(
+    source: torch.Tensor, target: torch.Tensor, scale: Optional[float] = None
+) -> Similarity:
     """The similarity minimising sum_i |s R source_i + t - target_i|^2 (Umeyama's closed form,
     reflections excluded). source, target: (N, 3) corresponding points, N >= 3 and not all on
-    one line. Computed in float64."""
+    one line. scale: s held at this value (R and t the best for it; the rotation does not
+    depend on s), None: fitted. Computed in float64."""
     X, Y = source.double(), target.double()
     mx, my = X.mean(0), Y.mean(0)
     Xc, Yc = X - mx, Y - my
@@ -62,6 +66,6 @@ def similarity_transform(source: torch.Tensor, target: torch.Tensor) -> Similari
     d = torch.ones(3, dtype=X.dtype)
     d[-1] = torch.sign(torch.linalg.det(U @ Vh))  # a reflection is not a rotation
     R = U @ torch.diag(d) @ Vh
-    s = float((S * d).sum() / var_x)
+    s = float((S * d).sum() / var_x) if scale is None else float(scale)
     t = my - s * R @ mx
     return Similarity(s, R, t)

@@ -672,7 +672,12 @@ def validate_mesh(mesh: Mesh, where: str = "mesh") -> Mesh:
 
 
 def save_mesh(path, mesh: Mesh) -> Path:
-    """Write `mesh` as .obj (with `vt` when it has UVs) or .ply, atomically, in vertex order."""
+    """Write `mesh` as .obj (with `vt` when it has UVs) or .ply, atomically, in vertex order.
+
+    The positions written are `mesh.positions64()`, each to the digits that read back the same
+    number: float64 ones (a mesh with `source_vertices`) as Python's shortest round-trip repr
+    (binary float64 in a PLY), float32 ones with 9 significant digits. (7 digits moved a vertex
+    1e4 units from the origin by up to 5e-3.)"""
     import trimesh
 
     p = Path(path)
@@ -680,19 +685,23 @@ def save_mesh(path, mesh: Mesh) -> Path:
     if ext not in SUPPORTED_EXTENSIONS:
         _fail(p, f"unsupported mesh format {ext!r} for writing (supported: .obj, .ply)")
     p.parent.mkdir(parents=True, exist_ok=True)
+    v = mesh.positions64()
+    wide = v is mesh.source_vertices  # float64 values of their own, not float32 widened
     if ext == ".obj":
-        v = mesh.vertices
         lines = ["# drlab mesh " + mesh.name]
-        lines += [f"v {a:.7g} {b:.7g} {c:.7g}" for a, b, c in v.tolist()]
+        if wide:
+            lines += [f"v {a!r} {b!r} {c!r}" for a, b, c in v.tolist()]
+        else:
+            lines += [f"v {a:.9g} {b:.9g} {c:.9g}" for a, b, c in v.tolist()]
         f1 = mesh.faces + 1
         if mesh.uvs is not None:
-            lines += [f"vt {a:.7g} {b:.7g}" for a, b in mesh.uvs.tolist()]
+            lines += [f"vt {a:.9g} {b:.9g}" for a, b in mesh.uvs.tolist()]
             lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in f1.tolist()]
         else:
             lines += [f"f {a} {b} {c}" for a, b, c in f1.tolist()]
         atomic_write_text(p, "\n".join(lines) + "\n")
     else:
-        tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+        tm = trimesh.Trimesh(v if wide else mesh.vertices, mesh.faces, process=False)
         atomic_write_bytes(p, trimesh.exchange.ply.export_ply(tm, encoding="binary"))
     return p
 

@@ -7,13 +7,17 @@ Each MESH (.obj / .ply in the built-in face model's topology, e.g. from ``drlab 
 gets its code z fitted through the run's D_S (`deformation.fit_code`), and ``DIR/<stem>.obj`` is
 written with the input's vertex count and order: V + D_T(z) - D_S(z), i.e. the style that D_T
 adds on top of D_S, added to the input's own vertices (D_S's reconstruction error stays out of
-the result). A mesh outside the face model's frame (other units, turned or moved: scale off by
-more than 20 %, turned by more than 10 degrees or moved by more than a tenth of the face's
-size) is brought into it by a similarity (`styles.to_model_frame`), and the style's displacement
-is mapped back into the mesh's own frame. The alignment's scale is ambiguous with the model's
-shape codes, so the same face in other units gets a style up to ~2 % different from the
-in-frame face's (measured: 2.3e-4 of the head's size); a mesh in the frame is used as it is,
-so that apply writes what the held-out evaluation measures. ``DIR/apply.json`` lists, per
+the result). A mesh that is a face of the model as it is (`drlab face sample`'s, to float
+rounding) is used as it is, so that apply writes what the held-out evaluation measures; any
+other mesh (other units, turned or moved by any amount, or sculpted) is brought into the
+model's frame by a similarity (`styles.to_model_frame`), and the style's displacement is mapped
+back into the mesh's own frame. That result depends on the mesh's shape only: the same mesh
+turned, scaled or moved gets the same style turned, scaled and moved (to float32 rounding).
+The alignment's scale is ambiguous with the model's shape codes (they express a uniform
+scale), so a face of the model turned or moved gets a style ~10 % of the style's error apart
+from the untouched face's (measured on a no_nose run: 2.12 % against 1.91 % of the style's
+size). The input's vertices are kept in float64 and written with the digits that read back
+the same numbers. ``DIR/apply.json`` lists, per
 mesh, the fit error |D_S(z) - V| in model units (a large one means the mesh is far from what
 the face model can express), the mean displacement added and the alignment used (null when
 none was needed).
@@ -246,15 +250,17 @@ def apply_style(ds, dt, fm, vertices, fit_steps: int = 100):
     from drlab.runs.lego.styles import to_model_frame
 
     v_model, sim = to_model_frame(vertices, fm)
+    v_model = v_model.float()  # the networks' precision, in the model's frame
     zs, ze = fit_code(ds, fm, v_model, steps=fit_steps)
     with torch.no_grad():
         s = ds(fm.template, zs, ze)[0]
         d = dt(fm.template, zs, ze)[0] - s
         fit = float((s - v_model).norm(dim=-1).mean())
     added = float(d.norm(dim=-1).mean())
-    if sim is not None:
-        d = sim.apply_inverse_to_vectors(d.double()).to(vertices.dtype)
-    return vertices + d, fit, added, sim
+    d = d.double() if sim is None else sim.apply_inverse_to_vectors(d.double())
+    # added in float64 to the input's own (float64) vertices: a face far from the origin keeps
+    # the bits of every vertex the style leaves alone
+    return vertices.double() + d, fit, added, sim
 
 
 def _model_radius(fm) -> float:
@@ -288,7 +294,8 @@ def cmd_lego(argv: Sequence[str]) -> int:
     try:
         for src, stem, (V, faces) in zip(a.meshes, stems, meshes):
             res, fit, added, sim = apply_style(ds, dt, fm, V, a.fit_steps)
-            save_mesh(tmp / f"{stem}.obj", Mesh(res.double().numpy(), faces, name=stem))
+            v64 = res.numpy()
+            save_mesh(tmp / f"{stem}.obj", Mesh(v64, faces, name=stem, source_vertices=v64))
             report.append(
                 {
                     "input": str(src),

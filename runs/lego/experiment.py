@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Dict, List
 
@@ -683,7 +684,9 @@ def check_inputs(cfg: LegoConfig) -> None:
     from drlab.runs.lego.styles import ExemplarPair
 
     try:
-        ExemplarPair.load(cfg.identity_mesh, cfg.stylized_mesh, builtin_face())
+        with warnings.catch_warnings():  # the run's own load warns (once)
+            warnings.simplefilter("ignore")
+            ExemplarPair.load(cfg.identity_mesh, cfg.stylized_mesh, builtin_face())
     except DrlabInputError as exc:
         raise DrlabInputError(f"identity_mesh= / stylized_mesh=: {exc}") from None
 

@@ -191,9 +191,12 @@ class ExemplarPair:
         note = pair_warning(out[0], out[1])
         if note:
             warnings.warn(f"{stylized_path}: {note}", stacklevel=2)
+        # aligned in float64, then float32 in the model's frame (near the origin, unit size)
         ident, sim = to_model_frame(out[0], fm)
         styl = out[1] if sim is None else sim.apply(out[1])
-        return ExemplarPair(ident, styl, name=Path(stylized_path).stem, alignment=sim)
+        return ExemplarPair(
+            ident.float(), styl.float(), name=Path(stylized_path).stem, alignment=sim
+        )
 
 
 # an exemplar pair whose difference a similarity (a move, turn or scale of the whole head)
@@ -201,11 +204,26 @@ class ExemplarPair:
 WHOLE_HEAD_FRACTION = 0.2
 
 
+# an exemplar pair whose vertices differ by at most this fraction of the identity mesh's RMS
+# radius differs by rounding (a mesh written again with fewer digits), not by a style
+ROUNDING_FRACTION = 1e-5
+
+
 def pair_problem(identity: torch.Tensor, stylized: torch.Tensor) -> str:
     """'' or why an exemplar pair (N, 3) + (N, 3) cannot be learned from: identical meshes have
-    no style (D_T would equal D_S and every output its input)."""
+    no style (D_T would equal D_S and every output its input), and meshes that differ by
+    rounding only (`ROUNDING_FRACTION`) would teach D_T that noise, amplified: measured, a
+    pair 8.7e-7 apart (re-written with 6 decimals) added up to 1.8e-4 to other faces."""
     if bool((identity == stylized).all()):
         return "the stylised mesh equals the identity mesh: there is no style to learn"
+    a, b = identity.double(), stylized.double()
+    radius = float(((a - a.mean(0)) ** 2).sum(-1).mean().sqrt())
+    most = float((b - a).norm(dim=-1).max())
+    if most <= ROUNDING_FRACTION * radius:
+        return (
+            f"the stylised mesh differs from the identity mesh by at most {most:.3g} "
+            f"({most / radius:.1e} of the face's radius): rounding, not a style to learn"
+        )
     return ""
 
 
@@ -225,46 +243,62 @@ def pair_warning(identity: torch.Tensor, stylized: torch.Tensor) -> Optional[str
     return None
 
 
-# A mesh whose best similarity onto the mean face is within these bounds is taken to be in the
-# model's frame and used as it is: the model's own identities and expressions need up to 6.4 %
-# scale, 2.3 degrees and 0.021 translation (100 sampled identities with and without expression),
-# and aligning those would remove part of the identity the codes must fit.
-IN_FRAME_SCALE = 0.2  # |s - 1|
-IN_FRAME_DEGREES = 10.0
-IN_FRAME_TRANSLATION = 0.1  # in units of the mean face's RMS radius
+# A mesh the face model reproduces as it is, to this fraction of the mean face's RMS radius
+# (mean vertex distance of its least-squares codes), is in the model's frame and used as it is:
+# the model's own identities and expressions, read from a file, fit to ~2e-8 of it (float32
+# rounding), a face turned by 0.1 degree to ~1e-3 of it, one scaled by 1.0001 to ~1e-5.
+EXACT_FIT = 1e-6
+ALIGN_MAX_ROUNDS = 200
 
 
 def to_model_frame(
-    vertices: torch.Tensor, fm, rounds: int = 5
+    vertices: torch.Tensor, fm, max_rounds: int = ALIGN_MAX_ROUNDS
 ) -> tuple[torch.Tensor, Optional[Similarity]]:
     """(vertices in the model's frame (N, 3), the similarity applied or None). vertices: (N, 3)
-    in the face model's topology, in any frame. Meshes already in the frame (see the bounds
-    above) come back unchanged with None.
+    in the face model's topology, in any frame (other units, turned, moved). A mesh the model's
+    codes reproduce as it is (`EXACT_FIT`) comes back unchanged with None.
 
-    Others are aligned onto the model's mean face, then `rounds` times onto the model's own
-    least-squares fit of the aligned mesh (its blendshapes, the shape and expression the codes
-    will express): aligning to the mean alone would turn a long or wide face towards the mean
-    and leave that difference out of the code, so a mesh and a scaled copy would not get the
-    same code. The similarity is re-fitted from the original vertices each round."""
+    Any other mesh is aligned, and the result depends on its shape only, not on its frame: the
+    same mesh scaled, turned or moved gets the same vertices back, and `drlab lego apply` the
+    same style mapped back into its frame (exact up to float rounding). The scale is the one
+    that maps the mesh onto the model's mean face (Umeyama): the model's shape codes express a
+    uniform scale of the face themselves, so the scale cannot be read off the fit, and a
+    scale kept at 1 for a face that is 10 % larger was measured to add 9-12 % of the style's
+    size to its error (the code fits a larger face, whose style is not the scaled style). The
+    rotation and translation are those that bring the mesh onto the model's own least-squares
+    fit of it (its blendshapes), refitted until they stop changing (at most `max_rounds`):
+    aligning onto the mean face alone leaves up to 2.3 degrees of turn in a face the model
+    holds exactly. Before, a mesh within 10 degrees, 20 % of scale and a tenth of the face's
+    size of the mean face was used as it was, and a face turned by 9.9 degrees got a style
+    17 % of its size wrong."""
     T = fm.template.double()
     V = vertices.double()
-    sim = similarity_transform(V, T)
-    radius = float(((T - T.mean(0)) ** 2).sum(-1).mean().sqrt())
-    if (
-        abs(sim.scale - 1.0) <= IN_FRAME_SCALE
-        and sim.rotation_degrees <= IN_FRAME_DEGREES
-        and float(sim.translation.norm()) <= IN_FRAME_TRANSLATION * radius
-    ):
-        return vertices, None
     D = torch.cat([fm.shapedirs, fm.exprdirs], -1).double().reshape(-1, fm.n_shape + fm.n_expr)
-    for _ in range(max(0, int(rounds))):
-        code = torch.linalg.lstsq(D, (sim.apply(V) - T).reshape(-1, 1)).solution
-        sim = similarity_transform(V, T + (D @ code).reshape(-1, 3))
+    pinv = torch.linalg.pinv(D)
+
+    def model_fit(X: torch.Tensor) -> torch.Tensor:  # the model's least-squares fit of X (N, 3)
+        return T + (D @ (pinv @ (X - T).reshape(-1))).reshape(-1, 3)
+
+    radius = float(((T - T.mean(0)) ** 2).sum(-1).mean().sqrt())
+    if float((model_fit(V) - V).norm(dim=-1).mean()) <= EXACT_FIT * radius:
+        return vertices, None
+    scale = similarity_transform(V, T).scale
+    sim = similarity_transform(V, T, scale=scale)
+    for _ in range(max(0, int(max_rounds))):
+        new = similarity_transform(V, model_fit(sim.apply(V)), scale=scale)
+        moved = max(
+            float((new.rotation - sim.rotation).abs().max()),
+            float((new.translation - sim.translation).abs().max()) / radius,
+        )
+        sim = new
+        if moved < 1e-12:
+            break
     return sim.apply(V).to(vertices.dtype), sim
 
 
 def load_template_mesh(path, fm, with_faces: bool = False):
-    """Vertices (N, 3) float32 of a user's mesh file in `fm`'s vertex order; a one-line
+    """Vertices (N, 3) float64 (the file's own values: float32 would round a face 1e4 units
+    from the origin by 1e-3) of a user's mesh file in `fm`'s vertex order; a one-line
     `DrlabInputError` naming the file and the problem otherwise. The file's faces only have to
     be the model's triangles: in any order, each starting at any corner (as some exporters and
     quad round trips write them). with_faces: (vertices, the file's own faces (F, 3) int64),
@@ -284,5 +318,5 @@ def load_template_mesh(path, fm, with_faces: bool = False):
     v = m.positions64()
     if not np.isfinite(v).all():
         raise DrlabInputError(f"{path}: non-finite vertex coordinates")
-    verts = torch.as_tensor(v, dtype=torch.float32)
+    verts = torch.as_tensor(v, dtype=torch.float64)
     return (verts, np.asarray(m.faces, np.int64)) if with_faces else verts

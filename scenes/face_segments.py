@@ -387,6 +387,14 @@ def load_target(
             f"{cj}: no label value for {', '.join(missing)} "
             f"(defined: {', '.join(label_values) or 'none'})"
         )
+    for n in label_names:  # a parser with one class for two segments cannot tell them apart
+        twin = [m for m, v in label_values.items() if m != n and v == label_values[n]]
+        if twin:
+            raise DrlabInputError(
+                f"{cj}: {n!r} and {twin[0]!r} share the label value {label_values[n]}: each "
+                "segment needs a value of its own (measured: both lips on one value fitted "
+                "them to IoU 0.42 / 0.54)"
+            )
     lm = _read_label_png(png)
     if lm.shape != (cam.height, cam.width):
         raise DrlabInputError(
@@ -399,6 +407,20 @@ def load_target(
         raise DrlabInputError(
             f"{png}: pixel value(s) {bad[:8]} are no label (background 0, labels "
             f"{sorted(label_values.values())})"
+        )
+    extra = {
+        m: v for m, v in label_values.items() if m not in label_names and bool((lm == v).any())
+    }
+    if extra:
+        import warnings
+
+        warnings.warn(
+            f"{png}: label(s) "
+            + ", ".join(f"{m!r} (value {v}, {int((lm == v).sum())} px)" for m, v in extra.items())
+            + f" are not segments of the scene ({', '.join(label_names)}): their pixels count "
+            "as background, where the face's own surface may be (a fit and its IoU read them "
+            "as misses)",
+            stacklevel=2,
         )
     masks = torch.stack([torch.from_numpy(lm == label_values[n]).float() for n in label_names])
     remapped = np.zeros_like(lm)

@@ -230,6 +230,33 @@ def test_label_png_round_trip(tmp_path, fm):
     assert torch.equal(t3.masks, masks)
 
 
+def test_a_value_shared_by_two_segments_is_refused_and_an_unknown_class_warns(tmp_path, fm):
+    """`label_values` mapping two of the scene's segments to one value (a parser with one
+    "lips" class) was loaded, each lip getting the other's pixels (fitted to IoU 0.42 / 0.54):
+    refused, naming both. A class of the file that is no segment of the scene ("hair") counts
+    as background, which is said in a warning naming it and its pixel count."""
+    cam = default_camera(32)
+    lm = np.zeros((32, 32), np.int64)
+    lm[2:10, 3:20] = 1
+    lm[25:30, :] = 5
+    masks = label_map_to_masks(lm, 6)
+    save_target(tmp_path / "t.png", tmp_path / "cam.json", masks, cam, fm.label_names)
+    vals = {n: i + 1 for i, n in enumerate(fm.label_names)}
+    vals["lower_lip"] = vals["upper_lip"]
+    with pytest.raises(DrlabInputError, match="'upper_lip' and 'lower_lip' share the label value"):
+        load_target(tmp_path / "t.png", tmp_path / "cam.json", label_names=fm.label_names,
+                    label_values=vals)  # fmt: skip
+    hair = lm.copy()
+    hair[0:2, :] = 7
+    Image.fromarray(hair.astype(np.uint8)).save(tmp_path / "hair.png")
+    doc = json.loads((tmp_path / "cam.json").read_text())
+    doc["label_names"] = [*fm.label_names, "hair"]
+    (tmp_path / "hair.json").write_text(json.dumps(doc))
+    with pytest.warns(UserWarning, match=r"hair.png: label\(s\) 'hair' \(value 7, 64 px\)"):
+        t = load_target(tmp_path / "hair.png", tmp_path / "hair.json", label_names=fm.label_names)
+    assert torch.equal(t.masks, masks)
+
+
 def test_loads_a_drlab_render_manifest(tmp_path, fm):
     from drlab.framework.cli.render import render_to_dir
 

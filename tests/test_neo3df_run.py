@@ -143,6 +143,21 @@ def test_external_target_with_two_views(quick_run, tmp_path):
     assert s["cases"] == 1 and s["views"] == ["front", "side"] and s["target_kinds"] == ["external"]
     assert s["identity_error_before"] is None
     assert s["miou_after"] > s["miou_before"] + 0.05
+    # the views in the other order: the same fit and the same IoU per view (the evaluation's
+    # seed followed the view's place in the list: mIoU 0.862 against 0.909 for one fit)
+    r = _drlab(
+        "run",
+        "neo3df",
+        "quick=true",
+        f"target_png={d / 'target_labels_side.png'},{d / 'target_labels.png'}",
+        f"target_camera={d / 'camera_side.json'},{d / 'camera.json'}",
+        "--no-tensorboard",
+        "--out",
+        str(tmp_path / "swapped"),
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    w = json.loads((tmp_path / "swapped" / "summary.json").read_text())
+    assert w["miou_after"] == s["miou_after"] and w["miou_before"] == s["miou_before"]
 
 
 @pytest.mark.parametrize(

@@ -283,3 +283,16 @@ def test_edited_optuna_spec_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "optuna.space.lr.uniform" in err[0], err
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_a_metric_that_is_there_but_not_a_number_is_said_so():
+    """The no-best-trial warning told a key that every trial has but that holds no number (a
+    dict of losses) "none of the trials has it"; now it says which of the two it is."""
+    from drlab.framework.lab.sweep.run import missing_metric_warning
+
+    rows = [{"status": "done", "metrics": {"loss": 0.5, "losses": {"a": 1.0}, "note": "x"}}]
+    assert "'losses' is no finite number in any of the 1" in missing_metric_warning(rows, "losses")
+    assert "'note' is no finite number" in missing_metric_warning(rows, "note")
+    typo = missing_metric_warning(rows, "los")
+    assert "'los' is in none of the 1" in typo and "loss, losses.a" in typo
+    assert missing_metric_warning(rows, "loss") is None

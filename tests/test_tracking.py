@@ -136,6 +136,21 @@ def test_plain_progress_lines_when_not_a_tty(tmp_path, capsys):
     assert 5 <= len(lines) <= 12 and lines[-1].startswith("[x] fit 50/50") and "loss=" in lines[-1]
 
 
+def test_progress_lines_show_the_latest_steps_terms_not_stale_ones(tmp_path, capsys):
+    """A term logged only in a first stage leaves the progress line when it stops (it showed
+    a frozen `loss/soft_iou` for the whole of neo3df's second stage, in place of the term that
+    was being optimised)."""
+    run = RunContext(
+        tmp_path / "p", cfg=None, experiment_name="x", tensorboard=False, progress=False
+    )
+    for s in run.steps(0, 20, desc="fit"):
+        run.log_scalars(s, {"stage1": 0.5} if s < 10 else {"stage2": 0.25})
+        run.log_scalars(s, {"lr": 0.1})  # a second record of the same step keeps the first's
+    run.close()
+    last = [l for l in capsys.readouterr().out.splitlines() if l.startswith("[x] fit")][-1]
+    assert "stage2=" in last and "lr=" in last and "stage1" not in last, last
+
+
 def test_same_step_merged_into_one_record(tmp_path):
     run = RunContext(tmp_path / "m", cfg=None, experiment_name="x", tensorboard=False)
     run.log_scalars(0, {"a": 1})

@@ -163,7 +163,8 @@ class RunContext:
         self.keep_checkpoints = keep_checkpoints
         self._progress = sys.stdout.isatty() if progress is None else progress
         self._progress_every_s = progress_every_s
-        self._last_scalars: Dict[str, Any] = {}
+        self._last_scalars: Dict[str, Any] = {}  # the latest logged step's values
+        self._last_scalars_step: Optional[int] = None
         self._last_ckpt_step: Optional[int] = None
         (self.out / "images").mkdir(parents=True, exist_ok=True)
         self.metrics = MetricsLog(self.out / "metrics.jsonl")
@@ -247,6 +248,11 @@ class RunContext:
         self._started()
         vals = {k: jsonable(v) for k, v in values.items()}
         self.metrics.log(step, vals)
+        # the progress line shows the latest step's values: keys kept from earlier steps showed
+        # a term that had stopped being logged (neo3df's first stage) in place of the live ones
+        if step != self._last_scalars_step:
+            self._last_scalars = {}
+            self._last_scalars_step = step
         self._last_scalars.update(vals)
         tb = self._tensorboard()
         if tb:

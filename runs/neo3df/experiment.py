@@ -548,7 +548,9 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
 
     def render_eval(V, seed):
         with torch.no_grad():
-            return [ev.render(V, seed=seed + 101 * i).detach() for i, ev in enumerate(evaluators)]
+            # one seed for every view: a seed that followed the view's place in the list made the
+            # reported IoU depend on the order the views were given in (0.862 against 0.909)
+            return [ev.render(V, seed=seed).detach() for ev in evaluators]
 
     def make_case(c: int) -> dict:
         gen = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + 7919 * c + 1)

@@ -460,6 +460,40 @@ def check_exposures(images, lights, intensities, names=None) -> None:
         )
 
 
+#: after the fit, each image's mean over its re-render's should be the same for all images (one
+#: exposure); a spread above this means one image was exposed (or lit) otherwise than the lights
+#: file says, which biases the albedo and the relief (measured: one image of 4 at 2x exposure
+#: passed the coarse check above and moved the albedo from 0.573 to 0.724, texture loss 0.46 ->
+#: 2.12). A consistent capture's spread is the fit's own residual: a few percent.
+GAIN_SPREAD = 1.5
+
+
+def check_rerender_gains(images, renders, names=None) -> np.ndarray:
+    """Per-image gains (K,) = mean(image) / mean(its re-render) after the fit (images and
+    renders (H, W, 3) each, the same lights); `DrlabInputError` naming the brightest and the
+    darkest image when they differ by more than `GAIN_SPREAD` (their exposures disagree)."""
+    from drlab.framework.errors import DrlabInputError
+
+    g = np.array(
+        [
+            np.asarray(a, np.float64).mean() / max(np.asarray(x, np.float64).mean(), 1e-300)
+            for a, x in zip(images, renders)
+        ]
+    )
+    if not np.all(np.isfinite(g)) or g.min() <= 0:
+        return g
+    hi, lo = int(np.argmax(g)), int(np.argmin(g))
+    name = (lambda k: str(names[k])) if names else (lambda k: f"image {k + 1}")  # noqa: E731
+    if g[hi] > GAIN_SPREAD * g[lo]:
+        raise DrlabInputError(
+            f"{name(hi)} is {g[hi] / g[lo]:.3g}x brighter than {name(lo)} against the fitted "
+            f"surface under their lights (at most {GAIN_SPREAD:g}x is fit residual): their "
+            "exposures or the lights file's intensities disagree (one exposure for all images, "
+            "or give each light's intensity)"
+        )
+    return g
+
+
 def fit_capture(
     images, lights, intensities, side, method, budget, cfg, log=print, names=None
 ) -> dict:
@@ -536,6 +570,7 @@ def fit_capture(
             ]
         k = rerender_factor(images, ren)
         ren = [(x.numpy().astype(np.float64) * k).astype(np.float32) for x in ren]
+        gains = check_rerender_gains(images, ren, names)
     albedo = np.clip(sp.albedo_linear * k * q, 0.0, None)
     depth_scale = float(sp.height_scale * r.depth / c)  # world units per simulator unit
     if float(np.max(albedo)) > 1.0:
@@ -575,6 +610,7 @@ def fit_capture(
         "input_size": int(n_in),
         "fit_size": int(cfg.size),
         "n_images": len(images),
+        "rerender_gain_per_image": gains.tolist(),
         "lights": [
             {"position": l.tolist(), "intensity": float(e)} for l, e in zip(lights, intensities)
         ],

@@ -108,11 +108,21 @@ def missing_metric_warning(rows: List[Dict[str, Any]], metric_name: Optional[str
     done = [r for r in rows if r["status"] == "done"]
     if not metric_name or not done or any(trial_metric(r, metric_name) is not None for r in done):
         return None
+    from drlab.framework.lab.config import flatten_dotted
+
     keys = _metric_keys(done)
     have = ", ".join(keys[:20]) + (", ..." if len(keys) > 20 else "") if keys else "none"
+    # a key that is there but holds no finite number (a dict, a list, a string, null)
+    prefix = metric_name + "."
+    there = any(
+        k == metric_name or k.startswith(prefix)
+        for r in done
+        for k in flatten_dotted(r.get("metrics") or {})
+    )
+    what = "is no finite number in any" if there else "is in none"
     return (
-        f"warning: metric {metric_name!r}: none of the {len(done)} finished trial(s) has it, "
-        f"so there is no best trial (their metrics: {have})"
+        f"warning: metric {metric_name!r} {what} of the {len(done)} finished trial(s), "
+        f"so there is no best trial (their numeric metrics: {have})"
     )
 
 

@@ -89,16 +89,16 @@ class MeshRenderer:
         label_names: L names (channel names of `segments`).
         uvs: (N, 2) texture coordinates, required for textures (`bump`, `albedo_texture`).
         lights: point lights of the `shaded` pass.
-        lights_follow_cameras: the lights turn with each camera about `light_pivot` (3,)
-            (`settings.turned_light_positions`: their positions are given for a camera on +z),
-            so every view of an orbit is lit alike; each view is then its own Mitsuba render
-            call, whose backward re-renders under that view's lights. False: the lights stay
-            where they are for every view.
         albedo: constant diffuse albedo (linear RGB) when no albedo texture is given.
         bump_shape: (H, W) of the bump map (enables bump mapping in `shaded`); bump_scale its
             strength (Mitsuba `bumpmap` scale).
         albedo_shape: (H, W) of an RGB albedo texture (enables it).
         settings: `RenderSettings`.
+        lights_follow_cameras: the lights turn with each camera about `light_pivot` (3,)
+            (`settings.turned_light_positions`: their positions are given for a camera on +z),
+            so every view of an orbit is lit alike; each view is then its own Mitsuba render
+            call, whose backward re-renders under that view's lights. False: the lights stay
+            where they are for every view.
     """
 
     def __init__(
@@ -111,13 +111,13 @@ class MeshRenderer:
         label_names: Sequence[str] = (),
         uvs=None,
         lights: Sequence[PointLight] = (PointLight(),),
-        lights_follow_cameras: bool = False,
-        light_pivot: Sequence[float] = (0.0, 0.0, 0.0),
         albedo=(0.5, 0.5, 0.5),
         bump_shape: Optional[tuple[int, int]] = None,
         bump_scale: float = 1.0,
         albedo_shape: Optional[tuple[int, int]] = None,
         settings: Optional[RenderSettings] = None,
+        lights_follow_cameras: bool = False,
+        light_pivot: Sequence[float] = (0.0, 0.0, 0.0),
     ):
         unknown = [p for p in passes if p not in PASSES]
         if unknown:

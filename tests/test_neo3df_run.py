@@ -125,38 +125,34 @@ def test_per_case_files(quick_run):
     assert edit["brow_dy_left"] == pytest.approx(-edit["brow_dy_right"])
 
 
+def _external_run(out, views) -> dict:
+    """summary.json of a quick run on external targets: views = [(label PNG, camera JSON)]."""
+    r = _drlab(
+        "run",
+        "neo3df",
+        "quick=true",
+        "target_png=" + ",".join(str(p) for p, _ in views),
+        "target_camera=" + ",".join(str(c) for _, c in views),
+        "--no-tensorboard",
+        "--out",
+        str(out),
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    return json.loads((out / "summary.json").read_text())
+
+
 def test_external_target_with_two_views(quick_run, tmp_path):
     """The external path: two label maps + cameras, from the mean face (identity unknown)."""
     d = quick_run / "images" / "case00"
-    r = _drlab(
-        "run",
-        "neo3df",
-        "quick=true",
-        f"target_png={d / 'target_labels.png'},{d / 'target_labels_side.png'}",
-        f"target_camera={d / 'camera.json'},{d / 'camera_side.json'}",
-        "--no-tensorboard",
-        "--out",
-        str(tmp_path / "ext"),
-    )
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    s = json.loads((tmp_path / "ext" / "summary.json").read_text())
+    front = (d / "target_labels.png", d / "camera.json")
+    side = (d / "target_labels_side.png", d / "camera_side.json")
+    s = _external_run(tmp_path / "ext", [front, side])
     assert s["cases"] == 1 and s["views"] == ["front", "side"] and s["target_kinds"] == ["external"]
     assert s["identity_error_before"] is None
     assert s["miou_after"] > s["miou_before"] + 0.05
-    # the views in the other order: the same fit and the same IoU per view (the evaluation's
-    # seed followed the view's place in the list: mIoU 0.862 against 0.909 for one fit)
-    r = _drlab(
-        "run",
-        "neo3df",
-        "quick=true",
-        f"target_png={d / 'target_labels_side.png'},{d / 'target_labels.png'}",
-        f"target_camera={d / 'camera_side.json'},{d / 'camera.json'}",
-        "--no-tensorboard",
-        "--out",
-        str(tmp_path / "swapped"),
-    )
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    w = json.loads((tmp_path / "swapped" / "summary.json").read_text())
+    # the views in the other order: the same fit and the same IoU (the evaluation's seed
+    # followed the view's place in the list: mIoU 0.862 against 0.909 for one fit)
+    w = _external_run(tmp_path / "swapped", [side, front])
     assert w["miou_after"] == s["miou_after"] and w["miou_before"] == s["miou_before"]
 
 

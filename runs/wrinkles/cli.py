@@ -439,25 +439,34 @@ def target_scale(images, lights, intensities, albedo, size: int) -> float:
 EXPOSURE_SPREAD = 1e3
 
 
+def refuse_spread(ratio: np.ndarray, limit: float, names, against: str, allowed: str) -> None:
+    """`DrlabInputError` naming the brightest and the darkest image when `ratio` (K,) (each
+    image's brightness over what it should be) spreads by more than `limit`; nothing for a
+    non-finite or non-positive ratio (a dark or unlit image: the image checks say so).
+    against / allowed: the message's "brighter than X <against>" and "(at most ...x is
+    <allowed>)"."""
+    from drlab.framework.errors import DrlabInputError
+
+    if not np.all(np.isfinite(ratio)) or ratio.min() <= 0:
+        return
+    hi, lo = int(np.argmax(ratio)), int(np.argmin(ratio))
+    name = (lambda k: str(names[k])) if names else (lambda k: f"image {k + 1}")  # noqa: E731
+    if ratio[hi] > limit * ratio[lo]:
+        raise DrlabInputError(
+            f"{name(hi)} is {ratio[hi] / ratio[lo]:.3g}x brighter than {name(lo)} {against} "
+            f"(at most {limit:g}x is {allowed}): their exposures or the lights file's "
+            "intensities disagree (one exposure for all images, or give each light's intensity)"
+        )
+
+
 def check_exposures(images, lights, intensities, names=None) -> None:
     """`DrlabInputError` when the images (K, each (H, W, 3)) disagree with their lights (K, 3)
     and intensities (K,) (the fit's frame, `canonical_lights`) by more than `EXPOSURE_SPREAD`:
     each image's mean radiance over that of a flat white patch under its own light should be
     about the albedo for all of them. names: the images' files, for the message."""
-    from drlab.framework.errors import DrlabInputError
-
     means = np.array([np.asarray(a, np.float64).mean() for a in images])
     ratio = means / flat_means(lights, intensities, 16)
-    if not np.all(np.isfinite(ratio)) or ratio.min() <= 0:
-        return  # a dark or unlit image: the image checks and the fit say so
-    hi, lo = int(np.argmax(ratio)), int(np.argmin(ratio))
-    name = (lambda k: str(names[k])) if names else (lambda k: f"image {k + 1}")  # noqa: E731
-    if ratio[hi] > EXPOSURE_SPREAD * ratio[lo]:
-        raise DrlabInputError(
-            f"{name(hi)} is {ratio[hi] / ratio[lo]:.3g}x brighter than {name(lo)} for "
-            f"its light (at most {EXPOSURE_SPREAD:g}x is shading): their exposures or the "
-            "lights file's intensities disagree"
-        )
+    refuse_spread(ratio, EXPOSURE_SPREAD, names, "for its light", "shading")
 
 
 #: after the fit, each image's mean over its re-render's should be the same for all images (one
@@ -472,25 +481,13 @@ def check_rerender_gains(images, renders, names=None) -> np.ndarray:
     """Per-image gains (K,) = mean(image) / mean(its re-render) after the fit (images and
     renders (H, W, 3) each, the same lights); `DrlabInputError` naming the brightest and the
     darkest image when they differ by more than `GAIN_SPREAD` (their exposures disagree)."""
-    from drlab.framework.errors import DrlabInputError
-
     g = np.array(
         [
             np.asarray(a, np.float64).mean() / max(np.asarray(x, np.float64).mean(), 1e-300)
             for a, x in zip(images, renders)
         ]
     )
-    if not np.all(np.isfinite(g)) or g.min() <= 0:
-        return g
-    hi, lo = int(np.argmax(g)), int(np.argmin(g))
-    name = (lambda k: str(names[k])) if names else (lambda k: f"image {k + 1}")  # noqa: E731
-    if g[hi] > GAIN_SPREAD * g[lo]:
-        raise DrlabInputError(
-            f"{name(hi)} is {g[hi] / g[lo]:.3g}x brighter than {name(lo)} against the fitted "
-            f"surface under their lights (at most {GAIN_SPREAD:g}x is fit residual): their "
-            "exposures or the lights file's intensities disagree (one exposure for all images, "
-            "or give each light's intensity)"
-        )
+    refuse_spread(g, GAIN_SPREAD, names, "against the fitted surface", "fit residual")
     return g
 
 

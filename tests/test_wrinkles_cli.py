@@ -176,40 +176,42 @@ def test_images_whose_exposures_disagree_with_the_lights_are_refused(capture, tm
     assert "bright.exr is 1e+30x brighter than" in err and "disagree" in err
 
 
-def test_one_image_exposed_twice_as_long_is_refused_after_the_fit(
+def test_images_exposed_otherwise_warn_or_are_refused_after_the_fit(
     capture, cache, tmp_path, monkeypatch, capsys
 ):
     """One image of the capture at 2x its exposure (within the coarse check's 1e3) was fitted,
-    exit 0, with the albedo and relief biased towards it. After the fit every image's mean over
-    its re-render's is compared (`check_rerender_gains`): 2x is refused naming the image, one
-    line, exit 2, nothing written; the consistent capture's gains are within a few percent."""
+    exit 0, silently, with the albedo biased towards it. After the fit every image's mean over
+    its re-render's is compared (`check_rerender_gains`): at 2x a warning names the image (a
+    grazing light over deep relief casts shadows worth up to 1.7x, so 2x is not refused); at
+    4x the fit is refused, one line, exit 2, nothing written. The consistent capture's gains
+    agree to 10 %."""
+    import warnings
+
     from drlab.framework.imaging.files import write_exr
 
     monkeypatch.setenv("DRLAB_CACHE_DIR", str(cache))
     d, paths, imgs, _ = capture
     write_exr(tmp_path / "k0.exr", imgs[0])
-    write_exr(tmp_path / "twice.exr", (imgs[1] * 2.0).astype(np.float32))
-    args = [tmp_path / "k0.exr", tmp_path / "twice.exr", "--lights", d / "lights.json"]
-    args += ["--budget", "4", "--out", str(tmp_path / "o"), "quick=true"]
-    rc = main(["fit", "wrinkles", *map(str, args)])
-    err = capsys.readouterr().err.strip().splitlines()[-1]  # after the build's progress lines
-    assert rc == 2 and err.startswith("drlab fit") and not (tmp_path / "o").exists()
-    assert "twice.exr is 2" in err and "brighter than" in err and "k0.exr" in err
     write_exr(tmp_path / "k1.exr", imgs[1])
-    ok = [tmp_path / "k0.exr", tmp_path / "k1.exr", "--lights", d / "lights.json"]
-    rc = main(
-        [
-            "fit",
-            "wrinkles",
-            *map(str, ok),
-            "--budget",
-            "4",
-            "--out",
-            str(tmp_path / "f"),
-            "quick=true",
-        ]
-    )
-    assert rc == 0, capsys.readouterr().err
+    for gain in (2.0, 4.0):
+        write_exr(tmp_path / f"x{gain:g}.exr", (imgs[1] * gain).astype(np.float32))
+
+    def fit(second, out):  # (exit code, stderr lines: the CLI prints warnings one a line)
+        args = [tmp_path / "k0.exr", tmp_path / second, "--lights", d / "lights.json"]
+        args += ["--budget", "4", "--out", str(tmp_path / out), "quick=true"]
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            rc = main(["fit", "wrinkles", *map(str, args)])
+        return rc, capsys.readouterr().err.strip().splitlines()
+
+    rc, said = fit("x4.exr", "o4")
+    err = said[-1]  # after the build's progress lines
+    assert rc == 2 and err.startswith("drlab fit") and not (tmp_path / "o4").exists()
+    assert "x4.exr is 4" in err and "brighter than" in err and "k0.exr" in err
+    rc, said = fit("x2.exr", "o2")
+    assert rc == 0 and any("warning: " in m and "x2.exr is 2" in m for m in said), said
+    rc, said = fit("k1.exr", "f")
+    assert rc == 0 and not any("brighter than" in m for m in said), said
     gains = json.loads((tmp_path / "f" / "summary.json").read_text())["rerender_gain_per_image"]
     assert max(gains) / min(gains) < 1.1, gains
 

@@ -470,24 +470,40 @@ def check_exposures(images, lights, intensities, names=None) -> None:
 
 
 #: after the fit, each image's mean over its re-render's should be the same for all images (one
-#: exposure); a spread above this means one image was exposed (or lit) otherwise than the lights
-#: file says, which biases the albedo and the relief (measured: one image of 4 at 2x exposure
-#: passed the coarse check above and moved the albedo from 0.573 to 0.724, texture loss 0.46 ->
-#: 2.12). A consistent capture's spread is the fit's own residual: a few percent.
-GAIN_SPREAD = 1.5
+#: exposure). One image of 4 at 2x exposure passed the coarse check above and moved the albedo
+#: from 0.573 to 0.724 (texture loss 0.46 -> 2.12). A consistent capture's spread is the fit's
+#: residual: 1.003 / 1.03 with the light at 45 degrees (relief 0.006 / 0.02), 1.27 at 10 degrees,
+#: 1.41 / 1.72 at 5 degrees (relief 0.02 / 0.04; cast shadows the fit's bump model lacks). So a
+#: spread above GAIN_WARN warns, naming the images, and only one above GAIN_REFUSE, beyond what
+#: shadows gave, is refused.
+GAIN_WARN = 1.25
+GAIN_REFUSE = 3.0
 
 
 def check_rerender_gains(images, renders, names=None) -> np.ndarray:
     """Per-image gains (K,) = mean(image) / mean(its re-render) after the fit (images and
-    renders (H, W, 3) each, the same lights); `DrlabInputError` naming the brightest and the
-    darkest image when they differ by more than `GAIN_SPREAD` (their exposures disagree)."""
+    renders (H, W, 3) each, the same lights); a warning naming the brightest and the darkest
+    image when they differ by more than `GAIN_WARN`, `DrlabInputError` above `GAIN_REFUSE`
+    (their exposures disagree)."""
     g = np.array(
         [
             np.asarray(a, np.float64).mean() / max(np.asarray(x, np.float64).mean(), 1e-300)
             for a, x in zip(images, renders)
         ]
     )
-    refuse_spread(g, GAIN_SPREAD, names, "against the fitted surface", "fit residual")
+    refuse_spread(g, GAIN_REFUSE, names, "against the fitted surface", "shading and shadows")
+    if np.all(np.isfinite(g)) and g.min() > 0 and g.max() > GAIN_WARN * g.min():
+        import warnings
+
+        hi, lo = int(np.argmax(g)), int(np.argmin(g))
+        name = (lambda k: str(names[k])) if names else (lambda k: f"image {k + 1}")  # noqa: E731
+        warnings.warn(
+            f"{name(hi)} is {g[hi] / g[lo]:.3g}x brighter than {name(lo)} against the fitted "
+            "surface: their exposures or the lights file's intensities may disagree (a 2x "
+            "exposure biased the albedo by 26 %), or cast shadows at a grazing light the fit "
+            "does not model (up to 1.7x measured); summary.json lists every image's gain",
+            stacklevel=2,
+        )
     return g
 
 

@@ -439,21 +439,28 @@ def target_scale(images, lights, intensities, albedo, size: int) -> float:
 EXPOSURE_SPREAD = 1e3
 
 
-def refuse_spread(ratio: np.ndarray, limit: float, names, against: str, allowed: str) -> None:
-    """`DrlabInputError` naming the brightest and the darkest image when `ratio` (K,) (each
-    image's brightness over what it should be) spreads by more than `limit`; nothing for a
-    non-finite or non-positive ratio (a dark or unlit image: the image checks say so).
-    against / allowed: the message's "brighter than X <against>" and "(at most ...x is
-    <allowed>)"."""
-    from drlab.framework.errors import DrlabInputError
-
+def brightness_spread(ratio: np.ndarray, names=None):
+    """(spread, brightest image's name, darkest image's name) of `ratio` (K,), each image's
+    brightness over what it should be; None for a non-finite or non-positive ratio (a dark or
+    unlit image: the image checks say so). names: the images' files (else "image k")."""
     if not np.all(np.isfinite(ratio)) or ratio.min() <= 0:
-        return
+        return None
     hi, lo = int(np.argmax(ratio)), int(np.argmin(ratio))
     name = (lambda k: str(names[k])) if names else (lambda k: f"image {k + 1}")  # noqa: E731
-    if ratio[hi] > limit * ratio[lo]:
+    return float(ratio[hi] / ratio[lo]), name(hi), name(lo)
+
+
+def refuse_spread(ratio: np.ndarray, limit: float, names, against: str, allowed: str) -> None:
+    """`DrlabInputError` naming the brightest and the darkest image when `ratio` (K,) spreads
+    by more than `limit` (`brightness_spread`). against / allowed: the message's "brighter
+    than X <against>" and "(at most ...x is <allowed>)"."""
+    from drlab.framework.errors import DrlabInputError
+
+    got = brightness_spread(ratio, names)
+    if got is not None and got[0] > limit:
+        spread, hi, lo = got
         raise DrlabInputError(
-            f"{name(hi)} is {ratio[hi] / ratio[lo]:.3g}x brighter than {name(lo)} {against} "
+            f"{hi} is {spread:.3g}x brighter than {lo} {against} "
             f"(at most {limit:g}x is {allowed}): their exposures or the lights file's "
             "intensities disagree (one exposure for all images, or give each light's intensity)"
         )
@@ -492,13 +499,13 @@ def check_rerender_gains(images, renders, names=None) -> np.ndarray:
         ]
     )
     refuse_spread(g, GAIN_REFUSE, names, "against the fitted surface", "shading and shadows")
-    if np.all(np.isfinite(g)) and g.min() > 0 and g.max() > GAIN_WARN * g.min():
+    got = brightness_spread(g, names)
+    if got is not None and got[0] > GAIN_WARN:
         import warnings
 
-        hi, lo = int(np.argmax(g)), int(np.argmin(g))
-        name = (lambda k: str(names[k])) if names else (lambda k: f"image {k + 1}")  # noqa: E731
+        spread, hi, lo = got
         warnings.warn(
-            f"{name(hi)} is {g[hi] / g[lo]:.3g}x brighter than {name(lo)} against the fitted "
+            f"{hi} is {spread:.3g}x brighter than {lo} against the fitted "
             "surface: their exposures or the lights file's intensities may disagree (a 2x "
             "exposure biased the albedo by 26 %), or cast shadows at a grazing light the fit "
             "does not model (up to 1.7x measured); summary.json lists every image's gain",

@@ -16,7 +16,7 @@ Masks are per label: ``(L, H, W)`` or batched ``(B, L, H, W)``; values in [0, 1]
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -62,16 +62,22 @@ def hard_iou(
     threshold: float = 0.5,
     per_image: bool = False,
     empty: float = 1.0,
+    valid: Optional[torch.Tensor] = None,
 ) -> torch.Tensor:
     """Per-label IoU of ``pred > threshold`` vs ``target > threshold``.
 
     pred, target: (L,H,W) or (B,L,H,W). Returns (L,): intersection and union summed over the
     batch and the pixels; with ``per_image=True`` and a batch, (B,L). A label empty in both
     masks gets ``empty`` (default 1: perfect agreement; pass ``float('nan')`` to mark it).
+    valid: (H,W) (or broadcastable to pred), pixels where it is <= 0.5 are left out of both
+    the intersection and the union (an ignored class of the target); None: every pixel.
     Not differentiable (use :func:`soft_iou_loss`)."""
     _check(pred, target)
     p = pred > threshold
     t = target > threshold
+    if valid is not None:
+        keep = valid > 0.5
+        p, t = p & keep, t & keep
     dims = (-2, -1) if (per_image or p.ndim == 3) else (0, -2, -1)
     inter = (p & t).sum(dim=dims).double()
     union = (p | t).sum(dim=dims).double()
@@ -79,10 +85,15 @@ def hard_iou(
     return torch.where(union > 0, iou, torch.full_like(iou, empty)).float()
 
 
-def mean_iou(pred: torch.Tensor, target: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
+def mean_iou(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    threshold: float = 0.5,
+    valid: Optional[torch.Tensor] = None,
+) -> torch.Tensor:
     """Mean hard IoU over labels (scalar); labels empty in both masks are left out
-    (1.0 if every label is empty)."""
-    iou = hard_iou(pred, target, threshold, empty=float("nan"))
+    (1.0 if every label is empty); `valid` as in :func:`hard_iou`."""
+    iou = hard_iou(pred, target, threshold, empty=float("nan"), valid=valid)
     valid = ~torch.isnan(iou)
     return iou[valid].mean() if bool(valid.any()) else torch.tensor(1.0)
 

@@ -18,7 +18,11 @@ External targets (`load_target`):
 - a label PNG: one integer per pixel, single channel (8 or 16 bit; an RGB PNG is accepted only
   when R = G = B). 0 is background; the value k >= 1 is the k-th name of the label list
   (``label_names`` of the camera JSON, else the scene's), unless the JSON gives an explicit
-  ``"label_values": {name: int}``;
+  ``"label_values": {name: int}``. Pixels to leave out of the fit and of its IoU (hair over the
+  forehead, a parser's "unknown" 255...) are those of ``"ignore_values": [int, ...]`` and, by
+  default (``extra_labels="ignore"``), those of named classes the scene has no segment for
+  (hair, neck, cloth: the face's surface may lie under them); ``extra_labels="background"``
+  counts them as background instead. A class named background / bg counts as background;
 - a camera JSON in the manifest format of `drlab render` (``{"label_names": [...],
   "views": [{"name", "to_world", "fov_deg", "fov_axis", "width", "height"}, ...]}``) or one bare
   view dict. With several views, ``view=`` (name or index) picks one (default: the one named
@@ -248,12 +252,16 @@ def parser_like(
 # ----------------------------------------------------------------------------------- targets
 @dataclass
 class Target:
-    """An external target: (L, H, W) one-hot masks in the order of `label_names`, the camera."""
+    """An external target: (L, H, W) one-hot masks in the order of `label_names`, the camera,
+    and `valid` (H, W) float 1 / 0: 0 where a pixel is left out (an ignored class; see
+    `load_target`), None when every pixel counts. Ignored pixels are 0 in every mask and in
+    `label_map`."""
 
     masks: torch.Tensor
     camera: Camera
     label_names: tuple
     label_map: np.ndarray
+    valid: Optional[torch.Tensor] = None
 
 
 def _read_json(path: Path) -> object:
@@ -336,14 +344,20 @@ def load_target(
     label_names: Optional[Sequence[str]] = None,
     view: Union[str, int, None] = None,
     label_values: Optional[Mapping[str, int]] = None,
+    extra_labels: str = "ignore",
 ) -> Target:
     """Read an external target: label PNG + camera JSON (manifest format; see module docstring).
 
     label_names: the labels wanted, in the order of the returned masks (default: the builtin
     face's). The PNG's integers map to names through `label_values` (argument, else the JSON's
     ``label_values``, else 1 + the index in the JSON's ``label_names``, else 1 + the index in
-    `label_names`). Raises DrlabInputError on a missing/corrupt file, a bad camera, a size
-    mismatch, a value with no label or a wanted label the file does not define."""
+    `label_names`). Pixels of the JSON's ``ignore_values`` and (``extra_labels="ignore"``) of
+    named classes that are not in `label_names` are left out (`Target.valid` 0; a warning
+    names the classes); ``extra_labels="background"`` makes the latter background. Raises
+    DrlabInputError on a missing/corrupt file, a bad camera, a size mismatch, a value with no
+    label or a wanted label the file does not define."""
+    if extra_labels not in ("ignore", "background"):
+        raise DrlabInputError(f"extra_labels={extra_labels!r}: use ignore or background")
     png, cj = Path(label_png), Path(camera_json)
     doc = _read_json(cj)
     vd = _pick_view(doc, cj, view)
@@ -395,13 +409,14 @@ def load_target(
                 "segment needs a value of its own (measured: both lips on one value fitted "
                 "them to IoU 0.42 / 0.54)"
             )
+    ignore_values = _ignore_values(doc, cj, label_values, label_names)
     lm = _read_label_png(png)
     if lm.shape != (cam.height, cam.width):
         raise DrlabInputError(
             f"{png}: size {lm.shape[1]}x{lm.shape[0]} does not match the camera "
             f"{cam.width}x{cam.height} of {cj}"
         )
-    known = set(label_values.values()) | {0}
+    known = set(label_values.values()) | {0} | set(ignore_values)
     bad = sorted(set(np.unique(lm).tolist()) - known)
     if bad:
         raise DrlabInputError(
@@ -409,39 +424,97 @@ def load_target(
             f"{sorted(label_values.values())})"
         )
     extra = {
-        m: v for m, v in label_values.items() if m not in label_names and bool((lm == v).any())
+        m: v
+        for m, v in label_values.items()
+        if m not in label_names
+        and m.lower() not in BACKGROUND_NAMES
+        and v not in ignore_values
+        and bool((lm == v).any())
     }
     if extra:
         import warnings
 
+        if extra_labels == "ignore":
+            fate = (
+                "their pixels are left out of the fit and its IoU (the face's surface may lie "
+                "under them; extra_labels=background counts them as background)"
+            )
+        else:
+            fate = (
+                "their pixels count as background, where the face's own surface may be (a fit "
+                "and its IoU read them as misses)"
+            )
         warnings.warn(
             f"{png}: label(s) "
             + ", ".join(f"{m!r} (value {v}, {int((lm == v).sum())} px)" for m, v in extra.items())
-            + f" are not segments of the scene ({', '.join(label_names)}): their pixels count "
-            "as background, where the face's own surface may be (a fit and its IoU read them "
-            "as misses)",
+            + f" are not segments of the scene ({', '.join(label_names)}): {fate}",
             stacklevel=2,
         )
+    left_out = set(ignore_values) | (set(extra.values()) if extra_labels == "ignore" else set())
     masks = torch.stack([torch.from_numpy(lm == label_values[n]).float() for n in label_names])
     remapped = np.zeros_like(lm)
     for k, n in enumerate(label_names):
         remapped[lm == label_values[n]] = k + 1
-    return Target(masks=masks, camera=cam, label_names=label_names, label_map=remapped)
+    valid = None
+    out = np.isin(lm, sorted(left_out)) if left_out else None
+    if out is not None and out.any():
+        if out.all():
+            raise DrlabInputError(f"{png}: every pixel is an ignored class; nothing to fit")
+        valid = torch.from_numpy(~out).float()
+    return Target(masks=masks, camera=cam, label_names=label_names, label_map=remapped, valid=valid)
+
+
+#: class names that mean "no object" when a label file names them (they stay background)
+BACKGROUND_NAMES = ("background", "bg", "none", "void")
+
+
+def _ignore_values(
+    doc: object, path: Path, label_values: Mapping[str, int], label_names: Sequence[str]
+) -> tuple:
+    """The camera JSON's ``ignore_values`` (ints >= 1, none of them a wanted segment's value)."""
+    raw = doc.get("ignore_values", []) if isinstance(doc, dict) else []
+    if not isinstance(raw, list) or not all(
+        isinstance(v, int) and not isinstance(v, bool) for v in raw
+    ):
+        raise DrlabInputError(f"{path}: 'ignore_values' must be a list of integers")
+    if any(v <= 0 for v in raw):
+        raise DrlabInputError(f"{path}: 'ignore_values' must be >= 1 (0 is the background)")
+    clash = [n for n in label_names if label_values[n] in raw]
+    if clash:
+        raise DrlabInputError(
+            f"{path}: 'ignore_values' holds the value {label_values[clash[0]]} of the segment "
+            f"{clash[0]!r}"
+        )
+    return tuple(raw)
+
+
+#: the label value `save_target` gives left-out pixels (the camera JSON lists it in ignore_values)
+IGNORE_VALUE = 255
 
 
 def save_target(
-    label_png, camera_json, masks: torch.Tensor, camera: Camera, label_names: Sequence[str]
+    label_png,
+    camera_json,
+    masks: torch.Tensor,
+    camera: Camera,
+    label_names: Sequence[str],
+    valid: Optional[torch.Tensor] = None,
 ) -> None:
     """Write (L, H, W) masks as a label PNG (0 background, k + 1 = label k; 8 bit) and the camera
-    as a one-view manifest, readable by `load_target`. Both writes are atomic."""
+    as a one-view manifest, readable by `load_target`. `valid` (H, W) (None: all pixels count):
+    pixels where it is 0 get IGNORE_VALUE, listed in the JSON's ``ignore_values``. Both writes
+    are atomic."""
     from drlab.framework.atomic import atomic_write_text
     from drlab.framework.imaging.files import write_png
 
     lm = masks_to_label_map(masks)
-    if lm.max() > 255:
-        raise DrlabInputError("save_target: more than 255 labels")
-    write_png(label_png, lm.astype(np.uint8))
+    if lm.max() >= IGNORE_VALUE:
+        raise DrlabInputError(f"save_target: {IGNORE_VALUE} labels or more")
     doc = {"label_names": list(label_names), "views": [{**camera.as_dict(), "level": camera.level}]}
+    if valid is not None and bool((valid < 0.5).any()):
+        lm = np.where((valid < 0.5).numpy(), IGNORE_VALUE, lm)
+        doc["ignore_values"] = [IGNORE_VALUE]
+    write_png(label_png, lm.astype(np.uint8))
     atomic_write_text(camera_json, json.dumps(doc, indent=2))
 
 
@@ -454,13 +527,14 @@ def load_targets(
     label_pngs: Union[str, Sequence],
     camera_jsons: Union[str, Sequence],
     label_names: Optional[Sequence[str]] = None,
+    extra_labels: str = "ignore",
 ) -> list[Target]:
     """Several views of one face: label PNGs with their cameras (e.g. a front and a side view).
 
     `label_pngs` / `camera_jsons`: lists of paths or comma-separated strings. Either one camera
     JSON per PNG (in the same order), or ONE camera JSON (a manifest) holding one view per PNG,
-    taken in the manifest's order. Each view is read by `load_target`; raises DrlabInputError
-    for a count mismatch or any file problem."""
+    taken in the manifest's order. Each view is read by `load_target` (`extra_labels` passed
+    on); raises DrlabInputError for a count mismatch or any file problem."""
     pngs = split_list(label_pngs) if isinstance(label_pngs, str) else [str(p) for p in label_pngs]
     cams = (
         split_list(camera_jsons)
@@ -470,13 +544,17 @@ def load_targets(
     if not pngs:
         raise DrlabInputError("target_png: no label PNG given")
     if len(cams) == len(pngs):
-        return [load_target(p, c, label_names=label_names) for p, c in zip(pngs, cams)]
+        return [
+            load_target(p, c, label_names=label_names, extra_labels=extra_labels)
+            for p, c in zip(pngs, cams)
+        ]
     if len(cams) == 1:
         doc = _read_json(Path(cams[0]))
         views = doc.get("views") if isinstance(doc, dict) else None
         if isinstance(views, list) and len(views) == len(pngs):
             return [
-                load_target(p, cams[0], label_names=label_names, view=i) for i, p in enumerate(pngs)
+                load_target(p, cams[0], label_names=label_names, view=i, extra_labels=extra_labels)
+                for i, p in enumerate(pngs)
             ]
         n = len(views) if isinstance(views, list) else 1
         raise DrlabInputError(

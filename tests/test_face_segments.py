@@ -230,11 +230,10 @@ def test_label_png_round_trip(tmp_path, fm):
     assert torch.equal(t3.masks, masks)
 
 
-def test_a_value_shared_by_two_segments_is_refused_and_an_unknown_class_warns(tmp_path, fm):
+def test_a_value_shared_by_two_segments_is_refused(tmp_path, fm):
     """`label_values` mapping two of the scene's segments to one value (a parser with one
     "lips" class) was loaded, each lip getting the other's pixels (fitted to IoU 0.42 / 0.54):
-    refused, naming both. A class of the file that is no segment of the scene ("hair") counts
-    as background, which is said in a warning naming it and its pixel count."""
+    refused, naming both."""
     cam = default_camera(32)
     lm = np.zeros((32, 32), np.int64)
     lm[2:10, 3:20] = 1
@@ -246,15 +245,86 @@ def test_a_value_shared_by_two_segments_is_refused_and_an_unknown_class_warns(tm
     with pytest.raises(DrlabInputError, match="'upper_lip' and 'lower_lip' share the label value"):
         load_target(tmp_path / "t.png", tmp_path / "cam.json", label_names=fm.label_names,
                     label_values=vals)  # fmt: skip
-    hair = lm.copy()
-    hair[0:2, :] = 7
-    Image.fromarray(hair.astype(np.uint8)).save(tmp_path / "hair.png")
+
+
+def _hair_target(tmp_path, fm, names_extra=("hair",), value=7):
+    """A 32 px label map with skin, upper lip and a 2-row band of class `value` named
+    names_extra[0] (written with its camera JSON); returns (png, json, clean masks, band)."""
+    cam = default_camera(32)
+    lm = np.zeros((32, 32), np.int64)
+    lm[2:10, 3:20] = 1
+    lm[25:30, :] = 5
+    masks = label_map_to_masks(lm, 6)
+    save_target(tmp_path / "t.png", tmp_path / "cam.json", masks, cam, fm.label_names)
+    band = np.zeros((32, 32), bool)
+    band[0:4, 2:18] = True  # over skin (rows 2-3) and background (rows 0-1)
+    lm[band] = value
+    Image.fromarray(lm.astype(np.uint8)).save(tmp_path / "hair.png")
     doc = json.loads((tmp_path / "cam.json").read_text())
-    doc["label_names"] = [*fm.label_names, "hair"]
+    doc["label_names"] = [*fm.label_names, *names_extra]
     (tmp_path / "hair.json").write_text(json.dumps(doc))
-    with pytest.warns(UserWarning, match=r"hair.png: label\(s\) 'hair' \(value 7, 64 px\)"):
-        t = load_target(tmp_path / "hair.png", tmp_path / "hair.json", label_names=fm.label_names)
-    assert torch.equal(t.masks, masks)
+    return tmp_path / "hair.png", tmp_path / "hair.json", masks, band
+
+
+def test_a_class_the_scene_lacks_is_left_out_by_default_or_background(tmp_path, fm):
+    """A parser's "hair" over the forehead counted as background, so the fit pulled the face
+    away from it (measured, a 128 px fringe over 28 % of the face's height: skin IoU against the
+    unoccluded face 0.838 as background, 0.934 left out, 0.975 with no hair). By default its
+    pixels are left out (`valid` 0 there, every mask 0), with a warning; extra_labels=
+    background gives the old reading, also named in a warning."""
+    png, cj, masks, band = _hair_target(tmp_path, fm)
+    with pytest.warns(
+        UserWarning, match=r"hair.png: label\(s\) 'hair' \(value 7, 64 px\).*left out"
+    ):
+        t = load_target(png, cj, label_names=fm.label_names)
+    assert t.valid is not None and t.valid.shape == (32, 32)
+    assert torch.equal(t.valid, torch.from_numpy(~band).float())
+    assert torch.equal(t.masks, masks * t.valid)  # skin under the hair is not claimed either
+    assert (t.label_map[band] == 0).all()
+    with pytest.warns(UserWarning, match="count as background"):
+        b = load_target(png, cj, label_names=fm.label_names, extra_labels="background")
+    assert b.valid is None and torch.equal(b.masks, masks * torch.from_numpy(~band).float())
+    with pytest.raises(DrlabInputError, match="extra_labels='nope'"):
+        load_target(png, cj, label_names=fm.label_names, extra_labels="nope")
+
+
+def test_a_background_class_stays_background_and_ignore_values_are_left_out(tmp_path, fm):
+    """A class named "background" is no object (no warning, every pixel counts); the JSON's
+    ``ignore_values`` (a parser's 255 "unknown") are left out; a value both ignored and a
+    segment's, a non-list or a value < 1 is refused naming the key."""
+    import warnings
+
+    png, cj, masks, band = _hair_target(tmp_path, fm, names_extra=("background",))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t = load_target(png, cj, label_names=fm.label_names)
+    assert t.valid is None
+    png, cj, masks, band = _hair_target(tmp_path, fm, names_extra=(), value=255)
+    doc = json.loads(cj.read_text())
+    with pytest.raises(DrlabInputError, match=r"pixel value\(s\) \[255\] are no label"):
+        load_target(png, cj, label_names=fm.label_names)
+    doc["ignore_values"] = [255]
+    cj.write_text(json.dumps(doc))
+    t = load_target(png, cj, label_names=fm.label_names)
+    assert torch.equal(t.valid, torch.from_numpy(~band).float())
+    for bad, msg in (([1], "value 1 of the segment 'skin'"), ([0], ">= 1"), (255, "list")):
+        doc["ignore_values"] = bad
+        cj.write_text(json.dumps(doc))
+        with pytest.raises(DrlabInputError, match=f"hair.json: 'ignore_values'.*{msg}"):
+            load_target(png, cj, label_names=fm.label_names)
+
+
+def test_save_target_keeps_the_left_out_pixels(tmp_path, fm):
+    """The run's own target_labels.png (the external-target format) writes left-out pixels as
+    255 with ``ignore_values: [255]``: reading it back gives the same masks and `valid`."""
+    png, cj, masks, band = _hair_target(tmp_path, fm)
+    with pytest.warns(UserWarning):
+        t = load_target(png, cj, label_names=fm.label_names)
+    save_target(tmp_path / "o.png", tmp_path / "o.json", t.masks, t.camera, fm.label_names,
+                valid=t.valid)  # fmt: skip
+    assert json.loads((tmp_path / "o.json").read_text())["ignore_values"] == [255]
+    back = load_target(tmp_path / "o.png", tmp_path / "o.json", label_names=fm.label_names)
+    assert torch.equal(back.masks, t.masks) and torch.equal(back.valid, t.valid)
 
 
 def test_loads_a_drlab_render_manifest(tmp_path, fm):

@@ -10,7 +10,14 @@ import torch
 from drlab.framework.faces.builtin import builtin_face
 from drlab.losses.silhouette import fuzzy_iou_loss, soft_iou_loss
 from drlab.runs.neo3df import cases as C
-from drlab.runs.neo3df.fit import FitSettings, JointFit, Stage, View, start_patterns
+from drlab.runs.neo3df.fit import (
+    FitSettings,
+    JointFit,
+    Stage,
+    View,
+    masked_blur,
+    start_patterns,
+)
 from drlab.runs.neo3df.part_blend import PARTS, PartBlend
 from drlab.scenes.face_segments import gaussian_blur
 
@@ -225,3 +232,21 @@ def test_target_blur_compares_a_blurred_target_with_an_equally_blurred_render(fm
         loss[tb] = float(fit.data_loss(V, False, 0.5, seed=0)[0])
     assert loss[1.5] < 0.15 * loss[0.0], loss
     assert loss[1.5] < 0.02, loss
+
+
+def test_masked_blur_reads_neither_the_left_out_pixels_nor_their_content():
+    """Normalised convolution over the valid pixels: an all-valid mask gives the plain blur;
+    a segment that runs into a left-out band keeps its value up to the band (a plain blur
+    there reads the band as background: ~0.5 at its edge); what lies under the band does
+    not matter; the band itself is 0."""
+    m = torch.zeros(1, 24, 24)
+    m[0, 4:20, 4:20] = 1
+    assert torch.allclose(masked_blur(m, 2.0, torch.ones(24, 24)), gaussian_blur(m, 2.0), atol=1e-6)
+    valid = torch.ones(24, 24)
+    valid[:, 12:16] = 0
+    cut = m * valid  # the target's masks are 0 where left out
+    out = masked_blur(cut, 2.0, valid)
+    assert float(out[0, 12, 11]) > 0.99 and float(gaussian_blur(cut, 2.0)[0, 12, 11]) < 0.75
+    assert torch.allclose(out, masked_blur(m, 2.0, valid), atol=1e-6)
+    assert float(out[0, :, 12:16].abs().max()) == 0.0
+    assert masked_blur(m, 2.0, None) is not None and torch.equal(masked_blur(m, 0.0, None), m)

@@ -156,6 +156,58 @@ def test_external_target_with_two_views(quick_run, tmp_path):
     assert w["miou_after"] == s["miou_after"] and w["miou_before"] == s["miou_before"]
 
 
+def _skin_iou_against(run_dir: Path, clean_png: Path) -> float:
+    """Skin IoU of a run's final render (after_segments.exr) against a clean label PNG."""
+    import numpy as np
+    import torch
+    from PIL import Image
+
+    from drlab.framework.imaging.files import read_exr
+    from drlab.losses.silhouette import hard_iou
+
+    a, ch = read_exr(run_dir / "images" / "case00" / "after_segments.exr")
+    pred = torch.from_numpy(np.ascontiguousarray(a[..., list(ch).index("skin")]))[None].float()
+    lab = np.asarray(Image.open(clean_png)).astype(np.int64)
+    return float(hard_iou(pred, torch.from_numpy(lab == 1)[None].float())[0])
+
+
+def test_hair_over_the_forehead_is_left_out_not_background(quick_run, tmp_path):
+    """A parser's "hair" class over the forehead (the camera JSON names it; the face model has
+    no such segment) counted as background, so the fit shrank the face away from it. Left out
+    (the default), the fit's skin against the unoccluded face is better than as background;
+    the run's target_labels.png keeps the left-out pixels (255, ignore_values)."""
+    import numpy as np
+    from PIL import Image
+
+    d = quick_run / "images" / "case00"  # a clean case: its target is the face itself
+    lab = np.asarray(Image.open(d / "target_labels.png")).astype(np.uint8)
+    ys, xs = np.nonzero(lab)
+    cut = int(ys.min() + 0.28 * (ys.max() - ys.min()))
+    hair = lab.copy()
+    top = np.zeros(lab.shape, bool)
+    top[:cut, max(0, xs.min() - 4) : xs.max() + 4] = True
+    hair[top] = 7
+    Image.fromarray(hair).save(tmp_path / "hair.png")
+    doc = json.loads((d / "camera.json").read_text())
+    doc["label_names"] = list(SEGMENTS) + ["hair"]
+    (tmp_path / "hair.json").write_text(json.dumps(doc))
+    iou = {}
+    for mode in ("ignore", "background"):
+        r = _drlab(
+            "run", "neo3df", "joint_steps=40", "local_steps=0", "eval_spp=4",
+            f"target_png={tmp_path / 'hair.png'}",
+            f"target_camera={tmp_path / 'hair.json'}", f"extra_labels={mode}",
+            "--no-tensorboard", "--out", str(tmp_path / mode),
+        )  # fmt: skip
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+        assert r.stderr.count("'hair' (value 7") == 1  # one warning, not one per reading
+        iou[mode] = _skin_iou_against(tmp_path / mode, d / "target_labels.png")
+    assert iou["ignore"] > iou["background"] + 0.03, iou
+    saved = tmp_path / "ignore" / "images" / "case00"
+    assert json.loads((saved / "camera.json").read_text())["ignore_values"] == [255]
+    assert (np.asarray(Image.open(saved / "target_labels.png")) == 255).sum() == top.sum()
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

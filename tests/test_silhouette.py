@@ -43,6 +43,19 @@ def test_hard_iou_known_values():
     assert torch.allclose(hard_iou(0.49 * p, t), torch.tensor([0.0, 0.0, 0.0, 1.0]))
 
 
+def test_hard_iou_leaves_out_the_invalid_pixels():
+    """valid (H, W): pixels where it is 0 count in neither the intersection nor the union.
+    Label 0 (p cols 0-3, t cols 2-5 of rows 0-3): with cols 0-1 left out, inter 8 / union 16."""
+    p, t = _squares()
+    valid = torch.ones(10, 10)
+    valid[:, 0:2] = 0
+    iou = hard_iou(p, t, valid=valid)
+    assert torch.allclose(iou, torch.tensor([0.5, 1.0, 1.0, 1.0]))  # label 2 (cols 0-1) now empty
+    assert torch.isnan(hard_iou(p, t, valid=valid, empty=float("nan"))[2])
+    assert torch.isclose(mean_iou(p, t, valid=valid), torch.tensor((0.5 + 1.0) / 2))
+    assert torch.equal(hard_iou(p, t, valid=torch.ones(10, 10)), hard_iou(p, t))
+
+
 def test_hard_iou_batched():
     p, t = _squares()
     pb = torch.stack([p, t])  # image 2: perfect agreement

@@ -54,7 +54,9 @@ External target: ``target_png=FILE[,FILE...] target_camera=FILE.json[,FILE.json.
 case to that label map (or several views of one face) from the mean face; IoU is measured
 against the given target (no ground truth for identity or offsets). A label PNG holds one id
 per pixel (8/16-bit grey, R = G = B, or palette indices): 0 background, k = the k-th name of
-the camera JSON's ``label_names`` (else skin, eyebrows, eyes, nose, upper_lip, lower_lip). A
+the camera JSON's ``label_names`` (else skin, eyebrows, eyes, nose, upper_lip, lower_lip).
+Pixels of classes the model has no segment for (hair, neck...) and of the JSON's
+``ignore_values`` are left out of the fit and of the IoU (``extra_labels``). A
 camera JSON is a `drlab render` manifest or one of its views (to_world, fov_deg, fov_axis,
 width, height). `runs.neo3df.targets.load_external` checks them before the run directory
 exists (a PNG, 16..4096 px, an orthonormal rotation, the face model in view), maps a
@@ -176,6 +178,11 @@ class Neo3dfConfig:
     target_noise: float = 0.2  # amplitude of the `noise` targets' label noise
     target_png: str = ""  # external target: label PNG(s), comma-separated for several views
     target_camera: str = ""  # ... and camera JSON(s) (one per PNG, or one manifest)
+    extra_labels: str = "ignore"
+    """external targets only: pixels of a class the face model has no segment for (hair, neck,
+    cloth in the camera JSON's label_names / label_values) are left out of the fit and of its
+    IoU (ignore), or count as background (background: hair over the forehead then reads as
+    'no face there'). The JSON's ignore_values are always left out"""
     fit_pose: bool = True
     """external targets only: also fit a similarity pose of the face (rotation about the
     model's centre, translation, scale; stages 1 and 3), since a user's head is seldom exactly
@@ -289,6 +296,8 @@ def _validate(cfg: Neo3dfConfig) -> None:
                 raise ConfigError(f"joint_losses.{name}={w}: {exc}") from None
         if not any(float(w) != 0 for w in cfg.joint_losses.values()):
             raise ConfigError("joint_losses: no data term with a non-zero weight")
+    if cfg.extra_labels not in ("ignore", "background"):
+        raise _bad("extra_labels", cfg.extra_labels, "use ignore or background")
     if bool(cfg.target_png) != bool(cfg.target_camera):
         which = "target_camera" if cfg.target_png else "target_png"
         raise ConfigError(f"{which}=: give both target_png and target_camera (or neither)")
@@ -445,7 +454,13 @@ def check_inputs(cfg: Neo3dfConfig) -> None:
         from drlab.framework.faces.builtin import builtin_face
         from drlab.runs.neo3df.targets import load_external
 
-        load_external(cfg.target_png, cfg.target_camera, builtin_face(), warn=True)
+        load_external(
+            cfg.target_png,
+            cfg.target_camera,
+            builtin_face(),
+            warn=True,
+            extra_labels=cfg.extra_labels,
+        )
 
 
 @experiment(
@@ -495,7 +510,9 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     names = tuple(fm.label_names)
     external = None
     if cfg.target_png:
-        external = load_external(cfg.target_png, cfg.target_camera, fm, warn=False)
+        external = load_external(
+            cfg.target_png, cfg.target_camera, fm, warn=False, extra_labels=cfg.extra_labels
+        )
         n_cases = 1
         cameras = [t.camera for t in external]
         view_names = [t.camera.name or f"view{i}" for i, t in enumerate(external)]
@@ -556,7 +573,16 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         gen = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + 7919 * c + 1)
         if external is not None:
             targets = [t.masks for t in external]
-            return dict(kind="external", gt=targets, targets=targets, beta=None, psi=None, off=None)
+            valid = [t.valid for t in external]  # None, or (H, W) 0 where a class is left out
+            return dict(
+                kind="external",
+                gt=targets,
+                targets=targets,
+                valid=valid,
+                beta=None,
+                psi=None,
+                off=None,
+            )
         kind = cfg.target_kinds[c % len(cfg.target_kinds)]
         beta, _ = fm.sample_codes(1, generator=gen, scale=cfg.identity_scale)
         beta = beta[0]
@@ -597,10 +623,12 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         case.update(gt=gt, targets=targets)
         return case
 
-    def iou_views(preds, refs):
-        """(per-segment IoU averaged over the views (L,), per-view mIoU list)."""
-        ious = [hard_iou(p, r) for p, r in zip(preds, refs)]
-        return torch.stack(ious).mean(0), [float(mean_iou(p, r)) for p, r in zip(preds, refs)]
+    def iou_views(preds, refs, valid):
+        """(per-segment IoU averaged over the views (L,), per-view mIoU list); `valid`: per view
+        None or (H, W), 0 where the target's pixel is left out."""
+        ious = [hard_iou(p, r, valid=v) for p, r, v in zip(preds, refs, valid)]
+        miou = [float(mean_iou(p, r, valid=v)) for p, r, v in zip(preds, refs, valid)]
+        return torch.stack(ious).mean(0), miou
 
     part_masks = [fm.labels == names.index(p) for p in PARTS]
 
@@ -629,11 +657,11 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     def sfx(i):
         return "" if i == 0 else f"_{view_names[i]}"
 
-    def log_pictures(c, tag, preds, refs, with_umi=True):
-        for i, (p, r) in enumerate(zip(preds, refs)):
+    def log_pictures(c, tag, preds, refs, valid, with_umi=True):
+        for i, (p, r, v) in enumerate(zip(preds, refs, valid)):
             run.log_image(f"case{c:02d}/render_{tag}{sfx(i)}", segments_rgb(p))
-            if with_umi:
-                img, _ = umi_image(p, r, names, scale=2)
+            if with_umi:  # left-out pixels are neither union nor intersection
+                img, _ = umi_image(p if v is None else p * v, r, names, scale=2)
                 run.log_image(f"case{c:02d}/umi_{tag}{sfx(i)}", srgb_to_linear(img / 255.0))
 
     state = run.restore()
@@ -648,6 +676,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         cdir = run.out / "images" / f"case{c:02d}"
         cdir.mkdir(parents=True, exist_ok=True)
         gt, targets = case["gt"], case["targets"]
+        valid = case.get("valid") or [None] * len(cameras)
         pred0 = render_eval(fm.template, seed=20_000 + c)
         target_blur = [
             extra_blur_px(border_softness_px(t), border_softness_px(p))
@@ -666,15 +695,21 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     cs,
                     None if cs is None else downsample(tgt, cs.shape),
                     target_blur=target_blur[i],
+                    valid=valid[i],
                 )
             )
             save_target(
-                cdir / f"target_labels{sfx(i)}.png", cdir / f"camera{sfx(i)}.json", tgt, cam, names
+                cdir / f"target_labels{sfx(i)}.png",
+                cdir / f"camera{sfx(i)}.json",
+                tgt,
+                cam,
+                names,
+                valid=valid[i],
             )
         fit = JointFit(fm, blend, views, stages, settings, losses)
         iou_m = None  # IoU before the local stage (set when it starts)
-        iou0, views0 = iou_views(pred0, gt)
-        iou0_t, _ = iou_views(pred0, targets)
+        iou0, views0 = iou_views(pred0, gt, valid)
+        iou0_t, _ = iou_views(pred0, targets, valid)
         err0 = errors(
             torch.zeros(fm.n_shape),
             torch.zeros(fm.n_expr),
@@ -682,9 +717,9 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
             case,
             fm.template.double(),
         )
-        log_pictures(c, "before", pred0, gt)
-        log_pictures(c, "gt", gt, gt, with_umi=False)
-        log_pictures(c, "target", targets, targets, with_umi=False)
+        log_pictures(c, "before", pred0, gt, valid)
+        log_pictures(c, "gt", gt, gt, valid, with_umi=False)
+        log_pictures(c, "target", targets, targets, valid, with_umi=False)
 
         def guard(terms, params, gstep=None):
             if terms is not None:
@@ -705,15 +740,15 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
             done = fit.last_step_of_stage(s)
             if done is not None and done + 1 < len(stages) and stages[done + 1].name == "local":
                 Vm = fit.vertices("cotangent", torch.float64).float()  # the model's own fit
-                iou_m, _ = iou_views(render_eval(Vm, seed=35_000 + c), gt)
+                iou_m, _ = iou_views(render_eval(Vm, seed=35_000 + c), gt, valid)
                 rec["eval/miou_after_model"] = float(iou_m.mean())
             if s == spc - 1:
                 Vf = fit.vertices("cotangent", torch.float64).float()
                 pred1 = render_eval(Vf, seed=30_000 + c)
-                iou1, views1 = iou_views(pred1, gt)
-                iou1_t, views1_t = iou_views(pred1, targets)
+                iou1, views1 = iou_views(pred1, gt, valid)
+                iou1_t, views1_t = iou_views(pred1, targets, valid)
                 err1 = errors(fit.beta(), fit.psi(), fit.offsets(), case, Vf.double())
-                log_pictures(c, "after", pred1, gt)
+                log_pictures(c, "after", pred1, gt, valid)
                 write_exr(
                     cdir / "after_segments.exr", pred1[0].permute(1, 2, 0).numpy(), list(names)
                 )
@@ -730,17 +765,17 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "miou_before_views": dict(zip(view_names, views0)),
                     "miou_after_views": dict(zip(view_names, views1)),
                     "iou_after_views": {
-                        view_names[i]: _iou_dict(names, hard_iou(p, g))
-                        for i, (p, g) in enumerate(zip(pred1, gt))
+                        view_names[i]: _iou_dict(names, hard_iou(p, g, valid=v))
+                        for i, (p, g, v) in enumerate(zip(pred1, gt, valid))
                     },
                     "miou_before_vs_target": float(iou0_t.mean()),
                     "miou_after_vs_target": float(iou1_t.mean()),
                     "iou_after_vs_target": _iou_dict(names, iou1_t),
-                    "target_miou_vs_gt": float(iou_views(targets, gt)[0].mean()),
+                    "target_miou_vs_gt": float(iou_views(targets, gt, valid)[0].mean()),
                     "target_blur_px": dict(zip(view_names, target_blur)),
                     "target_miou_vs_unedited": None
                     if case.get("unedited") is None
-                    else float(iou_views(case["unedited"], gt)[0].mean()),
+                    else float(iou_views(case["unedited"], gt, valid)[0].mean()),
                     "identity_error_before": err0["identity"],
                     "identity_error_after": err1["identity"],
                     "identity_vertex_error_before": err0["identity_vertex"],

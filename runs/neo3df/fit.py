@@ -94,11 +94,30 @@ class View:
     full view; `scenes.face_segments.extra_blur_px`): renders get this much more blur than the
     target in the loss, so a blurred target is compared with an equally blurred render instead
     of a sharp one (whose best soft IoU against it is a shrunken shape)"""
+    valid: Optional[torch.Tensor] = None
+    """(H, W) 1 / 0 at the full view's size: 0 where the target's pixel is left out (an ignored
+    class, `scenes.face_segments.Target.valid`); None: every pixel counts"""
 
     def pick(self, coarse: bool):
+        """(scene, (L, h, w) target, (h, w) valid or None) at the coarse or the full size."""
         if coarse and self.coarse is not None:
-            return self.coarse, self.target_coarse
-        return self.full, self.target
+            valid = self.valid
+            if valid is not None:
+                valid = downsample(valid[None], self.coarse.shape)[0]
+            return self.coarse, self.target_coarse, valid
+        return self.full, self.target, self.valid
+
+
+def masked_blur(masks: torch.Tensor, sigma: float, valid: Optional[torch.Tensor]) -> torch.Tensor:
+    """(L, H, W) masks Gaussian-blurred over the valid pixels only (normalised convolution:
+    blur(m v) / blur(v), then times v), so a left-out region reads neither as background
+    nor as a segment near its border; `valid` None: the plain blur. Outside the image counts
+    as valid background, as in `gaussian_blur` (so an all-valid `valid` gives the plain blur)."""
+    if valid is None:
+        return gaussian_blur(masks, sigma)
+    num = gaussian_blur(masks * valid, sigma)
+    den = 1.0 - gaussian_blur(1.0 - valid[None], sigma)
+    return torch.where(den > 1e-6, num / den.clamp_min(1e-6), torch.zeros_like(num)) * valid
 
 
 def apply_pose(V: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
@@ -337,13 +356,15 @@ class JointFit:
         terms: Dict[str, torch.Tensor] = {}
         preds = []
         for v in self.views:
-            scene, tgt = v.pick(coarse)
+            scene, tgt, valid = v.pick(coarse)
             pred = scene.render(V, seed=seed)
             preds.append(pred)
             sig = sigma224 * pred.shape[-1] / 224.0
             sig_t = v.target_blur * pred.shape[-1] / v.target.shape[-1]
             pb = gaussian_blur(pred, math.sqrt(sig**2 + sig_t**2))
-            tb = gaussian_blur(tgt, sig)
+            tb = masked_blur(tgt, sig, valid)
+            if valid is not None:  # left-out pixels: neither a hit nor a miss for any term
+                pb = pb * valid
             for name, (fn, w) in losses.items():
                 terms[name] = terms.get(name, 0.0) + fn(pb, tb) / len(self.views)
         total = sum(w * terms[n] for n, (_, w) in losses.items())

@@ -227,10 +227,14 @@ def _read_doc(path: str) -> object:
         raise DrlabInputError(f"{path}: not valid JSON ({exc})") from None
 
 
-def load_external(target_png, target_camera, face_model, warn: bool = True) -> list:
+def load_external(
+    target_png, target_camera, face_model, warn: bool = True, extra_labels: str = "ignore"
+) -> list:
     """Checked targets (`scenes.face_segments.Target`, cameras in the face model's frame) of
     comma-separated label PNGs and camera JSONs; `warn`: emit the warnings (low overlap,
-    mapped frame, absent labels). Raises DrlabInputError naming the file."""
+    mapped frame, absent labels); `extra_labels`: what the pixels of classes the model has no
+    segment for become (ignore | background; `load_target`). Raises DrlabInputError naming
+    the file."""
     from drlab.scenes.face_segments import load_targets
 
     names = tuple(face_model.label_names)
@@ -240,7 +244,10 @@ def load_external(target_png, target_camera, face_model, warn: bool = True) -> l
     docs = {c: _read_doc(c) for c in cams if Path(c).is_file()}
     for c, doc in docs.items():
         check_view_sizes(Path(c), doc)
-    targets = load_targets(pngs, cams, label_names=names)
+    with warnings.catch_warnings():  # load_target's own warnings (extra classes) follow `warn`
+        if not warn:
+            warnings.simplefilter("ignore")
+        targets = load_targets(pngs, cams, label_names=names, extra_labels=extra_labels)
     cam_of = cams if len(cams) == len(pngs) else cams * len(pngs)
     model_norm = model_normalization(face_model)
     msgs = []

@@ -150,6 +150,9 @@ def test_external_target_with_two_views(quick_run, tmp_path):
     assert s["cases"] == 1 and s["views"] == ["front", "side"] and s["target_kinds"] == ["external"]
     assert s["identity_error_before"] is None
     assert s["miou_after"] > s["miou_before"] + 0.05
+    sizes = [json.loads(c.read_text())["views"][0] for _, c in (front, side)]
+    assert s["view_sizes"] == {"front": [sizes[0]["width"], sizes[0]["height"]],
+                               "side": [sizes[1]["width"], sizes[1]["height"]]}  # fmt: skip
     # the views in the other order: the same fit and the same IoU (the evaluation's seed
     # followed the view's place in the list: mIoU 0.862 against 0.909 for one fit)
     w = _external_run(tmp_path / "swapped", [side, front])

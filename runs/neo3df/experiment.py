@@ -890,6 +890,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
             for r in results
         ],
         "steps_per_case": spc,
-        "res": cameras[0].width,
+        "res": cameras[0].width,  # the first view's width (kept for sweeps reading it)
+        "view_sizes": {n: [c.width, c.height] for n, c in zip(view_names, cameras)},
         "seconds": time.time() - t_start,
     }

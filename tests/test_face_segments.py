@@ -234,12 +234,7 @@ def test_a_value_shared_by_two_segments_is_refused(tmp_path, fm):
     """`label_values` mapping two of the scene's segments to one value (a parser with one
     "lips" class) was loaded, each lip getting the other's pixels (fitted to IoU 0.42 / 0.54):
     refused, naming both."""
-    cam = default_camera(32)
-    lm = np.zeros((32, 32), np.int64)
-    lm[2:10, 3:20] = 1
-    lm[25:30, :] = 5
-    masks = label_map_to_masks(lm, 6)
-    save_target(tmp_path / "t.png", tmp_path / "cam.json", masks, cam, fm.label_names)
+    _hair_target(tmp_path, fm)  # writes t.png / cam.json (and a hair variant, unused here)
     vals = {n: i + 1 for i, n in enumerate(fm.label_names)}
     vals["lower_lip"] = vals["upper_lip"]
     with pytest.raises(DrlabInputError, match="'upper_lip' and 'lower_lip' share the label value"):
@@ -248,8 +243,9 @@ def test_a_value_shared_by_two_segments_is_refused(tmp_path, fm):
 
 
 def _hair_target(tmp_path, fm, names_extra=("hair",), value=7):
-    """A 32 px label map with skin, upper lip and a 2-row band of class `value` named
-    names_extra[0] (written with its camera JSON); returns (png, json, clean masks, band)."""
+    """A 32 px label map with skin and upper lip (t.png + cam.json) and the same with a 4-row
+    band of class `value` named names_extra[0] (hair.png + hair.json); returns (hair png,
+    hair json, the clean masks, the band)."""
     cam = default_camera(32)
     lm = np.zeros((32, 32), np.int64)
     lm[2:10, 3:20] = 1

@@ -484,6 +484,67 @@ def test_obj_negative_indices_count_from_their_own_line(tmp_path):
     _one_line_error(p, r"face index out of range \(-3 with 2 vertices read before it\)")
 
 
+def _two_boxes_obj(negative: bool, vt: bool, vn: bool) -> str:
+    """Two 8-vertex boxes, each object's `v` (and `vt` / `vn`) lines followed by its faces,
+    whose corners are `v[/vt][/vn]` references, relative (negative) or absolute."""
+    text = ""
+    for k, off in enumerate([(-0.6, 0, 0), (0.6, 0.2, -0.3)]):
+        b = trimesh.creation.box(extents=(0.5, 0.5, 0.5))
+        b.apply_translation(off)
+        n = len(b.vertices)
+        text += f"o box{k}\n" + "".join(f"v {x} {y} {z}\n" for x, y, z in b.vertices)
+        text += "".join(f"vt {0.1 * j} {0.05 * j}\n" for j in range(n)) if vt else ""
+        text += "".join(f"vn {x} {y} {z}\n" for x, y, z in b.vertex_normals) if vn else ""
+
+        def ref(i, n=n, k=k):
+            r = str(i - n) if negative else str(i + 1 + k * n)
+            return r + (("/" + r) if vt else ("/" if vn else "")) + (("/" + r) if vn else "")
+
+        text += "".join("f " + " ".join(ref(i) for i in f) + "\n" for f in b.faces)
+    return text
+
+
+@pytest.mark.parametrize("vt, vn", [(True, False), (False, True), (True, True)])
+def test_obj_relative_references_with_uvs_or_normals_in_several_objects(tmp_path, vt, vn):
+    """Negative `v/vt/vn` references in a file of two objects (an exporter's "relative
+    indices" with UVs or normals) were refused as "unreadable or truncated" (trimesh's
+    maintain_order path raised inside): they load as the absolute-index file does."""
+    rel, ab = tmp_path / "rel.obj", tmp_path / "abs.obj"
+    rel.write_text(_two_boxes_obj(True, vt, vn))
+    ab.write_text(_two_boxes_obj(False, vt, vn))
+    a, b = load_mesh(rel), load_mesh(ab)
+    assert a.vertices.shape == (16, 3) and np.array_equal(a.vertices, b.vertices)
+    assert np.array_equal(a.faces, b.faces) and a.faces.max() == 15 and a.faces[:12].max() == 7
+
+
+def test_obj_texture_and_normal_references_are_checked(tmp_path):
+    """A `vt` or `vn` index past the file's lines (or not an integer) was accepted and the UVs
+    dropped silently: refused in one line naming the reference, as a bad vertex index is."""
+    p = tmp_path / "t.obj"
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/5 2/1 3/1\n")
+    _one_line_error(p, r"face texture coordinate index out of range \(5 with 1 vt lines\)")
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nf 1//1 2//7 3//1\n")
+    _one_line_error(p, r"face normal index out of range \(7 with 1 vn lines\)")
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1/-1 2/-1 3/-1\nvt 0 0\n")
+    _one_line_error(p, r"\(-1 with 0 vt lines read before it\)")
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/x 2/1 3/1\n")
+    _one_line_error(p, "texture coordinate index is not an integer")
+    p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n")
+    assert load_mesh(p).uvs is not None
+
+
+def test_obj_with_carriage_returns_only(tmp_path):
+    """Old Mac line endings (a lone CR) were refused with trimesh's "unmatched data": read as
+    the same file with LF endings."""
+    v, f = _tri_grid_obj()
+    cr, lf = tmp_path / "cr.obj", tmp_path / "lf.obj"
+    cr.write_bytes(("\r".join([*v, *f]) + "\r").encode())
+    lf.write_text("\n".join([*v, *f]) + "\n")
+    a, b = load_mesh(cr), load_mesh(lf)
+    assert a.vertices.shape == (16, 3) and np.array_equal(a.vertices, b.vertices)
+    assert np.array_equal(a.faces, b.faces)
+
+
 def test_obj_with_a_utf8_bom_keeps_its_first_vertex(tmp_path):
     """A UTF-8 byte-order mark (Windows tools) before the first `v` line used to hide that
     vertex, so every face index was off by one vertex ('face index out of range')."""

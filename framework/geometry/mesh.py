@@ -189,12 +189,22 @@ def _obj_triangles(path, data: bytes, n: int) -> np.ndarray:
     larger ones as a fan from their first corner). A positive index counts from 1 over all the
     file's vertices, a negative one back from the last vertex read BEFORE its line (the OBJ
     rule; an exporter that writes each object's faces after its vertices relies on it)."""
+    lines = data.splitlines()
+    # the texture-coordinate / normal references of `f` lines are checked the same way
+    total = {b"vt": 0, b"vn": 0}
+    for ln in lines:
+        head = ln.lstrip()[:3]
+        if head in (b"vt ", b"vn "):
+            total[head[:2]] += 1
     seen, refs, sizes = 0, [], []
-    for ln in data.splitlines():
-        head = ln.lstrip()[:2]
-        if head in (b"v ", b"v\t"):
+    seen_ref = {b"vt": 0, b"vn": 0}
+    for ln in lines:
+        head = ln.lstrip()[:3]
+        if head[:2] in (b"v ", b"v\t"):
             seen += 1
-        elif head in (b"f ", b"f\t"):
+        elif head in (b"vt ", b"vn "):
+            seen_ref[head[:2]] += 1
+        elif head[:2] in (b"f ", b"f\t"):
             tok = ln.split()[1:]
             try:
                 ints = [int(t.split(b"/")[0]) for t in tok]
@@ -209,9 +219,35 @@ def _obj_triangles(path, data: bytes, n: int) -> np.ndarray:
                     _fail(
                         path, f"face index out of range ({_shown(i)} with {count} vertices{more})"
                     )
+            if b"/" in ln:
+                _check_corner_refs(path, tok, total, seen_ref)
             refs += [i - 1 if i > 0 else seen + i for i in ints]
             sizes.append(len(ints))
     return _split_polygons(np.asarray(refs, np.int64), np.asarray(sizes, np.int64))
+
+
+def _check_corner_refs(path, tok: list, total: dict, seen: dict) -> None:
+    """Refuse a face's `v/vt/vn` corner whose texture-coordinate or normal index is no integer
+    or out of range (a positive one over the file's `vt` / `vn` lines, a negative one back
+    from the last read before the face), as for the vertex index: loaders otherwise drop the
+    UVs silently or fail later with their own message."""
+    what = {b"vt": "texture coordinate", b"vn": "normal"}
+    for t in tok:
+        parts = t.split(b"/")
+        for key, part in zip((b"vt", b"vn"), parts[1:3]):
+            if not part:
+                continue
+            try:
+                i = int(part)
+            except ValueError:
+                _fail(path, f"malformed OBJ: a face's {what[key]} index is not an integer")
+            if i == 0 or i > total[key] or i < -seen[key]:
+                count, more = (seen[key], " read before it") if i < 0 else (total[key], "")
+                _fail(
+                    path,
+                    f"face {what[key]} index out of range ({_shown(i)} with {count} "
+                    f"{key.decode()} lines{more})",
+                )
 
 
 def _split_polygons(refs: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -464,6 +500,8 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
         if b"\x00" in data[:4096]:
             _fail(p, "not a text OBJ file (binary data)")
         data = _obj_plain_whitespace(data.removeprefix(_UTF8_BOM))  # a BOM hid the first line
+        # one line ending: trimesh and the line regexes do not split on a lone CR (old Mac files)
+        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
         raw_v, tris = _check_obj_text(p, data)
         expect_v = raw_v.shape[0]
         if expect_v == 0:
@@ -506,9 +544,14 @@ def load_mesh(path, *, name: Optional[str] = None, warn_degenerate: bool = True)
             if ext == ".obj" and not _same_order(loaded, raw_v):
                 # trimesh re-indexed vertices to make UVs per-vertex (v/vt indices differ):
                 # keep the file's vertex order instead and drop the (per-corner) UVs
-                loaded = trimesh.load(source(), maintain_order=True, **kwargs)
+                try:
+                    loaded = trimesh.load(source(), maintain_order=True, **kwargs)
+                except (IndexError, ValueError):
+                    # trimesh's maintain_order path fails on relative (negative) v/vt/vn
+                    # references in a multi-object file; the fallback below reads it
+                    loaded = None
                 corner_uvs = True
-            if ext == ".obj" and not _same_mesh(loaded, raw_v, tris):
+            if ext == ".obj" and (loaded is None or not _same_mesh(loaded, raw_v, tris)):
                 # the file's own vertices and triangles (no UVs): see `_same_mesh`
                 loaded = trimesh.Trimesh(raw_v, tris, process=False)
                 corner_uvs = True

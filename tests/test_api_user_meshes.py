@@ -202,6 +202,7 @@ def _nan_vertex(v):
     [
         ("numpy_vertices", "must be a torch tensor"),
         ("quad_faces", "must be \\(F, 3\\) triangles"),
+        ("no_faces", "at least one triangle"),
         ("float_faces", "whole-number"),
         ("spp0", "spp=0"),
         ("complex_vertices", "real numbers"),
@@ -218,6 +219,7 @@ def test_bad_inputs_raise_a_value_error_naming_the_problem(case, why):
     calls = {
         "numpy_vertices": lambda: _renderer(faces, v, ["mask"], res=8).render(v.numpy()),
         "quad_faces": lambda: MeshRenderer(np.zeros((3, 4), int), 4, front_rig(8), ["mask"]),
+        "no_faces": lambda: MeshRenderer(np.zeros((0, 3), int), 4, front_rig(8), ["mask"]),
         "float_faces": lambda: MeshRenderer(faces + 0.5, len(v), front_rig(8), ["mask"]),
         "spp0": lambda: MeshRenderer(
             faces, len(v), front_rig(8), ["mask"], settings=RenderSettings(spp=0)
@@ -286,3 +288,26 @@ def test_diffscene_names_an_unknown_or_wrong_size_input():
         ds.render({"albedo": torch.ones(2), "grey": torch.ones(1)}, spp=1)
     with pytest.raises(ValueError, match="'grey' .* has 3 values .* takes 1"):
         ds.render({"albedo": torch.ones(3), "grey": torch.ones(3)}, spp=1)
+
+
+def test_a_two_sided_sheet_has_finite_normals():
+    """A face and its reversed copy over the same vertices (a two-sided sheet): the corners'
+    area-weighted normals cancel to 0, and normalising their interpolation gave NaN normals on
+    every covered pixel (and a NaN gradient). The hit triangle's own normal, turned toward the
+    camera, stands in: +z on the z = 0 quad seen from +z, the depth and mask as one-sided."""
+    v = torch.tensor([[-0.5, -0.4, 0], [0.5, -0.4, 0], [0.5, 0.4, 0], [-0.5, 0.4, 0]])
+    f = np.array([[0, 1, 2], [2, 3, 0]])
+    out = {}
+    for name, faces in (("one", f), ("two", np.concatenate([f, f[:, ::-1]]))):
+        r = MeshRenderer(faces, 4, front_rig(16), ["normals", "depth", "mask"],
+                         settings=RenderSettings(spp=4))  # fmt: skip
+        vr = v.clone().requires_grad_(True)
+        (view,) = r.render(vr, seed=1)
+        (g,) = torch.autograd.grad(view["normals"].sum() + view["depth"].sum(), vr)
+        assert torch.isfinite(g).all(), name
+        out[name] = {k: t.detach() for k, t in view.items()}
+    n, cov = out["two"]["normals"], out["two"]["mask"][..., 0] > 0.999
+    assert int(cov.sum()) > 20 and torch.isfinite(n).all()
+    assert torch.allclose(n[cov][:, 2], torch.ones(int(cov.sum())), atol=1e-5)
+    assert torch.equal(out["two"]["mask"], out["one"]["mask"])
+    assert torch.allclose(out["two"]["depth"], out["one"]["depth"], atol=1e-5)

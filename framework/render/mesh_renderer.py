@@ -65,6 +65,8 @@ def _triangle_indices(faces) -> np.ndarray:
     f = np.asarray(faces)
     if f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"faces must be (F, 3) triangles, got shape {tuple(f.shape)}")
+    if f.shape[0] == 0:  # Dr.Jit's kernels then failed with "incompatible sizes (0, 1, 1)"
+        raise ValueError("faces must hold at least one triangle, got none")
     if f.dtype.kind == "f":
         if not (np.isfinite(f).all() and np.array_equal(f, np.round(f))):
             raise ValueError("faces must be whole-number vertex indices")
@@ -133,7 +135,7 @@ class MeshRenderer:
         self._dr, self._mi = dr, mi
         self.faces = _triangle_indices(faces)
         self.n_vertices = int(n_vertices)
-        if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= self.n_vertices):
+        if self.faces.min() < 0 or self.faces.max() >= self.n_vertices:
             raise ValueError("face index out of range")
         self.cameras = list(cameras)
         self.passes = tuple(dict.fromkeys(passes))

@@ -327,7 +327,14 @@ class BatchedRayCast:
             qvec = dr.cross(tvec, e1)
             v = dr.dot(rd, qvec) * inv
             t = dr.dot(e2, qvec) * inv
-            nrm = dr.normalize((1 - u - v) * N[0] + u * N[1] + v * N[2])
+            ni = (1 - u - v) * N[0] + u * N[1] + v * N[2]
+            # where the corners' normals cancel (a two-sided sheet: a face and its reversed copy
+            # over the same vertices) the interpolated normal is 0 and normalising it gave NaN
+            # on every such pixel: the hit triangle's own normal, turned toward the camera,
+            # stands in (a pixel's samples hit either copy; by winding they would cancel)
+            ng = dr.cross(e1, e2)
+            ng = dr.select(dr.dot(ng, rd) > 0, -ng, ng)
+            nrm = dr.normalize(dr.select(dr.squared_norm(ni) > 1e-12, ni, ng))
             # a pixel's samples: the five per-sample values in one kernel. Each block sum reads
             # an evaluated input, so left to itself every one of them would evaluate its own
             # input, and each of those kernels repeat the gathers and the intersection above

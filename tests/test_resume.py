@@ -120,6 +120,44 @@ def test_resume_of_a_done_run_with_overrides_that_run_no_step(tmp_path, capsys):
     assert [r["step"] for r in _records(out)] == list(range(8))
 
 
+def test_an_unfinished_run_resumed_with_fewer_steps_than_its_checkpoint_is_refused(
+    tmp_path, capsys
+):
+    """A run stopped at step 25 (checkpoints at 9 and 19) resumed with steps=15 finished with
+    status done and a summary saying 15 steps that held the 20 steps of its checkpoint (a fresh
+    steps=15 run gives other numbers). Refused with exit 2, one line, every file kept; steps=20
+    (the checkpoint is the new last step) gives the numbers of a fresh 20-step run."""
+    out = tmp_path / "r"
+    base = ["steps=30", "checkpoint_every=10", "--no-tensorboard"]
+    assert cli_run(["toy", "--out", str(out), *base, "nan_at_step=25"]) == 1
+    assert [s for s, _ in list_checkpoints(out)] == [9, 19]
+    before = _tree(out)
+    capsys.readouterr()
+    assert cli_run(["toy", "--resume", str(out), "steps=15", "nan_at_step=-1"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and "newest checkpoint is at step 19" in err[0], err
+    assert "ends after step 14" in err[0] and _tree(out) == before
+    assert read_status(out)[0] == "failed"
+    assert cli_run(["toy", "--resume", str(out), "steps=20", "nan_at_step=-1"]) == 0
+    fresh = tmp_path / "fresh"
+    assert cli_run(["toy", "--out", str(fresh), "steps=20", "--no-tensorboard"]) == 0
+    got, want = (json.loads((d / "summary.json").read_text()) for d in (out, fresh))
+    assert got == want
+
+
+def test_a_failed_resume_with_a_new_config_moves_the_old_summary_aside(tmp_path):
+    """A finished run extended (steps=6 -> 10) that then fails kept the 6-step summary.json
+    beside the new config.yaml and the failed status, so the report (and anyone reading the
+    summary) showed numbers of another config: the old summary moves to
+    summary.before_resume.json when the new config is written."""
+    out = tmp_path / "r"
+    assert cli_run(["toy", "--out", str(out), "steps=6", "checkpoint_every=3"]) == 0
+    old = (out / "summary.json").read_bytes()
+    assert cli_run(["toy", "--resume", str(out), "steps=10", "nan_at_step=8"]) == 1
+    assert read_status(out)[0] == "failed" and not (out / "summary.json").exists()
+    assert (out / "summary.before_resume.json").read_bytes() == old
+
+
 def test_resume_with_overrides_says_what_they_change(tmp_path, capsys):
     """``--resume DIR key=value`` names each key it changes in the saved config (before, the
     run continued with the new value without a word)."""

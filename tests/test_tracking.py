@@ -180,3 +180,23 @@ def test_tensorboard_restart_from_step_0_drops_the_old_events(tmp_path):
     ea = EventAccumulator(str(tmp_path / "tb"))
     ea.Reload()
     assert [(e.step, e.value) for e in ea.Scalars("loss")] == [(0, 0.0), (1, 1.0), (2, 2.0)]
+
+
+def test_a_new_event_file_sorts_after_the_old_ones(tmp_path):
+    """Event files are ordered by name (seconds, host, pid, a per-process counter): two opened
+    in one second sorted by the counter, "10" before "9", so a restart in one process (many
+    runs before it) purged the wrong file and the test above failed in a long session. The new
+    file waits for the next second; a file from a clock ahead makes it wait at most 1.5 s."""
+    import time
+
+    from drlab.framework.lab.metrics import _wait_past_the_newest_second
+
+    now = int(time.time())
+    f = tmp_path / f"events.out.tfevents.{now}.host.1.9"
+    f.write_bytes(b"")
+    _wait_past_the_newest_second([f])
+    assert int(time.time()) > now
+    ahead = tmp_path / f"events.out.tfevents.{now + 3600}.host.1.9"
+    t0 = time.time()
+    _wait_past_the_newest_second([ahead])
+    assert time.time() - t0 < 2.0

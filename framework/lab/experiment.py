@@ -166,6 +166,9 @@ class RunContext:
         self._last_scalars: Dict[str, Any] = {}  # the latest logged step's values
         self._last_scalars_step: Optional[int] = None
         self._last_ckpt_step: Optional[int] = None
+        #: the largest `stop` any `steps()` loop of the run was given (None: no loop yet); a
+        #: resumed checkpoint at or past it holds steps the config does not have
+        self.steps_stop: Optional[int] = None
         (self.out / "images").mkdir(parents=True, exist_ok=True)
         self.metrics = MetricsLog(self.out / "metrics.jsonl")
         self._tb_enabled = tensorboard
@@ -334,6 +337,7 @@ class RunContext:
     def steps(self, start: int, stop: int, desc: str = "") -> Iterator[int]:
         """``range(start, stop)`` with a progress bar (TTY) or plain periodic lines."""
         start, stop = int(start), int(stop)
+        self.steps_stop = stop if self.steps_stop is None else max(self.steps_stop, stop)
         self._started()
         label = f"[{self.experiment}] {desc}".strip()
         if self._progress and stop > start:

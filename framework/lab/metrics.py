@@ -154,6 +154,24 @@ class MetricsLog:
             self.f.close()
 
 
+def _wait_past_the_newest_second(files) -> None:
+    """Readers order a run's event files by name: ``events.out.tfevents.<seconds>.<host>.<pid>
+    .<counter>``; a file opened in the same second as an older one sorts by the counter, where
+    "10" comes before "9" (a restart in one process: the purge then applied to the wrong
+    file, and the old events stayed). Wait, at most a second, until the clock is past the
+    newest file's second, so the new file sorts last."""
+    import time
+
+    newest = 0
+    for f in files:
+        part = f.name.split(".")[3:4]
+        if part and part[0].isdigit():
+            newest = max(newest, int(part[0]))
+    deadline = time.time() + 1.5  # a file from a clock ahead (another machine): no wait
+    while newest and int(time.time()) <= newest and time.time() < deadline:
+        time.sleep(0.02)
+
+
 class TensorBoardLog:
     """TensorBoard event files of a run. `purge_step`: the step a resumed run continues from;
     readers drop the earlier files' events from that step on. When `log_dir` already holds
@@ -163,8 +181,10 @@ class TensorBoardLog:
     def __init__(self, log_dir: Path, purge_step: Optional[int] = None):
         from torch.utils.tensorboard import SummaryWriter
 
-        if purge_step is None and any(Path(log_dir).glob("events.out.tfevents.*")):
+        old = list(Path(log_dir).glob("events.out.tfevents.*"))
+        if purge_step is None and old:
             purge_step = 0
+        _wait_past_the_newest_second(old)
         self.w = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step, flush_secs=10)
 
     def scalars(self, step: int, values: Dict[str, float]) -> None:

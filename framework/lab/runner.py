@@ -325,25 +325,41 @@ def _same_config(cfg_dict: dict, saved: Optional[dict]) -> bool:
     return saved is not None and norm(cfg_dict) == norm(saved)
 
 
-#: the files a resume of a finished run puts back when it ran no further step
-DONE_RUN_FILES = ("config.yaml", "run.json", "env.json", "status", "summary.json")
+#: the files a resume with a changed config puts back when it is refused after running
+#: (a finished run that ran no further step; a checkpoint past the new config's last step)
+#: where a resumed run's config change moves the summary of the config before it
+PREVIOUS_SUMMARY = "summary.before_resume.json"
+DONE_RUN_FILES = (
+    "config.yaml",
+    "run.json",
+    "env.json",
+    "status",
+    "summary.json",
+    PREVIOUS_SUMMARY,
+    "metrics.jsonl",
+)
+
+
+def _all_files(out: Path) -> set:
+    return {f for f in out.rglob("*") if f.is_file() and f.name != ".lock"}
 
 
 def _snapshot(out: Path, names: Sequence[str]) -> Dict[str, Any]:
-    """{name: bytes} of the files of `out` that exist, and the TensorBoard files there."""
+    """{name: bytes} of the files `names` of `out` that exist, and the set of every file there
+    (TensorBoard events, images, meshes...)."""
     snap: Dict[str, Any] = {n: (out / n).read_bytes() for n in names if (out / n).is_file()}
-    return {"files": snap, "tb": set((out / "tb").glob("*")) if (out / "tb").is_dir() else set()}
+    return {"files": snap, "all": _all_files(out)}
 
 
 def _put_back(out: Path, snap: Dict[str, Any]) -> None:
-    """Write the snapshot's files back (atomically) and drop TensorBoard files made since."""
+    """Write the snapshot's files back (atomically) and drop the files made since (TensorBoard
+    events, the images and meshes an experiment writes after its loop)."""
     from drlab.framework.atomic import atomic_write_bytes
 
     for name, data in snap["files"].items():
         atomic_write_bytes(out / name, data)
-    if (out / "tb").is_dir():
-        for f in set((out / "tb").glob("*")) - snap["tb"]:
-            f.unlink(missing_ok=True)
+    for f in _all_files(out) - snap["all"]:
+        f.unlink(missing_ok=True)
 
 
 def _newest_step(out: Path) -> Optional[int]:
@@ -368,6 +384,25 @@ def _no_step_error(p: Prepared, step: int) -> Dict[str, Any]:
         "error": msg,
         "run_dir": str(p.out),
         "refused": True,  # nothing changed: the status file still says done
+    }
+
+
+def _past_the_end_error(p: Prepared, step: int, stop: int) -> Dict[str, Any]:
+    """The result of a resume whose overrides end the run before its newest checkpoint
+    (a smaller steps=...): that checkpoint's results belong to steps the config does not have."""
+    msg = (
+        f"RunDirError: --resume {p.out}: its newest checkpoint is at step {step}, but with "
+        f"{' '.join(p.overrides)} the run ends after step {stop - 1}, so its results would "
+        "hold steps the config does not have; the run was kept as it was: start a new run "
+        "with --out for that config"
+    )
+    return {
+        "status": STATUS_FAILED,
+        "rc": 2,
+        "summary": None,
+        "error": msg,
+        "run_dir": str(p.out),
+        "refused": True,  # nothing changed: the status file says what it said before
     }
 
 
@@ -469,7 +504,10 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
     committed = False
     # a finished run resumed with overrides: if they make it run no further step (lr=..., a
     # smaller steps=...), its summary would describe a run that never happened
-    done_snap = _snapshot(out, DONE_RUN_FILES) if p.was_done else None
+    # a resume that changes the config: if its checkpoint lies past the new config's last
+    # step (steps=15 with a checkpoint at 19), the summary would hold the old config's steps
+    changed = p.resume and bool(p.changed)
+    done_snap = _snapshot(out, DONE_RUN_FILES) if (p.was_done or changed) else None
     done_step = (p.checkpoint or {}).get("step") if p.was_done else None
 
     def commit() -> None:
@@ -490,6 +528,10 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
                 info.setdefault("resume_overrides", []).append(p.overrides)
         write_json(out / "run.json", info)
         atomic_write_text(out / "config.yaml", cfgmod.to_yaml(p.cfg_dict))
+        if p.resume and p.changed and (out / "summary.json").exists():
+            # the summary is the old config's: beside the new config (and a failed status) it
+            # read as this config's results; the refusals below put it back
+            os.replace(out / "summary.json", out / PREVIOUS_SUMMARY)
 
     try:
         if not p.resume:
@@ -514,6 +556,11 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
         if done_step is not None and _newest_step(out) == int(done_step):
             _put_back(out, done_snap)
             return _no_step_error(p, int(done_step))
+        if changed and run.resumed_from is not None:
+            stop = run.steps_stop  # None: the experiment runs no `run.steps` loop (no judge)
+            if stop is not None and run.resumed_from >= stop:
+                _put_back(out, done_snap)
+                return _past_the_end_error(p, run.resumed_from, stop)
         commit()
         write_json(out / "summary.json", summary)
         env = environment()  # now with the backend variant, if the run rendered

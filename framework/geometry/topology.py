@@ -44,3 +44,66 @@ def topology_problem(faces, model_faces) -> str:
         f"{n_bad} of {len(faces)} triangles are not the face model's (re-triangulated, or the "
         "vertices renumbered by the export): the vertex order must be the model's"
     )
+
+
+def winding_flips(faces) -> np.ndarray:
+    """(F,) bool: the faces to turn over (swap two corners) so that every two faces sharing a
+    manifold edge (exactly two faces) traverse it in opposite directions, i.e. a consistent
+    winding; each connected piece keeps the winding of the majority of its faces, so a
+    consistently wound mesh (inward or outward) gives all False.
+
+    faces: (F, 3) int triangles. Vectorised: the relative flip of two faces is the parity of
+    the inconsistent edges on any path between them (one value on an orientable piece), read
+    as the parity of a shortest-path length with weights 2 (consistent edge) and 1
+    (inconsistent), so one Dijkstra run over the face graph finds every flip. Non-manifold
+    edges (three or more faces) are not followed; on a non-orientable piece (a Moebius strip)
+    some pair stays inconsistent."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components, dijkstra
+
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    n_f = len(f)
+    if n_f == 0:
+        return np.zeros(0, bool)
+    he = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2)  # (3F, 2)
+    face_of = np.repeat(np.arange(n_f), 3)
+    key = np.sort(he, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    ks = key[order]
+    new = np.ones(len(ks), bool)
+    new[1:] = (ks[1:] != ks[:-1]).any(1)
+    group = np.cumsum(new) - 1  # (3F,) undirected edge id of each sorted half-edge
+    count = np.bincount(group)
+    first = np.flatnonzero(new)
+    pair = first[count == 2]  # manifold edges: sorted positions pair, pair + 1
+    h1, h2 = order[pair], order[pair + 1]
+    g1, g2 = face_of[h1], face_of[h2]
+    keep = g1 != g2
+    h1, h2, g1, g2 = h1[keep], h2[keep], g1[keep], g2[keep]
+    if len(g1) == 0:
+        return np.zeros(n_f, bool)
+    consistent = he[h1, 0] == he[h2, 1]  # opposite directions
+    w = np.where(consistent, 2.0, 1.0)
+    adj = coo_matrix((np.r_[w, w], (np.r_[g1, g2], np.r_[g2, g1])), shape=(n_f, n_f)).tocsr()
+    adj.sum_duplicates()  # two faces sharing two edges: weights add (parity of the sum)
+    n_comp, comp = connected_components(adj, directed=False)
+    roots = np.unique(comp, return_index=True)[1]  # the first face of each piece
+    dist = dijkstra(adj, directed=False, indices=roots, min_only=True)
+    flip = (np.rint(dist).astype(np.int64) % 2) == 1
+    # each piece keeps its majority winding
+    flipped = np.bincount(comp, weights=flip, minlength=n_comp)
+    size = np.bincount(comp, minlength=n_comp)
+    invert = flipped * 2 > size
+    return flip ^ invert[comp]
+
+
+def consistently_wound(faces) -> np.ndarray:
+    """(F, 3) int64 `faces` with the faces of `winding_flips` turned over (corners 1 and 2
+    swapped, so corner 0 stays first); the same array when nothing flips."""
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    flip = winding_flips(f)
+    if not flip.any():
+        return f
+    out = f.copy()
+    out[flip] = out[flip][:, [0, 2, 1]]
+    return out

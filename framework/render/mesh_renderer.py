@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from drlab.framework.geometry.labels import face_labels
+from drlab.framework.geometry.topology import consistently_wound
 from drlab.framework.render import backend
 from drlab.framework.render.cameras import Camera
 from drlab.framework.render.edge_gradient import EdgeBoundary
@@ -162,7 +163,13 @@ class MeshRenderer:
         self.albedo_shape = tuple(albedo_shape) if albedo_shape else None
         if (self.bump_shape or self.albedo_shape) and self.uvs is None:
             raise ValueError("textures need per-vertex uvs")
-        self._faces_t = torch.as_tensor(self.faces, device=self.device)
+        # the triangles as rendered: one consistent winding (each piece keeps its majority's),
+        # since the silhouette test, the vertex normals and Mitsuba's shading read the
+        # winding: with 30 % of an icosphere's faces turned over the mask gradient's scale was
+        # 0.62 of the true one (projective: 2.41) and the normals cancelled. `faces` stays the
+        # caller's; the images are the same (the hit search is two-sided)
+        self._faces_wound = consistently_wound(self.faces)
+        self._faces_t = torch.as_tensor(self._faces_wound, device=self.device)
 
         if self.settings.boundary not in BOUNDARIES:
             raise ValueError(
@@ -172,7 +179,7 @@ class MeshRenderer:
         want_cover = any(p in self.passes for p in ("mask", "segments"))
         self._caster = (
             BatchedRayCast(
-                self.faces,
+                self._faces_wound,
                 self.n_vertices,
                 self.cameras,
                 self.settings.spp,
@@ -194,7 +201,7 @@ class MeshRenderer:
             if self.settings.boundary == "edge":
                 self._boundary = EdgeBoundary(
                     self._caster,
-                    self.faces,
+                    self._faces_wound,
                     self.n_vertices,
                     None if self._face_channel is None else fl,
                     self._channels,
@@ -203,7 +210,7 @@ class MeshRenderer:
                 )
             else:
                 self._boundary = ProjectiveBoundary(
-                    self.faces,
+                    self._faces_wound,
                     self.n_vertices,
                     self.cameras,
                     self.settings.spp,
@@ -243,7 +250,7 @@ class MeshRenderer:
             {
                 "type": "scene",
                 "integrator": {"type": "prb", "max_depth": int(self.settings.shading_max_depth)},
-                "mesh": mesh_object("mesh", v0, self.faces, self.uvs, bsdf, None),
+                "mesh": mesh_object("mesh", v0, self._faces_wound, self.uvs, bsdf, None),
                 **lights,
                 **sensors(self.cameras, self.settings.spp),
             }

@@ -209,8 +209,9 @@ def test_failed_resume_keeps_config_yaml(toy_run, tmp_path, capsys):
     out = _copy(toy_run, tmp_path / "run")
     (out / "status").write_text("failed\nkilled\n")
     before = {f: (out / f).read_bytes() for f in ("config.yaml", "run.json")}
-    # an override the checkpoint cannot take: the model's size
-    assert cli_run(["toy", "--resume", str(out), "hidden=32", "steps=9"]) == 1
+    # an override the checkpoint cannot take: the model's size (exit 2: the run is left as
+    # it was, status included)
+    assert cli_run(["toy", "--resume", str(out), "hidden=32", "steps=9"]) == 2
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(err) == 1 and "size mismatch" in err[0], err
     assert {f: (out / f).read_bytes() for f in before} == before

@@ -125,24 +125,66 @@ def test_an_unfinished_run_resumed_with_fewer_steps_than_its_checkpoint_is_refus
 ):
     """A run stopped at step 25 (checkpoints at 9 and 19) resumed with steps=15 finished with
     status done and a summary saying 15 steps that held the 20 steps of its checkpoint (a fresh
-    steps=15 run gives other numbers). Refused with exit 2, one line, every file kept; steps=20
-    (the checkpoint is the new last step) gives the numbers of a fresh 20-step run."""
+    steps=15 run gives other numbers). Refused with exit 2, one line, every file kept, as is
+    any new config under which the resumed run runs no step (steps=20, lr=...); steps=25
+    continues and gives the numbers of a fresh 25-step run."""
     out = tmp_path / "r"
     base = ["steps=30", "checkpoint_every=10", "--no-tensorboard"]
     assert cli_run(["toy", "--out", str(out), *base, "nan_at_step=25"]) == 1
     assert [s for s, _ in list_checkpoints(out)] == [9, 19]
     before = _tree(out)
     capsys.readouterr()
-    assert cli_run(["toy", "--resume", str(out), "steps=15", "nan_at_step=-1"]) == 2
-    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
-    assert len(err) == 1 and "newest checkpoint is at step 19" in err[0], err
-    assert "ends after step 14" in err[0] and _tree(out) == before
-    assert read_status(out)[0] == "failed"
-    assert cli_run(["toy", "--resume", str(out), "steps=20", "nan_at_step=-1"]) == 0
+    for ovr in ("steps=15", "steps=20"):
+        assert cli_run(["toy", "--resume", str(out), ovr, "nan_at_step=-1"]) == 2
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(err) == 1 and "from its checkpoint at step 19" in err[0], err
+        assert "ran no further step" in err[0] and _tree(out) == before
+        assert read_status(out)[0] == "failed"
+    assert cli_run(["toy", "--resume", str(out), "steps=25", "nan_at_step=-1"]) == 0
     fresh = tmp_path / "fresh"
-    assert cli_run(["toy", "--out", str(fresh), "steps=20", "--no-tensorboard"]) == 0
+    assert cli_run(["toy", "--out", str(fresh), "steps=25", "--no-tensorboard"]) == 0
     got, want = (json.loads((d / "summary.json").read_text()) for d in (out, fresh))
     assert got == want
+
+
+def test_a_run_stopped_after_its_last_checkpoint_resumed_with_a_new_config_is_refused(
+    tmp_path, capsys
+):
+    """Stopped between its last checkpoint and its summary, then resumed with lr=0.5: no step
+    ran, yet it was marked done under lr=0.5 with the old lr's numbers (neo3df: 75 summary keys
+    off). Refused, files kept; a plain --resume finishes it."""
+    out = tmp_path / "r"
+    assert cli_run(["toy", "--out", str(out), "steps=6", "checkpoint_every=3"]) == 0
+    want = json.loads((out / "summary.json").read_text())
+    (out / "summary.json").unlink()
+    (out / "status").write_text("failed\nterminated (SIGTERM)\n")
+    before = _tree(out)
+    capsys.readouterr()
+    assert cli_run(["toy", "--resume", str(out), "lr=0.5"]) == 2
+    assert "ran no further step" in capsys.readouterr().err and _tree(out) == before
+    assert cli_run(["toy", "--resume", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text()) == want
+
+
+def test_a_resume_that_cannot_start_leaves_a_done_run_done(tmp_path, capsys):
+    """A finished run resumed with an override its checkpoint cannot take (hidden=32: the
+    weights do not fit) became a failed run (status, error.txt, env.json rewritten); it stays
+    as it was, exit 2 with one line. A --config file on a done run counts as overrides (it was
+    ignored: "already done; nothing to do")."""
+    out = tmp_path / "r"
+    assert cli_run(["toy", "--out", str(out), "steps=6", "checkpoint_every=3"]) == 0
+    before = _tree(out)
+    capsys.readouterr()
+    assert cli_run(["toy", "--resume", str(out), "hidden=32"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and "size mismatch" in err[0] and "left as it was" in err[0], err
+    assert _tree(out) == before and read_status(out)[0] == "done"
+    cfg = tmp_path / "more.yaml"
+    cfg.write_text("steps: 8\n")
+    assert cli_run(["toy", "--resume", str(out), "--config", str(cfg), "--no-tensorboard"]) == 0
+    assert json.loads((out / "summary.json").read_text())["steps"] == 8
+    cfg.write_text("lr: 0.5\n")
+    assert cli_run(["toy", "--resume", str(out), "--config", str(cfg)]) == 2
 
 
 def test_a_failed_resume_with_a_new_config_moves_the_old_summary_aside(tmp_path):
@@ -165,9 +207,12 @@ def test_resume_with_overrides_says_what_they_change(tmp_path, capsys):
     assert cli_run(["toy", "--out", str(out), "steps=4", "--no-tensorboard"]) == 0
     (out / "status").write_text("failed\nkilled\n")
     capsys.readouterr()
-    assert cli_run(["toy", "--resume", str(out), "lr=0.05", "steps=4", "--no-tensorboard"]) == 0
+    # (steps=6: it runs two more steps; under a new config that runs none it is refused)
+    args = ["lr=0.05", "steps=6", "hidden=16", "--no-tensorboard"]
+    assert cli_run(["toy", "--resume", str(out), *args]) == 0
     first = capsys.readouterr().out.splitlines()[0]
-    assert "changed from its config.yaml: lr 0.02 -> 0.05" in first and "steps" not in first
+    assert "changed from its config.yaml: lr 0.02 -> 0.05, steps 4 -> 6" in first
+    assert "hidden" not in first  # the saved value: no change
 
 
 def test_a_run_killed_after_its_last_checkpoint_resumes_to_the_same_summary(tmp_path):

@@ -166,9 +166,9 @@ class RunContext:
         self._last_scalars: Dict[str, Any] = {}  # the latest logged step's values
         self._last_scalars_step: Optional[int] = None
         self._last_ckpt_step: Optional[int] = None
-        #: the largest `stop` any `steps()` loop of the run was given (None: no loop yet); a
-        #: resumed checkpoint at or past it holds steps the config does not have
-        self.steps_stop: Optional[int] = None
+        #: steps the `steps()` loops of this invocation have run (a resume whose new config runs
+        #: none has results that are all the checkpoint's config's)
+        self.steps_run = 0
         (self.out / "images").mkdir(parents=True, exist_ok=True)
         self.metrics = MetricsLog(self.out / "metrics.jsonl")
         self._tb_enabled = tensorboard
@@ -337,7 +337,6 @@ class RunContext:
     def steps(self, start: int, stop: int, desc: str = "") -> Iterator[int]:
         """``range(start, stop)`` with a progress bar (TTY) or plain periodic lines."""
         start, stop = int(start), int(stop)
-        self.steps_stop = stop if self.steps_stop is None else max(self.steps_stop, stop)
         self._started()
         label = f"[{self.experiment}] {desc}".strip()
         if self._progress and stop > start:
@@ -352,6 +351,7 @@ class RunContext:
                 leave=True,
             )
             for step in bar:
+                self.steps_run += 1
                 yield step
                 if self._last_scalars:
                     bar.set_postfix(
@@ -363,6 +363,7 @@ class RunContext:
         every = max(1, n // 10)
         t0 = last = time.time()
         for i, step in enumerate(range(start, stop)):
+            self.steps_run += 1
             yield step
             now = time.time()
             if i == n - 1 or (i + 1) % every == 0 or now - last > self._progress_every_s:

@@ -289,7 +289,8 @@ def prepare(
         state, _ = read_status(resume)
         was_done = state == STATUS_DONE and (Path(resume) / "summary.json").exists()
         # overrides that resolve to the saved config change nothing: a no-op as well
-        already_done = was_done and (not ovr or _same_config(cfg_dict, base))
+        # (a --config file counts as overrides: it was ignored on a done run, "nothing to do")
+        already_done = was_done and ((not ovr and not config_files) or _same_config(cfg_dict, base))
         if not already_done:  # data-only load, refused before anything is written
             checkpoint = load_latest_checkpoint(resume)
     return Prepared(
@@ -387,14 +388,15 @@ def _no_step_error(p: Prepared, step: int) -> Dict[str, Any]:
     }
 
 
-def _past_the_end_error(p: Prepared, step: int, stop: int) -> Dict[str, Any]:
-    """The result of a resume whose overrides end the run before its newest checkpoint
-    (a smaller steps=...): that checkpoint's results belong to steps the config does not have."""
+def _past_the_end_error(p: Prepared, step: int) -> Dict[str, Any]:
+    """The result of an unfinished run resumed with overrides under which it ran no step (a
+    smaller steps=..., or a run stopped after its last checkpoint): its results would be those
+    of the checkpoint's config."""
     msg = (
-        f"RunDirError: --resume {p.out}: its newest checkpoint is at step {step}, but with "
-        f"{' '.join(p.overrides)} the run ends after step {stop - 1}, so its results would "
-        "hold steps the config does not have; the run was kept as it was: start a new run "
-        "with --out for that config"
+        f"RunDirError: --resume {p.out}: resumed from its checkpoint at step {step}, with "
+        f"{' '.join(p.overrides)} it ran no further step, so its results would be those of the "
+        "config it was checkpointed with; the run was kept as it was: continue it without "
+        "those overrides, or start a new run with --out for that config"
     )
     return {
         "status": STATUS_FAILED,
@@ -556,11 +558,12 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
         if done_step is not None and _newest_step(out) == int(done_step):
             _put_back(out, done_snap)
             return _no_step_error(p, int(done_step))
-        if changed and run.resumed_from is not None:
-            stop = run.steps_stop  # None: the experiment runs no `run.steps` loop (no judge)
-            if stop is not None and run.resumed_from >= stop:
-                _put_back(out, done_snap)
-                return _past_the_end_error(p, run.resumed_from, stop)
+        if changed and run.resumed_from is not None and run.steps_run == 0:
+            # resumed from a checkpoint, and the new config ran no step (fewer steps than the
+            # checkpoint's, or a run stopped after its last checkpoint): the results would be
+            # the old config's under the new one's name
+            _put_back(out, done_snap)
+            return _past_the_end_error(p, run.resumed_from)
         commit()
         write_json(out / "summary.json", summary)
         env = environment()  # now with the backend variant, if the run rendered
@@ -591,6 +594,20 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
                 run.close()
             except Exception:
                 pass
+        if done_snap is not None and not committed:
+            # a resume with a new config that failed before it started (an override its
+            # checkpoint cannot take): the run is left as it was (a finished one stays done)
+            _put_back(out, done_snap)
+            one = " ".join(ln.strip() for ln in msg.splitlines() if ln.strip())
+            one = one if len(one) <= 300 else one[:297] + "..."
+            return {
+                "status": STATUS_FAILED,
+                "rc": rc,
+                "summary": None,
+                "error": f"{one} (the resumed run did not start; {out} was left as it was)",
+                "run_dir": str(out),
+                "refused": True,
+            }
         atomic_write_text(out / "error.txt", traceback.format_exc())
         write_status(out, STATUS_FAILED, msg)
         return {

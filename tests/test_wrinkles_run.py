@@ -3,6 +3,7 @@ seed's four methods, evaluations within the budget, build seconds apart, photome
 both modes), config validation (one line naming KEY=VALUE) and documented config fields."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -58,6 +59,33 @@ def test_quick_wrinkles_run(tmp_path, cache, monkeypatch):
         for m, r in fits.items():
             assert s2["fits"][fam][m]["texture_loss"] == r["texture_loss"], (fam, m)
     assert s2["light"]["relative_error"] == s["light"]["relative_error"]
+    # stopped after the checkpoint of step 3 and resumed: the same records as the run that was
+    # not stopped (the light, photometric-stereo and fit stages had logged at steps of their
+    # own, 100+ and 1000+, and a resume truncated them away with the steps after step 3)
+    import shutil
+
+    from drlab.framework.lab.checkpoints import list_checkpoints
+
+    cut = tmp_path / "cut"
+    shutil.copytree(out, cut)
+    steps = [st for st, _ in list_checkpoints(cut)]
+    assert 3 in steps and max(steps) > 3
+    for st, path in list_checkpoints(cut):
+        if st > 3:
+            Path(path).unlink()
+    (cut / "summary.json").unlink()
+    (cut / "status").write_text("failed\nterminated (SIGTERM)\n")
+    assert cli_run(["wrinkles", "--resume", str(cut), "--no-tensorboard"]) == 0
+
+    def records(d):
+        rows = [json.loads(ln) for ln in (d / "metrics.jsonl").read_text().splitlines() if ln]
+        return [{k: v for k, v in r.items() if k != "time"} for r in rows]
+
+    assert records(cut) == records(out)
+    s3 = json.loads((cut / "summary.json").read_text())
+    for fam, fits in s["fits"].items():
+        for m, r in fits.items():
+            assert s3["fits"][fam][m]["texture_loss"] == r["texture_loss"], (fam, m)
 
 
 @pytest.mark.parametrize(

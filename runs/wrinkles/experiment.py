@@ -231,6 +231,10 @@ def make_patch(cfg, size: int, mode: str = "bump", spp=None, **kw):
 
 
 # ------------------------------------------------------------------------------------ stages
+#: the loop step of each stage (the fits: 3 + the target's index)
+STAGE_STEP = {"light": 0, "build": 1, "photometric_stereo": 2}
+
+
 def _stage_light(cfg, run: RunContext) -> dict:
     from drlab.framework.lab.registry import get_scene
     from drlab.runs.wrinkles.lightcal import estimate_point_light, refine_point_light
@@ -254,8 +258,15 @@ def _stage_light(cfg, run: RunContext) -> dict:
         refined.append(float(np.linalg.norm(e2 - P) / np.linalg.norm(P)))
         est.append(e2.tolist())
         secs.append(time.time() - t0)
+        # at the stage's loop step (0), one key per light: a resume truncates the metrics and
+        # TensorBoard to the checkpoint's step, so a stage logged at steps of its own (k, 100+,
+        # 1000+) lost its records when the run resumed after it
         run.log_scalars(
-            k, {"light/relative_error_plain": plain[-1], "light/relative_error": refined[-1]}
+            STAGE_STEP["light"],
+            {
+                f"light/relative_error_plain/light{k}": plain[-1],
+                f"light/relative_error/light{k}": refined[-1],
+            },
         )
         if k == 0:
             run.log_image("light/rig_cameras", np.concatenate(imgs, 1))
@@ -351,7 +362,7 @@ def _stage_ps(cfg, run: RunContext, light: dict, ctx: dict) -> dict:
             np.concatenate([n * 0.5 + 0.5, ref * 0.5 + 0.5], 1),
         )
         run.log_scalars(
-            100 + cfg.ps_modes.index(mode),
+            STAGE_STEP["photometric_stereo"],
             {
                 f"ps/{mode}/mean_angular_error_deg": res["cast_shadow_detection"][
                     "mean_angular_error_deg"
@@ -408,7 +419,9 @@ def fit_options(cfg, build, nearest=None) -> dict:
     )
 
 
-def _stage_fit(cfg, run: RunContext, light: dict, family: str, ti: int, ctx: dict) -> dict:
+def _stage_fit(
+    cfg, run: RunContext, light: dict, family: str, ti: int, ctx: dict, step: int
+) -> dict:
     from drlab.runs.wrinkles.fitting import ShadingObjective, fit, param_error
 
     if "patch" not in ctx:
@@ -459,7 +472,7 @@ def _stage_fit(cfg, run: RunContext, light: dict, family: str, ti: int, ctx: dic
         if name in cfg.methods:
             row.append(c["images"][0].numpy())
         run.log_scalars(
-            1000 + 100 * (FAMILIES.index(family) * 50 + ti) + len(out),
+            step,  # the loop's step of this target (see `_stage_light`)
             {
                 f"fit/{family}/{name}/texture_loss": c["texture_loss"],
                 f"fit/{family}/{name}/evaluations": r.evaluations,
@@ -544,19 +557,19 @@ def run_wrinkles(cfg: WrinklesConfig, run: RunContext) -> dict:
     t_start = time.time()
     with torch_threads(1), render_threads(1 if cfg.deterministic else None):
         for step in run.steps(run.start_step, n_steps, desc="wrinkles"):
-            if step == 0:
+            if step == STAGE_STEP["light"]:
                 res["light"] = _stage_light(cfg, run)
-            elif step == 1:
+            elif step == STAGE_STEP["build"]:
                 res["build"] = _stage_build(cfg, run, ctx)
             else:
                 if "build" not in ctx:  # resumed: the build comes back from the cache
                     _stage_build(cfg, run, ctx)
-                if step == 2:
+                if step == STAGE_STEP["photometric_stereo"]:
                     res["photometric_stereo"] = _stage_ps(cfg, run, res["light"], ctx)
                 else:
                     fam, ti = jobs[step - 3]
                     res.setdefault("targets", []).append(
-                        _stage_fit(cfg, run, res["light"], fam, ti, ctx)
+                        _stage_fit(cfg, run, res["light"], fam, ti, ctx, step)
                     )
             run.checkpoint(step, {"results": res})
     targets = res.get("targets", [])

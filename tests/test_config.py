@@ -225,3 +225,31 @@ def test_help_shows_annotations_and_enum_names():
     text = describe_config(Typed)
     assert "(Optional[float])" in text and "(List[int])" in text
     assert "mode        = 'fast'   " in text
+
+
+def test_numbers_read_as_yaml_1_2_and_duplicate_keys_are_refused(tmp_path):
+    """PyYAML reads YAML 1.1: ``steps=010`` ran 8 steps (octal) and ``steps=1:05`` 65
+    (base 60), in overrides, --config files and sweep grids alike. Now 010 is 10, 1:05 is the
+    text "1:05" (a type error for an int key), 0o10 / 0x10 are 8 / 16. A key given twice in a
+    file (the first silently lost) is a one-line error naming it and its lines."""
+    assert parse_override("steps=010") == ("steps", 10)
+    assert parse_override("steps=0o10") == ("steps", 8)
+    assert parse_override("steps=0x10") == ("steps", 16)
+    assert parse_override("name=1:05") == ("name", "1:05")
+    assert parse_override("optim.lr=1e-3") == ("optim.lr", 0.001)
+    with pytest.raises(ConfigError, match="steps"):
+        build_config(Cfg, overrides=["steps=1:05"])
+    f = tmp_path / "c.yaml"
+    f.write_text("steps: 010\noptim:\n  lr: 2.5e-1\n")
+    cfg = build_config(Cfg, [f])
+    assert cfg.steps == 10 and cfg.optim.lr == 0.25
+    f.write_text("steps: 5\nname: b\nsteps: 7\n")
+    with pytest.raises(ConfigError, match=r"c.yaml: invalid YAML \(key 'steps' given twice "
+                       r"\(lines 1 and 3"):  # fmt: skip
+        build_config(Cfg, [f])
+    from drlab.framework.lab.sweep.spec import SweepError, load_spec
+
+    spec = tmp_path / "s.yaml"
+    spec.write_text("experiment: toy\ngrid:\n  lr: [0.01]\ngrid:\n  hidden: [4]\n")
+    with pytest.raises(SweepError, match="key 'grid' given twice"):
+        load_spec(spec)

@@ -122,6 +122,79 @@ def _set(cfg: DictConfig, key: str, value: Any, where: str, replace_dicts: bool)
         raise _err(cfg, key, problem, where) from None
 
 
+# ------------------------------------------------------------------ YAML 1.2 numbers, no dupes
+class StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2's numbers and no duplicate keys.
+
+    PyYAML resolves YAML 1.1: ``010`` is octal 8, ``1:05`` is base-60 65 and ``1_000`` is 1000,
+    so ``steps: 010`` ran 8 steps without a word; here ``010`` is 10, ``0o10`` is 8, ``0x10``
+    is 16 and ``1:05`` stays the text "1:05" (a type error for a number key). A mapping with
+    a key given twice (the first silently lost: a whole ``grid:`` of a sweep spec) is an
+    error naming the key and its line."""
+
+
+_INT12 = re.compile(r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$")
+_FLOAT12 = re.compile(
+    r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)"
+    r"|\.(?:nan|NaN|NAN))$"
+)
+StrictLoader.yaml_implicit_resolvers = {
+    ch: [
+        (tag, rx)
+        for tag, rx in rs
+        if tag not in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float")
+    ]
+    for ch, rs in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+StrictLoader.add_implicit_resolver("tag:yaml.org,2002:int", _INT12, list("-+0123456789"))
+StrictLoader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT12, list("-+0123456789."))
+
+
+def _construct_int12(loader, node) -> int:
+    v = loader.construct_scalar(node)
+    if v.startswith("0o"):
+        return int(v[2:], 8)
+    if v.startswith("0x"):
+        return int(v[2:], 16)
+    return int(v, 10)
+
+
+def _construct_mapping_once(loader, node, deep=False) -> dict:
+    seen = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if isinstance(key, (str, int, float, bool)) and key in seen:
+            raise yaml.constructor.ConstructorError(
+                None,
+                None,
+                f"key {key!r} given twice (lines {seen[key] + 1} and "
+                f"{key_node.start_mark.line + 1}; the first would be lost)",
+                key_node.start_mark,
+            )
+        if isinstance(key, (str, int, float, bool)):
+            seen[key] = key_node.start_mark.line
+    return yaml.SafeLoader.construct_mapping(loader, node, deep=deep)
+
+
+StrictLoader.add_constructor("tag:yaml.org,2002:int", _construct_int12)
+StrictLoader.add_constructor(
+    "tag:yaml.org,2002:map",
+    lambda loader, node: _construct_mapping_once(loader, node, deep=True),
+)
+
+
+def strict_yaml_load(text):
+    """`yaml.safe_load` with `StrictLoader` (YAML 1.2 numbers, duplicate keys refused)."""
+    return yaml.load(text, Loader=StrictLoader)  # noqa: S506 - a SafeLoader subclass
+
+
+#: values YAML 1.1 (PyYAML, OmegaConf) reads otherwise than YAML 1.2: zero-padded integers
+#: (octal there), base-60 forms, and 0o octal (text there)
+_YAML11_ONLY_NUMBER = re.compile(
+    r"^\s*[-+]?(?:0[0-9_]+|[0-9][0-9_]*(?::[0-5]?[0-9])+(?:\.[0-9_]*)?|0o[0-7]+|0x[0-9a-fA-F]+)\s*$"
+)
+
+
 def parse_override(text: str) -> tuple:
     """``a.b=VALUE`` -> (``"a.b"``, parsed VALUE) with YAML/OmegaConf value syntax."""
     if "=" not in text or text.startswith("="):
@@ -130,12 +203,14 @@ def parse_override(text: str) -> tuple:
     key = key.strip()
     if not all(p.isidentifier() or p.isdigit() for p in key.split(".")):
         raise ConfigError(f"override {text!r}: {key!r} is not a dotted key")
+    if _YAML11_ONLY_NUMBER.match(raw):  # steps=010 is 10, not octal 8; 1:05 is text
+        return key, strict_yaml_load(raw)
     try:
         parsed = OmegaConf.from_dotlist([f"v={raw}"])
         value = OmegaConf.to_container(parsed, resolve=True)["v"]
     except Exception:
         try:
-            value = yaml.safe_load(raw)
+            value = strict_yaml_load(raw)
         except yaml.YAMLError:
             value = raw
     if _colon_keys(value):
@@ -161,7 +236,7 @@ def _reparse_flow_mapping(raw: str, value):
     spaced text does not parse or still has such keys."""
     spaced = re.sub(r":(?=\S)", ": ", raw)
     try:
-        again = yaml.safe_load(spaced)
+        again = strict_yaml_load(spaced)
     except yaml.YAMLError:
         return value
     return value if _colon_keys(again) else again
@@ -176,7 +251,7 @@ def load_yaml(path: Path, what: str = "config file", error: type = ConfigError) 
     """A YAML mapping from `path` (an empty file is {}); one-line `error` naming `what` and the
     file for a missing file, invalid YAML or a non-mapping top level."""
     try:
-        data = yaml.safe_load(Path(path).read_bytes().decode("utf-8")) or {}
+        data = strict_yaml_load(Path(path).read_bytes().decode("utf-8")) or {}
     except FileNotFoundError:
         raise error(f"{what} {path}: no such file") from None
     except IsADirectoryError:

@@ -146,6 +146,21 @@ def test_every_experiments_checkpoint_layout_loads(tmp_path):
             assert s["opt"]["param_groups"][1]["lr"] == 0.1
 
 
+def test_a_state_a_resume_could_not_load_is_refused_when_saved(tmp_path):
+    """A state holding a Path or an object was written without a word, and every later --resume
+    refused the checkpoint (only found after the crash): `save_checkpoint` reads it back as a
+    resume does and raises a TypeError naming the step, writing nothing."""
+    import fractions
+
+    for bad in ({"p": Path("/tmp")}, {"f": fractions.Fraction(1, 3)}):
+        d = tmp_path / "r"
+        with pytest.raises(TypeError, match="checkpoint of step 4: its state holds objects"):
+            save_checkpoint(d, 4, bad)
+        assert not (d / "checkpoints" / "step_00000004.pt").exists()
+    save_checkpoint(tmp_path / "ok", 4, {"t": torch.zeros(2), "a": np.zeros(2), "n": [1, "x"]})
+    assert load_latest_checkpoint(tmp_path / "ok")["step"] == 4
+
+
 def test_not_a_drlab_checkpoint_refused(tmp_path):
     d = tmp_path / "r"
     (d / "checkpoints").mkdir(parents=True)

@@ -72,7 +72,18 @@ def save_checkpoint(run_dir: Path, step: int, state: Dict[str, Any], keep: int =
     buf = io.BytesIO()
     torch.save({"step": int(step), "state": state, "rng": rng_states(), "time": time.time()}, buf)
     path = checkpoint_path(run_dir, step)
-    atomic_write_bytes(path, buf.getvalue())
+    data = buf.getvalue()
+    # read back as a resume will (data only): a state holding a Path, a set or an object wrote
+    # checkpoints fine that every later --resume refused, found only after the crash
+    try:
+        load_checkpoint(path, data=data)
+    except CheckpointError as exc:
+        why = str(exc).split("plain data", 1)[-1].strip()
+        raise TypeError(
+            f"checkpoint of step {step}: its state holds objects a resume could not load "
+            f"{why}; keep to tensors, numpy arrays, dicts, lists, tuples, str, numbers, bool, None"
+        ) from None
+    atomic_write_bytes(path, data)
     if keep > 0:
         for _, old in list_checkpoints(run_dir)[:-keep]:
             try:
@@ -100,11 +111,13 @@ def _numpy_safe_globals() -> list:
     return out
 
 
-def load_checkpoint(path: Path) -> dict:
-    """One checkpoint ``{"step": int, "state": ..., "rng": {...}}``, loaded as data only.
+def load_checkpoint(path: Path, data: Optional[bytes] = None) -> dict:
+    """One checkpoint ``{"step": int, "state": ..., "rng": {...}}``, loaded as data only
+    (from `data`, the file's bytes, when given; `path` then only names it).
 
     Raises `CheckpointError` (one line naming the file) for content that is not plain data,
     an unreadable or corrupt file, or a layout drlab did not write."""
+    import io
     import pickle
 
     import torch
@@ -112,7 +125,8 @@ def load_checkpoint(path: Path) -> dict:
     path = Path(path)
     try:
         with torch.serialization.safe_globals(_numpy_safe_globals()):
-            ck = torch.load(path, map_location="cpu", weights_only=True)
+            src = path if data is None else io.BytesIO(data)
+            ck = torch.load(src, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:  # what weights_only raises
         text = str(exc)
         lines = [ln.strip() for ln in text.splitlines() if ln.strip()]

@@ -286,3 +286,39 @@ def test_a_loss_that_cannot_be_called_as_the_experiment_calls_it_is_refused(tmp_
     out = tmp_path / "sweep"
     r = _drlab(["sweep", str(spec), "--plugin", str(plug), "--out", str(out)])
     _refused(r, out, "losses.one_arg=0.5", "one_arg(a)")
+
+
+FAILING_EXP = """
+from dataclasses import dataclass
+from drlab import experiment
+from drlab.framework.errors import DrlabInputError
+
+@dataclass
+class Cfg:
+    seed: int = 0
+    quick: bool = False
+    mode: str = "input"
+    \"\"\"How to fail.\"\"\"
+
+@experiment("failing_exp", config=Cfg)
+def run_it(cfg, run):
+    for step in run.steps(0, 3):
+        run.log_scalars(step, {"x": 1.0})
+        if step == 1:
+            if cfg.mode == "input":
+                raise DrlabInputError("a file the experiment reads is bad")
+            raise SystemExit(3)
+    return {}
+"""
+
+
+def test_an_experiment_failing_after_its_directory_exists_exits_1(tmp_path):
+    """Exit 2 promises "bad input, nothing written": an input error an experiment raises while
+    it runs (its directory written) gave 2, and SystemExit(3) gave 3, outside the documented
+    codes. Both are failed runs now: exit 1, status failed."""
+    plug = _write(tmp_path / "failing_exp.py", FAILING_EXP)
+    for mode in ("input", "exit"):
+        out = tmp_path / mode
+        r = _drlab(["run", "failing_exp", "--plugin", str(plug), f"mode={mode}", "--out", str(out)])
+        assert r.returncode == 1, (mode, r.returncode, r.stderr)
+        assert (out / "status").read_text().startswith("failed")

@@ -584,9 +584,12 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
         elif isinstance(exc, NonFiniteError):
             msg, rc = f"NonFiniteError: {exc}", 1
         elif isinstance(exc, DrlabInputError):
-            msg, rc = f"{type(exc).__name__}: {exc}", 2
-        elif isinstance(exc, SystemExit):
-            msg, rc = f"SystemExit({exc.code})", exc.code if isinstance(exc.code, int) else 1
+            # 2 means "bad input, nothing written": once the run has written its directory, an
+            # input error raised while it runs is a failed run (1)
+            msg, rc = f"{type(exc).__name__}: {exc}", 1 if committed else 2
+        elif isinstance(exc, SystemExit):  # only the documented exit codes
+            code = exc.code if isinstance(exc.code, int) else 1
+            msg, rc = f"SystemExit({exc.code})", code if code in (1, 2, 130, 143) else 1
         else:
             msg, rc = f"{type(exc).__name__}: {exc}", 1
         if run is not None:

@@ -209,6 +209,7 @@ def _nan_vertex(v):
         ("edge_density", "edge_density"),
         ("edge_side_px", "edge_side_px=0"),
         ("inf_vertices", "NaN or inf"),
+        ("huge_float64_vertices", "exceed float32's range"),
     ],
 )
 def test_bad_inputs_raise_a_value_error_naming_the_problem(case, why):
@@ -229,6 +230,9 @@ def test_bad_inputs_raise_a_value_error_naming_the_problem(case, why):
         ),
         "edge_density": lambda: RenderSettings(edge_density=float("nan")),
         "edge_side_px": lambda: RenderSettings(edge_side_px=0),
+        "huge_float64_vertices": lambda: _renderer(faces, v, ["mask"], res=8).render(
+            v.double().index_fill_(0, torch.tensor([2]), 1e39)
+        ),
         "inf_vertices": lambda: render_many(
             [_renderer(faces, v, ["mask"], res=8)],
             [v.clone().index_fill_(0, torch.tensor([3]), float("inf"))],

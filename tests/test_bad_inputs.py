@@ -373,7 +373,7 @@ def _cases():
 
     @case("report_not_a_directory")
     def _(c, f):
-        return ["report", write(c / "f.txt", "x")], "no such directory"
+        return ["report", write(c / "f.txt", "x")], "is a file, not a run or sweep directory"
 
     return C
 

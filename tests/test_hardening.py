@@ -314,3 +314,23 @@ def test_quick_says_which_set_keys_it_caps(tmp_path):
             warnings.simplefilter("error")  # nothing set: nothing to say
             runner.prepare(name, ["quick=true"], tmp_path / f"{name}_run")
         assert not (tmp_path / f"{name}_run").exists()  # prepare writes nothing
+
+
+def test_the_nan_message_says_whether_a_checkpoint_exists(tmp_path, capsys):
+    """ "the last good checkpoint is kept" was printed also when none had been written."""
+    from drlab.framework.lab.runner import cli_run
+
+    out = tmp_path / "early"
+    assert cli_run(["toy", "--out", str(out), "nan_at_step=2", "checkpoint_every=10"]) == 1
+    assert "no checkpoint had been written yet" in capsys.readouterr().err
+    out = tmp_path / "late"
+    assert cli_run(["toy", "--out", str(out), "nan_at_step=12", "checkpoint_every=5"]) == 1
+    assert "the last good checkpoint (step 9) is kept" in capsys.readouterr().err
+
+
+def test_drlab_without_a_command_says_so_on_stderr(capsys):
+    from drlab.framework.cli.main import main
+
+    assert main([]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert err == ["drlab: missing COMMAND (drlab --help lists them)"]

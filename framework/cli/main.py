@@ -105,6 +105,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
+        if not argv:  # bad input: its one line on stderr too (the usage above is for reading)
+            print("drlab: missing COMMAND (drlab --help lists them)", file=sys.stderr)
         return 0 if argv else 2
     if argv[0] in ("-V", "--version"):
         from drlab import __version__

@@ -52,12 +52,16 @@ from drlab.framework.lab.metrics import MetricsLog, TensorBoardLog, truncate_met
 class NonFiniteError(RuntimeError):
     """A loss term or gradient that is NaN/Inf; the run is marked failed."""
 
-    def __init__(self, step: int, term: str, value: Any = None):
+    def __init__(self, step: int, term: str, value: Any = None, checkpoint: Any = "unknown"):
         self.step, self.term = int(step), term
         what = f" ({value})" if value is not None else ""
-        super().__init__(
-            f"non-finite {term} at step {step}{what}; the last good checkpoint is kept"
-        )
+        if checkpoint is None:  # (it said "the last good checkpoint is kept" with none there)
+            kept = "no checkpoint had been written yet"
+        elif checkpoint == "unknown":
+            kept = "the last good checkpoint is kept"
+        else:
+            kept = f"the last good checkpoint (step {checkpoint}) is kept"
+        super().__init__(f"non-finite {term} at step {step}{what}; {kept}")
 
 
 @dataclass
@@ -298,11 +302,14 @@ class RunContext:
                         step,
                         f"loss term {name!r}",
                         _fmt(t.flatten()[~torch.isfinite(t.flatten())][0]),
+                        self._last_ckpt_step,
                     )
             else:
                 arr = np.asarray(v, dtype=np.float64)
                 if not np.isfinite(arr).all():
-                    raise NonFiniteError(step, f"loss term {name!r}", _fmt(arr.flat[0]))
+                    raise NonFiniteError(
+                        step, f"loss term {name!r}", _fmt(arr.flat[0]), self._last_ckpt_step
+                    )
 
     def check_finite_grads(self, step: int, params: Any) -> None:
         """Raise `NonFiniteError` naming the first parameter whose ``.grad`` is NaN/Inf.
@@ -322,7 +329,7 @@ class RunContext:
         for name, p in items:
             g = getattr(p, "grad", None)
             if g is not None and not bool(torch.isfinite(g).all()):
-                raise NonFiniteError(step, f"gradient of {name!r}")
+                raise NonFiniteError(step, f"gradient of {name!r}", checkpoint=self._last_ckpt_step)
 
     # --------------------------------------------------------------------- checkpoints
     def checkpoint(self, step: int, state: Dict[str, Any]) -> Path:

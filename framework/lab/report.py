@@ -449,6 +449,8 @@ def read_sweep(sweep_dir: Path) -> Tuple[Dict[str, Any], List[Dict[str, Any]], i
 
 def write_report(path: Path) -> Path:
     path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ReportError(f"{path}: is a file, not a run or sweep directory")
     if not path.is_dir():
         raise ReportError(f"{path}: no such directory")
     if (path / "index.sqlite").exists():

@@ -418,6 +418,14 @@ class MeshRenderer:
         if not bool(finite.all()):
             row = int((~finite).nonzero()[0, 0])
             raise ValueError(f"vertices contain NaN or inf (first at row {row})")
+        if vertices.dtype == torch.float64:  # rendered in float32: 1e39 became inf there
+            big = (vertices.detach().abs() > torch.finfo(torch.float32).max).any(dim=1)
+            if bool(big.any()):
+                row = int(big.nonzero()[0, 0])
+                raise ValueError(
+                    f"vertices exceed float32's range (first at row {row}); the renderer "
+                    "works in float32: scale the mesh down"
+                )
 
     def _render(self, vertices, seed, cameras, bump, albedo_texture, light_intensity, hits=None):
         if cameras is not None:

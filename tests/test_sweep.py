@@ -249,6 +249,15 @@ def test_edited_spec_keeps_old_trials_out_and_best_uses_its_metric(tmp_path, cap
     old_id = next(i for i in first if i not in {r["id"] for r in cur})
     assert old_id not in html and all(r["id"] in html for r in cur)
     assert "1 trial(s) of an earlier spec" in html
+    # a spec naming a default value too (nan_at_step=-1) resolves to the same configs: the
+    # trials are reused and take this spec's params (the index kept the first spec's, so the
+    # report's table showed another spec's columns)
+    c = _spec(tmp_path, overrides={"steps": 6}, grid={"lr": [0.05, 0.1], "nan_at_step": [-1]})
+    assert sweep.cli_sweep([str(c), "--out", str(out), "--workers", "2"]) == 0
+    assert "2 done, 0 to run" in capsys.readouterr().out
+    rows = {r["id"]: r for r in _rows(out / "index.sqlite")}
+    for r in cur:
+        assert json.loads(rows[r["id"]]["params"]) == {**json.loads(r["params"]), "nan_at_step": -1}
 
 
 def test_duplicate_grid_points_run_once(tmp_path, capsys):

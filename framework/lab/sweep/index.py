@@ -109,10 +109,14 @@ class Index:
         return out
 
     def add(self, trial: Dict[str, Any]) -> None:
+        """Insert a pending trial; a trial already there (the same resolved config, from an
+        earlier spec) keeps its status and results but takes this spec's params and place, so
+        the report's columns are the current spec's (it showed the old spec's keys)."""
         with self._tx() as c:
             c.execute(
-                "INSERT OR IGNORE INTO trials(id, idx, status, params, config, run_dir, updated)"
-                " VALUES (?, ?, 'pending', ?, ?, ?, ?)",
+                "INSERT INTO trials(id, idx, status, params, config, run_dir, updated)"
+                " VALUES (?, ?, 'pending', ?, ?, ?, ?)"
+                " ON CONFLICT(id) DO UPDATE SET params = excluded.params, idx = excluded.idx",
                 (
                     trial["id"],
                     trial["idx"],

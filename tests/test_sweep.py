@@ -305,3 +305,34 @@ def test_a_metric_that_is_there_but_not_a_number_is_said_so():
     typo = missing_metric_warning(rows, "los")
     assert "'los' is in none of the 1" in typo and "loss, losses.a" in typo
     assert missing_metric_warning(rows, "loss") is None
+
+
+def test_the_index_follows_the_trial_directories(tmp_path, capsys):
+    """The sweep trusted its index over the disk: a done trial whose folder was deleted stayed
+    done (and the best, pointing at a missing folder), and a trial extended by hand kept its
+    old metric in the index while its summary.json said otherwise. A rerun now runs the first
+    again and reads the second's summary; a rerun with nothing changed says nothing."""
+    import shutil
+
+    from drlab.framework.lab.runner import cli_run
+
+    out = tmp_path / "sw"
+    spec = _spec(tmp_path, overrides={"steps": 4}, grid={"lr": [0.01, 0.03]})
+    assert sweep.cli_sweep([str(spec), "--out", str(out), "--no-tensorboard"]) == 0
+    capsys.readouterr()
+    assert sweep.cli_sweep([str(spec), "--out", str(out)]) == 0
+    log = capsys.readouterr().out
+    assert "2 done, 0 to run" in log and "sweep: trial" not in log
+    gone, grown = _rows(out / "index.sqlite")
+    shutil.rmtree(gone["run_dir"])
+    assert cli_run(["toy", "--resume", grown["run_dir"], "steps=6", "--no-tensorboard"]) == 0
+    capsys.readouterr()
+    assert sweep.cli_sweep([str(spec), "--out", str(out), "--no-tensorboard"]) == 0
+    log = capsys.readouterr().out
+    assert f"trial {gone['id']}:" in log and "holds no finished run" in log
+    assert f"trial {grown['id']}: its summary.json changed" in log and "1 to run" in log
+    rows = {r["id"]: r for r in _rows(out / "index.sqlite")}
+    assert rows[gone["id"]]["status"] == "done"
+    assert (Path(gone["run_dir"]) / "summary.json").exists()
+    mse = json.loads((Path(grown["run_dir"]) / "summary.json").read_text())["mse"]
+    assert rows[grown["id"]]["metric"] == pytest.approx(mse)

@@ -179,6 +179,42 @@ class Index:
                     (str(res.get("error")), now, now, tid),
                 )
 
+    def reconcile_with_disk(self, ids, metric_name: Optional[str]) -> List[str]:
+        """Check the done trials among `ids` against their run directories: a trial whose
+        summary.json is gone (or whose status file no longer says done) goes back to pending,
+        so the sweep runs it again (it stayed done, and could stay the best, pointing at a
+        missing folder); a trial whose summary.json changed (extended by hand with --resume)
+        takes the summary's numbers. Returns one line per trial changed."""
+        from drlab.framework.lab.rundir import read_status
+
+        said = []
+        wanted = set(ids)
+        for r in self.trials():
+            if r["id"] not in wanted or r["status"] != STATUS_DONE or not r["run_dir"]:
+                continue
+            run_dir = Path(r["run_dir"])
+            try:
+                summary = json.loads((run_dir / "summary.json").read_text())
+            except (OSError, ValueError):
+                summary = None
+            state = read_status(run_dir)[0] if run_dir.is_dir() else None
+            with self._tx() as c:
+                if not isinstance(summary, dict) or state != STATUS_DONE:
+                    c.execute(
+                        "UPDATE trials SET status='pending', metrics=NULL, metric=NULL,"
+                        " updated=? WHERE id=?",
+                        (time.time(), r["id"]),
+                    )
+                    said.append(f"trial {r['id']}: {run_dir} holds no finished run; rerun")
+                elif summary != r["metrics"]:
+                    m = trial_metric({"metrics": summary}, metric_name)
+                    c.execute(
+                        "UPDATE trials SET metrics=?, metric=?, updated=? WHERE id=?",
+                        (json.dumps(summary), m, time.time(), r["id"]),
+                    )
+                    said.append(f"trial {r['id']}: its summary.json changed; the index follows it")
+        return said
+
     def set_metric_column(self, metric_name: Optional[str]) -> None:
         """Recompute every done trial's ``metric`` from its stored summary (``metrics``) for
         `metric_name` (after a spec changed its metric)."""

@@ -312,6 +312,8 @@ def run_sweep(
                     spec, exp, index, make_trial, run_batch, workers, metric_name, mode, log
                 )
             else:
+                for line in index.reconcile_with_disk([t["id"] for t in trials], metric_name):
+                    log(f"sweep: {line}", flush=True)
                 rows = {r["id"]: r for r in index.trials()}
                 todo = [t for t in trials if rows.get(t["id"], {}).get("status") != "done"]
                 skipped = len(trials) - len(todo)

@@ -371,6 +371,19 @@ def _newest_step(out: Path) -> Optional[int]:
     return int(cks[-1][0]) if cks else None
 
 
+def _failed(out: Path, msg: str, rc: int = 2, refused: bool = True) -> Dict[str, Any]:
+    """The result of a run that did not finish; `refused`: a resume refused after it ran, with
+    nothing changed (the files were put back, the status file says what it said before)."""
+    return {
+        "status": STATUS_FAILED,
+        "rc": rc,
+        "summary": None,
+        "error": msg,
+        "run_dir": str(out),
+        "refused": refused,
+    }
+
+
 def _no_step_error(p: Prepared, step: int) -> Dict[str, Any]:
     """The result of a finished run resumed with overrides under which it ran no step."""
     msg = (
@@ -378,14 +391,7 @@ def _no_step_error(p: Prepared, step: int) -> Dict[str, Any]:
         f"with {' '.join(p.overrides)} it ran no further step, so its results were kept as "
         "they were; start a new run with --out for another config"
     )
-    return {
-        "status": STATUS_FAILED,
-        "rc": 2,
-        "summary": None,
-        "error": msg,
-        "run_dir": str(p.out),
-        "refused": True,  # nothing changed: the status file still says done
-    }
+    return _failed(p.out, msg)
 
 
 def _past_the_end_error(p: Prepared, step: int) -> Dict[str, Any]:
@@ -398,14 +404,7 @@ def _past_the_end_error(p: Prepared, step: int) -> Dict[str, Any]:
         "config it was checkpointed with; the run was kept as it was: continue it without "
         "those overrides, or start a new run with --out for that config"
     )
-    return {
-        "status": STATUS_FAILED,
-        "rc": 2,
-        "summary": None,
-        "error": msg,
-        "run_dir": str(p.out),
-        "refused": True,  # nothing changed: the status file says what it said before
-    }
+    return _failed(p.out, msg)
 
 
 def warn_quick_caps(quick: Callable, cfg: Any, overrides: Sequence[str]) -> None:
@@ -603,23 +602,12 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
             _put_back(out, done_snap)
             one = " ".join(ln.strip() for ln in msg.splitlines() if ln.strip())
             one = one if len(one) <= 300 else one[:297] + "..."
-            return {
-                "status": STATUS_FAILED,
-                "rc": rc,
-                "summary": None,
-                "error": f"{one} (the resumed run did not start; {out} was left as it was)",
-                "run_dir": str(out),
-                "refused": True,
-            }
+            return _failed(
+                out, f"{one} (the resumed run did not start; {out} was left as it was)", rc
+            )
         atomic_write_text(out / "error.txt", traceback.format_exc())
         write_status(out, STATUS_FAILED, msg)
-        return {
-            "status": STATUS_FAILED,
-            "rc": rc,
-            "summary": None,
-            "error": msg,
-            "run_dir": str(out),
-        }
+        return _failed(out, msg, rc, refused=False)
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)

@@ -291,7 +291,16 @@ def test_edited_optuna_spec_refused(tmp_path, capsys):
     assert sweep.cli_sweep([str(b), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "optuna.space.lr.uniform" in err[0], err
+    assert "holds an optuna sweep" in err[0]
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    # an optuna spec pointed at a grid sweep's folder: said as such (it said "an optuna sweep")
+    grid = tmp_path / "grid"
+    g = _spec(tmp_path, overrides={"steps": 3}, grid={"lr": [0.01]})
+    assert sweep.cli_sweep([str(g), "--out", str(grid)]) == 0
+    capsys.readouterr()
+    b = _spec(tmp_path, **base, optuna={"n_trials": 1, "space": {"lr": {"uniform": [0.01, 0.5]}}})
+    assert sweep.cli_sweep([str(b), "--out", str(grid)]) == 2
+    assert "holds a grid/random sweep of another spec" in capsys.readouterr().err
 
 
 def test_a_metric_that_is_there_but_not_a_number_is_said_so():

@@ -233,9 +233,11 @@ def run_sweep(
         )
     changed = spec_changes(old["spec"], spec) if old is not None else []
     if changed and (use_optuna or old["spec"].get("optuna") is not None):
+        held = "an optuna sweep" if old["spec"].get("optuna") is not None else "a grid/random sweep"
         raise SweepError(
-            f"--out {out}: holds an optuna sweep of another spec (changed: "
-            f"{', '.join(changed[:8])}); an optuna study cannot change its spec, use a new --out"
+            f"--out {out}: holds {held} of another spec (changed: {', '.join(changed[:8])}); "
+            "an optuna study cannot change its spec or start in another sweep's folder, use a "
+            "new --out"
         )
 
     # ---- from here on we write into DIR

@@ -73,3 +73,23 @@ def test_mixed_winding_renders_and_differentiates_as_the_consistent_mesh(boundar
         float((ga - gb).abs().max()),
         scale,
     )
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1e-8])
+def test_normals_of_a_tiny_mesh_are_those_of_the_unit_mesh(scale):
+    """The vertex normals' epsilon (1e-12 on summed normals that scale with the area) shortened
+    the normals of a mesh 1e-6 across (the normals pass off by 1e-2) and zeroed those of one
+    1e-9 across (NaN). Through the Python API (`drlab render` normalises the mesh first)."""
+    m = trimesh.creation.icosphere(2, radius=0.5)
+    out = []
+    for s in (1.0, scale):
+        v = torch.tensor(m.vertices * s, dtype=torch.float32)
+        cams = [Camera("a", look_at((0.3 * s, 0.2 * s, 2.2 * s), (0, 0, 0)), 40.0, 24, 24,
+                       near_clip=1e-3 * s, far_clip=1e2 * s)]  # fmt: skip
+        r = MeshRenderer(m.faces, len(v), cams, ["normals", "mask"], settings=RenderSettings(spp=4))
+        (view,) = r.render(v, seed=1)
+        out.append(view)
+    full = (out[0]["mask"][..., 0] > 0.999) & (out[1]["mask"][..., 0] > 0.999)
+    assert int(full.sum()) > 100
+    n0, n1 = out[0]["normals"][full], out[1]["normals"][full]
+    assert torch.isfinite(n1).all() and float((n0 - n1).abs().max()) < 1e-3

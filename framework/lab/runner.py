@@ -326,10 +326,10 @@ def _same_config(cfg_dict: dict, saved: Optional[dict]) -> bool:
     return saved is not None and norm(cfg_dict) == norm(saved)
 
 
-#: the files a resume with a changed config puts back when it is refused after running
-#: (a finished run that ran no further step; a checkpoint past the new config's last step)
 #: where a resumed run's config change moves the summary of the config before it
 PREVIOUS_SUMMARY = "summary.before_resume.json"
+#: the files a resume with a changed config puts back when it is refused after running (it ran
+#: no step under the new config)
 DONE_RUN_FILES = (
     "config.yaml",
     "run.json",
@@ -363,14 +363,6 @@ def _put_back(out: Path, snap: Dict[str, Any]) -> None:
         f.unlink(missing_ok=True)
 
 
-def _newest_step(out: Path) -> Optional[int]:
-    """The step of the newest checkpoint in `out`, or None."""
-    from drlab.framework.lab.checkpoints import list_checkpoints
-
-    cks = list_checkpoints(out)
-    return int(cks[-1][0]) if cks else None
-
-
 def _failed(out: Path, msg: str, rc: int = 2, refused: bool = True) -> Dict[str, Any]:
     """The result of a run that did not finish; `refused`: a resume refused after it ran, with
     nothing changed (the files were put back, the status file says what it said before)."""
@@ -385,25 +377,23 @@ def _failed(out: Path, msg: str, rc: int = 2, refused: bool = True) -> Dict[str,
 
 
 def _no_step_error(p: Prepared, step: int) -> Dict[str, Any]:
-    """The result of a finished run resumed with overrides under which it ran no step."""
-    msg = (
-        f"RunDirError: --resume {p.out}: the run is done (last checkpoint step {step}) and "
-        f"with {' '.join(p.overrides)} it ran no further step, so its results were kept as "
-        "they were; start a new run with --out for another config"
-    )
-    return _failed(p.out, msg)
-
-
-def _past_the_end_error(p: Prepared, step: int) -> Dict[str, Any]:
-    """The result of an unfinished run resumed with overrides under which it ran no step (a
-    smaller steps=..., or a run stopped after its last checkpoint): its results would be those
-    of the checkpoint's config."""
-    msg = (
-        f"RunDirError: --resume {p.out}: resumed from its checkpoint at step {step}, with "
-        f"{' '.join(p.overrides)} it ran no further step, so its results would be those of the "
-        "config it was checkpointed with; the run was kept as it was: continue it without "
-        "those overrides, or start a new run with --out for that config"
-    )
+    """The result of a run resumed from its checkpoint at `step` with overrides under which it
+    ran no step (a new lr on a finished run, fewer steps than the checkpoint's, a run stopped
+    after its last checkpoint): its results would be those of the checkpoint's config."""
+    ovr = " ".join(p.overrides)
+    if p.was_done:
+        msg = (
+            f"RunDirError: --resume {p.out}: the run is done (last checkpoint step {step}) and "
+            f"with {ovr} it ran no further step, so its results were kept as they were; start "
+            "a new run with --out for another config"
+        )
+    else:
+        msg = (
+            f"RunDirError: --resume {p.out}: resumed from its checkpoint at step {step}, with "
+            f"{ovr} it ran no further step, so its results would be those of the config it was "
+            "checkpointed with; the run was kept as it was: continue it without those "
+            "overrides, or start a new run with --out for that config"
+        )
     return _failed(p.out, msg)
 
 
@@ -503,13 +493,11 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
 
     run = None
     committed = False
-    # a finished run resumed with overrides: if they make it run no further step (lr=..., a
-    # smaller steps=...), its summary would describe a run that never happened
-    # a resume that changes the config: if its checkpoint lies past the new config's last
-    # step (steps=15 with a checkpoint at 19), the summary would hold the old config's steps
+    # a resume that changes the config (a finished run included): if the new config makes it
+    # run no step from its checkpoint (lr=... on a finished run, steps=15 with a checkpoint at
+    # 19), its summary would hold the old config's results under the new one's name
     changed = p.resume and bool(p.changed)
-    done_snap = _snapshot(out, DONE_RUN_FILES) if (p.was_done or changed) else None
-    done_step = (p.checkpoint or {}).get("step") if p.was_done else None
+    done_snap = _snapshot(out, DONE_RUN_FILES) if changed else None
 
     def commit() -> None:
         """run.json + config.yaml: at once for a new run; for a resumed one only when it has
@@ -554,15 +542,9 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
             shown = ", ".join(bad[:6]) + (f" (+{len(bad) - 6} more)" if len(bad) > 6 else "")
             warnings.warn(f"{p.spec.name}: the summary has non-finite values: {shown}")
         run.close()
-        if done_step is not None and _newest_step(out) == int(done_step):
-            _put_back(out, done_snap)
-            return _no_step_error(p, int(done_step))
         if changed and run.resumed_from is not None and run.steps_run == 0:
-            # resumed from a checkpoint, and the new config ran no step (fewer steps than the
-            # checkpoint's, or a run stopped after its last checkpoint): the results would be
-            # the old config's under the new one's name
             _put_back(out, done_snap)
-            return _past_the_end_error(p, run.resumed_from)
+            return _no_step_error(p, run.resumed_from)
         commit()
         write_json(out / "summary.json", summary)
         env = environment()  # now with the backend variant, if the run rendered

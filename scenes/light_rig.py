@@ -8,6 +8,7 @@ Coordinates: the patch lies in the z = 0 plane centred at the origin, +z towards
     rig = LightRig()                       # defaults below
     imgs = rig.render(light_pos=[0.3, 0.4, 2.0])   # list of (H, W, 3) float32 linear images
     rig.cameras, rig.spheres               # Cameras and sphere dicts (runs.wrinkles.lightcal)
+    rig.rig_dict()                         # the RIG.json of `drlab wrinkles lights`
 """
 
 from __future__ import annotations
@@ -60,6 +61,16 @@ class LightRig:
             for k, o in enumerate(self.camera_origins)
         ]
         self._scene = None
+
+    def rig_dict(self) -> dict:
+        """The rig as `drlab wrinkles lights --rig` reads it: {"cameras", "spheres"}."""
+        return {
+            "cameras": [c.as_dict() for c in self.cameras],
+            "spheres": [
+                {"center": [float(v) for v in s["center"]], "radius": float(s["radius"])}
+                for s in self.spheres
+            ],
+        }
 
     def scene_dict(self, light_pos) -> dict:
         mi = self._mi

@@ -5,6 +5,7 @@
     drlab bench NAME --json FILE [...]
     drlab run EXPERIMENT [...] --out DIR      drlab sweep SPEC.yaml --out DIR
     drlab fit wrinkles IMAGE [IMAGE ...] --lights LIGHTS.json --out DIR
+    drlab wrinkles lights IMAGE [IMAGE ...] --rig RIG.json --out DIR
     drlab report DIR                          drlab demo [--out DIR]
     drlab face sample --n N --seed S [--expressions K] --out DIR
     drlab lego apply RUN_DIR MESH [MESH ...] --out DIR
@@ -40,6 +41,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("drlab.framework.lab.demo", "cli_demo"),
     "face": ("drlab.framework.cli.face", "cmd_face"),
     "lego": ("drlab.runs.lego.cli", "cmd_lego"),
+    "wrinkles": ("drlab.runs.wrinkles.lights_cli", "cmd_wrinkles"),
 }
 
 

@@ -8,6 +8,11 @@ is measured along `fov_axis` ("x" by default, as in Mitsuba). An orthographic ca
 around its axis instead of a field of view. `framework.render.mitsuba_objects.sensor_dict` is
 the one place a Camera becomes a Mitsuba sensor.
 
+`PinholeCamera` is a calibrated measurement camera in OpenCV's convention (intrinsics `K`,
+world-to-camera `R`, `t`; principal point anywhere, fx != fy): it casts rays and projects points
+(light calibration from mirror-sphere photos), it does not render. `camera_from_dict` reads
+either kind from JSON.
+
 `Camera.unnormalized` maps a camera placed in a mesh's normalised frame (centred, inside the
 unit sphere; `framework.geometry.mesh.normalize_unit_sphere`) back to the input mesh's
 coordinates (a rigid transform: the uniform scale only changes the camera distance).
@@ -120,6 +125,18 @@ class Camera:
             return fy, fy
         raise ValueError(f"fov_axis must be 'x' or 'y', got {self.fov_axis!r}")
 
+    @property
+    def axis(self) -> np.ndarray:
+        """Unit viewing direction (3,) in world space (the camera's local +z)."""
+        return np.asarray(self.to_world, np.float64)[:3, 2].copy()
+
+    def pixel_solid_angle(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Solid angle (sr) of the pixel centred at film position (px, py) (K,): cos^3 of the
+        ray's angle to the axis over fx * fy (a pinhole's pixel of 1 x 1 px)."""
+        fx, fy = self.focal_px()
+        c = self.ray_directions(px, py) @ self.axis
+        return c**3 / (fx * fy)
+
     def ray_directions(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
         """World-space unit ray directions (K, 3) through film positions in pixels.
 
@@ -202,6 +219,108 @@ class Camera:
             )
         except KeyError as exc:
             raise ValueError(f"camera is missing key {exc.args[0]!r}") from None
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """A calibrated pinhole camera in OpenCV's convention, for measurements (rays, projection).
+
+    `K` (3, 3) intrinsics (fx, fy, skew, principal point cx, cy in pixels), `R` (3, 3) and `t`
+    (3,) world-to-camera (x_cam = R x_world + t; camera x right, y down, z forward), `width` x
+    `height` pixels. Film coordinates are drlab's: (0, 0) the top-left corner of the image,
+    pixel (col, row) centred at (col + 0.5, row + 0.5); OpenCV's pixel coordinates put pixel
+    centres at integers, so u = px - 0.5. Lens distortion is not modelled: undistort images
+    first (`cv2.undistort`)."""
+
+    name: str
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    width: int
+    height: int
+
+    @property
+    def origin(self) -> np.ndarray:
+        return -np.asarray(self.R).T @ np.asarray(self.t)
+
+    @property
+    def axis(self) -> np.ndarray:
+        return np.asarray(self.R)[2].copy()
+
+    def ray_directions(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """World-space unit ray directions (K, 3) through film positions in pixels."""
+        uv1 = np.stack(
+            [np.asarray(px, np.float64) - 0.5, np.asarray(py, np.float64) - 0.5], -1
+        ).reshape(-1, 2)
+        uv1 = np.concatenate([uv1, np.ones((len(uv1), 1))], 1)
+        d = np.linalg.solve(np.asarray(self.K), uv1.T).T @ np.asarray(self.R)
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Film coordinates (K, 2) in pixels of world points (K, 3) (in front of the camera)."""
+        p = np.asarray(points, np.float64).reshape(-1, 3) @ np.asarray(self.R).T + self.t
+        uv = p @ np.asarray(self.K).T
+        return uv[:, :2] / uv[:, 2:] + 0.5
+
+    def pixel_solid_angle(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Solid angle (sr) of the pixel centred at (px, py) (K,): cos^3 of the ray's angle to
+        the axis over fx * fy."""
+        K = np.asarray(self.K)
+        c = self.ray_directions(px, py) @ self.axis
+        return c**3 / (K[0, 0] * K[1, 1])
+
+    def as_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "K": np.asarray(self.K).tolist(),
+            "R": np.asarray(self.R).tolist(),
+            "t": np.asarray(self.t).tolist(),
+            "width": int(self.width),
+            "height": int(self.height),
+        }
+
+    @staticmethod
+    def from_dict(d: Mapping) -> "PinholeCamera":
+        """Read {"K", "R", "t", "width", "height"[, "name"]}. Raises ValueError: K must be upper
+        triangular with fx, fy > 0 and last row (0, 0, 1); R a rotation (orthonormal, det +1,
+        to 1e-6); everything finite."""
+        try:
+            K = np.asarray(d["K"], np.float64)
+            R = np.asarray(d["R"], np.float64)
+            t = np.asarray(d["t"], np.float64).reshape(-1)
+            w, h = d["width"], d["height"]
+        except KeyError as exc:
+            raise ValueError(f"camera is missing key {exc.args[0]!r}") from None
+        except (TypeError, ValueError):
+            raise ValueError("K, R and t must be arrays of numbers") from None
+        if K.shape != (3, 3) or R.shape != (3, 3) or t.shape != (3,):
+            raise ValueError(
+                f"K and R must be 3x3 and t 3 numbers (got {K.shape}, {R.shape}, {t.shape})"
+            )
+        if not (np.isfinite(K).all() and np.isfinite(R).all() and np.isfinite(t).all()):
+            raise ValueError("K, R and t must be finite")
+        if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] or K[2, 0] or K[2, 1] or K[2, 2] != 1:
+            raise ValueError("K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+            raise ValueError("R must be a rotation (orthonormal, determinant +1)")
+        if (
+            isinstance(w, bool)
+            or isinstance(h, bool)
+            or int(w) != w
+            or int(h) != h
+            or w < 1
+            or h < 1
+        ):
+            raise ValueError(f"width and height must be positive integers (got {w!r}, {h!r})")
+        return PinholeCamera(str(d.get("name", "camera")), K, R, t, int(w), int(h))
+
+
+def camera_from_dict(d: Mapping):
+    """A `PinholeCamera` where `d` has "K" (OpenCV intrinsics), else a `Camera`
+    (`Camera.from_dict`: to_world, fov_deg...). Raises ValueError."""
+    if not isinstance(d, Mapping):
+        raise ValueError("a camera must be a JSON object")
+    return PinholeCamera.from_dict(d) if "K" in d else Camera.from_dict(d)
 
 
 def spherical_position(

@@ -56,7 +56,7 @@ def ray_sphere(o, d, c, r):
     return np.where(disc > 0, t, np.nan)
 
 
-def sphere_mask(cam: Camera, sphere: dict, shrink_px: float = 1.0) -> np.ndarray:
+def sphere_mask(cam, sphere: dict, shrink_px: float = 1.0) -> np.ndarray:
     """Boolean (H, W): pixel centres whose ray hits the sphere, shrunk by `shrink_px`."""
     w, h = cam.width, cam.height
     rows, cols = np.mgrid[0:h, 0:w] + 0.5
@@ -68,18 +68,15 @@ def sphere_mask(cam: Camera, sphere: dict, shrink_px: float = 1.0) -> np.ndarray
 
 
 # ----------------------------------------------------------------------------------------------
-def detect_highlight(
-    image, cam: Camera, sphere: dict, rel_threshold: float = 0.25, contrast: float = 4.0
+def highlight_blob(
+    image, cam, sphere: dict, rel_threshold: float = 0.25, contrast: float = 4.0
 ) -> Optional[np.ndarray]:
-    """Sub-pixel centroid (col, row) of the light's reflection on `sphere`, or None.
+    """Boolean (H, W): the light's reflection on `sphere`, or None.
 
     The brightest pixel inside the sphere's projected disk seeds a connected blob of pixels
-    above `rel_threshold` x its value; the centroid is weighted by (value - threshold).
-    None when the disk is empty, the peak is not `contrast` times the disk's 90th percentile
-    or not positive.
-    """
-    img = np.asarray(image, dtype=np.float64)
-    lum = img.mean(-1) if img.ndim == 3 else img
+    above `rel_threshold` x its value. None when the disk is empty, the peak is not `contrast`
+    times the disk's 90th percentile or not positive."""
+    lum = _luminance(image)
     mask = sphere_mask(cam, sphere)
     if not mask.any():
         return None
@@ -88,9 +85,25 @@ def detect_highlight(
     peak = vals[idx]
     if not np.isfinite(peak) or peak <= 0 or peak < contrast * np.percentile(lum[mask], 90):
         return None
-    thr = rel_threshold * peak
-    lab, _ = ndimage.label((lum > thr) & mask)
-    blob = lab == lab[idx]
+    lab, _ = ndimage.label((lum > rel_threshold * peak) & mask)
+    return lab == lab[idx]
+
+
+def _luminance(image) -> np.ndarray:
+    img = np.asarray(image, dtype=np.float64)
+    return img.mean(-1) if img.ndim == 3 else img
+
+
+def detect_highlight(
+    image, cam, sphere: dict, rel_threshold: float = 0.25, contrast: float = 4.0
+) -> Optional[np.ndarray]:
+    """Sub-pixel centroid (col, row) of the light's reflection on `sphere`, or None
+    (`highlight_blob`): the blob's pixels weighted by (value - threshold)."""
+    blob = highlight_blob(image, cam, sphere, rel_threshold, contrast)
+    if blob is None:
+        return None
+    lum = _luminance(image)
+    thr = rel_threshold * lum[blob].max()
     wgt = np.where(blob, lum - thr, 0.0)
     rows, cols = np.mgrid[0 : lum.shape[0], 0 : lum.shape[1]] + 0.5
     s = wgt.sum()
@@ -113,12 +126,13 @@ def reflected_ray(cam: Camera, sphere: dict, pix) -> tuple[np.ndarray, np.ndarra
     return O, L / np.linalg.norm(L)
 
 
-def closest_point_to_rays(origins, dirs) -> np.ndarray:
-    """argmin_P sum_i |(I - L_i L_i^T)(P - O_i)|^2 (eqs. 2-4)."""
+def closest_point_to_rays(origins, dirs, weights=None) -> np.ndarray:
+    """argmin_P sum_i w_i |(I - L_i L_i^T)(P - O_i)|^2 (eqs. 2-4; w_i = 1 by default)."""
     A = np.zeros((3, 3))
     b = np.zeros(3)
-    for O, L in zip(origins, dirs):
-        M = np.eye(3) - np.outer(L, L)
+    weights = np.ones(len(origins)) if weights is None else weights
+    for O, L, w in zip(origins, dirs, weights):
+        M = w * (np.eye(3) - np.outer(L, L))
         A += M
         b += M @ O
     return np.linalg.solve(A, b)
@@ -139,21 +153,51 @@ def _check_inputs(images, cameras, spheres):
             raise DrlabInputError(f"sphere {j}: needs center [x, y, z] and radius > 0")
 
 
+class MissingHighlight(ValueError):
+    """No highlight of the light in the image of `camera` on `sphere` (indices)."""
+
+    def __init__(self, camera: int, sphere: int):
+        super().__init__(f"no light highlight found for camera {camera} on sphere {sphere}")
+        self.camera, self.sphere = camera, sphere
+
+
 def detect_all(images, cameras, spheres) -> list:
-    """Highlight centroids [(cam, sphere, (col, row))]; ValueError naming the first miss."""
+    """Highlight centroids [(cam, sphere, (col, row))]; `MissingHighlight` for the first miss."""
     out = []
     for k, (img, cam) in enumerate(zip(images, cameras)):
         for j, s in enumerate(spheres):
             c = detect_highlight(img, cam, s)
             if c is None:
-                raise ValueError(f"no light highlight found for camera {k} on sphere {j}")
+                raise MissingHighlight(k, j)
             out.append((k, j, c))
     return out
 
 
-def triangulate(detections, cameras, spheres) -> np.ndarray:
+def triangulate(detections, cameras, spheres, weighted: bool = False) -> np.ndarray:
+    """The point closest to the detections' reflected rays (the seed's eqs. 2-4).
+
+    `weighted`: each ray weighted by 1 / sigma_i^2, sigma_i the distance by which one pixel of
+    centroid error (along the row or the column, rms) moves the ray at the unweighted point:
+    near the sphere's silhouette a pixel turns the normal, and the ray, far more than at its
+    centre, so grazing reflections count less (least squares under equal pixel noise)."""
     rays = [reflected_ray(cameras[k], spheres[j], c) for k, j, c in detections]
-    return closest_point_to_rays([r[0] for r in rays], [r[1] for r in rays])
+    P = closest_point_to_rays([r[0] for r in rays], [r[1] for r in rays])
+    if not weighted:
+        return P
+    sigma = np.array([ray_sensitivity(cameras[k], spheres[j], c, P) for k, j, c in detections])
+    w = 1.0 / np.maximum(sigma, 1e-12 * max(sigma.max(), 1e-300)) ** 2
+    return closest_point_to_rays([r[0] for r in rays], [r[1] for r in rays], w)
+
+
+def ray_sensitivity(cam, sphere: dict, pix, P) -> float:
+    """How far (world units, rms over a one-pixel step along the row and the column) the
+    reflected ray of centroid `pix` moves at the point `P`."""
+    moves = []
+    for step in ((1.0, 0.0), (0.0, 1.0)):
+        O, L = reflected_ray(cam, sphere, np.asarray(pix, np.float64) + step)
+        v = np.asarray(P, np.float64) - O
+        moves.append(np.linalg.norm(v - np.dot(v, L) * L))
+    return float(np.sqrt(np.mean(np.square(moves))))
 
 
 def estimate_point_light(images, cameras, spheres) -> np.ndarray:
@@ -241,3 +285,173 @@ def refine_point_light(
         "kept": "refined" if keep else "plain",
     }
     return (best[1] if keep else p0), info
+
+
+# ----------------------------------------------------------------------------------------------
+# relative light intensities (beyond the seed, which estimates positions only)
+def highlight_flux(image, cam, sphere: dict, grow_px: int = 3, ring_px: int = 4) -> float:
+    """Irradiance at the camera from the light's reflection on `sphere` (image units x sr).
+
+    Sum over the highlight blob grown by `grow_px` (its anti-aliased rim) of (value - the
+    median of a `ring_px` ring around it: the sphere's reflection of the rest of the scene)
+    x each pixel's solid angle (`cam.pixel_solid_angle`). Raises ValueError without a blob."""
+    blob = highlight_blob(image, cam, sphere)
+    if blob is None:
+        raise ValueError("no highlight")
+    disk = sphere_mask(cam, sphere, shrink_px=0)
+    core = ndimage.binary_dilation(blob, iterations=grow_px) & disk
+    ring = ndimage.binary_dilation(core, iterations=ring_px) & disk & ~core
+    lum = _luminance(image)
+    bg = float(np.median(lum[ring])) if ring.any() else 0.0
+    rows, cols = np.nonzero(core)
+    omega = cam.pixel_solid_angle(cols + 0.5, rows + 0.5)
+    return float(np.sum((lum[rows, cols] - bg) * omega))
+
+
+def reflection_gain(cam, sphere: dict, pix, light) -> float:
+    """Intensity over camera irradiance of a point light's reflection in a mirror sphere.
+
+    A convex mirror of radius r images a point at distance s from the reflection point O, seen
+    at incidence angle theta, as an astigmatic virtual image (Coddington's equations):
+    1 / s_t = 1 / s + 2 / (r cos theta), 1 / s_s = 1 / s + 2 cos theta / r. The reflected pencil's
+    cross-section grows as (1 + x / s_t)(1 + x / s_s) with the distance x from O, so a camera at
+    distance D receives E = rho I / (s^2 (1 + D / s_t)(1 + D / s_s)): the gain returned is
+    s^2 (1 + D / s_t)(1 + D / s_s) (rho, the mirror's reflectance, taken equal at every angle).
+    A plane mirror (r -> inf) gives (s + D)^2; a far light and camera D^2 4 / r^2 (a sphere
+    reflects parallel light equally in every direction)."""
+    O, _ = reflected_ray(cam, sphere, pix)
+    r = float(sphere["radius"])
+    N = (O - np.asarray(sphere["center"], np.float64)) / r
+    V = cam.origin - O
+    D = float(np.linalg.norm(V))
+    cos = max(float(np.dot(N, V)) / D, 1e-6)
+    s = float(np.linalg.norm(np.asarray(light, np.float64) - O))
+    inv_t = 1.0 / s + 2.0 / (r * cos)
+    inv_s = 1.0 / s + 2.0 * cos / r
+    return s * s * (1.0 + D * inv_t) * (1.0 + D * inv_s)
+
+
+def ray_residuals(detections, cameras, spheres, P) -> np.ndarray:
+    """Distance (world units) of the point `P` from each detection's reflected ray (K,)."""
+    out = []
+    for k, j, c in detections:
+        O, L = reflected_ray(cameras[k], spheres[j], c)
+        v = np.asarray(P, np.float64) - O
+        out.append(float(np.linalg.norm(v - np.dot(v, L) * L)))
+    return np.asarray(out)
+
+
+def position_per_pixel(detections, cameras, spheres, weighted: bool = False) -> float:
+    """How far (world units, rms over 2 x detections) the triangulated light moves when one
+    highlight centroid moves by one pixel along its row or column: the geometry's sensitivity
+    to detection error (small baselines and far lights make it large)."""
+    P = triangulate(detections, cameras, spheres, weighted)
+    moves = []
+    for i in range(len(detections)):
+        for axis in range(2):
+            d = [(k, j, np.array(c, np.float64)) for k, j, c in detections]
+            d[i][2][axis] += 1.0
+            moves.append(np.linalg.norm(triangulate(d, cameras, spheres, weighted) - P))
+    return float(np.sqrt(np.mean(np.square(moves))))
+
+
+def position_per_sphere_offset(detections, cameras, spheres) -> float:
+    """How far the triangulated light moves per unit error of a sphere's centre (world units
+    per world unit; rms over the spheres and the three axes, the centroids held): a sphere's
+    normal turns by the error over its radius and its reflected rays by twice that, so the
+    spheres' positions must be known far better than the light is wanted."""
+    P = triangulate(detections, cameras, spheres, weighted=True)
+    eps = 1e-4 * float(np.mean([s["radius"] for s in spheres]))
+    moves = []
+    for j in range(len(spheres)):
+        for axis in range(3):
+            moved = [dict(s, center=list(map(float, s["center"]))) for s in spheres]
+            moved[j]["center"][axis] += eps
+            Q = triangulate(detections, cameras, moved, weighted=True)
+            moves.append(np.linalg.norm(Q - P) / eps)
+    return float(np.sqrt(np.mean(np.square(moves))))
+
+
+def median_polish(f: np.ndarray, sweeps: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tukey's median polish of a table f (R, C): f = row (R,) + col (C,) + residual (R, C),
+    each row's and column's residuals of median zero. Robust to a few outlying cells (a
+    highlight cut by the sphere's silhouette), unlike the means' fit."""
+    res = np.array(f, np.float64)
+    row, col = np.zeros(res.shape[0]), np.zeros(res.shape[1])
+    for _ in range(sweeps):
+        m = np.median(res, 1)
+        row += m
+        res -= m[:, None]
+        m = np.median(res, 0)
+        col += m
+        res -= m[None, :]
+    return row, col, res
+
+
+def calibrate_lights(images_per_light, cameras, spheres, intensities: bool = True) -> dict:
+    """Positions and relative intensities of K point lights from mirror-sphere images.
+
+    images_per_light: K lists, each one (H, W[, 3]) linear image per camera (`cameras`: drlab
+    `Camera`s or `PinholeCamera`s). Per light, every (camera, sphere) highlight is detected and
+    the light triangulated with each ray weighted by its pixel sensitivity (`triangulate`).
+    Intensities (when asked, K >= 2): per (camera, sphere) pair, the light's `highlight_flux`
+    x `reflection_gain` is proportional to its intensity with a factor of the pair's own (the
+    camera's exposure, the sphere's reflectance), so the table of their logarithms (lights x
+    pairs) is split into a light's and a pair's term by `median_polish`; the intensities are
+    the exponentials of the lights' terms, of geometric mean 1. "intensity_per_pair" is each
+    pair's own estimate of the light (its term plus that pair's residual).
+
+    Returns {"positions" (K, 3), "intensities" (K,) or None, "per_light": [{"detections"
+    [[camera, sphere, col, row]], "ray_residual_max" (world units), "ray_residual_px_max" (the
+    same in pixels of centroid error, `ray_sensitivity`), "position_per_px",
+    "position_per_sphere_offset", "intensity_per_pair" (or None)}]}. Raises
+    `MissingHighlight` (its `light` set) for a missing highlight, ValueError for a highlight
+    no brighter than the sphere around it."""
+    positions, dets, fluxes = [], [], []
+    for li, images in enumerate(images_per_light):
+        _check_inputs(images, cameras, spheres)
+        try:
+            det = detect_all(images, cameras, spheres)
+        except MissingHighlight as exc:
+            exc.light = li
+            raise
+        P = triangulate(det, cameras, spheres, weighted=True)
+        positions.append(P)
+        dets.append(det)
+        if intensities:
+            row = []
+            for k, j, c in det:
+                f = highlight_flux(images[k], cameras[k], spheres[j])
+                if not f > 0:
+                    raise ValueError(
+                        f"light {li}: the highlight of camera {k} on sphere {j} is not brighter "
+                        "than the sphere around it"
+                    )
+                row.append(f * reflection_gain(cameras[k], spheres[j], c, P))
+            fluxes.append(row)
+    rel = None
+    if intensities and len(positions) >= 2:
+        light, pair, resid = median_polish(np.log(np.asarray(fluxes)))  # (lights, pairs)
+        light -= light.mean()
+        rel = np.exp(light)
+        per_pair = np.exp(light[:, None] + resid)
+    elif intensities:
+        per_pair = np.ones((1, len(dets[0])))
+        rel = np.ones(1)
+    per_light = []
+    for li, (P, det) in enumerate(zip(positions, dets)):
+        resid_px = [
+            d / ray_sensitivity(cameras[k], spheres[j], c, P)
+            for d, (k, j, c) in zip(ray_residuals(det, cameras, spheres, P), det)
+        ]
+        per_light.append(
+            {
+                "detections": [[int(k), int(j), float(c[0]), float(c[1])] for k, j, c in det],
+                "ray_residual_max": float(ray_residuals(det, cameras, spheres, P).max()),
+                "ray_residual_px_max": float(max(resid_px)),
+                "position_per_px": position_per_pixel(det, cameras, spheres, weighted=True),
+                "position_per_sphere_offset": position_per_sphere_offset(det, cameras, spheres),
+                "intensity_per_pair": None if rel is None else per_pair[li].tolist(),
+            }
+        )
+    return {"positions": np.asarray(positions), "intensities": rel, "per_light": per_light}

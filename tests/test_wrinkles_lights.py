@@ -1,0 +1,340 @@
+"""`drlab wrinkles lights`: point lights (positions, intensity ratios) from mirror-sphere photos.
+
+The images come from a ray tracer of this file (numpy: mirror spheres, a small spherical
+emitter, a graded background), not from Mitsuba nor from `lightcal`'s formulas, seen through
+OpenCV-calibrated cameras with an off-centre principal point and fx != fy (which drlab's
+`Camera` cannot express), three cameras and two spheres of different radii; and, once, from
+Mitsuba's renders of `scenes.light_rig`."""
+
+import json
+
+import numpy as np
+import pytest
+
+from drlab.framework.cli.main import main
+from drlab.framework.imaging.files import write_exr, write_png
+from drlab.framework.render.cameras import Camera, PinholeCamera, camera_from_dict, look_at
+from drlab.runs.wrinkles import lightcal
+from drlab.runs.wrinkles.cli import read_lights
+
+SPHERES = [
+    {"center": [-0.55, 0.1, 0.25], "radius": 0.25},
+    {"center": [0.6, -0.05, 0.2], "radius": 0.2},
+]
+EMITTER_RADIUS = 0.12
+#: (position, intensity in W/sr): near and far, to the side and overhead
+LIGHTS = [
+    ([0.3, 0.4, 2.0], 1.0),
+    ([-0.7, 0.6, 0.9], 0.4),
+    ([0.9, -0.5, 1.1], 2.5),
+    ([0.1, 0.2, 3.2], 3.0),
+]
+
+
+def opencv_camera(name, origin, target, fx, fy, cx, cy, w, h) -> PinholeCamera:
+    """A calibrated camera at `origin` looking at `target`, z up (x_cam right, y_cam down)."""
+    z = np.subtract(target, origin) / np.linalg.norm(np.subtract(target, origin))
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return PinholeCamera(name, K, R, -R @ np.asarray(origin, float), w, h)
+
+
+CAMERAS = [
+    opencv_camera("left", [-0.9, -2.4, 1.8], [0.0, 0.0, 0.2], 620.0, 600.0, 300.0, 170.0, 560, 360),
+    opencv_camera(
+        "right", [0.8, -2.5, 2.1], [0.05, 0.0, 0.2], 700.0, 690.0, 260.0, 190.0, 560, 360
+    ),
+    opencv_camera("top", [0.1, -1.2, 3.0], [0.0, 0.0, 0.2], 560.0, 560.0, 290.0, 175.0, 560, 360),
+]
+
+
+def trace(cam: PinholeCamera, light, intensity, ss: int = 3) -> np.ndarray:
+    """(H, W, 3) radiance: `ss` x `ss` rays a pixel; a ray reflects in the nearest mirror
+    sphere (reflectance 1) and sees the emitter (a sphere of `EMITTER_RADIUS`, radiance
+    intensity / (pi r^2), so that its intensity is `intensity` W/sr) or the background."""
+    h, w = cam.height, cam.width
+    off = (np.arange(ss) + 0.5) / ss
+    py = (np.arange(h)[:, None] + off[None, :]).reshape(-1)
+    px = (np.arange(w)[:, None] + off[None, :]).reshape(-1)
+    PX, PY = np.meshgrid(px, py)
+    d = cam.ray_directions(PX.ravel(), PY.ravel())
+    o = np.broadcast_to(cam.origin, d.shape)
+    t_best = np.full(len(d), np.inf)
+    hit_c = np.zeros((len(d), 3))
+    for s in SPHERES:
+        t = lightcal.ray_sphere(o, d, s["center"], s["radius"])
+        better = np.isfinite(t) & (t < t_best)
+        t_best[better] = t[better]
+        hit_c[better] = s["center"]
+    hit = np.isfinite(t_best)
+    O = o[hit] + t_best[hit, None] * d[hit]
+    N = O - hit_c[hit]
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    r = d[hit] - 2 * np.sum(d[hit] * N, 1, keepdims=True) * N
+    sees = np.isfinite(lightcal.ray_sphere(O, r, light, EMITTER_RADIUS))
+    radiance = intensity / (np.pi * EMITTER_RADIUS**2)
+    # the background: a dim gradient (the sphere reflects it too, as a lab's walls)
+    bg = 0.02 + 0.01 * (d[:, 2] + 1)
+    val = bg.copy()
+    val[np.flatnonzero(hit)] = np.where(sees, radiance, 0.02 + 0.01 * (r[:, 2] + 1))
+    img = val.reshape(h, ss, w, ss).mean((1, 3))
+    return np.repeat(img[..., None], 3, -1).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def images():
+    return [[trace(c, np.array(p), i) for c in CAMERAS] for p, i in LIGHTS]
+
+
+def _true_ratios():
+    s = np.array([i for _, i in LIGHTS])
+    return s / np.exp(np.mean(np.log(s)))
+
+
+def test_pinhole_camera_equals_the_drlab_camera_it_describes():
+    cam = Camera("a", look_at([0.5, -2, 1.5], [0, 0, 0.2], up=(0, 0, 1)), 35.0, 320, 200)
+    R = (cam.to_world[:3, :3] @ np.diag([-1.0, -1.0, 1.0])).T  # Mitsuba's x left, y up
+    fx = cam.focal_px()[0]
+    K = np.array([[fx, 0, 159.5], [0, fx, 99.5], [0, 0, 1]])  # OpenCV: pixel centres at integers
+    pin = camera_from_dict(
+        {
+            "K": K.tolist(),
+            "R": R.tolist(),
+            "t": (-R @ cam.origin).tolist(),
+            "width": 320,
+            "height": 200,
+        }
+    )
+    px, py = np.array([10.5, 160.0, 300.0]), np.array([20.25, 100.0, 190.0])
+    assert np.allclose(pin.ray_directions(px, py), cam.ray_directions(px, py), atol=1e-12)
+    assert np.allclose(pin.origin, cam.origin, atol=1e-12)
+    pts = cam.origin + 2.5 * cam.ray_directions(px, py)
+    assert np.allclose(pin.project(pts), np.stack([px, py], 1), atol=1e-9)
+    assert np.allclose(pin.pixel_solid_angle(px, py), cam.pixel_solid_angle(px, py), rtol=1e-12)
+    # the solid angles of all pixels add up to that of the image rectangle (exact formula)
+    rows, cols = np.mgrid[0:200, 0:320] + 0.5
+    hx, hy = 160 / fx, 100 / fx
+    rect = 4 * np.arcsin(hx * hy / np.sqrt((1 + hx**2) * (1 + hy**2)))
+    assert cam.pixel_solid_angle(cols.ravel(), rows.ravel()).sum() == pytest.approx(rect, rel=1e-4)
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ({"K": [[1, 0, 0], [0, 1, 0], [0, 0, 2]]}, "K must be"),
+        ({"K": [[-5, 0, 0], [0, 5, 0], [0, 0, 1]]}, "K must be"),
+        ({"R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, "rotation"),
+        ({"R": [[2, 0, 0], [0, 1, 0], [0, 0, 1]]}, "rotation"),
+        ({"t": [0, 0]}, "3 numbers"),
+        ({"width": 0}, "positive integers"),
+        ({"width": 10.5}, "positive integers"),
+        ({"t": [0, float("nan"), 0]}, "finite"),
+    ],
+)
+def test_pinhole_camera_refuses_bad_calibrations(bad, match):
+    good = {
+        "K": [[500, 0, 100], [0, 500, 80], [0, 0, 1]],
+        "R": np.eye(3).tolist(),
+        "t": [0, 0, 1],
+        "width": 200,
+        "height": 160,
+    }
+    with pytest.raises(ValueError, match=match):
+        PinholeCamera.from_dict({**good, **bad})
+
+
+def test_reflection_gain_limits():
+    """A plane mirror gives (s + D)^2; a far light and a far camera 4 D^2 / r^2 (a sphere
+    reflects parallel light equally in all directions); both from the same formula."""
+    cam = Camera("c", look_at([0, 0, 5.0], [0, 0, 0], up=(0, 1, 0)), 10.0, 101, 101)
+    centre_px = cam.project(np.zeros((1, 3)))[0]
+    big = {"center": [0.0, 0.0, -1e6], "radius": 1e6}  # its top at z = 0, under the camera
+    g = lightcal.reflection_gain(cam, big, centre_px, [0.0, 0.0, 3.0])
+    assert g == pytest.approx((3.0 + 5.0) ** 2, rel=1e-5)
+    far_cam = Camera("f", look_at([0, 0, 1e5], [0, 0, 0], up=(0, 1, 0)), 1e-3, 101, 101)
+    small = {"center": [0.0, 0.0, 0.0], "radius": 0.5}
+    for light, tilt in (([0, 0, 2e5], 0.0), ([1.4e5, 0, 1.4e5], np.pi / 8)):
+        # the highlight lies where the normal bisects the directions to camera and light
+        n = np.array([np.sin(tilt), 0.0, np.cos(tilt)])
+        pix = far_cam.project((0.5 * n)[None])[0]
+        O, _ = lightcal.reflected_ray(far_cam, small, pix)
+        D = np.linalg.norm(far_cam.origin - O)
+        s = np.linalg.norm(np.asarray(light, float) - O)
+        g = lightcal.reflection_gain(far_cam, small, pix, light)
+        assert g == pytest.approx(s**2 * 4 * D**2 / 0.5**2, rel=1e-3)
+
+
+def test_positions_and_intensity_ratios_from_traced_photos(images):
+    res = lightcal.calibrate_lights(images, CAMERAS, SPHERES)
+    truth = _true_ratios()
+    for (P, _), est, pl in zip(LIGHTS, res["positions"], res["per_light"]):
+        rel = np.linalg.norm(est - P) / np.linalg.norm(P)
+        print(P, est, f"{rel:.3%}", pl["ray_residual_max"], pl["position_per_px"])
+        assert rel < 0.01
+        assert len(pl["detections"]) == 6
+    ratio = res["intensities"] / truth
+    print("intensity / truth", ratio)
+    assert np.abs(ratio - 1).max() < 0.03
+    # the mirror's geometry matters: the inverse square law from the reflection point alone
+    # is off by several percent on these lights (tested so that the check above has teeth)
+    orig = lightcal.reflection_gain
+    try:
+        lightcal.reflection_gain = lambda cam, sph, pix, light: float(
+            np.sum((np.asarray(light) - lightcal.reflected_ray(cam, sph, pix)[0]) ** 2)
+        )
+        naive = lightcal.calibrate_lights(images, CAMERAS, SPHERES)["intensities"] / truth
+    finally:
+        lightcal.reflection_gain = orig
+    print("inverse square only", naive)
+    assert np.abs(naive - 1).max() > 0.08
+
+
+def test_camera_exposures_and_sphere_reflectances_cancel(images):
+    """Each camera at its own exposure, one sphere darker: the ratios do not move."""
+    gains = [1.0, 7.0, 0.05]
+    scaled = [[im * g for im, g in zip(imgs, gains)] for imgs in images]
+    a = lightcal.calibrate_lights(images, CAMERAS, SPHERES)["intensities"]
+    b = lightcal.calibrate_lights(scaled, CAMERAS, SPHERES)["intensities"]
+    assert np.allclose(a, b, rtol=1e-6)
+
+
+def _write(tmp_path, images, suffix=".exr", scale=1.0):
+    paths = []
+    for li, imgs in enumerate(images):
+        for k, im in enumerate(imgs):
+            p = tmp_path / f"light{li}_{CAMERAS[k].name}{suffix}"
+            if suffix == ".exr":
+                write_exr(p, im * scale)
+            else:
+                from drlab.framework.imaging.previews import srgb8_image
+
+                write_png(p, srgb8_image(im, scale))
+            paths.append(str(p))
+    rig = tmp_path / "rig.json"
+    rig.write_text(json.dumps({"cameras": [c.as_dict() for c in CAMERAS], "spheres": SPHERES}))
+    return paths, str(rig)
+
+
+def test_cli_writes_the_lights_file_that_fit_wrinkles_reads(tmp_path, images, capsys):
+    paths, rig = _write(tmp_path, images)
+    out = tmp_path / "out"
+    assert (
+        main(["wrinkles", "lights", *paths, "--rig", rig, "--out", str(out), "--intensity", "3"])
+        == 0
+    )
+    pos, inten = read_lights(out / "LIGHTS.json", len(LIGHTS))
+    truth = np.array([p for p, _ in LIGHTS])
+    assert np.abs(pos - truth).max() < 0.01
+    assert np.abs(inten / (3 * _true_ratios()) - 1).max() < 0.03
+    cal = json.loads((out / "calibration.json").read_text())
+    assert cal["images_per_light"][1] == paths[3:6]
+    assert len(cal["lights"][0]["intensity_per_pair"]) == 6
+    assert sorted(p.name for p in out.iterdir()) == ["LIGHTS.json", "calibration.json"]
+    # a second run into the same folder is refused, --overwrite replaces
+    assert main(["wrinkles", "lights", *paths, "--rig", rig, "--out", str(out)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert (
+        main(
+            [
+                "wrinkles",
+                "lights",
+                *paths,
+                "--rig",
+                rig,
+                "--out",
+                str(out),
+                "--overwrite",
+                "--equal-intensities",
+            ]
+        )
+        == 0
+    )
+    _, inten = read_lights(out / "LIGHTS.json", len(LIGHTS))
+    assert np.all(inten == 1.0)
+
+
+def _fails(args, match, capsys, out):
+    assert main(["wrinkles", "lights", *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
+    assert not out.exists()
+
+
+def test_cli_refuses_bad_input_naming_the_file(tmp_path, images, capsys):
+    paths, rig = _write(tmp_path, images[:2])
+    out = tmp_path / "out"
+    _fails([*paths[:5], "--rig", rig], "5 image(s) for 3 camera(s)", capsys, out)
+    small = tmp_path / "small.exr"
+    write_exr(small, images[0][0][:100])
+    _fails([str(small), *paths[1:3], "--rig", rig], "small.exr: image is 560x100", capsys, out)
+    # a highlight painted out: the image and the sphere are named
+    dark = tmp_path / "dark.exr"
+    im = images[0][1].copy()
+    im[lightcal.sphere_mask(CAMERAS[1], SPHERES[1], shrink_px=0)] = 0.02
+    write_exr(dark, im)
+    _fails(
+        [paths[0], str(dark), paths[2], "--rig", rig],
+        "dark.exr: no highlight of the light found on sphere 1",
+        capsys,
+        out,
+    )
+    doc = json.loads(open(rig).read())
+    for change, match in [
+        (lambda d: d.update(extra=1), "unknown key 'extra'"),
+        (lambda d: d["spheres"][0].update(radius=-1), "sphere 0"),
+        (lambda d: d["cameras"][2].pop("K"), "camera 2: camera is missing key 'to_world'"),
+        (
+            lambda d: d.update(spheres=[{"center": [0, 0, -50], "radius": 0.1}]),
+            "not in the image of camera 0",
+        ),
+        (
+            lambda d: d.update(spheres=[{"center": CAMERAS[0].origin.tolist(), "radius": 0.2}]),
+            "camera 0 is inside sphere 0",
+        ),
+    ]:
+        d = json.loads(json.dumps(doc))
+        change(d)
+        bad = tmp_path / "bad_rig.json"
+        bad.write_text(json.dumps(d))
+        _fails([*paths, "--rig", str(bad)], match, capsys, out)
+    # the rig turned upside down (z down): every light lands below the patch
+    d = json.loads(json.dumps(doc))
+    flip = np.diag([1.0, -1.0, -1.0])
+    for c in d["cameras"]:
+        c["R"] = (np.asarray(c["R"]) @ flip).tolist()
+    for s in d["spheres"]:
+        s["center"] = (flip @ s["center"]).tolist()
+    bad = tmp_path / "flipped.json"
+    bad.write_text(json.dumps(d))
+    _fails([*paths, "--rig", str(bad)], "estimated at z = ", capsys, out)
+
+
+def test_clipped_png_highlights_are_refused_for_ratios_only(tmp_path, images, capsys):
+    paths, rig = _write(tmp_path, images[:2], suffix=".png", scale=1.0)
+    out = tmp_path / "out"
+    _fails([*paths, "--rig", rig], "clipped", capsys, out)
+    assert (
+        main(["wrinkles", "lights", *paths, "--rig", rig, "--out", str(out), "--equal-intensities"])
+        == 0
+    )
+    pos, _ = read_lights(out / "LIGHTS.json", 2)
+    assert np.abs(pos - np.array([p for p, _ in LIGHTS[:2]])).max() < 0.02
+
+
+def test_intensity_ratios_from_mitsuba_renders_of_the_light_rig():
+    from drlab.scenes.light_rig import LightRig
+
+    rig = LightRig(spp=32)
+    lights = [[0.3, 0.4, 2.0], [-0.6, 0.7, 1.5], [0.9, -0.3, 1.2]]
+    scale = np.array([1.0, 2.0, 0.5])  # the emitter's radiance times these
+    imgs = [
+        [im * s for im in rig.render(np.array(P), seed=3 + i)]
+        for i, (P, s) in enumerate(zip(lights, scale))
+    ]
+    cams = [camera_from_dict(c) for c in rig.rig_dict()["cameras"]]
+    res = lightcal.calibrate_lights(imgs, cams, rig.spheres)
+    assert np.abs(res["positions"] - np.array(lights)).max() < 0.01
+    assert np.abs(res["intensities"] / scale - 1).max() < 0.03

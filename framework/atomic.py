@@ -5,10 +5,11 @@ writes for a user (run outputs, renders, meshes, indexes' exports) goes through 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Iterator, Optional, Sequence
 
 
 def _umask() -> int:
@@ -27,6 +28,32 @@ def staging_dir(out) -> Path:
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     os.chmod(tmp, 0o777 & ~_umask())
     return tmp
+
+
+@contextmanager
+def staged_output(out, stale: Sequence[str] = ()) -> Iterator[Path]:
+    """Yield a new folder beside the output folder `out` (`staging_dir`) to write a result
+    into; on success the result takes `out`'s place: `out` itself when it does not exist, else
+    each file is moved over the one of its name (the files of `out` matching a `stale` glob,
+    an earlier result's, are removed first unless the new result has them). On error the
+    folder is removed and `out` is as it was."""
+    out = Path(out)
+    tmp = staging_dir(out)
+    try:
+        yield tmp
+        if not out.exists():
+            os.replace(tmp, out)
+            return
+        for pattern in stale:
+            for f in out.glob(pattern):
+                if f.is_file() and not (tmp / f.name).exists():
+                    f.unlink()
+        for f in sorted(tmp.iterdir()):
+            os.replace(f, out / f.name)
+        tmp.rmdir()
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 @contextmanager

@@ -36,8 +36,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -45,7 +43,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from drlab.framework.atomic import check_output_dir, staging_dir
+from drlab.framework.atomic import check_output_dir, staged_output
 from drlab.framework.errors import DrlabInputError
 
 FIT_METHODS = (
@@ -684,27 +682,13 @@ def write_outputs(out: Path, result: dict, exposure: float = 1.0) -> None:
     from drlab.framework.imaging.files import write_exr, write_png
     from drlab.framework.imaging.previews import srgb8_image
 
-    out = Path(out)
-    tmp = staging_dir(out)
-    try:
+    with staged_output(out, stale=["rerender_*"]) as tmp:  # an earlier fit's, maybe more lights
         (tmp / "params.json").write_text(json_text(result["params"]))
         write_exr(tmp / "displacement.exr", np.asarray(result["height"], np.float32))
         for k, img in enumerate(result["rerenders"]):
             write_exr(tmp / f"rerender_{k}.exr", img)
             write_png(tmp / f"rerender_{k}.png", srgb8_image(img, exposure))
         (tmp / "summary.json").write_text(json_text(result["summary"]))
-        if not out.exists():
-            os.replace(tmp, out)
-            return
-        for f in out.glob("rerender_*"):  # an earlier fit's, possibly of more lights
-            if f.is_file() and not (tmp / f.name).exists():
-                f.unlink()
-        for f in sorted(tmp.iterdir()):
-            os.replace(f, out / f.name)
-        tmp.rmdir()
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def cmd_fit(argv: Sequence[str]) -> int:

@@ -43,8 +43,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 import sys
 import warnings
 from pathlib import Path
@@ -52,7 +50,7 @@ from typing import Sequence
 
 import numpy as np
 
-from drlab.framework.atomic import check_output_dir, staging_dir
+from drlab.framework.atomic import check_output_dir, staged_output
 from drlab.framework.errors import DrlabInputError
 
 MAX_RIG_BYTES = 1 << 20
@@ -286,19 +284,9 @@ def write_outputs(out: Path, result: dict) -> None:
     """LIGHTS.json and calibration.json into a folder beside `out`, then moved into place."""
     from drlab.runs.wrinkles.cli import json_text
 
-    tmp = staging_dir(out)
-    try:
+    with staged_output(out) as tmp:
         (tmp / "LIGHTS.json").write_text(json_text(result["lights"]) + "\n")
         (tmp / "calibration.json").write_text(json_text(result["calibration"]) + "\n")
-        if not out.exists():
-            os.replace(tmp, out)
-            return
-        for f in sorted(tmp.iterdir()):
-            os.replace(f, out / f.name)
-        tmp.rmdir()
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def cmd_lights(argv: Sequence[str]) -> int:

@@ -264,6 +264,9 @@ def _fails(args, match, capsys, out):
 
 
 def test_cli_refuses_bad_input_naming_the_file(tmp_path, images, capsys):
+    for argv, match in [([], "missing ACTION"), (["shadows"], "unknown action 'shadows'")]:
+        assert main(["wrinkles", *argv]) == 2
+        assert match in capsys.readouterr().err
     paths, rig = _write(tmp_path, images[:2])
     out = tmp_path / "out"
     _fails([*paths[:5], "--rig", rig], "5 image(s) for 3 camera(s)", capsys, out)

@@ -312,6 +312,8 @@ def cmd_wrinkles(argv: Sequence[str]) -> int:
     argv = list(argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
+        if not argv:  # bad input: its one line on stderr too (the usage above is for reading)
+            print("drlab wrinkles: missing ACTION (actions: lights)", file=sys.stderr)
         return 0 if argv else 2
     if argv[0] != "lights":
         raise DrlabInputError(f"unknown action {argv[0]!r} (actions: lights)")

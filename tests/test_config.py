@@ -130,6 +130,12 @@ def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path, capsys):
         (["toy", "seed=-1"], "seed=-1: a seed must be an integer in 0..4294967295"),
         (["wrinkles", "seed=4294967296"], "seed=4294967296"),
         (["lego", "heldout_seed=-3"], "heldout_seed=-3"),
+        # learning rates past float32: Adam failed at its first step (neo3df, wrinkles: "cannot
+        # be converted to type float without overflow") or wrote inf into the vertices (lego)
+        (["neo3df", "lr=1e300"], "lr=1e+300: a learning rate must be a finite number"),
+        (["wrinkles", "lr=1e39"], "lr=1e+39: a learning rate must be"),
+        (["lego", "code_lr_scale=1e300"], "code_lr_scale=1e+300: a learning rate"),
+        (["toy", "lr=1e39"], "lr=1e+39: a learning rate must be a finite number in [0"),
         (["lego", "scene=face_segments"], "lego needs a HierarchicalFaceScene"),
         (["lego", "scene=skin_patch"], "Usable here: hierarchical_face"),
         (["neo3df", "scene=hierarchical_face"], "neo3df needs a FaceSegments"),

@@ -11,6 +11,7 @@ wrong type raises `ConfigError` naming the key and listing the valid ones.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import warnings
 from pathlib import Path
@@ -304,7 +305,9 @@ def build_config(
     except (ValueError, TypeError, AssertionError) as exc:  # another __post_init__ check
         text = " ".join(str(exc).split()) or "invalid value"
         raise ConfigError(f"config for {cls.__name__}: {type(exc).__name__}: {text}") from None
-    check_seeds(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
+    values = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
+    check_seeds(values)
+    check_learning_rates(values)
     return cfg
 
 
@@ -324,6 +327,32 @@ def check_seeds(cfg_dict: dict, prefix: str = "") -> None:
             lo, hi = SEED_RANGE
             if not lo <= v <= hi and not isinstance(v, bool):
                 raise ConfigError(f"{key}={v}: a seed must be an integer in {lo}..{hi}")
+
+
+#: the largest learning rate (or lr scale) a config takes: float32's largest number. torch's
+#: optimisers hold the rate in float32 kernels: beyond it a step fails ("cannot be converted to
+#: type float without overflow") or writes inf into the parameters, after the run dir exists
+LR_MAX = 3.4028234663852886e38
+
+
+def _is_lr_key(k) -> bool:
+    """``lr``, ``lr_end``, ``pretrain_lr``, ``code_lr_scale``...: "lr" as a word of the key."""
+    return "lr" in str(k).split("_")
+
+
+def check_learning_rates(cfg_dict: dict, prefix: str = "") -> None:
+    """Every number under a learning-rate key (`_is_lr_key`, at any depth) is finite and in
+    [0, `LR_MAX`]: a `ConfigError` naming the key otherwise (a negative rate ascends; torch's
+    Adam refuses it only at the first step). An experiment's own checks (lr > 0) come first."""
+    for k, v in cfg_dict.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            check_learning_rates(v, f"{key}.")
+        elif _is_lr_key(k) and isinstance(v, (int, float)) and not isinstance(v, bool):
+            if not (math.isfinite(v) and 0 <= v <= LR_MAX):
+                raise ConfigError(
+                    f"{key}={v}: a learning rate must be a finite number in [0, {LR_MAX:.4g}]"
+                )
 
 
 def default_yaml(spec) -> Optional[Path]:

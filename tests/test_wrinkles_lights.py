@@ -51,10 +51,21 @@ CAMERAS = [
 ]
 
 
-def trace(cam: PinholeCamera, light, intensity, ss: int = 3) -> np.ndarray:
+def flat_room(v: np.ndarray) -> np.ndarray:
+    """`images`' room: a dim gradient (a lab's walls): radiance (K,) of directions (K, 3)."""
+    return 0.02 + 0.01 * (v[:, 2] + 1)
+
+
+def lit_room(v: np.ndarray) -> np.ndarray:
+    """A brighter, less even room (a gradient and a ripple), for outlines to be seen against."""
+    return 0.05 + 0.04 * (v[:, 2] + 1) + 0.02 * np.sin(5 * v[:, 0])
+
+
+def trace(cam, light, intensity, ss=3, spheres=SPHERES, rho=1.0, room=flat_room) -> np.ndarray:
     """(H, W, 3) radiance: `ss` x `ss` rays a pixel; a ray reflects in the nearest mirror
-    sphere (reflectance 1) and sees the emitter (a sphere of `EMITTER_RADIUS`, radiance
-    intensity / (pi r^2), so that its intensity is `intensity` W/sr) or the background."""
+    sphere (reflectance `rho` at every angle) and sees the emitter (a sphere of
+    `EMITTER_RADIUS`, radiance intensity / (pi r^2), so that its intensity is `intensity` W/sr)
+    or the `room` (the sphere reflects it too)."""
     h, w = cam.height, cam.width
     off = (np.arange(ss) + 0.5) / ss
     py = (np.arange(h)[:, None] + off[None, :]).reshape(-1)
@@ -64,7 +75,7 @@ def trace(cam: PinholeCamera, light, intensity, ss: int = 3) -> np.ndarray:
     o = np.broadcast_to(cam.origin, d.shape)
     t_best = np.full(len(d), np.inf)
     hit_c = np.zeros((len(d), 3))
-    for s in SPHERES:
+    for s in spheres:
         t = lightcal.ray_sphere(o, d, s["center"], s["radius"])
         better = np.isfinite(t) & (t < t_best)
         t_best[better] = t[better]
@@ -76,10 +87,8 @@ def trace(cam: PinholeCamera, light, intensity, ss: int = 3) -> np.ndarray:
     r = d[hit] - 2 * np.sum(d[hit] * N, 1, keepdims=True) * N
     sees = np.isfinite(lightcal.ray_sphere(O, r, light, EMITTER_RADIUS))
     radiance = intensity / (np.pi * EMITTER_RADIUS**2)
-    # the background: a dim gradient (the sphere reflects it too, as a lab's walls)
-    bg = 0.02 + 0.01 * (d[:, 2] + 1)
-    val = bg.copy()
-    val[np.flatnonzero(hit)] = np.where(sees, radiance, 0.02 + 0.01 * (r[:, 2] + 1))
+    val = room(d)
+    val[np.flatnonzero(hit)] = rho * np.where(sees, radiance, room(r))
     img = val.reshape(h, ss, w, ss).mean((1, 3))
     return np.repeat(img[..., None], 3, -1).astype(np.float32)
 
@@ -341,3 +350,122 @@ def test_intensity_ratios_from_mitsuba_renders_of_the_light_rig():
     res = lightcal.calibrate_lights(imgs, cams, rig.spheres)
     assert np.abs(res["positions"] - np.array(lights)).max() < 0.01
     assert np.abs(res["intensities"] / scale - 1).max() < 0.03
+
+
+# ------------------------------------------------------------------------ sphere outlines
+OFFSETS = [np.array([0.01, -0.008, 0.006]), np.array([-0.006, 0.01, -0.008])]  # 5-7 % of r
+
+
+def _moved(spheres):
+    return [
+        dict(s, center=[float(v) for v in np.add(s["center"], o)]) for s, o in zip(spheres, OFFSETS)
+    ]
+
+
+@pytest.fixture(scope="module")
+def chrome_images():
+    """The traced lights, spheres of reflectance 0.6 (chrome's, at every angle) in a lit room."""
+    return [[trace(c, np.array(p), i, rho=0.6, room=lit_room) for c in CAMERAS] for p, i in LIGHTS]
+
+
+def test_sphere_centres_from_their_outlines(chrome_images):
+    from drlab.runs.wrinkles.sphere_fit import fit_sphere
+
+    truth = np.array([p for p, _ in LIGHTS])
+    off = lightcal.calibrate_lights(chrome_images, CAMERAS, _moved(SPHERES))
+    err_off = np.linalg.norm(off["positions"] - truth, axis=1)
+    med = [np.median([g[k] for g in chrome_images], 0) for k in range(len(CAMERAS))]
+    fits = [fit_sphere(med, CAMERAS, s) for s in _moved(SPHERES)]
+    for f, s in zip(fits, SPHERES):
+        print(f, np.asarray(f.center) - s["center"])
+        assert f.ok and f.kept > 0.9 and f.rms_px < 1.0
+        assert np.linalg.norm(f.center - np.asarray(s["center"])) < 0.001  # from 0.012-0.014
+    fitted = [dict(s, center=list(f.center)) for s, f in zip(SPHERES, fits)]
+    ref = lightcal.calibrate_lights(chrome_images, CAMERAS, fitted)
+    err = np.linalg.norm(ref["positions"] - truth, axis=1)
+    print("light error, spheres off / refitted:", err_off, err)
+    assert err_off.min() > 0.04 and err.max() < 0.02
+    assert np.abs(ref["intensities"] / _true_ratios() - 1).max() < 0.03
+
+
+def test_outline_of_a_perfect_mirror_on_black_is_not_trusted():
+    """Mitsuba's rig: perfect mirrors in a black room show no outline; the fit says so."""
+    from drlab.runs.wrinkles.sphere_fit import fit_sphere
+    from drlab.scenes.light_rig import LightRig
+
+    rig = LightRig(width=400, height=240, spp=4)
+    imgs = [rig.render(np.array(p), seed=3) for p, _ in LIGHTS[:3]]
+    med = [np.median([g[k] for g in imgs], 0) for k in range(2)]
+    for s in _moved(rig.spheres):
+        assert not fit_sphere(med, rig.cameras, s).ok
+
+
+def test_sphere_outlines_in_mitsuba_chrome_renders():
+    """Mitsuba's conductor (chrome's measured Fresnel: reflectance rising to 1 at grazing
+    angles, which fades the outline's last pixel) in a uniform room."""
+    import mitsuba as mi
+
+    from drlab.runs.wrinkles.sphere_fit import fit_sphere
+    from drlab.scenes.light_rig import LightRig
+
+    rig = LightRig(spp=16)
+    lights = [[0.3, 0.4, 2.0], [-0.6, 0.7, 1.5], [0.9, -0.3, 1.2]]
+    imgs = []
+    for i, p in enumerate(lights):
+        d = rig.scene_dict(np.array(p))
+        for k in range(len(rig.spheres)):
+            d[f"mirror{k}"]["bsdf"] = {"type": "conductor", "material": "Cr"}
+        d["room"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}}
+        scene = mi.load_dict(d)
+        imgs.append([np.array(mi.render(scene, sensor=k, spp=16, seed=3 + i)) for k in range(2)])
+    med = [np.median([g[k] for g in imgs], 0) for k in range(2)]
+    fits = [fit_sphere(med, rig.cameras, s) for s in _moved(rig.spheres)]
+    for f, s in zip(fits, rig.spheres):
+        print(f, np.asarray(f.center) - s["center"])
+        assert f.ok and np.linalg.norm(f.center - np.asarray(s["center"])) < 0.002
+    res = lightcal.calibrate_lights(
+        imgs, rig.cameras, [dict(s, center=list(f.center)) for s, f in zip(rig.spheres, fits)]
+    )
+    assert np.abs(res["positions"] - np.array(lights)).max() < 0.015
+
+
+def test_cli_refine_spheres(tmp_path, chrome_images, images, capsys):
+    paths, _ = _write(tmp_path, chrome_images)
+    rig = tmp_path / "moved.json"
+    rig.write_text(
+        json.dumps({"cameras": [c.as_dict() for c in CAMERAS], "spheres": _moved(SPHERES)})
+    )
+    out = tmp_path / "out"
+    assert (
+        main(
+            ["wrinkles", "lights", *paths, "--rig", str(rig), "--out", str(out), "--refine-spheres"]
+        )
+        == 0
+    )
+    pos, _ = read_lights(out / "LIGHTS.json", len(LIGHTS))
+    assert np.abs(pos - np.array([p for p, _ in LIGHTS])).max() < 0.02
+    fits = json.loads((out / "calibration.json").read_text())["sphere_fits"]
+    assert [f["used"] for f in fits] == [True, True] and all(f["moved"] > 0.01 for f in fits)
+    # no outline to be seen (perfect mirrors in a dim, even room): RIG.json's centres, a warning
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    paths, rig2 = _write(flat, images[:2])
+    capsys.readouterr()
+    assert (
+        main(
+            [
+                "wrinkles",
+                "lights",
+                *paths,
+                "--rig",
+                rig2,
+                "--out",
+                str(tmp_path / "o2"),
+                "--refine-spheres",
+            ]
+        )
+        == 0
+    )
+    assert "outline was not found consistently" in capsys.readouterr().err
+    fits = json.loads((tmp_path / "o2" / "calibration.json").read_text())["sphere_fits"]
+    assert [f["used"] for f in fits] == [False, False]

@@ -33,7 +33,15 @@ Writes into DIR (new or empty; ``--overwrite`` replaces an earlier calibration t
   LIGHTS.json       ``[{"position": [x, y, z], "intensity": s}, ...]``, one per light;
   calibration.json  per light: the highlight centroids (camera, sphere, col, row), the largest
                     distance of the light from a reflected ray, how far the light moves per
-                    pixel of centroid error, each (camera, sphere) pair's intensity estimate.
+                    pixel of centroid error and per unit of a sphere's centre error, each
+                    (camera, sphere) pair's intensity estimate; with --refine-spheres, each
+                    sphere's given and fitted centre.
+
+The spheres' centres matter most: a centre 1 % of its radius off moves the light ~0.5-2 % of its
+distance, and the highlights cannot reveal it. ``--refine-spheres`` refits each centre (the
+radius kept) to the sphere's outline in the photos (`runs/wrinkles/sphere_fit.py`), where the
+rim is darker than the background behind it, as a real mirror's is; where no consistent
+outline is found, RIG.json's centre is kept, with a warning.
 Bad input (a missing or unreadable file, a wrong key, an image of another size, a camera
 inside a sphere or not seeing it, a highlight not found, a light estimated at z <= 0) exits
 with code 2 and one line naming the file, writing nothing.
@@ -162,6 +170,11 @@ def parse(argv: Sequence[str]):
         help="give every light --intensity instead of estimating the ratios",
     )
     p.add_argument(
+        "--refine-spheres",
+        action="store_true",
+        help="refit each sphere's centre to its outline in the photos first (sphere_fit.py)",
+    )
+    p.add_argument(
         "--overwrite", action="store_true", help="replace an earlier calibration in --out"
     )
     a = p.parse_args(list(argv))
@@ -217,6 +230,38 @@ def check_unclipped(paths, groups, cameras, spheres) -> None:
                         "intensity ratios need unclipped linear images (EXR), or pass "
                         "--equal-intensities"
                     )
+
+
+def refine_spheres(groups, cameras, spheres, rig_path) -> tuple[list, list]:
+    """(spheres, report): each sphere's centre refitted to its outlines in the per-camera median
+    of the photos (the highlights move between lights, the outline does not); a fit that is not
+    trusted (`SphereFit.ok`) keeps RIG.json's centre and warns."""
+    from drlab.runs.wrinkles.sphere_fit import fit_sphere
+
+    med = [np.median(np.stack([g[k] for g in groups]), 0) for k in range(len(cameras))]
+    out, report = [], []
+    for j, s in enumerate(spheres):
+        f = fit_sphere(med, cameras, s)
+        if not f.ok:
+            warnings.warn(
+                f"--refine-spheres: sphere {j}'s outline was not found consistently (rms "
+                f"{f.rms_px:.2g} px, {f.kept:.0%} of it kept, moved {f.moved:.3g}, its own "
+                f"radius {f.radius_ratio:.4g}x the given one); kept {rig_path}'s centre",
+                stacklevel=2,
+            )
+        out.append(dict(s, center=[float(v) for v in f.center]) if f.ok else s)
+        report.append(
+            {
+                "given": s["center"],
+                "fitted": [float(v) for v in f.center],
+                "moved": f.moved,
+                "rms_px": f.rms_px,
+                "kept": f.kept,
+                "radius_ratio": f.radius_ratio,
+                "used": f.ok,
+            }
+        )
+    return out, report
 
 
 def calibrate(paths, groups, cameras, spheres, intensity: float, equal: bool) -> dict:
@@ -294,7 +339,11 @@ def cmd_lights(argv: Sequence[str]) -> int:
     a, out = parse(argv)
     cameras, spheres = read_rig(a.rig)
     groups = group_images(a.images, cameras)
+    fits = None
+    if a.refine_spheres:
+        spheres, fits = refine_spheres(groups, cameras, spheres, a.rig)
     result = calibrate(a.images, groups, cameras, spheres, a.intensity, a.equal_intensities)
+    result["calibration"]["sphere_fits"] = fits
     write_outputs(out, result)
     for k, lt in enumerate(result["lights"]):
         x, y, z = lt["position"]

@@ -36,21 +36,35 @@ def staged_output(out, stale: Sequence[str] = ()) -> Iterator[Path]:
     into; on success the result takes `out`'s place: `out` itself when it does not exist, else
     each file is moved over the one of its name (the files of `out` matching a `stale` glob,
     an earlier result's, are removed first unless the new result has them). On error the
-    folder is removed and `out` is as it was."""
+    folder is removed and `out` is as it was; an OS error (a full disk, a folder where a file
+    of the result goes, a place that cannot hold folders) is a one-line `DrlabInputError`
+    naming `out`."""
+    from drlab.framework.errors import DrlabInputError
+
     out = Path(out)
-    tmp = staging_dir(out)
+    try:
+        tmp = staging_dir(out)
+    except OSError as exc:
+        raise DrlabInputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
     try:
         yield tmp
         if not out.exists():
             os.replace(tmp, out)
             return
+        names = sorted(f.name for f in tmp.iterdir())
+        blocked = [n for n in names if (out / n).exists() and not (out / n).is_file()]
+        if blocked:
+            raise DrlabInputError(f"--out {out}: {blocked[0]} there is not a file")
         for pattern in stale:
             for f in out.glob(pattern):
                 if f.is_file() and not (tmp / f.name).exists():
                     f.unlink()
-        for f in sorted(tmp.iterdir()):
-            os.replace(f, out / f.name)
+        for n in names:
+            os.replace(tmp / n, out / n)
         tmp.rmdir()
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DrlabInputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -7,6 +7,7 @@ OpenCV-calibrated cameras with an off-centre principal point and fx != fy (which
 Mitsuba's renders of `scenes.light_rig`."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -137,9 +138,12 @@ def test_pinhole_camera_equals_the_drlab_camera_it_describes():
         ({"K": [[-5, 0, 0], [0, 5, 0], [0, 0, 1]]}, "K must be"),
         ({"R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, "rotation"),
         ({"R": [[2, 0, 0], [0, 1, 0], [0, 0, 1]]}, "rotation"),
-        ({"t": [0, 0]}, "3 numbers"),
-        ({"width": 0}, "positive integers"),
-        ({"width": 10.5}, "positive integers"),
+        ({"t": [0, 0]}, "t must be 3 numbers"),
+        ({"width": 0}, "width must be between 1 and 100000"),
+        ({"width": 10.5}, "width must be a positive integer"),
+        ({"width": float("inf")}, "width must be a positive integer"),
+        ({"height": True}, "height must be a positive integer"),
+        ({"K": [[500, 0, "100"], [0, 500, 80], [0, 0, 1]]}, "K must hold numbers only"),
         ({"t": [0, float("nan"), 0]}, "finite"),
     ],
 )
@@ -265,6 +269,16 @@ def test_cli_writes_the_lights_file_that_fit_wrinkles_reads(tmp_path, images, ca
     assert np.all(inten == 1.0)
 
 
+#: a drlab camera as a rig may give it
+DRLAB_CAMERA = {
+    "name": "d",
+    "to_world": np.eye(4).tolist(),
+    "fov_deg": 40.0,
+    "width": 560,
+    "height": 360,
+}
+
+
 def _fails(args, match, capsys, out):
     assert main(["wrinkles", "lights", *args, "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
@@ -282,14 +296,34 @@ def test_cli_refuses_bad_input_naming_the_file(tmp_path, images, capsys):
     small = tmp_path / "small.exr"
     write_exr(small, images[0][0][:100])
     _fails([str(small), *paths[1:3], "--rig", rig], "small.exr: image is 560x100", capsys, out)
-    # a highlight painted out: the image and the sphere are named
+    # a highlight painted out: the light is placed by the other five reflections, with a
+    # warning naming the image; painted out of all but one image, the light is refused
     dark = tmp_path / "dark.exr"
     im = images[0][1].copy()
     im[lightcal.sphere_mask(CAMERAS[1], SPHERES[1], shrink_px=0)] = 0.02
     write_exr(dark, im)
+    assert (
+        main(["wrinkles", "lights", paths[0], str(dark), paths[2], "--rig", rig, "--out", str(out)])
+        == 0
+    )
+    assert (
+        "dark.exr: no highlight found on sphere 1; light 0 is placed by its 5 other"
+        in capsys.readouterr().err
+    )
+    pos, _ = read_lights(out / "LIGHTS.json", 1)
+    assert np.abs(pos[0] - LIGHTS[0][0]).max() < 0.01
+    shutil.rmtree(out)
+    blank = []
+    for k in range(3):
+        im = images[0][k].copy()
+        for j in range(2):
+            if (k, j) != (0, 0):
+                im[lightcal.sphere_mask(CAMERAS[k], SPHERES[j], shrink_px=0)] = 0.02
+        blank.append(tmp_path / f"blank{k}.exr")
+        write_exr(blank[-1], im)
     _fails(
-        [paths[0], str(dark), paths[2], "--rig", rig],
-        "dark.exr: no highlight of the light found on sphere 1",
+        [*map(str, blank), "--rig", rig],
+        "blank0.exr: no highlight of the light found on sphere 1, and fewer than two",
         capsys,
         out,
     )
@@ -297,7 +331,41 @@ def test_cli_refuses_bad_input_naming_the_file(tmp_path, images, capsys):
     for change, match in [
         (lambda d: d.update(extra=1), "unknown key 'extra'"),
         (lambda d: d["spheres"][0].update(radius=-1), "sphere 0"),
-        (lambda d: d["cameras"][2].pop("K"), "camera 2: camera is missing key 'to_world'"),
+        (lambda d: d["cameras"][2].pop("K"), "camera 2: unknown key 'R'"),
+        (
+            lambda d: d["cameras"][1].update(to_world=np.eye(4).tolist()),
+            "camera 1: unknown key 'to_world'",
+        ),
+        (lambda d: d["cameras"][1].update(foo=1), "camera 1: unknown key 'foo'"),
+        (
+            lambda d: d["cameras"].__setitem__(
+                1, {**DRLAB_CAMERA, "to_world": (2 * np.eye(4)).tolist()}
+            ),
+            "camera 1: to_world must be a rotation and a translation",
+        ),
+        (
+            lambda d: d["cameras"].__setitem__(1, {**DRLAB_CAMERA, "fov_deg": -30}),
+            "camera 1: fov_deg must be in (0, 180)",
+        ),
+        (
+            lambda d: d["cameras"].__setitem__(1, {**DRLAB_CAMERA, "projection": "fisheye"}),
+            "projection must be perspective or orthographic",
+        ),
+        (lambda d: d["cameras"][1].update(t=["0", 0, 3]), "camera 1: t must hold numbers only"),
+        (lambda d: d["cameras"][0].update(width=1e300), "camera 0: width must be between 1 and"),
+        (lambda d: d["cameras"].append(dict(d["cameras"][0])), "camera 3 is camera 0 again"),
+        (
+            lambda d: d["spheres"].append({"center": [-0.5, 0.1, 0.3], "radius": 0.1}),
+            "spheres 0 and 2 overlap",
+        ),
+        (lambda d: d["spheres"][0].update(center=[1e300, 0, 0]), "within 1e+06 world units"),
+        # behind camera 0 (it looks towards +y, from y = -2.4): on its axis, 1 unit back
+        (
+            lambda d: d["spheres"].append(
+                {"center": (CAMERAS[0].origin - CAMERAS[0].axis).tolist(), "radius": 0.3}
+            ),
+            "sphere 2 is not in the image of camera 0",
+        ),
         (
             lambda d: d.update(spheres=[{"center": [0, 0, -50], "radius": 0.1}]),
             "not in the image of camera 0",
@@ -321,7 +389,7 @@ def test_cli_refuses_bad_input_naming_the_file(tmp_path, images, capsys):
         s["center"] = (flip @ s["center"]).tolist()
     bad = tmp_path / "flipped.json"
     bad.write_text(json.dumps(d))
-    _fails([*paths, "--rig", str(bad)], "estimated at z = ", capsys, out)
+    _fails([*paths, "--rig", str(bad)], "RIG.json must be in the patch frame", capsys, out)
 
 
 def test_clipped_png_highlights_are_refused_for_ratios_only(tmp_path, images, capsys):
@@ -469,3 +537,58 @@ def test_cli_refine_spheres(tmp_path, chrome_images, images, capsys):
     assert "outline was not found consistently" in capsys.readouterr().err
     fits = json.loads((tmp_path / "o2" / "calibration.json").read_text())["sphere_fits"]
     assert [f["used"] for f in fits] == [False, False]
+
+
+# ------------------------------------------------------------------ what is not the light
+def window_room(v: np.ndarray) -> np.ndarray:
+    """`flat_room` with a window: a 12-degree disc of radiance 30 up and to one side,
+    brighter than the reflection of the dimmest light (radiance 8.8)."""
+    w = np.array([0.6, 0.3, 0.74])
+    w /= np.linalg.norm(w)
+    return flat_room(v) + np.where(v @ w > np.cos(np.radians(6)), 30.0, 0.0)
+
+
+def test_a_window_brighter_than_a_highlight_is_not_taken_for_the_light():
+    imgs = [[trace(c, np.array(p), i, room=window_room) for c in CAMERAS] for p, i in LIGHTS]
+    truth = np.array([p for p, _ in LIGHTS])
+    naive = lightcal.calibrate_lights(imgs, CAMERAS, SPHERES, remove_static=False)
+    res = lightcal.calibrate_lights(imgs, CAMERAS, SPHERES)
+    err_naive = np.linalg.norm(naive["positions"] - truth, axis=1)
+    err = np.linalg.norm(res["positions"] - truth, axis=1)
+    print("window: light error without / with the static part removed", err_naive, err)
+    assert err_naive.max() > 0.5  # the window's reflection, taken for the dim light
+    assert err.max() < 0.01
+    assert np.abs(res["intensities"] / _true_ratios() - 1).max() < 0.03
+
+
+def test_a_hot_pixel_brighter_than_the_highlight_is_not_taken_for_it(images):
+    """One pixel of one photo (not the same in the others: a cosmic ray, a glint) at twice
+    the image's peak, inside a sphere: the highlight is the spot of the largest flux."""
+    imgs = [list(g) for g in images]
+    im = imgs[1][0].copy()
+    m = lightcal.sphere_mask(CAMERAS[0], SPHERES[0])
+    r, c = np.argwhere(m)[len(np.argwhere(m)) // 3]
+    im[r, c] = 2 * im.max()
+    imgs[1][0] = im
+    res = lightcal.calibrate_lights(imgs, CAMERAS, SPHERES, remove_static=False)
+    assert np.abs(res["positions"][1] - LIGHTS[1][0]).max() < 0.01
+    assert np.abs(res["intensities"] / _true_ratios() - 1).max() < 0.03
+
+
+def test_outputs_that_cannot_be_written_are_one_line(tmp_path, images, capsys):
+    paths, rig = _write(tmp_path, images[:2])
+    out = tmp_path / "out"
+    assert main(["wrinkles", "lights", *paths, "--rig", rig, "--out", str(out)]) == 0
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    (out / "calibration.json").unlink()
+    (out / "calibration.json").mkdir()  # a folder where a file of the result goes
+    for args, match in [
+        (["--out", str(out), "--overwrite"], "calibration.json there is not a file"),
+        (["--out", ""], "--out: give a folder"),
+        (["--out", "/proc/drlab-no-such-dir/x"], "/proc/drlab-no-such-dir/x"),
+    ]:
+        assert main(["wrinkles", "lights", *paths, "--rig", rig, *args]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and match in err, err
+    assert (out / "LIGHTS.json").read_bytes() == before["LIGHTS.json"]
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".out")) == []

@@ -199,26 +199,90 @@ class Camera:
 
     @staticmethod
     def from_dict(d: Mapping) -> "Camera":
-        """Inverse of `as_dict` (also reads `drlab render` manifest views). Raises ValueError."""
+        """Inverse of `as_dict` (also reads `drlab render` manifest views). Raises ValueError
+        naming the field: `to_world` 4x4 numbers (whether it is rigid is the reader's check:
+        `is_rigid`), `fov_deg` a number in (0, 180), `fov_axis` x or y, `width` / `height`
+        positive integers, `projection` perspective or orthographic (`ortho_half` two numbers
+        > 0)."""
         try:
-            m = np.asarray(d["to_world"], dtype=np.float64)
-            if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-                raise ValueError("to_world must be a finite 4x4 matrix")
-            if d.get("projection", "perspective") == "orthographic":
-                hx, hy = (float(x) for x in d["ortho_half"])
-                return Camera.orthographic(
-                    str(d.get("name", "camera")), m, hx, hy, int(d["width"]), int(d["height"])
+            m = _numbers(d["to_world"], (4, 4), "to_world")
+            w, h = _pixels(d["width"], "width"), _pixels(d["height"], "height")
+            name = str(d.get("name", "camera"))
+            projection = d.get("projection", "perspective")
+            if projection not in ("perspective", "orthographic"):
+                raise ValueError(
+                    f"projection must be perspective or orthographic, got {projection!r}"
                 )
+            if projection == "orthographic":
+                hx, hy = _numbers(d["ortho_half"], (2,), "ortho_half")
+                if not (hx > 0 and hy > 0):
+                    raise ValueError("ortho_half must be two numbers > 0")
+                return Camera.orthographic(name, m, hx, hy, w, h)
+            fov = _numbers(d["fov_deg"], (), "fov_deg")
+            if not 0 < fov < 180:
+                raise ValueError(f"fov_deg must be in (0, 180) degrees, got {fov:g}")
+            axis = d.get("fov_axis", "x")
+            if axis not in ("x", "y"):
+                raise ValueError(f"fov_axis must be 'x' or 'y', got {axis!r}")
             return Camera(
-                name=str(d.get("name", "camera")),
-                to_world=m,
-                fov_deg=float(d["fov_deg"]),
-                width=int(d["width"]),
-                height=int(d["height"]),
-                fov_axis=str(d.get("fov_axis", "x")),
+                name=name, to_world=m, fov_deg=float(fov), width=w, height=h, fov_axis=axis
             )
         except KeyError as exc:
             raise ValueError(f"camera is missing key {exc.args[0]!r}") from None
+
+
+#: the largest image side a camera file may give (pixels)
+MAX_SIDE = 100_000
+
+
+def _numbers(x, shape: tuple, what: str):
+    """JSON numbers (no strings, booleans or nulls) of `shape` as float64, finite; a float for
+    shape ()."""
+
+    def ok(v):
+        if isinstance(v, (list, tuple)):
+            return all(ok(e) for e in v)
+        return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+    if not ok(x):
+        raise ValueError(f"{what} must hold numbers only")
+    try:
+        a = np.asarray(x, np.float64)
+    except (ValueError, OverflowError):
+        raise ValueError(
+            f"{what} must be a {'x'.join(map(str, shape)) or 'single'} array"
+        ) from None
+    if a.shape != shape:
+        size = "x".join(map(str, shape)) or "one"
+        raise ValueError(f"{what} must be {size} numbers, got an array of shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{what} must be finite")
+    return float(a) if shape == () else a
+
+
+def _pixels(v, what: str) -> int:
+    """A positive integer image side (an integral JSON number, not a boolean) <= `MAX_SIDE`."""
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, (int, float))
+        or not math.isfinite(v)
+        or int(v) != v
+    ):
+        raise ValueError(f"{what} must be a positive integer, got {v!r}")
+    if not 1 <= v <= MAX_SIDE:
+        raise ValueError(f"{what} must be between 1 and {MAX_SIDE} pixels, got {v!r}")
+    return int(v)
+
+
+def _is_rotation(R: np.ndarray, tol: float) -> bool:
+    return bool(np.abs(R @ R.T - np.eye(3)).max() <= tol and np.linalg.det(R) > 0)
+
+
+def is_rigid(to_world: np.ndarray, tol: float = 1e-4) -> bool:
+    """Whether a 4x4 matrix is a rotation (orthonormal to `tol`, determinant +1) and a
+    translation, last row (0, 0, 0, 1)."""
+    m = np.asarray(to_world, np.float64)
+    return bool(np.array_equal(m[3], [0, 0, 0, 1]) and _is_rotation(m[:3, :3], tol))
 
 
 @dataclass(frozen=True)
@@ -285,33 +349,16 @@ class PinholeCamera:
         triangular with fx, fy > 0 and last row (0, 0, 1); R a rotation (orthonormal, det +1,
         to 1e-6); everything finite."""
         try:
-            K = np.asarray(d["K"], np.float64)
-            R = np.asarray(d["R"], np.float64)
-            t = np.asarray(d["t"], np.float64).reshape(-1)
-            w, h = d["width"], d["height"]
+            K = _numbers(d["K"], (3, 3), "K")
+            R = _numbers(d["R"], (3, 3), "R")
+            t = _numbers(d["t"], (3,), "t")
+            w, h = _pixels(d["width"], "width"), _pixels(d["height"], "height")
         except KeyError as exc:
             raise ValueError(f"camera is missing key {exc.args[0]!r}") from None
-        except (TypeError, ValueError):
-            raise ValueError("K, R and t must be arrays of numbers") from None
-        if K.shape != (3, 3) or R.shape != (3, 3) or t.shape != (3,):
-            raise ValueError(
-                f"K and R must be 3x3 and t 3 numbers (got {K.shape}, {R.shape}, {t.shape})"
-            )
-        if not (np.isfinite(K).all() and np.isfinite(R).all() and np.isfinite(t).all()):
-            raise ValueError("K, R and t must be finite")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] or K[2, 0] or K[2, 1] or K[2, 2] != 1:
             raise ValueError("K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        if not _is_rotation(R, 1e-6):
             raise ValueError("R must be a rotation (orthonormal, determinant +1)")
-        if (
-            isinstance(w, bool)
-            or isinstance(h, bool)
-            or int(w) != w
-            or int(h) != h
-            or w < 1
-            or h < 1
-        ):
-            raise ValueError(f"width and height must be positive integers (got {w!r}, {h!r})")
         return PinholeCamera(str(d.get("name", "camera")), K, R, t, int(w), int(h))
 
 

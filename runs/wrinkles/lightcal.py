@@ -48,20 +48,63 @@ def project(cam: Camera, pts) -> np.ndarray:
 
 
 def ray_sphere(o, d, c, r):
-    """First hit distance of rays with a sphere (nan where missed)."""
+    """Distance along each ray to its first hit of the sphere ahead of its origin (nan where it
+    misses or the sphere lies behind; from inside the sphere, the exit)."""
     oc = o - np.asarray(c, np.float64)
     b = np.sum(oc * d, -1)
     disc = b * b - (np.sum(oc * oc, -1) - r * r)
-    t = -b - np.sqrt(np.maximum(disc, 0.0))
-    return np.where(disc > 0, t, np.nan)
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    t = np.where(-b - sq > 0, -b - sq, -b + sq)
+    return np.where((disc > 0) & (t > 0), t, np.nan)
 
 
-def sphere_mask(cam, sphere: dict, shrink_px: float = 1.0) -> np.ndarray:
-    """Boolean (H, W): pixel centres whose ray hits the sphere, shrunk by `shrink_px`."""
-    w, h = cam.width, cam.height
-    rows, cols = np.mgrid[0:h, 0:w] + 0.5
+def _disk_box(cam, sphere: dict) -> Optional[tuple[int, int, int, int]]:
+    """(row0, row1, col0, col1): pixels that can see the sphere, from its tangent cone's
+    outline (2 px of margin, clipped to the image), or None when the sphere is not wholly in
+    front of the camera (then the whole image is searched)."""
+    c = np.asarray(sphere["center"], np.float64)
+    r = float(sphere["radius"])
+    v = c - cam.origin
+    dist = float(np.linalg.norm(v))
+    if dist <= r or float(np.dot(v, cam.axis)) <= r * 1.000001:
+        return None
+    a = v / dist
+    u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(a, u)
+    phi = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    alpha = math.asin(r / dist)
+    rays = math.cos(alpha) * a + math.sin(alpha) * (
+        np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w
+    )
+    if np.min(rays @ cam.axis) <= 1e-6:
+        return None
+    px = cam.project(cam.origin + rays)
+    c0, r0 = np.floor(px.min(0)) - 2
+    c1, r1 = np.ceil(px.max(0)) + 2
+    h, wd = cam.height, cam.width
+    box = (int(max(r0, 0)), int(min(r1, h)), int(max(c0, 0)), int(min(c1, wd)))
+    return box if box[0] < box[1] and box[2] < box[3] else (0, 0, 0, 0)
+
+
+def sphere_mask(cam, sphere: dict, shrink_px: float = 1.0, occluders=()) -> np.ndarray:
+    """Boolean (H, W): pixel centres whose ray hits the sphere, and no sphere of `occluders`
+    first, shrunk by `shrink_px`. Rays are cast only inside the sphere's box (`_disk_box`):
+    a 24-megapixel image costs its disk's pixels, not the whole frame's."""
+    h, w = cam.height, cam.width
+    hit = np.zeros((h, w), bool)
+    box = _disk_box(cam, sphere)
+    r0, r1, c0, c1 = (0, h, 0, w) if box is None else box
+    if r0 >= r1 or c0 >= c1:
+        return hit
+    rows, cols = np.mgrid[r0:r1, c0:c1] + 0.5
     o, d = pixel_rays(cam, cols, rows)
-    hit = np.isfinite(ray_sphere(o, d, sphere["center"], float(sphere["radius"])))
+    t = ray_sphere(o, d, sphere["center"], float(sphere["radius"]))
+    seen = np.isfinite(t)
+    for other in occluders:
+        t2 = ray_sphere(o, d, other["center"], float(other["radius"]))
+        seen &= ~(np.isfinite(t2) & (t2 < t))
+    hit[r0:r1, c0:c1] = seen
     if shrink_px > 0:
         hit = ndimage.binary_erosion(hit, iterations=int(math.ceil(shrink_px)))
     return hit
@@ -69,23 +112,29 @@ def sphere_mask(cam, sphere: dict, shrink_px: float = 1.0) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------
 def highlight_blob(
-    image, cam, sphere: dict, rel_threshold: float = 0.25, contrast: float = 4.0
+    image, cam, sphere: dict, rel_threshold: float = 0.25, contrast: float = 4.0, occluders=()
 ) -> Optional[np.ndarray]:
     """Boolean (H, W): the light's reflection on `sphere`, or None.
 
-    The brightest pixel inside the sphere's projected disk seeds a connected blob of pixels
-    above `rel_threshold` x its value. None when the disk is empty, the peak is not `contrast`
-    times the disk's 90th percentile or not positive."""
+    Inside the sphere's projected disk (less the `occluders` in front of it), the connected
+    spots above `contrast` x the disk's 90th percentile are candidates; the one of the largest
+    flux above that level is the light's (a single hot pixel brighter than the highlight is not
+    taken for it), and the blob is the connected region above `rel_threshold` x its peak
+    around its peak. None when the disk is empty or no spot stands out."""
     lum = _luminance(image)
-    mask = sphere_mask(cam, sphere)
+    mask = sphere_mask(cam, sphere, occluders=occluders)
     if not mask.any():
         return None
-    vals = np.where(mask, lum, -np.inf)
-    idx = np.unravel_index(np.argmax(vals), vals.shape)
-    peak = vals[idx]
-    if not np.isfinite(peak) or peak <= 0 or peak < contrast * np.percentile(lum[mask], 90):
+    level = contrast * np.percentile(lum[mask], 90)
+    spots = (lum > level) & mask & (lum > 0)
+    lab, n = ndimage.label(spots)
+    if n == 0:
         return None
-    lab, _ = ndimage.label((lum > rel_threshold * peak) & mask)
+    flux = ndimage.sum(lum - level, lab, index=np.arange(1, n + 1))
+    best = int(np.argmax(flux)) + 1
+    vals = np.where(lab == best, lum, -np.inf)
+    idx = np.unravel_index(np.argmax(vals), vals.shape)
+    lab, _ = ndimage.label((lum > rel_threshold * vals[idx]) & mask)
     return lab == lab[idx]
 
 
@@ -95,11 +144,11 @@ def _luminance(image) -> np.ndarray:
 
 
 def detect_highlight(
-    image, cam, sphere: dict, rel_threshold: float = 0.25, contrast: float = 4.0
+    image, cam, sphere: dict, rel_threshold: float = 0.25, contrast: float = 4.0, occluders=()
 ) -> Optional[np.ndarray]:
     """Sub-pixel centroid (col, row) of the light's reflection on `sphere`, or None
     (`highlight_blob`): the blob's pixels weighted by (value - threshold)."""
-    blob = highlight_blob(image, cam, sphere, rel_threshold, contrast)
+    blob = highlight_blob(image, cam, sphere, rel_threshold, contrast, occluders)
     if blob is None:
         return None
     lum = _luminance(image)
@@ -289,16 +338,18 @@ def refine_point_light(
 
 # ----------------------------------------------------------------------------------------------
 # relative light intensities (beyond the seed, which estimates positions only)
-def highlight_flux(image, cam, sphere: dict, grow_px: int = 3, ring_px: int = 4) -> float:
+def highlight_flux(
+    image, cam, sphere: dict, grow_px: int = 3, ring_px: int = 4, occluders=()
+) -> float:
     """Irradiance at the camera from the light's reflection on `sphere` (image units x sr).
 
     Sum over the highlight blob grown by `grow_px` (its anti-aliased rim) of (value - the
     median of a `ring_px` ring around it: the sphere's reflection of the rest of the scene)
     x each pixel's solid angle (`cam.pixel_solid_angle`). Raises ValueError without a blob."""
-    blob = highlight_blob(image, cam, sphere)
+    blob = highlight_blob(image, cam, sphere, occluders=occluders)
     if blob is None:
         raise ValueError("no highlight")
-    disk = sphere_mask(cam, sphere, shrink_px=0)
+    disk = sphere_mask(cam, sphere, shrink_px=0, occluders=occluders)
     core = ndimage.binary_dilation(blob, iterations=grow_px) & disk
     ring = ndimage.binary_dilation(core, iterations=ring_px) & disk & ~core
     lum = _luminance(image)
@@ -375,83 +426,124 @@ def position_per_sphere_offset(detections, cameras, spheres) -> float:
 def median_polish(f: np.ndarray, sweeps: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Tukey's median polish of a table f (R, C): f = row (R,) + col (C,) + residual (R, C),
     each row's and column's residuals of median zero. Robust to a few outlying cells (a
-    highlight cut by the sphere's silhouette), unlike the means' fit."""
+    highlight cut by the sphere's silhouette), unlike the means' fit; NaN cells (a highlight
+    not found) are left out and stay NaN."""
     res = np.array(f, np.float64)
     row, col = np.zeros(res.shape[0]), np.zeros(res.shape[1])
     for _ in range(sweeps):
-        m = np.median(res, 1)
+        m = np.nan_to_num(np.nanmedian(res, 1))
         row += m
         res -= m[:, None]
-        m = np.median(res, 0)
+        m = np.nan_to_num(np.nanmedian(res, 0))
         col += m
         res -= m[None, :]
     return row, col, res
 
 
-def calibrate_lights(images_per_light, cameras, spheres, intensities: bool = True) -> dict:
+def static_part(images_per_light) -> list:
+    """Per camera, the per-pixel minimum over the lights' images (H, W[, 3]): what does not move
+    with the light (a window's or a lamp's reflection in the spheres, a hot pixel), None for a
+    single light. Only a pixel inside every light's highlight would lose some of it."""
+    if len(images_per_light) < 2:
+        return [None] * len(images_per_light[0])
+    return [
+        np.min(np.stack([np.asarray(g[k], np.float64) for g in images_per_light]), 0)
+        for k in range(len(images_per_light[0]))
+    ]
+
+
+def calibrate_lights(
+    images_per_light, cameras, spheres, intensities: bool = True, remove_static: bool = True
+) -> dict:
     """Positions and relative intensities of K point lights from mirror-sphere images.
 
     images_per_light: K lists, each one (H, W[, 3]) linear image per camera (`cameras`: drlab
-    `Camera`s or `PinholeCamera`s). Per light, every (camera, sphere) highlight is detected and
-    the light triangulated with each ray weighted by its pixel sensitivity (`triangulate`).
+    `Camera`s or `PinholeCamera`s). With `remove_static` and K >= 2, each image less its
+    camera's `static_part` is searched, so that a bright window reflected in a sphere is not
+    taken for a light. Per light, every (camera, sphere) highlight is searched (the other
+    spheres masked where they are in front) and the light triangulated from those found (at
+    least two) with each ray weighted by its pixel sensitivity (`triangulate`).
     Intensities (when asked, K >= 2): per (camera, sphere) pair, the light's `highlight_flux`
     x `reflection_gain` is proportional to its intensity with a factor of the pair's own (the
     camera's exposure, the sphere's reflectance), so the table of their logarithms (lights x
     pairs) is split into a light's and a pair's term by `median_polish`; the intensities are
     the exponentials of the lights' terms, of geometric mean 1. "intensity_per_pair" is each
-    pair's own estimate of the light (its term plus that pair's residual).
+    pair's own estimate of the light (its term plus that pair's residual; null where missing).
 
     Returns {"positions" (K, 3), "intensities" (K,) or None, "per_light": [{"detections"
-    [[camera, sphere, col, row]], "ray_residual_max" (world units), "ray_residual_px_max" (the
-    same in pixels of centroid error, `ray_sensitivity`), "position_per_px",
-    "position_per_sphere_offset", "intensity_per_pair" (or None)}]}. Raises
-    `MissingHighlight` (its `light` set) for a missing highlight, ValueError for a highlight
-    no brighter than the sphere around it."""
-    positions, dets, fluxes = [], [], []
-    for li, images in enumerate(images_per_light):
-        _check_inputs(images, cameras, spheres)
-        try:
-            det = detect_all(images, cameras, spheres)
-        except MissingHighlight as exc:
+    [[camera, sphere, col, row]], "missing" [[camera, sphere]], "ray_residual_max" (world
+    units), "ray_residual_px_max" (the same in pixels of centroid error, `ray_sensitivity`),
+    "position_per_px", "position_per_sphere_offset", "intensity_per_pair" (or None)}]}.
+    Raises `MissingHighlight` (its `light` set) when fewer than two highlights of a light are
+    found, ValueError when its rays are parallel."""
+    statics = static_part(images_per_light) if remove_static else [None] * len(cameras)
+    pairs = [(k, j) for k in range(len(cameras)) for j in range(len(spheres))]
+    positions, dets, missing, fluxes = [], [], [], []
+    for li, raw in enumerate(images_per_light):
+        _check_inputs(raw, cameras, spheres)
+        images = [
+            np.asarray(im, np.float64) - (0 if st is None else st) for im, st in zip(raw, statics)
+        ]
+        det, miss, row = [], [], []
+        for k, j in pairs:
+            others = [s for i, s in enumerate(spheres) if i != j]
+            c = detect_highlight(images[k], cameras[k], spheres[j], occluders=others)
+            if c is None:
+                miss.append((k, j))
+                row.append(np.nan)
+                continue
+            det.append((k, j, c))
+            row.append(
+                highlight_flux(images[k], cameras[k], spheres[j], occluders=others)
+                if intensities
+                else np.nan
+            )
+        if len(det) < 2:
+            exc = MissingHighlight(*miss[0])
             exc.light = li
-            raise
-        P = triangulate(det, cameras, spheres, weighted=True)
+            raise exc
+        try:
+            P = triangulate(det, cameras, spheres, weighted=True)
+        except np.linalg.LinAlgError:
+            raise ValueError(
+                f"light {li}: its reflected rays are parallel (the same camera or sphere twice?)"
+            ) from None
+        for i, ((k, j), f) in enumerate(zip(pairs, row)):
+            if np.isfinite(f):
+                c = next(cc for kk, jj, cc in det if (kk, jj) == (k, j))
+                row[i] = f * reflection_gain(cameras[k], spheres[j], c, P) if f > 0 else np.nan
         positions.append(P)
         dets.append(det)
-        if intensities:
-            row = []
-            for k, j, c in det:
-                f = highlight_flux(images[k], cameras[k], spheres[j])
-                if not f > 0:
-                    raise ValueError(
-                        f"light {li}: the highlight of camera {k} on sphere {j} is not brighter "
-                        "than the sphere around it"
-                    )
-                row.append(f * reflection_gain(cameras[k], spheres[j], c, P))
-            fluxes.append(row)
+        missing.append(miss)
+        fluxes.append(row)
     rel = None
-    if intensities and len(positions) >= 2:
-        light, pair, resid = median_polish(np.log(np.asarray(fluxes)))  # (lights, pairs)
-        light -= light.mean()
-        rel = np.exp(light)
-        per_pair = np.exp(light[:, None] + resid)
-    elif intensities:
-        per_pair = np.ones((1, len(dets[0])))
-        rel = np.ones(1)
+    if intensities:
+        f = np.log(np.asarray(fluxes, np.float64))  # (lights, pairs), NaN where missing
+        if len(positions) >= 2 and np.isfinite(f).all(0).any():
+            light, _, resid = median_polish(f)
+            light -= light.mean()
+            rel = np.exp(light)
+            per_pair = np.exp(light[:, None] + resid)
+        else:  # one light, or no pair that sees every light: no ratio to take
+            rel = np.ones(len(positions))
+            per_pair = np.where(np.isfinite(f), 1.0, np.nan)
     per_light = []
     for li, (P, det) in enumerate(zip(positions, dets)):
+        resid_w = ray_residuals(det, cameras, spheres, P)
         resid_px = [
-            d / ray_sensitivity(cameras[k], spheres[j], c, P)
-            for d, (k, j, c) in zip(ray_residuals(det, cameras, spheres, P), det)
+            d / ray_sensitivity(cameras[k], spheres[j], c, P) for d, (k, j, c) in zip(resid_w, det)
         ]
         per_light.append(
             {
                 "detections": [[int(k), int(j), float(c[0]), float(c[1])] for k, j, c in det],
-                "ray_residual_max": float(ray_residuals(det, cameras, spheres, P).max()),
+                "missing": [[int(k), int(j)] for k, j in missing[li]],
+                "ray_residual_max": float(resid_w.max()),
                 "ray_residual_px_max": float(max(resid_px)),
                 "position_per_px": position_per_pixel(det, cameras, spheres, weighted=True),
                 "position_per_sphere_offset": position_per_sphere_offset(det, cameras, spheres),
-                "intensity_per_pair": None if rel is None else per_pair[li].tolist(),
+                "intensity_per_pair": None
+                if rel is None
+                else [None if not np.isfinite(v) else float(v) for v in per_pair[li]],
             }
         )
     return {"positions": np.asarray(positions), "intensities": rel, "per_light": per_light}

@@ -62,6 +62,7 @@ from drlab.framework.atomic import check_output_dir, staged_output
 from drlab.framework.errors import DrlabInputError
 
 MAX_RIG_BYTES = 1 << 20
+OUTPUTS = ("LIGHTS.json", "calibration.json")
 #: a reflected ray that misses the light by more than this many pixels of highlight position
 #: (`lightcal.ray_sensitivity`): a warning (traced photos of a consistent rig: up to ~1.5 px)
 RAY_MISS_WARN_PX = 3.0
@@ -73,7 +74,6 @@ CLIPPED = 1.0 - 1e-6  # a PNG value at its top code decodes to 1.0 (sRGB and pow
 
 def read_rig(path) -> tuple[list, list]:
     """(cameras, spheres) of RIG.json (module docstring); one-line errors naming the key."""
-    from drlab.framework.render.cameras import camera_from_dict
 
     p = Path(path)
     if p.is_dir() or not p.is_file():
@@ -81,9 +81,11 @@ def read_rig(path) -> tuple[list, list]:
     if p.stat().st_size > MAX_RIG_BYTES:
         raise DrlabInputError(f"--rig {p}: larger than {MAX_RIG_BYTES} bytes")
     try:
-        doc = json.loads(p.read_text(encoding="utf-8-sig"))
+        doc = json.loads(p.read_text(encoding="utf-8-sig"), object_pairs_hook=_no_duplicates)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise DrlabInputError(f"--rig {p}: invalid JSON ({str(exc).splitlines()[0]})") from None
+    except _DuplicateKey as exc:
+        raise DrlabInputError(f"--rig {p}: key {exc.args[0]!r} given twice") from None
     if not isinstance(doc, dict):
         raise DrlabInputError(f"--rig {p}: expected an object with 'cameras' and 'spheres'")
     extra = sorted(set(doc) - {"cameras", "spheres"})
@@ -92,16 +94,9 @@ def read_rig(path) -> tuple[list, list]:
     for key in ("cameras", "spheres"):
         if not isinstance(doc.get(key), list) or not doc[key]:
             raise DrlabInputError(f"--rig {p}: '{key}' must be a non-empty list")
-    cameras = []
-    for k, d in enumerate(doc["cameras"]):
-        try:
-            cam = camera_from_dict(d)
-        except (ValueError, TypeError) as exc:
-            raise DrlabInputError(f"--rig {p}: camera {k}: {exc}") from None
-        if getattr(cam, "is_orthographic", False):
-            raise DrlabInputError(f"--rig {p}: camera {k}: witness cameras must be perspective")
-        cameras.append(cam)
+    cameras = [_camera(p, k, d) for k, d in enumerate(doc["cameras"])]
     spheres = [_sphere(p, j, d) for j, d in enumerate(doc["spheres"])]
+    _check_distinct(p, cameras, spheres)
     if len(cameras) * len(spheres) < 2:
         raise DrlabInputError(
             f"--rig {p}: {len(cameras)} camera(s) x {len(spheres)} sphere(s); a light needs at "
@@ -109,6 +104,75 @@ def read_rig(path) -> tuple[list, list]:
         )
     _check_visibility(p, cameras, spheres)
     return cameras, spheres
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicates(pairs):
+    keys = [k for k, _ in pairs]
+    for k in keys:
+        if keys.count(k) > 1:
+            raise _DuplicateKey(k)
+    return dict(pairs)
+
+
+#: the keys of a rig's camera: OpenCV's calibration, or drlab's (perspective) view
+OPENCV_KEYS = {"name", "K", "R", "t", "width", "height"}
+DRLAB_KEYS = {"name", "to_world", "fov_deg", "fov_axis", "width", "height", "projection"}
+MAX_COORD = 1e6  # world units: as far as LIGHTS.json's lights may be
+MAX_PIXELS = 2e8  # per image: a 24-megapixel photo is 2.4e7
+
+
+def _camera(p: Path, k: int, d):
+    from drlab.framework.render.cameras import camera_from_dict, is_rigid
+
+    if not isinstance(d, dict):
+        raise DrlabInputError(f"--rig {p}: camera {k} must be an object")
+    keys = OPENCV_KEYS if "K" in d else DRLAB_KEYS
+    extra = sorted(set(d) - keys, key=str)
+    if extra:
+        what = "K, R, t" if "K" in d else "to_world, fov_deg, fov_axis"
+        raise DrlabInputError(
+            f"--rig {p}: camera {k}: unknown key {extra[0]!r} (a camera has name, {what}, "
+            "width, height)"
+        )
+    try:
+        cam = camera_from_dict(d)
+    except (ValueError, TypeError) as exc:
+        raise DrlabInputError(f"--rig {p}: camera {k}: {exc}") from None
+    if getattr(cam, "is_orthographic", False):
+        raise DrlabInputError(f"--rig {p}: camera {k}: witness cameras must be perspective")
+    if "to_world" in d and not is_rigid(cam.to_world):
+        raise DrlabInputError(
+            f"--rig {p}: camera {k}: to_world must be a rotation and a translation (no scale, "
+            "shear or mirror; last row 0, 0, 0, 1)"
+        )
+    if cam.width * cam.height > MAX_PIXELS:
+        raise DrlabInputError(
+            f"--rig {p}: camera {k}: {cam.width}x{cam.height} is more than {MAX_PIXELS:.0e} pixels"
+        )
+    if np.abs(cam.origin).max() > MAX_COORD:
+        raise DrlabInputError(
+            f"--rig {p}: camera {k}: its centre lies farther than {MAX_COORD:g} world units"
+        )
+    return cam
+
+
+def _check_distinct(p: Path, cameras, spheres) -> None:
+    """No camera listed twice (the same centre and axis), no two spheres that overlap."""
+    for a in range(len(cameras)):
+        for b in range(a):
+            if np.allclose(cameras[a].origin, cameras[b].origin, rtol=0, atol=1e-9) and np.allclose(
+                cameras[a].axis, cameras[b].axis, atol=1e-9
+            ):
+                raise DrlabInputError(f"--rig {p}: camera {a} is camera {b} again")
+    for a in range(len(spheres)):
+        for b in range(a):
+            gap = np.linalg.norm(np.subtract(spheres[a]["center"], spheres[b]["center"]))
+            if gap < spheres[a]["radius"] + spheres[b]["radius"]:
+                raise DrlabInputError(f"--rig {p}: spheres {b} and {a} overlap")
 
 
 def _sphere(p: Path, j: int, d) -> dict:
@@ -119,11 +183,12 @@ def _sphere(p: Path, j: int, d) -> dict:
         not isinstance(c, list)
         or len(c) != 3
         or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in [*c, r])
-        or not all(math.isfinite(v) for v in [*c, r])
+        or not all(math.isfinite(v) and abs(v) <= MAX_COORD for v in [*c, r])
         or r <= 0
     ):
         raise DrlabInputError(
-            f"--rig {p}: sphere {j}: center must be 3 finite numbers and radius a number > 0"
+            f"--rig {p}: sphere {j}: center must be 3 finite numbers and radius a number > 0, "
+            f"all within {MAX_COORD:g} world units"
         )
     return {"center": [float(v) for v in c], "radius": float(r)}
 
@@ -136,7 +201,8 @@ def _check_visibility(p: Path, cameras, spheres) -> None:
         for j, s in enumerate(spheres):
             if np.linalg.norm(cam.origin - np.asarray(s["center"])) <= s["radius"]:
                 raise DrlabInputError(f"--rig {p}: camera {k} is inside sphere {j}")
-            if not sphere_mask(cam, s).any():
+            ahead = float(np.dot(np.asarray(s["center"]) - cam.origin, cam.axis))
+            if ahead <= 0 or not sphere_mask(cam, s).any():
                 raise DrlabInputError(
                     f"--rig {p}: sphere {j} is not in the image of camera {k} (check the rig's "
                     "frame and the camera's R, t or to_world)"
@@ -178,12 +244,17 @@ def parse(argv: Sequence[str]):
         "--overwrite", action="store_true", help="replace an earlier calibration in --out"
     )
     a = p.parse_args(list(argv))
+    if not a.out.strip():
+        raise DrlabInputError("--out: give a folder")
     out = Path(a.out)
     if check_output_dir(out, "--out", a.overwrite, "add --overwrite to replace it"):
         if not (out / "LIGHTS.json").is_file():
             raise DrlabInputError(
                 f"--out {out}: --overwrite replaces a calibration, and LIGHTS.json is missing"
             )
+        for name in OUTPUTS:
+            if (out / name).exists() and not (out / name).is_file():
+                raise DrlabInputError(f"--out {out}: {name} there is not a file")
     return a, out
 
 
@@ -264,30 +335,58 @@ def refine_spheres(groups, cameras, spheres, rig_path) -> tuple[list, list]:
     return out, report
 
 
-def calibrate(paths, groups, cameras, spheres, intensity: float, equal: bool) -> dict:
-    """`lightcal.calibrate_lights` with the CLI's checks: errors name the image, lights at
-    z <= 0 are refused, rays that miss the light and pair estimates that disagree warn."""
+#: a light that one pixel of highlight error moves by more than this fraction of its distance
+#: from the spheres: a warning (far or low lights, small spheres; `position_per_px`)
+POORLY_PLACED = 0.02
+
+
+def calibrate(paths, groups, cameras, spheres, intensity: float, equal: bool, rig) -> dict:
+    """`lightcal.calibrate_lights` with the CLI's checks: errors name the image or the rig,
+    lights at z <= 0 are refused; highlights not found, lights the rig places poorly, rays that
+    miss the light and pair estimates that disagree warn."""
     from drlab.runs.wrinkles.lightcal import MissingHighlight, calibrate_lights
 
     n = len(cameras)
     if not equal:
         check_unclipped(paths, groups, cameras, spheres)
     try:
-        res = calibrate_lights(groups, cameras, spheres, intensities=not equal)
+        with np.errstate(all="ignore"):  # a degenerate rig is refused below, in one line
+            res = calibrate_lights(groups, cameras, spheres, intensities=not equal)
     except MissingHighlight as exc:
         raise DrlabInputError(
             f"{paths[exc.light * n + exc.camera]}: no highlight of the light found on sphere "
-            f"{exc.sphere} (a spot 4x brighter than the sphere's 90th percentile)"
+            f"{exc.sphere}, and fewer than two in all of light {exc.light}'s images (a spot 4x "
+            "brighter than the sphere's 90th percentile, away from its rim)"
         ) from None
     except ValueError as exc:
-        raise DrlabInputError(str(exc)) from None
+        raise DrlabInputError(f"--rig {rig}: {exc}") from None
     pos = res["positions"]
     for li, (P, info) in enumerate(zip(pos, res["per_light"])):
         names = ", ".join(Path(q).name for q in paths[li * n : (li + 1) * n])
-        if not P[2] > 0:
+        dist = float(np.mean([np.linalg.norm(P - s["center"]) for s in spheres]))
+        poor = info["position_per_px"] > POORLY_PLACED * dist
+        if not (P[2] > 0 and np.isfinite(P).all() and np.abs(P).max() <= MAX_COORD):
             raise DrlabInputError(
-                f"{names}: light {li} estimated at z = {P[2]:.4g} <= 0; RIG.json must be in the "
-                "patch frame (patch in z = 0, lights at z > 0)"
+                f"{names}: light {li} estimated at ({P[0]:.4g}, {P[1]:.4g}, {P[2]:.4g}): "
+                + (
+                    "its reflected rays are nearly parallel (a light far away for this rig)"
+                    if poor
+                    else "RIG.json must be in the patch frame (patch in z = 0, lights at z > 0)"
+                )
+            )
+        for k, j in info["missing"]:
+            warnings.warn(
+                f"{paths[li * n + k]}: no highlight found on sphere {j}; light {li} is placed "
+                f"by its {len(info['detections'])} other reflections",
+                stacklevel=2,
+            )
+        if poor:
+            warnings.warn(
+                f"light {li} ({names}): one pixel of highlight error moves it by "
+                f"{info['position_per_px']:.3g} world units ({info['position_per_px'] / dist:.1%} "
+                "of its distance): spheres farther apart, larger or seen larger would place it "
+                "better",
+                stacklevel=2,
             )
         if info["ray_residual_px_max"] > RAY_MISS_WARN_PX:
             warnings.warn(
@@ -297,9 +396,10 @@ def calibrate(paths, groups, cameras, spheres, intensity: float, equal: bool) ->
                 "cameras' calibration",
                 stacklevel=2,
             )
-        pair = info["intensity_per_pair"]
-        if pair is not None:
-            spread = float(np.exp(np.median(np.abs(np.log(pair) - np.log(res["intensities"][li])))))
+        pair = [v for v in info["intensity_per_pair"] or [] if v is not None]
+        if pair and res["intensities"] is not None:
+            dev = np.abs(np.log(pair) - np.log(res["intensities"][li]))
+            spread = float(np.exp(np.median(dev)))
             if spread > PAIR_SPREAD_WARN:
                 warnings.warn(
                     f"light {li} ({names}): its (camera, sphere) intensity estimates differ from "
@@ -342,7 +442,7 @@ def cmd_lights(argv: Sequence[str]) -> int:
     fits = None
     if a.refine_spheres:
         spheres, fits = refine_spheres(groups, cameras, spheres, a.rig)
-    result = calibrate(a.images, groups, cameras, spheres, a.intensity, a.equal_intensities)
+    result = calibrate(a.images, groups, cameras, spheres, a.intensity, a.equal_intensities, a.rig)
     result["calibration"]["sphere_fits"] = fits
     write_outputs(out, result)
     for k, lt in enumerate(result["lights"]):

@@ -104,9 +104,9 @@ def sphere_mask(cam, sphere: dict, shrink_px: float = 1.0, occluders=()) -> np.n
     for other in occluders:
         t2 = ray_sphere(o, d, other["center"], float(other["radius"]))
         seen &= ~(np.isfinite(t2) & (t2 < t))
+    if shrink_px > 0:  # the box has 2 px of margin: eroding inside it is eroding the image
+        seen = ndimage.binary_erosion(seen, iterations=int(math.ceil(shrink_px)))
     hit[r0:r1, c0:c1] = seen
-    if shrink_px > 0:
-        hit = ndimage.binary_erosion(hit, iterations=int(math.ceil(shrink_px)))
     return hit
 
 
@@ -120,27 +120,39 @@ def highlight_blob(
     spots above `contrast` x the disk's 90th percentile are candidates; the one of the largest
     flux above that level is the light's (a single hot pixel brighter than the highlight is not
     taken for it), and the blob is the connected region above `rel_threshold` x its peak
-    around its peak. None when the disk is empty or no spot stands out."""
-    lum = _luminance(image)
+    around its peak. None when the disk is empty or no spot stands out. The search runs in the
+    disk's bounding box only."""
     mask = sphere_mask(cam, sphere, occluders=occluders)
-    if not mask.any():
+    rows, cols = np.nonzero(mask)
+    if len(rows) == 0:
         return None
-    level = contrast * np.percentile(lum[mask], 90)
-    spots = (lum > level) & mask & (lum > 0)
-    lab, n = ndimage.label(spots)
+    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    lum = _luminance(np.asarray(image)[r0:r1, c0:c1])
+    m = mask[r0:r1, c0:c1]
+    level = contrast * np.percentile(lum[m], 90)
+    lab, n = ndimage.label((lum > level) & m & (lum > 0))
     if n == 0:
         return None
     flux = ndimage.sum(lum - level, lab, index=np.arange(1, n + 1))
-    best = int(np.argmax(flux)) + 1
-    vals = np.where(lab == best, lum, -np.inf)
+    vals = np.where(lab == int(np.argmax(flux)) + 1, lum, -np.inf)
     idx = np.unravel_index(np.argmax(vals), vals.shape)
-    lab, _ = ndimage.label((lum > rel_threshold * vals[idx]) & mask)
-    return lab == lab[idx]
+    lab, _ = ndimage.label((lum > rel_threshold * vals[idx]) & m)
+    blob = np.zeros(mask.shape, bool)
+    blob[r0:r1, c0:c1] = lab == lab[idx]
+    return blob
 
 
 def _luminance(image) -> np.ndarray:
+    """(H, W) float64 of an (H, W) or (H, W, C) image (the channels' mean)."""
     img = np.asarray(image, dtype=np.float64)
     return img.mean(-1) if img.ndim == 3 else img
+
+
+def _luminance_at(image, rows, cols) -> np.ndarray:
+    """The luminance (N,) of an (H, W[, C]) image at the pixels (rows, cols)."""
+    img = np.asarray(image)
+    v = img[rows, cols].astype(np.float64)
+    return v.mean(-1) if img.ndim == 3 else v
 
 
 def detect_highlight(
@@ -151,12 +163,11 @@ def detect_highlight(
     blob = highlight_blob(image, cam, sphere, rel_threshold, contrast, occluders)
     if blob is None:
         return None
-    lum = _luminance(image)
-    thr = rel_threshold * lum[blob].max()
-    wgt = np.where(blob, lum - thr, 0.0)
-    rows, cols = np.mgrid[0 : lum.shape[0], 0 : lum.shape[1]] + 0.5
+    rows, cols = np.nonzero(blob)
+    lum = _luminance_at(image, rows, cols)
+    wgt = lum - rel_threshold * lum.max()
     s = wgt.sum()
-    return np.array([(wgt * cols).sum() / s, (wgt * rows).sum() / s])
+    return np.array([(wgt * (cols + 0.5)).sum() / s, (wgt * (rows + 0.5)).sum() / s])
 
 
 def reflected_ray(cam: Camera, sphere: dict, pix) -> tuple[np.ndarray, np.ndarray]:
@@ -350,13 +361,18 @@ def highlight_flux(
     if blob is None:
         raise ValueError("no highlight")
     disk = sphere_mask(cam, sphere, shrink_px=0, occluders=occluders)
+    rows, cols = np.nonzero(disk)
+    pad = grow_px + ring_px + 1  # the dilations below run in the disk's box
+    r0, c0 = max(rows.min() - pad, 0), max(cols.min() - pad, 0)
+    r1, c1 = rows.max() + 1 + pad, cols.max() + 1 + pad
+    disk, blob = disk[r0:r1, c0:c1], blob[r0:r1, c0:c1]
     core = ndimage.binary_dilation(blob, iterations=grow_px) & disk
     ring = ndimage.binary_dilation(core, iterations=ring_px) & disk & ~core
-    lum = _luminance(image)
-    bg = float(np.median(lum[ring])) if ring.any() else 0.0
+    img = np.asarray(image)[r0:r1, c0:c1]
+    bg = float(np.median(_luminance_at(img, *np.nonzero(ring)))) if ring.any() else 0.0
     rows, cols = np.nonzero(core)
-    omega = cam.pixel_solid_angle(cols + 0.5, rows + 0.5)
-    return float(np.sum((lum[rows, cols] - bg) * omega))
+    omega = cam.pixel_solid_angle(cols + c0 + 0.5, rows + r0 + 0.5)
+    return float(np.sum((_luminance_at(img, rows, cols) - bg) * omega))
 
 
 def reflection_gain(cam, sphere: dict, pix, light) -> float:
@@ -446,10 +462,13 @@ def static_part(images_per_light) -> list:
     single light. Only a pixel inside every light's highlight would lose some of it."""
     if len(images_per_light) < 2:
         return [None] * len(images_per_light[0])
-    return [
-        np.min(np.stack([np.asarray(g[k], np.float64) for g in images_per_light]), 0)
-        for k in range(len(images_per_light[0]))
-    ]
+    out = []
+    for k in range(len(images_per_light[0])):  # one running minimum: no stack of K photos
+        m = np.array(images_per_light[0][k], np.float32)
+        for g in images_per_light[1:]:
+            np.minimum(m, np.asarray(g[k], np.float32), out=m)
+        out.append(m)
+    return out
 
 
 def calibrate_lights(
@@ -482,7 +501,7 @@ def calibrate_lights(
     for li, raw in enumerate(images_per_light):
         _check_inputs(raw, cameras, spheres)
         images = [
-            np.asarray(im, np.float64) - (0 if st is None else st) for im, st in zip(raw, statics)
+            np.asarray(im, np.float32) - (0 if st is None else st) for im, st in zip(raw, statics)
         ]
         det, miss, row = [], [], []
         for k, j in pairs:

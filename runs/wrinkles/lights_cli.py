@@ -130,6 +130,8 @@ def _camera(p: Path, k: int, d):
 
     if not isinstance(d, dict):
         raise DrlabInputError(f"--rig {p}: camera {k} must be an object")
+    if not isinstance(d.get("name", ""), str):
+        raise DrlabInputError(f"--rig {p}: camera {k}: name must be a string")
     keys = OPENCV_KEYS if "K" in d else DRLAB_KEYS
     extra = sorted(set(d) - keys, key=str)
     if extra:
@@ -284,17 +286,21 @@ def group_images(paths: Sequence[str], cameras) -> list:
 
 
 def check_unclipped(paths, groups, cameras, spheres) -> None:
-    """PNG highlights that reach the top code value carry no intensity ratio: refused."""
-    from drlab.runs.wrinkles.lightcal import highlight_blob
+    """PNG highlights that reach the top code value carry no intensity ratio: refused. The
+    highlights are those `lightcal.calibrate_lights` finds (the photos' static part removed)."""
+    from drlab.runs.wrinkles.lightcal import highlight_blob, static_part
 
     n = len(cameras)
+    statics = static_part(groups)
     for li, imgs in enumerate(groups):
         for k, img in enumerate(imgs):
             path = paths[li * n + k]
             if Path(path).suffix.lower() != ".png":
                 continue
+            moving = img if statics[k] is None else img - statics[k]
             for j, s in enumerate(spheres):
-                blob = highlight_blob(img, cameras[k], s)
+                others = [o for i, o in enumerate(spheres) if i != j]
+                blob = highlight_blob(moving, cameras[k], s, occluders=others)
                 if blob is not None and float(img[blob].max()) >= CLIPPED:
                     raise DrlabInputError(
                         f"{path}: the highlight on sphere {j} is clipped (the PNG's top value); "

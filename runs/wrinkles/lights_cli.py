@@ -17,7 +17,10 @@ and two spheres, each camera seeing both.
 IMAGEs: linear EXR or PNG (sRGB or its gAMA), as ``drlab fit wrinkles`` reads them, one per
 camera per light, grouped by light: light 0 seen by camera 0, 1, ..., then light 1, ... (so
 their number is a multiple of the cameras'); each the size of its camera. Each light is the
-point closest to the reflected rays of its highlights (one per camera and sphere).
+point closest to the reflected rays of its highlights (one per camera and sphere; at least
+two found, a missing one warns). With two lights or more, what does not move between a
+camera's photos (a window's reflection, a hot pixel) is removed before the highlights are
+searched, so take every light's photos with the same cameras, exposures and room.
 
 Intensities: photos fix the lights' intensity ratios, not their W/sr. A light's highlight
 carries (to the camera) its intensity times a factor of the mirror's geometry (Coddington's

@@ -161,8 +161,12 @@ def detect_highlight(
     """Sub-pixel centroid (col, row) of the light's reflection on `sphere`, or None
     (`highlight_blob`): the blob's pixels weighted by (value - threshold)."""
     blob = highlight_blob(image, cam, sphere, rel_threshold, contrast, occluders)
-    if blob is None:
-        return None
+    return None if blob is None else blob_centroid(image, blob, rel_threshold)
+
+
+def blob_centroid(image, blob: np.ndarray, rel_threshold: float = 0.25) -> np.ndarray:
+    """(col, row) of a highlight blob (H, W): its pixels weighted by (value - `rel_threshold` x
+    its peak)."""
     rows, cols = np.nonzero(blob)
     lum = _luminance_at(image, rows, cols)
     wgt = lum - rel_threshold * lum.max()
@@ -350,14 +354,16 @@ def refine_point_light(
 # ----------------------------------------------------------------------------------------------
 # relative light intensities (beyond the seed, which estimates positions only)
 def highlight_flux(
-    image, cam, sphere: dict, grow_px: int = 3, ring_px: int = 4, occluders=()
+    image, cam, sphere: dict, grow_px: int = 3, ring_px: int = 4, occluders=(), blob=None
 ) -> float:
     """Irradiance at the camera from the light's reflection on `sphere` (image units x sr).
 
     Sum over the highlight blob grown by `grow_px` (its anti-aliased rim) of (value - the
     median of a `ring_px` ring around it: the sphere's reflection of the rest of the scene)
-    x each pixel's solid angle (`cam.pixel_solid_angle`). Raises ValueError without a blob."""
-    blob = highlight_blob(image, cam, sphere, occluders=occluders)
+    x each pixel's solid angle (`cam.pixel_solid_angle`). `blob`: the highlight when already
+    found (`highlight_blob`). Raises ValueError without a blob."""
+    if blob is None:
+        blob = highlight_blob(image, cam, sphere, occluders=occluders)
     if blob is None:
         raise ValueError("no highlight")
     disk = sphere_mask(cam, sphere, shrink_px=0, occluders=occluders)
@@ -503,20 +509,19 @@ def calibrate_lights(
         images = [
             np.asarray(im, np.float32) - (0 if st is None else st) for im, st in zip(raw, statics)
         ]
-        det, miss, row = [], [], []
+        found = {}  # (camera, sphere) -> (centroid, flux)
         for k, j in pairs:
             others = [s for i, s in enumerate(spheres) if i != j]
-            c = detect_highlight(images[k], cameras[k], spheres[j], occluders=others)
-            if c is None:
-                miss.append((k, j))
-                row.append(np.nan)
-                continue
-            det.append((k, j, c))
-            row.append(
-                highlight_flux(images[k], cameras[k], spheres[j], occluders=others)
-                if intensities
-                else np.nan
-            )
+            blob = highlight_blob(images[k], cameras[k], spheres[j], occluders=others)
+            if blob is not None:
+                found[k, j] = (
+                    blob_centroid(images[k], blob),
+                    highlight_flux(images[k], cameras[k], spheres[j], occluders=others, blob=blob)
+                    if intensities
+                    else np.nan,
+                )
+        det = [(k, j, c) for (k, j), (c, _) in found.items()]
+        miss = [p for p in pairs if p not in found]
         if len(det) < 2:
             exc = MissingHighlight(*miss[0])
             exc.light = li
@@ -527,10 +532,11 @@ def calibrate_lights(
             raise ValueError(
                 f"light {li}: its reflected rays are parallel (the same camera or sphere twice?)"
             ) from None
-        for i, ((k, j), f) in enumerate(zip(pairs, row)):
-            if np.isfinite(f):
-                c = next(cc for kk, jj, cc in det if (kk, jj) == (k, j))
-                row[i] = f * reflection_gain(cameras[k], spheres[j], c, P) if f > 0 else np.nan
+        row = []
+        for k, j in pairs:
+            c, f = found.get((k, j), (None, np.nan))
+            ok = np.isfinite(f) and f > 0  # no ratio from a pair not found or not brighter
+            row.append(f * reflection_gain(cameras[k], spheres[j], c, P) if ok else np.nan)
         positions.append(P)
         dets.append(det)
         missing.append(miss)

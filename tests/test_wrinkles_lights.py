@@ -456,6 +456,18 @@ def test_sphere_centres_from_their_outlines(chrome_images):
     assert np.abs(ref["intensities"] / _true_ratios() - 1).max() < 0.03
 
 
+def test_an_outline_seen_by_one_camera_is_not_trusted(chrome_images):
+    """One camera's outline is a cone that any centre on its axis fits with a radius in
+    proportion to its distance; the free-radius fit slides down the cone (its residuals scale
+    with the distance) and the radius check refuses it."""
+    from drlab.runs.wrinkles.sphere_fit import fit_sphere
+
+    med = [np.median([g[k] for g in chrome_images], 0) for k in range(len(CAMERAS))]
+    for s in _moved(SPHERES):
+        assert fit_sphere(med, CAMERAS, s).ok
+        assert not fit_sphere(med[:1], CAMERAS[:1], s).ok
+
+
 def test_outline_of_a_perfect_mirror_on_black_is_not_trusted():
     """Mitsuba's rig: perfect mirrors in a black room show no outline; the fit says so."""
     from drlab.runs.wrinkles.sphere_fit import fit_sphere

@@ -58,6 +58,22 @@ def ray_sphere(o, d, c, r):
     return np.where((disc > 0) & (t > 0), t, np.nan)
 
 
+def tangent_rays(origin, center, radius: float, n: int, widen: float = 1.0) -> np.ndarray:
+    """Unit rays (n, 3) from `origin` on the cone tangent to the sphere (`widen` x its half
+    angle; > 1 passes just outside it), evenly spaced around the cone's axis."""
+    a = np.asarray(center, np.float64) - np.asarray(origin, np.float64)
+    dist = float(np.linalg.norm(a))
+    a /= dist
+    u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(a, u)
+    phi = 2 * np.pi * np.arange(n) / n
+    alpha = widen * math.asin(min(radius / dist, 1.0))
+    return math.cos(alpha) * a + math.sin(alpha) * (
+        np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v
+    )
+
+
 def _disk_box(cam, sphere: dict) -> Optional[tuple[int, int, int, int]]:
     """(row0, row1, col0, col1): pixels that can see the sphere, from its tangent cone's
     outline (2 px of margin, clipped to the image), or None when the sphere is not wholly in
@@ -65,18 +81,9 @@ def _disk_box(cam, sphere: dict) -> Optional[tuple[int, int, int, int]]:
     c = np.asarray(sphere["center"], np.float64)
     r = float(sphere["radius"])
     v = c - cam.origin
-    dist = float(np.linalg.norm(v))
-    if dist <= r or float(np.dot(v, cam.axis)) <= r * 1.000001:
+    if float(np.linalg.norm(v)) <= r or float(np.dot(v, cam.axis)) <= r * 1.000001:
         return None
-    a = v / dist
-    u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-    u /= np.linalg.norm(u)
-    w = np.cross(a, u)
-    phi = np.linspace(0, 2 * np.pi, 64, endpoint=False)
-    alpha = math.asin(r / dist)
-    rays = math.cos(alpha) * a + math.sin(alpha) * (
-        np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w
-    )
+    rays = tangent_rays(cam.origin, c, r, 64)
     if np.min(rays @ cam.axis) <= 1e-6:
         return None
     px = cam.project(cam.origin + rays)
@@ -496,14 +503,16 @@ def calibrate_lights(
     pair's own estimate of the light (its term plus that pair's residual; null where missing).
 
     Returns {"positions" (K, 3), "intensities" (K,) or None, "per_light": [{"detections"
-    [[camera, sphere, col, row]], "missing" [[camera, sphere]], "ray_residual_max" (world
+    [[camera, sphere, col, row]], "missing" [[camera, sphere]], "peaks" (each detection's
+    largest value in the input image, any channel: a clipped highlight reaches the clip level),
+    "ray_residual_max" (world
     units), "ray_residual_px_max" (the same in pixels of centroid error, `ray_sensitivity`),
     "position_per_px", "position_per_sphere_offset", "intensity_per_pair" (or None)}]}.
     Raises `MissingHighlight` (its `light` set) when fewer than two highlights of a light are
     found, ValueError when its rays are parallel."""
     statics = static_part(images_per_light) if remove_static else [None] * len(cameras)
     pairs = [(k, j) for k in range(len(cameras)) for j in range(len(spheres))]
-    positions, dets, missing, fluxes = [], [], [], []
+    positions, dets, missing, fluxes, peaks = [], [], [], [], []
     for li, raw in enumerate(images_per_light):
         _check_inputs(raw, cameras, spheres)
         images = [
@@ -519,8 +528,9 @@ def calibrate_lights(
                     highlight_flux(images[k], cameras[k], spheres[j], occluders=others, blob=blob)
                     if intensities
                     else np.nan,
+                    float(np.asarray(raw[k])[blob].max()),  # as captured: clipped or not
                 )
-        det = [(k, j, c) for (k, j), (c, _) in found.items()]
+        det = [(k, j, c) for (k, j), (c, _, _) in found.items()]
         miss = [p for p in pairs if p not in found]
         if len(det) < 2:
             exc = MissingHighlight(*miss[0])
@@ -534,11 +544,12 @@ def calibrate_lights(
             ) from None
         row = []
         for k, j in pairs:
-            c, f = found.get((k, j), (None, np.nan))
+            c, f, _ = found.get((k, j), (None, np.nan, None))
             ok = np.isfinite(f) and f > 0  # no ratio from a pair not found or not brighter
             row.append(f * reflection_gain(cameras[k], spheres[j], c, P) if ok else np.nan)
         positions.append(P)
         dets.append(det)
+        peaks.append([pk for _, _, pk in found.values()])
         missing.append(miss)
         fluxes.append(row)
     rel = None
@@ -562,6 +573,7 @@ def calibrate_lights(
             {
                 "detections": [[int(k), int(j), float(c[0]), float(c[1])] for k, j, c in det],
                 "missing": [[int(k), int(j)] for k, j in missing[li]],
+                "peaks": peaks[li],
                 "ray_residual_max": float(resid_w.max()),
                 "ray_residual_px_max": float(max(resid_px)),
                 "position_per_px": position_per_pixel(det, cameras, spheres, weighted=True),

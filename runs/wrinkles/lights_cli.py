@@ -288,28 +288,19 @@ def group_images(paths: Sequence[str], cameras) -> list:
     return [images[i : i + n] for i in range(0, len(images), n)]
 
 
-def check_unclipped(paths, groups, cameras, spheres) -> None:
+def check_unclipped(paths, cameras, per_light) -> None:
     """PNG highlights that reach the top code value carry no intensity ratio: refused. The
-    highlights are those `lightcal.calibrate_lights` finds (the photos' static part removed)."""
-    from drlab.runs.wrinkles.lightcal import highlight_blob, static_part
-
+    highlights are those `lightcal.calibrate_lights` found (its per-light "peaks")."""
     n = len(cameras)
-    statics = static_part(groups)
-    for li, imgs in enumerate(groups):
-        for k, img in enumerate(imgs):
+    for li, info in enumerate(per_light):
+        for (k, j, _, _), peak in zip(info["detections"], info["peaks"]):
             path = paths[li * n + k]
-            if Path(path).suffix.lower() != ".png":
-                continue
-            moving = img if statics[k] is None else img - statics[k]
-            for j, s in enumerate(spheres):
-                others = [o for i, o in enumerate(spheres) if i != j]
-                blob = highlight_blob(moving, cameras[k], s, occluders=others)
-                if blob is not None and float(img[blob].max()) >= CLIPPED:
-                    raise DrlabInputError(
-                        f"{path}: the highlight on sphere {j} is clipped (the PNG's top value); "
-                        "intensity ratios need unclipped linear images (EXR), or pass "
-                        "--equal-intensities"
-                    )
+            if Path(path).suffix.lower() == ".png" and peak >= CLIPPED:
+                raise DrlabInputError(
+                    f"{path}: the highlight on sphere {j} is clipped (the PNG's top value); "
+                    "intensity ratios need unclipped linear images (EXR), or pass "
+                    "--equal-intensities"
+                )
 
 
 def refine_spheres(groups, cameras, spheres, rig_path) -> tuple[list, list]:
@@ -356,8 +347,6 @@ def calibrate(paths, groups, cameras, spheres, intensity: float, equal: bool, ri
     from drlab.runs.wrinkles.lightcal import MissingHighlight, calibrate_lights
 
     n = len(cameras)
-    if not equal:
-        check_unclipped(paths, groups, cameras, spheres)
     try:
         with np.errstate(all="ignore"):  # a degenerate rig is refused below, in one line
             res = calibrate_lights(groups, cameras, spheres, intensities=not equal)
@@ -369,6 +358,8 @@ def calibrate(paths, groups, cameras, spheres, intensity: float, equal: bool, ri
         ) from None
     except ValueError as exc:
         raise DrlabInputError(f"--rig {rig}: {exc}") from None
+    if not equal:
+        check_unclipped(paths, cameras, res["per_light"])
     pos = res["positions"]
     for li, (P, info) in enumerate(zip(pos, res["per_light"])):
         names = ", ".join(Path(q).name for q in paths[li * n : (li + 1) * n])

@@ -62,22 +62,11 @@ class SphereFit:
 def outline(cam, center, radius: float, n: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """The sphere's outline in `cam`'s image: points (n, 2) in film pixels and their outward
     unit normals (n, 2), from the cone of rays tangent to the sphere (`n` around it)."""
+    from drlab.runs.wrinkles.lightcal import tangent_rays
+
     o = np.asarray(cam.origin, np.float64)
-    a = np.asarray(center, np.float64) - o
-    dist = float(np.linalg.norm(a))
-    a /= dist
-    u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-    u /= np.linalg.norm(u)
-    v = np.cross(a, u)
-    phi = 2 * np.pi * np.arange(n) / n
-    ring = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v
-
-    def ray(alpha):
-        return np.cos(alpha) * a + np.sin(alpha) * ring
-
-    alpha = float(np.arcsin(min(radius / dist, 1.0)))
-    p = cam.project(o + ray(alpha))
-    q = cam.project(o + ray(alpha * (1 + 1e-4)))
+    p = cam.project(o + tangent_rays(o, center, radius, n))
+    q = cam.project(o + tangent_rays(o, center, radius, n, widen=1 + 1e-4))
     nrm = q - p
     return p, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
 

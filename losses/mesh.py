@@ -11,15 +11,29 @@ from drlab.framework.geometry.normals import face_normals
 from drlab.framework.lab.registry import register_loss
 
 
+def _check_vertex_sets(pred: torch.Tensor, target: torch.Tensor, what: str) -> None:
+    """ValueError unless pred is (..., N, 3) and target has its shape or is one (N, 3) set
+    (broadcast over pred's leading dims); torch's own broadcasting would pair a (N, 3) set
+    with a (1, 3) or (N, 1) one, or a (N, 3) prediction with a batch of targets."""
+    ok = pred.ndim >= 2 and pred.shape[-1] == 3 and target.shape in (pred.shape, pred.shape[-2:])
+    if not ok:
+        raise ValueError(
+            f"{what}: vertex sets of shapes {tuple(pred.shape)} and {tuple(target.shape)}; "
+            "they take (..., N, 3) and the same shape (or one (N, 3) target)"
+        )
+
+
 @register_loss("vertex_mse")
 def vertex_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean over vertices (and leading dims) of the squared distance |pred - target|^2
-    (units^2). pred, target (..., N, 3) -> scalar."""
+    (units^2). pred (..., N, 3), target the same shape or (N, 3) -> scalar."""
+    _check_vertex_sets(pred, target, "vertex_mse")
     return ((pred - target) ** 2).sum(-1).mean()
 
 
 def mean_vertex_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Mean Euclidean vertex distance (units), (..., N, 3) -> scalar."""
+    """Mean Euclidean vertex distance (units), a (..., N, 3), b the same or (N, 3) -> scalar."""
+    _check_vertex_sets(a, b, "mean_vertex_distance")
     return (a - b).norm(dim=-1).mean()
 
 

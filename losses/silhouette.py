@@ -54,6 +54,19 @@ def _check(pred: torch.Tensor, target: torch.Tensor) -> None:
         raise ValueError(f"pred {tuple(pred.shape)} and target {tuple(target.shape)} differ")
     if pred.ndim not in (3, 4):
         raise ValueError(f"masks must be (L,H,W) or (B,L,H,W), got {tuple(pred.shape)}")
+    if pred.ndim == 3 and pred.shape[-1] == 1 and pred.shape[0] > 1:
+        # a renderer's (H, W, 1) mask read as H labels of (W, 1) pixels scored per row
+        raise ValueError(
+            f"masks of shape {tuple(pred.shape)} look like a render's (H, W, 1) image; masks "
+            "are (L, H, W): pass mask.permute(2, 0, 1) (segments (H, W, L) the same way)"
+        )
+
+
+def _as_float(pred: torch.Tensor, target: torch.Tensor) -> tuple:
+    """The masks as floating point (bool masks are 0 / 1), after `_check`."""
+    _check(pred, target)
+    f = lambda x: x if x.is_floating_point() else x.float()  # noqa: E731
+    return f(pred), f(target)
 
 
 def hard_iou(
@@ -68,21 +81,24 @@ def hard_iou(
 
     pred, target: (L,H,W) or (B,L,H,W). Returns (L,): intersection and union summed over the
     batch and the pixels; with ``per_image=True`` and a batch, (B,L). A label empty in both
-    masks gets ``empty`` (default 1: perfect agreement; pass ``float('nan')`` to mark it).
+    masks gets ``empty`` (default 1: perfect agreement; pass ``float('nan')`` to mark it); a
+    label with a NaN pixel in either mask gets NaN.
     valid: (H,W) (or broadcastable to pred), pixels where it is <= 0.5 are left out of both
     the intersection and the union (an ignored class of the target); None: every pixel.
     Not differentiable (use :func:`soft_iou_loss`)."""
     _check(pred, target)
     p = pred > threshold
     t = target > threshold
+    nan = torch.isnan(pred) | torch.isnan(target)  # (a NaN compares as background)
     if valid is not None:
         keep = valid > 0.5
-        p, t = p & keep, t & keep
+        p, t, nan = p & keep, t & keep, nan & keep
     dims = (-2, -1) if (per_image or p.ndim == 3) else (0, -2, -1)
     inter = (p & t).sum(dim=dims).double()
     union = (p | t).sum(dim=dims).double()
     iou = inter / union.clamp_min(1)
-    return torch.where(union > 0, iou, torch.full_like(iou, empty)).float()
+    iou = torch.where(union > 0, iou, torch.full_like(iou, empty))
+    return torch.where(nan.any(dim=dims), torch.full_like(iou, float("nan")), iou).float()
 
 
 def mean_iou(
@@ -109,7 +125,7 @@ def soft_iou_loss(
     (B,L) (batched input), "mean" / "sum" over labels -> scalar. A label empty in both masks
     gives loss 0 with zero gradient; ``eps`` keeps the ratio finite near that case.
     Differentiable in pred (and target)."""
-    _check(pred, target)
+    pred, target = _as_float(pred, target)
     dims = _iou_dims(pred, reduction)
     inter = (pred * target).sum(dim=dims)
     union = (pred + target - pred * target).sum(dim=dims)
@@ -127,7 +143,7 @@ def fuzzy_iou_loss(
     growing x past a soft y (d/dx of sum(xy)/sum(x + y - xy) at x = y is > 0 where 0 < y < 1),
     which biases fits of blurred masks toward dilated shapes. Same shapes, reductions and
     empty-label handling as :func:`soft_iou_loss`; (sub)differentiable in pred and target."""
-    _check(pred, target)
+    pred, target = _as_float(pred, target)
     dims = _iou_dims(pred, reduction)
     inter = torch.minimum(pred, target).sum(dim=dims)
     union = torch.maximum(pred, target).sum(dim=dims)
@@ -141,9 +157,10 @@ def _iou_dims(pred: torch.Tensor, reduction: str) -> tuple:
 
 
 def _iou_reduce(inter, union, reduction: str, eps: float) -> torch.Tensor:
-    """1 - inter / (union + eps) per label (0 for labels empty in both), then `reduction`."""
+    """1 - inter / (union + eps) per label (0 for labels empty in both; NaN where a mask has
+    a NaN pixel, so that a run's finiteness check sees it), then `reduction`."""
     loss = 1.0 - inter / (union + eps)
-    loss = torch.where(union > 0, loss, torch.zeros_like(loss))
+    loss = torch.where(union == 0, torch.zeros_like(loss), loss)
     if reduction in ("none", "none_per_image"):
         return loss
     if reduction == "mean":

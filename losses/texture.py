@@ -27,12 +27,19 @@ from drlab.framework.lab.registry import register_loss
 
 
 def as_grey(img: torch.Tensor) -> torch.Tensor:
-    """(H, W), (H, W, C) or (B, C, H, W) -> (B, 1, H, W) float32 (mean over channels)."""
+    """(H, W), (H, W, C) with C in 1, 3, 4, or (B, C, H, W) -> (B, 1, H, W) float32 (mean
+    over channels). A 3-D image of another last size (a (3, H, W) image, channels first) is
+    refused: read as a batch of grey images it gave another loss."""
     x = torch.as_tensor(img, dtype=torch.float32)
     if x.ndim == 2:
         x = x[None, None]
     elif x.ndim == 3:
-        x = x.permute(2, 0, 1)[None] if x.shape[-1] in (1, 3, 4) else x[:, None]
+        if x.shape[-1] not in (1, 3, 4):
+            raise ValueError(
+                f"image of shape {tuple(x.shape)}: a 3-D image is (H, W, C) with C = 1, 3 "
+                "or 4 (channels first: add a batch dimension, (1, C, H, W))"
+            )
+        x = x.permute(2, 0, 1)[None]
     elif x.ndim != 4:
         raise ValueError(f"image must have 2, 3 or 4 dims, got shape {tuple(x.shape)}")
     return x.mean(1, keepdim=True)
@@ -210,13 +217,27 @@ texture_loss.prepare = lambda target, **kw: TextureTarget(target, **kw).loss
 def shading_mse(pred, target) -> torch.Tensor:
     """Mean squared error of two images divided by the target's mean intensity squared."""
     x, y = torch.as_tensor(pred, dtype=torch.float32), torch.as_tensor(target, dtype=torch.float32)
+    _same_shape(x, y)
     return ((x - y) ** 2).mean() / y.mean().detach().clamp_min(1e-8) ** 2
+
+
+def _same_shape(x: torch.Tensor, y: torch.Tensor) -> None:
+    """ValueError unless the images have one shape (broadcasting (H, W, 1) against (H, W, 3)
+    or a row against an image gave a number for images that do not match)."""
+    if x.shape != y.shape:
+        raise ValueError(f"shading_mse: images of shapes {tuple(x.shape)} and {tuple(y.shape)}")
 
 
 def _prepare_mse(target):
     y = torch.as_tensor(target, dtype=torch.float32)
     scale = y.mean().clamp_min(1e-8) ** 2
-    return lambda pred: ((torch.as_tensor(pred, dtype=torch.float32) - y) ** 2).mean() / scale
+
+    def loss(pred):
+        x = torch.as_tensor(pred, dtype=torch.float32)
+        _same_shape(x, y)
+        return ((x - y) ** 2).mean() / scale
+
+    return loss
 
 
 shading_mse.prepare = _prepare_mse

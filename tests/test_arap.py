@@ -263,3 +263,13 @@ def test_fused_local_step_matches_torch_fallback(system, lap, monkeypatch):
         assert torch.allclose(a, b, rtol=1e-9, atol=1e-9 * float(b.abs().max())), float(
             (a - b).abs().max()
         )
+
+
+def test_every_vertex_a_handle_gives_the_handles():
+    """Nothing is left to solve: the handles come back exactly (CHOLMOD failed on the empty
+    system with a raw RuntimeError)."""
+    m = trimesh.creation.icosphere(1)
+    v = torch.tensor(m.vertices)
+    h = v * 1.5
+    x = arap.arap_deform(v, torch.tensor(m.faces), torch.arange(len(v)), h)
+    assert torch.equal(x, h)

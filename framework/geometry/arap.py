@@ -584,6 +584,8 @@ class ArapSolver:
             )
         if iters < 0:
             raise DrlabInputError("arap: iters must be >= 0")
+        if self.free.size == 0:  # every vertex a handle: nothing to solve (and CHOLMOD fails
+            return P.index_put((self.handles_t,), H)  # on an empty system)
         w = self.weights(P)
         LP = _lap_apply(w, self.edges, P)
         neo = self.system == "neo3df"

@@ -10,7 +10,8 @@ import numpy as np
 import torch
 
 from drlab.framework.render import backend
-from drlab.framework.render.torch_bridge import bridge, scene_state
+from drlab.framework.render.mask_gradient import SEED_MOD
+from drlab.framework.render.torch_bridge import bridge, handle_copy, scene_state
 
 
 class DiffScene:
@@ -62,6 +63,10 @@ class DiffScene:
             normals = key[: -len("vertex_positions")] + "vertex_normals"
             if key.endswith("vertex_positions") and normals in self.params:
                 self._touched[normals] = None
+        # keys `set` moved for the first time -> the value they had until then (the renders
+        # before it saw that value: torch_bridge.scene_state's `before`)
+        self._first_values: dict = {}
+        self._assigned: dict = {}  # key -> the variable the last render assigned to it
         self._fn = self._make_wrapped()
 
     def _mesh_array_layout(self, key: str) -> Optional[tuple]:
@@ -138,18 +143,20 @@ class DiffScene:
         """Write Dr.Jit tensors into the scene parameters, keeping their AD links (flat storage
         for mesh arrays; colours unravelled or broadcast, never indexed to Python)."""
         dr, mi = self._dr, self._mi
+        self._assigned = {}
         for name, t in zip(self._names, tensors):
             key = self.keys[name]
             cur = self.params[key]
             a = t.array
             if self._layouts[key]:
-                self.params[key] = a  # (N, C) row-major = x0, y0, z0, x1... (Mitsuba's layout)
+                value = a  # (N, C) row-major = x0, y0, z0, x1... (Mitsuba's layout)
             elif not isinstance(cur, (mi.TensorXf, mi.Color3f)):
-                self.params[key] = type(cur)(a) if dr.width(a) == 1 else a
+                value = type(cur)(a) if dr.width(a) == 1 else a
             elif isinstance(cur, mi.TensorXf):
-                self.params[key] = t
+                value = t
             else:
-                self.params[key] = dr.unravel(mi.Color3f, a) if dr.width(a) == 3 else mi.Color3f(a)
+                value = dr.unravel(mi.Color3f, a) if dr.width(a) == 3 else mi.Color3f(a)
+            self.params[key] = self._assigned[key] = value
         self.params.update()
 
     def _make_wrapped(self):
@@ -163,7 +170,9 @@ class DiffScene:
             bridge,
             ordered=ordered,
             ordered_forward=ordered,
-            state=lambda: scene_state(self.params, self._touched),
+            state=lambda: scene_state(
+                self.params, self._touched, given=self._assigned, before=self._first_values
+            ),
         )
         def fn(*tensors, sensor=0, spp=16, seed=0):
             self._assign(tensors)
@@ -176,6 +185,8 @@ class DiffScene:
     def set(self, key: str, value) -> None:
         """Non-differentiable in-place update of any scene parameter (e.g. a light position);
         renders made before it are still differentiated with the value they saw."""
+        if key not in self._touched:  # earlier renders saved no state of it: they saw this
+            self._first_values[key] = handle_copy(self.params[key])
         self._touched[key] = None
         self.params[key] = value
         self.params.update()
@@ -206,10 +217,10 @@ class DiffScene:
         self._check_inputs(inputs, ts)
         spp = 0 if spp is None else int(spp)  # 0: mi.render's "not given"
         if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
-            return self._fn(*ts, sensor=int(sensor), spp=spp, seed=int(seed))
+            return self._fn(*ts, sensor=int(sensor), spp=spp, seed=int(seed) % SEED_MOD)
         # forward only: no AD graph and no dr.wrap round trip (several times faster for the
         # many evaluations of a derivative-free fit)
         mi = self._mi
         self._assign([mi.TensorXf(t.detach()) for t in ts])
-        img = mi.render(self.scene, sensor=int(sensor), spp=spp, seed=int(seed))
+        img = mi.render(self.scene, sensor=int(sensor), spp=spp, seed=int(seed) % SEED_MOD)
         return img.torch().to(self.device)

@@ -35,6 +35,7 @@ cast as arrays, never as kernel literals (no recompilation when cameras move).
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from typing import Optional, Sequence
 
 import numpy as np
@@ -70,6 +71,22 @@ def edge_topology(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     has2 = count >= 2
     second[has2] = face_of[order[start[has2] + 1]]
     return edges, np.stack([first, second], 1)
+
+
+def coincident_vertices(verts: torch.Tensor) -> Optional[torch.Tensor]:
+    """(N,) long: each vertex's representative, the lowest index at exactly its position, for
+    vertices (N, 3); None when no two vertices coincide (a welded mesh). An unwelded mesh (a
+    triangle soup as STL stores it, or vertices split at a UV seam) has two copies of every
+    vertex on a seam: by index its edges there have one face each and would all count as
+    open boundaries."""
+    v = verts.detach()
+    _, group = torch.unique(v, dim=0, return_inverse=True)
+    n_groups = int(group.max()) + 1 if len(v) else 0
+    if n_groups == len(v):
+        return None
+    index = torch.arange(len(v), device=v.device)
+    first = torch.full((n_groups,), len(v), dtype=torch.long, device=v.device)
+    return first.scatter_reduce(0, group, index, reduce="amin").index_select(0, group)
 
 
 class CameraStack:
@@ -170,29 +187,71 @@ class EdgeBoundary:
         self.n_vertices = int(n_vertices)
         self.channels = int(channels)
         self.density = float(density)
+        self.face_channel = (
+            None
+            if face_channel is None
+            else torch.as_tensor(face_channel, device=self.device).long()
+        )
+        self._mesh_faces = np.asarray(faces, np.int64)
+        self._set_topology(self._mesh_faces)
+        # coincident vertices: checked at the first backward; a mesh that has them (`_soup`)
+        # is welded by position at every backward (`_weld`), `_rep` the current welding
+        self._soup: Optional[bool] = None
+        self._rep: Optional[torch.Tensor] = None
+        self.set_cameras(caster.cameras)
+        self.last_samples = 0  # edge samples drawn by the last backward (diagnostics)
+
+    def _set_topology(self, faces: np.ndarray) -> None:
+        """Edges, their faces, boundary and label-border flags of the triangles `faces` (F, 3)
+        (the mesh's own, or welded by position: the same faces in the same order)."""
         edges, ef = edge_topology(faces)
         dev = self.device
-        self.faces = torch.as_tensor(np.asarray(faces, np.int64), device=dev)
+        self.faces = torch.as_tensor(faces, device=dev)
         self.edges = torch.as_tensor(edges, device=dev)
         self.edge_faces = torch.as_tensor(ef, device=dev)
         self.boundary = self.edge_faces[:, 1] < 0
         self.open_mesh = bool(self.boundary.any())
-        self.face_channel = (
-            None if face_channel is None else torch.as_tensor(face_channel, device=dev).long()
-        )
         if self.face_channel is not None:
             fc = self.face_channel
             f2 = self.edge_faces[:, 1].clamp_min(0)
             self.label_border = (~self.boundary) & (fc[self.edge_faces[:, 0]] != fc[f2])
         else:
             self.label_border = None
-        self.set_cameras(caster.cameras)
-        self.last_samples = 0  # edge samples drawn by the last backward (diagnostics)
         # faces, edges, their faces, face channels, views' first pixels as Dr.Jit arrays
         self._topology_jit = None
 
+    def _weld(self, verts: torch.Tensor) -> Optional[torch.Tensor]:
+        """The welding of `verts` (N, 3) for this backward (`coincident_vertices`; None for a
+        welded mesh), with the topology set to match. A mesh without coincident vertices at
+        its first backward is not checked again (the cost of a sort per step)."""
+        if self._soup is False:
+            return None
+        rep = coincident_vertices(verts)
+        self._soup = self._soup or rep is not None
+        same = (rep is None) == (self._rep is None) and (rep is None or torch.equal(rep, self._rep))
+        if not same:
+            welded = self._mesh_faces if rep is None else rep.cpu().numpy()[self._mesh_faces]
+            self._set_topology(welded)
+            self._rep = rep
+        return rep
+
     def set_cameras(self, cameras: Sequence[Camera]) -> None:
         self.cams = CameraStack(cameras, self.device)
+
+    def camera_state(self) -> "CameraStack":
+        """What `backward` reads of the cameras, for `CoverageFunction` to keep with a render:
+        its backward must see the cameras of its own forward, not those of a later render
+        through the same renderer (a second rig, a target render)."""
+        return self.cams
+
+    @contextmanager
+    def cameras_of(self, state: "CameraStack"):
+        """Within the block, `backward` uses the cameras of `camera_state()`'s `state`."""
+        kept, self.cams = self.cams, state
+        try:
+            yield
+        finally:
+            self.cams = kept
 
     # ------------------------------------------------------------------ sampling
     def candidates(self, verts: torch.Tensor):
@@ -313,7 +372,7 @@ class EdgeBoundary:
         n = self.cams.table.shape[1]  # a `CameraStack` row per view
         cam = [dr.gather(Float, table, v * n + k) for k in range(n)]
         R, o = cam[:9], mi.Point3f(cam[9], cam[10], cam[11])
-        fx, fy, w, h, far = cam[12], cam[13], cam[14], cam[15], cam[17]
+        fx, fy, w, h, near, far = cam[12], cam[13], cam[14], cam[15], cam[16], cam[17]
 
         def point(i):
             i = UInt(i)
@@ -366,8 +425,13 @@ class EdgeBoundary:
         )
         start = dist * (1 + 1e-4)
 
-        prim = c.first_hits_jit(o, dvec / dist, dist * (1 - 1e-5))
-        prim_b = c.first_hits_jit(o + d_out * start, d_out, far - start)
+        def per_z(u):  # 1 / (u's camera-space z): the clip planes' distances along u
+            return dr.rcp(u.x * R[2] + u.y * R[5] + u.z * R[8])
+
+        # as the render's rays: nothing before the near plane occludes, nothing past the far
+        u = dvec / dist
+        prim = c.first_hits_jit(o, u, dist * (1 - 1e-5), mint=near * per_z(u))
+        prim_b = c.first_hits_jit(o + d_out * start, d_out, far * per_z(d_out) - start)
         visible = (prim < 0) | (prim == f1) | (prim == f2)
 
         wi, hi = Int(w), Int(h)
@@ -399,6 +463,7 @@ class EdgeBoundary:
         channels of every pixel (view-major, the caster's layout)."""
         verts_d = verts.detach().to(self.device, torch.float32)
         self.caster.upload(verts_d)
+        rep = self._weld(verts_d)
         grad = grad.detach().to(self.device, torch.float32).reshape(-1, self.channels)
         with torch.no_grad():
             view, edge, t, weight, x, nrm = self.sample(verts_d, seed)
@@ -418,4 +483,7 @@ class EdgeBoundary:
             _, pb = project(take(v, e[:, 1]), cams)
             xs = (1 - t)[:, None] * pa + t[:, None] * pb
             (g,) = torch.autograd.grad((coef[:, None] * nrm * xs).sum(), v)
+        if rep is not None:  # a welded point's gradient, shared equally by its copies
+            share = torch.bincount(rep, minlength=len(rep)).index_select(0, rep)
+            g = g.index_select(0, rep) / share[:, None].to(g.dtype)
         return g.to(verts.dtype)

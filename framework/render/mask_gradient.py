@@ -18,6 +18,8 @@ vertices per view): the kernels see the same viewpoint (the origin) whatever the
 
 from __future__ import annotations
 
+import warnings
+from contextlib import contextmanager
 from typing import Optional, Sequence
 
 import numpy as np
@@ -27,6 +29,7 @@ from drlab.framework.geometry.labels import label_groups, split_by_label
 from drlab.framework.geometry.normals import vertex_normals
 from drlab.framework.render import backend
 from drlab.framework.render.cameras import Camera
+from drlab.framework.render.edge_gradient import coincident_vertices
 from drlab.framework.render.mitsuba_objects import (
     BLACK,
     area_emitter,
@@ -42,9 +45,14 @@ def projective_integrator(sppp: int) -> dict:
     return {"type": "prb_projective", "max_depth": 1, "sppc": 0, "sppi": 0, "sppp": int(sppp)}
 
 
+#: Mitsuba's seeds are 32-bit; seeds are taken modulo this, so that seed_grad = seed + 1 fits
+SEED_MOD = 2**32 - 1
+
+
 def view_seed(seed: int, view: int) -> int:
-    """The sampling seed of view `view` at step seed `seed` (seed_grad is this + 1)."""
-    return int(seed) * 7919 + int(view) * 2 + 1
+    """The sampling seed of view `view` at step seed `seed` (seed_grad is this + 1), for any
+    integer seed (a long run's step count, a negative number): modulo `SEED_MOD`."""
+    return (int(seed) * 7919 + int(view) * 2 + 1) % SEED_MOD
 
 
 def set_sensor_poses(params, cameras: Sequence[Camera]) -> None:
@@ -169,11 +177,25 @@ class ProjectiveBoundary:
                 keys.append(("occluder", "occluder"))
                 scene = mi.load_dict({"type": "scene", "integrator": integ, **objs, **cams})
                 self._scenes.append((scene, mi.traverse(scene), keys, list(group)))
+        self._checked_welding = False
         self.set_cameras(cameras)
 
     def set_cameras(self, cameras: Sequence[Camera]) -> None:
         """World-to-camera matrices (float64) of the views (the mesh moves, not the sensors)."""
         self._w2c = [np.linalg.inv(sensor_matrix(c)) for c in cameras]
+
+    def camera_state(self) -> list:
+        """What `backward` reads of the cameras (as `EdgeBoundary.camera_state`)."""
+        return self._w2c
+
+    @contextmanager
+    def cameras_of(self, state: list):
+        """Within the block, `backward` uses the cameras of `camera_state()`'s `state`."""
+        kept, self._w2c = self._w2c, state
+        try:
+            yield
+        finally:
+            self._w2c = kept
 
     def backward(
         self, verts: torch.Tensor, grad: torch.Tensor, seed: int, layout, skip: Sequence[bool]
@@ -188,6 +210,17 @@ class ProjectiveBoundary:
         several backward passes)."""
         dr, mi = self._dr, self._mi
         vt = verts.detach().to(torch.float64)
+        if not self._checked_welding:
+            self._checked_welding = True
+            if coincident_vertices(verts.detach()) is not None:
+                warnings.warn(
+                    "boundary='projective' on a mesh with coincident vertices (unwelded, e.g. "
+                    "a triangle soup from STL): Mitsuba's projective integrator takes each "
+                    "copy's edges for open boundaries, and the silhouette gradient comes out up "
+                    "to 2x too large; weld the mesh (trimesh's merge_vertices) or use "
+                    "boundary='edge', which welds by position",
+                    stacklevel=4,
+                )
         occ = None
         if self.segments:
             with torch.no_grad():
@@ -247,6 +280,8 @@ class CoverageFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, verts, coverage, boundary, layout, seed):
         ctx.boundary, ctx.layout, ctx.seed = boundary, layout, seed
+        # the cameras of THIS render: the renderer may render elsewhere before the backward
+        ctx.cameras = boundary.camera_state()
         ctx.save_for_backward(verts)
         if isinstance(boundary, ProjectiveBoundary) and not boundary.segments:
             # no silhouette against the background: the mask's gradient is zero there
@@ -259,7 +294,7 @@ class CoverageFunction(torch.autograd.Function):
     def backward(ctx, grad):
         (verts,) = ctx.saved_tensors
         b = ctx.boundary
-        with backend.torch_single_thread():
+        with backend.torch_single_thread(), b.cameras_of(ctx.cameras):
             if isinstance(b, ProjectiveBoundary):
                 gv = b.backward(verts, grad, ctx.seed, ctx.layout, ctx.skip)
             else:

@@ -34,9 +34,10 @@ import torch
 from drlab.framework.geometry.labels import face_labels
 from drlab.framework.geometry.topology import consistently_wound
 from drlab.framework.render import backend
-from drlab.framework.render.cameras import Camera
+from drlab.framework.render.cameras import Camera, is_rigid
 from drlab.framework.render.edge_gradient import EdgeBoundary
 from drlab.framework.render.mask_gradient import (
+    SEED_MOD,
     CoverageFunction,
     ProjectiveBoundary,
     set_sensor_poses,
@@ -74,6 +75,19 @@ def _triangle_indices(faces) -> np.ndarray:
     elif f.dtype.kind not in "iu":
         raise ValueError(f"faces must be integer vertex indices, got dtype {f.dtype}")
     return f.astype(np.int64)
+
+
+def _check_texture(name: str, value, shape: tuple, channels: tuple) -> None:
+    """ValueError unless `value` is a tensor of shape (*shape, *channels) (a bump map may also
+    carry a trailing channel of 1): a reshape took a (3, H, W) or transposed texture and
+    rendered it scrambled."""
+    ok = (tuple(shape) + tuple(channels),)
+    if not channels:
+        ok += (tuple(shape) + (1,),)
+    got = tuple(value.shape) if isinstance(value, torch.Tensor) else None
+    if got not in ok:
+        what = f"shape {got}" if got is not None else type(value).__name__
+        raise ValueError(f"{name} must be a tensor of shape {ok[0]}, got {what}")
 
 
 class MeshRenderer:
@@ -129,6 +143,22 @@ class MeshRenderer:
             raise ValueError("no pass requested")
         if not cameras:
             raise ValueError("no camera given")
+        for c in cameras:
+            if not isinstance(c, Camera):
+                raise ValueError(
+                    f"cameras must be drlab Camera objects, got {type(c).__name__}"
+                    + (
+                        " (an OpenCV calibration: its principal point and fx != fy are not "
+                        "Mitsuba's pinhole; render it through DiffScene or resample)"
+                        if type(c).__name__ == "PinholeCamera"
+                        else ""
+                    )
+                )
+            if not is_rigid(c.to_world, 1e-3):  # Mitsuba's sensors refuse a scaled frame
+                raise ValueError(
+                    f"camera {c.name}: to_world must be a rotation and a translation "
+                    "(orthonormal, determinant +1, last row 0 0 0 1)"
+                )
         backend.init()
         import drjit as dr
 
@@ -149,7 +179,10 @@ class MeshRenderer:
         if "segments" in self.passes:
             if labels is None or not self.label_names:
                 raise ValueError("the segments pass needs per-vertex labels and label names")
-            self.labels = np.asarray(labels, dtype=np.int64)
+            raw = np.asarray(labels)
+            if raw.dtype.kind == "f" and not np.array_equal(raw, np.round(raw)):
+                raise ValueError("labels must be whole numbers (one label index per vertex)")
+            self.labels = raw.astype(np.int64)
             if self.labels.shape != (self.n_vertices,):
                 raise ValueError(
                     f"labels must have shape ({self.n_vertices},), got {self.labels.shape}"
@@ -159,6 +192,10 @@ class MeshRenderer:
             ):
                 raise ValueError(f"labels must lie in [0, {len(self.label_names)})")
         self.uvs = None if uvs is None else np.asarray(uvs, dtype=np.float32)
+        if self.uvs is not None and self.uvs.shape != (self.n_vertices, 2):
+            # Mitsuba drops texture coordinates of another length without a word: the
+            # textures were then rendered as constants
+            raise ValueError(f"uvs must have shape ({self.n_vertices}, 2), got {self.uvs.shape}")
         self.bump_shape = tuple(bump_shape) if bump_shape else None
         self.albedo_shape = tuple(albedo_shape) if albedo_shape else None
         if (self.bump_shape or self.albedo_shape) and self.uvs is None:
@@ -279,6 +316,7 @@ class MeshRenderer:
         if "mesh.vertex_normals" in self._params["shaded"]:  # derived: see DiffScene
             touched.append("mesh.vertex_normals")
         touched += [f"cam{i}.to_world" for i in range(len(self.cameras))]
+        assigned: dict = {}  # what the latest call assigned (torch_bridge.scene_state's given)
         if self.lights_follow_cameras:
             touched += [f"light{k}.position" for k in range(len(self.lights))]
 
@@ -286,19 +324,18 @@ class MeshRenderer:
             bridge,
             ordered=ordered,
             ordered_forward=ordered,
-            state=lambda: scene_state(self._params["shaded"], touched),
+            state=lambda: scene_state(self._params["shaded"], touched, given=assigned),
         )
         def fn(vertices, *textures, seed=0, view=None):
             """Every view's shaded image, flat; `view`: that view alone, under the lights
             turned with its camera (`lights_follow_cameras`)."""
             params = self._params["shaded"]
-            params["mesh.vertex_positions"] = vertices.array
+            assigned.clear()  # this call's own variables, restored as themselves
+            params["mesh.vertex_positions"] = assigned["mesh.vertex_positions"] = vertices.array
             for tname, t in zip(tex_names, textures):
                 key = self._texture_keys[tname]
-                if tname.startswith("light"):
-                    params[key] = dr.unravel(mi.Color3f, t.array)
-                else:
-                    params[key] = t
+                value = dr.unravel(mi.Color3f, t.array) if tname.startswith("light") else t
+                params[key] = assigned[key] = value
             if view is not None:
                 pos = turned_light_positions(self.lights, [self.cameras[view]], self.light_pivot)
                 for k, p in enumerate(pos[0]):
@@ -343,16 +380,24 @@ class MeshRenderer:
     # ------------------------------------------------------------------------- render
     def _texture_inputs(self, bump, albedo_texture, light_intensity) -> list[torch.Tensor]:
         tex = []
+        n_lights = len(self.lights)
+        if light_intensity is not None and len(light_intensity) != n_lights:
+            raise ValueError(
+                f"light_intensity has {len(light_intensity)} entries for {n_lights} lights "
+                "(one RGB (3,) or scalar per light, None to keep a light's own)"
+            )
         for name in self._texture_keys:
             if name == "bump":
                 if bump is None:
                     bump = torch.zeros(self.bump_shape)
+                _check_texture("bump", bump, self.bump_shape, ())
                 tex.append(
                     bump.to(self.device, torch.float32).reshape(*self.bump_shape, 1).contiguous()
                 )
             elif name == "albedo_texture":
                 if albedo_texture is None:
                     albedo_texture = torch.full((*self.albedo_shape, 3), 0.5)
+                _check_texture("albedo_texture", albedo_texture, self.albedo_shape, (3,))
                 tex.append(
                     albedo_texture.to(self.device, torch.float32)
                     .reshape(*self.albedo_shape, 3)
@@ -366,6 +411,11 @@ class MeshRenderer:
                         np.broadcast_to(self.lights[i].intensity, 3).astype(np.float32)
                     )
                 val = torch.as_tensor(val, dtype=torch.float32, device=self.device)
+                if val.numel() not in (1, 3):
+                    raise ValueError(
+                        f"light_intensity[{i}] has {val.numel()} values; it takes an RGB (3,) "
+                        "or one value"
+                    )
                 tex.append(
                     val.reshape(-1).expand(3).contiguous()
                     if val.numel() == 1
@@ -431,7 +481,7 @@ class MeshRenderer:
         if cameras is not None:
             self._update_cameras(cameras)
         verts = vertices.to(device=self.device, dtype=torch.float32).contiguous()
-        seed = int(seed)
+        seed = int(seed) % SEED_MOD  # any integer (the ray cast's seed is opaque UInt64)
         out: list[dict[str, torch.Tensor]] = [dict() for _ in self.cameras]
         if self._caster is not None:
             prim, normals, depth = self._caster.cast(verts, seed, hits)
@@ -489,7 +539,8 @@ def render_many(
     own gradient (a tensor that does not require grad renders forward only).
 
     Renderers with a `shaded` pass, or that do not share their rays (other cameras or spp),
-    are rendered one by one. vertices: one (N_k, 3) tensor per renderer."""
+    and a renderer given more than once, are rendered one by one. vertices: one (N_k, 3)
+    tensor per renderer."""
     if len(renderers) != len(vertices):
         raise ValueError(f"{len(renderers)} renderers for {len(vertices)} vertex tensors")
     for r, v in zip(renderers, vertices):
@@ -500,6 +551,9 @@ def render_many(
     casters = [r._caster for r in renderers]
     batched = (
         len(renderers) > 1
+        # a renderer holds one mesh's upload: given twice (a prediction and its target through
+        # one renderer), the batched search would find both meshes' hits in the last upload
+        and len({id(r) for r in renderers}) == len(renderers)
         and all(r._fn is None and c is not None for r, c in zip(renderers, casters))
         and all(casters[0].shares_rays(c) for c in casters[1:])
     )
@@ -512,7 +566,8 @@ def render_many(
             v.to(device=r.device, dtype=torch.float32).contiguous()
             for r, v in zip(renderers, vertices)
         ]
-        o, d, prims = hit_search_many(casters, verts, int(seed))
+        seed = int(seed) % SEED_MOD
+        o, d, prims = hit_search_many(casters, verts, seed)
         return [
             r._render(v, seed, None, None, None, None, hits=(o, d, p))
             for r, v, p in zip(renderers, verts, prims)

@@ -143,7 +143,10 @@ class BatchedRayCast:
 
     def _rays(self, view, px, py):
         """Rays (Dr.Jit) of views `view` (UInt32) through film points (`px`, `py`) in pixels,
-        (0, 0) the top-left corner; returns (ray with maxt = far clip, near clip)."""
+        (0, 0) the top-left corner; returns (ray from the camera centre, its distance to the
+        near clip plane): Mitsuba's perspective sensor clips at the planes z = near and z = far
+        of the camera frame, so along a ray of camera-space direction d both are divided by
+        d_z (ray.maxt = far / d_z), and every pass clips where the `shaded` pass does."""
         dr, mi = self._dr, self._mi
         g = lambda k: dr.gather(mi.Float, self._cam_table, view * self._cam_stride + k)  # noqa: E731
         r = [g(3 + k) for k in range(9)]  # R^T row-major = R column-major
@@ -156,15 +159,33 @@ class BatchedRayCast:
                 r[2] * xc + r[5] * yc + r[8],
             )
         )
+        per_z = dr.sqrt(dr.fma(xc, xc, dr.fma(yc, yc, 1.0)))  # 1 / d_z, d_z in camera space
         ray = self._Ray3f(mi.Point3f(g(0), g(1), g(2)), d)
-        ray.maxt = far
-        return ray, near
+        ray.maxt = far * per_z
+        return ray, near * per_z
 
-    def _first_hit(self, ray, near):
-        """Index of the triangle each ray hits first (Int32, -1 for none)."""
+    def _clipped(self, ray, near_t):
+        """The part of `ray` beyond the distance `near_t` (Mitsuba 3's rays have no mint: the
+        origin moves forward, as in its perspective sensor)."""
+        out = self._Ray3f(ray.o + ray.d * near_t, ray.d)
+        out.maxt = ray.maxt - near_t
+        return out
+
+    def _first_hit(self, ray, near_t, coherent: bool = True):
+        """Index of the triangle each ray hits first between the near and far clip planes
+        (Int32, -1 for none): what lies before the near plane is clipped away, not a hit that
+        blanks the pixel. The rays are cast from the camera centre, and only those whose hit
+        lies before the near plane again from it: a cast from the plane for every ray gave
+        other hits in the last bits of Embree's arithmetic (a LeGO step's digest changed)."""
         mi, dr = self._mi, self._dr
-        pi = self._scene.ray_intersect_preliminary(ray, coherent=True)
-        return dr.select(pi.is_valid() & (pi.t > near), mi.Int32(pi.prim_index), -1)
+        pi = self._scene.ray_intersect_preliminary(ray, coherent=coherent)
+        too_near = pi.is_valid() & (pi.t <= near_t)
+        beyond = self._scene.ray_intersect_preliminary(
+            self._clipped(ray, near_t), coherent=coherent, active=too_near
+        )
+        hit = dr.select(too_near, beyond.is_valid(), pi.is_valid())
+        prim = dr.select(too_near, mi.Int32(beyond.prim_index), mi.Int32(pi.prim_index))
+        return dr.select(hit, prim, -1)
 
     def _sample_rays(self, seed: int):
         """Every view's jittered rays for `seed` (Dr.Jit, not evaluated): (ray, near clip)."""
@@ -212,14 +233,16 @@ class BatchedRayCast:
             prim = self._first_hit(ray, near)
             return prim.torch().to(self.device).long()
 
-    def first_hits_jit(self, origin, direction, maxt):
-        """The triangle (Dr.Jit Int32, -1: none) each ray origin + t direction, 0 < t < maxt,
-        hits first, for the vertices last given to `upload`/`cast`: Dr.Jit arrays in and out
-        (Point3f, Vector3f, Float), not evaluated, so the cast becomes part of the caller's
-        kernel (the edge-sampled boundary gradient's visibility rays)."""
+    def first_hits_jit(self, origin, direction, maxt, mint=None):
+        """The triangle (Dr.Jit Int32, -1: none) each ray origin + t direction, mint < t < maxt
+        (mint: 0 if None), hits first, for the vertices last given to `upload`/`cast`: Dr.Jit
+        arrays in and out (Point3f, Vector3f, Float), not evaluated, so the cast becomes part
+        of the caller's kernel (the edge-sampled boundary gradient's visibility rays)."""
         mi, dr = self._mi, self._dr
         ray = self._Ray3f(origin, direction)
         ray.maxt = maxt
+        if mint is not None:
+            return self._first_hit(ray, mint, coherent=False)
         pi = self._scene.ray_intersect_preliminary(ray, coherent=False)
         return dr.select(pi.is_valid(), mi.Int32(pi.prim_index), -1)
 
@@ -368,6 +391,8 @@ def hit_search_many(casters: Sequence[BatchedRayCast], verts: Sequence[torch.Ten
     first = casters[0]
     if not all(first.shares_rays(c) for c in casters[1:]):
         raise ValueError("hit_search_many: the casters do not share their cameras and spp")
+    if len({id(c) for c in casters}) != len(casters):
+        raise ValueError("hit_search_many: a caster given twice (it holds one mesh at a time)")
     dr = first._dr
     for c, v in zip(casters, verts):
         c.upload(v)

@@ -91,6 +91,9 @@ def hierarchical_rig(
     """
     cfg = cfg or HierarchicalRigConfig()
     pivots = dict(LEGO_PIVOTS if pivots is None else pivots)
+    missing = [k for k in LEGO_PIVOTS if k not in pivots]
+    if missing:
+        raise ValueError(f"hierarchical_rig: pivots lack {missing} (it takes {list(LEGO_PIVOTS)})")
 
     def jitter() -> tuple[float, float]:
         if rng is None:

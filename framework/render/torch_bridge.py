@@ -31,7 +31,7 @@ seeds got half its albedo gradient (`tests/test_diff_scene_user_scenes.py`).
 from __future__ import annotations
 
 import functools
-from typing import Callable, Iterable, Optional
+from typing import Callable, Iterable, Mapping, Optional
 
 import torch
 
@@ -119,9 +119,13 @@ class _Bridge(torch.autograd.Function):
             with render_threads(1 if ctx.ordered else None):
                 wanted = [x for x, d in zip(inputs, ctx.diff) if d]
                 dr.set_grad(output, mi.TensorXf(grad.detach().float().contiguous()))
-                got = dr.backward_to(*wanted, flags=flags)
-                got = got if isinstance(got, tuple) else (got,)
-                it = iter(got)
+                # the whole graph below the output, not `dr.backward_to(inputs)`: that walks
+                # only what the forward recorded, so a variable the restore made since (a
+                # 3-channel bitmap's 4-channel copy of its input) kept its gradient, and the
+                # texture's gradient was exactly zero
+                dr.enqueue(dr.ADMode.Backward, output)
+                dr.traverse(dr.ADMode.Backward, flags)
+                it = iter([dr.grad(x) for x in wanted])
                 out = [next(it).torch().clone() if d else None for d in ctx.diff]
         finally:
             if undo is not None:
@@ -132,7 +136,7 @@ class _Bridge(torch.autograd.Function):
         return (None, None, None, *out)
 
 
-def _handle_copy(value):
+def handle_copy(value):
     """A new Dr.Jit array (or Transform) naming the same variables as `value`; a value of a type
     that cannot copy itself is kept as it is."""
     try:
@@ -141,13 +145,32 @@ def _handle_copy(value):
         return value
 
 
-def scene_state(params, keys: Iterable[str]) -> Callable[[], Callable[[], None]]:
+def scene_state(
+    params,
+    keys: Iterable[str],
+    given: Optional[Mapping] = None,
+    before: Optional[Mapping] = None,
+) -> Callable[[], Callable[[], None]]:
     """`restore` for the current values of `keys` in Mitsuba `SceneParameters` `params`:
     `restore()` writes them back (and `params.update()`s) and returns an `undo()` that writes
-    back the values it replaced. For `bridge(..., state=lambda: scene_state(params, keys))`."""
+    back the values it replaced. For `bridge(..., state=lambda: scene_state(params, keys))`.
+
+    given: the values the function itself assigned to some keys in this call, restored as
+    those very variables. Reading a parameter back may give a converted copy that the render's
+    backward does not lead back through: a 3-channel bitmap's data (Mitsuba stores it padded
+    to 4 channels) read back and restored gave every earlier render a texture gradient of
+    exactly zero; `undo` leaves them (the function's next call assigns them anew). before: a
+    mapping, read when `restore()` runs, of keys that were not yet
+    among `keys` when this state was saved to the value they had until then (`DiffScene.set`
+    on a key for the first time): restored too, so a render keeps the value it saw."""
     # copies of the handles: `params[k]` is the scene's own field, which later updates change
     # in place (the Dr.Jit variables it names are reference-counted, not copied)
-    saved = {k: _handle_copy(params[k]) for k in keys}
+    saved = {k: handle_copy(params[k]) for k in keys}
+    saved.update(given or {})
+    # the function assigns these at every call, so `undo` need not put them back; reading a
+    # 3-channel bitmap's data back and writing it again crashed Mitsuba (a segfault in
+    # `params.update()`)
+    fresh_each_call = frozenset(given or ())
 
     def put(values: dict) -> None:
         for k, v in values.items():
@@ -155,8 +178,10 @@ def scene_state(params, keys: Iterable[str]) -> Callable[[], Callable[[], None]]
         params.update()
 
     def restore() -> Callable[[], None]:
-        now = {k: _handle_copy(params[k]) for k in saved}
-        put(saved)
+        values = {k: v for k, v in (before or {}).items() if k not in saved}
+        values.update(saved)
+        now = {k: handle_copy(params[k]) for k in values if k not in fresh_each_call}
+        put(values)
         return lambda: put(now)
 
     return restore

@@ -273,7 +273,24 @@ def _read_json(path: Path) -> object:
         raise DrlabInputError(f"{path}: not valid JSON ({exc})") from None
 
 
-def _pick_view(doc: object, path: Path, view: Union[str, int, None]) -> dict:
+def _view_of_image(views: list, names: list, png: Optional[Path]) -> Optional[int]:
+    """The index of the manifest view a label PNG belongs to: the view named as the PNG's stem
+    (`orbit01.png` -> `orbit01`), or the one whose `files` list a file of that stem; None if
+    no view or several match."""
+    if png is None:
+        return None
+    stem = png.stem
+    hits = [i for i, n in enumerate(names) if n == stem]
+    if not hits:
+        files = [v.get("files") if isinstance(v.get("files"), dict) else {} for v in views]
+        named = [[Path(str(x)).stem for x in f.values()] for f in files]
+        hits = [i for i, stems in enumerate(named) if stem in stems]
+    return hits[0] if len(hits) == 1 else None
+
+
+def _pick_view(
+    doc: object, path: Path, view: Union[str, int, None], png: Optional[Path] = None
+) -> dict:
     if not isinstance(doc, dict):
         raise DrlabInputError(
             f"{path}: expected a JSON object (a drlab render manifest or one view)"
@@ -291,10 +308,16 @@ def _pick_view(doc: object, path: Path, view: Union[str, int, None]) -> dict:
     if view is None:
         if len(views) == 1:
             return views[0]
+        found = _view_of_image(views, names, png)
+        if found is not None:
+            return views[found]
         if "front" in names:
             return views[names.index("front")]
         raise DrlabInputError(
-            f"{path}: {len(views)} views ({', '.join(names)}); pick one with view=NAME"
+            f"{path}: {len(views)} views ({', '.join(names)}) and none is named after "
+            f"{png.name if png is not None else 'the label PNG'} or 'front': name the PNG "
+            "after its view (e.g. <view>.png), or give a camera JSON of that one view (one "
+            "entry of 'views'), or one PNG per view"
         )
     if isinstance(view, int) or (isinstance(view, str) and view.isdigit() and view not in names):
         i = int(view)
@@ -360,7 +383,7 @@ def load_target(
         raise DrlabInputError(f"extra_labels={extra_labels!r}: use ignore or background")
     png, cj = Path(label_png), Path(camera_json)
     doc = _read_json(cj)
-    vd = _pick_view(doc, cj, view)
+    vd = _pick_view(doc, cj, view, png)
     try:
         cam = Camera.from_dict(vd)
     except (ValueError, TypeError) as exc:

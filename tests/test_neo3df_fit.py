@@ -250,3 +250,27 @@ def test_masked_blur_reads_neither_the_left_out_pixels_nor_their_content():
     assert torch.allclose(out, masked_blur(m, 2.0, valid), atol=1e-6)
     assert float(out[0, :, 12:16].abs().max()) == 0.0
     assert masked_blur(m, 2.0, None) is not None and torch.equal(masked_blur(m, 0.0, None), m)
+
+
+def test_views_iou_leaves_out_views_that_show_no_segment():
+    """Per segment, the mean over the views whose target or render shows it: a view with the
+    eyes in neither mask (the back of the head) counted as 1.0 and raised a 3-view fit's
+    lower-lip IoU from 0.917 to 0.973."""
+    from drlab.losses.silhouette import hard_iou
+    from drlab.runs.neo3df.experiment import mean_seen, pooled_views_iou
+
+    front_p, front_t = torch.zeros(2, 8, 8), torch.zeros(2, 8, 8)
+    front_p[0, 0:4, 0:4] = 1
+    front_t[0, 0:4, 2:6] = 1  # eyes: IoU 8 / 24 in the front view
+    front_p[1, 4:8, :] = front_t[1, 4:8, :] = 1  # skin: 1
+    back_p, back_t = torch.zeros(2, 8, 8), torch.zeros(2, 8, 8)
+    back_p[1] = back_t[1] = 1  # the back view: skin only
+    nan = float("nan")
+    per_view = torch.stack(
+        [hard_iou(front_p, front_t, empty=nan), hard_iou(back_p, back_t, empty=nan)]
+    )
+    pooled = pooled_views_iou(per_view)
+    assert float(pooled[0]) == pytest.approx(8 / 24) and float(pooled[1]) == 1.0
+    assert mean_seen(pooled) == pytest.approx((8 / 24 + 1) / 2)
+    nobody = pooled_views_iou(torch.full((2, 2), nan))
+    assert torch.isnan(nobody).all() and mean_seen(nobody) == 1.0

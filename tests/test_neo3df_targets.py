@@ -236,3 +236,26 @@ def test_quick_with_targets_does_not_claim_to_cap_res_or_cases(tmp_path, fm):
         warn_quick_caps(_effective, cfg, ovr)
     said = " ".join(str(x.message) for x in w)
     assert "res=" not in said and "cases=" not in said, said
+
+
+def test_one_png_takes_the_manifest_view_named_as_it(tmp_path, fm):
+    """A 3-view manifest with one label PNG: the view named as the PNG's stem is its camera.
+    Before, the run was refused with "pick one with view=NAME", a key that does not exist."""
+    from drlab.scenes.face_segments import load_target
+
+    cam = default_camera(RES)
+    views = []
+    for k, name in enumerate(["orbit00", "orbit01", "orbit02"]):
+        v = cam.as_dict()
+        v["name"], v["fov_deg"] = name, 30.0 + k  # told apart by their fov
+        views.append(v)
+    cj = tmp_path / "manifest.json"
+    cj.write_text(json.dumps({"label_names": list(fm.label_names), "views": views}))
+    png = tmp_path / "orbit01.png"
+    Image.fromarray(_label_map(fm, cam), "L").save(png)
+    assert load_target(png, cj).camera.fov_deg == 31.0
+    other = tmp_path / "mine.png"
+    Image.fromarray(_label_map(fm, cam), "L").save(other)
+    with pytest.raises(DrlabInputError, match="name the PNG after its view") as e:
+        load_target(other, cj)
+    assert "view=" not in str(e.value)

@@ -313,3 +313,15 @@ def test_fractional_labels_and_missing_pivots_are_refused():
         MeshRenderer(F, len(V), orbit_rig(1, 8), ["segments"], labels=labels, label_names=["a"])
     with pytest.raises(ValueError, match="pivots lack"):
         hierarchical_rig({"left_eye": (0, 0, 0), "right_eye": (0, 0, 0), "nose": (0, 0, 0)})
+
+
+@pytest.mark.parametrize("size", [(17, 17, 1), (25, 25, 4), (5, 3, 1)])
+def test_images_whose_ray_count_is_not_a_multiple_of_8_render(size):
+    """A packet's lanes past the last ray divided by a width of 0: SIGFPE, the process gone."""
+    w, h, spp = size
+    V, F = _sphere(2)
+    cam = Camera("c", look_at((0, 0, 2.5), (0, 0, 0)), 40.0, w, h)
+    r = MeshRenderer(F, len(V), [cam], ["mask"], settings=RenderSettings(spp=spp))
+    with torch.no_grad():
+        m = r.render(torch.tensor(V, dtype=torch.float32))[0]["mask"]
+    assert m.shape == (h, w, 1) and float(m.sum()) > 0

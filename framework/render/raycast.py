@@ -196,8 +196,12 @@ class BatchedRayCast:
         sampler = mi.PCG32(
             size=dr.width(p), initstate=dr.opaque(mi.UInt64, seed) * 0x9E3779B97F4A7C15 + 1
         )
-        px = mi.Float(p % mi.UInt32(w)) + sampler.next_float32()
-        py = mi.Float(p // mi.UInt32(w)) + sampler.next_float32()
+        # the width at least 1: a packet's lanes past the last ray gather 0, and an integer
+        # division by 0 there killed the process (SIGFPE) when W x H x spp was not a multiple
+        # of the packet width (8)
+        wi = mi.UInt32(dr.maximum(w, 1.0))
+        px = mi.Float(p % wi) + sampler.next_float32()
+        py = mi.Float(p // wi) + sampler.next_float32()
         return self._rays(v, px, py)
 
     def shares_rays(self, other: "BatchedRayCast") -> bool:

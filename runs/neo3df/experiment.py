@@ -30,7 +30,9 @@ Per case (deterministic from ``seed`` and the case index; ``target_kinds`` cycle
    ARAP blend uses the combinatorial Laplacian while fitting and the cotangent one for the
    final result, as in the seed;
 5. evaluation: hard IoU per segment (and the mean) of the final render against the clean
-   ground-truth segments, averaged over the views (``iou_*``; per view in ``iou_after_views``;
+   ground-truth segments, averaged over the views that show the segment in either mask (``iou_*``,
+   null for a segment no view shows; the ``miou_*`` over the segments some view shows; per view
+   in ``iou_after_views``;
    ``*_vs_target``: against what the fit saw); for the model's own faces also the errors of
    what was recovered: identity (RMS over the coefficients, and RMS vertex distance of the
    identity shape over the face's front half), expression, offsets (RMS over the 10 numbers and
@@ -402,7 +404,32 @@ def part_placement_error(V_fit: torch.Tensor, V_gt: torch.Tensor, part_masks) ->
 
 
 def _iou_dict(names, iou) -> dict:
-    return {n: float(v) for n, v in zip(names, iou)}
+    """Segment name -> IoU; None for a segment in no view of either mask (NaN)."""
+    return {n: None if np.isnan(float(v)) else float(v) for n, v in zip(names, iou)}
+
+
+def pooled_views_iou(per_view: torch.Tensor) -> torch.Tensor:
+    """Per-segment IoU (L,) over views from per-view IoUs (V, L) that are NaN where a view has
+    the segment in neither mask: the mean over the views that show it (NaN where none does).
+    A view where the segment is in neither the target nor the render says nothing about it:
+    counted as 1.0, it raised a 3-view fit's lower-lip IoU from 0.917 (the one view that
+    shows the lips) to 0.973 (probe 48 of stop 44)."""
+    seen = ~torch.isnan(per_view)
+    total = torch.where(seen, per_view, torch.zeros_like(per_view)).sum(0)
+    n = seen.sum(0)
+    return torch.where(n > 0, total / n.clamp_min(1), torch.full_like(total, float("nan")))
+
+
+def mean_seen(iou: torch.Tensor) -> float:
+    """The mean of per-segment IoUs over the segments some view shows (1.0 if none does)."""
+    seen = ~torch.isnan(iou)
+    return float(iou[seen].mean()) if bool(seen.any()) else 1.0
+
+
+def _min_segment(results: list):
+    """The lowest per-segment `iou_after` of the cases (segments in no view left out)."""
+    vals = [v for r in results for v in r["iou_after"].values() if v is not None]
+    return float(min(vals)) if vals else None
 
 
 def _mean(vals):
@@ -420,7 +447,7 @@ def _group_means(results: list, key: str) -> dict:
             "miou_before": _mean([r["miou_before"] for r in rs]),
             "miou_after": _mean([r["miou_after"] for r in rs]),
             "miou_after_model": _mean([r["miou_after_model"] for r in rs]),
-            "min_segment_iou_after": float(min(min(r["iou_after"].values()) for r in rs)),
+            "min_segment_iou_after": _min_segment(rs),
             "iou_after": {n: _mean([r["iou_after"][n] for r in rs]) for n in rs[0]["iou_after"]},
             **{
                 k: _mean([r[k] for r in rs])
@@ -624,11 +651,13 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         return case
 
     def iou_views(preds, refs, valid):
-        """(per-segment IoU averaged over the views (L,), per-view mIoU list); `valid`: per view
-        None or (H, W), 0 where the target's pixel is left out."""
-        ious = [hard_iou(p, r, valid=v) for p, r, v in zip(preds, refs, valid)]
+        """(per-segment IoU over the views (L,), `pooled_views_iou`: NaN for a segment in no
+        view; per-view mIoU list); `valid`: per view None or (H, W), 0 where the target's
+        pixel is left out."""
+        nan = float("nan")
+        ious = [hard_iou(p, r, valid=v, empty=nan) for p, r, v in zip(preds, refs, valid)]
         miou = [float(mean_iou(p, r, valid=v)) for p, r, v in zip(preds, refs, valid)]
-        return torch.stack(ious).mean(0), miou
+        return pooled_views_iou(torch.stack(ious)), miou
 
     part_masks = [fm.labels == names.index(p) for p in PARTS]
 
@@ -741,7 +770,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
             if done is not None and done + 1 < len(stages) and stages[done + 1].name == "local":
                 Vm = fit.vertices("cotangent", torch.float64).float()  # the model's own fit
                 iou_m, _ = iou_views(render_eval(Vm, seed=35_000 + c), gt, valid)
-                rec["eval/miou_after_model"] = float(iou_m.mean())
+                rec["eval/miou_after_model"] = mean_seen(iou_m)
             if s == spc - 1:
                 Vf = fit.vertices("cotangent", torch.float64).float()
                 pred1 = render_eval(Vf, seed=30_000 + c)
@@ -758,9 +787,9 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "family": TARGET_KINDS.get(case["kind"], "external"),
                     "iou_before": _iou_dict(names, iou0),
                     "iou_after": _iou_dict(names, iou1),
-                    "miou_before": float(iou0.mean()),
-                    "miou_after": float(iou1.mean()),
-                    "miou_after_model": float((iou1 if iou_m is None else iou_m).mean()),
+                    "miou_before": mean_seen(iou0),
+                    "miou_after": mean_seen(iou1),
+                    "miou_after_model": mean_seen(iou1 if iou_m is None else iou_m),
                     "iou_after_model": _iou_dict(names, iou1 if iou_m is None else iou_m),
                     "miou_before_views": dict(zip(view_names, views0)),
                     "miou_after_views": dict(zip(view_names, views1)),
@@ -768,14 +797,14 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                         view_names[i]: _iou_dict(names, hard_iou(p, g, valid=v))
                         for i, (p, g, v) in enumerate(zip(pred1, gt, valid))
                     },
-                    "miou_before_vs_target": float(iou0_t.mean()),
-                    "miou_after_vs_target": float(iou1_t.mean()),
+                    "miou_before_vs_target": mean_seen(iou0_t),
+                    "miou_after_vs_target": mean_seen(iou1_t),
                     "iou_after_vs_target": _iou_dict(names, iou1_t),
-                    "target_miou_vs_gt": float(iou_views(targets, gt, valid)[0].mean()),
+                    "target_miou_vs_gt": mean_seen(iou_views(targets, gt, valid)[0]),
                     "target_blur_px": dict(zip(view_names, target_blur)),
                     "target_miou_vs_unedited": None
                     if case.get("unedited") is None
-                    else float(iou_views(case["unedited"], gt, valid)[0].mean()),
+                    else mean_seen(iou_views(case["unedited"], gt, valid)[0]),
                     "identity_error_before": err0["identity"],
                     "identity_error_after": err1["identity"],
                     "identity_vertex_error_before": err0["identity_vertex"],
@@ -831,7 +860,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         return _mean([r[key] for r in results])
 
     def mean_iou_dict(key):
-        return {n: float(np.mean([r[key][n] for r in results])) for n in names}
+        return {n: _mean([r[key][n] for r in results]) for n in names}
 
     fam = _group_means(results, "family")
     in_span = [r for r in results if r["family"] in ("own", "degraded")]
@@ -861,9 +890,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         "miou_before_vs_target": mean("miou_before_vs_target"),
         "miou_after_vs_target": mean("miou_after_vs_target"),
         "miou_after_in_span": _mean([r["miou_after"] for r in in_span]),
-        "min_segment_iou_after_in_span": float(min(min(r["iou_after"].values()) for r in in_span))
-        if in_span
-        else None,
+        "min_segment_iou_after_in_span": _min_segment(in_span) if in_span else None,
         "miou_after_out_of_span": fam.get("out_of_span", {}).get("miou_after"),
         "per_kind": _group_means(results, "kind"),
         "per_family": fam,

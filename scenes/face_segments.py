@@ -273,6 +273,13 @@ def _read_json(path: Path) -> object:
         raise DrlabInputError(f"{path}: not valid JSON ({exc})") from None
 
 
+def _whole(v) -> int:
+    """An integer JSON value (3 or 3.0); a ValueError for 1.7 or true, which int() truncates."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or float(v) != int(v):
+        raise ValueError(v)
+    return int(v)
+
+
 def _view_of_image(views: list, names: list, png: Optional[Path]) -> Optional[int]:
     """The index of the manifest view a label PNG belongs to: the view named as the PNG's stem
     (`orbit01.png` -> `orbit01`), or the one whose `files` list a file of that stem; None if
@@ -413,7 +420,7 @@ def load_target(
         else:
             label_values = {n: i + 1 for i, n in enumerate(label_names)}
     try:
-        label_values = {str(k): int(v) for k, v in dict(label_values).items()}
+        label_values = {str(k): _whole(v) for k, v in dict(label_values).items()}
     except (TypeError, ValueError):
         raise DrlabInputError(f"{cj}: 'label_values' must map names to integers") from None
     if any(v <= 0 for v in label_values.values()):

@@ -259,3 +259,12 @@ def test_numbers_read_as_yaml_1_2_and_duplicate_keys_are_refused(tmp_path):
     spec.write_text("experiment: toy\ngrid:\n  lr: [0.01]\ngrid:\n  hidden: [4]\n")
     with pytest.raises(SweepError, match="key 'grid' given twice"):
         load_spec(spec)
+
+
+def test_an_override_with_nothing_after_the_equals_sign_says_so():
+    """`target_camera=` read as null and was reported as "expects str, got None"."""
+    from drlab.framework.lab.config import load_experiment_config
+    from drlab.framework.lab.registry import get_experiment
+
+    with pytest.raises(ConfigError, match="'target_camera' has no value"):
+        load_experiment_config(get_experiment("neo3df"), ["target_camera="])

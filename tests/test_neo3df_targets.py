@@ -259,3 +259,31 @@ def test_one_png_takes_the_manifest_view_named_as_it(tmp_path, fm):
     with pytest.raises(DrlabInputError, match="name the PNG after its view") as e:
         load_target(other, cj)
     assert "view=" not in str(e.value)
+
+
+def test_keys_a_label_map_run_does_not_use_warn_and_do_not_fail(tmp_path, fm):
+    """With target_png, res / cases / target_kinds were ignored without a word, and res=64 was
+    refused over coarse_res=112, a key the user had not set."""
+    import warnings
+
+    from drlab.framework.lab.config import load_experiment_config
+    from drlab.framework.lab.registry import get_experiment
+
+    png, cj = _write(tmp_path, fm)
+    ovr = [f"target_png={png}", f"target_camera={cj}", "res=64", "cases=5"]
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        load_experiment_config(get_experiment("neo3df"), ovr)
+    said = " ".join(str(x.message) for x in w)
+    assert "res, cases are not used" in said, said
+
+
+@pytest.mark.parametrize("value", [1.7, True, "1"])
+def test_label_values_must_be_integers(tmp_path, fm, value):
+    """1.7 and true were read as 1 (int() truncates); a camera width of 128.0 was refused."""
+    names = list(fm.label_names)
+    lv = {n: i + 1 for i, n in enumerate(names)}
+    lv[names[0]] = value
+    png, cj = _write(tmp_path, fm, doc={"label_values": lv})
+    with pytest.raises(DrlabInputError, match="'label_values' must map names to integers"):
+        T.load_external(png, cj, fm)

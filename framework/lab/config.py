@@ -120,6 +120,8 @@ def _set(cfg: DictConfig, key: str, value: Any, where: str, replace_dicts: bool)
             f"config key {key!r} expects {_type_name(cfg, key)}, "
             f"got {value!r} ({str(exc).splitlines()[0]})"
         )
+        if value is None:  # `key=` on the command line (or `key:` in YAML) reads as null
+            problem = f"config key {key!r} has no value (nothing after {key}=)"
         raise _err(cfg, key, problem, where) from None
 
 

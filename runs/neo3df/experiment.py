@@ -70,7 +70,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields
+import warnings
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Dict, List
 
@@ -198,6 +199,17 @@ class Neo3dfConfig:
         _validate(self)
 
 
+#: a fit whose final mIoU against its own target is below this warns: turned 30 degrees, a
+#: head fitted to the opposite turn (0.30, nose and lips 0); fits that work reach 0.7-0.97
+FAILED_FIT_MIOU = 0.5
+
+
+def _default(key: str):
+    """The `Neo3dfConfig` default of field `key`."""
+    f = next(f for f in fields(Neo3dfConfig) if f.name == key)
+    return f.default_factory() if f.default_factory is not MISSING else f.default
+
+
 def _bad(key: str, value, problem: str) -> ConfigError:
     if isinstance(value, (list, tuple)):
         value = "[" + ",".join(str(v) for v in value) + "]"
@@ -226,8 +238,11 @@ def _validate(cfg: Neo3dfConfig) -> None:
         raise _bad("starts", cfg.starts, "must be >= 1")
     if not 8 <= cfg.res <= 4096:
         raise _bad("res", cfg.res, "must be between 8 and 4096")
-    if cfg.coarse_res and not 8 <= cfg.coarse_res <= cfg.res:
-        raise _bad("coarse_res", cfg.coarse_res, f"must be 0 or between 8 and res ({cfg.res})")
+    # (with target_png the resolution is the PNG's, and a coarse_res at or above it fits at
+    # full resolution throughout)
+    top = 4096 if cfg.target_png else cfg.res
+    if cfg.coarse_res and not 8 <= cfg.coarse_res <= top:
+        raise _bad("coarse_res", cfg.coarse_res, f"must be 0 or between 8 and res ({top})")
     for key in (
         "lr",
         "identity_scale",
@@ -312,6 +327,13 @@ def _validate(cfg: Neo3dfConfig) -> None:
     if cfg.target_png:
         from drlab.scenes.face_segments import split_list
 
+        unused = [k for k in ("res", "cases", "target_kinds") if getattr(cfg, k) != _default(k)]
+        if unused:
+            warnings.warn(
+                f"with target_png, {', '.join(unused)} {'is' if len(unused) == 1 else 'are'} "
+                "not used: one case, at the label PNGs' own resolution",
+                stacklevel=2,
+            )
         for key in ("target_png", "target_camera"):
             for p in split_list(getattr(cfg, key)):
                 if not Path(p).is_file():
@@ -837,6 +859,13 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "seconds": time.time() - t_case,
                 }
                 write_json(cdir / "result.json", r)
+                if r["miou_after_vs_target"] < FAILED_FIT_MIOU:
+                    warnings.warn(
+                        f"case {c}: the fit reached mIoU {r['miou_after_vs_target']:.3f} against "
+                        "its target: it did not converge (a head turned by more than ~20 "
+                        "degrees, a camera far from the label map's, or another face layout)",
+                        stacklevel=2,
+                    )
                 results.append(r)
                 rec.update(
                     {"eval/miou_before": r["miou_before"], "eval/miou_after": r["miou_after"]}

@@ -218,6 +218,32 @@ def test_a_pose_stage_recovers_a_turned_and_shifted_face(fm):
     assert loss_pose < 0.95 * loss_id, (loss_pose, loss_id)  # identity alone cannot turn it
 
 
+def test_a_head_turned_35_degrees_starts_from_the_nearest_turn(fm):
+    """The pose starts at the candidate turn whose render matches best (probe 48: a head turned
+    30 degrees, fitted from no turn, ended turned the other way, mIoU 0.30; with the starts,
+    the CLI's fit reaches 0.925, and -45 degrees 0.904)."""
+    import math
+
+    from test_neo3df_fit import SplatScene
+
+    from drlab.losses.silhouette import soft_iou_loss
+    from drlab.runs.neo3df.fit import FitSettings, JointFit, Stage, View, apply_pose
+    from drlab.runs.neo3df.part_blend import PartBlend
+
+    scene = SplatScene(fm)
+    turn = math.radians(35)
+    with torch.no_grad():
+        tgt = scene.render(apply_pose(fm.template, torch.tensor([0, turn, 0, 0, 0, 0, 0.0])))
+    stages = [Stage("s", 40, ("pose",), False, 1.5, 0.5)]
+    losses = {"soft_iou": (soft_iou_loss, 1.0)}
+    f = JointFit(fm, PartBlend(fm), [View("f", scene, tgt)], stages, FitSettings(lr=0.1), losses)
+    starts = [math.radians(t) for t in (0, -15, 15, -30, 30, -45, 45)]
+    assert f.choose_start_pose(starts, seed=1) == pytest.approx(math.radians(30))
+    for s in range(f.n_steps):
+        f.step(s, seed=s)
+    assert float(f.pose()[1]) == pytest.approx(turn, abs=0.08)
+
+
 def test_quick_with_targets_does_not_claim_to_cap_res_or_cases(tmp_path, fm):
     """The target's camera sets the resolution and there is one case: quick=true said
     `res=300 -> 96` and `cases=4 -> 1` although the run used the camera's 32 px anyway."""

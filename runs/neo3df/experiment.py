@@ -191,6 +191,12 @@ class Neo3dfConfig:
     model's centre, translation, scale; stages 1 and 3), since a user's head is seldom exactly
     where the camera JSON's frame puts the model (the built-in cases' cameras are exact)"""
     pose_prior: float = 1e-3  # weight of 0.5 w |pose / (0.1 rad, 0.05, 0.05)|^2
+    pose_starts_deg: List[float] = field(
+        default_factory=lambda: [0.0, -15.0, 15.0, -30.0, 30.0, -45.0, 45.0]
+    )
+    """with fit_pose: the turns (degrees about the model's vertical axis) the pose may start
+    from; the one whose first render matches the target best is taken (`JointFit.
+    choose_start_pose`). From 0 alone a head turned 30 degrees was fitted turned the other way"""
     torch_threads: int = 1
     """torch intra-op threads during the run (the fit's tensors are small; more threads cost
     more than they give on a busy machine); 0 keeps the backend's setting"""
@@ -236,6 +242,11 @@ def _validate(cfg: Neo3dfConfig) -> None:
         raise _bad("joint_steps", cfg.joint_steps, "no fitting steps at all")
     if cfg.starts < 1:
         raise _bad("starts", cfg.starts, "must be >= 1")
+    turns = list(cfg.pose_starts_deg)
+    if not turns or not all(
+        isinstance(t, (int, float)) and not isinstance(t, bool) and -90 <= t <= 90 for t in turns
+    ):
+        raise _bad("pose_starts_deg", turns, "must be a non-empty list of numbers in [-90, 90]")
     if not 8 <= cfg.res <= 4096:
         raise _bad("res", cfg.res, "must be between 8 and 4096")
     # (with target_png the resolution is the PNG's, and a coarse_res at or above it fits at
@@ -758,6 +769,10 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                 valid=valid[i],
             )
         fit = JointFit(fm, blend, views, stages, settings, losses)
+        pose_start = None
+        if any("pose" in g.fit for g in stages):
+            turns = [math.radians(t) for t in cfg.pose_starts_deg]
+            pose_start = math.degrees(fit.choose_start_pose(turns, seed=c * spc + 1))
         iou_m = None  # IoU before the local stage (set when it starts)
         iou0, views0 = iou_views(pred0, gt, valid)
         iou0_t, _ = iou_views(pred0, targets, valid)
@@ -849,6 +864,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     else dict(zip(onames, case["off"].flatten().tolist())),
                     "beta_fit": fit.beta().tolist(),
                     "pose_fit": fit.pose().tolist(),
+                    "pose_start_deg": pose_start,
                     "beta_gt": None if case["beta"] is None else case["beta"].tolist(),
                     "psi_fit": {
                         n: float(fit.psi()[fm.expression_index(n)]) for n in cfg.expression
@@ -862,7 +878,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                 if r["miou_after_vs_target"] < FAILED_FIT_MIOU:
                     warnings.warn(
                         f"case {c}: the fit reached mIoU {r['miou_after_vs_target']:.3f} against "
-                        "its target: it did not converge (a head turned by more than ~20 "
+                        "its target: it did not converge (a head turned by more than ~45 "
                         "degrees, a camera far from the label map's, or another face layout)",
                         stacklevel=2,
                     )

@@ -316,6 +316,27 @@ class JointFit:
         self._cand, self._base = [], None
         self._active = None  # the next step starts a new stage (fresh Adam)
 
+    def choose_start_pose(self, yaws: Sequence[float], seed: int) -> float:
+        """Start the pose at the turn about the model's vertical axis (y), among `yaws`
+        (radians), whose render of the current face best matches the targets: the first
+        stage's data loss, resolution and blur, one render per candidate and view. Fitted from
+        no turn, a head turned 30 degrees ended turned the other way (mIoU 0.30). Ties keep
+        the first candidate. Returns the turn chosen."""
+        stg = self.stages[0]
+        scale = float(self._pose_scales()[1])
+        best = None
+        with torch.no_grad():
+            for yaw in yaws:
+                q = torch.zeros(POSE_DIM)
+                q[1] = float(yaw) / scale
+                self.qn = q
+                V = self._vertices()
+                data = float(self.data_loss(V, stg.coarse, stg.blur_start, seed, stg.losses)[0])
+                if best is None or data < best[0]:
+                    best = (data, float(yaw), q)
+        self.qn = best[2]
+        return best[1]
+
     def start_losses(self) -> Dict[int, float]:
         """{start index: its last loss in the multi-start stage}."""
         return dict(self._last_loss)

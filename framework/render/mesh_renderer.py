@@ -34,7 +34,7 @@ import torch
 from drlab.framework.geometry.labels import face_labels
 from drlab.framework.geometry.topology import consistently_wound
 from drlab.framework.render import backend
-from drlab.framework.render.cameras import Camera, is_rigid
+from drlab.framework.render.cameras import Camera, PinholeCamera, is_rigid
 from drlab.framework.render.edge_gradient import EdgeBoundary
 from drlab.framework.render.mask_gradient import (
     SEED_MOD,
@@ -150,7 +150,7 @@ class MeshRenderer:
                     + (
                         " (an OpenCV calibration: its principal point and fx != fy are not "
                         "Mitsuba's pinhole; render it through DiffScene or resample)"
-                        if type(c).__name__ == "PinholeCamera"
+                        if isinstance(c, PinholeCamera)
                         else ""
                     )
                 )

@@ -159,10 +159,11 @@ def scene_state(
     those very variables. Reading a parameter back may give a converted copy that the render's
     backward does not lead back through: a 3-channel bitmap's data (Mitsuba stores it padded
     to 4 channels) read back and restored gave every earlier render a texture gradient of
-    exactly zero; `undo` leaves them (the function's next call assigns them anew). before: a
-    mapping, read when `restore()` runs, of keys that were not yet
-    among `keys` when this state was saved to the value they had until then (`DiffScene.set`
-    on a key for the first time): restored too, so a render keeps the value it saw."""
+    exactly zero; `undo` leaves them (the function's next call assigns them anew).
+
+    before: a mapping, read when `restore()` runs, from keys that were not yet among `keys`
+    when this state was saved to the value they had until then (`DiffScene.set` on a key for
+    the first time): restored too, so a render keeps the value it saw."""
     # copies of the handles: `params[k]` is the scene's own field, which later updates change
     # in place (the Dr.Jit variables it names are reference-counted, not copied)
     saved = {k: handle_copy(params[k]) for k in keys}

@@ -447,10 +447,7 @@ def pooled_views_iou(per_view: torch.Tensor) -> torch.Tensor:
     A view where the segment is in neither the target nor the render says nothing about it:
     counted as 1.0, it raised a 3-view fit's lower-lip IoU from 0.917 (the one view that
     shows the lips) to 0.973 (probe 48 of stop 44)."""
-    seen = ~torch.isnan(per_view)
-    total = torch.where(seen, per_view, torch.zeros_like(per_view)).sum(0)
-    n = seen.sum(0)
-    return torch.where(n > 0, total / n.clamp_min(1), torch.full_like(total, float("nan")))
+    return torch.nanmean(per_view, dim=0)
 
 
 def mean_seen(iou: torch.Tensor) -> float:

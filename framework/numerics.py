@@ -256,6 +256,8 @@ def pin_torch(cuda: bool = False) -> None:
             tud.fill_uninitialized_memory = False
         except (ImportError, AttributeError):  # older torch: no such switch
             pass
+    elif cuda:  # a run pinned for the CPU first (the runner does) and then rendering on a GPU
+        torch.use_deterministic_algorithms(False)
 
 
 def signature(threads: bool = True) -> dict:

@@ -33,6 +33,7 @@ End-to-end checks of a plugin or config: `run_drlab(["run", "my_exp", "--out", d
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import subprocess
@@ -192,6 +193,20 @@ def _failure_message(name, res, path, atol, pixel_tol, rtol, max_bad_fraction) -
     )
 
 
+def _check_tolerances(**tols: float) -> None:
+    """A `ValueError` naming the first tolerance that is not a finite number >= 0, or a
+    `max_bad_fraction` above 1 (a NaN tolerance failed every image, a negative one every
+    image too, and a fraction of 2 passed any)."""
+    for k, v in tols.items():
+        try:
+            ok = math.isfinite(float(v)) and float(v) >= 0
+        except (TypeError, ValueError):
+            ok = False
+        if not ok or (k == "max_bad_fraction" and float(v) > 1):
+            want = "in [0, 1]" if k == "max_bad_fraction" else "a finite number >= 0"
+            raise ValueError(f"golden check: {k}={v!r} must be {want}")
+
+
 def check_golden(
     name: str,
     image,
@@ -207,6 +222,7 @@ def check_golden(
     when they differ, when `image` has NaN / inf values, or when its shape differs. With
     `failure_dir`, a failure also writes the rendered image and its error there."""
     __tracebackhide__ = True
+    _check_tolerances(atol=atol, pixel_tol=pixel_tol, rtol=rtol, max_bad_fraction=max_bad_fraction)
     path = golden_path(golden_dir, name)
     update = env_update() if update is None else update
     a = as_image(image)
@@ -217,7 +233,13 @@ def check_golden(
             f"golden {path} does not exist: run pytest with --update-goldens "
             "(or DRLAB_UPDATE_GOLDENS=1) to create it"
         )
-    gold = read_golden(path)
+    try:
+        gold = read_golden(path)
+    except Exception as exc:  # not an EXR, truncated: say so, and how to write it again
+        raise AssertionError(
+            f"golden {path} cannot be read ({type(exc).__name__}: {exc}): rerun pytest with "
+            "--update-goldens to write it again"
+        ) from None
     msg = nonfinite_message(a)
     if msg:
         files = _write_failure(failure_dir, name, a, None)
@@ -314,12 +336,34 @@ def directional_derivatives(loss, n: int, eps: float) -> tuple[np.ndarray, np.nd
     """AD and central finite-difference derivatives of `loss` at theta = 0 along each of the n
     coordinates. loss: (n,) float64 torch tensor -> scalar tensor (deform or set the inputs
     from theta, render with a FIXED seed); eps: the FD step in theta's units. Returns
-    (ad (n,), fd (n,)) as float64 arrays; costs one backward and 2 n forward evaluations."""
+    (ad (n,), fd (n,)) as float64 arrays; costs one backward and 2 n forward evaluations.
+    A `ValueError` for eps that is not a positive finite number, a loss that is not a scalar
+    tensor, or one whose graph does not reach theta (rendering the undeformed vertices, a
+    .detach() or a float() on the way)."""
     import torch
 
+    try:
+        ok = math.isfinite(float(eps)) and float(eps) > 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(
+            f"directional_derivatives: eps must be a positive finite number, got {eps!r}"
+        )
     th = torch.zeros(n, dtype=torch.float64, requires_grad=True)
-    loss(th).backward()
-    ad = th.grad.detach().double().numpy().copy()
+    value = loss(th)
+    if not isinstance(value, torch.Tensor) or value.numel() != 1:
+        raise ValueError(
+            "directional_derivatives: loss(theta) must return a scalar tensor, got "
+            f"{type(value).__name__}{tuple(value.shape) if isinstance(value, torch.Tensor) else ''}"
+        )
+    if not value.requires_grad:
+        raise ValueError(
+            "directional_derivatives: loss(theta) does not depend on theta (its graph does not "
+            "reach it: the inputs were not built from theta, or were detached on the way)"
+        )
+    value.backward()
+    ad = (th.grad if th.grad is not None else torch.zeros(n)).detach().double().numpy().copy()
     fd = np.zeros(n)
     with torch.no_grad():
         for j in range(n):
@@ -332,10 +376,27 @@ def directional_derivatives(loss, n: int, eps: float) -> tuple[np.ndarray, np.nd
 def gradient_agreement(ad, fd) -> tuple[float, float, float]:
     """(least-squares slope of AD on FD, their correlation, the worst |AD - FD| / rms(FD)) over
     directional derivatives ad, fd (k,); a slope away from 1 is a scale error, which a
-    correlation alone does not show."""
-    ad, fd = np.asarray(ad, np.float64), np.asarray(fd, np.float64)
+    correlation alone does not show.
+
+    The correlation is uncentred (the cosine of the angle between the two k-vectors): it is
+    defined for any k >= 1 and is 1 only when AD is a positive multiple of FD; Pearson's
+    centred one is undefined for k = 1, +-1 for any two points and NaN for equal derivatives.
+    A `ValueError` when FD is all zero (no direction moved the loss: a larger eps or other
+    directions are needed) or either holds NaN / inf."""
+    ad, fd = np.asarray(ad, np.float64).ravel(), np.asarray(fd, np.float64).ravel()
+    if ad.shape != fd.shape or len(ad) == 0:
+        raise ValueError(
+            f"gradient_agreement: ad {ad.shape} and fd {fd.shape} must be (k,), k >= 1"
+        )
+    if not (np.isfinite(ad).all() and np.isfinite(fd).all()):
+        raise ValueError(f"gradient_agreement: non-finite derivatives (ad {ad}, fd {fd})")
+    if not (fd != 0).any():
+        raise ValueError(
+            "gradient_agreement: every finite difference is 0 (the loss did not change along "
+            "any direction): use a larger eps or directions that move what the loss sees"
+        )
     slope = float(ad @ fd / (fd @ fd))
-    corr = float(np.corrcoef(ad, fd)[0, 1]) if len(ad) > 2 else 1.0
+    corr = float(ad @ fd / max(np.linalg.norm(ad) * np.linalg.norm(fd), 1e-300))
     worst = float(np.abs(ad - fd).max() / np.sqrt(np.mean(fd**2)))
     return slope, corr, worst
 

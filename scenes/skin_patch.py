@@ -91,6 +91,22 @@ def patch_camera(size: int, side: float) -> Camera:
     )
 
 
+def height_normals(height, side: float, periodic: bool = True) -> np.ndarray:
+    """Unit normals (H, W, 3) of the surface z = height ((H, W) world units) over a square of
+    side `side` (world units; rows top to bottom, +y up), by central differences (wrapping
+    round the edges when `periodic`, one-sided there otherwise)."""
+    h = np.asarray(height, np.float64)
+    px = side / h.shape[1]
+    if periodic:
+        dx = (np.roll(h, -1, 1) - np.roll(h, 1, 1)) / (2 * px)
+        dy = (np.roll(h, 1, 0) - np.roll(h, -1, 0)) / (2 * px)  # +y is up (row - 1)
+    else:
+        dy_r, dx = np.gradient(h, px)
+        dy = -dy_r
+    n = np.stack([-dx, -dy, np.ones_like(h)], -1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
 def grid_mesh(n: int, side: float):
     """Vertices (n*n, 3) at texel centres (row-major, image convention) and faces."""
     c = (np.arange(n) + 0.5) / n
@@ -216,16 +232,9 @@ class SkinPatch:
 
     def normals(self, height, periodic: bool = True) -> np.ndarray:
         """Reference unit normals (H, W, 3) of z = height_scale * h by central differences."""
-        h = np.asarray(height, np.float64) * self.height_scale
-        px = self.side / self.size
-        if periodic:
-            dx = (np.roll(h, -1, 1) - np.roll(h, 1, 1)) / (2 * px)
-            dy = (np.roll(h, 1, 0) - np.roll(h, -1, 0)) / (2 * px)  # +y is up (row - 1)
-        else:
-            dy_r, dx = np.gradient(h, px)
-            dy = -dy_r
-        n = np.stack([-dx, -dy, np.ones_like(h)], -1)
-        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+        return height_normals(
+            np.asarray(height, np.float64) * self.height_scale, self.side, periodic
+        )
 
     def shading(self, height, light_pos, intensity=None) -> np.ndarray:
         """Analytic Lambert shading (H, W, 3) of `normals(height)` under the point light

@@ -160,6 +160,10 @@ def test_broken_plugins_are_one_line(tmp_path):
     _refused(r, out, f"plugin {syn}", "SyntaxError")
     r = _drlab(["run", "toy", "--plugin", str(tmp_path / "missing.py"), "--out", str(out)])
     _refused(r, out, "missing.py", "no such file")
+    for code in ("0", '"done"'):  # a script's sys.exit: was exit 0 and nothing said, or exit 1
+        ex = _write(tmp_path / "ex.py", f"import sys\nsys.exit({code})\n")
+        r = _drlab(["run", "toy", "--plugin", str(ex), "--out", str(out)])
+        _refused(r, out, f"plugin {ex}", f"called sys.exit({code.replace(chr(34), chr(39))})")
 
 
 def test_plugin_registering_nothing_warns(tmp_path):
@@ -194,12 +198,67 @@ def test_resume_without_the_plugin_says_so(tmp_path):
     out = tmp_path / "r"
     r = _drlab(["run", "mine_exp", "--plugin", str(plug), "--out", str(out)])
     assert r.returncode == 0, r.stderr
+    info = json.loads((out / "run.json").read_text())
+    assert info["plugins"] == [{"plugin": str(plug.resolve()), "sha256": _sha(plug)}]
+    r = _drlab(["run", "--resume", str(out)])  # run.json names the plugin: loaded again
+    assert r.returncode == 0 and "already done" in r.stdout, r.stderr
+    del info["plugins"]  # a run directory written before run.json recorded its plugins
+    (out / "run.json").write_text(json.dumps(info))
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     r = _drlab(["run", "--resume", str(out)])
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "unknown experiment 'mine_exp'" in r.stderr and "--plugin" in r.stderr
     assert "failed to import" not in r.stderr
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def _sha(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+REPLACE_L1 = """
+from drlab import register_loss
+
+@register_loss("toy_l1", replace=True)
+def toy_l1(pred, target):
+    return (pred - target).abs().mean() * 0 + VALUE
+"""
+
+
+def test_resume_runs_with_the_plugins_the_run_was_started_with(tmp_path):
+    """A run with a plugin that replaces a built-in loss, resumed without --plugin: the resumed
+    steps use the plugin's loss again (run.json records it), not drlab's own under its name."""
+    plug = _write(tmp_path / "rep.py", REPLACE_L1.replace("VALUE", "7.0"))
+    out = tmp_path / "r"
+    args = ["run", "toy", "--plugin", str(plug), "steps=2", "losses.toy_l1=1", "--out", str(out)]
+    assert _drlab(args).returncode == 0
+    r = _drlab(["run", "--resume", str(out), "steps=5"])  # no --plugin: run.json's is loaded
+    assert r.returncode == 0, r.stderr
+    recs = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()]
+    l1 = [rec["loss/toy_l1"] for rec in recs if "loss/toy_l1" in rec]
+    assert len(l1) == 5 and all(abs(v - 7.0) < 1e-6 for v in l1), l1
+
+
+def test_resume_refuses_a_plugin_that_is_gone_and_warns_on_a_changed_one(tmp_path):
+    plug = _write(tmp_path / "rep.py", REPLACE_L1.replace("VALUE", "7.0"))
+    out = tmp_path / "r"
+    args = ["run", "toy", "--plugin", str(plug), "steps=2", "losses.toy_l1=1", "--out", str(out)]
+    assert _drlab(args).returncode == 0
+    moved = plug.rename(tmp_path / "elsewhere.py")
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    r = _drlab(["run", "--resume", str(out), "steps=3"])
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert str(plug.resolve()) in r.stderr and "no longer exists" in r.stderr, r.stderr
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    _write(plug, REPLACE_L1.replace("VALUE", "9.0"))
+    moved.unlink()
+    r = _drlab(["run", "--resume", str(out), "steps=3"])
+    assert r.returncode == 0, r.stderr
+    assert "changed since the run started" in r.stderr, r.stderr
+    last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert abs(last["loss/toy_l1"] - 9.0) < 1e-6, last
 
 
 def test_a_summary_with_nan_or_inf_warns_naming_the_keys(tmp_path):

@@ -113,6 +113,30 @@ def test_shape_mismatch_is_clear(tmp_path):
         check_golden("s", _img((1, 8, 8, 3)), tmp_path, update=False)
 
 
+@pytest.mark.parametrize(
+    "tol",
+    [
+        {"atol": -1},
+        {"atol": float("nan")},
+        {"pixel_tol": float("inf")},
+        {"rtol": -0.1},
+        {"max_bad_fraction": 2},
+        {"max_bad_fraction": "all"},
+    ],  # fmt: skip
+)
+def test_bad_tolerances_are_refused(tmp_path, tol):
+    """A negative or NaN tolerance failed identical images; max_bad_fraction=2 passed any."""
+    check_golden("t", _img((4, 4)), tmp_path, update=True)
+    with pytest.raises(ValueError, match=f"golden check: {next(iter(tol))}="):
+        check_golden("t", _img((4, 4)), tmp_path, update=False, **tol)
+
+
+def test_a_golden_that_cannot_be_read_says_how_to_write_it_again(tmp_path):
+    (tmp_path / "c.exr").write_bytes(b"not an exr")
+    with pytest.raises(AssertionError, match=r"c.exr cannot be read .*--update-goldens"):
+        check_golden("c", _img((4, 4)), tmp_path, update=False)
+
+
 def test_unwritable_goldens_folder(tmp_path):
     blocker = tmp_path / "goldens"
     blocker.write_text("not a folder")  # root ignores chmod; a file blocks even root
@@ -219,3 +243,38 @@ def test_gradient_check_helpers_measure_the_scale():
     assert np.allclose(ad, c.numpy()) and np.allclose(fd, c.numpy(), rtol=1e-6)
     slope, corr, worst = gradient_agreement(1.3 * ad, fd)
     assert abs(slope - 1.3) < 1e-6 and corr > 0.999999 and worst > 0.1
+
+
+def test_gradient_agreement_for_one_or_two_directions_and_degenerate_input():
+    """The correlation is the cosine of AD and FD: with two directions a gradient 5x wrong in
+    one of them reads 0.20 (Pearson's read 1.0 for any two points, and was then set to 1.0);
+    equal derivatives read 1 (Pearson's: NaN); one direction gives its sign; FD all zero or
+    non-finite is a ValueError, not a NaN slope."""
+    from drlab.framework.testing import gradient_agreement
+
+    slope, corr, _ = gradient_agreement([1.0, 5.0], [1.0, 0.0])
+    assert slope == pytest.approx(1.0) and corr == pytest.approx(1 / np.sqrt(26))
+    assert gradient_agreement([1.0, -2.0], [-1.0, 2.0])[1] == pytest.approx(-1.0)
+    assert gradient_agreement([2.0, 2.0, 2.0], [2.0, 2.0, 2.0])[:2] == pytest.approx((1.0, 1.0))
+    assert gradient_agreement([-0.5], [0.25]) == pytest.approx((-2.0, -1.0, 3.0))
+    with pytest.raises(ValueError, match="every finite difference is 0"):
+        gradient_agreement([1.0, 2.0], [0.0, 0.0])
+    with pytest.raises(ValueError, match="non-finite"):
+        gradient_agreement([1.0, float("nan")], [1.0, 2.0])
+    with pytest.raises(ValueError, match="must be"):
+        gradient_agreement([1.0, 2.0], [1.0])
+
+
+def test_directional_derivatives_refuse_what_they_cannot_measure():
+    """A loss that ignores theta (the undeformed vertices rendered: a raw AttributeError), a
+    non-scalar loss, and eps of 0 (ZeroDivisionError) or NaN (FD all NaN, no error)."""
+    from drlab.framework.testing import directional_derivatives
+
+    v0 = torch.ones(3, dtype=torch.float64)
+    with pytest.raises(ValueError, match="does not depend on theta"):
+        directional_derivatives(lambda th: (v0**2).sum(), 3, 1e-3)
+    with pytest.raises(ValueError, match="scalar tensor"):
+        directional_derivatives(lambda th: th * 2, 3, 1e-3)
+    for eps in (0, float("nan"), -1e-3, "x"):
+        with pytest.raises(ValueError, match="eps must be"):
+            directional_derivatives(lambda th: (th**2).sum(), 3, eps)

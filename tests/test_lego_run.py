@@ -40,9 +40,19 @@ def _check_style_summary(s):
 
 
 def test_lego_quick_run_one_style(tmp_path):
+    """A quick run of 2 steps, resumed to 3 (a changed config: step 2 runs from the step-1
+    checkpoint): the summary's shape, and the first step's gradient norms are step 0's, not
+    the resumed step's (they were)."""
     out = tmp_path / "run"
-    r = _run(tmp_path, "--style", "no_nose", "quick=true", "--out", str(out))
+    args = ["--style", "no_nose", "quick=true", "log_grads_every=1", "checkpoint_every=1"]
+    r = _run(tmp_path, *args, "steps=2", "--out", str(out))
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    r = _run(tmp_path, "--resume", str(out), "steps=3")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    recs = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    assert [q["step"] for q in recs] == [0, 1, 2]
+    first = json.loads((out / "extra_metrics.json").read_text())["first_step_grad_norms"]
+    assert first and all(first[k] == recs[0][f"grad/{k}"] for k in first), (first, recs[0])
     s = json.loads((out / "summary.json").read_text())
     _check_style_summary(s)
     assert s["heldout"]["cases"] == 2 * (1 + 3)
@@ -144,6 +154,15 @@ def test_training_pair_keeps_the_style_and_drops_the_reconstruction_error():
     assert torch.equal(mi, rec) and torch.allclose(mt - mi, d, atol=1e-6)
     mi, mt = training_pair(MI, MT, rec, "mesh")
     assert mi is MI and mt is MT
+
+
+def test_a_user_pair_run_names_its_outputs_user():
+    """A user pair's outputs (dt.pt's log name, the interpolation strip) say "user", not the
+    `style` key's default (the strip was "interpolation_caricature_to_no_nose")."""
+    from drlab.runs.lego.experiment import LegoConfig, style_name
+
+    assert style_name(LegoConfig(identity_mesh="a.obj", stylized_mesh="b.obj")) == "user"
+    assert style_name(LegoConfig(style="flat_lips")) == "flat_lips"
 
 
 def test_help_lists_documented_keys(capsys):

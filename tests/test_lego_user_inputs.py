@@ -86,6 +86,8 @@ def test_exports_that_keep_the_vertices_get_the_same_style(setup, tmp_path, caps
         ("extra_vertex", "4059 vertices, the face model has 4058"),
         ("drop_face", "8111 triangles, the face model has 8112"),
         ("retriangulate", "of 8112 triangles are not the face model's"),
+        ("duplicate_face", "1 triangle(s) appear twice and 1 of the face model's are missing"),
+        ("flip_two", "2 of 8112 triangles are wound the other way round"),
     ],
 )
 def test_exports_that_change_the_vertices_are_refused_in_one_line(
@@ -103,6 +105,10 @@ def test_exports_that_change_the_vertices_are_refused_in_one_line(
         v = np.vstack([v, v[:1]])
     elif edit == "drop_face":
         f = f[:-1]
+    elif edit == "duplicate_face":  # triangle 2 a copy of triangle 1 (said: 0 of 8112 are not)
+        f[1] = f[0]
+    elif edit == "flip_two":
+        f[:2] = f[:2, ::-1]
     else:  # the shared edge of the first two triangles flipped where they form a quad
         f = _flip_one_diagonal(f)
     p = tmp_path / f"{edit}.obj"
@@ -264,6 +270,26 @@ def test_an_exemplar_pair_that_differs_by_rounding_only_is_refused(setup, tmp_pa
     (tmp_path / "again.obj").write_text("\n".join(lines) + "\n")
     with pytest.raises(DrlabInputError, match="again.obj: .*rounding, not a style"):
         ExemplarPair.load(src, tmp_path / "again.obj", fm)
+
+
+@pytest.mark.parametrize("far", [1e30, 10.0])
+def test_an_exemplar_pair_with_an_outlier_vertex_is_refused(setup, tmp_path, far):
+    """One vertex of the stylised mesh at x = 1e30 (or 10: 16 radii of the face) is a
+    stray vertex, not a style: one line naming the file and the vertex (1e30 was accepted, and
+    the run died at its first step with an infinite loss, leaving a run directory)."""
+    from drlab.framework.errors import DrlabInputError
+    from drlab.framework.geometry.mesh import load_mesh
+    from drlab.runs.lego.styles import ExemplarPair
+
+    _, src, fm, _ = setup
+    m = load_mesh(src)
+    v = m.positions64().copy()
+    v[100, 0] = far
+    lines = [f"v {a:.17g} {b:.17g} {c:.17g}" for a, b, c in v.tolist()]
+    lines += [f"f {a} {b} {c}" for a, b, c in (m.faces + 1).tolist()]
+    (tmp_path / "stray.obj").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DrlabInputError, match=r"stray.obj: vertex 101 .* an outlier, not a style"):
+        ExemplarPair.load(src, tmp_path / "stray.obj", fm)
 
 
 def test_a_whole_head_move_in_a_user_pair_warns_once(setup, tmp_path):

@@ -15,6 +15,7 @@ import yaml
 
 from drlab.framework.lab import sweep
 from drlab.framework.lab.metrics import read_metrics
+from drlab.framework.lab.sweep.run import run_sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -345,3 +346,27 @@ def test_the_index_follows_the_trial_directories(tmp_path, capsys):
     assert (Path(gone["run_dir"]) / "summary.json").exists()
     mse = json.loads((Path(grown["run_dir"]) / "summary.json").read_text())["mse"]
     assert rows[grown["id"]]["metric"] == pytest.approx(mse)
+
+
+def test_a_rerun_sweep_keeps_its_plugins(tmp_path, capsys):
+    """A sweep started with a plugin that replaces a built-in loss, rerun with one more trial
+    and no --plugin: the new trial runs with the plugin's loss too (the index records the
+    plugins), not drlab's own under the same name ranked beside the others."""
+    plug = tmp_path / "rep.py"
+    plug.write_text(
+        "from drlab import register_loss\n\n"
+        '@register_loss("toy_l1", replace=True)\n'
+        "def toy_l1(pred, target):\n"
+        "    return (pred - target).abs().mean() * 0 + 7.0\n"
+    )
+    out = tmp_path / "sw"
+    kw = dict(overrides={"steps": 2, "losses.toy_l1": 1.0}, metric={"name": "mse"})
+    spec = _spec(tmp_path, grid={"lr": [0.01]}, **kw)
+    assert run_sweep(spec, out, plugins=[str(plug)], tensorboard=False, log=lambda *a, **k: 0) == 0
+    spec = _spec(tmp_path, grid={"lr": [0.01, 0.02]}, **kw)
+    assert run_sweep(spec, out, tensorboard=False, log=lambda *a, **k: 0) == 0
+    rows = _rows(out / "index.sqlite")
+    assert len(rows) == 2
+    for x in rows:
+        l1 = [q["loss/toy_l1"] for q in read_metrics(x["run_dir"])]
+        assert l1 == pytest.approx([7.0, 7.0]), (x["params"], l1)

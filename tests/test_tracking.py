@@ -200,3 +200,16 @@ def test_a_new_event_file_sorts_after_the_old_ones(tmp_path):
     t0 = time.time()
     _wait_past_the_newest_second([ahead])
     assert time.time() - t0 < 2.0
+
+
+def test_a_render_free_run_has_torch_deterministic(tmp_path):
+    """A run that never renders (toy) runs torch's deterministic algorithms too, as the README
+    says (only `render.backend.init` turned them on: env.json said false); in a fresh process,
+    where no other test turned them on."""
+    from drlab.framework.testing import run_drlab
+
+    out = tmp_path / "r"
+    r = run_drlab(["run", "toy", "steps=1", "--out", out], env={"DRLAB_TENSORBOARD": "0"})
+    assert r.returncode == 0, r.stderr
+    env = json.loads((out / "env.json").read_text())
+    assert env["torch_deterministic"] is True and env["numerics"]["torch_threads"] == 2, env

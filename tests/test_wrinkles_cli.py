@@ -85,6 +85,7 @@ def test_fit_a_synthetic_capture_end_to_end(capture, cache, tmp_path, monkeypatc
     s = json.loads((out / "summary.json").read_text())
     assert s["method"] == "regressor_generator_fit" and 0 < s["evaluations"] <= 9
     assert np.isfinite(s["texture_loss"]) and s["input_size"] == 96 and s["fit_size"] == 64
+    assert s["photometric_stereo"] is None and s["relief_slope_deg"] > 0  # 2 lights: no PS
     disp, _ = read_exr(out / "displacement.exr")
     assert disp.shape == (96, 96, 1) and np.isfinite(disp).all() and disp.std() > 0
     for k, img in enumerate(imgs):
@@ -326,3 +327,63 @@ def test_fit_does_not_depend_on_units_or_exposure(capture, cache, tmp_path, monk
         png0 = np.asarray(Image.open(tmp_path / "o0" / "rerender_0.png"), np.int16)
         png = np.asarray(Image.open(out / "rerender_0.png"), np.int16)
         assert np.abs(png - png0).max() <= 1 and 40 < png0.mean() < 215
+
+
+def _flat_capture(n: int, side: float, albedo, lights, variation: float = 0.0):
+    """Lambert radiance (n, n, 3) of a flat patch under each light (written here, not by the
+    renderer), its albedo times 1 + variation sin(3 pi x / side) cos(2 pi y / side); and that
+    factor (n, n)."""
+    c = (np.arange(n) + 0.5) / n
+    x, y = np.meshgrid((c - 0.5) * side, (0.5 - c) * side)
+    f = 1 + variation * np.sin(3 * np.pi * x / side) * np.cos(2 * np.pi * y / side)
+    imgs = []
+    for l in lights:
+        d = np.asarray(l["position"]) - np.stack([x, y, 0 * x], -1)
+        r2 = (d * d).sum(-1)
+        shade = l["intensity"] / np.pi * d[..., 2] / r2**1.5
+        imgs.append((np.asarray(albedo) * (f * shade)[..., None]).astype(np.float32))
+    return imgs, f
+
+
+FOUR = [*LIGHTS, {"position": [-0.5, -0.6, 1.7], "intensity": 4.0}]
+
+
+def test_a_flat_capture_is_said_to_be_flat(cache, tmp_path, monkeypatch, capsys):
+    """A capture of a flat patch (3 lights) has no relief the fit could measure, yet the
+    simulator's smallest relief is not flat: the fit warns, and summary.json holds photometric
+    stereo's albedo (the true one) and slope (~0)."""
+    monkeypatch.setenv("DRLAB_CACHE_DIR", str(cache))
+    albedo = np.array([0.6, 0.45, 0.4])
+    imgs, _ = _flat_capture(64, 0.6, albedo, FOUR)
+    capsys.readouterr()
+    p, s, _ = _fit_exrs(tmp_path / "flat", imgs, FOUR, 0.6, tmp_path / "o", capsys)
+    err = capsys.readouterr().err
+    ps = s["photometric_stereo"]
+    assert np.allclose(ps["albedo_linear"], albedo, rtol=1e-3) and ps["relief_slope_deg"] < 0.01
+    assert ps["tilt_deg"] < 0.01 and s["relief_slope_deg"] > 0.1
+    assert "looks flat" in err, err
+    assert s["depth_at_bound"] in (None, "lower")
+    assert not s["albedo_map_removed"] and not (tmp_path / "o" / "albedo_map.exr").exists()
+
+
+def test_an_albedo_that_varies_is_taken_out_before_the_fit(cache, tmp_path, monkeypatch, capsys):
+    """A +-30 % albedo over a flat patch: the fit has one albedo and read such a variation as
+    relief (4x too deep, probe 50); photometric stereo's albedo map is divided out first, written
+    as albedo_map.exr, and put back into the re-renders (which then match the captures)."""
+    from drlab.framework.imaging.files import read_exr
+
+    monkeypatch.setenv("DRLAB_CACHE_DIR", str(cache))
+    albedo = np.array([0.6, 0.45, 0.4])
+    imgs, f = _flat_capture(64, 0.6, albedo, FOUR, variation=0.3)
+    capsys.readouterr()
+    p, s, _ = _fit_exrs(tmp_path / "v", imgs, FOUR, 0.6, tmp_path / "o", capsys)
+    err = capsys.readouterr().err
+    assert "the albedo varies across the patch" in err and s["albedo_map_removed"], err
+    amap = read_exr(tmp_path / "o" / "albedo_map.exr")[0][..., 0]
+    inner = (slice(1, -1), slice(1, -1))  # (the 3 x 3 median's edge rows)
+    assert np.abs(amap - f / f.mean())[inner].max() < 0.01
+    # the patch's mean albedo, and re-renders with the capture's albedo map
+    assert np.allclose(p["albedo_linear"], albedo * f.mean(), rtol=0.03), p["albedo_linear"]
+    for k, a in enumerate(imgs):
+        r = read_exr(tmp_path / "o" / f"rerender_{k}.exr")[0]
+        assert abs(np.corrcoef(r.ravel(), a.ravel())[0, 1]) > 0.95

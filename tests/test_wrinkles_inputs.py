@@ -183,6 +183,22 @@ def test_cli_out_of_range_numbers_exit_2(tmp_path, capsys, extra, why):
     assert not out.exists()
 
 
+def test_a_missing_image_with_an_equals_sign_is_a_missing_image(tmp_path, capsys):
+    """ "shots/a=1.exr" is a file name, not a KEY=VALUE override (its key is not a dotted name):
+    missing, it is said to be missing (it was taken for a bad override)."""
+    from drlab.framework.imaging.files import write_exr
+
+    write_exr(tmp_path / "k0.exr", _ramp())
+    (tmp_path / "l.json").write_text(json.dumps([LIGHT, LIGHT]))
+    out = tmp_path / "out"
+    gone = str(tmp_path / "a=1.exr")
+    args = [gone, str(tmp_path / "k0.exr"), "--lights", str(tmp_path / "l.json"), "--out", str(out)]
+    rc = main(["fit", "wrinkles", *args, "quick=true"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err == f"drlab fit: {gone}: no such file", err
+    assert not out.exists()
+
+
 def test_json_outputs_are_strict():
     """NaN / inf never reach params.json or summary.json as `NaN` (not JSON)."""
     from drlab.runs.wrinkles.cli import json_text

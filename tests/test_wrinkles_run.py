@@ -100,6 +100,8 @@ def test_quick_wrinkles_run(tmp_path, cache, monkeypatch):
         ("build.regressor.crop=48", "build.regressor.crop=48"),
         ("build.database.size=64", "build.database.size=64: must equal size"),
         ("target_mode=wood", "target_mode=wood"),
+        ("ps_modes=[]", "ps_modes=[]: choose one or more"),
+        ("ps_modes=[bump,clay]", "ps_modes=['bump', 'clay']: choose one or more"),
         ("adam_betas=[0.5,1.0]", "adam_betas=[0.5, 1.0]: need two values in [0, 1)"),
     ],
 )

@@ -37,12 +37,29 @@ def topology_problem(faces, model_faces) -> str:
             "every face is wound the other way round (flipped normals, a mirroring export or "
             "renumbered vertices)"
         )
-    unsorted = np.sort(faces, axis=1)
-    known = {tuple(r) for r in np.sort(model_faces, axis=1).tolist()}
-    n_bad = sum(tuple(r) not in known for r in unsorted.tolist())
+    unsorted = [tuple(r) for r in np.sort(faces, axis=1).tolist()]
+    model_sets = [tuple(r) for r in np.sort(model_faces, axis=1).tolist()]
+    known = set(model_sets)
+    n_bad = sum(r not in known for r in unsorted)
+    if n_bad:
+        return (
+            f"{n_bad} of {len(faces)} triangles are not the face model's (re-triangulated, or "
+            "the vertices renumbered by the export): the vertex order must be the model's"
+        )
+    # every triangle is one of the model's: some twice (and others missing), or some turned over
+    n_dup = len(unsorted) - len(set(unsorted))
+    if n_dup:
+        gone = [r for r in model_sets if r not in set(unsorted)]
+        return (
+            f"{n_dup} triangle(s) appear twice and {len(gone)} of the face model's are missing "
+            f"(the first: vertices {', '.join(str(i + 1) for i in gone[0])}, counting from 1): "
+            "the mesh must hold each of the model's triangles once"
+        )
+    wound = {tuple(r) for r in oriented_rows(model_faces).tolist()}
+    n_flip = sum(tuple(r) not in wound for r in oriented_rows(faces).tolist())
     return (
-        f"{n_bad} of {len(faces)} triangles are not the face model's (re-triangulated, or the "
-        "vertices renumbered by the export): the vertex order must be the model's"
+        f"{n_flip} of {len(faces)} triangles are wound the other way round from the face "
+        "model's (flipped in an editor?): their normals point inwards"
     )
 
 

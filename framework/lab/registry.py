@@ -17,6 +17,7 @@ imported the first time a name is not found, so ``drlab run toy`` never imports 
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import importlib.metadata
 import importlib.util
@@ -27,7 +28,7 @@ import sys
 import traceback
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, Optional
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence
 
 from drlab.framework.errors import DrlabInputError
 
@@ -396,6 +397,8 @@ def load_plugin(spec: str) -> None:
         raise RegistryError(msg if msg.startswith("plugin ") else f"plugin {spec}: {msg}") from None
     except Exception as exc:
         raise RegistryError(f"plugin {spec}: {_one_line(exc)}") from None
+    except SystemExit as exc:  # a script's sys.exit() at import: not drlab's exit code
+        raise RegistryError(f"plugin {spec}: called sys.exit({exc.code!r}) on import") from None
     _PLUGINS_LOADED.add(key)
     if _count() == before:
         _warn(f"plugin {spec} registered no loss, scene or experiment")
@@ -404,6 +407,58 @@ def load_plugin(spec: str) -> None:
 def load_plugins(specs: Iterable[str]) -> None:
     for s in specs:
         load_plugin(s)
+
+
+def plugin_record(spec: str) -> Dict[str, Any]:
+    """What a run directory keeps of a plugin it ran with, so that ``--resume`` loads it again:
+    ``{"plugin": resolved path or module name, "sha256": file hash or None}`` (a file's hash;
+    a package folder or a module is recorded by name only)."""
+    key = _plugin_key(spec.strip())
+    path = Path(key)
+    digest = None
+    if path.is_file():
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return {"plugin": key, "sha256": digest}
+
+
+def load_recorded_plugins(records: Any, where: str) -> None:
+    """Load the plugins a run was started with (`plugin_record`s from its run.json, `where`):
+    without them a resumed run would swap a plugin's loss, scene or experiment for drlab's own
+    and go on with other numbers. A file that is gone is a `RegistryError` naming it; one whose
+    content changed since the run started is loaded with a warning."""
+    if records is None:
+        return
+    if not isinstance(records, list) or not all(
+        isinstance(r, dict) and isinstance(r.get("plugin"), str) for r in records
+    ):
+        raise RegistryError(f"{where}: 'plugins' must be a list of {{plugin, sha256}} records")
+    for r in records:
+        spec = r["plugin"]
+        path = Path(spec)
+        if path.is_absolute() and not path.exists():
+            raise RegistryError(
+                f"{where}: the run was started with plugin {spec}, which no longer exists; "
+                "put it back (a resume without it would run other code)"
+            )
+        now = plugin_record(spec)["sha256"]
+        if r.get("sha256") and now and now != r["sha256"]:
+            _warn(
+                f"{where}: plugin {spec} changed since the run started; resuming with the new code"
+            )
+        load_plugin(spec)
+
+
+def plugin_records(saved: Optional[list], given: Sequence[str]) -> List[dict]:
+    """The plugin records a run (run.json) or a sweep (its index) keeps: those it was started
+    with (`saved`), then the ones given now and in ``DRLAB_PLUGINS`` that are new, each once
+    (`plugin_record`)."""
+    records = list(saved or [])
+    seen = {r["plugin"] for r in records}
+    for spec in [*given, *env_plugins()]:
+        if spec.strip() and (r := plugin_record(spec))["plugin"] not in seen:
+            records.append(r)
+            seen.add(r["plugin"])
+    return records
 
 
 def env_plugins() -> list:

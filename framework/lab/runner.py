@@ -197,6 +197,7 @@ class Prepared:
     checkpoint: Optional[dict] = None  # the newest checkpoint of a resumed run, loaded as data
     was_done: bool = False  # resuming a finished run (status done, summary.json) to change it
     changed: List[str] = field(default_factory=list)  # resume: "key old -> new" vs config.yaml
+    plugins: List[dict] = field(default_factory=list)  # run.json's plugin records (resume loads)
 
 
 def load_saved_config(path: Path) -> dict:
@@ -255,6 +256,8 @@ def prepare(
             raise RunDirError(f"--resume {resume}: holds a run of {saved!r}, not {name!r}")
         name = name or saved
         base = load_saved_config(resume / "config.yaml")
+        # the plugins the run was started with, before its experiment and losses are looked up
+        registry.load_recorded_plugins(info.get("plugins"), str(resume / "run.json"))
     if not name:
         raise DrlabInputError("missing EXPERIMENT; " + USAGE)
     spec = registry.get_experiment(name)
@@ -306,6 +309,9 @@ def prepare(
         checkpoint,
         was_done=resume is not None and was_done and not already_done,
         changed=config_changes(base, cfg_dict) if resume is not None else [],
+        plugins=registry.plugin_records(
+            info.get("plugins") if resume is not None else None, plugins
+        ),
     )
 
 
@@ -511,6 +517,8 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
         info.setdefault("created", time.time())
         info.setdefault("argv", p.argv)
         info.setdefault("overrides", p.overrides)
+        if p.plugins:
+            info["plugins"] = p.plugins
         if p.resume:
             info["resumes"] = int(info.get("resumes", 0) or 0) + 1
             if p.overrides:
@@ -526,6 +534,11 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
         if not p.resume:
             commit()
         write_status(out, STATUS_RUNNING, f"pid {os.getpid()}")
+        # torch's threads and deterministic scatters for every experiment, rendering or not
+        # (`render.backend.init` sets them again for its variant)
+        from drlab.framework.numerics import pin_torch
+
+        pin_torch()
         write_json(out / "env.json", environment())
         run = RunContext(out, p.cfg, p.spec.name, tensorboard=p.tensorboard, progress=progress)
         run.resuming = p.resume

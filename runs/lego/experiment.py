@@ -477,6 +477,8 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
                 delta.copy_(state["vertex_bias"])
         opt.load_state_dict(state["opt"])
         start = int(state["local_step"]) + 1
+    # the first logged step's gradient norms (a resumed run's come from its checkpoint)
+    first_grads = None if state is None else state.get("first_grads")
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + 17 + step0)
     for _ in range(start):  # a resumed run continues the same code stream
         fm.sample_codes(cfg.style_codes + 1, generator=gen)
@@ -488,7 +490,6 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
     if cfg.style_mask_angle > 0:
         style_w = style_weights(MT, MI, fm.faces, math.radians(cfg.style_mask_angle))
     t0 = time.time()
-    first_grads = None
     desc = f"D_T {tag}".strip()
     for s in run.steps(start, cfg.steps, desc=desc):
         g = step0 + s
@@ -522,6 +523,7 @@ def finetune(ctx: _Ctx, MI, MT, z_ex, step0: int, total: int, state=None, tag: s
                     "opt": opt.state_dict(),
                     "local_step": s,
                     "tag": tag,
+                    "first_grads": first_grads,
                     **({"vertex_bias": delta.detach().clone()} if delta is not None else {}),
                     **ctx.resume_extra,
                 },
@@ -713,7 +715,7 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     state = run.restore()
     ctx.resume_extra = {}
     if cfg.style != "zoo" or cfg.identity_mesh:
-        name = "user" if cfg.identity_mesh else cfg.style  # what the log and dt.pt call it
+        name = style_name(cfg)  # what the log and dt.pt call it
         summary, extra, dt, z_ex = run_style(ctx, name, 0, state)
         extra.update(ds=_ds_info(ctx), total_seconds=time.time() - t_start)
         atomic_write_text(run.out / "extra_metrics.json", json.dumps(extra, indent=2))
@@ -768,6 +770,12 @@ def run_lego(cfg: LegoConfig, run: RunContext) -> dict:
     return {"styles": done, "mean": mean}
 
 
+def style_name(cfg: LegoConfig) -> str:
+    """What a one-style run's outputs call its style: "user" for a user pair (identity_mesh=,
+    whatever `style` says), else `style`."""
+    return "user" if cfg.identity_mesh else cfg.style
+
+
 def _ds_info(ctx: _Ctx) -> dict:
     return {k: v for k, v in ctx.ds_info.items() if isinstance(v, (int, float, str, bool))}
 
@@ -797,7 +805,7 @@ def _applications(ctx: _Ctx, dt, beta_show) -> None:
         settings=RenderSettings(spp=2),
     )
     other, other_name = ds.state_dict(), "source"
-    if cfg.interp_style and cfg.interp_style != cfg.style:
+    if cfg.interp_style and (cfg.identity_mesh or cfg.interp_style != cfg.style):
         with torch.enable_grad():
             st = get_style(cfg.interp_style)
             b = torch.randn(fm.n_shape, generator=torch.Generator().manual_seed(cfg.exemplar_seed))
@@ -820,7 +828,7 @@ def _applications(ctx: _Ctx, dt, beta_show) -> None:
         v = net(fm.template, beta_show, z_e)[0]
         tiles.append(_normals_image(rend.render(v, seed=0)))
     run.log_image(
-        f"applications/interpolation_{other_name}_to_{cfg.style or 'user'}",
+        f"applications/interpolation_{other_name}_to_{style_name(cfg)}",
         np.concatenate(tiles, 1),
     )
     frames = []

@@ -207,6 +207,10 @@ WHOLE_HEAD_FRACTION = 0.2
 # an exemplar pair whose vertices differ by at most this fraction of the identity mesh's RMS
 # radius differs by rounding (a mesh written again with fewer digits), not by a style
 ROUNDING_FRACTION = 1e-5
+# ... and a vertex moved by more than this many RMS radii of the identity mesh is an outlier (a
+# typo, a stray vertex in the sculpting tool): the zoo's largest move, unicorn_horn's, is 0.32;
+# a vertex 1e30 away used to pass and end the run's first step with an infinite loss
+OUTLIER_RADII = 10.0
 
 
 def pair_problem(identity: torch.Tensor, stylized: torch.Tensor) -> str:
@@ -223,6 +227,13 @@ def pair_problem(identity: torch.Tensor, stylized: torch.Tensor) -> str:
         return (
             f"the stylised mesh differs from the identity mesh by at most {most:.3g} "
             f"({most / radius:.1e} of the face's radius): rounding, not a style to learn"
+        )
+    if not most <= OUTLIER_RADII * radius:  # (NaN-safe)
+        k = int((b - a).norm(dim=-1).argmax())
+        return (
+            f"vertex {k + 1} (counting from 1) moved by {most:.3g}, {most / radius:.3g} times "
+            f"the face's radius: an outlier, not a style (a style moves a vertex by at most "
+            f"{OUTLIER_RADII:g} radii)"
         )
     return ""
 

@@ -36,8 +36,10 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -45,6 +47,7 @@ import numpy as np
 
 from drlab.framework.atomic import check_output_dir, staged_output
 from drlab.framework.errors import DrlabInputError
+from drlab.runs.wrinkles import selfcheck
 
 FIT_METHODS = (
     "regressor_generator_fit",
@@ -322,6 +325,10 @@ def _light(p: Path, k: int, d) -> tuple[list, float]:
     return xyz, s
 
 
+#: a config override on the command line, KEY=VALUE with a dotted KEY
+OVERRIDE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z0-9_]+)*=")
+
+
 def parse(argv: Sequence[str]):
     from drlab.framework.cli.args import ArgumentParser
 
@@ -352,7 +359,8 @@ def parse(argv: Sequence[str]):
         "--config", action="append", default=[], help="extra YAML over runs/wrinkles/config.yaml"
     )
     args, rest = p.parse_known_args(list(argv))
-    images = [a for a in args.images if "=" not in a or Path(a).exists()]
+    # KEY=VALUE overrides have a dotted key; "shots/a=1.exr" is a file name, missing or not
+    images = [a for a in args.images if not OVERRIDE.match(a) or Path(a).exists()]
     overrides = [a for a in args.images if a not in images] + rest
     bad = [o for o in overrides if "=" not in o or o.startswith("-")]
     if bad:
@@ -524,13 +532,24 @@ def fit_capture(
     from drlab.framework.render.backend import init, render_threads
     from drlab.runs.wrinkles.build import build_all
     from drlab.runs.wrinkles.experiment import fit_options, make_patch, resample
-    from drlab.runs.wrinkles.fitting import ShadingObjective, fit, torch_threads
+    from drlab.runs.wrinkles.fitting import DEPTH_RANGE, ShadingObjective, fit, torch_threads
     from drlab.runs.wrinkles.microgeometry import simulate
+    from drlab.scenes.skin_patch import height_normals
 
     init()
     n_in = images[0].shape[0]
     lights_c, e_fit, q = canonical_lights(lights, intensities, side)
     check_exposures(images, lights_c, e_fit, names)
+    ps, amap = selfcheck.photometric_check(images, lights_c, e_fit, REF_SIDE, q)
+    removed = ps is not None and ps["albedo_spread"] > selfcheck.ALBEDO_SPREAD
+    if removed:
+        warnings.warn(
+            f"the albedo varies across the patch by +-{100 * ps['albedo_spread']:.0f} % "
+            "(photometric stereo): the images are divided by that albedo map (albedo_map.exr) "
+            "before the fit, whose patch has one albedo (it read such a variation as relief)",
+            stacklevel=2,
+        )
+        images = selfcheck.divide_albedo_map(images, amap)
     c = REF_SIDE / float(side)
     with torch_threads(1), render_threads(1 if cfg.deterministic else None):
         t0 = time.time()
@@ -589,11 +608,20 @@ def fit_capture(
         k = rerender_factor(images, ren)
         ren = [(x.numpy().astype(np.float64) * k).astype(np.float32) for x in ren]
         gains = check_rerender_gains(images, ren, names)
+        if removed:  # the re-renders with the capture's albedo map, to compare with the captures
+            inv = [np.asarray(x, np.float64) for x in selfcheck.divide_albedo_map(ren, 1 / amap)]
+            ren = [x.astype(np.float32) for x in inv]
+        n_ps = n_in if ps is None else ps["size"]
+        h_ps = h_sim if n_ps == n_in else simulate(r.params, n_ps, seed=obj.sim_seed)
+        fit_slope, _ = selfcheck.mean_slope_deg(
+            height_normals(np.asarray(h_ps, np.float64) * r.depth * sp.height_scale, REF_SIDE)
+        )
     albedo = np.clip(sp.albedo_linear * k * q, 0.0, None)
+    bound = selfcheck.depth_at_bound(r.depth, DEPTH_RANGE)
+    for msg in selfcheck.fit_warnings(ps, albedo, fit_slope, bound):
+        warnings.warn(msg, stacklevel=2)
     depth_scale = float(sp.height_scale * r.depth / c)  # world units per simulator unit
     if float(np.max(albedo)) > 1.0:
-        import warnings
-
         warnings.warn(
             f"fitted albedo {np.round(albedo, 3).tolist()} is above 1 (more light than a white "
             "patch reflects): check LIGHTS.json's intensities and the images' exposure/units"
@@ -629,6 +657,10 @@ def fit_capture(
         "fit_size": int(cfg.size),
         "n_images": len(images),
         "rerender_gain_per_image": gains.tolist(),
+        "depth_at_bound": bound,
+        "relief_slope_deg": fit_slope,
+        "photometric_stereo": ps,
+        "albedo_map_removed": bool(removed),
         "lights": [
             {"position": l.tolist(), "intensity": float(e)} for l, e in zip(lights, intensities)
         ],
@@ -639,6 +671,7 @@ def fit_capture(
         "height": (h_sim * depth_scale).astype(np.float32),
         "rerenders": ren,
         "summary": summary,
+        "albedo_map": amap if removed else None,
     }
 
 
@@ -682,9 +715,12 @@ def write_outputs(out: Path, result: dict, exposure: float = 1.0) -> None:
     from drlab.framework.imaging.files import write_exr, write_png
     from drlab.framework.imaging.previews import srgb8_image
 
-    with staged_output(out, stale=["rerender_*"]) as tmp:  # an earlier fit's, maybe more lights
+    stale = ["rerender_*", "albedo_map.exr"]  # an earlier fit's (more lights, a varied albedo)
+    with staged_output(out, stale=stale) as tmp:
         (tmp / "params.json").write_text(json_text(result["params"]))
         write_exr(tmp / "displacement.exr", np.asarray(result["height"], np.float32))
+        if result.get("albedo_map") is not None:  # (H, W) mean 1: the capture's over its mean
+            write_exr(tmp / "albedo_map.exr", np.asarray(result["albedo_map"], np.float32))
         for k, img in enumerate(result["rerenders"]):
             write_exr(tmp / f"rerender_{k}.exr", img)
             write_png(tmp / f"rerender_{k}.png", srgb8_image(img, exposure))

@@ -126,8 +126,8 @@ def validate(cfg: WrinklesConfig) -> None:
         if getattr(cfg, key) not in ("bump", "geometry"):
             bad(key, getattr(cfg, key), "choose bump or geometry")
     modes = [m for m in cfg.ps_modes if m not in ("bump", "geometry")]
-    if modes:
-        bad("ps_modes", list(cfg.ps_modes), "choose from bump, geometry")
+    if modes or not cfg.ps_modes:  # none: the photometric stereo stage would average nothing
+        bad("ps_modes", list(cfg.ps_modes), "choose one or more of bump, geometry")
     if not 3 <= cfg.n_lights <= len(TRUE_LIGHTS):
         bad("n_lights", cfg.n_lights, f"must be in [3, {len(TRUE_LIGHTS)}]")
     if not 1 <= cfg.fit_lights <= cfg.n_lights:

@@ -166,7 +166,24 @@ def run_sweep(
     when all are done): which keys a trial's summary holds is known only once it ran, the
     trials themselves succeeded, and fixing the spec's metric and rerunning reuses them."""
     spec = load_spec(spec_path)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"--out {out}: not a directory")
+    old = read_existing(out) if out.is_dir() else None
     registry.load_plugins(plugins)
+    # a rerun runs with the plugins the sweep was started with (its trials, resumed or new,
+    # would otherwise swap a plugin's loss or experiment for drlab's own)
+    saved = (old or {}).get("plugins")
+    registry.load_recorded_plugins(saved, str(out / "index.sqlite"))
+    records = registry.plugin_records(saved, plugins)
+    added = [r["plugin"] for r in records[len(saved or []) :]]
+    if old is not None and added:
+        print(
+            f"drlab sweep: warning: plugin(s) {', '.join(added)} not used by the earlier runs in "
+            f"{out}: its finished trials are kept as they ran",
+            file=sys.stderr,
+            flush=True,
+        )
     exp = registry.get_experiment(spec["experiment"])
     base = overrides_list(spec.get("overrides"))
     metric = spec.get("metric") or {}
@@ -176,13 +193,9 @@ def run_sweep(
         raise SweepError(f"--workers {workers!r}: must be a positive integer")
     if engine not in ("local", "ray"):
         raise SweepError(f"--engine {engine!r}: must be local or ray")
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise SweepError(f"--out {out}: not a directory")
     if out.exists() and any(out.iterdir()) and not (out / "index.sqlite").exists():
         raise SweepError(f"--out {out}: exists, is not empty and holds no sweep (index.sqlite)")
     check_writable_dir(out, "--out")
-    old = read_existing(out) if out.is_dir() else None
 
     def make_trial(i: int, params: Dict[str, Any], tag: str = "") -> Dict[str, Any]:
         ovr = base + list(params.items())
@@ -254,6 +267,7 @@ def run_sweep(
         index.set_meta("spec", spec)
         index.set_meta("experiment", exp.name)
         index.set_meta("metric", metric)
+        index.set_meta("plugins", records)
         if (old or {}).get("metric") != metric:
             index.set_metric_column(metric_name)
         if not use_optuna:
@@ -288,7 +302,7 @@ def run_sweep(
                 "overrides": [list(o) for o in t["overrides"]],
                 "run_dir": t["run_dir"],
                 "log_path": str(out / "logs" / f"{t['id']}.log"),
-                "plugins": list(plugins),
+                "plugins": [r["plugin"] for r in records],
                 "metric": metric_name,
                 "tensorboard": tensorboard,
             }

@@ -118,6 +118,40 @@ def test_plugin_may_replace_a_builtin_when_it_says_so(tmp_path):
     assert abs(rec["loss/toy_l1"] - 7.0) < 1e-6
 
 
+def test_an_experiment_may_replace_a_builtin_when_it_says_so(tmp_path):
+    """`@experiment("toy", ..., replace=True)`: the refusal of a clash tells the user to pass
+    replace=True, which `@experiment` did not accept (a TypeError)."""
+    plug = _write(
+        tmp_path / "mytoy.py",
+        PLAIN_EXP.replace(
+            '@experiment("NAME", config=Cfg)', '@experiment("toy", config=Cfg, replace=True)'
+        ),
+    )
+    out = tmp_path / "r"
+    r = _drlab(["run", "toy", "--plugin", str(plug), "--out", str(out)])
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "summary.json").read_text()) == {"mode": "fast"}
+
+
+def test_a_check_hook_that_raises_is_one_line(tmp_path):
+    """An experiment's `check=` that meets a missing file through open() (FileNotFoundError,
+    not DrlabInputError): one line, exit 2, no run directory (a 15-line traceback, exit 1)."""
+    plug = _write(
+        tmp_path / "chk.py",
+        PLAIN_EXP.replace("NAME", "chk_exp")
+        .replace(
+            "from drlab import experiment",
+            "from drlab import experiment\n\ndef chk(cfg):\n    open('/nonexistent/mesh.obj')\n",
+        )
+        .replace("config=Cfg)", "config=Cfg, check=chk)"),
+    )
+    out = tmp_path / "r"
+    r = _drlab(["run", "chk_exp", "--plugin", str(plug), "--out", str(out)])
+    _refused(
+        r, out, "chk_exp: the config's check failed: FileNotFoundError", "/nonexistent/mesh.obj"
+    )
+
+
 def test_two_plugins_registering_one_experiment_name_clash(tmp_path):
     """Two files (even of the same file name) defining experiment `dup`: the second is refused
     naming the first file (it used to replace it silently)."""

@@ -145,6 +145,11 @@ def test_lego_apply_brings_a_mesh_in_other_units_and_pose_into_the_models_frame(
     rep = {m["output"]: m for m in json.loads((out / "apply.json").read_text())["meshes"]}
     assert rep["face_000.obj"]["alignment"] is None  # in the frame: used as it is
     assert abs(rep["moved.obj"]["alignment"]["scale"] * s - 1) < 0.02
+    # the added displacement in the file's units: x40 for the moved copy (it was model units)
+    for name, k in (("face_000.obj", 1.0), ("moved.obj", s)):
+        m = rep[name]
+        assert m["mean_added_in_file_units"] == pytest.approx(np.linalg.norm(offset) * k, rel=0.02)
+        assert m["mean_added_displacement"] == pytest.approx(np.linalg.norm(offset), rel=0.02)
     # fitted in the model's frame, the moved copy fits no worse than the original
     assert rep["moved.obj"]["fit_error"] <= 1.1 * rep["face_000.obj"]["fit_error"]
 

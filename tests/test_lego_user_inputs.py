@@ -272,24 +272,46 @@ def test_an_exemplar_pair_that_differs_by_rounding_only_is_refused(setup, tmp_pa
         ExemplarPair.load(src, tmp_path / "again.obj", fm)
 
 
-@pytest.mark.parametrize("far", [1e30, 10.0])
-def test_an_exemplar_pair_with_an_outlier_vertex_is_refused(setup, tmp_path, far):
-    """One vertex of the stylised mesh at x = 1e30 (or 10: 16 radii of the face) is a
-    stray vertex, not a style: one line naming the file and the vertex (1e30 was accepted, and
-    the run died at its first step with an infinite loss, leaving a run directory)."""
-    from drlab.framework.errors import DrlabInputError
+def _with_stray_vertex(src, path, far):
+    """`src` with vertex 101's x set to `far`, written to `path`."""
     from drlab.framework.geometry.mesh import load_mesh
-    from drlab.runs.lego.styles import ExemplarPair
 
-    _, src, fm, _ = setup
     m = load_mesh(src)
     v = m.positions64().copy()
     v[100, 0] = far
     lines = [f"v {a:.17g} {b:.17g} {c:.17g}" for a, b, c in v.tolist()]
     lines += [f"f {a} {b} {c}" for a, b, c in (m.faces + 1).tolist()]
-    (tmp_path / "stray.obj").write_text("\n".join(lines) + "\n")
-    with pytest.raises(DrlabInputError, match=r"stray.obj: vertex 101 .* an outlier, not a style"):
-        ExemplarPair.load(src, tmp_path / "stray.obj", fm)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("far", [1e30, 10.0])
+def test_an_exemplar_pair_with_a_stray_vertex_is_refused(setup, tmp_path, far):
+    """One vertex of the stylised mesh at x = 1e30 (or 10: 16 radii of the face) is a
+    stray vertex, not a style: one line naming the file and the vertex (1e30 was accepted, and
+    the run died at its first step with an infinite loss, leaving a run directory)."""
+    from drlab.framework.errors import DrlabInputError
+    from drlab.runs.lego.styles import ExemplarPair
+
+    _, src, fm, _ = setup
+    bad = _with_stray_vertex(src, tmp_path / "stray.obj", far)
+    with pytest.raises(DrlabInputError, match=r"stray.obj: vertex 101 .* a stray vertex"):
+        ExemplarPair.load(src, bad, fm)
+
+
+@pytest.mark.parametrize("far", [30.0, 1e6])
+def test_apply_refuses_a_mesh_with_a_stray_vertex(setup, tmp_path, capsys, far):
+    """`drlab lego apply` of a face with one vertex 30 units off (48 median radii): the
+    alignment's scale came from every vertex, so the whole output was 57 % wrong (55x at 300,
+    vertices moved by 2e5 at 1e6), exit 0 and nothing said. Now one line, exit 2, nothing
+    written; a vertex 3 units off (5 radii, output fine) still runs."""
+    runs, src, _, _ = setup
+    bad = _with_stray_vertex(src, tmp_path / "stray.obj", far)
+    out = tmp_path / "out"
+    assert main(["lego", "apply", str(runs["offset"]), str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "vertex 101" in err[0] and "stray vertex" in err[0], err
+    assert not out.exists()
 
 
 def test_a_whole_head_move_in_a_user_pair_warns_once(setup, tmp_path):

@@ -179,3 +179,27 @@ def test_a_killed_run_is_shown_stopped_not_running(sweep_dir, tmp_path, capsys):
         assert "status-running" in (sw / "report.html").read_text()
     finally:
         lock.release()
+
+
+def test_sweep_report_follows_each_trials_summary(sweep_dir, tmp_path):
+    """A trial extended with --resume (its summary.json rewritten) after the sweep: the report
+    shows the file's numbers, with a note, not the index's old ones; a trial whose metric is
+    NaN or missing says so instead of a blank cell like both."""
+    sw = tmp_path / "sw"
+    shutil.copytree(sweep_dir, sw)
+    a, b = sorted((sw / "trials").iterdir())
+    s = json.loads((a / "summary.json").read_text())
+    old = s["mse"]
+    (a / "summary.json").write_text(json.dumps({**s, "mse": 1.25e-7}))
+    (b / "summary.json").write_text(json.dumps({**s, "mse": "nan"}))
+    assert cli_report([str(sw)]) == 0
+    rows = re.findall(r"<tr.*?</tr>", (sw / "report.html").read_text())
+    ra = [t for t in rows if a.name in t][0]
+    rb = [t for t in rows if b.name in t][0]
+    assert "1.25e-07" in ra and "summary.json changed since the sweep ran" in ra
+    assert f"{old:.4g}" not in ra
+    assert "<td>nan</td>" in rb, rb
+    (b / "summary.json").write_text(json.dumps({k: v for k, v in s.items() if k != "mse"}))
+    assert cli_report([str(sw)]) == 0
+    rows = re.findall(r"<tr.*?</tr>", (sw / "report.html").read_text())
+    assert "<td>missing</td>" in [t for t in rows if b.name in t][0]

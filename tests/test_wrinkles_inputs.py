@@ -166,6 +166,7 @@ def test_two_lights_at_one_position_warn(tmp_path):
         (["--budget", "99999999999999999999"], "--budget 99999999999999999999: must be in"),
         (["--side", "1e30"], "--side 1e+30: must be in"),
         (["--side", "1e-30"], "--side 1e-30: must be in"),
+        (["--budget", "1"], "--budget 1: must be in [3, "),  # it spent 3
     ],
 )
 def test_cli_out_of_range_numbers_exit_2(tmp_path, capsys, extra, why):
@@ -205,3 +206,36 @@ def test_json_outputs_are_strict():
 
     text = json_text({"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": 2.5}})
     assert json.loads(text) == {"a": None, "b": [1.0, None], "c": {"d": 2.5}}
+
+
+def test_images_past_the_simulators_size_are_refused_up_front():
+    """4100 px: refused with the other image checks (it failed after the whole fit, 39 s and
+    1.6 GB later, naming neither the image nor the remedy)."""
+    from drlab.runs.wrinkles.cli import MAX_SIZE, check_images
+
+    big = np.broadcast_to(np.float32(0.5), (MAX_SIZE + 4, MAX_SIZE + 4, 3))
+    with pytest.raises(DrlabInputError, match=r"big.exr: image is 4100x4100; at most 4096x4096"):
+        check_images(["big.exr"], [big])
+
+
+def test_a_png_with_clipped_highlights_warns(tmp_path):
+    """8-bit PNG with 10 % of its values at 255: a warning naming the file (it was silent);
+    one with a few (0.2 %) does not warn."""
+    import warnings
+
+    from PIL import Image
+
+    from drlab.runs.wrinkles.cli import read_capture
+
+    g = np.random.default_rng(1).integers(20, 250, size=(64, 64, 3)).astype(np.uint8)
+    for frac, warns in ((0.10, True), (0.002, False)):
+        a = g.copy()
+        a.reshape(-1)[: int(frac * a.size)] = 255
+        Image.fromarray(a).save(tmp_path / "c.png")
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            read_capture(tmp_path / "c.png")
+        said = [str(w.message) for w in seen if "top code" in str(w.message)]
+        assert bool(said) == warns, (frac, said)
+        if warns:
+            assert said[0].startswith(f"{tmp_path / 'c.png'}: 10.0 % of its values")

@@ -82,6 +82,14 @@ def test_albedo_map_and_its_removal():
         assert np.abs(o - want)[inner].max() < 0.01 * want.max()
 
 
+def test_the_albedo_map_is_removed_only_when_it_varies_and_the_patch_is_flat():
+    ps = {"albedo_spread": 0.2, "tilt_deg": 0.5}
+    assert selfcheck.remove_albedo_map(ps)
+    assert not selfcheck.remove_albedo_map({**ps, "albedo_spread": 0.05})  # a tilt's error
+    assert not selfcheck.remove_albedo_map({**ps, "tilt_deg": 8.0})
+    assert not selfcheck.remove_albedo_map(None)
+
+
 def test_depth_at_bound():
     b = (0.25, 4.0)
     assert selfcheck.depth_at_bound(0.25, b) == "lower"

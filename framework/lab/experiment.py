@@ -97,6 +97,7 @@ def experiment(
     check: Optional[Callable[[Any], None]] = None,
     quick: Optional[Callable[[Any], Any]] = None,
     loss_args: Optional[Sequence[str]] = None,
+    replace: bool = False,
 ):
     """Register `fn(cfg, run) -> dict` as experiment `name` with dataclass config `config`.
 
@@ -111,6 +112,7 @@ def experiment(
     `loss_args`: how the experiment calls the losses of its `losses:` (and `*_losses:`) dicts (e.g.
     ``("pred", "target")`` for ``fn(pred, target)``); a loss that cannot be called so is refused
     (exit 2, naming ``losses.NAME`` and the loss's signature) before anything is written.
+    `replace`: take a name drlab or another plugin holds (refused otherwise, naming who).
     """
     check_config_class(config)
     flags = dict(flags or {})
@@ -130,7 +132,7 @@ def experiment(
             quick=quick,
             loss_args=None if loss_args is None else tuple(loss_args),
         )
-        registry.register_experiment(name, spec)
+        registry.register_experiment(name, spec, replace=replace)
         fn.__drlab_experiment__ = spec
         return fn
 

@@ -290,6 +290,33 @@ def run_report_html(run_dir: Path, out_html: Path) -> str:
     return _page(f"drlab run {name}", "".join(body))
 
 
+def follow_summary(row: Dict[str, Any]) -> None:
+    """A done trial's `row` (from the sweep's index) takes its run directory's summary.json
+    when that changed since the sweep recorded it (the trial extended with ``--resume``): the
+    report shows the numbers the trial's files hold, as the next ``drlab sweep`` would (it
+    showed the index's old ones), with a note in its error column."""
+    if row.get("status") != "done" or not row.get("run_dir"):
+        return
+    try:
+        summary = json.loads((Path(str(row["run_dir"])) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(summary, dict) and summary != row.get("metrics"):
+        row["metrics"] = summary
+        row["error"] = "summary.json changed since the sweep ran: its numbers are shown"
+
+
+def _no_metric(row: Dict[str, Any], mname: Optional[str]) -> str:
+    """The metric cell of a trial without a finite metric: what its summary holds instead
+    ("nan", "inf", "missing"; empty while it has no summary), not a blank for all three."""
+    if not mname or row.get("status") != "done":
+        return ""
+    from drlab.framework.lab import config as cfgmod
+
+    v = cfgmod.get_dotted(row.get("metrics") or {}, mname)
+    return "missing" if v is None else esc(str(v))
+
+
 def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
     from drlab.framework.lab.sweep import best_trial
 
@@ -300,7 +327,8 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
     mname = mname if isinstance(mname, str) else None
     mode = mode if mode in ("min", "max") else "min"
     sign = 1 if mode == "min" else -1
-    for r in rows:  # the sweep's metric, from each trial's stored summary
+    for r in rows:  # the sweep's metric, from each trial's own summary.json
+        follow_summary(r)
         r["metric"] = trial_metric(r, mname)
         mark_stopped(r)
     rows.sort(key=lambda r: (r["metric"] is None, sign * (r["metric"] or 0.0), r["idx"] or 0))
@@ -338,7 +366,7 @@ def write_sweep_report(sweep_dir: Path, trial_reports: bool = True) -> Path:
             link,
             f"<span class='status-{esc(r['status'])}'>{esc(r['status'])}</span>",
             *[esc(_fmt((r["params"] or {}).get(k, ""))) for k in pkeys],
-            esc(_fmt(r["metric"])) if r["metric"] is not None else "",
+            esc(_fmt(r["metric"])) if r["metric"] is not None else _no_metric(r, mname),
             *[esc(_fmt((r["metrics"] or {}).get(k, ""))) for k in skeys],
             esc(str(r["error"] or "")[:200]),
         ]

@@ -272,7 +272,15 @@ def prepare(
     check_loss_names(cfg_dict)
     check_loss_calls(cfg_dict, spec.loss_args)
     if spec.check is not None:  # the files the config names, before the run dir is written
-        spec.check(cfg)
+        try:
+            spec.check(cfg)
+        except DrlabInputError:
+            raise
+        except Exception as exc:  # np.load, PIL, open...: what the check met is the input's
+            one = " ".join(str(exc).split())
+            raise DrlabInputError(
+                f"{spec.name}: the config's check failed: {type(exc).__name__}: {one}"
+            ) from None
     if spec.quick is not None and getattr(cfg, "quick", False):
         warn_quick_caps(spec.quick, cfg, ovr)
     already_done = False

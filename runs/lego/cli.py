@@ -19,8 +19,9 @@ from the untouched face's (measured on a no_nose run: 2.12 % against 1.91 % of t
 size). The input's vertices are kept in float64 and written with the digits that read back
 the same numbers. ``DIR/apply.json`` lists, per
 mesh, the fit error |D_S(z) - V| in model units (a large one means the mesh is far from what
-the face model can express), the mean displacement added and the alignment used (null when
-none was needed).
+the face model can express), the mean displacement added (``mean_added_displacement`` in model
+units, ``mean_added_in_file_units`` in the input's) and the alignment used (null when none was
+needed).
 
 A run of ``--style zoo`` holds one D_T per style (``dt/NAME.pt``): pick one with ``--style``.
 Bad input (missing run dir or D_T, a run of another face model, a bad or foreign-topology mesh,
@@ -295,6 +296,7 @@ def cmd_lego(argv: Sequence[str]) -> int:
         for src, stem, (V, faces) in zip(a.meshes, stems, meshes):
             res, fit, added, sim = apply_style(ds, dt, fm, V, a.fit_steps)
             v64 = res.numpy()
+            in_file = float((res - V.double()).norm(dim=-1).mean())  # the input's units
             save_mesh(tmp / f"{stem}.obj", Mesh(v64, faces, name=stem, source_vertices=v64))
             report.append(
                 {
@@ -302,6 +304,7 @@ def cmd_lego(argv: Sequence[str]) -> int:
                     "output": f"{stem}.obj",
                     "fit_error": fit,
                     "mean_added_displacement": added,
+                    "mean_added_in_file_units": in_file,
                     "alignment": None if sim is None else sim.as_dict(),
                 }
             )
@@ -316,8 +319,10 @@ def cmd_lego(argv: Sequence[str]) -> int:
                     stacklevel=1,
                 )
             moved = "" if sim is None else f", aligned to the model's frame (scale {sim.scale:.4g})"
+            units = "" if sim is None else f" model units, {in_file:.4g} in the file's"
             print(
-                f"{src} -> {out / (stem + '.obj')} (fit error {fit:.5f}, added {added:.5f}{moved})"
+                f"{src} -> {out / (stem + '.obj')} (fit error {fit:.5f}, added {added:.5f}"
+                f"{units}{moved})"
             )
         write_json(tmp / "apply.json", {"run": str(run_dir), "dt": str(dt_path), "meshes": report})
         out.mkdir(parents=True, exist_ok=True)

@@ -207,10 +207,6 @@ WHOLE_HEAD_FRACTION = 0.2
 # an exemplar pair whose vertices differ by at most this fraction of the identity mesh's RMS
 # radius differs by rounding (a mesh written again with fewer digits), not by a style
 ROUNDING_FRACTION = 1e-5
-# ... and a vertex moved by more than this many RMS radii of the identity mesh is an outlier (a
-# typo, a stray vertex in the sculpting tool): the zoo's largest move, unicorn_horn's, is 0.32;
-# a vertex 1e30 away used to pass and end the run's first step with an infinite loss
-OUTLIER_RADII = 10.0
 
 
 def pair_problem(identity: torch.Tensor, stylized: torch.Tensor) -> str:
@@ -227,13 +223,6 @@ def pair_problem(identity: torch.Tensor, stylized: torch.Tensor) -> str:
         return (
             f"the stylised mesh differs from the identity mesh by at most {most:.3g} "
             f"({most / radius:.1e} of the face's radius): rounding, not a style to learn"
-        )
-    if not most <= OUTLIER_RADII * radius:  # (NaN-safe)
-        k = int((b - a).norm(dim=-1).argmax())
-        return (
-            f"vertex {k + 1} (counting from 1) moved by {most:.3g}, {most / radius:.3g} times "
-            f"the face's radius: an outlier, not a style (a style moves a vertex by at most "
-            f"{OUTLIER_RADII:g} radii)"
         )
     return ""
 
@@ -329,5 +318,32 @@ def load_template_mesh(path, fm, with_faces: bool = False):
     v = m.positions64()
     if not np.isfinite(v).all():
         raise DrlabInputError(f"{path}: non-finite vertex coordinates")
+    far = stray_vertex(v)
+    if far is not None:
+        k, ratio = far
+        raise DrlabInputError(
+            f"{path}: vertex {k + 1} (counting from 1) lies {ratio:.3g} times the face's median "
+            f"radius from its centre (a face's vertices lie within {STRAY_RADII / 4:g}): a stray "
+            "vertex, which would set the whole mesh's alignment; fix or remove it"
+        )
     verts = torch.as_tensor(v, dtype=torch.float64)
     return (verts, np.asarray(m.faces, np.int64)) if with_faces else verts
+
+
+#: a vertex farther than this many median radii from a mesh's median point is a stray one: the
+#: model's faces, +-1.5 sigma identities and the zoo's styles included, reach 2.5; a vertex at
+#: 48 radii made `drlab lego apply`'s alignment shrink the whole face (the style came out 57 %
+#: wrong, and 55x its size at 480 radii) with nothing said
+STRAY_RADII = 10.0
+
+
+def stray_vertex(vertices: np.ndarray) -> Optional[tuple]:
+    """(index, distance over the median distance) of the vertex (N, 3) farthest from the
+    vertices' median point when that ratio exceeds `STRAY_RADII`, else None. Median-based, so
+    one stray vertex cannot hide itself by moving the centre or the radius."""
+    v = np.asarray(vertices, np.float64)
+    d = np.linalg.norm(v - np.median(v, 0), axis=1)
+    k = int(d.argmax())
+    med = float(np.median(d))
+    ratio = d[k] / med if med > 0 else float("inf")
+    return (k, float(ratio)) if ratio > STRAY_RADII else None

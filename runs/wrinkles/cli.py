@@ -6,7 +6,7 @@ for tests).
 
 Inputs: one image per point light, of a flat skin patch seen straight from above: linear EXR
 (R, G, B or Y, half or float, plain or one layer's) or PNG (sRGB, or the power law its gAMA
-chunk names), square, any size >= 64 px, all the same size, opaque (an alpha channel must be 1
+chunk names), square, 64 to 4096 px, all the same size, opaque (an alpha channel must be 1
 everywhere), in the patch frame of `scenes/skin_patch.py` (patch centred at the origin in
 z = 0, side S world units in [1e-6, 1e6] (default 0.6), orthographic camera on +z, row 0 at
 +y). Values in any linear unit (the fit is exposure-free; noise below zero down to -0.1 x an
@@ -59,7 +59,9 @@ FIT_METHODS = (
     "cmaes",
 )
 MIN_SIZE = 64
+MAX_SIZE = 4096  # the simulator's largest map (`microgeometry.simulate`)
 MAX_BUDGET = 1_000_000  # evaluations (about a day at the default size)
+MIN_BUDGET = 3  # the depth search's own evaluations: a budget of 1 or 2 spent 3
 SIDE_RANGE = (1e-6, 1e6)  # world units: float32 renders of the patch stay exact enough
 
 
@@ -149,12 +151,26 @@ def _read_exr_capture(p: Path) -> tuple[np.ndarray, Optional[np.ndarray]]:
     return a, None if alpha is None else plane(alpha)
 
 
+#: a PNG capture with more than this fraction of its colour values at the top code warns: a
+#: clipped highlight is not the radiance (15 % at 255 moved the albedo's red by 4.5 % and the
+#: wrinkles' orientation by 39 degrees, probe 50)
+CLIPPED_WARN = 0.005
+
+
 def _read_png_capture(p: Path) -> tuple[np.ndarray, Optional[np.ndarray]]:
     """(linear float32 (H, W, 3), alpha (H, W) or None) of a PNG capture (`_read_png`)."""
     x, gamma = _read_png(p)
     planes = x.shape[-1]
     alpha = x[..., -1] if planes in (2, 4) else None
     x = np.repeat(x[..., :1], 3, -1) if planes <= 2 else x[..., :3]
+    clipped = float((x >= 1.0).mean())
+    if clipped > CLIPPED_WARN:
+        warnings.warn(
+            f"{p}: {100 * clipped:.1f} % of its values are at the PNG's top code (clipped "
+            "highlights, not radiance): they bias the albedo and the relief; expose lower or "
+            "use a linear EXR",
+            stacklevel=2,
+        )
     return png_to_linear(np.clip(x, 0, 1), gamma).astype(np.float32), alpha
 
 
@@ -198,6 +214,10 @@ def check_images(paths: Sequence, images: Sequence[np.ndarray]) -> int:
             raise DrlabInputError(f"{p}: image is {w}x{h}; the patch images must be square")
         if h < MIN_SIZE:
             raise DrlabInputError(f"{p}: image is {w}x{h}; need at least {MIN_SIZE}x{MIN_SIZE}")
+        if h > MAX_SIZE:  # the simulator's largest map: it failed after the whole fit
+            raise DrlabInputError(
+                f"{p}: image is {w}x{h}; at most {MAX_SIZE}x{MAX_SIZE} (resample it down)"
+            )
         if size is None:
             size = h
         elif h != size:
@@ -337,7 +357,9 @@ def parse(argv: Sequence[str]):
         description="Fit skin micro-geometry parameters, depth scale and albedo to images of a "
         "flat skin patch under known point lights (one image per light).",
     )
-    p.add_argument("images", nargs="+", help="square images (.exr linear or .png sRGB), >= 64 px")
+    p.add_argument(
+        "images", nargs="+", help="square images (.exr linear or .png sRGB), 64 to 4096 px"
+    )
     p.add_argument(
         "--lights", required=True, help='JSON [{"position": [x,y,z], "intensity": s}, ...]'
     )
@@ -374,8 +396,11 @@ def parse(argv: Sequence[str]):
         raise DrlabInputError(
             f"--side {args.side:g}: must be in [{SIDE_RANGE[0]:g}, {SIDE_RANGE[1]:g}] world units"
         )
-    if args.budget is not None and not 1 <= args.budget <= MAX_BUDGET:
-        raise DrlabInputError(f"--budget {args.budget}: must be in [1, {MAX_BUDGET}]")
+    if args.budget is not None and not MIN_BUDGET <= args.budget <= MAX_BUDGET:
+        raise DrlabInputError(
+            f"--budget {args.budget}: must be in [{MIN_BUDGET}, {MAX_BUDGET}] (the depth "
+            f"search alone takes {MIN_BUDGET} evaluations)"
+        )
     out = Path(args.out)
     hint = "add --overwrite to replace an earlier fit there"
     if check_output_dir(out, "--out", args.overwrite, hint):
@@ -541,7 +566,7 @@ def fit_capture(
     lights_c, e_fit, q = canonical_lights(lights, intensities, side)
     check_exposures(images, lights_c, e_fit, names)
     ps, amap = selfcheck.photometric_check(images, lights_c, e_fit, REF_SIDE, q)
-    removed = ps is not None and ps["albedo_spread"] > selfcheck.ALBEDO_SPREAD
+    removed = selfcheck.remove_albedo_map(ps)
     if removed:
         warnings.warn(
             f"the albedo varies across the patch by +-{100 * ps['albedo_spread']:.0f} % "
@@ -739,8 +764,8 @@ def cmd_fit(argv: Sequence[str]) -> int:
     lights, intensities = read_lights(args.lights, len(images))
     cfg = load_config(args.config, overrides)
     budget = int(args.budget if args.budget is not None else cfg.budget)
-    if not 1 <= budget <= MAX_BUDGET:
-        raise DrlabInputError(f"budget={budget}: must be in [1, {MAX_BUDGET}]")
+    if not MIN_BUDGET <= budget <= MAX_BUDGET:
+        raise DrlabInputError(f"budget={budget}: must be in [{MIN_BUDGET}, {MAX_BUDGET}]")
     if args.method in ("pso", "database_pso", "cmaes") and budget < 2:
         raise DrlabInputError(f"--budget {budget}: {args.method} needs at least 2 evaluations")
 

@@ -34,10 +34,11 @@ SLOPE_RATIO = 3.0
 #: a mean normal further than this from +z warns (the fit's patch lies in z = 0)
 TILT_WARN_DEG = 5.0
 #: a capture whose albedo map (`photometric_check`) spreads by more than this (robust
-#: half-range over the mean) is divided by it before the fit, which has one albedo: 0.012-0.016
-#: on uniform captures with cast shadows, 0.25 for a +-30 % albedo, which the fit read as a
+#: half-range over the mean) is divided by it before the fit, which has one albedo: 0.001-0.016
+#: on uniform captures (cast shadows included), 0.05 for a plane tilted by 8.5 degrees (whose
+#: points photometric stereo takes on z = 0), 0.21 for a +-30 % albedo, which the fit read as a
 #: relief 4x too deep (probe 50)
-ALBEDO_SPREAD = 0.05
+ALBEDO_SPREAD = 0.08
 #: photometric stereo runs on images of at most this many pixels a side (area resampled)
 MAX_SIZE = 512
 #: the relief of a fit whose depth multiplier is within this fraction of its search range's
@@ -107,6 +108,17 @@ def photometric_check(images: Sequence, lights, intensities, side: float, q: flo
         "size": n,
     }
     return summary, amap
+
+
+def remove_albedo_map(ps: Optional[dict]) -> bool:
+    """Whether a fit divides the captures by photometric stereo's albedo map (`ps`, from
+    `photometric_check`): when it spreads by more than `ALBEDO_SPREAD`, and the patch is not
+    tilted past `TILT_WARN_DEG` (then the map holds the tilt's error, not the albedo)."""
+    return (
+        ps is not None
+        and ps["albedo_spread"] > ALBEDO_SPREAD
+        and not ps["tilt_deg"] > TILT_WARN_DEG
+    )
 
 
 def divide_albedo_map(images: Sequence, amap: np.ndarray) -> list:

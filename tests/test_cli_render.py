@@ -513,3 +513,12 @@ def test_a_mesh_in_the_built_in_topology_gets_its_labels_and_own_pivots(tmp_path
     mask = read_exr(tmp_path / "o" / "part_nose_mask.exr")[0][..., 0]
     assert nose.mean() > 0.1  # the nose view is centred on the mesh's own nose
     assert np.abs(seg.sum(-1) - mask).max() < 1e-4  # the labels partition the coverage
+    # one stray vertex: it would set the alignment that places the pivots (the refusal blamed
+    # the rig, "pivots lack ['right_eye']"); now it names the vertex
+    v = moved.vertices.astype(np.float64).copy()
+    v[100, 0] = 1e6
+    write_obj(tmp_path / "stray.obj", v, moved.faces)
+    r = drlab(*"render stray.obj --rig hierarchical --res 16 --out s".split(), cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "vertex 101" in r.stderr and "stray vertex" in r.stderr
+    assert not (tmp_path / "s").exists()

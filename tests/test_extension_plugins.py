@@ -6,6 +6,8 @@ import os
 import textwrap
 from pathlib import Path
 
+import pytest
+
 from drlab.framework.testing import run_drlab
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -182,6 +184,17 @@ def test_same_plugin_given_twice_runs_once(tmp_path):
     r = _drlab(["run", "toy", *args, "steps=1", "--out", str(tmp_path / "r")], cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert log.read_text() == "x"
+    # and as a module name beside its file's path (it ran twice and clashed with itself)
+    env = {"PYTHONPATH": str(tmp_path)}
+    for args in (
+        ["--plugin", "once", "--plugin", "once.py"],
+        ["--plugin", "once.py", "--plugin", "once"],
+    ):
+        log.write_text("")
+        out = tmp_path / f"m{args[1]}"
+        r = _drlab(["run", "toy", *args, "steps=1", "--out", str(out)], cwd=tmp_path, env=env)
+        assert r.returncode == 0, r.stderr
+        assert log.read_text() == "x", args
 
 
 def test_broken_plugins_are_one_line(tmp_path):
@@ -415,3 +428,125 @@ def test_an_experiment_failing_after_its_directory_exists_exits_1(tmp_path):
         r = _drlab(["run", "failing_exp", "--plugin", str(plug), f"mode={mode}", "--out", str(out)])
         assert r.returncode == 1, (mode, r.returncode, r.stderr)
         assert (out / "status").read_text().startswith("failed")
+
+
+FILE_EXP = '''
+from dataclasses import dataclass
+from drlab import experiment
+
+@dataclass
+class Cfg:
+    seed: int = 0
+    quick: bool = False
+    steps: int = 2
+    data: str = ""
+    """A file the run reads."""
+
+@experiment("file_exp", config=Cfg)
+def run_it(cfg, run):
+    text = open(cfg.data).read()
+    for s in run.steps(0, cfg.steps):
+        run.log_scalars(s, {"n": float(len(text))})
+        run.checkpoint(s, {"s": s})
+    return {"n": len(text)}
+'''
+
+
+def test_resume_refuses_an_input_file_that_changed(tmp_path):
+    """A run's input file (a config value naming a file) edited before a resume: refused in
+    one line naming the key and the file, nothing changed (the resumed steps would have learned
+    from another file: a LeGO run mixed two exemplars' styles and said nothing); unchanged, or
+    pointed at another file by an override, the resume runs."""
+    plug = _write(tmp_path / "fexp.py", FILE_EXP)
+    data = tmp_path / "data.txt"
+    data.write_text("abc")
+    out = tmp_path / "r"
+    r = _drlab(["run", "file_exp", "--plugin", str(plug), f"data={data}", "--out", str(out)])
+    assert r.returncode == 0, r.stderr
+    info = json.loads((out / "run.json").read_text())
+    assert info["inputs"]["data"]["path"] == str(data.resolve())
+    data.write_text("abcdef")
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    r = _drlab(["run", "--resume", str(out), "steps=3"])
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert f"data's file {data.resolve()} changed since the run started" in r.stderr
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    other = tmp_path / "other.txt"
+    other.write_text("xyzw")
+    r = _drlab(["run", "--resume", str(out), "steps=3", f"data={other}"])
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "run.json").read_text())["inputs"]["data"]["path"] == str(other)
+
+
+@pytest.mark.parametrize("name", ["p51.dot", ""])
+def test_a_loss_name_the_command_line_cannot_set_is_refused(tmp_path, name):
+    """A dotted name registered but could not be set (losses.p51.dot=1 is a nested key, and
+    the message said the key was unknown); "" silently registered the function's own name."""
+    plug = _write(
+        tmp_path / "dot.py",
+        f'from drlab import register_loss\n\n@register_loss("{name}")\n'
+        "def e(pred, target):\n    return (pred - target).abs().mean()\n",
+    )
+    out = tmp_path / "r"
+    r = _drlab(["run", "toy", "--plugin", str(plug), "--out", str(out)])
+    _refused(r, out, f"plugin {plug}", f"loss name {name!r}: use letters")
+
+
+def test_resume_from_another_directory_says_where_the_run_started(tmp_path):
+    """A config with a relative file path, resumed from another directory: the experiment's
+    check cannot find the file, and the one line says where the run was started."""
+    check = (
+        "import os\nfrom drlab import experiment\n"
+        "from drlab.framework.errors import DrlabInputError\n\n"
+        "def chk(cfg):\n    if not os.path.isfile(cfg.data):\n"
+        "        raise DrlabInputError(f'data={cfg.data}: file not found')\n"
+    )
+    exp = FILE_EXP.replace("from drlab import experiment", check)
+    exp = exp.replace("config=Cfg)", "config=Cfg, check=chk)").replace('"file_exp"', '"rel_exp"')
+    plug = _write(tmp_path / "rexp.py", exp)
+    (tmp_path / "data.txt").write_text("abc")
+    out = tmp_path / "r"
+    args = ["run", "rel_exp", "--plugin", str(plug), "data=data.txt", "--out", str(out)]
+    assert _drlab(args, cwd=tmp_path).returncode == 0
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    r = _drlab(["run", "--resume", str(out), "steps=3"], cwd=elsewhere)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "data=data.txt: file not found" in r.stderr
+    assert f"the run was started in {tmp_path}" in r.stderr
+    assert _drlab(["run", "--resume", str(out), "steps=3"], cwd=tmp_path).returncode == 0
+
+
+def test_resume_warns_when_a_package_plugins_code_changed(tmp_path):
+    """A plugin given as a package folder is hashed by its .py files (only single files were):
+    its code changed before a resume warns, as a file's does."""
+    pkg = tmp_path / "mypkg"
+    _write(pkg / "__init__.py", "from . import losses\n")
+    _write(pkg / "losses.py", REPLACE_L1.replace("VALUE", "7.0"))
+    out = tmp_path / "r"
+    args = ["run", "toy", "--plugin", str(pkg), "steps=2", "losses.toy_l1=1", "--out", str(out)]
+    assert _drlab(args).returncode == 0
+    rec = json.loads((out / "run.json").read_text())["plugins"][0]
+    assert rec["plugin"] == str(pkg.resolve()) and rec["sha256"]
+    _write(pkg / "losses.py", REPLACE_L1.replace("VALUE", "9.0"))
+    r = _drlab(["run", "--resume", str(out), "steps=3"])
+    assert r.returncode == 0 and "changed since the run started" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize(
+    "flags, words",
+    [
+        ('{"--mode2": "nope"}', "flag --mode2 sets 'nope', which is not a key of Cfg"),
+        ('{"--out": "mode"}', "flag --out is drlab run's own"),
+    ],
+)
+def test_experiment_flags_are_checked(tmp_path, flags, words):
+    """A flag naming no config key, or one of drlab run's own, was accepted (and --help
+    advertised a flag that failed when used, naming a key the user never typed)."""
+    plug = _write(
+        tmp_path / "fl.py",
+        PLAIN_EXP.replace("NAME", "fl_exp").replace("config=Cfg)", f"config=Cfg, flags={flags})"),
+    )
+    out = tmp_path / "r"
+    r = _drlab(["run", "fl_exp", "--plugin", str(plug), "--out", str(out)])
+    _refused(r, out, f"plugin {plug}", words)

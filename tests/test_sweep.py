@@ -315,6 +315,14 @@ def test_a_metric_that_is_there_but_not_a_number_is_said_so():
     typo = missing_metric_warning(rows, "los")
     assert "'los' is in none of the 1" in typo and "loss, losses.a" in typo
     assert missing_metric_warning(rows, "loss") is None
+    # some trials without a finite metric: named, with what they hold (it said nothing)
+    rows = [
+        {"id": "a", "status": "done", "metrics": {"loss": 0.5}},
+        {"id": "b", "status": "done", "metrics": {"loss": "nan"}},
+        {"id": "c", "status": "done", "metrics": {}},
+    ]
+    w = missing_metric_warning(rows, "loss")
+    assert "in 2 of the 3 finished trial(s)" in w and "b (nan), c (None)" in w, w
 
 
 def test_the_index_follows_the_trial_directories(tmp_path, capsys):

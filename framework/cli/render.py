@@ -44,6 +44,16 @@ def load_mesh_arg(spec: str):
     if mesh.labels is None:
         found = builtin_topology(mesh)
         if found is not None:
+            from drlab.framework.faces.model import FACE_STRAY_RADII
+            from drlab.framework.geometry.alignment import stray_vertex
+
+            far = stray_vertex(mesh.positions64(), FACE_STRAY_RADII)
+            if far is not None:  # it sets the alignment that places the pivots: all wrong
+                raise DrlabInputError(
+                    f"{spec}: the built-in face's topology, but vertex {far[0] + 1} (counting "
+                    f"from 1) lies {far[1]:.3g} median radii from the face's centre: a stray "
+                    "vertex; fix or remove it"
+                )
             mesh, pivots = found
             print(
                 f"{spec}: the built-in face's topology: its labels and pivots are used "

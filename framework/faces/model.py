@@ -23,6 +23,14 @@ from drlab.framework.geometry.mesh import Mesh
 LABEL_NAMES = ("skin", "eyebrows", "eyes", "nose", "upper_lip", "lower_lip")
 PIVOT_NAMES = ("left_eye", "right_eye", "nose", "mouth")
 
+#: a vertex of a face mesh farther than this many median radii from the mesh's median point
+#: is a stray one (`geometry.alignment.stray_vertex`): the model's faces, +-1.5 sigma
+#: identities and the LeGO zoo's styles included, reach `FACE_EXTENT_RADII`; a vertex at 48
+#: radii made `drlab lego apply`'s alignment shrink the whole face (the style came out 57 %
+#: wrong, and 55x its size at 480 radii) with nothing said
+FACE_STRAY_RADII = 10.0
+FACE_EXTENT_RADII = 2.5
+
 
 @dataclass
 class FaceModel:

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Optional
 
+import numpy as np
 import torch
 
 
@@ -69,3 +70,16 @@ def similarity_transform(
     s = float((S * d).sum() / var_x) if scale is None else float(scale)
     t = my - s * R @ mx
     return Similarity(s, R, t)
+
+
+def stray_vertex(vertices: np.ndarray, limit: float) -> Optional[tuple]:
+    """(index, distance over the median distance) of the vertex (N, 3) farthest from the
+    vertices' median point when that ratio exceeds `limit`, else None. Median-based, so one
+    stray vertex cannot hide itself by moving the centre or the radius (a mean or a
+    least-squares fit takes it in: a similarity of every vertex shrinks to reach it)."""
+    v = np.asarray(vertices, np.float64)
+    d = np.linalg.norm(v - np.median(v, 0), axis=1)
+    k = int(d.argmax())
+    med = float(np.median(d))
+    ratio = d[k] / med if med > 0 else float("inf")
+    return (k, float(ratio)) if ratio > limit else None

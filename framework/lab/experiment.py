@@ -89,6 +89,22 @@ class ExperimentSpec:
         return self.fn.__module__
 
 
+#: the flags of `drlab run` itself, which an experiment's `flags` cannot take
+RESERVED_FLAGS = frozenset(
+    {
+        "--out",
+        "--resume",
+        "--config",
+        "--plugin",
+        "--no-tensorboard",
+        "--quick",
+        "--seed",
+        "--help",
+        "-h",
+    }
+)
+
+
 def experiment(
     name: str,
     config: type,
@@ -116,9 +132,19 @@ def experiment(
     """
     check_config_class(config)
     flags = dict(flags or {})
-    for f in flags:
+    import dataclasses
+
+    keys = {f.name for f in dataclasses.fields(config)}
+    for f, key in flags.items():
         if not f.startswith("--"):
             raise TypeError(f"experiment {name}: flag {f!r} must start with --")
+        if f in RESERVED_FLAGS:
+            raise TypeError(f"experiment {name}: flag {f} is drlab run's own")
+        if str(key).split(".")[0] not in keys:
+            raise TypeError(
+                f"experiment {name}: flag {f} sets {key!r}, which is not a key of "
+                f"{config.__name__} ({', '.join(sorted(keys))})"
+            )
 
     def deco(fn: Callable) -> Callable:
         spec = ExperimentSpec(

@@ -24,6 +24,7 @@ import importlib.util
 import inspect
 import os
 import pkgutil
+import re
 import sys
 import traceback
 import warnings
@@ -84,6 +85,10 @@ def _builtin_first(kind: str, name: str) -> None:
         _scan_builtin(kind)
 
 
+#: a loss's or scene's name as `register_loss` / `register_scene` take it
+NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_\-]*$")
+
+
 def _register(kind: str, name: str, obj: Any, replace: bool = False) -> Any:
     """Register `obj` as `name`; a name held by something else is a `RegistryError` unless
     `replace` (a plugin's name is checked against the built-ins first)."""
@@ -105,6 +110,13 @@ def _register(kind: str, name: str, obj: Any, replace: bool = False) -> Any:
 
 
 def _decorator(kind: str, name: Optional[str], replace: bool):
+    if name is not None and (not isinstance(name, str) or not NAME.match(name)):
+        # a dotted name cannot be set from the command line (losses.a.b is a nested key)
+        raise RegistryError(
+            f"{kind} name {name!r}: use letters, digits, _ and - (not starting with a digit), "
+            "so that `losses.NAME=w` can name it"
+        )
+
     def deco(obj):
         _register(kind, name or obj.__name__, obj, replace)
         return obj
@@ -367,6 +379,20 @@ def _plugin_key(spec: str) -> str:
     return str(path.resolve()) if spec.endswith(".py") or path.exists() else spec
 
 
+def _module_origin(name: str) -> Optional[str]:
+    """The resolved file a module name would import (its ``__init__.py`` for a package), or
+    None when it cannot be found without importing a parent that fails."""
+    try:
+        found = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
+        return None
+    origin = getattr(found, "origin", None)
+    if not origin or not Path(origin).is_file():
+        return None
+    path = Path(origin).resolve()
+    return str(path.parent if path.name == "__init__.py" else path)
+
+
 def load_plugin(spec: str) -> None:
     """Import a plugin: a dotted module name, or a path to a ``.py`` file or a package folder.
 
@@ -376,9 +402,10 @@ def load_plugin(spec: str) -> None:
     if not spec:
         return
     key = _plugin_key(spec)
-    if key in _PLUGINS_LOADED:
-        return
     path = Path(spec).expanduser()
+    origin = None if spec.endswith(".py") or path.exists() else _module_origin(spec)
+    if key in _PLUGINS_LOADED or (origin is not None and origin in _PLUGINS_LOADED):
+        return  # (a module and its file's path are one plugin: loaded twice, it clashed itself)
     before = _count()
     try:
         if spec.endswith(".py") or path.exists():
@@ -400,6 +427,8 @@ def load_plugin(spec: str) -> None:
     except SystemExit as exc:  # a script's sys.exit() at import: not drlab's exit code
         raise RegistryError(f"plugin {spec}: called sys.exit({exc.code!r}) on import") from None
     _PLUGINS_LOADED.add(key)
+    if origin is not None:
+        _PLUGINS_LOADED.add(origin)
     if _count() == before:
         _warn(f"plugin {spec} registered no loss, scene or experiment")
 
@@ -411,14 +440,26 @@ def load_plugins(specs: Iterable[str]) -> None:
 
 def plugin_record(spec: str) -> Dict[str, Any]:
     """What a run directory keeps of a plugin it ran with, so that ``--resume`` loads it again:
-    ``{"plugin": resolved path or module name, "sha256": file hash or None}`` (a file's hash;
-    a package folder or a module is recorded by name only)."""
+    ``{"plugin": resolved path or module name, "sha256": its code's hash or None}`` (a file's,
+    a package folder's ``.py`` files', a module's file or package; None for a module that
+    cannot be found without importing it)."""
     key = _plugin_key(spec.strip())
-    path = Path(key)
-    digest = None
+    path = Path(key) if Path(key).exists() else Path(_module_origin(key) or key)
+    return {"plugin": key, "sha256": _code_digest(path)}
+
+
+def _code_digest(path: Path) -> Optional[str]:
+    """sha256 of a plugin's code: a file's bytes, or a package folder's ``.py`` files (their
+    relative paths and bytes, in sorted order); None when `path` is neither."""
+    h = hashlib.sha256()
     if path.is_file():
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    return {"plugin": key, "sha256": digest}
+        h.update(path.read_bytes())
+    elif path.is_dir():
+        for f in sorted(path.rglob("*.py")):
+            h.update(str(f.relative_to(path)).encode() + b"\0" + f.read_bytes() + b"\0")
+    else:
+        return None
+    return h.hexdigest()
 
 
 def load_recorded_plugins(records: Any, where: str) -> None:

@@ -274,7 +274,13 @@ def prepare(
     if spec.check is not None:  # the files the config names, before the run dir is written
         try:
             spec.check(cfg)
-        except DrlabInputError:
+        except DrlabInputError as exc:
+            started = (info.get("cwd") if resume is not None else None) or os.getcwd()
+            if Path(started) != Path(os.getcwd()):  # a relative path of config.yaml, elsewhere
+                raise DrlabInputError(
+                    f"{exc} (the run was started in {started}, and its config's relative paths "
+                    "are read from the current directory: resume from there)"
+                ) from None
             raise
         except Exception as exc:  # np.load, PIL, open...: what the check met is the input's
             one = " ".join(str(exc).split())
@@ -303,6 +309,8 @@ def prepare(
         # (a --config file counts as overrides: it was ignored on a done run, "nothing to do")
         already_done = was_done and ((not ovr and not config_files) or _same_config(cfg_dict, base))
         if not already_done:  # data-only load, refused before anything is written
+            inputs = input_files(cfg_dict)
+            check_inputs_unchanged(info.get("inputs"), inputs, f"--resume {resume}")
             checkpoint = load_latest_checkpoint(resume)
     return Prepared(
         spec,
@@ -321,6 +329,54 @@ def prepare(
             info.get("plugins") if resume is not None else None, plugins
         ),
     )
+
+
+def input_files(cfg_dict: dict) -> Dict[str, Dict[str, str]]:
+    """{dotted key (``key[i]`` for a list's or a comma list's i-th): {"path": resolved path,
+    "sha256": hex}} of the config values that name existing files (a user's meshes, label
+    maps, images): run.json keeps them, so that a resume can tell when one changed."""
+    import hashlib
+
+    out: Dict[str, Dict[str, str]] = {}
+    for key, v in cfgmod.flatten_dotted(json.loads(json.dumps(jsonable(cfg_dict)))).items():
+        parts = v if isinstance(v, list) else v.split(",") if isinstance(v, str) else []
+        for i, part in enumerate(parts):
+            if not isinstance(part, str) or not part.strip() or "\n" in part:
+                continue
+            path = Path(part.strip()).expanduser()
+            try:
+                if not path.is_file():
+                    continue
+                h = hashlib.sha256()
+                with open(path, "rb") as f:
+                    for block in iter(lambda: f.read(1 << 20), b""):
+                        h.update(block)
+            except OSError:
+                continue
+            name = key if len(parts) == 1 else f"{key}[{i}]"
+            out[name] = {"path": str(path.resolve()), "sha256": h.hexdigest()}
+    return out
+
+
+def check_inputs_unchanged(saved: Any, now: Dict[str, Dict[str, str]], where: str) -> None:
+    """A `RunDirError` when a file the run was started with (run.json's ``inputs``, `saved`)
+    is named by the resumed config too (`now`, `input_files`) but its content changed: the
+    resumed steps would learn from another file than the checkpoint's (measured: a LeGO run
+    trained 20 steps on one exemplar and 40 on another, and said nothing)."""
+    if not isinstance(saved, dict):
+        return
+    for key, rec in now.items():
+        old = saved.get(key)
+        if (
+            isinstance(old, dict)
+            and old.get("path") == rec["path"]
+            and old.get("sha256") != rec["sha256"]
+        ):
+            raise RunDirError(
+                f"{where}: {key}'s file {rec['path']} changed since the run started (the resumed "
+                "steps would learn from another file than the checkpoint's); put it back, or "
+                "start a new run with --out"
+            )
 
 
 def config_changes(saved: Optional[dict], cfg_dict: dict) -> List[str]:
@@ -524,9 +580,12 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
         info.update({"experiment": p.spec.name, "module": p.spec.module})
         info.setdefault("created", time.time())
         info.setdefault("argv", p.argv)
+        info.setdefault("cwd", os.getcwd())  # where the config's relative paths are read from
         info.setdefault("overrides", p.overrides)
         if p.plugins:
             info["plugins"] = p.plugins
+        # the files the config names, by content (a resume refuses one that changed)
+        info["inputs"] = {**(info.get("inputs") or {}), **input_files(p.cfg_dict)}
         if p.resume:
             info["resumes"] = int(info.get("resumes", 0) or 0) + 1
             if p.overrides:

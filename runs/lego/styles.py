@@ -34,7 +34,8 @@ import numpy as np
 import torch
 
 from drlab.framework.errors import DrlabInputError
-from drlab.framework.geometry.alignment import Similarity, similarity_transform
+from drlab.framework.faces.model import FACE_EXTENT_RADII, FACE_STRAY_RADII
+from drlab.framework.geometry.alignment import Similarity, similarity_transform, stray_vertex
 from drlab.framework.geometry.topology import topology_problem
 
 KINDS = ("additive", "removal", "proportion", "expression", "mean-relative")
@@ -318,32 +319,13 @@ def load_template_mesh(path, fm, with_faces: bool = False):
     v = m.positions64()
     if not np.isfinite(v).all():
         raise DrlabInputError(f"{path}: non-finite vertex coordinates")
-    far = stray_vertex(v)
+    far = stray_vertex(v, FACE_STRAY_RADII)
     if far is not None:
         k, ratio = far
         raise DrlabInputError(
             f"{path}: vertex {k + 1} (counting from 1) lies {ratio:.3g} times the face's median "
-            f"radius from its centre (a face's vertices lie within {STRAY_RADII / 4:g}): a stray "
+            f"radius from its centre (a face's own lie within {FACE_EXTENT_RADII:g}): a stray "
             "vertex, which would set the whole mesh's alignment; fix or remove it"
         )
     verts = torch.as_tensor(v, dtype=torch.float64)
     return (verts, np.asarray(m.faces, np.int64)) if with_faces else verts
-
-
-#: a vertex farther than this many median radii from a mesh's median point is a stray one: the
-#: model's faces, +-1.5 sigma identities and the zoo's styles included, reach 2.5; a vertex at
-#: 48 radii made `drlab lego apply`'s alignment shrink the whole face (the style came out 57 %
-#: wrong, and 55x its size at 480 radii) with nothing said
-STRAY_RADII = 10.0
-
-
-def stray_vertex(vertices: np.ndarray) -> Optional[tuple]:
-    """(index, distance over the median distance) of the vertex (N, 3) farthest from the
-    vertices' median point when that ratio exceeds `STRAY_RADII`, else None. Median-based, so
-    one stray vertex cannot hide itself by moving the centre or the radius."""
-    v = np.asarray(vertices, np.float64)
-    d = np.linalg.norm(v - np.median(v, 0), axis=1)
-    k = int(d.argmax())
-    med = float(np.median(d))
-    ratio = d[k] / med if med > 0 else float("inf")
-    return (k, float(ratio)) if ratio > STRAY_RADII else None

@@ -104,9 +104,23 @@ def _metric_keys(rows: List[Dict[str, Any]]) -> List[str]:
 def missing_metric_warning(rows: List[Dict[str, Any]], metric_name: Optional[str]) -> Optional[str]:
     """A one-line warning when trials finished but none has the spec's metric (a typo in
     ``metric.name``, or a key the experiment does not log), naming the metrics they do have;
-    None otherwise (no metric, or no trial done: the failures say why)."""
+    when only some lack a finite one (NaN, inf, missing: they cannot be ranked), naming those
+    and what they hold; None otherwise (no metric, or no trial done: the failures say why)."""
     done = [r for r in rows if r["status"] == "done"]
-    if not metric_name or not done or any(trial_metric(r, metric_name) is not None for r in done):
+    if not metric_name or not done:
+        return None
+    lacking = [r for r in done if trial_metric(r, metric_name) is None]
+    if lacking and len(lacking) < len(done):  # some trials have it: name those that do not
+        from drlab.framework.lab.config import get_dotted
+
+        said = [f"{r['id']} ({get_dotted(r.get('metrics') or {}, metric_name)!s})" for r in lacking]
+        return (
+            f"warning: metric {metric_name!r} is no finite number in {len(lacking)} of the "
+            f"{len(done)} finished trial(s), which are left out of the ranking: "
+            + ", ".join(said[:8])
+            + (", ..." if len(said) > 8 else "")
+        )
+    if not lacking:
         return None
     from drlab.framework.lab.config import flatten_dotted
 

@@ -239,3 +239,24 @@ def test_a_png_with_clipped_highlights_warns(tmp_path):
         assert bool(said) == warns, (frac, said)
         if warns:
             assert said[0].startswith(f"{tmp_path / 'c.png'}: 10.0 % of its values")
+
+
+def test_a_truncated_exr_is_one_line(tmp_path, capfd):
+    """A truncated EXR among the captures: one line saying so (OpenEXR printed its own error
+    on stderr and a warning on stdout besides drlab's line), exit 2, nothing written."""
+    from drlab.framework.imaging.files import write_exr
+
+    for k in range(2):
+        write_exr(tmp_path / f"k{k}.exr", _ramp(96))
+    data = (tmp_path / "k1.exr").read_bytes()
+    (tmp_path / "k1.exr").write_bytes(data[: len(data) * 3 // 4])
+    (tmp_path / "l.json").write_text(json.dumps([LIGHT, {**LIGHT, "position": [0.0, 0.5, 1.5]}]))
+    out = tmp_path / "out"
+    files = [str(tmp_path / "k0.exr"), str(tmp_path / "k1.exr")]
+    capfd.readouterr()
+    rc = main(["fit", "wrinkles", *files, "--lights", str(tmp_path / "l.json"), "--out", str(out)])
+    got = capfd.readouterr()
+    assert rc == 2 and got.out == "", got
+    err = got.err.strip().splitlines()
+    assert len(err) == 1 and "k1.exr: cannot read image (corrupt or truncated EXR" in err[0], err
+    assert not out.exists()

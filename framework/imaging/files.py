@@ -7,6 +7,10 @@ Writes are atomic (`framework.atomic`), so a crash never leaves a half-written i
 
 from __future__ import annotations
 
+import gc
+import os
+import sys
+import tempfile
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -53,11 +57,74 @@ def write_exr(path, array, channels: Optional[Sequence[str]] = None) -> Path:
     return path
 
 
+def _flush_c_stdio() -> None:
+    """fflush(NULL): C's (and C++'s synced) stdout and stderr buffers, written out now."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no libc symbols: nothing to flush this way
+        pass
+
+
+def quiet_exr_read(path, fn, *args):
+    """`fn(*args)` (an OpenEXR read of `path`) with what C code writes to file descriptors 1 and
+    2 captured: OpenEXR prints its own lines for a bad file besides raising (a warning on
+    stdout, its error on stderr), so a one-line error became three. On success the captured
+    text is passed on as it came; on failure a `RuntimeError` with one line: OpenEXR's own
+    error (it names the cause: a truncated file's bad chunk), else the exception's."""
+    import io
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = {fd: os.dup(fd) for fd in (1, 2)}
+    py = sys.stdout, sys.stderr  # the binding writes some lines through these (PySys_Write*)
+    failed = None
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        os.dup2(out.fileno(), 1)
+        os.dup2(err.fileno(), 2)
+        sys.stdout, sys.stderr = io.StringIO(), io.StringIO()
+        try:
+            try:
+                return fn(*args)
+            except (RuntimeError, OSError, ValueError, TypeError) as exc:
+                failed = (str(exc).splitlines() or [type(exc).__name__])[0]
+            gc.collect()  # OpenEXR's objects, freed with the exception, print as they go
+        finally:
+            _flush_c_stdio()  # C's and C++'s buffers, into the files
+            said_py = (sys.stdout.getvalue(), sys.stderr.getvalue())
+            sys.stdout, sys.stderr = py
+            for fd, dup in saved.items():
+                os.dup2(dup, fd)
+                os.close(dup)
+            text = {}
+            for fd, f, extra in ((1, out, said_py[0]), (2, err, said_py[1])):
+                f.seek(0)
+                text[fd] = f.read().decode("utf-8", "replace") + extra
+            if failed is None:
+                sys.stdout.write(text[1])
+                sys.stderr.write(text[2])
+    lines = [ln.strip() for ln in (text[2] + text[1]).splitlines() if ln.strip()]
+    said = next((ln for ln in lines if "EXR_ERR" in ln), None)
+    if said is None:
+        raise RuntimeError(failed)
+    # (OpenEXR names the file itself)
+    raise RuntimeError("corrupt or truncated EXR: " + said.split(f"{path}: ", 1)[-1])
+
+
 def read_exr(path, channels: Optional[Sequence[str]] = None) -> tuple[np.ndarray, list[str]]:
     """Read an EXR: (H, W, C) float32 array and its channel names.
 
-    Without `channels`, the order is Y, or R,G,B(,A) when present, else the file's order.
+    Without `channels`, the order is Y, or R,G,B(,A) when present, else the file's order. A file
+    OpenEXR cannot read is a `RuntimeError` of one line naming it (`quiet_exr_read`).
     """
+    try:
+        return quiet_exr_read(path, _read_exr, path, channels)
+    except RuntimeError as exc:
+        raise RuntimeError(f"{path}: {exc}") from None
+
+
+def _read_exr(path, channels: Optional[Sequence[str]]) -> tuple[np.ndarray, list[str]]:
     import OpenEXR
 
     f = OpenEXR.File(str(path), separate_channels=True)  # else R,G,B come back merged as "RGB"

@@ -80,9 +80,11 @@ def read_capture(path) -> np.ndarray:
     if not p.is_file():
         raise DrlabInputError(f"{p}: no such file")
     suffix = p.suffix.lower()
+    from drlab.framework.imaging.files import quiet_exr_read
+
     try:
-        if suffix == ".exr":
-            a, alpha = _read_exr_capture(p)
+        if suffix == ".exr":  # (OpenEXR's own lines would come on top of ours)
+            a, alpha = quiet_exr_read(p, _read_exr_capture, p)
         elif suffix == ".png":
             a, alpha = _read_png_capture(p)
         else:

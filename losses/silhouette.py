@@ -63,10 +63,28 @@ def _check(pred: torch.Tensor, target: torch.Tensor) -> None:
 
 
 def _as_float(pred: torch.Tensor, target: torch.Tensor) -> tuple:
-    """The masks as floating point (bool masks are 0 / 1), after `_check`."""
+    """The masks as floating point (bool masks are 0 / 1), after `_check`; a `ValueError`
+    for values outside [0, 1] (a 0 / 255 mask read from a PNG gave a loss of -254 for a
+    perfect match; NaN passes, for the run's finite checks to see)."""
     _check(pred, target)
     f = lambda x: x if x.is_floating_point() else x.float()  # noqa: E731
-    return f(pred), f(target)
+    pred, target = f(pred), f(target)
+    for name, x in (("pred", pred), ("target", target)):
+        with torch.no_grad():
+            lo, hi = (
+                float(torch.nan_to_num(x, nan=0.0).min()),
+                float(torch.nan_to_num(x, nan=0.0).max()),
+            )
+        if lo < -MASK_SLACK or hi > 1 + MASK_SLACK:
+            hint = " (a 0 / 255 mask? divide it by 255)" if hi > 1.5 else ""
+            raise ValueError(
+                f"{name}: mask values must lie in [0, 1], got [{lo:.4g}, {hi:.4g}]{hint}"
+            )
+    return pred, target
+
+
+#: how far outside [0, 1] a soft mask may stray (float rounding of a render's coverage)
+MASK_SLACK = 1e-4
 
 
 def hard_iou(
@@ -108,10 +126,19 @@ def mean_iou(
     valid: Optional[torch.Tensor] = None,
 ) -> torch.Tensor:
     """Mean hard IoU over labels (scalar); labels empty in both masks are left out
-    (1.0 if every label is empty); `valid` as in :func:`hard_iou`."""
-    iou = hard_iou(pred, target, threshold, empty=float("nan"), valid=valid)
-    valid = ~torch.isnan(iou)
-    return iou[valid].mean() if bool(valid.any()) else torch.tensor(1.0)
+    (1.0 if every label is empty); NaN when a label has a NaN pixel (as :func:`hard_iou`'s
+    per-label IoU: it was dropped as if empty, and masks of NaN scored a perfect 1.0);
+    `valid` as in :func:`hard_iou`."""
+    iou = hard_iou(pred, target, threshold, empty=EMPTY_MARK, valid=valid)
+    if bool(torch.isnan(iou).any()):
+        return torch.tensor(float("nan"))
+    present = iou <= 1.0
+    return iou[present].mean() if bool(present.any()) else torch.tensor(1.0)
+
+
+#: `hard_iou`'s `empty` that `mean_iou` uses to tell a label empty in both masks (no IoU is
+#: above 1) from one with a NaN pixel
+EMPTY_MARK = 2.0
 
 
 @register_loss("soft_iou")

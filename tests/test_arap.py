@@ -273,3 +273,71 @@ def test_every_vertex_a_handle_gives_the_handles():
     h = v * 1.5
     x = arap.arap_deform(v, torch.tensor(m.faces), torch.arange(len(v)), h)
     assert torch.equal(x, h)
+
+
+@pytest.mark.parametrize("system, laplacian", COMBOS)
+def test_a_nan_rest_vertex_gives_nan_not_finite_garbage(system, laplacian):
+    """One NaN rest coordinate: the result has NaN (the caller's finite checks see it). The
+    fused local-step kernel turned it into finite numbers, 0.4-0.66 off on a unit sphere."""
+    V, F, hid, H = _mesh()
+    free = int(np.setdiff1d(np.arange(len(V)), hid.numpy())[0])
+    V[free, 1] = float("nan")
+    X = arap_deform(V, F, hid, H, iters=2, laplacian=laplacian, system=system)
+    assert torch.isnan(X).any()
+
+
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        ({"handle_idx": "float"}, "handle_idx must be whole vertex indices"),
+        ({"handle_idx": "mask"}, "got a boolean mask"),
+        ({"faces": "half"}, "faces must be whole vertex indices"),
+        ({"iters": 2.5}, "iters must be an integer"),
+        ({"vertices": "numpy"}, "vertices must be a floating-point torch tensor"),
+    ],
+)
+def test_index_and_type_errors_are_clear(kw, words):
+    """Fractional handles (20.7 was used as 20) and faces, a boolean mask, iters 2.5 and numpy
+    vertices (raw TypeErrors) are one-line DrlabInputErrors."""
+    V, F, hid, H = _mesh(sub=1)
+    args = {"vertices": V, "faces": F, "handle_idx": hid, "handle_pos": H, "iters": 1}
+    if kw.get("handle_idx") == "float":
+        args["handle_idx"] = hid.double() + 0.3
+    elif kw.get("handle_idx") == "mask":
+        m = torch.zeros(len(V), dtype=torch.bool)
+        m[hid] = True
+        args["handle_idx"] = m
+    elif kw.get("faces") == "half":
+        args["faces"] = F.double() + 0.5
+    elif kw.get("vertices") == "numpy":
+        args["vertices"] = V.numpy()
+    else:
+        args.update(kw)
+    with pytest.raises(DrlabInputError, match=words):
+        arap_deform(**args)
+
+
+def test_a_nearly_collapsed_edge_is_a_clear_error():
+    """Cotangent weights of ~1e12 (an interior vertex of a rippled 9 x 9 grid moved to 1e-12
+    of an edge's length from its neighbour) leave the squared system indefinite in floating
+    point: a DrlabInputError saying why and what to do (it was cholespy's raw "Matrix is not
+    positive definite!"); system="sorkine" solves it."""
+    rng = np.random.default_rng(0)
+    xs, ys = np.cumsum(rng.uniform(0.2, 1.5, 9)), np.cumsum(rng.uniform(0.2, 1.5, 9))
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    V = np.stack([X.ravel(), Y.ravel(), 0.1 * np.sin(X.ravel()) * np.cos(Y.ravel())], 1)
+    F = []
+    for i in range(8):
+        for j in range(8):
+            a = i * 9 + j
+            F += [[a, a + 9, a + 1], [a + 1, a + 9, a + 10]]
+    V[40] = V[41] + 1e-12 * (V[40] - V[41])
+    hid = np.r_[np.arange(9), np.arange(72, 81)]
+    H = V[hid].copy()
+    H[9:] += [0.5, 0, 1.0]
+    args = [torch.from_numpy(V), torch.tensor(F), torch.from_numpy(hid), torch.from_numpy(H)]
+    with pytest.raises(
+        DrlabInputError, match="not positive definite in floating point.*min_weight"
+    ):
+        arap_deform(*args, iters=2)
+    assert torch.isfinite(arap_deform(*args, iters=2, system="sorkine")).all()

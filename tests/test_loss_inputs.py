@@ -1,6 +1,8 @@
 """The generic losses refuse inputs they would misread and let a NaN show (probe 47 of stop 44):
 torch's broadcasting and a `where` over NaN had turned each of these into a plausible number."""
 
+import re
+
 import pytest
 import torch
 
@@ -37,7 +39,24 @@ def test_hard_iou_of_nan_masks_is_nan():
     iou = hard_iou(p, t)
     assert float(iou[0]) == pytest.approx(9 / 23) and torch.isnan(iou[1])
     assert torch.isnan(hard_iou(p[None], t[None], per_image=True)[0, 1])
-    assert float(mean_iou(p, t)) == pytest.approx(9 / 23)  # NaN labels are left out there
+    # the mean too (it left the NaN label out as if empty: an all-NaN pred scored 1.0)
+    assert torch.isnan(mean_iou(p, t)) and torch.isnan(
+        mean_iou(torch.full_like(p, float("nan")), t)
+    )
+    p[1] = 0.0  # a label empty in both is still left out
+    t[1] = 0.0
+    assert float(mean_iou(p, t)) == pytest.approx(9 / 23)
+
+
+@pytest.mark.parametrize("scale, words", [(255.0, "divide it by 255"), (-1.0, "got [-1")])
+def test_masks_outside_0_1_are_refused(scale, words):
+    """A 0 / 255 target (a PNG read as it is) gave soft IoU loss -254 for a perfect match and
+    fuzzy 0.996; a negative pred a loss above 1."""
+    p, t = _masks()
+    for loss in (soft_iou_loss, fuzzy_iou_loss):
+        with pytest.raises(ValueError, match=re.escape(words)):
+            loss(p, t * scale if scale > 0 else t) if scale > 0 else loss(p * scale, t)
+    assert float(soft_iou_loss(t, t)) == pytest.approx(0.0, abs=1e-5)  # [0, 1]: fine
 
 
 def test_a_renders_h_w_1_mask_is_refused_and_bool_masks_are_read_as_0_1():

@@ -260,7 +260,11 @@ class _LocalStep(torch.autograd.Function):
     def forward(ctx, X, e, w, solver, V0=None):
         neo = solver.system == "neo3df"
         ctx.solver, ctx.neo = solver, neo
-        if _FUSED_ROTATIONS and X.dtype == torch.float64 and arap_local.available():
+        # the fused kernel turns a NaN into a finite number (measured: one NaN rest coordinate
+        # gave an all-finite result 0.4-0.66 off); a non-finite input takes the torch path,
+        # which carries it into the result, where the caller's finite checks see it
+        finite = all(bool(torch.isfinite(t).all()) for t in (X, e, w))
+        if _FUSED_ROTATIONS and finite and X.dtype == torch.float64 and arap_local.available():
             rhs, V, ctx.state = arap_local.forward(solver, X, e, w, neo, V0)
             ctx.mark_non_differentiable(V)
             return rhs, V
@@ -383,13 +387,23 @@ class _Factor:
         self.Mfh = M[free][:, handles].tocsr()
         self.Mhf = M[handles][:, free].tocsr()
         self.n_free = len(free)
-        self.chol = cholespy.CholeskySolverD(
-            self.n_free,
-            Mff.row.astype(np.int32),
-            Mff.col.astype(np.int32),
-            Mff.data.astype(np.float64),
-            cholespy.MatrixType.COO,
-        )
+        try:
+            self.chol = cholespy.CholeskySolverD(
+                self.n_free,
+                Mff.row.astype(np.int32),
+                Mff.col.astype(np.int32),
+                Mff.data.astype(np.float64),
+                cholespy.MatrixType.COO,
+            )
+        except ValueError as exc:  # (a component without a handle is refused before this)
+            if "positive definite" not in str(exc):
+                raise
+            big = float(np.abs(w).max()) if len(w) else 0.0
+            raise DrlabInputError(
+                "arap: the system is not positive definite in floating point (largest |weight| "
+                f"{big:.3g}): near-collapsed triangles give cotangent weights ~1/their area; "
+                "fix the mesh, or pass min_weight=/laplacian='combinatorial' or system='sorkine'"
+            ) from None
         _FACTORIZATIONS += 1
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
@@ -454,6 +468,22 @@ class _HandleSolve(torch.autograd.Function):
 # ----------------------------------------------------------------------------------------
 
 
+def _indices(x, what: str) -> np.ndarray:
+    """`x` (a tensor or array of vertex indices) as int64, refusing booleans (a mask is not a
+    list of indices) and fractional values (20.7 was truncated to 20 without a word)."""
+    a = np.asarray(torch.as_tensor(x).detach().cpu().numpy())
+    if a.dtype == bool:
+        raise DrlabInputError(f"arap: {what} must be vertex indices, got a boolean mask")
+    if a.dtype.kind == "f":
+        if not np.isfinite(a).all() or (a != np.round(a)).any():
+            raise DrlabInputError(
+                f"arap: {what} must be whole vertex indices, got fractional values"
+            )
+    elif a.dtype.kind not in "iu":
+        raise DrlabInputError(f"arap: {what} must be vertex indices, got dtype {a.dtype}")
+    return a.astype(np.int64)
+
+
 def _check_components_have_handles(edges: np.ndarray, n: int, handles: np.ndarray) -> None:
     """DrlabInputError when a connected component of the mesh (edges (E,2), n vertices) holds
     no handle: its position is undetermined (a singular system; the sparse factorisation said
@@ -502,15 +532,13 @@ class ArapSolver:
             raise DrlabInputError(f"arap: system must be 'neo3df' or 'sorkine', got {system!r}")
         if init not in ("laplacian", "rest"):
             raise DrlabInputError(f"arap: init must be 'laplacian' or 'rest', got {init!r}")
-        f = np.asarray(torch.as_tensor(faces).detach().cpu().numpy(), dtype=np.int64)
+        f = _indices(faces, "faces")
         if f.ndim != 2 or f.shape[1] != 3 or f.size == 0:
             raise DrlabInputError(f"arap: faces must be (F,3), got {f.shape}")
         n = int(n_vertices)
         if f.min() < 0 or f.max() >= n:
             raise DrlabInputError("arap: face index out of range")
-        hidx = np.asarray(
-            torch.as_tensor(handle_idx).detach().cpu().numpy(), dtype=np.int64
-        ).ravel()
+        hidx = _indices(handle_idx, "handle_idx").ravel()
         if hidx.size == 0:
             raise DrlabInputError("arap: at least one handle vertex is required")
         if hidx.min() < 0 or hidx.max() >= n:
@@ -574,6 +602,13 @@ class ArapSolver:
     def deform(
         self, vertices: torch.Tensor, handle_pos: torch.Tensor, iters: int = 2
     ) -> torch.Tensor:
+        if not isinstance(vertices, torch.Tensor) or not vertices.is_floating_point():
+            raise DrlabInputError(
+                "arap: vertices must be a floating-point torch tensor (N,3), got "
+                f"{type(vertices).__name__} {getattr(vertices, 'dtype', '')}"
+            )
+        if isinstance(iters, bool) or not isinstance(iters, (int, np.integer)):
+            raise DrlabInputError(f"arap: iters must be an integer, got {iters!r}")
         P = vertices
         H = torch.as_tensor(handle_pos, dtype=P.dtype)
         if P.ndim != 2 or P.shape != (self.n, 3):
@@ -624,8 +659,9 @@ def _release_factors() -> None:
 atexit.register(_release_factors)
 
 
-def _digest(t) -> str:
-    a = np.ascontiguousarray(torch.as_tensor(t).detach().cpu().numpy().astype(np.int64))
+def _digest(t, what: str) -> str:
+    """A cache key of index array `t` (checked as `_indices`: 20.7 is not 20)."""
+    a = np.ascontiguousarray(_indices(t, what))
     return hashlib.sha1(a.tobytes()).hexdigest() + str(a.shape)
 
 
@@ -648,8 +684,8 @@ def arap_deform(
     by a hash of faces / handle_idx / options; see :class:`ArapSolver` for explicit reuse."""
     key = (
         int(vertices.shape[0]),
-        _digest(faces),
-        _digest(handle_idx),
+        _digest(faces, "faces"),
+        _digest(handle_idx, "handle_idx"),
         laplacian,
         system,
         init,

@@ -341,3 +341,18 @@ def test_a_nearly_collapsed_edge_is_a_clear_error():
     ):
         arap_deform(*args, iters=2)
     assert torch.isfinite(arap_deform(*args, iters=2, system="sorkine")).all()
+
+
+def test_identical_calls_give_identical_bits():
+    """The fused local step's scatter-adds run on one thread: identical calls (forward and
+    backward) give the same bits (on 2 threads up to 6 distinct outputs and 8 distinct
+    gradients in 8 calls, 5e-14 apart)."""
+    V, F, hid, H = _mesh(sub=5)
+    G = torch.randn(V.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    seen = set()
+    for _ in range(6):
+        v = V.clone().requires_grad_(True)
+        X = arap_deform(v, F, hid, H, iters=3, laplacian="combinatorial", system="sorkine")
+        (X * G).sum().backward()
+        seen.add((X.detach().numpy().tobytes(), v.grad.numpy().tobytes()))
+    assert len(seen) == 1

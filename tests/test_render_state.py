@@ -325,3 +325,29 @@ def test_images_whose_ray_count_is_not_a_multiple_of_8_render(size):
     with torch.no_grad():
         m = r.render(torch.tensor(V, dtype=torch.float32))[0]["mask"]
     assert m.shape == (h, w, 1) and float(m.sum()) > 0
+
+
+def test_a_mesh_past_every_far_clip_plane_warns_once():
+    """An icosphere of radius 800 at 12345 units, the camera 12000 away (a mesh in millimetres):
+    past far_clip (1e4) every mask was empty, with nothing said. A warning on the first render;
+    none for a mesh in front of the camera."""
+    import warnings
+
+    m = trimesh.creation.icosphere(2)
+    c = np.array([12345.0, -5678.0, 9000.0])
+    V = torch.tensor(m.vertices * 800.0 + c, dtype=torch.float32)
+    cam = Camera("c", look_at(c + [0.0, 0.0, 12000.0], c), 10.0, 16, 16)
+    r = MeshRenderer(m.faces, len(V), [cam], ["mask"], settings=RenderSettings(spp=1))
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        out = r.render(V)
+        r.render(V)
+    said = [str(w.message) for w in seen if "clip plane" in str(w.message)]
+    assert float(out[0]["mask"].sum()) == 0 and len(said) == 1, said
+    assert "beyond the far clip plane" in said[0] and "far_clip" in said[0]
+    near = Camera("n", look_at(c + [0.0, 0.0, 3000.0], c), 40.0, 16, 16)
+    r = MeshRenderer(m.faces, len(V), [near], ["mask"], settings=RenderSettings(spp=1))
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        assert float(r.render(V)[0]["mask"].sum()) > 0
+    assert not [w for w in seen if "clip plane" in str(w.message)]

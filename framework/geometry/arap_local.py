@@ -11,6 +11,7 @@ then runs the torch version).
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from typing import Optional
 
 import torch
@@ -50,8 +51,28 @@ class LocalState:
     """What the backward needs: Dr.Jit arrays of the edge ends, X, e, w, c and R, V, sig."""
 
 
+@contextmanager
+def _one_thread(dr):
+    """Dr.Jit's CPU kernels on one thread inside the block: their scatter-adds (the covariances,
+    the right-hand side and the gradients) then add in one order, so identical calls give the
+    same bits (on 2 threads 8 identical calls gave up to 8 different gradients, 5e-14 apart,
+    which a fit can amplify). The bench's ratios were measured this way (`drlab bench arap`)."""
+    old = dr.thread_count()
+    dr.set_thread_count(1)
+    try:
+        yield
+    finally:
+        dr.set_thread_count(old)
+
+
 def forward(solver, X: torch.Tensor, e: torch.Tensor, w: torch.Tensor, neo: bool, V0=None):
     """(rhs (N,3), V (N,3,3), state) of the local step; X (N,3), e (E,3), w (E,) float64."""
+    dr, _ = polar3._module(torch.device("cpu"))
+    with _one_thread(dr):
+        return _forward(solver, X, e, w, neo, V0)
+
+
+def _forward(solver, X: torch.Tensor, e: torch.Tensor, w: torch.Tensor, neo: bool, V0=None):
     dr, m = polar3._module(torch.device("cpu"))
     F = m.Float64
     n = solver.n
@@ -98,6 +119,12 @@ def forward(solver, X: torch.Tensor, e: torch.Tensor, w: torch.Tensor, neo: bool
 def backward(st: LocalState, g_rhs: torch.Tensor, rotations: bool = True):
     """(gX (N,3) or None, ge (E,3), gw (E,)) for dL/d(rhs) = g_rhs (N,3); `rotations=False`
     treats R as constant (testing the public NEO-3DF code's behaviour)."""
+    dr, _ = polar3._module(torch.device("cpu"))
+    with _one_thread(dr):
+        return _backward(st, g_rhs, rotations)
+
+
+def _backward(st: LocalState, g_rhs: torch.Tensor, rotations: bool = True):
     dr, m = polar3._module(torch.device("cpu"))
     F = m.Float64
     n, ia, ib = st.n, st.ia, st.ib

@@ -90,6 +90,32 @@ def _check_texture(name: str, value, shape: tuple, channels: tuple) -> None:
         raise ValueError(f"{name} must be a tensor of shape {ok[0]}, got {what}")
 
 
+def outside_clip_planes(vertices: torch.Tensor, cameras: Sequence[Camera]) -> str:
+    """A warning (str) when every vertex (N, 3) lies beyond the far clip plane, or in front of
+    the near one, of every camera (perspective: camera-space z; a mesh in millimetres seen
+    from 12 m rendered empty masks, far_clip being 1e4 world units), else ''."""
+    v = vertices.detach().double().cpu().numpy()
+    spans = []
+    for c in cameras:
+        near, far = getattr(c, "near_clip", None), getattr(c, "far_clip", None)
+        if getattr(c, "projection", "perspective") != "perspective" or near is None or far is None:
+            return ""
+        m = np.asarray(c.to_world, np.float64)
+        z = (v - m[:3, 3]) @ m[:3, 2]
+        if z.min() <= far and z.max() >= near:
+            return ""
+        spans.append((float(z.min()), float(z.max()), near, far))
+    if not spans:
+        return ""
+    lo, hi, near, far = spans[0]
+    where = "beyond the far clip plane" if lo > far else "in front of the near clip plane"
+    return (
+        f"every vertex lies {where} of every camera (depth {lo:.4g} to {hi:.4g} in view 0, clip "
+        f"planes {near:g} and {far:g} world units): every pass renders empty; set the cameras' "
+        "near_clip / far_clip for the mesh's units"
+    )
+
+
 class MeshRenderer:
     """Differentiable multi-view, multi-pass renderer of one triangle mesh (fixed topology).
 
@@ -447,6 +473,13 @@ class MeshRenderer:
             `segments` has one channel per label (in `label_names` order).
         """
         self._check_vertices(vertices)
+        if not getattr(self, "_clip_checked", False):  # once a renderer: the first render says
+            self._clip_checked = True
+            note = outside_clip_planes(vertices, list(cameras) if cameras else self.cameras)
+            if note:
+                import warnings
+
+                warnings.warn(note, stacklevel=2)
         with backend.torch_single_thread():
             return self._render(vertices, seed, cameras, bump, albedo_texture, light_intensity)
 

@@ -351,3 +351,62 @@ def test_a_mesh_past_every_far_clip_plane_warns_once():
         warnings.simplefilter("always")
         assert float(r.render(V)[0]["mask"].sum()) > 0
     assert not [w for w in seen if "clip plane" in str(w.message)]
+
+
+def _light_patch_scene():
+    from drlab.framework.render.mitsuba_objects import mesh_object, point_light_dict
+
+    mi = backend.mitsuba()
+    V = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    bsdf = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}}
+    return {
+        "type": "scene",
+        "patch": mesh_object("patch", V, np.array([[0, 1, 2], [0, 2, 3]]), None, bsdf),
+        "light": point_light_dict((0.5, 0.3, 1.5), 4.0),
+        "sensor": {
+            "type": "perspective",
+            "fov": 40.0,
+            "to_world": mi.ScalarTransform4f(look_at((0.0, 0.0, 3.0), (0, 0, 0), up=(0, 1, 0))),
+            "film": {"type": "hdrfilm", "width": 20, "height": 16, "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent", "sample_count": 4},
+        },
+    }
+
+
+def test_diff_scene_takes_a_light_position_as_three_coordinates():
+    """A point light's position as a DiffScene input: its 3 coordinates (refused, "it takes
+    1", and 1 value became (v, v, v)); the render equals the light set there. Mitsuba does not
+    differentiate it: an input that requires grad is refused saying so (the backward failed
+    deep in the integrator)."""
+    backend.init()
+    mi = backend.mitsuba()
+    scene = _light_patch_scene()
+    ds = DiffScene(scene, {"pos": "light.position"}, integrator={"type": "prb", "max_depth": 2})
+    with pytest.raises(ValueError, match="it takes 3"):
+        ds.render({"pos": torch.tensor([0.8])}, spp=4, seed=1)
+    ref = DiffScene(scene, {}, integrator={"type": "prb", "max_depth": 2})
+    ref.set("light.position", mi.Point3f(0.8, 0.3, 1.2))
+    a = ds.render({"pos": torch.tensor([0.8, 0.3, 1.2])}, spp=4, seed=1)
+    assert torch.equal(a, ref.render({}, spp=4, seed=1)) and float(a.sum()) > 0
+    b = ds.render({"pos": torch.tensor([0.5, 0.3, 1.5])}, spp=4, seed=1)
+    assert not torch.equal(a, b)  # the input moved the light
+    p = torch.tensor([0.5, 0.3, 1.5], requires_grad=True)
+    with pytest.raises(ValueError, match="does not differentiate this parameter"):
+        ds.render({"pos": p}, spp=4, seed=1)
+
+
+def test_an_inside_out_closed_mesh_warns_for_the_shaded_pass():
+    """Faces of an icosphere reversed: the one-sided shaded pass rendered it all black with no
+    word (normals, depth and mask render fine); a warning now, none for the outward one."""
+    import warnings
+
+    m = trimesh.creation.icosphere(1)
+    V = torch.tensor(m.vertices, dtype=torch.float32)
+    cam = Camera("c", look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0)), 40.0, 12, 12)
+    for faces, bad in ((m.faces[:, ::-1].copy(), True), (m.faces, False)):
+        r = MeshRenderer(faces, len(V), [cam], ["shaded"], settings=RenderSettings(spp=1))
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            img = r.render(V)[0]["shaded"]
+        said = [str(w.message) for w in seen if "inside out" in str(w.message)]
+        assert bool(said) == bad and (float(img.sum()) == 0) == bad, (bad, said)

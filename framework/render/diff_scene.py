@@ -99,8 +99,28 @@ class DiffScene:
             return (int(dr.prod(cur.shape)) if cur.shape else 1,)
         if isinstance(cur, mi.Color3f):
             return (3, 1)
+        if self._is_vec3(cur):  # a point or vector (a light's position): its 3 coordinates
+            return (3,)
         layout = self._layouts.get(key)
         return (layout[0] * layout[1],) if layout else (1,)
+
+    def _non_differentiable(self, key: str) -> bool:
+        """Whether Mitsuba flags scene parameter `key` non-differentiable (its render's
+        backward then fails deep in the integrator, "not attached to the AD graph")."""
+        flag = int(self._mi.ParamFlags.NonDifferentiable)
+        try:
+            return bool(int(self.params.flags(key)) & flag)
+        except (AttributeError, KeyError, TypeError):
+            return False
+
+    def _is_vec3(self, cur) -> bool:
+        """Whether scene parameter value `cur` is one 3-vector other than a colour (a Point3f
+        such as a point light's position, a Vector3f): it took a 1-value input, broadcast to
+        (v, v, v), and refused its 3 coordinates."""
+        dr, mi = self._dr, self._mi
+        if isinstance(cur, (mi.TensorXf, mi.Color3f)) or not dr.is_array_v(cur):
+            return False
+        return dr.size_v(cur) == 3 and dr.width(cur) == 1
 
     def _shape_problem(self, key: str, shape: tuple) -> str:
         """'' when an input of `shape` fits scene parameter `key` as it is laid out (a texture
@@ -132,6 +152,13 @@ class DiffScene:
                     f"DiffScene.render: input {n!r} ({self.keys[n]}) has {t.numel()} values "
                     f"(shape {tuple(t.shape)}); it takes {want}"
                 )
+            if t.requires_grad and self._non_differentiable(self.keys[n]):
+                raise ValueError(
+                    f"DiffScene.render: input {n!r} ({self.keys[n]}) requires grad, but Mitsuba "
+                    "does not differentiate this parameter (it is flagged non-differentiable, "
+                    "as a point light's position is): give it without requires_grad (a "
+                    "derivative-free fit), or differentiate another parameter"
+                )
             problem = self._shape_problem(self.keys[n], tuple(t.shape))
             if problem:
                 raise ValueError(
@@ -150,6 +177,8 @@ class DiffScene:
             a = t.array
             if self._layouts[key]:
                 value = a  # (N, C) row-major = x0, y0, z0, x1... (Mitsuba's layout)
+            elif self._is_vec3(cur):
+                value = dr.unravel(type(cur), a)
             elif not isinstance(cur, (mi.TensorXf, mi.Color3f)):
                 value = type(cur)(a) if dr.width(a) == 1 else a
             elif isinstance(cur, mi.TensorXf):

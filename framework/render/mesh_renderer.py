@@ -116,6 +116,27 @@ def outside_clip_planes(vertices: torch.Tensor, cameras: Sequence[Camera]) -> st
     )
 
 
+def inside_out(vertices: torch.Tensor, faces: np.ndarray) -> str:
+    """A warning (str) when the mesh (N, 3) + (F, 3) is closed (every edge in two faces) and
+    wound inside out (negative signed volume): the `shaded` pass's diffuse surface is one-sided
+    and rendered such a mesh black with zero gradients, exit 0; else ''."""
+    f = np.asarray(faces, np.int64)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    if len(f) == 0 or not (counts == 2).all():
+        return ""
+    v = vertices.detach().double().cpu().numpy()
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    volume = float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+    if volume >= 0:
+        return ""
+    return (
+        f"the mesh is closed and wound inside out (signed volume {volume:.4g} < 0): the shaded "
+        "pass lights only the outward side of each face (counter-clockwise seen from outside) "
+        "and renders it black; reverse its faces (faces[:, ::-1])"
+    )
+
+
 class MeshRenderer:
     """Differentiable multi-view, multi-pass renderer of one triangle mesh (fixed topology).
 
@@ -475,8 +496,10 @@ class MeshRenderer:
         self._check_vertices(vertices)
         if not getattr(self, "_clip_checked", False):  # once a renderer: the first render says
             self._clip_checked = True
-            note = outside_clip_planes(vertices, list(cameras) if cameras else self.cameras)
-            if note:
+            notes = [outside_clip_planes(vertices, list(cameras) if cameras else self.cameras)]
+            if "shaded" in self.passes:
+                notes.append(inside_out(vertices, self._faces_wound))
+            for note in filter(None, notes):
                 import warnings
 
                 warnings.warn(note, stacklevel=2)

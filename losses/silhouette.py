@@ -109,7 +109,7 @@ def hard_iou(
     t = target > threshold
     nan = torch.isnan(pred) | torch.isnan(target)  # (a NaN compares as background)
     if valid is not None:
-        keep = valid > 0.5
+        keep = _valid_mask(valid, p.shape)
         p, t, nan = p & keep, t & keep, nan & keep
     dims = (-2, -1) if (per_image or p.ndim == 3) else (0, -2, -1)
     inter = (p & t).sum(dim=dims).double()
@@ -117,6 +117,23 @@ def hard_iou(
     iou = inter / union.clamp_min(1)
     iou = torch.where(union > 0, iou, torch.full_like(iou, empty))
     return torch.where(nan.any(dim=dims), torch.full_like(iou, float("nan")), iou).float()
+
+
+def _valid_mask(valid: torch.Tensor, shape: tuple) -> torch.Tensor:
+    """`valid > 0.5` laid out for masks of `shape` (L, H, W) or (B, L, H, W): (H, W) for every
+    image and label, (B, H, W) per image of a batch (broadcast as it is, it was matched to the
+    labels when B = L), or broadcastable to `shape`; a ValueError naming both shapes else."""
+    v = torch.as_tensor(valid)
+    if v.ndim == 3 and len(shape) == 4 and v.shape == (shape[0], *shape[2:]):
+        v = v[:, None]
+    try:
+        torch.broadcast_shapes(tuple(v.shape), tuple(shape))
+    except RuntimeError:
+        raise ValueError(
+            f"valid {tuple(v.shape)} does not fit masks {tuple(shape)}: give (H, W), (B, H, W) "
+            "for a batch, or a shape that broadcasts"
+        ) from None
+    return v > 0.5
 
 
 def mean_iou(

@@ -88,3 +88,19 @@ def test_image_losses_refuse_mismatched_or_channels_first_images():
         as_grey(torch.rand(3, 16, 16))
     assert texture_loss(x, x) == pytest.approx(0.0, abs=1e-6)
     assert as_grey(x.permute(2, 0, 1)[None]).shape == (1, 1, 16, 16)
+
+
+def test_a_per_image_valid_region_is_per_image():
+    """valid (B, H, W) for masks (B, L, H, W) with B = L: image b's region was applied to
+    label b (broadcast); a valid that fits nothing was a raw torch error."""
+    p = torch.zeros(2, 2, 4, 4)
+    p[:, :, :2] = 1.0  # both images, both labels: the top half
+    valid = torch.zeros(2, 4, 4)
+    valid[0, :2] = 1.0  # image 0: only the top half counts; image 1: only the bottom
+    valid[1, 2:] = 1.0
+    t = p.clone()
+    t[1] = 0.0  # image 1's target is empty: its (bottom) valid region holds no pixel of either
+    iou = hard_iou(p, t, per_image=True, valid=valid)
+    assert iou.tolist() == [[1.0, 1.0], [1.0, 1.0]]  # image 1: empty in both where valid
+    with pytest.raises(ValueError, match=re.escape("valid (3, 4) does not fit masks (2, 2, 4, 4)")):
+        hard_iou(p, t, valid=torch.ones(3, 4))

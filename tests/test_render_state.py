@@ -2,6 +2,8 @@
 poses, scene parameters, uploads), meshes as files store them (unwelded), the clip planes, and
 the inputs the render API checks (probe 47 of stop 44 found each of these wrong)."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -410,3 +412,34 @@ def test_an_inside_out_closed_mesh_warns_for_the_shaded_pass():
             img = r.render(V)[0]["shaded"]
         said = [str(w.message) for w in seen if "inside out" in str(w.message)]
         assert bool(said) == bad and (float(img.sum()) == 0) == bad, (bad, said)
+
+
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        ({"width": 0}, "width must be a whole number >= 1"),
+        ({"height": -4}, "height must be a whole number >= 1"),
+        ({"fov_deg": 0.0}, "fov_deg must be in (0, 180)"),
+        ({"fov_deg": float("nan")}, "fov_deg must be in (0, 180)"),
+        ({"fov_deg": 180.0}, "fov_deg must be in (0, 180)"),
+        ({"near_clip": 0.0}, "clip planes must satisfy 0 < near_clip < far_clip"),
+    ],
+)
+def test_cameras_with_impossible_sizes_or_fields_of_view_are_refused(kw, words):
+    """Width 0 was a Dr.Jit size error, -4 a torch one, fov 0 a ZeroDivisionError, fov NaN an
+    all-zero render with no word, fov 180 Mitsuba's parser message."""
+    args = {"name": "c", "to_world": np.eye(4), "fov_deg": 40.0, "width": 8, "height": 8, **kw}
+    with pytest.raises(ValueError, match=re.escape(f"camera c: {words}")):
+        Camera(**args)
+
+
+@pytest.mark.parametrize(
+    "kw", [{"intensity": -10.0}, {"intensity": (1.0, 2.0)}, {"position": (0.0, 0.0, float("nan"))}]
+)
+def test_impossible_lights_and_a_black_shading_depth_are_refused(kw):
+    """A negative intensity rendered a negative image; NaN, NaN pixels; shading_max_depth=1
+    (Mitsuba's emitters only) an all-black shaded pass."""
+    with pytest.raises(ValueError, match="PointLight: "):
+        PointLight(**kw)
+    with pytest.raises(ValueError, match="shading_max_depth=1: must be an integer >= 2"):
+        RenderSettings(shading_max_depth=1)

@@ -75,6 +75,24 @@ class Camera:
                 f"camera {self.name}: projection must be perspective or orthographic, "
                 f"got {self.projection!r}"
             )
+        # (a zero width was a Dr.Jit size error, a negative one a torch one, fov 0 a division
+        # by zero, fov NaN an all-zero render with no word)
+        for k in ("width", "height"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"camera {self.name}: {k} must be a whole number >= 1, got {v!r}")
+        if self.projection == "perspective" and not (
+            math.isfinite(float(self.fov_deg)) and 0 < float(self.fov_deg) < 180
+        ):
+            raise ValueError(
+                f"camera {self.name}: fov_deg must be in (0, 180) degrees, got {self.fov_deg!r}"
+            )
+        near, far = float(self.near_clip), float(self.far_clip)
+        if not (math.isfinite(near) and math.isfinite(far) and 0 < near < far):
+            raise ValueError(
+                f"camera {self.name}: clip planes must satisfy 0 < near_clip < far_clip, got "
+                f"{self.near_clip!r} and {self.far_clip!r}"
+            )
 
     @staticmethod
     def orthographic(

@@ -23,6 +23,20 @@ class PointLight:
     position: Sequence[float] = (0.0, 2.0, 3.0)
     intensity: Sequence[float] = (10.0, 10.0, 10.0)
 
+    def __post_init__(self):
+        # (a negative intensity rendered a negative image, a NaN one NaN pixels, no word)
+        p = np.asarray(self.position, np.float64).ravel()
+        if p.size != 3 or not np.isfinite(p).all():
+            raise ValueError(
+                f"PointLight: position must be 3 finite numbers, got {self.position!r}"
+            )
+        e = np.asarray(self.intensity, np.float64).ravel()
+        if e.size not in (1, 3) or not np.isfinite(e).all() or (e < 0).any():
+            raise ValueError(
+                f"PointLight: intensity must be 1 or 3 finite numbers >= 0 (W/sr), got "
+                f"{self.intensity!r}"
+            )
+
 
 def turned_light_positions(lights: Sequence[PointLight], cameras, pivot=(0.0, 0.0, 0.0)):
     """Each light's position (V, L, 3) float64 for each of the V `cameras`, turned with the
@@ -62,7 +76,8 @@ class RenderSettings:
         `tests/test_render_other_meshes.py`). Below ~1e-4 float32 rounding decides the side.
     sppp: boundary="projective": primary-silhouette samples per pixel (1 is the speed/noise
         sweet spot for optimisation; tests that compare with finite differences use more).
-    shading_max_depth: path depth of the `shaded` pass (2 = direct light only).
+    shading_max_depth: path depth of the `shaded` pass (2 = direct light only; 1 would be the
+        emitters alone, black: refused).
     spp_grad: samples per pixel of the backward pass of `shaded` (0: same as spp).
     ordered_backward: run the Dr.Jit backward kernels (normals / depth, `shaded`) on one
         thread, so a gradient has the same bits in every run: with several threads, the
@@ -86,7 +101,8 @@ class RenderSettings:
 
     def __post_init__(self):
         """A ValueError naming the setting out of range (before any scene is built)."""
-        for key, low in (("spp", 1), ("sppp", 1), ("shading_max_depth", 1), ("spp_grad", 0)):
+        # shading_max_depth 1 is emitters only in Mitsuba: an all-black shaded pass
+        for key, low in (("spp", 1), ("sppp", 1), ("shading_max_depth", 2), ("spp_grad", 0)):
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
                 raise ValueError(f"RenderSettings.{key}={v!r}: must be an integer >= {low}")

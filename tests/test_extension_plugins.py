@@ -550,3 +550,16 @@ def test_experiment_flags_are_checked(tmp_path, flags, words):
     out = tmp_path / "r"
     r = _drlab(["run", "fl_exp", "--plugin", str(plug), "--out", str(out)])
     _refused(r, out, f"plugin {plug}", words)
+
+
+def test_a_plugin_that_replaces_a_held_name_is_not_said_to_register_nothing(tmp_path):
+    """Two plugins replacing toy_l1 in turn: the second registered (it runs), yet the
+    registry's size did not change and it was said to register nothing."""
+    a = _write(tmp_path / "a.py", REPLACE_L1.replace("VALUE", "7.0"))
+    b = _write(tmp_path / "b.py", REPLACE_L1.replace("VALUE", "9.0"))
+    out = tmp_path / "r"
+    args = ["run", "toy", "--plugin", str(a), "--plugin", str(b), "steps=1", "losses.toy_l1=1"]
+    r = _drlab([*args, "--out", str(out)])
+    assert r.returncode == 0 and "registered no loss" not in r.stderr, r.stderr
+    rec = json.loads((out / "metrics.jsonl").read_text().splitlines()[0])
+    assert abs(rec["loss/toy_l1"] - 9.0) < 1e-6

@@ -39,6 +39,7 @@ GROUPS = {"loss": "drlab.losses", "scene": "drlab.scenes", "experiment": "drlab.
 _BUILTIN_PACKAGES = {"loss": "drlab.losses", "scene": "drlab.scenes", "experiment": "drlab.runs"}
 
 _REG: Dict[str, Dict[str, Any]] = {"loss": {}, "scene": {}, "experiment": {}}
+_REGISTRATIONS = [0]  # every `_register` call that took a name (`_count`)
 _SCANNED: Dict[str, bool] = {"loss": False, "scene": False, "experiment": False}
 _EP_LOADED: Dict[str, bool] = {"loss": False, "scene": False, "experiment": False}
 # module name -> one-line error, for built-in/entry-point modules that failed to import
@@ -106,6 +107,7 @@ def _register(kind: str, name: str, obj: Any, replace: bool = False) -> Any:
             )
         # the same definition again (a module imported twice, e.g. as __main__ and by name)
     reg[name] = obj
+    _REGISTRATIONS[0] += 1
     return obj
 
 
@@ -347,7 +349,9 @@ def _one_line(exc: BaseException) -> str:
 
 
 def _count() -> int:
-    return sum(len(r) for r in _REG.values())
+    """How many registrations were made so far (a `replace=True` of a held name counts: the
+    registry's size does not change, and such a plugin was said to register nothing)."""
+    return _REGISTRATIONS[0]
 
 
 def _module_name(path: Path) -> str:

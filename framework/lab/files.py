@@ -94,3 +94,15 @@ def read_text_strict(path: Path, error: type = DrlabInputError) -> Optional[str]
         raise error(f"{path}: not UTF-8 text") from None
     except OSError as exc:
         raise error(f"{path}: cannot read ({exc.strerror or exc})") from None
+
+
+def file_sha256(path, h=None) -> str:
+    """The sha256 (hex) of a file's bytes, read in 1 MiB blocks; with `h` (a hashlib object),
+    the bytes are added to it and its hex digest returned."""
+    import hashlib
+
+    h = hashlib.sha256() if h is None else h
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -455,14 +455,16 @@ def plugin_record(spec: str) -> Dict[str, Any]:
 def _code_digest(path: Path) -> Optional[str]:
     """sha256 of a plugin's code: a file's bytes, or a package folder's ``.py`` files (their
     relative paths and bytes, in sorted order); None when `path` is neither."""
-    h = hashlib.sha256()
+    from drlab.framework.lab.files import file_sha256
+
     if path.is_file():
-        h.update(path.read_bytes())
-    elif path.is_dir():
-        for f in sorted(path.rglob("*.py")):
-            h.update(str(f.relative_to(path)).encode() + b"\0" + f.read_bytes() + b"\0")
-    else:
+        return file_sha256(path)
+    if not path.is_dir():
         return None
+    h = hashlib.sha256()
+    for f in sorted(path.rglob("*.py")):
+        h.update(str(f.relative_to(path)).encode() + b"\0")
+        file_sha256(f, h)
     return h.hexdigest()
 
 

@@ -198,6 +198,7 @@ class Prepared:
     was_done: bool = False  # resuming a finished run (status done, summary.json) to change it
     changed: List[str] = field(default_factory=list)  # resume: "key old -> new" vs config.yaml
     plugins: List[dict] = field(default_factory=list)  # run.json's plugin records (resume loads)
+    inputs: Dict[str, Dict[str, str]] = field(default_factory=dict)  # `input_files`, for run.json
 
 
 def load_saved_config(path: Path) -> dict:
@@ -291,7 +292,9 @@ def prepare(
         warn_quick_caps(spec.quick, cfg, ovr)
     already_done = False
     checkpoint = None
+    inputs: Dict[str, Dict[str, str]] = {}
     if resume is None:
+        inputs = input_files(cfg_dict)
         run_dir = Path(out) if out is not None else default_out(name)
         if run_dir.exists():
             if is_run_dir(run_dir):
@@ -328,6 +331,7 @@ def prepare(
         plugins=registry.plugin_records(
             info.get("plugins") if resume is not None else None, plugins
         ),
+        inputs=inputs,
     )
 
 
@@ -335,7 +339,7 @@ def input_files(cfg_dict: dict) -> Dict[str, Dict[str, str]]:
     """{dotted key (``key[i]`` for a list's or a comma list's i-th): {"path": resolved path,
     "sha256": hex}} of the config values that name existing files (a user's meshes, label
     maps, images): run.json keeps them, so that a resume can tell when one changed."""
-    import hashlib
+    from drlab.framework.lab.files import file_sha256
 
     out: Dict[str, Dict[str, str]] = {}
     for key, v in cfgmod.flatten_dotted(json.loads(json.dumps(jsonable(cfg_dict)))).items():
@@ -347,14 +351,11 @@ def input_files(cfg_dict: dict) -> Dict[str, Dict[str, str]]:
             try:
                 if not path.is_file():
                     continue
-                h = hashlib.sha256()
-                with open(path, "rb") as f:
-                    for block in iter(lambda: f.read(1 << 20), b""):
-                        h.update(block)
+                digest = file_sha256(path)
             except OSError:
                 continue
             name = key if len(parts) == 1 else f"{key}[{i}]"
-            out[name] = {"path": str(path.resolve()), "sha256": h.hexdigest()}
+            out[name] = {"path": str(path.resolve()), "sha256": digest}
     return out
 
 
@@ -585,7 +586,7 @@ def execute(p: Prepared, *, progress: Optional[bool] = None) -> Dict[str, Any]:
         if p.plugins:
             info["plugins"] = p.plugins
         # the files the config names, by content (a resume refuses one that changed)
-        info["inputs"] = {**(info.get("inputs") or {}), **input_files(p.cfg_dict)}
+        info["inputs"] = {**(info.get("inputs") or {}), **p.inputs}
         if p.resume:
             info["resumes"] = int(info.get("resumes", 0) or 0) + 1
             if p.overrides:

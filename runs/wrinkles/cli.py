@@ -636,8 +636,7 @@ def fit_capture(
         ren = [(x.numpy().astype(np.float64) * k).astype(np.float32) for x in ren]
         gains = check_rerender_gains(images, ren, names)
         if removed:  # the re-renders with the capture's albedo map, to compare with the captures
-            inv = [np.asarray(x, np.float64) for x in selfcheck.divide_albedo_map(ren, 1 / amap)]
-            ren = [x.astype(np.float32) for x in inv]
+            ren = selfcheck.divide_albedo_map(ren, amap, undo=True)
         n_ps = n_in if ps is None else ps["size"]
         h_ps = h_sim if n_ps == n_in else simulate(r.params, n_ps, seed=obj.sim_seed)
         fit_slope, _ = selfcheck.mean_slope_deg(

@@ -121,10 +121,10 @@ def remove_albedo_map(ps: Optional[dict]) -> bool:
     )
 
 
-def divide_albedo_map(images: Sequence, amap: np.ndarray) -> list:
+def divide_albedo_map(images: Sequence, amap: np.ndarray, undo: bool = False) -> list:
     """The captures (H, W, 3) each over the albedo map `amap` (n, n) with mean 1 (resampled to
     H): what they would be with the map's mean albedo everywhere, the uniform albedo the fit's
-    patch has."""
+    patch has; `undo`: times the map instead (a re-render given the capture's albedo back)."""
     import torch
 
     from drlab.runs.wrinkles.experiment import resample
@@ -132,7 +132,12 @@ def divide_albedo_map(images: Sequence, amap: np.ndarray) -> list:
     h = int(np.asarray(images[0]).shape[0])
     m = resample(torch.as_tensor(amap, dtype=torch.float32), h).numpy().astype(np.float64)
     m = np.maximum(m, 1e-6)[..., None]
-    return [(np.asarray(a, np.float64) / m).astype(np.float32) for a in images]
+    return [
+        (np.asarray(a, np.float64) * m if undo else np.asarray(a, np.float64) / m).astype(
+            np.float32
+        )
+        for a in images
+    ]
 
 
 def depth_at_bound(multiplier: float, bounds: tuple) -> Optional[str]:

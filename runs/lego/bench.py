@@ -223,7 +223,8 @@ def run(argv) -> dict:
     fm = builtin_face()
     torch.manual_seed(0)  # the network's initialisation: the same D_T step in every run
     ds = make_network(fm, DeformConfig(width=a.width))
-    least_squares_init(ds, fm, n_samples=2000)
+    # pivoted QR: this un-pretrained D_S only has to be a fixed one; SVD took 30 s of 2 cores
+    least_squares_init(ds, fm, n_samples=2000, driver="gelsy")
     for p in ds.parameters():
         p.requires_grad_(False)
     dt = fine_tune_copy(ds, a.finetune)

@@ -113,7 +113,8 @@ class HyperSiren(nn.Module):
         self.cfg = cfg = cfg or DeformConfig()
         # (f(z_ex) (1, n_feat), W_0): set by `anchor_output_head` while D_T trains; not state
         self.anchor: Optional[tuple] = None
-        # (delta (K, 3) parameter, R^-1 (K, K)): set by `add_vertex_bias` while D_T trains
+        # (delta (K, 3) parameter, RbfInverse: R^-1 (K, K) on call): set by `add_vertex_bias`
+        # while D_T trains
         self.vertex_bias: Optional[tuple] = None
         self.n_shape, self.n_expr = int(n_shape), int(n_expr)
         if centres is None:  # placeholder of cfg.rbf_centres rows: filled by load_state_dict
@@ -293,7 +294,7 @@ class HyperSiren(nn.Module):
                     # 66 MB read each way at K = 4,058), and exact where the sparse R is not
                     shared = delta
                 else:
-                    w_r = w_r + (r_inv @ delta).T[None]
+                    w_r = w_r + (r_inv() @ delta).T[None]
             if r.dim() == 2:  # one template for every code: one (P, K) x (K, 3B) product
                 o = w_r.shape[1]
                 sp = self._rbf_sparse(r)
@@ -551,8 +552,31 @@ def bake_anchor(dt: HyperSiren) -> HyperSiren:
 
 def _rbf_gram(net: HyperSiren) -> torch.Tensor:
     """R = rbf(centres) (K, K) in float64: the RBF encoding of the centres themselves."""
-    c = net.centres.double()
-    return torch.exp(-0.5 * (c[:, None] - c[None]).square().sum(-1) / net.cfg.rbf_sigma**2)
+    return _gram_of(net.centres, net.cfg.rbf_sigma)
+
+
+def _gram_of(centres: torch.Tensor, sigma: float) -> torch.Tensor:
+    """exp(-|c_i - c_j|^2 / (2 sigma^2)) (K, K) float64 of centres (K, 3), sigma in their units."""
+    c = centres.double()
+    return torch.exp(-0.5 * (c[:, None] - c[None]).square().sum(-1) / sigma**2)
+
+
+class RbfInverse:
+    """R^-1 (K, K) float32 of the RBF Gram matrix of fixed centres, computed at the first call
+    and kept. Why lazy: with the centres at the template's vertices (rbf_centres=-1, the
+    default) a D_T step evaluates D_T at the centres only, where R R^-1 delta = delta needs no
+    inverse, and inverting the built-in face's 4,058 x 4,058 R takes ~10 s of 2 cores: that was
+    paid at the start of every LeGO run and read by none of its steps. Points elsewhere (other
+    centres, `project_exemplar` with fewer centres) call it."""
+
+    def __init__(self, centres: torch.Tensor, sigma: float):
+        self._centres, self._sigma = centres.detach().clone(), float(sigma)
+        self._inv: Optional[torch.Tensor] = None
+
+    def __call__(self) -> torch.Tensor:
+        if self._inv is None:
+            self._inv = torch.linalg.inv(_gram_of(self._centres, self._sigma)).float()
+        return self._inv
 
 
 def add_vertex_bias(dt: HyperSiren) -> torch.nn.Parameter:
@@ -573,9 +597,8 @@ def add_vertex_bias(dt: HyperSiren) -> torch.nn.Parameter:
     K = dt.centres.shape[0]
     if not dt.cfg.rbf_centres or not K:
         raise ValueError("add_vertex_bias needs RBF centres (rbf_centres=-1: every vertex)")
-    r_inv = torch.linalg.inv(_rbf_gram(dt)).float()
     delta = torch.nn.Parameter(torch.zeros(K, 3))
-    dt.vertex_bias = (delta, r_inv)
+    dt.vertex_bias = (delta, RbfInverse(dt.centres, dt.cfg.rbf_sigma))
     head = dt.heads[len(dt.shapes) - 1]
     width = dt.shapes[-1][1] - K
     mask = torch.ones_like(head.bias)
@@ -681,14 +704,19 @@ def cache_key(fm, dcfg: DeformConfig, pcfg: PretrainConfig) -> str:
 
 
 @torch.no_grad()
-def least_squares_init(net: HyperSiren, fm, n_samples: int = 12000, seed: int = 0) -> float:
+def least_squares_init(
+    net: HyperSiren, fm, n_samples: int = 12000, seed: int = 0, driver: str = "gelsd"
+) -> float:
     """Closed-form initialisation of D_S's last SIREN layer.
 
     With the hidden heads at zero the SIREN features phi(x) do not depend on the code, so a last
     layer whose weights are linear in the raw code [z_s; z_e] (the raw-code columns of its head)
     makes D exactly x + (sum_k z_k A_k) phi(x). Every A_k is the least-squares fit of the face
     model's k-th displacement field over the template vertices AND `n_samples` barycentric
-    surface samples. Returns the relative residual.
+    surface samples. driver: LAPACK's least-squares routine (`torch.linalg.lstsq`): gelsd (SVD,
+    D_S's pretraining: its cached networks and documented numbers come from it) or gelsy
+    (pivoted QR: the same residual on the built-in face, 1e-12 apart, ~3x faster). Returns the
+    relative residual.
     """
     gen = torch.Generator().manual_seed(seed)
     T, F = fm.template, fm.faces
@@ -698,7 +726,7 @@ def least_squares_init(net: HyperSiren, fm, n_samples: int = 12000, seed: int = 
     Y = torch.cat([D, blend(D.permute(2, 0, 1), F, fi, lam).permute(1, 2, 0)])  # (P,3,K)
     Phi = net.base_features(x).double()  # (P, i+1)
     K = Y.shape[-1]
-    sol = torch.linalg.lstsq(Phi, Y.reshape(len(x), -1).double(), driver="gelsd").solution
+    sol = torch.linalg.lstsq(Phi, Y.reshape(len(x), -1).double(), driver=driver).solution
     resid = float((Phi @ sol - Y.reshape(len(x), -1).double()).norm() / Y.norm().double())
     sol = sol.float().reshape(-1, 3, K) / net.gain  # (i+1, 3, K), in head units
     last = len(net.shapes) - 1

@@ -132,7 +132,7 @@ def project_exemplar(dt, delta: torch.Tensor, template: torch.Tensor, z_ex: tupl
         delta.add_(residual)
     else:
         _, r_inv = dt.vertex_bias
-        A = dt.rbf(template).double() @ r_inv.double()  # (N, K): how delta moves the vertices
+        A = dt.rbf(template).double() @ r_inv().double()  # (N, K): how delta moves the vertices
         delta.add_(torch.linalg.lstsq(A, residual.double()).solution.float())
     return float(residual.norm(dim=-1).mean())
 

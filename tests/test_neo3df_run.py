@@ -288,3 +288,20 @@ def test_part_placement_error_is_the_rms_of_the_parts_mean_shift():
     y, z = part_placement_error(W, V, masks)
     assert y == pytest.approx(0.02 / math.sqrt(2)) and z == pytest.approx(0.05 / math.sqrt(2))
     assert part_placement_error(V, V, masks) == (0.0, 0.0)
+
+
+def test_resume_with_other_steps_per_case_is_refused_and_keeps_the_run(quick_run, tmp_path):
+    """Each case is a fit of its own: a resume whose overrides change the steps per case cannot
+    extend the finished fits. It had refitted from the step where the old cases ended and
+    appended the new fit to the old results (one target counted twice, two configs averaged in
+    one summary, exit 0)."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(quick_run, run, ignore=shutil.ignore_patterns(".lock"))
+    kept = {n: (run / n).read_bytes() for n in ("summary.json", "config.yaml", "metrics.jsonl")}
+    r = _drlab("run", "neo3df", "--resume", str(run), "quick=false", "--no-tensorboard")
+    assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and "fits each case in" in lines[0], r.stderr
+    assert {n: (run / n).read_bytes() for n in kept} == kept

@@ -35,6 +35,7 @@ cast as arrays, never as kernel literals (no recompilation when cameras move).
 
 from __future__ import annotations
 
+import warnings
 from contextlib import contextmanager
 from typing import Optional, Sequence
 
@@ -137,6 +138,47 @@ def project(points: torch.Tensor, cams: CameraStack, view=None):
     return pc, xy
 
 
+def clip_plane_note(z: torch.Tensor, near: torch.Tensor, far: torch.Tensor) -> str:
+    """A warning (str) when the mesh crosses a view's near or far clip plane, else ''.
+    z (V, N): camera-space depths of the vertices per view; near, far (V,).
+
+    Why: where a clip plane cuts the mesh inside the image, the coverage has an outline that is
+    no mesh edge, and the edge sampler (like Mitsuba's projective integrator) samples mesh edges
+    only: the gradient of the cut's motion is missing there (a plane cut by the near plane
+    inside the image: AD/FD -0.24). Edges through a plane count with their part between the
+    planes."""
+    for name, plane in (("near", near), ("far", far)):
+        below = (z < plane[:, None]).any(1) & (z > plane[:, None]).any(1)
+        if bool(below.any()):
+            k = int(below.nonzero()[0, 0])
+            return (
+                f"mask/segments gradient: the mesh crosses the {name} clip plane of view {k} "
+                f"({name}={float(plane[k]):g}): where that plane cuts it inside the image, the "
+                "motion of the cut outline is not in the gradient (only mesh edges are sampled)"
+            )
+    return ""
+
+
+def depth_range(za: torch.Tensor, zb: torch.Tensor, near: torch.Tensor, far: torch.Tensor):
+    """Parameter range [lo, hi] (K,) of the segments from depth za to zb (K,) (camera-space z
+    of a + s (b - a), linear in s) that lies within [near, far]; hi <= lo where none does.
+    An end inside the planes keeps exactly 0 (lo) or 1 (hi)."""
+    dz = zb - za
+    flat = dz == 0
+    safe = torch.where(flat, torch.ones_like(dz), dz)
+    s_near, s_far = (near - za) / safe, (far - za) / safe
+    rising = dz > 0
+    lo = torch.where(rising, s_near, s_far).clamp_min(0)
+    hi = torch.where(rising, s_far, s_near).clamp_max(1)
+    inside_a = (za >= near) & (za <= far)
+    inside_b = (zb >= near) & (zb <= far)
+    lo = torch.where(inside_a, torch.zeros_like(lo), lo)  # exact ends where nothing is cut
+    hi = torch.where(inside_b, torch.ones_like(hi), hi)
+    lo = torch.where(flat, torch.where(inside_a, 0.0, 1.0).to(lo), lo)
+    hi = torch.where(flat, torch.where(inside_a, 1.0, 0.0).to(hi), hi)
+    return lo, hi
+
+
 def clip_to_image(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, h: torch.Tensor):
     """Parameter range [t0, t1] of the segments a + t (b - a) (..., 2) inside [0, w] x [0, h]
     (Liang-Barsky); t1 <= t0 where a segment misses the image."""
@@ -183,6 +225,7 @@ class EdgeBoundary:
     ):
         self.caster = caster
         self.side_px = float(side_px)
+        self._clip_warned = False  # `clip_plane_note` said once an instance
         self.device = caster.device
         self.n_vertices = int(n_vertices)
         self.channels = int(channels)
@@ -255,8 +298,10 @@ class EdgeBoundary:
 
     # ------------------------------------------------------------------ sampling
     def candidates(self, verts: torch.Tensor):
-        """The candidate (view, edge) pairs, sorted by view: view (K,), edge (K,), projected
-        endpoints a', b' (K, 2) in pixels, the clip range t0, t1 (K,) of the part inside the
+        """The candidate (view, edge) pairs, sorted by view: view (K,), edge (K,), the range
+        lo, hi (K,) of the edge a + s (b - a) that lies between the view's near and far clip
+        planes (an edge wholly outside them is no candidate), the projected endpoints a', b'
+        (K, 2) in pixels of that part, the clip range t0, t1 (K,) of its part inside the
         image, and that part's length (K,) in pixels."""
         # (every gather is an index_select: framework/geometry/indexing.py says why)
         cams = self.cams
@@ -275,20 +320,36 @@ class EdgeBoundary:
         pc, xy = project(verts[None].expand(len(cams.fx), -1, -1), cams)
         e = take(self.edges, ce)
         ia, ib = cv * n_verts + e[:, 0], cv * n_verts + e[:, 1]  # into the (V * N) points
-        z, near = pc[..., 2].reshape(-1), take(cams.near, cv)
-        keep = ((take(z, ia) > near) & (take(z, ib) > near)).nonzero()[:, 0]
-        cv, ce, ia, ib = (take(q, keep) for q in (cv, ce, ia, ib))
+        if not self._clip_warned:
+            note = clip_plane_note(pc[..., 2], cams.near, cams.far)
+            if note:
+                self._clip_warned = True
+                warnings.warn(note, stacklevel=4)
+        z = pc[..., 2].reshape(-1)
+        lo, hi = depth_range(take(z, ia), take(z, ib), take(cams.near, cv), take(cams.far, cv))
+        keep = (hi > lo).nonzero()[:, 0]
+        cv, ce, ia, ib, lo, hi = (take(q, keep) for q in (cv, ce, ia, ib, lo, hi))
         xy = xy.reshape(-1, 2)
         a, b = take(xy, ia), take(xy, ib)
+        cut = ((lo > 0) | (hi < 1)).nonzero()[:, 0]
+        if len(cut):  # edges through a clip plane: the projections of their parts between
+            # the planes (a vertex behind the camera has no meaningful projection)
+            e = take(self.edges, take(ce, cut))
+            va, vb = take(verts, e[:, 0]), take(verts, e[:, 1])
+            vc = take(cv, cut)
+            _, a_c = project(va + take(lo, cut)[:, None] * (vb - va), cams, view=vc)
+            _, b_c = project(va + take(hi, cut)[:, None] * (vb - va), cams, view=vc)
+            a, b = a.index_copy(0, cut, a_c), b.index_copy(0, cut, b_c)
         t0, t1 = clip_to_image(a, b, take(cams.w, cv), take(cams.h, cv))
         length = (b - a).norm(dim=-1) * (t1 - t0).clamp_min(0)
-        return cv, ce, a, b, t0, t1, length
+        return cv, ce, lo, hi, a, b, t0, t1, length
 
     def sample(self, verts: torch.Tensor, seed: int):
         """Stratified samples along every view's candidate edges, in proportion to projected
         length. Returns (view (M,), edge (M,), t (M,) image parameter on the edge, weight (M,)
-        = the view's total length / its sample count, film xy (M, 2), unit normal (M, 2))."""
-        cv, ce, a, b, t0, t1, length = self.candidates(verts)
+        = the view's total length / its sample count, film xy (M, 2), unit normal (M, 2), the
+        edge's part between the clip planes lo, hi (M,), as `candidates`)."""
+        cv, ce, lo_e, hi_e, a, b, t0, t1, length = self.candidates(verts)
         n_views = len(self.cams.fx)
         dev = self.device
         length = length.double()
@@ -297,7 +358,7 @@ class EdgeBoundary:
         total = int(counts.sum())
         if total == 0:
             z = torch.zeros(0, device=dev)
-            return z.long(), z.long(), z, z, z.reshape(0, 2), z.reshape(0, 2)
+            return z.long(), z.long(), z, z, z.reshape(0, 2), z.reshape(0, 2), z, z
         ends = torch.cumsum(counts, 0)
         view = torch.searchsorted(ends, torch.arange(total, device=dev), right=True)
         first = ends - counts
@@ -324,9 +385,9 @@ class EdgeBoundary:
         nrm = torch.stack([-d[:, 1], d[:, 0]], -1)
         nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-20)
         weight = (lam_v / counts_v).float()
-        return view, take(ce, k), t, weight, x, nrm
+        return view, take(ce, k), t, weight, x, nrm, take(lo_e, k), take(hi_e, k)
 
-    def jumps(self, verts, view, edge, t, x, nrm, grad: torch.Tensor) -> torch.Tensor:
+    def jumps(self, verts, view, edge, t, x, nrm, grad: torch.Tensor, lo=None, hi=None):
         """(g f)(x - eps n) - (g f)(x + eps n) (M,) at the samples, g the pixel gradient (P, C)
         at the sample's pixel, from the faces of the sampled edge (exact for sub-pixel slivers,
         where offset side rays would straddle several edges):
@@ -339,7 +400,8 @@ class EdgeBoundary:
         - a label border between two faces that both face the same way shows each face's
           channel on its own side.
 
-        verts (N, 3), view / edge (M,) long, t (M,), x and nrm (M, 2) as `sample` returns them.
+        verts (N, 3), view / edge (M,) long, t (M,), x and nrm (M, 2), lo / hi (M,) the part
+        of the edge between the clip planes (None: all of it), as `sample` returns them.
         One Dr.Jit kernel, its two ray casts included: per sample it is a few hundred flops
         and gathers, which as torch operations were ~300 launches over the M samples (7 of a
         mesh's 16 ms of boundary backward at a LeGO step, measured). No scatter, so its result
@@ -368,6 +430,8 @@ class EdgeBoundary:
         verts_b, table, grad_b = f32(verts), f32(self.cams.table), f32(grad)
         v, e = UInt(i32(view)), UInt(i32(edge))
         tt, xx, xy, nx, ny = f32(t), f32(x[:, 0]), f32(x[:, 1]), f32(nrm[:, 0]), f32(nrm[:, 1])
+        lo_b = f32(torch.zeros_like(t) if lo is None else lo)
+        hi_b = f32(torch.ones_like(t) if hi is None else hi)
 
         n = self.cams.table.shape[1]  # a `CameraStack` row per view
         cam = [dr.gather(Float, table, v * n + k) for k in range(n)]
@@ -388,7 +452,12 @@ class EdgeBoundary:
 
         ea, eb = dr.gather(Int, edges_b, 2 * e), dr.gather(Int, edges_b, 2 * e + 1)
         va, vb = point(ea), point(eb)
-        pca, (xa, ya) = project_jit(va)
+        # the edge's part between the clip planes (the whole edge keeps its own bits)
+        va, vb = (
+            dr.select(lo_b == 0, va, va + lo_b * (vb - va)),
+            dr.select(hi_b == 1, vb, va + hi_b * (vb - va)),
+        )
+        pca, _ = project_jit(va)
         pcb, _ = project_jit(vb)
         za, zb = pca[2], pcb[2]
         s3 = tt * za / ((1 - tt) * zb + tt * za)  # perspective-correct parameter in 3D
@@ -406,10 +475,21 @@ class EdgeBoundary:
         def sign(u):
             return dr.select(u > 0, Float(1.0), dr.select(u < 0, Float(-1.0), Float(0.0)))
 
+        def film_ray(px, py):  # world direction (unnormalised) of the ray through film (px, py)
+            qx, qy = -(px - 0.5 * w) / fx, -(py - 0.5 * h) / fy
+            rows = (R[3 * i] * qx + R[3 * i + 1] * qy + R[3 * i + 2] for i in range(3))
+            return mi.Vector3f(*rows)
+
+        # the plane through the eye and the edge: a face lies on the image's +n side of the
+        # projected edge when its third vertex and the ray through x + n are on one side of it.
+        # Tested in 3D, not by projecting that vertex: one behind the camera projects mirrored
+        # (a floor running under the camera got a wrong-signed silhouette gradient)
+        m_edge = dr.cross(va - o, vb - o)
+        s_plus = sign(dr.dot(m_edge, film_ray(xx + nx, xy + ny)))
+
         def side(f):  # +1 where face f lies on the +n side of the projected edge
             opp = corner(f, 0) + corner(f, 1) + corner(f, 2) - ea - eb
-            _, (xc, yc) = project_jit(point(opp))
-            return sign((xc - xa) * nx + (yc - ya) * ny)
+            return sign(dr.dot(m_edge, point(opp) - o)) * s_plus
 
         fr1, fr2 = facing(f1), facing(f2c)
         sil = bnd | (fr1 != fr2)
@@ -419,10 +499,7 @@ class EdgeBoundary:
         # the visibility of the edge point (the edge's own faces do not occlude it), and what
         # lies beyond it just off the edge on the side away from its face
         ox, oy = xx - s_ff * self.side_px * nx, xy - s_ff * self.side_px * ny
-        qc = (-(ox - 0.5 * w) / fx, -(oy - 0.5 * h) / fy)  # the film point's ray, camera space
-        d_out = dr.normalize(
-            mi.Vector3f(*(R[3 * i] * qc[0] + R[3 * i + 1] * qc[1] + R[3 * i + 2] for i in range(3)))
-        )
+        d_out = dr.normalize(film_ray(ox, oy))
         start = dist * (1 + 1e-4)
 
         def per_z(u):  # 1 / (u's camera-space z): the clip planes' distances along u
@@ -466,21 +543,28 @@ class EdgeBoundary:
         rep = self._weld(verts_d)
         grad = grad.detach().to(self.device, torch.float32).reshape(-1, self.channels)
         with torch.no_grad():
-            view, edge, t, weight, x, nrm = self.sample(verts_d, seed)
+            view, edge, t, weight, x, nrm, lo, hi = self.sample(verts_d, seed)
             self.last_samples = int(view.numel())
             if view.numel() == 0:
                 return torch.zeros_like(verts)
-            jump = self.jumps(verts_d, view, edge, t, x, nrm, grad)
+            jump = self.jumps(verts_d, view, edge, t, x, nrm, grad, lo, hi)
             coef = weight * jump
             keep = (coef != 0).nonzero()[:, 0]
-            view, edge, t, coef, nrm = (take(q, keep) for q in (view, edge, t, coef, nrm))
+            view, edge, t, coef, nrm, lo, hi = (
+                take(q, keep) for q in (view, edge, t, coef, nrm, lo, hi)
+            )
             cams = self.cams.at(view)
             e = take(self.edges, edge)
-        # first-order motion of the sampled points: (1 - t) P(a) + t P(b), along n
+        # first-order motion of the sampled points: (1 - t) P(a) + t P(b), along n, with a and b
+        # the ends of the edge's part between the clip planes: points of the edge's line at
+        # fixed parameters lo, hi (their sliding along it moves no sample across the line)
         with torch.enable_grad():
             v = verts_d.clone().requires_grad_(True)
-            _, pa = project(take(v, e[:, 0]), cams)
-            _, pb = project(take(v, e[:, 1]), cams)
+            va, vb = take(v, e[:, 0]), take(v, e[:, 1])
+            a3 = torch.where((lo == 0)[:, None], va, va + lo[:, None] * (vb - va))
+            b3 = torch.where((hi == 1)[:, None], vb, va + hi[:, None] * (vb - va))
+            _, pa = project(a3, cams)
+            _, pb = project(b3, cams)
             xs = (1 - t)[:, None] * pa + t[:, None] * pb
             (g,) = torch.autograd.grad((coef[:, None] * nrm * xs).sum(), v)
         if rep is not None:  # a welded point's gradient, shared equally by its copies

@@ -727,6 +727,14 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     results: list = list(state["results"]) if state else []
     fit = JointFit(fm, blend, [], stages, settings, losses)  # for the step count
     spc = fit.n_steps
+    if state and state.get("steps_per_case", spc) != spc:
+        # each case is a fit of its own: more steps per case cannot extend the finished ones,
+        # and refitting from the first unfinished step would mix two configs in one summary
+        raise ConfigError(
+            f"--resume: this run fits each case in {state['steps_per_case']} steps, the "
+            f"overrides make it {spc} (the stages' steps): a resumed run continues the fits it "
+            "started with (more cases extend it); start a new run with --out for other steps"
+        )
     first_case = run.start_step // spc if state else 0
 
     for c in range(first_case, n_cases):
@@ -893,7 +901,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                         }
                     )
             run.log_scalars(gstep, rec)
-        run.checkpoint((c + 1) * spc - 1, {"results": results})
+        run.checkpoint((c + 1) * spc - 1, {"results": results, "steps_per_case": spc})
         fit = views = None
 
     clear_cache()  # the ARAP solvers (their factors) of this run

@@ -1,0 +1,81 @@
+"""Silhouette gradients (edge sampling, the default boundary) of meshes that reach the clip
+planes or behind the camera: against central finite differences of the rendered mask."""
+
+import numpy as np
+import pytest
+import torch
+
+from drlab import Camera, MeshRenderer, RenderSettings
+from drlab.framework.render.cameras import look_at
+
+
+def _grid(xs, zs, y):
+    X, Z = np.meshgrid(xs, zs)
+    V = np.stack([X.ravel(), np.full(X.size, y), Z.ravel()], 1)
+    n, m = len(xs), len(zs)
+    F = []
+    for i in range(m - 1):
+        for j in range(n - 1):
+            a = i * n + j
+            F += [[a, a + n + 1, a + 1], [a, a + n, a + n + 1]]
+    return V, np.array(F)
+
+
+def _loss(renderer, v, weights, seed):
+    return (renderer.render(v.float(), seed=seed)[0]["mask"].double() * weights).sum()
+
+
+def test_triangles_reaching_behind_the_camera_get_their_silhouette_gradient():
+    """A floor of two big triangles runs from in front of the camera to behind it. The sampler
+    had decided which side of a projected edge a face lies on by projecting the face's third
+    vertex, which behind the camera projects mirrored: the floor's far edge got a gradient of
+    the wrong sign (AD/FD -0.48), its side edges none."""
+    V, F = _grid(np.array([-2.0, 2.0]), np.array([-3.0, 6.0]), -0.5)
+    v0 = torch.tensor(V)
+    cam = Camera("c", look_at((0, 0, 2.5), (0, -0.3, 0), (0, 1, 0)), 60.0, 24, 24)
+    w = torch.rand(24, 24, 1, generator=torch.Generator().manual_seed(2)).double()
+    d = torch.zeros_like(v0)
+    d[:, 1] = 1.0  # the floor moves up
+
+    ad_r = MeshRenderer(F, len(V), [cam], ["mask"], settings=RenderSettings(spp=16))
+    fd_r = MeshRenderer(F, len(V), [cam], ["mask"], settings=RenderSettings(spp=256))
+    ad = []
+    for s in range(4):
+        v = v0.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(_loss(ad_r, v, w, s), v)
+        ad.append(float((g.double() * d).sum()))
+    eps = 0.01
+    with torch.no_grad():
+        fd = [
+            float(_loss(fd_r, v0 + eps * d, w, 100 + s) - _loss(fd_r, v0 - eps * d, w, 100 + s))
+            / (2 * eps)
+            for s in range(2)
+        ]
+    ratio = np.mean(ad) / np.mean(fd)
+    assert abs(np.mean(fd)) > 10  # the far edge crosses the image
+    assert 0.85 < ratio < 1.15, (ad, fd)
+
+
+def test_edges_beyond_the_far_plane_have_no_gradient_and_a_cut_mesh_is_named():
+    """A quad wholly beyond the far clip plane renders nothing and had still sent its
+    silhouette gradient to its vertices; a mesh that a clip plane cuts gets a warning, since
+    the cut outline's motion is not sampled."""
+    near_q, _ = _grid(np.array([-0.3, 0.3]), np.array([-0.3, 0.3]), 0.0)
+    near_q = near_q[:, [0, 2, 1]]  # a quad facing the camera at z = 0
+    far_q = near_q + np.array([0.0, 0.0, -5.0])  # at depth 7.5: beyond far_clip 5
+    V = np.concatenate([near_q, far_q])
+    F = np.array([[0, 1, 3], [0, 3, 2], [4, 5, 7], [4, 7, 6]])
+    cam = Camera("c", look_at((0, 0, 2.5), (0, 0, 0), (0, 1, 0)), 45.0, 16, 16, far_clip=5.0)
+    r = MeshRenderer(F, len(V), [cam], ["mask"], settings=RenderSettings(spp=4))
+    v = torch.tensor(V, dtype=torch.float32, requires_grad=True)
+    w = torch.rand(16, 16, 1, generator=torch.Generator().manual_seed(0))
+    (g,) = torch.autograd.grad((r.render(v, seed=0)[0]["mask"] * w).sum(), v)
+    assert g[:4].abs().sum() > 0  # the visible quad's outline
+    assert torch.equal(g[4:], torch.zeros_like(g[4:]))
+
+    cut = np.concatenate([near_q, near_q + np.array([0.0, 0.0, -5.0])])  # one long quad...
+    F2 = np.array([[0, 1, 5], [0, 5, 4]])  # ...from depth 2.5 to 7.5 through the far plane
+    r2 = MeshRenderer(F2, len(cut), [cam], ["mask"], settings=RenderSettings(spp=4))
+    v2 = torch.tensor(cut, dtype=torch.float32, requires_grad=True)
+    with pytest.warns(UserWarning, match="crosses the far clip plane of view 0"):
+        r2.render(v2, seed=0)[0]["mask"].sum().backward()

@@ -128,6 +128,15 @@ def unwritable_reason(path) -> Optional[str]:
     return None
 
 
+def out_path(path) -> Path:
+    """The folder an output path names once its missing parents are made: `new/../done` with
+    `new` missing is `done`. The OS resolves `..` only after `new` exists, so a check of the
+    path as written found nothing there and a run then went into the existing (finished)
+    folder; such a path is resolved first. Paths without `..` are kept as written."""
+    p = Path(path)
+    return Path(os.path.realpath(p)) if ".." in p.parts else p
+
+
 def check_writable_dir(path, what: str = "--out") -> None:
     """Raise a one-line `DrlabInputError` naming `what` and `path` when `unwritable_reason`."""
     why = unwritable_reason(path)
@@ -144,7 +153,7 @@ def check_output_dir(path, what: str = "--out", overwrite: bool = False, hint: s
     holds files (the caller then replaces its own earlier result there), False otherwise."""
     from drlab.framework.errors import DrlabInputError
 
-    p = Path(path)
+    p = out_path(path)
     if p.exists() and not p.is_dir():
         raise DrlabInputError(f"{what} {p}: exists and is not a directory")
     check_writable_dir(p, what)

@@ -1010,3 +1010,40 @@ def test_lights_follow_cameras_light_each_view_as_its_own_world_light_does():
     assert torch.allclose(g_follow, g_fixed, atol=1e-4 * scale), float(
         (g_follow - g_fixed).abs().max() / scale
     )
+
+
+@pytest.mark.parametrize("pname", ["shaded"])
+def test_a_vertex_changed_in_place_before_the_backward_is_refused(pname):
+    """The shaded pass's Dr.Jit inputs share the vertex tensor's memory: changed in place
+    between the render and its backward (an optimiser step between two backwards of one
+    render), the backward had read the new values into the old graph (off by 1e6 on a
+    gradient of 3), silently. torch's version check refuses it now, as for the mask."""
+    v, f = sphere(2)
+    lights = [PointLight((0.5, 1.0, 2.0), (8.0, 8.0, 8.0))]
+    r = MeshRenderer(
+        f, len(v), cams(16)[:1], [pname], lights=lights, settings=RenderSettings(spp=2)
+    )
+    vt = torch.tensor(v, requires_grad=True)
+    loss = r.render(vt, seed=3)[0][pname].sum()
+    torch.autograd.grad(loss, vt, retain_graph=True)  # the untouched backward runs
+    with torch.no_grad():
+        vt.add_(0.01)
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        torch.autograd.grad(loss, vt)
+
+
+@pytest.mark.parametrize("pname", ["depth", "normals", "shaded"])
+def test_a_second_derivative_is_refused_not_zero(pname):
+    """The passes' gradients come from Dr.Jit, without a torch graph: a create_graph=True
+    backward had returned a first gradient that torch then differentiated as a constant
+    (d^T H d = 0.0 against 834.7 by finite differences, for depth). It is refused now."""
+    v, f = sphere(2)
+    lights = [PointLight((0.5, 1.0, 2.0), (8.0, 8.0, 8.0))]
+    r = MeshRenderer(
+        f, len(v), cams(16)[:1], [pname], lights=lights, settings=RenderSettings(spp=2)
+    )
+    vt = torch.tensor(v, requires_grad=True)
+    loss = (r.render(vt, seed=3)[0][pname] ** 2).sum()
+    with pytest.raises(RuntimeError, match="no second derivatives"):
+        (g,) = torch.autograd.grad(loss, vt, create_graph=True)
+        torch.autograd.grad(g.sum(), vt)

@@ -262,3 +262,25 @@ def test_sigterm_ends_a_sweep_without_waiting_for_its_trials(tmp_path):
             proc.kill()
     assert rc == 143, proc.stdout.read()
     assert os.path.exists(tmp_path / "sw" / "index.sqlite")
+
+
+def test_an_out_path_through_a_missing_folder_and_dotdot_is_checked_where_it_lands(
+    tmp_path, capsys
+):
+    """`--out new/../done` with `new` missing: the check looked at the path as written (nothing
+    there), then making `new` made it name `done`, and a new run went into a finished one (its
+    checkpoint loaded, its config and summary rewritten, exit 0); a sweep went into a non-empty
+    folder. Refused now, nothing written, no stray `new`."""
+    done = tmp_path / "done"
+    assert _main(["run", "toy", "steps=2", "--no-tensorboard", "--out", done]) == 0
+    capsys.readouterr()
+    before = _files(tmp_path)
+    _refused(capsys, ["run", "toy", "steps=3", "--out", tmp_path / "new" / ".." / "done"], "holds")
+    assert _files(tmp_path) == before and not (tmp_path / "new").exists()
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "notes.txt").write_text("mine")
+    spec = _write_spec(tmp_path / "spec.yaml")
+    before = _files(tmp_path)
+    _refused(capsys, ["sweep", spec, "--out", tmp_path / "new" / ".." / "full"], "not empty")
+    assert _files(tmp_path) == before and not (tmp_path / "new").exists()

@@ -443,3 +443,20 @@ def test_impossible_lights_and_a_black_shading_depth_are_refused(kw):
         PointLight(**kw)
     with pytest.raises(ValueError, match="shading_max_depth=1: must be an integer >= 2"):
         RenderSettings(shading_max_depth=1)
+
+
+def test_new_clip_planes_are_refused_where_mitsubas_sensors_keep_the_old_ones():
+    """`render(cameras=...)` with other near/far clips: the mask, depth and normals took them
+    and the shaded pass kept the first ones (half the image's coverage apart), silently."""
+    m = trimesh.creation.icosphere(2, radius=0.5)
+    v, f = torch.tensor(np.asarray(m.vertices), dtype=torch.float32), np.asarray(m.faces)
+    old = [Camera("c", look_at((0, 0, 2.5), (0, 0, 0)), 40.0, 16, 16)]
+    new = [Camera("c", look_at((0, 0, 2.5), (0, 0, 0)), 40.0, 16, 16, near_clip=2.2)]
+    light = [PointLight((0, 0, 3), (8, 8, 8))]
+    shaded = MeshRenderer(f, len(v), old, ["shaded"], lights=light, settings=RenderSettings(spp=2))
+    with pytest.raises(ValueError, match="near_clip / far_clip cannot change"):
+        shaded.render(v, cameras=new)
+    mask = MeshRenderer(f, len(v), old, ["mask"], settings=RenderSettings(spp=2))
+    cut = mask.render(v, cameras=new)[0]["mask"].sum()
+    fresh = MeshRenderer(f, len(v), new, ["mask"], settings=RenderSettings(spp=2))
+    assert torch.equal(cut, fresh.render(v)[0]["mask"].sum())

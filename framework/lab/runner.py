@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
-from drlab.framework.atomic import atomic_write_text, check_writable_dir
+from drlab.framework.atomic import atomic_write_text, check_writable_dir, out_path
 from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab import config as cfgmod
 from drlab.framework.lab import registry
@@ -295,7 +295,7 @@ def prepare(
     inputs: Dict[str, Dict[str, str]] = {}
     if resume is None:
         inputs = input_files(cfg_dict)
-        run_dir = Path(out) if out is not None else default_out(name)
+        run_dir = out_path(out) if out is not None else default_out(name)
         if run_dir.exists():
             if is_run_dir(run_dir):
                 raise RunDirError(

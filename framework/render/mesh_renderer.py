@@ -416,6 +416,13 @@ class MeshRenderer:
                 raise ValueError(f"camera {i}: resolution cannot change after construction")
             if new.fov_deg != old.fov_deg or new.fov_axis != old.fov_axis:
                 raise ValueError(f"camera {i}: fov cannot change after construction")
+            clips = (old.near_clip, old.far_clip) != (new.near_clip, new.far_clip)
+            if clips and self._params:  # Mitsuba's sensors (shaded, projective) keep theirs
+                raise ValueError(
+                    f"camera {i}: near_clip / far_clip cannot change after construction for "
+                    f"the {'shaded pass' if 'shaded' in self.passes else 'projective boundary'}"
+                    " (its Mitsuba sensors keep the first ones): make a new MeshRenderer"
+                )
         self.cameras = list(cameras)
         for params in self._params.values():
             set_sensor_poses(params, self.cameras)

@@ -84,24 +84,38 @@ class _Bridge(torch.autograd.Function):
             ctx.save_for_backward(*tensors)  # torch refuses the backward if one changed since
         else:
             ctx.inputs, ctx.output = inputs, out
+            # the Dr.Jit inputs share the tensors' memory: saved, so that torch refuses a
+            # backward after one changed in place (an optimiser step between two backwards of one
+            # render), which had read the new values into the old graph (a gradient off by 1e6)
+            ctx.save_for_backward(*tensors)
         ctx.restore = state() if state is not None else None
         new_scope()
         return res
 
     @staticmethod
     def backward(ctx, grad):
+        if torch.is_grad_enabled():  # a create_graph=True backward
+            # the gradient comes from Dr.Jit, with no torch graph: torch would differentiate
+            # it as a constant (a depth pass's d^T H d came out 0.0 against 834.7 by finite
+            # differences), and `once_differentiable` is no refusal where the second
+            # derivative's path reaches the vertices through torch code after the bridge
+            raise RuntimeError(
+                "drlab render passes have no second derivatives: their gradients come from "
+                "Dr.Jit without a torch graph; differentiate them without create_graph=True"
+            )
         import drjit as dr
         import mitsuba as mi
 
         from drlab.framework.render.backend import render_threads
 
+        saved = ctx.saved_tensors  # torch's check: no input changed in place since the forward
         if not any(ctx.diff):
             return (None, None, None) + (None,) * len(ctx.diff)
         new_scope()
         undo = ctx.restore() if ctx.restore is not None else None  # this call's scene
         try:
             if ctx.retrace:
-                inputs = [_to_drjit(t) for t in ctx.saved_tensors]
+                inputs = [_to_drjit(t) for t in saved]
                 for x, d in zip(inputs, ctx.diff):
                     if d:
                         dr.enable_grad(x)

@@ -13,7 +13,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import yaml
 
-from drlab.framework.atomic import atomic_write_text, check_writable_dir
+from drlab.framework.atomic import atomic_write_text, check_writable_dir, out_path
 from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab import config as cfgmod
 from drlab.framework.lab import registry
@@ -180,7 +180,7 @@ def run_sweep(
     when all are done): which keys a trial's summary holds is known only once it ran, the
     trials themselves succeeded, and fixing the spec's metric and rerunning reuses them."""
     spec = load_spec(spec_path)
-    out = Path(out)
+    out = out_path(out)
     if out.exists() and not out.is_dir():
         raise SweepError(f"--out {out}: not a directory")
     old = read_existing(out) if out.is_dir() else None

@@ -56,10 +56,9 @@ def test_triangles_reaching_behind_the_camera_get_their_silhouette_gradient():
     assert 0.85 < ratio < 1.15, (ad, fd)
 
 
-def test_edges_beyond_the_far_plane_have_no_gradient_and_a_cut_mesh_is_named():
+def test_edges_beyond_the_far_plane_have_no_gradient():
     """A quad wholly beyond the far clip plane renders nothing and had still sent its
-    silhouette gradient to its vertices; a mesh that a clip plane cuts gets a warning, since
-    the cut outline's motion is not sampled."""
+    silhouette gradient to its vertices."""
     near_q, _ = _grid(np.array([-0.3, 0.3]), np.array([-0.3, 0.3]), 0.0)
     near_q = near_q[:, [0, 2, 1]]  # a quad facing the camera at z = 0
     far_q = near_q + np.array([0.0, 0.0, -5.0])  # at depth 7.5: beyond far_clip 5
@@ -73,9 +72,46 @@ def test_edges_beyond_the_far_plane_have_no_gradient_and_a_cut_mesh_is_named():
     assert g[:4].abs().sum() > 0  # the visible quad's outline
     assert torch.equal(g[4:], torch.zeros_like(g[4:]))
 
-    cut = np.concatenate([near_q, near_q + np.array([0.0, 0.0, -5.0])])  # one long quad...
-    F2 = np.array([[0, 1, 5], [0, 5, 4]])  # ...from depth 2.5 to 7.5 through the far plane
-    r2 = MeshRenderer(F2, len(cut), [cam], ["mask"], settings=RenderSettings(spp=4))
-    v2 = torch.tensor(cut, dtype=torch.float32, requires_grad=True)
-    with pytest.warns(UserWarning, match="crosses the far clip plane of view 0"):
-        r2.render(v2, seed=0)[0]["mask"].sum().backward()
+
+def _tilted_plane(size, n, near=None, far=None):
+    """A plane tilted by 50 degrees about x, n x n quads of `size`, and a 24 px camera 2.5 in
+    front of its centre: the near plane (2.0) cuts its top part off inside the image, or the
+    far one (2.6) its bottom part."""
+    xs = np.linspace(-size / 2, size / 2, n + 1)
+    V, F = _grid(xs, xs, 0.0)
+    V = V[:, [0, 2, 1]]
+    th = np.radians(50)
+    rot = np.array([[1, 0, 0], [0, np.cos(th), -np.sin(th)], [0, np.sin(th), np.cos(th)]])
+    clips = {k: v for k, v in (("near_clip", near), ("far_clip", far)) if v is not None}
+    cam = Camera("c", look_at((0, 0, 2.5), (0, 0, 0), (0, 1, 0)), 45.0, 24, 24, **clips)
+    return torch.tensor(V @ rot.T), F, cam
+
+
+@pytest.mark.parametrize(
+    "size,clip",
+    [(30.0, {"near": 2.0}), (3.0, {"near": 2.0}), (3.0, {"far": 2.6})],
+    ids=["near_cut_only", "near_cut_and_outline", "far_cut_and_outline"],
+)
+def test_the_outline_a_clip_plane_cuts_has_its_gradient(size, clip):
+    """Where a clip plane cuts the mesh inside the image, the coverage's outline is no mesh
+    edge; its motion had no term (AD/FD -0.24 for the near plane, 0.0 with the far plane and
+    nothing else moving). Against central differences of the coverage (uniform weights: a
+    cut that moves 16 px per unit would carry a finite step across pixels of other weight)."""
+    v0, F, cam = _tilted_plane(size, 4, **clip)
+    d_z, d_y = torch.zeros_like(v0), torch.zeros_like(v0)
+    d_z[:, 2], d_y[:, 1] = 1.0, 1.0
+    w = torch.ones(24, 24, 1, dtype=torch.float64)
+    ad_r = MeshRenderer(F, len(v0), [cam], ["mask"], settings=RenderSettings(spp=4))
+    fd_r = MeshRenderer(F, len(v0), [cam], ["mask"], settings=RenderSettings(spp=1024))
+    v = v0.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(sum(_loss(ad_r, v, w, s) for s in range(4)), v)
+    eps = 0.01
+    for d in (d_z, d_y):
+        ad = float((g.double() * d).sum()) / 4
+        with torch.no_grad():
+            fd = sum(
+                float(_loss(fd_r, v0 + eps * d, w, s) - _loss(fd_r, v0 - eps * d, w, s))
+                for s in range(2)
+            ) / (4 * eps)
+        assert abs(fd) > 20, fd  # the cut moves
+        assert abs(ad / fd - 1) < 0.05, (ad, fd)

@@ -35,7 +35,6 @@ cast as arrays, never as kernel literals (no recompilation when cameras move).
 
 from __future__ import annotations
 
-import warnings
 from contextlib import contextmanager
 from typing import Optional, Sequence
 
@@ -138,27 +137,6 @@ def project(points: torch.Tensor, cams: CameraStack, view=None):
     return pc, xy
 
 
-def clip_plane_note(z: torch.Tensor, near: torch.Tensor, far: torch.Tensor) -> str:
-    """A warning (str) when the mesh crosses a view's near or far clip plane, else ''.
-    z (V, N): camera-space depths of the vertices per view; near, far (V,).
-
-    Why: where a clip plane cuts the mesh inside the image, the coverage has an outline that is
-    no mesh edge, and the edge sampler (like Mitsuba's projective integrator) samples mesh edges
-    only: the gradient of the cut's motion is missing there (a plane cut by the near plane
-    inside the image: AD/FD -0.24). Edges through a plane count with their part between the
-    planes."""
-    for name, plane in (("near", near), ("far", far)):
-        below = (z < plane[:, None]).any(1) & (z > plane[:, None]).any(1)
-        if bool(below.any()):
-            k = int(below.nonzero()[0, 0])
-            return (
-                f"mask/segments gradient: the mesh crosses the {name} clip plane of view {k} "
-                f"({name}={float(plane[k]):g}): where that plane cuts it inside the image, the "
-                "motion of the cut outline is not in the gradient (only mesh edges are sampled)"
-            )
-    return ""
-
-
 def depth_range(za: torch.Tensor, zb: torch.Tensor, near: torch.Tensor, far: torch.Tensor):
     """Parameter range [lo, hi] (K,) of the segments from depth za to zb (K,) (camera-space z
     of a + s (b - a), linear in s) that lies within [near, far]; hi <= lo where none does.
@@ -225,7 +203,6 @@ class EdgeBoundary:
     ):
         self.caster = caster
         self.side_px = float(side_px)
-        self._clip_warned = False  # `clip_plane_note` said once an instance
         self.device = caster.device
         self.n_vertices = int(n_vertices)
         self.channels = int(channels)
@@ -320,11 +297,6 @@ class EdgeBoundary:
         pc, xy = project(verts[None].expand(len(cams.fx), -1, -1), cams)
         e = take(self.edges, ce)
         ia, ib = cv * n_verts + e[:, 0], cv * n_verts + e[:, 1]  # into the (V * N) points
-        if not self._clip_warned:
-            note = clip_plane_note(pc[..., 2], cams.near, cams.far)
-            if note:
-                self._clip_warned = True
-                warnings.warn(note, stacklevel=4)
         z = pc[..., 2].reshape(-1)
         lo, hi = depth_range(take(z, ia), take(z, ib), take(cams.near, cv), take(cams.far, cv))
         keep = (hi > lo).nonzero()[:, 0]
@@ -350,6 +322,17 @@ class EdgeBoundary:
         = the view's total length / its sample count, film xy (M, 2), unit normal (M, 2), the
         edge's part between the clip planes lo, hi (M,), as `candidates`)."""
         cv, ce, lo_e, hi_e, a, b, t0, t1, length = self.candidates(verts)
+        k, view, t, weight, x, nrm = self._stratified(cv, a, b, t0, t1, length, seed)
+        if k is None:
+            z = torch.zeros(0, device=self.device)
+            return z.long(), z.long(), z, z, z.reshape(0, 2), z.reshape(0, 2), z, z
+        return view, take(ce, k), t, weight, x, nrm, take(lo_e, k), take(hi_e, k)
+
+    def _stratified(self, cv, a, b, t0, t1, length, seed: int):
+        """Stratified samples along segments a' b' (K, 2) of views cv (K,) sorted by view, each
+        clipped to [t0, t1] (K,) with that part's pixel `length` (K,), `density` per pixel of a
+        view's total length. Returns (segment index k (M,), view (M,), t (M,) on a' b', weight
+        (M,), film xy (M, 2), unit normal (M, 2)); k is None when there is no sample."""
         n_views = len(self.cams.fx)
         dev = self.device
         length = length.double()
@@ -357,8 +340,7 @@ class EdgeBoundary:
         counts = torch.ceil(lam * self.density).long()
         total = int(counts.sum())
         if total == 0:
-            z = torch.zeros(0, device=dev)
-            return z.long(), z.long(), z, z, z.reshape(0, 2), z.reshape(0, 2), z, z
+            return None, None, None, None, None, None
         ends = torch.cumsum(counts, 0)
         view = torch.searchsorted(ends, torch.arange(total, device=dev), right=True)
         first = ends - counts
@@ -385,7 +367,103 @@ class EdgeBoundary:
         nrm = torch.stack([-d[:, 1], d[:, 0]], -1)
         nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-20)
         weight = (lam_v / counts_v).float()
-        return view, take(ce, k), t, weight, x, nrm, take(lo_e, k), take(hi_e, k)
+        return k, view, t, weight, x, nrm
+
+    # ------------------------------------------------------------------ clip-plane cuts
+    def cuts(self, verts: torch.Tensor):
+        """Where a view's near or far clip plane cuts the mesh: per (view, face) whose corners lie
+        on both sides of a plane, the segment of the face in that plane, an outline of the
+        coverage that is no mesh edge. Returns None when no plane cuts the mesh, else (view (K,),
+        face (K,), lone corner i0 and the other two i1, i2 (K,) vertex indices (the cut runs
+        from edge i0-i1 to edge i0-i2), the plane's depth (K,), the cut's projection a', b'
+        (K, 2) in pixels, its clip range t0, t1 (K,) in the image and that part's length)."""
+        cams = self.cams
+        n_views = len(cams.fx)
+        pc, _ = project(verts[None].expand(n_views, -1, -1), cams)
+        z = pc[..., 2]  # (V, N)
+        rows = []
+        for plane in (cams.near, cams.far):
+            beyond = z > plane[:, None]
+            if bool(beyond.all()) or not bool(beyond.any()):
+                continue
+            corner = beyond[:, self.faces]  # (V, F, 3)
+            n_beyond = corner.sum(-1)
+            cv, cf = ((n_beyond == 1) | (n_beyond == 2)).nonzero(as_tuple=True)
+            if not len(cv):
+                continue
+            cs = corner[cv, cf]  # (K, 3)
+            lone_beyond = n_beyond[cv, cf] == 1  # else the lone corner is the one before it
+            lone = (cs == lone_beyond[:, None]).to(torch.int8).argmax(-1)
+            tri = take(self.faces, cf)
+            pick = lambda d: tri.gather(1, ((lone + d) % 3)[:, None])[:, 0]  # noqa: E731
+            rows.append((cv, cf, pick(0), pick(1), pick(2), take(plane, cv)))
+        if not rows:
+            return None
+        cv, cf, i0, i1, i2, c = (torch.cat(q) for q in zip(*rows))
+        order = torch.argsort(cv, stable=True)  # sorted by view, as `_stratified` needs
+        cv, cf, i0, i1, i2, c = (take(q, order) for q in (cv, cf, i0, i1, i2, c))
+        a, b = self._cut_ends(verts, cv, i0, i1, i2, c, cams.at(cv))
+        t0, t1 = clip_to_image(a, b, take(cams.w, cv), take(cams.h, cv))
+        length = (b - a).norm(dim=-1) * (t1 - t0).clamp_min(0)
+        return cv, cf, i0, i1, i2, c, a, b, t0, t1, length
+
+    @staticmethod
+    def _cut_ends(verts, view, i0, i1, i2, c, cams):
+        """Film positions (K, 2) of the cut's two ends: the points of edges i0-i1 and i0-i2 at
+        camera depth c (K,), as functions of verts (N, 3) (differentiable: they slide along
+        the edges as the vertices move); cams: the views' stack at `view`."""
+        p0, p1, p2 = (take(verts, i) for i in (i0, i1, i2))
+        z0, z1, z2 = (project(p, cams)[0][:, 2] for p in (p0, p1, p2))
+        e1 = p0 + ((c - z0) / (z1 - z0))[:, None] * (p1 - p0)
+        e2 = p0 + ((c - z0) / (z2 - z0))[:, None] * (p2 - p0)
+        return project(e1, cams)[1], project(e2, cams)[1]
+
+    def cut_backward(self, verts_d: torch.Tensor, grad: torch.Tensor, seed: int):
+        """The clip-plane cuts' share of d(loss)/d(vertices) (N, 3) (zeros when no plane cuts
+        the mesh): samples along the cuts as along edges, each one's jump read by the render's
+        own rays just either side of the cut (`side_px`), its motion the cut's as the
+        vertices move (its ends slide along the face's edges, in the plane)."""
+        found = self.cuts(verts_d)
+        if found is None:
+            return None
+        cv, cf, i0, i1, i2, c, a, b, t0, t1, length = found
+        seed_c = int(seed) * 7 + 3  # samples of their own: the edges' stay as they were
+        k, view, t, weight, x, nrm = self._stratified(cv, a, b, t0, t1, length, seed_c)
+        if k is None:
+            return None
+        eps = self.side_px
+        g = grad.detach().to(self.device, torch.float32).reshape(-1, self.channels)
+
+        def seen(px, py):  # g of the channel the render sees at film (px, py) (0: nothing)
+            prim = self.caster.first_hit(view, px, py)
+            starts = torch.as_tensor([st for st, _, _ in self.caster.layout], device=self.device)
+            w, h = take(self.cams.w, view).long(), take(self.cams.h, view).long()
+            ix = torch.minimum(torch.floor(x[:, 0]).long().clamp_min(0), w - 1)
+            iy = torch.minimum(torch.floor(x[:, 1]).long().clamp_min(0), h - 1)
+            pix = take(starts, view) + iy * w + ix
+            ch = (
+                torch.zeros_like(prim)
+                if self.face_channel is None
+                else take(self.face_channel, prim.clamp_min(0))
+            )
+            val = g[pix, ch]
+            return torch.where(prim >= 0, val, torch.zeros_like(val))
+
+        minus = seen(x[:, 0] - eps * nrm[:, 0], x[:, 1] - eps * nrm[:, 1])
+        plus = seen(x[:, 0] + eps * nrm[:, 0], x[:, 1] + eps * nrm[:, 1])
+        coef = weight * (minus - plus)
+        keep = (coef != 0).nonzero()[:, 0]
+        if not len(keep):
+            return torch.zeros_like(verts_d)
+        k, view, t, coef, nrm = (take(q, keep) for q in (k, view, t, coef, nrm))
+        with torch.enable_grad():
+            v = verts_d.clone().requires_grad_(True)
+            pa, pb = self._cut_ends(
+                v, view, take(i0, k), take(i1, k), take(i2, k), take(c, k), self.cams.at(view)
+            )
+            xs = (1 - t)[:, None] * pa + t[:, None] * pb
+            (gv,) = torch.autograd.grad((coef[:, None] * nrm * xs).sum(), v)
+        return gv
 
     def jumps(self, verts, view, edge, t, x, nrm, grad: torch.Tensor, lo=None, hi=None):
         """(g f)(x - eps n) - (g f)(x + eps n) (M,) at the samples, g the pixel gradient (P, C)
@@ -545,8 +623,10 @@ class EdgeBoundary:
         with torch.no_grad():
             view, edge, t, weight, x, nrm, lo, hi = self.sample(verts_d, seed)
             self.last_samples = int(view.numel())
+            g_cut = self.cut_backward(verts_d, grad, seed)
             if view.numel() == 0:
-                return torch.zeros_like(verts)
+                g = torch.zeros_like(verts_d) if g_cut is None else g_cut
+                return self._unweld(g, rep).to(verts.dtype)
             jump = self.jumps(verts_d, view, edge, t, x, nrm, grad, lo, hi)
             coef = weight * jump
             keep = (coef != 0).nonzero()[:, 0]
@@ -567,7 +647,14 @@ class EdgeBoundary:
             _, pb = project(b3, cams)
             xs = (1 - t)[:, None] * pa + t[:, None] * pb
             (g,) = torch.autograd.grad((coef[:, None] * nrm * xs).sum(), v)
-        if rep is not None:  # a welded point's gradient, shared equally by its copies
-            share = torch.bincount(rep, minlength=len(rep)).index_select(0, rep)
-            g = g.index_select(0, rep) / share[:, None].to(g.dtype)
-        return g.to(verts.dtype)
+        if g_cut is not None:  # where a clip plane cuts the mesh
+            g = g + g_cut
+        return self._unweld(g, rep).to(verts.dtype)
+
+    @staticmethod
+    def _unweld(g: torch.Tensor, rep: Optional[torch.Tensor]) -> torch.Tensor:
+        """A welded point's gradient (N, 3), shared equally by its copies (`_weld`)."""
+        if rep is None:
+            return g
+        share = torch.bincount(rep, minlength=len(rep)).index_select(0, rep)
+        return g.index_select(0, rep) / share[:, None].to(g.dtype)

@@ -125,6 +125,13 @@ def unwritable_reason(path) -> Optional[str]:
         return f"{q} is not a directory" if q != p else "exists and is not a directory"
     if not os.access(q, os.W_OK | os.X_OK):
         return f"{q} is not writable" if q != p else "is not writable"
+    try:  # the names still to be made must fit the file system (else ENAMETOOLONG mid-run)
+        name_max = os.pathconf(q, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    for part in p.relative_to(q).parts:
+        if len(os.fsencode(part)) > name_max:
+            return f"the name {part[:24]}... is longer than {name_max} bytes"
     return None
 
 

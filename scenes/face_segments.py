@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Optional, Sequence, Union
@@ -293,6 +294,19 @@ def _view_of_image(views: list, names: list, png: Optional[Path]) -> Optional[in
         named = [[Path(str(x)).stem for x in f.values()] for f in files]
         hits = [i for i, stems in enumerate(named) if stem in stems]
     return hits[0] if len(hits) == 1 else None
+
+
+def _views_by_name(views: list, pngs: Sequence[str]) -> list:
+    """The manifest view index of each label PNG: by name (`_view_of_image`) when every PNG
+    names a different view, else the manifest's order. Why: `orbit01.png,orbit00.png` had been
+    fitted through cameras orbit00 and orbit01 in that order (mIoU 0.48 against 0.78, reported
+    under the wrong view names), while one PNG alone finds its view by name."""
+    dicts = [v if isinstance(v, dict) else {} for v in views]
+    names = [v.get("name") for v in dicts]
+    found = [_view_of_image(dicts, names, Path(p)) for p in pngs]
+    if None not in found and len(set(found)) == len(found):
+        return found
+    return list(range(len(pngs)))
 
 
 def _pick_view(
@@ -562,15 +576,18 @@ def load_targets(
     """Several views of one face: label PNGs with their cameras (e.g. a front and a side view).
 
     `label_pngs` / `camera_jsons`: lists of paths or comma-separated strings. Either one camera
-    JSON per PNG (in the same order), or ONE camera JSON (a manifest) holding one view per PNG,
-    taken in the manifest's order. Each view is read by `load_target` (`extra_labels` passed
-    on); raises DrlabInputError for a count mismatch or any file problem."""
-    pngs = split_list(label_pngs) if isinstance(label_pngs, str) else [str(p) for p in label_pngs]
-    cams = (
-        split_list(camera_jsons)
-        if isinstance(camera_jsons, str)
-        else [str(p) for p in camera_jsons]
-    )
+    JSON per PNG (in the same order), or ONE camera JSON (a manifest) holding one view per PNG:
+    each PNG takes the view its file name names (`orbit01.png` -> view `orbit01`) when every
+    PNG names a different one, else the manifest's order. Each view is read by `load_target`
+    (`extra_labels` passed on); raises DrlabInputError for a count mismatch or any file
+    problem."""
+
+    def paths(x):  # a comma-separated string, one path, or a list of paths
+        if isinstance(x, str):
+            return split_list(x)
+        return [str(x)] if isinstance(x, os.PathLike) else [str(p) for p in x]
+
+    pngs, cams = paths(label_pngs), paths(camera_jsons)
     if not pngs:
         raise DrlabInputError("target_png: no label PNG given")
     if len(cams) == len(pngs):
@@ -584,7 +601,7 @@ def load_targets(
         if isinstance(views, list) and len(views) == len(pngs):
             return [
                 load_target(p, cams[0], label_names=label_names, view=i, extra_labels=extra_labels)
-                for i, p in enumerate(pngs)
+                for p, i in zip(pngs, _views_by_name(views, pngs))
             ]
         n = len(views) if isinstance(views, list) else 1
         raise DrlabInputError(

@@ -284,3 +284,10 @@ def test_an_out_path_through_a_missing_folder_and_dotdot_is_checked_where_it_lan
     before = _files(tmp_path)
     _refused(capsys, ["sweep", spec, "--out", tmp_path / "new" / ".." / "full"], "not empty")
     assert _files(tmp_path) == before and not (tmp_path / "new").exists()
+
+
+def test_an_out_name_longer_than_the_file_system_takes_is_one_line(tmp_path, capsys):
+    """A 300-character folder name had ended in a 19-line ENAMETOOLONG traceback, exit 1."""
+    before = _files(tmp_path)
+    _refused(capsys, ["run", "toy", "--out", tmp_path / ("a" * 300)], "longer than 255 bytes")
+    assert _files(tmp_path) == before

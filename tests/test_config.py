@@ -136,6 +136,8 @@ def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path, capsys):
         (["wrinkles", "lr=1e39"], "lr=1e+39: a learning rate must be"),
         (["lego", "code_lr_scale=1e300"], "code_lr_scale=1e+300: a learning rate"),
         (["toy", "lr=1e39"], "lr=1e+39: a learning rate must be a finite number in [0"),
+        (["toy", "lr=3e38"], "lr=3e+38: a learning rate must be a finite number in [0, 1e+30]"),
+        (["toy", "steps=9999999999999999999999"], "steps=9999999999999999999999: an integer"),
         (["lego", "scene=face_segments"], "lego needs a HierarchicalFaceScene"),
         (["lego", "scene=skin_patch"], "Usable here: hierarchical_face"),
         (["neo3df", "scene=hierarchical_face"], "neo3df needs a FaceSegments"),

@@ -287,6 +287,29 @@ def test_one_png_takes_the_manifest_view_named_as_it(tmp_path, fm):
     assert "view=" not in str(e.value)
 
 
+def test_several_pngs_take_the_manifest_views_they_are_named_after(tmp_path, fm):
+    """Two PNGs with a 2-view manifest, given in the other order: each takes the view of its
+    name (they had gone by position: orbit01.png fitted through orbit00's camera, mIoU 0.48
+    against 0.78). Names that do not pick distinct views keep the manifest's order."""
+    from drlab.scenes.face_segments import load_targets
+
+    cam = default_camera(RES)
+    views = []
+    for k, name in enumerate(["orbit00", "orbit01"]):
+        v = cam.as_dict()
+        v["name"], v["fov_deg"] = name, 30.0 + k
+        views.append(v)
+    cj = tmp_path / "manifest.json"
+    cj.write_text(json.dumps({"label_names": list(fm.label_names), "views": views}))
+    for stem in ("orbit00", "orbit01", "a", "b"):
+        Image.fromarray(_label_map(fm, cam), "L").save(tmp_path / f"{stem}.png")
+    named = load_targets([tmp_path / "orbit01.png", tmp_path / "orbit00.png"], cj)
+    assert [t.camera.name for t in named] == ["orbit01", "orbit00"]
+    assert [t.camera.fov_deg for t in named] == [31.0, 30.0]
+    plain = load_targets([tmp_path / "b.png", tmp_path / "a.png"], cj)
+    assert [t.camera.name for t in plain] == ["orbit00", "orbit01"]
+
+
 def test_keys_a_label_map_run_does_not_use_warn_and_do_not_fail(tmp_path, fm):
     """With target_png, res / cases / target_kinds were ignored without a word, and res=64 was
     refused over coarse_res=112, a key the user had not set."""

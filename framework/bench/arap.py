@@ -188,8 +188,10 @@ def parse_args(argv):
         default="5,6",
         help="icosphere subdivisions (5: 10242 v, 6: 40962 v)",
     )
-    ap.add_argument("--iters", type=int_range(1, 1000), default=2)
-    ap.add_argument("--repeats", type=int_range(1, 1000), default=5)
+    ap.add_argument(
+        "--iters", type=int_range(1, 1000), default=2, help="ARAP local/global iterations"
+    )
+    ap.add_argument("--repeats", type=int_range(1, 1000), default=5, help="timed calls per case")
     ap.add_argument("--dtype", default="float64", choices=["float32", "float64"])
     ap.add_argument(
         "--threads",
@@ -198,8 +200,14 @@ def parse_args(argv):
         help="torch/BLAS threads per case (1: like libigl's serial solve; on a shared, "
         "loaded machine more OpenMP threads only add barrier waits)",
     )
-    ap.add_argument("--cases", type=_cases, default=",".join(f"{s}:{l}" for s, l in CASES))
-    ap.add_argument("--json", default=None, help="(python -m only) write the result here")
+    ap.add_argument(
+        "--cases",
+        type=_cases,
+        default=",".join(f"{s}:{l}" for s, l in CASES),
+        help="comma-separated SYSTEM:LAPLACIAN (system sorkine/neo3df, laplacian "
+        "cotangent/combinatorial)",
+    )
+    ap.add_argument("--json", default=None, help="write the result (JSON) here")
     ap.add_argument("--_case", default=None, help=argparse.SUPPRESS)
     return ap.parse_args(list(argv))
 

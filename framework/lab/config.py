@@ -310,7 +310,24 @@ def build_config(
     values = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
     check_seeds(values)
     check_learning_rates(values)
+    check_integer_sizes(values)
     return cfg
+
+
+INT_MAX = 2**63 - 1  # torch's and numpy's int64: a step count past it never ends
+
+
+def check_integer_sizes(cfg_dict: dict, prefix: str = "") -> None:
+    """Every integer of a config (at any depth, in lists too) fits in int64: a `ConfigError`
+    naming the key otherwise. `steps=9999999999999999999999` had been taken, and the run went on
+    for ever (Python's integers have no size; torch's and numpy's do)."""
+    items = cfg_dict.items() if isinstance(cfg_dict, dict) else enumerate(cfg_dict)
+    for k, v in items:
+        key = f"{prefix}{k}" if isinstance(cfg_dict, dict) else f"{prefix[:-1]}[{k}]"
+        if isinstance(v, (dict, list)):
+            check_integer_sizes(v, f"{key}.")
+        elif isinstance(v, int) and not isinstance(v, bool) and not -INT_MAX - 1 <= v <= INT_MAX:
+            raise ConfigError(f"{key}={v}: an integer must fit in 64 bits (|value| < 2^63)")
 
 
 SEED_RANGE = (0, 2**32 - 1)  # what every generator a run seeds takes (numpy's, Mitsuba's PCG32)
@@ -331,10 +348,12 @@ def check_seeds(cfg_dict: dict, prefix: str = "") -> None:
                 raise ConfigError(f"{key}={v}: a seed must be an integer in {lo}..{hi}")
 
 
-#: the largest learning rate (or lr scale) a config takes: float32's largest number. torch's
-#: optimisers hold the rate in float32 kernels: beyond it a step fails ("cannot be converted to
-#: type float without overflow") or writes inf into the parameters, after the run dir exists
-LR_MAX = 3.4028234663852886e38
+#: the largest learning rate (or lr scale) a config takes: 1e30, far beyond any useful rate and
+#: 3e8 below float32's largest number. torch's optimisers hold the rate in float32 kernels, and
+#: Adam divides it by its first bias correction (1 - beta1: 0.1 by default): float32's largest
+#: number itself failed at step 0 ("cannot be converted to type float without overflow", exit
+#: 1, after the run dir existed); what a gradient's size makes of a huge rate is a NaN stop
+LR_MAX = 1e30
 
 
 def _is_lr_key(k) -> bool:

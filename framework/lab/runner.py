@@ -296,6 +296,7 @@ def prepare(
     if resume is None:
         inputs = input_files(cfg_dict)
         run_dir = out_path(out) if out is not None else default_out(name)
+        check_writable_dir(run_dir, "--out")  # first: a name too long fails exists() too
         if run_dir.exists():
             if is_run_dir(run_dir):
                 raise RunDirError(
@@ -303,7 +304,6 @@ def prepare(
                 )
             if run_dir.is_file() or not run_dir.is_dir() or any(run_dir.iterdir()):
                 raise RunDirError(f"--out {run_dir}: exists and is not an empty directory")
-        check_writable_dir(run_dir, "--out")
     else:
         check_writable_dir(resume, "--resume")
         state, _ = read_status(resume)

@@ -68,12 +68,16 @@ class RenderSettings:
     edge_density: boundary="edge": stratified samples per pixel of projected edge length.
     edge_side_px: boundary="edge": how far (pixels) beside a sampled silhouette point the ray
         that finds what lies beyond the silhouette is cast; geometry closer to the silhouette
-        than this is stepped over. The default 1e-2 matches finite differences at pixel-scale
-        steps on meshes whose silhouette edges zigzag (the built-in face: 17 % of its silhouette
-        samples have geometry beyond them; at 1e-4 its boundary gradient changes by 25 % of its
-        norm, away from FD). 1e-4 gives the exact derivative where the silhouette edges of a
-        surface with sub-pixel creases stack closer than 1e-2 px (AD/FD 1.14 -> 1.00,
-        `tests/test_render_other_meshes.py`). Below ~1e-4 float32 rounding decides the side.
+        than this is stepped over. Which value matches finite differences depends on the mesh
+        and the resolution, so check at yours: on the built-in face (17 % of its silhouette
+        samples have geometry beyond them) 1e-4 had moved its boundary gradient by 25 % of its
+        norm away from FD at pixel-scale steps (the measurement that chose the default 1e-2),
+        while on the README's gradient check (`front_rig(32)`, edge_density 64; probe 57,
+        stop 46) 1e-2 sits 3.7 % above FD on growing the face (393.7 against 379.6, 1e-4:
+        380.3) and 2-3x off on in-plane shifts, both within 1 % at 128 px. 1e-4 gives the exact
+        derivative where the silhouette edges of a surface with sub-pixel creases stack closer
+        than 1e-2 px (AD/FD 1.14 -> 1.00, `tests/test_render_other_meshes.py`). Below ~1e-4
+        float32 rounding decides the side.
     sppp: boundary="projective": primary-silhouette samples per pixel (1 is the speed/noise
         sweet spot for optimisation; tests that compare with finite differences use more).
     shading_max_depth: path depth of the `shaded` pass (2 = direct light only; 1 would be the

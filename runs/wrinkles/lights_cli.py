@@ -1,7 +1,7 @@
 """``drlab wrinkles lights IMAGE [IMAGE ...] --rig RIG.json --out DIR [--intensity S]
-[--equal-intensities] [--overwrite]``: the point lights of a skin-patch capture from photos of
-mirror spheres (seed "Stylize My Wrinkles", section A), written as the LIGHTS.json that
-``drlab fit wrinkles --lights`` reads.
+[--equal-intensities] [--refine-spheres] [--overwrite]``: the point lights of a skin-patch
+capture from photos of mirror spheres (seed "Stylize My Wrinkles", section A), written as the
+LIGHTS.json that ``drlab fit wrinkles --lights`` reads.
 
 RIG.json describes the calibrated set-up, in the patch frame of ``drlab fit wrinkles`` (the
 patch in the plane z = 0, the lights at z > 0) and in any one length unit::

@@ -437,8 +437,16 @@ def load_target(
         label_values = {str(k): _whole(v) for k, v in dict(label_values).items()}
     except (TypeError, ValueError):
         raise DrlabInputError(f"{cj}: 'label_values' must map names to integers") from None
-    if any(v <= 0 for v in label_values.values()):
-        raise DrlabInputError(f"{cj}: label values must be >= 1 (0 is the background)")
+    # a parser's class table lists its background as 0: taken (it is what 0 means anyway)
+    label_values = {
+        k: v for k, v in label_values.items() if not (v == 0 and k.lower() in BACKGROUND_NAMES)
+    }
+    bad_zero = sorted(k for k, v in label_values.items() if v <= 0)
+    if bad_zero:
+        raise DrlabInputError(
+            f"{cj}: label value of {bad_zero[0]!r} must be >= 1 (0 is the background; only a "
+            f"class named {'/'.join(BACKGROUND_NAMES)} may be 0)"
+        )
     missing = [n for n in label_names if n not in label_values]
     if missing:
         raise DrlabInputError(

@@ -138,6 +138,7 @@ def test_cli_bad_input_exit_2_one_line_nothing_written(tmp_path, capsys):
         (["toy", "lr=1e39"], "lr=1e+39: a learning rate must be a finite number in [0"),
         (["toy", "lr=3e38"], "lr=3e+38: a learning rate must be a finite number in [0, 1e+30]"),
         (["toy", "steps=9999999999999999999999"], "steps=9999999999999999999999: an integer"),
+        (["neo3df", "joint_losses={soft_iou:-1}"], "joint_losses.soft_iou=-1.0: a loss weight"),
         (["lego", "scene=face_segments"], "lego needs a HierarchicalFaceScene"),
         (["lego", "scene=skin_patch"], "Usable here: hierarchical_face"),
         (["neo3df", "scene=hierarchical_face"], "neo3df needs a FaceSegments"),

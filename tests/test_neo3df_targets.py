@@ -336,3 +336,16 @@ def test_label_values_must_be_integers(tmp_path, fm, value):
     png, cj = _write(tmp_path, fm, doc={"label_values": lv})
     with pytest.raises(DrlabInputError, match="'label_values' must map names to integers"):
         T.load_external(png, cj, fm)
+
+
+def test_a_class_table_with_background_0_is_taken(tmp_path, fm):
+    """A parser's class table names its background 0; it had been refused ("label values must
+    be >= 1"). Another class at 0 still is."""
+    from drlab.scenes.face_segments import load_target
+
+    values = {n: i + 1 for i, n in enumerate(fm.label_names)}
+    png, cj = _write(tmp_path, fm, doc={"label_values": {"background": 0, **values}})
+    assert load_target(png, cj).label_map.max() == len(fm.label_names)
+    png, cj = _write(tmp_path, fm, doc={"label_values": {**values, "skin": 0}}, name="u")
+    with pytest.raises(DrlabInputError, match="label value of 'skin' must be >= 1"):
+        load_target(png, cj)

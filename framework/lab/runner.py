@@ -492,18 +492,27 @@ def warn_quick_caps(quick: Callable, cfg: Any, overrides: Sequence[str]) -> None
 
 
 def check_loss_names(cfg_dict: dict, prefix: str = "") -> None:
-    """Every ``losses: {name: weight}`` dict of a config must name registered losses."""
+    """Every ``losses: {name: weight}`` dict of a config (and ``*_losses``, e.g. NEO-3DF's
+    ``joint_losses``) must name registered losses with finite weights >= 0: a `ConfigError`
+    naming the key otherwise (a negative weight maximises its loss: `joint_losses={soft_iou:
+    -1}` had run, pushing the fit away from its target)."""
+    from drlab.framework.errors import ConfigError
+
     for k, v in cfg_dict.items():
         if not isinstance(v, dict):
             continue
-        if k == "losses":
-            for name in v:
+        if k == "losses" or str(k).endswith("_losses"):
+            for name, w in v.items():
                 try:
                     registry.get_loss(name)
                 except registry.RegistryError as exc:
-                    from drlab.framework.errors import ConfigError
-
-                    raise ConfigError(f"config key {prefix}losses.{name}: {exc}") from None
+                    raise ConfigError(f"config key {prefix}{k}.{name}: {exc}") from None
+                ok = isinstance(w, (int, float)) and not isinstance(w, bool)
+                if not (ok and math.isfinite(w) and w >= 0):
+                    raise ConfigError(
+                        f"config key {prefix}{k}.{name}={w!r}: a loss weight must be a finite "
+                        "number >= 0 (0 leaves the term out)"
+                    )
         else:
             check_loss_names(v, f"{prefix}{k}.")
 

@@ -173,7 +173,11 @@ def check_in_view(png: str, target, face_model) -> float:
     fg = target.label_map > 0
     tb = mask_box(fg)
     if tb is None:
-        raise DrlabInputError(f"{png}: no face pixel (every pixel is background 0)")
+        left_out = target.valid is not None and bool((target.valid == 0).any())
+        raise DrlabInputError(
+            f"{png}: no face pixel (every pixel is background 0"
+            + (" or an ignored value)" if left_out else ")")
+        )
     fb = projected_box(cam, face_model.template.double().numpy())
     hint = (
         "the camera must be in the face model's frame (face ~1.1 units wide at the origin, y up, "

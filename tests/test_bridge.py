@@ -1032,7 +1032,7 @@ def test_a_vertex_changed_in_place_before_the_backward_is_refused(pname):
         torch.autograd.grad(loss, vt)
 
 
-@pytest.mark.parametrize("pname", ["depth", "normals", "shaded"])
+@pytest.mark.parametrize("pname", ["depth", "normals", "shaded", "mask"])
 def test_a_second_derivative_is_refused_not_zero(pname):
     """The passes' gradients come from Dr.Jit, without a torch graph: a create_graph=True
     backward had returned a first gradient that torch then differentiated as a constant

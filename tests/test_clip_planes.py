@@ -115,3 +115,58 @@ def test_the_outline_a_clip_plane_cuts_has_its_gradient(size, clip):
             ) / (4 * eps)
         assert abs(fd) > 20, fd  # the cut moves
         assert abs(ad / fd - 1) < 0.05, (ad, fd)
+
+
+def _uv_sphere(nu=48, nv=24):
+    th = np.pi * np.arange(1, nv) / nv
+    ph = 2 * np.pi * np.arange(nu) / nu
+    ring = np.stack(
+        [
+            np.outer(np.sin(th), np.cos(ph)),
+            np.outer(np.sin(th), np.sin(ph)),
+            np.outer(np.cos(th), 0 * ph + 1),
+        ],
+        -1,
+    ).reshape(-1, 3)
+    V = np.concatenate([[[0, 0, 1.0]], ring, [[0, 0, -1.0]]])
+    F = [[0, 1 + j, 1 + (j + 1) % nu] for j in range(nu)]
+    for i in range(nv - 2):
+        for j in range(nu):
+            a, b = 1 + i * nu + j, 1 + i * nu + (j + 1) % nu
+            F += [[a, a + nu, b + nu], [a, b + nu, b]]
+    last, base = len(V) - 1, 1 + (nv - 2) * nu
+    F += [[last, base + (j + 1) % nu, base + j] for j in range(nu)]
+    return V, np.array(F)
+
+
+@pytest.mark.parametrize("clip", [{"near_clip": 1.46}, {"far_clip": 1.8}], ids=["near", "far"])
+def test_a_cut_near_the_contour_or_behind_the_surface_is_not_counted_twice(clip):
+    """A unit sphere 2 in front of the camera: its contour lies at depth 1.5. A near cut just
+    before it runs within a fraction of a pixel of the silhouette, and reading its clipped side
+    1e-2 px away had counted the silhouette's jump again (AD/FD 1.17-1.43); a far cut at 1.8
+    lies on the hidden back, and a hidden cut had been given a jump against nothing. And the
+    cut's rays are the render's cameras', not those of a later render (its term had been 0)."""
+    V, F = _uv_sphere()
+    v0 = torch.tensor(V[:, [0, 2, 1]] + np.array([0.0, 0.0, -2.0]))
+    cam = Camera("c", look_at((0, 0, 0), (0, 0, -1), (0, 1, 0)), 60.0, 32, 32, **clip)
+    other = Camera("o", look_at((0.3, 0, 0), (0, 0, -1), (0, 1, 0)), 60.0, 32, 32, **clip)
+    w = torch.ones(32, 32, 1, dtype=torch.float64)
+    d = torch.zeros_like(v0)
+    d[:, 2] = 1.0
+    ad_r = MeshRenderer(F, len(v0), [cam], ["mask"], settings=RenderSettings(spp=4))
+    fd_r = MeshRenderer(F, len(v0), [cam], ["mask"], settings=RenderSettings(spp=1024))
+    ad = 0.0
+    for s in range(4):
+        v = v0.clone().requires_grad_(True)
+        loss = (ad_r.render(v.float(), seed=s, cameras=[cam])[0]["mask"].double() * w).sum()
+        with torch.no_grad():
+            ad_r.render(v0.float(), seed=9, cameras=[other])  # another rig in between
+        (g,) = torch.autograd.grad(loss, v)
+        ad += float((g.double() * d).sum()) / 4
+    eps = 0.002
+    with torch.no_grad():
+        fd = sum(
+            float(_loss(fd_r, v0 + eps * d, w, s) - _loss(fd_r, v0 - eps * d, w, s))
+            for s in range(2)
+        ) / (4 * eps)
+    assert abs(ad / fd - 1) < 0.05, (ad, fd)

@@ -456,6 +456,9 @@ def test_new_clip_planes_are_refused_where_mitsubas_sensors_keep_the_old_ones():
     shaded = MeshRenderer(f, len(v), old, ["shaded"], lights=light, settings=RenderSettings(spp=2))
     with pytest.raises(ValueError, match="near_clip / far_clip cannot change"):
         shaded.render(v, cameras=new)
+    projective = RenderSettings(spp=2, boundary="projective")
+    with pytest.raises(ValueError, match="near_clip / far_clip cannot change"):
+        MeshRenderer(f, len(v), old, ["mask"], settings=projective).render(v, cameras=new)
     mask = MeshRenderer(f, len(v), old, ["mask"], settings=RenderSettings(spp=2))
     cut = mask.render(v, cameras=new)[0]["mask"].sum()
     fresh = MeshRenderer(f, len(v), new, ["mask"], settings=RenderSettings(spp=2))

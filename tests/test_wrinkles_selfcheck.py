@@ -126,3 +126,13 @@ def test_fit_warnings(ps, albedo, slope, bound, n, words):
     assert len(msgs) == n, msgs
     for w in words:
         assert any(w in m for m in msgs), (w, msgs)
+
+
+@pytest.mark.parametrize("loss, n", [(0.16, 0), (0.9, 1)])
+def test_a_texture_loss_no_simulated_capture_reaches_warns(loss, n):
+    """Probe 59's Gaussian grooves: texture loss 0.42-1.05 (0.02-0.16 on captures of the
+    simulator's and other generators' reliefs), 40 % of the relief recovered, slope ratio 0.45
+    and albedo 4.7 % low, inside the other checks' bounds: no warning had said so."""
+    msgs = selfcheck.fit_warnings(PS, [0.59, 0.44, 0.395], 11.0, None, loss)
+    assert len(msgs) == n, msgs
+    assert all("texture loss is 0.9 " in m for m in msgs), msgs

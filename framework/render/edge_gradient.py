@@ -24,6 +24,13 @@ on the other side (an occluding contour inside the surface, nose over cheek, giv
 but a label jump where the labels differ). Reading the jump from two offset rays instead was
 60 % off where thin, nearly edge-on faces stack several edges within the offset.
 
+The camera's near and far clip planes bound every pass: an edge through a plane counts with its
+part between the planes (`depth_range`), one beyond them not at all, and where a plane cuts
+the mesh inside the image the coverage has an outline that is no mesh edge: each face through
+the plane contributes its segment in the plane (`cuts`), sampled like an edge, its jump read by
+the render's own rays just either side, its motion that of the points where the face's edges
+pierce the plane (`cut_backward`).
+
 Per view, the candidate edges are clipped to the image rectangle and sampled by stratified
 samples along their total projected length (`density` samples per pixel of length), so the
 cost grows with the silhouette length, not with the pixel count. A sample on the projected edge
@@ -43,6 +50,12 @@ import torch
 
 from drlab.framework.geometry.indexing import take_rows as take
 from drlab.framework.render.cameras import Camera
+
+#: offset (pixels) of the ray that reads what a clip-plane cut shows on its clipped side: small,
+#: since a cut near the mesh's contour runs within a fraction of a pixel of the silhouette, and
+#: a ray beyond that counted the silhouette's jump again (a sphere cut near its contour depth:
+#: AD/FD 1.17-1.43 with both sides read at 1e-2 px)
+CUT_SIDE_PX = 1e-4
 
 #: default offset (pixels) of the beyond-the-silhouette ray from a sampled edge point
 #: (`RenderSettings.edge_side_px` says what it trades)
@@ -295,6 +308,7 @@ class EdgeBoundary:
         cv, ce = cand.nonzero(as_tuple=True)
         n_verts = verts.shape[0]
         pc, xy = project(verts[None].expand(len(cams.fx), -1, -1), cams)
+        self._depths = pc[..., 2]  # (V, N): `cuts` reads them in the same backward
         e = take(self.edges, ce)
         ia, ib = cv * n_verts + e[:, 0], cv * n_verts + e[:, 1]  # into the (V * N) points
         z = pc[..., 2].reshape(-1)
@@ -370,19 +384,20 @@ class EdgeBoundary:
         return k, view, t, weight, x, nrm
 
     # ------------------------------------------------------------------ clip-plane cuts
-    def cuts(self, verts: torch.Tensor):
+    def cuts(self, verts: torch.Tensor, z: Optional[torch.Tensor] = None):
         """Where a view's near or far clip plane cuts the mesh: per (view, face) whose corners lie
         on both sides of a plane, the segment of the face in that plane, an outline of the
-        coverage that is no mesh edge. Returns None when no plane cuts the mesh, else (view (K,),
+        coverage that is no mesh edge. z (V, N): the vertices' camera depths per view, if known
+        (`candidates` keeps them). Returns None when no plane cuts the mesh, else (view (K,),
         face (K,), lone corner i0 and the other two i1, i2 (K,) vertex indices (the cut runs
-        from edge i0-i1 to edge i0-i2), the plane's depth (K,), the cut's projection a', b'
-        (K, 2) in pixels, its clip range t0, t1 (K,) in the image and that part's length)."""
+        from edge i0-i1 to edge i0-i2), a corner on the kept side (between the planes) (K,),
+        the plane's depth (K,), the cut's projection a', b' (K, 2) in pixels, its clip range
+        t0, t1 (K,) in the image and that part's length)."""
         cams = self.cams
-        n_views = len(cams.fx)
-        pc, _ = project(verts[None].expand(n_views, -1, -1), cams)
-        z = pc[..., 2]  # (V, N)
+        if z is None:
+            z = project(verts[None].expand(len(cams.fx), -1, -1), cams)[0][..., 2]  # (V, N)
         rows = []
-        for plane in (cams.near, cams.far):
+        for plane, keep_beyond in ((cams.near, True), (cams.far, False)):
             beyond = z > plane[:, None]
             if bool(beyond.all()) or not bool(beyond.any()):
                 continue
@@ -396,51 +411,104 @@ class EdgeBoundary:
             lone = (cs == lone_beyond[:, None]).to(torch.int8).argmax(-1)
             tri = take(self.faces, cf)
             pick = lambda d: tri.gather(1, ((lone + d) % 3)[:, None])[:, 0]  # noqa: E731
-            rows.append((cv, cf, pick(0), pick(1), pick(2), take(plane, cv)))
+            i0, i1, i2 = pick(0), pick(1), pick(2)
+            # the lone corner is kept where it lies on the planes' side: beyond the near plane,
+            # before the far one
+            kept = torch.where(lone_beyond == keep_beyond, i0, i1)
+            rows.append((cv, cf, i0, i1, i2, kept, take(plane, cv)))
         if not rows:
             return None
-        cv, cf, i0, i1, i2, c = (torch.cat(q) for q in zip(*rows))
+        cv, cf, i0, i1, i2, ik, c = (torch.cat(q) for q in zip(*rows))
         order = torch.argsort(cv, stable=True)  # sorted by view, as `_stratified` needs
-        cv, cf, i0, i1, i2, c = (take(q, order) for q in (cv, cf, i0, i1, i2, c))
-        a, b = self._cut_ends(verts, cv, i0, i1, i2, c, cams.at(cv))
+        cv, cf, i0, i1, i2, ik, c = (take(q, order) for q in (cv, cf, i0, i1, i2, ik, c))
+        e1, e2 = self._cut_ends(verts, i0, i1, i2, c, cams.at(cv))
+        cams_k = cams.at(cv)
+        a, b = project(e1, cams_k)[1], project(e2, cams_k)[1]
         t0, t1 = clip_to_image(a, b, take(cams.w, cv), take(cams.h, cv))
         length = (b - a).norm(dim=-1) * (t1 - t0).clamp_min(0)
-        return cv, cf, i0, i1, i2, c, a, b, t0, t1, length
+        return cv, cf, i0, i1, i2, ik, c, a, b, t0, t1, length
 
     @staticmethod
-    def _cut_ends(verts, view, i0, i1, i2, c, cams):
-        """Film positions (K, 2) of the cut's two ends: the points of edges i0-i1 and i0-i2 at
+    def _cut_ends(verts, i0, i1, i2, c, cams):
+        """World positions (K, 3) of the cut's two ends: the points of edges i0-i1 and i0-i2 at
         camera depth c (K,), as functions of verts (N, 3) (differentiable: they slide along
-        the edges as the vertices move); cams: the views' stack at `view`."""
+        the edges as the vertices move); cams: the views' stack, a row per cut."""
         p0, p1, p2 = (take(verts, i) for i in (i0, i1, i2))
         z0, z1, z2 = (project(p, cams)[0][:, 2] for p in (p0, p1, p2))
         e1 = p0 + ((c - z0) / (z1 - z0))[:, None] * (p1 - p0)
         e2 = p0 + ((c - z0) / (z2 - z0))[:, None] * (p2 - p0)
-        return project(e1, cams)[1], project(e2, cams)[1]
+        return e1, e2
 
-    def cut_backward(self, verts_d: torch.Tensor, grad: torch.Tensor, seed: int):
-        """The clip-plane cuts' share of d(loss)/d(vertices) (N, 3) (zeros when no plane cuts
-        the mesh): samples along the cuts as along edges, each one's jump read by the render's
-        own rays just either side of the cut (`side_px`), its motion the cut's as the
-        vertices move (its ends slide along the face's edges, in the plane)."""
-        found = self.cuts(verts_d)
+    def _film_hits(self, cams, px, py, upto: Optional[torch.Tensor] = None):
+        """The triangle (M,) long (-1: none) the render sees through film points (px, py) (M,)
+        of `cams` (a row per point: the cameras of the render being differentiated, not the
+        caster's latest), between the near and far planes; with `upto` (M, 3) world points,
+        the first hit on the way from the eye to each, short of it (a visibility ray)."""
+        c = self.caster
+        mi = c._mi
+        qx, qy = -(px - 0.5 * cams.w) / cams.fx, -(py - 0.5 * cams.h) / cams.fy
+        d = (cams.R @ torch.stack([qx, qy, torch.ones_like(qx)], -1)[..., None])[..., 0]
+        per_z = d.norm(dim=-1)  # |d| with d's camera-space z 1: distance per unit of depth
+        u = d / per_z[:, None]
+        maxt = cams.far * per_z
+        if upto is not None:
+            maxt = torch.minimum(maxt, (upto - cams.o).norm(dim=-1) * (1 - 1e-5))
+
+        def arr(t, kind):
+            t = t.detach().to(self.device, torch.float32)
+            return kind(*(mi.Float(t[:, k].contiguous()) for k in range(3)))
+
+        prim = c.first_hits_jit(
+            arr(cams.o, mi.Point3f),
+            arr(u, mi.Vector3f),
+            mi.Float(maxt.float().contiguous()),
+            mi.Float((cams.near * per_z).float().contiguous()),
+        )
+        return prim.torch().to(self.device).long()
+
+    def cut_backward(self, verts_d, grad: torch.Tensor, seed: int, z=None):
+        """The clip-plane cuts' share of d(loss)/d(vertices) (N, 3), None when no plane cuts the
+        mesh: samples along the cuts as along edges. A sample's jump comes from its own face
+        on the kept side (when nothing hides the cut point; else the occluder) against what the
+        render's ray sees just beside it on the clipped side (`CUT_SIDE_PX`); its motion is the
+        cut's as the
+        vertices move (its ends slide along the face's edges, in the plane). z: `cuts`'s."""
+        found = self.cuts(verts_d, z)
         if found is None:
             return None
-        cv, cf, i0, i1, i2, c, a, b, t0, t1, length = found
+        cv, cf, i0, i1, i2, ik, c, a, b, t0, t1, length = found
         seed_c = int(seed) * 7 + 3  # samples of their own: the edges' stay as they were
         k, view, t, weight, x, nrm = self._stratified(cv, a, b, t0, t1, length, seed_c)
         if k is None:
             return None
-        eps = self.side_px
-        g = grad.detach().to(self.device, torch.float32).reshape(-1, self.channels)
+        cams = self.cams.at(view)
+        face, kept = take(cf, k), take(ik, k)
+        ends = self._cut_ends(verts_d, take(i0, k), take(i1, k), take(i2, k), take(c, k), cams)
+        e1, e2 = ends
+        point = e1 + t[:, None] * (e2 - e1)  # both ends at one depth: image t is 3D t
+        # the kept side, by the plane through the eye and the cut (as `jumps` tells sides)
+        m = torch.cross(e1 - cams.o, e2 - cams.o, dim=-1)
+        qx = -(x[:, 0] + nrm[:, 0] - 0.5 * cams.w) / cams.fx
+        qy = -(x[:, 1] + nrm[:, 1] - 0.5 * cams.h) / cams.fy
+        d_plus = (cams.R @ torch.stack([qx, qy, torch.ones_like(qx)], -1)[..., None])[..., 0]
+        s_keep = torch.sign((m * (take(verts_d, kept) - cams.o)).sum(-1)) * torch.sign(
+            (m * d_plus).sum(-1)
+        )
+        eps = CUT_SIDE_PX
+        clipped = self._film_hits(
+            cams, x[:, 0] - s_keep * eps * nrm[:, 0], x[:, 1] - s_keep * eps * nrm[:, 1]
+        )
+        hidden = self._film_hits(cams, x[:, 0], x[:, 1], upto=point)
+        visible = (hidden < 0) | (hidden == face)
 
-        def seen(px, py):  # g of the channel the render sees at film (px, py) (0: nothing)
-            prim = self.caster.first_hit(view, px, py)
-            starts = torch.as_tensor([st for st, _, _ in self.caster.layout], device=self.device)
-            w, h = take(self.cams.w, view).long(), take(self.cams.h, view).long()
-            ix = torch.minimum(torch.floor(x[:, 0]).long().clamp_min(0), w - 1)
-            iy = torch.minimum(torch.floor(x[:, 1]).long().clamp_min(0), h - 1)
-            pix = take(starts, view) + iy * w + ix
+        g = grad.detach().to(self.device, torch.float32).reshape(-1, self.channels)
+        starts = torch.as_tensor([st for st, _, _ in self.caster.layout], device=self.device)
+        w, h = cams.w.long(), cams.h.long()
+        ix = torch.minimum(torch.floor(x[:, 0]).long().clamp_min(0), w - 1)
+        iy = torch.minimum(torch.floor(x[:, 1]).long().clamp_min(0), h - 1)
+        pix = take(starts, view) + iy * w + ix
+
+        def value(prim):  # g of the channel of triangle prim at the sample's pixel (0: none)
             ch = (
                 torch.zeros_like(prim)
                 if self.face_channel is None
@@ -449,18 +517,21 @@ class EdgeBoundary:
             val = g[pix, ch]
             return torch.where(prim >= 0, val, torch.zeros_like(val))
 
-        minus = seen(x[:, 0] - eps * nrm[:, 0], x[:, 1] - eps * nrm[:, 1])
-        plus = seen(x[:, 0] + eps * nrm[:, 0], x[:, 1] + eps * nrm[:, 1])
-        coef = weight * (minus - plus)
+        # a hidden cut shows its occluder on both sides (no jump), not nothing on the kept one
+        v_kept = torch.where(visible, value(face), value(hidden))
+        v_clip = value(clipped)
+        # (g f)(x - eps n) - (g f)(x + eps n): the kept side is +n where s_keep > 0
+        jump = torch.where(s_keep > 0, v_clip - v_kept, v_kept - v_clip)
+        coef = torch.where(s_keep != 0, weight * jump, torch.zeros_like(weight))
         keep = (coef != 0).nonzero()[:, 0]
         if not len(keep):
             return torch.zeros_like(verts_d)
         k, view, t, coef, nrm = (take(q, keep) for q in (k, view, t, coef, nrm))
         with torch.enable_grad():
             v = verts_d.clone().requires_grad_(True)
-            pa, pb = self._cut_ends(
-                v, view, take(i0, k), take(i1, k), take(i2, k), take(c, k), self.cams.at(view)
-            )
+            cams_k = self.cams.at(view)
+            e1, e2 = self._cut_ends(v, take(i0, k), take(i1, k), take(i2, k), take(c, k), cams_k)
+            pa, pb = project(e1, cams_k)[1], project(e2, cams_k)[1]
             xs = (1 - t)[:, None] * pa + t[:, None] * pb
             (gv,) = torch.autograd.grad((coef[:, None] * nrm * xs).sum(), v)
         return gv
@@ -623,7 +694,7 @@ class EdgeBoundary:
         with torch.no_grad():
             view, edge, t, weight, x, nrm, lo, hi = self.sample(verts_d, seed)
             self.last_samples = int(view.numel())
-            g_cut = self.cut_backward(verts_d, grad, seed)
+            g_cut = self.cut_backward(verts_d, grad, seed, z=self._depths)
             if view.numel() == 0:
                 g = torch.zeros_like(verts_d) if g_cut is None else g_cut
                 return self._unweld(g, rep).to(verts.dtype)

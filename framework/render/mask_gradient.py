@@ -292,6 +292,11 @@ class CoverageFunction(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
+        if torch.is_grad_enabled():  # create_graph=True: the boundary gradient has no graph
+            raise RuntimeError(
+                "drlab render passes have no second derivatives: the mask / segments boundary "
+                "gradient is sampled without a torch graph; differentiate without create_graph"
+            )
         (verts,) = ctx.saved_tensors
         b = ctx.boundary
         with backend.torch_single_thread(), b.cameras_of(ctx.cameras):

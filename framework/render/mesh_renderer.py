@@ -417,7 +417,8 @@ class MeshRenderer:
             if new.fov_deg != old.fov_deg or new.fov_axis != old.fov_axis:
                 raise ValueError(f"camera {i}: fov cannot change after construction")
             clips = (old.near_clip, old.far_clip) != (new.near_clip, new.far_clip)
-            if clips and self._params:  # Mitsuba's sensors (shaded, projective) keep theirs
+            projective = self.settings.boundary == "projective"
+            if clips and (self._params or projective):  # Mitsuba's sensors keep theirs
                 raise ValueError(
                     f"camera {i}: near_clip / far_clip cannot change after construction for "
                     f"the {'shaded pass' if 'shaded' in self.passes else 'projective boundary'}"

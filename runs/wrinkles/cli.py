@@ -644,7 +644,7 @@ def fit_capture(
         )
     albedo = np.clip(sp.albedo_linear * k * q, 0.0, None)
     bound = selfcheck.depth_at_bound(r.depth, DEPTH_RANGE)
-    for msg in selfcheck.fit_warnings(ps, albedo, fit_slope, bound):
+    for msg in selfcheck.fit_warnings(ps, albedo, fit_slope, bound, comp["texture_loss"]):
         warnings.warn(msg, stacklevel=2)
     depth_scale = float(sp.height_scale * r.depth / c)  # world units per simulator unit
     if float(np.max(albedo)) > 1.0:

@@ -31,6 +31,11 @@ ALBEDO_TOLERANCE = 0.10
 #: the fitted relief's mean slope may be this many times photometric stereo's (or 1 / this)
 #: before it warns: 0.4-1.5x on other generators' reliefs, 300000x on a flat patch
 SLOPE_RATIO = 3.0
+#: a fit whose texture loss ends above this warns: 0.018-0.16 on captures of the simulator's
+#: relief and of other generators' (probes 50, 59, an independent shader), 0.42-1.05 on captures
+#: of parallel or crossing Gaussian grooves, which the fit reproduced with 40 % of their relief
+#: and slope ratios of 0.42-0.49 (inside `SLOPE_RATIO`, as other generators' reliefs are too)
+TEXTURE_LOSS_WARN = 0.3
 #: a mean normal further than this from +z warns (the fit's patch lies in z = 0)
 TILT_WARN_DEG = 5.0
 #: a capture whose albedo map (`photometric_check`) spreads by more than this (robust
@@ -149,12 +154,24 @@ def depth_at_bound(multiplier: float, bounds: tuple) -> Optional[str]:
 
 
 def fit_warnings(
-    ps: Optional[dict], fit_albedo, fit_slope_deg: float, bound: Optional[str]
+    ps: Optional[dict],
+    fit_albedo,
+    fit_slope_deg: float,
+    bound: Optional[str],
+    texture_loss: Optional[float] = None,
 ) -> list:
-    """The one-line warnings of a fit: its depth at a bound of the search (`depth_at_bound`), and
-    where photometric stereo ran (`ps`, `photometric_check`), an albedo (3,) or a relief slope
-    (degrees) of the fit that disagree with it, and a tilted patch."""
+    """The one-line warnings of a fit: a final texture loss above `TEXTURE_LOSS_WARN`, its depth
+    at a bound of the search (`depth_at_bound`), and where photometric stereo ran (`ps`,
+    `photometric_check`), an albedo (3,) or a relief slope (degrees) of the fit that disagree
+    with it, and a tilted patch."""
     out = []
+    if texture_loss is not None and texture_loss > TEXTURE_LOSS_WARN:
+        out.append(
+            f"the fit's texture loss is {texture_loss:.3g} (captures of the simulator's and other "
+            f"generators' reliefs: 0.02-0.16): the simulator's relief does not reproduce the "
+            "capture's texture, and the fitted relief's depth and parameters are not measured "
+            "from it"
+        )
     if bound is not None:
         what = "shallower than the simulator's smallest (or has none)"
         if bound == "upper":

@@ -22,6 +22,24 @@ def drlab(*args, cwd=None):
     )
 
 
+def drlab_here(capsys, *args):
+    """`drlab ARGS` through `main()` in this process (a refusal costs no interpreter start:
+    ~3 s a case); rc, stdout and stderr as `subprocess.run` gives them. The entry point
+    itself is tested by `test_bad_inputs.py::test_bad_inputs_through_the_entry_point`."""
+    import signal
+    from types import SimpleNamespace
+
+    from drlab.framework.cli.main import main
+
+    saved = signal.getsignal(signal.SIGPIPE)  # main() sets the default disposition
+    try:
+        rc = main([str(a) for a in args])
+    finally:
+        signal.signal(signal.SIGPIPE, saved)
+    out, err = capsys.readouterr()
+    return SimpleNamespace(returncode=rc, stdout=out, stderr=err)
+
+
 def test_doctor_reports_and_renders():
     r = drlab("doctor")
     assert r.returncode == 0, r.stderr
@@ -342,7 +360,7 @@ def test_render_manifest_records_the_absolute_mesh_path(tmp_path):
         "ply_no_faces",
     ],
 )
-def test_render_bad_input_exit_2_one_line_nothing_written(tmp_path, case):
+def test_render_bad_input_exit_2_one_line_nothing_written(tmp_path, case, capsys):
     good = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
     mesh, extra = tmp_path / "m.obj", []
     if case == "missing":
@@ -379,7 +397,7 @@ def test_render_bad_input_exit_2_one_line_nothing_written(tmp_path, case):
             "no_labels": ["--passes", "segments"],
         }[case]
     out = tmp_path / "out"
-    r = drlab("render", mesh, "--out", out, "--res", "8", *extra)
+    r = drlab_here(capsys, "render", mesh, "--out", out, "--res", "8", *extra)
     assert r.returncode == 2, (case, r.stdout, r.stderr)
     lines = [l for l in r.stderr.splitlines() if l.strip()]
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr

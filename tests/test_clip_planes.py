@@ -170,3 +170,40 @@ def test_a_cut_near_the_contour_or_behind_the_surface_is_not_counted_twice(clip)
             for s in range(2)
         ) / (4 * eps)
     assert abs(ad / fd - 1) < 0.05, (ad, fd)
+
+
+def test_label_borders_seen_from_inside_a_closed_mesh():
+    """A camera inside an outward-wound closed mesh sees only faces turned away from it; label
+    borders counted only where one of their faces faced the camera, so none was sampled
+    (segments gradient 0.000 against FD 532)."""
+    V, F = _uv_sphere(32, 16)
+    V, F = V[:, [0, 2, 1]], F[:, ::-1].copy()  # the axes swapped: faces wound outward again
+    labels = (V[:, 0] > 0.01).astype(int)
+    v0 = torch.tensor(V)
+    cam = Camera("c", look_at((0, 0, 0), (0, 0, -1), (0, 1, 0)), 60.0, 24, 24, near_clip=0.01)
+    w = torch.zeros(24, 24, 2, dtype=torch.float64)
+    w[..., 0] = 1.0
+    d = torch.zeros_like(v0)
+    d[:, 0] = 1.0
+
+    def make(spp):
+        return MeshRenderer(
+            F, len(V), [cam], ["segments"], labels=labels, label_names=["a", "b"],
+            settings=RenderSettings(spp=spp),
+        )  # fmt: skip
+
+    def loss(r, v, s):
+        return (r.render(v.float(), seed=s)[0]["segments"].double() * w).sum()
+
+    ad_r, fd_r = make(4), make(1024)
+    ad = 0.0
+    for s in range(4):
+        v = v0.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(loss(ad_r, v, s), v)
+        ad += float((g.double() * d).sum()) / 4
+    eps = 0.002
+    with torch.no_grad():
+        fd = sum(
+            float(loss(fd_r, v0 + eps * d, s) - loss(fd_r, v0 - eps * d, s)) for s in range(2)
+        ) / (4 * eps)
+    assert abs(fd) > 100 and abs(ad / fd - 1) < 0.05, (ad, fd)

@@ -150,6 +150,18 @@ def project(points: torch.Tensor, cams: CameraStack, view=None):
     return pc, xy
 
 
+def winding_numbers(tri: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Generalised winding numbers (P,) of points (P, 3) w.r.t. the triangles tri (F, 3, 3):
+    +-1 inside a closed mesh, 0 outside (the solid angles of Van Oosterom and Strackee, / 4 pi).
+    Why: a camera inside a closed head sees its back faces, so "a label border is seen where one
+    of its faces faces the camera" dropped every border (segments gradient 0 against FD 532)."""
+    a, b, c = (tri[None, :, k].double() - points[:, None].double() for k in range(3))
+    la, lb, lc = a.norm(dim=-1), b.norm(dim=-1), c.norm(dim=-1)
+    num = (a * torch.cross(b, c, dim=-1)).sum(-1)
+    den = la * lb * lc + (a * b).sum(-1) * lc + (b * c).sum(-1) * la + (c * a).sum(-1) * lb
+    return (2 * torch.atan2(num, den)).sum(-1) / (4 * np.pi)
+
+
 def depth_range(za: torch.Tensor, zb: torch.Tensor, near: torch.Tensor, far: torch.Tensor):
     """Parameter range [lo, hi] (K,) of the segments from depth za to zb (K,) (camera-space z
     of a + s (b - a), linear in s) that lies within [near, far]; hi <= lo where none does.
@@ -303,7 +315,11 @@ class EdgeBoundary:
         fr1, fr2 = front.index_select(1, f1), front.index_select(1, f2)
         cand = self.boundary[None] | (fr1 != fr2)
         if self.label_border is not None:
-            seen = torch.ones_like(fr1) if self.open_mesh else (fr1 | fr2)
+            if self.open_mesh:
+                seen = torch.ones_like(fr1)
+            else:  # from inside a closed mesh its faces turn away from the eye and are seen
+                inside = winding_numbers(tri, cams.o).abs() > 0.5  # (V,)
+                seen = fr1 | fr2 | inside[:, None]
             cand = cand | (self.label_border[None] & seen)
         cv, ce = cand.nonzero(as_tuple=True)
         n_verts = verts.shape[0]

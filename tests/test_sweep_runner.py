@@ -86,8 +86,9 @@ def test_sigterm_midway_marks_the_stopped_trials(tmp_path):
         deadline = time.time() + 120
         while time.time() < deadline:
             try:
-                if sum(r["status"] == "running" for r in _rows(out / "index.sqlite")) == 2:
-                    break
+                running = sum(r["status"] == "running" for r in _rows(out / "index.sqlite"))
+                if running == 2 and len(list(out.glob("trials/*/metrics.jsonl"))) == 2:
+                    break  # both trials under way in their folders
             except sqlite3.Error:
                 pass
             assert proc.poll() is None
@@ -103,6 +104,10 @@ def test_sigterm_midway_marks_the_stopped_trials(tmp_path):
     rows = _rows(out / "index.sqlite")
     assert [r["status"] for r in rows] == ["failed", "failed"]
     assert all("interrupted (SIGTERM)" in r["error"] for r in rows)
+    # and the trials' own folders say so (they had kept "running pid N" of a killed worker)
+    for d in sorted((out / "trials").iterdir()):
+        state = (d / "status").read_text().splitlines()
+        assert state[0] == "failed" and "interrupted (SIGTERM)" in state[1], (d.name, state)
 
 
 def test_drlab_tensorboard_0_honoured_by_sweeps(tmp_path, monkeypatch):

@@ -17,7 +17,15 @@ from drlab.framework.atomic import atomic_write_text, check_writable_dir, out_pa
 from drlab.framework.errors import DrlabInputError
 from drlab.framework.lab import config as cfgmod
 from drlab.framework.lab import registry
-from drlab.framework.lab.rundir import RunDirError, RunLock
+from drlab.framework.lab.rundir import (
+    STATUS_FAILED,
+    STATUS_RUNNING,
+    RunDirError,
+    RunLock,
+    lock_held,
+    read_status,
+    write_status,
+)
 from drlab.framework.lab.runner import check_loss_calls, check_loss_names, tensorboard_from_env
 from drlab.framework.lab.sweep.engines import LocalEngine, RayEngine
 from drlab.framework.lab.sweep.index import Index, trial_metric
@@ -406,6 +414,11 @@ def mark_interrupted(index: Index, exc: BaseException) -> int:
             if r["status"] == "running":
                 index.mark_result(r["id"], res, None)
                 n += 1
+                # the trial's own folder too: its killed worker left "running pid N" there
+                d = r.get("run_dir")
+                if d and read_status(Path(d))[0] == STATUS_RUNNING and not lock_held(Path(d)):
+                    with contextlib.suppress(OSError):
+                        write_status(Path(d), STATUS_FAILED, res["error"])
     return n
 
 

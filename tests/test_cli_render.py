@@ -160,21 +160,42 @@ def rasterize_labels(mesh, view) -> tuple:
     return cover, label
 
 
-def test_render_over_a_render_needs_overwrite(tmp_path):
+def test_render_over_a_render_needs_overwrite(tmp_path, capsys):
     out = tmp_path / "r"
-    r = drlab(
-        "render", "builtin:face", "--rig", "orbit:2", "--res", "8", "--spp", "1", "--out", out
+    r = drlab_here(
+        capsys,
+        "render",
+        "builtin:face",
+        "--rig",
+        "orbit:2",
+        "--res",
+        "8",
+        "--spp",
+        "1",
+        "--out",
+        out,
     )
     assert r.returncode == 0, r.stderr
     old = json.loads((out / "manifest.json").read_text())
     (out / "notes.txt").write_text("mine")
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    r = drlab("render", "builtin:face", "--res", "8", "--out", out)  # no --overwrite: refused
+    r = drlab_here(
+        capsys, "render", "builtin:face", "--res", "8", "--out", out
+    )  # no --overwrite: refused
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "--overwrite" in r.stderr
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
-    r = drlab(
-        "render", "builtin:face", "--passes", "mask", "--res", "8", "--out", out, "--overwrite"
+    r = drlab_here(
+        capsys,
+        "render",
+        "builtin:face",
+        "--passes",
+        "mask",
+        "--res",
+        "8",
+        "--out",
+        out,
+        "--overwrite",
     )
     assert r.returncode == 0, r.stderr
     new = json.loads((out / "manifest.json").read_text())

@@ -402,6 +402,23 @@ def gradient_agreement(ad, fd) -> tuple[float, float, float]:
 
 
 # ------------------------------------------------------------------------- the command line
+def drlab_main(args) -> int:
+    """`drlab ARGS` through the CLI's `main()` in this process, for tests of refusals and small
+    commands: no interpreter start (a refusal takes ~0.1 s, against ~3 s with `run_drlab`).
+    Returns the exit code; the output goes to this process's stdout / stderr (pytest's `capsys`
+    reads it). The SIGPIPE disposition `main()` sets is put back. A plugin loaded this way
+    stays registered in this process: give plugins to `run_drlab`."""
+    import signal
+
+    from drlab.framework.cli.main import main
+
+    saved = signal.getsignal(signal.SIGPIPE)
+    try:
+        return main([str(a) for a in args])
+    finally:
+        signal.signal(signal.SIGPIPE, saved)
+
+
 def run_drlab(args, cwd=None, env=None, timeout: float = 180) -> subprocess.CompletedProcess:
     """`python -m drlab ARGS` with this interpreter (the drlab it imports, not whichever
     `drlab` is first on PATH), text output captured. args: strings or paths; cwd: the working

@@ -16,18 +16,12 @@ from pathlib import Path
 import pytest
 import yaml
 
-from drlab.framework.cli.main import main
+from drlab.framework.testing import drlab_main
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _main(args):
-    """main() in-process, with the SIGPIPE disposition it sets put back afterwards."""
-    saved = signal.getsignal(signal.SIGPIPE)
-    try:
-        return main([str(a) for a in args])
-    finally:
-        signal.signal(signal.SIGPIPE, saved)
+_main = drlab_main  # main() in process, the SIGPIPE disposition it sets put back
 
 
 def _files(d: Path) -> dict:

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from drlab.framework.imaging.files import read_exr
-from drlab.framework.testing import check_golden, compare_images
+from drlab.framework.testing import check_golden, compare_images, drlab_main
 
 DRLAB = [sys.executable, "-m", "drlab"]
 
@@ -26,16 +26,9 @@ def drlab_here(capsys, *args):
     """`drlab ARGS` through `main()` in this process (a refusal costs no interpreter start:
     ~3 s a case); rc, stdout and stderr as `subprocess.run` gives them. The entry point
     itself is tested by `test_bad_inputs.py::test_bad_inputs_through_the_entry_point`."""
-    import signal
     from types import SimpleNamespace
 
-    from drlab.framework.cli.main import main
-
-    saved = signal.getsignal(signal.SIGPIPE)  # main() sets the default disposition
-    try:
-        rc = main([str(a) for a in args])
-    finally:
-        signal.signal(signal.SIGPIPE, saved)
+    rc = drlab_main(args)
     out, err = capsys.readouterr()
     return SimpleNamespace(returncode=rc, stdout=out, stderr=err)
 

@@ -24,7 +24,7 @@ from drlab.framework.lab.checkpoints import (
 )
 from drlab.framework.lab.metrics import read_metrics, scan_metrics, truncate_metrics
 from drlab.framework.lab.runner import cli_run
-from drlab.framework.testing import run_drlab
+from drlab.framework.testing import drlab_main, run_drlab
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -271,19 +271,6 @@ def test_config_values_checked_when_built(toy_run, tmp_path):
     assert not (tmp_path / "sw").exists()
 
 
-def _main_here(args) -> int:
-    """`main(args)` in this process, with the SIGPIPE disposition it sets put back."""
-    import signal
-
-    from drlab.framework.cli.main import main
-
-    saved = signal.getsignal(signal.SIGPIPE)
-    try:
-        return main([str(a) for a in args])
-    finally:
-        signal.signal(signal.SIGPIPE, saved)
-
-
 def test_user_files_of_a_config_checked_before_the_run_dir(tmp_path, capsys):
     """A user's exemplar meshes (lego) or label maps (neo3df) that do not load: exit 2, one
     line naming the file, and no run directory (they used to fail inside the run, leaving a
@@ -305,7 +292,7 @@ def test_user_files_of_a_config_checked_before_the_run_dir(tmp_path, capsys):
     ]
     for k, (name, overrides, what) in enumerate(cases):
         out = tmp_path / f"run{k}"
-        rc = _main_here(["run", name, "quick=true", *overrides, "--out", out])
+        rc = drlab_main(["run", name, "quick=true", *overrides, "--out", out])
         err = capsys.readouterr().err  # in this process: a refusal needs no interpreter start
         lines = err.strip().splitlines()
         assert rc == 2 and len(lines) == 1 and what in lines[0], err

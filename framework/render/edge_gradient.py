@@ -182,6 +182,13 @@ def depth_range(za: torch.Tensor, zb: torch.Tensor, near: torch.Tensor, far: tor
     return lo, hi
 
 
+def film_directions(cams: CameraStack, px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
+    """World directions (M, 3) of the rays through film points (px, py) (M,) in pixels, with
+    `cams` a row per point; unnormalised: their camera-space z is 1 (`project`'s inverse)."""
+    qx, qy = -(px - 0.5 * cams.w) / cams.fx, -(py - 0.5 * cams.h) / cams.fy
+    return (cams.R @ torch.stack([qx, qy, torch.ones_like(qx)], -1)[..., None])[..., 0]
+
+
 def clip_to_image(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, h: torch.Tensor):
     """Parameter range [t0, t1] of the segments a + t (b - a) (..., 2) inside [0, w] x [0, h]
     (Liang-Barsky); t1 <= t0 where a segment misses the image."""
@@ -462,8 +469,7 @@ class EdgeBoundary:
         the first hit on the way from the eye to each, short of it (a visibility ray)."""
         c = self.caster
         mi = c._mi
-        qx, qy = -(px - 0.5 * cams.w) / cams.fx, -(py - 0.5 * cams.h) / cams.fy
-        d = (cams.R @ torch.stack([qx, qy, torch.ones_like(qx)], -1)[..., None])[..., 0]
+        d = film_directions(cams, px, py)
         per_z = d.norm(dim=-1)  # |d| with d's camera-space z 1: distance per unit of depth
         u = d / per_z[:, None]
         maxt = cams.far * per_z
@@ -504,9 +510,7 @@ class EdgeBoundary:
         point = e1 + t[:, None] * (e2 - e1)  # both ends at one depth: image t is 3D t
         # the kept side, by the plane through the eye and the cut (as `jumps` tells sides)
         m = torch.cross(e1 - cams.o, e2 - cams.o, dim=-1)
-        qx = -(x[:, 0] + nrm[:, 0] - 0.5 * cams.w) / cams.fx
-        qy = -(x[:, 1] + nrm[:, 1] - 0.5 * cams.h) / cams.fy
-        d_plus = (cams.R @ torch.stack([qx, qy, torch.ones_like(qx)], -1)[..., None])[..., 0]
+        d_plus = film_directions(cams, x[:, 0] + nrm[:, 0], x[:, 1] + nrm[:, 1])
         s_keep = torch.sign((m * (take(verts_d, kept) - cams.o)).sum(-1)) * torch.sign(
             (m * d_plus).sum(-1)
         )

@@ -271,3 +271,21 @@ def test_an_override_with_nothing_after_the_equals_sign_says_so():
 
     with pytest.raises(ConfigError, match="'target_camera' has no value"):
         load_experiment_config(get_experiment("neo3df"), ["target_camera="])
+
+
+@pytest.mark.parametrize("value", ["yes", "on", "1", "no"])
+def test_a_bool_key_is_true_or_false(value, tmp_path, capsys):
+    """YAML 1.2's booleans are true and false: OmegaConf's parser had read `quick=yes` (and
+    `on`, `1`) as true, and a config file's `quick: yes` too."""
+    from drlab.framework.testing import drlab_main
+
+    rc = drlab_main(["run", "toy", f"quick={value}", "--out", tmp_path / "r"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "is true or false (YAML 1.2)" in err, err
+    assert not (tmp_path / "r").exists()
+    from drlab.framework.lab.config import strict_yaml_load
+
+    assert strict_yaml_load(f"quick: {value}\nflag: true") == {
+        "quick": value if value != "1" else 1,
+        "flag": True,
+    }

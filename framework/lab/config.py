@@ -20,6 +20,7 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence
 import yaml
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
+from omegaconf.nodes import BooleanNode
 
 from drlab.framework.errors import ConfigError
 
@@ -110,6 +111,11 @@ def _set(cfg: DictConfig, key: str, value: Any, where: str, replace_dicts: bool)
             for k, v in value.items():
                 _set(cfg, f"{key}.{k}", v, where, replace_dicts)
             return
+        if isinstance(current, BooleanNode) and not isinstance(value, bool) and value is not None:
+            # OmegaConf would read "yes", "on", "1" (YAML 1.1's booleans) as true
+            raise _err(
+                cfg, key, f"config key {key!r} is true or false (YAML 1.2), got {value!r}", where
+            )
         with warnings.catch_warnings():  # int -> float for float-typed keys is what we want
             warnings.simplefilter("ignore", FutureWarning)
             node[leaf] = value
@@ -141,16 +147,19 @@ _FLOAT12 = re.compile(
     r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)"
     r"|\.(?:nan|NaN|NAN))$"
 )
+_BOOL12 = re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$")
 StrictLoader.yaml_implicit_resolvers = {
     ch: [
         (tag, rx)
         for tag, rx in rs
-        if tag not in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float")
+        if tag not in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float", "tag:yaml.org,2002:bool")
     ]
     for ch, rs in yaml.SafeLoader.yaml_implicit_resolvers.items()
 }
 StrictLoader.add_implicit_resolver("tag:yaml.org,2002:int", _INT12, list("-+0123456789"))
 StrictLoader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT12, list("-+0123456789."))
+# YAML 1.2's booleans only: yes / no / on / off / y / n are text (YAML 1.1 read them as bools)
+StrictLoader.add_implicit_resolver("tag:yaml.org,2002:bool", _BOOL12, list("tTfF"))
 
 
 def _construct_int12(loader, node) -> int:
@@ -198,6 +207,10 @@ _YAML11_ONLY_NUMBER = re.compile(
 )
 
 
+#: YAML 1.1's booleans that YAML 1.2 reads as text (OmegaConf's parser takes them as bools)
+_YAML11_ONLY_BOOL = re.compile(r"^\s*(?:y|Y|yes|Yes|YES|n|N|no|No|NO|on|On|ON|off|Off|OFF)\s*$")
+
+
 def parse_override(text: str) -> tuple:
     """``a.b=VALUE`` -> (``"a.b"``, parsed VALUE) with YAML/OmegaConf value syntax."""
     if "=" not in text or text.startswith("="):
@@ -206,8 +219,8 @@ def parse_override(text: str) -> tuple:
     key = key.strip()
     if not all(p.isidentifier() or p.isdigit() for p in key.split(".")):
         raise ConfigError(f"override {text!r}: {key!r} is not a dotted key")
-    if _YAML11_ONLY_NUMBER.match(raw):  # steps=010 is 10, not octal 8; 1:05 is text
-        return key, strict_yaml_load(raw)
+    if _YAML11_ONLY_NUMBER.match(raw) or _YAML11_ONLY_BOOL.match(raw):
+        return key, strict_yaml_load(raw)  # steps=010 is 10, not octal 8; 1:05, yes are text
     try:
         parsed = OmegaConf.from_dotlist([f"v={raw}"])
         value = OmegaConf.to_container(parsed, resolve=True)["v"]

@@ -444,8 +444,8 @@ class EdgeBoundary:
         cv, cf, i0, i1, i2, ik, c = (torch.cat(q) for q in zip(*rows))
         order = torch.argsort(cv, stable=True)  # sorted by view, as `_stratified` needs
         cv, cf, i0, i1, i2, ik, c = (take(q, order) for q in (cv, cf, i0, i1, i2, ik, c))
-        e1, e2 = self._cut_ends(verts, i0, i1, i2, c, cams.at(cv))
         cams_k = cams.at(cv)
+        e1, e2 = self._cut_ends(verts, i0, i1, i2, c, cams_k)
         a, b = project(e1, cams_k)[1], project(e2, cams_k)[1]
         t0, t1 = clip_to_image(a, b, take(cams.w, cv), take(cams.h, cv))
         length = (b - a).norm(dim=-1) * (t1 - t0).clamp_min(0)
@@ -493,8 +493,8 @@ class EdgeBoundary:
         mesh: samples along the cuts as along edges. A sample's jump comes from its own face
         on the kept side (when nothing hides the cut point; else the occluder) against what the
         render's ray sees just beside it on the clipped side (`CUT_SIDE_PX`); its motion is the
-        cut's as the
-        vertices move (its ends slide along the face's edges, in the plane). z: `cuts`'s."""
+        cut's as the vertices move (its ends slide along the face's edges, in the plane).
+        z: `cuts`'s."""
         found = self.cuts(verts_d, z)
         if found is None:
             return None
@@ -505,8 +505,7 @@ class EdgeBoundary:
             return None
         cams = self.cams.at(view)
         face, kept = take(cf, k), take(ik, k)
-        ends = self._cut_ends(verts_d, take(i0, k), take(i1, k), take(i2, k), take(c, k), cams)
-        e1, e2 = ends
+        e1, e2 = self._cut_ends(verts_d, take(i0, k), take(i1, k), take(i2, k), take(c, k), cams)
         point = e1 + t[:, None] * (e2 - e1)  # both ends at one depth: image t is 3D t
         # the kept side, by the plane through the eye and the cut (as `jumps` tells sides)
         m = torch.cross(e1 - cams.o, e2 - cams.o, dim=-1)

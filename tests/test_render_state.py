@@ -278,6 +278,32 @@ def test_textures_in_another_layout_are_refused():
     r.render(v, bump=torch.rand(8, 16, 1))  # a trailing channel of 1 is a height map too
 
 
+def test_non_finite_textures_albedos_and_light_overrides_are_refused():
+    """A NaN texel or albedo rendered NaN pixels, a negative light override a negative image,
+    `bump_scale=nan` an all-zero shaded pass, all without a word."""
+    V, r = _textured()
+    v = torch.tensor(V, dtype=torch.float32)
+    tex = torch.rand(8, 16, 3)
+    tex[2, 5, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"albedo_texture has 1 non-finite entries .*\(2, 5, 1\)"):
+        r.render(v, albedo_texture=tex)
+    V, r = _textured(albedo_shape=None, bump_shape=(8, 16))
+    bump = torch.zeros(8, 16)
+    bump[0, 3] = float("inf")
+    with pytest.raises(ValueError, match=r"bump has 1 non-finite entries"):
+        r.render(v, bump=bump)
+    with pytest.raises(ValueError, match="light_intensity\\[0\\] must be finite and >= 0"):
+        r.render(v, light_intensity=[torch.tensor(-5.0)])
+    V, F = _sphere(1)
+    for kw, words in (
+        ({"albedo": (0.5, float("nan"), 0.5)}, "albedo must be 1 or 3 finite numbers"),
+        ({"albedo": (0.5, 0.5)}, "albedo must be 1 or 3 finite numbers"),
+        ({"bump_shape": (4, 4), "uvs": _uv(V), "bump_scale": float("nan")}, "bump_scale"),
+    ):
+        with pytest.raises(ValueError, match=words):
+            MeshRenderer(F, len(V), orbit_rig(1, 8), ["shaded"], **kw)
+
+
 def test_uvs_of_another_length_are_refused():
     V, F = _sphere(1)
     with pytest.raises(ValueError, match=r"uvs must have shape \(42, 2\)"):

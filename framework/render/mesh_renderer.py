@@ -26,6 +26,7 @@ first compile no kernels (moving cameras included) and do not grow memory.
 from __future__ import annotations
 
 import functools
+import math
 from typing import Optional, Sequence
 
 import numpy as np
@@ -88,6 +89,13 @@ def _check_texture(name: str, value, shape: tuple, channels: tuple) -> None:
     if got not in ok:
         what = f"shape {got}" if got is not None else type(value).__name__
         raise ValueError(f"{name} must be a tensor of shape {ok[0]}, got {what}")
+    # (a NaN texel rendered NaN pixels and NaN gradients, with no word of where they came from)
+    bad = ~torch.isfinite(value.detach())
+    if bool(bad.any()):
+        first = tuple(int(i) for i in bad.nonzero()[0])
+        raise ValueError(
+            f"{name} has {int(bad.sum())} non-finite entries (the first at index {first})"
+        )
 
 
 def outside_clip_planes(vertices: torch.Tensor, cameras: Sequence[Camera]) -> str:
@@ -315,6 +323,12 @@ class MeshRenderer:
     def _build_shaded_scene(self, albedo, bump_scale: float) -> None:
         mi = self._mi
         v0 = np.zeros((self.n_vertices, 3), np.float32)
+        a = np.asarray(albedo, np.float64).ravel()
+        if a.size not in (1, 3) or not np.isfinite(a).all() or (a < 0).any():
+            # (a NaN albedo rendered NaN pixels; two values gave numpy's broadcast message)
+            raise ValueError(f"albedo must be 1 or 3 finite numbers >= 0, got {albedo!r}")
+        if not math.isfinite(float(bump_scale)):
+            raise ValueError(f"bump_scale must be finite, got {bump_scale!r}")
         refl = rgb(albedo)
         if self.albedo_shape:
             refl = bitmap_dict(np.full((*self.albedo_shape, 3), 0.5, np.float32))
@@ -470,6 +484,13 @@ class MeshRenderer:
                     raise ValueError(
                         f"light_intensity[{i}] has {val.numel()} values; it takes an RGB (3,) "
                         "or one value"
+                    )
+                v = val.detach()
+                if not bool(torch.isfinite(v).all()) or bool((v < 0).any()):
+                    # (as `PointLight`'s own intensity: a negative one rendered a negative image)
+                    raise ValueError(
+                        f"light_intensity[{i}] must be finite and >= 0 (W/sr), got "
+                        f"{v.cpu().reshape(-1).tolist()}"
                     )
                 tex.append(
                     val.reshape(-1).expand(3).contiguous()

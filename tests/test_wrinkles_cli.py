@@ -85,6 +85,9 @@ def test_fit_a_synthetic_capture_end_to_end(capture, cache, tmp_path, monkeypatc
     s = json.loads((out / "summary.json").read_text())
     assert s["method"] == "regressor_generator_fit" and 0 < s["evaluations"] <= 9
     assert np.isfinite(s["texture_loss"]) and s["input_size"] == 96 and s["fit_size"] == 64
+    # re-scored on other realisations than the one fitted: another (finite) number
+    assert np.isfinite(s["texture_loss_heldout"])
+    assert s["texture_loss_heldout"] != s["texture_loss"]
     assert s["photometric_stereo"] is None and s["relief_slope_deg"] > 0  # 2 lights: no PS
     disp, _ = read_exr(out / "displacement.exr")
     assert disp.shape == (96, 96, 1) and np.isfinite(disp).all() and disp.std() > 0

@@ -1,4 +1,4 @@
-"""`drlab run wrinkles quick=true`: the summary schema of the issue (both target families, the
+"""`drlab run wrinkles quick=true`: the summary schema of the issue (the three target families, the
 seed's four methods, evaluations within the budget, build seconds apart, photometric stereo in
 both modes), config validation (one line naming KEY=VALUE) and documented config fields."""
 
@@ -33,24 +33,40 @@ def test_quick_wrinkles_run(tmp_path, cache, monkeypatch):
         assert s["build"][part]["seconds"] >= 0 and "cached" in s["build"][part]
     assert "texture_test" in s["build"]["generator"]
     assert "val_param_error_nearest_neighbour" in s["build"]["regressor"]
-    assert set(s["fits"]) == {"simulator", "other"}
+    assert set(s["fits"]) == {"simulator", "other", "hatch"}
     budget = s["config"]["budget"]
+    moved = 0
     for fam, fits in s["fits"].items():
         assert set(fits) >= {"pso", "regressor", "generator_fit", "regressor_generator_fit"}
         for m, r in fits.items():
             assert set(r) >= {
                 "texture_loss",
+                "texture_loss_heldout",
                 "shading_mse",
                 "param_error",
                 "evaluations",
                 "seconds",
             }
             assert 0 < r["evaluations"] <= budget
-        assert (fits["pso"]["param_error"] is None) == (fam == "other")
-    assert set(s["comparison"]["simulator"]) >= {"beats_pso_texture_loss", "beats_pso_param_error"}
+            assert 0 < r["texture_loss_heldout"] < float("inf")
+            moved += r["texture_loss_heldout"] != r["texture_loss"]
+        assert (fits["pso"]["param_error"] is None) == (fam != "simulator")
+        # the bounds beside the methods: a constant guess everywhere, the truth where it exists
+        refs = s["references"][fam]
+        assert set(refs) == (
+            {"constant_guess", "true_params"} if fam == "simulator" else {"constant_guess"}
+        )
+    # re-scored on other realisations: not the fits' own (in-sample) numbers again
+    assert moved == sum(len(f) for f in s["fits"].values())
+    assert s["references"]["simulator"]["true_params"]["param_error"] == 0.0
+    assert set(s["comparison"]["simulator"]) >= {
+        "beats_pso_texture_loss",
+        "beats_pso_texture_loss_heldout",
+        "beats_pso_param_error",
+    }
     assert (out / "metrics.jsonl").stat().st_size > 0
     pngs = list((out / "images" / "fits").glob("*.png"))
-    assert len(pngs) == 2, "side-by-side fit renders missing"
+    assert len(pngs) == 3, "side-by-side fit renders missing"
     # the same config gives the same numbers (renders on one Dr.Jit thread: `deterministic`)
     out2 = tmp_path / "wr2"
     assert cli_run(["wrinkles", "quick=true", "--out", str(out2), "--no-tensorboard"]) == 0
@@ -58,10 +74,11 @@ def test_quick_wrinkles_run(tmp_path, cache, monkeypatch):
     for fam, fits in s["fits"].items():
         for m, r in fits.items():
             assert s2["fits"][fam][m]["texture_loss"] == r["texture_loss"], (fam, m)
+            assert s2["fits"][fam][m]["texture_loss_heldout"] == r["texture_loss_heldout"]
     assert s2["light"]["relative_error"] == s["light"]["relative_error"]
-    # stopped after the checkpoint of step 3 and resumed: the same records as the run that was
-    # not stopped (the light, photometric-stereo and fit stages had logged at steps of their
-    # own, 100+ and 1000+, and a resume truncated them away with the steps after step 3)
+    # stopped after the checkpoint of step 4 (a fit) and resumed: the same records as the run
+    # that was not stopped (the light, photometric-stereo and fit stages had logged at steps of
+    # their own, 100+ and 1000+, and a resume truncated them away with the steps after step 4)
     import shutil
 
     from drlab.framework.lab.checkpoints import list_checkpoints
@@ -69,9 +86,9 @@ def test_quick_wrinkles_run(tmp_path, cache, monkeypatch):
     cut = tmp_path / "cut"
     shutil.copytree(out, cut)
     steps = [st for st, _ in list_checkpoints(cut)]
-    assert 3 in steps and max(steps) > 3
+    assert 4 in steps and max(steps) > 4
     for st, path in list_checkpoints(cut):
-        if st > 3:
+        if st > 4:
             Path(path).unlink()
     (cut / "summary.json").unlink()
     (cut / "status").write_text("failed\nterminated (SIGTERM)\n")

@@ -24,7 +24,10 @@ use). Writes, into DIR:
   rerender_K.exr/.png the fitted patch re-rendered under light K (linear, the capture's units,
                      the input's size; the PNG as the input PNGs, or EXR captures' 99.9th
                      percentile at white: summary.json's preview_exposure);
-  summary.json       texture loss, shading MSE, evaluations, seconds (fit; build apart).
+  summary.json       texture loss (on the simulation realisation that was fitted and written;
+                     texture_loss_heldout: the same parameters on 3 fresh realisations, what a
+                     preset drawn with another seed gives), shading MSE, evaluations, seconds
+                     (fit; build apart).
 DIR must be new or empty; `--overwrite` replaces an earlier fit there (DIR holds its
 params.json; the earlier fit's rerender files are removed with it, other files are kept).
 Everything is written to a temporary folder beside DIR and moved into place at the end. Bad
@@ -558,7 +561,12 @@ def fit_capture(
 
     from drlab.framework.render.backend import init, render_threads
     from drlab.runs.wrinkles.build import build_all
-    from drlab.runs.wrinkles.experiment import fit_options, make_patch, resample
+    from drlab.runs.wrinkles.experiment import (
+        fit_options,
+        heldout_texture_loss,
+        make_patch,
+        resample,
+    )
     from drlab.runs.wrinkles.fitting import DEPTH_RANGE, ShadingObjective, fit, torch_threads
     from drlab.runs.wrinkles.microgeometry import simulate
     from drlab.scenes.skin_patch import height_normals
@@ -623,6 +631,7 @@ def fit_capture(
                 f"the fit ended with a non-finite loss (texture {comp['texture_loss']}, shading "
                 f"MSE {comp['shading_mse']}): nothing written"
             )
+        heldout = heldout_texture_loss(cfg, obj, r.params, r.depth)
         k_fit = obj.albedo_factor(obj.render(r.params, depth=r.depth, correct=False))
         # outputs at the input's size: the same geometry (the simulator is resolution-free)
         spn = sp if n_in == cfg.size else make_patch(cfg, n_in, mode="bump", side=REF_SIDE)
@@ -670,6 +679,7 @@ def fit_capture(
     summary = {
         "method": method,
         "texture_loss": comp["texture_loss"],
+        "texture_loss_heldout": heldout,
         "shading_mse": comp["shading_mse"],
         "evaluations": int(r.evaluations),
         "budget": int(budget),

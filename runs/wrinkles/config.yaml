@@ -11,7 +11,7 @@ refine: false
 refine_iters: 2
 fit_lights: 2
 ps_modes: [bump, geometry]
-families: [simulator, other]
+families: [simulator, other, hatch]
 n_targets: 4
 target_mode: geometry
 target_size: 256

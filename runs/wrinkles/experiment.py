@@ -15,13 +15,20 @@ Stages (one checkpointed step each, so `--resume` skips finished ones):
      normals recovered with the ESTIMATED lights, with and without cast-shadow detection;
      the map regressor is applied to the integrated height;
   3+ fits: target i of each family in `families` ("simulator": held-out parameters and seed of
-     the simulator; "other": the independent generator `othergen`, never fitted with) is
-     rendered under the true lights in `target_mode` at `target_size` px, resampled to the fit
-     size, and every method fits it with the estimated lights (bump mode, `size` px).
+     the simulator; "other": the independent generator `othergen`, never fitted with, though
+     the gradient fits' settings were tuned on it; "hatch": cross-hatched furrows, `hatchgen`,
+     tuned on nothing) is rendered under the true lights in `target_mode` at `target_size` px,
+     resampled to the fit size, and every method fits it with the estimated lights (bump mode,
+     `size` px). Every fit is scored on its own simulation realisation (`texture_loss`, the
+     objective it minimised: in-sample) and re-scored on `heldout_seeds` fresh ones
+     (`texture_loss_heldout`); beside the methods, a constant guess and (simulator targets) the
+     true parameters are scored the same way.
 
 summary.json: {"light": {...}, "build": {...}, "photometric_stereo": {MODE: {...}},
-"fits": {FAMILY: {METHOD: {"texture_loss", "shading_mse", "param_error", "evaluations",
-"seconds", ...}}}, "comparison": {FAMILY: {...}}, "targets": [...]} with means over targets.
+"fits": {FAMILY: {METHOD: {"texture_loss", "texture_loss_heldout", "shading_mse",
+"param_error", "evaluations", "seconds", ...}}}, "comparison": {FAMILY: {...}},
+"references": {FAMILY: {"constant_guess" | "true_params": {...}}}, "targets": [...]} with means
+over targets.
 """
 
 from __future__ import annotations
@@ -39,7 +46,9 @@ from drlab.framework.lab.experiment import RunContext, experiment
 from drlab.runs.wrinkles.build import BuildConfig
 
 TRUE_LIGHTS = [[0.8, 0.0, 1.5], [-0.4, 0.7, 1.6], [-0.5, -0.6, 1.7], [0.35, 0.75, 1.9]]
-FAMILIES = ("simulator", "other")
+FAMILIES = ("simulator", "other", "hatch")
+HELDOUT_SIM_SEED = 70000  # + 1000 * seed + k: the fresh simulation realisations of re-scoring
+HELDOUT_RENDER_SEED = 5000  # + k: their Monte Carlo seeds (the fits render with seed 0)
 
 
 @dataclass
@@ -56,12 +65,18 @@ class WrinklesConfig:
     fit_lights: int = 2  # lights of the shading fits (the first n of n_lights)
     ps_modes: List[str] = field(default_factory=lambda: ["bump", "geometry"])
     """skin-patch modes of the photometric-stereo scan (bump: no cast shadows)"""
-    families: List[str] = field(default_factory=lambda: ["simulator", "other"])
-    """target families: simulator (held-out seeds) and other (the independent generator)"""
+    families: List[str] = field(default_factory=lambda: ["simulator", "other", "hatch"])
+    """target families: simulator (held-out seeds), other (an independent generator that the
+    method's settings were tuned on) and hatch (cross-hatched furrows, `hatchgen`: tuned on
+    nothing, an unseen family)"""
     n_targets: int = 4  # targets per family
     target_mode: str = "geometry"  # skin-patch mode of the target renders (cast shadows)
     target_size: int = 256  # target render resolution (resampled to `size` for the fits)
     budget: int = 100  # evaluations per fit (the same for every method)
+    heldout_seeds: int = 3
+    """fresh simulation realisations (and Monte Carlo seeds) on which every reported fit is
+    re-scored: a fit's own objective is in-sample (it selected its best point on one
+    realisation); `texture_loss_heldout` is the mean over these"""
     reference_budgets: List[int] = field(default_factory=list)
     """extra PSO budgets reported as pso_N (e.g. [400]; the issue's goal reference)"""
     popsize: int = 10  # PSO swarm / CMA-ES population
@@ -140,7 +155,15 @@ def validate(cfg: WrinklesConfig) -> None:
         bad("budget", cfg.budget, f"must be >= popsize ({cfg.popsize})")
     if any(b < cfg.popsize for b in cfg.reference_budgets):
         bad("reference_budgets", list(cfg.reference_budgets), "every budget must be >= popsize")
-    for key in ("spp", "rig_spp", "n_targets", "popsize", "refine_iters", "nn_entries"):
+    for key in (
+        "spp",
+        "rig_spp",
+        "n_targets",
+        "popsize",
+        "refine_iters",
+        "nn_entries",
+        "heldout_seeds",
+    ):
         if getattr(cfg, key) < 1:
             bad(key, getattr(cfg, key), "must be >= 1")
     if not math.isfinite(cfg.lr) or cfg.lr <= 0:
@@ -377,6 +400,7 @@ def _stage_ps(cfg, run: RunContext, light: dict, ctx: dict) -> dict:
 
 def _target(cfg, family: str, ti: int, light: dict, ctx: dict) -> dict:
     """Target images (true lights, target_mode, target_size -> size) and what is known."""
+    from drlab.runs.wrinkles.hatchgen import hatch_height, random_hatch_params
     from drlab.runs.wrinkles.microgeometry import random_params, simulate
     from drlab.runs.wrinkles.othergen import other_height, random_other_params
 
@@ -390,10 +414,15 @@ def _target(cfg, family: str, ti: int, light: dict, ctx: dict) -> dict:
         P = random_params(rng)
         h = simulate(P, cfg.target_size, seed=cfg.seed * 1000 + 50000 + ti)
         info = {"params": P.as_dict(), "z": P.to_unit(), "depth_known": True}
-    else:
+    elif family == "other":
         rng = np.random.default_rng(cfg.seed * 1000 + 8484 + ti)
         Q = random_other_params(rng)
         h = other_height(Q, cfg.target_size, seed=cfg.seed * 1000 + 90000 + ti)
+        info = {"params": Q.as_dict(), "z": None, "depth_known": False}
+    else:
+        rng = np.random.default_rng(cfg.seed * 1000 + 12121 + ti)
+        Q = random_hatch_params(rng)
+        h = hatch_height(Q, cfg.target_size, seed=cfg.seed * 1000 + 130000 + ti)
         info = {"params": Q.as_dict(), "z": None, "depth_known": False}
     with torch.no_grad():
         imgs = [resample(tp.render(h, light_pos=l, seed=cfg.seed + 3), cfg.size) for l in true_l]
@@ -462,6 +491,7 @@ def _stage_fit(
         c = obj.components(r.params, depth=r.depth)
         out[name] = {
             "texture_loss": c["texture_loss"],
+            "texture_loss_heldout": heldout_texture_loss(cfg, obj, r.params, r.depth),
             "shading_mse": c["shading_mse"],
             "param_error": None if tgt["z"] is None else param_error(r.z, tgt["z"]),
             "evaluations": int(r.evaluations),
@@ -482,11 +512,57 @@ def _stage_fit(
         f"fits/{family}_target{ti}_" + "_".join(["target"] + list(cfg.methods)),
         np.concatenate(row, 1),
     )
+    out["references"] = _references(cfg, obj, tgt)
     return out
 
 
-def _summarise(cfg, targets: list) -> tuple[dict, dict]:
-    fits, comparison = {}, {}
+def heldout_texture_loss(cfg, obj, params, depth: float) -> float:
+    """Mean texture loss of `params` (times `depth`) over `cfg.heldout_seeds` simulation
+    realisations and Monte Carlo seeds that no fit saw (a fit's own objective selected its best
+    point on one realisation, so its in-sample number is optimistic)."""
+    return float(
+        np.mean(
+            [
+                obj.components(
+                    params,
+                    seed=HELDOUT_SIM_SEED + 1000 * cfg.seed + k,
+                    depth=depth,
+                    render_seed=HELDOUT_RENDER_SEED + k,
+                )["texture_loss"]
+                for k in range(cfg.heldout_seeds)
+            ]
+        )
+    )
+
+
+def _references(cfg, obj, tgt: dict) -> dict:
+    """Rows that bound the methods' numbers on one target: `constant_guess` (the unit box's
+    centre at the simulator's own depth, no evaluation of the target) and, for simulator
+    targets, `true_params` (the target's own parameters: the floor a fit can reach, which is
+    not 0 since the target is another realisation, rendered in another mode and size)."""
+    from drlab.runs.wrinkles.fitting import param_error
+    from drlab.runs.wrinkles.microgeometry import N_PARAMS, SimParams
+
+    rows = {"constant_guess": (np.full(N_PARAMS, 0.5), 1.0)}
+    if tgt["z"] is not None:
+        rows["true_params"] = (np.asarray(tgt["z"], np.float64), 1.0)
+    out = {}
+    for name, (z, depth) in rows.items():
+        P = SimParams.from_unit(z)
+        c = obj.components(P, depth=depth)
+        out[name] = {
+            "texture_loss": c["texture_loss"],
+            "texture_loss_heldout": heldout_texture_loss(cfg, obj, P, depth),
+            "shading_mse": c["shading_mse"],
+            "param_error": None if tgt["z"] is None else param_error(z, tgt["z"]),
+        }
+    return out
+
+
+def _summarise(cfg, targets: list) -> tuple[dict, dict, dict]:
+    """Means over each family's targets: (fits: FAMILY -> METHOD -> numbers, comparison:
+    FAMILY -> ours against PSO, references: FAMILY -> constant_guess / true_params rows)."""
+    fits, comparison, refs = {}, {}, {}
     for fam in cfg.families:
         rows = [t for t in targets if t["family"] == fam]
         if not rows:
@@ -499,7 +575,13 @@ def _summarise(cfg, targets: list) -> tuple[dict, dict]:
             per = [t[m] for t in rows]
             d = {
                 k: float(np.mean([p[k] for p in per]))
-                for k in ("texture_loss", "shading_mse", "evaluations", "seconds")
+                for k in (
+                    "texture_loss",
+                    "texture_loss_heldout",
+                    "shading_mse",
+                    "evaluations",
+                    "seconds",
+                )
             }
             d["evaluations"] = int(max(p["evaluations"] for p in per))
             pe = [p["param_error"] for p in per if p["param_error"] is not None]
@@ -509,15 +591,34 @@ def _summarise(cfg, targets: list) -> tuple[dict, dict]:
         for m in names:
             if m == "pso":
                 continue
-            wins = sum(t[m]["texture_loss"] < t["pso"]["texture_loss"] for t in rows)
-            fam_fits[m]["targets_beating_pso"] = int(wins)
+            for key, suffix in (("texture_loss", ""), ("texture_loss_heldout", "_heldout")):
+                wins = sum(t[m][key] < t["pso"][key] for t in rows)
+                fam_fits[m]["targets_beating_pso" + suffix] = int(wins)
         fits[fam] = fam_fits
+        refs[fam] = {
+            name: {
+                k: (
+                    None
+                    if rows[0]["references"][name][k] is None
+                    else float(np.mean([t["references"][name][k] for t in rows]))
+                )
+                for k in rows[0]["references"][name]
+            }
+            for name in rows[0].get("references", {})
+        }
         if "regressor_generator_fit" in fam_fits:
             ours, base = fam_fits["regressor_generator_fit"], fam_fits["pso"]
             c = {
                 "budget": cfg.budget,
                 "texture_loss_ours_vs_pso": [ours["texture_loss"], base["texture_loss"]],
                 "beats_pso_texture_loss": bool(ours["texture_loss"] < base["texture_loss"]),
+                "texture_loss_heldout_ours_vs_pso": [
+                    ours["texture_loss_heldout"],
+                    base["texture_loss_heldout"],
+                ],
+                "beats_pso_texture_loss_heldout": bool(
+                    ours["texture_loss_heldout"] < base["texture_loss_heldout"]
+                ),
             }
             if ours["param_error"] is not None:
                 c["param_error_ours_vs_pso"] = [ours["param_error"], base["param_error"]]
@@ -530,7 +631,7 @@ def _summarise(cfg, targets: list) -> tuple[dict, dict]:
                     )
                     c[f"pso_{B}_texture_loss"] = ref["texture_loss"]
             comparison[fam] = c
-    return fits, comparison
+    return fits, comparison, refs
 
 
 @experiment(
@@ -573,7 +674,7 @@ def run_wrinkles(cfg: WrinklesConfig, run: RunContext) -> dict:
                     )
             run.checkpoint(step, {"results": res})
     targets = res.get("targets", [])
-    fits, comparison = _summarise(cfg, targets)
+    fits, comparison, references = _summarise(cfg, targets)
     # the fitted presets (seed C): the seed's method where it ran, else the best by texture loss
     from drlab.runs.wrinkles.presets import save_preset
 
@@ -595,12 +696,14 @@ def run_wrinkles(cfg: WrinklesConfig, run: RunContext) -> dict:
         "photometric_stereo": res["photometric_stereo"],
         "fits": fits,
         "comparison": comparison,
+        "references": references,
         "targets": targets,
         "config": {
             "size": cfg.size,
             "budget": cfg.budget,
             "n_targets": cfg.n_targets,
             "families": list(cfg.families),
+            "heldout_seeds": cfg.heldout_seeds,
             "target_mode": cfg.target_mode,
             "target_size": cfg.target_size,
             "quick": cfg.quick,

@@ -210,18 +210,34 @@ class ShadingObjective:
         return total
 
     def render(
-        self, params: SimParams, seed: Optional[int] = None, depth: float = 1.0, correct=True
+        self,
+        params: SimParams,
+        seed: Optional[int] = None,
+        depth: float = 1.0,
+        correct=True,
+        render_seed: Optional[int] = None,
     ) -> list:
+        """Renders (one per light) of `params`' height map from simulation seed `seed` (None:
+        the fit's `sim_seed`) times `depth`, with Monte Carlo seed `render_seed` (None: the
+        fit's)."""
         h = self.height(params, seed) * float(depth)
         with torch.no_grad():
-            return self.render_height(h, correct=correct)
+            return self.render_height(h, seed=render_seed, correct=correct)
 
-    def components(self, params: SimParams, seed: Optional[int] = None, depth: float = 1.0) -> dict:
+    def components(
+        self,
+        params: SimParams,
+        seed: Optional[int] = None,
+        depth: float = 1.0,
+        render_seed: Optional[int] = None,
+    ) -> dict:
         """Reported numbers of one parameter set (not counted): texture loss, shading MSE,
-        the total objective and the images."""
+        the total objective and the images. With the defaults (the fit's own simulation and
+        render seeds) these are in-sample; other seeds re-score the parameters on a fresh
+        realisation."""
         from drlab.losses.texture import shading_mse
 
-        imgs = self.render(params, seed, depth)
+        imgs = self.render(params, seed, depth, render_seed=render_seed)
         with torch.no_grad():
             tl = float(np.mean([t.loss(i) for t, i in zip(self.tex, imgs)]))
             mse = float(np.mean([shading_mse(i, t) for i, t in zip(imgs, self.targets)]))

@@ -356,3 +356,16 @@ def test_identical_calls_give_identical_bits():
         (X * G).sum().backward()
         seen.add((X.detach().numpy().tobytes(), v.grad.numpy().tobytes()))
     assert len(seen) == 1
+
+
+@pytest.mark.parametrize("system,lap", COMBOS)
+def test_faces_with_a_repeated_corner_change_nothing(system, lap):
+    """A face [i, i, j] has no area: the result is the mesh's without it (it had moved the
+    cotangent result by 4 % of the radius through a self-loop edge's clamped weight)."""
+    V, F, hid, H = _mesh()
+    X = arap_deform(V, F, hid, H, iters=2, system=system, laplacian=lap)
+    bad = torch.tensor([[0, 0, 1], [5, 7, 5]], dtype=torch.long)
+    Y = arap_deform(V, torch.cat([F, bad]), hid, H, iters=2, system=system, laplacian=lap)
+    assert torch.allclose(X, Y, atol=1e-10, rtol=0)
+    with pytest.raises(DrlabInputError, match="every face repeats a corner"):
+        arap_deform(V, bad, hid, H)

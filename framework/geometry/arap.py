@@ -538,6 +538,12 @@ class ArapSolver:
         n = int(n_vertices)
         if f.min() < 0 or f.max() >= n:
             raise DrlabInputError("arap: face index out of range")
+        # A face with a repeated corner ([i, i, j]) has no area and no rotation to fit; kept, it
+        # made a self-loop "edge" (i, i) whose clamped ~1e14 cotangent cancelled in the diagonal
+        # with catastrophic round-off (the result moved by 4 % of the mesh's size).
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+        if f.size == 0:
+            raise DrlabInputError("arap: every face repeats a corner index (no triangle left)")
         hidx = _indices(handle_idx, "handle_idx").ravel()
         if hidx.size == 0:
             raise DrlabInputError("arap: at least one handle vertex is required")

@@ -274,3 +274,32 @@ def test_views_iou_leaves_out_views_that_show_no_segment():
     assert mean_seen(pooled) == pytest.approx((8 / 24 + 1) / 2)
     nobody = pooled_views_iou(torch.full((2, 2), nan))
     assert torch.isnan(nobody).all() and mean_seen(nobody) == 1.0
+
+
+def test_warp_out_of_family_is_smooth_deterministic_and_off_the_handles():
+    """`cases.warp_out_of_family`: the same generator seed gives the same face; displacements
+    of the drawn size reach vertices far from every part handle (it is not a handle edit);
+    the width changes by the drawn factor."""
+    from drlab.runs.neo3df.part_blend import PARTS, PartBlend
+
+    fm = builtin_face()
+    V = fm.template.double()
+    a, info = C.warp_out_of_family(fm, V, torch.Generator().manual_seed(3))
+    b, _ = C.warp_out_of_family(fm, V, torch.Generator().manual_seed(3))
+    assert torch.equal(a, b)
+    c, _ = C.warp_out_of_family(fm, V, torch.Generator().manual_seed(4))
+    assert not torch.allclose(a, c)
+    bumps = info["bumps"]
+    assert len(bumps) == 5
+    assert all(0.08 <= bp["sigma"] <= 0.2 for bp in bumps)
+    assert all(0.008 - 1e-12 <= math.hypot(*bp["displacement"]) <= 0.025 + 1e-12 for bp in bumps)
+    assert 0.02 <= abs(info["width_scale"] - 1.0) <= 0.05
+    # undo the width change: what is left is the bumps' field, at most their summed lengths
+    d = a.clone()
+    d[:, 0] = d[:, 0] / info["width_scale"]
+    d = (d - V).norm(dim=1)
+    assert float(d.max()) <= sum(math.hypot(*bp["displacement"]) for bp in bumps) + 1e-9
+    blend = PartBlend(fm, PARTS)
+    far = torch.ones(len(V), dtype=torch.bool)
+    far[blend.moving_idx] = False
+    assert float(d[far].max()) > 0.005  # it moves skin the handles do not carry

@@ -80,6 +80,39 @@ def test_summary_schema_and_improvement(quick_run):
     # even the smoke run moves the face toward the targets, from the mean face
     for c in per:
         assert c["miou_after"] > c["miou_before"] + 0.05, c
+    # scored from a camera no fit saw too, the fitted face against the true one
+    for c in per:
+        assert 0.0 < c["miou_after_heldout_view"] <= 1.0, c
+    assert s["miou_after_heldout_view"] == pytest.approx(
+        sum(c["miou_after_heldout_view"] for c in per) / 2
+    )
+    assert s["miou_before_heldout_view"] < s["miou_after_heldout_view"]
+
+
+def test_a_face_outside_the_models_family(tmp_path):
+    """kind `warped`: a smooth 3D warp of a model face, no ground truth for the parameters,
+    its own family in the summary, scored from the held-out camera as well."""
+    out = tmp_path / "run"
+    r = _drlab(
+        "run",
+        "neo3df",
+        "quick=true",
+        "cases=1",
+        "target_kinds=[warped]",
+        "--no-tensorboard",
+        "--out",
+        str(out),
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["per_family"]) == {"out_of_family"}
+    assert s["miou_after_out_of_family"] == pytest.approx(s["miou_after"])
+    (c,) = s["per_case"]
+    assert c["kind"] == "warped" and c["identity_error_before"] is None
+    assert c["miou_after"] > c["miou_before"] + 0.05
+    assert 0.0 < c["miou_after_heldout_view"] <= 1.0
+    res = json.loads((out / "images" / "case00" / "result.json").read_text())
+    assert len(res["edit"]["bumps"]) == 5 and res["target_miou_vs_unedited"] < 1.0
 
 
 def test_per_case_files(quick_run):

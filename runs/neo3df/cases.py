@@ -14,7 +14,11 @@ Three families (the issue's "cases as a user has them"):
   asymmetries (the offsets and the model's named components are symmetric): the two eyebrows
   and the two eyes moved and tilted / resized independently, the nose tip pushed sideways, the
   mouth rotated in the image plane.
-  Only IoU can be reported for them.
+  Only IoU can be reported for them;
+* faces OUTSIDE the model's family (`warp_out_of_family`): a face of the first family under a
+  smooth random 3D warp (Gaussian displacement bumps at random places of the face and a change
+  of its width) made with neither ARAP nor the parts' handles nor any basis of the model, so
+  neither the fit's parameters nor its local field on the handles was built around it.
 
 Units: the face model's normalised frame (y up, the face looks toward +z; the face is ~1.1 wide).
 """
@@ -184,4 +188,36 @@ def edit_out_of_span(
         out = arap_deform(
             V, face_model.faces, hidx, hpos, iters=iters, laplacian="cotangent", system="neo3df"
         )
+    return out.to(vertices.dtype), info
+
+
+def warp_out_of_family(
+    face_model, vertices: torch.Tensor, gen: torch.Generator, strength: float = 1.0, bumps: int = 5
+) -> tuple[torch.Tensor, dict]:
+    """A smooth random 3D warp of a face (N, 3) that nothing of the fit parametrises.
+
+    * `bumps` Gaussian displacement fields: centre at a random vertex of the face's front half
+      (template z > 0), sigma in [0.08, 0.2] model units (a cheek, a brow ridge, a chin), a
+      displacement of length [0.008, 0.025] * strength in a random 3D direction;
+    * the face's width scaled by 1 +- [0.02, 0.05] * strength about x = 0 (proportions).
+
+    Sizes are those of `edit_out_of_span`'s edits (a few millimetres on a ~150 mm face), fixed
+    before any fit was run on this family. Returns the warped (N, 3) vertices (the input's
+    dtype) and the drawn parameters (a dict of floats and lists)."""
+    V = vertices.detach().double()
+    front = torch.nonzero(face_model.template[:, 2] > 0).ravel()
+    info: dict = {"bumps": []}
+    field = torch.zeros_like(V)
+    for _ in range(int(bumps)):  # a handful of fields, each vectorised over the vertices
+        i = int(front[int(torch.randint(len(front), (1,), generator=gen))])
+        c = V[i]
+        sigma = abs(_uniform(gen, 0.08, 0.2))
+        d = torch.randn(3, generator=gen, dtype=torch.float64)
+        d = d / d.norm() * abs(_uniform(gen, 0.008, 0.025)) * strength
+        w = torch.exp(-((V - c) ** 2).sum(1) / (2 * sigma**2))
+        field += w[:, None] * d
+        info["bumps"].append({"centre": c.tolist(), "sigma": sigma, "displacement": d.tolist()})
+    info["width_scale"] = 1.0 + _uniform(gen, 0.02, 0.05) * strength  # wider or narrower
+    out = V + field
+    out[:, 0] = out[:, 0] * info["width_scale"]
     return out.to(vertices.dtype), info

@@ -1,8 +1,9 @@
 # Default config of the NEO-3DF segment-alignment experiment (merged over runs/neo3df/experiment.py:Neo3dfConfig).
-# 8 cases from the mean face (identity unknown): the model's own faces clean / blurred / parser-noised
-# and faces outside the model's span (asymmetric ARAP edits); identity, then parts, then both.
-cases: 8
-target_kinds: [clean, blur, noise, edited]
+# 10 cases from the mean face (identity unknown): the model's own faces clean / blurred / parser-noised,
+# faces outside the model's span (asymmetric ARAP edits) and outside its family (smooth 3D warps);
+# identity, then parts, then both; every case also scored from a camera no fit saw.
+cases: 10
+target_kinds: [clean, blur, noise, edited, warped]
 views: [front]
 losses: {soft_iou: 1.0}
 joint_losses: {fuzzy_iou: 1.0}  # stages 3-4: unbiased where render = target (see the dataclass)

@@ -10,7 +10,10 @@ Per case (deterministic from ``seed`` and the case index; ``target_kinds`` cycle
    numbers of the seed's offset regressor), blended into the face by the differentiable ARAP
    with the cotangent Laplacian (`runs.neo3df.part_blend.PartBlend`). Faces OUTSIDE the model's
    span (kind ``edited``): such a face further edited by ARAP handle moves no coefficient or
-   offset reproduces (left-right asymmetries: `runs.neo3df.cases.edit_out_of_span`);
+   offset reproduces (left-right asymmetries: `runs.neo3df.cases.edit_out_of_span`; made on
+   the parts' own handles, which stage 4's local field spans). Faces OUTSIDE the model's family
+   (kind ``warped``): such a face under a smooth random 3D warp made with none of the fit's
+   parts (`runs.neo3df.cases.warp_out_of_family`);
 2. its target per view (``views``: the front camera, optionally a side one): the rendered
    segment coverage as is (``clean``, ``edited``), Gaussian-blurred (``blur``: a parser's soft
    probabilities) or blurred + smooth label noise + argmax (``noise``: a parser's hard label map
@@ -32,7 +35,8 @@ Per case (deterministic from ``seed`` and the case index; ``target_kinds`` cycle
 5. evaluation: hard IoU per segment (and the mean) of the final render against the clean
    ground-truth segments, averaged over the views that show the segment in either mask (``iou_*``,
    null for a segment no view shows; the ``miou_*`` over the segments some view shows; per view
-   in ``iou_after_views``;
+   in ``iou_after_views``; ``*_heldout_view``: the same from a camera no fit saw, the fitted
+   face against the true face, for the built-in cases;
    ``*_vs_target``: against what the fit saw); for the model's own faces also the errors of
    what was recovered: identity (RMS over the coefficients, and RMS vertex distance of the
    identity shape over the face's front half), expression, offsets (RMS over the 10 numbers and
@@ -50,7 +54,7 @@ get a ``_VIEW`` suffix), ``after_segments.exr`` (coverage per label), the target
 camera JSON (``target_labels.png``, ``camera.json``; ``..._side``: the external-target format of
 `scenes.face_segments.load_target`), ``result.json``; ``metrics.jsonl`` (one record per step); the
 summary (means over cases, per target kind and per family: ``own`` = clean, ``degraded`` = blur +
-noise, ``out_of_span`` = edited).
+noise, ``out_of_span`` = edited, ``out_of_family`` = warped).
 
 External target: ``target_png=FILE[,FILE...] target_camera=FILE.json[,FILE.json...]`` fits one
 case to that label map (or several views of one face) from the mean face; IoU is measured
@@ -83,7 +87,13 @@ from drlab.framework.lab.experiment import RunContext, experiment
 from drlab.framework.render.settings import BOUNDARIES
 
 #: target kinds and the family each belongs to
-TARGET_KINDS = {"clean": "own", "blur": "degraded", "noise": "degraded", "edited": "out_of_span"}
+TARGET_KINDS = {
+    "clean": "own",
+    "blur": "degraded",
+    "noise": "degraded",
+    "edited": "out_of_span",
+    "warped": "out_of_family",
+}
 #: camera names of the default cases
 VIEW_NAMES = ("front", "side")
 
@@ -92,10 +102,15 @@ VIEW_NAMES = ("front", "side")
 class Neo3dfConfig:
     seed: int = 0  # cases are drawn from it; 0 (the default) is the held-out set, tuning used 1, 2
     quick: bool = False  # smoke run: 2 cases, a few steps per stage, 96 px, no coarse level
-    cases: int = 8  # number of cases (target kinds cycle through `target_kinds`)
-    target_kinds: List[str] = field(default_factory=lambda: ["clean", "blur", "noise", "edited"])
+    cases: int = 10  # number of cases (target kinds cycle through `target_kinds`)
+    target_kinds: List[str] = field(
+        default_factory=lambda: ["clean", "blur", "noise", "edited", "warped"]
+    )
     """kinds of target, cycled over the cases: clean, blur, noise (the model's own faces, as is /
-    blurred / parser-noised) and edited (faces outside the model's span)"""
+    blurred / parser-noised: the targets come from the very model the fit optimises, a
+    self-consistency check), edited (outside the model's span, by ARAP moves of the parts' own
+    handles, which the local field of stage 4 spans) and warped (outside the model's family: a
+    smooth random 3D warp made with none of the fit's parts, `cases.warp_out_of_family`)"""
     views: List[str] = field(default_factory=lambda: ["front"])
     """cameras of the default cases: front (the seed's 224 px frontal view) and/or side (the
     same camera turned by side_azimuth_deg about the face, toward the subject's left)"""
@@ -177,6 +192,14 @@ class Neo3dfConfig:
     anchor_radius: float = 0.25  # skin this far from every part stays put (0: all skin free)
     arap_iters: int = 2  # ARAP rotation re-estimations (iters + 1 solves)
     edit_strength: float = 1.0  # scale of the `edited` targets' asymmetric edits
+    warp_strength: float = 1.0  # scale of the `warped` targets' displacements and width change
+    heldout_view: bool = True
+    """also score every built-in case from a camera no fit saw (`heldout_azimuth_deg`,
+    `heldout_elevation_deg`, `heldout_res`): the fitted face against the ground-truth face, so
+    a 3D answer that only matches the fitted views' outlines shows (``*_heldout_view``)"""
+    heldout_azimuth_deg: float = -35.0  # the held-out camera's azimuth (toward the subject's right)
+    heldout_elevation_deg: float = 15.0  # ... its elevation (degrees above elevation_deg)
+    heldout_res: int = 160  # ... and its resolution (px, square)
     target_blur_px: float = 1.5  # blur of the `blur` and `noise` targets (pixels at 224)
     target_noise: float = 0.2  # amplitude of the `noise` targets' label noise
     target_png: str = ""  # external target: label PNG(s), comma-separated for several views
@@ -232,7 +255,7 @@ def _validate(cfg: Neo3dfConfig) -> None:
         raise _bad("views", cfg.views, f"distinct names from {', '.join(VIEW_NAMES)}")
     if cfg.boundary not in BOUNDARIES:
         raise _bad("boundary", cfg.boundary, f"use {' or '.join(BOUNDARIES)}")
-    for key in ("cases", "res", "eval_spp", "spp", "sppp"):
+    for key in ("cases", "res", "eval_spp", "spp", "sppp", "heldout_res"):
         if getattr(cfg, key) < 1:
             raise _bad(key, getattr(cfg, key), "must be >= 1")
     for key in ("identity_steps", "parts_steps", "joint_steps", "local_steps", "arap_iters"):
@@ -272,6 +295,7 @@ def _validate(cfg: Neo3dfConfig) -> None:
         "expression_prior",
         "target_expression",
         "edit_strength",
+        "warp_strength",
         "target_blur_px",
         "target_noise",
         "offset_max_y",
@@ -303,6 +327,16 @@ def _validate(cfg: Neo3dfConfig) -> None:
         raise _bad("elevation_deg", cfg.elevation_deg, "must be in [-89, 89]")
     if not -180 <= cfg.side_azimuth_deg <= 180:
         raise _bad("side_azimuth_deg", cfg.side_azimuth_deg, "must be in [-180, 180]")
+    if not -180 <= cfg.heldout_azimuth_deg <= 180:
+        raise _bad("heldout_azimuth_deg", cfg.heldout_azimuth_deg, "must be in [-180, 180]")
+    if not -89 <= cfg.elevation_deg + cfg.heldout_elevation_deg <= 89:
+        raise _bad(
+            "heldout_elevation_deg",
+            cfg.heldout_elevation_deg,
+            "elevation_deg + heldout_elevation_deg must be in [-89, 89]",
+        )
+    if not 8 <= cfg.heldout_res <= 4096:
+        raise _bad("heldout_res", cfg.heldout_res, "must be between 8 and 4096")
     if cfg.torch_threads < 0:
         raise _bad("torch_threads", cfg.torch_threads, "must be >= 0")
     if cfg.expression:
@@ -493,6 +527,9 @@ def _group_means(results: list, key: str) -> dict:
                     "part_z_error_before",
                     "part_z_error_after",
                     "target_miou_vs_unedited",
+                    "miou_before_heldout_view",
+                    "miou_after_heldout_view",
+                    "miou_after_model_heldout_view",
                 )
             },
         }
@@ -609,6 +646,18 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         for c in cameras
     ]
     evaluators = [scene_cls(fm, c, spp=eff["eval_spp"], sppp=1) for c in cameras]
+    heldout_eval = None  # a camera no fit sees (built-in cases, where a true face exists)
+    if cfg.heldout_view and external is None:
+        cam_h = default_camera(
+            cfg.heldout_res,
+            cfg.distance,
+            cfg.fov_deg,
+            target=(0.0, 0.0, cfg.side_target_z),
+            elevation_deg=cfg.elevation_deg + cfg.heldout_elevation_deg,
+            azimuth_deg=cfg.heldout_azimuth_deg,
+            name="heldout",
+        )
+        heldout_eval = scene_cls(fm, cam_h, spp=eff["eval_spp"], sppp=1)
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     blend = PartBlend(fm, PARTS, anchor_radius=cfg.anchor_radius, iters=cfg.arap_iters)
@@ -625,6 +674,15 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
             # one seed for every view: a seed that followed the view's place in the list made the
             # reported IoU depend on the order the views were given in (0.862 against 0.909)
             return [ev.render(V, seed=seed).detach() for ev in evaluators]
+
+    def heldout_miou(V, V_gt, c: int, salt: int):
+        """mIoU of face V against the true face V_gt from the held-out camera (None without)."""
+        if heldout_eval is None or V_gt is None:
+            return None
+        with torch.no_grad():
+            gt_h = heldout_eval.render(V_gt, seed=50_000 + c).detach()
+            p = heldout_eval.render(V, seed=salt + c).detach()
+        return mean_seen(iou_views([p], [gt_h], [None])[0])
 
     def make_case(c: int) -> dict:
         gen = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + 7919 * c + 1)
@@ -656,10 +714,14 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         with torch.no_grad():
             V = blend.deform(fm.vertices(beta, psi).double(), off.double(), laplacian="cotangent")
         case = dict(kind=kind, beta=beta, psi=psi, off=off, V=V, edit=None, unedited=None)
-        if kind == "edited":
+        if kind in ("edited", "warped"):
             case["unedited"] = render_eval(V.float(), seed=40_000 + c)
-            V, case["edit"] = C.edit_out_of_span(fm, V, blend, gen, strength=cfg.edit_strength)
+            if kind == "edited":
+                V, case["edit"] = C.edit_out_of_span(fm, V, blend, gen, strength=cfg.edit_strength)
+            else:
+                V, case["edit"] = C.warp_out_of_family(fm, V, gen, strength=cfg.warp_strength)
             case.update(beta=None, psi=None, off=None, V=None)  # no ground truth to match
+        case["V_gt"] = V.float()  # the true face: what the held-out camera scores against
         gt = render_eval(V.float(), seed=10_000 + c)
         blur_px = cfg.target_blur_px * res / 224
         if kind == "blur":
@@ -779,6 +841,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
             turns = [math.radians(t) for t in cfg.pose_starts_deg]
             pose_start = math.degrees(fit.choose_start_pose(turns, seed=c * spc + 1))
         iou_m = None  # IoU before the local stage (set when it starts)
+        V_model = None  # the fitted face before the local stage
         iou0, views0 = iou_views(pred0, gt, valid)
         iou0_t, _ = iou_views(pred0, targets, valid)
         err0 = errors(
@@ -811,6 +874,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
             done = fit.last_step_of_stage(s)
             if done is not None and done + 1 < len(stages) and stages[done + 1].name == "local":
                 Vm = fit.vertices("cotangent", torch.float64).float()  # the model's own fit
+                V_model = Vm
                 iou_m, _ = iou_views(render_eval(Vm, seed=35_000 + c), gt, valid)
                 rec["eval/miou_after_model"] = mean_seen(iou_m)
             if s == spc - 1:
@@ -833,6 +897,13 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "miou_after": mean_seen(iou1),
                     "miou_after_model": mean_seen(iou1 if iou_m is None else iou_m),
                     "iou_after_model": _iou_dict(names, iou1 if iou_m is None else iou_m),
+                    "miou_before_heldout_view": heldout_miou(
+                        fm.template, case.get("V_gt"), c, 60_000
+                    ),
+                    "miou_after_heldout_view": heldout_miou(Vf, case.get("V_gt"), c, 70_000),
+                    "miou_after_model_heldout_view": heldout_miou(
+                        Vf if V_model is None else V_model, case.get("V_gt"), c, 80_000
+                    ),
                     "miou_before_views": dict(zip(view_names, views0)),
                     "miou_after_views": dict(zip(view_names, views1)),
                     "iou_after_views": {
@@ -942,6 +1013,10 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         "miou_after_in_span": _mean([r["miou_after"] for r in in_span]),
         "min_segment_iou_after_in_span": _min_segment(in_span) if in_span else None,
         "miou_after_out_of_span": fam.get("out_of_span", {}).get("miou_after"),
+        "miou_after_out_of_family": fam.get("out_of_family", {}).get("miou_after"),
+        "miou_before_heldout_view": mean("miou_before_heldout_view"),
+        "miou_after_heldout_view": mean("miou_after_heldout_view"),
+        "miou_after_model_heldout_view": mean("miou_after_model_heldout_view"),
         "per_kind": _group_means(results, "kind"),
         "per_family": fam,
         "target_kinds": [r["kind"] for r in results],
@@ -955,6 +1030,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "miou_before",
                     "miou_after",
                     "miou_after_model",
+                    "miou_after_heldout_view",
                     "identity_error_before",
                     "identity_error_after",
                     "offset_error_before",

@@ -50,7 +50,9 @@ Per case (deterministic from ``seed`` and the case index; ``target_kinds`` cycle
 Outputs (all through `RunContext` or atomic writes): ``images/caseNN/`` with the UMI maps
 (union minus intersection vs the ground truth, IoU printed, NEO-3DF Fig. 3) ``umi_before``,
 ``umi_after``, segment pictures ``render_{gt,target,before,after}`` (EXR + PNG each; other views
-get a ``_VIEW`` suffix), ``after_segments.exr`` (coverage per label), the target as a label PNG +
+get a ``_VIEW`` suffix), ``after_segments.exr`` (coverage per label), the fitted face
+``fitted.obj`` (with its pose and local field; the model's frame and vertex order) and, for the
+built-in cases, the true face ``truth.obj``, the target as a label PNG +
 camera JSON (``target_labels.png``, ``camera.json``; ``..._side``: the external-target format of
 `scenes.face_segments.load_target`), ``result.json``; ``metrics.jsonl`` (one record per step); the
 summary (means over cases, per target kind and per family: ``own`` = clean, ``degraded`` = blur +
@@ -576,6 +578,7 @@ def run_neo3df(cfg: Neo3dfConfig, run: RunContext) -> dict:
 def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     from drlab.framework.faces.builtin import builtin_face
     from drlab.framework.geometry.arap import clear_cache
+    from drlab.framework.geometry.mesh import Mesh, save_mesh
     from drlab.framework.imaging.files import write_exr
     from drlab.framework.imaging.srgb import srgb_to_linear
     from drlab.framework.lab.files import write_json
@@ -752,6 +755,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
         return pooled_views_iou(torch.stack(ious)), miou
 
     part_masks = [fm.labels == names.index(p) for p in PARTS]
+    faces_np = fm.faces.numpy().astype(np.int64)
 
     def errors(fit_beta, fit_psi, fit_off, case, V_fit=None) -> dict:
         """Errors of what was recovered (None where there is no ground truth); the parts'
@@ -887,6 +891,12 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                 write_exr(
                     cdir / "after_segments.exr", pred1[0].permute(1, 2, 0).numpy(), list(names)
                 )
+                # the 3D answers, so a user can score them from any camera of their own
+                save_mesh(cdir / "fitted.obj", Mesh(Vf.numpy(), faces_np, name="fitted"))
+                if case.get("V_gt") is not None:
+                    save_mesh(
+                        cdir / "truth.obj", Mesh(case["V_gt"].numpy(), faces_np, name="truth")
+                    )
                 r = {
                     "case": c,
                     "kind": case["kind"],
@@ -940,6 +950,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     else dict(zip(onames, case["off"].flatten().tolist())),
                     "beta_fit": fit.beta().tolist(),
                     "pose_fit": fit.pose().tolist(),
+                    "local_fit": fit.local().tolist(),
                     "pose_start_deg": pose_start,
                     "beta_gt": None if case["beta"] is None else case["beta"].tolist(),
                     "psi_fit": {

@@ -3,6 +3,7 @@ determinism and caching, code fits, and styles that operate on each face's own g
 
 import math
 
+import pytest
 import torch
 
 from drlab.framework.faces.builtin import builtin_face
@@ -523,3 +524,24 @@ def test_frozen_feature_layer_gradients_are_autograds():
     assert torch.equal(o1, o2)
     assert torch.allclose(w1, w2, rtol=1e-5, atol=1e-5) and torch.allclose(b1, b2, rtol=1e-6)
     assert float(w1.abs().max()) > 1.0
+
+
+def test_least_squares_init_qr_matches_svd_and_repeats_its_bits():
+    """driver="qr" (the bench's) reaches gelsd's residual and its answer to float rounding,
+    and a second run gives the same bits (LAPACK's gelsy, torch's CPU default, did not across
+    runs: probe 62); an unknown driver is refused."""
+    fm = builtin_face(10)
+
+    def init(driver):
+        torch.manual_seed(0)
+        net = make_network(fm, DeformConfig(width=64, rank=8, rbf_centres=128))
+        res = least_squares_init(net, fm, n_samples=500, driver=driver)
+        return res, torch.cat([p.detach().reshape(-1) for p in net.parameters()])
+
+    r_svd, p_svd = init("gelsd")
+    r_qr, p_qr = init("qr")
+    assert r_qr == pytest.approx(r_svd, rel=1e-9)
+    assert torch.allclose(p_qr, p_svd, atol=1e-5, rtol=0)
+    assert torch.equal(init("qr")[1], p_qr)
+    with pytest.raises(ValueError, match="driver must be gelsd or qr, got 'gelsy'"):
+        least_squares_init(make_network(fm), fm, n_samples=10, driver="gelsy")

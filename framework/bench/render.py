@@ -8,8 +8,11 @@ normals+mask, `spp` samples per pixel, the built-in face at ~1k / ~4k / ~16k ver
 silhouette gradient by edge sampling (the default). `step_s` is the median of `--steps` warm
 steps (after 2 warm-up steps) of render + a scalar loss + backward to the torch vertices.
 
-In-run baselines for the 128 px / ~4k vertex case, their steps interleaved with ours so that a
-loaded machine slows both alike:
+In-run baselines for the 128 px / ~4k vertex case, their steps interleaved with ours so that both
+see the same moments of the machine's load. Load still does not slow them alike: the naive loop
+launches ~202 kernels a step against our 16, so each waits more often for a busy core, and its
+ratio grows with the load (probe 62, stop 47: 7.5x, 13.8x, 19.1x in three runs at load 4-7,
+against 9.3x on a quiet machine); compare ratios measured at similar load:
 - `baseline`: the naive loop of separate Mitsuba passes per view (an `aov` render for normals
   and a `prb_projective` render with `spp` passed, which overrides sppc/sppp), fixed rig;
   `speedup` = its step / ours.

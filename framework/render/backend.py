@@ -217,6 +217,20 @@ def render_threads(n: Optional[int]):
         dr.set_thread_count(old)
 
 
+def sync() -> None:
+    """Wait until the queued Dr.Jit and torch work is done (on the CPU variants the work is done
+    by the time a value is read; on CUDA a timer stopped without this charges the queued kernels
+    to whatever is timed next). For benches: call before reading a clock."""
+    import torch
+
+    if init().variant.startswith("cuda"):
+        import drjit as dr
+
+        dr.sync_thread()
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
 def torch_device() -> "str":
     """Device for torch tensors that go to the renderer ('cuda' with the CUDA variant)."""
     return "cuda" if init().variant.startswith("cuda") else "cpu"

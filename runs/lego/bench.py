@@ -35,6 +35,8 @@ from __future__ import annotations
 import os
 import time
 
+from drlab.framework.render.backend import sync
+
 TARGET_RATIO = 2.0  # issue 13: one D_T step <= 2x one render-bench step
 
 
@@ -79,8 +81,10 @@ def renders_only_step(fm, ds, scene_cfg, MI, MT):
         meshes += [(moving[0], "D_T(z_ex)"), (moving[1], "D_T(z_s)")]
         renders = scene.render_many(meshes, seed=2 * int(i) + 1, cameras=scene.jittered(i))
         loss = sum(v["normals"].square().mean() + v["mask"].mean() for r in renders[3:] for v in r)
+        sync()
         t1 = time.perf_counter()
         loss.backward()
+        sync()
         return t1 - t0, time.perf_counter() - t1
 
     return step
@@ -223,8 +227,9 @@ def run(argv) -> dict:
     fm = builtin_face()
     torch.manual_seed(0)  # the network's initialisation: the same D_T step in every run
     ds = make_network(fm, DeformConfig(width=a.width))
-    # pivoted QR: this un-pretrained D_S only has to be a fixed one; SVD took 30 s of 2 cores
-    least_squares_init(ds, fm, n_samples=2000, driver="gelsy")
+    # Householder QR: this un-pretrained D_S only has to be a fixed one (the same bits on every
+    # run; SVD took 30 s of 2 cores, pivoted QR gave other bits run to run)
+    least_squares_init(ds, fm, n_samples=2000, driver="qr")
     for p in ds.parameters():
         p.requires_grad_(False)
     dt = fine_tune_copy(ds, a.finetune)
@@ -255,13 +260,17 @@ def run(argv) -> dict:
         returns the clock before each of the four parts and after the last."""
         t = [time.perf_counter()]
         terms = make_terms(cfg, fm, ds, dt, scene, embed, MI, MT, z_ex, i, gen, True, style_w)
+        sync()  # (CUDA: the queued kernels belong to this part; a no-op on the CPU)
         t.append(time.perf_counter())
         total = sum(weighted_terms(terms, terms_cfg).values())
+        sync()
         t.append(time.perf_counter())
         opt.zero_grad()
         total.backward()
+        sync()
         t.append(time.perf_counter())
         masked_step(opt, masks)
+        sync()
         t.append(time.perf_counter())
         return t
 

@@ -713,11 +713,15 @@ def least_squares_init(
     layer whose weights are linear in the raw code [z_s; z_e] (the raw-code columns of its head)
     makes D exactly x + (sum_k z_k A_k) phi(x). Every A_k is the least-squares fit of the face
     model's k-th displacement field over the template vertices AND `n_samples` barycentric
-    surface samples. driver: LAPACK's least-squares routine (`torch.linalg.lstsq`): gelsd (SVD,
-    D_S's pretraining: its cached networks and documented numbers come from it) or gelsy
-    (pivoted QR: the same residual on the built-in face, 1e-12 apart, ~3x faster). Returns the
-    relative residual.
+    surface samples. driver: gelsd (LAPACK's SVD least squares, `torch.linalg.lstsq`; D_S's
+    pretraining: its cached networks and documented numbers come from it) or qr (Householder
+    QR and a triangular solve, ~2x faster, for a system of full column rank: the bench's stand-in
+    D_S; the same residual on the built-in face). Both give the same bits on every run; LAPACK's
+    gelsy (pivoted QR, torch's CPU default) did not (4 different solutions of identical inputs in
+    4 runs, MKL; probe 62, stop 47). Returns the relative residual.
     """
+    if driver not in ("gelsd", "qr"):
+        raise ValueError(f"least_squares_init: driver must be gelsd or qr, got {driver!r}")
     gen = torch.Generator().manual_seed(seed)
     T, F = fm.template, fm.faces
     D = torch.cat([fm.shapedirs, fm.exprdirs], -1)  # (N,3,K)
@@ -726,7 +730,12 @@ def least_squares_init(
     Y = torch.cat([D, blend(D.permute(2, 0, 1), F, fi, lam).permute(1, 2, 0)])  # (P,3,K)
     Phi = net.base_features(x).double()  # (P, i+1)
     K = Y.shape[-1]
-    sol = torch.linalg.lstsq(Phi, Y.reshape(len(x), -1).double(), driver=driver).solution
+    rhs = Y.reshape(len(x), -1).double()
+    if driver == "qr":
+        Q, R = torch.linalg.qr(Phi)
+        sol = torch.linalg.solve_triangular(R, Q.T @ rhs, upper=True)
+    else:
+        sol = torch.linalg.lstsq(Phi, rhs, driver="gelsd").solution
     resid = float((Phi @ sol - Y.reshape(len(x), -1).double()).norm() / Y.norm().double())
     sol = sol.float().reshape(-1, 3, K) / net.gain  # (i+1, 3, K), in head units
     last = len(net.shapes) - 1
@@ -858,7 +867,8 @@ def fit_code(ds: HyperSiren, fm, target: torch.Tensor, steps: int = 100, lr: flo
     with torch.no_grad():
         D = torch.cat([fm.shapedirs, fm.exprdirs], -1).reshape(-1, fm.n_shape + fm.n_expr)
         r = (target - fm.template).reshape(-1, 1)
-        z0 = torch.linalg.lstsq(D.double(), r.double()).solution[:, 0].float()
+        # gelsd: torch's CPU default (gelsy) gave other last bits on every run (probe 62)
+        z0 = torch.linalg.lstsq(D.double(), r.double(), driver="gelsd").solution[:, 0].float()
     z = z0.clone().requires_grad_(True)
     opt = torch.optim.Adam([z], lr=lr)
     for _ in range(steps):

@@ -133,7 +133,8 @@ def project_exemplar(dt, delta: torch.Tensor, template: torch.Tensor, z_ex: tupl
     else:
         _, r_inv = dt.vertex_bias
         A = dt.rbf(template).double() @ r_inv().double()  # (N, K): how delta moves the vertices
-        delta.add_(torch.linalg.lstsq(A, residual.double()).solution.float())
+        # gelsd: torch's CPU default (gelsy) gave other last bits on every run (probe 62)
+        delta.add_(torch.linalg.lstsq(A, residual.double(), driver="gelsd").solution.float())
     return float(residual.norm(dim=-1).mean())
 
 

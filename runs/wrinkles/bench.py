@@ -29,6 +29,8 @@ import time
 import numpy as np
 import torch
 
+from drlab.framework.render.backend import sync
+
 
 def _median_time(fn, steps: int, warmup: int = 2) -> float:
     ts = []
@@ -119,6 +121,7 @@ def run(argv) -> dict:
                 with torch.no_grad():
                     t0 = time.perf_counter()
                     img = sp.render(h, light_pos=light, seed=i)
+                    sync()  # (CUDA: the render's queued kernels; a no-op on the CPU)
                     t1 = time.perf_counter()
                     float(tgt.loss(img) + 0.01 * shading_mse(img, tgt_img))
                 parts["render"].append(t1 - t0)

@@ -119,22 +119,15 @@ def test_a_face_outside_the_models_family(tmp_path):
     from drlab.framework.faces.builtin import builtin_face
     from drlab.framework.geometry.mesh import load_mesh
     from drlab.losses.silhouette import hard_iou
-    from drlab.runs.neo3df.experiment import Neo3dfConfig, mean_seen
-    from drlab.scenes.face_segments import FaceSegments, default_camera
+    from drlab.runs.neo3df.experiment import Neo3dfConfig, heldout_camera, mean_seen
+    from drlab.scenes.face_segments import FaceSegments
 
     fm, cfg = builtin_face(), Neo3dfConfig()
     fitted = load_mesh(out / "images" / "case00" / "fitted.obj")
     truth = load_mesh(out / "images" / "case00" / "truth.obj")
     assert fitted.vertices.shape == truth.vertices.shape == tuple(fm.template.shape)
     assert (fitted.faces == fm.faces.numpy()).all()
-    cam = default_camera(
-        cfg.heldout_res,
-        cfg.distance,
-        cfg.fov_deg,
-        target=(0.0, 0.0, cfg.side_target_z),
-        elevation_deg=cfg.elevation_deg + cfg.heldout_elevation_deg,
-        azimuth_deg=cfg.heldout_azimuth_deg,
-    )
+    cam = heldout_camera(cfg)
     scene = FaceSegments(fm, cam, spp=16, sppp=1)
     with torch.no_grad():
         p, g = (scene.render(torch.from_numpy(m.vertices), seed=5) for m in (fitted, truth))

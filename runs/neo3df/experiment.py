@@ -388,6 +388,21 @@ def _validate(cfg: Neo3dfConfig) -> None:
                     raise ConfigError(f"{key}={p}: {what} not found")
 
 
+def heldout_camera(cfg: Neo3dfConfig):
+    """The camera no fit sees (`heldout_*` keys; aimed at the parts' depth like the side view)."""
+    from drlab.scenes.face_segments import default_camera
+
+    return default_camera(
+        cfg.heldout_res,
+        cfg.distance,
+        cfg.fov_deg,
+        target=(0.0, 0.0, cfg.side_target_z),
+        elevation_deg=cfg.elevation_deg + cfg.heldout_elevation_deg,
+        azimuth_deg=cfg.heldout_azimuth_deg,
+        name="heldout",
+    )
+
+
 def _fit_settings(cfg: Neo3dfConfig):
     """`fit.FitSettings` from the config's fields of the same names; the fit's free expression
     components are `cfg.expression`, and it uses the combinatorial Laplacian (the result is
@@ -651,16 +666,7 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
     evaluators = [scene_cls(fm, c, spp=eff["eval_spp"], sppp=1) for c in cameras]
     heldout_eval = None  # a camera no fit sees (built-in cases, where a true face exists)
     if cfg.heldout_view and external is None:
-        cam_h = default_camera(
-            cfg.heldout_res,
-            cfg.distance,
-            cfg.fov_deg,
-            target=(0.0, 0.0, cfg.side_target_z),
-            elevation_deg=cfg.elevation_deg + cfg.heldout_elevation_deg,
-            azimuth_deg=cfg.heldout_azimuth_deg,
-            name="heldout",
-        )
-        heldout_eval = scene_cls(fm, cam_h, spp=eff["eval_spp"], sppp=1)
+        heldout_eval = scene_cls(fm, heldout_camera(cfg), spp=eff["eval_spp"], sppp=1)
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     blend = PartBlend(fm, PARTS, anchor_radius=cfg.anchor_radius, iters=cfg.arap_iters)

@@ -684,12 +684,12 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
             # reported IoU depend on the order the views were given in (0.862 against 0.909)
             return [ev.render(V, seed=seed).detach() for ev in evaluators]
 
-    def heldout_miou(V, V_gt, c: int, salt: int):
-        """mIoU of face V against the true face V_gt from the held-out camera (None without)."""
-        if heldout_eval is None or V_gt is None:
+    def heldout_miou(V, gt_h, c: int, salt: int):
+        """mIoU of face V against `gt_h`, the true face's render from the held-out camera
+        (None without one)."""
+        if gt_h is None:
             return None
         with torch.no_grad():
-            gt_h = heldout_eval.render(V_gt, seed=50_000 + c).detach()
             p = heldout_eval.render(V, seed=salt + c).detach()
         return mean_seen(iou_views([p], [gt_h], [None])[0])
 
@@ -892,6 +892,10 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                 pred1 = render_eval(Vf, seed=30_000 + c)
                 iou1, views1 = iou_views(pred1, gt, valid)
                 iou1_t, views1_t = iou_views(pred1, targets, valid)
+                gt_h = None  # the true face from the held-out camera (rendered once)
+                if heldout_eval is not None and case.get("V_gt") is not None:
+                    with torch.no_grad():
+                        gt_h = heldout_eval.render(case["V_gt"], seed=50_000 + c).detach()
                 err1 = errors(fit.beta(), fit.psi(), fit.offsets(), case, Vf.double())
                 log_pictures(c, "after", pred1, gt, valid)
                 write_exr(
@@ -913,12 +917,10 @@ def _run(cfg: Neo3dfConfig, run: RunContext) -> dict:
                     "miou_after": mean_seen(iou1),
                     "miou_after_model": mean_seen(iou1 if iou_m is None else iou_m),
                     "iou_after_model": _iou_dict(names, iou1 if iou_m is None else iou_m),
-                    "miou_before_heldout_view": heldout_miou(
-                        fm.template, case.get("V_gt"), c, 60_000
-                    ),
-                    "miou_after_heldout_view": heldout_miou(Vf, case.get("V_gt"), c, 70_000),
+                    "miou_before_heldout_view": heldout_miou(fm.template, gt_h, c, 60_000),
+                    "miou_after_heldout_view": heldout_miou(Vf, gt_h, c, 70_000),
                     "miou_after_model_heldout_view": heldout_miou(
-                        Vf if V_model is None else V_model, case.get("V_gt"), c, 80_000
+                        Vf if V_model is None else V_model, gt_h, c, 80_000
                     ),
                     "miou_before_views": dict(zip(view_names, views0)),
                     "miou_after_views": dict(zip(view_names, views1)),

@@ -249,7 +249,7 @@ def pin_torch(cuda: bool = False) -> None:
 
     torch.set_num_threads(torch_threads())  # fixed: the same sums on any machine
     if not cuda and torch_deterministic_wanted():
-        torch.use_deterministic_algorithms(True, warn_only=True)
+        _set_torch_deterministic(True)
         try:
             import torch.utils.deterministic as tud
 
@@ -257,7 +257,25 @@ def pin_torch(cuda: bool = False) -> None:
         except (ImportError, AttributeError):  # older torch: no such switch
             pass
     elif cuda:  # a run pinned for the CPU first (the runner does) and then rendering on a GPU
-        torch.use_deterministic_algorithms(False)
+        _set_torch_deterministic(False)
+
+
+def _set_torch_deterministic(mode: bool) -> None:
+    """``torch.use_deterministic_algorithms(mode, warn_only=True)`` without importing
+    ``torch._inductor`` (and with it torch._dynamo), which that call does only to set
+    inductor's ``deterministic`` flag: measured, 1.15 s of the 6 s a one-step ``drlab run toy``
+    takes, paid by every drlab process. Where inductor is not loaded yet, its flag is handed to
+    it through ``TORCHINDUCTOR_DETERMINISTIC``, the variable its config reads when it is
+    imported (torch 2.13), so a later ``torch.compile`` sees the same setting; where it is
+    loaded, or torch lacks the internal switch, the public call is made."""
+    import torch
+
+    switch = getattr(torch._C, "_set_deterministic_algorithms", None)
+    if switch is None or "torch._inductor.config" in sys.modules:
+        torch.use_deterministic_algorithms(mode, warn_only=True)
+        return
+    os.environ["TORCHINDUCTOR_DETERMINISTIC"] = "1" if mode else "0"
+    switch(mode, warn_only=True)
 
 
 def signature(threads: bool = True) -> dict:

@@ -267,3 +267,36 @@ def test_torch_deterministic_mode_is_on_after_init_and_named_in_keys_only_when_o
         timeout=120,
     )
     assert "DET False" in r.stdout, r.stdout + r.stderr
+
+
+def test_deterministic_mode_without_importing_inductor_and_inductor_told_when_it_loads():
+    """`pin_torch` turns the deterministic mode on (warn-only) without importing
+    ``torch._inductor`` (1.15 s of every drlab process), and inductor, imported afterwards,
+    reads the same setting; in a process that had inductor loaded already its flag is set
+    directly."""
+    code = (
+        "import sys, drlab, torch\n"
+        "from drlab.framework import numerics\n"
+        "pre = sys.argv[1] == 'pre'\n"
+        "if pre:\n"
+        "    import torch._inductor.config\n"
+        "numerics.pin_torch()\n"
+        "print('LOADED', 'torch._inductor' in sys.modules)\n"
+        "print('DET', torch.are_deterministic_algorithms_enabled(),"
+        " torch.is_deterministic_algorithms_warn_only_enabled())\n"
+        "import torch._inductor.config as c\n"
+        "print('IND', c.deterministic)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "TORCHINDUCTOR_DETERMINISTIC"}
+    for when, loaded in (("post", "False"), ("pre", "True")):
+        r = subprocess.run(
+            [sys.executable, "-c", code, when],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert r.returncode == 0, r.stderr
+        assert f"LOADED {loaded}" in r.stdout, (when, r.stdout)
+        assert "DET True True" in r.stdout, (when, r.stdout)
+        assert "IND True" in r.stdout, (when, r.stdout)

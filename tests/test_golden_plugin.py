@@ -186,25 +186,29 @@ def test_own_name(golden, k):
 
 
 def _project(pytester):
-    """A user's project: the plugin in conftest.py, the tests above."""
+    """A user's project: the plugin in conftest.py, the tests above. Its pytest runs in a
+    process of its own (`runpytest_subprocess`), as a user's would: pytester's in-process runs
+    save and restore ``sys.modules`` around each inner session, and in a process that had
+    rendered before (Mitsuba's module alias in ``sys.modules``) the second such session
+    crashed the interpreter (a recursion in Dr.Jit's attribute lookup)."""
     pytester.makeconftest('pytest_plugins = ["drlab.framework.testing"]')
     pytester.makepyfile(test_user=_FIXTURE_TESTS)
 
 
 def test_fixture_missing_then_update_then_pass(pytester):
     _project(pytester)
-    first = pytester.runpytest("-k", "own")
+    first = pytester.runpytest_subprocess("-k", "own")
     first.assert_outcomes(failed=2)
     first.stdout.fnmatch_lines(["*does not exist: run pytest with --update-goldens*"])
-    upd = pytester.runpytest("-k", "own", "--update-goldens")
+    upd = pytester.runpytest_subprocess("-k", "own", "--update-goldens")
     upd.assert_outcomes(passed=2)
     upd.stdout.fnmatch_lines(["drlab: wrote 2 golden(s):", "*goldens/own_0.exr"])
-    pytester.runpytest("-k", "own").assert_outcomes(passed=2)
+    pytester.runpytest_subprocess("-k", "own").assert_outcomes(passed=2)
 
 
 def test_fixture_rejects_a_name_used_twice(pytester):
     _project(pytester)
-    res = pytester.runpytest("-k", "twice or same", "--update-goldens")
+    res = pytester.runpytest_subprocess("-k", "twice or same", "--update-goldens")
     res.assert_outcomes(passed=1, failed=2)
     res.stdout.fnmatch_lines(["*'t' checked twice in one test*", "*'shared' is also written by*"])
 

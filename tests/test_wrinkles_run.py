@@ -149,3 +149,41 @@ def test_every_config_field_is_documented(capsys):
     assert main(["run", "wrinkles", "--help"]) == 0
     text = capsys.readouterr().out
     assert "build.generator.steps" in text and "regressor prior" in text
+
+
+def test_summary_of_records_without_heldout_scores():
+    """A run started before the held-out scores existed (its fit records lack
+    ``texture_loss_heldout``) and resumed now is summarised with the in-sample numbers and
+    None for the held-out ones, instead of failing at the end."""
+    from drlab.runs.wrinkles.experiment import WrinklesConfig, _summarise
+
+    def rec(loss, held):
+        r = {"texture_loss": loss, "shading_mse": 0.1, "evaluations": 100, "seconds": 1.0}
+        r["param_error"] = 0.2
+        if held is not None:
+            r["texture_loss_heldout"] = held
+        return r
+
+    cfg = WrinklesConfig(families=["simulator"], reference_budgets=[])
+    old = [
+        {"family": "simulator", "index": i, "pso": rec(0.2, None)}
+        | {"regressor_generator_fit": rec(0.1, None)}
+        for i in range(2)
+    ]
+    fits, comparison, _ = _summarise(cfg, old)
+    ours = fits["simulator"]["regressor_generator_fit"]
+    assert ours["texture_loss"] == pytest.approx(0.1) and ours["texture_loss_heldout"] is None
+    assert ours["targets_beating_pso"] == 2 and ours["targets_beating_pso_heldout"] is None
+    c = comparison["simulator"]
+    assert c["beats_pso_texture_loss"] is True and c["beats_pso_texture_loss_heldout"] is None
+    new = [
+        {"family": "simulator", "index": i, "pso": rec(0.2, 0.3 - 0.2 * i)}
+        | {"regressor_generator_fit": rec(0.1, 0.25)}
+        for i in range(2)
+    ]
+    fits, comparison, _ = _summarise(cfg, new)
+    ours = fits["simulator"]["regressor_generator_fit"]
+    assert ours["texture_loss_heldout"] == pytest.approx(0.25)
+    assert ours["targets_beating_pso_heldout"] == 1
+    assert comparison["simulator"]["texture_loss_heldout_ours_vs_pso"] == pytest.approx([0.25, 0.2])
+    assert comparison["simulator"]["beats_pso_texture_loss_heldout"] is False

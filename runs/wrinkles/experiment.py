@@ -575,14 +575,11 @@ def _summarise(cfg, targets: list) -> tuple[dict, dict, dict]:
             per = [t[m] for t in rows]
             d = {
                 k: float(np.mean([p[k] for p in per]))
-                for k in (
-                    "texture_loss",
-                    "texture_loss_heldout",
-                    "shading_mse",
-                    "evaluations",
-                    "seconds",
-                )
+                for k in ("texture_loss", "shading_mse", "evaluations", "seconds")
             }
+            # None where a record lacks it: a run started before stop 47 and resumed now
+            held = [p.get("texture_loss_heldout") for p in per]
+            d["texture_loss_heldout"] = None if None in held else float(np.mean(held))
             d["evaluations"] = int(max(p["evaluations"] for p in per))
             pe = [p["param_error"] for p in per if p["param_error"] is not None]
             d["param_error"] = float(np.mean(pe)) if pe else None
@@ -592,8 +589,11 @@ def _summarise(cfg, targets: list) -> tuple[dict, dict, dict]:
             if m == "pso":
                 continue
             for key, suffix in (("texture_loss", ""), ("texture_loss_heldout", "_heldout")):
-                wins = sum(t[m][key] < t["pso"][key] for t in rows)
-                fam_fits[m]["targets_beating_pso" + suffix] = int(wins)
+                pairs = [(t[m].get(key), t["pso"].get(key)) for t in rows]
+                wins = None
+                if all(a is not None and b is not None for a, b in pairs):
+                    wins = int(sum(a < b for a, b in pairs))
+                fam_fits[m]["targets_beating_pso" + suffix] = wins
         fits[fam] = fam_fits
         refs[fam] = {
             name: {
@@ -616,8 +616,10 @@ def _summarise(cfg, targets: list) -> tuple[dict, dict, dict]:
                     ours["texture_loss_heldout"],
                     base["texture_loss_heldout"],
                 ],
-                "beats_pso_texture_loss_heldout": bool(
-                    ours["texture_loss_heldout"] < base["texture_loss_heldout"]
+                "beats_pso_texture_loss_heldout": (
+                    None
+                    if ours["texture_loss_heldout"] is None or base["texture_loss_heldout"] is None
+                    else bool(ours["texture_loss_heldout"] < base["texture_loss_heldout"])
                 ),
             }
             if ours["param_error"] is not None:

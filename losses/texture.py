@@ -48,12 +48,22 @@ def as_grey(img: torch.Tensor) -> torch.Tensor:
 _BANK_CACHE: dict = {}
 
 
+#: changes whenever the bank's responses change (part of the cache keys of what was trained
+#: with this loss: the wrinkles generator). 2: d2/dxdy at its true scale (stop 48)
+BANK_VERSION = 2
+
+
 def _derivative_bank() -> torch.Tensor:
-    """(5, 1, 3, 3): d/dx, d/dy, d2/dx2, d2/dxdy, d2/dy2 (kornia's 'diff' kernels)."""
+    """(5, 1, 3, 3): d/dx, d/dy, d2/dx2, d2/dxdy, d2/dy2 as central differences, each the
+    derivative itself on a quadratic (per pixel, per pixel^2), built from kornia's 'diff'
+    kernels: the first-order ones are 2x the central difference and its mixed second-order one
+    4x (its [1, -2, 1] kernels are already exact), so steering G2 with them weighed the mixed
+    term 4x at the diagonal orientations (before stop 48)."""
     if "k" not in _BANK_CACHE:
         k1 = kornia.filters.get_spatial_gradient_kernel2d("diff", 1)  # (2, 3, 3)
-        k1 = k1 / k1.abs().sum((-2, -1), keepdim=True)  # as spatial_gradient(normalized=True)
-        k2 = kornia.filters.get_spatial_gradient_kernel2d("diff", 2)  # (3, 3, 3)
+        k1 = k1 / k1.abs().sum((-2, -1), keepdim=True)  # [-1, 0, 1] / 2
+        k2 = kornia.filters.get_spatial_gradient_kernel2d("diff", 2).clone()  # (3, 3, 3)
+        k2[1] = k2[1] / 4  # (f(+1,+1) - f(+1,-1) - f(-1,+1) + f(-1,-1)) / 4
         _BANK_CACHE["k"] = torch.cat([k1, k2], 0)[:, None].float()
     return _BANK_CACHE["k"]
 

@@ -262,6 +262,21 @@ def test_in_and_across_are_different_functions_with_their_own_optima():
     assert abs(float(L.across_loss(eT, eI, t_opp, eS)) - 2.0) < 1e-4
 
 
+def test_across_weighs_each_block_by_the_length_of_its_style_difference():
+    """Two blocks whose exemplar differences E(M_T) - E(M_I) are 3 and 1 long: the sampled
+    difference aligned in the first (loss 0) and opposite in the second (loss 2) gives
+    L_across = 2 * 1 / (3 + 1) = 0.5 (weights |d|, normalised): not 1 (unweighted), 0.2 (|d|^2)
+    or 1.5 (the weights swapped). The fused path (`across_from_dots`) is held equal to this one
+    by `test_registered_render_terms_equal_the_written_out_losses`."""
+    e = lambda *xs: [torch.tensor(x, dtype=torch.float64) for x in xs]  # noqa: E731
+    eI = e([0.0, 0.0], [0.0, 0.0])
+    eT = e([3.0, 0.0], [0.0, 1.0])
+    eS = e([0.0, 0.0], [0.0, 0.0])
+    x = e([0.5, 0.0], [0.0, -2.0])  # aligned with block 0's difference, opposite to block 1's
+    got = float(L.across_loss(eT, eI, x, eS, delta=0.0))
+    assert abs(got - 0.5) < 1e-12, got
+
+
 def test_directional_losses_bounded_at_zero_difference():
     """D_T = D_S at initialisation: the across difference is exactly 0, the loss 1, and the
     gradient finite."""

@@ -130,3 +130,35 @@ def test_missing_highlight_names_camera_and_sphere(rig):
     imgs[1][m] = 0.01  # paint the reflection out
     with pytest.raises(ValueError, match="camera 1 on sphere 0"):
         estimate_point_light(imgs, rig.cameras, rig.spheres)
+
+
+def test_weighted_triangulation_weights_each_ray_by_its_inverse_variance(monkeypatch):
+    """Three rays that miss each other, with sensitivities 1, 2 and 4: the weighted point is
+    the least-squares point under weights 1 / sigma^2 (solved here independently, as one
+    stacked linear least-squares problem), not the unweighted one nor a 1 / sigma weighting."""
+    import numpy as np
+
+    from drlab.runs.wrinkles import lightcal
+
+    O = np.array([[0.0, 0, 0], [1.0, 0, 0.2], [0, 1.0, -0.3]])
+    L = np.array([[0.0, 0, 1], [-0.6, 0, 0.8], [0, -0.6, 0.8]])
+    sig = {0: 1.0, 1: 2.0, 2: 4.0}
+    monkeypatch.setattr(lightcal, "reflected_ray", lambda cam, sph, c: (O[c], L[c]))
+    monkeypatch.setattr(lightcal, "ray_sensitivity", lambda cam, sph, c, P: sig[c])
+    det = [(0, 0, 0), (0, 0, 1), (0, 0, 2)]
+
+    def lsq(w):
+        A = np.concatenate([np.sqrt(wi) * (np.eye(3) - np.outer(l, l)) for wi, l in zip(w, L)])
+        b = np.concatenate(
+            [np.sqrt(wi) * (np.eye(3) - np.outer(l, l)) @ o for wi, o, l in zip(w, O, L)]
+        )
+        return np.linalg.lstsq(A, b, rcond=None)[0]
+
+    s = np.array([1.0, 2.0, 4.0])
+    got = lightcal.triangulate(det, [None], [None], weighted=True)
+    np.testing.assert_allclose(got, lsq(1 / s**2), atol=1e-10)
+    np.testing.assert_allclose(
+        lightcal.triangulate(det, [None], [None]), lsq(np.ones(3)), atol=1e-10
+    )
+    assert np.linalg.norm(lsq(1 / s**2) - lsq(1 / s)) > 1e-2  # the law is seen
+    assert np.linalg.norm(lsq(1 / s**2) - lsq(np.ones(3))) > 1e-2

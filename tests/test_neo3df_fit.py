@@ -303,3 +303,26 @@ def test_warp_out_of_family_is_smooth_deterministic_and_off_the_handles():
     far = torch.ones(len(V), dtype=torch.bool)
     far[blend.moving_idx] = False
     assert float(d[far].max()) > 0.005  # it moves skin the handles do not carry
+
+
+def test_each_stage_decays_its_lr_from_lr_to_lr_end_by_a_cosine(fm, blend):
+    """Within every stage the step size starts at `lr`, ends at `lr * lr_end` and never rises,
+    half-way it is their mean (a cosine); the next stage starts at `lr` again; each step logs
+    the lr its optimiser used."""
+    scene = SplatScene(fm)
+    tgt = _target(fm, blend, scene, off=torch.full((5, 2), 0.01))
+    stages = [
+        Stage("parts", 5, ("parts",), False, 1.0, 1.0),
+        Stage("j", 9, ("parts",), False, 1, 1),
+    ]
+    st = FitSettings(lr=0.2, lr_end=0.1)
+    fit = JointFit(fm, blend, [View("f", scene, tgt)], stages, st, _losses())
+    lrs = [fit.lr_at(s) for s in range(fit.n_steps)]
+    for a, n in ((0, 5), (5, 9)):
+        block = lrs[a : a + n]
+        assert block[0] == pytest.approx(0.2) and block[-1] == pytest.approx(0.02)
+        assert block[(n - 1) // 2] == pytest.approx(0.5 * (0.2 + 0.02))
+        assert all(x >= y for x, y in zip(block, block[1:]))
+    for s in range(3):
+        assert fit.step(s, seed=s)["fit/lr"] == lrs[s]
+        assert fit._opt.param_groups[0]["lr"] == lrs[s]

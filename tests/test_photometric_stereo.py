@@ -151,3 +151,19 @@ def test_geometry_mode_patch_with_cast_shadows():
         f"{1 - used.mean():.4f} of the observations left out"
     )
     assert 1 - used.mean() > 0.001 and e1 <= 1.02 * e0 + 0.02 and e1 < 6.0
+
+
+def test_poisson_integration_is_exact_on_a_quadratic_given_its_analytic_gradients():
+    """The scheme matches z[c+1] - z[c] with the mean of the two pixels' gradients (the
+    trapezoid rule), which is exact where the gradient is linear: any quadratic surface comes
+    back to round-off, on a non-square grid and with rows and columns treated alike."""
+    from drlab.runs.wrinkles.photometric_stereo import poisson_integrate
+
+    r, c = np.mgrid[0:23, 0:31].astype(np.float64)
+    z = 0.013 * c**2 - 0.021 * r**2 + 0.017 * r * c + 0.3 * c - 0.2 * r
+    p = 2 * 0.013 * c + 0.017 * r + 0.3  # dz/dcol at the pixel centres
+    q = -2 * 0.021 * r + 0.017 * c - 0.2  # dz/drow
+    rec = poisson_integrate(p, q)
+    assert np.abs(rec - (z - z.mean())).max() < 1e-9 * np.ptp(z)
+    # transposing the problem transposes the answer
+    np.testing.assert_allclose(poisson_integrate(q.T, p.T).T, rec, atol=1e-9 * np.ptp(z))

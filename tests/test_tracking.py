@@ -64,7 +64,9 @@ def test_images_exr_and_srgb_png(toy_run):
         # independent sRGB transfer function (IEC 61966-2-1)
         l = np.clip(lin.astype(np.float64), 0, 1)
         ref = np.where(l <= 0.0031308, 12.92 * l, 1.055 * l ** (1 / 2.4) - 0.055)
-        assert np.abs(srgb - ref).max() <= 1.0 / 255 + 1e-6
+        # rounded to the nearest 8-bit level (a truncation is up to a whole level dark)
+        assert np.abs(srgb - ref).max() <= 0.5 / 255 + 1e-6
+        assert abs((srgb - ref).mean()) < 0.1 / 255
 
 
 def test_mesh_written(toy_run):

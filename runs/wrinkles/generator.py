@@ -629,7 +629,11 @@ def finetune_edge_model(G: Generator, db, cfg: GeneratorConfig, progress=None) -
 def config_hash(cfg: GeneratorConfig, db_hash: Optional[str] = None) -> str:
     g = asdict(cfg)
     g.pop("trails")  # chosen at load time; the build tests both
+    from drlab.losses.texture import BANK_VERSION
+
     d = {"generator": g, "version": 5, "features": N_FEATURES, "jitter": JITTER}
+    if cfg.finetune_steps > 0:  # fine-tuned by the texture loss (bank 1 had no key)
+        d["texture_bank"] = BANK_VERSION
     d["numerics"] = numerics.signature(threads=False)  # one torch thread (build.py)
     if cfg.finetune_steps > 0:
         d["database"] = db_hash

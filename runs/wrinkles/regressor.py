@@ -399,7 +399,10 @@ def evaluate(
 
 def config_hash(cfg: RegressorConfig, db_hash: str) -> str:
     # trained on one torch thread (build.py); the CPU code path is part of the result
+    from drlab.losses.texture import BANK_VERSION
+
     d = {"regressor": asdict(cfg), "database": db_hash, "version": 1}
+    d["texture_bank"] = BANK_VERSION  # its info's nearest-neighbour error is by texture loss
     blob = json.dumps({**d, "numerics": numerics.signature(threads=False)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

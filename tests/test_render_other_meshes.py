@@ -483,3 +483,46 @@ def test_projective_path_warns_where_back_faces_can_show(name, recwarn):
         assert len(said) == 1 and "open (boundary) edges" in said[0], said
     else:
         assert said == []
+
+
+def test_mask_gradient_lands_on_the_right_vertex_of_each_silhouette_edge():
+    """The smooth fields above move neighbouring vertices alike, so they cannot tell which end
+    of a silhouette edge a boundary sample's motion is charged to. Here a coarse icosphere
+    (42 vertices, edges ~10 px long) is moved one vertex at a time (the 8 vertices nearest its
+    outline, each along its own random direction): edge-sampled AD against central finite
+    differences, per direction. (Fields drawn independently per vertex make the coarse outline
+    switch edges within a finite step: FD then measures those events, not the derivative.)"""
+    rng = np.random.default_rng(4242)
+    m = trimesh.creation.icosphere(1, radius=0.6)
+    v = np.asarray(m.vertices) @ _rotation(rng).T
+    f = np.asarray(m.faces)
+    cam = Camera("front", look_at((0.3, 0.2, 2.4), (0, 0, 0)), 40.0, RES, RES)
+    # the vertices nearest the outline seen from the camera (normal ~ perpendicular to the view)
+    view = np.array([0.3, 0.2, 2.4]) - v
+    ndotv = np.abs(np.sum(v * view, 1)) / (np.linalg.norm(v, axis=1) * np.linalg.norm(view, axis=1))
+    rim = np.argsort(ndotv)[:8]
+    dirs = []
+    for i in rim:
+        d = np.zeros_like(v)
+        d[i] = rng.normal(size=3)
+        dirs.append(d)
+    r = MeshRenderer(f, len(v), [cam], ["mask"], settings=SETTINGS)
+    V = torch.tensor(v, dtype=torch.float64)
+    D = [torch.tensor(d / _pixel_speed([cam], v, d), dtype=torch.float64) for d in dirs]
+    ads, fds = [], []
+    for s in (0, 1):
+        w = _weights(cam, 77 + s, 1)
+
+        def loss(th, w=w, s=s):
+            out = r.render((V + sum(th[i] * d for i, d in enumerate(D))).float(), seed=s)
+            return (w * out[0]["mask"].double()).sum()
+
+        ad, fd = testing.directional_derivatives(loss, len(D), EPS_PX)
+        ads += list(ad)
+        fds += list(fd)
+    ad, fd = np.array(ads), np.array(fds)
+    assert_agreement(ad, fd, "one vertex at a time")
+    # tighter than the smooth fields' bounds: measured 0.9995 and 0.077 here, while charging
+    # each sample's motion to the other end of its edge gave 0.979 and 0.39
+    _, corr, worst = gradient_agreement(ad, fd)
+    assert corr >= 0.995 and worst <= 0.15, (corr, worst, np.round(ad, 3), np.round(fd, 3))

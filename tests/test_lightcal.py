@@ -162,3 +162,25 @@ def test_weighted_triangulation_weights_each_ray_by_its_inverse_variance(monkeyp
     )
     assert np.linalg.norm(lsq(1 / s**2) - lsq(1 / s)) > 1e-2  # the law is seen
     assert np.linalg.norm(lsq(1 / s**2) - lsq(np.ones(3))) > 1e-2
+
+
+def test_median_polish_recovers_an_additive_table_with_one_outlying_cell():
+    """f = row + col exactly, but for one cell off by +5 (a highlight cut by the silhouette)
+    and one NaN (a highlight not found): the polish gives row + col back in every other cell
+    (its split between row and column is free by a constant), the outlier's whole error stays
+    in its own residual, and the NaN stays NaN. A least-squares (means) fit would spread the
+    outlier over its row and column."""
+    from drlab.runs.wrinkles.lightcal import median_polish
+
+    rng = np.random.default_rng(3)
+    row0, col0 = rng.normal(size=5), rng.normal(size=4)
+    f = row0[:, None] + col0[None, :]
+    f[2, 1] += 5.0
+    f[4, 3] = np.nan
+    row, col, res = median_polish(f)
+    fit = row[:, None] + col[None, :]
+    good = np.ones(f.shape, bool)
+    good[2, 1] = good[4, 3] = False
+    np.testing.assert_allclose(fit[good], (row0[:, None] + col0[None, :])[good], atol=1e-12)
+    assert res[2, 1] == pytest.approx(5.0, abs=1e-12)
+    assert np.isnan(res[4, 3]) and np.abs(res[good]).max() < 1e-12

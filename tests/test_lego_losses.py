@@ -341,6 +341,33 @@ def test_penetration_count_on_the_face_model():
     assert penetration_count(dent, fm.faces, q) == 0
 
 
+def test_penetration_count_is_exact_on_a_ball_pushed_into_a_head():
+    """A small ball (42 vertices) pushed part-way into a big one (the head): exactly its
+    vertices inside the big ball's surface penetrate (counted here by their distance from the
+    big ball's centre, none within 0.035 of that surface), at the default probe offset and at
+    any smaller one that keeps the probe point on the same side of that surface."""
+    import numpy as np
+    import trimesh
+
+    from drlab.losses.mesh import penetration_count
+
+    head = trimesh.creation.icosphere(4, radius=1.0)
+    ball = trimesh.creation.icosphere(1, radius=0.3)
+    bv = np.asarray(ball.vertices) + [1.005, 0.0, 0.05]
+    V = torch.tensor(np.vstack([head.vertices, bv]))
+    F = torch.tensor(np.vstack([head.faces, np.asarray(ball.faces) + len(head.vertices)]))
+    query = torch.arange(len(head.vertices), len(V))
+    r = np.linalg.norm(bv, axis=1)
+    gap = np.abs(r - 1.0).min()  # the head's flat faces sit within 0.001 of radius 1
+    h = ball.edges_unique_length.max()  # the probe moves by offset * (mean edge length) <= this
+    expected = int((r < 1.0).sum())
+    assert gap > 0.03 and 10 < expected < len(bv) - 10, (gap, expected)
+    for offset in (0.05, 0.1, 0.15):
+        assert offset * h < gap
+        assert penetration_count(V, F, query, offset) == expected, offset
+    assert penetration_count(V, F, query) == expected  # the default offset, 0.25
+
+
 def test_style_weights_mark_only_where_the_exemplar_pair_differs():
     v, f = _tri_mesh()
     w = L.style_weights(v, v, f, tau=0.05)

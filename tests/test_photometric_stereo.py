@@ -167,3 +167,25 @@ def test_poisson_integration_is_exact_on_a_quadratic_given_its_analytic_gradient
     assert np.abs(rec - (z - z.mean())).max() < 1e-9 * np.ptp(z)
     # transposing the problem transposes the answer
     np.testing.assert_allclose(poisson_integrate(q.T, p.T).T, rec, atol=1e-9 * np.ptp(z))
+
+
+def test_a_pixel_left_with_two_lights_is_not_valid_and_three_suffice():
+    """Four lights on a flat patch; in the left third two lights are shadowed (black), in the
+    middle third one: two observations cannot fix a normal, so the left third is not valid,
+    while the middle third (three lights) is solved exactly, as is the unshadowed rest."""
+    H, W = 6, 9
+    n = np.zeros((H, W, 3))
+    n[..., 2] = 1.0
+    alb = np.full((H, W), 0.5)
+    ys, xs = np.mgrid[0:H, 0:W]
+    pts = np.stack([(xs - W / 2) * 0.02, (H / 2 - ys) * 0.02, np.zeros((H, W))], -1)
+    E = np.ones(4)
+    imgs = _analytic(n, alb, pts, LIGHTS, E)
+    imgs[1:3, :, :3] = 0.0  # lights 1 and 2 cast a shadow over the left third
+    imgs[0, :, 3:6] = 0.0  # light 0 over the middle third
+    est, a, valid = photometric_stereo(imgs, LIGHTS, pts, E)
+    assert not valid[:, :3].any()
+    assert valid[:, 3:].all()
+    err = angular_error_deg(est, n, valid)
+    assert np.nanmax(err[:, 3:]) < 1e-4
+    np.testing.assert_allclose(a[:, 3:], 0.5, rtol=1e-8)

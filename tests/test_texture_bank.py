@@ -13,8 +13,8 @@ from drlab.losses.texture import filter_bank
 @pytest.mark.parametrize("t0", [0.3, 1.1, 2.5])
 def test_steered_channels_are_directional_derivatives(t0):
     """f = u.p (a ramp along u = (cos t0, sin t0), p = (column, row) in pixels) has the
-    directional derivative cos(t - t0) along angle t; f = (u.p)^2 / 2 has the second
-    directional derivative cos^2(t - t0). Central differences are exact on both, so the
+    directional derivative cos(t - t0) along angle t; f = (u.p)^2 / 80 (scaled down to keep
+    its float32 values small) has the second directional derivative cos^2(t - t0) / 40. Central differences are exact on both, so the
     interior of level 0 must give them to float precision (the low-pass blur changes a
     quadratic by a constant only)."""
     n_orient = 6

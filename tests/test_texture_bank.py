@@ -14,9 +14,9 @@ from drlab.losses.texture import filter_bank
 def test_steered_channels_are_directional_derivatives(t0):
     """f = u.p (a ramp along u = (cos t0, sin t0), p = (column, row) in pixels) has the
     directional derivative cos(t - t0) along angle t; f = (u.p)^2 / 80 (scaled down to keep
-    its float32 values small) has the second directional derivative cos^2(t - t0) / 40. Central differences are exact on both, so the
-    interior of level 0 must give them to float precision (the low-pass blur changes a
-    quadratic by a constant only)."""
+    its float32 values small) has the second directional derivative cos^2(t - t0) / 40.
+    Central differences are exact on both, so the interior of level 0 must give them to float
+    precision (the low-pass blur changes a quadratic by a constant only)."""
     n_orient = 6
     r, c = torch.meshgrid(
         torch.arange(40, dtype=torch.float64), torch.arange(40, dtype=torch.float64), indexing="ij"

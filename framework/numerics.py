@@ -263,8 +263,9 @@ def pin_torch(cuda: bool = False) -> None:
 def _set_torch_deterministic(mode: bool) -> None:
     """``torch.use_deterministic_algorithms(mode, warn_only=True)`` without importing
     ``torch._inductor`` (and with it torch._dynamo), which that call does only to set
-    inductor's ``deterministic`` flag: measured, 1.15 s of the 6 s a one-step ``drlab run toy``
-    takes, paid by every drlab process. Where inductor is not loaded yet, its flag is handed to
+    inductor's ``deterministic`` flag: measured, 1.2 s of start-up in a process that creates no
+    torch optimiser (those import torch._dynamo themselves when the first one is made, so a
+    training run gains little). Where inductor is not loaded yet, its flag is handed to
     it through ``TORCHINDUCTOR_DETERMINISTIC``, the variable its config reads when it is
     imported (torch 2.13), so a later ``torch.compile`` sees the same setting; where it is
     loaded, or torch lacks the internal switch, the public call is made."""

@@ -632,11 +632,10 @@ def config_hash(cfg: GeneratorConfig, db_hash: Optional[str] = None) -> str:
     from drlab.losses.texture import BANK_VERSION
 
     d = {"generator": g, "version": 5, "features": N_FEATURES, "jitter": JITTER}
-    if cfg.finetune_steps > 0:  # fine-tuned by the texture loss (bank 1 had no key)
-        d["texture_bank"] = BANK_VERSION
     d["numerics"] = numerics.signature(threads=False)  # one torch thread (build.py)
-    if cfg.finetune_steps > 0:
+    if cfg.finetune_steps > 0:  # fine-tuned on the database by the texture loss
         d["database"] = db_hash
+        d["texture_bank"] = BANK_VERSION  # (bank 1, before stop 48, had no key)
     blob = json.dumps(d, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

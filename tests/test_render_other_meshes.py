@@ -24,6 +24,9 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from reference_caster import camera_frame as _camera_frame
+from reference_caster import reference_hits
+from reference_caster import unit as _unit
 
 from drlab import MeshRenderer, RenderSettings
 from drlab.framework import testing
@@ -224,71 +227,14 @@ CASES = [
 ]
 
 
-def _unit(x):
-    return x / np.linalg.norm(x, axis=-1, keepdims=True)
-
-
 # -------------------------------------------------------------------- independent caster
-def _camera_frame(cam):
-    """Own pinhole model (Mitsuba's convention, from the camera's matrix and fov): origin (3,),
-    camera-to-world rotation (3, 3), focal length in pixels (fov along x)."""
-    m = np.asarray(cam.to_world, np.float64)
-    assert cam.fov_axis == "x"
-    return m[:3, 3], m[:3, :3], 0.5 * cam.width / np.tan(np.radians(cam.fov_deg) / 2)
-
-
 def reference_coverage(v, f, face_channel, channels, cam, k=8):
     """Per-pixel, per-channel coverage (H, W, C) from k x k rays per pixel (cell centres),
-    two-sided Moller-Trumbore in float64, nearest hit per ray. Image x runs along -x_camera,
-    y along -y_camera, (0, 0) the top-left corner. Candidate (triangle, pixel) pairs come from
-    each triangle's projected bounding box plus a pixel."""
-    o, R, foc = _camera_frame(cam)
-    W, H = cam.width, cam.height
-    pc = (v - o) @ R
-    assert (pc[:, 2] > 1e-6).all(), "the reference needs every vertex in front of the camera"
-    xy = np.stack([0.5 * W - foc * pc[:, 0] / pc[:, 2], 0.5 * H - foc * pc[:, 1] / pc[:, 2]], -1)
-    t = xy[f]  # (F, 3, 2)
-    lo = np.floor(t.min(1)).astype(np.int64) - 1
-    hi = np.floor(t.max(1)).astype(np.int64) + 1
-    lo = np.maximum(lo, 0)
-    hi = np.minimum(hi, [W - 1, H - 1])
-    span = np.maximum(hi - lo + 1, 0)
-    count = span[:, 0] * span[:, 1]
-    fi = np.repeat(np.arange(len(f)), count)
-    local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    px = lo[fi, 0] + local % np.maximum(span[fi, 0], 1)
-    py = lo[fi, 1] + local // np.maximum(span[fi, 0], 1)
-    sub = (np.arange(k) + 0.5) / k
-    sx, sy = np.meshgrid(sub, sub, indexing="xy")
-    sx, sy = sx.ravel(), sy.ravel()
-    fi = np.repeat(fi, k * k)
-    fx = np.repeat(px, k * k) + np.tile(sx, len(px))
-    fy = np.repeat(py, k * k) + np.tile(sy, len(py))
-    sample = (np.repeat(py * W + px, k * k)) * (k * k) + np.tile(np.arange(k * k), len(px))
-    d = np.stack([-(fx - 0.5 * W) / foc, -(fy - 0.5 * H) / foc, np.ones_like(fx)], -1) @ R.T
-    d = _unit(d)
-    p0, p1, p2 = (v[f[fi, j]] for j in range(3))
-    e1, e2 = p1 - p0, p2 - p0
-    pv = np.cross(d, e2)
-    det = (e1 * pv).sum(-1)
-    ok = det != 0
-    inv = np.where(ok, 1 / np.where(ok, det, 1), 0)
-    tv = o - p0
-    uu = (tv * pv).sum(-1) * inv
-    qv = np.cross(tv, e1)
-    vv = (d * qv).sum(-1) * inv
-    tt = (e2 * qv).sum(-1) * inv
-    hit = ok & (uu >= 0) & (vv >= 0) & (uu + vv <= 1) & (tt > cam.near_clip)
-    s, tt, fh = sample[hit], tt[hit], fi[hit]
-    order = np.lexsort((tt, s))
-    s, fh = s[order], fh[order]
-    first = np.ones(len(s), bool)
-    first[1:] = s[1:] != s[:-1]
-    s, fh = s[first], fh[first]
-    pix = s // (k * k)
-    cov = np.zeros((H * W, channels))
-    np.add.at(cov, (pix, face_channel[fh]), 1.0 / (k * k))
-    return cov.reshape(H, W, channels)
+    two-sided Moller-Trumbore in float64, nearest hit per ray (`reference_caster`)."""
+    hits = reference_hits(v, f, cam, k)
+    cov = np.zeros((cam.height * cam.width, channels))
+    np.add.at(cov, (hits["pixel"], face_channel[hits["face"]]), 1.0 / (k * k))
+    return cov.reshape(cam.height, cam.width, channels)
 
 
 def _face_labels(labels, f):

@@ -14,7 +14,8 @@ Passes (each an (H, W, C) float32 image per view):
   vertices' labels), occlusion-correct (the hit fraction of the ray cast split by the label of
   the face each sample hits), with boundary gradients at silhouettes AND at label borders.
 - `shaded`   (C=3): linear radiance under the scene's point lights (diffuse BSDF, optional
-  albedo texture and bump map), path traced with `prb` (interior gradients).
+  albedo texture and bump map), path traced with `prb` (interior gradients), lit with the
+  area-weighted vertex normals the `normals` pass interpolates.
 
 `normals`, `depth`, `mask` and `segments` come from ONE batched ray cast over every view
 (`raycast.BatchedRayCast`). `shaded` is a Mitsuba render per view through one `dr.wrap`ped
@@ -33,6 +34,7 @@ import numpy as np
 import torch
 
 from drlab.framework.geometry.labels import face_labels
+from drlab.framework.geometry.normals import vertex_normals
 from drlab.framework.geometry.topology import consistently_wound
 from drlab.framework.render import backend
 from drlab.framework.render.cameras import Camera, PinholeCamera, is_rigid
@@ -373,9 +375,7 @@ class MeshRenderer:
 
         # what the shaded scene's renders read that changes between renders: restored for
         # each render's backward (torch_bridge.scene_state)
-        touched = ["mesh.vertex_positions", *self._texture_keys.values()]
-        if "mesh.vertex_normals" in self._params["shaded"]:  # derived: see DiffScene
-            touched.append("mesh.vertex_normals")
+        touched = ["mesh.vertex_positions", "mesh.vertex_normals", *self._texture_keys.values()]
         touched += [f"cam{i}.to_world" for i in range(len(self.cameras))]
         assigned: dict = {}  # what the latest call assigned (torch_bridge.scene_state's given)
         if self.lights_follow_cameras:
@@ -387,12 +387,15 @@ class MeshRenderer:
             ordered_forward=ordered,
             state=lambda: scene_state(self._params["shaded"], touched, given=assigned),
         )
-        def fn(vertices, *textures, seed=0, view=None):
+        def fn(vertices, normals, *textures, seed=0, view=None):
             """Every view's shaded image, flat; `view`: that view alone, under the lights
-            turned with its camera (`lights_follow_cameras`)."""
+            turned with its camera (`lights_follow_cameras`). normals: the vertex normals
+            the surface is shaded with (given with the positions, Mitsuba keeps them instead
+            of deriving its own)."""
             params = self._params["shaded"]
             assigned.clear()  # this call's own variables, restored as themselves
             params["mesh.vertex_positions"] = assigned["mesh.vertex_positions"] = vertices.array
+            params["mesh.vertex_normals"] = assigned["mesh.vertex_normals"] = normals.array
             for tname, t in zip(tex_names, textures):
                 key = self._texture_keys[tname]
                 value = dr.unravel(mi.Color3f, t.array) if tname.startswith("light") else t
@@ -589,15 +592,24 @@ class MeshRenderer:
                 for i, img in enumerate(imgs):
                     out[i][pname] = img
         if self._fn is not None:
-            tex = self._texture_inputs(bump, albedo_texture, light_intensity)
+            # the normals pass's own area-weighted normals (Mitsuba would derive angle-weighted
+            # ones from the positions: up to 39 % of the shading apart at a box's corners,
+            # tests/test_shaded_pass.py); their gradient reaches the vertices through torch
+            args = (verts, self._shading_normals(verts))
+            args += tuple(self._texture_inputs(bump, albedo_texture, light_intensity))
             if self.lights_follow_cameras:  # one call per view: its backward sees its lights
                 flat = torch.cat(
-                    [self._fn(verts, *tex, seed=seed, view=i) for i in range(len(self.cameras))]
+                    [self._fn(*args, seed=seed, view=i) for i in range(len(self.cameras))]
                 )
             else:
-                flat = self._fn(verts, *tex, seed=seed)
+                flat = self._fn(*args, seed=seed)
             self._split(flat, out)
         return out
+
+    def _shading_normals(self, verts: torch.Tensor) -> torch.Tensor:
+        """(N, 3) unit area-weighted vertex normals of `verts` (N, 3) over the consistently
+        wound faces, the normals the `normals` pass interpolates (differentiable)."""
+        return vertex_normals(verts, self._faces_t)
 
     def _split(self, flat: torch.Tensor, out: list[dict[str, torch.Tensor]]) -> None:
         """Cut the wrapped render's flat output into per-view `shaded` images."""

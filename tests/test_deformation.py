@@ -148,11 +148,43 @@ def test_zoo_styles_act_on_each_face_itself():
 
 
 def test_mean_relative_styles_fix_the_mean_face():
+    """A mean-relative style exaggerates an identity relative to the mean face OF THE SAME
+    EXPRESSION: the mean face under any expression is left as it is, and an identity's style
+    displacement is the same at every expression (the expression itself is not exaggerated;
+    the face model is linear in beta and psi)."""
     fm = builtin_face(10)
+    g = torch.Generator().manual_seed(3)
+    beta = torch.randn(fm.n_shape, generator=g)
+    zero = torch.zeros(fm.n_expr)
+    psi = fm.expression(jaw_open=0.5, smile=0.8)
     for name in ("caricature", "nose_chin", "babyface"):
         st = get_style(name)
         assert st.modulation_form
         assert torch.allclose(st.apply(fm, torch.zeros(fm.n_shape)), fm.template, atol=1e-6)
+        mean_x = fm.vertices(torch.zeros(fm.n_shape), psi)
+        assert torch.allclose(st.apply(fm, torch.zeros(fm.n_shape), psi), mean_x, atol=1e-6)
+        d0 = st.apply(fm, beta, zero) - fm.vertices(beta, zero)
+        dx = st.apply(fm, beta, psi) - fm.vertices(beta, psi)
+        assert float(d0.norm(dim=-1).max()) > 0.01, name
+        assert torch.allclose(dx, d0, atol=1e-5), (name, float((dx - d0).abs().max()))
+
+
+def test_big_nose_enlarges_the_nose_in_place():
+    """big_nose scales the nose region about the identity's own (weighted) nose centroid c:
+    V + (s - 1) w (V - c) with c = sum w V / sum w, so its displacements sum to zero exactly
+    (the nose grows where it is; about the head's centroid it would slide forward off the
+    face), and the result is equivariant under moving and turning the face."""
+    fm = builtin_face(16)
+    g = torch.Generator().manual_seed(2)
+    V = fm.vertices(torch.randn(fm.n_shape, generator=g), fm.expression(smile=0.5))
+    st = get_style("big_nose")
+    d = st.apply_vertices(fm, V) - V
+    size = float(d.norm(dim=-1).sum())
+    assert float(d.norm(dim=-1).max()) > 0.01
+    assert float(d.sum(0).norm()) < 1e-5 * size, (d.sum(0), size)
+    R, t = _rot(0.3), torch.tensor([0.2, -0.1, 0.05])
+    moved = st.apply_vertices(fm, V @ R.T + t)
+    assert torch.allclose(moved, (V + d) @ R.T + t, atol=2e-4)
 
 
 def test_every_vertex_rbf_and_its_memo_follow_the_centres():

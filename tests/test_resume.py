@@ -228,3 +228,20 @@ def test_a_run_killed_after_its_last_checkpoint_resumes_to_the_same_summary(tmp_
     assert cli_run(["toy", "--resume", str(out), "--no-tensorboard"]) == 0
     got = json.loads((out / "summary.json").read_text())
     assert got["final_loss"] == want["final_loss"] and got == want
+
+
+def test_checkpoint_rotation_keeps_the_newest_keep(tmp_path):
+    """`save_checkpoint(..., keep=K)` leaves exactly the newest K checkpoints (0: all of them),
+    and the newest holds its own step's state."""
+    import torch
+
+    from drlab.framework.lab.checkpoints import load_checkpoint, save_checkpoint
+
+    for keep, want in ((2, [3, 4]), (1, [4]), (3, [2, 3, 4]), (0, [0, 1, 2, 3, 4])):
+        d = tmp_path / f"keep{keep}"
+        d.mkdir()
+        for step in range(5):
+            save_checkpoint(d, step, {"x": torch.tensor([float(step)])}, keep=keep)
+        assert [s for s, _ in list_checkpoints(d)] == want, keep
+        newest = load_checkpoint(list_checkpoints(d)[-1][1])
+        assert newest["step"] == 4 and float(newest["state"]["x"][0]) == 4.0

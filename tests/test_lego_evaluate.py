@@ -1,0 +1,95 @@
+"""LeGO's held-out evaluation (`runs/lego/evaluate.py`) on cases whose every metric is known in
+closed form: a constant offset (which displacement transfer reproduces exactly) and a style that
+exaggerates the expression, with stand-in networks whose outputs are exact by construction."""
+
+import pytest
+import torch
+
+from drlab.framework.faces.builtin import builtin_face
+from drlab.runs.lego.evaluate import METHODS, METRICS, evaluate_style, heldout_codes
+from drlab.runs.lego.styles import Style
+
+OFFSET = torch.tensor([0.0, 0.03, 0.04])  # |OFFSET| = 0.05
+
+
+def _net(fm, extra):
+    """A stand-in D(x; z_s, z_e) = the face model's mesh + extra(V, B, P): (b, N, 3)."""
+
+    def net(x, B, P):
+        V = fm.vertices(B, P)
+        return V + extra(V, B, P)
+
+    return net
+
+
+@pytest.fixture(scope="module")
+def case():
+    fm = builtin_face(10)
+    ids, expr = heldout_codes(fm, 3, 2, seed=5)
+    g = torch.Generator().manual_seed(0)
+    beta_ex = torch.randn(fm.n_shape, generator=g)
+    return fm, ids, expr, beta_ex
+
+
+def test_constant_offset_style_gives_the_known_metrics(case):
+    """Style V + c. Transfer (M_T - M_I = c) and a D_T = D_S + c are exact: 0 on every metric;
+    `source` misses by |c| everywhere and keeps the expressions exactly; the modulation stand-in
+    D_S + 2c misses by |c| with the expressions kept; no method flips a face."""
+    fm, ids, expr, beta_ex = case
+    style = Style("offset", lambda fm, V, b, p: V + OFFSET, "additive")
+    MI = fm.vertices(beta_ex)
+    MT = style.apply(fm, beta_ex)
+    ds = _net(fm, lambda V, B, P: torch.zeros_like(V))
+    dt = _net(fm, lambda V, B, P: OFFSET.expand_as(V))
+    mod = _net(fm, lambda V, B, P: 2 * OFFSET.expand_as(V))
+    held, extra, first = evaluate_style(fm, style, ds, dt, mod, MI, MT, ids, expr, n_si=2)
+    assert held["cases"] == 3 * (1 + 2)
+    assert set(held) == {"cases", *METHODS} and all(set(held[m]) == set(METRICS) for m in METHODS)
+    c = float(OFFSET.norm())
+    want = {
+        "lego": (0.0, 0.0),
+        "displacement_transfer": (0.0, 0.0),
+        "modulation": (c, 0.0),
+        "source": (c, 0.0),
+    }
+    for m, (style_err, expr_err) in want.items():
+        assert held[m]["style_error"] == pytest.approx(style_err, abs=1e-6), m
+        assert held[m]["expression_error"] == pytest.approx(expr_err, abs=1e-6), m
+        assert held[m]["flipped_faces"] == 0.0, m
+    # the raw networks: D_T(z) itself is the ground truth here, D_S(z) the unstylised face
+    assert extra["lego_network"]["style_error"] == pytest.approx(0.0, abs=1e-6)
+    assert extra["source_network"]["style_error"] == pytest.approx(c, abs=1e-6)
+    # case 0's meshes: the first held-out identity, neutral
+    assert torch.allclose(first["source"], fm.vertices(ids[0]), atol=1e-6)
+    assert torch.allclose(first["displacement_transfer"], fm.vertices(ids[0]) + OFFSET, atol=1e-6)
+
+
+def test_an_expression_style_is_scored_by_the_expression_error(case):
+    """Style V + 0.5 (V - V(beta, 0)): it leaves neutral faces alone and exaggerates every
+    expression by half. Every method that adds a fixed mesh (transfer: M_T - M_I = 0 at the
+    neutral exemplar; source) has style error 0 and an expression error equal to the mean
+    length of half the expression displacement; flipping the expression's sign in D_T doubles
+    what it misses."""
+    fm, ids, expr, beta_ex = case
+
+    def exaggerate(fm, V, b, p):
+        return V + 0.5 * (V - fm.vertices(b, torch.zeros_like(p)))
+
+    style = Style("exaggerate", exaggerate, "expression")
+    MI = fm.vertices(beta_ex)
+    MT = style.apply(fm, beta_ex)
+    assert torch.allclose(MT, MI)  # neutral exemplar: nothing to transfer
+    ds = _net(fm, lambda V, B, P: torch.zeros_like(V))
+    # D_T that moves every expression the wrong way by half
+    dt = _net(fm, lambda V, B, P: -0.5 * (V - fm.vertices(B, torch.zeros_like(P))))
+    held, _, _ = evaluate_style(fm, style, ds, dt, ds, MI, MT, ids, expr, n_si=1)
+    Bx = ids.repeat_interleave(len(expr), 0)
+    Px = expr.repeat(len(ids), 1)
+    half = (0.5 * (fm.vertices(Bx, Px) - fm.vertices(Bx, torch.zeros_like(Px)))).norm(dim=-1)
+    want = float(half.mean())
+    assert want > 1e-3
+    for m in ("displacement_transfer", "modulation", "source"):
+        assert held[m]["style_error"] == pytest.approx(0.0, abs=1e-6), m
+        assert held[m]["expression_error"] == pytest.approx(want, rel=1e-4), m
+    assert held["lego"]["style_error"] == pytest.approx(0.0, abs=1e-6)
+    assert held["lego"]["expression_error"] == pytest.approx(2 * want, rel=1e-4)

@@ -2,6 +2,8 @@
 closed form: a constant offset (which displacement transfer reproduces exactly) and a style that
 exaggerates the expression, with stand-in networks whose outputs are exact by construction."""
 
+import itertools
+
 import pytest
 import torch
 
@@ -93,3 +95,80 @@ def test_an_expression_style_is_scored_by_the_expression_error(case):
         assert held[m]["expression_error"] == pytest.approx(want, rel=1e-4), m
     assert held["lego"]["style_error"] == pytest.approx(0.0, abs=1e-6)
     assert held["lego"]["expression_error"] == pytest.approx(2 * want, rel=1e-4)
+
+
+def test_every_identity_is_scored_under_every_expression(case):
+    """The expressed cases are the full product identities x expressions: a style whose
+    expression gain depends on the identity (gain beta_0^2) makes `source`'s expression error
+    the mean over that product of gain_i * |E psi_j| per vertex, which pairing the codes any
+    other way changes."""
+    fm, ids, expr, beta_ex = case
+
+    def gain(b):
+        return (b[..., :1] ** 2)[..., None]  # (..., 1, 1)
+
+    def style_fn(fm, V, b, p):
+        return V + gain(b) * (V - fm.vertices(b, torch.zeros_like(p)))
+
+    style = Style("gain", style_fn, "expression")
+    MI = fm.vertices(beta_ex)
+    ds = _net(fm, lambda V, B, P: torch.zeros_like(V))
+    held, _, _ = evaluate_style(fm, style, ds, ds, ds, MI, MI, ids, expr, n_si=1)
+    per_case = [
+        float((gain(b) * (fm.vertices(b, p) - fm.vertices(b))).norm(dim=-1).mean())
+        for b, p in itertools.product(ids, expr)
+    ]
+    assert max(per_case) > 3 * min(per_case)  # the pairing matters on these codes
+    want = sum(per_case) / len(per_case)
+    assert held["source"]["expression_error"] == pytest.approx(want, rel=1e-4)
+
+
+def test_the_penetration_metric_watches_the_eyes_and_both_lips(case):
+    """`penetrations` counts the vertices of the eye and mouth regions: exactly the vertices
+    labelled eyes, upper_lip or lower_lip."""
+    from drlab.runs.lego.evaluate import eye_mouth_vertices
+
+    fm = case[0]
+    names = [fm.label_names[int(i)] for i in fm.labels]
+    want = {i for i, n in enumerate(names) if n in ("eyes", "upper_lip", "lower_lip")}
+    got = eye_mouth_vertices(fm).tolist()
+    assert len(got) == len(set(got)) and set(got) == want
+    assert {names[i] for i in got} == {"eyes", "upper_lip", "lower_lip"}
+
+
+def test_the_modulation_baseline_is_exact_on_its_own_functional_form():
+    """`fit_modulation` from one exemplar D(z) + m(x) * d_id(z) with m(x) = [phi(x); 1] M^T
+    (a random M) reproduces it to 1 % of the modulation's size at the default ridge (measured
+    5.6e-6 against 3.4e-3; a ridge 193x stronger, the normal matrix's trace instead of its mean
+    diagonal, left 1.6e-4), and `Modulation` at another code is
+    D_S(z) + m(x) * (D_S(z) - D_S(0, z_e))."""
+    from drlab.runs.lego.baselines import Modulation, fit_modulation
+    from drlab.runs.lego.deformation import DeformConfig, least_squares_init, make_network
+
+    fm = builtin_face(10)
+    with torch.random.fork_rng():  # the network's initial weights, the same in any test order
+        torch.manual_seed(0)
+        ds = make_network(fm, DeformConfig(width=64, rank=8, rbf_centres=128))
+    least_squares_init(ds, fm, n_samples=2000)
+    x = fm.template
+    g = torch.Generator().manual_seed(0)
+
+    def parts(zs, ze):
+        d = ds.displacement(x, zs[None], ze[None])[0]
+        return d, d - ds.displacement(x, torch.zeros_like(zs)[None], ze[None])[0]
+
+    with torch.no_grad():
+        zs, ze = torch.randn(fm.n_shape, generator=g), 0.5 * torch.randn(fm.n_expr, generator=g)
+        d, d_id = parts(zs, ze)
+        phi = ds.base_features(x)
+        M = 0.5 * torch.randn(3, phi.shape[1], generator=g) / phi.shape[1] ** 0.5
+        style = (phi @ M.T) * d_id
+        size = float(style.norm(dim=-1).mean())
+        assert size > 1e-3
+        mod = fit_modulation(ds, x, zs, ze, x + d + style)
+        err = float((mod(x, zs, ze)[0] - (x + d + style)).norm(dim=-1).mean())
+        assert err < 1e-2 * size, (err, size)
+        zs2, ze2 = torch.randn(fm.n_shape, generator=g), 0.5 * torch.randn(fm.n_expr, generator=g)
+        d2, d_id2 = parts(zs2, ze2)
+        out = Modulation(ds, M)(x, zs2, ze2)[0]
+        assert torch.allclose(out, x + d2 + (phi @ M.T) * d_id2, atol=1e-6)

@@ -302,6 +302,44 @@ def test_self_intersection_detector():
     assert len(self_intersections(v, f)) == 0
 
 
+def _brute_force_crossings(v, f):
+    """Every (unique edge, face) pair, edge not touching the face, where the open segment
+    crosses the closed triangle: numpy over all pairs, no candidate search."""
+    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0)
+    ei, fi = (g.ravel() for g in np.meshgrid(np.arange(len(e)), np.arange(len(f)), indexing="ij"))
+    touch = (f[fi] == e[ei, :1]).any(1) | (f[fi] == e[ei, 1:]).any(1)
+    ei, fi = ei[~touch], fi[~touch]
+    p, q = v[e[ei, 0]], v[e[ei, 1]]
+    a, b, c = (v[f[fi, k]] for k in range(3))
+    # solve p + t (q - p) = a + u (b - a) + w (c - a) for (t, u, w)
+    M = np.stack([p - q, b - a, c - a], -1)
+    ok = np.abs(np.linalg.det(M)) > 1e-12
+    sol = np.zeros((len(ei), 3))
+    sol[ok] = np.linalg.solve(M[ok], (p - a)[ok][..., None])[..., 0]
+    t, u, w = sol.T
+    hit = ok & (t > 0) & (t < 1) & (u >= 0) & (w >= 0) & (u + w <= 1)
+    return {(int(i), int(j)) for i, j in zip(ei[hit], fi[hit])}
+
+
+def test_self_intersections_on_triangles_of_very_different_sizes():
+    """A plane of two large triangles pierced near a corner by a fine sphere, plus small far
+    triangles: the same crossing pairs as a brute-force test of every (edge, face) pair (a
+    candidate search sized by the typical triangle instead of the largest missed the plane)."""
+    plane_v = np.array([[-4.0, -4, 0], [4, -4, 0], [4, 4, 0], [-4, 4, 0]])
+    plane_f = np.array([[0, 1, 2], [0, 2, 3]])
+    s = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    sphere_v = np.asarray(s.vertices) + [3.2, -3.1, 0.0123]  # no vertex on the plane
+    far = [np.array([[20.0 + k, 20, 0], [20.1 + k, 20, 0], [20 + k, 20.1, 0]]) for k in range(30)]
+    v = np.concatenate([plane_v, sphere_v, *far])
+    n0 = 4 + len(sphere_v)
+    f = np.concatenate(
+        [plane_f, np.asarray(s.faces) + 4, n0 + np.arange(3 * len(far)).reshape(-1, 3)]
+    )
+    got = {(int(i), int(j)) for i, j in self_intersections(v, f)}
+    want = _brute_force_crossings(v, f)
+    assert len(want) > 10 and got == want, (len(got), len(want))
+
+
 # ---------------------------------------------------------------------------------------------
 # coordinates far from 1, unreferenced vertices, separators and index types of the input path
 

@@ -167,3 +167,33 @@ def test_other_generator_grooves_follow_their_angle():
     assert ey > 3 * ex
     ex, ey = _grad_energy(vert)
     assert ex > 3 * ey
+
+
+def test_random_orientations_are_uniform_on_the_unit_disk():
+    """`random_params`' (orient_u, orient_v) are uniform on the unit disk: r^2 is uniform on
+    [0, 1] and the angle uniform (20,000 draws; the binomial spread of each fraction is 0.0035,
+    the bounds are 0.015). Drawn with r uniform instead, P(r^2 < 0.25) would be 0.5."""
+    rng = np.random.default_rng(0)
+    uv = np.array([[p.orient_u, p.orient_v] for p in (random_params(rng) for _ in range(20000))])
+    r2 = (uv**2).sum(1)
+    assert r2.max() <= 1.0
+    for a in (0.25, 0.5, 0.75):
+        assert abs((r2 < a).mean() - a) < 0.015, a
+    ang = np.arctan2(uv[:, 1], uv[:, 0])
+    for lo in (-math.pi, -math.pi / 2, 0.0, math.pi / 2):
+        assert abs(((ang >= lo) & (ang < lo + math.pi / 2)).mean() - 0.25) < 0.015, lo
+
+
+def test_splat_puts_a_weight_on_its_pixel_centres():
+    """`_splat` (bilinear, periodic, pixel centres at (i + 0.5) / size): a weight at a pixel's
+    centre lands wholly in that pixel ((x, y) = (column, row)); at a pixel corner a quarter in
+    each of the four; across the edge of the grid it wraps."""
+    from drlab.runs.wrinkles.microgeometry import _splat
+
+    size = 8
+    img = _splat(np.array([[(3 + 0.5) / size, (5 + 0.5) / size]]), np.array([2.0]), size)
+    assert img[5, 3] == pytest.approx(2.0) and img.sum() == pytest.approx(2.0)
+    img = _splat(np.array([[3 / size, 5 / size]]), np.array([1.0]), size)
+    np.testing.assert_allclose(img[4:6, 2:4], 0.25)
+    img = _splat(np.array([[0.0, 0.0]]), np.array([1.0]), size)
+    np.testing.assert_allclose(img[np.ix_([7, 0], [7, 0])], 0.25)

@@ -378,3 +378,23 @@ def test_a_rerun_sweep_keeps_its_plugins(tmp_path, capsys):
     for x in rows:
         l1 = [q["loss/toy_l1"] for q in read_metrics(x["run_dir"])]
         assert l1 == pytest.approx([7.0, 7.0]), (x["params"], l1)
+
+
+def test_a_late_failure_report_leaves_a_done_trial_done(tmp_path):
+    """The worker and the parent both report each trial: once one of them has reported it done
+    (with its metric), a failure report that comes after (the parent losing the worker after
+    its result was written) changes nothing, and a second done report does not overwrite the
+    first; a failure before any done report marks the trial failed."""
+    idx = sweep.Index(tmp_path / "index.sqlite")
+    idx.create()
+    for tid in ("a", "b"):
+        idx.add({"id": tid, "idx": 0, "params": {}, "config": {}, "run_dir": tmp_path / tid})
+        idx.mark_running(tid, 123)
+    idx.mark_result("a", {"status": "done", "summary": {"loss": 0.25}}, "loss")
+    idx.mark_result("a", {"status": "failed", "error": "worker lost"}, "loss")
+    idx.mark_result("a", {"status": "done", "summary": {"loss": 9.0}}, "loss")
+    a = idx.trial("a")
+    assert a["status"] == "done" and a["metric"] == 0.25 and not a["error"], a
+    idx.mark_result("b", {"status": "failed", "error": "boom"}, "loss")
+    b = idx.trial("b")
+    assert b["status"] == "failed" and b["error"] == "boom" and b["metric"] is None, b

@@ -168,7 +168,23 @@ def test_similarity_transform_recovers_a_known_one_and_never_reflects():
     assert torch.allclose(sim.rotation, R, atol=1e-10) and torch.allclose(sim.translation, t)
     assert torch.allclose(sim.apply_inverse_to_vectors(sim.apply(X) - t), X, atol=1e-10)
     mirrored = X * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
-    assert torch.linalg.det(similarity_transform(X, mirrored).rotation) == pytest.approx(1.0)
+    fit = similarity_transform(X, mirrored)
+    assert torch.linalg.det(fit.rotation) == pytest.approx(1.0)
+    # the best PROPER similarity of a mirror image: for its rotation the least-squares scale is
+    # <Yc, R Xc> / |Xc|^2, and turning R a little (t re-fitted) only raises the residual
+    Xc, Yc = X - X.mean(0), mirrored - mirrored.mean(0)
+    R = fit.rotation
+    assert fit.scale == pytest.approx(float((Yc * (Xc @ R.T)).sum() / (Xc**2).sum()), rel=1e-9)
+    assert fit.scale < 0.9  # a mirror image is no rotated copy: the fit shrinks it
+
+    def residual(s, R):
+        return float(((s * Xc @ R.T - Yc) ** 2).sum())
+
+    best = residual(fit.scale, R)
+    for k in range(6):
+        dR = torch.as_tensor(Rotation.from_rotvec(1e-3 * torch.randn(3, generator=g)).as_matrix())
+        assert residual(fit.scale, dR @ R) > best, k
+    assert residual(1.01 * fit.scale, R) > best and residual(0.99 * fit.scale, R) > best
 
 
 def test_lego_apply_refuses_bad_input_writing_nothing(fake_run, tmp_path, capsys):

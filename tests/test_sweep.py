@@ -398,3 +398,32 @@ def test_a_late_failure_report_leaves_a_done_trial_done(tmp_path):
     idx.mark_result("b", {"status": "failed", "error": "boom"}, "loss")
     b = idx.trial("b")
     assert b["status"] == "failed" and b["error"] == "boom" and b["metric"] is None, b
+
+
+def test_random_sweep_distributions_follow_their_laws():
+    """4,000 draws of a `random:` space: loguniform is uniform in log (a quarter of the draws in
+    each quarter of [log lo, log hi]), uniform uniform, randint covers both ends evenly, choice
+    picks each option about equally. The bounds are 5 binomial spreads (0.034 for a quarter)."""
+    spec = {
+        "random": {
+            "n": 4000,
+            "seed": 1,
+            "space": {
+                "lr": {"loguniform": [1e-4, 1e-0]},
+                "w": {"uniform": [-2.0, 2.0]},
+                "k": {"randint": [1, 4]},
+                "h": {"choice": ["a", "b"]},
+            },
+        }
+    }
+    pts = sweep.expand(spec)
+    assert len(pts) == 4000
+    lr = [p["lr"] for p in pts]
+    w = [p["w"] for p in pts]
+    for q in range(4):
+        in_lr = sum(10.0 ** (-4 + q) <= x < 10.0 ** (-3 + q) for x in lr) / len(lr)
+        in_w = sum(-2.0 + q <= x < -1.0 + q for x in w) / len(w)
+        assert abs(in_lr - 0.25) < 0.034 and abs(in_w - 0.25) < 0.034, (q, in_lr, in_w)
+    ks = [p["k"] for p in pts]
+    assert set(ks) == {1, 2, 3, 4} and all(abs(ks.count(k) / 4000 - 0.25) < 0.034 for k in set(ks))
+    assert abs([p["h"] for p in pts].count("a") / 4000 - 0.5) < 0.04

@@ -124,6 +124,12 @@ def test_check_finite_grads_and_floats(tmp_path):
         run.check_finite_grads(7, lin)
     with pytest.raises(NonFiniteError, match=r"'vert' at step 2"):
         run.check_finite(2, {"ok": 0.0, "vert": float("nan")})
+    # Inf stops a run as NaN does (an overflowing term), in tensors, floats and lists, and the
+    # message gives the bad value itself
+    for bad in (float("inf"), -float("inf"), float("nan")):
+        for term in (torch.tensor([1.0, bad]), [2.0, bad], bad):
+            with pytest.raises(NonFiniteError, match=rf"'t' at step 4 \({bad}\)"):
+                run.check_finite(4, {"fine": torch.tensor(1.0), "t": term})
     run.close()
 
 

@@ -333,10 +333,11 @@ class RunContext:
                         self._last_ckpt_step,
                     )
             else:
-                arr = np.asarray(v, dtype=np.float64)
-                if not np.isfinite(arr).all():
+                arr = np.asarray(v, dtype=np.float64).ravel()
+                bad = ~np.isfinite(arr)
+                if bad.any():  # (the message named the first entry, finite or not)
                     raise NonFiniteError(
-                        step, f"loss term {name!r}", _fmt(arr.flat[0]), self._last_ckpt_step
+                        step, f"loss term {name!r}", _fmt(arr[bad][0]), self._last_ckpt_step
                     )
 
     def check_finite_grads(self, step: int, params: Any) -> None:

@@ -136,6 +136,29 @@ def test_default_is_normalised_and_maps_back(tmp_path):
     assert raw.normalization is None and raw.template.norm(dim=1).max().item() == pytest.approx(0.1)
 
 
+def test_the_normalised_model_is_the_similarity_image_of_the_raw_one(tmp_path):
+    """With normalize=True every mesh of the model, for any identity AND expression, is the
+    normalisation's image of the raw model's mesh: the shape and expression directions are
+    scaled with the template (FLAME layout: 12 components, the first 8 shape, the rest
+    expression)."""
+    d = _flame_dict(scale=0.1, k=12)
+    np.savez(tmp_path / "m.npz", v_template=d["v_template"], f=d["f"], shapedirs=d["shapedirs"])
+    fm = load_flame(tmp_path / "m.npz", n_shape=8)
+    raw = load_flame(tmp_path / "m.npz", n_shape=8, normalize=False)
+    assert (fm.n_shape, fm.n_expr) == (8, 4) and fm.normalization.scale > 5
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        beta, psi = torch.randn(8, generator=g), 2 * torch.randn(4, generator=g)
+        want = fm.normalization.apply(raw.vertices(beta, psi).double().numpy())
+        got = fm.vertices(beta, psi).double().numpy()
+        np.testing.assert_allclose(got, want, atol=1e-5)
+    # the expression alone moves the normalised face by scale x the raw displacement
+    psi = torch.ones(4)
+    d_raw = (raw.vertices(None, psi) - raw.template).double().numpy()
+    d_norm = (fm.vertices(None, psi) - fm.template).double().numpy()
+    np.testing.assert_allclose(d_norm, fm.normalization.scale * d_raw, atol=1e-5)
+
+
 def test_values_past_float32_are_refused(tmp_path):
     d = _flame_dict()
     v = d["v_template"].copy()

@@ -594,7 +594,7 @@ class MeshRenderer:
         if self._fn is not None:
             # the normals pass's own area-weighted normals (Mitsuba would derive angle-weighted
             # ones from the positions: up to 39 % of the shading apart at a box's corners,
-            # tests/test_shaded_pass.py); their gradient reaches the vertices through torch
+            # tests/test_passes_reference.py); their gradient reaches the vertices through torch
             args = (verts, self._shading_normals(verts))
             args += tuple(self._texture_inputs(bump, albedo_texture, light_intensity))
             if self.lights_follow_cameras:  # one call per view: its backward sees its lights

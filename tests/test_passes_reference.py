@@ -1,4 +1,4 @@
-"""The `shaded` and `normals` passes of `MeshRenderer` against an independent model.
+"""The `shaded`, `normals` and `depth` passes of `MeshRenderer` against an independent model.
 
 A diffuse surface (albedo a) under one point light of intensity I (W/sr) placed at the camera
 centre (a headlight: every point the camera sees is lit, so there is no cast shadow, and with
@@ -12,7 +12,9 @@ reference evaluates that with its own numpy ray caster (`reference_caster`, 8 x 
 pixel) and its own normals (numpy, one face at a time), and averages over each pixel, as the
 box filter of drlab's sensors does. Both passes must read the same normals: before, `shaded`
 was lit with Mitsuba's own angle-weighted normals, which differ from the area-weighted ones by
-up to 39 % of the shading at a cube's corners."""
+up to 39 % of the shading at a cube's corners. `depth` is the ray distance averaged over the
+pixel's HITS, so a pixel the silhouette cuts reads the surface's depth, not a blend with the
+background's zero."""
 
 import numpy as np
 import pytest
@@ -40,8 +42,9 @@ def area_weighted_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 
 def reference_passes(v: np.ndarray, f: np.ndarray, cam) -> tuple:
-    """(shaded (H, W), normals (H, W, 3), coverage (H, W)) of the headlight model above, each
-    the mean over the pixel's K x K rays (normals: over its hits, renormalised)."""
+    """(shaded (H, W), normals (H, W, 3), coverage (H, W), depth (H, W)) of the headlight model
+    above, each the mean over the pixel's K x K rays (normals: over its hits, renormalised;
+    depth: the hit distance over its hits, 0 without any)."""
     h = reference_hits(v, f, cam, K)
     vn = area_weighted_normals(v, f)
     n = unit(np.einsum("hk,hkc->hc", h["bary"], vn[f[h["face"]]]))
@@ -52,9 +55,17 @@ def reference_passes(v: np.ndarray, f: np.ndarray, cam) -> tuple:
     np.add.at(shaded, h["pixel"], radiance / K**2)
     np.add.at(cover, h["pixel"], 1.0 / K**2)
     np.add.at(normals, h["pixel"], n)
+    depth = np.zeros(P)
+    np.add.at(depth, h["pixel"], h["t"])
+    depth = depth / np.maximum(cover * K**2, 1)
     shape = (cam.height, cam.width)
     normals = normals / np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-30)
-    return shaded.reshape(shape), normals.reshape(*shape, 3), cover.reshape(shape)
+    return (
+        shaded.reshape(shape),
+        normals.reshape(*shape, 3),
+        cover.reshape(shape),
+        depth.reshape(shape),
+    )
 
 
 def _cube():
@@ -85,13 +96,13 @@ def test_shaded_and_normals_passes_match_a_headlight_lambert_model(name):
             f,
             len(v),
             [cam],
-            ["normals", "shaded"],
+            ["normals", "depth", "mask", "shaded"],
             albedo=(ALBEDO,) * 3,
             lights=[PointLight(tuple(cam.to_world[:3, 3]), (INTENSITY,) * 3)],
             settings=RenderSettings(spp=256),
         )
         (out,) = r.render(torch.tensor(v, dtype=torch.float32), seed=3)
-        shaded, normals, cover = reference_passes(v, f, cam)
+        shaded, normals, cover, depth = reference_passes(v, f, cam)
         inside = cover == 1.0  # pixels wholly on the surface
         assert inside.sum() > 300, (name, i, int(inside.sum()))
         ours = out["shaded"].numpy()
@@ -107,3 +118,10 @@ def test_shaded_and_normals_passes_match_a_headlight_lambert_model(name):
         # random positions is that far from the 8 x 8 grid's only at a few pixels (measured
         # max 6.8 / 2.5 / 1.6 degrees at spp 64 / 256 / 1024, median 0.19 / 0.10 / 0.04)
         assert np.median(deg) < 0.25 and deg.max() < 4.0, (name, i, np.median(deg), deg.max())
+        # depth over the hits, at every pixel a quarter covered or more (silhouette pixels too)
+        mask = out["mask"].numpy()[..., 0]
+        seen = (cover >= 0.25) & (mask >= 0.25)
+        edge = seen & (cover < 0.9)
+        assert edge.sum() > 20, (name, i, int(edge.sum()))
+        rel = np.abs(out["depth"].numpy()[..., 0][seen] - depth[seen]) / depth[seen]
+        assert rel.max() < 0.02, (name, i, float(rel.max()))

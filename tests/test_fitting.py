@@ -232,6 +232,39 @@ def test_gradient_fit_can_optimise_the_noise_and_the_depth(build, tiny):
     assert np.isfinite(f) and all(np.isfinite(info["generator_losses"]))
 
 
+def test_the_gradient_fit_renders_the_depth_the_simulator_checks(build, tiny, monkeypatch):
+    """The depth coordinate means one multiplier on both paths: the gradient fit's first render
+    is G's height times `depth_from_unit(d)` (the simulator's checks), and the torch formula
+    (`depth_multiplier`) agrees with it and with DEPTH_RANGE's ends and geometric middle."""
+    from drlab.runs.wrinkles.fitting import (
+        DEPTH_RANGE,
+        depth_from_unit,
+        depth_multiplier,
+        gradient_fit,
+    )
+    from drlab.runs.wrinkles.generator import GeneratorNoise
+
+    t = torch.tensor([0.0, 0.3, 0.5, 1.0, 1.7], dtype=torch.float64)
+    want = [DEPTH_RANGE[0], depth_from_unit(0.3), 1.0, DEPTH_RANGE[1], DEPTH_RANGE[1]]
+    assert depth_multiplier(t).tolist() == pytest.approx(want, rel=1e-12)
+    assert depth_from_unit(0.5) == pytest.approx((DEPTH_RANGE[0] * DEPTH_RANGE[1]) ** 0.5)
+    sp, lights, tg, P = tiny
+    obj = ShadingObjective(sp, lights, tg, sim_seed=1, fit_depth=True)
+    heights = []
+    render = obj.render_height
+    monkeypatch.setattr(obj, "render_height", lambda h, **kw: heights.append(h) or render(h, **kw))
+    z0 = np.concatenate([P.to_unit(), [0.3]])
+    gradient_fit(obj, build.generator, z0, budget=3, checks=1)
+    x = torch.tensor(z0[:-1], dtype=torch.float32)
+    with torch.no_grad():
+        h0 = build.generator(x, GeneratorNoise(obj.sim_seed), obj.patch.size)
+    # (the simulator's checks render numpy heights; the first torch one is G's first step)
+    first = next(h for h in heights if isinstance(h, torch.Tensor))
+    ratio = first.detach() / h0
+    big = h0.abs() > 0.1 * float(h0.abs().max())
+    assert torch.allclose(ratio[big], torch.tensor(depth_from_unit(0.3)), rtol=1e-5)
+
+
 def test_gradient_fit_skips_a_non_finite_gradient(build, tiny):
     """A NaN gradient (seen once in a default run, at one target) skips that Adam step instead of
     turning the parameters into NaN."""

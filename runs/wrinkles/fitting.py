@@ -97,6 +97,15 @@ def depth_from_unit(t: float) -> float:
     return float(math.exp(lo + float(np.clip(t, 0.0, 1.0)) * (hi - lo)))
 
 
+def depth_multiplier(t: torch.Tensor) -> torch.Tensor:
+    """`depth_from_unit` of unit coordinates t (a tensor of any shape, clamped to [0, 1]) in
+    torch, differentiable: the gradient fit's renders scale G's height by it, and the
+    simulator's checks of the same coordinate by `depth_from_unit`, so the two must agree
+    (tests/test_fitting.py)."""
+    lo, hi = math.log(DEPTH_RANGE[0]), math.log(DEPTH_RANGE[1])
+    return torch.exp(lo + t.clamp(0.0, 1.0) * (hi - lo))
+
+
 def depth_to_unit(s: float) -> float:
     lo, hi = math.log(DEPTH_RANGE[0]), math.log(DEPTH_RANGE[1])
     return float(np.clip((math.log(max(s, 1e-12)) - lo) / (hi - lo), 0.0, 1.0))
@@ -482,7 +491,6 @@ def gradient_fit(
         pm = torch.as_tensor(prior[0], dtype=torch.float32)
         ps = torch.as_tensor(np.maximum(prior[1], 0.05), dtype=torch.float32)
         pw = float(prior[2])
-    lo, hi = math.log(DEPTH_RANGE[0]), math.log(DEPTH_RANGE[1])
     best = (math.inf, z0.copy())
     losses, checked = [], []
     skipped = 0
@@ -505,7 +513,7 @@ def gradient_fit(
         zc = x.clamp(0.0, 1.0)
         h = G(zc, noise, objective.patch.size)
         if dvar is not None:
-            h = h * torch.exp(lo + dvar.clamp(0.0, 1.0) * (hi - lo))
+            h = h * depth_multiplier(dvar)
         imgs = objective.render_height(h, seed=objective.render_seed + k)
         loss = objective.loss_of(imgs)
         losses.append(float(loss.detach()))

@@ -159,6 +159,36 @@ def test_the_normalised_model_is_the_similarity_image_of_the_raw_one(tmp_path):
     np.testing.assert_allclose(d_norm, fm.normalization.scale * d_raw, atol=1e-5)
 
 
+def test_file_pivots_are_normalised_with_the_mesh_and_to_keeps_every_field(tmp_path):
+    """Pivots stored in the file (the file's units) go through the same normalisation as the
+    vertices; `FaceModel.to` keeps every field (the normalisation that maps results back to
+    the file's units, the pivots, names, uvs), casting only the floating tensors."""
+    import dataclasses
+
+    from drlab.framework.geometry.mesh import Normalization
+
+    d = _flame_dict(scale=0.1, k=12)
+    piv = np.array([[-0.03, 0.02, 0.09], [0.03, 0.02, 0.09], [0.0, 0.0, 0.1], [0.0, -0.03, 0.09]])
+    kw = dict(v_template=d["v_template"] + [0.5, 0.2, -0.1], f=d["f"], shapedirs=d["shapedirs"])
+    np.savez(tmp_path / "m.npz", pivots=piv + [0.5, 0.2, -0.1], **kw)
+    fm = load_flame(tmp_path / "m.npz", n_shape=8)
+    raw = load_flame(tmp_path / "m.npz", n_shape=8, normalize=False)
+    assert isinstance(fm.normalization, Normalization) and fm.normalization.scale > 5
+    for k, p in raw.pivots.items():
+        want = fm.normalization.apply(p.double().numpy()[None])[0]
+        np.testing.assert_allclose(fm.pivots[k].double().numpy(), want, atol=1e-6)
+    moved = fm.to(dtype=torch.float64)
+    for f in dataclasses.fields(fm):
+        a, b = getattr(fm, f.name), getattr(moved, f.name)
+        if isinstance(a, torch.Tensor):
+            assert torch.equal(a.double() if a.is_floating_point() else a, b), f.name
+            assert b.dtype == (torch.float64 if a.is_floating_point() else a.dtype), f.name
+        elif f.name == "pivots":
+            assert a.keys() == b.keys() and all(torch.equal(a[k].double(), b[k]) for k in a)
+        else:
+            assert b is a or b == a, f.name
+
+
 def test_values_past_float32_are_refused(tmp_path):
     d = _flame_dict()
     v = d["v_template"].copy()

@@ -12,7 +12,7 @@ aim; `compute_pivots` derives them from the labels.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import numpy as np
@@ -153,24 +153,24 @@ class FaceModel:
         return psi
 
     def to(self, device=None, dtype=None) -> "FaceModel":
+        """A copy on `device` / with floating tensors in `dtype`; every other field (names,
+        normalisation, ...) carried over as it is (`dataclasses.replace`, so a new field is
+        never dropped)."""
+
         def mv(t, floating=True):
             if t is None:
                 return None
             return t.to(device=device, dtype=dtype if (floating and dtype is not None) else None)
 
-        return FaceModel(
+        return replace(
+            self,
             template=mv(self.template),
             shapedirs=mv(self.shapedirs),
             exprdirs=mv(self.exprdirs),
             faces=mv(self.faces, False),
             labels=mv(self.labels, False),
-            label_names=self.label_names,
             pivots={k: mv(v) for k, v in self.pivots.items()},
-            expression_names=self.expression_names,
-            shape_names=self.shape_names,
             uvs=mv(self.uvs),
-            name=self.name,
-            normalization=self.normalization,
         )
 
 

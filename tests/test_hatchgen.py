@@ -50,6 +50,21 @@ def test_one_straight_set_puts_furrows_at_its_spacing():
     assert np.allclose(r, r[:1, :], atol=1e-6)
 
 
+def test_an_oblique_set_runs_at_its_angle_with_y_up():
+    """A set at +45 degrees (+y up, row 0 the top) rises to the right: the height is constant
+    along the steps (row - 1, column + 1) on the 45-degree lines and not along the
+    other diagonal; at -45 degrees the other way round."""
+    for a in (math.pi / 4, -math.pi / 4):
+        p = HatchParams(
+            angles=[a], spacings=[0.1], depths=[0.7], widths=[0.01], waviness=0.0, breakup=0.0
+        )
+        h = hatch_height(p, 128, seed=0)
+        up_right = float(np.abs(h[:-1, 1:] - h[1:, :-1]).max())  # h[r - 1, c + 1] vs h[r, c]
+        down_right = float(np.abs(h[1:, 1:] - h[:-1, :-1]).max())  # h[r + 1, c + 1] vs h[r, c]
+        along, across = (up_right, down_right) if a > 0 else (down_right, up_right)
+        assert along < 1e-5 and across > 0.1, (a, along, across)
+
+
 @pytest.mark.parametrize(
     "kw,words",
     [

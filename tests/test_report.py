@@ -203,3 +203,23 @@ def test_sweep_report_follows_each_trials_summary(sweep_dir, tmp_path):
     assert cli_report([str(sw)]) == 0
     rows = re.findall(r"<tr.*?</tr>", (sw / "report.html").read_text())
     assert "<td>missing</td>" in [t for t in rows if b.name in t][0]
+
+
+def test_sweep_report_ranks_trials_by_the_metrics_mode(sweep_dir, tmp_path):
+    """The sweep table lists the best trial first: the lowest metric for mode min, the highest
+    for mode max (an accuracy, an IoU), with the best line naming the same trial."""
+    from drlab.framework.lab import sweep
+
+    sw = tmp_path / "sw"
+    shutil.copytree(sweep_dir, sw)
+    a, b = sorted((sw / "trials").iterdir())
+    for d, v in ((a, 0.5), (b, 2.0)):
+        s = json.loads((d / "summary.json").read_text())
+        (d / "summary.json").write_text(json.dumps({**s, "mse": v}))
+    for mode, first in (("min", a), ("max", b)):
+        sweep.Index(sw / "index.sqlite").set_meta("metric", {"name": "mse", "mode": mode})
+        assert cli_report([str(sw)]) == 0
+        html = (sw / "report.html").read_text()
+        rows = [t for t in re.findall(r"<tr.*?</tr>", html, re.S) if a.name in t or b.name in t]
+        assert first.name in rows[0] and len(rows) >= 2, (mode, rows[0][:300])
+        assert 'class="best"' in rows[0] and f"Best trial {first.name}" in html, mode

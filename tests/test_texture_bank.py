@@ -37,3 +37,20 @@ def test_steered_channels_are_directional_derivatives(t0):
     # the ramp's second-order channels vanish
     ramp = filter_bank(u[None, None], n_scales=1, n_orient=n_orient)[0][0]
     assert ramp[1 + n_orient :][inner].abs().max() < 1e-4
+
+
+def test_texture_statistics_describe_each_image_alone():
+    """`texture_statistics` of a batch is the stack of each image's own descriptor (no image's
+    features depend on the others in its batch), and scaling one image's intensity leaves its
+    descriptor unchanged (each is divided by its own mean)."""
+    from drlab.losses.texture import texture_statistics
+
+    g = torch.Generator().manual_seed(0)
+    imgs = torch.rand(3, 3, 64, 64, generator=g)  # (B, C, H, W)
+    imgs[1] = imgs[1] ** 3 + 0.5  # another intensity and contrast
+    batch = texture_statistics(imgs)
+    alone = torch.cat([texture_statistics(imgs[i : i + 1]) for i in range(3)])
+    assert batch.shape[0] == 3 and torch.allclose(batch, alone, rtol=1e-5, atol=1e-6)
+    brighter = imgs.clone()
+    brighter[2] *= 7.0
+    assert torch.allclose(texture_statistics(brighter), batch, rtol=1e-4, atol=1e-6)

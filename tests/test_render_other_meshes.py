@@ -193,6 +193,30 @@ def _case(name):
             Camera("b", look_at(centre + (-260.0, 20.0, 40.0), centre + (0, 5, 0)), 32.0, RES, RES),
         ]
         dirs = _generic_dirs(v, rng)
+    elif name == "receding":
+        # a floor strip of two triangles whose long side edges run from 0.9 to ~6.5 units in
+        # front of the camera (a receding edge: its image midpoint is 15 % of the way along it
+        # in 3D), partly hidden behind a box: which of an edge's samples the box hides is
+        # decided at the sample's own 3D point on the edge (perspective-correct)
+        floor = np.array(
+            [[-0.35, -0.3, 0.3], [0.35, -0.3, 0.3], [0.35, -0.3, -5.3], [-0.35, -0.3, -5.3]]
+        )
+        ff = np.array([[0, 1, 2], [0, 2, 3]])
+        box = trimesh.creation.box(extents=(0.25, 0.3, 0.25))
+        bv = np.asarray(box.vertices) + [-0.35, -0.2, -0.9]
+        v = np.concatenate([floor, bv])
+        f = np.concatenate([ff, np.asarray(box.faces) + 4])
+        labels = np.concatenate([np.zeros(4, np.int64), np.ones(len(bv), np.int64)])
+        cams = [
+            Camera("low", look_at((0.05, 0.15, 1.2), (0.0, -0.3, -2.0)), 50.0, RES, RES),
+            Camera("side", look_at((0.6, 0.3, 1.0), (-0.2, -0.3, -2.0)), 50.0, RES, RES - 8),
+        ]
+        fl = np.zeros((len(v), 1))
+        fl[:4] = 1
+        dirs = _generic_dirs(v, rng) + [
+            fl * [1.0, 0.0, 0.0],  # the floor alone slides sideways under the box
+            (1 - fl) * [1.0, 0.0, 0.0],  # the box alone slides over the floor's edge
+        ]
     elif name == "jittered_camera":
         m = trimesh.creation.capsule(height=0.6, radius=0.3, count=(16, 16))
         u = np.asarray(m.vertices)
@@ -382,6 +406,14 @@ def test_mask_gradient_matches_finite_differences(name):
 def test_segments_gradient_matches_finite_differences(name):
     ad, fd = directional_derivatives(name, "segments")
     assert_agreement(ad, fd, (name, "segments"))
+
+
+def test_mask_gradient_of_long_receding_edges_behind_an_occluder():
+    """The floor strip's long silhouette edges recede from 0.9 to ~6.5 units, and a box hides a
+    stretch of one: the edge samples' visibility, tested at each sample's perspective-correct
+    3D point, gives the central differences' derivative in both views."""
+    ad, fd = directional_derivatives("receding", "mask")
+    assert_agreement(ad, fd, ("receding", "mask"))
 
 
 @pytest.mark.parametrize("key", ["mask", "segments"])

@@ -369,3 +369,26 @@ def test_faces_with_a_repeated_corner_change_nothing(system, lap):
     assert torch.allclose(X, Y, atol=1e-10, rtol=0)
     with pytest.raises(DrlabInputError, match="every face repeats a corner"):
         arap_deform(V, bad, hid, H)
+
+
+def test_min_weight_clamps_cotangent_weights_from_below():
+    """`min_weight` raises every cotangent weight below it to it and leaves the rest as libigl's
+    cotmatrix has them (w_ij = L_ij, i != j); a mesh with obtuse triangles has negative weights, and
+    ARAP with min_weight still solves (an SPD system) and meets its handles."""
+    import igl
+
+    from drlab.framework.geometry.arap import cotangent_weights
+
+    V, F, hid, H = _mesh(sub=2, noise=0.08, seed=3)
+    solver = ArapSolver(F, len(V), hid, min_weight=0.05)
+    args = (V, solver.faces, solver.face_edge, len(solver.edges_np))
+    w = cotangent_weights(*args)
+    wc = cotangent_weights(*args, min_weight=0.05)
+    assert int((w < 0).sum()) > 0 and int((w < 0.05).sum()) > int((w < 0).sum())
+    L = igl.cotmatrix(V.numpy(), F.numpy())
+    e = solver.edges_np
+    ref = np.asarray(L[e[:, 0], e[:, 1]]).ravel()  # (igl: negative semi-definite)
+    np.testing.assert_allclose(w.numpy(), ref, atol=1e-10)
+    np.testing.assert_allclose(wc.numpy(), np.maximum(ref, 0.05), atol=1e-10)
+    out = arap_deform(V, F, hid, H, iters=3, min_weight=0.05)
+    assert torch.isfinite(out).all() and torch.allclose(out[hid], H, atol=1e-8)

@@ -289,3 +289,28 @@ def test_a_bool_key_is_true_or_false(value, tmp_path, capsys):
         "quick": value if value != "1" else 1,
         "flag": True,
     }
+
+
+def test_an_experiments_layers_in_order_dataclass_yaml_config_files_overrides(tmp_path):
+    """`load_experiment_config` layers the dataclass defaults, the experiment's config.yaml,
+    each --config file in the order given, then key=value overrides: each later layer wins for
+    the keys it sets and leaves the others (the toy experiment: its config.yaml sets steps 60,
+    lr 0.02)."""
+    from drlab.framework.lab.config import load_experiment_config
+    from drlab.framework.lab.registry import get_experiment
+
+    spec = get_experiment("toy")
+    _, d = load_experiment_config(spec)
+    assert d["steps"] == 60 and d["lr"] == 0.02
+    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    a.write_text("steps: 7\nlr: 0.5\n")
+    b.write_text("lr: 0.25\n")
+    _, d = load_experiment_config(spec, extra_yaml=[a])
+    assert (d["steps"], d["lr"]) == (7, 0.5)
+    _, d = load_experiment_config(spec, extra_yaml=[a, b])
+    assert (d["steps"], d["lr"]) == (7, 0.25)
+    _, d = load_experiment_config(spec, extra_yaml=[b, a])
+    assert (d["steps"], d["lr"]) == (7, 0.5)
+    _, d = load_experiment_config(spec, ["lr=0.125"], extra_yaml=[a, b])
+    assert (d["steps"], d["lr"]) == (7, 0.125)
+    assert d["checkpoint_every"] == 10  # config.yaml's, set by no later layer

@@ -24,3 +24,54 @@ def test_parallel_build_is_deterministic_and_cached(tmp_path):
     assert again.info["cached"] and np.array_equal(again.maps, a.maps)
     # parameters cover the box: every coordinate spans most of [0, 1]
     assert (a.z.max(0) - a.z.min(0) > 0.4).all()
+
+
+def _changed(value):
+    """Another value of a config field's type."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, int):
+        return value + 1
+    if isinstance(value, float):
+        return value * 1.5 + 0.01
+    if isinstance(value, str):
+        return value + "x"
+    raise TypeError(value)
+
+
+def test_every_cache_key_of_the_build_follows_every_field_that_changes_its_content():
+    """The database, regressor and generator caches are keyed by every field that changes what
+    they hold (a cached database of the old `levels`, or a regressor trained on another
+    database, would load as `cached` and be silently wrong); only the documented exceptions
+    (the database's `workers`, the generator's `trails`, chosen at load time) leave a key as it
+    is, and a generator trained without fine-tuning does not depend on the database."""
+    from dataclasses import asdict, fields, replace
+
+    from drlab.runs.wrinkles import generator, regressor
+
+    keyed = {
+        "database": (DatabaseConfig(), lambda c: config_hash(c), {"workers"}),
+        "regressor": (
+            regressor.RegressorConfig(),
+            lambda c: regressor.config_hash(c, "db1"),
+            set(),
+        ),
+        "generator": (
+            generator.GeneratorConfig(),
+            lambda c: generator.config_hash(c, "db1"),
+            {"trails"},
+        ),
+    }
+    for what, (cfg, key, ignored) in keyed.items():
+        base = key(cfg)
+        assert key(replace(cfg)) == base, what
+        for f in fields(cfg):
+            other = replace(cfg, **{f.name: _changed(asdict(cfg)[f.name])})
+            assert (key(other) == base) == (f.name in ignored), (what, f.name)
+    assert regressor.config_hash(regressor.RegressorConfig(), "db2") != regressor.config_hash(
+        regressor.RegressorConfig(), "db1"
+    )
+    g = generator.GeneratorConfig()
+    assert generator.config_hash(g, "db2") != generator.config_hash(g, "db1")
+    g0 = replace(g, finetune_steps=0)
+    assert generator.config_hash(g0, "db2") == generator.config_hash(g0, "db1")

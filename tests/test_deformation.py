@@ -464,7 +464,8 @@ def test_reused_exemplar_row_gives_the_fresh_features_bit_for_bit():
         return zs, torch.cat([first_e, torch.randn(3, fm.n_expr, generator=g)])
 
     with torch.no_grad():
-        for first in (z_ex, z_ex, z_ex, (z_ex[0] + 0.1, z_ex[1]), z_ex):
+        changed = [(z_ex[0] + 0.1, z_ex[1]), z_ex, (z_ex[0], z_ex[1] + 0.1)]  # shape, expression
+        for first in (z_ex, z_ex, z_ex, *changed, z_ex):
             zs, ze = codes(*first)
             got = net.hidden_features(x, zs, ze, reuse_first=True)
             assert torch.equal(got, net.hidden_features(x, zs, ze))

@@ -198,8 +198,13 @@ def test_truncate_keeps_a_corrupt_middle_line_drops_only_a_torn_tail(tmp_path):
     assert p.read_bytes() == rec(0) + rec(1)
     # a corrupt LAST line with its newline is not torn: it is kept too
     p = _metrics_file(tmp_path / "c", [rec(0), b"oops\n"])
+    n_warned = len(warned)
     truncate_metrics(tmp_path / "c", 5, warn=warned.append)
     assert p.read_bytes() == rec(0) + b"oops\n"
+    # ... and reported as a corrupt line (a warning names it), not taken for a torn tail
+    scan = scan_metrics(tmp_path / "c")
+    assert scan.bad_lines == [(2, b"oops")] and scan.torn_tail is None
+    assert len(warned) == n_warned + 1 and "line 2" in warned[-1]
 
 
 def test_resume_keeps_history_after_a_corrupt_line(toy_run, tmp_path):

@@ -122,3 +122,52 @@ def test_hierarchical_rig_geometry_and_its_jitter():
         np.testing.assert_allclose(c.axis, -rel / r0, atol=1e-12)  # still at its target
         moved = max(moved, float(np.linalg.norm(c.origin - c0.origin)))
     assert moved > 0.05
+
+
+def test_lights_that_follow_the_cameras_sit_alike_in_every_cameras_frame():
+    """`turned_light_positions`: in every camera's own frame (R_i^T (position - pivot)) a light
+    sits where it sits in the frame of the reference camera on +z looking at the pivot: one
+    vector for every view of an elevated orbit, a side camera and a rolled one."""
+    from drlab.framework.render.settings import PointLight, turned_light_positions
+
+    pivot = np.array([0.2, -0.1, 0.3])
+    lights = [PointLight((1.0, 1.5, 3.0)), PointLight((-2.0, 0.5, 1.0))]
+    # an elevated orbit moved to look at the pivot, a side camera and a rolled one
+    orbit = orbit_rig(5, res=8, elevation_deg=25.0)
+    cams = [c.with_to_world(look_at(c.origin + pivot, pivot)) for c in orbit]
+    cams += [Camera("side", look_at(pivot + [2.0, 0.3, 0.0], pivot), 40.0, 8, 8)]
+    cams += [Camera("rolled", look_at(pivot + [0.5, 1.0, 1.5], pivot, up=(1, 1, 0)), 40.0, 8, 8)]
+    ref = look_at(pivot + [0, 0, 1.0], pivot)[:3, :3]
+    want = np.array([np.asarray(l.position) - pivot for l in lights]) @ ref  # ref^T (p - c)
+    pos = turned_light_positions(lights, cams, pivot)
+    for i, c in enumerate(cams):
+        R = np.asarray(c.to_world)[:3, :3]
+        np.testing.assert_allclose((pos[i] - pivot) @ R, want, atol=1e-12, err_msg=c.name)
+    # the reference camera itself sees the lights where they are given
+    front = Camera("front", look_at(pivot + [0, 0, 2.5], pivot), 40.0, 8, 8)
+    got = turned_light_positions(lights, [front], pivot)[0]
+    np.testing.assert_allclose(got, [l.position for l in lights], atol=1e-12)
+
+
+def test_a_scenes_jittered_rigs_follow_its_seed_and_the_step():
+    """`HierarchicalFaceScene.jittered(step)`: the same (seed, step) gives the same rig in any
+    scene; another step or another scene seed another one (a sweep over seeds must not see
+    one jitter sequence); without jitter the fixed rig."""
+    from drlab.framework.faces.builtin import builtin_face
+    from drlab.scenes.hierarchical_face import HierarchicalFaceConfig, HierarchicalFaceScene
+
+    fm = builtin_face(10)
+
+    def scene(**kw):
+        cfg = HierarchicalFaceConfig(8, 8, 8, **kw)
+        return HierarchicalFaceScene(fm.faces, fm.n_vertices, fm.pivots, cfg)
+
+    def poses(cams):
+        return np.stack([c.to_world for c in cams])
+
+    a, b, other = scene(seed=0), scene(seed=0), scene(seed=1)
+    np.testing.assert_array_equal(poses(a.jittered(3)), poses(b.jittered(3)))
+    assert not np.allclose(poses(a.jittered(3)), poses(a.jittered(4)))
+    assert not np.allclose(poses(a.jittered(3)), poses(other.jittered(3)))
+    fixed = scene(jitter=False)
+    np.testing.assert_array_equal(poses(fixed.jittered(3)), poses(hierarchical_rig(fm.pivots)))

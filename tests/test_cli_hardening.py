@@ -285,3 +285,32 @@ def test_an_out_name_longer_than_the_file_system_takes_is_one_line(tmp_path, cap
     before = _files(tmp_path)
     _refused(capsys, ["run", "toy", "--out", tmp_path / ("a" * 300)], "longer than 255 bytes")
     assert _files(tmp_path) == before
+
+
+def test_typed_options_take_their_bounds_and_refuse_just_past_them():
+    """`int_range` / `int_list` / `float_range` accept exactly their documented range, ends
+    included (lo excluded with lo_open), and refuse the next value out, non-numbers, nan and
+    inf, each refusal naming the range."""
+    import argparse
+
+    from drlab.framework.cli.args import float_range, int_list, int_range
+
+    ok = int_range(1, 8)
+    assert [ok(s) for s in ("1", "8", " 5")] == [1, 8, 5]
+    for bad in ("0", "9", "2.5", "x", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match="between 1 and 8"):
+            ok(bad)
+    assert int_range(0)("123456") == 123456
+    with pytest.raises(argparse.ArgumentTypeError, match=">= 0"):
+        int_range(0)("-1")
+    assert int_list(2, 4)("2,4, 3") == [2, 4, 3]
+    for bad in ("1,3", "3,5", "3,,4", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match="each between 2 and 4"):
+            int_list(2, 4)(bad)
+    f = float_range(0.0, 1.0)
+    assert [f(s) for s in ("0", "1", "0.25")] == [0.0, 1.0, 0.25]
+    g = float_range(0.0, lo_open=True)
+    assert g("1e-9") == 1e-9
+    for parse, bad in ((f, "1.0001"), (f, "-1e-9"), (g, "0"), (f, "nan"), (g, "inf"), (f, "a")):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected a finite number"):
+            parse(bad)

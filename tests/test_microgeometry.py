@@ -173,6 +173,11 @@ def test_uv_interpolation_is_smooth_and_respects_anchors():
     fl = np.mean([_mean_frequency(m[r : r + 32, :32]) for r in (0, 32, 64, 96)])
     fr = np.mean([_mean_frequency(m[r : r + 32, -32:]) for r in (0, 32, 64, 96)])
     assert fl > fr
+    # v runs up the map (row 0 = v = 1): anchors at the bottom (v 0.1) and top (v 0.9)
+    m = face_displacement([((0.5, 0.1), a), ((0.5, 0.9), b)], size=128, tile=64, radius=0.2)
+    bottom = np.mean([_mean_frequency(m[-32:, c : c + 32]) for c in (0, 32, 64, 96)])
+    top = np.mean([_mean_frequency(m[:32, c : c + 32]) for c in (0, 32, 64, 96)])
+    assert bottom > top  # the fine pores (anchor a, v = 0.1) in the bottom rows
 
 
 # ------------------------------------------------------- the independent generator (targets)

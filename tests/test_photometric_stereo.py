@@ -127,6 +127,13 @@ def test_partial_cast_shadows_are_detected_and_left_out():
     print(f"in the shadow: {e_plain:.2f} deg plain, {e_cast:.4f} deg with detection")
     assert e_plain > 3.0 and e_cast < 1e-3
     assert not used[1][shadow].any() and used[:, ~shadow].all()
+    # shadows only darken: a light BRIGHTER than the fit there (a highlight, interreflection)
+    # is no cast-shadow candidate and stays in use (the others, darker than a fit it pulls
+    # up, may be left out)
+    bright = imgs.copy()
+    bright[1][shadow] = imgs[1][shadow] / 0.3 * 1.5
+    _, _, _, used = photometric_stereo(bright, lights, pts, E, cast_shadows=True, return_mask=True)
+    assert used[1][shadow].all() and used[:, ~shadow].all()
 
 
 def test_geometry_mode_patch_with_cast_shadows():

@@ -171,3 +171,14 @@ def test_a_scenes_jittered_rigs_follow_its_seed_and_the_step():
     assert not np.allclose(poses(a.jittered(3)), poses(other.jittered(3)))
     fixed = scene(jitter=False)
     np.testing.assert_array_equal(poses(fixed.jittered(3)), poses(hierarchical_rig(fm.pivots)))
+
+
+def test_every_views_primal_and_gradient_seeds_are_distinct():
+    """`view_seed(s, v)` and its gradient seed (+ 1) are 2 V distinct numbers for the V views of
+    a step (views sharing a random stream would correlate their estimates), for steps near 0,
+    large and negative, and below Mitsuba's 32-bit limit."""
+    from drlab.framework.render.mask_gradient import SEED_MOD, view_seed
+
+    for step in (0, 1, 12345, 2**40 + 3, -7):
+        seeds = [view_seed(step, v) + d for v in range(10) for d in (0, 1)]
+        assert len(set(seeds)) == 20 and all(0 <= s <= SEED_MOD for s in seeds), step

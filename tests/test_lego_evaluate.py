@@ -172,3 +172,21 @@ def test_the_modulation_baseline_is_exact_on_its_own_functional_form():
         d2, d_id2 = parts(zs2, ze2)
         out = Modulation(ds, M)(x, zs2, ze2)[0]
         assert torch.allclose(out, x + d2 + (phi @ M.T) * d_id2, atol=1e-6)
+
+
+def test_lego_samples_identities_and_expressions_at_their_own_scales():
+    """`train.sample_codes` (the codes every D_T step draws): identities beta ~ N(0, zs^2) and
+    expressions psi ~ N(0, ze^2), jaw_open and eye_close one-sided |N(0, ze^2)|; 4,000 draws
+    give each scale within 3 % (the sample std's spread is ~0.2 %)."""
+    from drlab.runs.lego.train import sample_codes
+
+    fm = builtin_face(10)
+    beta, psi = sample_codes(fm, torch.Generator().manual_seed(0), 4000, 0.8, 0.5)
+    assert beta.shape == (4000, fm.n_shape) and psi.shape == (4000, fm.n_expr)
+    assert float(beta.std()) == pytest.approx(0.8, rel=0.03)
+    one = [fm.expression_index(n) for n in ("jaw_open", "eye_close")]
+    two = [k for k in range(fm.n_expr) if k not in one]
+    assert float(psi[:, two].std()) == pytest.approx(0.5, rel=0.03)
+    assert bool((psi[:, one] >= 0).all())
+    # |N(0, s^2)| has mean s sqrt(2 / pi) and root mean square s
+    assert float(psi[:, one].square().mean().sqrt()) == pytest.approx(0.5, rel=0.03)

@@ -94,6 +94,18 @@ def test_pivots_near_lego_positions(fm):
     again = compute_pivots(v, fm.faces.numpy(), fm.labels.numpy())
     for k in target:
         assert np.allclose(again[k], fm.pivots[k].numpy(), atol=1e-5)
+    # each pivot's (x, y) is its region's centroid: the eye labels split by side, the mouth
+    # both lips together
+    names = list(fm.label_names)
+    lab = fm.labels.numpy()
+    regions = {
+        "left_eye": (lab == names.index("eyes")) & (v[:, 0] > 0),
+        "right_eye": (lab == names.index("eyes")) & (v[:, 0] < 0),
+        "nose": lab == names.index("nose"),
+        "mouth": np.isin(lab, [names.index("upper_lip"), names.index("lower_lip")]),
+    }
+    for k, m in regions.items():
+        np.testing.assert_allclose(fm.pivots[k].numpy()[:2], v[m, :2].mean(0), atol=1e-6)
 
 
 def _region_mean(fm, v, name, extra=None):

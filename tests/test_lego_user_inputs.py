@@ -215,6 +215,12 @@ def test_the_models_frame_depends_on_the_shape_only_and_keeps_the_models_own_fac
     sculpt[fm.label_mask("nose").numpy()] += (0.0, 0.0, 0.02)  # not a face of the model
     ref, sim = to_model_frame(torch.from_numpy(sculpt), fm)
     assert sim is not None
+    # the scale is Umeyama's onto the mean face, kept through the rotation refinement
+    from drlab.framework.geometry.alignment import similarity_transform
+
+    scaled = torch.from_numpy(_similar(sculpt, 4.0, 1.1, 0))
+    _, s2 = to_model_frame(scaled, fm)
+    assert s2.scale == similarity_transform(scaled.double(), fm.template.double()).scale
     for deg, scale, shift in ((3.0, 1.0, 0), (9.9, 1.0, 0), (0.0, 1.1, 0), (0.0, 0.9, 0.05),
                               (30.0, 1000.0, (3e3, 0, 1e3)), (180.0, 1e-3, 0)):  # fmt: skip
         got, _ = to_model_frame(torch.from_numpy(_similar(sculpt, deg, scale, shift)), fm)

@@ -118,3 +118,22 @@ def test_removals_take_the_feature_away(face):
     out = Vn + _moved(fm, V, "flat_lips")
     before, after = _laplacian_norm(Vn, f, lm.lips), _laplacian_norm(out, f, lm.lips)
     assert after < 0.7 * before, (before, after)  # measured 0.53 (the fill is curved too)
+
+
+def test_topology_rings_are_every_vertex_sharing_a_face():
+    """`Topology.ring(idx, k)`: idx and every vertex reachable over k edges, counted from the
+    faces themselves (both directions of every edge), for a landmark and for a region."""
+    fm = builtin_face(16)
+    topo = topology(fm)
+    f = fm.faces.numpy()
+
+    def ring_by_faces(idx, k):
+        cur = set(int(i) for i in idx)
+        for _ in range(k):
+            cur |= {int(j) for tri in f if cur & set(tri.tolist()) for j in tri}
+        return sorted(cur)
+
+    lm = landmarks_of(topo)
+    for idx, k in (([lm.forehead], 1), ([lm.chin], 2), (lm.nose[:5], 1)):
+        assert topo.ring(idx, k).tolist() == ring_by_faces(idx, k), (idx, k)
+    assert len(topo.ring([lm.forehead], 1)) >= 5  # a vertex and its neighbours, all around

@@ -47,6 +47,26 @@ def test_winding_flips_restores_a_consistent_winding():
     assert np.array_equal(oriented_rows(consistently_wound(fin)[: len(f)]), oriented_rows(f))
 
 
+def test_the_majority_winding_wins_whichever_face_comes_first():
+    """Exactly the minority is turned over, whether face 0 is in it or not: face 0 alone turned
+    over (only it flips back), a few faces other than face 0 turned over, and the majority
+    turned over with face 0 among the faces that kept their winding (the rest then follow the
+    majority: face 0 and the others not turned are the ones flipped)."""
+    f = trimesh.creation.icosphere(2).faces
+    g = f.copy()
+    g[0] = g[0, ::-1]
+    assert np.flatnonzero(winding_flips(g)).tolist() == [0]
+    some = np.array([5, 17, 40, 41, 300])
+    g = f.copy()
+    g[some] = g[some][:, ::-1]
+    assert np.flatnonzero(winding_flips(g)).tolist() == some.tolist()
+    most = np.ones(len(f), bool)
+    most[[0, 9, 77]] = False
+    g = f.copy()
+    g[most] = g[most][:, ::-1]
+    assert np.flatnonzero(winding_flips(g)).tolist() == [0, 9, 77]
+
+
 @pytest.mark.parametrize("boundary", ["edge", "projective"])
 def test_mixed_winding_renders_and_differentiates_as_the_consistent_mesh(boundary):
     """30 % of an icosphere's faces turned over: the mask, its gradient (edge-sampled or

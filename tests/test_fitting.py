@@ -284,3 +284,22 @@ def test_gradient_fit_skips_a_non_finite_gradient(build, tiny):
     z, f, info = gradient_fit(obj, G, P.to_unit(), budget=9, checks=1)
     assert info["skipped_steps"] == 1 and obj.evaluations == 9
     assert np.isfinite(z).all() and np.isfinite(f)
+
+
+def test_nearest_neighbour_finds_a_database_entry_from_its_own_shading(build):
+    """Queried with the analytic shading of one of its own maps, `NearestNeighbour` ranks that
+    entry first, with texture loss ~0 and the others above it, in ascending order."""
+    from drlab.runs.wrinkles.nearest import NearestNeighbour
+    from drlab.scenes.skin_patch import analytic_shading
+
+    db = build.database
+    lights = [[0.6, 0.2, 1.5], [-0.5, 0.4, 1.2]]
+    nn = NearestNeighbour.from_maps(db.maps[:12], db.z[:12], lights)
+    k = 7
+    h = torch.as_tensor(np.asarray(db.maps[k], np.float32))[None]
+    images = [analytic_shading(h, np.asarray(l, np.float64), 0.6, 0.004)[0] for l in lights]
+    z, losses = nn.rank(images, 3)
+    assert np.array_equal(z[0], db.z[k]) and losses[0] < 1e-6 * max(losses[1], 1e-30)
+    assert np.all(np.diff(losses) >= 0) and losses[1] > 0
+    z1, l1 = nn.query(images)
+    assert np.array_equal(z1, db.z[k]) and l1 == losses[0]

@@ -237,6 +237,8 @@ def test_prefer_reports_which_losses_point_at_the_ground_truth(tmp_path, capsys)
     assert r["lego_style"]["gt"] < 0.5 * r["lego_style"]["transfer"]
     for k in r:  # each loss's descent from transfer's result: a cosine, and the error after it
         assert -1 <= r[k]["descent_cos"] <= 1 and r[k]["step_error"] > 0 < r[k]["transfer_error"]
+        # every loss is evaluated at both meshes (GT and transfer differ for no_nose)
+        assert r[k]["gt"] != r[k]["transfer"], k
     assert r["lego_style"]["descent_cos"] > 0.2  # the normal loss's gradient points towards GT
     out_text = capsys.readouterr().out
     assert "| no_nose | " in out_text and "Descent from TR" in out_text

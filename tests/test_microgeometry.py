@@ -203,6 +203,11 @@ def test_other_generator_grooves_follow_their_angle():
     assert ey > 3 * ex
     ex, ey = _grad_energy(vert)
     assert ex > 3 * ey
+    # oblique: +-45 degrees (+y up) run at 45 / 135 degrees, which 0 and 90 cannot tell apart
+    # from their mirror images
+    for a, want in ((math.pi / 4, 45.0), (-math.pi / 4, 135.0)):
+        h = other_height(OtherParams(groove_angle=a, **kw), 128, seed=0).astype(np.float64)
+        assert abs(_line_angle_deg(h) - want) < 5.0, (a, _line_angle_deg(h))
 
 
 def test_random_orientations_are_uniform_on_the_unit_disk():

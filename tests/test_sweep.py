@@ -427,3 +427,27 @@ def test_random_sweep_distributions_follow_their_laws():
     ks = [p["k"] for p in pts]
     assert set(ks) == {1, 2, 3, 4} and all(abs(ks.count(k) / 4000 - 0.25) < 0.034 for k in set(ks))
     assert abs([p["h"] for p in pts].count("a") / 4000 - 0.5) < 0.04
+
+
+def test_best_trial_is_a_done_trial_by_the_mode():
+    """`best_trial` picks among DONE trials only (a failed or pending row may still carry the
+    metric of an earlier run), the lowest for mode min and the highest for max, reading each
+    trial's own summary; None when no done trial has the metric."""
+    from drlab.framework.lab.sweep.run import best_trial
+
+    def row(tid, status, mse):
+        return {"id": tid, "status": status, "metrics": {"mse": mse}}
+
+    rows = [
+        row("a", "done", 0.5),
+        row("b", "failed", 0.01),
+        row("c", "pending", 0.02),
+        row("d", "done", 0.3),
+        row("e", "done", 0.9),
+        row("f", "running", 5.0),
+    ]
+    assert best_trial(rows, "mse", "min")["id"] == "d"
+    assert best_trial(rows, "mse", "max")["id"] == "e"
+    assert best_trial(rows, "mse", "min")["metric"] == 0.3
+    assert best_trial(rows, "other", "min") is None
+    assert best_trial([row("b", "failed", 0.01)], "mse") is None

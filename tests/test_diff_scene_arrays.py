@@ -137,3 +137,45 @@ def test_mesh_array_inputs_of_the_wrong_layout_are_refused(colour_scene, tmp_pat
     scene = _scene(ply, {"type": "rgb", "value": 0.5}, face_normals=True)
     with pytest.raises(ValueError, match="'q.vertex_normals' has no values"):
         DiffScene(scene, {"n": "q.vertex_normals"}, integrator=INTEGRATOR)
+
+
+def _face_colour_ply(path, colours):
+    """The pyramid with one RGB colour per FACE (a PLY face property: Mitsuba's face_color)."""
+    head = f"ply\nformat ascii 1.0\nelement vertex {len(V)}\n"
+    head += "property float x\nproperty float y\nproperty float z\n"
+    head += f"element face {len(F)}\nproperty list uchar int vertex_indices\n"
+    head += "property float r\nproperty float g\nproperty float b\nend_header\n"
+    rows = [" ".join(map(str, v)) for v in V]
+    rows += ["3 " + " ".join(map(str, f)) + " " + " ".join(map(str, c)) for f, c in zip(F, colours)]
+    path.write_text(head + "\n".join(rows) + "\n")
+    return str(path)
+
+
+def test_a_per_face_array_is_an_input_laid_out_by_the_face_count(tmp_path):
+    """A mesh's `face_*` array (a face colour read by `mesh_attribute`) is an input of shape
+    (F, C): the render shows each face in its input colour (each pixel's mean over its
+    samples, against an independent per-face rasterisation), and a (N, C) array is refused."""
+    backend.init()
+    fc = np.random.default_rng(0).uniform(0.2, 0.9, (len(F), 3))
+    ply = _face_colour_ply(tmp_path / "faces.ply", fc)
+    albedo = {"type": "mesh_attribute", "name": "face_color"}
+    ds = DiffScene(_scene(ply, albedo), {"c": "q.face_color"}, integrator=INTEGRATOR)
+    other = fc[::-1].copy()
+    with torch.no_grad():
+        img = ds.render({"c": torch.tensor(other, dtype=torch.float32)}, spp=256).numpy()
+    # each face's colour at its own corners is the barycentric image of per-face colours
+    sub = 8
+    t = (np.arange(RES * sub) + 0.5) / (RES * sub) * 2 - 1
+    X, Y = np.meshgrid(t, -t)
+    P = np.stack([X, Y], -1).reshape(-1, 2)
+    ref = np.zeros((len(P), 3))
+    for k, f in enumerate(F):
+        a, b, c = V[f, :2].astype(np.float64)
+        lam12 = np.linalg.solve(np.array([b - a, c - a]).T, (P - a).T).T
+        inside = (lam12 >= -1e-12).all(1) & (lam12.sum(1) <= 1 + 1e-12)
+        ref[inside] = other[k]
+    ref = ref.reshape(RES, sub, RES, sub, 3).mean((1, 3))
+    err = np.abs(img - ref)
+    assert err.mean() < 0.012 and err.max() < 0.08, (err.mean(), err.max())
+    with pytest.raises(ValueError, match=r"q.face_color"):
+        ds.render({"c": torch.zeros(len(V), 3)})

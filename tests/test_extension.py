@@ -170,3 +170,17 @@ def test_registry_api_in_process(tmp_path):
         return "scene"
 
     assert registry.get_scene("unit_scene")() == "scene"
+
+
+def test_resolve_losses_checks_every_name_even_at_weight_zero():
+    """`resolve_losses` drops zero weights but still refuses an unknown name (a misspelt loss
+    switched off now, to be swept on later, fails at once, not at its first non-zero point)."""
+    import pytest
+
+    from drlab.framework.lab.registry import RegistryError, resolve_losses
+
+    out = resolve_losses({"toy_mse": 1.0, "vertex_mse": 0.0})
+    assert list(out) == ["toy_mse"] and out["toy_mse"][1] == 1.0
+    for weights in ({"no_such_loss": 0.0}, {"toy_mse": 1.0, "no_such_loss": 2.0}):
+        with pytest.raises(RegistryError, match="no_such_loss"):
+            resolve_losses(weights)

@@ -385,3 +385,22 @@ def test_flame_npz_labels_pivots_and_broken_files(tmp_path):
         load_flame(oob)
     with pytest.raises(MeshError, match="not found"):
         load_flame(tmp_path / "absent.pkl")
+
+
+def test_builtin_uvs_put_the_seam_at_the_back_of_the_head():
+    """The built-in face's u runs around the head from its back (u = 0 / 1) through the front
+    (u = 0.5 at the front-most vertex, growing with x), v up with y: no face of the front
+    straddles the seam, so a texture on the face has no cut."""
+    from drlab.framework.faces.builtin import builtin_face
+
+    fm = builtin_face(16)
+    T, uv, f = fm.template.numpy(), fm.uvs.numpy(), fm.faces.numpy()
+    tip = int(np.argmax(T[:, 2]))
+    assert abs(uv[tip, 0] - 0.5) < 0.02
+    front = T[:, 2] > 0.2
+    x, u = T[front, 0], uv[front, 0]
+    assert np.corrcoef(x, u)[0, 1] > 0.95
+    assert np.corrcoef(T[:, 1], uv[:, 1])[0, 1] > 0.95
+    front_faces = front[f].all(1)
+    span = uv[f[front_faces], 0].max(1) - uv[f[front_faces], 0].min(1)
+    assert span.max() < 0.1

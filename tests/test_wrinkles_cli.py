@@ -310,6 +310,8 @@ def test_fit_does_not_depend_on_units_or_exposure(capture, cache, tmp_path, monk
     PNG previews look the same (they were all white past an exposure of 1)."""
     from PIL import Image
 
+    from drlab.framework.imaging.files import read_exr
+
     monkeypatch.setenv("DRLAB_CACHE_DIR", str(cache))
     _, _, imgs, _ = capture
     p0, s0, r0 = _fit_exrs(tmp_path / "m", imgs, LIGHTS, 0.6, tmp_path / "o0", capsys)
@@ -326,6 +328,10 @@ def test_fit_does_not_depend_on_units_or_exposure(capture, cache, tmp_path, monk
         assert p["depth_scale"] == pytest.approx(p0["depth_scale"] * f, rel=1e-4)
         assert np.allclose(p["albedo_linear"], np.multiply(p0["albedo_linear"], scale), rtol=1e-3)
         assert np.isfinite(r).all() and np.allclose(r, r0 * scale, rtol=1e-3, atol=1e-6 * scale)
+        # the displacement map is in the capture's units too: x 1000 in millimetres
+        d0 = read_exr(tmp_path / "o0" / "displacement.exr")[0]
+        d = read_exr(out / "displacement.exr")[0]
+        assert np.ptp(d0) > 0 and np.allclose(d, d0 * f, rtol=1e-3, atol=1e-4 * f * np.ptp(d0))
         # the PNG previews show the same picture (not all white or black)
         png0 = np.asarray(Image.open(tmp_path / "o0" / "rerender_0.png"), np.int16)
         png = np.asarray(Image.open(out / "rerender_0.png"), np.int16)

@@ -7,13 +7,10 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from reference_caster import unit
 
 from drlab.framework.faces.builtin import builtin_face
 from drlab.runs.lego.zoo import RECIPES, apply_recipe, landmarks_of, topology
-
-
-def _unit(x):
-    return x / np.linalg.norm(x, axis=-1, keepdims=True)
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +23,7 @@ def face():
     Vn = V.double().numpy()
     f = fm.faces.numpy()
     m = trimesh.Trimesh(Vn, f, process=False)
-    N = _unit(
+    N = unit(
         trimesh.geometry.mean_vertex_normals(len(Vn), f, m.face_normals * m.area_faces[:, None])
     )
     return fm, V, Vn, N, landmarks_of(topology(fm))
@@ -54,9 +51,9 @@ def test_unicorn_horn_and_orc_brow_push_along_the_faces_own_normals(face):
 def test_cat_ears_rise_along_the_normal_tilted_outward(face):
     fm, V, Vn, N, lm = face
     d = _moved(fm, V, "cat_ears")
-    across = _unit(Vn[lm.eyes[0]].mean(0) - Vn[lm.eyes[1]].mean(0))  # toward the +x eye
+    across = unit(Vn[lm.eyes[0]].mean(0) - Vn[lm.eyes[1]].mean(0))  # toward the +x eye
     for side, c in zip((1.0, -1.0), lm.crown):
-        want = 0.16 * _unit(N[c] + 0.35 * side * across)
+        want = 0.16 * unit(N[c] + 0.35 * side * across)
         np.testing.assert_allclose(d[c], want, atol=1e-5)
         assert side * d[c] @ across > 0.04  # each ear leans away from the other
 
@@ -65,9 +62,9 @@ def test_big_smile_moves_the_corners_up_out_and_back(face):
     fm, V, Vn, N, lm = face
     d = _moved(fm, V, "big_smile")
     left, right = lm.mouth_corners
-    across = _unit(Vn[left] - Vn[right])
+    across = unit(Vn[left] - Vn[right])
     up = 0.5 * (Vn[lm.eyes[0]].mean(0) + Vn[lm.eyes[1]].mean(0)) - Vn[lm.lip_mid].mean(0)
-    up = _unit(up - (up @ across) * across)  # the eyes-from-mouth axis across the corners
+    up = unit(up - (up @ across) * across)  # the eyes-from-mouth axis across the corners
     for side, c in ((1.0, left), (-1.0, right)):
         np.testing.assert_allclose(d[c], 0.02 * side * across + 0.035 * up - 0.01 * N[c], atol=1e-5)
     np.testing.assert_allclose(d[lm.lip_mid], 0.0, atol=1e-6)  # the midline is held
